@@ -1,0 +1,140 @@
+"""``python -m graph_sim`` / ``graph_sim``: generate, inspect and score navigation datasets.
+
+    graph_sim generate [--out DIR] [--seed N] [--scale X] [--dim D] [--if-absent]
+    graph_sim stats    [--dataset DIR | --connectivity DIR --episodes FILE ...]
+    graph_sim random   [dataset options] --out SUBMISSION.json [--seed N]
+    graph_sim oracle   [dataset options] --out SUBMISSION.json
+    graph_sim eval     SUBMISSION.json [dataset options] [--per-episode FILE.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from graph_sim import formats, metrics
+from graph_sim.baselines import oracle_submission, random_submission
+from graph_sim.dataset import DatasetPaths, add_dataset_arguments, dataset_from_args, default_dataset_dir
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from graph_sim.synthetic.generate import SyntheticConfig, generate, is_generated
+
+    out = args.out if args.out is not None else default_dataset_dir()
+    cfg = SyntheticConfig(seed=args.seed, scale=args.scale, dim=args.dim)
+    if args.if_absent and is_generated(out, cfg):
+        print(f"synthetic benchmark already present in {out}")
+        return 0
+    start = time.perf_counter()
+    manifest = generate(out, cfg, progress=not args.quiet)
+    print(f"wrote {manifest['scans']} houses to {out} in {time.perf_counter() - start:.1f} s")
+    for split, count in manifest["episodes"].items():
+        print(f"  {split:<11} {count:5d} paths, {manifest['instructions'][split]:6d} instructions")
+    return 0
+
+
+def _stats(args: argparse.Namespace) -> int:
+    from graph_sim.stats import check_episodes, format_report
+    from graph_sim.world import World
+
+    paths = dataset_from_args(args)
+    if not args.episodes and not args.split:  # every split file beside the graphs
+        root = args.dataset if args.dataset is not None else default_dataset_dir()
+        paths = DatasetPaths(paths.connectivity, tuple(sorted(Path(root).glob("R2R_*.json"))), paths.features)
+    paths.check()
+    records = formats.load_connectivity_dir(paths.connectivity)
+    world = World.from_records(records)
+    files = [check_episodes(world, p, formats.load_episodes(p)) for p in paths.episodes]
+    print(format_report(world, sum(len(r) for r in records.values()), files))
+    bad = any(f.distance_mismatches or f.broken_paths or f.excluded_viewpoints or f.unknown for f in files)
+    return 1 if bad else 0
+
+
+def _load(args: argparse.Namespace):
+    paths = dataset_from_args(args)
+    paths.check()
+    episodes = paths.load_episodes()
+    return paths, episodes, paths.load_world(episodes)
+
+
+def _baseline(args: argparse.Namespace) -> int:
+    _, episodes, world = _load(args)
+    items = formats.expand_instructions(episodes)
+    if args.command == "random":
+        trajectories = random_submission(world, items, seed=args.seed)
+    else:
+        trajectories = oracle_submission(world, items)
+    formats.write_submission(args.out, trajectories)
+    print(f"wrote {len(trajectories)} {args.command} trajectories to {args.out}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    _, episodes, world = _load(args)
+    items = {e.instr_id: e for e in formats.expand_instructions(episodes)}
+    submission = formats.load_submission(args.submission)
+    results = metrics.evaluate_trajectories(
+        {k: [step[0] for step in traj] for k, traj in submission.items()},
+        {k: e.path for k, e in items.items()},
+        world.distance_fn,
+        {k: e.scan for k, e in items.items()},
+        allow_missing=args.allow_missing,
+    )
+    name = args.name or Path(args.submission).stem
+    print(metrics.format_table({name: metrics.aggregate(list(results.values()))},
+                               columns=metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)))
+    if args.per_episode:
+        Path(args.per_episode).write_text(json.dumps({k: m.as_dict() for k, m in results.items()}, indent=1))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="graph_sim", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    gen = sub.add_parser("generate", help="generate the synthetic benchmark")
+    gen.add_argument("--out", type=Path, default=None, help="output directory (default: $SELFMON_DATA_DIR or ~/.cache/selfmon_ros/synthetic)")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--scale", type=float, default=1.0, help="multiply the number of houses")
+    gen.add_argument("--dim", type=int, default=128, help="view feature dimension D")
+    gen.add_argument("--if-absent", action="store_true", help="do nothing if the same benchmark is already there")
+    gen.add_argument("--quiet", action="store_true", help="no progress bar")
+    gen.set_defaults(func=_generate)
+
+    stats = sub.add_parser("stats", help="counts and consistency checks of a dataset")
+    add_dataset_arguments(stats, default_split=None)
+    stats.set_defaults(func=_stats)
+
+    for name, text in (("random", "the random-walk baseline's submission"), ("oracle", "the shortest-path oracle's submission")):
+        p = sub.add_parser(name, help=text)
+        add_dataset_arguments(p)
+        p.add_argument("--out", type=Path, required=True, help="submission JSON to write")
+        if name == "random":
+            p.add_argument("--seed", type=int, default=0)
+        p.set_defaults(func=_baseline)
+
+    ev = sub.add_parser("eval", help="metrics table for a submission file against a split")
+    ev.add_argument("submission", type=Path)
+    add_dataset_arguments(ev)
+    ev.add_argument("--name", default=None, help="row name in the table (default: the file name)")
+    ev.add_argument("--per-episode", type=Path, default=None, help="write per-episode metrics as JSON")
+    ev.add_argument("--allow-missing", action="store_true", help="score only the episodes the submission covers")
+    ev.set_defaults(func=_eval)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (formats.FormatError, FileNotFoundError, KeyError, ValueError) as err:
+        print(f"graph_sim {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

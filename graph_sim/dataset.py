@@ -1,0 +1,92 @@
+"""Where a dataset lives: connectivity graphs, episode split files, view features.
+
+Every command takes a dataset by path, so a real R2R download, the embedded synthetic
+benchmark and any other split file in the same formats are used the same way:
+
+* ``--dataset DIR --split NAME`` reads ``DIR/connectivity/``, ``DIR/R2R_NAME.json`` and,
+  if present, ``DIR/features.tsv``;
+* ``--connectivity DIR --episodes FILE [FILE ...] [--features TSV]`` names each part.
+
+The default dataset is the embedded synthetic benchmark in :func:`default_dataset_dir`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from graph_sim import formats
+from graph_sim.world import World
+
+FEATURES_FILE = "features.tsv"
+
+
+def default_dataset_dir() -> Path:
+    """``$SELFMON_DATA_DIR``, else ``~/.cache/selfmon_ros/synthetic`` (the generated default world)."""
+    env = os.environ.get("SELFMON_DATA_DIR")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "selfmon_ros" / "synthetic"
+
+
+def split_file(dataset_dir: Path, split: str) -> Path:
+    return Path(dataset_dir) / f"R2R_{split}.json"
+
+
+@dataclass(frozen=True)
+class DatasetPaths:
+    """The files that make up one evaluation or training set."""
+
+    connectivity: Path
+    episodes: tuple[Path, ...]
+    features: Path | None
+
+    def check(self) -> None:
+        """Fail early, naming the missing file, rather than deep inside a loader."""
+        if not self.connectivity.is_dir():
+            raise FileNotFoundError(f"connectivity directory not found: {self.connectivity}")
+        for path in self.episodes:
+            if not path.is_file():
+                raise FileNotFoundError(f"episode file not found: {path}")
+        if self.features is not None and not self.features.is_file():
+            raise FileNotFoundError(f"features file not found: {self.features}")
+
+    def load_episodes(self) -> list[formats.Episode]:
+        return formats.load_episodes_many(self.episodes)
+
+    def load_world(self, episodes: Sequence[formats.Episode] | None = None) -> World:
+        """The scans the episodes use (all scans when no episodes are given)."""
+        scans = sorted({e.scan for e in episodes}) if episodes is not None else None
+        return World.from_connectivity_dir(self.connectivity, scans)
+
+    def open_features(self) -> formats.FeatureStore:
+        if self.features is None:
+            raise FileNotFoundError(f"no features file given and none found beside {self.connectivity}")
+        return formats.FeatureStore(self.features)
+
+
+def add_dataset_arguments(parser: argparse.ArgumentParser, default_split: str | None = "val_unseen") -> None:
+    group = parser.add_argument_group("dataset (by directory and split, or by files)")
+    group.add_argument("--dataset", type=Path, default=None,
+                       help="dataset directory (default: the synthetic benchmark, $SELFMON_DATA_DIR)")
+    group.add_argument("--split", action="append", default=None,
+                       help=f"split name: reads DATASET/R2R_<split>.json; repeatable (default: {default_split})")
+    group.add_argument("--connectivity", type=Path, default=None, help="connectivity directory (overrides --dataset)")
+    group.add_argument("--episodes", type=Path, nargs="+", default=None, help="R2R episode file(s) (override --split)")
+    group.add_argument("--features", type=Path, default=None, help="view features TSV (default: DATASET/features.tsv)")
+    parser.set_defaults(_default_split=default_split)
+
+
+def dataset_from_args(args: argparse.Namespace) -> DatasetPaths:
+    root = args.dataset if args.dataset is not None else default_dataset_dir()
+    connectivity = args.connectivity if args.connectivity is not None else root / "connectivity"
+    if args.episodes:
+        episodes = tuple(args.episodes)
+    else:
+        splits = args.split or ([args._default_split] if args._default_split else [])
+        episodes = tuple(split_file(root, s) for s in splits)
+    features = args.features
+    if features is None and (root / FEATURES_FILE).is_file():
+        features = root / FEATURES_FILE
+    return DatasetPaths(Path(connectivity), episodes, Path(features) if features else None)

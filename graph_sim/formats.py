@@ -1,0 +1,873 @@
+"""Readers and writers for the standard VLN data formats.
+
+Four formats, all as published with the Matterport3D simulator and the Room-to-Room (R2R)
+benchmark, so that files produced here are read by the official tools and vice versa:
+
+* ``<scan>_connectivity.json`` navigation graphs (:func:`load_connectivity`);
+* R2R episode files such as ``R2R_train.json`` (:func:`load_episodes`);
+* R2R leaderboard submissions (:func:`load_submission`);
+* precomputed panoramic image features in the tab-separated layout of the R2R ResNet-152
+  release (:class:`FeatureStore`, :func:`write_features_tsv`).
+
+Every reader validates what it loads and raises :class:`FormatError` naming the file, the
+record and the field, because a malformed record found later (inside a training loop or an
+evaluation) is far harder to trace back to its source. Every writer validates with the same
+rules before writing, so whatever is written loads again, and writes atomically (a temporary
+file renamed into place), so a failed write never leaves a truncated file behind.
+
+Record numbering: JSON records are named by their 0-based position in the top-level list
+(plus their id where one is known); TSV records by their 1-based line number.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import math
+import mmap
+import numbers
+import os
+import re
+import tempfile
+from collections import OrderedDict
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+PathLike = str | os.PathLike[str]
+
+
+class FormatError(ValueError):
+    """A data file is malformed. The message names the file, the record and the field."""
+
+    def __init__(self, file: str, record: str | int | None, field: str | None, problem: str):
+        self.file, self.record, self.field, self.problem = str(file), record, field, problem
+        where = self.file
+        if record is not None:
+            where += f", record {record}"
+        if field is not None:
+            where += f", field '{field}'"
+        super().__init__(f"{where}: {problem}")
+
+
+@dataclass(frozen=True)
+class ViewpointRecord:
+    """One entry of a Matterport3D ``<scan>_connectivity.json`` file."""
+
+    image_id: str
+    pose: tuple[float, ...]  # 4x4 camera-to-world matrix, row-major, 16 numbers
+    included: bool
+    unobstructed: tuple[bool, ...]  # one flag per record of the same file
+    visible: tuple[bool, ...]  # one flag per record of the same file
+    height: float  # camera height above the floor, metres
+
+    @property
+    def position(self) -> tuple[float, float, float]:
+        """Camera position in the world frame (pose entries 3, 7, 11)."""
+        return (self.pose[3], self.pose[7], self.pose[11])
+
+
+# --------------------------------------------------------------------------------------
+# Shared helpers
+# --------------------------------------------------------------------------------------
+
+CONNECTIVITY_SUFFIX = "_connectivity.json"
+SCANS_LIST_NAME = "scans.txt"
+POSE_SIZE = 16
+# A camera-to-world matrix is a rigid transform, so its last row is exactly (0, 0, 0, 1).
+# Checking it catches poses written column-major, whose position would then be misread.
+POSE_LAST_ROW = (0.0, 0.0, 0.0, 1.0)
+POSE_LAST_ROW_TOLERANCE = 1e-6
+
+
+@contextmanager
+def _atomic_output(path: PathLike, mode: str = "w") -> Iterator[IO[Any]]:
+    """Open a temporary file beside ``path`` and rename it over ``path`` only on success."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, temporary = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    try:
+        encoding = None if "b" in mode else "utf-8"
+        newline = None if "b" in mode else ""
+        with os.fdopen(descriptor, mode, encoding=encoding, newline=newline) as stream:
+            yield stream
+        os.replace(temporary, target)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def read_json(path: PathLike) -> Any:
+    """Parse a JSON file, turning syntax and encoding errors into a :class:`FormatError`.
+
+    The error names the file and the position (line, column, character offset) of the
+    problem. ``NaN``/``Infinity`` literals are accepted here (Python writes them) and left
+    to the record validators, which reject them by field.
+    """
+    try:
+        with open(path, encoding="utf-8") as stream:
+            return json.load(stream)
+    except json.JSONDecodeError as error:
+        raise FormatError(
+            path, None, None,
+            f"invalid JSON at line {error.lineno}, column {error.colno} (character {error.pos}): {error.msg}",
+        ) from error
+    except UnicodeDecodeError as error:
+        raise FormatError(path, None, None, f"not UTF-8 text at byte {error.start}: {error.reason}") from error
+
+
+def write_json(path: PathLike, data: Any, indent: int | None = None) -> None:
+    """Write standard JSON atomically: no NaN/Infinity, compact unless ``indent`` is given."""
+    separators = (",", ":") if indent is None else (",", ": ")
+    try:
+        text = json.dumps(data, indent=indent, separators=separators, allow_nan=False, ensure_ascii=False)
+    except (TypeError, ValueError) as error:
+        raise FormatError(path, None, None, f"cannot be written as standard JSON: {error}") from error
+    with _atomic_output(path) as stream:
+        stream.write(text)
+        stream.write("\n")
+
+
+def _record_label(index: int, id_name: str, id_value: Any) -> str | int:
+    """Name a JSON record by position and, when it has a usable one, by its id."""
+    if isinstance(id_value, (str, int)) and not isinstance(id_value, bool):
+        return f"{index} ({id_name} {id_value!r})"
+    return index
+
+
+def _is_number(value: Any) -> bool:
+    """A real number; bools are excluded although Python counts them as ints.
+
+    numpy scalars count too, so writers accept values taken straight out of arrays.
+    """
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_flag(value: Any) -> bool:
+    return isinstance(value, (bool, np.bool_))
+
+
+def _first_invalid(values: Sequence[Any], plain_types: set[type], is_valid: Any) -> int | None:
+    """Position of the first entry failing ``is_valid``, or None.
+
+    The common case (every entry of a plain JSON type) is settled by a C-level type scan,
+    which matters for the per-record flag lists whose length is the number of records.
+    """
+    if set(map(type, values)) <= plain_types:
+        return None
+    return next((i for i, value in enumerate(values) if not is_valid(value)), None)
+
+
+def _require_list(data: Any, file: PathLike, what: str) -> list[Any]:
+    if not isinstance(data, list):
+        raise FormatError(file, None, None, f"expected a JSON list of {what}, got {type(data).__name__}")
+    return data
+
+
+def _require_object(value: Any, file: PathLike, record: str | int) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise FormatError(file, record, None, f"expected a JSON object, got {type(value).__name__}")
+    return value
+
+
+def _require_key(obj: Mapping[str, Any], key: str, file: PathLike, record: str | int) -> Any:
+    if key not in obj:
+        raise FormatError(file, record, key, "missing")
+    return obj[key]
+
+
+def _require_str(value: Any, file: PathLike, record: str | int, field_name: str) -> str:
+    if not isinstance(value, str):
+        raise FormatError(file, record, field_name, f"expected a string, got {type(value).__name__}")
+    if not value.strip():
+        raise FormatError(file, record, field_name, "empty string")
+    return value
+
+
+def _require_int(value: Any, file: PathLike, record: str | int, field_name: str) -> int:
+    if not isinstance(value, numbers.Integral) or _is_flag(value):
+        raise FormatError(file, record, field_name, f"expected an integer, got {value!r}")
+    return int(value)
+
+
+def _require_bool(value: Any, file: PathLike, record: str | int, field_name: str) -> bool:
+    if not _is_flag(value):
+        raise FormatError(file, record, field_name, f"expected true or false, got {value!r}")
+    return bool(value)
+
+
+def _require_finite(value: Any, file: PathLike, record: str | int, field_name: str) -> float:
+    if not _is_number(value):
+        raise FormatError(file, record, field_name, f"expected a number, got {value!r}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise FormatError(file, record, field_name, f"not finite: {value!r}")
+    return number
+
+
+def _require_nonempty_list(value: Any, file: PathLike, record: str | int, field_name: str) -> list[Any]:
+    if not isinstance(value, list):
+        raise FormatError(file, record, field_name, f"expected a list, got {type(value).__name__}")
+    if not value:
+        raise FormatError(file, record, field_name, "empty list, at least one entry required")
+    return value
+
+
+def _require_str_list(value: Any, file: PathLike, record: str | int, field_name: str) -> tuple[str, ...]:
+    entries = _require_nonempty_list(value, file, record, field_name)
+    for position, entry in enumerate(entries):
+        if not isinstance(entry, str) or not entry.strip():
+            raise FormatError(file, record, field_name, f"entry {position} is not a non-empty string: {entry!r}")
+    return tuple(entries)
+
+
+# --------------------------------------------------------------------------------------
+# Matterport3D connectivity graphs
+# --------------------------------------------------------------------------------------
+
+
+def _flags(value: Any, expected_length: int, file: PathLike, record: str | int, field_name: str) -> tuple[bool, ...]:
+    """Validate a per-record flag list; the type test runs in C via ``map`` (lists are long)."""
+    if not isinstance(value, list):
+        raise FormatError(file, record, field_name, f"expected a list of booleans, got {type(value).__name__}")
+    if len(value) != expected_length:
+        raise FormatError(
+            file, record, field_name,
+            f"has {len(value)} entries, expected one per record of the file ({expected_length})",
+        )
+    if set(map(type, value)) <= {bool}:
+        return tuple(value)  # the usual case: plain JSON booleans, nothing to convert
+    position = _first_invalid(value, {bool}, _is_flag)
+    if position is not None:
+        raise FormatError(file, record, field_name, f"entry {position} is not true/false: {value[position]!r}")
+    return tuple(map(bool, value))
+
+
+def _pose(value: Any, file: PathLike, record: str | int) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) != POSE_SIZE:
+        size = f"{len(value)} entries" if isinstance(value, list) else type(value).__name__
+        raise FormatError(file, record, "pose", f"expected a list of {POSE_SIZE} numbers (4x4 row-major), got {size}")
+    position = _first_invalid(value, {int, float}, _is_number)
+    if position is not None:
+        raise FormatError(file, record, "pose", f"entry {position} is not a number: {value[position]!r}")
+    pose = tuple(map(float, value))
+    if not all(map(math.isfinite, pose)):
+        position = next(i for i, entry in enumerate(pose) if not math.isfinite(entry))
+        raise FormatError(file, record, "pose", f"entry {position} is not finite: {value[position]!r}")
+    if any(abs(a - b) > POSE_LAST_ROW_TOLERANCE for a, b in zip(pose[12:], POSE_LAST_ROW)):
+        raise FormatError(
+            file, record, "pose",
+            f"last row is {pose[12:]}, expected {POSE_LAST_ROW} (a row-major rigid transform)",
+        )
+    return pose
+
+
+def _connectivity_from_json(data: Any, file: PathLike) -> list[ViewpointRecord]:
+    entries = _require_list(data, file, "viewpoint records")
+    count = len(entries)
+    records: list[ViewpointRecord] = []
+    first_index_of: dict[str, int] = {}
+    for index, raw in enumerate(entries):
+        obj = _require_object(raw, file, index)
+        image_id = _require_str(_require_key(obj, "image_id", file, index), file, index, "image_id")
+        label = _record_label(index, "image_id", image_id)
+        if image_id in first_index_of:
+            raise FormatError(file, label, "image_id", f"duplicate of record {first_index_of[image_id]}")
+        first_index_of[image_id] = index
+        records.append(
+            ViewpointRecord(
+                image_id=image_id,
+                pose=_pose(_require_key(obj, "pose", file, label), file, label),
+                included=_require_bool(_require_key(obj, "included", file, label), file, label, "included"),
+                unobstructed=_flags(_require_key(obj, "unobstructed", file, label), count, file, label, "unobstructed"),
+                visible=_flags(_require_key(obj, "visible", file, label), count, file, label, "visible"),
+                height=_require_finite(_require_key(obj, "height", file, label), file, label, "height"),
+            )
+        )
+    return records
+
+
+def _connectivity_to_json(records: Sequence[ViewpointRecord]) -> list[dict[str, Any]]:
+    """Key order and value types as in the files published with the Matterport3D simulator."""
+    return [
+        {
+            "image_id": record.image_id,
+            "pose": list(record.pose),
+            "included": record.included,
+            "visible": list(record.visible),
+            "unobstructed": list(record.unobstructed),
+            "height": record.height,
+        }
+        for record in records
+    ]
+
+
+def load_connectivity(path: PathLike) -> list[ViewpointRecord]:
+    """Load and validate one ``<scan>_connectivity.json`` file, records in file order."""
+    return _connectivity_from_json(read_json(path), path)
+
+
+def write_connectivity(path: PathLike, records: Sequence[ViewpointRecord]) -> None:
+    """Write records as compact standard JSON, the layout of the published files."""
+    # Same rules as the reader, so the file loads again; the validated copy holds plain types.
+    validated = _connectivity_from_json(_connectivity_to_json(records), path)
+    write_json(path, _connectivity_to_json(validated))
+
+
+def scan_name_from_path(path: PathLike) -> str:
+    """``.../<scan>_connectivity.json`` -> ``<scan>``."""
+    name = Path(path).name
+    scan = name[: -len(CONNECTIVITY_SUFFIX)] if name.endswith(CONNECTIVITY_SUFFIX) else ""
+    if not scan:
+        raise FormatError(path, None, None, f"file name must be '<scan>{CONNECTIVITY_SUFFIX}'")
+    return scan
+
+
+def connectivity_path(directory: PathLike, scan: str) -> Path:
+    """Where the connectivity file of ``scan`` lives inside ``directory``."""
+    return Path(directory) / f"{scan}{CONNECTIVITY_SUFFIX}"
+
+
+def read_scan_list(path: PathLike) -> list[str]:
+    """Read a ``scans.txt`` list: one scan id per line, blank lines ignored."""
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError as error:
+        raise FormatError(path, None, None, f"not UTF-8 text at byte {error.start}: {error.reason}") from error
+    scans: list[str] = []
+    first_line_of: dict[str, int] = {}
+    for line_number, line in enumerate(lines, start=1):
+        scan = line.strip()
+        if not scan:
+            continue
+        if any(character.isspace() for character in scan):
+            raise FormatError(path, line_number, "scan", f"scan ids contain no whitespace: {scan!r}")
+        if scan in first_line_of:
+            raise FormatError(path, line_number, "scan", f"{scan!r} already listed on line {first_line_of[scan]}")
+        first_line_of[scan] = line_number
+        scans.append(scan)
+    return scans
+
+
+def load_connectivity_dir(directory: PathLike, scans: Iterable[str] | None = None) -> dict[str, list[ViewpointRecord]]:
+    """Load the graphs of several scans from one directory, keyed by scan id.
+
+    The scans are, in order of precedence: ``scans`` if given, the ids in the directory's
+    ``scans.txt`` if it has one, else every ``*_connectivity.json`` file (sorted by name).
+    """
+    folder = Path(directory)
+    if not folder.is_dir():
+        raise FormatError(folder, None, None, "not a directory")
+    if scans is not None:
+        scan_ids, listed_in = list(scans), "the requested scans"
+    elif (folder / SCANS_LIST_NAME).is_file():
+        scan_ids, listed_in = read_scan_list(folder / SCANS_LIST_NAME), str(folder / SCANS_LIST_NAME)
+    else:
+        scan_ids = [scan_name_from_path(path) for path in sorted(folder.glob(f"*{CONNECTIVITY_SUFFIX}"))]
+        listed_in = "the directory"
+        if not scan_ids:
+            raise FormatError(folder, None, None, f"no {SCANS_LIST_NAME} and no *{CONNECTIVITY_SUFFIX} files")
+    graphs: dict[str, list[ViewpointRecord]] = {}
+    for scan in scan_ids:
+        path = connectivity_path(folder, scan)
+        if not path.is_file():
+            raise FormatError(path, None, None, f"missing: scan {scan!r} is listed in {listed_in}")
+        graphs[scan] = load_connectivity(path)
+    return graphs
+
+
+# --------------------------------------------------------------------------------------
+# R2R episodes
+# --------------------------------------------------------------------------------------
+
+EPISODE_KEYS = ("distance", "scan", "path_id", "path", "heading", "instructions")
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One R2R path with its human instructions (a record of e.g. ``R2R_train.json``)."""
+
+    path_id: int
+    scan: str
+    path: tuple[str, ...]  # viewpoint ids, start first, goal last
+    heading: float  # initial agent heading at path[0], radians
+    distance: float  # length of the reference path on the graph, metres
+    instructions: tuple[str, ...]
+    # Keys beyond the standard ones (e.g. instr_encodings), written back unchanged.
+    extras: dict[str, Any] = field(default_factory=dict, compare=False)
+
+
+@dataclass(frozen=True)
+class InstructionEpisode:
+    """One instruction of an episode, the unit that R2R agents are run and scored on."""
+
+    instr_id: str  # f"{path_id}_{k}", k = position of the instruction in its episode
+    path_id: int
+    scan: str
+    path: tuple[str, ...]
+    heading: float
+    distance: float
+    instruction: str
+
+
+def _episode_from_json(raw: Any, file: PathLike, index: int) -> Episode:
+    obj = _require_object(raw, file, index)
+    path_id = _require_int(_require_key(obj, "path_id", file, index), file, index, "path_id")
+    label = _record_label(index, "path_id", path_id)
+    distance = _require_finite(_require_key(obj, "distance", file, label), file, label, "distance")
+    if distance < 0:
+        raise FormatError(file, label, "distance", f"negative: {distance!r}")
+    return Episode(
+        path_id=path_id,
+        scan=_require_str(_require_key(obj, "scan", file, label), file, label, "scan"),
+        path=_require_str_list(_require_key(obj, "path", file, label), file, label, "path"),
+        heading=_require_finite(_require_key(obj, "heading", file, label), file, label, "heading"),
+        distance=distance,
+        instructions=_require_str_list(_require_key(obj, "instructions", file, label), file, label, "instructions"),
+        extras={key: value for key, value in obj.items() if key not in EPISODE_KEYS},
+    )
+
+
+def _episode_to_json(episode: Episode) -> dict[str, Any]:
+    """Key order of the published R2R files, extras after the standard keys."""
+    return {
+        "distance": episode.distance,
+        "scan": episode.scan,
+        "path_id": episode.path_id,
+        "path": list(episode.path),
+        "heading": episode.heading,
+        "instructions": list(episode.instructions),
+        **episode.extras,
+    }
+
+
+def _episodes_from_json(data: Any, file: PathLike) -> list[Episode]:
+    episodes: list[Episode] = []
+    first_index_of: dict[int, int] = {}
+    for index, raw in enumerate(_require_list(data, file, "episodes")):
+        episode = _episode_from_json(raw, file, index)
+        if episode.path_id in first_index_of:
+            raise FormatError(
+                file, _record_label(index, "path_id", episode.path_id), "path_id",
+                f"duplicate of record {first_index_of[episode.path_id]}",
+            )
+        first_index_of[episode.path_id] = index
+        episodes.append(episode)
+    return episodes
+
+
+def load_episodes(path: PathLike) -> list[Episode]:
+    """Load and validate one R2R episode file (path_ids unique within it)."""
+    return _episodes_from_json(read_json(path), path)
+
+
+def load_episodes_many(paths: Iterable[PathLike]) -> list[Episode]:
+    """Load several split files into one list; a path_id in two files is an error."""
+    episodes: list[Episode] = []
+    origin_of: dict[int, tuple[PathLike, int]] = {}
+    for path in paths:
+        for index, episode in enumerate(load_episodes(path)):
+            if episode.path_id in origin_of:
+                first_file, first_index = origin_of[episode.path_id]
+                raise FormatError(
+                    path, _record_label(index, "path_id", episode.path_id), "path_id",
+                    f"duplicate of {first_file}, record {first_index}",
+                )
+            origin_of[episode.path_id] = (path, index)
+            episodes.append(episode)
+    return episodes
+
+
+def write_episodes(path: PathLike, episodes: Sequence[Episode]) -> None:
+    """Write episodes in the R2R layout (indented, as the published files are)."""
+    # Same rules as the reader, so the file loads again; the validated copy holds plain types.
+    validated = _episodes_from_json([_episode_to_json(episode) for episode in episodes], path)
+    write_json(path, [_episode_to_json(episode) for episode in validated], indent=2)
+
+
+def instruction_id(path_id: int, instruction_index: int) -> str:
+    """The R2R instruction id convention."""
+    return f"{path_id}_{instruction_index}"
+
+
+def expand_instructions(episodes: Iterable[Episode]) -> list[InstructionEpisode]:
+    """One :class:`InstructionEpisode` per instruction, in episode then instruction order."""
+    return [
+        InstructionEpisode(
+            instr_id=instruction_id(episode.path_id, k),
+            path_id=episode.path_id,
+            scan=episode.scan,
+            path=episode.path,
+            heading=episode.heading,
+            distance=episode.distance,
+            instruction=instruction,
+        )
+        for episode in episodes
+        for k, instruction in enumerate(episode.instructions)
+    ]
+
+
+# --------------------------------------------------------------------------------------
+# R2R leaderboard submissions
+# --------------------------------------------------------------------------------------
+
+TrajectoryStep = tuple[str, float, float]  # (viewpoint id, heading, elevation), radians
+TRAJECTORY_STEP_SIZE = 3
+
+
+def _trajectory_from_json(value: Any, file: PathLike, record: str | int) -> list[TrajectoryStep]:
+    steps = _require_nonempty_list(value, file, record, "trajectory")
+    trajectory: list[TrajectoryStep] = []
+    for position, step in enumerate(steps):
+        field_name = f"trajectory[{position}]"
+        if not isinstance(step, (list, tuple)) or len(step) != TRAJECTORY_STEP_SIZE:
+            raise FormatError(file, record, field_name, f"expected [viewpoint, heading, elevation], got {step!r}")
+        viewpoint, heading, elevation = step
+        trajectory.append(
+            (
+                _require_str(viewpoint, file, record, f"{field_name}[0] (viewpoint)"),
+                _require_finite(heading, file, record, f"{field_name}[1] (heading)"),
+                _require_finite(elevation, file, record, f"{field_name}[2] (elevation)"),
+            )
+        )
+    return trajectory
+
+
+def _submission_from_json(data: Any, file: PathLike) -> dict[str, list[TrajectoryStep]]:
+    trajectories: dict[str, list[TrajectoryStep]] = {}
+    first_index_of: dict[str, int] = {}
+    for index, raw in enumerate(_require_list(data, file, "trajectories")):
+        obj = _require_object(raw, file, index)
+        instr_id = _require_str(_require_key(obj, "instr_id", file, index), file, index, "instr_id")
+        label = _record_label(index, "instr_id", instr_id)
+        if instr_id in first_index_of:
+            raise FormatError(file, label, "instr_id", f"duplicate of record {first_index_of[instr_id]}")
+        first_index_of[instr_id] = index
+        trajectories[instr_id] = _trajectory_from_json(_require_key(obj, "trajectory", file, label), file, label)
+    return trajectories
+
+
+def _submission_to_json(trajectories: Mapping[str, Sequence[TrajectoryStep]]) -> list[dict[str, Any]]:
+    return [
+        {"instr_id": instr_id, "trajectory": [list(step) for step in steps]}
+        for instr_id, steps in trajectories.items()
+    ]
+
+
+def load_submission(path: PathLike) -> dict[str, list[TrajectoryStep]]:
+    """Load a leaderboard submission: instr_id -> [(viewpoint, heading, elevation), ...]."""
+    return _submission_from_json(read_json(path), path)
+
+
+def write_submission(path: PathLike, trajectories: Mapping[str, Sequence[Sequence[Any]]]) -> None:
+    """Write trajectories in the leaderboard layout, in the mapping's order."""
+    data = [
+        {"instr_id": instr_id, "trajectory": list(steps) if isinstance(steps, (list, tuple)) else steps}
+        for instr_id, steps in trajectories.items()
+    ]
+    # Same rules as the reader, so the file loads again; the validated copy holds plain types.
+    validated = _submission_from_json(data, path)
+    write_json(path, _submission_to_json(validated))
+
+
+# --------------------------------------------------------------------------------------
+# Precomputed panoramic features (R2R ResNet-152 TSV layout)
+# --------------------------------------------------------------------------------------
+
+VIEWS_PER_PANORAMA = 36
+FLOAT32_BYTES = 4
+FEATURE_DTYPE = np.dtype("<f4")  # the release stores little-endian float32
+TSV_FIELDS = ("scanId", "viewpointId", "image_w", "image_h", "vfov", "features")
+FEATURES_COLUMN = len(TSV_FIELDS) - 1
+BASE64_BLOCK = 4  # base64 encodes 3 bytes as 4 characters
+BASE64_PAD = ord("=")
+DEFAULT_FEATURE_CACHE_SIZE = 128  # panoramas; 128 x 36 x 2048 float32 is about 38 MB
+_UNSIGNED_INTEGER = re.compile(rb"[0-9]+")
+_TAB, _NEWLINE, _CARRIAGE_RETURN = b"\t", b"\n", b"\r"
+MAX_VFOV_DEGREES = 180.0
+
+
+def _decoded_length(encoded_length: int, padding: int) -> int:
+    return encoded_length // BASE64_BLOCK * 3 - padding
+
+
+@dataclass(frozen=True)
+class _FeatureLine:
+    """Where one panorama's features sit in the file (the features column only)."""
+
+    line_number: int
+    offset: int
+    length: int
+
+
+class FeatureStore:
+    """Lazy reader of a panoramic feature TSV: ``store.get(scan, viewpoint) -> (36, D)``.
+
+    Opening memory-maps the file and indexes it once: every line is located (a ``memchr``
+    for its end) and its first five fields are parsed and validated, but no features are
+    decoded. What can be checked without decoding is checked at open: the column count of
+    the header part, non-empty ids, integer ``image_w``/``image_h``, a positive ``vfov``,
+    duplicate keys, and, from its length alone, that the features field is whole base64 of
+    a multiple of 36 float32 values with the same D on every line. The content of the
+    features field (valid base64 characters, finite values, a tab that would make an extra
+    column) is checked when that panorama is fetched, so a corrupt line fails only when it
+    is used. Lines may end in ``\\n`` or ``\\r\\n`` (Python's csv writer, used for the
+    release, writes the latter).
+
+    Returned arrays are read-only, because the most recently used ones are cached and shared.
+    """
+
+    def __init__(self, path: PathLike, cache_size: int = DEFAULT_FEATURE_CACHE_SIZE):
+        if cache_size < 0:
+            raise ValueError(f"cache_size must be >= 0, got {cache_size}")
+        self.path = Path(path)
+        self._cache_size = cache_size
+        self._cache: OrderedDict[tuple[str, str], np.ndarray] = OrderedDict()
+        self._index: dict[tuple[str, str], _FeatureLine] = {}
+        self._dim: int | None = None
+        with open(self.path, "rb") as stream:
+            if os.fstat(stream.fileno()).st_size == 0:
+                raise FormatError(self.path, None, None, "empty file, no feature lines")
+            self._map = mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ)
+        try:
+            self._build_index()
+        except BaseException:
+            self._map.close()
+            raise
+
+    # -- index ------------------------------------------------------------------------
+
+    def _build_index(self) -> None:
+        """One pass over the lines; Python work per line is a few ``find`` calls on its header."""
+        data, size = self._map, len(self._map)
+        start, line_number = 0, 0
+        while start < size:
+            line_number += 1
+            newline = data.find(_NEWLINE, start)
+            end = size if newline < 0 else newline
+            next_start = end + 1
+            if end > start and data[end - 1 : end] == _CARRIAGE_RETURN:
+                end -= 1
+            self._index_line(start, end, line_number)
+            start = next_start
+        if not self._index:
+            raise FormatError(self.path, None, None, "no feature lines")
+
+    def _index_line(self, start: int, end: int, line_number: int) -> None:
+        data = self._map
+        tabs: list[int] = []
+        position = start
+        for _ in range(FEATURES_COLUMN):
+            tab = data.find(_TAB, position, end)
+            if tab < 0:
+                columns = len(tabs) + 1
+                raise FormatError(
+                    self.path, line_number, TSV_FIELDS[columns],
+                    f"missing: wrong number of columns, {columns} instead of {len(TSV_FIELDS)} "
+                    f"({', '.join(TSV_FIELDS)})",
+                )
+            tabs.append(tab)
+            position = tab + 1
+        bounds = [start, *(tab + 1 for tab in tabs)]
+        header = [data[bounds[i] : tabs[i]] for i in range(FEATURES_COLUMN)]
+        scan = self._text_field(header[0], line_number, "scanId")
+        viewpoint = self._text_field(header[1], line_number, "viewpointId")
+        label = f"{line_number} ({scan}/{viewpoint})"
+        for raw, name in ((header[2], "image_w"), (header[3], "image_h")):
+            if not _UNSIGNED_INTEGER.fullmatch(raw) or int(raw) == 0:
+                raise FormatError(self.path, label, name, f"expected a positive integer, got {raw!r}")
+        self._check_vfov(header[4], label)
+        key = (scan, viewpoint)
+        if key in self._index:
+            raise FormatError(self.path, label, "viewpointId", f"duplicate of line {self._index[key].line_number}")
+        offset = tabs[-1] + 1
+        self._check_features_length(offset, end - offset, label)
+        self._index[key] = _FeatureLine(line_number, offset, end - offset)
+
+    def _text_field(self, raw: bytes, line_number: int, name: str) -> str:
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as error:
+            raise FormatError(self.path, line_number, name, f"not UTF-8: {raw!r}") from error
+        if not text.strip():
+            raise FormatError(self.path, line_number, name, "empty")
+        return text
+
+    def _check_vfov(self, raw: bytes, label: str) -> None:
+        try:
+            vfov = float(raw)
+        except ValueError as error:
+            raise FormatError(self.path, label, "vfov", f"expected a number of degrees, got {raw!r}") from error
+        if not (math.isfinite(vfov) and 0.0 < vfov < MAX_VFOV_DEGREES):
+            raise FormatError(self.path, label, "vfov", f"expected degrees in (0, {MAX_VFOV_DEGREES:g}), got {raw!r}")
+
+    def _raise_if_extra_columns(self, encoded: bytes, label: str) -> None:
+        """A tab inside the last field means the line has more columns than the format."""
+        if _TAB in encoded:
+            columns = len(TSV_FIELDS) + encoded.count(_TAB)
+            raise FormatError(
+                self.path, label, "features", f"wrong number of columns, {columns} instead of {len(TSV_FIELDS)}"
+            )
+
+    def _check_features_length(self, offset: int, length: int, label: str) -> None:
+        """Validate the decoded size from the field length and its '=' padding alone.
+
+        Only on failure is the field itself read, to tell an extra column from bad base64.
+        """
+        problem = self._features_length_problem(offset, length)
+        if problem is not None:
+            self._raise_if_extra_columns(self._map[offset : offset + length], label)
+            raise FormatError(self.path, label, "features", problem)
+
+    def _features_length_problem(self, offset: int, length: int) -> str | None:
+        if length == 0 or length % BASE64_BLOCK:
+            return f"base64 text of {length} characters, expected a non-zero multiple of {BASE64_BLOCK}"
+        tail = self._map[offset + length - 2 : offset + length]
+        padding = tail.count(BASE64_PAD)
+        byte_count = _decoded_length(length, padding)
+        panorama_bytes = VIEWS_PER_PANORAMA * FLOAT32_BYTES
+        if byte_count % panorama_bytes:
+            return (
+                f"decodes to {byte_count} bytes, not a multiple of {panorama_bytes} "
+                f"({VIEWS_PER_PANORAMA} float32 views)"
+            )
+        dim = byte_count // panorama_bytes
+        if self._dim is None:
+            self._dim = dim
+        elif dim != self._dim:
+            first_line = next(iter(self._index.values())).line_number
+            return f"D = {dim} values per view, but line {first_line} has {self._dim}"
+        return None
+
+    # -- access -----------------------------------------------------------------------
+
+    @property
+    def dim(self) -> int:
+        """Feature values per view (2048 for the ResNet-152 release)."""
+        assert self._dim is not None  # the index holds at least one line
+        return self._dim
+
+    def keys(self) -> Iterable[tuple[str, str]]:
+        """All (scan, viewpoint) keys, in file order."""
+        return self._index.keys()
+
+    def __iter__(self) -> Iterator[tuple[str, str]]:
+        return iter(self._index)
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._index
+
+    def get(self, scan: str, viewpoint: str) -> np.ndarray:
+        """Decode one panorama: (36, D) float32, row = view index 12 * elevation_level + heading_bin."""
+        key = (scan, viewpoint)
+        cached = self._cache.get(key)
+        if cached is not None:
+            self._cache.move_to_end(key)
+            return cached
+        location = self._index.get(key)
+        if location is None:
+            raise KeyError(f"no features for scan {scan!r}, viewpoint {viewpoint!r} in {self.path}")
+        features = self._decode(key, location)
+        if self._cache_size:
+            self._cache[key] = features
+            if len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
+        return features
+
+    def _decode(self, key: tuple[str, str], location: _FeatureLine) -> np.ndarray:
+        if self._map.closed:
+            raise ValueError(f"{self.path}: feature store is closed")
+        label = f"{location.line_number} ({key[0]}/{key[1]})"
+        encoded = self._map[location.offset : location.offset + location.length]
+        try:
+            raw = base64.b64decode(encoded, validate=True)
+        except binascii.Error as error:
+            self._raise_if_extra_columns(encoded, label)
+            raise FormatError(self.path, label, "features", f"invalid base64: {error}") from error
+        stored = np.frombuffer(raw, dtype=FEATURE_DTYPE).reshape(VIEWS_PER_PANORAMA, self.dim)
+        features = stored.astype(np.float32, copy=False)  # a no-op on little-endian machines
+        finite = np.isfinite(features)
+        if not finite.all():
+            view, value = np.argwhere(~finite)[0]
+            raise FormatError(
+                self.path, label, "features", f"non-finite value {features[view, value]} at view {view}, index {value}"
+            )
+        features.flags.writeable = False
+        return features
+
+    def close(self) -> None:
+        """Release the memory map; later ``get`` calls of uncached keys fail."""
+        self._cache.clear()
+        self._map.close()
+
+    def __enter__(self) -> FeatureStore:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+def _tsv_id(value: Any, file: PathLike, record: int, name: str) -> str:
+    if not isinstance(value, str) or not value.strip() or any(c in value for c in "\t\r\n"):
+        raise FormatError(file, record, name, f"expected a non-empty string without tabs or newlines, got {value!r}")
+    return value
+
+
+def write_features_tsv(
+    path: PathLike,
+    items: Iterable[tuple[str, str, np.ndarray]],
+    image_w: int = 640,
+    image_h: int = 480,
+    vfov: float = 60,
+) -> int:
+    """Stream ``(scan, viewpoint, features (36, D))`` items to a feature TSV; returns the line count.
+
+    One line is encoded and written at a time, so memory stays at one panorama whatever the
+    number of items. Records in errors are 0-based item positions.
+    """
+    for value, name in ((image_w, "image_w"), (image_h, "image_h")):
+        if not isinstance(value, numbers.Integral) or _is_flag(value) or value <= 0:
+            raise FormatError(path, None, name, f"expected a positive integer, got {value!r}")
+    if not _is_number(vfov) or not (math.isfinite(vfov) and 0 < vfov < MAX_VFOV_DEGREES):
+        raise FormatError(path, None, "vfov", f"expected degrees in (0, {MAX_VFOV_DEGREES:g}), got {vfov!r}")
+    camera = f"{int(image_w)}\t{int(image_h)}\t{float(vfov):g}\t"
+    dim: int | None = None
+    seen: set[tuple[str, str]] = set()
+    count = 0
+    with _atomic_output(path, "wb") as stream:
+        for index, item in enumerate(items):
+            if not isinstance(item, Sequence) or len(item) != 3:
+                raise FormatError(path, index, None, f"expected (scan, viewpoint, features), got {type(item).__name__}")
+            scan, viewpoint, features = item
+            key = (_tsv_id(scan, path, index, "scanId"), _tsv_id(viewpoint, path, index, "viewpointId"))
+            if key in seen:
+                raise FormatError(path, index, "viewpointId", f"duplicate key {key}")
+            seen.add(key)
+            try:
+                with np.errstate(over="ignore"):  # an overflow to inf is reported just below
+                    values = np.ascontiguousarray(features, dtype=FEATURE_DTYPE)
+            except (TypeError, ValueError) as error:
+                raise FormatError(path, index, "features", f"not convertible to float32: {error}") from error
+            if values.ndim != 2 or values.shape[0] != VIEWS_PER_PANORAMA or values.shape[1] == 0:
+                raise FormatError(
+                    path, index, "features", f"expected shape ({VIEWS_PER_PANORAMA}, D), got {np.shape(features)}"
+                )
+            if dim is None:
+                dim = values.shape[1]
+            elif values.shape[1] != dim:
+                raise FormatError(path, index, "features", f"D = {values.shape[1]}, but item 0 has {dim}")
+            if not np.isfinite(values).all():
+                raise FormatError(path, index, "features", "non-finite values (after conversion to float32)")
+            stream.write(f"{key[0]}\t{key[1]}\t{camera}".encode())
+            stream.write(base64.b64encode(values.tobytes()))
+            stream.write(_NEWLINE)
+            count += 1
+    return count

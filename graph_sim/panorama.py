@@ -1,0 +1,131 @@
+"""The panoramic action space: 36 discretised views and the navigable candidates in them.
+
+A viewpoint's panorama is 12 headings x 3 elevations, 30 degrees apart, in **world-frame**
+order as in the R2R precomputed features: view ``k`` looks at heading ``(k % 12) * 30``
+degrees and elevation ``(k // 12 - 1) * 30`` degrees. A navigable neighbour falls in the
+view nearest to its world heading and elevation; its orientation features, however, are
+taken *relative to the agent's current heading*, so that "left" and "right" mean the
+same thing wherever the agent faces (Fried et al. 2018; Ma et al. 2019).
+
+Candidate feature = view feature (D) concatenated with the orientation encoding
+``[sin phi, cos phi, sin theta, cos theta]`` tiled 32 times (128), i.e. D + 128 values:
+2048 + 128 = 2176 for ResNet features. The STOP action is candidate 0 and has an all-zero
+feature; navigable neighbours follow in increasing view index, then distance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from graph_sim.world import Scan, elevation_between, heading_between, wrap_angle
+
+HEADING_BINS = 12
+ELEVATION_LEVELS = 3
+N_VIEWS = HEADING_BINS * ELEVATION_LEVELS
+VIEW_STEP = np.pi / 6  # 30 degrees between neighbouring views
+ORIENTATION_REPEAT = 32  # the paper tiles the 4-d orientation code 32x
+ORIENTATION_DIM = 4 * ORIENTATION_REPEAT
+STOP = 0  # action index of STOP in every candidate list
+
+VIEW_HEADINGS = (np.arange(N_VIEWS) % HEADING_BINS) * VIEW_STEP
+VIEW_ELEVATIONS = (np.arange(N_VIEWS) // HEADING_BINS - 1) * VIEW_STEP
+
+
+def view_index(heading: np.ndarray | float, elevation: np.ndarray | float) -> np.ndarray:
+    """Index of the view (0..35) whose centre is nearest to a world heading and elevation."""
+    heading_bin = np.rint(np.mod(heading, 2 * np.pi) / VIEW_STEP).astype(int) % HEADING_BINS
+    level = np.clip(np.rint(np.asarray(elevation) / VIEW_STEP).astype(int) + 1, 0, ELEVATION_LEVELS - 1)
+    return level * HEADING_BINS + heading_bin
+
+
+def orientation_features(rel_heading: np.ndarray, rel_elevation: np.ndarray) -> np.ndarray:
+    """The paper's orientation code, tiled 32x: shape (..., 128), float32."""
+    rel_heading = np.asarray(rel_heading, dtype=np.float64)
+    rel_elevation = np.asarray(rel_elevation, dtype=np.float64)
+    code = np.stack(
+        [np.sin(rel_heading), np.cos(rel_heading), np.sin(rel_elevation), np.cos(rel_elevation)], axis=-1
+    )
+    return np.tile(code, ORIENTATION_REPEAT).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A navigable neighbour as seen from the agent's current pose."""
+
+    viewpoint: str
+    view_index: int
+    heading: float  # world heading towards it (radians, Matterport convention)
+    elevation: float  # world elevation towards it (radians, + up)
+    rel_heading: float  # heading relative to the agent's, in (-pi, pi], + = to the right
+    rel_elevation: float  # elevation relative to the agent's
+    distance: float  # metres
+
+
+@dataclass(frozen=True)
+class _NeighbourGeometry:
+    """Pose-independent geometry of one viewpoint's neighbours, computed once."""
+
+    viewpoints: tuple[str, ...]
+    headings: np.ndarray
+    elevations: np.ndarray
+    distances: np.ndarray
+    views: np.ndarray
+
+
+@lru_cache(maxsize=65536)
+def _geometry(scan: Scan, viewpoint: str) -> _NeighbourGeometry:
+    here = scan.positions[scan.index[viewpoint]]
+    neighbours = scan.neighbors(viewpoint)
+    there = scan.positions[[scan.index[n] for n in neighbours]] if neighbours else np.zeros((0, 3))
+    headings = np.asarray(heading_between(here, there), dtype=np.float64).reshape(-1)
+    elevations = np.asarray(elevation_between(here, there), dtype=np.float64).reshape(-1)
+    distances = np.linalg.norm(there - here, axis=-1)
+    views = view_index(headings, elevations).reshape(-1)
+    order = np.lexsort((distances, views))
+    return _NeighbourGeometry(
+        tuple(neighbours[i] for i in order), headings[order], elevations[order], distances[order], views[order]
+    )
+
+
+def navigable(scan: Scan, viewpoint: str, heading: float, elevation: float = 0.0) -> list[Candidate]:
+    """Navigable neighbours of ``viewpoint`` for an agent facing ``heading``/``elevation``.
+
+    Ordered by view index, then distance, so the order is deterministic and does not
+    depend on the agent's heading (only the relative angles do).
+    """
+    geo = _geometry(scan, viewpoint)
+    rel_h = wrap_angle(geo.headings - heading)
+    rel_e = geo.elevations - elevation
+    return [
+        Candidate(vp, int(v), float(h), float(e), float(rh), float(re), float(d))
+        for vp, v, h, e, rh, re, d in zip(
+            geo.viewpoints, geo.views, geo.headings, geo.elevations, rel_h, rel_e, geo.distances
+        )
+    ]
+
+
+def candidate_features(view_features: np.ndarray, candidates: list[Candidate]) -> np.ndarray:
+    """Features of the action set: row 0 is STOP (zeros), then one row per candidate.
+
+    ``view_features`` is the viewpoint's (36, D) panorama; the result is (1 + K, D + 128).
+    """
+    if view_features.ndim != 2 or view_features.shape[0] != N_VIEWS:
+        raise ValueError(f"view features must have shape (36, D), got {view_features.shape}")
+    dim = view_features.shape[1]
+    out = np.zeros((1 + len(candidates), dim + ORIENTATION_DIM), dtype=np.float32)
+    if candidates:
+        views = np.fromiter((c.view_index for c in candidates), dtype=int, count=len(candidates))
+        rel_h = np.fromiter((c.rel_heading for c in candidates), dtype=float, count=len(candidates))
+        rel_e = np.fromiter((c.rel_elevation for c in candidates), dtype=float, count=len(candidates))
+        out[1:, :dim] = view_features[views]
+        out[1:, dim:] = orientation_features(rel_h, rel_e)
+    return out
+
+
+def panorama_features(view_features: np.ndarray, heading: float, elevation: float = 0.0) -> np.ndarray:
+    """All 36 views with their orientation relative to the agent: (36, D + 128)."""
+    rel = orientation_features(wrap_angle(VIEW_HEADINGS - heading), VIEW_ELEVATIONS - elevation)
+    return np.concatenate([view_features.astype(np.float32), rel], axis=1)

@@ -1,0 +1,91 @@
+"""Facts about a dataset, checked against the data's own claims.
+
+For the connectivity graphs: scans, viewpoints (all / included), undirected navigable
+edges. For each episode file: episodes, instructions, scans used, path hops and length,
+and the consistency checks every R2R episode must pass — its ``distance`` equals the
+length of its reference path on the graph, consecutive path viewpoints are neighbours,
+and no path uses an excluded or unknown viewpoint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from graph_sim import formats
+from graph_sim.world import World
+
+# R2R files store distances rounded to 2 decimals; anything beyond rounding is a mismatch.
+DISTANCE_TOLERANCE = 0.0051
+
+
+@dataclass
+class EpisodeFileStats:
+    path: Path
+    episodes: int = 0
+    instructions: int = 0
+    scans: int = 0
+    mean_hops: float = 0.0
+    mean_distance: float = 0.0
+    distance_mismatches: list[str] = field(default_factory=list)
+    broken_paths: list[str] = field(default_factory=list)  # consecutive viewpoints not neighbours
+    excluded_viewpoints: list[str] = field(default_factory=list)
+    unknown: list[str] = field(default_factory=list)  # unknown scan or viewpoint
+
+
+def check_episodes(world: World, path: Path, episodes: Sequence[formats.Episode]) -> EpisodeFileStats:
+    stats = EpisodeFileStats(Path(path), len(episodes), sum(len(e.instructions) for e in episodes),
+                             len({e.scan for e in episodes}))
+    hops, lengths = [], []
+    for ep in episodes:
+        label = f"path_id {ep.path_id}"
+        if ep.scan not in world:
+            stats.unknown.append(f"{label}: scan {ep.scan}")
+            continue
+        scan = world[ep.scan]
+        excluded = [v for v in ep.path if v in scan.excluded]
+        unknown = [v for v in ep.path if not scan.has(v) and v not in scan.excluded]
+        if excluded:
+            stats.excluded_viewpoints.append(f"{label}: {', '.join(excluded)}")
+        if unknown:
+            stats.unknown.append(f"{label}: viewpoint {', '.join(unknown)}")
+        if excluded or unknown:
+            continue
+        try:
+            length = scan.path_length(ep.path)
+        except ValueError as err:
+            stats.broken_paths.append(f"{label}: {err}")
+            continue
+        hops.append(len(ep.path) - 1)
+        lengths.append(length)
+        if abs(length - ep.distance) > DISTANCE_TOLERANCE:
+            stats.distance_mismatches.append(f"{label}: distance {ep.distance} but path length {length:.4f}")
+    stats.mean_hops = float(np.mean(hops)) if hops else 0.0
+    stats.mean_distance = float(np.mean(lengths)) if lengths else 0.0
+    return stats
+
+
+def format_report(world: World, total_records: int, files: Sequence[EpisodeFileStats], show: int = 5) -> str:
+    included = world.viewpoint_count
+    lines = [
+        f"scans:       {len(world)}",
+        f"viewpoints:  {total_records} ({included} included, {total_records - included} excluded)",
+        f"edges:       {world.edge_count} undirected navigable edges between included viewpoints",
+    ]
+    for s in files:
+        ok = not (s.distance_mismatches or s.broken_paths or s.excluded_viewpoints or s.unknown)
+        lines += [
+            f"{s.path.name}:",
+            f"  episodes {s.episodes}, instructions {s.instructions}, scans {s.scans}, "
+            f"mean hops {s.mean_hops:.2f}, mean path length {s.mean_distance:.2f} m",
+            f"  distance == reference path length: "
+            f"{'yes, all ' + str(s.episodes) if not s.distance_mismatches else f'NO, {len(s.distance_mismatches)} mismatches'}",
+            f"  broken paths {len(s.broken_paths)}, excluded viewpoints used {len(s.excluded_viewpoints)}, "
+            f"unknown scans/viewpoints {len(s.unknown)}  -> {'OK' if ok else 'PROBLEMS'}",
+        ]
+        for problem in (s.distance_mismatches + s.broken_paths + s.excluded_viewpoints + s.unknown)[:show]:
+            lines.append(f"    {problem}")
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""The embedded synthetic benchmark: procedurally generated multi-room houses."""

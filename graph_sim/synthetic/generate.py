@@ -1,0 +1,199 @@
+"""Generate the embedded synthetic benchmark in the standard R2R file formats.
+
+Output layout (the same layout as a real R2R download, so the same loaders read it)::
+
+    <out>/connectivity/<scan>_connectivity.json, scans.txt
+    <out>/R2R_train.json, R2R_val_seen.json, R2R_val_unseen.json, R2R_test.json
+    <out>/features.tsv            36 x D float32 per viewpoint, base64 (R2R TSV layout)
+    <out>/dataset.json            manifest: generator version, config, counts
+
+Splits follow R2R: ``train`` and ``val_seen`` share houses (val_seen paths are new
+start/goal pairs), ``val_unseen`` and ``test`` each use held-out houses. Everything is a
+pure function of ``seed``; house ``i`` of a split depends only on (seed, split, i), so a
+larger ``scale`` keeps the smaller dataset's houses and adds more.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from graph_sim import formats
+from graph_sim.formats import Episode, ViewpointRecord
+from graph_sim.synthetic.concepts import CAMERA_HEIGHT
+from graph_sim.synthetic.house import House, generate_house, random_id
+from graph_sim.synthetic.language import PathFacts, StepFacts, generate_instructions
+from graph_sim.synthetic.render import Appearance, render_house
+from graph_sim.world import Scan, heading_between, wrap_angle
+
+GENERATOR_VERSION = 1
+SPLITS = ("train", "val_seen", "val_unseen", "test")
+NEARBY_RADIUS = 2.0  # metres: objects this close to a viewpoint are "next to" it
+_STREAM = {"appearance": 0, "train": 1, "val_unseen": 2, "test": 3}
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """Size and shape of a generated benchmark. ``scale`` multiplies the house counts."""
+
+    seed: int = 0
+    scale: float = 1.0
+    dim: int = 128
+    train_houses: int = 36
+    val_unseen_houses: int = 6
+    test_houses: int = 6
+    train_paths_per_house: int = 60
+    val_seen_paths_per_house: int = 5
+    eval_paths_per_house: int = 30
+    instructions_per_path: int = 3
+    min_hops: int = 4
+    max_hops: int = 7
+    min_distance: float = 6.0
+    max_distance: float = 16.0
+
+    def houses(self, split: str) -> int:
+        base = {"train": self.train_houses, "val_unseen": self.val_unseen_houses, "test": self.test_houses}[split]
+        return max(1, int(math.ceil(base * self.scale)))
+
+
+def house_rng(seed: int, split: str, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, _STREAM[split], index]))
+
+
+def connectivity_records(house: House) -> list[ViewpointRecord]:
+    """The house's graph as Matterport3D connectivity records (identity rotation)."""
+    count = len(house.viewpoints)
+    unobstructed = np.zeros((count, count), dtype=bool)
+    for a, b in house.edges:
+        unobstructed[a, b] = unobstructed[b, a] = True
+    room = np.array([v.room_id for v in house.viewpoints])
+    see_through = {(d.room_a, d.room_b) for d in house.doors if d.see_through}
+    see_through |= {(b, a) for a, b in see_through}
+    linked = np.array([[(ra, rb) in see_through for rb in range(len(house.rooms))] for ra in range(len(house.rooms))])
+    visible = (room[:, None] == room[None, :]) | linked[room[:, None], room[None, :]] | unobstructed
+    np.fill_diagonal(visible, False)
+    records = []
+    for i, vp in enumerate(house.viewpoints):
+        pose = (1.0, 0.0, 0.0, vp.x, 0.0, 1.0, 0.0, vp.y, 0.0, 0.0, 1.0, vp.z, 0.0, 0.0, 0.0, 1.0)
+        floor_z = house.rooms[vp.room_id].floor * 3.0
+        records.append(ViewpointRecord(vp.vid, pose, True, tuple(bool(x) for x in unobstructed[i]),
+                                       tuple(bool(x) for x in visible[i]),
+                                       CAMERA_HEIGHT if abs(vp.z - floor_z - CAMERA_HEIGHT) < 1e-6 else vp.z - floor_z))
+    return records
+
+
+def path_facts(house: House, scan: Scan, path: list[str], start_heading: float) -> PathFacts:
+    """What an annotator walking ``path`` could say about it."""
+    index = {v.vid: i for i, v in enumerate(house.viewpoints)}
+    steps = []
+    heading = start_heading
+    first_turn = 0.0
+    for k, vid in enumerate(path):
+        vp = house.viewpoints[index[vid]]
+        room = house.rooms[vp.room_id]
+        turn = climb = 0.0
+        through_door = False
+        if k > 0:
+            prev = house.viewpoints[index[path[k - 1]]]
+            new_heading = float(heading_between(prev.position, vp.position))
+            turn = float(wrap_angle(new_heading - heading))
+            if k == 1:
+                first_turn = turn
+            heading = new_heading
+            climb = vp.z - prev.z
+            through_door = prev.room_id != vp.room_id and abs(climb) < 1e-6
+        near = sorted(
+            ((math.hypot(o.x - vp.x, o.y - vp.y), o.name) for o in room.objects),
+        )
+        nearby = tuple(dict.fromkeys(name for d, name in near if d <= NEARBY_RADIUS))
+        steps.append(StepFacts(vid, room.room_id, room.room_type, room.floor, turn, climb, through_door,
+                               nearby, tuple(dict.fromkeys(o.name for o in room.objects))))
+    return PathFacts(tuple(steps), first_turn)
+
+
+def sample_paths(scan: Scan, rng: np.random.Generator, count: int, cfg: SyntheticConfig,
+                 taken: set[tuple[str, str]]) -> Iterator[list[str]]:
+    """Up to ``count`` shortest paths of min..max hops between new start/goal pairs."""
+    dist = scan.distances
+    made = 0
+    for _ in range(count * 50):
+        if made == count:
+            return
+        start = int(rng.integers(len(scan.viewpoints)))
+        goals = np.nonzero((dist[start] >= cfg.min_distance) & (dist[start] <= cfg.max_distance))[0]
+        if len(goals) == 0:
+            continue
+        goal = int(rng.choice(goals))
+        pair = (scan.viewpoints[start], scan.viewpoints[goal])
+        if pair in taken:
+            continue
+        path = scan.shortest_path(*pair)
+        if cfg.min_hops <= len(path) - 1 <= cfg.max_hops:
+            taken.add(pair)
+            made += 1
+            yield path
+
+
+def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress: bool = True) -> dict:
+    """Write the whole benchmark under ``out`` and return its manifest."""
+    out = Path(out)
+    (out / "connectivity").mkdir(parents=True, exist_ok=True)
+    appearance = Appearance.create(house_rng(cfg.seed, "appearance", 0), cfg.dim)
+    episodes: dict[str, list[Episode]] = {s: [] for s in SPLITS}
+    scans: list[str] = []
+    path_id = 0
+    jobs = [(split, i) for split in ("train", "val_unseen", "test") for i in range(cfg.houses(split))]
+    features_tmp = out / "features.tsv.partial"
+
+    def feature_items() -> Iterator[tuple[str, str, np.ndarray]]:
+        nonlocal path_id
+        for split, i in tqdm(jobs, desc="generating houses", unit="house", disable=not progress):
+            rng = house_rng(cfg.seed, split, i)
+            house = generate_house(rng)
+            records = connectivity_records(house)
+            formats.write_connectivity(out / "connectivity" / f"{house.scan}_connectivity.json", records)
+            scans.append(house.scan)
+            scan = Scan.from_records(house.scan, records)
+            taken: set[tuple[str, str]] = set()
+            plan = [("train", cfg.train_paths_per_house), ("val_seen", cfg.val_seen_paths_per_house)] \
+                if split == "train" else [(split, cfg.eval_paths_per_house)]
+            for target, count in plan:
+                for path in sample_paths(scan, rng, count, cfg, taken):
+                    heading = float(rng.uniform(0, 2 * math.pi))
+                    facts = path_facts(house, scan, path, heading)
+                    texts = generate_instructions(facts, rng, cfg.instructions_per_path)
+                    episodes[target].append(Episode(path_id, house.scan, tuple(path), round(heading, 4),
+                                                    scan.path_length(path), tuple(texts)))
+                    path_id += 1
+            for vid, feats in render_house(house, appearance, rng).items():
+                yield house.scan, vid, feats
+
+    formats.write_features_tsv(features_tmp, feature_items())
+    features_tmp.replace(out / "features.tsv")
+    (out / "connectivity" / "scans.txt").write_text("".join(f"{s}\n" for s in scans))
+    for split in SPLITS:
+        formats.write_episodes(out / f"R2R_{split}.json", episodes[split])
+    manifest = {
+        "generator_version": GENERATOR_VERSION,
+        "config": asdict(cfg),
+        "scans": len(scans),
+        "episodes": {s: len(e) for s, e in episodes.items()},
+        "instructions": {s: sum(len(x.instructions) for x in e) for s, e in episodes.items()},
+    }
+    (out / "dataset.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def is_generated(out: Path, cfg: SyntheticConfig) -> bool:
+    """True when ``out`` holds a complete benchmark made with the same generator and config."""
+    try:
+        manifest = json.loads((Path(out) / "dataset.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return manifest.get("generator_version") == GENERATOR_VERSION and manifest.get("config") == asdict(cfg)

@@ -1,0 +1,246 @@
+"""Procedural multi-room, multi-floor houses: floor plans, furniture, viewpoints, graph.
+
+Each floor is a strip of rooms on both sides of a hallway (the common layout of real
+houses and offices); every room opens onto the hallway through a door, some rooms also
+open into their neighbour, and the floors are joined by a staircase in a landing room
+that sits at the same place on every floor. Viewpoints lie on a ~2 m grid inside each
+room (as Matterport3D captures do), connected to their neighbours within the room, to the
+viewpoint on the other side of each door, and up/down the stairs through a mid-flight
+viewpoint. Everything is drawn from a ``numpy.random.Generator``, so a house is a pure
+function of its seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from graph_sim.synthetic.concepts import CAMERA_HEIGHT, FLOOR_HEIGHT, OBJECT_HEIGHT, OBJECTS_BY_ROOM
+
+VIEWPOINT_SPACING = 2.0  # metres between capture points, about R2R's average edge length
+WALL_INSET = 0.7  # capture points keep this far from walls
+HALLWAY_DEPTH = 2.0
+ROOM_WIDTH = (3.2, 6.0)
+ROOM_DEPTH = (3.6, 6.0)
+DOOR_WIDTH = 1.0
+STAIR_RUN = 2.4  # horizontal length of a flight of stairs, metres
+SEE_THROUGH_DOOR_P = 0.6  # chance that a door is open enough to see the room beyond
+SIDE_DOOR_P = 0.35  # chance of an extra door between two neighbouring rooms
+FLOOR_COUNT_P = (0.3, 0.5, 0.2)  # houses with 1, 2 or 3 floors
+
+# Room types by floor: the ground floor holds the living rooms, upper floors the private
+# rooms. Weights make duplicates (two bedrooms, two bathrooms) common, as in real houses.
+GROUND_ROOMS = {"kitchen": 3, "living room": 3, "dining room": 2, "bathroom": 2, "office": 1.5,
+                "laundry room": 1, "closet": 1, "bedroom": 1}
+UPPER_ROOMS = {"bedroom": 4, "bathroom": 2.5, "office": 1.5, "closet": 1.5, "living room": 0.7,
+               "laundry room": 0.5}
+
+
+@dataclass
+class PlacedObject:
+    name: str
+    x: float
+    y: float
+    height: float  # metres above the floor
+    size: float  # rough extent, metres
+
+
+@dataclass
+class Room:
+    room_id: int
+    room_type: str
+    floor: int
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+    objects: list[PlacedObject] = field(default_factory=list)
+    stairwell: tuple[float, float] | None = None  # landings only
+
+    def contains(self, x: float, y: float) -> bool:
+        return self.x0 <= x <= self.x1 and self.y0 <= y <= self.y1
+
+
+@dataclass
+class Door:
+    room_a: int
+    room_b: int
+    x: float
+    y: float
+    vertical_wall: bool  # True: the wall runs along y (rooms side by side in x)
+    see_through: bool
+
+
+@dataclass
+class Viewpoint:
+    vid: str
+    room_id: int
+    floor: int
+    x: float
+    y: float
+    z: float  # camera position in the world frame
+
+    @property
+    def position(self) -> tuple[float, float, float]:
+        return (self.x, self.y, self.z)
+
+
+@dataclass
+class House:
+    scan: str
+    rooms: list[Room]
+    doors: list[Door]
+    viewpoints: list[Viewpoint]
+    edges: list[tuple[int, int]]  # indices into viewpoints
+    floors: int
+
+    def room_of(self, vp_index: int) -> Room:
+        return self.rooms[self.viewpoints[vp_index].room_id]
+
+
+def random_id(rng: np.random.Generator, length: int, alphabet: str) -> str:
+    return "".join(alphabet[i] for i in rng.integers(0, len(alphabet), size=length))
+
+
+def _partition(rng: np.random.Generator, start: float, stop: float, fixed: tuple[float, float] | None):
+    """Split [start, stop] into room widths, keeping ``fixed`` (the landing) as one piece.
+
+    Callers place ``fixed`` so that the spans beside it are empty or at least one room wide.
+    """
+    pieces: list[tuple[float, float]] = []
+    spans = [(start, stop)] if fixed is None else [(start, fixed[0]), (fixed[1], stop)]
+    for a, b in spans:
+        length = b - a
+        if length < 1e-6:
+            continue
+        count = max(1, int(length // (ROOM_WIDTH[0] * 1.3)))
+        widths = rng.uniform(0.8, 1.2, size=count)
+        edges = a + np.concatenate([[0.0], np.cumsum(widths / widths.sum() * length)])
+        pieces.extend((float(x0), float(x1)) for x0, x1 in zip(edges, edges[1:]))
+    if fixed is not None:
+        pieces.append(fixed)
+    return sorted(pieces)
+
+
+def _pick_types(rng: np.random.Generator, weights: dict[str, float], count: int) -> list[str]:
+    """Sample room types; each pick makes the same type less likely again on this floor."""
+    names = list(weights)
+    w = np.array([weights[n] for n in names], dtype=float)
+    picked = []
+    for _ in range(count):
+        i = int(rng.choice(len(names), p=w / w.sum()))
+        picked.append(names[i])
+        w[i] *= 0.3
+    return picked
+
+
+def _furnish(rng: np.random.Generator, room: Room) -> None:
+    choices = OBJECTS_BY_ROOM[room.room_type]
+    area = (room.x1 - room.x0) * (room.y1 - room.y0)
+    count = int(np.clip(round(area / 7.0 + rng.integers(-1, 2)), 1, min(5, len(choices))))
+    for name in rng.choice(choices, size=count, replace=False):
+        # Furniture stands mostly along the walls; some in the open.
+        x = rng.uniform(room.x0 + 0.4, room.x1 - 0.4)
+        y = rng.uniform(room.y0 + 0.4, room.y1 - 0.4)
+        if rng.random() < 0.7:
+            side = rng.integers(4)
+            x = (room.x0 + 0.4, room.x1 - 0.4, x, x)[side]
+            y = (y, y, room.y0 + 0.4, room.y1 - 0.4)[side]
+        room.objects.append(PlacedObject(str(name), float(x), float(y), OBJECT_HEIGHT[str(name)], float(rng.uniform(0.5, 1.5))))
+
+
+def _grid_points(rng: np.random.Generator, lo: float, hi: float) -> np.ndarray:
+    usable = max(hi - lo - 2 * WALL_INSET, 0.0)
+    count = max(1, int(round(usable / VIEWPOINT_SPACING)) + 1)
+    if count == 1:
+        return np.array([(lo + hi) / 2])
+    return np.linspace(lo + WALL_INSET, hi - WALL_INSET, count)
+
+
+def generate_house(rng: np.random.Generator) -> House:
+    """Draw one house: rooms, doors, furniture, viewpoints and the navigation graph."""
+    scan = random_id(rng, 11, "0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz")
+    floors = int(rng.choice(len(FLOOR_COUNT_P), p=FLOOR_COUNT_P)) + 1
+    width = rng.uniform(13.0, 21.0)
+    depth_south, depth_north = rng.uniform(*ROOM_DEPTH), rng.uniform(*ROOM_DEPTH)
+    hall_y0, hall_y1 = depth_south, depth_south + HALLWAY_DEPTH
+    landing_w = rng.uniform(3.4, 4.4)
+    # The landing sits flush with an end of the house or leaves at least a room's width beside it.
+    landing_x0 = float(rng.choice([0.0, width - landing_w, rng.uniform(ROOM_WIDTH[0], width - landing_w - ROOM_WIDTH[0])]))
+    landing_span = (landing_x0, landing_x0 + landing_w) if floors > 1 else None
+
+    rooms: list[Room] = []
+    doors: list[Door] = []
+    for floor in range(floors):
+        hall = Room(len(rooms), "hallway", floor, 0.0, hall_y0, width, hall_y1)
+        rooms.append(hall)
+        rows = [
+            (_partition(rng, 0.0, width, None), 0.0, hall_y0, hall_y0),  # south row, door on its north wall
+            (_partition(rng, 0.0, width, landing_span), hall_y1, hall_y1 + depth_north, hall_y1),
+        ]
+        weights = GROUND_ROOMS if floor == 0 else UPPER_ROOMS
+        for pieces, y0, y1, door_y in rows:
+            types = _pick_types(rng, weights, len(pieces))
+            row_rooms: list[Room] = []
+            for (x0, x1), room_type in zip(pieces, types):
+                is_landing = landing_span is not None and (x0, x1) == landing_span and y0 == hall_y1
+                room = Room(len(rooms), "landing" if is_landing else room_type, floor, x0, y0, x1, y1)
+                if is_landing:
+                    room.stairwell = ((x0 + x1) / 2, y1 - 1.0)
+                rooms.append(room)
+                row_rooms.append(room)
+                door_x = rng.uniform(x0 + 0.8, x1 - 0.8) if x1 - x0 > 1.6 else (x0 + x1) / 2
+                doors.append(Door(hall.room_id, room.room_id, float(door_x), door_y, False,
+                                  bool(rng.random() < SEE_THROUGH_DOOR_P) or is_landing))
+            for left, right in zip(row_rooms, row_rooms[1:]):
+                if "landing" not in (left.room_type, right.room_type) and rng.random() < SIDE_DOOR_P:
+                    doors.append(Door(left.room_id, right.room_id, left.x1, float(rng.uniform(y0 + 0.8, y1 - 0.8)),
+                                      True, bool(rng.random() < SEE_THROUGH_DOOR_P)))
+    for room in rooms:
+        _furnish(rng, room)
+
+    viewpoints: list[Viewpoint] = []
+    by_room: dict[int, list[int]] = {}
+    hex_digits = "0123456789abcdef"
+    for room in rooms:
+        xs = _grid_points(rng, room.x0, room.x1)
+        ys = _grid_points(rng, room.y0, room.y1)
+        for x in xs:
+            for y in ys:
+                jx, jy = rng.uniform(-0.25, 0.25, size=2)
+                z = room.floor * FLOOR_HEIGHT + CAMERA_HEIGHT
+                by_room.setdefault(room.room_id, []).append(len(viewpoints))
+                viewpoints.append(Viewpoint(random_id(rng, 32, hex_digits), room.room_id, room.floor,
+                                            float(np.clip(x + jx, room.x0 + 0.3, room.x1 - 0.3)),
+                                            float(np.clip(y + jy, room.y0 + 0.3, room.y1 - 0.3)), z))
+    xy = np.array([[v.x, v.y] for v in viewpoints])
+    edges: set[tuple[int, int]] = set()
+    link = VIEWPOINT_SPACING * 1.6
+    for members in by_room.values():
+        idx = np.array(members)
+        d = np.linalg.norm(xy[idx, None] - xy[None, idx], axis=-1)
+        for a, b in zip(*np.nonzero(np.triu(d <= link, k=1))):
+            edges.add((int(idx[a]), int(idx[b])))
+    for door in doors:
+        ends = []
+        for room_id in (door.room_a, door.room_b):
+            idx = np.array(by_room[room_id])
+            ends.append(int(idx[np.argmin(np.linalg.norm(xy[idx] - [door.x, door.y], axis=-1))]))
+        edges.add((min(ends), max(ends)))
+    # A straight flight runs along +x through the stairwell: it starts near the west side of
+    # the lower landing and arrives near the east side of the upper one, via a mid-flight
+    # viewpoint halfway up.
+    landings = [r for r in rooms if r.room_type == "landing"]
+    for lower, upper in zip(landings, landings[1:]):
+        sx, sy = lower.stairwell
+        mid = Viewpoint(random_id(rng, 32, hex_digits), lower.room_id, lower.floor, sx, sy,
+                        lower.floor * FLOOR_HEIGHT + CAMERA_HEIGHT + FLOOR_HEIGHT / 2)
+        mid_index = len(viewpoints)
+        viewpoints.append(mid)
+        for room, end_x in ((lower, sx - STAIR_RUN / 2), (upper, sx + STAIR_RUN / 2)):
+            idx = np.array(by_room[room.room_id])
+            near = int(idx[np.argmin(np.linalg.norm(xy[idx] - [end_x, sy], axis=-1))])
+            edges.add((near, mid_index))
+        by_room[lower.room_id].append(mid_index)
+    return House(scan, rooms, doors, viewpoints, sorted(edges), floors)

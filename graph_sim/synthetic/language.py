@@ -1,0 +1,716 @@
+"""R2R-like navigation instructions generated from the facts of a reference path.
+
+The house generator describes each viewpoint of a path (its room, floor, nearby objects,
+the turn and climb needed to reach it) as :class:`PathFacts`; this module compresses the
+path into sub-actions (walk through a room, cross into another, take the stairs, stop at
+a landmark) and words them the way human annotators do: with paraphrases, synonyms,
+optional details and filler, but never a fact the path does not have. Several different
+instructions per path mimic R2R's three annotators, so an agent has to ground language
+rather than memorise one phrasing.
+
+Only numpy is used; all randomness comes from the caller's ``numpy.random.Generator``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import string
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from graph_sim.formats import FormatError
+from graph_sim.synthetic.concepts import ALL_OBJECTS, ROOM_TYPES, STRUCTURE
+
+# --- What counts as a turn, a climb, an acceptable length --------------------------------
+
+SLIGHT_TURN = math.radians(30.0)  # below this a move counts as "straight"
+FULL_TURN = math.radians(60.0)  # from here a turn is always described, and splits a walk
+TURN_AROUND = math.radians(135.0)  # from here the turn is "turn around"
+STAIRS_MIN_CLIMB = 0.5  # metres of z change on one move that only stairs explain
+TURN_TOLERANCE = 1e-6  # slack on the (-pi, pi] range check of turn angles
+
+MIN_WORDS = 15
+MAX_WORDS = 60
+DETAIL_LEVELS = (0, 1, 2)  # terse, normal, detailed
+MAX_ATTEMPTS_PER_INSTRUCTION = 40
+
+FACTS_NAME = "PathFacts"  # what FormatError names as the "file" of in-memory facts
+
+# Structure elements that make no sensible landmark ("stop next to the wall").
+UNNAMEABLE_LANDMARKS: frozenset[str] = frozenset({"wall", "open floor"})
+
+# --- Vocabulary --------------------------------------------------------------------------
+
+ROOM_SYNONYMS: dict[str, tuple[str, ...]] = {
+    "bedroom": ("bedroom", "bed room"),
+    "kitchen": ("kitchen",),
+    "bathroom": ("bathroom", "restroom", "washroom"),
+    "hallway": ("hallway", "hall", "corridor"),
+    "living room": ("living room", "lounge", "family room"),
+    "dining room": ("dining room", "dining area"),
+    "office": ("office", "study"),
+    "laundry room": ("laundry room", "laundry", "utility room"),
+    "closet": ("closet", "walk-in closet"),
+    "landing": ("landing", "stair landing"),
+}
+
+OBJECT_SYNONYMS: dict[str, tuple[str, ...]] = {
+    "armchair": ("armchair", "arm chair"),
+    "bathtub": ("bathtub", "tub", "bath"),
+    "bed": ("bed",),
+    "bench": ("bench",),
+    "bookshelf": ("bookshelf", "bookcase"),
+    "cabinet": ("cabinet", "cupboard"),
+    "chair": ("chair",),
+    "chandelier": ("chandelier",),
+    "coat rack": ("coat rack", "coat stand"),
+    "coffee table": ("coffee table",),
+    "computer": ("computer",),
+    "counter": ("counter", "countertop"),
+    "desk": ("desk",),
+    "dresser": ("dresser", "chest of drawers"),
+    "dryer": ("dryer",),
+    "fireplace": ("fireplace",),
+    "fridge": ("fridge", "refrigerator"),
+    "lamp": ("lamp",),
+    "microwave": ("microwave",),
+    "mirror": ("mirror",),
+    "painting": ("painting", "picture"),
+    "plant": ("plant", "potted plant"),
+    "railing": ("railing", "banister"),
+    "rug": ("rug", "carpet"),
+    "shelf": ("shelf", "shelves"),
+    "shower": ("shower",),
+    "sink": ("sink",),
+    "sofa": ("sofa", "couch"),
+    "stove": ("stove", "cooker"),
+    "table": ("table",),
+    "television": ("television", "tv"),
+    "toilet": ("toilet",),
+    "towel rack": ("towel rack",),
+    "wardrobe": ("wardrobe",),
+    "washing machine": ("washing machine", "washer"),
+    "window": ("window",),
+    "door": ("door", "doorway"),
+    "stairs up": ("stairs", "staircase"),
+    "stairs down": ("stairs", "staircase"),
+}
+
+WALK_VERBS: tuple[str, ...] = ("walk", "go", "head", "move", "proceed")
+TURN_SIDE_TEMPLATES: tuple[str, ...] = (
+    "turn {side}", "make a {side}", "go {side}", "hang a {side}", "take a {side}", "turn to your {side}",
+)
+SLIGHT_TURN_TEMPLATES: tuple[str, ...] = (
+    "turn slightly {side}", "make a slight {side}", "bear {side}", "veer {side}", "go slightly {side}",
+)
+TURN_AROUND_TEMPLATES: tuple[str, ...] = ("turn around", "turn all the way around", "make a u-turn")
+STRAIGHT_WORDS: tuple[str, ...] = ("straight", "straight ahead", "forward")
+STAIRS_NOUNS: tuple[str, ...] = ("stairs", "staircase", "steps")
+REPEAT_STRAIGHT: tuple[str, ...] = (
+    "then {v} straight again", "then keep going straight", "and continue straight",
+)
+STOP_VERBS: tuple[str, ...] = ("stop", "wait")
+STOP_AT_OBJECT: tuple[str, ...] = (
+    "{stop} next to {obj}", "{stop} by {obj}", "{stop} in front of {obj}", "{stop} near {obj}",
+    "{stop} beside {obj}", "stop when you reach {obj}", "stop once you get to {obj}", "stand next to {obj}",
+)
+STOP_AT_IT: tuple[str, ...] = ("{stop} next to it", "{stop} there", "{stop} in front of it")
+STOP_IN_ROOM: tuple[str, ...] = (
+    "{stop} in {room}", "{stop} once you are in {room}", "{stop} inside {room}",
+)
+STOP_AFTER_DOOR: tuple[str, ...] = (
+    "{stop} just inside the door of {room}", "{stop} in the doorway of {room}",
+    "{stop} just inside {room}",
+)
+STAIRS_END = {1: "top", -1: "bottom"}
+SENTENCE_FILLERS: tuple[str, ...] = ("then", "next,", "after that,")
+AFTER_ENTRY_FILLERS: tuple[str, ...] = ("once inside,", "once you're there,", "once there,")
+CLAUSE_JOINERS: tuple[str, ...] = (" and ", ", then ", " and then ", ", and ", ", ")
+FLOOR_COUNT_WORDS: dict[int, str] = {2: "two floors", 3: "three floors"}  # one floor is "the next floor"
+
+# Probability of each optional detail, indexed by detail level: terse, normal, detailed,
+# and exhaustive (every fact said, each straight move narrated), which is only used when
+# the detailed wording of a featureless path is still too short.
+EXHAUSTIVE = 3
+P_LANDMARK = (0.25, 0.5, 0.8, 1.0)
+MAX_PASSED_LANDMARKS = 2
+P_SLIGHT_TURN = (0.1, 0.4, 0.8, 1.0)
+P_ROOM_NAME = (0.3, 0.6, 0.85, 1.0)
+P_ROOM_OBJECT = (0.0, 0.1, 0.25, 0.5)
+P_FLOOR_DETAIL = (0.1, 0.4, 0.7, 1.0)
+P_REPEAT_MOVES = (0.0, 0.1, 0.25, 1.0)
+P_SENTENCE_FILLER = (0.05, 0.2, 0.35, 0.5)
+P_START_ROOM = (0.0, 0.1, 0.3, 1.0)
+P_SKIP_PLAIN_WALK = (0.6, 0.3, 0.05, 0.0)
+P_BARE_TURN = (0.7, 0.4, 0.15, 0.0)
+P_PASS_THROUGH = (0.6, 0.3, 0.1, 0.0)
+P_MERGE_WALK_ENTER = (0.6, 0.35, 0.15, 0.0)
+P_SOURCE_AS_ROOM = (0.5, 0.3, 0.1, 0.0)  # "exit the room" for the unnamed start room
+MAX_CLAUSES_PER_SENTENCE = (3, 3, 2, 2)
+P_SWITCH_SYNONYM = 0.1  # chance of calling an already named thing by another word
+P_MISSING_FINAL_PERIOD = 0.08  # annotators often end without punctuation
+
+_TOKEN_SPLIT = re.compile(r"(\W+)")
+
+
+# --- Input -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StepFacts:
+    """What an annotator could know about one viewpoint of the reference path."""
+
+    viewpoint: str
+    room_id: int  # unique within a house; a change along the path is a room transition
+    room_type: str  # one of ROOM_TYPES
+    floor: int  # 0 = ground floor
+    turn: float  # heading change at the previous viewpoint to face this one (rad, + = right)
+    climb: float  # z change in metres on the move into this viewpoint (+ up)
+    through_door: bool  # the move into this viewpoint passes through a door
+    nearby_objects: tuple[str, ...]  # objects within ~2 m, nearest first
+    room_objects: tuple[str, ...]  # distinct objects of this room
+
+
+@dataclass(frozen=True)
+class PathFacts:
+    """The facts of a whole reference path, in path order."""
+
+    steps: tuple[StepFacts, ...]
+    first_turn: float  # heading change from the start heading to face steps[1] (rad, + right)
+
+
+# --- Tokenizer ---------------------------------------------------------------------------
+
+
+def tokenize(text: str) -> list[str]:
+    """Split like R2R's tokenizer, so vocabulary statistics are comparable with R2R.
+
+    Lowercases, splits on runs of non-word characters keeping them, drops whitespace, and
+    breaks punctuation-only runs into single characters (except runs of full stops).
+    """
+    tokens: list[str] = []
+    for piece in _TOKEN_SPLIT.split(text.strip()):
+        word = piece.strip().lower()
+        if not word:
+            continue
+        if all(c in string.punctuation for c in word) and not all(c == "." for c in word):
+            tokens.extend(word)
+        else:
+            tokens.append(word)
+    return tokens
+
+
+def word_count(text: str) -> int:
+    """Words as R2R statistics count them: whitespace-separated pieces."""
+    return len(text.split())
+
+
+# --- Validation --------------------------------------------------------------------------
+
+
+_KNOWN_LANDMARKS = frozenset(ALL_OBJECTS) | frozenset(STRUCTURE)
+
+
+def _validate(facts: PathFacts) -> None:
+    """Reject facts the generator could not describe truthfully, naming the bad field."""
+    if not isinstance(facts, PathFacts):
+        raise FormatError(FACTS_NAME, None, None, f"expected PathFacts, got {type(facts).__name__}")
+    if len(facts.steps) < 2:
+        raise FormatError(FACTS_NAME, None, "steps", f"a path needs at least 2 viewpoints, got {len(facts.steps)}")
+    _check_turn(facts.first_turn, None, "first_turn")
+    room_of_id: dict[int, tuple[str, int]] = {}
+    for index, step in enumerate(facts.steps):
+        if not isinstance(step, StepFacts):
+            raise FormatError(FACTS_NAME, f"steps[{index}]", None, f"expected StepFacts, got {type(step).__name__}")
+        record = f"steps[{index}] ({step.viewpoint})"
+        if step.room_type not in ROOM_TYPES:
+            raise FormatError(FACTS_NAME, record, "room_type", f"unknown room type {step.room_type!r}")
+        _check_turn(step.turn, record, "turn")
+        if not math.isfinite(step.climb):
+            raise FormatError(FACTS_NAME, record, "climb", f"climb must be finite, got {step.climb!r}")
+        for field_name in ("nearby_objects", "room_objects"):
+            unknown = [o for o in getattr(step, field_name) if o not in _KNOWN_LANDMARKS]
+            if unknown:
+                raise FormatError(FACTS_NAME, record, field_name, f"unknown object names {unknown}")
+        seen = room_of_id.setdefault(step.room_id, (step.room_type, step.floor))
+        if seen != (step.room_type, step.floor):
+            raise FormatError(
+                FACTS_NAME, record, "room_id",
+                f"room {step.room_id} is a {seen[0]} on floor {seen[1]} earlier in the path, "
+                f"here a {step.room_type} on floor {step.floor}",
+            )
+
+
+def _check_turn(value: float, record: str | None, field_name: str) -> None:
+    if not (math.isfinite(value) and -math.pi - TURN_TOLERANCE < value <= math.pi + TURN_TOLERANCE):
+        raise FormatError(FACTS_NAME, record, field_name, f"turn must be a finite angle in (-pi, pi], got {value!r}")
+
+
+# --- Path compression into segments ------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One sub-action: consecutive moves an annotator would describe together.
+
+    ``moves`` are indices into ``PathFacts.steps`` of the viewpoints the moves arrive at.
+    """
+
+    kind: str  # "walk" (inside one room), "enter" (into another room), "stairs"
+    moves: tuple[int, ...]
+    turn: float  # the turn made before the first move of the segment
+    inner_turns: tuple[float, ...] = ()  # turns before the other moves
+    climb_sign: int = 0  # stairs only: +1 up, -1 down
+
+
+def move_turns(facts: PathFacts) -> np.ndarray:
+    """Turn before each move (index i-1 = move into steps[i]); the first uses first_turn."""
+    turns = np.array([step.turn for step in facts.steps[1:]], dtype=float)
+    turns[0] = facts.first_turn
+    return turns
+
+
+def segment_path(facts: PathFacts) -> list[Segment]:
+    """Group the moves into walk / enter / stairs sub-actions, splitting walks at big turns."""
+    steps = facts.steps
+    turns = move_turns(facts)
+    climbs = np.array([step.climb for step in steps[1:]], dtype=float)
+    room_ids = np.array([step.room_id for step in steps], dtype=np.int64)
+    on_stairs = np.abs(climbs) >= STAIRS_MIN_CLIMB
+    climb_signs = np.sign(climbs).astype(int) * on_stairs
+    changes_room = room_ids[1:] != room_ids[:-1]
+    big_turn = np.abs(turns) >= FULL_TURN
+
+    segments: list[Segment] = []
+    move = 0
+    n_moves = len(turns)
+    while move < n_moves:
+        end = move + 1
+        if on_stairs[move]:
+            while end < n_moves and climb_signs[end] == climb_signs[move] and not big_turn[end]:
+                end += 1
+            kind = "stairs"
+        elif changes_room[move]:
+            kind = "enter"
+        else:
+            while end < n_moves and not (on_stairs[end] or changes_room[end] or big_turn[end]):
+                end += 1
+            kind = "walk"
+        segments.append(
+            Segment(
+                kind=kind,
+                moves=tuple(range(move + 1, end + 1)),
+                turn=float(turns[move]),
+                inner_turns=tuple(float(t) for t in turns[move + 1:end]),
+                climb_sign=int(climb_signs[move]),
+            )
+        )
+        move = end
+    return segments
+
+
+# --- Wording -----------------------------------------------------------------------------
+
+
+def _landmark(step: StepFacts) -> str | None:
+    """The nearest nameable object of a viewpoint, if any."""
+    for name in step.nearby_objects:
+        if name not in UNNAMEABLE_LANDMARKS:
+            return name
+    return None
+
+
+def _side(turn: float) -> str:
+    return "right" if turn > 0 else "left"
+
+
+class _Realizer:
+    """Words one instruction for a segmented path at one level of detail."""
+
+    def __init__(self, facts: PathFacts, segments: Sequence[Segment], detail: int, rng: np.random.Generator):
+        self.facts, self.segments, self.detail, self.rng = facts, segments, detail, rng
+        self.mentioned_room_ids: set[int] = set()
+        self.mentioned_types: dict[str, set[int]] = {}
+        self.last_turn_phrase: tuple[str, str] | None = None  # (class, side) of the last turn said
+        self.named_in_last_clause: int | None = None  # room id named by the previous clause
+        self.last_toward: str | None = None  # landmark the previous clause headed to
+        self.last_object: str | None = None  # landmark named most recently
+        self.bare_turn = False  # the last walk clause was only a turn ("turn left")
+        self.words: dict[object, str] = {}  # the synonym chosen for each room / object
+
+    # -- small helpers
+    def pick(self, options: Sequence[str]) -> str:
+        return options[int(self.rng.integers(len(options)))]
+
+    def chance(self, probabilities: Sequence[float] | float) -> bool:
+        p = probabilities if isinstance(probabilities, float) else probabilities[self.detail]
+        return bool(self.rng.random() < p)
+
+    def consistent_word(self, key: object, options: Sequence[str]) -> str:
+        """One instruction mostly keeps calling a thing by the word it first used."""
+        if key not in self.words or self.chance(P_SWITCH_SYNONYM):
+            self.words[key] = self.pick(options)
+        return self.words[key]
+
+    def object_name(self, name: str) -> str:
+        return "the " + self.consistent_word(("object", name), OBJECT_SYNONYMS[name])
+
+    def room_name(self, step: StepFacts, mention: bool = True, occupied: bool = False) -> str:
+        """'the kitchen', or 'another bedroom' for a second room of a type already named.
+
+        ``mention=False`` only proposes the name; call :meth:`mention` once it is used.
+        ``occupied`` is the room the agent stands in, which is always 'the' room.
+        """
+        word = self.consistent_word(("room", step.room_id), ROOM_SYNONYMS[step.room_type])
+        others = self.mentioned_types.get(step.room_type, set()) - {step.room_id}
+        fresh = others and step.room_id not in self.mentioned_room_ids and not occupied
+        article = "another" if fresh else "the"
+        if mention:
+            self.mention(step)
+        return f"{article} {word}"
+
+    def mention(self, step: StepFacts) -> None:
+        self.mentioned_room_ids.add(step.room_id)
+        self.mentioned_types.setdefault(step.room_type, set()).add(step.room_id)
+
+    def turn_phrase(self, turn: float) -> str | None:
+        """Words for a turn, or None when it is small enough to leave out."""
+        size = abs(turn)
+        if size < SLIGHT_TURN:
+            return None
+        if size >= TURN_AROUND:
+            key, phrase = ("around", ""), self.pick(TURN_AROUND_TEMPLATES)
+        elif size >= FULL_TURN:
+            key, phrase = ("full", _side(turn)), self.pick(TURN_SIDE_TEMPLATES).format(side=_side(turn))
+        else:
+            if not self.chance(P_SLIGHT_TURN):
+                return None
+            key, phrase = ("slight", _side(turn)), self.pick(SLIGHT_TURN_TEMPLATES).format(side=_side(turn))
+        if key == self.last_turn_phrase and key[0] != "around" and self.chance(0.6):
+            phrase += " again"
+        self.last_turn_phrase = key
+        return phrase
+
+    def with_turn(self, turn: float, action: str) -> str:
+        phrase = self.turn_phrase(turn)
+        return action if phrase is None else f"{phrase} and {action}"
+
+    # -- sub-actions
+    def walk(self, segment: Segment, is_last: bool) -> tuple[str, bool]:
+        """The clause for a walk inside one room, and whether it says nothing but 'go on'."""
+        steps = self.facts.steps
+        room = steps[segment.moves[0]]
+        straight = all(abs(t) < SLIGHT_TURN for t in (segment.turn, *segment.inner_turns))
+        toward = _landmark(steps[segment.moves[-1]])
+        if toward is not None and toward == self.last_object:
+            toward = None  # "walk to the sink, turn around and walk to the sink" reads as an error
+        passed: list[str] = []
+        for index in segment.moves[:-1]:
+            name = _landmark(steps[index])
+            if name is not None and name not in passed and name not in (toward, self.last_object):
+                passed.append(name)
+        verb = self.pick(WALK_VERBS)
+        room_known = self.named_in_last_clause == room.room_id
+        plain = True
+        self.bare_turn = False
+
+        if straight and len(segment.moves) > 1 and self.chance(P_REPEAT_MOVES):
+            # Annotators often narrate the moves of a long straight run one by one.
+            repeats = min(len(segment.moves) - 1, len(REPEAT_STRAIGHT)) if self.detail == EXHAUSTIVE else 1
+            order = self.rng.permutation(len(REPEAT_STRAIGHT))[:repeats]
+            again = [REPEAT_STRAIGHT[int(i)].format(v=self.pick(WALK_VERBS)) for i in order]
+            core = f"{verb} {self.pick(STRAIGHT_WORDS)}, " + ", ".join(again)
+        else:
+            parts = [verb]
+            if straight:
+                parts.append(self.pick(STRAIGHT_WORDS))
+            if not room_known and self.chance(P_ROOM_NAME):
+                room_known = True
+                plain = False
+                where = self.room_name(room)
+                preposition = self.pick(("down", "along", "through")) if room.room_type == "hallway" else self.pick(
+                    ("across", "through")
+                )
+                parts.append(f"{preposition} {where}")
+            if passed and self.chance(P_LANDMARK):
+                plain = False
+                self.last_object = passed[min(len(passed), MAX_PASSED_LANDMARKS) - 1]
+                names = [self.object_name(n) for n in passed[:MAX_PASSED_LANDMARKS]]
+                parts.append("past " + " and ".join(names))
+            core = " ".join(parts)
+        self.last_toward = None
+        final_object = _landmark(steps[-1]) if is_last else None
+        if toward is not None and (toward == final_object and self.chance(0.5) or self.chance(P_LANDMARK)):
+            core += f" {self.pick(('towards', 'toward', 'to'))} {self.object_name(toward)}"
+            self.last_toward = self.last_object = toward
+            plain = False
+        if core == verb:
+            core = self.pick((f"{verb} forward", "keep going", "continue on", "keep walking"))
+        self.named_in_last_clause = room.room_id if room_known else None
+        turn = self.turn_phrase(segment.turn)
+        if turn is None:
+            return core, plain
+        if plain and self.chance(P_BARE_TURN):
+            self.bare_turn = True
+            return turn, False
+        return f"{turn} and {core}", False
+
+    def enter(self, segment: Segment) -> str:
+        steps = self.facts.steps
+        target = steps[segment.moves[0]]
+        source = steps[segment.moves[0] - 1]
+        leaves_start = segment.moves[0] == 1
+        returning = target.room_id in self.mentioned_room_ids
+        turn = self.turn_phrase(segment.turn)
+        source_known = self.named_in_last_clause == source.room_id
+        if source_known or (leaves_start and self.chance(P_SOURCE_AS_ROOM)):
+            source_name = "the room"
+        else:
+            source_name = self.room_name(source, mention=False, occupied=True)
+        target_name = self.room_name(target, mention=False)
+        if target.room_objects and not returning and source_name != "the room" and self.chance(P_ROOM_OBJECT):
+            thing = self.object_name(self.pick(target.room_objects))
+            target_name = self.pick((f"{target_name} with {thing}", f"the room with {thing}"))
+        target_named = not target_name.startswith("the room")
+
+        # (wording, whether it names the room entered)
+        options: list[tuple[str, bool]] = []
+        if returning:
+            options += [(f"go back into {target_name}", True), (f"return to {target_name}", True)]
+        else:
+            options += [(f"{verb} {target_name}", True)
+                        for verb in ("enter", "walk into", "go into", "step into", "continue into")]
+            out = self.pick(("exit", "leave", "walk out of", "go out of")) if leaves_start else "exit"
+            options += [(f"{out} {source_name} into {target_name}", True)]
+            if leaves_start:
+                options += [(f"{out} {source_name}", False)]
+        if target.through_door:
+            options += [(f"go through the door into {target_name}", True),
+                        (f"walk through the doorway into {target_name}", True),
+                        (f"pass through the door to {target_name}", True)]
+            if leaves_start:
+                options += [(f"exit {source_name} through the door", False)]
+        action, names_target = options[int(self.rng.integers(len(options)))]
+        if turn is not None and not returning and self.chance(0.3):
+            action, names_target = f"{turn} into {target_name}", True
+        elif turn is not None:
+            action = f"{turn} and {action}"
+        if source_name != "the room" and source_name in action:
+            self.mention(source)
+        if names_target:
+            self.mention(target)
+        self.named_in_last_clause = target.room_id if names_target and target_named else None
+        self.last_toward = None
+        return action
+
+    def into_room(self, segment: Segment) -> str:
+        """The tail that continues a walk into the next room: ' and through the door into C'."""
+        target = self.facts.steps[segment.moves[0]]
+        target_name = self.room_name(target)
+        if target.through_door and self.chance(0.5):
+            tail = self.pick((" and through the door into ", " through the doorway into ", " and out the door into "))
+        elif self.bare_turn:
+            tail = self.pick((" into ", " and go into ", " and walk into "))
+        elif self.last_toward is not None:
+            tail = self.pick((" and then into ", " and on into "))
+        else:
+            tail = self.pick((" into ", " and on into "))
+        self.named_in_last_clause = target.room_id
+        self.last_toward = None
+        return tail + target_name
+
+    def pass_through(self, first: Segment, second: Segment) -> str:
+        """One clause for crossing a room on the way into the next: 'go through B into C'."""
+        steps = self.facts.steps
+        middle, target = steps[first.moves[0]], steps[second.moves[0]]
+        middle_name = self.room_name(middle)
+        target_name = self.room_name(target)
+        verb = self.pick(WALK_VERBS[:4])
+        door = " and through the door" if target.through_door and self.chance(0.5) else ""
+        across = self.pick(("through", "across")) if middle.room_type != "hallway" else self.pick(("down", "along"))
+        self.named_in_last_clause = target.room_id
+        self.last_toward = None
+        return self.with_turn(first.turn, f"{verb} {across} {middle_name}{door} into {target_name}")
+
+    def stairs(self, segment: Segment) -> str:
+        steps = self.facts.steps
+        direction = "up" if segment.climb_sign > 0 else "down"
+        noun = self.pick(STAIRS_NOUNS)
+        action = self.pick(
+            (f"{self.pick(WALK_VERBS)} {direction} the {noun}", f"take the {noun} {direction}",
+             f"head {direction}stairs", "climb the stairs" if direction == "up" else "descend the stairs")
+        )
+        before, after = steps[segment.moves[0] - 1], steps[segment.moves[-1]]
+        floors = after.floor - before.floor
+        if floors != 0 and self.chance(P_FLOOR_DETAIL):
+            if after.floor == 0 and floors < 0:
+                action += " to the ground floor"
+            elif abs(floors) == 1:
+                action += " to the " + self.pick(("next floor", "upper floor" if floors > 0 else "lower floor"))
+            elif abs(floors) in FLOOR_COUNT_WORDS:
+                action += f" {FLOOR_COUNT_WORDS[abs(floors)]}"
+        elif after.room_id != before.room_id and self.chance(P_ROOM_NAME[self.detail] / 2):
+            action += f" to {self.room_name(after)}"
+        self.named_in_last_clause = None
+        self.last_toward = None
+        return self.with_turn(segment.turn, action)
+
+    def stop(self) -> str:
+        steps = self.facts.steps
+        final = steps[-1]
+        verb = self.pick(STOP_VERBS)
+        landmark = _landmark(final)
+        if landmark is not None:
+            if self.last_toward == landmark and self.chance(0.6):
+                return self.pick(STOP_AT_IT).format(stop=verb)
+            return self.pick(STOP_AT_OBJECT).format(stop=verb, obj=self.object_name(landmark))
+        last = self.segments[-1]
+        if last.kind == "stairs":
+            end = STAIRS_END[last.climb_sign]
+            room = self.room_name(final)
+            where = f"on {room}" if final.room_type == "landing" else f"in {room}"
+            return f"{verb} at the {end} of the {self.pick(STAIRS_NOUNS)}, {where}"
+        if final.through_door and self.chance(0.6):
+            return self.pick(STOP_AFTER_DOOR).format(stop=verb, room=self.room_name(final))
+        return self.pick(STOP_IN_ROOM).format(stop=verb, room=self.room_name(final))
+
+    # -- whole instruction
+    def clauses(self) -> list[tuple[str, str]]:
+        """(kind, text) for each sub-action, then the stop."""
+        out: list[tuple[str, str]] = []
+        first = self.facts.steps[0]
+        if self.segments[0].kind != "enter" and self.chance(P_START_ROOM):
+            start = self.room_name(first)
+            self.named_in_last_clause = first.room_id
+            out.append(("start", f"starting in {start},"))
+        position = 0
+        count = len(self.segments)
+        while position < count:
+            segment = self.segments[position]
+            following = self.segments[position + 1] if position + 1 < count else None
+            is_last = following is None
+            if (
+                segment.kind == "enter"
+                and following is not None
+                and following.kind == "enter"
+                and abs(following.turn) < FULL_TURN
+                and self.chance(P_PASS_THROUGH)
+            ):
+                out.append(("enter", self.pass_through(segment, following)))
+                position += 2
+                continue
+            if segment.kind == "walk":
+                text, plain = self.walk(segment, is_last)
+                if (
+                    following is not None
+                    and following.kind == "enter"
+                    and abs(following.turn) < FULL_TURN
+                    and self.chance(P_MERGE_WALK_ENTER)
+                ):
+                    out.append(("enter", text + self.into_room(following)))
+                    position += 2
+                    continue
+                if plain and not is_last and self.chance(P_SKIP_PLAIN_WALK):
+                    position += 1  # annotators often leave a featureless straight walk unsaid
+                    continue
+            elif segment.kind == "enter":
+                text = self.enter(segment)
+            else:
+                text = self.stairs(segment)
+            out.append((segment.kind, text))
+            position += 1
+        out.append(("stop", self.stop()))
+        return out
+
+    def instruction(self) -> str:
+        clauses = self.clauses()
+        sentences: list[list[str]] = []
+        current: list[str] = []
+        previous_kind = ""
+        used_fillers: set[str] = set()
+        max_per_sentence = MAX_CLAUSES_PER_SENTENCE[self.detail]
+        for kind, text in clauses:
+            if kind == "start":
+                current.append(text)
+                previous_kind = kind
+                continue
+            if current and previous_kind != "start":
+                full = len(current) >= max_per_sentence
+                if full or self.chance(0.45):
+                    sentences.append(current)
+                    current = []
+                else:
+                    current.append(self.pick(CLAUSE_JOINERS))
+            if not current:
+                options = AFTER_ENTRY_FILLERS if previous_kind == "enter" and "once" not in text else SENTENCE_FILLERS
+                filler = self.pick(options)
+                if sentences and filler not in used_fillers and self.chance(P_SENTENCE_FILLER):
+                    used_fillers.add(filler)
+                    current.append(filler)
+            current.append(text)
+            previous_kind = kind
+        sentences.append(current)
+        rendered = [_render_sentence(parts) for parts in sentences]
+        text = ". ".join(rendered) + "."
+        if self.chance(P_MISSING_FINAL_PERIOD):
+            text = text[:-1]
+        return text
+
+
+def _render_sentence(parts: list[str]) -> str:
+    """Join clause pieces (joiners already carry their spacing) and capitalise."""
+    text = ""
+    for part in parts:
+        if not text:
+            text = part
+        elif part.startswith((" ", ",")) or part.endswith(" "):
+            text += part
+        else:
+            text += ("" if text.endswith(" ") else " ") + part
+    text = re.sub(r"\s+", " ", text.replace(" ,", ",")).strip()
+    return text[0].upper() + text[1:]
+
+
+# --- Public entry point ------------------------------------------------------------------
+
+
+def generate_instructions(facts: PathFacts, rng: np.random.Generator, count: int = 3) -> list[str]:
+    """``count`` different, faithful R2R-style instructions for one reference path.
+
+    Detail levels are spread over the instructions (one terse, one normal, one detailed
+    for the usual three), each one worded independently; an instruction outside
+    [MIN_WORDS, MAX_WORDS] words is re-worded at a level that moves it towards the range.
+    """
+    _validate(facts)
+    if count < 1:
+        raise ValueError(f"count must be at least 1, got {count}")
+    segments = segment_path(facts)
+    levels = [int(x) for x in rng.permutation(DETAIL_LEVELS)]
+    while len(levels) < count:
+        levels.append(int(rng.integers(len(DETAIL_LEVELS))))
+    instructions: list[str] = []
+    for target in levels[:count]:
+        instructions.append(_one_instruction(facts, segments, target, rng, set(instructions)))
+    return instructions
+
+
+def _one_instruction(
+    facts: PathFacts, segments: Sequence[Segment], detail: int, rng: np.random.Generator, taken: set[str]
+) -> str:
+    lowest, highest = DETAIL_LEVELS[0], EXHAUSTIVE
+    for _ in range(MAX_ATTEMPTS_PER_INSTRUCTION):
+        text = _Realizer(facts, segments, detail, rng).instruction()
+        words = word_count(text)
+        if words < MIN_WORDS:
+            detail = min(detail + 1, highest)
+        elif words > MAX_WORDS:
+            detail = max(detail - 1, lowest)
+        elif text not in taken:
+            return text
+    raise ValueError(
+        f"could not word a new instruction of {MIN_WORDS}-{MAX_WORDS} words for the path "
+        f"{[s.viewpoint for s in facts.steps]} after {MAX_ATTEMPTS_PER_INSTRUCTION} attempts"
+    )
