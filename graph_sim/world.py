@@ -51,6 +51,7 @@ CACHE_DIR_ENV = "SELFMON_CACHE_DIR"
 # never mistaken for current ones.
 CACHE_FORMAT_VERSION = 1
 CACHE_HASH_HEX_CHARS = 16  # characters of the content hash used in the file name
+CACHE_FILE_MODE = 0o644
 
 
 class _DefaultCache:
@@ -259,6 +260,7 @@ def _write_cache(path: Path, digest: str, distances: np.ndarray, next_hop: np.nd
         try:
             with os.fdopen(handle, "wb") as stream:
                 np.savez(stream, digest=np.array(digest), distances=distances, next_hop=next_hop)
+            os.chmod(temporary, CACHE_FILE_MODE)  # mkstemp makes 0600; caches may be shared
             os.replace(temporary, path)
         except BaseException:
             Path(temporary).unlink(missing_ok=True)

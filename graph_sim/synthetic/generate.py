@@ -52,10 +52,14 @@ class SyntheticConfig:
     val_seen_paths_per_house: int = 5
     eval_paths_per_house: int = 30
     instructions_per_path: int = 3
+    hop_weights: tuple[float, ...] = (0.3, 0.3, 0.25, 0.15)  # paths of 4, 5, 6, 7 moves (mean ~5, like R2R)
     min_hops: int = 4
-    max_hops: int = 7
-    min_distance: float = 6.0
+    min_distance: float = 5.0
     max_distance: float = 16.0
+
+    @property
+    def max_hops(self) -> int:
+        return self.min_hops + len(self.hop_weights) - 1
 
     def houses(self, split: str) -> int:
         base = {"train": self.train_houses, "val_unseen": self.val_unseen_houses, "test": self.test_houses}[split]
@@ -119,12 +123,14 @@ def path_facts(house: House, scan: Scan, path: list[str], start_heading: float) 
 
 def sample_paths(scan: Scan, rng: np.random.Generator, count: int, cfg: SyntheticConfig,
                  taken: set[tuple[str, str]]) -> Iterator[list[str]]:
-    """Up to ``count`` shortest paths of min..max hops between new start/goal pairs."""
+    """Up to ``count`` shortest paths between new start/goal pairs, hop counts drawn from ``hop_weights``."""
     dist = scan.distances
+    weights = np.asarray(cfg.hop_weights, dtype=float)
     made = 0
-    for _ in range(count * 50):
+    for _ in range(count * 100):
         if made == count:
             return
+        want = cfg.min_hops + int(rng.choice(len(weights), p=weights / weights.sum()))
         start = int(rng.integers(len(scan.viewpoints)))
         goals = np.nonzero((dist[start] >= cfg.min_distance) & (dist[start] <= cfg.max_distance))[0]
         if len(goals) == 0:
@@ -134,7 +140,7 @@ def sample_paths(scan: Scan, rng: np.random.Generator, count: int, cfg: Syntheti
         if pair in taken:
             continue
         path = scan.shortest_path(*pair)
-        if cfg.min_hops <= len(path) - 1 <= cfg.max_hops:
+        if len(path) - 1 == want:
             taken.add(pair)
             made += 1
             yield path
@@ -160,6 +166,8 @@ def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress: bool
             formats.write_connectivity(out / "connectivity" / f"{house.scan}_connectivity.json", records)
             scans.append(house.scan)
             scan = Scan.from_records(house.scan, records)
+            if not np.isfinite(scan.distances).all():
+                raise RuntimeError(f"generated house {house.scan} ({split} #{i}) is not connected")
             taken: set[tuple[str, str]] = set()
             plan = [("train", cfg.train_paths_per_house), ("val_seen", cfg.val_seen_paths_per_house)] \
                 if split == "train" else [(split, cfg.eval_paths_per_house)]
@@ -196,4 +204,6 @@ def is_generated(out: Path, cfg: SyntheticConfig) -> bool:
         manifest = json.loads((Path(out) / "dataset.json").read_text())
     except (OSError, ValueError):
         return False
-    return manifest.get("generator_version") == GENERATOR_VERSION and manifest.get("config") == asdict(cfg)
+    as_written = json.loads(json.dumps(asdict(cfg)))  # tuples come back from JSON as lists
+    complete = all((Path(out) / name).is_file() for name in ("features.tsv", *(f"R2R_{s}.json" for s in SPLITS)))
+    return complete and manifest.get("generator_version") == GENERATOR_VERSION and manifest.get("config") == as_written

@@ -203,25 +203,28 @@ def generate_house(rng: np.random.Generator) -> House:
     viewpoints: list[Viewpoint] = []
     by_room: dict[int, list[int]] = {}
     hex_digits = "0123456789abcdef"
+    grid: dict[int, dict[tuple[int, int], int]] = {}  # room -> (column, row) -> viewpoint
     for room in rooms:
         xs = _grid_points(rng, room.x0, room.x1)
         ys = _grid_points(rng, room.y0, room.y1)
-        for x in xs:
-            for y in ys:
+        for i, x in enumerate(xs):
+            for j, y in enumerate(ys):
                 jx, jy = rng.uniform(-0.25, 0.25, size=2)
                 z = room.floor * FLOOR_HEIGHT + CAMERA_HEIGHT
                 by_room.setdefault(room.room_id, []).append(len(viewpoints))
+                grid.setdefault(room.room_id, {})[(i, j)] = len(viewpoints)
                 viewpoints.append(Viewpoint(random_id(rng, 32, hex_digits), room.room_id, room.floor,
                                             float(np.clip(x + jx, room.x0 + 0.3, room.x1 - 0.3)),
                                             float(np.clip(y + jy, room.y0 + 0.3, room.y1 - 0.3)), z))
     xy = np.array([[v.x, v.y] for v in viewpoints])
     edges: set[tuple[int, int]] = set()
-    link = VIEWPOINT_SPACING * 1.6
-    for members in by_room.values():
-        idx = np.array(members)
-        d = np.linalg.norm(xy[idx, None] - xy[None, idx], axis=-1)
-        for a, b in zip(*np.nonzero(np.triu(d <= link, k=1))):
-            edges.add((int(idx[a]), int(idx[b])))
+    # Inside a room, each capture point sees its grid neighbours, diagonals included.
+    for cells in grid.values():
+        for (i, j), a in cells.items():
+            for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+                b = cells.get((i + di, j + dj))
+                if b is not None:
+                    edges.add((min(a, b), max(a, b)))
     for door in doors:
         ends = []
         for room_id in (door.room_a, door.room_b):
