@@ -67,6 +67,12 @@ class _EpisodeState:
     steps: int = 0
     done: bool = False
     trajectory: list[tuple[str, float, float]] = field(default_factory=list)
+    candidates: list[Candidate] | None = None  # of the current pose; None until observed
+
+    def navigable(self, world: World) -> list[Candidate]:
+        if self.candidates is None:
+            self.candidates = navigable(world[self.episode.scan], self.viewpoint, self.heading, self.elevation)
+        return self.candidates
 
 
 class BatchEnv:
@@ -109,7 +115,7 @@ class BatchEnv:
     def move_to(self, index: int, viewpoint: str) -> Observation:
         """Move episode ``index`` to a navigable ``viewpoint`` by id (what a ROS user sends)."""
         state = self._states[index]
-        cands = navigable(self.world[state.episode.scan], state.viewpoint, state.heading, state.elevation)
+        cands = state.navigable(self.world)
         action = next((k for k, c in enumerate(cands, start=1) if c.viewpoint == viewpoint), None)
         if action is None:
             raise ValueError(
@@ -126,7 +132,7 @@ class BatchEnv:
         return self._observe(state)
 
     def _apply(self, state: _EpisodeState, action: int) -> None:
-        cands = navigable(self.world[state.episode.scan], state.viewpoint, state.heading, state.elevation)
+        cands = state.navigable(self.world)
         if not 0 <= action <= len(cands):
             raise ValueError(
                 f"episode {state.episode.instr_id}: action {action} out of range 0..{len(cands)} "
@@ -137,6 +143,7 @@ class BatchEnv:
             return
         chosen = cands[action - 1]
         state.viewpoint, state.heading, state.elevation = chosen.viewpoint, chosen.heading, 0.0
+        state.candidates = None
         state.steps += 1
         state.trajectory.append((state.viewpoint, state.heading, state.elevation))
         if state.steps >= self.max_steps:
@@ -150,7 +157,7 @@ class BatchEnv:
         ep = state.episode
         scan = self.world[ep.scan]
         goal = ep.path[-1]
-        cands = navigable(scan, state.viewpoint, state.heading, state.elevation)
+        cands = state.navigable(self.world)
         feats = candidate_features(np.asarray(self.features(ep.scan, state.viewpoint)), cands)
         if state.viewpoint == goal:
             teacher = STOP

@@ -1,0 +1,95 @@
+#!/usr/bin/env python3
+"""Benchmark the batch environment: reset + step throughput at batch 64.
+
+Runs teacher-forced and random-action rollouts over a split of the synthetic benchmark
+(the default dataset; generated into a temporary directory at ``--scale`` when absent)
+and prints episodes/s and steps/s, with features read from the TSV through the lazy
+store (cold: every panorama decoded on first use) and from its in-memory cache (warm).
+
+    .venv/bin/python bench/bench_env.py [--dataset DIR] [--split train] [--batch 64] [--batches 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+from graph_sim import formats  # noqa: E402
+from graph_sim.dataset import default_dataset_dir, split_file  # noqa: E402
+from graph_sim.env import BatchEnv  # noqa: E402
+from graph_sim.synthetic.generate import SyntheticConfig, generate, is_generated  # noqa: E402
+from graph_sim.world import World  # noqa: E402
+
+
+def rollout(env: BatchEnv, batch, policy: str, rng: np.random.Generator) -> int:
+    """Run one batch to the end; returns the number of env steps taken (agent-moves + stops)."""
+    obs = env.reset(batch)
+    steps = 0
+    while not env.done:
+        if policy == "teacher":
+            actions = [o.teacher_action for o in obs]
+        else:  # random moves, never STOP: exercises max_steps
+            actions = [int(rng.integers(1, o.action_count)) if o.action_count > 1 else 0 for o in obs]
+        steps += sum(not o.done for o in obs)
+        obs = env.step(actions)
+    return steps
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dataset", type=Path, default=None)
+    parser.add_argument("--split", default="train")
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--batches", type=int, default=20)
+    parser.add_argument("--scale", type=float, default=0.25, help="scale to generate at when no dataset exists")
+    args = parser.parse_args()
+
+    tmp = None
+    root = args.dataset or default_dataset_dir()
+    if not split_file(root, args.split).is_file():
+        if args.dataset is None:
+            cfg = SyntheticConfig(scale=args.scale)
+            tmp = tempfile.TemporaryDirectory()
+            root = Path(tmp.name)
+            if not is_generated(root, cfg):
+                generate(root, cfg, progress=False)
+        else:
+            parser.error(f"{split_file(root, args.split)} not found")
+    items = formats.expand_instructions(formats.load_episodes(split_file(root, args.split)))
+    world = World.from_connectivity_dir(root / "connectivity", sorted({e.scan for e in items}))
+    rng = np.random.default_rng(0)
+    order = rng.permutation(len(items))
+    batches = [[items[i] for i in order[k * args.batch:(k + 1) * args.batch]] for k in range(args.batches)]
+    batches = [b for b in batches if b]
+
+    rows = []
+    with formats.FeatureStore(root / "features.tsv", cache_size=len(world) * 1000) as store:
+        for label in ("cold", "warm"):
+            for policy in ("teacher", "random"):
+                env = BatchEnv(world, store.get, max_steps=20)
+                start = time.perf_counter()
+                steps = sum(rollout(env, b, policy, rng) for b in batches)
+                elapsed = time.perf_counter() - start
+                episodes = sum(len(b) for b in batches)
+                rows.append((label, policy, episodes / elapsed, steps / elapsed, 1e3 * elapsed / steps * args.batch))
+    print(f"dataset {root}  split {args.split}  batch {args.batch}  batches {len(batches)}  feature dim {store.dim}")
+    print(f"| features | policy | episodes/s | env steps/s | ms per batch step |")
+    print(f"|---|---|---:|---:|---:|")
+    for label, policy, eps, sps, ms in rows:
+        print(f"| {label} | {policy} | {eps:,.0f} | {sps:,.0f} | {ms:.2f} |")
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
