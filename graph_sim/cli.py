@@ -42,9 +42,14 @@ def _stats(args: argparse.Namespace) -> int:
     from graph_sim.world import World
 
     paths = dataset_from_args(args)
-    if not args.episodes and not args.split:  # every split file beside the graphs
-        root = args.dataset if args.dataset is not None else default_dataset_dir()
-        paths = DatasetPaths(paths.connectivity, tuple(sorted(Path(root).glob("R2R_*.json"))), paths.features)
+    if not args.episodes and not args.split:
+        # A dataset directory: every split file beside its graphs. Graphs alone: no episodes.
+        if args.connectivity is not None and args.dataset is None:
+            episode_files: tuple[Path, ...] = ()
+        else:
+            root = args.dataset if args.dataset is not None else default_dataset_dir()
+            episode_files = tuple(sorted(Path(root).glob("R2R_*.json")))
+        paths = DatasetPaths(paths.connectivity, episode_files, paths.features)
     paths.check()
     records = formats.load_connectivity_dir(paths.connectivity)
     world = World.from_records(records)

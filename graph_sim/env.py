@@ -107,9 +107,12 @@ class BatchEnv:
         """
         if len(actions) != len(self._states):
             raise ValueError(f"got {len(actions)} actions for a batch of {len(self._states)} episodes")
-        for state, action in zip(self._states, actions):
-            if not state.done:
-                self._apply(state, int(action))
+        actions = [int(a) for a in actions]
+        live = [(s, a) for s, a in zip(self._states, actions) if not s.done]
+        for state, action in live:  # validate the whole batch first: a bad action moves nobody
+            self._check(state, action)
+        for state, action in live:
+            self._apply(state, action)
         return self.observe()
 
     def move_to(self, index: int, viewpoint: str) -> Observation:
@@ -131,13 +134,17 @@ class BatchEnv:
         state.done = True
         return self._observe(state)
 
-    def _apply(self, state: _EpisodeState, action: int) -> None:
-        cands = state.navigable(self.world)
-        if not 0 <= action <= len(cands):
+    def _check(self, state: _EpisodeState, action: int) -> None:
+        count = len(state.navigable(self.world))
+        if not 0 <= action <= count:
             raise ValueError(
-                f"episode {state.episode.instr_id}: action {action} out of range 0..{len(cands)} "
+                f"episode {state.episode.instr_id}: action {action} out of range 0..{count} "
                 f"at viewpoint {state.viewpoint}"
             )
+
+    def _apply(self, state: _EpisodeState, action: int) -> None:
+        self._check(state, action)
+        cands = state.navigable(self.world)
         if action == STOP:
             state.done = True
             return

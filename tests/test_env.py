@@ -224,11 +224,6 @@ def test_wrong_number_of_actions(env) -> None:
         env.step([1, 1])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BatchEnv.step applies actions episode by episode, so an invalid action in a later "
-    "episode raises after earlier episodes have already moved (the batch is left half-stepped)",
-)
 def test_invalid_action_leaves_the_whole_batch_unchanged(env) -> None:
     env.reset([instruction(CORRIDOR, FORWARD_PATH, instr_id="1_0"),
                instruction(CORRIDOR, BACKWARD_PATH, instr_id="2_0")])
