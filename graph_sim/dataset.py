@@ -87,6 +87,9 @@ def dataset_from_args(args: argparse.Namespace) -> DatasetPaths:
         splits = args.split or ([args._default_split] if args._default_split else [])
         episodes = tuple(split_file(root, s) for s in splits)
     features = args.features
-    if features is None and (root / FEATURES_FILE).is_file():
+    # Only a dataset directory implies its features: graphs and episodes named by path
+    # must not pick up the default dataset's features.tsv.
+    named_by_files = args.dataset is None and (args.connectivity is not None or bool(args.episodes))
+    if features is None and not named_by_files and (root / FEATURES_FILE).is_file():
         features = root / FEATURES_FILE
     return DatasetPaths(Path(connectivity), episodes, Path(features) if features else None)

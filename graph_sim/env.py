@@ -93,6 +93,8 @@ class BatchEnv:
             for vp in (ep.path[0], ep.path[-1]):
                 if not scan.has(vp):
                     raise KeyError(f"episode {ep.instr_id}: viewpoint {vp} is not in scan {ep.scan}")
+            if not np.isfinite(scan.distance(ep.path[0], ep.path[-1])):
+                raise ValueError(f"episode {ep.instr_id}: goal {ep.path[-1]} is unreachable from {ep.path[0]}")
             state = _EpisodeState(ep, ep.path[0], float(ep.heading))
             state.trajectory.append((state.viewpoint, state.heading, state.elevation))
             states.append(state)

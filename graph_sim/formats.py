@@ -96,6 +96,10 @@ def _atomic_output(path: PathLike, mode: str = "w") -> Iterator[IO[Any]]:
         newline = None if "b" in mode else ""
         with os.fdopen(descriptor, mode, encoding=encoding, newline=newline) as stream:
             yield stream
+        # mkstemp creates 0600; published data files are world-readable like any other file.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(temporary, 0o666 & ~umask)
         os.replace(temporary, target)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)

@@ -35,11 +35,17 @@ class EpisodeFileStats:
     excluded_viewpoints: list[str] = field(default_factory=list)
     unknown: list[str] = field(default_factory=list)  # unknown scan or viewpoint
 
+    @property
+    def checked(self) -> int:
+        """Episodes whose distance could be compared (valid paths of known viewpoints)."""
+        return self.episodes - len(self.broken_paths) - len(self.excluded_viewpoints) - len(self.unknown)
+
 
 def check_episodes(world: World, path: Path, episodes: Sequence[formats.Episode]) -> EpisodeFileStats:
     stats = EpisodeFileStats(Path(path), len(episodes), sum(len(e.instructions) for e in episodes),
                              len({e.scan for e in episodes}))
-    hops, lengths = [], []
+    hops: list[int] = []
+    lengths: list[float] = []
     for ep in episodes:
         label = f"path_id {ep.path_id}"
         if ep.scan not in world:
@@ -82,7 +88,7 @@ def format_report(world: World, total_records: int, files: Sequence[EpisodeFileS
             f"  episodes {s.episodes}, instructions {s.instructions}, scans {s.scans}, "
             f"mean hops {s.mean_hops:.2f}, mean path length {s.mean_distance:.2f} m",
             f"  distance == reference path length: "
-            f"{'yes, all ' + str(s.episodes) if not s.distance_mismatches else f'NO, {len(s.distance_mismatches)} mismatches'}",
+            f"{f'yes, all {s.checked} checked' if not s.distance_mismatches else f'NO, {len(s.distance_mismatches)} of {s.checked} checked'}",
             f"  broken paths {len(s.broken_paths)}, excluded viewpoints used {len(s.excluded_viewpoints)}, "
             f"unknown scans/viewpoints {len(s.unknown)}  -> {'OK' if ok else 'PROBLEMS'}",
         ]

@@ -141,6 +141,17 @@ def test_random_walk_moves_forward_to_the_most_central_candidate(world) -> None:
     assert trajectory[2][1] == pytest.approx(HALF_PI)
 
 
+@pytest.mark.parametrize(("facing_deg", "expected"), [(5.0, "p"), (20.0, "q")])
+def test_random_walk_prefers_the_candidate_nearest_the_view_centre(facing_deg: float, expected: str) -> None:
+    # from h, p lies at heading 0 and q at atan2(1, 2) = 26.6 deg: both are ahead when
+    # facing 5 or 20 deg, and the one closer to the centre of the view is taken
+    positions = {"h": (0.0, 0.0, 0.0), "p": (0.0, 2.0, 0.0), "q": (1.0, 2.0, 0.0)}
+    fan = World({"fan": Scan.from_records("fan", make_records(positions, [("h", "p"), ("h", "q")]))})
+    episode = InstructionEpisode("1_0", 1, "fan", ("h", "p"), 0.0, 2.0, "go")
+    trajectory = random_walk(fan, episode, FixedHeading(math.radians(facing_deg)), forward_steps=1)
+    assert [step[0] for step in trajectory] == ["h", "h", expected]
+
+
 def test_random_walk_ignores_candidates_outside_the_field_of_view(world) -> None:
     # facing 45 deg at the star hub, n (0) and e (90) are both 45 > 37.5 degrees off:
     # nothing is ahead, so the agent turns right to 75 deg, where e is 15 degrees off

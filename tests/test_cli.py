@@ -101,6 +101,15 @@ def test_dataset_from_args_by_files(dataset: Path, tmp_path: Path) -> None:
         assert store.dim == FEATURE_DIM and (CORRIDOR, "a3") in store
 
 
+def test_dataset_by_files_ignores_default_dataset_features(dataset: Path, tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    other = write_dataset(tmp_path / "other", {"train": [episode(5, STAR, ("n", "c", "s"))]}, scans=(STAR,))
+    monkeypatch.setenv("SELFMON_DATA_DIR", str(other))
+    paths = dataset_from_args(parse_dataset_args("--connectivity", dataset / "connectivity",
+                                                 "--episodes", dataset / "R2R_train.json"))
+    assert paths.features is None
+
+
 def test_dataset_without_features(tmp_path: Path) -> None:
     root = write_dataset(tmp_path / "bare", {"val_unseen": VAL_EPISODES}, with_features=False)
     paths = dataset_from_args(parse_dataset_args("--dataset", root))
@@ -165,7 +174,7 @@ def test_format_report_counts(dataset: Path) -> None:
     assert "viewpoints:  10 (9 included, 1 excluded)" in report
     assert "edges:       6 undirected" in report
     assert "episodes 3, instructions 6, scans 2, mean hops 3.00, mean path length 8.17 m" in report
-    assert "yes, all 3" in report and "-> OK" in report
+    assert "yes, all 3 checked" in report and "-> OK" in report
 
 
 def test_cli_stats_clean_dataset(capsys, dataset: Path) -> None:
@@ -187,7 +196,7 @@ def test_cli_stats_flags_problems(capsys, dataset: Path) -> None:
     code, out, _ = run(capsys, "stats", "--dataset", dataset, "--split", "bad")
     assert code == 1
     assert "R2R_bad.json:" in out and "R2R_train.json" not in out
-    assert "NO, 1 mismatches" in out
+    assert "NO, 1 of 1 checked" in out
     assert "broken paths 1, excluded viewpoints used 1, unknown scans/viewpoints 0  -> PROBLEMS" in out
     assert "path_id 20: distance 5.0 but path length 4.0000" in out
     assert "path_id 22: ax" in out
