@@ -32,6 +32,7 @@ def _files_in(directory: str, pattern: str = "*") -> list[str]:
 CONSOLE_SCRIPTS = [
     "graph_sim = graph_sim.cli:main",
     "loopback_env = selfmon_ros.ros_env:main",
+    "sim = selfmon_ros.sim_node:main",
     # ROS 2 node executables (sim, agent, evaluate) are registered here as they land.
 ]
 

@@ -22,15 +22,16 @@ from graph_sim.dataset import DatasetPaths, add_dataset_arguments, dataset_from_
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from graph_sim.synthetic.generate import SyntheticConfig, generate, is_generated
+    from graph_sim.synthetic.generate import SPLITS, SyntheticConfig, generate, is_generated
 
     out = args.out if args.out is not None else default_dataset_dir()
     cfg = SyntheticConfig(seed=args.seed, scale=args.scale, dim=args.dim)
-    if args.if_absent and is_generated(out, cfg):
+    splits = tuple(args.splits) if args.splits else SPLITS
+    if args.if_absent and splits == SPLITS and is_generated(out, cfg):
         print(f"synthetic benchmark already present in {out}")
         return 0
     start = time.perf_counter()
-    manifest = generate(out, cfg, progress=not args.quiet)
+    manifest = generate(out, cfg, progress=not args.quiet, splits=splits)
     print(f"wrote {manifest['scans']} houses to {out} in {time.perf_counter() - start:.1f} s")
     for split, count in manifest["episodes"].items():
         print(f"  {split:<11} {count:5d} paths, {manifest['instructions'][split]:6d} instructions")
@@ -106,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--scale", type=float, default=1.0, help="multiply the number of houses")
     gen.add_argument("--dim", type=int, default=128, help="view feature dimension D")
+    gen.add_argument("--splits", nargs="+", default=None, metavar="SPLIT",
+                     help="write only these splits (identical to the same splits of the full benchmark)")
     gen.add_argument("--if-absent", action="store_true", help="do nothing if the same benchmark is already there")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=_generate)

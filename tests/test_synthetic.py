@@ -166,3 +166,15 @@ def test_stairs_join_floors_with_a_climb():
     landing = next(r for r in house.rooms if r.room_type == "landing" and r.floor == 0)
     i = next(k for k, v in enumerate(house.viewpoints) if v.room_id == landing.room_id)
     assert concept_activations(house, i)[:, CONCEPT_INDEX["stairs up"]].max() > 0
+
+
+def test_one_split_alone_equals_that_split_of_the_whole(small, tmp_path):
+    manifest = generate(tmp_path, SMALL, progress=False, splits=("val_unseen",))
+    assert manifest["splits"] == ["val_unseen"] and not (tmp_path / "R2R_train.json").exists()
+    assert not is_generated(tmp_path, SMALL)  # a partial benchmark is not the default world
+    assert (tmp_path / "R2R_val_unseen.json").read_bytes() == (small / "R2R_val_unseen.json").read_bytes()
+    with formats.FeatureStore(tmp_path / "features.tsv") as part, formats.FeatureStore(small / "features.tsv") as whole:
+        for key in part.keys():
+            np.testing.assert_array_equal(part.get(*key), whole.get(*key))
+    with pytest.raises(ValueError, match="unknown split"):
+        generate(tmp_path / "x", SMALL, progress=False, splits=("nope",))

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -32,7 +32,7 @@ from graph_sim.synthetic.language import PathFacts, StepFacts, generate_instruct
 from graph_sim.synthetic.render import Appearance, render_house
 from graph_sim.world import Scan, heading_between, wrap_angle
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 NEARBY_RADIUS = 2.0  # metres: objects this close to a viewpoint are "next to" it
 _STREAM = {"appearance": 0, "train": 1, "val_unseen": 2, "test": 3}
@@ -146,19 +146,32 @@ def sample_paths(scan: Scan, rng: np.random.Generator, count: int, cfg: Syntheti
             yield path
 
 
-def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress: bool = True) -> dict:
-    """Write the whole benchmark under ``out`` and return its manifest."""
+PATHS_PER_HOUSE_LIMIT = 1000  # path ids are (stream * 10_000 + house) * 1000 + k
+
+
+def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress: bool = True,
+             splits: Sequence[str] = SPLITS) -> dict:
+    """Write the benchmark (all splits, or only ``splits``) under ``out``; returns its manifest.
+
+    A split's houses, paths, instructions and path ids do not depend on which other splits
+    are generated, so ``splits=("val_unseen",)`` writes exactly the full benchmark's val_unseen.
+    """
+    unknown = sorted(set(splits) - set(SPLITS))
+    if unknown:
+        raise ValueError(f"unknown split(s) {unknown}; choose from {SPLITS}")
+    if max(cfg.train_paths_per_house + cfg.val_seen_paths_per_house, cfg.eval_paths_per_house) >= PATHS_PER_HOUSE_LIMIT:
+        raise ValueError(f"at most {PATHS_PER_HOUSE_LIMIT - 1} paths per house")
     out = Path(out)
     (out / "connectivity").mkdir(parents=True, exist_ok=True)
     appearance = Appearance.create(house_rng(cfg.seed, "appearance", 0), cfg.dim)
     episodes: dict[str, list[Episode]] = {s: [] for s in SPLITS}
     scans: list[str] = []
-    path_id = 0
-    jobs = [(split, i) for split in ("train", "val_unseen", "test") for i in range(cfg.houses(split))]
+    house_splits = [h for h in ("train", "val_unseen", "test")
+                    if h in splits or (h == "train" and "val_seen" in splits)]  # val_seen lives in train houses
+    jobs = [(split, i) for split in house_splits for i in range(cfg.houses(split))]
     features_tmp = out / "features.tsv.partial"
 
     def feature_items() -> Iterator[tuple[str, str, np.ndarray]]:
-        nonlocal path_id
         for split, i in tqdm(jobs, desc="generating houses", unit="house", disable=not progress):
             rng = house_rng(cfg.seed, split, i)
             house = generate_house(rng)
@@ -169,6 +182,7 @@ def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress: bool
             if not np.isfinite(scan.distances).all():
                 raise RuntimeError(f"generated house {house.scan} ({split} #{i}) is not connected")
             taken: set[tuple[str, str]] = set()
+            path_id = (_STREAM[split] * 10_000 + i) * PATHS_PER_HOUSE_LIMIT
             plan = [("train", cfg.train_paths_per_house), ("val_seen", cfg.val_seen_paths_per_house)] \
                 if split == "train" else [(split, cfg.eval_paths_per_house)]
             for target, count in plan:
@@ -176,8 +190,9 @@ def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress: bool
                     heading = float(rng.uniform(0, 2 * math.pi))
                     facts = path_facts(house, scan, path, heading)
                     texts = generate_instructions(facts, rng, cfg.instructions_per_path)
-                    episodes[target].append(Episode(path_id, house.scan, tuple(path), round(heading, 4),
-                                                    scan.path_length(path), tuple(texts)))
+                    if target in splits:  # the rng is drawn either way, so other splits stay the same
+                        episodes[target].append(Episode(path_id, house.scan, tuple(path), round(heading, 4),
+                                                        scan.path_length(path), tuple(texts)))
                     path_id += 1
             for vid, feats in render_house(house, appearance, rng).items():
                 yield house.scan, vid, feats
@@ -185,14 +200,15 @@ def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress: bool
     formats.write_features_tsv(features_tmp, feature_items())
     features_tmp.replace(out / "features.tsv")
     (out / "connectivity" / "scans.txt").write_text("".join(f"{s}\n" for s in scans))
-    for split in SPLITS:
+    for split in splits:
         formats.write_episodes(out / f"R2R_{split}.json", episodes[split])
     manifest = {
         "generator_version": GENERATOR_VERSION,
         "config": asdict(cfg),
+        "splits": list(splits),
         "scans": len(scans),
-        "episodes": {s: len(e) for s, e in episodes.items()},
-        "instructions": {s: sum(len(x.instructions) for x in e) for s, e in episodes.items()},
+        "episodes": {s: len(episodes[s]) for s in splits},
+        "instructions": {s: sum(len(x.instructions) for x in episodes[s]) for s in splits},
     }
     (out / "dataset.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest

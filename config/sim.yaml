@@ -1,0 +1,26 @@
+# Parameters of the sim node (selfmon_ros/sim_node.py), read once at start:
+#   ros2 run selfmon_ros sim --ros-args --params-file config/sim.yaml
+# Any entry can be overridden after the file, e.g. `-p split:=val_seen -p max_episodes:=10`.
+sim:
+  ros__parameters:
+    # Dataset by directory and split: <dataset_dir>/connectivity/, <dataset_dir>/R2R_<split>.json
+    # and <dataset_dir>/features.tsv. Empty dataset_dir = the embedded synthetic benchmark
+    # ($SELFMON_DATA_DIR, else ~/.cache/selfmon_ros/synthetic; `python -m graph_sim generate`).
+    dataset_dir: ""
+    split: val_unseen
+    # Or any R2R-format dataset by path (each overrides its part of the above); files named
+    # by path never pick up the default dataset's features.tsv.
+    connectivity_dir: ""
+    features_file: ""
+    # episodes_files: ["/data/R2R/R2R_val_seen.json"]
+
+    # Which episodes: a list of instr_ids (in the order to run them); left out or [] = all.
+    episodes: []
+    max_episodes: 0        # at most this many of the selected episodes; 0 = all
+
+    max_steps: 20          # moves per episode, then status max_steps (R2R's usual limit)
+    step_timeout: 5.0      # seconds the agent has per step, then status timeout
+    start_delay: 0.5       # seconds after start before the first episode
+    feature_dim: 0         # expected values per view D of the features TSV; 0 = from the file
+    exit_when_done: false  # exit after the last episode (true) or stay idle for free episodes
+    wait_for_agent: true   # start episodes only while an agent is connected

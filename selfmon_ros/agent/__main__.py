@@ -1,0 +1,135 @@
+"""``python -m selfmon_ros.agent``: train an agent, or evaluate a checkpoint greedily.
+
+    python -m selfmon_ros.agent train --preset compact [--config FILE] [--set KEY=VALUE ...]
+                                      [--dataset DIR] --out DIR [--resume] [--device cuda]
+    torchrun --nproc_per_node 2 -m selfmon_ros.agent train ...        (data-parallel)
+    python -m selfmon_ros.agent eval CHECKPOINT [--dataset DIR] [--split NAME ...] --out DIR
+
+``train`` writes ``last.pt``, ``best.pt``, ``log.csv`` and ``log.jsonl`` into ``--out``;
+``--resume`` continues from ``OUT/last.pt`` with the checkpoint's config (``--set`` may
+still change settings that leave the model's shape alone, e.g. ``iterations``).
+``eval`` writes, per split, ``<split>_submission.json`` (R2R leaderboard layout) and
+``<split>_steps.jsonl`` (one record per decoding step: action probabilities, textual and
+visual attention, progress estimate and target), then prints the metrics table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from graph_sim import formats, metrics
+from graph_sim.dataset import add_dataset_arguments, dataset_from_args, default_dataset_dir
+from selfmon_ros.agent.checkpoint import CheckpointError, atomic_file, load_agent, read_checkpoint
+from selfmon_ros.agent.config import AgentConfig, parse_overrides
+from selfmon_ros.agent.train import (
+    EVAL_BATCH_SIZE,
+    LAST_CHECKPOINT,
+    LOGGED_METRICS,
+    Distributed,
+    check_feature_width,
+    greedy_decode,
+    load_navigation_data,
+    resolve_device,
+    score,
+    train,
+)
+
+SPLIT_FILE_PREFIX = "R2R_"
+
+
+def _train(args: argparse.Namespace) -> int:
+    resume = None
+    if args.resume:
+        if args.preset is not None or args.config is not None:
+            raise ValueError("--resume takes the config from the checkpoint; only --set may change it")
+        resume = read_checkpoint(args.out / LAST_CHECKPOINT)
+        cfg = resume.config.replace(**parse_overrides(args.overrides)) if args.overrides else resume.config
+    else:
+        if args.preset is None and args.config is None:
+            raise ValueError("choose a config: --preset NAME and/or --config FILE")
+        cfg = AgentConfig.from_cli(args)
+    if args.device is not None:
+        cfg = cfg.replace(device=args.device)
+    dataset = args.dataset if args.dataset is not None else default_dataset_dir()
+    result = train(cfg, dataset, args.out, resume=resume, progress=not args.quiet)
+    if result.history:
+        best = result.best
+        print(f"trained {result.iteration} iterations; best {best['split']} SR {best['metrics']['success']:.3f} "
+              f"SPL {best['metrics']['spl']:.3f} at iteration {best['iteration']} ({args.out})")
+    return 0
+
+
+def _split_name(path: Path) -> str:
+    stem = Path(path).stem
+    return stem[len(SPLIT_FILE_PREFIX):] if stem.startswith(SPLIT_FILE_PREFIX) else stem
+
+
+def _write_jsonl(path: Path, records: list[dict]) -> None:
+    with atomic_file(path, "w") as stream:
+        for record in records:
+            stream.write(json.dumps(record) + "\n")
+
+
+def _eval(args: argparse.Namespace) -> int:
+    paths = dataset_from_args(args)
+    if paths.features is None:
+        raise FileNotFoundError(f"no features file given and none found beside {paths.connectivity}")
+    device = resolve_device(args.device, Distributed())
+    model, checkpoint = load_agent(args.checkpoint, device)
+    cfg = checkpoint.config
+    data = load_navigation_data(paths.connectivity, {_split_name(p): p for p in paths.episodes}, paths.features)
+    check_feature_width(cfg, data)
+    env = data.env(cfg.max_steps)
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = {}
+    for split, episodes in data.splits.items():
+        records: list[dict] = []
+        trajectories = greedy_decode(model, env, checkpoint.vocab, cfg, episodes, args.batch_size, records.extend)
+        formats.write_submission(args.out / f"{split}_submission.json", trajectories)
+        _write_jsonl(args.out / f"{split}_steps.jsonl", records)
+        rows[split] = score(data, split, trajectories)
+    print(f"checkpoint {args.checkpoint} (iteration {checkpoint.iteration}, arch {cfg.arch})")
+    print(metrics.format_table(rows, LOGGED_METRICS))
+    (args.out / "metrics.json").write_text(json.dumps(rows, indent=1) + "\n")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m selfmon_ros.agent", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    tr = sub.add_parser("train", help="train an agent (torchrun for several processes)")
+    AgentConfig.add_cli_arguments(tr)
+    tr.add_argument("--dataset", type=Path, default=None,
+                    help="dataset directory in the R2R layout (default: the synthetic benchmark, $SELFMON_DATA_DIR)")
+    tr.add_argument("--out", type=Path, required=True, help="directory for checkpoints and logs")
+    tr.add_argument("--resume", action="store_true", help=f"continue from OUT/{LAST_CHECKPOINT}")
+    tr.add_argument("--device", default=None, help="cpu or cuda (same as --set device=...)")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.set_defaults(func=_train)
+
+    ev = sub.add_parser("eval", help="greedy decoding of a checkpoint: submission, step records, metrics")
+    ev.add_argument("checkpoint", type=Path)
+    add_dataset_arguments(ev)
+    ev.add_argument("--out", type=Path, required=True, help="directory for <split>_submission.json and _steps.jsonl")
+    ev.add_argument("--device", default="cpu", help="cpu or cuda")
+    ev.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE, help="instructions decoded together")
+    ev.set_defaults(func=_eval)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (CheckpointError, formats.FormatError, FileNotFoundError, KeyError, ValueError) as err:
+        print(f"selfmon_ros.agent {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,311 @@
+"""Agent checkpoints: one file with everything needed to rebuild, resume or evaluate an agent.
+
+A checkpoint is a ``torch.save`` of a plain dictionary (so ``torch.load(weights_only=True)``
+reads it and no pickled code is ever executed)::
+
+    format_version  int        CHECKPOINT_FORMAT_VERSION of the code that wrote it
+    config          dict       AgentConfig.to_dict()
+    vocab           dict       Vocabulary.to_dict()
+    model           dict       the model's state_dict (parameters and BatchNorm buffers)
+    optimizer       dict|None  the optimizer's state_dict (None for an inference-only export)
+    iteration       int        training iterations completed
+    best            dict       best validation result so far ({} before the first evaluation)
+    train_state     dict       batch-sampler position and RNG states, for an exact resume
+
+Writes are atomic (a temporary file beside the target, renamed over it), so an
+interrupted save never leaves a truncated checkpoint where the last good one was. Every
+way a file can be unusable -- not a checkpoint, truncated, written by another format
+version, missing keys, a config or vocabulary that does not rebuild, a state dict that
+does not fit the model the config describes -- raises :class:`CheckpointError` naming
+the file and what is wrong, before any tensor is copied into a model.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import torch
+
+from graph_sim.formats import FormatError
+from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.model import SelfMonitoringAgent
+from selfmon_ros.agent.vocab import Vocabulary
+
+CHECKPOINT_FORMAT_VERSION = 1
+REQUIRED_KEYS = ("format_version", "config", "vocab", "model", "iteration")
+OPTIONAL_KEYS = ("optimizer", "best", "train_state")
+_MAX_NAMES_IN_MESSAGE = 8
+NEW_FILE_MODE = 0o666  # before the umask, as open() creates files
+
+PathLike = str | os.PathLike[str]
+
+
+class CheckpointError(FormatError):
+    """A checkpoint file cannot be used; the message names the file, the entry and the problem."""
+
+    def __init__(self, file: PathLike, entry: str | None, problem: str):
+        super().__init__(str(file), None, entry, problem)
+
+
+@dataclass
+class Checkpoint:
+    """The validated content of a checkpoint file (tensors on the CPU)."""
+
+    config: AgentConfig
+    vocab: Vocabulary
+    model_state: dict[str, torch.Tensor]
+    iteration: int
+    optimizer_state: dict[str, Any] | None = None
+    best: dict[str, Any] = field(default_factory=dict)
+    train_state: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+
+def _names(names: list[str]) -> str:
+    shown = ", ".join(names[:_MAX_NAMES_IN_MESSAGE])
+    hidden = len(names) - _MAX_NAMES_IN_MESSAGE
+    return shown + (f" and {hidden} more" if hidden > 0 else "")
+
+
+# --------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------
+
+
+def _umask() -> int:
+    current = os.umask(0)
+    os.umask(current)
+    return current
+
+
+@contextmanager
+def atomic_file(path: PathLike, mode: str = "wb") -> Iterator[IO[Any]]:
+    """Write into a temporary file beside ``path``, fsync it, and rename it over ``path``.
+
+    Readers see the old file or the complete new one, never a partial write. The file
+    gets the permissions the umask gives a new file (``mkstemp`` alone would leave 0600).
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, temporary = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    try:
+        os.fchmod(descriptor, NEW_FILE_MODE & ~_umask())
+        with os.fdopen(descriptor, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as stream:
+            yield stream
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, target)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def save_checkpoint(
+    path: PathLike,
+    config: AgentConfig,
+    vocab: Vocabulary,
+    model: torch.nn.Module,
+    iteration: int,
+    optimizer: torch.optim.Optimizer | None = None,
+    best: Mapping[str, Any] | None = None,
+    train_state: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write a checkpoint atomically; tensors are moved to the CPU so any device can load it."""
+    state = {name: tensor.detach().cpu() for name, tensor in model.state_dict().items()}
+    content = {
+        "format_version": CHECKPOINT_FORMAT_VERSION,
+        "config": config.to_dict(),
+        "vocab": vocab.to_dict(),
+        "model": state,
+        "optimizer": None if optimizer is None else _optimizer_state_to_cpu(optimizer.state_dict()),
+        "iteration": int(iteration),
+        "best": dict(best or {}),
+        "train_state": dict(train_state or {}),
+    }
+    target = Path(path)
+    with atomic_file(target) as stream:
+        torch.save(content, stream)
+    return target
+
+
+def _optimizer_state_to_cpu(state: dict[str, Any]) -> dict[str, Any]:
+    moved = {
+        key: {k: v.detach().cpu() if isinstance(v, torch.Tensor) else v for k, v in values.items()}
+        for key, values in state["state"].items()
+    }
+    return {**state, "state": moved}
+
+
+# --------------------------------------------------------------------------------------
+# Reading and validation
+# --------------------------------------------------------------------------------------
+
+
+def _torch_load(path: Path) -> Any:
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    if path.stat().st_size == 0:
+        raise CheckpointError(path, None, "empty file (0 bytes), not a checkpoint")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises RuntimeError, pickle.UnpicklingError, EOFError, ...
+        raise CheckpointError(
+            path, None,
+            f"torch.load failed, the file is truncated, corrupt or not a checkpoint "
+            f"({type(error).__name__}: {str(error).strip().splitlines()[0] if str(error).strip() else 'no detail'})",
+        ) from error
+
+
+def _config_from_dict(path: Path, raw: Any) -> AgentConfig:
+    if not isinstance(raw, dict):
+        raise CheckpointError(path, "config", f"expected a dictionary, got {type(raw).__name__}")
+    try:
+        return AgentConfig.from_dict(raw, source=f"{path} (config)")
+    except (FormatError, TypeError, ValueError) as error:
+        raise CheckpointError(path, "config", f"does not make a valid AgentConfig: {error}") from error
+
+
+def _vocab_from_dict(path: Path, raw: Any) -> Vocabulary:
+    if not isinstance(raw, dict):
+        raise CheckpointError(path, "vocab", f"expected a dictionary, got {type(raw).__name__}")
+    try:
+        return Vocabulary.from_dict(raw, source=f"{path} (vocab)")
+    except (FormatError, KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(path, "vocab", f"does not make a valid Vocabulary: {error}") from error
+
+
+def _state_dict(path: Path, raw: Any) -> dict[str, torch.Tensor]:
+    if not isinstance(raw, Mapping):
+        raise CheckpointError(path, "model", f"expected a state dict, got {type(raw).__name__}")
+    not_tensors = sorted(str(k) for k, v in raw.items() if not isinstance(k, str) or not isinstance(v, torch.Tensor))
+    if not_tensors:
+        raise CheckpointError(path, "model", f"entries that are not named tensors: {_names(not_tensors)}")
+    return dict(raw)
+
+
+def read_checkpoint(path: PathLike) -> Checkpoint:
+    """Load and validate a checkpoint's content without building a model."""
+    path = Path(path)
+    raw = _torch_load(path)
+    if not isinstance(raw, Mapping):
+        raise CheckpointError(path, None, f"expected a dictionary of checkpoint entries, got {type(raw).__name__}")
+    if "format_version" not in raw:
+        raise CheckpointError(path, "format_version", "missing: not a selfmon_ros agent checkpoint")
+    version = raw["format_version"]
+    if version != CHECKPOINT_FORMAT_VERSION:
+        raise CheckpointError(
+            path, "format_version", f"is {version!r}, but this code reads format {CHECKPOINT_FORMAT_VERSION}"
+        )
+    missing = [key for key in REQUIRED_KEYS if key not in raw]
+    if missing:
+        raise CheckpointError(path, None, f"missing entries: {', '.join(missing)}")
+    unknown = sorted(str(key) for key in raw if key not in REQUIRED_KEYS + OPTIONAL_KEYS)
+    if unknown:
+        raise CheckpointError(path, None, f"unknown entries: {_names(unknown)}")
+    iteration = raw["iteration"]
+    if not isinstance(iteration, int) or isinstance(iteration, bool) or iteration < 0:
+        raise CheckpointError(path, "iteration", f"expected a non-negative integer, got {iteration!r}")
+    optimizer = raw.get("optimizer")
+    if optimizer is not None and not (isinstance(optimizer, Mapping) and {"state", "param_groups"} <= set(optimizer)):
+        raise CheckpointError(path, "optimizer", "expected an optimizer state_dict with 'state' and 'param_groups'")
+    for key in ("best", "train_state"):
+        if not isinstance(raw.get(key, {}), Mapping):
+            raise CheckpointError(path, key, f"expected a dictionary, got {type(raw[key]).__name__}")
+    return Checkpoint(
+        config=_config_from_dict(path, raw["config"]),
+        vocab=_vocab_from_dict(path, raw["vocab"]),
+        model_state=_state_dict(path, raw["model"]),
+        iteration=iteration,
+        optimizer_state=None if optimizer is None else dict(optimizer),
+        best=dict(raw.get("best", {})),
+        train_state=dict(raw.get("train_state", {})),
+        path=path,
+    )
+
+
+def check_state_fits(
+    path: PathLike, model: torch.nn.Module, state: Mapping[str, torch.Tensor], vocab_size: int
+) -> None:
+    """Raise a :class:`CheckpointError` unless ``state`` loads into ``model`` exactly.
+
+    Reports missing and unexpected tensors and every shape mismatch; a mismatch whose
+    checkpoint shape disagrees with the vocabulary size (the word embedding) is called out,
+    since that means the saved vocabulary and weights do not belong together.
+    """
+    expected = model.state_dict()
+    missing = [name for name in expected if name not in state]
+    unexpected = [name for name in state if name not in expected]
+    problems = []
+    if missing:
+        problems.append(f"missing tensors {_names(missing)}")
+    if unexpected:
+        problems.append(f"unexpected tensors {_names(unexpected)}")
+    mismatched = [
+        (name, tuple(state[name].shape), tuple(tensor.shape))
+        for name, tensor in expected.items()
+        if name in state and state[name].shape != tensor.shape
+    ]
+    for name, saved, wanted in mismatched[:_MAX_NAMES_IN_MESSAGE]:
+        note = ""
+        if wanted and wanted[0] == vocab_size and saved and saved[0] != vocab_size:
+            note = f" (the vocabulary has {vocab_size} words, these weights were trained with {saved[0]})"
+        problems.append(f"{name} has shape {saved}, the model built from the config expects {wanted}{note}")
+    if len(mismatched) > _MAX_NAMES_IN_MESSAGE:
+        problems.append(f"and {len(mismatched) - _MAX_NAMES_IN_MESSAGE} more shape mismatches")
+    if problems:
+        problem = "state dict does not fit the config and vocabulary: " + "; ".join(problems)
+        raise CheckpointError(path, "model", problem)
+
+
+def build_agent(checkpoint: Checkpoint, device: str | torch.device = "cpu") -> SelfMonitoringAgent:
+    """The agent described by a checkpoint's config and vocabulary, with its weights loaded."""
+    model = SelfMonitoringAgent(checkpoint.config, len(checkpoint.vocab))
+    check_state_fits(checkpoint.path or "<checkpoint>", model, checkpoint.model_state, len(checkpoint.vocab))
+    model.load_state_dict(checkpoint.model_state)
+    return model.to(device)
+
+
+def load_agent(path: PathLike, device: str | torch.device = "cpu") -> tuple[SelfMonitoringAgent, Checkpoint]:
+    """Read a checkpoint and rebuild its agent (in eval mode) in one call."""
+    checkpoint = read_checkpoint(path)
+    model = build_agent(checkpoint, device)
+    model.eval()
+    return model, checkpoint
+
+
+def restore_optimizer(checkpoint: Checkpoint, optimizer: torch.optim.Optimizer) -> None:
+    """Load the saved optimizer state, checking it belongs to the same parameters.
+
+    ``Optimizer.load_state_dict`` only compares group sizes; per-parameter state tensors
+    of the wrong shape would fail much later, in the first ``step``, so they are checked here.
+    """
+    path = checkpoint.path or "<checkpoint>"
+    saved = checkpoint.optimizer_state
+    if saved is None:
+        raise CheckpointError(
+            path, "optimizer", "no optimizer state saved (an inference-only checkpoint cannot resume)"
+        )
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    saved_ids = [i for group in saved["param_groups"] for i in group["params"]]
+    if len(saved_ids) != len(params):
+        raise CheckpointError(
+            path, "optimizer", f"state is for {len(saved_ids)} parameters, the model has {len(params)}"
+        )
+    for position, (saved_id, param) in enumerate(zip(saved_ids, params)):
+        for name, value in saved["state"].get(saved_id, {}).items():
+            if isinstance(value, torch.Tensor) and value.dim() > 0 and value.shape != param.shape:
+                raise CheckpointError(
+                    path, "optimizer",
+                    f"state '{name}' of parameter {position} has shape {tuple(value.shape)}, "
+                    f"the parameter has {tuple(param.shape)}",
+                )
+    try:
+        optimizer.load_state_dict(saved)
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(path, "optimizer", f"does not load into the optimizer: {error}") from error

@@ -1,0 +1,625 @@
+"""The self-monitoring navigation agent (Ma et al., ICLR 2019) and its follower baseline.
+
+One decoder step of the ``selfmon`` arch (the paper's co-grounding decoder), with
+x_l the encoded words, g(v_k) the projected candidates (k = 0 is STOP) and h, c the
+decoder LSTM state; matrix shapes are written (in, out) like the paper's supplement:
+
+* textual attention:  z_l = (W_x h_{t-1})^T PE(x_l), alpha = softmax over real words,
+  x^_t = sum_l alpha_l x_l                                              W_x: H x H
+* visual attention:   y_k = (W_v h_{t-1})^T g(v_k) over navigable candidates only
+  (STOP and padding excluded), beta = softmax(y), v^_t = sum_k beta_k g(v_k)    W_v: H x P
+* decoder LSTM:       h_t, c_t = LSTMCell([x^_t, v^_t, a_{t-1}]), a_{t-1} = g(v) of the
+  previously chosen candidate (zeros at t = 0)
+* action selection:   logit_k = (W_a [h_t, x^_t])^T g(v_k) over STOP + candidates,
+  padded candidates get -inf                                              W_a: 2H x P
+* progress monitor:   h_pm = sigmoid(W_h [h_{t-1}, v^_t]) * tanh(c_t),       W_h: (H+P) x H
+  p_pm = tanh(W_pm [alpha_t zero-padded to max_words, h_pm])    W_pm: (max_words+H) x 1
+
+g(v) = BN -> Linear(F -> P) -> BN -> Dropout -> ReLU, shared by visual attention and
+action selection (and the previous-action input). Batch-norm statistics are taken over
+real candidate rows only when :meth:`SelfMonitoringAgent.project` is given the mask, so
+padding never shifts them.
+
+Instruction encoder: Embedding(V, E) -> Dropout -> LSTM(E -> H) over the packed
+sequence. The decoder starts from h_0 = tanh(W_init h_enc) and c_0 = c_enc, where
+h_enc, c_enc are the encoder's state after the last real word (as in the paper's and
+Speaker-Follower's code: the linear+tanh lets the decoder re-map the encoder summary).
+The sinusoidal positional encoding (Vaswani et al.) is added to the keys of textual
+attention only; the attended values are the plain x_l.
+
+The ``follower`` arch is Fried et al.'s panoramic follower: visual attention from
+h_{t-1} (W_v), h_t, c_t = LSTMCell([v^_t, a_{t-1}]), then soft-dot attention over the
+words from h_t without positional encoding (z_l = (W_x h_t)^T x_l), h~_t =
+tanh(W_c [x^_t, h_t]) and logit_k = (W_a h~_t)^T g(v_k) (W_c: 2H x H, W_a: H x P). It
+has no progress monitor.
+
+Two ways to run a step, same equations:
+
+* pass ``projected`` = g(v) as a tensor (training; any batch), or
+* pass a :class:`CandidateTable` from :meth:`SelfMonitoringAgent.candidate_table`
+  (inference). Every product of a candidate's g(v) with a weight matrix -- the visual
+  keys, the LSTM gates of v^ and of a_{t-1}, the action keys and the progress gate -- is
+  linear in g(v), so it is computed once per viewpoint and a step only contracts it with
+  the attention weights or with h. Likewise :meth:`SelfMonitoringAgent.fold_instructions`
+  moves W_x and the x^ part of the LSTM input onto the words, once per instruction. A
+  table step then reads only W_hh and W_h's h part per step instead of every matrix.
+  :class:`ProjectionCache` keeps g(v) and tables per viewpoint, so the steps, beams and
+  episodes that reach the same viewpoint share them.
+
+In training, g's first batch norm is folded into its Linear (see ``_project_rows``), so
+the backward pass skips the gradient with respect to the Linear's input.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Hashable, Sequence
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence, pad_sequence
+
+from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.vocab import EOS_ID, PAD_ID
+
+STOP_INDEX = 0  # column of STOP in every candidate tensor
+
+
+class Encoded(NamedTuple):
+    """The encoded instructions of a batch (``keys`` = what textual attention scores)."""
+
+    context: Tensor  # (B, L, H) encoder outputs x_l; zeros after each instruction's end
+    mask: Tensor  # (B, L) bool, True = real word
+    h: Tensor  # (B, H) initial decoder hidden state
+    c: Tensor  # (B, H) initial decoder cell state
+    keys: Tensor | None = None  # (B, L, H) PE(x_l) for selfmon, x_l for follower
+    folded_keys: Tensor | None = None  # (B, L, H) keys @ W_x: score_l = h . folded_key_l (inference)
+    folded_text_gates: Tensor | None = None  # (B, L, 4H) LSTM input gates of each x_l (selfmon inference)
+
+    def select(self, index: Tensor) -> Encoded:
+        """Rows ``index`` of the batch (e.g. to expand instructions over beams)."""
+        return Encoded(*(None if t is None else t.index_select(0, index) for t in self))
+
+
+class DecoderState(NamedTuple):
+    """Decoder recurrent state plus the previous action's projected feature."""
+
+    h: Tensor  # (B, H)
+    c: Tensor  # (B, H)
+    prev_action: Tensor  # (B, P) g(v) of the previously chosen candidate (zeros at t = 0)
+    prev_action_gates: Tensor | None = None  # (B, 4H) its LSTM input gates, when a table gave them
+
+    def select(self, index: Tensor) -> DecoderState:
+        """Rows ``index`` of the batch (beam search reordering)."""
+        return DecoderState(*(None if t is None else t.index_select(0, index) for t in self))
+
+
+class StepOutput(NamedTuple):
+    logits: Tensor  # (B, K+1), -inf where the action mask is False
+    progress: Tensor | None  # (B,) p_pm in [-1, 1]; None without a progress monitor
+    text_attention: Tensor  # (B, L) alpha_t
+    visual_attention: Tensor  # (B, K+1) beta_t; 0 for STOP and padding
+    state: DecoderState  # h_t, c_t; prev_action still a_{t-1} until advance()
+
+
+class CandidateTable(NamedTuple):
+    """g(v) of a batch of viewpoints with its products with the decoder's weights."""
+
+    projected: Tensor  # (B, K+1, P) g(v)
+    visual_keys: Tensor  # (B, K+1, H) W_v^T g(v_k): visual-attention score = h_{t-1} . key
+    visual_values: Tensor  # (B, K+1, 4H [+ H]) LSTM gates of g(v_k) [, progress-gate term]
+    action_gates: Tensor  # (B, K+1, 4H) LSTM gates of g(v_k) as the previous action
+    action_keys: Tensor  # (B, K+1, 2H | H) W_a^T g(v_k): logit = query . key
+
+    @property
+    def candidate_count(self) -> int:
+        return self.projected.shape[1]
+
+
+class FoldedWeights(NamedTuple):
+    """Decoder weights regrouped for :class:`CandidateTable` steps (see ``_folded_weights``)."""
+
+    state_side: Tensor  # (H, 4H [+ H])
+    candidate_side: Tensor  # (P, sum(candidate_widths))
+    candidate_widths: tuple[int, ...]  # visual keys, visual values, action gates, action keys
+    action_input: Tensor  # (P, 4H) W_ih's a_{t-1} part, for states that lack prev_action_gates
+    text_input: Tensor | None  # (H, 4H) W_ih's x^ part (selfmon)
+    lstm_bias: Tensor  # (4H,) b_ih + b_hh
+
+
+class LossTerms(NamedTuple):
+    """Sums over the active rows of one step; divide by ``count`` after summing steps."""
+
+    cross_entropy: Tensor  # scalar
+    progress_mse: Tensor  # scalar (0 without a progress monitor)
+    count: Tensor  # scalar, number of active rows
+
+
+def positional_encoding(length: int, dim: int) -> Tensor:
+    """Sinusoidal position codes (Vaswani et al. 2017): (length, dim)."""
+    position = torch.arange(length, dtype=torch.float32).unsqueeze(1)
+    rate = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
+    table = torch.zeros(length, dim)
+    table[:, 0::2] = torch.sin(position * rate)
+    table[:, 1::2] = torch.cos(position * rate)[:, : dim // 2]
+    return table
+
+
+def masked_softmax(scores: Tensor, mask: Tensor) -> Tensor:
+    """Softmax over ``mask``-True entries; exactly 0 elsewhere, all-zero rows if none is True.
+
+    Masked scores are replaced (not added to), so huge or non-finite scores in masked
+    slots cannot leak into the result.
+    """
+    filled = scores.masked_fill(~mask, torch.finfo(scores.dtype).min)
+    return torch.softmax(filled, dim=-1) * mask
+
+
+class SelfMonitoringAgent(nn.Module):
+    """Instruction encoder + co-grounding decoder (+ progress monitor), or the follower."""
+
+    def __init__(self, cfg: AgentConfig, vocab_size: int) -> None:
+        super().__init__()
+        if vocab_size <= EOS_ID:
+            raise ValueError(f"vocab_size must include the specials (> {EOS_ID}), got {vocab_size}")
+        self.cfg = cfg
+        self.vocab_size = vocab_size
+        E, H, P, F_, L = cfg.word_embedding, cfg.hidden, cfg.projected, cfg.feature_dim, cfg.max_words
+        self.selfmon = cfg.arch == "selfmon"
+        self.has_progress_monitor = self.selfmon and cfg.progress_monitor
+
+        # instruction encoder
+        self.embedding = nn.Embedding(vocab_size, E, padding_idx=PAD_ID)
+        self.encoder_dropout = nn.Dropout(cfg.encoder_dropout)
+        self.encoder = nn.LSTM(E, H, batch_first=True)
+        self.init_state = nn.Linear(H, H)  # W_init: h_0 = tanh(W_init h_enc)
+        self.register_buffer("position_codes", positional_encoding(L, H), persistent=False)
+
+        # g(v), shared by visual attention, action selection and the previous-action input
+        self.project_features = nn.Sequential(
+            nn.BatchNorm1d(F_), nn.Linear(F_, P), nn.BatchNorm1d(P), nn.Dropout(cfg.feature_dropout), nn.ReLU()
+        )
+        view_keep = torch.ones(F_)
+        if not cfg.use_vision:
+            view_keep[: cfg.view_dim] = 0.0  # vision-blind: only the orientation code remains
+        self.register_buffer("view_keep", view_keep, persistent=False)
+
+        # decoder (bilinear attention maps carry no bias: they only ever form dot products)
+        self.text_query = nn.Linear(H, H, bias=False)  # W_x
+        self.visual_query = nn.Linear(H, P, bias=False)  # W_v
+        if self.selfmon:
+            self.decoder_cell = nn.LSTMCell(H + 2 * P, H)  # input [x^_t, v^_t, a_{t-1}]
+            self.action_query = nn.Linear(2 * H, P, bias=False)  # W_a on [h_t, x^_t]
+            self.progress_gate = nn.Linear(H + P, H) if self.has_progress_monitor else None  # W_h
+            self.progress_head = nn.Linear(L + H, 1) if self.has_progress_monitor else None  # W_pm
+            self.attention_out = None
+        else:
+            self.decoder_cell = nn.LSTMCell(2 * P, H)  # input [v^_t, a_{t-1}]
+            self.attention_out = nn.Linear(2 * H, H, bias=False)  # W_c: h~ = tanh(W_c [x^_t, h_t])
+            self.action_query = nn.Linear(H, P, bias=False)  # W_a on h~_t
+            self.progress_gate = None
+            self.progress_head = None
+        self._folded: tuple[tuple, FoldedWeights] | None = None  # inference weights, see _folded_weights
+        self._state_tensors: list[Tensor] | None = None  # parameters + buffers, see weights_signature
+
+    # -- instruction encoder -----------------------------------------------------------
+    def encode(self, tokens: Tensor, lengths: Tensor) -> Encoded:
+        """Encode padded token ids (B, L) with true ``lengths`` (B,) (each >= 1)."""
+        if tokens.dim() != 2 or lengths.shape != tokens.shape[:1]:
+            raise ValueError(f"tokens must be (B, L) and lengths (B,), got {tuple(tokens.shape)} and {tuple(lengths.shape)}")
+        if not self.cfg.use_language:  # language-blind: every instruction is a lone <eos>
+            tokens = torch.full((tokens.shape[0], 1), EOS_ID, dtype=torch.long, device=tokens.device)
+            lengths = torch.ones(tokens.shape[0], dtype=torch.long)
+        lengths_cpu = lengths.detach().to("cpu", torch.long)
+        if tokens.shape[1] > self.cfg.max_words:
+            raise ValueError(f"instructions are {tokens.shape[1]} tokens long; max_words is {self.cfg.max_words}")
+        if bool((lengths_cpu < 1).any()) or int(lengths_cpu.max()) > tokens.shape[1]:
+            raise ValueError(f"lengths must be in 1..{tokens.shape[1]}, got {lengths_cpu.tolist()}")
+        embedded = self.encoder_dropout(self.embedding(tokens))
+        mask = torch.arange(tokens.shape[1], device=tokens.device)[None, :] < lengths_cpu.to(tokens.device)[:, None]
+        if torch.is_grad_enabled() and embedded.requires_grad and tokens.device.type == "cpu":
+            context, h_enc, c_enc = self._encode_masked_loop(embedded, mask)
+        else:
+            packed = pack_padded_sequence(embedded, lengths_cpu, batch_first=True, enforce_sorted=False)
+            outputs, (h_n, c_n) = self.encoder(packed)
+            context, _ = pad_packed_sequence(outputs, batch_first=True, total_length=tokens.shape[1])
+            h_enc, c_enc = h_n[-1], c_n[-1]
+        h0 = torch.tanh(self.init_state(h_enc))
+        keys = context + self.position_codes[: tokens.shape[1]] if self.selfmon else context
+        return Encoded(context, mask, h0, c_enc, keys)
+
+    def _encode_masked_loop(self, embedded: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The encoder LSTM as a masked loop: same result as the packed ``nn.LSTM`` call.
+
+        For CPU training only: torch's CPU backward through a packed sequence re-zeroes and
+        re-adds the whole packed gate buffer at every time step, which costs more than the
+        LSTM's own arithmetic; here the input gates of all words are one product, steps
+        past an instruction's end leave its state unchanged, and the backward stays
+        proportional to the work.
+        """
+        lstm = self.encoder
+        input_gates = F.linear(embedded, lstm.weight_ih_l0, lstm.bias_ih_l0 + lstm.bias_hh_l0)
+        batch, H = embedded.shape[0], self.cfg.hidden
+        h = embedded.new_zeros(batch, H)
+        c = embedded.new_zeros(batch, H)
+        recurrent = lstm.weight_hh_l0.t()
+        running = mask.unsqueeze(2).unbind(1)
+        outputs = []
+        for gates_in, alive in zip(input_gates.unbind(1), running):
+            i, f, g, o = torch.addmm(gates_in, h, recurrent).chunk(4, dim=1)
+            c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+            h_new = torch.sigmoid(o) * torch.tanh(c_new)
+            h, c = torch.where(alive, h_new, h), torch.where(alive, c_new, c)
+            outputs.append(h_new)
+        return torch.stack(outputs, dim=1) * mask.unsqueeze(2), h, c
+
+    def fold_instructions(self, encoded: Encoded) -> Encoded:
+        """Precompute an episode's instruction-side products for :class:`CandidateTable` steps.
+
+        Text attention scores are (W_x h)^T k_l = h^T (W_x^T k_l), and the LSTM gates of x^
+        are sum_l alpha_l (W_ih x_l): both are linear in the words, so one product per word
+        per episode replaces a weight-matrix product per step (and per beam). Inference only.
+        """
+        if self.training:
+            raise RuntimeError("folded instructions are for inference: call model.eval() first")
+        with torch.no_grad():
+            keys = encoded.keys
+            if keys is None:
+                keys = encoded.context + self.position_codes[: encoded.context.shape[1]] if self.selfmon else encoded.context
+            folded_keys = keys @ self.text_query.weight
+            gates = encoded.context @ self._folded_weights().text_input if self.selfmon else None
+        return encoded._replace(keys=keys, folded_keys=folded_keys, folded_text_gates=gates)
+
+    def initial_state(self, encoded: Encoded) -> DecoderState:
+        batch = encoded.h.shape[0]
+        return DecoderState(encoded.h, encoded.c, encoded.h.new_zeros(batch, self.cfg.projected))
+
+    # -- candidates --------------------------------------------------------------------
+    def project(self, candidates: Tensor, mask: Tensor | None = None) -> Tensor:
+        """g(v) of (B, K+1, F) candidate features -> (B, K+1, P).
+
+        With ``mask`` (B, K+1) only real rows go through g (so batch-norm statistics ignore
+        padding) and padded rows come out exactly 0.
+        """
+        if candidates.dim() != 3 or candidates.shape[-1] != self.cfg.feature_dim:
+            raise ValueError(f"candidates must be (B, K+1, {self.cfg.feature_dim}), got {tuple(candidates.shape)}")
+        if not self.cfg.use_vision:
+            candidates = candidates * self.view_keep
+        if mask is None:
+            flat = self._project_rows(candidates.reshape(-1, candidates.shape[-1]))
+            return flat.view(*candidates.shape[:2], -1)
+        out = candidates.new_zeros(*candidates.shape[:2], self.cfg.projected)
+        out[mask] = self._project_rows(candidates[mask])
+        return out
+
+    def _project_rows(self, rows: Tensor) -> Tensor:
+        """g of (N, F) rows. In training the first batch norm is folded into the Linear.
+
+        The first BN normalises data, which needs no gradient, so FC(gamma * n + beta) is
+        computed as (W diag gamma) n + (W beta + b): autograd then forms only the weight
+        gradient (N x P x F) and never the FC input gradient (another N x P x F product)
+        that the plain module chain computes just to reach gamma and beta.
+        """
+        bn_in, fc, bn_out, dropout, relu = self.project_features
+        if not (self.training and bn_in.training and bn_in.affine and bn_in.track_running_stats) or rows.requires_grad:
+            return self.project_features(rows)
+        if rows.shape[0] < 2:
+            raise ValueError("batch norm in training needs more than one candidate row per batch")
+        with torch.no_grad():  # what bn_in does, minus its affine part: batch statistics + running update
+            bn_in.num_batches_tracked.add_(1)
+            momentum = 1.0 / float(bn_in.num_batches_tracked) if bn_in.momentum is None else bn_in.momentum
+            normalised = F.batch_norm(rows, bn_in.running_mean, bn_in.running_var, None, None, True, momentum, bn_in.eps)
+        weight = fc.weight * bn_in.weight
+        bias = torch.addmv(fc.bias, fc.weight, bn_in.bias)
+        return relu(dropout(bn_out(F.linear(normalised, weight, bias))))
+
+    def weights_signature(self) -> tuple:
+        """Changes whenever a parameter or batch-norm statistic changes (in place or by ``to()``)."""
+        if self._state_tensors is None:
+            self._state_tensors = [*self.parameters(), *self.buffers()]
+        first = self._state_tensors[0]
+        return (first.device, first.dtype, *(t._version for t in self._state_tensors))
+
+    def _apply(self, fn, recurse=True):  # .to() / .cuda() / .double() may replace tensors
+        self._state_tensors = None
+        self._folded = None
+        return super()._apply(fn, recurse)
+
+    def candidate_table(self, projected: Tensor) -> CandidateTable:
+        """Fold the decoder's candidate-side weights into g(v) for fast inference steps.
+
+        The folded weights are detached, so tables are for inference (eval mode) only.
+        """
+        if self.training:
+            raise RuntimeError("candidate tables are for inference: call model.eval() first")
+        folded = self._folded_weights()
+        products = projected @ folded.candidate_side  # (B, K+1, sum of widths)
+        keys, vals, gates, action = (p.contiguous() for p in products.split(folded.candidate_widths, dim=-1))
+        return CandidateTable(projected, keys, vals, gates, action)
+
+    # -- decoder -----------------------------------------------------------------------
+    def step(self, encoded: Encoded, state: DecoderState, projected: Tensor | CandidateTable,
+             action_mask: Tensor) -> StepOutput:
+        """One decoder step over STOP + candidates; ``action_mask`` (B, K+1) True = real action.
+
+        STOP (column 0) is always selectable whatever the mask says.
+        """
+        count = projected.candidate_count if isinstance(projected, CandidateTable) else projected.shape[1]
+        if action_mask.shape != (state.h.shape[0], count):
+            raise ValueError(f"action_mask must be {(state.h.shape[0], count)}, got {tuple(action_mask.shape)}")
+        stop_column = torch.zeros_like(action_mask)
+        stop_column[:, STOP_INDEX] = True
+        action_mask = action_mask | stop_column
+        visual_mask = action_mask & ~stop_column
+        if encoded.keys is None:
+            keys = encoded.context + self.position_codes[: encoded.context.shape[1]] if self.selfmon else encoded.context
+            encoded = encoded._replace(keys=keys)
+        if isinstance(projected, CandidateTable):
+            folded = self._folded_weights()
+            if self.selfmon:
+                return self._selfmon_step_folded(folded, encoded, state, projected, action_mask, visual_mask)
+            return self._follower_step_folded(folded, encoded, state, projected, action_mask, visual_mask)
+        if self.selfmon:
+            return self._selfmon_step(encoded, state, projected, action_mask, visual_mask)
+        return self._follower_step(encoded, state, projected, action_mask, visual_mask)
+
+    def advance(self, step: StepOutput, projected: Tensor | CandidateTable, chosen: Tensor) -> DecoderState:
+        """The state for the next step after taking action ``chosen`` (B,)."""
+        rows = torch.arange(chosen.shape[0], device=chosen.device)
+        if isinstance(projected, CandidateTable):
+            return step.state._replace(prev_action=projected.projected[rows, chosen],
+                                       prev_action_gates=projected.action_gates[rows, chosen])
+        return step.state._replace(prev_action=projected[rows, chosen], prev_action_gates=None)
+
+    def _text_attention(self, encoded: Encoded, query: Tensor) -> tuple[Tensor, Tensor]:
+        scores = torch.bmm(encoded.keys, query.unsqueeze(2)).squeeze(2)
+        alpha = masked_softmax(scores, encoded.mask)
+        return alpha, torch.bmm(alpha.unsqueeze(1), encoded.context).squeeze(1)
+
+    def _progress(self, alpha: Tensor, gate_preactivation: Tensor, c: Tensor) -> Tensor:
+        h_pm = torch.sigmoid(gate_preactivation) * torch.tanh(c)
+        padded_alpha = F.pad(alpha, (0, self.cfg.max_words - alpha.shape[1]))
+        return torch.tanh(self.progress_head(torch.cat([padded_alpha, h_pm], dim=1))).squeeze(1)
+
+    def _selfmon_step(self, encoded: Encoded, state: DecoderState, projected: Tensor,
+                      action_mask: Tensor, visual_mask: Tensor) -> StepOutput:
+        alpha, text = self._text_attention(encoded, self.text_query(state.h))
+        visual_scores = torch.bmm(projected, self.visual_query(state.h).unsqueeze(2)).squeeze(2)
+        beta = masked_softmax(visual_scores, visual_mask)
+        visual = torch.bmm(beta.unsqueeze(1), projected).squeeze(1)
+        h, c = self.decoder_cell(torch.cat([text, visual, state.prev_action], dim=1), (state.h, state.c))
+        action_query = self.action_query(torch.cat([h, text], dim=1))
+        logits = torch.bmm(projected, action_query.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
+        progress = None
+        if self.has_progress_monitor:
+            progress = self._progress(alpha, self.progress_gate(torch.cat([state.h, visual], dim=1)), c)
+        return StepOutput(logits, progress, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
+
+    def _follower_step(self, encoded: Encoded, state: DecoderState, projected: Tensor,
+                       action_mask: Tensor, visual_mask: Tensor) -> StepOutput:
+        visual_scores = torch.bmm(projected, self.visual_query(state.h).unsqueeze(2)).squeeze(2)
+        beta = masked_softmax(visual_scores, visual_mask)
+        visual = torch.bmm(beta.unsqueeze(1), projected).squeeze(1)
+        h, c = self.decoder_cell(torch.cat([visual, state.prev_action], dim=1), (state.h, state.c))
+        alpha, text = self._text_attention(encoded, self.text_query(h))
+        h_tilde = torch.tanh(self.attention_out(torch.cat([text, h], dim=1)))
+        logits = torch.bmm(projected, self.action_query(h_tilde).unsqueeze(2)).squeeze(2)
+        logits = logits.masked_fill(~action_mask, -math.inf)
+        return StepOutput(logits, None, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
+
+    # -- folded (inference) steps: same equations, candidate products from the table ---------
+    def _folded_weights(self) -> FoldedWeights:
+        """The decoder's weights regrouped by what they multiply; rebuilt when any weight changes.
+
+        State side (H, *), every map applied to h_{t-1}: [W_hh | W_h's h part]. Candidate
+        side (P, *), every map applied to a g(v): [W_v | W_ih's v^ part (| W_h's v^ part) |
+        W_ih's a_{t-1} part | W_a]. Detached copies: for inference only.
+        """
+        signature = self.weights_signature()
+        if self._folded is not None and self._folded[0] == signature:
+            return self._folded[1]
+        with torch.no_grad():
+            H, P = self.cfg.hidden, self.cfg.projected
+            w_ih = self.decoder_cell.weight_ih
+            text_in = H if self.selfmon else 0  # width of the x^ part of the LSTM input
+            w_visual_in, w_action_in = w_ih[:, text_in:text_in + P], w_ih[:, text_in + P:]
+            state_side = [self.decoder_cell.weight_hh.t()]
+            visual_values = [w_visual_in.t()]
+            if self.has_progress_monitor:
+                state_side.append(self.progress_gate.weight[:, :H].t())
+                visual_values.append(self.progress_gate.weight[:, H:].t())
+            blocks = [self.visual_query.weight, *visual_values, w_action_in.t(), self.action_query.weight]
+            folded = FoldedWeights(
+                state_side=torch.cat(state_side, dim=1).contiguous(),
+                candidate_side=torch.cat(blocks, dim=1).contiguous(),
+                candidate_widths=(H, sum(v.shape[1] for v in visual_values), 4 * H, self.action_query.weight.shape[1]),
+                action_input=w_action_in.t().contiguous(),
+                text_input=w_ih[:, :H].t().contiguous() if self.selfmon else None,
+                lstm_bias=self.decoder_cell.bias_ih + self.decoder_cell.bias_hh,
+            )
+        self._folded = (signature, folded)
+        return folded
+
+    def _folded_recurrence(self, folded: FoldedWeights, state: DecoderState, table: CandidateTable,
+                           visual_mask: Tensor, input_gates: Tensor) -> tuple[Tensor, ...]:
+        """Visual attention and the LSTM update from table products.
+
+        ``input_gates`` = W_hh h_{t-1} plus the gates of any non-candidate LSTM input.
+        Returns beta, the attended visual values (gates [+ progress-gate term]), h_t, c_t.
+        """
+        H = self.cfg.hidden
+        beta = masked_softmax(torch.bmm(table.visual_keys, state.h.unsqueeze(2)).squeeze(2), visual_mask)
+        visual_values = torch.bmm(beta.unsqueeze(1), table.visual_values).squeeze(1)
+        prev_gates = state.prev_action_gates
+        if prev_gates is None:  # state not produced by a table step (t = 0, or after a tensor step)
+            prev_gates = state.prev_action @ folded.action_input
+        gates = input_gates + visual_values[:, : 4 * H] + prev_gates + folded.lstm_bias
+        i, f, g, o = gates.chunk(4, dim=1)
+        c = torch.sigmoid(f) * state.c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        return beta, visual_values, h, c
+
+    def _folded_text_attention(self, encoded: Encoded, h: Tensor) -> tuple[Tensor, Tensor]:
+        if encoded.folded_keys is None:
+            return self._text_attention(encoded, self.text_query(h))
+        alpha = masked_softmax(torch.bmm(encoded.folded_keys, h.unsqueeze(2)).squeeze(2), encoded.mask)
+        return alpha, torch.bmm(alpha.unsqueeze(1), encoded.context).squeeze(1)
+
+    def _selfmon_step_folded(self, folded: FoldedWeights, encoded: Encoded, state: DecoderState,
+                             table: CandidateTable, action_mask: Tensor, visual_mask: Tensor) -> StepOutput:
+        H = self.cfg.hidden
+        state_products = state.h @ folded.state_side  # [W_hh h | W_h's h part]
+        alpha, text = self._folded_text_attention(encoded, state.h)
+        if encoded.folded_text_gates is not None:
+            text_gates = torch.bmm(alpha.unsqueeze(1), encoded.folded_text_gates).squeeze(1)
+        else:
+            text_gates = text @ folded.text_input
+        input_gates = state_products[:, : 4 * H] + text_gates
+        beta, visual_values, h, c = self._folded_recurrence(folded, state, table, visual_mask, input_gates)
+        query = torch.cat([h, text], dim=1)
+        logits = torch.bmm(table.action_keys, query.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
+        progress = None
+        if self.has_progress_monitor:
+            gate = state_products[:, 4 * H:] + visual_values[:, 4 * H:] + self.progress_gate.bias
+            progress = self._progress(alpha, gate, c)
+        return StepOutput(logits, progress, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
+
+    def _follower_step_folded(self, folded: FoldedWeights, encoded: Encoded, state: DecoderState,
+                              table: CandidateTable, action_mask: Tensor, visual_mask: Tensor) -> StepOutput:
+        beta, _, h, c = self._folded_recurrence(folded, state, table, visual_mask, state.h @ folded.state_side)
+        alpha, text = self._folded_text_attention(encoded, h)
+        h_tilde = torch.tanh(self.attention_out(torch.cat([text, h], dim=1)))
+        logits = torch.bmm(table.action_keys, h_tilde.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
+        return StepOutput(logits, None, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
+
+    # -- losses ------------------------------------------------------------------------
+    def loss_terms(self, output: StepOutput, target_action: Tensor, target_progress: Tensor,
+                   active: Tensor) -> LossTerms:
+        """Cross-entropy of the teacher action and squared progress error over ``active`` rows."""
+        return loss_terms(output, target_action, target_progress, active)
+
+
+def loss_terms(output: StepOutput, target_action: Tensor, target_progress: Tensor, active: Tensor) -> LossTerms:
+    """Per-step loss sums over ``active`` (B,) rows; raises if a target action is masked."""
+    active = active.bool()
+    target_logits = output.logits.gather(1, target_action.unsqueeze(1)).squeeze(1)
+    if bool((torch.isneginf(target_logits) & active).any()):
+        bad = torch.nonzero(torch.isneginf(target_logits) & active).flatten().tolist()
+        raise ValueError(f"target action is a padded (masked) candidate in rows {bad}")
+    weights = active.to(output.logits.dtype)
+    safe_logits = output.logits.masked_fill(~active.unsqueeze(1), 0.0)  # inactive rows may be all -inf
+    ce = (F.cross_entropy(safe_logits, target_action.masked_fill(~active, 0), reduction="none") * weights).sum()
+    if output.progress is None:
+        mse = ce.new_zeros(())
+    else:
+        mse = (((output.progress - target_progress.to(output.progress.dtype)) ** 2) * weights).sum()
+    return LossTerms(ce, mse, weights.sum())
+
+
+def combine_losses(terms: Sequence[LossTerms], loss_lambda: float) -> Tensor:
+    """The paper's loss, lambda * mean CE + (1 - lambda) * mean MSE, over all active steps."""
+    count = torch.stack([t.count for t in terms]).sum().clamp_min(1.0)
+    ce = torch.stack([t.cross_entropy for t in terms]).sum() / count
+    mse = torch.stack([t.progress_mse for t in terms]).sum() / count
+    return loss_lambda * ce + (1.0 - loss_lambda) * mse
+
+
+class _CacheEntry:
+    __slots__ = ("projected", "table", "visits")
+
+    def __init__(self, projected: Tensor) -> None:
+        self.projected = projected  # (1, n, P) g(v) of the viewpoint's n actions
+        self.table: CandidateTable | None = None
+        self.visits = 0
+
+
+class ProjectionCache:
+    """Per-viewpoint g(v) and :class:`CandidateTable` for inference (eval mode only).
+
+    g(v) is deterministic in eval mode (running batch-norm statistics, no dropout), so it
+    depends only on a viewpoint's candidate features; a key that identifies them (e.g.
+    ``(scan, viewpoint, heading)`` -- the orientation code is relative to the heading)
+    lets every step, beam and episode that sees the viewpoint reuse it.
+
+    A table costs about one decoder step's worth of weight reads to build and makes
+    every later step at that viewpoint several times cheaper, so it only pays once the
+    viewpoint is seen again: a key gets its table on its ``table_after``-th lookup (1 =
+    at once). Until every key of a batch has one, the batch gets plain g(v) tensors.
+    The cache empties itself when the model's weights or statistics change, and keeps
+    at most ``max_entries`` viewpoints, dropping the least recently used (at the paper
+    preset an entry with its table is ~30 KB per action).
+    """
+
+    def __init__(self, model: SelfMonitoringAgent, table_after: int = 2, max_entries: int = 4096) -> None:
+        if table_after < 1 or max_entries < 1:
+            raise ValueError(f"table_after and max_entries must be >= 1, got {table_after} and {max_entries}")
+        self.model = model
+        self.table_after = table_after
+        self.max_entries = max_entries
+        self._entries: OrderedDict[Hashable, _CacheEntry] = OrderedDict()
+        self._signature: tuple | None = None
+        self.hits = 0  # lookups of a viewpoint whose g(v) was cached
+        self.misses = 0  # lookups that had to compute g(v)
+        self.tables_built = 0
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def clear(self) -> None:
+        self._entries.clear()
+
+    def lookup(self, keys: Sequence[Hashable], candidates: Tensor, mask: Tensor) -> Tensor | CandidateTable:
+        """g(v) (B, K+1, P) or tables for a batch: ``keys`` (B,), ``candidates`` (B, K+1, F), ``mask``."""
+        if self.model.training:
+            raise RuntimeError("ProjectionCache needs the model in eval mode (g(v) is random in training)")
+        if len(keys) != candidates.shape[0] or mask.shape != candidates.shape[:2]:
+            raise ValueError(f"got {len(keys)} keys for candidates {tuple(candidates.shape)} and mask {tuple(mask.shape)}")
+        signature = self.model.weights_signature()
+        if signature != self._signature:
+            self._entries.clear()
+            self._signature = signature
+        first_row: dict[Hashable, int] = {}
+        for b, key in enumerate(keys):
+            if key not in self._entries:
+                first_row.setdefault(key, b)
+        missing = list(first_row.items())  # (key, a batch row holding its features)
+        self.misses += len(missing)
+        self.hits += len(keys) - len(missing)
+        with torch.no_grad():
+            if missing:
+                index = torch.tensor([b for _, b in missing], device=candidates.device)
+                projected = self.model.project(candidates[index], mask[index])
+                for row, ((key, _), n) in enumerate(zip(missing, mask[index].sum(dim=1).tolist())):
+                    self._entries[key] = _CacheEntry(projected[row : row + 1, :n])
+            entries = [self._entries[key] for key in keys]
+            for key in dict.fromkeys(keys):
+                self._entries[key].visits += 1
+                self._entries.move_to_end(key)
+            while len(self._entries) > self.max_entries:
+                self._entries.popitem(last=False)
+            if any(entry.visits < self.table_after for entry in entries):
+                return _stack_rows([entry.projected for entry in entries], candidates.shape[1])
+            pending = list({id(e): e for e in entries if e.table is None}.values())
+            if pending:
+                width = max(e.projected.shape[1] for e in pending)
+                tables = self.model.candidate_table(_stack_rows([e.projected for e in pending], width))
+                for row, entry in enumerate(pending):
+                    n = entry.projected.shape[1]
+                    entry.table = CandidateTable(*(t[row : row + 1, :n] for t in tables))
+                self.tables_built += len(pending)
+        if len(entries) == 1 and entries[0].projected.shape[1] == candidates.shape[1]:
+            return entries[0].table
+        return CandidateTable(*(_stack_rows([e.table[field] for e in entries], candidates.shape[1])
+                                for field in range(len(CandidateTable._fields))))
+
+
+def _stack_rows(rows: Sequence[Tensor], width: int) -> Tensor:
+    """(1, n_i, D) tensors -> (len(rows), width, D), zero-padded."""
+    if len(rows) == 1 and rows[0].shape[1] == width:
+        return rows[0]
+    stacked = pad_sequence([r[0] for r in rows], batch_first=True)
+    return F.pad(stacked, (0, 0, 0, width - stacked.shape[1]))
+

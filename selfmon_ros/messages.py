@@ -1,0 +1,454 @@
+"""The topic contract between the sim and an agent, as plain Python values (no ROS).
+
+Everything the nodes put into or read out of a message goes through here, so the
+contract (topic names, QoS, the observation key, the feature-matrix layout, the JSON of
+``/episode_result``, the vocabulary of ``/sim_status``) lives in one place and is tested
+without a ROS installation. :mod:`selfmon_ros.ros_messages` turns these values into
+``std_msgs`` / ``sensor_msgs`` objects and back.
+
+One step's observation is two messages sharing one key ``"<instr_id>/<step>"``:
+``/navigable`` (``sensor_msgs/JointState``: names, relative headings, relative elevations,
+distances, STOP first) and ``/observation`` (``std_msgs/Float32MultiArray``: the
+``(K + 1) x F`` candidate feature matrix, row-major, row 0 = STOP = zeros). See
+``msg_docs/`` for the page of every topic.
+
+Every check raises :class:`MessageError`, which names the topic, the field and, where one
+is known, the observation key, so a malformed message is traced to its sender at once.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from graph_sim.panorama import Candidate
+
+# -- topics --------------------------------------------------------------------------
+
+TOPIC_INSTRUCTION = "/instruction"
+TOPIC_NAVIGABLE = "/navigable"
+TOPIC_OBSERVATION = "/observation"
+TOPIC_CHOSEN_VIEWPOINT = "/chosen_viewpoint"
+TOPIC_PROGRESS = "/progress"
+TOPIC_TEXT_ATTENTION = "/text_attention"
+TOPIC_EPISODE_RESULT = "/episode_result"
+TOPIC_SIM_STATUS = "/sim_status"
+
+RELIABLE = "reliable"
+VOLATILE = "volatile"
+TRANSIENT_LOCAL = "transient_local"
+
+
+@dataclass(frozen=True)
+class TopicQoS:
+    """QoS of one topic in ROS-free terms (``ros_messages.qos_profile`` builds the profile)."""
+
+    reliability: str
+    durability: str
+    depth: int
+
+
+# A late agent must still get the current instruction, and a late recorder every result,
+# hence transient-local there; per-step traffic is volatile (a stale step is worthless).
+TOPIC_QOS: dict[str, TopicQoS] = {
+    TOPIC_INSTRUCTION: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
+    TOPIC_NAVIGABLE: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_OBSERVATION: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_CHOSEN_VIEWPOINT: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_PROGRESS: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_TEXT_ATTENTION: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_EPISODE_RESULT: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 100),
+    TOPIC_SIM_STATUS: TopicQoS(RELIABLE, VOLATILE, 10),
+}
+# The sim's own /instruction reader is volatile: a transient-local reader would not match
+# the volatile publisher of a plain `ros2 topic pub`, and it has no use for old instructions.
+INSTRUCTION_LISTENER_QOS = TopicQoS(RELIABLE, VOLATILE, 10)
+
+# -- fields ----------------------------------------------------------------------------
+
+STOP_NAME = "STOP"  # name[0] of every /navigable message, and the word that ends an episode
+KEY_SEPARATOR = "/"
+FEATURE_DIM_LABEL = "feature"  # label of the second /observation layout dimension
+OBSERVATION_DIMS = 2
+# A viewpoint id is one token of printable characters; R2R ids are 32 hex digits.
+MAX_VIEWPOINT_ID_LENGTH = 256
+
+STATUS_STOPPED = "stopped"
+STATUS_MAX_STEPS = "max_steps"
+STATUS_TIMEOUT = "timeout"
+STATUS_ERROR = "error"
+EPISODE_STATUSES = (STATUS_STOPPED, STATUS_MAX_STEPS, STATUS_TIMEOUT, STATUS_ERROR)
+
+# First word of every /sim_status line, so a script can filter them.
+EVENT_WAITING = "waiting"  # no agent connected yet
+EVENT_STARTED = "started"  # an episode was reset and its first step published
+EVENT_REJECTED = "rejected"  # a /chosen_viewpoint or /instruction message was refused
+EVENT_TIMEOUT = "timeout"  # a step got no valid choice within step_timeout
+EVENT_INTERRUPTED = "interrupted"  # a human instruction replaced the running episode
+EVENT_FINISHED = "finished"  # an episode ended; its result is on /episode_result
+EVENT_ERROR = "error"  # the data of the running episode is broken (e.g. a corrupt feature line)
+EVENT_SUMMARY = "summary"  # every selected dataset episode is done
+STATUS_EVENTS = (
+    EVENT_WAITING, EVENT_STARTED, EVENT_REJECTED, EVENT_TIMEOUT,
+    EVENT_INTERRUPTED, EVENT_FINISHED, EVENT_ERROR, EVENT_SUMMARY,
+)
+
+RESULT_KEYS = ("instr_id", "scan", "trajectory", "status")  # plus "metrics" for dataset episodes
+TRAJECTORY_STEP_SIZE = 3  # [viewpoint, heading, elevation]
+
+
+class MessageError(ValueError):
+    """A message (or a value about to become one) breaks the topic contract."""
+
+    def __init__(self, topic: str, field: str | None, problem: str, key: str | None = None):
+        self.topic, self.field, self.problem, self.key = topic, field, problem, key
+        where = f"topic {topic}"
+        if key is not None:
+            where += f", key {key!r}"
+        if field is not None:
+            where += f", field '{field}'"
+        super().__init__(f"{where}: {problem}")
+
+
+# -- key ---------------------------------------------------------------------------------
+
+
+def make_key(instr_id: str, step: int) -> str:
+    """``"<instr_id>/<step>"``: what pairs the two halves of one step's observation."""
+    if not isinstance(instr_id, str) or not instr_id or instr_id != instr_id.strip():
+        raise ValueError(f"instr_id must be a non-empty string without surrounding blanks, got {instr_id!r}")
+    if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
+        raise ValueError(f"step must be a non-negative integer, got {step!r}")
+    return f"{instr_id}{KEY_SEPARATOR}{int(step)}"
+
+
+def parse_key(key: str, topic: str, field: str) -> tuple[str, int]:
+    """``(instr_id, step)`` of a key; the step is after the *last* separator."""
+    instr_id, separator, step_text = key.rpartition(KEY_SEPARATOR)
+    if not separator or not instr_id or not step_text.isascii() or not step_text.isdigit():
+        raise MessageError(topic, field, f"expected '<instr_id>{KEY_SEPARATOR}<step>', got {key!r}")
+    return instr_id, int(step_text)
+
+
+# -- /navigable ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NavigableFields:
+    """The values of one ``/navigable`` JointState: entry 0 is STOP, then the candidates."""
+
+    key: str  # header.frame_id
+    names: tuple[str, ...]  # name: "STOP", then candidate viewpoint ids
+    headings: np.ndarray  # position: relative headings, rad, (-pi, pi], + = right; 0 for STOP
+    elevations: np.ndarray  # velocity: relative elevations, rad, + = up; 0 for STOP
+    distances: np.ndarray  # effort: metres to each candidate; 0 for STOP
+
+    @property
+    def viewpoints(self) -> tuple[str, ...]:
+        """Candidate viewpoint ids, without STOP (candidate k is action k + 1)."""
+        return self.names[1:]
+
+
+def navigable_fields(key: str, candidates: Sequence[Candidate]) -> NavigableFields:
+    """The ``/navigable`` values of one step (``graph_sim.env.Observation.candidates``)."""
+    count = len(candidates) + 1
+
+    def column(attribute: str) -> np.ndarray:
+        values = np.zeros(count, dtype=np.float64)
+        values[1:] = np.fromiter((getattr(c, attribute) for c in candidates), dtype=np.float64, count=count - 1)
+        return values
+
+    fields = NavigableFields(
+        key=key,
+        names=(STOP_NAME, *(c.viewpoint for c in candidates)),
+        headings=column("rel_heading"),
+        elevations=column("rel_elevation"),
+        distances=column("distance"),
+    )
+    return check_navigable(fields.key, fields.names, fields.headings, fields.elevations, fields.distances)
+
+
+def _finite_vector(values: Any, expected: int, topic: str, field: str, key: str | None) -> np.ndarray:
+    array = np.asarray(values, dtype=np.float64)
+    if array.ndim != 1:
+        raise MessageError(topic, field, f"expected a flat list, got shape {array.shape}", key)
+    if array.size != expected:
+        raise MessageError(topic, field, f"has {array.size} entries, expected {expected} (one per name)", key)
+    bad = np.flatnonzero(~np.isfinite(array))
+    if bad.size:
+        raise MessageError(topic, field, f"entry {bad[0]} is not finite: {array[bad[0]]}", key)
+    return array
+
+
+def check_navigable(
+    key: str, names: Sequence[str], position: Any, velocity: Any, effort: Any, topic: str = TOPIC_NAVIGABLE
+) -> NavigableFields:
+    """Validate the field values of a ``/navigable`` message and return them as arrays."""
+    parse_key(key, topic, "header.frame_id")
+    names = tuple(names)
+    if not names or names[0] != STOP_NAME:
+        raise MessageError(topic, "name", f"entry 0 must be {STOP_NAME!r}, got {names[:1]}", key)
+    for index, name in enumerate(names[1:], start=1):
+        if not isinstance(name, str) or not name or name != name.strip():
+            raise MessageError(topic, "name", f"entry {index} is not a viewpoint id: {name!r}", key)
+    if len(set(names)) != len(names):
+        duplicate = next(name for name, count in Counter(names).items() if count > 1)
+        raise MessageError(topic, "name", f"viewpoint {duplicate!r} appears more than once", key)
+    count = len(names)
+    headings = _finite_vector(position, count, topic, "position", key)
+    elevations = _finite_vector(velocity, count, topic, "velocity", key)
+    distances = _finite_vector(effort, count, topic, "effort", key)
+    outside = np.flatnonzero((headings <= -math.pi) | (headings > math.pi))
+    if outside.size:
+        raise MessageError(
+            topic, "position", f"entry {outside[0]} = {headings[outside[0]]} rad is outside (-pi, pi]", key
+        )
+    negative = np.flatnonzero(distances < 0.0)
+    if negative.size:
+        raise MessageError(topic, "effort", f"entry {negative[0]} is a negative distance: {distances[negative[0]]}", key)
+    for field, values in (("position", headings), ("velocity", elevations), ("effort", distances)):
+        if values[0] != 0.0:
+            raise MessageError(topic, field, f"entry 0 ({STOP_NAME}) must be 0, got {values[0]}", key)
+    return NavigableFields(key, names, headings, elevations, distances)
+
+
+# -- /observation --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ArrayDimension:
+    """One ``std_msgs/MultiArrayDimension``."""
+
+    label: str
+    size: int
+    stride: int
+
+
+@dataclass(frozen=True)
+class ArrayFields:
+    """The values of one Float32MultiArray (``/observation``, ``/text_attention``); the key labels dim 0."""
+
+    dims: tuple[ArrayDimension, ...]  # /observation: (key, K + 1), ("feature", F)
+    data: np.ndarray  # float32, row-major; layout.data_offset is 0
+
+    @property
+    def key(self) -> str:
+        return self.dims[0].label
+
+
+def flatten_features(key: str, features: np.ndarray, topic: str = TOPIC_OBSERVATION) -> ArrayFields:
+    """The ``/observation`` values of a ``(K + 1) x F`` feature matrix (``Observation.features``)."""
+    parse_key(key, topic, "layout.dim[0].label")
+    matrix = np.asarray(features)
+    if matrix.ndim != OBSERVATION_DIMS or matrix.shape[0] < 1 or matrix.shape[1] < 1:
+        raise MessageError(topic, "data", f"expected a non-empty (K + 1) x F matrix, got shape {matrix.shape}", key)
+    matrix = np.ascontiguousarray(matrix, dtype=np.float32)
+    _check_feature_matrix(matrix, topic, key)
+    rows, columns = matrix.shape
+    dims = (ArrayDimension(key, rows, rows * columns), ArrayDimension(FEATURE_DIM_LABEL, columns, columns))
+    return ArrayFields(dims, matrix.reshape(-1))
+
+
+def _check_feature_matrix(matrix: np.ndarray, topic: str, key: str) -> None:
+    bad = np.argwhere(~np.isfinite(matrix))
+    if bad.size:
+        row, column = bad[0]
+        raise MessageError(topic, "data", f"value at row {row}, column {column} is not finite: {matrix[row, column]}", key)
+    if np.any(matrix[0] != 0.0):
+        raise MessageError(topic, "data", f"row 0 ({STOP_NAME}) must be all zeros", key)
+
+
+def unflatten_features(
+    dims: Sequence[ArrayDimension], data: Any, data_offset: int = 0, topic: str = TOPIC_OBSERVATION
+) -> tuple[str, np.ndarray]:
+    """``(key, (K + 1) x F float32 matrix)`` from the values of an ``/observation`` message."""
+    if len(dims) != OBSERVATION_DIMS:
+        raise MessageError(topic, "layout.dim", f"expected {OBSERVATION_DIMS} dimensions (key, feature), got {len(dims)}")
+    rows_dim, feature_dim = dims
+    key = rows_dim.label
+    parse_key(key, topic, "layout.dim[0].label")
+    if feature_dim.label != FEATURE_DIM_LABEL:
+        raise MessageError(topic, "layout.dim[1].label", f"expected {FEATURE_DIM_LABEL!r}, got {feature_dim.label!r}", key)
+    rows, columns = int(rows_dim.size), int(feature_dim.size)
+    if rows < 1 or columns < 1:
+        raise MessageError(topic, "layout.dim", f"sizes must be positive, got {rows} x {columns}", key)
+    if feature_dim.stride != columns:
+        raise MessageError(topic, "layout.dim[1].stride", f"expected {columns} (= size), got {feature_dim.stride}", key)
+    if rows_dim.stride != rows * columns:
+        raise MessageError(
+            topic, "layout.dim[0].stride", f"expected {rows * columns} (= {rows} x {columns}), got {rows_dim.stride}", key
+        )
+    if data_offset != 0:
+        raise MessageError(topic, "layout.data_offset", f"expected 0, got {data_offset}", key)
+    flat = np.asarray(data, dtype=np.float32).reshape(-1)
+    if flat.size != rows * columns:
+        raise MessageError(
+            topic, "data", f"has {flat.size} values, layout says {rows} x {columns} = {rows * columns}", key
+        )
+    matrix = flat.reshape(rows, columns)
+    _check_feature_matrix(matrix, topic, key)
+    return key, matrix
+
+
+def check_pair(navigable: NavigableFields, key: str, features: np.ndarray) -> None:
+    """The two halves of one step agree: same key, one feature row per name."""
+    if navigable.key != key:
+        raise MessageError(TOPIC_OBSERVATION, "layout.dim[0].label", f"key differs from /navigable's {navigable.key!r}", key)
+    if features.shape[0] != len(navigable.names):
+        raise MessageError(
+            TOPIC_OBSERVATION, "layout.dim[0].size",
+            f"{features.shape[0]} rows, but /navigable names {len(navigable.names)} actions (STOP + candidates)", key,
+        )
+
+
+# -- /chosen_viewpoint -------------------------------------------------------------------
+
+
+def parse_choice(text: Any, topic: str = TOPIC_CHOSEN_VIEWPOINT) -> str:
+    """The viewpoint id (or ``STOP``) in a ``/chosen_viewpoint`` message, surrounding blanks removed.
+
+    Only the form is checked here; whether the id is navigable is the sim's business.
+    """
+    if not isinstance(text, str):
+        raise MessageError(topic, "data", f"expected a string, got {type(text).__name__}")
+    choice = text.strip()
+    if not choice:
+        raise MessageError(topic, "data", f"empty: expected a viewpoint id or {STOP_NAME!r}")
+    if len(choice) > MAX_VIEWPOINT_ID_LENGTH:
+        raise MessageError(topic, "data", f"{len(choice)} characters, longer than any viewpoint id ({MAX_VIEWPOINT_ID_LENGTH})")
+    if not choice.isprintable() or any(character.isspace() for character in choice):
+        raise MessageError(topic, "data", f"expected one viewpoint id or {STOP_NAME!r}, got {choice!r}")
+    return choice
+
+
+# -- /progress, /text_attention -----------------------------------------------------------
+
+ATTENTION_SUM_TOLERANCE = 1e-3  # float32 softmax weights sum to 1 within this
+
+
+def text_attention_fields(key: str, weights: Any, topic: str = TOPIC_TEXT_ATTENTION) -> ArrayFields:
+    """``/text_attention`` values: the agent's attention over the L instruction tokens at step ``key``.
+
+    One dimension ``(key, L, L)``; ``data`` = the L weights (non-negative, summing to 1).
+    """
+    parse_key(key, topic, "layout.dim[0].label")
+    vector = np.ascontiguousarray(weights, dtype=np.float32).reshape(-1)
+    _check_attention(vector, topic, key)
+    return ArrayFields((ArrayDimension(key, vector.size, vector.size),), vector)
+
+
+def check_text_attention(dims: Sequence[ArrayDimension], data: Any, topic: str = TOPIC_TEXT_ATTENTION) -> tuple[str, np.ndarray]:
+    """``(key, weights)`` of a received ``/text_attention`` message, validated."""
+    if len(dims) != 1:
+        raise MessageError(topic, "layout.dim", f"expected 1 dimension (key), got {len(dims)}")
+    key = dims[0].label
+    parse_key(key, topic, "layout.dim[0].label")
+    vector = np.asarray(data, dtype=np.float32).reshape(-1)
+    if dims[0].size != vector.size or dims[0].stride != vector.size:
+        raise MessageError(topic, "layout.dim[0]", f"size/stride {dims[0].size}/{dims[0].stride} but {vector.size} values", key)
+    _check_attention(vector, topic, key)
+    return key, vector
+
+
+def _check_attention(vector: np.ndarray, topic: str, key: str) -> None:
+    if vector.size == 0:
+        raise MessageError(topic, "data", "empty: expected one weight per instruction token", key)
+    bad = np.flatnonzero(~np.isfinite(vector) | (vector < 0.0))
+    if bad.size:
+        raise MessageError(topic, "data", f"entry {bad[0]} is not a finite non-negative weight: {vector[bad[0]]}", key)
+    total = float(vector.sum(dtype=np.float64))
+    if abs(total - 1.0) > ATTENTION_SUM_TOLERANCE:
+        raise MessageError(topic, "data", f"weights sum to {total:.6f}, expected 1", key)
+
+
+def check_progress(value: Any, topic: str = TOPIC_PROGRESS) -> float:
+    """The progress monitor's estimate: finite, in [-1, 1] (a tanh output; the target is 1 at the goal)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
+        raise MessageError(topic, "data", f"expected a number, got {type(value).__name__}")
+    number = float(value)
+    if not math.isfinite(number) or not -1.0 <= number <= 1.0:
+        raise MessageError(topic, "data", f"expected a finite value in [-1, 1], got {number}")
+    return number
+
+
+# -- /episode_result ----------------------------------------------------------------------
+
+
+def episode_result_json(
+    instr_id: str,
+    scan: str,
+    trajectory: Sequence[Sequence[Any]],
+    status: str,
+    metrics: Mapping[str, float] | None = None,
+) -> str:
+    """The ``/episode_result`` JSON text; ``metrics`` is left out for episodes without a reference path."""
+    result: dict[str, Any] = {
+        "instr_id": instr_id,
+        "scan": scan,
+        "trajectory": [[str(vp), float(heading), float(elevation)] for vp, heading, elevation in trajectory],
+        "status": status,
+    }
+    if metrics is not None:
+        result["metrics"] = {name: float(value) for name, value in metrics.items()}
+    check_episode_result(result)
+    try:
+        return json.dumps(result, allow_nan=False, ensure_ascii=False)
+    except ValueError as error:
+        raise MessageError(TOPIC_EPISODE_RESULT, "metrics", f"not standard JSON: {error}") from error
+
+
+def parse_episode_result(text: str) -> dict[str, Any]:
+    """Decode and validate an ``/episode_result`` JSON text."""
+    try:
+        result = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise MessageError(TOPIC_EPISODE_RESULT, "data", f"invalid JSON at character {error.pos}: {error.msg}") from error
+    check_episode_result(result)
+    return result
+
+
+def check_episode_result(result: Any) -> None:
+    topic = TOPIC_EPISODE_RESULT
+    if not isinstance(result, dict):
+        raise MessageError(topic, "data", f"expected a JSON object, got {type(result).__name__}")
+    for name in RESULT_KEYS:
+        if name not in result:
+            raise MessageError(topic, name, "missing")
+    for name in ("instr_id", "scan"):
+        if not isinstance(result[name], str) or not result[name]:
+            raise MessageError(topic, name, f"expected a non-empty string, got {result[name]!r}")
+    if result["status"] not in EPISODE_STATUSES:
+        raise MessageError(topic, "status", f"expected one of {EPISODE_STATUSES}, got {result['status']!r}")
+    trajectory = result["trajectory"]
+    if not isinstance(trajectory, list) or not trajectory:
+        raise MessageError(topic, "trajectory", "expected a non-empty list of [viewpoint, heading, elevation]")
+    for index, step in enumerate(trajectory):
+        valid = (
+            isinstance(step, (list, tuple)) and len(step) == TRAJECTORY_STEP_SIZE and isinstance(step[0], str)
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in step[1:])
+        )
+        if not valid:
+            raise MessageError(topic, "trajectory", f"entry {index} is not [viewpoint, heading, elevation]: {step!r}")
+    metrics = result.get("metrics")
+    if metrics is not None:
+        if not isinstance(metrics, dict):
+            raise MessageError(topic, "metrics", f"expected an object of numbers, got {type(metrics).__name__}")
+        for name, value in metrics.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise MessageError(topic, f"metrics.{name}", f"expected a finite number, got {value!r}")
+
+
+# -- /sim_status ---------------------------------------------------------------------------
+
+
+def status_line(event: str, subject: str, reason: str) -> str:
+    """``"<event> <subject>: <reason>"``, e.g. ``"rejected 17_0/2: viewpoint 'x' is not navigable ..."``."""
+    if event not in STATUS_EVENTS:
+        raise ValueError(f"unknown status event {event!r}; known: {STATUS_EVENTS}")
+    return f"{event} {subject}: {reason}"

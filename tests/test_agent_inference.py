@@ -1,0 +1,285 @@
+"""Greedy decoding, progress inference and beam search on a tiny generated benchmark.
+
+The model is untrained (seeded), which is what these properties need: termination,
+moves along graph edges, the relations between the modes, and the output files do not
+depend on the agent being any good.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import torch
+
+from graph_sim import formats
+from graph_sim.metrics import episode_metrics
+from graph_sim.panorama import ORIENTATION_DIM
+from graph_sim.synthetic.generate import SyntheticConfig, generate
+from graph_sim.world import World
+from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.inference import (
+    EVENT_BACKTRACK,
+    MODES,
+    InferenceResult,
+    evaluate_result,
+    run_inference,
+    write_outputs,
+)
+from selfmon_ros.agent.model import SelfMonitoringAgent
+from selfmon_ros.agent.vocab import Vocabulary
+
+VIEW_DIM = 16
+MAX_STEPS = 6
+BEAM_SIZE = 4
+BATCH_SIZE = 5  # not a divisor of the episode count, so the last batch is partial
+SEED = 0
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """The model is tiny: a second intra-op thread only adds contention on a busy machine."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("synthetic")
+    generate(out, SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=4,
+                                  val_seen_paths_per_house=2, eval_paths_per_house=4), progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def world(dataset: Path) -> World:
+    return World.from_connectivity_dir(dataset / "connectivity", cache_dir=None)
+
+
+@pytest.fixture(scope="module")
+def store(dataset: Path):
+    with formats.FeatureStore(dataset / "features.tsv") as features:
+        yield features
+
+
+@pytest.fixture(scope="module")
+def episodes(dataset: Path) -> list[formats.InstructionEpisode]:
+    splits = [dataset / "R2R_val_seen.json", dataset / "R2R_val_unseen.json"]
+    return formats.expand_instructions(formats.load_episodes_many(splits))
+
+
+@pytest.fixture(scope="module")
+def vocab(dataset: Path) -> Vocabulary:
+    train = formats.expand_instructions(formats.load_episodes(dataset / "R2R_train.json"))
+    return Vocabulary.build([e.instruction for e in train])
+
+
+@pytest.fixture(scope="module")
+def cfg() -> AgentConfig:
+    return AgentConfig.preset("compact", feature_dim=VIEW_DIM + ORIENTATION_DIM, max_steps=MAX_STEPS,
+                              beam_size=BEAM_SIZE, batch_size=BATCH_SIZE)
+
+
+@pytest.fixture
+def model(cfg: AgentConfig, vocab: Vocabulary) -> SelfMonitoringAgent:
+    torch.manual_seed(SEED)
+    return SelfMonitoringAgent(cfg, len(vocab)).eval()
+
+
+@pytest.fixture
+def infer(model, vocab, world, store, episodes, cfg):
+    def run(mode: str, config: AgentConfig = cfg, agent: SelfMonitoringAgent | None = None,
+            **kwargs) -> InferenceResult:
+        return run_inference(agent or model, vocab, world, store.get, episodes, mode, config, **kwargs)
+    return run
+
+
+def viewpoints(trajectory) -> list[str]:
+    return [step[0] for step in trajectory]
+
+
+def moves(trajectory) -> int:
+    return len(trajectory) - 1
+
+
+def patch_progress(model: SelfMonitoringAgent, monkeypatch: pytest.MonkeyPatch, slope: float) -> None:
+    """Make every decoder step report progress ``slope`` per step above the previous one."""
+    original = model.step
+    calls = {"n": 0}
+
+    def step(*args, **kwargs):
+        out = original(*args, **kwargs)
+        calls["n"] += 1
+        return out._replace(progress=torch.full_like(out.progress, slope * calls["n"]))
+
+    monkeypatch.setattr(model, "step", step)
+
+
+def assert_walks_graph_edges(result: InferenceResult, world: World) -> None:
+    for episode in result.episodes:
+        scan = world[episode.scan]
+        for trajectory in (episode.final, episode.leaderboard):
+            path = viewpoints(trajectory)
+            assert all(a != b for a, b in zip(path, path[1:])), f"{episode.instr_id}: a move that stays put"
+            scan.path_length(path)  # raises on a step that is not a navigable edge
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_every_mode_terminates_within_bounds_on_graph_edges(infer, world, episodes, vocab, cfg, mode):
+    result = infer(mode)
+    assert [e.instr_id for e in result.episodes] == [e.instr_id for e in episodes]
+    assert_walks_graph_edges(result, world)
+    for episode, source in zip(result.episodes, episodes):
+        assert episode.final[0] == (source.path[0], pytest.approx(source.heading), 0.0)
+        assert episode.leaderboard[0][0] == source.path[0]
+        assert episode.leaderboard[-1][0] == episode.final[-1][0]
+        assert moves(episode.final) <= MAX_STEPS
+        tokens = len(vocab.encode(source.instruction, cfg.max_words)[0])
+        for record in episode.records:
+            assert record["instr_id"] == source.instr_id
+            assert len(record["text_attention"]) == tokens
+            assert sum(record["text_attention"]) == pytest.approx(1.0, abs=1e-4)
+            assert -1.0 <= record["progress"] <= 1.0
+            if record["action"] is not None:
+                assert 0 <= record["action"] <= record["candidates"]
+                assert 0.0 < record["action_probability"] <= 1.0
+    if mode == "greedy":
+        assert all(e.leaderboard == e.final for e in result.episodes)
+    if mode == "progress":
+        for episode in result.episodes:
+            assert episode.backtracks <= MAX_STEPS  # the default budget
+            assert moves(episode.leaderboard) == moves(episode.final) + 2 * episode.backtracks
+    if mode == "beam":
+        for episode in result.episodes:
+            per_depth = Counter(depth for depth, _ in episode.expanded)
+            assert max(per_depth.values()) <= BEAM_SIZE
+            assert max(per_depth) <= MAX_STEPS
+        assert result.cache_hits > 0  # beams share projected viewpoints
+
+
+def test_progress_inference_terminates_when_progress_always_falls(infer, model, world, monkeypatch):
+    patch_progress(model, monkeypatch, slope=-1e-3)
+    budget = 3
+    result = infer("progress", max_backtracks=budget)
+    assert_walks_graph_edges(result, world)
+    for episode in result.episodes:
+        backtracks = [r for r in episode.records if r["event"] == EVENT_BACKTRACK]
+        assert episode.backtracks == len(backtracks) <= budget
+        stopped_early = episode.records[-1]["event"] == "stop" and episode.backtracks < budget
+        assert episode.backtracks == budget or stopped_early
+        assert moves(episode.final) <= MAX_STEPS
+        assert moves(episode.leaderboard) == moves(episode.final) + 2 * episode.backtracks
+        assert episode.evaluations <= 1 + MAX_STEPS + budget
+        for record in backtracks:  # every rejected move was walked back
+            assert record["progress"] < record["previous_progress"]
+    assert sum(e.backtracks for e in result.episodes) > 0
+
+
+@pytest.mark.parametrize("setting", ["rising progress", "no backtracks"])
+def test_progress_inference_reduces_to_greedy(infer, model, monkeypatch, setting):
+    greedy = infer("greedy")
+    if setting == "rising progress":
+        patch_progress(model, monkeypatch, slope=1e-3)
+        result = infer("progress")
+    else:
+        result = infer("progress", max_backtracks=0)
+    assert result.final_trajectories() == greedy.final_trajectories()
+    assert result.leaderboard_trajectories() == greedy.leaderboard_trajectories()
+    assert all(e.backtracks == 0 for e in result.episodes)
+
+
+def test_beam_of_one_is_greedy(infer, cfg):
+    greedy = infer("greedy")
+    beam = infer("beam", cfg.replace(beam_size=1))
+    assert beam.final_trajectories() == greedy.final_trajectories()
+    assert beam.leaderboard_trajectories() == greedy.leaderboard_trajectories()
+    for b, g in zip(beam.episodes, greedy.episodes):
+        assert [r["action"] for r in b.records][: len(g.records)] == [r["action"] for r in g.records]
+
+
+def test_beam_leaderboard_ends_with_final_path_with_same_ne_and_sr(infer, world, episodes):
+    result = infer("beam")
+    longer = 0
+    for episode, source in zip(result.episodes, episodes):
+        final, walked = viewpoints(episode.final), viewpoints(episode.leaderboard)
+        assert walked[-len(final):] == final
+        distance = world.distance_fn(source.scan)
+        m_final = episode_metrics(final, source.path, distance)
+        m_walked = episode_metrics(walked, source.path, distance)
+        assert m_walked.nav_error == m_final.nav_error
+        assert m_walked.success == m_final.success
+        assert m_walked.oracle_success >= m_final.oracle_success
+        assert m_walked.length >= m_final.length
+        longer += m_walked.length > m_final.length
+        # every viewpoint the search evaluated lies on the walked trajectory
+        assert {vp for _, vp in episode.expanded} <= set(walked)
+        # state factoring: no two beams expand the same viewpoint in the same step
+        assert len(set(episode.expanded)) == len(episode.expanded)
+    assert longer > 0  # the search explored beyond the final path somewhere
+    summary = evaluate_result(result, world, episodes)
+    assert summary["final"]["nav_error"] == pytest.approx(summary["leaderboard"]["nav_error"])
+    assert summary["final"]["success"] == summary["leaderboard"]["success"]
+    assert summary["leaderboard"]["length"] > summary["final"]["length"]
+
+
+def test_beam_score_sums_action_and_normalised_progress_logs(infer):
+    result = infer("beam")
+    for episode in result.episodes:
+        expected = sum(math.log(r["action_probability"]) + math.log((r["progress"] + 1.0) / 2.0)
+                       for r in episode.records)
+        assert episode.records[-1]["action"] == 0  # every final path ends with STOP
+        assert episode.score == pytest.approx(expected, abs=1e-3)
+    assert len({e.score for e in result.episodes}) > 1
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_inference_is_deterministic(infer, mode):
+    first, second = infer(mode), infer(mode)
+    assert first.final_trajectories() == second.final_trajectories()
+    assert first.leaderboard_trajectories() == second.leaderboard_trajectories()
+    assert list(first.records()) == list(second.records())
+
+
+def test_outputs_load_back(infer, tmp_path):
+    result = infer("beam")
+    paths = write_outputs(result, tmp_path / "out")
+    submission = formats.load_submission(paths["submission"])
+    final = formats.load_submission(paths["final"])
+    assert submission == result.leaderboard_trajectories()
+    assert final == result.final_trajectories()
+    lines = paths["records"].read_text().splitlines()
+    assert [json.loads(line) for line in lines] == list(result.records())
+    assert {json.loads(lines[0])["instr_id"]} <= set(submission)
+
+
+def test_model_mode_is_restored_and_bad_arguments_are_rejected(infer, model, cfg, vocab):
+    model.train()
+    infer("greedy")
+    assert model.training
+    with pytest.raises(ValueError, match="unknown inference mode 'sample'"):
+        infer("sample")
+    with pytest.raises(ValueError, match="max_backtracks"):
+        infer("progress", max_backtracks=-1)
+    blind = cfg.replace(progress_monitor=False)
+    torch.manual_seed(SEED)
+    no_monitor = SelfMonitoringAgent(blind, len(vocab)).eval()
+    with pytest.raises(ValueError, match="progress monitor"):
+        infer("progress", blind, agent=no_monitor)
+
+
+@pytest.mark.parametrize("arch", ["follower", "selfmon"])
+def test_beam_search_without_progress_monitor_ranks_by_action_probability(infer, world, cfg, vocab, arch):
+    config = cfg.replace(arch=arch, progress_monitor=False)
+    torch.manual_seed(SEED)
+    agent = SelfMonitoringAgent(config, len(vocab)).eval()
+    result = infer("beam", config, agent=agent)
+    assert_walks_graph_edges(result, world)
+    greedy = infer("greedy", config, agent=agent)
+    one_beam = infer("beam", config.replace(beam_size=1), agent=agent)
+    assert one_beam.final_trajectories() == greedy.final_trajectories()
+    assert all(r["progress"] is None for r in result.records())

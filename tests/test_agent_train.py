@@ -1,0 +1,231 @@
+"""Tests for selfmon_ros.agent.train and the ``python -m selfmon_ros.agent`` CLI.
+
+One tiny synthetic benchmark (two training houses, 16-d views) is generated per module
+into a temporary directory; agents are a few thousand parameters, so every training run
+here takes a second or two on one CPU core.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from graph_sim import formats
+from graph_sim.panorama import ORIENTATION_DIM
+from graph_sim.synthetic.generate import SyntheticConfig, generate
+from selfmon_ros.agent.__main__ import main
+from selfmon_ros.agent.checkpoint import read_checkpoint
+from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.train import (
+    BEST_CHECKPOINT,
+    LAST_CHECKPOINT,
+    LOG_CSV,
+    LOG_JSONL,
+    BatchSampler,
+    choose_actions,
+    csv_columns,
+    greedy_decode,
+    is_better,
+    load_dataset_splits,
+    shard,
+    train,
+)
+
+VIEW_DIM = 16
+DATASET = SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=8, val_seen_paths_per_house=2,
+                          eval_paths_per_house=4)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("synthetic")
+    generate(root, DATASET, progress=False)
+    return root
+
+
+@pytest.fixture(autouse=True)
+def graph_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SELFMON_CACHE_DIR", str(tmp_path / "graph-cache"))
+
+
+def tiny_config(**overrides) -> AgentConfig:
+    values = dict(feature_dim=VIEW_DIM + ORIENTATION_DIM, word_embedding=16, hidden=32, projected=32,
+                  batch_size=8, max_steps=6, iterations=6, eval_every=3)
+    return AgentConfig.preset("compact", **{**values, **overrides})
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+# -- pieces -------------------------------------------------------------------------------
+
+
+def test_batch_sampler_covers_each_epoch_once_and_resumes_exactly() -> None:
+    sampler = BatchSampler(10, 4, seed=3)
+    first_epoch = np.concatenate([sampler.next_batch() for _ in range(2)] + [sampler.next_batch()[:2]])
+    assert sorted(first_epoch.tolist()) == list(range(10))
+    state = sampler.state_dict()
+    expected = [sampler.next_batch() for _ in range(3)]
+    again = BatchSampler(10, 4, seed=3)
+    again.load_state_dict(state)
+    assert all(np.array_equal(a, b) for a, b in zip(expected, [again.next_batch() for _ in range(3)]))
+    assert not np.array_equal(BatchSampler(10, 10, seed=3).next_batch(), BatchSampler(10, 10, seed=4).next_batch())
+
+
+def test_shards_partition_the_global_batch() -> None:
+    batch = list(range(11))
+    parts = [shard(batch, rank, 3) for rank in range(3)]
+    assert sorted(sum(parts, [])) == batch
+    assert all(len(p) in (3, 4) for p in parts)
+
+
+def test_choose_actions_respects_the_mask() -> None:
+    logits = torch.tensor([[0.0, 5.0, -torch.inf], [1.0, -torch.inf, -torch.inf]])
+    teacher = torch.tensor([0, 0])
+    assert choose_actions(logits, teacher, "teacher").tolist() == [0, 0]
+    assert choose_actions(logits, teacher, "argmax").tolist() == [1, 0]
+    torch.manual_seed(0)
+    samples = torch.stack([choose_actions(logits, teacher, "sample") for _ in range(200)])
+    assert set(samples[:, 0].tolist()) == {0, 1} and set(samples[:, 1].tolist()) == {0}
+
+
+def test_best_is_higher_success_then_higher_spl() -> None:
+    assert is_better({"success": 0.2, "spl": 0.1}, None)
+    assert is_better({"success": 0.3, "spl": 0.0}, {"success": 0.2, "spl": 0.9})
+    assert is_better({"success": 0.2, "spl": 0.2}, {"success": 0.2, "spl": 0.1})
+    assert not is_better({"success": 0.2, "spl": 0.1}, {"success": 0.2, "spl": 0.1})  # first of equals kept
+    assert not is_better({"success": 0.1, "spl": 0.9}, {"success": 0.2, "spl": 0.0})
+
+
+# -- training -----------------------------------------------------------------------------
+
+
+def test_teacher_forcing_lowers_the_imitation_loss(dataset: Path, tmp_path: Path) -> None:
+    cfg = tiny_config(feedback="teacher", iterations=30, eval_every=10)
+    result = train(cfg, dataset, tmp_path / "run", progress=False)
+    assert len(result.losses) == 30
+    early, late = np.mean(result.losses[:5]), np.mean(result.losses[-5:])
+    assert late < 0.7 * early, (early, late)
+    # The cross-entropy of the teacher's actions is the real signal (the MSE term could fall alone).
+    rows = [r["train"] for r in result.history]  # means over iterations 1-10, 11-20, 21-30
+    assert rows[-1]["cross_entropy"] < 0.8 * rows[0]["cross_entropy"], rows
+    assert rows[-1]["teacher_accuracy"] > max(rows[0]["teacher_accuracy"], 0.5)  # chance is ~1/6
+
+
+def test_resume_continues_exactly(dataset: Path, tmp_path: Path) -> None:
+    cfg = tiny_config(iterations=6, eval_every=3)  # feedback "sample": RNG states matter
+    straight = train(cfg, dataset, tmp_path / "straight", progress=False)
+
+    train(cfg.replace(iterations=3), dataset, tmp_path / "split", progress=False)
+    paused = read_checkpoint(tmp_path / "split" / LAST_CHECKPOINT)
+    assert paused.iteration == 3
+    resumed = train(cfg, dataset, tmp_path / "split", resume=paused, progress=False)
+
+    assert resumed.iteration == 6 and len(resumed.losses) == 3
+    assert resumed.losses == straight.losses[3:]
+    for name, tensor in straight.model.state_dict().items():
+        assert torch.equal(resumed.model.state_dict()[name], tensor), name
+    a, b = (read_checkpoint(p / LAST_CHECKPOINT).optimizer_state for p in (tmp_path / "straight", tmp_path / "split"))
+    assert a["param_groups"] == b["param_groups"]
+    for key, state in a["state"].items():
+        for name, value in state.items():
+            assert torch.equal(b["state"][key][name], value), (key, name)
+    assert [r["iteration"] for r in read_jsonl(tmp_path / "split" / LOG_JSONL)] == [3, 6]
+
+
+def test_logs_and_best_checkpoint(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    result = train(tiny_config(iterations=8, eval_every=2), dataset, out, progress=False)
+    rows = read_jsonl(out / LOG_JSONL)
+    assert [r["iteration"] for r in rows] == [2, 4, 6, 8]
+    for row in rows:
+        assert {"val_seen", "val_unseen"} <= row.keys()
+        assert row["val_unseen"]["episodes"] == 4 * 3  # one house x 4 paths x 3 instructions
+        assert row["train"]["env_s"] > 0 and row["train"]["model_s"] > 0 and row["iterations_per_s"] > 0
+    with open(out / LOG_CSV, newline="") as stream:
+        table = list(csv.DictReader(stream))
+    assert list(table[0].keys()) == csv_columns(["val_seen", "val_unseen"])
+    assert [float(r["val_unseen_success"]) for r in table] == [r["val_unseen"]["success"] for r in rows]
+
+    # best = first row with the highest (SR, SPL) on val_unseen
+    keys = [(r["val_unseen"]["success"], r["val_unseen"]["spl"]) for r in rows]
+    winner = rows[keys.index(max(keys))]
+    best = read_checkpoint(out / BEST_CHECKPOINT)
+    assert best.iteration == winner["iteration"] == result.best["iteration"]
+    assert best.best["metrics"] == winner["val_unseen"]
+    improvements = [i for i, key in enumerate(keys) if all(key > earlier for earlier in keys[:i])]
+    assert [i for i, row in enumerate(rows) if row["best"]] == improvements
+    assert read_checkpoint(out / LAST_CHECKPOINT).iteration == 8
+
+
+def test_batched_greedy_decoding_matches_one_at_a_time(dataset: Path, tmp_path: Path) -> None:
+    result = train(tiny_config(iterations=4, eval_every=4), dataset, tmp_path / "run", progress=False)
+    cfg = tiny_config(iterations=4, eval_every=4)
+    data = load_dataset_splits(dataset, ["train", "val_unseen"])
+    vocab = read_checkpoint(tmp_path / "run" / LAST_CHECKPOINT).vocab
+    episodes = data.splits["val_unseen"]
+    batched = greedy_decode(result.model, data.env(cfg.max_steps), vocab, cfg, episodes, batch_size=len(episodes))
+    single = greedy_decode(result.model, data.env(cfg.max_steps), vocab, cfg, episodes, batch_size=1)
+    assert batched == single
+
+
+def test_feature_width_mismatch_is_explained(dataset: Path, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=rf"D = {VIEW_DIM}.*feature_dim = 256 \(set feature_dim={VIEW_DIM + 128}\)"):
+        train(tiny_config(feature_dim=256), dataset, tmp_path / "run", progress=False)
+
+
+# -- command line -------------------------------------------------------------------------
+
+
+def test_cli_train_resume_and_eval(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    overrides = ["--set", f"feature_dim={VIEW_DIM + 128}", "--set", "hidden=32", "--set", "projected=32",
+                 "--set", "word_embedding=16", "--set", "batch_size=8", "--set", "max_steps=6"]
+    assert main(["train", "--preset", "compact", *overrides, "--set", "iterations=2", "--set", "eval_every=2",
+                 "--dataset", str(dataset), "--out", str(out), "--quiet"]) == 0
+    assert main(["train", "--resume", "--set", "iterations=4", "--dataset", str(dataset), "--out", str(out),
+                 "--quiet"]) == 0
+    assert read_checkpoint(out / LAST_CHECKPOINT).iteration == 4
+    assert main(["train", "--resume", "--preset", "compact", "--out", str(out), "--quiet"]) == 2
+    assert main(["train", "--preset", "compact", *overrides, "--dataset", str(dataset), "--out", str(out),
+                 "--quiet"]) == 2  # a fresh run never appends to another run's logs
+    assert "already holds a training run" in capsys.readouterr().err
+
+    evaluated = tmp_path / "eval"
+    assert main(["eval", str(out / LAST_CHECKPOINT), "--dataset", str(dataset), "--split", "val_unseen",
+                 "--out", str(evaluated)]) == 0
+    printed = capsys.readouterr().out
+    assert "| val_unseen |" in printed and "iteration 4" in printed
+    submission = formats.load_submission(evaluated / "val_unseen_submission.json")
+    assert len(submission) == 12
+    logged = read_jsonl(out / LOG_JSONL)[-1]["val_unseen"]
+    assert json.loads((evaluated / "metrics.json").read_text())["val_unseen"] == pytest.approx(logged)
+
+    records = read_jsonl(evaluated / "val_unseen_steps.jsonl")
+    assert {r["instr_id"] for r in records} == set(submission)
+    for record in records:
+        assert sum(record["probabilities"]) == pytest.approx(1.0, abs=1e-3)
+        assert sum(record["text_attention"]) == pytest.approx(1.0, abs=1e-3)
+        assert len(record["text_attention"]) == len(record["tokens"]) and record["tokens"][-1] == "<eos>"
+        assert record["visual_attention"][0] == 0.0  # STOP is not attended
+        assert len(record["probabilities"]) == len(record["candidates"]) + 1 == len(record["visual_attention"])
+        assert -1.0 <= record["progress"] <= 1.0
+    # each episode's records follow its trajectory: the chosen moves are the submission's viewpoints
+    first = next(iter(submission))
+    moves = [r["action_viewpoint"] for r in records if r["instr_id"] == first and r["action_viewpoint"] != "STOP"]
+    assert moves == [step[0] for step in submission[first][1:]]
+
+
+def test_cli_eval_reports_a_corrupt_checkpoint(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00" * 100)
+    assert main(["eval", str(bad), "--dataset", str(dataset), "--out", str(tmp_path / "eval")]) == 2
+    assert f"{bad}: torch.load failed" in capsys.readouterr().err

@@ -1,0 +1,218 @@
+"""Tests for selfmon_ros.agent.checkpoint: round trips, atomic writes, and clear errors.
+
+Every checkpoint here is of a tiny agent built in memory (no dataset needed); broken
+files are made by truncating, overwriting or editing a good one.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from graph_sim.panorama import ORIENTATION_DIM
+from selfmon_ros.agent import checkpoint as ckpt
+from selfmon_ros.agent.checkpoint import (
+    CHECKPOINT_FORMAT_VERSION,
+    CheckpointError,
+    build_agent,
+    load_agent,
+    read_checkpoint,
+    restore_optimizer,
+    save_checkpoint,
+)
+from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.model import SelfMonitoringAgent
+from selfmon_ros.agent.vocab import Vocabulary
+
+VIEW_DIM = 8
+TEXTS = ["walk past the sofa and stop", "turn left at the door", "go up the stairs, then wait"]
+
+
+def tiny_config(**overrides) -> AgentConfig:
+    values = dict(feature_dim=VIEW_DIM + ORIENTATION_DIM, word_embedding=8, hidden=16, projected=16, max_words=12)
+    return AgentConfig.preset("compact", **{**values, **overrides})
+
+
+def trained_parts(
+    cfg: AgentConfig | None = None,
+) -> tuple[AgentConfig, Vocabulary, SelfMonitoringAgent, torch.optim.Adam]:
+    """A tiny agent after one Adam step, so the optimizer has per-parameter state."""
+    cfg = cfg or tiny_config()
+    torch.manual_seed(0)
+    vocab = Vocabulary.build(TEXTS, max_words=cfg.max_words)
+    model = SelfMonitoringAgent(cfg, len(vocab))
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    loss = sum(p.square().sum() for p in model.parameters())
+    loss.backward()
+    optimizer.step()
+    return cfg, vocab, model, optimizer
+
+
+@pytest.fixture
+def saved(tmp_path: Path) -> tuple[Path, AgentConfig, Vocabulary, SelfMonitoringAgent, torch.optim.Adam]:
+    cfg, vocab, model, optimizer = trained_parts()
+    path = save_checkpoint(tmp_path / "agent.pt", cfg, vocab, model, iteration=7, optimizer=optimizer,
+                           best={"iteration": 5, "split": "val_unseen", "metrics": {"success": 0.5, "spl": 0.4}},
+                           train_state={"sampler": {"epoch": 1, "position": 3}})
+    return path, cfg, vocab, model, optimizer
+
+
+def rewrite(path: Path, edit) -> None:
+    """Load the raw dictionary, apply ``edit`` to it, and save it back."""
+    raw = torch.load(path, weights_only=True)
+    edit(raw)
+    torch.save(raw, path)
+
+
+def test_round_trip_restores_everything(saved) -> None:
+    path, cfg, vocab, model, optimizer = saved
+    loaded = read_checkpoint(path)
+    assert loaded.config == cfg and loaded.vocab == vocab
+    assert loaded.iteration == 7 and loaded.best["metrics"]["success"] == 0.5
+    assert loaded.train_state == {"sampler": {"epoch": 1, "position": 3}}
+    rebuilt = build_agent(loaded)
+    for name, tensor in model.state_dict().items():
+        assert torch.equal(rebuilt.state_dict()[name], tensor), name
+
+    fresh_optimizer = torch.optim.Adam(rebuilt.parameters(), lr=cfg.lr)
+    restore_optimizer(loaded, fresh_optimizer)
+    before, after = optimizer.state_dict(), fresh_optimizer.state_dict()
+    assert before["param_groups"] == after["param_groups"]
+    for key, state in before["state"].items():
+        for name, value in state.items():
+            assert torch.equal(after["state"][key][name], value), (key, name)
+
+
+def test_load_agent_is_in_eval_mode(saved) -> None:
+    model, loaded = load_agent(saved[0])
+    assert not model.training and loaded.path == saved[0]
+
+
+def test_a_failed_save_keeps_the_previous_file(saved, monkeypatch: pytest.MonkeyPatch) -> None:
+    path, cfg, vocab, model, optimizer = saved
+    good = path.read_bytes()
+
+    def failing_save(obj, stream) -> None:
+        stream.write(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ckpt.torch, "save", failing_save)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, cfg, vocab, model, iteration=8, optimizer=optimizer)
+    assert path.read_bytes() == good
+    assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary left behind
+
+
+def test_saved_file_has_umask_permissions(saved) -> None:
+    umask = os.umask(0)
+    os.umask(umask)
+    assert saved[0].stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_truncated_file_is_reported(saved) -> None:
+    path = saved[0]
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="torch.load failed, the file is truncated") as error:
+        read_checkpoint(path)
+    assert str(path) in str(error.value)
+
+
+@pytest.mark.parametrize("content", [b"not a checkpoint at all", b""])
+def test_garbage_and_empty_files_are_reported(tmp_path: Path, content: bytes) -> None:
+    path = tmp_path / "bad.pt"
+    path.write_bytes(content)
+    with pytest.raises(CheckpointError, match=str(path)):
+        read_checkpoint(path)
+
+
+def test_missing_file_names_it(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="nothing.pt"):
+        read_checkpoint(tmp_path / "nothing.pt")
+
+
+def test_not_a_dictionary(tmp_path: Path) -> None:
+    path = tmp_path / "list.pt"
+    torch.save([1, 2, 3], path)
+    with pytest.raises(CheckpointError, match="expected a dictionary of checkpoint entries, got list"):
+        read_checkpoint(path)
+
+
+def test_format_version_mismatch(saved) -> None:
+    path = saved[0]
+    rewrite(path, lambda raw: raw.update(format_version=CHECKPOINT_FORMAT_VERSION + 1))
+    with pytest.raises(CheckpointError, match=f"field 'format_version'.*is {CHECKPOINT_FORMAT_VERSION + 1}"):
+        read_checkpoint(path)
+    rewrite(path, lambda raw: raw.pop("format_version"))
+    with pytest.raises(CheckpointError, match="not a selfmon_ros agent checkpoint"):
+        read_checkpoint(path)
+
+
+def test_missing_entries_are_listed(saved) -> None:
+    path = saved[0]
+    rewrite(path, lambda raw: (raw.pop("vocab"), raw.pop("iteration")))
+    with pytest.raises(CheckpointError, match="missing entries: vocab, iteration"):
+        read_checkpoint(path)
+
+
+def test_unknown_config_key_is_named(saved) -> None:
+    path = saved[0]
+    rewrite(path, lambda raw: raw["config"].update(hiden=3))
+    with pytest.raises(CheckpointError, match="field 'config'.*hiden"):
+        read_checkpoint(path)
+
+
+def test_bad_vocabulary_is_reported(saved) -> None:
+    path = saved[0]
+    rewrite(path, lambda raw: raw["vocab"].update(words=["walk", "<pad>"]))
+    with pytest.raises(CheckpointError, match="field 'vocab'.*specials"):
+        read_checkpoint(path)
+
+
+def test_config_that_does_not_fit_the_weights(saved) -> None:
+    path = saved[0]
+    rewrite(path, lambda raw: raw["config"].update(hidden=24))
+    loaded = read_checkpoint(path)  # the content is well-formed ...
+    expected = r"field 'model'.*does not fit.*encoder\.weight_hh_l0 has shape \(64, 16\)"
+    with pytest.raises(CheckpointError, match=expected):
+        build_agent(loaded)  # ... but the weights are not those of a hidden=24 model
+
+
+def test_vocabulary_size_mismatch_is_called_out(saved) -> None:
+    path = saved[0]
+    rewrite(path, lambda raw: raw["vocab"]["words"].extend(["extra", "words"]))
+    vocab_size = len(read_checkpoint(path).vocab)
+    expected = f"the vocabulary has {vocab_size} words, these weights were trained with {vocab_size - 2}"
+    with pytest.raises(CheckpointError, match=expected):
+        load_agent(path)
+
+
+def test_missing_and_unexpected_tensors(saved) -> None:
+    path = saved[0]
+
+    def rename(raw) -> None:
+        raw["model"]["renamed.weight"] = raw["model"].pop("init_state.weight")
+
+    rewrite(path, rename)
+    with pytest.raises(CheckpointError, match="missing tensors init_state.weight; unexpected tensors renamed.weight"):
+        load_agent(path)
+
+
+def test_optimizer_state_of_another_model_is_rejected(saved) -> None:
+    path = saved[0]
+    _, _, other_model, _ = trained_parts(tiny_config(arch="follower"))
+    other = torch.optim.Adam(other_model.parameters())
+    with pytest.raises(CheckpointError, match="field 'optimizer'"):
+        restore_optimizer(read_checkpoint(path), other)
+
+
+def test_inference_only_checkpoint_cannot_resume(tmp_path: Path) -> None:
+    cfg, vocab, model, _ = trained_parts()
+    path = save_checkpoint(tmp_path / "export.pt", cfg, vocab, model, iteration=3)
+    loaded = read_checkpoint(path)
+    build_agent(loaded)  # fine for inference
+    with pytest.raises(CheckpointError, match="no optimizer state saved"):
+        restore_optimizer(loaded, torch.optim.Adam(model.parameters()))

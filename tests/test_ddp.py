@@ -1,0 +1,114 @@
+"""Data-parallel training on CPU (gloo): two processes on 127.0.0.1 keep identical replicas.
+
+The processes rendezvous on a free loopback port; ``GLOO_SOCKET_IFNAME=lo`` keeps gloo's
+own connections on the loopback interface too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from graph_sim.panorama import ORIENTATION_DIM
+from graph_sim.synthetic.generate import SyntheticConfig, generate
+from selfmon_ros.agent.checkpoint import read_checkpoint
+from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.model import SelfMonitoringAgent
+from selfmon_ros.agent.train import LAST_CHECKPOINT, LOG_JSONL, train
+
+VIEW_DIM = 16
+WORLD_SIZE = 2
+LOOPBACK = "127.0.0.1"
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DATASET = SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=8, val_seen_paths_per_house=2,
+                          eval_paths_per_house=4)
+VAL_UNSEEN_INSTRUCTIONS = 4 * 3  # one house x 4 paths x 3 instructions
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind((LOOPBACK, 0))
+        return probe.getsockname()[1]
+
+
+def tiny_config() -> AgentConfig:
+    return AgentConfig.preset("compact", feature_dim=VIEW_DIM + ORIENTATION_DIM, word_embedding=16, hidden=32,
+                              projected=32, batch_size=8, max_steps=6, iterations=4, eval_every=2)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("synthetic")
+    generate(root, DATASET, progress=False)
+    return root
+
+
+@pytest.fixture(autouse=True)
+def graph_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SELFMON_CACHE_DIR", str(tmp_path / "graph-cache"))
+
+
+def _worker(rank: int, port: int, config: dict, dataset: Path, out: Path) -> None:
+    """One rank: join the group through the environment, as torchrun would set it up."""
+    os.environ.update(MASTER_ADDR=LOOPBACK, MASTER_PORT=str(port), RANK=str(rank), LOCAL_RANK=str(rank),
+                      WORLD_SIZE=str(WORLD_SIZE), LOCAL_WORLD_SIZE=str(WORLD_SIZE), GLOO_SOCKET_IFNAME="lo")
+    try:
+        result = train(AgentConfig.from_dict(config), dataset, out, progress=False)
+        torch.save({"state": result.model.state_dict(), "losses": result.losses}, out / f"rank{rank}.pt")
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    # Skip interpreter finalisation: after torch.optim has imported torch._dynamo it takes
+    # seconds, and everything this process produces is already in its file.
+    os._exit(0)
+
+
+def test_two_cpu_ranks_keep_identical_replicas(dataset: Path, tmp_path: Path) -> None:
+    cfg = tiny_config()
+    out = tmp_path / "ddp"
+    out.mkdir()
+    mp.spawn(_worker, args=(free_port(), cfg.to_dict(), dataset, out), nprocs=WORLD_SIZE, join=True)
+
+    ranks = [torch.load(out / f"rank{r}.pt", weights_only=True) for r in range(WORLD_SIZE)]
+    assert len(ranks[0]["losses"]) == cfg.iterations
+    assert ranks[0]["losses"] == ranks[1]["losses"]  # the loss is the global batch's, reduced across ranks
+    for name, tensor in ranks[0]["state"].items():
+        assert torch.equal(ranks[1]["state"][name], tensor), f"replicas differ in {name}"
+
+    saved = read_checkpoint(out / LAST_CHECKPOINT)  # written by rank 0 only
+    assert saved.iteration == cfg.iterations and len(saved.train_state["rng"]) == WORLD_SIZE
+    torch.manual_seed(cfg.seed)
+    initial = SelfMonitoringAgent(cfg, len(saved.vocab)).state_dict()
+    changed = [n for n, t in saved.model_state.items() if t.is_floating_point() and not torch.equal(t, initial[n])]
+    assert changed, "training did not change any weight"
+    for name, tensor in saved.model_state.items():
+        assert torch.equal(ranks[0]["state"][name], tensor), name
+
+    rows = [json.loads(line) for line in (out / LOG_JSONL).read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [2, 4]
+    assert all(r["val_unseen"]["episodes"] == VAL_UNSEEN_INSTRUCTIONS for r in rows)  # shards gathered
+
+
+def test_torchrun_cli(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "torchrun"
+    overrides = [f"feature_dim={VIEW_DIM + ORIENTATION_DIM}", "word_embedding=16", "hidden=32", "projected=32",
+                 "batch_size=8", "max_steps=6", "iterations=2", "eval_every=2"]
+    command = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", str(WORLD_SIZE),
+               "--master_addr", LOOPBACK, "--master_port", str(free_port()),
+               "-m", "selfmon_ros.agent", "train", "--preset", "compact", "--dataset", str(dataset),
+               "--out", str(out), "--quiet", *[arg for pair in overrides for arg in ("--set", pair)]]
+    env = {**os.environ, "GLOO_SOCKET_IFNAME": "lo", "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")])}
+    done = subprocess.run(command, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.count("trained 2 iterations") == 1  # only rank 0 reports
+    assert read_checkpoint(out / LAST_CHECKPOINT).iteration == 2

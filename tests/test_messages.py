@@ -1,0 +1,390 @@
+"""The ROS-free half of the topic contract (selfmon_ros.messages), on hand-made scans."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from fixtures import CORRIDOR, STAR, feature_source, instruction, make_world
+from graph_sim.env import BatchEnv
+from graph_sim.panorama import ORIENTATION_DIM, navigable
+from selfmon_ros import messages
+from selfmon_ros.messages import (
+    STOP_NAME,
+    TOPIC_CHOSEN_VIEWPOINT,
+    TOPIC_EPISODE_RESULT,
+    TOPIC_NAVIGABLE,
+    TOPIC_OBSERVATION,
+    ArrayDimension,
+    MessageError,
+    check_navigable,
+    check_pair,
+    episode_result_json,
+    flatten_features,
+    make_key,
+    navigable_fields,
+    parse_choice,
+    parse_episode_result,
+    parse_key,
+    status_line,
+    unflatten_features,
+)
+
+KEY = "7_2/3"
+
+
+@pytest.fixture(scope="module")
+def world():
+    return make_world()
+
+
+@pytest.fixture
+def star_observation(world):
+    """The hub of the star layout: several candidates around the agent."""
+    env = BatchEnv(world, feature_source)
+    return env.reset([instruction(STAR, ("c", "n"), instr_id="7_2")])[0]
+
+
+def navigable_values(count: int = 3) -> dict:
+    return {
+        "key": KEY,
+        "names": [STOP_NAME] + [f"vp{i}" for i in range(1, count)],
+        "position": [0.0] + [0.5] * (count - 1),
+        "velocity": [0.0] * count,
+        "effort": [0.0] + [2.0] * (count - 1),
+    }
+
+
+# ------------------------------------------------------------------------------------ key
+
+
+def test_key_round_trips_and_splits_at_the_last_separator() -> None:
+    assert make_key("7_2", 3) == KEY
+    assert parse_key(KEY, TOPIC_NAVIGABLE, "header.frame_id") == ("7_2", 3)
+    assert parse_key(make_key("house/7_2", 0), TOPIC_NAVIGABLE, "header.frame_id") == ("house/7_2", 0)
+
+
+@pytest.mark.parametrize("bad_key", ["7_2", "7_2/", "/3", "7_2/-1", "7_2/x", "7_2/\u0663", ""])
+def test_malformed_key_names_topic_and_field(bad_key: str) -> None:
+    with pytest.raises(MessageError, match=r"topic /navigable, field 'header.frame_id': expected '<instr_id>/<step>'"):
+        parse_key(bad_key, TOPIC_NAVIGABLE, "header.frame_id")
+
+
+@pytest.mark.parametrize(("instr_id", "step"), [("", 0), (" 7_2", 0), ("7_2", -1), ("7_2", True), ("7_2", 1.0)])
+def test_make_key_rejects_bad_parts(instr_id: str, step: object) -> None:
+    with pytest.raises(ValueError):
+        make_key(instr_id, step)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------------ /navigable
+
+
+def test_navigable_fields_follow_the_candidates_with_stop_first(world, star_observation) -> None:
+    candidates = navigable(world[STAR], "c", 0.0)
+    fields = navigable_fields(KEY, candidates)
+    assert fields.names == (STOP_NAME, *(c.viewpoint for c in candidates))
+    assert fields.viewpoints == tuple(c.viewpoint for c in candidates)
+    np.testing.assert_array_equal(fields.headings, [0.0] + [c.rel_heading for c in candidates])
+    np.testing.assert_array_equal(fields.elevations, [0.0] + [c.rel_elevation for c in candidates])
+    np.testing.assert_array_equal(fields.distances, [0.0] + [c.distance for c in candidates])
+    assert len(fields.names) == star_observation.action_count
+
+
+def test_navigable_without_candidates_is_stop_alone() -> None:
+    fields = navigable_fields(KEY, [])
+    assert fields.names == (STOP_NAME,) and fields.headings.tolist() == [0.0]
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "problem"),
+    [
+        ("velocity", [0.0, 0.1], "field 'velocity': has 2 entries, expected 3"),
+        ("effort", [0.0, 1.0, 2.0, 3.0], "field 'effort': has 4 entries, expected 3"),
+        ("position", [0.0, math.nan, 0.1], "field 'position': entry 1 is not finite: nan"),
+        ("effort", [0.0, 1.0, math.inf], "field 'effort': entry 2 is not finite: inf"),
+        ("velocity", [0.0, -math.inf, 0.0], "field 'velocity': entry 1 is not finite: -inf"),
+        ("position", [0.0, 4.0, 0.0], "field 'position': entry 1 = 4.0 rad is outside (-pi, pi]"),
+        ("position", [0.0, -math.pi, 0.0], "outside (-pi, pi]"),
+        ("effort", [0.0, -1.0, 2.0], "field 'effort': entry 1 is a negative distance"),
+        ("position", [0.2, 0.5, 0.5], "field 'position': entry 0 (STOP) must be 0"),
+        ("names", ["vp1", "vp2", STOP_NAME], "field 'name': entry 0 must be 'STOP'"),
+        ("names", [STOP_NAME, "vp1", "vp1"], "field 'name': viewpoint 'vp1' appears more than once"),
+        ("names", [STOP_NAME, "vp1", " "], "field 'name': entry 2 is not a viewpoint id"),
+        ("key", "7_2", "field 'header.frame_id'"),
+    ],
+)
+def test_bad_navigable_values_are_named_by_topic_field_and_key(field: str, value: object, problem: str) -> None:
+    values = navigable_values()
+    values[field] = value
+    with pytest.raises(MessageError) as raised:
+        check_navigable(values["key"], values["names"], values["position"], values["velocity"], values["effort"])
+    assert str(raised.value).startswith("topic /navigable")
+    assert problem in str(raised.value)
+    if field != "key":
+        assert f"key {KEY!r}" in str(raised.value)
+
+
+# ----------------------------------------------------------------------------- /observation
+
+
+def test_features_flatten_row_major_and_unflatten_exactly(star_observation) -> None:
+    features = star_observation.features
+    rows, columns = features.shape
+    fields = flatten_features(KEY, features)
+    assert fields.key == KEY
+    assert fields.dims == (ArrayDimension(KEY, rows, rows * columns), ArrayDimension("feature", columns, columns))
+    assert fields.data.dtype == np.float32 and fields.data.shape == (rows * columns,)
+    np.testing.assert_array_equal(fields.data[columns : 2 * columns], features[1])  # row-major: row 1 after row 0
+    key, matrix = unflatten_features(fields.dims, fields.data)
+    assert key == KEY
+    np.testing.assert_array_equal(matrix, features)
+    assert columns == 4 + ORIENTATION_DIM  # fixtures' D = 4, plus the 128 orientation values
+
+
+@pytest.mark.parametrize("bad_value", [math.nan, math.inf, -math.inf])
+def test_non_finite_features_are_refused_naming_row_and_column(star_observation, bad_value: float) -> None:
+    features = star_observation.features.copy()
+    features[2, 5] = bad_value
+    with pytest.raises(MessageError, match=r"topic /observation, key '7_2/3', field 'data': value at row 2, column 5 is not finite"):
+        flatten_features(KEY, features)
+    fields = flatten_features(KEY, star_observation.features)
+    corrupted = fields.data.copy()
+    corrupted[2 * features.shape[1] + 5] = bad_value
+    with pytest.raises(MessageError, match="row 2, column 5 is not finite"):
+        unflatten_features(fields.dims, corrupted)
+
+
+def test_stop_row_must_be_zeros(star_observation) -> None:
+    features = star_observation.features.copy()
+    features[0, 0] = 1.0
+    with pytest.raises(MessageError, match=r"field 'data': row 0 \(STOP\) must be all zeros"):
+        flatten_features(KEY, features)
+
+
+@pytest.mark.parametrize("shape", [(0, 4), (3,), (2, 0), (1, 2, 3)])
+def test_flatten_needs_a_non_empty_matrix(shape: tuple[int, ...]) -> None:
+    with pytest.raises(MessageError, match=r"field 'data': expected a non-empty \(K \+ 1\) x F matrix"):
+        flatten_features(KEY, np.zeros(shape, dtype=np.float32))
+
+
+def test_unflatten_checks_every_layout_field(star_observation) -> None:
+    fields = flatten_features(KEY, star_observation.features)
+    rows_dim, feature_dim = fields.dims
+    rows, columns = rows_dim.size, feature_dim.size
+    cases = [
+        ((rows_dim,), fields.data, 0, "field 'layout.dim': expected 2 dimensions"),
+        ((rows_dim, feature_dim, feature_dim), fields.data, 0, "expected 2 dimensions"),
+        ((ArrayDimension("7_2", rows, rows * columns), feature_dim), fields.data, 0, "field 'layout.dim[0].label'"),
+        ((rows_dim, ArrayDimension("image", columns, columns)), fields.data, 0, "field 'layout.dim[1].label'"),
+        ((rows_dim, ArrayDimension("feature", columns, columns + 1)), fields.data, 0, "field 'layout.dim[1].stride'"),
+        ((ArrayDimension(KEY, rows, rows), feature_dim), fields.data, 0, "field 'layout.dim[0].stride'"),
+        (fields.dims, fields.data[:-1], 0, f"field 'data': has {rows * columns - 1} values, layout says"),
+        (fields.dims, np.concatenate([fields.data, [0.0]]), 0, f"has {rows * columns + 1} values"),
+        (fields.dims, fields.data, 4, "field 'layout.data_offset': expected 0"),
+    ]
+    for dims, data, offset, problem in cases:
+        with pytest.raises(MessageError) as raised:
+            unflatten_features(dims, data, offset)
+        assert str(raised.value).startswith(f"topic {TOPIC_OBSERVATION}")
+        assert problem in str(raised.value), (problem, str(raised.value))
+
+
+def test_the_two_halves_must_agree(world, star_observation) -> None:
+    fields = navigable_fields(KEY, star_observation.candidates)
+    check_pair(fields, KEY, star_observation.features)
+    with pytest.raises(MessageError, match="key differs from /navigable's '7_2/3'"):
+        check_pair(fields, "7_2/4", star_observation.features)
+    with pytest.raises(MessageError, match=r"field 'layout.dim\[0\].size': .* rows, but /navigable names"):
+        check_pair(fields, KEY, star_observation.features[:-1])
+
+
+def test_corridor_features_reach_the_matrix_unchanged(world) -> None:
+    env = BatchEnv(world, feature_source)
+    observation = env.reset([instruction(CORRIDOR, ("a0", "a1", "a2"))])[0]
+    fields = flatten_features(KEY, observation.features)
+    _, matrix = unflatten_features(fields.dims, fields.data)
+    assert matrix.dtype == np.float32
+    np.testing.assert_array_equal(matrix, observation.features)
+
+
+# ------------------------------------------------------------------------ /chosen_viewpoint
+
+
+def test_choice_is_one_token_with_surrounding_blanks_removed() -> None:
+    assert parse_choice("abc123") == "abc123"
+    assert parse_choice("  STOP\n") == STOP_NAME
+
+
+@pytest.mark.parametrize(
+    ("text", "problem"),
+    [
+        ("", "empty"),
+        (" \t\n", "empty"),
+        ("two words", "expected one viewpoint id or 'STOP', got 'two words'"),
+        ("a\x00b", "expected one viewpoint id"),
+        ("x" * (messages.MAX_VIEWPOINT_ID_LENGTH + 1), "longer than any viewpoint id"),
+        (42, "expected a string, got int"),
+    ],
+)
+def test_malformed_choices_are_refused(text: object, problem: str) -> None:
+    with pytest.raises(MessageError) as raised:
+        parse_choice(text)
+    assert str(raised.value).startswith(f"topic {TOPIC_CHOSEN_VIEWPOINT}, field 'data': ")
+    assert problem in str(raised.value)
+
+
+# -------------------------------------------------------------------------- /episode_result
+
+
+TRAJECTORY = [("a0", 0.0, 0.0), ("a1", 0.0, 0.0), ("a2", 0.0, 0.0)]
+
+
+def test_episode_result_round_trips_and_omits_metrics_without_a_reference() -> None:
+    text = episode_result_json("7_2", CORRIDOR, TRAJECTORY, messages.STATUS_STOPPED, {"success": True, "spl": 0.5})
+    result = parse_episode_result(text)
+    assert result == {
+        "instr_id": "7_2", "scan": CORRIDOR, "trajectory": [list(step) for step in TRAJECTORY],
+        "status": "stopped", "metrics": {"success": 1.0, "spl": 0.5},
+    }
+    free = parse_episode_result(episode_result_json("free_1", CORRIDOR, TRAJECTORY[:1], messages.STATUS_TIMEOUT))
+    assert "metrics" not in free
+
+
+@pytest.mark.parametrize(
+    ("change", "problem"),
+    [
+        ({"status": "crashed"}, "field 'status': expected one of"),
+        ({"trajectory": []}, "field 'trajectory': expected a non-empty list"),
+        ({"trajectory": [["a0", 0.0]]}, "field 'trajectory': entry 0 is not [viewpoint, heading, elevation]"),
+        ({"trajectory": [["a0", "north", 0.0]]}, "entry 0 is not [viewpoint, heading, elevation]"),
+        ({"metrics": {"spl": "high"}}, "field 'metrics.spl': expected a finite number"),
+        ({"metrics": {"spl": True}}, "field 'metrics.spl'"),
+        ({"scan": ""}, "field 'scan': expected a non-empty string"),
+    ],
+)
+def test_bad_episode_results_are_refused(change: dict, problem: str) -> None:
+    result = {"instr_id": "7_2", "scan": CORRIDOR, "trajectory": [["a0", 0.0, 0.0]], "status": "stopped"}
+    result.update(change)
+    with pytest.raises(MessageError) as raised:
+        parse_episode_result(json.dumps(result))
+    assert str(raised.value).startswith(f"topic {TOPIC_EPISODE_RESULT}, field ")
+    assert problem in str(raised.value)
+
+
+def test_episode_result_json_refuses_non_finite_metrics_and_bad_text() -> None:
+    with pytest.raises(MessageError, match=r"field 'metrics.nav_error': expected a finite number, got nan"):
+        episode_result_json("7_2", CORRIDOR, TRAJECTORY, messages.STATUS_STOPPED, {"nav_error": math.nan})
+    with pytest.raises(MessageError, match="field 'data': invalid JSON at character 0"):
+        parse_episode_result("not json")
+    with pytest.raises(MessageError, match="field 'instr_id': missing"):
+        parse_episode_result(json.dumps({"scan": CORRIDOR}))
+
+
+# ------------------------------------------------------------------------ /sim_status, QoS
+
+
+def test_status_line_starts_with_its_event() -> None:
+    line = status_line(messages.EVENT_REJECTED, KEY, "viewpoint 'x' is not navigable")
+    assert line == "rejected 7_2/3: viewpoint 'x' is not navigable"
+    with pytest.raises(ValueError, match="unknown status event"):
+        status_line("exploded", KEY, "no")
+
+
+def test_qos_table_matches_the_topic_design() -> None:
+    expected = {
+        "/instruction": ("reliable", "transient_local", 1),
+        "/navigable": ("reliable", "volatile", 10),
+        "/observation": ("reliable", "volatile", 10),
+        "/chosen_viewpoint": ("reliable", "volatile", 10),
+        "/progress": ("reliable", "volatile", 10),
+        "/text_attention": ("reliable", "volatile", 10),
+        "/episode_result": ("reliable", "transient_local", 100),
+        "/sim_status": ("reliable", "volatile", 10),
+    }
+    assert {t: (q.reliability, q.durability, q.depth) for t, q in messages.TOPIC_QOS.items()} == expected
+
+
+# ------------------------------------------------------------ /progress, /text_attention
+
+
+def test_text_attention_is_one_weight_per_token_under_the_step_key() -> None:
+    weights = np.array([0.1, 0.6, 0.3], dtype=np.float32)
+    fields = messages.text_attention_fields(KEY, weights)
+    assert fields.key == KEY and fields.dims == (ArrayDimension(KEY, 3, 3),)
+    key, back = messages.check_text_attention(fields.dims, fields.data)
+    assert key == KEY
+    np.testing.assert_array_equal(back, weights)
+
+
+@pytest.mark.parametrize(
+    ("weights", "problem"),
+    [
+        ([], "empty: expected one weight per instruction token"),
+        ([0.5, math.nan, 0.5], "entry 1 is not a finite non-negative weight: nan"),
+        ([1.5, -0.5], "entry 1 is not a finite non-negative weight: -0.5"),
+        ([0.5, 0.4], "weights sum to 0.900000, expected 1"),
+    ],
+)
+def test_bad_text_attention_is_refused(weights: list[float], problem: str) -> None:
+    with pytest.raises(MessageError) as raised:
+        messages.text_attention_fields(KEY, weights)
+    assert str(raised.value).startswith("topic /text_attention, key '7_2/3', field 'data': ")
+    assert problem in str(raised.value)
+    with pytest.raises(MessageError, match=r"field 'layout.dim\[0\]': size/stride 3/3 but 2 values"):
+        messages.check_text_attention([ArrayDimension(KEY, 3, 3)], [0.5, 0.5])
+
+
+@pytest.mark.parametrize(("value", "ok"), [(0.25, True), (-1.0, True), (1.0, True), (1.5, False),
+                                           (math.nan, False), (math.inf, False), (True, False), ("0.5", False)])
+def test_progress_is_a_finite_value_in_minus_one_to_one(value: object, ok: bool) -> None:
+    if ok:
+        assert messages.check_progress(value) == value
+    else:
+        with pytest.raises(MessageError, match="topic /progress, field 'data': expected"):
+            messages.check_progress(value)
+
+
+# ---------------------------------------------------------------------- msg_docs pages
+
+TOPIC_TYPES = {
+    "/instruction": ("std_msgs/msg/String", {"data"}),
+    "/navigable": ("sensor_msgs/msg/JointState", {"header", "name", "position", "velocity", "effort"}),
+    "/observation": ("std_msgs/msg/Float32MultiArray", {"layout", "data"}),
+    "/chosen_viewpoint": ("std_msgs/msg/String", {"data"}),
+    "/progress": ("std_msgs/msg/Float32", {"data"}),
+    "/text_attention": ("std_msgs/msg/Float32MultiArray", {"layout", "data"}),
+    "/episode_result": ("std_msgs/msg/String", {"data"}),
+    "/sim_status": ("std_msgs/msg/String", {"data"}),
+}
+
+
+def _yaml_samples(page: str) -> list[dict]:
+    import yaml
+
+    blocks = page.split("```yaml\n")[1:]
+    return [doc for block in blocks for doc in yaml.safe_load_all(block.split("```")[0]) if doc is not None]
+
+
+@pytest.mark.parametrize("topic", sorted(messages.TOPIC_QOS))
+def test_every_topic_has_a_page_with_type_qos_conventions_and_an_echo_sample(repo_root, topic: str) -> None:
+    page = (repo_root / "msg_docs" / f"{topic.strip('/')}.md").read_text(encoding="utf-8")
+    type_name, fields = TOPIC_TYPES[topic]
+    qos = messages.TOPIC_QOS[topic]
+    assert page.startswith(f"# `{topic}`")
+    assert f"`{type_name}`" in page
+    assert f"keep last {qos.depth}" in page and qos.durability.replace("_", "-") in page
+    assert "](conventions.md)" in page
+    samples = _yaml_samples(page)
+    assert samples, "no ros2 topic echo sample"
+    for sample in samples:
+        assert set(sample) == fields
+    if topic == TOPIC_EPISODE_RESULT:
+        for sample in samples:
+            parse_episode_result(sample["data"])
+    if topic == TOPIC_NAVIGABLE:
+        sample = samples[0]
+        check_navigable(sample["header"]["frame_id"], sample["name"], sample["position"], sample["velocity"],
+                        sample["effort"])

@@ -1,0 +1,474 @@
+"""The sim node as a process over real DDS, driven by a scripted rclpy client.
+
+The sim runs as a child process (``python -m selfmon_ros.sim_node`` with
+``config/sim.yaml`` and overrides) on a tiny generated dataset; the client lives in this
+process on its own rclpy context and plays the agent: an oracle that answers every step
+with the next hop of the shortest path, a silent agent, one that sends bad choices, and a
+human who publishes an instruction. What the sim publishes is checked against graph_sim
+run in-process on the same data.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32MultiArray, String
+
+from graph_sim import formats, metrics
+from graph_sim.baselines import oracle_path
+from graph_sim.dataset import DatasetPaths
+from graph_sim.env import BatchEnv
+from graph_sim.panorama import navigable
+from graph_sim.synthetic.generate import SyntheticConfig, generate
+from selfmon_ros import messages
+from selfmon_ros.messages import STOP_NAME, NavigableFields
+from selfmon_ros.ros_messages import features_from_msg, navigable_from_msg, qos_profile
+
+TINY_CONFIG = SyntheticConfig(scale=0.05, dim=16, train_paths_per_house=4, val_seen_paths_per_house=2,
+                              eval_paths_per_house=3)
+SPLIT = "val_unseen"
+START_TIMEOUT_S = 30.0  # process start + discovery on a loaded 2-core machine
+RUN_TIMEOUT_S = 40.0
+SPIN_PERIOD_S = 0.02
+EXIT_TIMEOUT_S = 10.0
+EXIT_GRACE_S = 2.0  # after the sim exits, how long its last messages may take to arrive
+LONG_STEP_TIMEOUT_S = 20.0  # a step that must not time out while the test works
+SHORT_STEP_TIMEOUT_S = 1.0
+TIMEOUT_SLACK_S = 1.5  # tick period, scheduling and delivery on a loaded machine
+HUMAN_INSTRUCTION = "walk into the kitchen"
+
+
+# ----------------------------------------------------------------------------- fixtures
+
+
+@dataclass
+class TinyDataset:
+    root: Path
+    world: object
+    episodes: dict[str, formats.InstructionEpisode]
+    store: formats.FeatureStore
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TinyDataset]:
+    root = tmp_path_factory.mktemp("sim_dataset")
+    generate(root, TINY_CONFIG, progress=False)
+    paths = DatasetPaths(root / "connectivity", (root / f"R2R_{SPLIT}.json",), root / "features.tsv")
+    items = formats.expand_instructions(paths.load_episodes())
+    store = paths.open_features()
+    yield TinyDataset(root, paths.load_world(items), {e.instr_id: e for e in items}, store)
+    store.close()
+
+
+@pytest.fixture
+def sim_env(ros_env: dict[str, str], tmp_path: Path) -> dict[str, str]:
+    return dict(ros_env, SELFMON_CACHE_DIR=str(tmp_path / "graph_cache"))
+
+
+@dataclass
+class SimProcess:
+    process: subprocess.Popen[bytes]
+    stderr_path: Path
+
+    def stderr(self) -> str:
+        return self.stderr_path.read_text(errors="replace")
+
+    def interrupt(self) -> int:
+        """SIGINT (Ctrl-C) and the exit code."""
+        self.process.send_signal(signal.SIGINT)
+        return self.process.wait(timeout=EXIT_TIMEOUT_S)
+
+
+@contextmanager
+def running_sim(repo_root: Path, environment: dict[str, str], log_dir: Path, dataset: Path,
+                **parameters: object) -> Iterator[SimProcess]:
+    """The sim node as a child process; whatever happens, it is gone afterwards."""
+    command = [sys.executable, "-m", "selfmon_ros.sim_node", "--ros-args",
+               "--params-file", str(repo_root / "config" / "sim.yaml"), "-p", f"dataset_dir:={dataset}"]
+    for name, value in parameters.items():
+        text = json.dumps(value) if isinstance(value, (list, bool)) else str(value)
+        command += ["-p", f"{name}:={text}"]
+    stderr_path = log_dir / "sim.stderr"
+    with (log_dir / "sim.stdout").open("wb") as stdout, stderr_path.open("wb") as stderr:
+        process = subprocess.Popen(command, cwd=repo_root, env=environment, stdout=stdout, stderr=stderr)
+        try:
+            yield SimProcess(process, stderr_path)
+        finally:
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+                try:
+                    process.wait(timeout=EXIT_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait(timeout=EXIT_TIMEOUT_S)
+
+
+@dataclass
+class Step:
+    navigable: NavigableFields
+    features: np.ndarray
+    received_at: float
+
+
+@dataclass
+class Client:
+    """The agent side: every sim topic recorded, choices and instructions sent on demand."""
+
+    context: rclpy.Context
+    node: rclpy.node.Node
+    executor: SingleThreadedExecutor
+    chosen: rclpy.publisher.Publisher
+    instruction: rclpy.publisher.Publisher
+    navigable: dict[str, NavigableFields] = field(default_factory=dict)
+    features: dict[str, np.ndarray] = field(default_factory=dict)
+    arrival: dict[str, float] = field(default_factory=dict)
+    results: list[dict] = field(default_factory=list)
+    result_times: list[float] = field(default_factory=list)
+    statuses: list[str] = field(default_factory=list)
+    instructions: list[str] = field(default_factory=list)
+    sim: SimProcess | None = None  # fail fast, with its stderr, if it dies
+
+    def spin_until(self, condition: Callable[[], bool], timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        exited = False
+        while not condition():
+            now = time.monotonic()
+            if self.sim is not None and not exited and self.sim.process.poll() is not None:
+                exited, deadline = True, min(deadline, now + EXIT_GRACE_S)  # what it sent may still arrive
+            if now > deadline:
+                cause = (f"the sim exited with {self.sim.process.returncode}:\n{self.sim.stderr()}" if exited
+                         else f"after {timeout_s} s; status lines: {self.statuses}")
+                raise AssertionError(f"no {what}: {cause}")
+            self.executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+
+    def step(self, key: str, since: float = 0.0) -> Step | None:
+        """Both halves of ``key``, if both arrived after ``since`` (a restarted episode reuses keys)."""
+        if key in self.navigable and key in self.features:
+            received_at = max(self.arrival[key + "#n"], self.arrival[key + "#f"])
+            if min(self.arrival[key + "#n"], self.arrival[key + "#f"]) > since:
+                return Step(self.navigable[key], self.features[key], received_at)
+        return None
+
+    def wait_step(self, key: str, since: float = 0.0, timeout_s: float = START_TIMEOUT_S) -> Step:
+        self.spin_until(lambda: self.step(key, since) is not None, timeout_s, f"both halves of step {key}")
+        step = self.step(key, since)
+        assert step is not None
+        return step
+
+    def choose(self, text: str) -> None:
+        self.chosen.publish(String(data=text))
+
+    def wait_status(self, prefix: str, timeout_s: float = RUN_TIMEOUT_S) -> str:
+        def found() -> str | None:
+            return next((s for s in self.statuses if s.startswith(prefix)), None)
+        self.spin_until(lambda: found() is not None, timeout_s, f"a /sim_status line starting {prefix!r}")
+        line = found()
+        assert line is not None
+        self.statuses.remove(line)
+        return line
+
+
+@contextmanager
+def agent_client(sim: SimProcess) -> Iterator[Client]:
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("sim_test_client", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    client = Client(
+        context, node, executor,
+        chosen=node.create_publisher(String, messages.TOPIC_CHOSEN_VIEWPOINT, qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT)),
+        # rclpy's default QoS (reliable, volatile, depth 10) is what a plain `ros2 topic pub` offers.
+        instruction=node.create_publisher(String, messages.TOPIC_INSTRUCTION, 10),
+        sim=sim,
+    )
+
+    def on_navigable(message: JointState) -> None:
+        fields = navigable_from_msg(message)
+        client.navigable[fields.key] = fields
+        client.arrival[fields.key + "#n"] = time.monotonic()
+
+    def on_observation(message: Float32MultiArray) -> None:
+        key, matrix = features_from_msg(message)
+        client.features[key] = matrix
+        client.arrival[key + "#f"] = time.monotonic()
+
+    def on_result(message: String) -> None:
+        client.results.append(messages.parse_episode_result(message.data))
+        client.result_times.append(time.monotonic())
+
+    node.create_subscription(JointState, messages.TOPIC_NAVIGABLE, on_navigable, qos_profile(messages.TOPIC_NAVIGABLE))
+    node.create_subscription(Float32MultiArray, messages.TOPIC_OBSERVATION, on_observation,
+                             qos_profile(messages.TOPIC_OBSERVATION))
+    node.create_subscription(String, messages.TOPIC_EPISODE_RESULT, on_result, qos_profile(messages.TOPIC_EPISODE_RESULT))
+    node.create_subscription(String, messages.TOPIC_SIM_STATUS, lambda m: client.statuses.append(m.data),
+                             qos_profile(messages.TOPIC_SIM_STATUS))
+    node.create_subscription(String, messages.TOPIC_INSTRUCTION, lambda m: client.instructions.append(m.data),
+                             qos_profile(messages.TOPIC_INSTRUCTION))
+    try:
+        yield client
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def oracle_reply(tiny: TinyDataset, key: str, here: str) -> str:
+    """Next hop of the shortest path from ``here`` to the episode's goal, or STOP there."""
+    instr_id, _ = messages.parse_key(key, "test", "key")
+    goal = tiny.episodes[instr_id].path[-1]
+    return STOP_NAME if here == goal else tiny.world[tiny.episodes[instr_id].scan].next_step(here, goal)
+
+
+def play_oracle(client: Client, tiny: TinyDataset, instr_id: str, start: str, first_step: int = 0,
+                since: float = 0.0) -> list[str]:
+    """Answer every step of one episode from ``first_step`` on with the oracle until it stops; the keys seen.
+
+    Only observations received after ``since`` count.
+    """
+    here, step, keys = start, first_step, []
+    while True:
+        key = messages.make_key(instr_id, step)
+        observed = client.wait_step(key, since)
+        keys.append(key)
+        reply = oracle_reply(tiny, key, here)
+        assert reply in observed.navigable.names, (key, reply, observed.navigable.names)
+        client.choose(reply)
+        if reply == STOP_NAME:
+            return keys
+        here, step = reply, step + 1
+
+
+def assert_clean_exit(sim: SimProcess, returncode: int) -> None:
+    stderr = sim.stderr()
+    assert returncode == 0, stderr
+    assert "Traceback" not in stderr, stderr
+
+
+# -------------------------------------------------------------------------------- tests
+
+
+def test_oracle_agent_succeeds_everywhere_and_results_match_graph_sim(
+    tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
+) -> None:
+    expected_ids = list(tiny.episodes)
+    with running_sim(repo_root, sim_env, tmp_path, tiny.root, exit_when_done=True,
+                     step_timeout=LONG_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+        for instr_id in expected_ids:
+            play_oracle(client, tiny, instr_id, tiny.episodes[instr_id].path[0])
+        client.spin_until(lambda: len(client.results) == len(expected_ids), RUN_TIMEOUT_S, "every result")
+        returncode = sim.process.wait(timeout=EXIT_TIMEOUT_S)  # exit_when_done
+    assert_clean_exit(sim, returncode)
+    assert f"all {len(expected_ids)} episodes done" in sim.stderr()
+    assert [r["instr_id"] for r in client.results] == expected_ids
+    assert client.instructions[-1] == tiny.episodes[expected_ids[-1]].instruction  # transient-local, latest
+
+    env = BatchEnv(tiny.world, tiny.store.get, max_steps=20)
+    for result in client.results:
+        episode = tiny.episodes[result["instr_id"]]
+        assert result["status"] == messages.STATUS_STOPPED
+        assert result["scan"] == episode.scan
+        assert [tuple(step) for step in result["trajectory"]] == oracle_path(tiny.world, episode)
+        viewpoints = [step[0] for step in result["trajectory"]]
+        expected = metrics.episode_metrics(viewpoints, episode.path, tiny.world.distance_fn(episode.scan))
+        assert result["metrics"] == expected.as_dict()
+        assert result["metrics"]["success"] == 1.0
+        # Every step's two halves are exactly graph_sim's observation at that pose.
+        observation = env.reset([episode])[0]
+        for step, viewpoint in enumerate(viewpoints):
+            key = messages.make_key(episode.instr_id, step)
+            assert client.navigable[key].viewpoints == tuple(c.viewpoint for c in observation.candidates)
+            np.testing.assert_array_equal(client.navigable[key].headings[1:],
+                                          [c.rel_heading for c in observation.candidates])
+            np.testing.assert_array_equal(client.features[key], observation.features)
+            if step + 1 < len(viewpoints):
+                observation = env.move_to(0, viewpoints[step + 1])
+
+
+def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
+    tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
+) -> None:
+    instr_id = next(iter(tiny.episodes))
+    episode = tiny.episodes[instr_id]
+    scan = tiny.world[episode.scan]
+    start, goal = episode.path[0], episode.path[-1]
+    with running_sim(repo_root, sim_env, tmp_path, tiny.root, episodes=[instr_id],
+                     step_timeout=LONG_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+        first = client.wait_step(f"{instr_id}/0")
+        far = next(v for v in scan.viewpoints if v != start and v not in first.navigable.names)
+        rejections = {
+            far: "is not navigable from",
+            "no_such_viewpoint": "is unknown: not a viewpoint of scan",
+            "two words": "field 'data': expected one viewpoint id",
+            "   ": "field 'data': empty",
+        }
+        for choice, reason in rejections.items():
+            client.choose(choice)
+            line = client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/0:")
+            assert reason in line, line
+            assert sim.process.poll() is None, sim.stderr()
+
+        hop = scan.next_step(start, goal)
+        client.choose(f" {hop}\n")  # surrounding blanks are tolerated
+        second = client.wait_step(f"{instr_id}/1")
+        client.choose(hop)  # offered at step 0, but that is where the agent now stands
+        assert "is where the agent stands" in client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/1:")
+        stale = next((v for v in first.navigable.viewpoints if v not in second.navigable.names and v != hop), None)
+        if stale is not None:
+            client.choose(stale)
+            assert "is stale: it was navigable at step 0" in client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/1:")
+
+        keys = play_oracle(client, tiny, instr_id, hop, first_step=1)
+        client.spin_until(lambda: len(client.results) == 1, RUN_TIMEOUT_S, "the result")
+        client.choose(hop)  # nothing awaits a choice any more
+        assert "is stale: no step awaits a choice" in client.wait_status(f"{messages.EVENT_REJECTED} idle:")
+        assert sim.process.poll() is None, sim.stderr()
+        returncode = sim.interrupt()
+    assert_clean_exit(sim, returncode)
+    assert client.results[0]["status"] == messages.STATUS_STOPPED
+    assert client.results[0]["metrics"]["success"] == 1.0
+    assert len(client.results[0]["trajectory"]) == len(keys) + 1  # start, the first hop, one move per later step
+
+
+def test_silent_agent_times_out_within_step_timeout_and_the_next_episode_starts(
+    tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
+) -> None:
+    silent_id, next_id = list(tiny.episodes)[:2]
+    with running_sim(repo_root, sim_env, tmp_path, tiny.root, episodes=[silent_id, next_id],
+                     step_timeout=SHORT_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+        step = client.wait_step(f"{silent_id}/0")
+        client.spin_until(lambda: bool(client.results), SHORT_STEP_TIMEOUT_S + TIMEOUT_SLACK_S, "the timeout result")
+        waited = client.result_times[0] - step.received_at
+        assert client.wait_status(f"{messages.EVENT_TIMEOUT} {silent_id}/0:")
+        client.wait_step(f"{next_id}/0")
+        returncode = sim.interrupt()  # Ctrl-C while a step awaits the agent
+    assert_clean_exit(sim, returncode)
+    result = client.results[0]
+    assert result["status"] == messages.STATUS_TIMEOUT
+    assert SHORT_STEP_TIMEOUT_S - TIMEOUT_SLACK_S < waited < SHORT_STEP_TIMEOUT_S + TIMEOUT_SLACK_S
+    assert result["trajectory"] == [[tiny.episodes[silent_id].path[0], tiny.episodes[silent_id].heading, 0.0]]
+    assert result["metrics"]["success"] == 0.0 and result["metrics"]["spl"] == 0.0  # recorded as failed
+    assert len(client.results) == 1  # the interrupted second episode has no result
+
+
+def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
+    tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
+) -> None:
+    instr_id = next(iter(tiny.episodes))
+    episode = tiny.episodes[instr_id]
+    scan = tiny.world[episode.scan]
+    hop = scan.next_step(episode.path[0], episode.path[-1])
+    with running_sim(repo_root, sim_env, tmp_path, tiny.root, episodes=[instr_id],
+                     step_timeout=LONG_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+        client.wait_step(f"{instr_id}/0")
+        client.choose(hop)
+        client.wait_step(f"{instr_id}/1")
+        assert not any(key.startswith("free_") for key in client.navigable)  # its own instruction is no human's
+
+        client.instruction.publish(String(data=HUMAN_INSTRUCTION))
+        assert "restarts after the free episode" in client.wait_status(f"{messages.EVENT_INTERRUPTED} {instr_id}:")
+        free = client.wait_step("free_1/0")
+        assert client.instructions[-1] == HUMAN_INSTRUCTION  # relayed to a transient-local reader
+        heading = next(c.heading for c in navigable(scan, episode.path[0], episode.heading) if c.viewpoint == hop)
+        assert free.navigable.viewpoints == tuple(c.viewpoint for c in navigable(scan, hop, heading))
+        stopped_free_at = time.monotonic()
+        client.choose(STOP_NAME)
+        client.spin_until(lambda: bool(client.results), RUN_TIMEOUT_S, "the free episode's result")
+
+        # The interrupted episode again, from its start and with the same keys.
+        play_oracle(client, tiny, instr_id, episode.path[0], since=stopped_free_at)
+        client.spin_until(lambda: len(client.results) == 2, RUN_TIMEOUT_S, "the restarted episode's result")
+        assert client.wait_status(f"{messages.EVENT_SUMMARY} all: 1 episodes")
+        returncode = sim.interrupt()
+    assert_clean_exit(sim, returncode)
+    free_result, dataset_result = client.results
+    assert free_result == {"instr_id": "free_1", "scan": episode.scan, "trajectory": [[hop, heading, 0.0]],
+                           "status": messages.STATUS_STOPPED}  # no reference path: no metrics
+    assert dataset_result["instr_id"] == instr_id and dataset_result["metrics"]["success"] == 1.0
+    assert dataset_result["trajectory"][0][0] == episode.path[0]
+
+
+@pytest.mark.parametrize(
+    ("parameters", "expected"),
+    [
+        ({"feature_dim": TINY_CONFIG.dim + 1}, ["features.tsv", "feature_dim", f"D = {TINY_CONFIG.dim}"]),
+        ({"episodes": ["no_such_episode_0"]}, ["parameter 'episodes'", "no_such_episode_0", "R2R_val_unseen.json"]),
+        ({"step_timeout": 0.0}, ["parameter 'step_timeout' must be > 0"]),
+    ],
+    ids=["feature_dim", "unknown_episode", "bad_timeout"],
+)
+def test_configuration_errors_exit_with_a_clear_message(
+    tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path,
+    parameters: dict[str, object], expected: list[str],
+) -> None:
+    with running_sim(repo_root, sim_env, tmp_path, tiny.root, **parameters) as sim:
+        returncode = sim.process.wait(timeout=START_TIMEOUT_S)
+    stderr = sim.stderr()
+    assert returncode == 2, stderr
+    assert "Traceback" not in stderr, stderr
+    for text in expected:
+        assert text in stderr, stderr
+
+
+# ------------------------------------------------------------- message objects (no DDS)
+
+
+def test_messages_carry_the_fields_exactly(tiny: TinyDataset) -> None:
+    from builtin_interfaces.msg import Time
+
+    from selfmon_ros.ros_messages import array_msg, navigable_msg
+
+    episode = next(iter(tiny.episodes.values()))
+    observation = BatchEnv(tiny.world, tiny.store.get).reset([episode])[0]
+    key = messages.make_key(episode.instr_id, observation.step)
+    fields = messages.navigable_fields(key, observation.candidates)
+    joint_state = navigable_msg(fields, Time(sec=5, nanosec=7))
+    assert joint_state.header.frame_id == key and joint_state.header.stamp.sec == 5
+    back = navigable_from_msg(joint_state)
+    assert back.names == fields.names
+    np.testing.assert_array_equal(back.headings, fields.headings)
+    np.testing.assert_array_equal(back.distances, fields.distances)
+
+    multi_array = array_msg(messages.flatten_features(key, observation.features))
+    assert [(d.label, d.size, d.stride) for d in multi_array.layout.dim] == [
+        (key, observation.action_count, observation.features.size), ("feature", observation.features.shape[1],
+                                                                      observation.features.shape[1])]
+    back_key, matrix = features_from_msg(multi_array)
+    assert back_key == key
+    np.testing.assert_array_equal(matrix, observation.features)
+
+    joint_state.velocity = joint_state.velocity[:-1]
+    with pytest.raises(messages.MessageError, match="topic /navigable, key .*, field 'velocity': has"):
+        navigable_from_msg(joint_state)
+
+
+def test_echo_text_is_ros2_topic_echo_yaml() -> None:
+    from builtin_interfaces.msg import Time
+    from std_msgs.msg import MultiArrayDimension
+
+    from selfmon_ros.ros_messages import ECHO_TRUNCATE_LENGTH, message_to_yaml, navigable_msg
+
+    fields = messages.check_navigable("7_2/3", [STOP_NAME, "vp1"], [0.0, 0.5], [0.0, 0.0], [0.0, 2.0])
+    assert message_to_yaml(navigable_msg(fields, Time(sec=5, nanosec=7))) == (
+        "header:\n  stamp:\n    sec: 5\n    nanosec: 7\n  frame_id: 7_2/3\n"
+        "name:\n- STOP\n- vp1\nposition:\n- 0.0\n- 0.5\nvelocity:\n- 0.0\n- 0.0\neffort:\n- 0.0\n- 2.0\n---\n"
+    )
+    long = Float32MultiArray(data=[0.25] * (ECHO_TRUNCATE_LENGTH + 2))
+    long.layout.dim = [MultiArrayDimension(label="k/0", size=1, stride=1)]
+    lines = message_to_yaml(long).splitlines()
+    assert lines[:5] == ["layout:", "  dim:", "  - label: k/0", "    size: 1", "    stride: 1"]
+    assert lines.count("- 0.25") == ECHO_TRUNCATE_LENGTH and lines[-2:] == ["- '...'", "---"]
+    assert message_to_yaml(String(data="x" * 200), truncate_length=None) == f"data: {'x' * 200}\n---\n"
