@@ -33,6 +33,8 @@ CONSOLE_SCRIPTS = [
     "graph_sim = graph_sim.cli:main",
     "loopback_env = selfmon_ros.ros_env:main",
     "sim = selfmon_ros.sim_node:main",
+    "agent = selfmon_ros.agent_node:main",
+    "evaluate = selfmon_ros.evaluate:main",
     # ROS 2 node executables (sim, agent, evaluate) are registered here as they land.
 ]
 
@@ -54,6 +56,8 @@ setup(
         (f"share/{PACKAGE_NAME}/config", _files_in("config")),
         (f"share/{PACKAGE_NAME}/msg_docs", _files_in("msg_docs", "*.md")),
     ],
-    zip_safe=True,
+    # The shipped compact checkpoint (selfmon_ros/data/), so the agent navigates right after install.
+    package_data={PACKAGE_NAME: ["data/*.pt"]},
+    zip_safe=False,
     entry_points={"console_scripts": CONSOLE_SCRIPTS},
 )

@@ -4,6 +4,7 @@
                                       [--dataset DIR] --out DIR [--resume] [--device cuda]
     torchrun --nproc_per_node 2 -m selfmon_ros.agent train ...        (data-parallel)
     python -m selfmon_ros.agent eval CHECKPOINT [--dataset DIR] [--split NAME ...] --out DIR
+    python -m selfmon_ros.agent export CHECKPOINT OUT.pt             (inference-only copy)
 
 ``train`` writes ``last.pt``, ``best.pt``, ``log.csv`` and ``log.jsonl`` into ``--out``;
 ``--resume`` continues from ``OUT/last.pt`` with the checkpoint's config (``--set`` may
@@ -23,7 +24,7 @@ from pathlib import Path
 
 from graph_sim import formats, metrics
 from graph_sim.dataset import add_dataset_arguments, dataset_from_args, default_dataset_dir
-from selfmon_ros.agent.checkpoint import CheckpointError, atomic_file, load_agent, read_checkpoint
+from selfmon_ros.agent.checkpoint import CheckpointError, atomic_file, load_agent, read_checkpoint, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig, parse_overrides
 from selfmon_ros.agent.train import (
     EVAL_BATCH_SIZE,
@@ -98,6 +99,15 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    """Keep what inference needs (config, vocabulary, weights, best metrics), drop the optimizer."""
+    model, checkpoint = load_agent(args.checkpoint)
+    save_checkpoint(args.out, checkpoint.config, checkpoint.vocab, model, checkpoint.iteration, best=checkpoint.best)
+    print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB) from {args.checkpoint} "
+          f"(iteration {checkpoint.iteration})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m selfmon_ros.agent", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -119,6 +129,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--device", default="cpu", help="cpu or cuda")
     ev.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE, help="instructions decoded together")
     ev.set_defaults(func=_eval)
+
+    ex = sub.add_parser("export", help="an inference-only copy of a checkpoint (no optimizer state)")
+    ex.add_argument("checkpoint", type=Path)
+    ex.add_argument("out", type=Path)
+    ex.set_defaults(func=_export)
     return parser
 
 

@@ -71,10 +71,16 @@ EVALUATED = (
 )
 
 
-def _train_command(row: TrainedRow, dataset: Path, out: Path, iterations: int, eval_every: int, seed: int) -> list[str]:
+def _train_command(row: TrainedRow, dataset: Path, out: Path, iterations: int, eval_every: int,
+                   seed: int) -> list[str]:
     sets = [*row.overrides, f"iterations={iterations}", f"eval_every={eval_every}", f"seed={seed}"]
     return [sys.executable, "-m", "selfmon_ros.agent", "train", "--preset", "compact", "--dataset", str(dataset),
             "--out", str(out), "--quiet", *[a for s in sets for a in ("--set", s)]]
+
+
+def run_name(run: str, seed: int) -> str:
+    """Seed 0 keeps the plain name, so a one-seed report and its runs stay where they were."""
+    return run if seed == 0 else f"{run}_s{seed}"
 
 
 def _finished(run_dir: Path, iterations: int) -> bool:
@@ -86,43 +92,46 @@ def _finished(run_dir: Path, iterations: int) -> bool:
 
 
 def train_rows(rows: Sequence[TrainedRow], dataset: Path, runs: Path, iterations: int, eval_every: int,
-               seed: int, jobs: int) -> dict[str, float]:
-    """Run the trainings ``jobs`` at a time (1 torch thread each); returns wall seconds per run."""
+               seeds: Sequence[int], jobs: int) -> dict[str, float]:
+    """Run every (seed, row) training ``jobs`` at a time (1 torch thread each); wall seconds per run."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    pending = [r for r in rows if not _finished(runs / r.run, iterations)]
-    running: list[tuple[TrainedRow, subprocess.Popen, float]] = []
+    pending = [(row, seed) for seed in seeds for row in rows if not _finished(runs / run_name(row.run, seed), iterations)]
+    running: list[tuple[str, str, subprocess.Popen, float]] = []
     seconds: dict[str, float] = {}
     while pending or running:
         while pending and len(running) < jobs:
-            row = pending.pop(0)
-            out = runs / row.run
-            if out.exists() and (out / "last.pt").exists():  # an interrupted run: resume it
+            row, seed = pending.pop(0)
+            name = run_name(row.run, seed)
+            out = runs / name
+            if (out / "last.pt").exists():  # an interrupted or shorter run: resume it
                 cmd = [sys.executable, "-m", "selfmon_ros.agent", "train", "--out", str(out), "--resume", "--quiet",
                        "--dataset", str(dataset), "--set", f"iterations={iterations}"]
             else:
                 cmd = _train_command(row, dataset, out, iterations, eval_every, seed)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            log = open(runs / f"{row.run}.train.log", "a")
-            print(f"training {row.name}: {' '.join(cmd[1:])}", flush=True)
-            running.append((row, subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT), time.time()))
+            runs.mkdir(parents=True, exist_ok=True)
+            log = open(runs / f"{name}.train.log", "a")
+            print(f"training {row.name} (seed {seed}): {' '.join(cmd[1:])}", flush=True)
+            running.append((row.name, name, subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT),
+                            time.time()))
         time.sleep(2.0)
         for item in list(running):
-            row, proc, start = item
+            label, name, proc, start = item
             if proc.poll() is not None:
                 running.remove(item)
-                seconds[row.run] = time.time() - start
+                seconds[name] = time.time() - start
                 if proc.returncode != 0:
-                    raise RuntimeError(f"training {row.name} failed (exit {proc.returncode}); see {runs / (row.run + '.train.log')}")
-                print(f"trained {row.name} in {seconds[row.run]:.0f} s", flush=True)
+                    raise RuntimeError(f"training {label} failed (exit {proc.returncode}); see {runs / (name + '.train.log')}")
+                print(f"trained {name} in {seconds[name]:.0f} s", flush=True)
     return seconds
 
 
-def evaluate_rows(dataset: Path, runs: Path, out: Path) -> dict[str, dict]:
-    """Every row on both validation splits; also keeps the full agent's per-step records."""
+def evaluate_rows(dataset: Path, runs: Path, seeds: Sequence[int]) -> dict[str, dict]:
+    """Every row on both validation splits for every seed, then the mean and spread over seeds.
+
+    Also keeps seed 0's per-step records of the full agent (greedy) for the figures.
+    """
     import torch
 
-    from selfmon_ros.agent.checkpoint import load_agent
-    from selfmon_ros.agent.inference import evaluate_result, metrics_per_episode, run_inference, write_outputs
     from selfmon_ros.agent.train import load_dataset_splits
 
     torch.set_num_threads(max(1, os.cpu_count() or 1))
@@ -135,8 +144,27 @@ def evaluate_rows(dataset: Path, runs: Path, out: Path) -> dict[str, dict]:
                                             {e.instr_id: e.path for e in items}, data.world.distance_fn,
                                             {e.instr_id: e.scan for e in items})
         results.setdefault("random", {})[split] = {"final": metrics.aggregate(list(per.values()))}
+    per_seed: dict[str, dict[str, list[dict]]] = {}
+    for seed in seeds:
+        _evaluate_seed(data, runs, seed, per_seed, results)
+    for name, splits in per_seed.items():
+        for split, rows in splits.items():
+            merged = results.setdefault(name, {}).setdefault(split, {})
+            merged["per_seed"] = rows
+            for kind in ("final", "leaderboard"):
+                keys = rows[0][kind].keys()
+                merged[kind] = {k: float(np.mean([r[kind][k] for r in rows])) for k in keys}
+                merged[f"{kind}_std"] = {k: float(np.std([r[kind][k] for r in rows])) for k in keys}
+    return results
+
+
+def _evaluate_seed(data, runs: Path, seed: int, per_seed: dict, results: dict) -> None:
+    from selfmon_ros.agent.checkpoint import load_agent
+    from selfmon_ros.agent.inference import evaluate_result, metrics_per_episode, run_inference, write_outputs
+
     models = {}
-    for name, run, mode in EVALUATED:
+    for name, base_run, mode in EVALUATED:
+        run = run_name(base_run, seed)
         if run not in models:
             models[run] = load_agent(runs / run / "best.pt")
         model, checkpoint = models[run]
@@ -147,27 +175,38 @@ def evaluate_rows(dataset: Path, runs: Path, out: Path) -> dict[str, dict]:
             row = evaluate_result(result, data.world, data.splits[split])
             row["seconds"] = time.perf_counter() - start
             row["iteration"] = checkpoint.iteration
-            results.setdefault(name, {})[split] = row
+            row["seed"] = seed
+            per_seed.setdefault(name, {}).setdefault(split, []).append(row)
             write_outputs(result, runs / "outputs" / f"{run}_{mode}_{split}")
-            if run == "selfmon" and mode == "greedy":
+            if seed == 0 and base_run == "selfmon" and mode == "greedy" and split == "val_unseen":
                 success = {k: m.success for k, m in metrics_per_episode(result, data.world, data.splits[split])["final"].items()}
-                results[name][split]["_records"] = [(e.instr_id, success[e.instr_id], e.records) for e in result.episodes]
-            print(f"evaluated {name} [{mode}] on {split}: SR {row['final']['success']:.3f} in {row['seconds']:.1f} s", flush=True)
-    return results
+                results["_records"] = [(e.instr_id, success[e.instr_id], e.records) for e in result.episodes]
+            print(f"evaluated {name} [{mode}] seed {seed} on {split}: SR {row['final']['success']:.3f} "
+                  f"in {row['seconds']:.1f} s", flush=True)
 
 
-def format_tables(results: Mapping[str, Mapping], iterations: int, seeds: int) -> str:
+def format_tables(results: Mapping[str, Mapping], iterations: int, seeds: Sequence[int]) -> str:
     names = ["random", *[n for n, _, _ in EVALUATED]]
-    lines = [f"Compact preset, {iterations} training iterations (batch 64), {seeds} seed(s); greedy unless noted.", ""]
+    spread = len(seeds) > 1
+    lines = [f"Compact preset, {iterations} training iterations (batch 64), {len(seeds)} seed(s) "
+             f"({', '.join(map(str, seeds))}); greedy decoding unless the row says otherwise; "
+             + ("mean ± standard deviation over seeds; " if spread else "")
+             + "540 instructions per split; random is one run of graph_sim's random agent.", ""]
     head = "| row | " + " | ".join(f"{s} {c}" for s in SPLITS for c in ("NE", "SR", "OSR", "SPL", "nDTW")) + " |"
     lines += [head, "|---|" + "---:|" * (len(SPLITS) * len(TABLE_COLUMNS))]
+
+    def cell(row: Mapping, std: Mapping | None, key: str, digits: int) -> str:
+        text = f"{row[key]:.{digits}f}"
+        return f"{text} ± {std[key]:.{digits}f}" if std is not None and spread else text
+
     for name in names:
         cells = []
         for split in SPLITS:
-            row = results[name][split]["final"]
-            cells += [f"{row['nav_error']:.2f}"] + [f"{row[c]:.3f}" for c in TABLE_COLUMNS[1:]]
+            entry = results[name][split]
+            row, std = entry["final"], entry.get("final_std")
+            cells += [cell(row, std, "nav_error", 2)] + [cell(row, std, c, 3) for c in TABLE_COLUMNS[1:]]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "Leaderboard-style trajectories (every traversed viewpoint; final path last):", "",
+    lines += ["", "Leaderboard-style trajectories (every traversed viewpoint logged; final path last):", "",
               "| row | split | NE | SR | OSR | SPL | TL |", "|---|---|---:|---:|---:|---:|---:|"]
     for name in ("+ progress inference", "beam w/o PM", "beam + PM"):
         for split in SPLITS:
@@ -237,20 +276,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="report directory (table.md, plots)")
     parser.add_argument("--iterations", type=int, default=1000)
     parser.add_argument("--eval-every", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (one run per row and seed)")
     parser.add_argument("--jobs", type=int, default=2, help="trainings at a time")
     args = parser.parse_args(argv)
     dataset = args.dataset or default_dataset_dir()
     args.out.mkdir(parents=True, exist_ok=True)
-    seconds = train_rows(TRAINED, dataset, args.runs, args.iterations, args.eval_every, args.seed, args.jobs)
-    results = evaluate_rows(dataset, args.runs, args.out)
-    records = results["+ progress monitor"]["val_unseen"].pop("_records")
-    results["+ progress monitor"]["val_seen"].pop("_records", None)
-    plot_figures(records, args.out)
-    table = format_tables(results, args.iterations, 1)
+    seconds = train_rows(TRAINED, dataset, args.runs, args.iterations, args.eval_every, args.seeds, args.jobs)
+    results = evaluate_rows(dataset, args.runs, args.seeds)
+    plot_figures(results.pop("_records"), args.out)
+    table = format_tables(results, args.iterations, args.seeds)
     (args.out / "table.md").write_text(table)
     (args.out / "results.json").write_text(json.dumps({"results": results, "train_seconds": seconds,
-                                                        "iterations": args.iterations, "seed": args.seed}, indent=1))
+                                                        "iterations": args.iterations, "seeds": args.seeds}, indent=1))
     print(table)
     return 0
 

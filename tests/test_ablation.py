@@ -1,0 +1,36 @@
+"""The ablation report's table and figures from given results (training is exercised elsewhere)."""
+
+from __future__ import annotations
+
+from selfmon_ros.agent.ablation import EVALUATED, SPLITS, format_tables, plot_figures, run_name
+
+METRIC_KEYS = ("nav_error", "success", "oracle_success", "spl", "ndtw", "length")
+
+
+def _row(sr: float) -> dict:
+    return {k: sr if k != "nav_error" else 10 * (1 - sr) for k in METRIC_KEYS}
+
+
+def test_table_has_every_row_with_mean_and_spread():
+    names = ["random", *[n for n, _, _ in EVALUATED]]
+    results = {n: {s: {"final": _row(0.1 * i), "final_std": _row(0.01), "leaderboard": _row(0.1 * i)}
+                   for s in SPLITS} for i, n in enumerate(names)}
+    table = format_tables(results, iterations=2000, seeds=[0, 1])
+    assert "2 seed(s) (0, 1)" in table and "2000 training iterations" in table
+    for name in names:
+        assert f"| {name} |" in table
+    assert "0.300 ± 0.010" in table  # SR of the 4th row (index 3), with its spread
+    assert table.count("| beam + PM | val_") == 2  # leaderboard-style rows per split
+    single = format_tables(results, iterations=10, seeds=[0])
+    assert "±" not in single
+
+
+def test_seed_zero_keeps_the_plain_run_name():
+    assert run_name("selfmon", 0) == "selfmon" and run_name("selfmon", 2) == "selfmon_s2"
+
+
+def test_figures_are_written(tmp_path):
+    steps = [{"progress": 0.1 * t, "text_attention": [1.0 if i == t else 0.0 for i in range(5)]} for t in range(4)]
+    plot_figures([("1_0", True, steps), ("2_0", False, steps[:2])], tmp_path)
+    assert (tmp_path / "attention.png").stat().st_size > 1000
+    assert (tmp_path / "progress.png").stat().st_size > 1000
