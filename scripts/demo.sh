@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
-# End-to-end demo of what exists so far: generate the synthetic worlds (once), print their
-# statistics, then run and score the random and oracle baselines on val_unseen.
+# The main job on the embedded default world: generate the synthetic benchmark (once), print
+# its statistics, score the random and oracle baselines on val_unseen, then run the sim and
+# agent nodes over (loopback) DDS on DEMO_EPISODES episodes with the shipped checkpoint,
+# recording every topic to a rosbag2 bag, recompute the metrics from the bag alone, and
+# echo the first episode's /progress from the bag.
 # Results go to $DEMO_OUT (default: a new temporary folder, printed at the end).
 set -euo pipefail
 
@@ -23,4 +26,10 @@ for baseline in random oracle; do
     "$PY" -m graph_sim eval --split "$SPLIT" "$OUT/$baseline.json"
 done
 
-echo "demo.sh: trajectories in $OUT"
+EPISODES="${DEMO_EPISODES:-10}"
+"$PY" -m selfmon_ros.evaluate --split "$SPLIT" --max-episodes "$EPISODES" --bag "$OUT/bag"
+"$PY" -m selfmon_ros.evaluate --from-bag "$OUT/bag"
+echo "demo.sh: /progress of the first episode, from the bag (ros2 topic echo /progress shows the same live):"
+"$PY" -m selfmon_ros.bag "$OUT/bag" --topic /progress --count 8
+
+echo "demo.sh: trajectories and the bag in $OUT"

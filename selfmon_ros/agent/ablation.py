@@ -125,7 +125,7 @@ def train_rows(rows: Sequence[TrainedRow], dataset: Path, runs: Path, iterations
     return seconds
 
 
-def evaluate_rows(dataset: Path, runs: Path, seeds: Sequence[int]) -> dict[str, dict]:
+def evaluate_rows(dataset: Path, runs: Path, seeds: Sequence[int], beam_size: int) -> dict[str, dict]:
     """Every row on both validation splits for every seed, then the mean and spread over seeds.
 
     Also keeps seed 0's per-step records of the full agent (greedy) for the figures.
@@ -146,7 +146,7 @@ def evaluate_rows(dataset: Path, runs: Path, seeds: Sequence[int]) -> dict[str, 
         results.setdefault("random", {})[split] = {"final": metrics.aggregate(list(per.values()))}
     per_seed: dict[str, dict[str, list[dict]]] = {}
     for seed in seeds:
-        _evaluate_seed(data, runs, seed, per_seed, results)
+        _evaluate_seed(data, runs, seed, beam_size, per_seed, results)
     for name, splits in per_seed.items():
         for split, rows in splits.items():
             merged = results.setdefault(name, {}).setdefault(split, {})
@@ -158,7 +158,7 @@ def evaluate_rows(dataset: Path, runs: Path, seeds: Sequence[int]) -> dict[str, 
     return results
 
 
-def _evaluate_seed(data, runs: Path, seed: int, per_seed: dict, results: dict) -> None:
+def _evaluate_seed(data, runs: Path, seed: int, beam_size: int, per_seed: dict, results: dict) -> None:
     from selfmon_ros.agent.checkpoint import load_agent
     from selfmon_ros.agent.inference import evaluate_result, metrics_per_episode, run_inference, write_outputs
 
@@ -170,8 +170,8 @@ def _evaluate_seed(data, runs: Path, seed: int, per_seed: dict, results: dict) -
         model, checkpoint = models[run]
         for split in SPLITS:
             start = time.perf_counter()
-            result = run_inference(model, checkpoint.vocab, data.world, data.feature, data.splits[split], mode,
-                                   checkpoint.config)
+            cfg = checkpoint.config.replace(beam_size=beam_size)
+            result = run_inference(model, checkpoint.vocab, data.world, data.feature, data.splits[split], mode, cfg)
             row = evaluate_result(result, data.world, data.splits[split])
             row["seconds"] = time.perf_counter() - start
             row["iteration"] = checkpoint.iteration
@@ -185,13 +185,13 @@ def _evaluate_seed(data, runs: Path, seed: int, per_seed: dict, results: dict) -
                   f"in {row['seconds']:.1f} s", flush=True)
 
 
-def format_tables(results: Mapping[str, Mapping], iterations: int, seeds: Sequence[int]) -> str:
+def format_tables(results: Mapping[str, Mapping], iterations: int, seeds: Sequence[int], beam_size: int = 15) -> str:
     names = ["random", *[n for n, _, _ in EVALUATED]]
     spread = len(seeds) > 1
     lines = [f"Compact preset, {iterations} training iterations (batch 64), {len(seeds)} seed(s) "
              f"({', '.join(map(str, seeds))}); greedy decoding unless the row says otherwise; "
              + ("mean ± standard deviation over seeds; " if spread else "")
-             + "540 instructions per split; random is one run of graph_sim's random agent.", ""]
+             + f"beam rows with {beam_size} beams; random is one run of graph_sim's random agent.", ""]
     head = "| row | " + " | ".join(f"{s} {c}" for s in SPLITS for c in ("NE", "SR", "OSR", "SPL", "nDTW")) + " |"
     lines += [head, "|---|" + "---:|" * (len(SPLITS) * len(TABLE_COLUMNS))]
 
@@ -278,13 +278,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--eval-every", type=int, default=200)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (one run per row and seed)")
     parser.add_argument("--jobs", type=int, default=2, help="trainings at a time")
+    parser.add_argument("--beam-size", type=int, default=15, help="beam width of the beam rows (the paper's 15)")
     args = parser.parse_args(argv)
     dataset = args.dataset or default_dataset_dir()
     args.out.mkdir(parents=True, exist_ok=True)
     seconds = train_rows(TRAINED, dataset, args.runs, args.iterations, args.eval_every, args.seeds, args.jobs)
-    results = evaluate_rows(dataset, args.runs, args.seeds)
+    results = evaluate_rows(dataset, args.runs, args.seeds, args.beam_size)
     plot_figures(results.pop("_records"), args.out)
-    table = format_tables(results, args.iterations, args.seeds)
+    table = format_tables(results, args.iterations, args.seeds, args.beam_size)
     (args.out / "table.md").write_text(table)
     (args.out / "results.json").write_text(json.dumps({"results": results, "train_seconds": seconds,
                                                         "iterations": args.iterations, "seeds": args.seeds}, indent=1))

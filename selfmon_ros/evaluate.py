@@ -1,0 +1,583 @@
+"""``evaluate``: the sim and the agent as ROS 2 processes, every topic recorded, the metrics table.
+
+Live (``ros2 run selfmon_ros evaluate [options]`` or ``python -m selfmon_ros.evaluate``):
+starts the ``sim`` node (``exit_when_done``) and the ``agent`` node as child processes on
+the loopback DDS environment of :mod:`selfmon_ros.ros_env` (a ``ROS_DOMAIN_ID`` of its own
+unless one is exported), subscribes to every topic of the project in-process and writes
+each message, as the serialised CDR bytes it arrived as and with its receive time, into a
+rosbag2 bag (:mod:`selfmon_ros.bag`: MCAP + ``metadata.yaml``). A progress bar counts the
+episodes; the bag is flushed after every ``/episode_result``, so a run that is killed
+leaves a bag readable up to its last finished episode. When the sim reports its last
+episode and exits, the agent is stopped and the table of graph_sim metrics (NE, SR, OSR,
+SPL, nDTW, SDTW, CLS, TL, steps) of the sim's ``/episode_result`` figures is printed.
+
+From a bag (``evaluate --from-bag BAG``): every metric is recomputed from the recording
+alone -- the trajectory of each ``/episode_result`` (what the sim accepted, start pose
+first) scored against the dataset's reference path with the same graph_sim functions the
+sim uses, an episode that timed out or broke counting as failed (see
+``msg_docs/episode_result.md``). The trajectories are used rather than a replay of
+``/chosen_viewpoint`` against ``/navigable`` because they are the sim's own record: a
+refused or stale choice never enters them, and no pairing of unkeyed choices with steps is
+needed. The dataset is the one recorded in the bag's ``metadata.yaml`` unless dataset
+options are given (needed for a bag without ``metadata.yaml``). The figures equal the live
+ones; a recorded ``metrics`` entry that disagrees with the recomputation is reported.
+
+Episodes follow the sim's selection rules: ``--instr-ids`` in that order, else the
+dataset's order, cut to ``--max-episodes``. The sim's ``max_steps`` is what the agent can
+use: the checkpoint's ``max_steps`` for greedy decoding, plus two moves per allowed
+backtrack for progress inference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+from graph_sim import dataset, formats, metrics
+from graph_sim.formats import FormatError, InstructionEpisode
+from graph_sim.world import World
+from selfmon_ros import messages
+from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagError, BagWriter, read_bag
+from selfmon_ros.messages import STATUS_ERROR, STATUS_TIMEOUT, MessageError
+from selfmon_ros.ros_env import apply_loopback_env, loopback_env
+
+PROG = "evaluate"
+MODES = ("greedy", "progress")
+FAILED_STATUSES = (STATUS_TIMEOUT, STATUS_ERROR)  # the sim records these as failures whatever the path
+TABLE_COLUMNS = metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
+DEFAULT_BAG_DIR = Path("evaluation_bags")
+CUSTOM_PREFIX = "selfmon_ros."  # metadata.yaml custom_data keys written by this module
+
+START_TIMEOUT_S = 60.0  # process start + discovery on a loaded machine
+SPIN_PERIOD_S = 0.05
+EXIT_TIMEOUT_S = 15.0
+LAST_MESSAGES_GRACE_S = 0.5  # after the last result: the agent's /progress and /text_attention of it
+RECORD_DEPTH = 1000  # the recorder's history per topic: never the bottleneck of a fast pair
+EXIT_OK, EXIT_FAILED, EXIT_CONFIG_ERROR, EXIT_INTERRUPTED = 0, 1, 2, 130
+LOG_TAIL_LINES = 20
+
+
+class EvaluationError(RuntimeError):
+    """The run could not finish (a child died, discovery timed out); the message says why."""
+
+
+# -- results and metrics (no ROS) -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Scored:
+    """The figures of one run: per-episode metrics (in episode order) and their means."""
+
+    per_episode: dict[str, dict[str, float]]
+    aggregate: dict[str, float]
+    statuses: dict[str, int]
+
+    def to_json(self, **extra: Any) -> dict[str, Any]:
+        return {**extra, "aggregate": self.aggregate, "statuses": self.statuses, "episodes": self.per_episode}
+
+
+def parse_results(texts: Sequence[str], source: str) -> list[dict[str, Any]]:
+    """Decoded ``/episode_result`` JSON texts; a malformed one is an error naming ``source``."""
+    results = []
+    for index, text in enumerate(texts):
+        try:
+            results.append(messages.parse_episode_result(text))
+        except MessageError as error:
+            raise FormatError(source, index, messages.TOPIC_EPISODE_RESULT, str(error)) from None
+    return results
+
+
+def dataset_results(results: Sequence[Mapping[str, Any]], known_ids: set[str]) -> dict[str, Mapping[str, Any]]:
+    """The result of every dataset episode, in order of first appearance; a repeated id keeps its last result.
+
+    Free episodes (started by a human, no reference path) and ids outside the dataset are left out.
+    """
+    chosen: dict[str, Mapping[str, Any]] = {}
+    for result in results:
+        if result["instr_id"] in known_ids:
+            chosen[result["instr_id"]] = result
+    return chosen
+
+
+def score_recorded(results: Mapping[str, Mapping[str, Any]]) -> Scored:
+    """The figures the sim published (the live evaluation)."""
+    missing = [i for i, r in results.items() if "metrics" not in r]
+    if missing:
+        raise ValueError(f"{messages.TOPIC_EPISODE_RESULT} without metrics for dataset episodes {missing[:5]}")
+    return _scored({i: dict(r["metrics"]) for i, r in results.items()}, results)
+
+
+def score_trajectories(results: Mapping[str, Mapping[str, Any]], episodes: Mapping[str, InstructionEpisode],
+                       world: World) -> tuple[Scored, list[str]]:
+    """The figures recomputed from the trajectories; also the ids whose recorded metrics differ."""
+    per_episode: dict[str, dict[str, float]] = {}
+    distances: dict[str, Callable[[str, str], float]] = {}
+    for instr_id, result in results.items():
+        episode = episodes[instr_id]
+        if result["scan"] != episode.scan:
+            raise FormatError(messages.TOPIC_EPISODE_RESULT, instr_id, "scan",
+                              f"{result['scan']!r}, but the dataset's episode is in scan {episode.scan!r}")
+        if episode.scan not in distances:
+            distances[episode.scan] = world.distance_fn(episode.scan)
+        scores = metrics.episode_metrics([step[0] for step in result["trajectory"]], episode.path,
+                                         distances[episode.scan])
+        if result["status"] in FAILED_STATUSES:
+            scores = dataclasses.replace(scores, success=False, spl=0.0, sdtw=0.0)
+        per_episode[instr_id] = scores.as_dict()
+    disagreeing = [i for i, r in results.items() if "metrics" in r and r["metrics"] != per_episode[i]]
+    return _scored(per_episode, results), disagreeing
+
+
+def _scored(per_episode: dict[str, dict[str, float]], results: Mapping[str, Mapping[str, Any]]) -> Scored:
+    if not per_episode:
+        raise ValueError("no dataset episode finished: nothing to score")
+    aggregate = metrics.aggregate([metrics.EpisodeMetrics(**values) for values in per_episode.values()])
+    statuses: dict[str, int] = {}
+    for result in results.values():
+        statuses[result["status"]] = statuses.get(result["status"], 0) + 1
+    return Scored(per_episode, aggregate, statuses)
+
+
+def results_in_bag(contents: BagContents) -> list[dict[str, Any]]:
+    texts = [message.decode().data for message in contents.on(messages.TOPIC_EPISODE_RESULT)]
+    return parse_results(texts, str(contents.path))
+
+
+def format_table(name: str, scored: Scored) -> str:
+    return metrics.format_table({name: scored.aggregate}, columns=TABLE_COLUMNS)
+
+
+# -- dataset ----------------------------------------------------------------------------
+
+
+@dataclass
+class Selection:
+    """The dataset files and the episodes to run, as the sim will select them."""
+
+    paths: dataset.DatasetPaths
+    selected: list[InstructionEpisode]
+
+
+def select_episodes(paths: dataset.DatasetPaths, instr_ids: Sequence[str] | None, max_episodes: int) -> Selection:
+    """The sim's rules (``sim_node._select_episodes``): listed ids in order, else all; then the first N."""
+    paths.check()
+    episodes = formats.expand_instructions(paths.load_episodes())
+    by_id = {e.instr_id: e for e in episodes}
+    files = ", ".join(str(p) for p in paths.episodes)
+    if instr_ids:
+        unknown = [i for i in instr_ids if i not in by_id]
+        if unknown:
+            raise ValueError(f"--instr-ids: not in {files}: {unknown[:10]}")
+        if len(set(instr_ids)) != len(instr_ids):
+            raise ValueError("--instr-ids: an id is listed more than once")
+        episodes = [by_id[i] for i in instr_ids]
+    if max_episodes:
+        episodes = episodes[:max_episodes]
+    if not episodes:
+        raise ValueError(f"no episodes to run: {files} holds none (or the selection is empty)")
+    return Selection(paths, episodes)
+
+
+def _dataset_given(args: argparse.Namespace) -> bool:
+    return any(getattr(args, name) is not None for name in ("dataset", "split", "connectivity", "episodes", "features"))
+
+
+def _recorded_paths(custom: Mapping[str, str]) -> dataset.DatasetPaths | None:
+    try:
+        features = custom.get(CUSTOM_PREFIX + "features") or None
+        return dataset.DatasetPaths(Path(custom[CUSTOM_PREFIX + "connectivity"]),
+                                    tuple(Path(p) for p in json.loads(custom[CUSTOM_PREFIX + "episode_files"])),
+                                    Path(features) if features else None)
+    except (KeyError, ValueError, TypeError):
+        return None
+
+
+# -- child processes ----------------------------------------------------------------------
+
+
+@dataclass
+class Child:
+    """A node running as a child process, its output in a log file."""
+
+    name: str
+    process: subprocess.Popen[bytes]
+    log_path: Path
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def log_tail(self) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-LOG_TAIL_LINES:])
+
+    def stop(self) -> int:
+        """SIGINT (what Ctrl-C sends), then SIGKILL if it does not exit in time; the exit code."""
+        if self.alive():
+            self.process.send_signal(signal.SIGINT)
+        try:
+            return self.process.wait(timeout=EXIT_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            return self.process.wait(timeout=EXIT_TIMEOUT_S)
+
+
+def _parameter(name: str, value: Any) -> list[str]:
+    text = json.dumps(value) if isinstance(value, (list, bool)) else str(value)
+    return ["-p", f"{name}:={text}"]
+
+
+def sim_command(selection: Selection, args: argparse.Namespace, max_steps: int) -> list[str]:
+    paths = selection.paths
+    command = [sys.executable, "-m", "selfmon_ros.sim_node", "--ros-args"]
+    command += _parameter("connectivity_dir", str(paths.connectivity))
+    command += _parameter("episodes_files", [str(p) for p in paths.episodes])
+    if paths.features is not None:
+        command += _parameter("features_file", str(paths.features))
+    if args.instr_ids:
+        command += _parameter("episodes", list(args.instr_ids))
+    command += _parameter("max_episodes", args.max_episodes)
+    command += _parameter("max_steps", max_steps)
+    command += _parameter("step_timeout", float(args.step_timeout))
+    command += _parameter("exit_when_done", True)
+    return command
+
+
+def agent_command(args: argparse.Namespace, checkpoint: Path) -> list[str]:
+    command = [sys.executable, "-m", "selfmon_ros.agent_node", "--ros-args"]
+    command += _parameter("checkpoint", str(checkpoint))
+    command += _parameter("mode", args.mode)
+    command += _parameter("device", args.device)
+    command += _parameter("max_backtracks", args.max_backtracks)
+    command += _parameter("threads", args.agent_threads)
+    return command
+
+
+def start_child(name: str, command: list[str], log_dir: Path, environment: Mapping[str, str]) -> Child:
+    log_path = log_dir / f"{name}.log"
+    with log_path.open("wb") as log:
+        process = subprocess.Popen(command, env=dict(environment), stdout=log, stderr=subprocess.STDOUT,
+                                   stdin=subprocess.DEVNULL)
+    return Child(name, process, log_path)
+
+
+# -- live run -----------------------------------------------------------------------------
+
+
+def _checkpoint_limits(args: argparse.Namespace) -> tuple[Path, int]:
+    """The checkpoint to give the agent and the sim's max_steps that lets it finish every episode."""
+    from selfmon_ros.agent.checkpoint import read_checkpoint
+    from selfmon_ros.agent_node import AgentNodeConfig
+
+    node_config = AgentNodeConfig(args.checkpoint or "", args.mode, args.device, args.max_backtracks,
+                                  args.agent_threads)
+    path = node_config.checkpoint_path()
+    cfg = read_checkpoint(path).config
+    backtracks = cfg.max_steps if args.max_backtracks < 0 else args.max_backtracks
+    max_steps = cfg.max_steps + (2 * backtracks if args.mode == "progress" else 0)
+    return path, args.max_steps or max_steps
+
+
+class _Recording:
+    """The in-process recorder: one raw subscription per topic, written to the bag as it arrives."""
+
+    def __init__(self, writer: BagWriter, expected_ids: set[str], on_episode: Callable[[dict[str, Any]], None]):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from rclpy.serialization import deserialize_message
+        from rclpy.signals import SignalHandlerOptions
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float32, Float32MultiArray, String
+
+        classes = {"std_msgs/msg/String": String, "sensor_msgs/msg/JointState": JointState,
+                   "std_msgs/msg/Float32MultiArray": Float32MultiArray, "std_msgs/msg/Float32": Float32}
+        self._deserialize = partial(deserialize_message, message_type=String)
+        self.writer = writer
+        self.expected_ids = expected_ids
+        self.on_episode = on_episode
+        self.results: list[dict[str, Any]] = []
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("evaluate_recorder", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        for topic, msgtype in TOPIC_TYPES.items():
+            spec = messages.TOPIC_QOS[topic]
+            qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=max(spec.depth, RECORD_DEPTH),
+                reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL if spec.durability == messages.TRANSIENT_LOCAL
+                else DurabilityPolicy.VOLATILE,
+            )
+            self.node.create_subscription(classes[msgtype], topic, partial(self._on_message, topic), qos, raw=True)
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        self.writer.write(topic, self.node.get_clock().now().nanoseconds, data)
+        if topic != messages.TOPIC_EPISODE_RESULT:
+            return
+        self.writer.flush()  # a finished episode survives a kill from now on
+        text = self._deserialize(data).data
+        try:
+            result = messages.parse_episode_result(text)
+        except MessageError as error:
+            print(f"{PROG}: warning: ignored a malformed {messages.TOPIC_EPISODE_RESULT}: {error}", file=sys.stderr)
+            return
+        self.results.append(result)
+        if result["instr_id"] in self.expected_ids:
+            self.on_episode(result)
+
+    def publishers_of(self, *topics: str) -> bool:
+        return all(self.node.count_publishers(topic) > 0 for topic in topics)
+
+    def spin(self, seconds: float = SPIN_PERIOD_S) -> None:
+        self.executor.spin_once(timeout_sec=seconds)
+
+    def spin_for(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.spin()
+
+    def close(self) -> None:
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+class _StopRequest:
+    """Ctrl-C (SIGINT) and ``kill`` (SIGTERM) as a flag the run loop polls.
+
+    A KeyboardInterrupt raised by the default handler may surface inside an rclpy call
+    (as a RuntimeError from its bindings); polling a flag stops the loop between calls.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = {number: signal.signal(number, self._handle) for number in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.requested = True
+
+    def check(self) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        for number, handler in self._previous.items():
+            signal.signal(number, handler)
+
+
+def run_live(args: argparse.Namespace) -> int:
+    try:
+        paths = dataset.dataset_from_args(args)
+        selection = select_episodes(paths, args.instr_ids, args.max_episodes)
+        checkpoint, max_steps = _checkpoint_limits(args)
+    except (FormatError, FileNotFoundError, ValueError) as error:
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
+    bag_path = args.bag or DEFAULT_BAG_DIR / f"{args.mode}_{datetime.now():%Y%m%d_%H%M%S}"
+    if bag_path.exists():
+        print(f"{PROG}: error: {bag_path} exists already; name a new bag directory with --bag", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
+    bag_path.parent.mkdir(parents=True, exist_ok=True)
+    log_dir = args.log_dir or bag_path.parent / f"{bag_path.name}_logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+
+    apply_loopback_env()
+    environment = loopback_env()
+    expected = [e.instr_id for e in selection.selected]
+    custom = {
+        CUSTOM_PREFIX + "mode": args.mode,
+        CUSTOM_PREFIX + "checkpoint": str(checkpoint.resolve()),
+        CUSTOM_PREFIX + "connectivity": str(paths.connectivity.resolve()),
+        CUSTOM_PREFIX + "episode_files": json.dumps([str(p.resolve()) for p in paths.episodes]),
+        CUSTOM_PREFIX + "features": "" if paths.features is None else str(paths.features.resolve()),
+        CUSTOM_PREFIX + "episodes": str(len(expected)),
+    }
+    print(f"{PROG}: {len(expected)} episodes, mode {args.mode}, sim max_steps {max_steps}; recording to {bag_path} "
+          f"(logs in {log_dir}, ROS_DOMAIN_ID {environment['ROS_DOMAIN_ID']})", file=sys.stderr)
+
+    from tqdm import tqdm
+
+    stop = _StopRequest()
+    writer = BagWriter(bag_path, custom_data=custom).open()
+    progress = tqdm(total=len(expected), unit="episode", desc=args.mode, file=sys.stderr, disable=args.quiet)
+    seen: set[str] = set()
+
+    def on_episode(result: dict[str, Any]) -> None:
+        if result["instr_id"] not in seen:
+            seen.add(result["instr_id"])
+            progress.update(1)
+
+    recording = _Recording(writer, set(expected), on_episode)
+    children: list[Child] = []
+    interrupted = False
+    failure: str | None = None
+    try:
+        sim = start_child("sim", sim_command(selection, args, max_steps), log_dir, environment)
+        children.append(sim)
+        _wait(recording, lambda: recording.publishers_of(messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
+              [sim], "the sim's publishers", stop)
+        agent = start_child("agent", agent_command(args, checkpoint), log_dir, environment)
+        children.append(agent)
+        while len(seen) < len(expected):
+            stop.check()
+            recording.spin()
+            for child in children:
+                if not child.alive() and len(seen) < len(expected):
+                    recording.spin_for(LAST_MESSAGES_GRACE_S)  # what it sent before exiting
+                    if len(seen) < len(expected):
+                        raise EvaluationError(f"the {child.name} exited with code {child.process.returncode} after "
+                                              f"{len(seen)} of {len(expected)} episodes; last lines of "
+                                              f"{child.log_path}:\n{child.log_tail()}")
+        recording.spin_for(LAST_MESSAGES_GRACE_S)
+    except KeyboardInterrupt:
+        interrupted = True
+    except EvaluationError as error:
+        failure = str(error)
+    finally:
+        codes = {child.name: child.stop() for child in reversed(children)}
+        progress.close()
+        recording.close()
+        writer.close()
+        stop.restore()
+    for name, code in codes.items():
+        if code not in (0, -signal.SIGINT) and not interrupted and failure is None:
+            print(f"{PROG}: warning: the {name} exited with code {code} (log: {log_dir / (name + '.log')})",
+                  file=sys.stderr)
+    if failure is not None:
+        print(f"{PROG}: error: {failure}", file=sys.stderr)
+    results = dataset_results(recording.results, set(expected))
+    print(f"{PROG}: bag {bag_path}: {sum(writer.counts.values())} messages, {len(results)} of {len(expected)} "
+          f"episodes{' (interrupted)' if interrupted else ''}", file=sys.stderr)
+    if not results:
+        return EXIT_INTERRUPTED if interrupted else EXIT_FAILED
+    scored = score_recorded(results)
+    print(format_table(f"{args.mode} over ROS", scored), end="")
+    _write_json(args.metrics_json, scored, mode=args.mode, bag=str(bag_path), source="live")
+    if interrupted:
+        return EXIT_INTERRUPTED
+    return EXIT_FAILED if failure is not None else EXIT_OK
+
+
+def _wait(recording: _Recording, condition: Callable[[], bool], children: Sequence[Child], what: str,
+          stop: _StopRequest) -> None:
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while not condition():
+        stop.check()
+        for child in children:
+            if not child.alive():
+                raise EvaluationError(f"the {child.name} exited with code {child.process.returncode} before "
+                                      f"{what} appeared; last lines of {child.log_path}:\n{child.log_tail()}")
+        if time.monotonic() > deadline:
+            raise EvaluationError(f"no {what} within {START_TIMEOUT_S:g} s")
+        recording.spin()
+
+
+def _write_json(path: Path | None, scored: Scored, **extra: Any) -> None:
+    if path is None:
+        return
+    partial_path = path.with_name(path.name + ".partial")
+    partial_path.write_text(json.dumps(scored.to_json(**extra), indent=1) + "\n")
+    partial_path.replace(path)
+
+
+# -- from a bag ---------------------------------------------------------------------------
+
+
+def run_from_bag(args: argparse.Namespace) -> int:
+    try:
+        contents = read_bag(args.from_bag)
+        results = results_in_bag(contents)
+        recorded = _recorded_paths(contents.custom_data)
+        paths = dataset.dataset_from_args(args) if _dataset_given(args) or recorded is None else recorded
+        paths.check()
+        episodes = {e.instr_id: e for e in formats.expand_instructions(paths.load_episodes())}
+        chosen = dataset_results(results, set(episodes))
+        world = paths.load_world([episodes[i] for i in chosen]) if chosen else None
+    except (BagError, FormatError, FileNotFoundError, ValueError) as error:
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
+    if contents.problem:
+        print(f"{PROG}: warning: {contents.problem}", file=sys.stderr)
+    expected = contents.custom_data.get(CUSTOM_PREFIX + "episodes")
+    print(f"{PROG}: {args.from_bag}: {len(chosen)} episode results"
+          + (f" of {expected} selected" if expected else "")
+          + f" ({len(results) - len(chosen)} other results: free episodes or ids outside {_files(paths)})",
+          file=sys.stderr)
+    if world is None:
+        print(f"{PROG}: error: the bag holds no result of a dataset episode", file=sys.stderr)
+        return EXIT_FAILED
+    scored, disagreeing = score_trajectories(chosen, episodes, world)
+    if disagreeing:
+        print(f"{PROG}: warning: the recorded metrics of {len(disagreeing)} episodes differ from the recomputed "
+              f"ones, e.g. {disagreeing[:5]}", file=sys.stderr)
+    print(format_table(f"from bag {Path(args.from_bag).name}", scored), end="")
+    _write_json(args.metrics_json, scored, bag=str(args.from_bag), source="bag",
+                mode=contents.custom_data.get(CUSTOM_PREFIX + "mode", ""), complete=contents.complete)
+    return EXIT_OK
+
+
+def _files(paths: dataset.DatasetPaths) -> str:
+    return ", ".join(p.name for p in paths.episodes)
+
+
+# -- command line -------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="Run the sim and the agent as ROS 2 nodes, record every topic to a rosbag2 "
+                               "bag (MCAP) and print the VLN metrics; or recompute them from a bag.")
+    dataset.add_dataset_arguments(parser, default_split="val_unseen")
+    parser.add_argument("--from-bag", type=Path, default=None, metavar="BAG",
+                        help="recompute the metrics from a recorded bag instead of running the nodes")
+    run = parser.add_argument_group("live run")
+    run.add_argument("--checkpoint", default="", help="agent checkpoint (default: the shipped one)")
+    run.add_argument("--mode", choices=MODES, default="progress", help="agent decoding (default: progress)")
+    run.add_argument("--device", default="cpu", help="torch device of the agent (default: cpu)")
+    run.add_argument("--max-backtracks", type=int, default=-1,
+                     help="progress inference: walk-backs per episode; -1 = the checkpoint's max_steps")
+    run.add_argument("--agent-threads", type=int, default=0, help="torch threads of the agent; 0 = torch's default")
+    run.add_argument("--instr-ids", nargs="+", default=None, metavar="ID", help="episodes to run, in this order")
+    run.add_argument("--max-episodes", type=int, default=0, help="run at most this many episodes; 0 = all")
+    run.add_argument("--max-steps", type=int, default=0,
+                     help="the sim's moves per episode; 0 = what the checkpoint and mode can use")
+    run.add_argument("--step-timeout", type=float, default=5.0, help="seconds the agent has per step (default 5)")
+    run.add_argument("--bag", type=Path, default=None,
+                     help=f"bag directory to create (default: {DEFAULT_BAG_DIR}/<mode>_<date>_<time>)")
+    run.add_argument("--log-dir", type=Path, default=None, help="where the nodes' logs go (default: beside the bag)")
+    parser.add_argument("--metrics-json", type=Path, default=None, metavar="FILE",
+                        help="also write the per-episode and aggregate figures as JSON")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.max_episodes < 0 or args.max_steps < 0 or args.step_timeout <= 0 or args.max_backtracks < -1:
+        print(f"{PROG}: error: --max-episodes and --max-steps must be >= 0, --step-timeout > 0, "
+              f"--max-backtracks >= -1", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
+    if args.from_bag is not None:
+        return run_from_bag(args)
+    return run_live(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

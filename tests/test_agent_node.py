@@ -1,0 +1,283 @@
+"""The agent node as a process over real DDS: bad input, a sim restarted mid-episode, Ctrl-C.
+
+The agent runs as a child process (``python -m selfmon_ros.agent_node``) with a tiny
+untrained checkpoint. In the first test this process plays the sim with its own rclpy
+context and sends the agent every kind of malformed input, checking the specific log line
+each one produces and that the agent keeps answering, with the decision the in-process
+:class:`EpisodeStepper` makes on the same observation. In the second a real sim process is
+killed mid-episode and a new one started: the agent must begin the new episode from
+scratch and walk exactly the trajectory of a fresh in-process decoder.
+(Whole runs compared with ``run_inference`` are in tests/test_evaluate.py.)
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32, Float32MultiArray, String
+
+from agent_processes import (
+    START_TIMEOUT_S,
+    TinyAgent,
+    agent_command,
+    assert_clean_exit,
+    make_tiny_agent,
+    node_process,
+    sim_command,
+)
+from graph_sim.env import BatchEnv, Observation
+from selfmon_ros import agent_node, messages
+from selfmon_ros.agent.inference import PROGRESS
+from selfmon_ros.agent.stepper import ActionSet, EpisodeStepper, report_warnings
+from selfmon_ros.agent_node import AgentNodeConfig, progress_to_unit
+from selfmon_ros.messages import STOP_NAME
+from selfmon_ros.ros_messages import array_msg, navigable_msg, qos_profile, text_attention_from_msg
+
+SPIN_PERIOD_S = 0.02
+LONG_STEP_TIMEOUT_S = 30.0
+QUIET_PERIOD_S = 0.3  # no further answer may arrive meanwhile
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TinyAgent]:
+    agent = make_tiny_agent(tmp_path_factory.mktemp("agent_node"))
+    yield agent
+    agent.store.close()
+
+
+@pytest.fixture
+def node_env(ros_env: dict[str, str], tmp_path: Path) -> dict[str, str]:
+    return dict(ros_env, SELFMON_CACHE_DIR=str(tmp_path / "graph_cache"))
+
+
+# ----------------------------------------------------------------------------- the fake sim
+
+
+@dataclass
+class FakeSim:
+    """Publishes what a sim publishes (or anything else); records what the agent answers."""
+
+    node: rclpy.node.Node
+    executor: SingleThreadedExecutor
+    instruction: rclpy.publisher.Publisher | None
+    navigable: rclpy.publisher.Publisher | None
+    observation: rclpy.publisher.Publisher | None
+    chosen: list[str] = field(default_factory=list)
+    progress: list[float] = field(default_factory=list)
+    attention: list[tuple[str, np.ndarray]] = field(default_factory=list)
+    keys_seen: list[str] = field(default_factory=list)  # of /navigable (a real sim's steps)
+    results: list[dict] = field(default_factory=list)
+
+    def spin(self) -> None:
+        self.executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+
+    def spin_until(self, condition: Callable[[], bool], what: str, timeout_s: float = START_TIMEOUT_S) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not condition():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {what} within {timeout_s} s")
+            self.spin()
+
+    def spin_for(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.spin()
+
+    def send_pair(self, navigable: JointState | None, observation: Float32MultiArray | None) -> None:
+        if navigable is not None:
+            self.navigable.publish(navigable)
+        if observation is not None:
+            self.observation.publish(observation)
+
+
+@contextmanager
+def fake_sim(publishing: bool = True) -> Iterator[FakeSim]:
+    """The fake sim; with ``publishing`` False only a listener (beside a real sim)."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("agent_test_sim", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+
+    def publisher(kind: type, topic: str) -> rclpy.publisher.Publisher | None:
+        return node.create_publisher(kind, topic, qos_profile(topic)) if publishing else None
+
+    sim = FakeSim(node, executor, instruction=publisher(String, messages.TOPIC_INSTRUCTION),
+                  navigable=publisher(JointState, messages.TOPIC_NAVIGABLE),
+                  observation=publisher(Float32MultiArray, messages.TOPIC_OBSERVATION))
+    node.create_subscription(String, messages.TOPIC_CHOSEN_VIEWPOINT, lambda m: sim.chosen.append(m.data),
+                             qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT))
+    node.create_subscription(Float32, messages.TOPIC_PROGRESS, lambda m: sim.progress.append(m.data),
+                             qos_profile(messages.TOPIC_PROGRESS))
+    node.create_subscription(Float32MultiArray, messages.TOPIC_TEXT_ATTENTION,
+                             lambda m: sim.attention.append(text_attention_from_msg(m)),
+                             qos_profile(messages.TOPIC_TEXT_ATTENTION))
+    node.create_subscription(JointState, messages.TOPIC_NAVIGABLE, lambda m: sim.keys_seen.append(m.header.frame_id),
+                             qos_profile(messages.TOPIC_NAVIGABLE))
+    node.create_subscription(String, messages.TOPIC_EPISODE_RESULT,
+                             lambda m: sim.results.append(messages.parse_episode_result(m.data)),
+                             qos_profile(messages.TOPIC_EPISODE_RESULT))
+    try:
+        yield sim
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def step_messages(node: rclpy.node.Node, key: str, observation: Observation,
+                  features: np.ndarray | None = None) -> tuple[JointState, Float32MultiArray]:
+    """The two halves of one step, as the sim builds them."""
+    navigable = messages.navigable_fields(key, observation.candidates)
+    matrix = observation.features if features is None else features
+    return (navigable_msg(navigable, node.get_clock().now().to_msg()),
+            array_msg(messages.flatten_features(key, matrix)))
+
+
+# -------------------------------------------------------------------------------- tests
+
+
+def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node_env, tmp_path: Path) -> None:
+    episode, other = tiny.episodes[0], tiny.episodes[1]
+    env = BatchEnv(tiny.world, tiny.store.get)
+    first = env.reset([episode])[0]
+    instr_id = episode.instr_id
+    known = tiny.vocab.words[3]
+    long_text = "zyzzyva qwxlrp " + episode.instruction + f" {known}" * 90  # > 80 tokens, two unknown words
+
+    with node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent, \
+            fake_sim() as sim:
+        agent.wait_log("ready: checkpoint")
+        agent.wait_log("/chosen_viewpoint advertised", spin=sim.spin)  # it hears the fake sim's publishers
+        sim.spin_until(lambda: sim.node.count_subscribers(messages.TOPIC_NAVIGABLE) > 0
+                       and sim.node.count_publishers(messages.TOPIC_CHOSEN_VIEWPOINT) > 0, "agent discovery")
+
+        def expect(text: str) -> None:
+            agent.wait_log(text, spin=sim.spin)
+
+        sim.send_pair(*step_messages(sim.node, f"{instr_id}/3", first))
+        expect(f"dropped key '{instr_id}/3': no /instruction received yet")
+        sim.instruction.publish(String(data="  "))
+        expect("field 'data': empty instruction ignored")
+        sim.send_pair(*step_messages(sim.node, f"{instr_id}/0", first))
+        expect(f"key '{instr_id}/0' held until the next /instruction")
+
+        # The instruction arrives late: the held step 0 is answered at once.
+        sim.instruction.publish(String(data=long_text))
+        stepper = EpisodeStepper(tiny.model, tiny.vocab, tiny.cfg, PROGRESS)
+        report = stepper.start(long_text)
+        assert report.unknown_words[:2] == ("zyzzyva", "qwxlrp") and report.truncated
+        unknown_line, truncated_line = report_warnings(report, tiny.cfg.max_words)
+        expect(unknown_line)
+        expect(truncated_line)
+        sim.spin_until(lambda: sim.chosen and sim.progress and sim.attention, "the answer to the held step 0")
+        decision = stepper.step(ActionSet.from_observation(first))
+        assert sim.chosen == [decision.viewpoint or STOP_NAME]
+        assert sim.progress == [np.float32(progress_to_unit(decision.progress))]
+        ((key, weights),) = sim.attention
+        assert key == f"{instr_id}/0" and weights.size == tiny.cfg.max_words  # 79 kept tokens + <eos>
+        np.testing.assert_array_equal(weights, decision.text_attention)
+
+        # Malformed halves: each dropped with the topic, key and field named.
+        navigable, observation = step_messages(sim.node, f"{instr_id}/1", first)
+        navigable.position = list(navigable.position)[:-1]
+        sim.send_pair(navigable, None)
+        count = len(first.candidates) + 1
+        expect(f"topic /navigable, key '{instr_id}/1', field 'position': has {count - 1} entries, expected {count}")
+        _, observation = step_messages(sim.node, f"{instr_id}/2", first)
+        observation.data = list(observation.data)[:-1]
+        sim.send_pair(None, observation)
+        expect(f"topic /observation, key '{instr_id}/2', field 'data': has {first.features.size - 1} values")
+        _, observation = step_messages(sim.node, f"{instr_id}/3", first)
+        values = list(observation.data)
+        values[first.features.shape[1] + 2] = math.nan
+        observation.data = values
+        sim.send_pair(None, observation)
+        expect(f"topic /observation, key '{instr_id}/3', field 'data': value at row 1, column 2 is not finite: nan")
+        navigable, _ = step_messages(sim.node, f"{instr_id}/4", first)
+        navigable.effort = [0.0] + [math.inf] * (count - 1)
+        sim.send_pair(navigable, None)
+        expect(f"topic /navigable, key '{instr_id}/4', field 'effort': entry 1 is not finite: inf")
+        navigable, _ = step_messages(sim.node, f"{instr_id}/5", first)
+        _, observation = step_messages(sim.node, f"{instr_id}/5", first, first.features[:-1])
+        sim.send_pair(navigable, observation)
+        expect(f"rows, but /navigable names {count} actions")
+
+        # A new episode; features of the wrong width; then the same step, well formed.
+        second = env.reset([other])[0]
+        sim.instruction.publish(String(data=other.instruction))
+        expect(f"new episode (episode {instr_id} interrupted)" if decision.viewpoint else "new episode: ")
+        sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second, second.features[:, :-1]))
+        expect(f"dropped key '{other.instr_id}/0': candidate features have {tiny.cfg.feature_dim - 1} columns, "
+               f"the checkpoint's model expects feature_dim = {tiny.cfg.feature_dim}")
+        sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second))
+        sim.spin_until(lambda: len(sim.chosen) == 2, "the answer to the well-formed step")
+        stepper.start(other.instruction)
+        assert sim.chosen[1] == (stepper.step(ActionSet.from_observation(second)).viewpoint or STOP_NAME)
+
+        # Stale keys: a step answered already, a step of another episode.
+        sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second))
+        expect(f"stale: step 0 of episode '{other.instr_id}' is answered already")
+        sim.send_pair(*step_messages(sim.node, f"{instr_id}/1", first))
+        expect(f"dropped key '{instr_id}/1': stale: of episode '{instr_id}', but the last /instruction "
+               f"began episode '{other.instr_id}'")
+        sim.spin_for(QUIET_PERIOD_S)
+        assert len(sim.chosen) == 2 and agent.process.poll() is None
+        returncode = agent.interrupt()  # Ctrl-C
+    assert_clean_exit(agent, returncode)
+
+
+def test_agent_resets_when_the_sim_is_restarted_mid_episode(tiny: TinyAgent, node_env, tmp_path: Path) -> None:
+    walked = [e for e in tiny.reference(PROGRESS).episodes if len(e.leaderboard) >= 4]
+    assert walked, "the seed gives no episode with three moves"
+    instr_id = walked[0].instr_id
+    (expected,) = tiny.reference(PROGRESS, [tiny.by_id[instr_id]]).episodes  # a fresh decoder on it alone
+    episode_parameters = ("-p", f'episodes:=["{instr_id}"]', "-p", f"step_timeout:={LONG_STEP_TIMEOUT_S}",
+                          "-p", "max_steps:=20")
+    with node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent, \
+            fake_sim(publishing=False) as watcher:
+        with node_process("sim1", sim_command(tiny.root, *episode_parameters), node_env, tmp_path) as sim1:
+            watcher.spin_until(lambda: f"{instr_id}/2" in watcher.keys_seen, "step 2 of the first sim's episode")
+            sim1.process.send_signal(signal.SIGKILL)  # the sim crashes mid-episode
+            sim1.process.wait(timeout=START_TIMEOUT_S)
+        assert not watcher.results
+        restarted_at = len(watcher.keys_seen)
+        with node_process("sim2", sim_command(tiny.root, *episode_parameters, "-p", "exit_when_done:=true"),
+                          node_env, tmp_path) as sim2:
+            watcher.spin_until(lambda: watcher.results, "the restarted episode's result")
+            sim2_code = sim2.process.wait(timeout=START_TIMEOUT_S)
+        agent.wait_log(f"new episode (episode {instr_id} interrupted)")
+        returncode = agent.interrupt()
+    assert_clean_exit(agent, returncode)
+    assert_clean_exit(sim2, sim2_code)
+    (result,) = watcher.results
+    assert result["instr_id"] == instr_id and watcher.keys_seen[restarted_at] == f"{instr_id}/0"
+    assert [tuple(step) for step in result["trajectory"]] == expected.leaderboard  # a fresh decoder's walk
+    assert "dropped key" not in agent.log()
+
+
+def test_bad_parameters_stop_the_node_with_a_reason(tiny: TinyAgent, node_env, tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    missing = tmp_path / "data" / "compact_synthetic.pt"
+    monkeypatch.setattr(agent_node, "DEFAULT_CHECKPOINT", missing)
+    with pytest.raises(FileNotFoundError, match=f"shipped default checkpoint is missing: {missing}"):
+        AgentNodeConfig("", PROGRESS, "cpu", -1, 0).checkpoint_path()
+    with pytest.raises(ValueError, match="parameter 'mode' must be one of"):
+        AgentNodeConfig("", "beam", "cpu", -1, 0)
+
+    with node_process("agent", agent_command(tmp_path / "nothing.pt", PROGRESS), node_env, tmp_path) as agent:
+        code = agent.process.wait(timeout=START_TIMEOUT_S)
+    assert code == agent_node.EXIT_CONFIG_ERROR
+    assert f"agent: error: parameter 'checkpoint': no such file: {tmp_path / 'nothing.pt'}" in agent.log()
+    assert "Traceback" not in agent.log()

@@ -1,0 +1,190 @@
+"""EpisodeStepper (one observation at a time) against run_inference on the same episodes.
+
+The stepper is fed graph_sim observations exactly as the sim node would publish them
+(its decisions go back by viewpoint id, as over ROS); the trajectories it walks must be
+run_inference's, bit for bit, in greedy and progress mode. The model is untrained and
+seeded: the equality does not depend on the agent being any good, and this seed makes
+episodes that stop at once, walk, hit the step limit and backtrack (also to the start).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from graph_sim import formats
+from graph_sim.env import BatchEnv
+from graph_sim.panorama import ORIENTATION_DIM
+from graph_sim.synthetic.generate import SyntheticConfig, generate
+from graph_sim.world import World
+from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.inference import EVENT_BACKTRACK, EVENT_MAX_STEPS, GREEDY, PROGRESS, run_inference
+from selfmon_ros.agent.model import SelfMonitoringAgent
+from selfmon_ros.agent.stepper import ActionSet, Decision, EpisodeStepper, StepperError, report_warnings
+from selfmon_ros.agent.vocab import Vocabulary
+
+VIEW_DIM = 16
+MAX_STEPS = 5
+SEED = 1  # see the module docstring
+TINY_CONFIG = SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=4, val_seen_paths_per_house=2,
+                              eval_paths_per_house=3)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("stepper_dataset")
+    generate(root, TINY_CONFIG, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def world(dataset: Path) -> World:
+    return World.from_connectivity_dir(dataset / "connectivity", cache_dir=None)
+
+
+@pytest.fixture(scope="module")
+def store(dataset: Path):
+    with formats.FeatureStore(dataset / "features.tsv") as features:
+        yield features
+
+
+@pytest.fixture(scope="module")
+def episodes(dataset: Path) -> list[formats.InstructionEpisode]:
+    return formats.expand_instructions(formats.load_episodes(dataset / "R2R_val_unseen.json"))
+
+
+@pytest.fixture(scope="module")
+def vocab(dataset: Path) -> Vocabulary:
+    train = formats.expand_instructions(formats.load_episodes(dataset / "R2R_train.json"))
+    return Vocabulary.build([e.instruction for e in train])
+
+
+@pytest.fixture(scope="module")
+def cfg() -> AgentConfig:
+    return AgentConfig.preset("compact", feature_dim=VIEW_DIM + ORIENTATION_DIM, max_steps=MAX_STEPS)
+
+
+@pytest.fixture(scope="module")
+def model(cfg: AgentConfig, vocab: Vocabulary) -> SelfMonitoringAgent:
+    torch.manual_seed(SEED)
+    return SelfMonitoringAgent(cfg, len(vocab)).eval()
+
+
+def walk(stepper: EpisodeStepper, world: World, store, episode) -> tuple[list, list[Decision]]:
+    """One episode through a BatchEnv, the stepper answering by viewpoint id like a ROS agent."""
+    env = BatchEnv(world, store.get, max_steps=stepper.max_moves)
+    observation = env.reset([episode])[0]
+    report = stepper.start(episode.instruction)
+    decisions = []
+    while not observation.done:
+        decision = stepper.step(ActionSet.from_observation(observation))
+        decisions.append(decision)
+        if decision.viewpoint is None:
+            assert decision.action == 0
+            env.stop(0)
+            break
+        assert ActionSet.from_observation(observation).names[decision.action] == decision.viewpoint
+        if decision.text_attention is not None:
+            assert decision.text_attention.shape == (report.attention_length,)
+            assert decision.text_attention.sum() == pytest.approx(1.0, abs=1e-4)
+        observation = env.move_to(0, decision.viewpoint)
+    return env.trajectories()[episode.instr_id], decisions
+
+
+@pytest.mark.parametrize("mode", [GREEDY, PROGRESS])
+def test_stepper_walks_run_inference_trajectories(model, vocab, cfg, world, store, episodes, mode):
+    reference = run_inference(model, vocab, world, store.get, episodes, mode, cfg, batch_size=1)
+    batched = run_inference(model, vocab, world, store.get, episodes, mode, cfg)
+    stepper = EpisodeStepper(model, vocab, cfg, mode)
+    order = sorted(range(len(episodes)), key=lambda i: episodes[i].scan)  # run_inference's order
+    backtracks_to_start = 0
+    for i in order:
+        trajectory, decisions = walk(stepper, world, store, episodes[i])
+        expected = reference.episodes[i]
+        assert trajectory == expected.leaderboard, episodes[i].instr_id
+        assert trajectory == batched.episodes[i].leaderboard, episodes[i].instr_id
+        # Every decoder evaluation is one record, with the same progress estimate.
+        # Every decoder evaluation is a record (the decision right after a walk back is the
+        # resumed viewpoint's, not a new evaluation), with the same progress estimate.
+        records = expected.records
+        evaluations = [r for k, r in enumerate(records) if k == 0 or records[k - 1]["event"] != EVENT_BACKTRACK]
+        evaluated = [d.progress for d in decisions if d.progress is not None]
+        if mode == PROGRESS:
+            assert evaluated == pytest.approx([r["progress"] for r in evaluations], abs=1e-6)
+        assert len(evaluated) == len(evaluations)
+        backtracks_to_start += sum(r["event"] == EVENT_BACKTRACK and r["depth"] == 1 for r in expected.records)
+    moves = [len(e.leaderboard) - 1 for e in reference.episodes]
+    assert 0 in moves and any(m > 0 for m in moves)  # the seed gives both kinds of episode
+    if mode == PROGRESS:
+        assert sum(e.backtracks for e in reference.episodes) > 0
+        assert backtracks_to_start > 0  # the start's id was found from geometry
+
+
+def test_greedy_stops_at_max_steps_without_another_decoder_step(model, vocab, cfg, world, store, episodes):
+    one_move = cfg.replace(max_steps=1)
+    stepper = EpisodeStepper(model, vocab, one_move, GREEDY)
+    env = BatchEnv(world, store.get, max_steps=3)  # a sim that allows more moves than the model makes
+    for episode in episodes:
+        observation = env.reset([episode])[0]
+        stepper.start(episode.instruction)
+        first = stepper.step(ActionSet.from_observation(observation))
+        if first.viewpoint is not None:
+            break
+    else:
+        pytest.fail("no episode whose first greedy decision is a move")
+    hits_before = stepper.cache.hits + stepper.cache.misses
+    decision = stepper.step(ActionSet.from_observation(env.move_to(0, first.viewpoint)))
+    assert decision == Decision(0, None, EVENT_MAX_STEPS, None, None)
+    assert stepper.cache.hits + stepper.cache.misses == hits_before  # no decoder step
+    with pytest.raises(StepperError, match="already ended"):
+        stepper.step(ActionSet.from_observation(observation))
+
+
+def test_instruction_report_names_unknown_words_and_truncation(model, vocab, cfg):
+    stepper = EpisodeStepper(model, vocab, cfg, GREEDY)
+    known = vocab.words[3]
+    report = stepper.start(f"{known} zyzzyva {known} qwxlrp zyzzyva")
+    assert report.unknown_words == ("zyzzyva", "qwxlrp")
+    assert not report.truncated and report.token_count == 5 and report.attention_length == 6
+    assert "encoded as <unk>: 'zyzzyva', 'qwxlrp'" in report_warnings(report, cfg.max_words)[0]
+
+    report = stepper.start(" ".join([known] * 100))
+    assert report.truncated and report.token_count == 100
+    assert report.kept_tokens == cfg.max_words - 1 and report.attention_length == cfg.max_words
+    assert "100 tokens, more than max_words - 1 = 79: kept the first 79" in report_warnings(report, cfg.max_words)[0]
+
+    with pytest.raises(StepperError, match="empty"):
+        stepper.start("  \n")
+
+
+def test_bad_observations_and_modes_are_refused(model, vocab, cfg, world, store, episodes):
+    stepper = EpisodeStepper(model, vocab, cfg, PROGRESS)
+    env = BatchEnv(world, store.get)
+    observed = ActionSet.from_observation(env.reset([episodes[0]])[0])
+    with pytest.raises(StepperError, match="no instruction yet"):
+        stepper.step(observed)
+    stepper.start(episodes[0].instruction)
+    narrow = ActionSet(observed.names, observed.rel_headings, observed.rel_elevations, observed.distances,
+                       observed.features[:, :-1])
+    with pytest.raises(StepperError, match=f"expects feature_dim = {cfg.feature_dim}"):
+        stepper.step(narrow)
+    with pytest.raises(StepperError, match="distances has shape"):
+        ActionSet(observed.names, observed.rel_headings, observed.rel_elevations, np.zeros(1), observed.features)
+    stepper.step(observed)  # the refusals left the episode intact
+
+    follower = SelfMonitoringAgent(cfg.replace(arch="follower"), len(vocab))
+    with pytest.raises(ValueError, match="needs a progress monitor"):
+        EpisodeStepper(follower, vocab, cfg.replace(arch="follower"), PROGRESS)
+    with pytest.raises(ValueError, match="unknown stepping mode"):
+        EpisodeStepper(model, vocab, cfg, "beam")

@@ -1,0 +1,208 @@
+"""``evaluate`` end to end: sim + agent processes over real DDS, recorded to a bag, scored.
+
+Each live run is the evaluator as a child process (which starts the sim and the agent as
+its own children) on a tiny generated dataset with a tiny untrained checkpoint. What the
+sim reports over ROS must be exactly what ``run_inference`` computes in-process on the
+same episodes (trajectories and every metric, greedy and progress inference), and
+``evaluate --from-bag`` must recompute the same figures from the bag alone. A run killed
+with SIGKILL leaves a bag readable up to its last finished episode; one stopped with
+Ctrl-C closes its bag and its children cleanly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from agent_processes import EXIT_TIMEOUT_S, TinyAgent, make_tiny_agent, node_process
+from graph_sim.metrics import aggregate
+from selfmon_ros import evaluate, messages
+from selfmon_ros.agent.inference import EVENT_BACKTRACK, GREEDY, PROGRESS, InferenceResult, metrics_per_episode
+from selfmon_ros.bag import TOPIC_TYPES, read_bag
+from selfmon_ros.ros_messages import text_attention_from_msg
+
+RUN_TIMEOUT_S = 80.0
+POLL_PERIOD_S = 0.01
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TinyAgent]:
+    agent = make_tiny_agent(tmp_path_factory.mktemp("evaluate"))
+    yield agent
+    agent.store.close()
+
+
+@pytest.fixture
+def run_env(ros_env: dict[str, str], tmp_path: Path) -> dict[str, str]:
+    return dict(ros_env, SELFMON_CACHE_DIR=str(tmp_path / "graph_cache"))
+
+
+def evaluate_command(tiny: TinyAgent, mode: str, bag: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "selfmon_ros.evaluate", "--dataset", str(tiny.root), "--split", "val_unseen",
+            "--checkpoint", str(tiny.checkpoint), "--mode", mode, "--agent-threads", "1", "--bag", str(bag),
+            "--instr-ids", *(e.instr_id for e in tiny.episodes), "--quiet", *extra]
+
+
+def reference_figures(tiny: TinyAgent, result: InferenceResult) -> tuple[dict, dict]:
+    """Per-episode metrics of what the agent walked (its leaderboard trajectories), and their means."""
+    per_episode = metrics_per_episode(result, tiny.world, tiny.episodes)["leaderboard"]
+    ordered = [per_episode[e.instr_id] for e in tiny.episodes]
+    return {e.instr_id: m.as_dict() for e, m in zip(tiny.episodes, ordered)}, aggregate(ordered)
+
+
+def evaluations(result: InferenceResult) -> int:
+    """Decoder steps of a run: every record but the decision right after a walk back."""
+    return sum(sum(1 for k, r in enumerate(e.records) if k == 0 or e.records[k - 1]["event"] != EVENT_BACKTRACK)
+               for e in result.episodes)
+
+
+@pytest.mark.parametrize("mode", [GREEDY, PROGRESS])
+def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
+    tiny: TinyAgent, run_env, tmp_path: Path, mode: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = tmp_path / "bag"
+    live_json = tmp_path / "live.json"
+    with node_process("evaluate", evaluate_command(tiny, mode, bag, "--metrics-json", str(live_json)),
+                      run_env, tmp_path) as run:
+        code = run.process.wait(timeout=RUN_TIMEOUT_S)
+    log = run.log()
+    assert code == 0, log
+    assert "Traceback" not in log and "warning" not in log, log
+    assert f"| {mode} over ROS |" in log
+
+    reference = tiny.reference(mode)
+    expected_episodes, expected_aggregate = reference_figures(tiny, reference)
+    live = json.loads(live_json.read_text())
+    assert live["episodes"] == expected_episodes
+    assert live["aggregate"] == expected_aggregate
+
+    contents = read_bag(bag)
+    assert contents.complete and contents.custom_data["selfmon_ros.mode"] == mode
+    results = [messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)]
+    assert [r["instr_id"] for r in results] == [e.instr_id for e in tiny.episodes]
+    for result, episode in zip(results, reference.episodes):
+        assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard, result["instr_id"]
+    if mode == PROGRESS:
+        assert sum(e.backtracks for e in reference.episodes) > 0
+    # Every topic was recorded: one choice per decision record (a walk back and a STOP at the
+    # step limit included), one estimate and one attention vector per decoder step.
+    assert {m.topic for m in contents.messages} == set(TOPIC_TYPES)
+    decisions = sum(len(e.records) for e in reference.episodes)
+    assert len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)) == decisions
+    progress = [m.decode().data for m in contents.on(messages.TOPIC_PROGRESS)]
+    assert len(progress) == evaluations(reference) and all(0.0 <= p <= 1.0 for p in progress)
+    attention = contents.on(messages.TOPIC_TEXT_ATTENTION)
+    assert len(attention) == len(progress)
+    assert text_attention_from_msg(attention[0].decode())[0] == f"{tiny.episodes[0].instr_id}/0"
+    assert "Traceback" not in (tmp_path / "bag_logs" / "agent.log").read_text()
+
+    # The bag alone gives the same figures (the dataset is the one its metadata names).
+    capsys.readouterr()
+    bag_json = tmp_path / "bag.json"
+    assert evaluate.main(["--from-bag", str(bag), "--metrics-json", str(bag_json)]) == 0
+    table = capsys.readouterr().out
+    from_bag = json.loads(bag_json.read_text())
+    assert from_bag["episodes"] == live["episodes"] and from_bag["aggregate"] == live["aggregate"]
+    assert from_bag["statuses"] == live["statuses"]
+    live_table = log[log.index(f"| {mode} over ROS |"):].splitlines()[0]
+    assert table.splitlines()[2].replace("from bag bag", f"{mode} over ROS") == live_table
+
+
+def test_a_killed_run_leaves_a_bag_readable_up_to_its_last_episode(
+    tiny: TinyAgent, run_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = tmp_path / "bag"
+    with node_process("evaluate", evaluate_command(tiny, PROGRESS, bag), run_env, tmp_path, new_session=True) as run:
+        first_size = _wait_for_first_flush(bag, run.process)
+        os.killpg(run.process.pid, signal.SIGKILL)  # the evaluator, the sim and the agent, mid-run
+        run.process.wait(timeout=EXIT_TIMEOUT_S)
+    assert first_size > 0
+    assert not (bag / "metadata.yaml").exists()
+    contents = read_bag(bag)
+    assert not contents.complete and "no metadata.yaml" in contents.problem
+    results = [messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)]
+    reference = tiny.reference(PROGRESS)
+    assert 1 <= len(results) < len(tiny.episodes)
+    for result, episode in zip(results, reference.episodes):  # a prefix of the run, each episode whole
+        assert result["instr_id"] == episode.instr_id
+        assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard
+
+    capsys.readouterr()
+    figures = tmp_path / "figures.json"
+    code = evaluate.main(["--from-bag", str(bag), "--dataset", str(tiny.root), "--metrics-json", str(figures)])
+    assert code == 0
+    expected_episodes, _ = reference_figures(tiny, reference)
+    recovered = json.loads(figures.read_text())
+    assert recovered["episodes"] == {r["instr_id"]: expected_episodes[r["instr_id"]] for r in results}
+    assert recovered["complete"] is False
+    assert f"{len(results)} episode results" in capsys.readouterr().err
+
+
+def _wait_for_first_flush(bag: Path, process) -> int:
+    """The size of the bag's MCAP file once something was flushed into it (the first episode result)."""
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    while time.monotonic() < deadline:
+        files = list(bag.glob("*.mcap")) if bag.is_dir() else []
+        if files and files[0].stat().st_size > 0:
+            return files[0].stat().st_size
+        assert process.poll() is None, "the evaluator exited before recording an episode"
+        time.sleep(POLL_PERIOD_S)
+    raise AssertionError(f"nothing flushed into {bag} within {RUN_TIMEOUT_S} s")
+
+
+def test_ctrl_c_mid_run_stops_the_nodes_and_closes_the_bag(tiny: TinyAgent, run_env, tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    with node_process("evaluate", evaluate_command(tiny, PROGRESS, bag, "--step-timeout", "60"), run_env,
+                      tmp_path) as run:
+        _wait_for_first_flush(bag, run.process)
+        agent = _child_running(run.process.pid, "selfmon_ros.agent_node")
+        os.kill(agent, signal.SIGSTOP)  # hold the run mid-episode, so Ctrl-C surely comes before its end
+        try:
+            run.process.send_signal(signal.SIGINT)
+        finally:
+            os.kill(agent, signal.SIGCONT)  # it then gets the evaluator's SIGINT
+        code = run.process.wait(timeout=RUN_TIMEOUT_S)
+    log = run.log()
+    logs = tmp_path / "bag_logs"
+    assert code == evaluate.EXIT_INTERRUPTED, log
+    assert "Traceback" not in log + _read(logs / "agent.log") + _read(logs / "sim.log"), log
+    assert "warning" not in log
+    contents = read_bag(bag)
+    assert contents.complete  # closed: summary, footer and metadata.yaml written
+    finished = len(contents.on(messages.TOPIC_EPISODE_RESULT))
+    assert 1 <= finished < len(tiny.episodes)
+    assert f"{finished} of {len(tiny.episodes)} episodes (interrupted)" in log
+    assert f"| {PROGRESS} over ROS |" in log  # the table of the finished episodes
+
+
+def _child_running(parent: int, module: str) -> int:
+    """The pid of ``parent``'s child process whose command line names ``module`` (Linux /proc)."""
+    children = Path(f"/proc/{parent}/task/{parent}/children").read_text().split()
+    for child in children:
+        if module in Path(f"/proc/{child}/cmdline").read_bytes().decode(errors="replace"):
+            return int(child)
+    raise AssertionError(f"no child of {parent} runs {module}")
+
+
+def test_bad_options_and_bags_are_refused_with_a_reason(tiny: TinyAgent, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    assert evaluate.main(["--from-bag", str(tmp_path / "none")]) == evaluate.EXIT_CONFIG_ERROR
+    assert f"bag not found: {tmp_path / 'none'}" in capsys.readouterr().err
+    assert evaluate.main(["--dataset", str(tiny.root), "--checkpoint", str(tmp_path / "x.pt")]) \
+        == evaluate.EXIT_CONFIG_ERROR
+    assert f"parameter 'checkpoint': no such file: {tmp_path / 'x.pt'}" in capsys.readouterr().err
+    assert evaluate.main(["--dataset", str(tiny.root), "--checkpoint", str(tiny.checkpoint),
+                          "--instr-ids", "no_such_id"]) == evaluate.EXIT_CONFIG_ERROR
+    assert "--instr-ids: not in" in capsys.readouterr().err
+    assert evaluate.main(["--max-episodes", "-1"]) == evaluate.EXIT_CONFIG_ERROR
+
+
+def _read(path: Path) -> str:
+    return path.read_text(errors="replace") if path.is_file() else ""
