@@ -47,6 +47,15 @@
               </udpv4>
             </locator>
           </metatrafficUnicastLocatorList>
+          <!-- Announce every 0.5 s (default 3 s): processes started a moment apart on this
+               host, such as evaluate's recorder and the agent, find each other within a
+               second instead of after the first few episodes have already passed. -->
+          <discovery_config>
+            <leaseAnnouncement>
+              <sec>0</sec>
+              <nanosec>500000000</nanosec>
+            </leaseAnnouncement>
+          </discovery_config>
           <initialPeersList>
             <locator>
               <udpv4>

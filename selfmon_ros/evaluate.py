@@ -429,12 +429,17 @@ def run_live(args: argparse.Namespace) -> int:
     interrupted = False
     failure: str | None = None
     try:
+        # The agent first, and the recorder must see its publishers before the sim starts:
+        # episodes begin as soon as the sim sees the agent, and a recorder that discovered
+        # the agent later would miss the agent's topics of the first episodes.
+        agent = start_child("agent", agent_command(args, checkpoint), log_dir, environment)
+        children.append(agent)
+        _wait(recording, lambda: recording.publishers_of(messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
+              [agent], "the agent's publishers", stop)
         sim = start_child("sim", sim_command(selection, args, max_steps), log_dir, environment)
         children.append(sim)
         _wait(recording, lambda: recording.publishers_of(messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
               [sim], "the sim's publishers", stop)
-        agent = start_child("agent", agent_command(args, checkpoint), log_dir, environment)
-        children.append(agent)
         while len(seen) < len(expected):
             stop.check()
             recording.spin()

@@ -243,8 +243,10 @@ def test_agent_resets_when_the_sim_is_restarted_mid_episode(tiny: TinyAgent, nod
     assert walked, "the seed gives no episode with three moves"
     instr_id = walked[0].instr_id
     (expected,) = tiny.reference(PROGRESS, [tiny.by_id[instr_id]]).episodes  # a fresh decoder on it alone
+    # The sim starts its episode once the agent is there; the delay gives the listening
+    # watcher time to discover the sim too, or it could miss the first steps.
     episode_parameters = ("-p", f'episodes:=["{instr_id}"]', "-p", f"step_timeout:={LONG_STEP_TIMEOUT_S}",
-                          "-p", "max_steps:=20")
+                          "-p", "max_steps:=20", "-p", "start_delay:=3.0")
     with node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent, \
             fake_sim(publishing=False) as watcher:
         with node_process("sim1", sim_command(tiny.root, *episode_parameters), node_env, tmp_path) as sim1:
