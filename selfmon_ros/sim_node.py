@@ -550,6 +550,11 @@ def main(args: Sequence[str] | None = None) -> int:
         rclpy.spin_until_future_complete(node, node.done)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        # Ctrl-C can shut the context down under a message being taken; rclpy reports that
+        # as a RuntimeError. With the context down it is a clean stop; otherwise a real error.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()

@@ -39,7 +39,7 @@ EXPECTED_EXEC_DEPENDS = {
     "python3-rosbags",
 }
 EXPECTED_TEST_DEPENDS = {"python3-pytest"}
-EXPECTED_EXECUTABLES = {"graph_sim", "loopback_env"}
+EXPECTED_EXECUTABLES = {"graph_sim", "loopback_env", "sim", "agent", "evaluate"}
 PYTHON_SITE_PACKAGES = Path("lib") / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
 BUILD_ARTEFACT_NAMES = {"build", "install", "log"}
 COLCON_TIMEOUT_S = 300
@@ -197,3 +197,17 @@ def test_installed_graph_sim_help_runs(colcon_install: Path, monkeypatch: pytest
         capture_output=True, text=True, timeout=EXECUTABLE_TIMEOUT_S,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
+
+
+def test_installed_evaluate_help_runs_and_the_checkpoint_is_installed(
+    colcon_install: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    executable = _ros2_run_executables(colcon_install, monkeypatch)["evaluate"]
+    result = subprocess.run(
+        [str(executable), "--help"], cwd=tmp_path, env=_installed_environment(colcon_install),
+        capture_output=True, text=True, timeout=EXECUTABLE_TIMEOUT_S,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "--from-bag" in result.stdout
+    shipped = colcon_install / PYTHON_SITE_PACKAGES / PACKAGE_NAME / "data" / "compact_synthetic.pt"
+    assert shipped.is_file() and shipped.stat().st_size > 100_000
