@@ -32,20 +32,12 @@ from selfmon_ros.agent.inference import (
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
 
-VIEW_DIM = 16
+from agent_data import VIEW_DIM, one_torch_thread, store, world  # noqa: F401  (fixtures)
+
 MAX_STEPS = 6
 BEAM_SIZE = 4
 BATCH_SIZE = 5  # not a divisor of the episode count, so the last batch is partial
 SEED = 0
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """The model is tiny: a second intra-op thread only adds contention on a busy machine."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 @pytest.fixture(scope="module")
@@ -54,17 +46,6 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     generate(out, SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=4,
                                   val_seen_paths_per_house=2, eval_paths_per_house=4), progress=False)
     return out
-
-
-@pytest.fixture(scope="module")
-def world(dataset: Path) -> World:
-    return World.from_connectivity_dir(dataset / "connectivity", cache_dir=None)
-
-
-@pytest.fixture(scope="module")
-def store(dataset: Path):
-    with formats.FeatureStore(dataset / "features.tsv") as features:
-        yield features
 
 
 @pytest.fixture(scope="module")

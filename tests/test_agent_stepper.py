@@ -26,19 +26,12 @@ from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.stepper import ActionSet, Decision, EpisodeStepper, StepperError, report_warnings
 from selfmon_ros.agent.vocab import Vocabulary
 
-VIEW_DIM = 16
+from agent_data import VIEW_DIM, one_torch_thread, store, world  # noqa: F401  (fixtures)
+
 MAX_STEPS = 5
 SEED = 1  # see the module docstring
 TINY_CONFIG = SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=4, val_seen_paths_per_house=2,
                               eval_paths_per_house=3)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 @pytest.fixture(scope="module")
@@ -46,17 +39,6 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("stepper_dataset")
     generate(root, TINY_CONFIG, progress=False)
     return root
-
-
-@pytest.fixture(scope="module")
-def world(dataset: Path) -> World:
-    return World.from_connectivity_dir(dataset / "connectivity", cache_dir=None)
-
-
-@pytest.fixture(scope="module")
-def store(dataset: Path):
-    with formats.FeatureStore(dataset / "features.tsv") as features:
-        yield features
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,6 @@ import torch
 
 from graph_sim import formats
 from graph_sim.panorama import ORIENTATION_DIM
-from graph_sim.synthetic.generate import SyntheticConfig, generate
 from selfmon_ros.agent.__main__ import main
 from selfmon_ros.agent.checkpoint import read_checkpoint
 from selfmon_ros.agent.config import AgentConfig
@@ -36,21 +35,7 @@ from selfmon_ros.agent.train import (
     train,
 )
 
-VIEW_DIM = 16
-DATASET = SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=8, val_seen_paths_per_house=2,
-                          eval_paths_per_house=4)
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("synthetic")
-    generate(root, DATASET, progress=False)
-    return root
-
-
-@pytest.fixture(autouse=True)
-def graph_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("SELFMON_CACHE_DIR", str(tmp_path / "graph-cache"))
+from agent_data import VIEW_DIM, dataset, graph_cache  # noqa: F401  (fixtures)
 
 
 def tiny_config(**overrides) -> AgentConfig:

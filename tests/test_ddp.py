@@ -19,18 +19,17 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from graph_sim.panorama import ORIENTATION_DIM
-from graph_sim.synthetic.generate import SyntheticConfig, generate
 from selfmon_ros.agent.checkpoint import read_checkpoint
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.train import LAST_CHECKPOINT, LOG_JSONL, train
 
-VIEW_DIM = 16
+from agent_data import VIEW_DIM, dataset, graph_cache  # noqa: F401  (fixtures)
+
+
 WORLD_SIZE = 2
 LOOPBACK = "127.0.0.1"
 REPO_ROOT = Path(__file__).resolve().parent.parent
-DATASET = SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=8, val_seen_paths_per_house=2,
-                          eval_paths_per_house=4)
 VAL_UNSEEN_INSTRUCTIONS = 4 * 3  # one house x 4 paths x 3 instructions
 
 
@@ -43,18 +42,6 @@ def free_port() -> int:
 def tiny_config() -> AgentConfig:
     return AgentConfig.preset("compact", feature_dim=VIEW_DIM + ORIENTATION_DIM, word_embedding=16, hidden=32,
                               projected=32, batch_size=8, max_steps=6, iterations=4, eval_every=2)
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("synthetic")
-    generate(root, DATASET, progress=False)
-    return root
-
-
-@pytest.fixture(autouse=True)
-def graph_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("SELFMON_CACHE_DIR", str(tmp_path / "graph-cache"))
 
 
 def _worker(rank: int, port: int, config: dict, dataset: Path, out: Path) -> None:

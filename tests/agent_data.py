@@ -1,0 +1,54 @@
+"""Fixtures shared by the agent's ROS-free tests: a tiny generated dataset and its parts.
+
+A module imports the fixtures it needs by name (pytest collects fixtures from a test
+module's namespace); those reading ``dataset`` either import the one here or define
+their own with a dataset of the shape they need.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from graph_sim import formats
+from graph_sim.synthetic.generate import SyntheticConfig, generate
+from graph_sim.world import World
+
+VIEW_DIM = 16
+# One training house (8 + 2 paths) and one held-out house per evaluation split (4 paths).
+TRAINING_DATASET = SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=8, val_seen_paths_per_house=2,
+                                   eval_paths_per_house=4)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """The models are tiny: a second intra-op thread only adds contention on a busy machine."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("synthetic")
+    generate(root, TRAINING_DATASET, progress=False)
+    return root
+
+
+@pytest.fixture(autouse=True)
+def graph_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SELFMON_CACHE_DIR", str(tmp_path / "graph-cache"))
+
+
+@pytest.fixture(scope="module")
+def world(dataset: Path) -> World:
+    return World.from_connectivity_dir(dataset / "connectivity", cache_dir=None)
+
+
+@pytest.fixture(scope="module")
+def store(dataset: Path):
+    with formats.FeatureStore(dataset / "features.tsv") as features:
+        yield features
