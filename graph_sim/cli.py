@@ -5,6 +5,10 @@
     graph_sim random   [dataset options] --out SUBMISSION.json [--seed N]
     graph_sim oracle   [dataset options] --out SUBMISSION.json
     graph_sim eval     SUBMISSION.json [dataset options] [--per-episode FILE.json]
+    graph_sim holdout  EPISODES.json --paths N --out-dir DIR [--seed N]
+
+Dataset options: ``--dataset DIR --split NAME`` or ``--connectivity DIR --episodes FILE...``
+(any R2R-format files by path; see :mod:`graph_sim.dataset`).
 """
 
 from __future__ import annotations
@@ -98,6 +102,27 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _holdout(args: argparse.Namespace) -> int:
+    """Split an episode file by path (all instructions of a path stay together)."""
+    episodes = formats.load_episodes(args.episodes)
+    if not 0 < args.paths < len(episodes):
+        raise ValueError(f"--paths must be between 1 and {len(episodes) - 1} for {args.episodes} "
+                         f"({len(episodes)} paths), got {args.paths}")
+    import numpy as np
+
+    held = set(np.random.default_rng(args.seed).choice(len(episodes), size=args.paths, replace=False).tolist())
+    stem = Path(args.episodes).stem
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    outputs = {"holdout": [e for i, e in enumerate(episodes) if i in held],
+               "rest": [e for i, e in enumerate(episodes) if i not in held]}
+    for part, chosen in outputs.items():
+        path = args.out_dir / f"{stem}_{part}.json"
+        formats.write_episodes(path, chosen)
+        print(f"wrote {path}: {len(chosen)} paths, {sum(len(e.instructions) for e in chosen)} instructions, "
+              f"{len({e.scan for e in chosen})} scans")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="graph_sim", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -132,6 +157,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--per-episode", type=Path, default=None, help="write per-episode metrics as JSON")
     ev.add_argument("--allow-missing", action="store_true", help="score only the episodes the submission covers")
     ev.set_defaults(func=_eval)
+
+    ho = sub.add_parser("holdout", help="carve a held-out selection split out of an episode file, by path")
+    ho.add_argument("episodes", type=Path, help="R2R episode file, e.g. R2R_train.json")
+    ho.add_argument("--paths", type=int, required=True, help="how many paths to hold out")
+    ho.add_argument("--out-dir", type=Path, required=True, help="writes <stem>_holdout.json and <stem>_rest.json")
+    ho.add_argument("--seed", type=int, default=0)
+    ho.set_defaults(func=_holdout)
     return parser
 
 

@@ -7,6 +7,11 @@ benchmark and any other split file in the same formats are used the same way:
   if present, ``DIR/features.tsv``;
 * ``--connectivity DIR --episodes FILE [FILE ...] [--features TSV]`` names each part.
 
+``--feature-source`` picks where view features come from (:mod:`graph_sim.features`):
+``tsv`` (a features file, the default when one is given or found), ``synthetic`` (the
+embedded world's file), or ``geometry`` / ``orientation``, computed from the connectivity
+graphs alone, so a dataset without image features still runs.
+
 The default dataset is the embedded synthetic benchmark in :func:`default_dataset_dir`.
 """
 
@@ -19,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from graph_sim import formats
+from graph_sim.features import COMPUTED_SOURCES, FEATURE_SOURCES, ComputedFeatures, FeatureSpec, feature_spec
 from graph_sim.world import World
 
 FEATURES_FILE = "features.tsv"
@@ -41,6 +47,14 @@ class DatasetPaths:
     connectivity: Path
     episodes: tuple[Path, ...]
     features: Path | None
+    feature_source: str | None = None  # None: tsv from ``features`` (see graph_sim.features.feature_spec)
+
+    def feature_spec(self, default_source: str | None = None) -> FeatureSpec:
+        """The feature source: the one named, else ``default_source`` (e.g. a checkpoint's), else tsv."""
+        source = self.feature_source or default_source
+        if source in COMPUTED_SOURCES and self.feature_source is None:
+            return FeatureSpec(source)  # a dataset directory's own features.tsv is simply not used
+        return feature_spec(None if source == "tsv" else source, self.features)
 
     def check(self) -> None:
         """Fail early, naming the missing file, rather than deep inside a loader."""
@@ -60,10 +74,15 @@ class DatasetPaths:
         scans = sorted({e.scan for e in episodes}) if episodes is not None else None
         return World.from_connectivity_dir(self.connectivity, scans)
 
-    def open_features(self) -> formats.FeatureStore:
-        if self.features is None:
-            raise FileNotFoundError(f"no features file given and none found beside {self.connectivity}")
-        return formats.FeatureStore(self.features)
+    def open_features(self, episodes: Sequence[formats.Episode] | None = None,
+                      default_source: str | None = None) -> formats.FeatureStore | ComputedFeatures:
+        """A reader of the view features of the episodes' scans (all scans when none are given)."""
+        spec = self.feature_spec(default_source)
+        if spec.path is None:
+            scans = ({e.scan for e in episodes} if episodes is not None
+                     else {formats.scan_name_from_path(p) for p in self.connectivity.glob(f"*{formats.CONNECTIVITY_SUFFIX}")})
+            return spec.open(self.connectivity, scans)
+        return spec.open(self.connectivity, ())
 
 
 def add_dataset_arguments(parser: argparse.ArgumentParser, default_split: str | None = "val_unseen") -> None:
@@ -75,6 +94,9 @@ def add_dataset_arguments(parser: argparse.ArgumentParser, default_split: str | 
     group.add_argument("--connectivity", type=Path, default=None, help="connectivity directory (overrides --dataset)")
     group.add_argument("--episodes", type=Path, nargs="+", default=None, help="R2R episode file(s) (override --split)")
     group.add_argument("--features", type=Path, default=None, help="view features TSV (default: DATASET/features.tsv)")
+    group.add_argument("--feature-source", choices=FEATURE_SOURCES, default=None,
+                       help="where view features come from: tsv (--features), synthetic (the embedded world), "
+                            "geometry or orientation (computed from the graphs, no images; see graph_sim.features)")
     parser.set_defaults(_default_split=default_split)
 
 
@@ -92,4 +114,7 @@ def dataset_from_args(args: argparse.Namespace) -> DatasetPaths:
     named_by_files = args.dataset is None and (args.connectivity is not None or bool(args.episodes))
     if features is None and not named_by_files and (root / FEATURES_FILE).is_file():
         features = root / FEATURES_FILE
-    return DatasetPaths(Path(connectivity), episodes, Path(features) if features else None)
+    source = getattr(args, "feature_source", None)
+    if source in COMPUTED_SOURCES and args.features is None:
+        features = None  # computed sources read no file, not even the dataset's own
+    return DatasetPaths(Path(connectivity), episodes, Path(features) if features else None, source)

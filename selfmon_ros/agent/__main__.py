@@ -1,7 +1,9 @@
 """``python -m selfmon_ros.agent``: train an agent, or evaluate a checkpoint greedily.
 
     python -m selfmon_ros.agent train --preset compact [--config FILE] [--set KEY=VALUE ...]
-                                      [--dataset DIR] --out DIR [--resume] [--device cuda]
+                                      [--dataset DIR | --connectivity DIR --train-episodes FILE...
+                                       --val-episodes [NAME=]FILE...] [--feature-source SOURCE]
+                                      [--features TSV] [--select NAME] --out DIR [--resume] [--device cuda]
     torchrun --nproc_per_node 2 -m selfmon_ros.agent train ...        (data-parallel)
     python -m selfmon_ros.agent eval CHECKPOINT [--dataset DIR] [--split NAME ...] --out DIR
     python -m selfmon_ros.agent export CHECKPOINT OUT.pt             (inference-only copy)
@@ -9,6 +11,8 @@
 ``train`` writes ``last.pt``, ``best.pt``, ``log.csv`` and ``log.jsonl`` into ``--out``;
 ``--resume`` continues from ``OUT/last.pt`` with the checkpoint's config (``--set`` may
 still change settings that leave the model's shape alone, e.g. ``iterations``).
+Feature sources (``--feature-source``, :mod:`graph_sim.features`): ``tsv``, ``synthetic``,
+``geometry``, ``orientation``; ``eval`` uses the checkpoint's ``view_features`` unless told.
 ``eval`` writes, per split, ``<split>_submission.json`` (R2R leaderboard layout) and
 ``<split>_steps.jsonl`` (one record per decoding step: action probabilities, textual and
 visual attention, progress estimate and target), then prints the metrics table.
@@ -23,7 +27,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from graph_sim import formats, metrics
-from graph_sim.dataset import add_dataset_arguments, dataset_from_args, default_dataset_dir
+from graph_sim.dataset import DatasetPaths, add_dataset_arguments, dataset_from_args, default_dataset_dir
+from graph_sim.features import FEATURE_SOURCES
 from selfmon_ros.agent.checkpoint import CheckpointError, atomic_file, load_agent, read_checkpoint, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig, parse_overrides
 from selfmon_ros.agent.train import (
@@ -33,6 +38,8 @@ from selfmon_ros.agent.train import (
     Distributed,
     check_feature_width,
     greedy_decode,
+    TrainingData,
+    default_selection_split,
     load_navigation_data,
     resolve_device,
     score,
@@ -55,13 +62,42 @@ def _train(args: argparse.Namespace) -> int:
         cfg = AgentConfig.from_cli(args)
     if args.device is not None:
         cfg = cfg.replace(device=args.device)
-    dataset = args.dataset if args.dataset is not None else default_dataset_dir()
-    result = train(cfg, dataset, args.out, resume=resume, progress=not args.quiet)
+    result = train(cfg, training_data(args, cfg), args.out, resume=resume, progress=not args.quiet)
     if result.history:
         best = result.best
         print(f"trained {result.iteration} iterations; best {best['split']} SR {best['metrics']['success']:.3f} "
               f"SPL {best['metrics']['spl']:.3f} at iteration {best['iteration']} ({args.out})")
     return 0
+
+
+def _named_files(values: Sequence[str]) -> dict[str, tuple[Path, ...]]:
+    """``[NAME=]FILE`` arguments -> split name -> files (the name defaults to the file's split name)."""
+    named: dict[str, list[Path]] = {}
+    for value in values:
+        name, sep, file = value.partition("=")
+        path = Path(file if sep else value)
+        named.setdefault(name if sep else _split_name(path), []).append(path)
+    return {k: tuple(v) for k, v in named.items()}
+
+
+def training_data(args: argparse.Namespace, cfg: AgentConfig) -> TrainingData:
+    """A dataset directory (R2R layout), or graphs + episode files + features named by path."""
+    by_files = args.connectivity is not None or args.train_episodes or args.val_episodes
+    if not by_files:
+        if args.features is not None:
+            raise ValueError("--features goes with --connectivity/--train-episodes; a --dataset reads its features.tsv")
+        root = args.dataset if args.dataset is not None else default_dataset_dir()
+        return TrainingData.from_dataset_dir(root, args.feature_source or cfg.view_features, args.select)
+    missing = [flag for flag, value in (("--connectivity", args.connectivity), ("--train-episodes", args.train_episodes),
+                                        ("--val-episodes", args.val_episodes)) if not value]
+    if missing:
+        raise ValueError(f"training data by path needs {', '.join(missing)} as well")
+    if args.dataset is not None:
+        raise ValueError("give either --dataset or --connectivity/--train-episodes/--val-episodes, not both")
+    validation = _named_files(args.val_episodes)
+    paths = DatasetPaths(args.connectivity, (), args.features, args.feature_source)
+    return TrainingData(args.connectivity, tuple(args.train_episodes), validation,
+                        paths.feature_spec(cfg.view_features), args.select or default_selection_split(list(validation)))
 
 
 def _split_name(path: Path) -> str:
@@ -77,12 +113,11 @@ def _write_jsonl(path: Path, records: list[dict]) -> None:
 
 def _eval(args: argparse.Namespace) -> int:
     paths = dataset_from_args(args)
-    if paths.features is None:
-        raise FileNotFoundError(f"no features file given and none found beside {paths.connectivity}")
     device = resolve_device(args.device, Distributed())
     model, checkpoint = load_agent(args.checkpoint, device)
     cfg = checkpoint.config
-    data = load_navigation_data(paths.connectivity, {_split_name(p): p for p in paths.episodes}, paths.features)
+    data = load_navigation_data(paths.connectivity, _named_files([str(p) for p in paths.episodes]),
+                                paths.feature_spec(cfg.view_features))
     check_feature_width(cfg, data)
     env = data.env(cfg.max_steps)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -114,8 +149,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train an agent (torchrun for several processes)")
     AgentConfig.add_cli_arguments(tr)
-    tr.add_argument("--dataset", type=Path, default=None,
-                    help="dataset directory in the R2R layout (default: the synthetic benchmark, $SELFMON_DATA_DIR)")
+    data = tr.add_argument_group("training data (a dataset directory, or files by path)")
+    data.add_argument("--dataset", type=Path, default=None,
+                      help="dataset directory in the R2R layout: R2R_train.json for training, R2R_val_seen/"
+                           "R2R_val_unseen.json for validation (default: the synthetic benchmark, $SELFMON_DATA_DIR)")
+    data.add_argument("--connectivity", type=Path, default=None, help="connectivity directory")
+    data.add_argument("--train-episodes", nargs="+", type=Path, default=None, metavar="FILE",
+                      help="R2R episode file(s) to train on")
+    data.add_argument("--val-episodes", nargs="+", default=None, metavar="[NAME=]FILE",
+                      help="validation episode file(s); NAME defaults to the file's split name (R2R_val_seen.json -> val_seen)")
+    data.add_argument("--features", type=Path, default=None, help="view features TSV (tsv / synthetic sources)")
+    data.add_argument("--feature-source", choices=FEATURE_SOURCES, default=None,
+                      help="where view features come from (default: the config's view_features)")
+    data.add_argument("--select", default=None, metavar="NAME",
+                      help="validation split that selects best.pt (default: val_unseen, else val_seen)")
     tr.add_argument("--out", type=Path, required=True, help="directory for checkpoints and logs")
     tr.add_argument("--resume", action="store_true", help=f"continue from OUT/{LAST_CHECKPOINT}")
     tr.add_argument("--device", default=None, help="cpu or cuda (same as --set device=...)")

@@ -16,6 +16,10 @@ Presets:
   converges in a CPU-affordable number of iterations) and dropout 0.25 (less capacity to
   regularise).
 
+``view_features`` names the feature source (:mod:`graph_sim.features`) the agent expects;
+evaluation and the sim use it unless told otherwise. For the image-free sources set
+``feature_dim`` to D + 128: ``geometry`` 146, ``orientation`` 128.
+
 ``max_steps`` is 10 in both presets: the paper's follower decodes at most 10 panoramic
 steps, and R2R reference paths have 4-6 hops, so 10 leaves room for detours.
 """
@@ -31,6 +35,7 @@ from typing import Any
 import yaml
 
 from graph_sim.formats import FormatError
+from graph_sim.features import FEATURE_SOURCES
 from graph_sim.panorama import ORIENTATION_DIM
 
 ARCHS = ("selfmon", "follower")
@@ -51,6 +56,7 @@ class AgentConfig:
     hidden: int = 512
     max_words: int = 80
     feature_dim: int = 2176  # candidate feature size (view feature D + 128 orientation)
+    view_features: str = "tsv"  # the graph_sim.features source the agent was trained on
     projected: int = 1024  # g(v) output size
     encoder_dropout: float = 0.5
     feature_dropout: float = 0.5  # the Dropout inside g
@@ -176,8 +182,10 @@ class AgentConfig:
                      "max_steps", "eval_every", "beam_size", "min_word_count"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.feature_dim <= ORIENTATION_DIM:
-            raise ValueError(f"feature_dim must exceed the {ORIENTATION_DIM}-d orientation code, got {self.feature_dim}")
+        if self.feature_dim < ORIENTATION_DIM:
+            raise ValueError(f"feature_dim must hold the {ORIENTATION_DIM}-d orientation code, got {self.feature_dim}")
+        if self.view_features not in FEATURE_SOURCES:
+            raise ValueError(f"view_features must be one of {FEATURE_SOURCES}, got {self.view_features!r}")
         for name in ("encoder_dropout", "feature_dropout"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
@@ -199,6 +207,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "hidden": 128,
         "projected": 128,
         "feature_dim": 256,
+        "view_features": "synthetic",
         "encoder_dropout": 0.25,
         "feature_dropout": 0.25,
         "min_word_count": 1,

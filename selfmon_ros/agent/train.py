@@ -51,7 +51,8 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from graph_sim import formats, metrics
-from graph_sim.dataset import FEATURES_FILE, split_file
+from graph_sim.dataset import FEATURES_FILE, DatasetPaths, split_file
+from graph_sim.features import FeatureSpec
 from graph_sim.env import BatchEnv, Observation
 from graph_sim.formats import InstructionEpisode, TrajectoryStep
 from graph_sim.panorama import ORIENTATION_DIM, STOP
@@ -76,6 +77,7 @@ LAST_CHECKPOINT = "last.pt"
 BEST_CHECKPOINT = "best.pt"
 LOG_CSV = "log.csv"
 LOG_JSONL = "log.jsonl"
+DATA_FACTS = "data.json"  # what the run read: files, load times, language statistics
 EVAL_BATCH_SIZE = 256  # no gradients at evaluation, so larger batches only amortise per-step overhead
 LOGGED_METRICS = metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
 RECORD_DECIMALS = 5  # attention weights and progress estimates in the per-step records
@@ -86,12 +88,6 @@ RECORD_DECIMALS = 5  # attention weights and progress estimates in the per-step 
 # --------------------------------------------------------------------------------------
 
 
-def load_features_into_memory(path: Path, scans: set[str]) -> dict[tuple[str, str], np.ndarray]:
-    """Decode every panorama of ``scans`` once: (scan, viewpoint) -> (36, D) float32."""
-    with formats.FeatureStore(path, cache_size=0) as store:
-        return {key: store.get(*key) for key in store.keys() if key[0] in scans}
-
-
 @dataclass
 class NavigationData:
     """Everything a rollout needs, loaded once: graphs, features, instructions per split."""
@@ -99,7 +95,8 @@ class NavigationData:
     world: World
     features: dict[tuple[str, str], np.ndarray]
     splits: dict[str, list[InstructionEpisode]]
-    feature_path: Path
+    feature_label: str  # the features file, or the computed source, for messages
+    load_seconds: dict[str, float] = field(default_factory=dict)  # episodes, graphs, features
 
     @property
     def view_dim(self) -> int:
@@ -109,33 +106,116 @@ class NavigationData:
         try:
             return self.features[(scan, viewpoint)]
         except KeyError:
-            raise KeyError(f"{self.feature_path}: no features for scan {scan!r}, viewpoint {viewpoint!r}") from None
+            raise KeyError(f"{self.feature_label}: no features for scan {scan!r}, viewpoint {viewpoint!r}") from None
 
     def env(self, max_steps: int) -> BatchEnv:
         return BatchEnv(self.world, self.feature, max_steps=max_steps)
 
 
-def load_navigation_data(connectivity: Path, split_files: Mapping[str, Path], feature_path: Path) -> NavigationData:
-    """Load the episode files (by split name) with the graphs and features of their scans."""
-    for path in (feature_path, *split_files.values()):
-        if not Path(path).is_file():
-            raise FileNotFoundError(f"file not found: {path}")
-    episodes = {split: formats.load_episodes(path) for split, path in split_files.items()}
+SplitFiles = Mapping[str, Path | Sequence[Path]]  # split name -> one or more R2R episode files
+
+
+def load_navigation_data(connectivity: Path, split_files: SplitFiles,
+                         features: FeatureSpec | Path) -> NavigationData:
+    """Load the episode files (by split name) with the graphs and view features of their scans.
+
+    ``features`` is a :class:`graph_sim.features.FeatureSpec` (a path means a TSV). Every
+    panorama is decoded or computed once, here, so an environment step is a look-up.
+    """
+    spec = features if isinstance(features, FeatureSpec) else FeatureSpec("tsv", Path(features))
+    files = {split: [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
+             for split, paths in split_files.items()}
+    spec.check()
+    for path in (p for group in files.values() for p in group):
+        if not path.is_file():
+            raise FileNotFoundError(f"episode file not found: {path}")
+    seconds: dict[str, float] = {}
+    start = time.perf_counter()
+    episodes = {split: formats.load_episodes_many(group) for split, group in files.items()}
+    seconds["episodes"] = time.perf_counter() - start
     scans = {episode.scan for split in episodes.values() for episode in split}
+    start = time.perf_counter()
     world = World.from_connectivity_dir(connectivity, sorted(scans))
-    features = load_features_into_memory(Path(feature_path), scans)
-    missing = sorted({(scan, v) for scan in scans for v in world[scan].viewpoints} - features.keys())
+    seconds["graphs"] = time.perf_counter() - start
+    start = time.perf_counter()
+    panoramas = spec.load(Path(connectivity), scans)
+    seconds["features"] = time.perf_counter() - start
+    missing = sorted({(scan, v) for scan in scans for v in world[scan].viewpoints} - panoramas.keys())
     if missing:  # fail at start-up, not at the first episode that walks there
-        raise KeyError(f"{feature_path}: no features for {len(missing)} viewpoints of the graphs, e.g. {missing[0]}")
-    return NavigationData(world, features, {s: formats.expand_instructions(e) for s, e in episodes.items()},
-                          Path(feature_path))
+        raise KeyError(f"{spec.label}: no features for {len(missing)} viewpoints of the graphs, e.g. {missing[0]}")
+    return NavigationData(world, panoramas, {s: formats.expand_instructions(e) for s, e in episodes.items()},
+                          spec.label, seconds)
 
 
-def load_dataset_splits(dataset_dir: Path, splits: Sequence[str]) -> NavigationData:
+def load_dataset_splits(dataset_dir: Path, splits: Sequence[str], feature_source: str | None = None) -> NavigationData:
     """The named splits of a dataset directory in the R2R layout (see :mod:`graph_sim.dataset`)."""
     dataset_dir = Path(dataset_dir)
-    return load_navigation_data(dataset_dir / "connectivity", {s: split_file(dataset_dir, s) for s in splits},
-                                dataset_dir / FEATURES_FILE)
+    paths = DatasetPaths(dataset_dir / "connectivity", (), dataset_dir / FEATURES_FILE)
+    return load_navigation_data(paths.connectivity, {s: split_file(dataset_dir, s) for s in splits},
+                                paths.feature_spec(feature_source))
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    """What a training run reads: graphs, training episodes, validation splits, features.
+
+    Any R2R-format files by path; :meth:`from_dataset_dir` is the R2R layout's shorthand.
+    ``select`` names the validation split that picks ``best.pt`` (SR, then SPL).
+    """
+
+    connectivity: Path
+    train: tuple[Path, ...]
+    validation: dict[str, tuple[Path, ...]]
+    features: FeatureSpec
+    select: str
+
+    def __post_init__(self) -> None:
+        if not self.train:
+            raise ValueError("no training episode files given")
+        if not self.validation:
+            raise ValueError("no validation split given: training needs one to select checkpoints by")
+        if self.select not in self.validation:
+            raise ValueError(f"selection split {self.select!r} is not one of the validation splits "
+                             f"{sorted(self.validation)}")
+
+    @classmethod
+    def from_dataset_dir(cls, dataset_dir: Path, feature_source: str | None = None,
+                         select: str | None = None) -> TrainingData:
+        """``R2R_train.json`` for training, ``val_seen`` / ``val_unseen`` (those present) for validation."""
+        dataset_dir = Path(dataset_dir)
+        validation = {s: (split_file(dataset_dir, s),) for s in VALIDATION_SPLITS if split_file(dataset_dir, s).is_file()}
+        paths = DatasetPaths(dataset_dir / "connectivity", (), dataset_dir / FEATURES_FILE)
+        return cls(paths.connectivity, (split_file(dataset_dir, TRAIN_SPLIT),), validation,
+                   paths.feature_spec(feature_source), select or default_selection_split(validation))
+
+    def load(self) -> NavigationData:
+        return load_navigation_data(self.connectivity, {TRAIN_SPLIT: self.train, **self.validation}, self.features)
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-ready description, kept in the run directory's ``data.json``."""
+        return {"connectivity": str(self.connectivity), "train": [str(p) for p in self.train],
+                "validation": {k: [str(p) for p in v] for k, v in self.validation.items()},
+                "feature_source": self.features.source,
+                "features": None if self.features.path is None else str(self.features.path), "select": self.select}
+
+
+def language_report(vocab: Vocabulary, splits: Mapping[str, Sequence[InstructionEpisode]]) -> dict[str, dict[str, Any]]:
+    """Per split: instruction lengths in tokens, how many were cut at ``max_words``, unknown-word rate.
+
+    R2R instructions are free human text; this is what the tokenisation did to them.
+    """
+    report = {}
+    for split, episodes in splits.items():
+        tokens = [tokenize(e.instruction) for e in episodes]
+        lengths = np.array([len(t) for t in tokens]) if tokens else np.zeros(1)
+        cut = int(sum(len(t) > vocab.max_words - 1 for t in tokens))
+        total = sum(len(t) for t in tokens)
+        unknown = sum(w not in vocab for t in tokens for w in t)
+        report[split] = {"instructions": len(episodes), "mean_tokens": float(lengths.mean()),
+                         "max_tokens": int(lengths.max()), "truncated": cut,
+                         "truncated_fraction": cut / max(len(episodes), 1),
+                         "unknown_token_fraction": unknown / max(total, 1)}
+    return report
 
 
 def check_feature_width(cfg: AgentConfig, data: NavigationData) -> None:
@@ -143,7 +223,7 @@ def check_feature_width(cfg: AgentConfig, data: NavigationData) -> None:
     width = data.view_dim + ORIENTATION_DIM
     if width != cfg.feature_dim:
         raise ValueError(
-            f"{data.feature_path}: views have D = {data.view_dim}, so candidate features are {width} wide, "
+            f"{data.feature_label}: views have D = {data.view_dim}, so candidate features are {width} wide, "
             f"but the config has feature_dim = {cfg.feature_dim} (set feature_dim={width})"
         )
 
@@ -520,19 +600,31 @@ def is_better(candidate: Mapping[str, float], best: Mapping[str, float] | None) 
     return best is None or not best or selection_key(candidate) > selection_key(best)
 
 
-def selection_split(splits: Sequence[str]) -> str:
+def default_selection_split(splits: Sequence[str]) -> str:
+    """val_unseen, else val_seen, else the only validation split there is."""
     if SELECTION_SPLIT in splits:
         return SELECTION_SPLIT
     if FALLBACK_SELECTION_SPLIT in splits:
         return FALLBACK_SELECTION_SPLIT
+    if len(splits) == 1:
+        return next(iter(splits))
     raise ValueError(
-        f"no validation split to select checkpoints by: need {SELECTION_SPLIT} or {FALLBACK_SELECTION_SPLIT}"
+        f"no validation split to select checkpoints by: need {SELECTION_SPLIT} or {FALLBACK_SELECTION_SPLIT}, "
+        f"or name one (select); have {sorted(splits)}"
     )
+
+
+def peak_memory_mb() -> float:
+    """This process's peak resident memory so far (Linux reports kilobytes)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def csv_columns(splits: Sequence[str]) -> list[str]:
     train_columns = ["iteration", "elapsed_s", "iterations_per_s", "loss", "cross_entropy", "progress_mse",
-                     "teacher_accuracy", "steps_per_episode", "env_s", "batching_s", "model_s", "eval_s", "best"]
+                     "teacher_accuracy", "steps_per_episode", "env_s", "batching_s", "model_s", "eval_s",
+                     "max_rss_mb", "best"]
     return train_columns + [f"{split}_{name}" for split in splits for name in LOGGED_METRICS]
 
 
@@ -591,12 +683,17 @@ def _all_rng_states(device: torch.device, ddp: Distributed) -> list[dict[str, to
 
 def train(
     cfg: AgentConfig,
-    dataset_dir: Path,
+    dataset: TrainingData | Path,
     out_dir: Path,
     resume: Checkpoint | None = None,
     progress: bool = True,
 ) -> TrainResult:
-    """Train to ``cfg.iterations`` (from ``resume``'s iteration if given), writing into ``out_dir``."""
+    """Train to ``cfg.iterations`` (from ``resume``'s iteration if given), writing into ``out_dir``.
+
+    ``dataset`` is a :class:`TrainingData` or a dataset directory in the R2R layout (read
+    with ``cfg.view_features``). The config saved with the checkpoints records the feature
+    source actually used.
+    """
     ddp = init_distributed(cfg.device.split(":")[0])
     device = resolve_device(cfg.device, ddp)
     if ddp.enabled and device.type == "cpu":
@@ -609,12 +706,15 @@ def train(
     if ddp.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
 
+    spec = dataset if isinstance(dataset, TrainingData) else TrainingData.from_dataset_dir(dataset, cfg.view_features)
+    if cfg.view_features != spec.features.source:
+        cfg = cfg.replace(view_features=spec.features.source)
     load_start = time.perf_counter()
-    available = [s for s in VALIDATION_SPLITS if split_file(dataset_dir, s).is_file()]
-    data = load_dataset_splits(dataset_dir, [TRAIN_SPLIT, *available])
+    data = spec.load()
     check_feature_width(cfg, data)
     load_seconds = time.perf_counter() - load_start
-    select_by = selection_split(available)
+    available = list(spec.validation)
+    select_by = spec.select
     train_items = data.splits[TRAIN_SPLIT]
 
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
@@ -643,12 +743,26 @@ def train(
         else:  # a different number of ranks: fresh, still deterministic, streams
             torch.manual_seed(cfg.seed + 1 + ddp.rank + iteration)
 
+    feature_mb = sum(a.nbytes for a in data.features.values()) / 2**20
+    language = language_report(vocab, data.splits)
+    if ddp.is_main:
+        facts = {"data": spec.describe(), "load_seconds": {**data.load_seconds, "total": load_seconds},
+                 "panoramas": len(data.features), "feature_mb": feature_mb, "view_dim": data.view_dim,
+                 "vocabulary": len(vocab), "min_word_count": cfg.min_word_count, "max_words": cfg.max_words,
+                 "language": language, "parameters": sum(p.numel() for p in model.parameters())}
+        (out_dir / DATA_FACTS).write_text(json.dumps(facts, indent=1) + "\n")
     if ddp.is_main and progress:
-        feature_mb = sum(a.nbytes for a in data.features.values()) / 2**20
+        phases = ", ".join(f"{k} {v:.1f} s" for k, v in data.load_seconds.items())
         print(f"loaded {', '.join(f'{len(v)} {k}' for k, v in data.splits.items())} instructions and "
-              f"{len(data.features)} panoramas ({feature_mb:.0f} MB in memory) in {load_seconds:.1f} s; "
-              f"vocabulary {len(vocab)} words; {sum(p.numel() for p in model.parameters())} parameters; "
+              f"{len(data.features)} panoramas ({spec.features.source}, D = {data.view_dim}, {feature_mb:.0f} MB "
+              f"in memory) in {load_seconds:.1f} s ({phases}); vocabulary {len(vocab)} words "
+              f"(min count {cfg.min_word_count}); {sum(p.numel() for p in model.parameters())} parameters; "
               f"{ddp.world_size} rank(s) on {device}")
+        for split, facts_of in language.items():
+            print(f"  {split}: {facts_of['instructions']} instructions, {facts_of['mean_tokens']:.1f} tokens on average "
+                  f"(max {facts_of['max_tokens']}), {facts_of['truncated']} cut at {cfg.max_words} "
+                  f"({100 * facts_of['truncated_fraction']:.1f}%), {100 * facts_of['unknown_token_fraction']:.2f}% "
+                  f"tokens <unk>")
     env = data.env(cfg.max_steps)
     watch = Stopwatch()
     history: list[dict[str, Any]] = []
@@ -684,6 +798,7 @@ def train(
                 "elapsed_s": round(time.perf_counter() - start_time, 3),
                 "iterations_per_s": len(window) / train_seconds,
                 "eval_s": eval_seconds,
+                "max_rss_mb": peak_memory_mb(),
                 "best": improved,
                 "train": {
                     **{k: float(np.mean([w[k] for w in window])) for k in window[0]},
