@@ -1,7 +1,7 @@
 """``python -m graph_sim`` / ``graph_sim``: generate, inspect and score navigation datasets.
 
     graph_sim generate [--out DIR] [--seed N] [--scale X] [--dim D] [--if-absent]
-    graph_sim stats    [--dataset DIR | --connectivity DIR --episodes FILE ...]
+    graph_sim stats    [--dataset DIR | --connectivity DIR --episodes FILE ...] [--per-scan]
     graph_sim random   [dataset options] --out SUBMISSION.json [--seed N]
     graph_sim oracle   [dataset options] --out SUBMISSION.json
     graph_sim eval     SUBMISSION.json [dataset options] [--per-episode FILE.json]
@@ -43,7 +43,7 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _stats(args: argparse.Namespace) -> int:
-    from graph_sim.stats import check_episodes, format_report
+    from graph_sim.stats import check_episodes, format_report, per_scan_table
     from graph_sim.world import World
 
     paths = dataset_from_args(args)
@@ -58,8 +58,11 @@ def _stats(args: argparse.Namespace) -> int:
     paths.check()
     records = formats.load_connectivity_dir(paths.connectivity)
     world = World.from_records(records)
-    files = [check_episodes(world, p, formats.load_episodes(p)) for p in paths.episodes]
-    print(format_report(world, sum(len(r) for r in records.values()), files))
+    loaded = {p: formats.load_episodes(p) for p in paths.episodes}
+    files = [check_episodes(world, p, episodes) for p, episodes in loaded.items()]
+    print(format_report(world, sum(len(r) for r in records.values()), files, show=args.show))
+    if args.per_scan:
+        print(per_scan_table(records, world, [e for episodes in loaded.values() for e in episodes]))
     bad = any(f.distance_mismatches or f.broken_paths or f.excluded_viewpoints or f.unknown for f in files)
     return 1 if bad else 0
 
@@ -140,6 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     stats = sub.add_parser("stats", help="counts and consistency checks of a dataset")
     add_dataset_arguments(stats, default_split=None)
+    stats.add_argument("--per-scan", action="store_true", help="also print viewpoint/edge/episode counts per scan")
+    stats.add_argument("--show", type=int, default=5, help="problems listed per file (default 5)")
     stats.set_defaults(func=_stats)
 
     for name, text in (("random", "the random-walk baseline's submission"), ("oracle", "the shortest-path oracle's submission")):

@@ -36,8 +36,27 @@ def default_dataset_dir() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "selfmon_ros" / "synthetic"
 
 
+SPLIT_FILE_PREFIX = "R2R_"
+
+
 def split_file(dataset_dir: Path, split: str) -> Path:
-    return Path(dataset_dir) / f"R2R_{split}.json"
+    return Path(dataset_dir) / f"{SPLIT_FILE_PREFIX}{split}.json"
+
+
+def split_name(path: Path) -> str:
+    """A split's name from its file: ``R2R_val_seen.json`` -> ``val_seen``, ``walks.json`` -> ``walks``."""
+    stem = Path(path).stem
+    return stem[len(SPLIT_FILE_PREFIX):] if stem.startswith(SPLIT_FILE_PREFIX) else stem
+
+
+def named_episode_files(values: Sequence[str]) -> dict[str, tuple[Path, ...]]:
+    """``[NAME=]FILE`` arguments -> split name -> files (NAME defaults to :func:`split_name`)."""
+    named: dict[str, list[Path]] = {}
+    for value in values:
+        name, sep, file = str(value).partition("=")
+        path = Path(file if sep else value)
+        named.setdefault(name if sep else split_name(path), []).append(path)
+    return {k: tuple(v) for k, v in named.items()}
 
 
 @dataclass(frozen=True)

@@ -74,6 +74,21 @@ def check_episodes(world: World, path: Path, episodes: Sequence[formats.Episode]
     return stats
 
 
+def per_scan_table(records: dict[str, list[formats.ViewpointRecord]], world: World,
+                   episodes: Sequence[formats.Episode] = ()) -> str:
+    """One line per scan: viewpoints (all / included / excluded), edges, episodes using it."""
+    used: dict[str, int] = {}
+    for ep in episodes:
+        used[ep.scan] = used.get(ep.scan, 0) + 1
+    lines = ["| scan | viewpoints | included | excluded | edges | episodes |", "|---|---:|---:|---:|---:|---:|"]
+    for scan in sorted(records):
+        total = len(records[scan])
+        included = len(world[scan]) if scan in world else 0
+        edges = len(world[scan].edges) if scan in world else 0
+        lines.append(f"| {scan} | {total} | {included} | {total - included} | {edges} | {used.get(scan, 0)} |")
+    return "\n".join(lines)
+
+
 def format_report(world: World, total_records: int, files: Sequence[EpisodeFileStats], show: int = 5) -> str:
     included = world.viewpoint_count
     lines = [

@@ -27,7 +27,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from graph_sim import formats, metrics
-from graph_sim.dataset import DatasetPaths, add_dataset_arguments, dataset_from_args, default_dataset_dir
+from graph_sim.dataset import DatasetPaths, add_dataset_arguments, named_episode_files, dataset_from_args, default_dataset_dir
 from graph_sim.features import FEATURE_SOURCES
 from selfmon_ros.agent.checkpoint import CheckpointError, atomic_file, load_agent, read_checkpoint, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig, parse_overrides
@@ -45,9 +45,6 @@ from selfmon_ros.agent.train import (
     score,
     train,
 )
-
-SPLIT_FILE_PREFIX = "R2R_"
-
 
 def _train(args: argparse.Namespace) -> int:
     resume = None
@@ -70,16 +67,6 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _named_files(values: Sequence[str]) -> dict[str, tuple[Path, ...]]:
-    """``[NAME=]FILE`` arguments -> split name -> files (the name defaults to the file's split name)."""
-    named: dict[str, list[Path]] = {}
-    for value in values:
-        name, sep, file = value.partition("=")
-        path = Path(file if sep else value)
-        named.setdefault(name if sep else _split_name(path), []).append(path)
-    return {k: tuple(v) for k, v in named.items()}
-
-
 def training_data(args: argparse.Namespace, cfg: AgentConfig) -> TrainingData:
     """A dataset directory (R2R layout), or graphs + episode files + features named by path."""
     by_files = args.connectivity is not None or args.train_episodes or args.val_episodes
@@ -94,15 +81,10 @@ def training_data(args: argparse.Namespace, cfg: AgentConfig) -> TrainingData:
         raise ValueError(f"training data by path needs {', '.join(missing)} as well")
     if args.dataset is not None:
         raise ValueError("give either --dataset or --connectivity/--train-episodes/--val-episodes, not both")
-    validation = _named_files(args.val_episodes)
+    validation = named_episode_files(args.val_episodes)
     paths = DatasetPaths(args.connectivity, (), args.features, args.feature_source)
     return TrainingData(args.connectivity, tuple(args.train_episodes), validation,
                         paths.feature_spec(cfg.view_features), args.select or default_selection_split(list(validation)))
-
-
-def _split_name(path: Path) -> str:
-    stem = Path(path).stem
-    return stem[len(SPLIT_FILE_PREFIX):] if stem.startswith(SPLIT_FILE_PREFIX) else stem
 
 
 def _write_jsonl(path: Path, records: list[dict]) -> None:
@@ -116,7 +98,7 @@ def _eval(args: argparse.Namespace) -> int:
     device = resolve_device(args.device, Distributed())
     model, checkpoint = load_agent(args.checkpoint, device)
     cfg = checkpoint.config
-    data = load_navigation_data(paths.connectivity, _named_files([str(p) for p in paths.episodes]),
+    data = load_navigation_data(paths.connectivity, named_episode_files([str(p) for p in paths.episodes]),
                                 paths.feature_spec(cfg.view_features))
     check_feature_width(cfg, data)
     env = data.env(cfg.max_steps)

@@ -2,6 +2,12 @@
 
     python -m selfmon_ros.agent.ablation --out reports/ablation --runs DIR [--iterations N] [--jobs 2]
 
+    # any R2R-format dataset by path, e.g. real R2R with image-free geometry features:
+    python -m selfmon_ros.agent.ablation --runs DIR --out reports/r2r_real \
+        --connectivity R2R/connectivity --train-episodes train.json --val-episodes held=holdout.json \
+        --eval-episodes R2R/R2R_val_seen.json --feature-source geometry --select held \
+        --set feature_dim=146 --set min_word_count=5 --skip language-blind --skip "beam w/o PM"
+
 Trained rows (each one training run of the ``compact`` preset, same seed and iterations):
 
 ===================  =======================================================================
@@ -14,7 +20,8 @@ co-grounding         co-grounding decoder, no progress monitor
 
 Inference-only rows reuse those models: ``+ progress inference`` (full agent, progress
 inference), ``beam w/o PM`` (co-grounding model, beam search), ``beam + PM`` (full agent,
-beam search). ``random`` is graph_sim's random agent. Training runs go to ``--runs`` (run
+beam search). ``random`` is graph_sim's random agent, ``oracle`` the shortest path (with
+``--oracle``). Training runs go to ``--runs`` (run
 ``--jobs`` at a time, one torch thread each); an existing finished run is reused, so the
 command can be re-run to regenerate the table and plots. It writes ``table.md``,
 ``results.json``, ``attention.png`` (the paper's Fig. 3: where textual attention sits
@@ -37,8 +44,9 @@ from pathlib import Path
 import numpy as np
 
 from graph_sim import metrics
-from graph_sim.baselines import random_submission
-from graph_sim.dataset import default_dataset_dir
+from graph_sim.baselines import oracle_submission, random_submission
+from graph_sim.dataset import FEATURES_FILE, DatasetPaths, default_dataset_dir, named_episode_files, split_file
+from graph_sim.features import FEATURE_SOURCES, FeatureSpec
 
 SPLITS = ("val_seen", "val_unseen")
 TABLE_COLUMNS = ("nav_error", "success", "oracle_success", "spl", "ndtw")
@@ -71,10 +79,31 @@ EVALUATED = (
 )
 
 
-def _train_command(row: TrainedRow, dataset: Path, out: Path, iterations: int, eval_every: int,
+@dataclass(frozen=True)
+class Experiment:
+    """What every row trains on and is evaluated on.
+
+    ``data_args`` are the ``selfmon_ros.agent train`` data options (a ``--dataset`` or files
+    by path), ``extra_sets`` config overrides shared by every row (e.g. ``feature_dim``),
+    ``evaluation`` the split name -> episode files scored in the table.
+    """
+
+    data_args: tuple[str, ...]
+    connectivity: Path
+    evaluation: dict[str, tuple[Path, ...]]
+    features: FeatureSpec
+    extra_sets: tuple[str, ...] = ()
+
+    @property
+    def splits(self) -> tuple[str, ...]:
+        return tuple(self.evaluation)
+
+
+def _train_command(row: TrainedRow, experiment: Experiment, out: Path, iterations: int, eval_every: int,
                    seed: int) -> list[str]:
-    sets = [*row.overrides, f"iterations={iterations}", f"eval_every={eval_every}", f"seed={seed}"]
-    return [sys.executable, "-m", "selfmon_ros.agent", "train", "--preset", "compact", "--dataset", str(dataset),
+    sets = [*row.overrides, f"iterations={iterations}", f"eval_every={eval_every}", f"seed={seed}",
+            *experiment.extra_sets]
+    return [sys.executable, "-m", "selfmon_ros.agent", "train", "--preset", "compact", *experiment.data_args,
             "--out", str(out), "--quiet", *[a for s in sets for a in ("--set", s)]]
 
 
@@ -91,7 +120,7 @@ def _finished(run_dir: Path, iterations: int) -> bool:
     return bool(lines) and json.loads(lines[-1]).get("iteration", 0) >= iterations
 
 
-def train_rows(rows: Sequence[TrainedRow], dataset: Path, runs: Path, iterations: int, eval_every: int,
+def train_rows(rows: Sequence[TrainedRow], experiment: Experiment, runs: Path, iterations: int, eval_every: int,
                seeds: Sequence[int], jobs: int) -> dict[str, float]:
     """Run every (seed, row) training ``jobs`` at a time (1 torch thread each); wall seconds per run."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -105,9 +134,9 @@ def train_rows(rows: Sequence[TrainedRow], dataset: Path, runs: Path, iterations
             out = runs / name
             if (out / "last.pt").exists():  # an interrupted or shorter run: resume it
                 cmd = [sys.executable, "-m", "selfmon_ros.agent", "train", "--out", str(out), "--resume", "--quiet",
-                       "--dataset", str(dataset), "--set", f"iterations={iterations}"]
+                       *experiment.data_args, "--set", f"iterations={iterations}"]
             else:
-                cmd = _train_command(row, dataset, out, iterations, eval_every, seed)
+                cmd = _train_command(row, experiment, out, iterations, eval_every, seed)
             runs.mkdir(parents=True, exist_ok=True)
             log = open(runs / f"{name}.train.log", "a")
             print(f"training {row.name} (seed {seed}): {' '.join(cmd[1:])}", flush=True)
@@ -125,28 +154,35 @@ def train_rows(rows: Sequence[TrainedRow], dataset: Path, runs: Path, iterations
     return seconds
 
 
-def evaluate_rows(dataset: Path, runs: Path, seeds: Sequence[int], beam_size: int) -> dict[str, dict]:
-    """Every row on both validation splits for every seed, then the mean and spread over seeds.
+def _baseline_row(data, split: str, trajectories) -> dict:
+    items = data.splits[split]
+    per = metrics.evaluate_trajectories({k: [s[0] for s in t] for k, t in trajectories.items()},
+                                        {e.instr_id: e.path for e in items}, data.world.distance_fn,
+                                        {e.instr_id: e.scan for e in items})
+    return {"final": metrics.aggregate(list(per.values()))}
 
-    Also keeps seed 0's per-step records of the full agent (greedy) for the figures.
+
+def evaluate_rows(experiment: Experiment, runs: Path, seeds: Sequence[int], beam_size: int,
+                  evaluated: Sequence[tuple[str, str, str]] = EVALUATED, oracle: bool = False) -> dict[str, dict]:
+    """Every row on every evaluation split for every seed, then the mean and spread over seeds.
+
+    Also keeps seed 0's per-step records of the full agent (greedy) on the last split for the figures.
     """
     import torch
 
-    from selfmon_ros.agent.train import load_dataset_splits
+    from selfmon_ros.agent.train import load_navigation_data
 
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    data = load_dataset_splits(dataset, ["train", *SPLITS])
+    data = load_navigation_data(experiment.connectivity, experiment.evaluation, experiment.features)
     results: dict[str, dict] = {}
-    for split in SPLITS:
+    for split in experiment.splits:
         items = data.splits[split]
-        random = random_submission(data.world, items, seed=0)
-        per = metrics.evaluate_trajectories({k: [s[0] for s in t] for k, t in random.items()},
-                                            {e.instr_id: e.path for e in items}, data.world.distance_fn,
-                                            {e.instr_id: e.scan for e in items})
-        results.setdefault("random", {})[split] = {"final": metrics.aggregate(list(per.values()))}
+        results.setdefault("random", {})[split] = _baseline_row(data, split, random_submission(data.world, items, seed=0))
+        if oracle:
+            results.setdefault("oracle", {})[split] = _baseline_row(data, split, oracle_submission(data.world, items))
     per_seed: dict[str, dict[str, list[dict]]] = {}
     for seed in seeds:
-        _evaluate_seed(data, runs, seed, beam_size, per_seed, results)
+        _evaluate_seed(data, experiment.splits, runs, seed, beam_size, evaluated, per_seed, results)
     for name, splits in per_seed.items():
         for split, rows in splits.items():
             merged = results.setdefault(name, {}).setdefault(split, {})
@@ -158,17 +194,19 @@ def evaluate_rows(dataset: Path, runs: Path, seeds: Sequence[int], beam_size: in
     return results
 
 
-def _evaluate_seed(data, runs: Path, seed: int, beam_size: int, per_seed: dict, results: dict) -> None:
+def _evaluate_seed(data, splits: Sequence[str], runs: Path, seed: int, beam_size: int,
+                   evaluated: Sequence[tuple[str, str, str]], per_seed: dict, results: dict) -> None:
     from selfmon_ros.agent.checkpoint import load_agent
     from selfmon_ros.agent.inference import evaluate_result, metrics_per_episode, run_inference, write_outputs
 
     models = {}
-    for name, base_run, mode in EVALUATED:
+    figure_split = splits[-1]
+    for name, base_run, mode in evaluated:
         run = run_name(base_run, seed)
         if run not in models:
             models[run] = load_agent(runs / run / "best.pt")
         model, checkpoint = models[run]
-        for split in SPLITS:
+        for split in splits:
             start = time.perf_counter()
             cfg = checkpoint.config.replace(beam_size=beam_size)
             result = run_inference(model, checkpoint.vocab, data.world, data.feature, data.splits[split], mode, cfg)
@@ -178,22 +216,43 @@ def _evaluate_seed(data, runs: Path, seed: int, beam_size: int, per_seed: dict, 
             row["seed"] = seed
             per_seed.setdefault(name, {}).setdefault(split, []).append(row)
             write_outputs(result, runs / "outputs" / f"{run}_{mode}_{split}")
-            if seed == 0 and base_run == "selfmon" and mode == "greedy" and split == "val_unseen":
+            if seed == 0 and base_run == "selfmon" and mode == "greedy" and split == figure_split:
                 success = {k: m.success for k, m in metrics_per_episode(result, data.world, data.splits[split])["final"].items()}
                 results["_records"] = [(e.instr_id, success[e.instr_id], e.records) for e in result.episodes]
+                results["_figure_split"] = split
             print(f"evaluated {name} [{mode}] seed {seed} on {split}: SR {row['final']['success']:.3f} "
                   f"in {row['seconds']:.1f} s", flush=True)
 
 
-def format_tables(results: Mapping[str, Mapping], iterations: int, seeds: Sequence[int], beam_size: int = 15) -> str:
-    names = ["random", *[n for n, _, _ in EVALUATED]]
+def run_costs(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int]) -> dict[str, dict[str, float]]:
+    """Wall time, iterations/s and peak memory of each training run, from its own log."""
+    costs = {}
+    for seed in seeds:
+        for row in rows:
+            name = run_name(row.run, seed)
+            log = runs / name / "log.jsonl"
+            if not log.is_file():
+                continue
+            lines = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+            last = lines[-1]
+            costs[name] = {"iterations": last["iteration"], "elapsed_s": last["elapsed_s"],
+                           "max_rss_mb": max(r.get("max_rss_mb", 0.0) for r in lines),
+                           "iterations_per_s": float(np.mean([r["iterations_per_s"] for r in lines])),
+                           "best_iteration": max((r["iteration"] for r in lines if r.get("best")), default=0)}
+    return costs
+
+
+def format_tables(results: Mapping[str, Mapping], iterations: int, seeds: Sequence[int], beam_size: int = 15,
+                  splits: Sequence[str] = SPLITS, evaluated: Sequence[tuple[str, str, str]] = EVALUATED) -> str:
+    names = [n for n in ("random", "oracle") if n in results] + [n for n, _, _ in evaluated]
     spread = len(seeds) > 1
     lines = [f"Compact preset, {iterations} training iterations (batch 64), {len(seeds)} seed(s) "
              f"({', '.join(map(str, seeds))}); greedy decoding unless the row says otherwise; "
              + ("mean ± standard deviation over seeds; " if spread else "")
-             + f"beam rows with {beam_size} beams; random is one run of graph_sim's random agent.", ""]
-    head = "| row | " + " | ".join(f"{s} {c}" for s in SPLITS for c in ("NE", "SR", "OSR", "SPL", "nDTW")) + " |"
-    lines += [head, "|---|" + "---:|" * (len(SPLITS) * len(TABLE_COLUMNS))]
+             + f"beam rows with {beam_size} beams; random is one run of graph_sim's random agent"
+             + ("; oracle follows the shortest path." if "oracle" in results else "."), ""]
+    head = "| row | " + " | ".join(f"{s} {c}" for s in splits for c in ("NE", "SR", "OSR", "SPL", "nDTW")) + " |"
+    lines += [head, "|---|" + "---:|" * (len(splits) * len(TABLE_COLUMNS))]
 
     def cell(row: Mapping, std: Mapping | None, key: str, digits: int) -> str:
         text = f"{row[key]:.{digits}f}"
@@ -201,22 +260,22 @@ def format_tables(results: Mapping[str, Mapping], iterations: int, seeds: Sequen
 
     for name in names:
         cells = []
-        for split in SPLITS:
+        for split in splits:
             entry = results[name][split]
             row, std = entry["final"], entry.get("final_std")
             cells += [cell(row, std, "nav_error", 2)] + [cell(row, std, c, 3) for c in TABLE_COLUMNS[1:]]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += ["", "Leaderboard-style trajectories (every traversed viewpoint logged; final path last):", "",
               "| row | split | NE | SR | OSR | SPL | TL |", "|---|---|---:|---:|---:|---:|---:|"]
-    for name in ("+ progress inference", "beam w/o PM", "beam + PM"):
-        for split in SPLITS:
+    for name in [n for n in ("+ progress inference", "beam w/o PM", "beam + PM") if n in names]:
+        for split in splits:
             lb = results[name][split]["leaderboard"]
             lines.append(f"| {name} | {split} | {lb['nav_error']:.2f} | {lb['success']:.3f} | {lb['oracle_success']:.3f} "
                          f"| {lb['spl']:.3f} | {lb['length']:.1f} |")
     return "\n".join(lines) + "\n"
 
 
-def plot_figures(records: Sequence[tuple[str, bool, list[dict]]], out: Path) -> None:
+def plot_figures(records: Sequence[tuple[str, bool, list[dict]]], out: Path, split: str = "val_unseen") -> None:
     """Fig. 3 (attention position over steps) and Fig. 4 (progress, success vs failure)."""
     import matplotlib
 
@@ -242,7 +301,7 @@ def plot_figures(records: Sequence[tuple[str, bool, list[dict]]], out: Path) -> 
     ax.imshow(heat, aspect="auto", origin="lower", extent=(0.5, max_steps + 0.5, 0, 1), cmap="viridis")
     ax.set_xlabel("decoding step")
     ax.set_ylabel("position in instruction (0 = first word)")
-    ax.set_title("Textual attention over time (full agent, val_unseen)")
+    ax.set_title(f"Textual attention over time (full agent, {split})")
     fig.tight_layout()
     fig.savefig(out / "attention.png", dpi=120)
     plt.close(fig)
@@ -262,16 +321,57 @@ def plot_figures(records: Sequence[tuple[str, bool, list[dict]]], out: Path) -> 
         ax.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.2)
     ax.set_xlabel("decoding step")
     ax.set_ylabel("progress monitor output")
-    ax.set_title("Progress estimates (full agent, val_unseen)")
+    ax.set_title(f"Progress estimates (full agent, {split})")
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "progress.png", dpi=120)
     plt.close(fig)
 
 
+def experiment_from_args(args: argparse.Namespace) -> Experiment:
+    """The dataset directory (default: the synthetic benchmark), or files by path."""
+    extra = tuple(args.overrides)
+    if args.connectivity is None:
+        dataset = args.dataset or default_dataset_dir()
+        paths = DatasetPaths(dataset / "connectivity", (), dataset / FEATURES_FILE, args.feature_source)
+        data_args = ["--dataset", str(dataset)]
+        if args.feature_source:
+            data_args += ["--feature-source", args.feature_source]
+        evaluation = (named_episode_files(args.eval_episodes) if args.eval_episodes
+                      else {s: (split_file(dataset, s),) for s in SPLITS})
+        source = args.feature_source or "synthetic"
+        return Experiment(tuple(data_args), paths.connectivity, evaluation, paths.feature_spec(source), extra)
+    if not (args.train_episodes and args.val_episodes and args.eval_episodes):
+        raise SystemExit("--connectivity needs --train-episodes, --val-episodes and --eval-episodes")
+    data_args = ["--connectivity", str(args.connectivity), "--train-episodes", *map(str, args.train_episodes),
+                 "--val-episodes", *args.val_episodes]
+    if args.feature_source:
+        data_args += ["--feature-source", args.feature_source]
+    if args.features:
+        data_args += ["--features", str(args.features)]
+    if args.select:
+        data_args += ["--select", args.select]
+    paths = DatasetPaths(args.connectivity, (), args.features, args.feature_source)
+    return Experiment(tuple(data_args), args.connectivity, named_episode_files(args.eval_episodes),
+                      paths.feature_spec("tsv"), extra)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dataset", type=Path, default=None, help="default: the synthetic benchmark")
+    parser.add_argument("--connectivity", type=Path, default=None, help="graphs of a dataset named by path")
+    parser.add_argument("--train-episodes", type=Path, nargs="+", default=None, metavar="FILE")
+    parser.add_argument("--val-episodes", nargs="+", default=None, metavar="[NAME=]FILE",
+                        help="validation split(s) the training runs log and select by")
+    parser.add_argument("--eval-episodes", nargs="+", default=None, metavar="[NAME=]FILE",
+                        help="split(s) the table reports (default: the dataset's val_seen and val_unseen)")
+    parser.add_argument("--features", type=Path, default=None)
+    parser.add_argument("--feature-source", choices=FEATURE_SOURCES, default=None)
+    parser.add_argument("--select", default=None, metavar="NAME", help="validation split that selects best.pt")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override shared by every trained row (e.g. feature_dim=146)")
+    parser.add_argument("--skip", action="append", default=[], metavar="ROW", help="leave a row out (repeatable)")
+    parser.add_argument("--oracle", action="store_true", help="add the shortest-path oracle row")
     parser.add_argument("--runs", type=Path, required=True, help="where training runs are written / reused")
     parser.add_argument("--out", type=Path, required=True, help="report directory (table.md, plots)")
     parser.add_argument("--iterations", type=int, default=1000)
@@ -280,16 +380,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=2, help="trainings at a time")
     parser.add_argument("--beam-size", type=int, default=15, help="beam width of the beam rows (the paper's 15)")
     args = parser.parse_args(argv)
-    dataset = args.dataset or default_dataset_dir()
+    known = {n for n, _, _ in EVALUATED}
+    unknown = sorted(set(args.skip) - known)
+    if unknown:
+        parser.error(f"--skip: unknown row(s) {unknown}; rows are {sorted(known)}")
+    evaluated = [e for e in EVALUATED if e[0] not in args.skip]
+    needed = {run for _, run, _ in evaluated}
+    rows = [r for r in TRAINED if r.run in needed]
+    experiment = experiment_from_args(args)
     args.out.mkdir(parents=True, exist_ok=True)
-    seconds = train_rows(TRAINED, dataset, args.runs, args.iterations, args.eval_every, args.seeds, args.jobs)
-    results = evaluate_rows(dataset, args.runs, args.seeds, args.beam_size)
-    plot_figures(results.pop("_records"), args.out)
-    table = format_tables(results, args.iterations, args.seeds, args.beam_size)
+    seconds = train_rows(rows, experiment, args.runs, args.iterations, args.eval_every, args.seeds, args.jobs)
+    results = evaluate_rows(experiment, args.runs, args.seeds, args.beam_size, evaluated, args.oracle)
+    plot_figures(results.pop("_records"), args.out, results.pop("_figure_split"))
+    table = format_tables(results, args.iterations, args.seeds, args.beam_size, experiment.splits, evaluated)
     (args.out / "table.md").write_text(table)
+    costs = run_costs(args.runs, rows, args.seeds)
     (args.out / "results.json").write_text(json.dumps({"results": results, "train_seconds": seconds,
-                                                        "iterations": args.iterations, "seeds": args.seeds}, indent=1))
+                                                        "runs": costs, "iterations": args.iterations,
+                                                        "seeds": args.seeds}, indent=1))
     print(table)
+    for name, cost in costs.items():
+        print(f"{name}: {cost['iterations']} iterations in {cost['elapsed_s'] / 60:.1f} min "
+              f"({cost['iterations_per_s']:.2f} it/s), peak memory {cost['max_rss_mb']:.0f} MB, "
+              f"best at iteration {cost['best_iteration']}")
     return 0
 
 
