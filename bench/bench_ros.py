@@ -24,8 +24,11 @@ Two references put the round trip in context, measured in the same run:
 
 The final table checks the target "round trip p50 <= 3 x transport floor + one decoder step".
 
+View features follow ``evaluate``: ``--feature-source`` if given, else the checkpoint's
+``view_features``; the in-process reference reads the source and file the bag records.
+
     .venv/bin/python bench/bench_ros.py [--checkpoint FILE] [--dataset DIR] [--split val_unseen]
-        [--episodes 20] [--mode progress] [--threads 1]
+        [--feature-source SOURCE] [--episodes 20] [--mode progress] [--threads 1]
 """
 
 from __future__ import annotations
@@ -49,14 +52,14 @@ if str(REPO_ROOT) not in sys.path:
 
 import torch  # noqa: E402
 
-from graph_sim import dataset  # noqa: E402
+from graph_sim.features import FEATURE_SOURCES  # noqa: E402
 from selfmon_ros import messages  # noqa: E402
 from selfmon_ros.agent.inference import run_inference  # noqa: E402
 from selfmon_ros.agent.checkpoint import load_agent  # noqa: E402
 from selfmon_ros.agent.stepper import ActionSet, EpisodeStepper  # noqa: E402
 from selfmon_ros.agent_node import AgentNodeConfig  # noqa: E402
 from selfmon_ros.bag import BagContents, read_bag  # noqa: E402
-from selfmon_ros.evaluate import select_episodes  # noqa: E402
+from selfmon_ros.evaluate import CUSTOM_PREFIX, recorded_paths, select_episodes  # noqa: E402
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env  # noqa: E402
 
 PERCENTILES = (50, 90, 100)
@@ -224,18 +227,22 @@ def observation_shape(contents: BagContents) -> tuple[int, int]:
     return rows, columns.pop()
 
 
-def in_process(args: argparse.Namespace, checkpoint: Path, ros_paths: dict[str, list[str]]) -> tuple[float, int, int]:
+def in_process(args: argparse.Namespace, checkpoint: Path, contents: BagContents,
+               ros_paths: dict[str, list[str]]) -> tuple[float, int, int]:
     """Episodes per second of ``run_inference`` on the run's episodes, and how many walked the same / another path.
 
-    Timed from the decoding call to its return (features are read lazily, as the sim reads
-    them); loading the world, the features index and the model is not timed, as the ROS
-    figure does not time process start either.
+    The dataset, feature source and features file are the ones the bag records, so both
+    runs see the same features. Timed from the decoding call to its return (a features
+    file is read lazily, as the sim reads it); loading the world, the features (computing
+    them, for geometry) and the model is not timed, as the ROS figure does not time process
+    start either.
     """
-    namespace = argparse.Namespace(dataset=args.dataset, split=[args.split], connectivity=None, episodes=None,
-                                   features=None, _default_split=args.split)
-    selection = select_episodes(dataset.dataset_from_args(namespace), None, args.episodes)
+    paths = recorded_paths(contents.custom_data)
+    if paths is None:
+        raise ValueError(f"{contents.path}: no dataset recorded in the bag's metadata")
+    selection = select_episodes(paths, None, args.episodes)
     world = selection.paths.load_world(selection.selected)
-    store = selection.paths.open_features()
+    store = selection.paths.open_features(selection.selected)
     model, loaded = load_agent(checkpoint)
     try:
         started = time.perf_counter()
@@ -259,6 +266,8 @@ def main() -> int:
     parser.add_argument("--checkpoint", default="", help="agent checkpoint (default: the shipped one)")
     parser.add_argument("--dataset", type=Path, default=None, help="dataset directory (default: the synthetic benchmark)")
     parser.add_argument("--split", default="val_unseen")
+    parser.add_argument("--feature-source", choices=FEATURE_SOURCES, default=None,
+                        help="view features (graph_sim.features; default: the checkpoint's view_features)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--mode", choices=("greedy", "progress"), default="progress")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the agent and of the replay")
@@ -274,6 +283,8 @@ def main() -> int:
                    "--bag", str(bag), "--quiet"]
         if args.dataset is not None:
             command += ["--dataset", str(args.dataset)]
+        if args.feature_source is not None:
+            command += ["--feature-source", args.feature_source]
         started = time.perf_counter()
         run = subprocess.run(command, env=loopback_env(), capture_output=True, text=True)
         wall = time.perf_counter() - started
@@ -293,6 +304,7 @@ def main() -> int:
                                                                    contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)])
     figures = {
         "episodes": episodes, "steps": len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)), "round_trips": len(trips), "mode": args.mode, "threads": args.threads,
+        "feature_source": contents.custom_data.get(CUSTOM_PREFIX + "feature_source", ""),
         "round_trip_ms_p50_p90_max": [float(x) for x in np.percentile(np.asarray(trips) * MS, PERCENTILES)],
         "decoder_ms_p50_p90_max": [float(x) for x in np.percentile(np.asarray(decoding) * MS, PERCENTILES)],
         "episodes_per_s": episodes / ((last - first) / 1e9), "evaluate_wall_s": wall,
@@ -301,7 +313,7 @@ def main() -> int:
     }
     choices = len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT))
     print(f"{episodes} episodes, {choices} steps, {len(trips)} round trips measured ({args.mode}, {args.threads} torch thread(s)), "
-          f"checkpoint {checkpoint.name}")
+          f"checkpoint {checkpoint.name}, {figures['feature_source'] or 'unrecorded'} features")
     print(f"round trip at the recorder, ms (p50 / p90 / max): {summary(trips)}")
     print(f"decoder step in-process, ms (p50 / p90 / max):    {summary(decoding)}")
     print(f"episodes/s (first instruction to last result): {figures['episodes_per_s']:.1f}; "
@@ -313,7 +325,7 @@ def main() -> int:
     floors = echo_round_trips([REFERENCE_SHAPE, run_shape], args.echo_messages)
     ros_paths = {r["instr_id"]: [step[0] for step in r["trajectory"]] for r in
                  (messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT))}
-    local_rate, same_paths, other_paths = in_process(args, checkpoint, ros_paths)
+    local_rate, same_paths, other_paths = in_process(args, checkpoint, contents, ros_paths)
 
     def p50_p90(values: list[float]) -> tuple[float, float]:
         return tuple(float(x) for x in np.percentile(np.asarray(values) * MS, (50, 90)))

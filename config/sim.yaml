@@ -14,6 +14,15 @@ sim:
     features_file: ""
     # episodes_files: ["/data/R2R/R2R_val_seen.json"]
 
+    # Where view features come from (graph_sim.features): "" or tsv = features_file, else
+    # <dataset_dir>/features.tsv; synthetic = the embedded world's features.tsv; geometry
+    # (D = 18, /observation rows F = 146) or orientation (D = 0, F = 128) = computed at start
+    # from the connectivity graphs, no image features needed (leave features_file empty).
+    # E.g. real R2R graphs and episodes without ResNet features:
+    #   -p connectivity_dir:=/data/R2R/connectivity -p episodes_files:="['/data/R2R/R2R_val_seen.json']"
+    #   -p feature_source:=geometry
+    feature_source: ""
+
     # Which episodes: a list of instr_ids (in the order to run them); left out or [] = all.
     episodes: []
     max_episodes: 0        # at most this many of the selected episodes; 0 = all
@@ -21,6 +30,6 @@ sim:
     max_steps: 20          # moves per episode, then status max_steps (R2R's usual limit)
     step_timeout: 5.0      # seconds the agent has per step, then status timeout
     start_delay: 0.5       # seconds after start before the first episode
-    feature_dim: 0         # expected values per view D of the features TSV; 0 = from the file
+    feature_dim: 0         # expected values per view D of the feature source; 0 = whatever it gives
     exit_when_done: false  # exit after the last episode (true) or stay idle for free episodes
     wait_for_agent: true   # start episodes only while an agent is connected

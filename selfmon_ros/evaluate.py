@@ -22,6 +22,14 @@ needed. The dataset is the one recorded in the bag's ``metadata.yaml`` unless da
 options are given (needed for a bag without ``metadata.yaml``). The figures equal the live
 ones; a recorded ``metrics`` entry that disagrees with the recomputation is reported.
 
+View features: ``--feature-source`` (``tsv``, ``synthetic``, ``geometry``, ``orientation``;
+see :mod:`graph_sim.features`), by default the checkpoint's ``view_features``, so an agent
+trained on geometry features is evaluated on them without extra options. The source is
+settled here and handed to the sim explicitly (``feature_source``, ``features_file``,
+and ``feature_dim`` = the checkpoint's view width, so a mismatch stops the sim at start
+with both widths named); it is recorded in the bag's metadata next to the features file.
+Recomputing the metrics from a bag reads no features.
+
 Episodes follow the sim's selection rules: ``--instr-ids`` in that order, else the
 dataset's order, cut to ``--max-episodes``. The sim's ``max_steps`` is what the agent can
 use: the checkpoint's ``max_steps`` for greedy decoding, plus two moves per allowed
@@ -45,7 +53,9 @@ from pathlib import Path
 from typing import Any
 
 from graph_sim import dataset, formats, metrics
+from graph_sim.features import COMPUTED_SOURCES, SOURCE_DIMS
 from graph_sim.formats import FormatError, InstructionEpisode
+from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.world import World
 from selfmon_ros import messages
 from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagError, BagWriter, read_bag
@@ -189,16 +199,43 @@ def select_episodes(paths: dataset.DatasetPaths, instr_ids: Sequence[str] | None
     return Selection(paths, episodes)
 
 
+def resolve_features(paths: dataset.DatasetPaths, view_features: str,
+                     features_option: Path | None = None) -> dataset.DatasetPaths:
+    """``paths`` with the feature source settled: the one named, else the checkpoint's ``view_features``.
+
+    The result names its source and file explicitly, so the sim reads exactly what the bag
+    records. ``features_option`` is an explicit ``--features``: with no ``--feature-source``
+    and a checkpoint trained on a computed source it would be silently unread, so it is refused.
+    """
+    if paths.feature_source is None and view_features in COMPUTED_SOURCES and features_option is not None:
+        raise ValueError(f"--features {features_option} is not read: the checkpoint's view_features is "
+                         f"{view_features!r} (computed from the graphs); add --feature-source tsv to use the file")
+    spec = paths.feature_spec(view_features)
+    spec.check()
+    return dataclasses.replace(paths, features=spec.path, feature_source=spec.source)
+
+
+def check_view_width(paths: dataset.DatasetPaths, view_dim: int, view_features: str) -> None:
+    """A computed source's D against the checkpoint's, before any process starts (a file's D the sim checks)."""
+    source = paths.feature_source
+    if source in COMPUTED_SOURCES and SOURCE_DIMS[source] != view_dim:
+        raise ValueError(f"--feature-source {source} gives D = {SOURCE_DIMS[source]} values per view, but the "
+                         f"checkpoint expects D = {view_dim} (feature_dim {view_dim + ORIENTATION_DIM}, "
+                         f"view_features {view_features!r})")
+
+
 def _dataset_given(args: argparse.Namespace) -> bool:
     return any(getattr(args, name) is not None for name in ("dataset", "split", "connectivity", "episodes", "features"))
 
 
-def _recorded_paths(custom: Mapping[str, str]) -> dataset.DatasetPaths | None:
+def recorded_paths(custom: Mapping[str, str]) -> dataset.DatasetPaths | None:
+    """The dataset a bag's run used (its metadata's custom data), or None if it is not recorded."""
     try:
         features = custom.get(CUSTOM_PREFIX + "features") or None
         return dataset.DatasetPaths(Path(custom[CUSTOM_PREFIX + "connectivity"]),
                                     tuple(Path(p) for p in json.loads(custom[CUSTOM_PREFIX + "episode_files"])),
-                                    Path(features) if features else None)
+                                    Path(features) if features else None,
+                                    custom.get(CUSTOM_PREFIX + "feature_source") or None)
     except (KeyError, ValueError, TypeError):
         return None
 
@@ -240,13 +277,18 @@ def _parameter(name: str, value: Any) -> list[str]:
     return ["-p", f"{name}:={text}"]
 
 
-def sim_command(selection: Selection, args: argparse.Namespace, max_steps: int) -> list[str]:
+def sim_command(selection: Selection, args: argparse.Namespace, max_steps: int, view_dim: int = 0) -> list[str]:
+    """The sim's command line; ``view_dim`` > 0 makes it check the features' D (0 = no check)."""
     paths = selection.paths
     command = [sys.executable, "-m", "selfmon_ros.sim_node", "--ros-args"]
     command += _parameter("connectivity_dir", str(paths.connectivity))
     command += _parameter("episodes_files", [str(p) for p in paths.episodes])
     if paths.features is not None:
         command += _parameter("features_file", str(paths.features))
+    if paths.feature_source is not None:
+        command += _parameter("feature_source", paths.feature_source)
+    if view_dim > 0:
+        command += _parameter("feature_dim", view_dim)
     if args.instr_ids:
         command += _parameter("episodes", list(args.instr_ids))
     command += _parameter("max_episodes", args.max_episodes)
@@ -277,8 +319,18 @@ def start_child(name: str, command: list[str], log_dir: Path, environment: Mappi
 # -- live run -----------------------------------------------------------------------------
 
 
-def _checkpoint_limits(args: argparse.Namespace) -> tuple[Path, int]:
-    """The checkpoint to give the agent and the sim's max_steps that lets it finish every episode."""
+@dataclass(frozen=True)
+class CheckpointLimits:
+    """What the run takes from the agent's checkpoint."""
+
+    path: Path
+    max_steps: int  # the sim's: enough for the agent to finish every episode
+    view_features: str  # the feature source it was trained on
+    view_dim: int  # D, the view part of its candidate features
+
+
+def _checkpoint_limits(args: argparse.Namespace) -> CheckpointLimits:
+    """The checkpoint to give the agent, the sim's max_steps that lets it finish every episode, its features."""
     from selfmon_ros.agent.checkpoint import read_checkpoint
     from selfmon_ros.agent_node import AgentNodeConfig
 
@@ -288,7 +340,7 @@ def _checkpoint_limits(args: argparse.Namespace) -> tuple[Path, int]:
     cfg = read_checkpoint(path).config
     backtracks = cfg.max_steps if args.max_backtracks < 0 else args.max_backtracks
     max_steps = cfg.max_steps + (2 * backtracks if args.mode == "progress" else 0)
-    return path, args.max_steps or max_steps
+    return CheckpointLimits(path, args.max_steps or max_steps, cfg.view_features, cfg.view_dim)
 
 
 class _Recording:
@@ -384,9 +436,10 @@ class _StopRequest:
 
 def run_live(args: argparse.Namespace) -> int:
     try:
-        paths = dataset.dataset_from_args(args)
+        limits = _checkpoint_limits(args)
+        paths = resolve_features(dataset.dataset_from_args(args), limits.view_features, args.features)
+        check_view_width(paths, limits.view_dim, limits.view_features)
         selection = select_episodes(paths, args.instr_ids, args.max_episodes)
-        checkpoint, max_steps = _checkpoint_limits(args)
     except (FormatError, FileNotFoundError, ValueError) as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_CONFIG_ERROR
@@ -403,13 +456,15 @@ def run_live(args: argparse.Namespace) -> int:
     expected = [e.instr_id for e in selection.selected]
     custom = {
         CUSTOM_PREFIX + "mode": args.mode,
-        CUSTOM_PREFIX + "checkpoint": str(checkpoint.resolve()),
+        CUSTOM_PREFIX + "checkpoint": str(limits.path.resolve()),
         CUSTOM_PREFIX + "connectivity": str(paths.connectivity.resolve()),
         CUSTOM_PREFIX + "episode_files": json.dumps([str(p.resolve()) for p in paths.episodes]),
         CUSTOM_PREFIX + "features": "" if paths.features is None else str(paths.features.resolve()),
+        CUSTOM_PREFIX + "feature_source": paths.feature_source or "",
         CUSTOM_PREFIX + "episodes": str(len(expected)),
     }
-    print(f"{PROG}: {len(expected)} episodes, mode {args.mode}, sim max_steps {max_steps}; recording to {bag_path} "
+    print(f"{PROG}: {len(expected)} episodes, mode {args.mode}, sim max_steps {limits.max_steps}, {paths.feature_source} "
+          f"features; recording to {bag_path} "
           f"(logs in {log_dir}, ROS_DOMAIN_ID {environment['ROS_DOMAIN_ID']})", file=sys.stderr)
 
     from tqdm import tqdm
@@ -432,11 +487,11 @@ def run_live(args: argparse.Namespace) -> int:
         # The agent first, and the recorder must see its publishers before the sim starts:
         # episodes begin as soon as the sim sees the agent, and a recorder that discovered
         # the agent later would miss the agent's topics of the first episodes.
-        agent = start_child("agent", agent_command(args, checkpoint), log_dir, environment)
+        agent = start_child("agent", agent_command(args, limits.path), log_dir, environment)
         children.append(agent)
         _wait(recording, lambda: recording.publishers_of(messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
               [agent], "the agent's publishers", stop)
-        sim = start_child("sim", sim_command(selection, args, max_steps), log_dir, environment)
+        sim = start_child("sim", sim_command(selection, args, limits.max_steps, limits.view_dim), log_dir, environment)
         children.append(sim)
         _wait(recording, lambda: recording.publishers_of(messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
               [sim], "the sim's publishers", stop)
@@ -474,7 +529,8 @@ def run_live(args: argparse.Namespace) -> int:
         return EXIT_INTERRUPTED if interrupted else EXIT_FAILED
     scored = score_recorded(results)
     print(format_table(f"{args.mode} over ROS", scored), end="")
-    _write_json(args.metrics_json, scored, mode=args.mode, bag=str(bag_path), source="live")
+    _write_json(args.metrics_json, scored, mode=args.mode, bag=str(bag_path), source="live",
+                feature_source=paths.feature_source or "")
     if interrupted:
         return EXIT_INTERRUPTED
     return EXIT_FAILED if failure is not None else EXIT_OK
@@ -509,9 +565,10 @@ def run_from_bag(args: argparse.Namespace) -> int:
     try:
         contents = read_bag(args.from_bag)
         results = results_in_bag(contents)
-        recorded = _recorded_paths(contents.custom_data)
+        recorded = recorded_paths(contents.custom_data)
         paths = dataset.dataset_from_args(args) if _dataset_given(args) or recorded is None else recorded
-        paths.check()
+        # Scoring trajectories reads graphs and episodes only: the run's features need not exist any more.
+        dataclasses.replace(paths, features=None).check()
         episodes = {e.instr_id: e for e in formats.expand_instructions(paths.load_episodes())}
         chosen = dataset_results(results, set(episodes))
         world = paths.load_world([episodes[i] for i in chosen]) if chosen else None
@@ -521,8 +578,11 @@ def run_from_bag(args: argparse.Namespace) -> int:
     if contents.problem:
         print(f"{PROG}: warning: {contents.problem}", file=sys.stderr)
     expected = contents.custom_data.get(CUSTOM_PREFIX + "episodes")
+    # The run's feature source, as a label of the figures (an older bag does not record it).
+    feature_source = (recorded.feature_source if recorded is not None else None) or args.feature_source or ""
     print(f"{PROG}: {args.from_bag}: {len(chosen)} episode results"
           + (f" of {expected} selected" if expected else "")
+          + (f" ({feature_source} features)" if feature_source else "")
           + f" ({len(results) - len(chosen)} other results: free episodes or ids outside {_files(paths)})",
           file=sys.stderr)
     if world is None:
@@ -533,7 +593,7 @@ def run_from_bag(args: argparse.Namespace) -> int:
         print(f"{PROG}: warning: the recorded metrics of {len(disagreeing)} episodes differ from the recomputed "
               f"ones, e.g. {disagreeing[:5]}", file=sys.stderr)
     print(format_table(f"from bag {Path(args.from_bag).name}", scored), end="")
-    _write_json(args.metrics_json, scored, bag=str(args.from_bag), source="bag",
+    _write_json(args.metrics_json, scored, bag=str(args.from_bag), source="bag", feature_source=feature_source,
                 mode=contents.custom_data.get(CUSTOM_PREFIX + "mode", ""), complete=contents.complete)
     return EXIT_OK
 

@@ -18,6 +18,13 @@ agent stands, with no reference path and therefore no metrics; the sim relays it
 publisher offered. A dataset episode it interrupts is restarted from its start afterwards,
 and publishes no result for the interrupted attempt.
 
+View features (``feature_source``, :mod:`graph_sim.features`): empty or ``tsv`` reads a
+features TSV (``features_file``, else the dataset's ``features.tsv``); ``synthetic`` the
+embedded world's file; ``geometry`` (D = 18) and ``orientation`` (D = 0) are computed at
+start from the connectivity graphs of the selected episodes' scans, so any R2R dataset
+runs without image features. Every source is checked at start: ``feature_dim`` against
+the reader's D, and every viewpoint of the selected scans must have a panorama.
+
 Parameters are read once at start (``--ros-args --params-file config/sim.yaml``); see
 :data:`PARAMETERS` and ``msg_docs/`` for the topics.
 """
@@ -47,6 +54,7 @@ from std_msgs.msg import Float32MultiArray, String
 
 from graph_sim import dataset, formats, metrics
 from graph_sim.env import BatchEnv, Observation
+from graph_sim.features import COMPUTED_SOURCES, FEATURE_SOURCES, ComputedFeatures
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import messages
@@ -107,7 +115,10 @@ PARAMETERS: dict[str, ParameterSpec] = {
     "step_timeout": ParameterSpec(5.0, "seconds an agent has to answer one step; then the episode ends "
                                        "with status timeout"),
     "start_delay": ParameterSpec(0.5, "seconds after start before the first episode"),
-    "feature_dim": ParameterSpec(0, "expected values per view D in the features TSV; 0 = take it from the file"),
+    "feature_source": ParameterSpec("", "where view features come from: tsv (features_file, else the dataset's "
+                                        "features.tsv), synthetic (the embedded world's file), geometry (D = 18) or "
+                                        "orientation (D = 0), both computed from the connectivity graphs; empty = tsv"),
+    "feature_dim": ParameterSpec(0, "expected values per view D of the feature source; 0 = whatever it gives"),
     "exit_when_done": ParameterSpec(False, "exit after the last selected episode instead of staying idle"),
     "wait_for_agent": ParameterSpec(True, "start an episode only while an agent is connected (a subscriber of "
                                           "/navigable and /observation and a publisher of /chosen_viewpoint)"),
@@ -123,6 +134,7 @@ class SimConfig:
     connectivity_dir: str
     episodes_files: tuple[str, ...]
     features_file: str
+    feature_source: str
     episodes: tuple[str, ...]
     max_episodes: int
     max_steps: int
@@ -139,6 +151,12 @@ class SimConfig:
                 raise ValueError(f"parameter '{name}' must be >= {minimum}, got {getattr(self, name)}")
         if not self.step_timeout > 0.0:
             raise ValueError(f"parameter 'step_timeout' must be > 0 seconds, got {self.step_timeout}")
+        if self.feature_source and self.feature_source not in FEATURE_SOURCES:
+            raise ValueError(f"parameter 'feature_source' must be empty or one of {', '.join(FEATURE_SOURCES)}, "
+                             f"got {self.feature_source!r}")
+        if self.feature_source in COMPUTED_SOURCES and self.features_file:
+            raise ValueError(f"parameter 'features_file' ({self.features_file}) is not read with feature_source "
+                             f"{self.feature_source}, which is computed from the connectivity graphs; leave it empty")
 
     def dataset_paths(self) -> dataset.DatasetPaths:
         """The files to load, resolved by the same rules as the graph_sim command line."""
@@ -153,6 +171,8 @@ class SimConfig:
             argv += ["--episodes", *self.episodes_files]
         if self.features_file:
             argv += ["--features", self.features_file]
+        if self.feature_source:
+            argv += ["--feature-source", self.feature_source]
         parser = argparse.ArgumentParser(prog=NODE_NAME, add_help=False)
         dataset.add_dataset_arguments(parser, default_split=PARAMETERS["split"].default)
         return dataset.dataset_from_args(parser.parse_args(argv))
@@ -177,7 +197,8 @@ class SimData:
     """What the node serves: the world, its features and the episodes to run, all checked."""
 
     world: World
-    features: formats.FeatureStore
+    features: formats.FeatureStore | ComputedFeatures
+    feature_source: str
     episodes: list[InstructionEpisode]
     episode_files: str  # for messages
 
@@ -190,13 +211,28 @@ def load_sim_data(config: SimConfig) -> SimData:
     episodes = formats.expand_instructions(paths.load_episodes())
     selected = _select_episodes(episodes, config, episode_files)
     world = paths.load_world(selected)
-    store = paths.open_features()
+    source = _feature_source(paths)
+    store = paths.open_features(selected)  # computed sources: the panoramas of the selected scans only
     try:
         _check_selection(world, store, selected, config, episode_files, paths.connectivity)
     except BaseException:
         store.close()
         raise
-    return SimData(world, store, selected, episode_files)
+    return SimData(world, store, source, selected, episode_files)
+
+
+def _feature_source(paths: dataset.DatasetPaths) -> str:
+    """The source that will be read; no features file at all is reported in the node's own terms."""
+    try:
+        return paths.feature_spec().source
+    except FileNotFoundError:
+        if paths.features is not None:
+            raise
+        raise FileNotFoundError(
+            f"no view features: parameter 'features_file' is empty and the dataset has no {dataset.FEATURES_FILE}; "
+            f"name a TSV, or set parameter 'feature_source' to geometry or orientation (computed from the "
+            f"connectivity graphs, no images needed)"
+        ) from None
 
 
 def _select_episodes(episodes: list[InstructionEpisode], config: SimConfig, files: str) -> list[InstructionEpisode]:
@@ -217,7 +253,7 @@ def _select_episodes(episodes: list[InstructionEpisode], config: SimConfig, file
 
 
 def _check_selection(
-    world: World, store: formats.FeatureStore, episodes: Sequence[InstructionEpisode], config: SimConfig, files: str,
+    world: World, store: formats.FeatureStore | ComputedFeatures, episodes: Sequence[InstructionEpisode], config: SimConfig, files: str,
     connectivity_dir: Path,
 ) -> None:
     if config.feature_dim and store.dim != config.feature_dim:
@@ -308,9 +344,12 @@ class SimNode(Node):
         self._waiting_reported = False
         self._start_after = time.monotonic() + self.config.start_delay
         self._tick_timer = self.create_timer(TICK_PERIOD_S, self._tick)
+        origin = "computed from the graphs" if self.data.feature_source in COMPUTED_SOURCES \
+            else f"from {self.data.features.path}"
         self.get_logger().info(
             f"serving {len(self.data.episodes)} episodes of {self.data.episode_files} "
-            f"({len(self.data.world)} scans, features D = {self.data.features.dim} from {self.data.features.path}); "
+            f"({len(self.data.world)} scans, {self.data.feature_source} features D = {self.data.features.dim} "
+            f"{origin}); "
             f"max_steps {self.config.max_steps}, step_timeout {self.config.step_timeout:g} s"
         )
 

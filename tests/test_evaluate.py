@@ -6,7 +6,9 @@ sim reports over ROS must be exactly what ``run_inference`` computes in-process 
 same episodes (trajectories and every metric, greedy and progress inference), and
 ``evaluate --from-bag`` must recompute the same figures from the bag alone. A run killed
 with SIGKILL leaves a bag readable up to its last finished episode; one stopped with
-Ctrl-C closes its bag and its children cleanly.
+Ctrl-C closes its bag and its children cleanly. A checkpoint trained on geometry features
+is evaluated on them by default: the source reaches the sim and the bag's metadata, and
+recomputing the figures from a bag never reads features.
 """
 
 from __future__ import annotations
@@ -20,12 +22,19 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import torch
 
-from agent_processes import EXIT_TIMEOUT_S, TinyAgent, make_tiny_agent, node_process
-from graph_sim.metrics import aggregate
+from agent_processes import EXIT_TIMEOUT_S, SEED, TinyAgent, make_tiny_agent, node_process
+from graph_sim import dataset
+from graph_sim.features import GEOMETRY_DIM
+from graph_sim.metrics import aggregate, episode_metrics
+from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros import evaluate, messages
+from selfmon_ros.agent.checkpoint import save_checkpoint
 from selfmon_ros.agent.inference import EVENT_BACKTRACK, GREEDY, PROGRESS, InferenceResult, metrics_per_episode
-from selfmon_ros.bag import TOPIC_TYPES, read_bag
+from selfmon_ros.agent.inference import run_inference
+from selfmon_ros.agent.model import SelfMonitoringAgent
+from selfmon_ros.bag import TOPIC_TYPES, BagWriter, read_bag
 from selfmon_ros.ros_messages import text_attention_from_msg
 
 RUN_TIMEOUT_S = 80.0
@@ -206,3 +215,101 @@ def test_bad_options_and_bags_are_refused_with_a_reason(tiny: TinyAgent, tmp_pat
 
 def _read(path: Path) -> str:
     return path.read_text(errors="replace") if path.is_file() else ""
+
+
+# -------------------------------------------------------------------------- feature sources
+
+
+def test_a_geometry_checkpoint_is_evaluated_on_geometry_features_by_default(
+    tiny: TinyAgent, run_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = tiny.cfg.replace(feature_dim=GEOMETRY_DIM + ORIENTATION_DIM, view_features="geometry")
+    torch.manual_seed(SEED)
+    model = SelfMonitoringAgent(cfg, len(tiny.vocab)).eval()
+    checkpoint = save_checkpoint(tmp_path / "geometry.pt", cfg, tiny.vocab, model, iteration=0)
+    episodes = tiny.episodes[:3]
+    command = evaluate_command(tiny, GREEDY, tmp_path / "bag", "--max-episodes", str(len(episodes)))
+    command[command.index("--checkpoint") + 1] = str(checkpoint)
+    with node_process("evaluate", command, run_env, tmp_path) as run:
+        code = run.process.wait(timeout=RUN_TIMEOUT_S)
+    log = run.log()
+    assert code == 0, log
+    assert "geometry features D = 18 computed from the graphs" in (tmp_path / "bag_logs" / "sim.log").read_text()
+
+    contents = read_bag(tmp_path / "bag")
+    assert contents.custom_data["selfmon_ros.feature_source"] == "geometry"
+    assert contents.custom_data["selfmon_ros.features"] == ""  # the dataset's features.tsv is not read
+    widths = {m.decode().layout.dim[1].size for m in contents.on(messages.TOPIC_OBSERVATION)}
+    assert widths == {GEOMETRY_DIM + ORIENTATION_DIM}
+    store = dataset.DatasetPaths(tiny.root / "connectivity", (), None, "geometry").open_features(episodes)
+    reference = run_inference(model, tiny.vocab, tiny.world, store.get, episodes, GREEDY, cfg, batch_size=1)
+    results = [messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)]
+    assert [r["instr_id"] for r in results] == [e.instr_id for e in episodes]
+    for result, episode in zip(results, reference.episodes):
+        assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard, result["instr_id"]
+
+    capsys.readouterr()
+    figures = tmp_path / "bag.json"
+    assert evaluate.main(["--from-bag", str(tmp_path / "bag"), "--metrics-json", str(figures)]) == 0
+    assert "(geometry features)" in capsys.readouterr().err
+    assert json.loads(figures.read_text())["feature_source"] == "geometry"
+
+
+def test_the_feature_source_option_overrides_the_checkpoint_and_reaches_the_sim(tiny: TinyAgent) -> None:
+    parser = evaluate.build_parser()
+
+    def sim_parameters(*argv: str, view_features: str = "synthetic") -> dict[str, str]:
+        args = parser.parse_args(["--dataset", str(tiny.root), *argv])
+        paths = evaluate.resolve_features(dataset.dataset_from_args(args), view_features, args.features)
+        selection = evaluate.select_episodes(paths, None, 1)
+        command = evaluate.sim_command(selection, args, max_steps=5, view_dim=16)
+        pairs = [command[i + 1] for i, word in enumerate(command) if word == "-p"]
+        return dict(pair.split(":=", 1) for pair in pairs)
+
+    default = sim_parameters()
+    assert default["feature_source"] == "synthetic" and default["feature_dim"] == "16"
+    assert default["features_file"] == str(tiny.root / "features.tsv")
+    by_checkpoint = sim_parameters(view_features="geometry")
+    assert by_checkpoint["feature_source"] == "geometry" and "features_file" not in by_checkpoint
+    by_option = sim_parameters("--feature-source", "orientation", view_features="tsv")
+    assert by_option["feature_source"] == "orientation" and "features_file" not in by_option
+    explicit_file = sim_parameters("--feature-source", "tsv", "--features", str(tiny.root / "features.tsv"),
+                                   view_features="geometry")
+    assert explicit_file["feature_source"] == "tsv"
+    with pytest.raises(ValueError, match="--features .* is not read: the checkpoint's view_features is 'geometry'"):
+        sim_parameters("--features", str(tiny.root / "features.tsv"), view_features="geometry")
+
+
+def test_a_computed_source_of_another_width_than_the_checkpoint_is_refused_before_any_process(
+    tiny: TinyAgent, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = tmp_path / "bag"
+    assert evaluate.main(["--dataset", str(tiny.root), "--checkpoint", str(tiny.checkpoint), "--feature-source",
+                          "geometry", "--bag", str(bag)]) == evaluate.EXIT_CONFIG_ERROR
+    assert "--feature-source geometry gives D = 18 values per view, but the checkpoint expects D = 16" \
+        in capsys.readouterr().err
+    assert not bag.exists()
+
+
+def test_from_bag_reads_no_features(tiny: TinyAgent, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    episode = tiny.episodes[0]
+    trajectory = [(episode.path[0], episode.heading, 0.0)]
+    custom = {
+        "selfmon_ros.connectivity": str(tiny.root / "connectivity"),
+        "selfmon_ros.episode_files": json.dumps([str(tiny.root / "R2R_val_unseen.json")]),
+        "selfmon_ros.features": str(tmp_path / "gone" / "features.tsv"),  # moved away since the run
+        "selfmon_ros.feature_source": "tsv",
+    }
+    with BagWriter(tmp_path / "bag", custom_data=custom) as writer:
+        text = messages.episode_result_json(episode.instr_id, episode.scan, trajectory, messages.STATUS_STOPPED)
+        writer.write(messages.TOPIC_EPISODE_RESULT, 1, serialize_message(String(data=text)))
+    figures = tmp_path / "figures.json"
+    assert evaluate.main(["--from-bag", str(tmp_path / "bag"), "--metrics-json", str(figures)]) == 0, \
+        capsys.readouterr().err
+    recovered = json.loads(figures.read_text())
+    assert list(recovered["episodes"]) == [episode.instr_id] and recovered["feature_source"] == "tsv"
+    expected = episode_metrics([episode.path[0]], episode.path, tiny.world.distance_fn(episode.scan))
+    assert recovered["episodes"][episode.instr_id] == expected.as_dict()

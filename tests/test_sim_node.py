@@ -5,7 +5,9 @@ The sim runs as a child process (``python -m selfmon_ros.sim_node`` with
 process on its own rclpy context and plays the agent: an oracle that answers every step
 with the next hop of the shortest path, a silent agent, one that sends bad choices, and a
 human who publishes an instruction. What the sim publishes is checked against graph_sim
-run in-process on the same data.
+run in-process on the same data. The feature sources computed from the graphs (geometry,
+orientation) are checked on the hand-made dataset of ``tests/fixtures.py``, whose view
+geometry is known.
 """
 
 from __future__ import annotations
@@ -27,11 +29,13 @@ from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
 
+import fixtures
 from graph_sim import formats, metrics
 from graph_sim.baselines import oracle_path
 from graph_sim.dataset import DatasetPaths
 from graph_sim.env import BatchEnv
-from graph_sim.panorama import navigable
+from graph_sim.features import GEOMETRY_DIM, geometry_panoramas
+from graph_sim.panorama import ORIENTATION_DIM, navigable, orientation_features
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from selfmon_ros import messages
 from selfmon_ros.messages import STOP_NAME, NavigableFields
@@ -415,6 +419,97 @@ def test_configuration_errors_exit_with_a_clear_message(
     parameters: dict[str, object], expected: list[str],
 ) -> None:
     with running_sim(repo_root, sim_env, tmp_path, tiny.root, **parameters) as sim:
+        returncode = sim.process.wait(timeout=START_TIMEOUT_S)
+    stderr = sim.stderr()
+    assert returncode == 2, stderr
+    assert "Traceback" not in stderr, stderr
+    for text in expected:
+        assert text in stderr, stderr
+
+
+# ------------------------------------------------- feature sources computed from the graphs
+
+# corridor: a0 -> a1 -> a2 -> a3, two moves of which the test walks (a1 has two neighbours).
+HAND_MADE_EPISODE = fixtures.episode(7, fixtures.CORRIDOR, ["a0", "a1", "a2", "a3"], heading=0.3)
+HAND_MADE_ID = "7_0"
+
+
+@pytest.fixture(scope="module")
+def hand_made(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The fixture layouts on disk, with a D = 4 features.tsv that computed sources must not read."""
+    return fixtures.write_dataset(tmp_path_factory.mktemp("hand_made"), {SPLIT: [HAND_MADE_EPISODE]})
+
+
+def walk_two_steps(client: Client) -> list[tuple[str, float, Step]]:
+    """Steps 0 and 1 of the hand-made episode (the first move is the oracle's), with pose: (viewpoint, heading, step)."""
+    scan = fixtures.make_scan(fixtures.CORRIDOR)
+    first = client.wait_step(f"{HAND_MADE_ID}/0")
+    assert first.navigable.names == (STOP_NAME, "a1")
+    client.choose("a1")
+    second = client.wait_step(f"{HAND_MADE_ID}/1")
+    heading = next(c.heading for c in navigable(scan, "a0", HAND_MADE_EPISODE.heading) if c.viewpoint == "a1")
+    return [("a0", HAND_MADE_EPISODE.heading, first), ("a1", heading, second)]
+
+
+def expected_orientation(viewpoint: str, heading: float) -> tuple[list[str], list[int], np.ndarray]:
+    """The candidates' ids, views and orientation codes, from graph_sim in-process."""
+    candidates = navigable(fixtures.make_scan(fixtures.CORRIDOR), viewpoint, heading)
+    codes = orientation_features(np.array([c.rel_heading for c in candidates]),
+                                 np.array([c.rel_elevation for c in candidates]))
+    return [c.viewpoint for c in candidates], [c.view_index for c in candidates], codes
+
+
+def test_geometry_features_are_served_as_rows_of_18_plus_128(
+    hand_made: Path, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
+) -> None:
+    panoramas = geometry_panoramas(fixtures.CORRIDOR, fixtures.layout_records(fixtures.CORRIDOR))
+    with running_sim(repo_root, sim_env, tmp_path, hand_made, feature_source="geometry",
+                     step_timeout=LONG_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+        steps = walk_two_steps(client)
+        returncode = sim.interrupt()
+    assert_clean_exit(sim, returncode)
+    assert "geometry features D = 18 computed from the graphs" in sim.stderr()
+    for viewpoint, heading, step in steps:
+        ids, views, codes = expected_orientation(viewpoint, heading)
+        assert step.navigable.viewpoints == tuple(ids)
+        assert step.features.shape == (1 + len(ids), GEOMETRY_DIM + ORIENTATION_DIM) == (1 + len(ids), 146)
+        assert not step.features[0].any()  # STOP
+        panorama = panoramas[(fixtures.CORRIDOR, viewpoint)]
+        assert panorama[views].any()  # a neighbour is visible in its own view: the check can fail
+        np.testing.assert_array_equal(step.features[1:, :GEOMETRY_DIM], panorama[views])
+        np.testing.assert_array_equal(step.features[1:, GEOMETRY_DIM:], codes)
+
+
+def test_orientation_features_are_served_as_rows_of_128(
+    hand_made: Path, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
+) -> None:
+    with running_sim(repo_root, sim_env, tmp_path, hand_made, feature_source="orientation",
+                     step_timeout=LONG_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+        steps = walk_two_steps(client)
+        returncode = sim.interrupt()
+    assert_clean_exit(sim, returncode)
+    for viewpoint, heading, step in steps:
+        ids, _, codes = expected_orientation(viewpoint, heading)
+        assert step.features.shape == (1 + len(ids), ORIENTATION_DIM)
+        np.testing.assert_array_equal(step.features[1:], codes)
+
+
+@pytest.mark.parametrize(
+    ("parameters", "expected"),
+    [
+        ({"feature_source": "resnet"}, ["parameter 'feature_source'", "'resnet'", "geometry"]),
+        ({"feature_source": "geometry", "features_file": "/x/features.tsv"},
+         ["parameter 'features_file'", "/x/features.tsv", "feature_source geometry"]),
+        ({"feature_source": "geometry", "feature_dim": fixtures.FEATURE_DIM},
+         ["geometry features", f"D = {GEOMETRY_DIM}", f"parameter 'feature_dim' is {fixtures.FEATURE_DIM}"]),
+    ],
+    ids=["unknown_source", "file_with_computed_source", "feature_dim"],
+)
+def test_bad_feature_source_parameters_exit_2_naming_the_parameter(
+    hand_made: Path, repo_root: Path, sim_env: dict[str, str], tmp_path: Path,
+    parameters: dict[str, object], expected: list[str],
+) -> None:
+    with running_sim(repo_root, sim_env, tmp_path, hand_made, **parameters) as sim:
         returncode = sim.process.wait(timeout=START_TIMEOUT_S)
     stderr = sim.stderr()
     assert returncode == 2, stderr
