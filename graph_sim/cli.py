@@ -5,7 +5,7 @@
     graph_sim random   [dataset options] --out SUBMISSION.json [--seed N]
     graph_sim oracle   [dataset options] --out SUBMISSION.json
     graph_sim eval     SUBMISSION.json [dataset options] [--per-episode FILE.json]
-    graph_sim holdout  EPISODES.json --paths N --out-dir DIR [--seed N]
+    graph_sim holdout  EPISODES.json (--paths N | --scans N) --out-dir DIR [--seed N]
 
 Dataset options: ``--dataset DIR --split NAME`` or ``--connectivity DIR --episodes FILE...``
 (any R2R-format files by path; see :mod:`graph_sim.dataset`).
@@ -106,14 +106,23 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _holdout(args: argparse.Namespace) -> int:
-    """Split an episode file by path (all instructions of a path stay together)."""
+    """Split an episode file by path (all instructions of a path stay together), or by whole scans."""
     episodes = formats.load_episodes(args.episodes)
-    if not 0 < args.paths < len(episodes):
-        raise ValueError(f"--paths must be between 1 and {len(episodes) - 1} for {args.episodes} "
-                         f"({len(episodes)} paths), got {args.paths}")
     import numpy as np
 
-    held = set(np.random.default_rng(args.seed).choice(len(episodes), size=args.paths, replace=False).tolist())
+    rng = np.random.default_rng(args.seed)
+    if args.scans is not None:
+        scans = sorted({e.scan for e in episodes})
+        if not 0 < args.scans < len(scans):
+            raise ValueError(f"--scans must be between 1 and {len(scans) - 1} for {args.episodes} "
+                             f"({len(scans)} scans), got {args.scans}")
+        held_scans = set(rng.choice(scans, size=args.scans, replace=False).tolist())
+        held = {i for i, e in enumerate(episodes) if e.scan in held_scans}
+    else:
+        if not 0 < args.paths < len(episodes):
+            raise ValueError(f"--paths must be between 1 and {len(episodes) - 1} for {args.episodes} "
+                             f"({len(episodes)} paths), got {args.paths}")
+        held = set(rng.choice(len(episodes), size=args.paths, replace=False).tolist())
     stem = Path(args.episodes).stem
     args.out_dir.mkdir(parents=True, exist_ok=True)
     outputs = {"holdout": [e for i, e in enumerate(episodes) if i in held],
@@ -163,9 +172,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--allow-missing", action="store_true", help="score only the episodes the submission covers")
     ev.set_defaults(func=_eval)
 
-    ho = sub.add_parser("holdout", help="carve a held-out selection split out of an episode file, by path")
+    ho = sub.add_parser("holdout", help="carve a held-out split out of an episode file, by path or by scan")
     ho.add_argument("episodes", type=Path, help="R2R episode file, e.g. R2R_train.json")
-    ho.add_argument("--paths", type=int, required=True, help="how many paths to hold out")
+    how = ho.add_mutually_exclusive_group(required=True)
+    how.add_argument("--paths", type=int, help="how many paths to hold out (a seen-houses split)")
+    how.add_argument("--scans", type=int, help="hold out every path of this many scans (an unseen-houses split)")
     ho.add_argument("--out-dir", type=Path, required=True, help="writes <stem>_holdout.json and <stem>_rest.json")
     ho.add_argument("--seed", type=int, default=0)
     ho.set_defaults(func=_holdout)

@@ -193,6 +193,20 @@ def test_holdout_is_deterministic_by_seed(files: Files, tmp_path: Path) -> None:
     assert any(sorted(held_ids(seed, f"seed{seed}")) != sorted(first) for seed in range(5))
 
 
+def test_holdout_by_scan_keeps_whole_houses_apart(files: Files, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "houses"
+    scans = sorted({e.scan for e in TRAIN_WALKS})
+    assert len(scans) >= 2
+    assert graph_sim_main(["holdout", str(files.train), "--scans", "1", "--out-dir", str(out)]) == 0
+    held = formats.load_episodes(out / "my_walks_holdout.json")
+    rest = formats.load_episodes(out / "my_walks_rest.json")
+    assert len({e.scan for e in held}) == 1 and {e.scan for e in held}.isdisjoint({e.scan for e in rest})
+    assert sorted(e.path_id for e in held + rest) == sorted(e.path_id for e in TRAIN_WALKS)
+    assert graph_sim_main(["holdout", str(files.train), "--scans", str(len(scans)), "--out-dir", str(out)]) == 2
+    assert f"--scans must be between 1 and {len(scans) - 1}" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("paths", ["0", "8", "-1"])
 def test_holdout_refuses_a_bad_path_count(files: Files, tmp_path: Path, paths: str,
                                           capsys: pytest.CaptureFixture[str]) -> None:
