@@ -9,15 +9,18 @@ on the paper's loss
 both terms averaged over every (episode, step) pair before the episode ended (without a
 progress monitor the loss is the cross-entropy alone). The next action comes from
 ``feedback``: sampled from the policy (the paper), the teacher's, or the argmax. Every
-``eval_every`` iterations (and at the end) the agent decodes val_seen and val_unseen
+``eval_every`` iterations (and at the end) the agent decodes every validation split
 greedily, all graph_sim metrics are computed, a row is appended to ``log.csv`` and
-``log.jsonl``, ``last.pt`` is written and, if val_unseen SR (ties: SPL) is the best so
-far, ``best.pt`` too. When the dataset has no val_unseen split, val_seen selects.
+``log.jsonl``, ``last.pt`` is written and, if the selection split's SR (ties: SPL) is the
+best so far, ``best.pt`` too. The data is any R2R-format set of files
+(:class:`TrainingData`); in a dataset directory val_unseen selects, else val_seen.
 
-Data loading: every panorama the splits use is decoded from the feature TSV once, at
-start-up, into a dictionary of arrays, so an environment step is table look-ups plus the
-candidate feature assembly; the time spent in the environment, in batching, and in the
-model (forward, backward, optimizer, gradient exchange) is measured and logged.
+Data loading: every panorama the splits use is decoded from the feature TSV (or computed,
+for the geometry and orientation sources) once, at start-up, into a dictionary of arrays,
+so an environment step is table look-ups plus the candidate feature assembly; the time
+spent in the environment, in batching, and in the model (forward, backward, optimizer,
+gradient exchange) is measured and logged, with the load times, the language statistics
+(:func:`language_report`) and the process's peak memory.
 
 Distributed training (``torchrun --nproc_per_node N``; gloo on CPU, NCCL on CUDA): every
 rank draws the same global batch and rolls out its own strided shard of it. The loss is
