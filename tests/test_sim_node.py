@@ -418,7 +418,13 @@ def test_configuration_errors_exit_with_a_clear_message(
     tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path,
     parameters: dict[str, object], expected: list[str],
 ) -> None:
-    with running_sim(repo_root, sim_env, tmp_path, tiny.root, **parameters) as sim:
+    assert_start_fails(repo_root, sim_env, tmp_path, tiny.root, parameters, expected)
+
+
+def assert_start_fails(repo_root: Path, sim_env: dict[str, str], tmp_path: Path, dataset_root: Path,
+                       parameters: dict[str, object], expected: list[str]) -> None:
+    """The sim exits 2 at start, without a traceback, saying each of ``expected``."""
+    with running_sim(repo_root, sim_env, tmp_path, dataset_root, **parameters) as sim:
         returncode = sim.process.wait(timeout=START_TIMEOUT_S)
     stderr = sim.stderr()
     assert returncode == 2, stderr
@@ -509,13 +515,7 @@ def test_bad_feature_source_parameters_exit_2_naming_the_parameter(
     hand_made: Path, repo_root: Path, sim_env: dict[str, str], tmp_path: Path,
     parameters: dict[str, object], expected: list[str],
 ) -> None:
-    with running_sim(repo_root, sim_env, tmp_path, hand_made, **parameters) as sim:
-        returncode = sim.process.wait(timeout=START_TIMEOUT_S)
-    stderr = sim.stderr()
-    assert returncode == 2, stderr
-    assert "Traceback" not in stderr, stderr
-    for text in expected:
-        assert text in stderr, stderr
+    assert_start_fails(repo_root, sim_env, tmp_path, hand_made, parameters, expected)
 
 
 # ------------------------------------------------------------- message objects (no DDS)
