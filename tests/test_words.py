@@ -41,6 +41,15 @@ def test_attention_runs_over_the_truncated_tokens() -> None:
     assert lift["turn / direction"]["token_share"] == pytest.approx(79 / 80)  # 79 words + <eos>
 
 
+def test_attention_over_other_tokens_is_left_out() -> None:
+    texts = {"a": "Turn left at the sofa."}
+    blind = [{"instr_id": "a", "text_attention": [1.0]}]  # a language-blind agent: one <eos>
+    lift = words.attention_lift(blind, texts)
+    assert all(math.isnan(v["lift"]) and math.isnan(v["token_share"]) for v in lift.values())
+    mixed = blind + [{"instr_id": "a", "text_attention": [0, 0, 0, 0, 1.0, 0, 0]}]
+    assert words.attention_lift(mixed, texts)["object"]["lift"] == pytest.approx(7.0)
+
+
 def test_success_by_content_splits_instructions() -> None:
     texts = {"1": "Go up the stairs and stop.", "2": "Walk past the red sofa into the kitchen.",
              "3": "Turn left and wait.", "4": "Go down the stairs by the table."}

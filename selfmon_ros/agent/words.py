@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -70,13 +71,19 @@ def attended_tokens(text: str, max_words: int = DEFAULT_MAX_WORDS) -> list[str]:
 
 def attention_lift(records: Sequence[Mapping], texts: Mapping[str, str],
                    max_words: int = DEFAULT_MAX_WORDS) -> dict[str, dict[str, float]]:
-    """Per class: token share, attention share and their ratio, over every decision record."""
+    """Per class: token share, attention share and their ratio, over every decision record.
+
+    Records whose attention does not run over the instruction's tokens (a language-blind
+    agent attends over a lone ``<eos>``) are left out; with none left, the shares are NaN.
+    """
     attention = dict.fromkeys(WORD_CLASSES, 0.0)
     tokens = dict.fromkeys(WORD_CLASSES, 0.0)
     total_attention = total_tokens = 0.0
     for record in records:
         words = attended_tokens(texts[record["instr_id"]], max_words)
-        weights = np.asarray(record["text_attention"], dtype=np.float64)[: len(words)]
+        weights = np.asarray(record["text_attention"], dtype=np.float64)
+        if len(weights) != len(words):
+            continue
         for word, weight in zip(words, weights):
             cls = word_class(word)
             total_attention += weight
@@ -86,7 +93,10 @@ def attention_lift(records: Sequence[Mapping], texts: Mapping[str, str],
                 tokens[cls] += 1.0
     out = {}
     for cls in WORD_CLASSES:
-        token_share = tokens[cls] / max(total_tokens, 1.0)
+        if not total_tokens:
+            out[cls] = {"token_share": float("nan"), "attention_share": float("nan"), "lift": float("nan")}
+            continue
+        token_share = tokens[cls] / total_tokens
         attention_share = attention[cls] / max(total_attention, 1e-12)
         out[cls] = {"token_share": token_share, "attention_share": attention_share,
                     "lift": attention_share / token_share if token_share else float("nan")}
@@ -138,7 +148,8 @@ def format_report(lifts: Mapping[str, Mapping], content: Mapping[str, Mapping]) 
              "| word class | token share | " + " | ".join(f"{n} attention | {n} lift" for n in names) + " |",
              "|---|---:|" + "---:|---:|" * len(names)]
     for cls in WORD_CLASSES:
-        share = next(iter(lifts.values()))[cls]["token_share"]
+        share = next((lifts[n][cls]["token_share"] for n in names if not math.isnan(lifts[n][cls]["token_share"])),
+                     float("nan"))
         cells = [f"{lifts[n][cls]['attention_share']:.3f} | {lifts[n][cls]['lift']:.2f}" for n in names]
         lines.append(f"| {cls} | {share:.3f} | " + " | ".join(cells) + " |")
     lines += ["", "Success rate by what the instruction mentions:", "",
