@@ -2,11 +2,15 @@
 """Benchmark the batch environment: reset + step throughput at batch 64.
 
 Runs teacher-forced and random-action rollouts over a split of the synthetic benchmark
-(the default dataset; generated into a temporary directory at ``--scale`` when absent)
-and prints episodes/s and steps/s, with features read from the TSV through the lazy
-store (cold: every panorama decoded on first use) and from its in-memory cache (warm).
+(the default dataset; generated into a temporary directory at ``--scale`` when absent),
+or any R2R-format dataset by path with any feature source, and prints episodes/s and
+steps/s, with features read from the TSV through the lazy store (cold: every panorama
+decoded on first use) and from its in-memory cache (warm); computed sources (geometry,
+orientation) are computed once before the clock starts, and that set-up time is printed.
 
     .venv/bin/python bench/bench_env.py [--dataset DIR] [--split train] [--batch 64] [--batches 20]
+    .venv/bin/python bench/bench_env.py --connectivity R2R/connectivity --episodes R2R/R2R_train.json \
+        --feature-source geometry
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 from graph_sim import formats  # noqa: E402
-from graph_sim.dataset import default_dataset_dir, split_file  # noqa: E402
+from graph_sim.dataset import add_dataset_arguments, dataset_from_args, default_dataset_dir, split_file  # noqa: E402
 from graph_sim.env import BatchEnv  # noqa: E402
 from graph_sim.synthetic.generate import SyntheticConfig, generate, is_generated  # noqa: E402
 from graph_sim.world import World  # noqa: E402
@@ -46,33 +50,38 @@ def rollout(env: BatchEnv, batch, policy: str, rng: np.random.Generator) -> int:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset", type=Path, default=None)
-    parser.add_argument("--split", default="train")
+    add_dataset_arguments(parser, default_split="train")
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--batches", type=int, default=20)
     parser.add_argument("--scale", type=float, default=0.25, help="scale to generate at when no dataset exists")
     args = parser.parse_args()
 
     tmp = None
-    root = args.dataset or default_dataset_dir()
-    if not split_file(root, args.split).is_file():
-        if args.dataset is None:
-            cfg = SyntheticConfig(scale=args.scale)
-            tmp = tempfile.TemporaryDirectory()
-            root = Path(tmp.name)
-            if not is_generated(root, cfg):
-                generate(root, cfg, progress=False)
-        else:
-            parser.error(f"{split_file(root, args.split)} not found")
-    items = formats.expand_instructions(formats.load_episodes(split_file(root, args.split)))
-    world = World.from_connectivity_dir(root / "connectivity", sorted({e.scan for e in items}))
+    by_files = args.connectivity is not None or args.episodes
+    if not by_files and args.dataset is None and not split_file(default_dataset_dir(), (args.split or ["train"])[0]).is_file():
+        cfg = SyntheticConfig(scale=args.scale)
+        tmp = tempfile.TemporaryDirectory()
+        generate(Path(tmp.name), cfg, progress=False)
+        args.dataset = Path(tmp.name)
+    paths = dataset_from_args(args)
+    paths.check()
+    items = formats.expand_instructions(paths.load_episodes())
+    start = time.perf_counter()
+    world = paths.load_world(paths.load_episodes())
+    graph_seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    store = paths.open_features(paths.load_episodes())
+    feature_seconds = time.perf_counter() - start
     rng = np.random.default_rng(0)
     order = rng.permutation(len(items))
     batches = [[items[i] for i in order[k * args.batch:(k + 1) * args.batch]] for k in range(args.batches)]
     batches = [b for b in batches if b]
 
     rows = []
-    with formats.FeatureStore(root / "features.tsv", cache_size=len(world) * 1000) as store:
+    if isinstance(store, formats.FeatureStore):  # keep every decoded panorama for the warm pass
+        store.close()
+        store = formats.FeatureStore(store.path, cache_size=len(world) * 1000)
+    with store:
         for label in ("cold", "warm"):
             for policy in ("teacher", "random"):
                 env = BatchEnv(world, store.get, max_steps=20)
@@ -81,7 +90,9 @@ def main() -> int:
                 elapsed = time.perf_counter() - start
                 episodes = sum(len(b) for b in batches)
                 rows.append((label, policy, episodes / elapsed, steps / elapsed, 1e3 * elapsed / steps * args.batch))
-    print(f"dataset {root}  split {args.split}  batch {args.batch}  batches {len(batches)}  feature dim {store.dim}")
+    print(f"episodes {', '.join(map(str, paths.episodes))}  batch {args.batch}  batches {len(batches)}  "
+          f"features {store.path} (D = {store.dim})")
+    print(f"set-up: graphs + shortest paths {graph_seconds:.2f} s, features opened/computed {feature_seconds:.2f} s")
     print(f"| features | policy | episodes/s | env steps/s | ms per batch step |")
     print(f"|---|---|---:|---:|---:|")
     for label, policy, eps, sps, ms in rows:
