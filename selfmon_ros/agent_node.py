@@ -44,7 +44,6 @@ import rclpy
 import torch
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from sensor_msgs.msg import JointState
@@ -52,6 +51,7 @@ from std_msgs.msg import Float32, Float32MultiArray, String
 
 from graph_sim.formats import FormatError
 from selfmon_ros import messages
+from selfmon_ros.node_main import EXIT_CONFIG_ERROR, run_node  # noqa: F401  (exit status of main)
 from selfmon_ros.agent.checkpoint import load_agent
 from selfmon_ros.agent.inference import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import ActionSet, Decision, EpisodeStepper, StepperError, report_warnings
@@ -75,7 +75,6 @@ MAX_OPEN_KEYS = 8
 PARKED_KEY_LIFETIME_S = 2.0
 HEARING_CHECK_PERIOD_S = 0.05  # how often, until a sim is heard, the observation readers' matches are checked
 MAX_LOGGED_CHARACTERS = 200  # of an instruction, in the log line that announces its episode
-EXIT_CONFIG_ERROR = 2
 CONFIG_ERRORS = (FormatError, FileNotFoundError, ValueError, ParameterException, RuntimeError)
 
 
@@ -361,27 +360,7 @@ class AgentNode(Node):
 
 def main(args: Sequence[str] | None = None) -> int:
     """``ros2 run selfmon_ros agent [--ros-args --params-file config/agent.yaml]``."""
-    rclpy.init(args=args)
-    node: AgentNode | None = None
-    try:
-        try:
-            node = AgentNode()
-        except CONFIG_ERRORS as error:  # bad parameters or checkpoint: say which, no traceback
-            print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
-            return EXIT_CONFIG_ERROR
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError:
-        # Ctrl-C shuts the context down under a message the executor is taking, and rclpy
-        # reports that as a RuntimeError: a clean stop. Anything else is a real error.
-        if rclpy.ok():
-            raise
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(NODE_NAME, AgentNode, rclpy.spin, CONFIG_ERRORS, args)
 
 
 if __name__ == "__main__":

@@ -45,7 +45,6 @@ import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
@@ -58,6 +57,7 @@ from graph_sim.features import COMPUTED_SOURCES, FEATURE_SOURCES, ComputedFeatur
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import messages
+from selfmon_ros.node_main import EXIT_CONFIG_ERROR, run_node  # noqa: F401  (exit status of main)
 from selfmon_ros.messages import (
     EVENT_ERROR,
     EVENT_FINISHED,
@@ -84,7 +84,6 @@ TICK_PERIOD_S = 0.05  # how often step deadlines and the start of the next episo
 INSTRUCTION_ACK_TIMEOUT_S = 1.0
 RESULT_ACK_TIMEOUT_S = 5.0
 MAX_NAMES_IN_STATUS = 12  # navigable ids listed in a rejection before "and N more"
-EXIT_CONFIG_ERROR = 2
 
 DATA_ERRORS = (FormatError, KeyError)  # a corrupt or missing feature line met during an episode
 CONFIG_ERRORS = (FormatError, FileNotFoundError, ValueError, KeyError, ParameterException)
@@ -578,27 +577,7 @@ class SimNode(Node):
 
 def main(args: Sequence[str] | None = None) -> int:
     """``ros2 run selfmon_ros sim [--ros-args --params-file config/sim.yaml]``."""
-    rclpy.init(args=args)
-    node: SimNode | None = None
-    try:
-        try:
-            node = SimNode()
-        except CONFIG_ERRORS as error:  # bad parameters or data files: say which, no traceback
-            print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
-            return EXIT_CONFIG_ERROR
-        rclpy.spin_until_future_complete(node, node.done)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError:
-        # Ctrl-C can shut the context down under a message being taken; rclpy reports that
-        # as a RuntimeError. With the context down it is a clean stop; otherwise a real error.
-        if rclpy.ok():
-            raise
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(NODE_NAME, SimNode, lambda node: rclpy.spin_until_future_complete(node, node.done), CONFIG_ERRORS, args)
 
 
 if __name__ == "__main__":
