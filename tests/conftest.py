@@ -2,12 +2,18 @@
 
 At import (before any test module can import rclpy) the loopback DDS environment is put
 into ``os.environ``, so this process and every child it starts keep ROS 2 traffic on
-127.0.0.1 with one ROS_DOMAIN_ID per test run.
+127.0.0.1 with one ROS_DOMAIN_ID per test run. The graph cache goes to a temporary
+directory of the run unless ``SELFMON_CACHE_DIR`` is set, so tests never write into the
+user's ``~/.cache``.
 """
 
 from __future__ import annotations
 
+import atexit
+import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -19,6 +25,11 @@ if str(REPO_ROOT) not in sys.path:
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env  # noqa: E402  (needs REPO_ROOT on sys.path)
 
 LOOPBACK_SETTINGS = apply_loopback_env()
+
+if "SELFMON_CACHE_DIR" not in os.environ:
+    _graph_cache = tempfile.mkdtemp(prefix="selfmon-test-graphs-")
+    os.environ["SELFMON_CACHE_DIR"] = _graph_cache
+    atexit.register(shutil.rmtree, _graph_cache, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
