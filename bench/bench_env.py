@@ -30,8 +30,7 @@ if str(REPO_ROOT) not in sys.path:
 from graph_sim import formats  # noqa: E402
 from graph_sim.dataset import add_dataset_arguments, dataset_from_args, default_dataset_dir, split_file  # noqa: E402
 from graph_sim.env import BatchEnv  # noqa: E402
-from graph_sim.synthetic.generate import SyntheticConfig, generate, is_generated  # noqa: E402
-from graph_sim.world import World  # noqa: E402
+from graph_sim.synthetic.generate import SyntheticConfig, generate  # noqa: E402
 
 
 def rollout(env: BatchEnv, batch, policy: str, rng: np.random.Generator) -> int:
@@ -93,8 +92,8 @@ def main() -> int:
     print(f"episodes {', '.join(map(str, paths.episodes))}  batch {args.batch}  batches {len(batches)}  "
           f"features {store.path} (D = {store.dim})")
     print(f"set-up: graphs + shortest paths {graph_seconds:.2f} s, features opened/computed {feature_seconds:.2f} s")
-    print(f"| features | policy | episodes/s | env steps/s | ms per batch step |")
-    print(f"|---|---|---:|---:|---:|")
+    print("| features | policy | episodes/s | env steps/s | ms per batch step |")
+    print("|---|---|---:|---:|---:|")
     for label, policy, eps, sps, ms in rows:
         print(f"| {label} | {policy} | {eps:,.0f} | {sps:,.0f} | {ms:.2f} |")
     if tmp is not None:

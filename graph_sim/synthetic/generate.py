@@ -27,7 +27,7 @@ from tqdm import tqdm
 from graph_sim import formats
 from graph_sim.formats import Episode, ViewpointRecord
 from graph_sim.synthetic.concepts import CAMERA_HEIGHT
-from graph_sim.synthetic.house import House, generate_house, random_id
+from graph_sim.synthetic.house import House, generate_house
 from graph_sim.synthetic.language import PathFacts, StepFacts, generate_instructions
 from graph_sim.synthetic.render import Appearance, render_house
 from graph_sim.world import Scan, heading_between, wrap_angle
