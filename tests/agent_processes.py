@@ -109,12 +109,12 @@ class NodeProcess:
 
 @contextmanager
 def node_process(name: str, command: list[str], environment: Mapping[str, str], log_dir: Path,
-                 new_session: bool = False) -> Iterator[NodeProcess]:
+                 new_session: bool = False, cwd: Path | None = None) -> Iterator[NodeProcess]:
     """Start ``command``; whatever happens, it (and, with ``new_session``, its children) is gone afterwards."""
     log_path = log_dir / f"{name}.log"
     with log_path.open("wb") as log:
         process = subprocess.Popen(command, env=dict(environment), stdout=log, stderr=subprocess.STDOUT,
-                                   start_new_session=new_session)
+                                   start_new_session=new_session, cwd=cwd)
     try:
         yield NodeProcess(name, process, log_path)
     finally:

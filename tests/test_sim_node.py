@@ -13,8 +13,6 @@ geometry is known.
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -30,6 +28,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
 
 import fixtures
+from agent_processes import NodeProcess, node_process
 from graph_sim import formats, metrics
 from graph_sim.baselines import oracle_path
 from graph_sim.dataset import DatasetPaths
@@ -82,42 +81,18 @@ def sim_env(ros_env: dict[str, str], tmp_path: Path) -> dict[str, str]:
     return dict(ros_env, SELFMON_CACHE_DIR=str(tmp_path / "graph_cache"))
 
 
-@dataclass
-class SimProcess:
-    process: subprocess.Popen[bytes]
-    stderr_path: Path
-
-    def stderr(self) -> str:
-        return self.stderr_path.read_text(errors="replace")
-
-    def interrupt(self) -> int:
-        """SIGINT (Ctrl-C) and the exit code."""
-        self.process.send_signal(signal.SIGINT)
-        return self.process.wait(timeout=EXIT_TIMEOUT_S)
+SimProcess = NodeProcess  # the sim as a child process; its log holds stdout and stderr
 
 
-@contextmanager
 def running_sim(repo_root: Path, environment: dict[str, str], log_dir: Path, dataset: Path,
-                **parameters: object) -> Iterator[SimProcess]:
+                **parameters: object):
     """The sim node as a child process; whatever happens, it is gone afterwards."""
     command = [sys.executable, "-m", "selfmon_ros.sim_node", "--ros-args",
                "--params-file", str(repo_root / "config" / "sim.yaml"), "-p", f"dataset_dir:={dataset}"]
     for name, value in parameters.items():
         text = json.dumps(value) if isinstance(value, (list, bool)) else str(value)
         command += ["-p", f"{name}:={text}"]
-    stderr_path = log_dir / "sim.stderr"
-    with (log_dir / "sim.stdout").open("wb") as stdout, stderr_path.open("wb") as stderr:
-        process = subprocess.Popen(command, cwd=repo_root, env=environment, stdout=stdout, stderr=stderr)
-        try:
-            yield SimProcess(process, stderr_path)
-        finally:
-            if process.poll() is None:
-                process.send_signal(signal.SIGINT)
-                try:
-                    process.wait(timeout=EXIT_TIMEOUT_S)
-                except subprocess.TimeoutExpired:
-                    process.kill()
-                    process.wait(timeout=EXIT_TIMEOUT_S)
+    return node_process("sim", command, environment, log_dir, cwd=repo_root)
 
 
 @dataclass
@@ -153,7 +128,7 @@ class Client:
             if self.sim is not None and not exited and self.sim.process.poll() is not None:
                 exited, deadline = True, min(deadline, now + EXIT_GRACE_S)  # what it sent may still arrive
             if now > deadline:
-                cause = (f"the sim exited with {self.sim.process.returncode}:\n{self.sim.stderr()}" if exited
+                cause = (f"the sim exited with {self.sim.process.returncode}:\n{self.sim.log()}" if exited
                          else f"after {timeout_s} s; status lines: {self.statuses}")
                 raise AssertionError(f"no {what}: {cause}")
             self.executor.spin_once(timeout_sec=SPIN_PERIOD_S)
@@ -257,7 +232,7 @@ def play_oracle(client: Client, tiny: TinyDataset, instr_id: str, start: str, fi
 
 
 def assert_clean_exit(sim: SimProcess, returncode: int) -> None:
-    stderr = sim.stderr()
+    stderr = sim.log()
     assert returncode == 0, stderr
     assert "Traceback" not in stderr, stderr
 
@@ -276,7 +251,7 @@ def test_oracle_agent_succeeds_everywhere_and_results_match_graph_sim(
         client.spin_until(lambda: len(client.results) == len(expected_ids), RUN_TIMEOUT_S, "every result")
         returncode = sim.process.wait(timeout=EXIT_TIMEOUT_S)  # exit_when_done
     assert_clean_exit(sim, returncode)
-    assert f"all {len(expected_ids)} episodes done" in sim.stderr()
+    assert f"all {len(expected_ids)} episodes done" in sim.log()
     assert [r["instr_id"] for r in client.results] == expected_ids
     assert client.instructions[-1] == tiny.episodes[expected_ids[-1]].instruction  # transient-local, latest
 
@@ -323,7 +298,7 @@ def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
             client.choose(choice)
             line = client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/0:")
             assert reason in line, line
-            assert sim.process.poll() is None, sim.stderr()
+            assert sim.process.poll() is None, sim.log()
 
         hop = scan.next_step(start, goal)
         client.choose(f" {hop}\n")  # surrounding blanks are tolerated
@@ -339,7 +314,7 @@ def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
         client.spin_until(lambda: len(client.results) == 1, RUN_TIMEOUT_S, "the result")
         client.choose(hop)  # nothing awaits a choice any more
         assert "is stale: no step awaits a choice" in client.wait_status(f"{messages.EVENT_REJECTED} idle:")
-        assert sim.process.poll() is None, sim.stderr()
+        assert sim.process.poll() is None, sim.log()
         returncode = sim.interrupt()
     assert_clean_exit(sim, returncode)
     assert client.results[0]["status"] == messages.STATUS_STOPPED
@@ -426,7 +401,7 @@ def assert_start_fails(repo_root: Path, sim_env: dict[str, str], tmp_path: Path,
     """The sim exits 2 at start, without a traceback, saying each of ``expected``."""
     with running_sim(repo_root, sim_env, tmp_path, dataset_root, **parameters) as sim:
         returncode = sim.process.wait(timeout=START_TIMEOUT_S)
-    stderr = sim.stderr()
+    stderr = sim.log()
     assert returncode == 2, stderr
     assert "Traceback" not in stderr, stderr
     for text in expected:
@@ -474,7 +449,7 @@ def test_geometry_features_are_served_as_rows_of_18_plus_128(
         steps = walk_two_steps(client)
         returncode = sim.interrupt()
     assert_clean_exit(sim, returncode)
-    assert "geometry features D = 18 computed from the graphs" in sim.stderr()
+    assert "geometry features D = 18 computed from the graphs" in sim.log()
     for viewpoint, heading, step in steps:
         ids, views, codes = expected_orientation(viewpoint, heading)
         assert step.navigable.viewpoints == tuple(ids)
