@@ -15,6 +15,7 @@ import torch
 from graph_sim import formats
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
+from selfmon_ros.agent.vocab import Vocabulary
 
 VIEW_DIM = 16
 # One training house (8 + 2 paths) and one held-out house per evaluation split (4 paths).
@@ -52,3 +53,10 @@ def world(dataset: Path) -> World:
 def store(dataset: Path):
     with formats.FeatureStore(dataset / "features.tsv") as features:
         yield features
+
+
+@pytest.fixture(scope="module")
+def vocab(dataset: Path) -> Vocabulary:
+    """The vocabulary of the requesting module's ``dataset`` training split."""
+    train = formats.expand_instructions(formats.load_episodes(dataset / "R2R_train.json"))
+    return Vocabulary.build([e.instruction for e in train])

@@ -32,7 +32,7 @@ from selfmon_ros.agent.inference import (
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
 
-from agent_data import VIEW_DIM, one_torch_thread, store, world  # noqa: F401  (fixtures)
+from agent_data import VIEW_DIM, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
 
 MAX_STEPS = 6
 BEAM_SIZE = 4
@@ -52,12 +52,6 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def episodes(dataset: Path) -> list[formats.InstructionEpisode]:
     splits = [dataset / "R2R_val_seen.json", dataset / "R2R_val_unseen.json"]
     return formats.expand_instructions(formats.load_episodes_many(splits))
-
-
-@pytest.fixture(scope="module")
-def vocab(dataset: Path) -> Vocabulary:
-    train = formats.expand_instructions(formats.load_episodes(dataset / "R2R_train.json"))
-    return Vocabulary.build([e.instruction for e in train])
 
 
 @pytest.fixture(scope="module")

@@ -26,7 +26,7 @@ from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.stepper import ActionSet, Decision, EpisodeStepper, StepperError, report_warnings
 from selfmon_ros.agent.vocab import Vocabulary
 
-from agent_data import VIEW_DIM, one_torch_thread, store, world  # noqa: F401  (fixtures)
+from agent_data import VIEW_DIM, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
 
 MAX_STEPS = 5
 SEED = 1  # see the module docstring
@@ -44,12 +44,6 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def episodes(dataset: Path) -> list[formats.InstructionEpisode]:
     return formats.expand_instructions(formats.load_episodes(dataset / "R2R_val_unseen.json"))
-
-
-@pytest.fixture(scope="module")
-def vocab(dataset: Path) -> Vocabulary:
-    train = formats.expand_instructions(formats.load_episodes(dataset / "R2R_train.json"))
-    return Vocabulary.build([e.instruction for e in train])
 
 
 @pytest.fixture(scope="module")
