@@ -64,12 +64,13 @@ def main() -> int:
         args.dataset = Path(tmp.name)
     paths = dataset_from_args(args)
     paths.check()
-    items = formats.expand_instructions(paths.load_episodes())
+    episodes = paths.load_episodes()
+    items = formats.expand_instructions(episodes)
     start = time.perf_counter()
-    world = paths.load_world(paths.load_episodes())
+    world = paths.load_world(episodes)
     graph_seconds = time.perf_counter() - start
     start = time.perf_counter()
-    store = paths.open_features(paths.load_episodes())
+    store = paths.open_features(episodes)
     feature_seconds = time.perf_counter() - start
     rng = np.random.default_rng(0)
     order = rng.permutation(len(items))

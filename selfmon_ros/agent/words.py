@@ -110,13 +110,15 @@ def landmark_count(text: str) -> int:
 def success_by_content(success: Mapping[str, bool], texts: Mapping[str, str]) -> dict[str, dict[str, float]]:
     """SR of instructions with / without each class, and by landmark-word tercile."""
     ids = sorted(success)
+    tokens = {i: tokenize(texts[i]) for i in ids}
     table: dict[str, dict[str, float]] = {}
     for cls, words in WORD_CLASSES.items():
-        has = [i for i in ids if words & set(tokenize(texts[i]))]
-        lacks = [i for i in ids if i not in set(has)]
+        has = [i for i in ids if not words.isdisjoint(tokens[i])]
+        chosen = set(has)
+        lacks = [i for i in ids if i not in chosen]
         table[f"with {cls}"] = {"instructions": len(has), "sr": _rate(success, has)}
         table[f"without {cls}"] = {"instructions": len(lacks), "sr": _rate(success, lacks)}
-    counts = np.array([landmark_count(texts[i]) for i in ids])
+    counts = np.array([sum(word_class(t) in LANDMARK_CLASSES for t in tokens[i]) for i in ids])
     edges = np.quantile(counts, [1 / 3, 2 / 3]) if len(ids) else np.zeros(2)
     buckets = (("few landmark words", counts <= edges[0]), ("some landmark words", (counts > edges[0]) & (counts <= edges[1])),
                ("many landmark words", counts > edges[1]))
