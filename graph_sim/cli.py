@@ -1,7 +1,7 @@
 """``python -m graph_sim`` / ``graph_sim``: generate, inspect and score navigation datasets.
 
     graph_sim generate [--out DIR] [--seed N] [--scale X] [--dim D] [--if-absent]
-    graph_sim stats    [--dataset DIR | --connectivity DIR --episodes FILE ...] [--per-scan]
+    graph_sim stats    [--dataset DIR | --connectivity DIR --episodes FILE ...] [--features TSV] [--per-scan]
     graph_sim random   [dataset options] --out SUBMISSION.json [--seed N]
     graph_sim oracle   [dataset options] --out SUBMISSION.json
     graph_sim eval     SUBMISSION.json [dataset options] [--per-episode FILE.json]
@@ -43,7 +43,7 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _stats(args: argparse.Namespace) -> int:
-    from graph_sim.stats import check_episodes, format_report, per_scan_table
+    from graph_sim.stats import check_episodes, check_features, format_features_report, format_report, per_scan_table
     from graph_sim.world import World
 
     paths = dataset_from_args(args)
@@ -64,6 +64,13 @@ def _stats(args: argparse.Namespace) -> int:
     if args.per_scan:
         print(per_scan_table(records, world, [e for episodes in loaded.values() for e in episodes]))
     bad = any(f.distance_mismatches or f.broken_paths or f.excluded_viewpoints or f.unknown for f in files)
+    if args.features is not None:
+        # A finding like the episode checks (exit 1), reported after them so the report is whole.
+        features = check_features(args.features, world, progress=not args.quiet)
+        print(format_features_report(features, show=args.show))
+        bad = bad or features.problem is not None
+    elif paths.features is not None:
+        print(f"features {paths.features.name}: not decoded (name it with --features to check every line)")
     return 1 if bad else 0
 
 
@@ -154,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_dataset_arguments(stats, default_split=None)
     stats.add_argument("--per-scan", action="store_true", help="also print viewpoint/edge/episode counts per scan")
     stats.add_argument("--show", type=int, default=5, help="problems listed per file (default 5)")
+    stats.add_argument("--quiet", action="store_true", help="no progress bar while --features is decoded")
     stats.set_defaults(func=_stats)
 
     for name, text in (("random", "the random-walk baseline's submission"), ("oracle", "the shortest-path oracle's submission")):

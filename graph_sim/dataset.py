@@ -13,13 +13,18 @@ embedded world's file), or ``geometry`` / ``orientation``, computed from the con
 graphs alone, so a dataset without image features still runs.
 
 The default dataset is the embedded synthetic benchmark in :func:`default_dataset_dir`.
+
+:func:`check_reference_paths` validates the episodes' reference paths against the graphs
+(:func:`path_problems` is the one place a path is checked; ``graph_sim stats`` uses it too),
+so a bad record fails at start-up naming its file and record, not as a KeyError mid-scoring.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -137,3 +142,76 @@ def dataset_from_args(args: argparse.Namespace) -> DatasetPaths:
     if source in COMPUTED_SOURCES and args.features is None:
         features = None  # computed sources read no file, not even the dataset's own
     return DatasetPaths(Path(connectivity), episodes, Path(features) if features else None, source)
+
+
+# --------------------------------------------------------------------------------------
+# Reference paths against the graphs
+# --------------------------------------------------------------------------------------
+
+PATH_FIELD = "path"
+
+
+@dataclass(frozen=True)
+class PathProblem:
+    """One thing wrong with a reference path, located by path index and viewpoint where it has one.
+
+    ``kind`` is ``scan`` (unknown scan), ``viewpoint`` (not in the scan's graph), ``excluded``
+    (an excluded, non-navigable viewpoint), ``hop`` (consecutive viewpoints not joined by a
+    navigable edge; ``index`` is the hop's first viewpoint) or ``unreachable``.
+    """
+
+    kind: str
+    index: int | None
+    viewpoint: str | None
+    message: str
+
+
+def path_problems(world: World, scan: str, path: Sequence[str]) -> list[PathProblem]:
+    """Every problem of ``path`` in ``scan``, in path order; empty when the path is walkable.
+
+    Unknown and excluded viewpoints are all listed (a hop cannot be judged next to them);
+    hops are checked only when every viewpoint is a node, and only the first bad hop is
+    reported. The world may hold only some scans (those of the selected episodes), so an
+    unknown scan is reported as not loaded rather than as absent from the dataset.
+    """
+    if scan not in world:
+        return [PathProblem("scan", None, None, f"scan {scan!r} is not among the {len(world)} scans loaded")]
+    graph = world[scan]
+    problems: list[PathProblem] = []
+    for index, viewpoint in enumerate(path):
+        if viewpoint in graph.excluded:
+            problems.append(PathProblem("excluded", index, viewpoint, f"viewpoint {viewpoint!r} at index {index} "
+                                        f"is excluded (not navigable) in scan {scan!r}"))
+        elif not graph.has(viewpoint):
+            problems.append(PathProblem("viewpoint", index, viewpoint,
+                                        f"unknown viewpoint {viewpoint!r} at index {index} in scan {scan!r}"))
+    if problems:
+        return problems
+    for index, (a, b) in enumerate(zip(path, path[1:])):
+        if a != b and not graph.is_neighbor(a, b):  # staying put is a zero-length step, as in the simulator
+            return [PathProblem("hop", index, a, f"hop {index} from {a!r} (index {index}) to {b!r} "
+                                f"(index {index + 1}) is not a navigable edge of scan {scan!r}")]
+    # Implied by the hops above; kept so a path is never accepted that the sim cannot score.
+    if path and not math.isfinite(graph.distance(path[0], path[-1])):
+        last = len(path) - 1
+        return [PathProblem("unreachable", last, path[-1], f"goal {path[-1]!r} (index {last}) is unreachable "
+                            f"from start {path[0]!r} (index 0) in scan {scan!r}")]
+    return []
+
+
+def check_reference_paths(world: World, episodes: Iterable[formats.InstructionEpisode], files: str) -> None:
+    """Raise :class:`formats.FormatError` (``files``, the instr_id, ``path``) at the first bad reference path.
+
+    Called before an episode runs, so an unknown, excluded or unconnected viewpoint is
+    reported naming the episode file and record instead of surfacing as a bare KeyError
+    while the episode is scored. Instructions of one R2R path share it; it is checked once.
+    """
+    valid: set[tuple[str, tuple[str, ...]]] = set()
+    for item in episodes:
+        key = (item.scan, tuple(item.path))
+        if key in valid:
+            continue
+        problems = path_problems(world, item.scan, item.path)
+        if problems:
+            raise formats.FormatError(str(files), item.instr_id, PATH_FIELD, problems[0].message)
+        valid.add(key)

@@ -214,6 +214,20 @@ class ComputedFeatures:
         except KeyError:
             raise KeyError(f"no {self.path} for scan {scan!r}, viewpoint {viewpoint!r}") from None
 
+    def check_lines(self, keys: Iterable[tuple[str, str]] | None = None, progress: bool = False) -> int:
+        """:meth:`formats.FeatureStore.check_lines` for computed panoramas: nothing can be corrupt.
+
+        Returns how many panoramas (of ``keys``, else all) there are, so callers check
+        whichever source they hold the same way; a key without a panorama raises the
+        KeyError of :meth:`get`. ``progress`` is accepted for the shared signature only.
+        """
+        if keys is None:
+            return len(self._panoramas)
+        checked = dict.fromkeys((scan, viewpoint) for scan, viewpoint in keys)  # given order, once each
+        for scan, viewpoint in checked:
+            self.get(scan, viewpoint)
+        return len(checked)
+
     def close(self) -> None:
         pass
 

@@ -29,6 +29,7 @@ import mmap
 import numbers
 import os
 import re
+import sys
 import tempfile
 from collections import OrderedDict
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -785,6 +786,36 @@ class FeatureStore:
             if len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
         return features
+
+    def check_lines(self, keys: Iterable[tuple[str, str]] | None = None, progress: bool = False) -> int:
+        """Decode every line (or the lines of ``keys``) as :meth:`get` would; return how many were checked.
+
+        The content of the features field is otherwise checked only when a panorama is
+        fetched, so a corrupt line would surface mid-episode; this finds it up front with
+        the same :class:`FormatError` (file, line and ids, field). A key without a line
+        raises the KeyError of :meth:`get`. Lines are visited in file order (sequential
+        reads of a large file) and each decoded array is dropped at once: the cache is
+        left as it was. ``progress`` shows a tqdm bar on stderr.
+        """
+        if keys is None:
+            locations = list(self._index.items())
+        else:
+            wanted: dict[tuple[str, str], _FeatureLine] = {}
+            for scan, viewpoint in keys:
+                location = self._index.get((scan, viewpoint))
+                if location is None:
+                    raise KeyError(f"no features for scan {scan!r}, viewpoint {viewpoint!r} in {self.path}")
+                wanted[(scan, viewpoint)] = location
+            locations = sorted(wanted.items(), key=lambda item: item[1].offset)
+        from tqdm import tqdm  # only here: reading features needs no progress bar
+
+        total_bytes = sum(location.length for _, location in locations)
+        with tqdm(total=total_bytes, desc=f"checking {self.path.name}", unit="B", unit_scale=True,
+                  file=sys.stderr, disable=not progress) as bar:
+            for key, location in locations:
+                self._decode(key, location)
+                bar.update(location.length)
+        return len(locations)
 
     def _decode(self, key: tuple[str, str], location: _FeatureLine) -> np.ndarray:
         if self._map.closed:

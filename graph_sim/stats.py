@@ -4,7 +4,9 @@ For the connectivity graphs: scans, viewpoints (all / included), undirected navi
 edges. For each episode file: episodes, instructions, scans used, path hops and length,
 and the consistency checks every R2R episode must pass — its ``distance`` equals the
 length of its reference path on the graph, consecutive path viewpoints are neighbours,
-and no path uses an excluded or unknown viewpoint.
+and no path uses an excluded or unknown viewpoint. For a features TSV (``--features``):
+every line's features field is decoded, as an agent would decode it, so a corrupt line is
+found here rather than in the middle of an evaluation.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from graph_sim import formats
+from graph_sim.dataset import PathProblem, path_problems
 from graph_sim.world import World
 
 # R2R files store distances rounded to 2 decimals; anything beyond rounding is a mismatch.
@@ -42,29 +45,28 @@ class EpisodeFileStats:
 
 
 def check_episodes(world: World, path: Path, episodes: Sequence[formats.Episode]) -> EpisodeFileStats:
+    """Counts and consistency problems of one episode file; paths are judged by :func:`path_problems`."""
     stats = EpisodeFileStats(Path(path), len(episodes), sum(len(e.instructions) for e in episodes),
                              len({e.scan for e in episodes}))
     hops: list[int] = []
     lengths: list[float] = []
     for ep in episodes:
         label = f"path_id {ep.path_id}"
-        if ep.scan not in world:
+        problems = path_problems(world, ep.scan, ep.path)
+        by_kind: dict[str, list[PathProblem]] = {}
+        for problem in problems:
+            by_kind.setdefault(problem.kind, []).append(problem)
+        if "scan" in by_kind:
             stats.unknown.append(f"{label}: scan {ep.scan}")
+        if "excluded" in by_kind:
+            stats.excluded_viewpoints.append(f"{label}: {', '.join(p.viewpoint or '' for p in by_kind['excluded'])}")
+        if "viewpoint" in by_kind:
+            stats.unknown.append(f"{label}: viewpoint {', '.join(p.viewpoint or '' for p in by_kind['viewpoint'])}")
+        for kind in ("hop", "unreachable"):
+            stats.broken_paths.extend(f"{label}: {p.message}" for p in by_kind.get(kind, ()))
+        if problems:
             continue
-        scan = world[ep.scan]
-        excluded = [v for v in ep.path if v in scan.excluded]
-        unknown = [v for v in ep.path if not scan.has(v) and v not in scan.excluded]
-        if excluded:
-            stats.excluded_viewpoints.append(f"{label}: {', '.join(excluded)}")
-        if unknown:
-            stats.unknown.append(f"{label}: viewpoint {', '.join(unknown)}")
-        if excluded or unknown:
-            continue
-        try:
-            length = scan.path_length(ep.path)
-        except ValueError as err:
-            stats.broken_paths.append(f"{label}: {err}")
-            continue
+        length = world[ep.scan].path_length(ep.path)
         hops.append(len(ep.path) - 1)
         lengths.append(length)
         if abs(length - ep.distance) > DISTANCE_TOLERANCE:
@@ -109,4 +111,46 @@ def format_report(world: World, total_records: int, files: Sequence[EpisodeFileS
         ]
         for problem in (s.distance_mismatches + s.broken_paths + s.excluded_viewpoints + s.unknown)[:show]:
             lines.append(f"    {problem}")
+    return "\n".join(lines)
+
+
+@dataclass
+class FeatureFileStats:
+    path: Path
+    lines: int = 0
+    dim: int | None = None
+    checked: int = 0  # lines whose features field was decoded and found valid
+    problem: str | None = None  # the first FormatError: file, line, field
+    missing: list[tuple[str, str]] = field(default_factory=list)  # included viewpoints without a line
+
+
+def check_features(path: Path, world: World | None = None, progress: bool = False) -> FeatureFileStats:
+    """Decode every line of a features TSV; a malformed one is recorded as ``problem``, not raised.
+
+    Lines without a graph and graph viewpoints without a line are not errors (a file may
+    cover a subset of the scans); the included viewpoints of ``world`` without a line are
+    listed, because an agent cannot be run in them.
+    """
+    stats = FeatureFileStats(Path(path))
+    try:
+        with formats.FeatureStore(path, cache_size=0) as store:
+            stats.lines, stats.dim = len(store), store.dim
+            if world is not None:
+                stats.missing = [(name, v) for name in world for v in world[name].viewpoints if (name, v) not in store]
+            stats.checked = store.check_lines(progress=progress)
+    except formats.FormatError as error:
+        stats.problem = str(error)
+    return stats
+
+
+def format_features_report(stats: FeatureFileStats, show: int = 5) -> str:
+    if stats.problem is not None:
+        counts = f"{stats.lines} lines, D = {stats.dim}, " if stats.lines else ""
+        return f"features {stats.path.name}:\n  {counts}a line does not decode  -> PROBLEMS\n    {stats.problem}"
+    lines = [
+        f"features {stats.path.name}:",
+        f"  {stats.lines} lines, D = {stats.dim}, all {stats.checked} features fields decode to finite values  -> OK",
+        f"  included viewpoints of the graphs without a line: {len(stats.missing)}",
+    ]
+    lines += [f"    {scan}/{viewpoint}" for scan, viewpoint in stats.missing[:show]]
     return "\n".join(lines)

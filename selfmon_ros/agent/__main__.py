@@ -5,7 +5,7 @@
                                        --val-episodes [NAME=]FILE...] [--feature-source SOURCE]
                                       [--features TSV] [--select NAME] --out DIR [--resume] [--device cuda]
     torchrun --nproc_per_node 2 -m selfmon_ros.agent train ...        (data-parallel)
-    python -m selfmon_ros.agent eval CHECKPOINT [--dataset DIR] [--split NAME ...] --out DIR
+    python -m selfmon_ros.agent eval CHECKPOINT [--dataset DIR] [--split NAME ...] --out DIR [--quiet]
     python -m selfmon_ros.agent export CHECKPOINT OUT.pt             (inference-only copy)
 
 ``train`` writes ``last.pt``, ``best.pt``, ``log.csv`` and ``log.jsonl`` into ``--out``;
@@ -15,7 +15,10 @@ Feature sources (``--feature-source``, :mod:`graph_sim.features`): ``tsv``, ``sy
 ``geometry``, ``orientation``; ``eval`` uses the checkpoint's ``view_features`` unless told.
 ``eval`` writes, per split, ``<split>_submission.json`` (R2R leaderboard layout) and
 ``<split>_steps.jsonl`` (one record per decoding step: action probabilities, textual and
-visual attention, progress estimate and target), then prints the metrics table.
+visual attention, progress estimate and target), then prints the metrics table. Before
+any decoding it checks the reference paths of the episode files against the graphs and
+decodes the features of the scans evaluated, so a bad record is a one-line error naming
+file, record and field (exit status 2).
 """
 
 from __future__ import annotations
@@ -27,8 +30,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from graph_sim import formats, metrics
-from graph_sim.dataset import DatasetPaths, add_dataset_arguments, named_episode_files, dataset_from_args, default_dataset_dir
-from graph_sim.features import FEATURE_SOURCES
+from graph_sim.dataset import (
+    DatasetPaths,
+    add_dataset_arguments,
+    check_reference_paths,
+    dataset_from_args,
+    default_dataset_dir,
+    named_episode_files,
+)
+from graph_sim.features import FEATURE_SOURCES, FeatureSpec
 from selfmon_ros.agent.checkpoint import CheckpointError, atomic_file, load_agent, read_checkpoint, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig, parse_overrides
 from selfmon_ros.agent.train import (
@@ -93,13 +103,33 @@ def _write_jsonl(path: Path, records: list[dict]) -> None:
             stream.write(json.dumps(record) + "\n")
 
 
+def check_eval_data(paths: DatasetPaths, spec: FeatureSpec, progress: bool = True) -> None:
+    """Validate the episode files and the features the evaluation will read, before any decoding.
+
+    Each file's reference paths are checked against the graphs of its scans, and, for a
+    TSV, every panorama of those scans' viewpoints is decoded once, so a bad record is a
+    :class:`formats.FormatError` naming file, record and field (reported as a one-line
+    error, exit status 2) instead of a KeyError or a corrupt line met mid-evaluation.
+    """
+    paths.check()
+    spec.check()
+    by_file = {path: formats.load_episodes(path) for path in paths.episodes}
+    world = paths.load_world([e for episodes in by_file.values() for e in episodes])
+    for path, episodes in by_file.items():
+        check_reference_paths(world, formats.expand_instructions(episodes), str(path))
+    if spec.path is not None:
+        with formats.FeatureStore(spec.path, cache_size=0) as store:
+            store.check_lines([(scan, v) for scan in world for v in world[scan].viewpoints], progress=progress)
+
+
 def _eval(args: argparse.Namespace) -> int:
     paths = dataset_from_args(args)
     device = resolve_device(args.device, Distributed())
     model, checkpoint = load_agent(args.checkpoint, device)
     cfg = checkpoint.config
-    data = load_navigation_data(paths.connectivity, named_episode_files([str(p) for p in paths.episodes]),
-                                paths.feature_spec(cfg.view_features))
+    spec = paths.feature_spec(cfg.view_features)
+    check_eval_data(paths, spec, progress=not args.quiet)
+    data = load_navigation_data(paths.connectivity, named_episode_files([str(p) for p in paths.episodes]), spec)
     check_feature_width(cfg, data)
     env = data.env(cfg.max_steps)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -157,6 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", type=Path, required=True, help="directory for <split>_submission.json and _steps.jsonl")
     ev.add_argument("--device", default="cpu", help="cpu or cuda")
     ev.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE, help="instructions decoded together")
+    ev.add_argument("--quiet", action="store_true", help="no progress bar while the features are checked")
     ev.set_defaults(func=_eval)
 
     ex = sub.add_parser("export", help="an inference-only copy of a checkpoint (no optimizer state)")
