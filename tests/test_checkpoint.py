@@ -7,6 +7,7 @@ files are made by truncating, overwriting or editing a good one.
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 
 import pytest
@@ -29,6 +30,23 @@ from selfmon_ros.agent.vocab import Vocabulary
 
 VIEW_DIM = 8
 TEXTS = ["walk past the sofa and stop", "turn left at the door", "go up the stairs, then wait"]
+
+
+class ShellPayload:
+    """Pickles as a call of ``os.system(command)``: what a malicious checkpoint would hold."""
+
+    def __init__(self, command: str):
+        self.command = command
+
+    def __reduce__(self):
+        return (os.system, (self.command,))
+
+
+class CustomObject:
+    """A harmless class of no checkpoint's: still not something a checkpoint may hold."""
+
+    def __init__(self) -> None:
+        self.value = 1
 
 
 def tiny_config(**overrides) -> AgentConfig:
@@ -127,6 +145,52 @@ def test_garbage_and_empty_files_are_reported(tmp_path: Path, content: bytes) ->
     path.write_bytes(content)
     with pytest.raises(CheckpointError, match=str(path)):
         read_checkpoint(path)
+
+
+def assert_refused_safely(message: str, path: Path, global_name: str) -> None:
+    assert message.startswith(f"{path}: holds pickled Python objects that are not tensors")
+    assert f"torch refused the global {global_name}" in message
+    assert "was not loaded, for safety" in message
+    assert "weights_only" not in message and "safe_globals" not in message and "trust" not in message
+    assert "\n" not in message and "\x1b" not in message  # one paragraph, as the agent node prints it
+
+
+def test_pickled_os_system_is_refused_unrun(saved, tmp_path: Path) -> None:
+    """A checkpoint-like file whose unpickling would call os.system: named, refused, never run."""
+    marker = tmp_path / "payload_ran"
+    path = tmp_path / "malicious.pt"
+    raw = torch.load(saved[0], weights_only=True)
+    raw["best"] = {"note": ShellPayload(f"touch {marker}")}
+    torch.save(raw, path)
+    with pytest.raises(CheckpointError) as error:
+        load_agent(path)
+    system = f"{os.system.__module__}.{os.system.__name__}"  # posix.system, as torch reports it
+    assert_refused_safely(str(error.value), path, system)
+    assert f"whose module {os.system.__module__} torch always blocks" in str(error.value)
+    assert error.value.__cause__ is None and error.value.__suppress_context__  # torch's advice not chained
+    assert not marker.exists()
+
+
+def test_pickled_custom_class_is_refused_and_named(tmp_path: Path) -> None:
+    path = tmp_path / "custom.pt"
+    torch.save({"format_version": CHECKPOINT_FORMAT_VERSION, "extra": CustomObject()}, path)
+    with pytest.raises(CheckpointError) as error:
+        read_checkpoint(path)
+    qualified = f"{CustomObject.__module__}.{CustomObject.__qualname__}"
+    assert_refused_safely(str(error.value), path, qualified)
+    assert "not on torch's list of allowed globals" in str(error.value)
+
+
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
+def test_unreadable_pickle_gives_no_unsafe_advice(tmp_path: Path) -> None:
+    """A plain protocol-4 pickle: torch's safe loader cannot read it; its advice is left out."""
+    path = tmp_path / "plain.pkl"
+    path.write_bytes(pickle.dumps({"model": {}}, protocol=4))
+    with pytest.raises(CheckpointError) as error:
+        read_checkpoint(path)
+    message = str(error.value)
+    assert message.startswith(f"{path}: torch.load failed") and "Unsupported operand" in message
+    assert "weights_only" not in message and "\n" not in message
 
 
 def test_missing_file_names_it(tmp_path: Path) -> None:

@@ -17,12 +17,16 @@ interrupted save never leaves a truncated checkpoint where the last good one was
 way a file can be unusable -- not a checkpoint, truncated, written by another format
 version, missing keys, a config or vocabulary that does not rebuild, a state dict that
 does not fit the model the config describes -- raises :class:`CheckpointError` naming
-the file and what is wrong, before any tensor is copied into a model.
+the file and what is wrong, before any tensor is copied into a model. A file holding
+other pickled Python objects (a custom class, a function such as ``os.system``) is refused
+unread: the error names the global torch refused and nothing in it is executed.
 """
 
 from __future__ import annotations
 
 import os
+import pickle
+import re
 import tempfile
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -147,6 +151,43 @@ def _optimizer_state_to_cpu(state: dict[str, Any]) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------
 
 
+# torch's weights-only unpickler stops at the first global it refuses, saying so in one of
+# these ways (torch 2.6 to 2.13): a module on its blocklist (os / posix, subprocess, ...), or
+# any other global not on its allowlist (a custom class, a function).
+_REFUSED_GLOBAL = re.compile(
+    r"unsupported GLOBAL (?P<blocked>\S+) whose module (?P<module>\S+) is blocked"
+    r"|Unsupported global: GLOBAL (?P<unlisted>\S+) was not an allowed global"
+)
+_WEIGHTS_ONLY_FAILURE = "Weights only load failed"
+# Lines of torch's text around the reason, all about how to load the file anyway.
+_ADVICE_WORDS = ("weights_only", "safe_globals", "trust", "documentation of torch.load")
+_ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _refused_globals(message: str) -> list[str]:
+    """The globals torch's message says it refused, each with why, in the order named."""
+    refused: list[str] = []
+    for match in _REFUSED_GLOBAL.finditer(message):
+        if match["blocked"]:
+            described = f"{match['blocked']}, whose module {match['module']} torch always blocks"
+        else:
+            described = f"{match['unlisted']}, which is not on torch's list of allowed globals"
+        if described not in refused:
+            refused.append(described)
+    return refused
+
+
+def _unpickler_reason(message: str) -> str:
+    """torch's reason for a weights-only failure, without its advice to load the file unsafely."""
+    kept = []
+    for line in _ANSI_ESCAPE.sub("", message).splitlines():
+        line = line.strip().removeprefix(f"{_WEIGHTS_ONLY_FAILURE}.").strip()
+        line = line.removeprefix("WeightsUnpickler error:").strip()
+        if line and not any(word in line for word in _ADVICE_WORDS):
+            kept.append(line)
+    return " ".join(" ".join(kept).split()) or "no detail"
+
+
 def _torch_load(path: Path) -> Any:
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
@@ -154,12 +195,34 @@ def _torch_load(path: Path) -> Any:
         raise CheckpointError(path, None, "empty file (0 bytes), not a checkpoint")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises RuntimeError, pickle.UnpicklingError, EOFError, ...
+    except pickle.UnpicklingError as error:
+        message = str(error)
+        if _WEIGHTS_ONLY_FAILURE not in message:
+            raise _load_failed(path, type(error).__name__, message) from error
+        # Not chained (from None): torch's text invites loading the file unsafely. What
+        # matters of it -- the refused global, or the unpickler's reason -- is in ours.
+        refused = _refused_globals(message)
+        if not refused:
+            raise _load_failed(path, type(error).__name__, _unpickler_reason(message)) from None
         raise CheckpointError(
             path, None,
-            f"torch.load failed, the file is truncated, corrupt or not a checkpoint "
-            f"({type(error).__name__}: {str(error).strip().splitlines()[0] if str(error).strip() else 'no detail'})",
-        ) from error
+            f"holds pickled Python objects that are not tensors: torch refused the global "
+            f"{'; '.join(refused)} (torch stops at the first global it refuses, so there may be more). "
+            f"The file was not loaded, for safety: unpickling such objects can run arbitrary code. "
+            f"A checkpoint holds only tensors, numbers, strings, lists and dictionaries, "
+            f"as save_checkpoint writes them.",
+        ) from None
+    except Exception as error:  # torch raises RuntimeError, EOFError, ...
+        raise _load_failed(path, type(error).__name__, str(error)) from error
+
+
+def _load_failed(path: Path, kind: str, detail: str) -> CheckpointError:
+    detail = detail.strip()
+    return CheckpointError(
+        path, None,
+        f"torch.load failed, the file is truncated, corrupt or not a checkpoint "
+        f"({kind}: {detail.splitlines()[0] if detail else 'no detail'})",
+    )
 
 
 def _config_from_dict(path: Path, raw: Any) -> AgentConfig:
