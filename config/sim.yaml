@@ -33,3 +33,4 @@ sim:
     feature_dim: 0         # expected values per view D of the feature source; 0 = whatever it gives
     exit_when_done: false  # exit after the last episode (true) or stay idle for free episodes
     wait_for_agent: true   # start episodes only while an agent is connected
+    max_instruction_characters: 5000  # a longer /instruction is refused before any work

@@ -1,21 +1,23 @@
 """The ``agent`` node: the self-monitoring agent answering the sim's observations over ROS 2.
 
-It subscribes ``/instruction`` (transient-local, so a late agent still gets the current
+It subscribes ``/episode_instruction`` (``diagnostic_msgs/KeyValue``: key = the episode's
+instr_id, value = its instruction; transient-local, so a late agent still gets the current
 one) and the two halves of every step's observation (``/navigable`` and ``/observation``),
 pairs the halves by their key ``"<instr_id>/<step>"``, and runs one decoder step of the
 agent core (:class:`selfmon_ros.agent.stepper.EpisodeStepper`: co-grounding + progress
 monitor, greedy or progress inference) per observation. Per answered step it publishes
-``/chosen_viewpoint`` (a viewpoint id of the step's ``/navigable`` or ``STOP``), then,
-when the decoder ran on the step, ``/progress`` (the monitor's estimate p in [-1, 1]
-mapped to (p + 1) / 2 in [0, 1]) and ``/text_attention`` (one weight per instruction
-token, keyed like the step).
+``/chosen_viewpoint`` (``diagnostic_msgs/KeyValue``: the step's key and a viewpoint id of
+its ``/navigable`` or ``STOP``), then, when the decoder ran on the step, ``/progress`` (the
+monitor's estimate p in [-1, 1] mapped to (p + 1) / 2 in [0, 1]), the same value keyed on
+``/progress_keyed``, and ``/text_attention`` (one weight per instruction token, keyed).
 
-Every ``/instruction`` starts a new episode from wherever the sim stands: the decoder
-state is dropped and the next observation is the episode's first step. Nothing a
-publisher sends can stop the node: a malformed message (wrong array length, NaN or inf,
-a key that does not parse, halves that disagree, features of the wrong width), an empty
-instruction, and a stale key (a step already answered, an episode other than the one of
-the last instruction) are logged with the reason and dropped. Words outside the
+Only the announced episode's next step is answered: every announcement starts a new
+episode (the decoder state is dropped) and the agent then takes ``<instr_id>/0``,
+``<instr_id>/1``, ... in order. A message of another episode, a step already answered or
+not yet due, a malformed message (wrong array length, NaN or inf, a key that does not
+parse, halves that disagree, features of the wrong width, more candidates or values than
+the limits allow) changes no state: it is logged with the reason and dropped, and a
+malformed half never spoils the well-formed half of the same key. Words outside the
 checkpoint's vocabulary are encoded as ``<unk>`` and named in a warning; an instruction
 longer than ``max_words`` tokens is truncated with a warning.
 
@@ -33,9 +35,8 @@ from __future__ import annotations
 
 import sys
 import time
-from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -46,8 +47,9 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.publisher import Publisher
+from diagnostic_msgs.msg import KeyValue
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float32, Float32MultiArray, String
+from std_msgs.msg import Float32, Float32MultiArray
 
 from graph_sim.formats import FormatError
 from selfmon_ros import messages
@@ -55,26 +57,26 @@ from selfmon_ros.node_main import EXIT_CONFIG_ERROR, run_node  # noqa: F401  (ex
 from selfmon_ros.agent.checkpoint import load_agent
 from selfmon_ros.agent.inference import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import ActionSet, Decision, EpisodeStepper, StepperError, report_warnings
-from selfmon_ros.messages import STOP_NAME, MessageError, NavigableFields
+from selfmon_ros.messages import STOP_NAME, Limits, MessageError, NavigableFields, quote
 from selfmon_ros.ros_messages import (
     array_msg,
     features_from_msg,
+    key_value_msg,
     navigable_from_msg,
     qos_profile,
-    string_msg,
 )
 
 NODE_NAME = "agent"
 NODE_MODES = (GREEDY, PROGRESS)
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "compact_synthetic.pt"
-# Halves waiting for their other half; a sim publishes both at once, so only a broken or
-# foreign publisher leaves more than one or two keys open.
-MAX_OPEN_KEYS = 8
-# How long a step 0 that arrived ahead of its instruction is kept for it (the sim waits at
-# most 1 s for the instruction's acknowledgement before publishing step 0).
+# Halves of one key kept while their other half is awaited: a sim sends one of each, so
+# more only come from a foreign publisher, and a few are enough to find the pair that agrees.
+MAX_HALVES_PER_KEY = 3
+# Step 0 keys held for an announcement that has not arrived yet (the sim waits at most 1 s
+# for the announcement's acknowledgement before publishing step 0), and for how long.
+MAX_PARKED_KEYS = 4
 PARKED_KEY_LIFETIME_S = 2.0
 HEARING_CHECK_PERIOD_S = 0.05  # how often, until a sim is heard, the observation readers' matches are checked
-MAX_LOGGED_CHARACTERS = 200  # of an instruction, in the log line that announces its episode
 CONFIG_ERRORS = (FormatError, FileNotFoundError, ValueError, ParameterException, RuntimeError)
 
 
@@ -101,6 +103,12 @@ PARAMETERS: dict[str, ParameterSpec] = {
     "max_backtracks": ParameterSpec(-1, "progress inference: moves walked back per episode at most; "
                                         "-1 = the checkpoint's max_steps"),
     "threads": ParameterSpec(0, "torch intra-op threads; 0 = torch's default"),
+    "max_candidates": ParameterSpec(Limits.max_candidates, "navigable candidates per step; a larger "
+                                                           "/navigable or /observation is refused unread"),
+    "max_feature_values": ParameterSpec(Limits.max_feature_values, "values per candidate feature row; a wider "
+                                                                   "/observation is refused unread"),
+    "max_instruction_characters": ParameterSpec(Limits.max_instruction_characters,
+                                                "a longer /episode_instruction is refused"),
 }
 
 
@@ -113,8 +121,16 @@ class AgentNodeConfig:
     device: str
     max_backtracks: int
     threads: int
+    max_candidates: int = Limits.max_candidates
+    max_feature_values: int = Limits.max_feature_values
+    max_instruction_characters: int = Limits.max_instruction_characters
+
+    @property
+    def limits(self) -> Limits:
+        return Limits(self.max_candidates, self.max_feature_values, self.max_instruction_characters)
 
     def __post_init__(self) -> None:
+        self.limits  # noqa: B018  (validates the limits)
         if self.mode not in NODE_MODES:
             raise ValueError(f"parameter 'mode' must be one of {NODE_MODES}, got {self.mode!r}")
         if self.max_backtracks < -1:
@@ -175,12 +191,14 @@ def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
 
 @dataclass
 class _Halves:
-    navigable: NavigableFields | None = None
-    features: np.ndarray | None = None
+    """The halves received for one key (more than one of a kind only from a foreign publisher)."""
+
+    navigables: list[NavigableFields] = field(default_factory=list)
+    features: list[np.ndarray] = field(default_factory=list)
 
 
 class AgentNode(Node):
-    """One agent: answers every complete observation of the episode of the latest instruction."""
+    """One agent: answers, in order, the steps of the episode last announced."""
 
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
@@ -190,24 +208,26 @@ class AgentNode(Node):
         except BaseException:
             self.destroy_node()
             raise
+        self.limits = self.config.limits
         self._chosen_pub: Publisher | None = None  # created by _advertise_when_heard
         self._progress_pub = self.create_publisher(Float32, messages.TOPIC_PROGRESS, qos_profile(messages.TOPIC_PROGRESS))
+        self._progress_keyed_pub = self.create_publisher(Float32MultiArray, messages.TOPIC_PROGRESS_KEYED,
+                                                         qos_profile(messages.TOPIC_PROGRESS_KEYED))
         self._attention_pub = self.create_publisher(Float32MultiArray, messages.TOPIC_TEXT_ATTENTION,
                                                     qos_profile(messages.TOPIC_TEXT_ATTENTION))
-        self.create_subscription(String, messages.TOPIC_INSTRUCTION, self._on_instruction,
-                                 qos_profile(messages.TOPIC_INSTRUCTION))
+        self.create_subscription(KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, self._on_announcement,
+                                 qos_profile(messages.TOPIC_EPISODE_INSTRUCTION))
         self._navigable_sub = self.create_subscription(JointState, messages.TOPIC_NAVIGABLE, self._on_navigable,
                                                        qos_profile(messages.TOPIC_NAVIGABLE))
         self._observation_sub = self.create_subscription(Float32MultiArray, messages.TOPIC_OBSERVATION,
                                                          self._on_observation, qos_profile(messages.TOPIC_OBSERVATION))
         self._hearing_timer = self.create_timer(HEARING_CHECK_PERIOD_S, self._advertise_when_heard)
 
-        self._open: OrderedDict[str, _Halves] = OrderedDict()
+        self._episode_id: str | None = None  # instr_id of the last announcement
         self._instruction: str | None = None
-        self._episode_id: str | None = None  # instr_id of the keys since the last instruction
-        self._answered_step = -1  # last step answered in this episode
-        # A step 0 that arrived ahead of its instruction: (monotonic time, key, navigable, features).
-        self._parked: tuple[float, str, NavigableFields, np.ndarray] | None = None
+        self._next_step = 0  # the only step of the episode that is answered next
+        self._open: dict[str, _Halves] = {}  # halves of the awaited key (and of parked step-0 keys)
+        self._parked: dict[str, float] = {}  # step-0 key -> when its first half came, awaiting its announcement
         self._info(f"ready: {summary}")
         if not self.stepper.model.has_progress_monitor:
             self._warn(f"the model has no progress monitor: nothing is published on {messages.TOPIC_PROGRESS}")
@@ -219,7 +239,7 @@ class AgentNode(Node):
 
     def _advertise(self) -> Publisher:
         if self._chosen_pub is None:
-            self._chosen_pub = self.create_publisher(String, messages.TOPIC_CHOSEN_VIEWPOINT,
+            self._chosen_pub = self.create_publisher(KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT,
                                                      qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT))
             self._hearing_timer.cancel()
             self._info(f"hearing {messages.TOPIC_NAVIGABLE} and {messages.TOPIC_OBSERVATION}: "
@@ -239,116 +259,125 @@ class AgentNode(Node):
     def _debug(self, text: str) -> None:
         self.get_logger().debug(text)
 
-    # -- instruction -----------------------------------------------------------------------
-    def _on_instruction(self, message: String) -> None:
-        text = message.data
-        if not text.strip():
-            self._error(f"topic {messages.TOPIC_INSTRUCTION}, field 'data': empty instruction ignored "
-                        f"(the current episode goes on)")
+    # -- the episode -----------------------------------------------------------------------
+    def _on_announcement(self, message: KeyValue) -> None:
+        try:
+            announced = messages.check_announcement(message.key, message.value,
+                                                    self.limits.max_instruction_characters)
+        except MessageError as error:
+            self._error(f"dropped: {error} (the current episode goes on)")
             return
-        if text == self._instruction and self._answered_step < 0:
-            # The same text again before any step (a human's instruction heard directly and
-            # relayed by the sim): the episode has not begun, nothing to reset.
-            self._debug(f"{messages.TOPIC_INSTRUCTION} repeated before the first step: ignored")
+        if (announced.instr_id, announced.instruction) == (self._episode_id, self._instruction) \
+                and self._next_step == 0:
+            self._debug(f"{messages.TOPIC_EPISODE_INSTRUCTION} {announced.instr_id!r} repeated before its first step")
             return
-        interrupted = self._episode_id if self.stepper.active and self._answered_step >= 0 else None
-        report = self.stepper.start(text)
-        # Open halves are kept: one may be the new episode's step 0, the other half to come;
-        # halves of the old episode are refused as stale once paired (or evicted unpaired).
-        self._instruction, self._episode_id, self._answered_step = text, None, -1
+        interrupted = self._episode_id if self._episode_id is not None and self.stepper.active \
+            and self._next_step > 0 else None
+        report = self.stepper.start(announced.instruction)
+        self._episode_id, self._instruction, self._next_step = announced.instr_id, announced.instruction, 0
+        first_key = messages.make_key(announced.instr_id, 0)
+        # Halves of earlier episodes are dropped; a parked step 0 of this one is kept.
+        self._open = {first_key: self._open[first_key]} if first_key in self._open else {}
+        parked_at = self._parked.pop(first_key, None)
+        self._parked.clear()
         reset = f" (episode {interrupted} interrupted)" if interrupted is not None else ""
-        shown = text if len(text) <= MAX_LOGGED_CHARACTERS else text[:MAX_LOGGED_CHARACTERS] + "..."
-        self._info(f"new episode{reset}: {report.token_count} tokens: {shown!r}")
+        self._info(f"new episode {announced.instr_id!r}{reset}: {report.token_count} tokens: "
+                   f"{quote(announced.instruction)}")
         for line in report_warnings(report, self.stepper.cfg.max_words):
-            self._warn(f"{messages.TOPIC_INSTRUCTION}: {line}")
-        parked, self._parked = self._parked, None
-        if parked is not None:
-            parked_at, key, navigable, features = parked
-            if time.monotonic() - parked_at <= PARKED_KEY_LIFETIME_S:
-                self._act(key, navigable, features)
+            self._warn(f"{messages.TOPIC_EPISODE_INSTRUCTION}: {line}")
+        if first_key in self._open:
+            if parked_at is not None and time.monotonic() - parked_at > PARKED_KEY_LIFETIME_S:
+                self._error(f"dropped key {first_key!r}: its announcement came more than "
+                            f"{PARKED_KEY_LIFETIME_S:g} s after it")
+                del self._open[first_key]
             else:
-                self._error(f"dropped key {key!r}: no {messages.TOPIC_INSTRUCTION} within "
-                            f"{PARKED_KEY_LIFETIME_S:g} s of it")
+                self._try_pair(first_key)
 
     # -- observation halves ---------------------------------------------------------------
     def _on_navigable(self, message: JointState) -> None:
         try:
-            fields = navigable_from_msg(message)
+            fields = navigable_from_msg(message, self.limits)
         except MessageError as error:
             self._error(f"dropped: {error}")
             return
-        self._half(fields.key).navigable = fields
-        self._try_pair(fields.key)
+        halves = self._halves(fields.key)
+        if halves is not None:
+            halves.navigables = [*halves.navigables, fields][-MAX_HALVES_PER_KEY:]
+            self._try_pair(fields.key)
 
     def _on_observation(self, message: Float32MultiArray) -> None:
         try:
-            key, matrix = features_from_msg(message)
+            key, matrix = features_from_msg(message, self.limits)
         except MessageError as error:
             self._error(f"dropped: {error}")
             return
-        self._half(key).features = matrix
-        self._try_pair(key)
+        halves = self._halves(key)
+        if halves is not None:
+            halves.features = [*halves.features, matrix][-MAX_HALVES_PER_KEY:]
+            self._try_pair(key)
 
-    def _half(self, key: str) -> _Halves:
-        if key not in self._open:
-            self._open[key] = _Halves()
-            while len(self._open) > MAX_OPEN_KEYS:
-                dropped, _ = self._open.popitem(last=False)
-                self._error(f"dropped key {dropped!r}: its other half did not arrive "
-                            f"before {MAX_OPEN_KEYS} newer keys")
-        return self._open[key]
+    def _halves(self, key: str) -> _Halves | None:
+        """Where a half of ``key`` is kept, or None (logged) if the key is not awaited."""
+        instr_id, step = messages.parse_key(key, messages.TOPIC_NAVIGABLE, "key")
+        if key in self._open:
+            return self._open[key]
+        if instr_id == self._episode_id:
+            if step == self._next_step:
+                self._open[key] = _Halves()
+                return self._open[key]
+            self._error(f"dropped key {quote(key)}: not the awaited step {self._next_step} of episode "
+                        f"{instr_id!r}" + (" (answered already)" if step < self._next_step else ""))
+            return None
+        if step == 0:  # an episode whose announcement may still be on its way
+            if key not in self._parked:
+                while len(self._parked) >= MAX_PARKED_KEYS:
+                    oldest = min(self._parked, key=self._parked.__getitem__)
+                    del self._parked[oldest]
+                    self._open.pop(oldest, None)
+                self._parked[key] = time.monotonic()
+                self._warn(f"key {quote(key)} held until its {messages.TOPIC_EPISODE_INSTRUCTION}: the last one "
+                           f"announced " + ("no episode" if self._episode_id is None else repr(self._episode_id)))
+            return self._open.setdefault(key, _Halves())
+        self._error(f"dropped key {quote(key)}: of episode {quote(instr_id)}, but the last "
+                    f"{messages.TOPIC_EPISODE_INSTRUCTION} announced "
+                    + ("no episode" if self._episode_id is None else repr(self._episode_id)))
+        return None
 
     def _try_pair(self, key: str) -> None:
+        """Act on the newest pair of halves of ``key`` that agree, if the key is the awaited step."""
         halves = self._open[key]
-        if halves.navigable is None or halves.features is None:
-            return
-        del self._open[key]
-        try:
-            messages.check_pair(halves.navigable, key, halves.features)
-        except MessageError as error:
-            self._error(f"dropped: {error}")
-            return
-        self._act(key, halves.navigable, halves.features)
+        awaited = None if self._episode_id is None else messages.make_key(self._episode_id, self._next_step)
+        if key != awaited:
+            return  # parked until its announcement
+        for navigable in reversed(halves.navigables):
+            for features in reversed(halves.features):
+                try:
+                    messages.check_pair(navigable, key, features)
+                except MessageError as error:
+                    self._error(f"not paired: {error}")
+                    continue
+                del self._open[key]
+                self._act(key, navigable, features)
+                return
 
     # -- acting ---------------------------------------------------------------------------
     def _act(self, key: str, navigable: NavigableFields, features: np.ndarray) -> None:
-        instr_id, step = messages.parse_key(key, messages.TOPIC_NAVIGABLE, "header.frame_id")
-        if self._instruction is None:
-            self._park_or_drop(key, navigable, features, f"no {messages.TOPIC_INSTRUCTION} received yet")
-            return
-        if self._episode_id is None:
-            self._episode_id = instr_id
-        elif instr_id != self._episode_id:
-            self._park_or_drop(key, navigable, features,
-                               f"stale: of episode {instr_id!r}, but the last {messages.TOPIC_INSTRUCTION} "
-                               f"began episode {self._episode_id!r}")
-            return
-        elif step <= self._answered_step:
-            self._park_or_drop(key, navigable, features, f"stale: step {self._answered_step} of episode "
-                               f"{instr_id!r} is answered already")
-            return
         observed = ActionSet(navigable.names, navigable.headings, navigable.elevations, navigable.distances, features)
         try:
             decision = self.stepper.step(observed)
         except StepperError as error:
             self._error(f"dropped key {key!r}: {error}")
             return
-        self._answered_step = step
+        self._next_step += 1
         self._publish(key, decision)
-
-    def _park_or_drop(self, key: str, navigable: NavigableFields, features: np.ndarray, reason: str) -> None:
-        """A step 0 may precede its instruction (a new sim whose instruction reader match lagged): keep it."""
-        if messages.parse_key(key, messages.TOPIC_NAVIGABLE, "header.frame_id")[1] == 0:
-            self._parked = (time.monotonic(), key, navigable, features)
-            self._warn(f"key {key!r} held until the next {messages.TOPIC_INSTRUCTION}: {reason}")
-        else:
-            self._error(f"dropped key {key!r}: {reason}")
 
     def _publish(self, key: str, decision: Decision) -> None:
         choice = STOP_NAME if decision.viewpoint is None else decision.viewpoint
-        self._advertise().publish(string_msg(choice))  # a step can only come from a publisher we hear
+        self._advertise().publish(key_value_msg(key, choice))  # a step can only come from a publisher we hear
         if decision.progress is not None:
-            self._progress_pub.publish(Float32(data=progress_to_unit(decision.progress)))
+            unit = progress_to_unit(decision.progress)
+            self._progress_pub.publish(Float32(data=unit))
+            self._progress_keyed_pub.publish(array_msg(messages.progress_keyed_fields(key, unit)))
         if decision.text_attention is not None:
             try:
                 self._attention_pub.publish(array_msg(messages.text_attention_fields(key, decision.text_attention)))

@@ -10,11 +10,17 @@ serialised and deserialised with the ``rosbags`` typestore of ROS 2 Jazzy; writi
 Surviving a crash: the writer keeps the messages of the chunk being filled in memory.
 :meth:`BagWriter.flush` writes that chunk to the file and syncs it (the evaluator flushes
 after every episode result), so a process killed mid-run leaves an MCAP file without
-summary or footer, and no ``metadata.yaml`` -- but with every flushed chunk intact.
-:func:`read_bag` reads a complete bag through ``rosbags``; when ``metadata.yaml`` is
-missing or the MCAP file is cut short it scans the file record by record and returns every
-message of every complete chunk (``complete`` is then False and ``problem`` says what was
-missing). :func:`repair_bag` writes such a bag's recovered messages to a new, complete bag.
+summary or footer -- but with every flushed chunk intact. So that such a bag still says
+what run it holds, :meth:`BagWriter.open` writes ``metadata.yaml`` at once (custom_data,
+topics, counts 0, the file being written) and each flush rewrites it with the counts so
+far; that early metadata carries ``custom_data[BAG_STATE_KEY] == "recording"``, which only
+:meth:`BagWriter.close` turns into ``"closed"``. :func:`read_bag` reads a closed bag
+through ``rosbags``; for a bag whose writer died (state "recording"), without
+``metadata.yaml``, or with the MCAP file cut short it scans the file record by record and
+returns every message of every complete chunk (``complete`` is then False, ``problem`` says
+what was missing, ``custom_data`` is the early metadata's). :func:`repair_bag`
+(``python -m selfmon_ros.bag repair BAG``) writes such a bag's recovered messages to a new,
+complete, indexed bag.
 """
 
 from __future__ import annotations
@@ -32,7 +38,8 @@ from typing import Any
 import yaml
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
-from rosbags.rosbag2.errors import ReaderError
+from rosbags.rosbag2.errors import ReaderError, WriterError
+from rosbags.rosbag2.metadata import dump_qos_v9
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -50,17 +57,27 @@ METADATA_FILE = "metadata.yaml"
 METADATA_ROOT = "rosbag2_bagfile_information"
 MCAP_SUFFIX = ".mcap"
 FIRST_FILE_INDEX = 0  # ros2 bag record names the first storage file <name>_0.mcap
+# custom_data key of the bags written here: "recording" in the metadata.yaml that open() and
+# flush() write, "closed" in the one close() writes. A bag still "recording" lost its writer.
+BAG_STATE_KEY = "selfmon_ros.bag.state"
+STATE_RECORDING, STATE_CLOSED = "recording", "closed"
+REPAIRED_SUFFIX = "_repaired"  # `repair BAG` writes BAG_repaired beside BAG unless told --out
 
 STRING = "std_msgs/msg/String"
+KEY_VALUE = "diagnostic_msgs/msg/KeyValue"
+FLOAT32_ARRAY = "std_msgs/msg/Float32MultiArray"
 TOPIC_TYPES: dict[str, str] = {
     messages.TOPIC_INSTRUCTION: STRING,
+    messages.TOPIC_EPISODE_INSTRUCTION: KEY_VALUE,
     messages.TOPIC_NAVIGABLE: "sensor_msgs/msg/JointState",
-    messages.TOPIC_OBSERVATION: "std_msgs/msg/Float32MultiArray",
-    messages.TOPIC_CHOSEN_VIEWPOINT: STRING,
+    messages.TOPIC_OBSERVATION: FLOAT32_ARRAY,
+    messages.TOPIC_CHOSEN_VIEWPOINT: KEY_VALUE,
     messages.TOPIC_PROGRESS: "std_msgs/msg/Float32",
-    messages.TOPIC_TEXT_ATTENTION: "std_msgs/msg/Float32MultiArray",
+    messages.TOPIC_PROGRESS_KEYED: FLOAT32_ARRAY,
+    messages.TOPIC_TEXT_ATTENTION: FLOAT32_ARRAY,
     messages.TOPIC_EPISODE_RESULT: STRING,
     messages.TOPIC_SIM_STATUS: STRING,
+    messages.TOPIC_SIM_IDENTITY: STRING,
 }
 
 # rmw's "infinite" duration, as ros2 bag record writes unset deadlines and lifespans.
@@ -114,7 +131,8 @@ class BagWriter:
 
     Use as a context manager, or :meth:`open` and :meth:`close`. ``topics`` maps topic
     names to ROS type names (default: every topic of the project); ``custom_data`` goes
-    into ``metadata.yaml``'s ``custom_data``.
+    into ``metadata.yaml``'s ``custom_data`` -- from :meth:`open` on, so that a bag whose
+    writer is killed still names its run.
     """
 
     def __init__(self, path: str | os.PathLike[str], topics: Mapping[str, str] | None = None,
@@ -122,6 +140,8 @@ class BagWriter:
         self.path = Path(path)
         self.topics = dict(TOPIC_TYPES if topics is None else topics)
         self.custom_data = dict(custom_data or {})
+        if BAG_STATE_KEY in self.custom_data:
+            raise BagError(f"{self.path}: custom_data key {BAG_STATE_KEY!r} is the bag writer's own")
         self._writer: Writer | None = None
         self._connections: dict[str, Any] = {}
         self.counts: dict[str, int] = dict.fromkeys(self.topics, 0)
@@ -139,6 +159,7 @@ class BagWriter:
             qos = [offered_qos(messages.TOPIC_QOS[topic])] if topic in messages.TOPIC_QOS else []
             self._connections[topic] = writer.add_connection(topic, msgtype, typestore=store, offered_qos_profiles=qos)
         self._writer = writer
+        self._write_recording_metadata()
         return self
 
     def write(self, topic: str, timestamp_ns: int, data: bytes | memoryview) -> None:
@@ -151,7 +172,10 @@ class BagWriter:
         self.counts[topic] += 1
 
     def flush(self) -> None:
-        """Write the chunk being filled to the file and sync it: it survives a kill from now on."""
+        """Write the chunk being filled to the file and sync it: it survives a kill from now on.
+
+        ``metadata.yaml`` is rewritten too, with the counts so far (still marked "recording").
+        """
         if self._writer is None or self._writer.storage is None:
             raise BagError(f"{self.path}: the bag is not open")
         storage = self._writer.storage  # rosbags' McapWriter: closing a chunk writes it out
@@ -159,9 +183,42 @@ class BagWriter:
             storage.close_chunk()
         storage.bio.flush()
         os.fsync(storage.bio.fileno())
+        self._write_recording_metadata()
+
+    def _write_recording_metadata(self) -> None:
+        """``metadata.yaml`` of the bag being written, for a reader of the bag if this process dies.
+
+        Its layout is the one :meth:`close` writes, but it names the file rosbags writes
+        while open (``<name>.mcap``, renamed only at close) and says "recording".
+        """
+        writer = self._writer
+        assert writer is not None and writer.storage is not None
+        name = writer.storage.path.name
+        count = sum(writer.counts.values())
+        start, duration = writer.min_timestamp, max(0, writer.max_timestamp - writer.min_timestamp)
+        topics = [
+            {"topic_metadata": {"name": c.topic, "type": c.msgtype, "serialization_format": c.ext.serialization_format,
+                                "offered_qos_profiles": dump_qos_v9(c.ext.offered_qos_profiles),
+                                "type_description_hash": c.digest},
+             "message_count": writer.counts[c.id]}
+            for c in writer.connections
+        ]
+        info = {
+            "version": writer.version, "storage_identifier": writer.storage_plugin.name.lower(),
+            "duration": {"nanoseconds": duration}, "starting_time": {"nanoseconds_since_epoch": start},
+            "message_count": count, "topics_with_message_count": topics,
+            "compression_format": "", "compression_mode": "", "relative_file_paths": [name],
+            "files": [{"path": name, "starting_time": {"nanoseconds_since_epoch": start},
+                       "duration": {"nanoseconds": duration}, "message_count": count}],
+            "custom_data": {**self.custom_data, BAG_STATE_KEY: STATE_RECORDING}, "ros_distro": ROS_DISTRO,
+        }
+        _write_metadata(self.path / METADATA_FILE, info, sync=True)
 
     def close(self) -> None:
-        """Finish the MCAP file (summary, footer) and write ``metadata.yaml`` as ros2 bag record does."""
+        """Finish the MCAP file (summary, footer) and write ``metadata.yaml`` as ros2 bag record does.
+
+        Its custom_data says "closed": what tells a finished bag from one whose writer died.
+        """
         if self._writer is None:
             return
         writer, self._writer = self._writer, None
@@ -176,12 +233,11 @@ class BagWriter:
         for entry in info.get("files", []):
             entry["path"] = target.name
         info["ros_distro"] = ROS_DISTRO
-        partial = metadata_path.with_name(METADATA_FILE + ".tmp")
-        partial.write_text(yaml.safe_dump({METADATA_ROOT: _in_rosbag2_order(info)}, sort_keys=False))
-        partial.replace(metadata_path)
+        info["custom_data"] = {**(info.get("custom_data") or {}), BAG_STATE_KEY: STATE_CLOSED}
+        _write_metadata(metadata_path, info)
 
     def abort(self) -> None:
-        """Close the file as it is (no summary, no metadata.yaml): what a crash leaves."""
+        """Close the file as it is (no summary; metadata.yaml as of the last flush): what a crash leaves."""
         if self._writer is not None:
             writer, self._writer = self._writer, None
             writer.abort()
@@ -206,6 +262,17 @@ _FILE_KEYS = ("path", "starting_time", "duration", "message_count")
 def _ordered(mapping: Mapping[str, Any], keys: Sequence[str]) -> dict[str, Any]:
     """``mapping`` with ``keys`` first, in that order, then any others."""
     return {**{k: mapping[k] for k in keys if k in mapping}, **{k: v for k, v in mapping.items() if k not in keys}}
+
+
+def _write_metadata(path: Path, info: Mapping[str, Any], sync: bool = False) -> None:
+    """Replace ``metadata.yaml`` atomically: a reader (or a kill) never meets half a file."""
+    partial = path.with_name(path.name + ".tmp")
+    with partial.open("w") as stream:
+        stream.write(yaml.safe_dump({METADATA_ROOT: _in_rosbag2_order(info)}, sort_keys=False))
+        if sync:
+            stream.flush()
+            os.fsync(stream.fileno())
+    partial.replace(path)
 
 
 def _in_rosbag2_order(info: Mapping[str, Any]) -> dict[str, Any]:
@@ -248,9 +315,9 @@ class BagContents:
 
     path: Path
     messages: list[BagMessage]
-    complete: bool  # read through metadata.yaml and a finished MCAP file
-    custom_data: dict[str, str] = field(default_factory=dict)
-    problem: str | None = None  # why the bag is not complete (missing metadata, where the file is cut)
+    complete: bool  # closed by its writer; read through metadata.yaml and a finished MCAP file
+    custom_data: dict[str, str] = field(default_factory=dict)  # the writer's (BAG_STATE_KEY left out)
+    problem: str | None = None  # why the bag is not complete (writer died, missing metadata, where the file is cut)
 
     def on(self, topic: str) -> list[BagMessage]:
         return [m for m in self.messages if m.topic == topic]
@@ -264,21 +331,53 @@ def read_bag(path: str | os.PathLike[str]) -> BagContents:
     metadata_path = bag / METADATA_FILE
     if bag.is_dir() and metadata_path.is_file():
         try:
-            return _read_complete(bag, metadata_path)
-        except (ReaderError, OSError, KeyError, ValueError) as error:
+            info = _bag_info(metadata_path)
+        except (OSError, ValueError, yaml.YAMLError) as error:
             problem = f"{bag}: not readable as a complete bag ({error}); recovered what the MCAP file holds"
             return _recover(bag, _mcap_file(bag), problem)
+        custom = _custom_data(info)
+        if (info.get("custom_data") or {}).get(BAG_STATE_KEY) == STATE_RECORDING:
+            mcap_file = _recorded_file(bag, info)
+            return _recover(bag, mcap_file, f"{metadata_path}: the writer never closed the bag (killed, or still "
+                                            f"recording); recovered the complete chunks of {mcap_file.name}", custom)
+        try:
+            return _read_complete(bag, custom)
+        except (ReaderError, OSError, KeyError, ValueError) as error:
+            problem = f"{bag}: not readable as a complete bag ({error}); recovered what the MCAP file holds"
+            return _recover(bag, _mcap_file(bag), problem, custom)
     mcap_file = _mcap_file(bag) if bag.is_dir() else bag
     return _recover(bag, mcap_file, f"{metadata_path if bag.is_dir() else bag}: no metadata.yaml; "
                                     f"recovered the complete chunks of {mcap_file.name}")
 
 
-def _read_complete(bag: Path, metadata_path: Path) -> BagContents:
+def _bag_info(metadata_path: Path) -> dict[str, Any]:
+    """``metadata.yaml``'s ``rosbag2_bagfile_information``."""
     metadata = yaml.safe_load(metadata_path.read_text()) or {}
-    custom = (metadata.get(METADATA_ROOT) or {}).get("custom_data") or {}
+    info = metadata.get(METADATA_ROOT) if isinstance(metadata, dict) else None
+    if not isinstance(info, dict):
+        raise BagError(f"{metadata_path}: no {METADATA_ROOT} mapping")
+    return info
+
+
+def _custom_data(info: Mapping[str, Any]) -> dict[str, str]:
+    """The writer's custom_data, without the bag's own state key (a repaired bag gets its own)."""
+    custom = info.get("custom_data") or {}
+    if not isinstance(custom, dict):
+        return {}
+    return {str(k): str(v) for k, v in custom.items() if k != BAG_STATE_KEY}
+
+
+def _recorded_file(bag: Path, info: Mapping[str, Any]) -> Path:
+    """The MCAP file the early metadata names (``<name>.mcap`` while recording), else the bag's one."""
+    names = info.get("relative_file_paths") or []
+    named = bag / Path(str(names[0])).name if len(names) == 1 else None
+    return named if named is not None and named.is_file() else _mcap_file(bag)
+
+
+def _read_complete(bag: Path, custom: dict[str, str]) -> BagContents:
     with Reader(bag) as reader:
         found = [BagMessage(c.topic, c.msgtype, timestamp, bytes(data)) for c, timestamp, data in reader.messages()]
-    return BagContents(bag, found, complete=True, custom_data={str(k): str(v) for k, v in custom.items()})
+    return BagContents(bag, found, complete=True, custom_data=custom)
 
 
 def _mcap_file(bag: Path) -> Path:
@@ -290,7 +389,7 @@ def _mcap_file(bag: Path) -> Path:
     return files[0]
 
 
-def _recover(bag: Path, mcap_file: Path, problem: str) -> BagContents:
+def _recover(bag: Path, mcap_file: Path, problem: str, custom_data: dict[str, str] | None = None) -> BagContents:
     """Scan an MCAP file record by record; stop at the first incomplete record.
 
     The whole file is read into memory: recovery is for the (rare) bag of a killed run.
@@ -307,7 +406,7 @@ def _recover(bag: Path, mcap_file: Path, problem: str) -> BagContents:
                     f"last complete chunk are lost")
     else:
         problem += "; the file has no summary or footer"
-    return BagContents(bag, scan.messages, complete=False, problem=problem)
+    return BagContents(bag, scan.messages, complete=False, custom_data=dict(custom_data or {}), problem=problem)
 
 
 class _Scan:
@@ -378,8 +477,23 @@ def _string(data: memoryview, offset: int) -> tuple[str, int]:
     return bytes(data[start : start + length]).decode("utf-8"), start + length
 
 
+def repaired_path(source: str | os.PathLike[str]) -> Path:
+    """Where ``repair`` writes by default: ``<BAG>_repaired`` beside the bag (or beside a bare ``.mcap``)."""
+    bag = Path(source)
+    if bag.name in ("", ".."):  # `repair .`: name the directory itself
+        bag = bag.resolve()
+    name = bag.stem if bag.suffix == MCAP_SUFFIX and not bag.is_dir() else bag.name
+    return bag.with_name(name + REPAIRED_SUFFIX)
+
+
 def repair_bag(source: str | os.PathLike[str], target: str | os.PathLike[str]) -> BagContents:
-    """Write the messages recovered from ``source`` into a new, complete bag at ``target``."""
+    """Write the messages recovered from ``source`` into a new, complete bag at ``target``.
+
+    The new bag keeps ``source``'s custom_data (the run it records) and has a summary, so
+    indexed readers open it; ``source`` is left as it is. Returns what was read from ``source``.
+    """
+    if Path(target).exists():  # refused before reading a (possibly large) source
+        raise BagError(f"{target}: exists already; a repaired bag is written into a new directory")
     contents = read_bag(source)
     topics = {**TOPIC_TYPES, **{m.topic: m.msgtype for m in contents.messages}}
     with BagWriter(target, topics=topics, custom_data=contents.custom_data) as writer:
@@ -389,8 +503,9 @@ def repair_bag(source: str | os.PathLike[str], target: str | os.PathLike[str]) -
 
 
 __all__: Sequence[str] = (
-    "BAG_FORMAT_VERSION", "BagContents", "BagError", "BagMessage", "BagWriter", "ROS_DISTRO", "TOPIC_TYPES",
-    "offered_qos", "read_bag", "repair_bag", "serialize", "storage_file", "typestore",
+    "BAG_FORMAT_VERSION", "BAG_STATE_KEY", "BagContents", "BagError", "BagMessage", "BagWriter", "ROS_DISTRO",
+    "TOPIC_TYPES", "offered_qos", "read_bag", "repair_bag", "repaired_path", "serialize", "storage_file",
+    "typestore",
 )
 
 
@@ -410,11 +525,57 @@ def _yaml_lines(value: Any, indent: str = "") -> list[str]:
     return lines
 
 
+PROG = "python -m selfmon_ros.bag"
+ERROR_PREFIX = "selfmon_ros.bag: error:"
+REPAIR_COMMAND = "repair"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m selfmon_ros.bag BAG --topic T`` echoes a topic; ``... repair BAG [--out NEW]`` repairs a bag."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args[:1] == [REPAIR_COMMAND]:  # a bag directory named "repair" is echoed as ./repair
+        return _repair_main(args[1:])
+    return _echo_main(args)
+
+
+def _repair_main(argv: Sequence[str]) -> int:
+    """Rewrite a bag whose writer was killed (no summary, no footer, maybe cut) as a new, complete, indexed bag.
+
+    The new bag holds every message of the old one's complete chunks and its custom_data; the old bag is left as is.
+    """
+    import argparse
+
+    parser = argparse.ArgumentParser(prog=f"{PROG} {REPAIR_COMMAND}", description=_repair_main.__doc__)
+    parser.add_argument("bag", type=Path, help="the bag directory (or a bare .mcap file) to repair")
+    parser.add_argument("--out", type=Path, default=None,
+                        help=f"the new bag directory (default: BAG{REPAIRED_SUFFIX} beside BAG); must not exist")
+    args = parser.parse_args(argv)
+    target = args.out if args.out is not None else repaired_path(args.bag)
+    try:
+        contents = repair_bag(args.bag, target)
+    except (BagError, OSError, WriterError) as error:  # their messages name the path
+        print(f"{ERROR_PREFIX} {error}", file=sys.stderr)
+        return 2
+    except (ValueError, struct.error, zstd.ZstdError) as error:  # what the recovery scan meets in a garbled file
+        print(f"{ERROR_PREFIX} {args.bag}: not readable as a bag ({error})", file=sys.stderr)
+        return 2
+    per_topic = {topic: len(contents.on(topic)) for topic in dict.fromkeys(m.topic for m in contents.messages)}
+    print(f"selfmon_ros.bag: wrote {target}: {len(contents.messages)} messages recovered from {args.bag}"
+          + (f" ({', '.join(f'{t} {n}' for t, n in per_topic.items())})" if per_topic else ""))
+    if contents.complete:
+        print(f"selfmon_ros.bag: {args.bag} was complete already; nothing was lost")
+    else:
+        print(f"selfmon_ros.bag: {args.bag} was incomplete: {contents.problem}")
+    return 0
+
+
+def _echo_main(argv: Sequence[str]) -> int:
     """``python -m selfmon_ros.bag BAG --topic /progress``: echo a recorded topic."""
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m selfmon_ros.bag", description=main.__doc__)
+    parser = argparse.ArgumentParser(prog=PROG, description=_echo_main.__doc__,
+                                     epilog=f"{PROG} {REPAIR_COMMAND} BAG [--out NEW]: rewrite a bag whose "
+                                            "writer was killed as a complete one (see its --help)")
     parser.add_argument("bag", type=Path)
     parser.add_argument("--topic", required=True)
     parser.add_argument("--count", type=int, default=0, help="at most this many messages (0 = all)")
@@ -422,7 +583,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         contents = read_bag(args.bag)
     except (FileNotFoundError, BagError) as error:
-        print(f"selfmon_ros.bag: error: {error}", file=sys.stderr)
+        print(f"{ERROR_PREFIX} {error}", file=sys.stderr)
         return 2
     messages = contents.on(args.topic)
     for message in messages[: args.count or None]:

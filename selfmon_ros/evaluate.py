@@ -2,14 +2,23 @@
 
 Live (``ros2 run selfmon_ros evaluate [options]`` or ``python -m selfmon_ros.evaluate``):
 starts the ``sim`` node (``exit_when_done``) and the ``agent`` node as child processes on
-the loopback DDS environment of :mod:`selfmon_ros.ros_env` (a ``ROS_DOMAIN_ID`` of its own
-unless one is exported), subscribes to every topic of the project in-process and writes
+the loopback DDS environment of :mod:`selfmon_ros.ros_env` (a free ``ROS_DOMAIN_ID`` of its
+own, probed for other nodes first, unless ``--domain-id`` names one), subscribes to every topic of the project in-process and writes
 each message, as the serialised CDR bytes it arrived as and with its receive time, into a
 rosbag2 bag (:mod:`selfmon_ros.bag`: MCAP + ``metadata.yaml``). A progress bar counts the
 episodes; the bag is flushed after every ``/episode_result``, so a run that is killed
 leaves a bag readable up to its last finished episode. When the sim reports its last
 episode and exits, the agent is stopped and the table of graph_sim metrics (NE, SR, OSR,
 SPL, nDTW, SDTW, CLS, TL, steps) of the sim's ``/episode_result`` figures is printed.
+
+Supervision (the part a launch file plays): the children die with the evaluator (Linux
+``PR_SET_PDEATHSIG``, set in the child before it runs the node, so even a ``kill -9`` of the
+evaluator takes them down); a child that dies is restarted, the sim with the episodes that
+have no result yet; another sim on the domain (its ``clash`` on ``/sim_status``) ends the
+run; and the run has a deadline of episodes x (max_steps + 1) x step_timeout plus start-up,
+past which it exits naming the missing episodes. Exit status: 0 when every episode ended
+``stopped`` or ``max_steps``, 1 when any ended ``timeout`` or ``error`` or the run failed,
+2 for bad options or data (before any node starts), 130 on Ctrl-C.
 
 From a bag (``evaluate --from-bag BAG``): every metric is recomputed from the recording
 alone -- the trajectory of each ``/episode_result`` (what the sim accepted, start pose
@@ -39,8 +48,10 @@ backtrack for progress inference.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import dataclasses
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -60,7 +71,7 @@ from graph_sim.world import World
 from selfmon_ros import messages
 from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagError, BagWriter, read_bag
 from selfmon_ros.messages import STATUS_ERROR, STATUS_TIMEOUT, MessageError
-from selfmon_ros.ros_env import apply_loopback_env, loopback_env
+from selfmon_ros.ros_env import DOMAIN_ID_MAX, DOMAIN_ID_MIN, apply_loopback_env, derived_domain_id, loopback_env
 
 PROG = "evaluate"
 MODES = ("greedy", "progress")
@@ -70,6 +81,10 @@ DEFAULT_BAG_DIR = Path("evaluation_bags")
 CUSTOM_PREFIX = "selfmon_ros."  # metadata.yaml custom_data keys written by this module
 
 START_TIMEOUT_S = 60.0  # process start + discovery on a loaded machine
+DOMAIN_PROBE_S = 1.5  # how long a domain is listened to for other nodes (participants announce every 0.5 s)
+DOMAIN_PROBE_CANDIDATES = 12  # domains tried before giving up on finding a free one
+MAX_RESPAWNS = 5  # restarts of each child per run
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 SPIN_PERIOD_S = 0.05
 EXIT_TIMEOUT_S = 15.0
 LAST_MESSAGES_GRACE_S = 0.5  # after the last result: the agent's /progress and /text_attention of it
@@ -121,11 +136,14 @@ def dataset_results(results: Sequence[Mapping[str, Any]], known_ids: set[str]) -
 
 
 def score_recorded(results: Mapping[str, Mapping[str, Any]]) -> Scored:
-    """The figures the sim published (the live evaluation)."""
-    missing = [i for i, r in results.items() if "metrics" not in r]
+    """The figures the sim published (the live evaluation).
+
+    A result without metrics (an ``error`` the sim could not score) counts in the statuses only.
+    """
+    missing = [i for i, r in results.items() if "metrics" not in r and r["status"] != STATUS_ERROR]
     if missing:
         raise ValueError(f"{messages.TOPIC_EPISODE_RESULT} without metrics for dataset episodes {missing[:5]}")
-    return _scored({i: dict(r["metrics"]) for i, r in results.items()}, results)
+    return _scored({i: dict(r["metrics"]) for i, r in results.items() if "metrics" in r}, results)
 
 
 def score_trajectories(results: Mapping[str, Mapping[str, Any]], episodes: Mapping[str, InstructionEpisode],
@@ -277,8 +295,12 @@ def _parameter(name: str, value: Any) -> list[str]:
     return ["-p", f"{name}:={text}"]
 
 
-def sim_command(selection: Selection, args: argparse.Namespace, max_steps: int, view_dim: int = 0) -> list[str]:
-    """The sim's command line; ``view_dim`` > 0 makes it check the features' D (0 = no check)."""
+def sim_command(selection: Selection, args: argparse.Namespace, max_steps: int, view_dim: int = 0,
+                instr_ids: Sequence[str] | None = None) -> list[str]:
+    """The sim's command line; ``view_dim`` > 0 makes it check the features' D (0 = no check).
+
+    ``instr_ids`` (a restarted sim: the episodes without a result yet) replaces the selection options.
+    """
     paths = selection.paths
     command = [sys.executable, "-m", "selfmon_ros.sim_node", "--ros-args"]
     command += _parameter("connectivity_dir", str(paths.connectivity))
@@ -289,9 +311,11 @@ def sim_command(selection: Selection, args: argparse.Namespace, max_steps: int, 
         command += _parameter("feature_source", paths.feature_source)
     if view_dim > 0:
         command += _parameter("feature_dim", view_dim)
-    if args.instr_ids:
+    if instr_ids is not None:
+        command += _parameter("episodes", list(instr_ids))
+    elif args.instr_ids:
         command += _parameter("episodes", list(args.instr_ids))
-    command += _parameter("max_episodes", args.max_episodes)
+    command += _parameter("max_episodes", 0 if instr_ids is not None else args.max_episodes)
     command += _parameter("max_steps", max_steps)
     command += _parameter("step_timeout", float(args.step_timeout))
     command += _parameter("exit_when_done", True)
@@ -308,11 +332,21 @@ def agent_command(args: argparse.Namespace, checkpoint: Path) -> list[str]:
     return command
 
 
-def start_child(name: str, command: list[str], log_dir: Path, environment: Mapping[str, str]) -> Child:
-    log_path = log_dir / f"{name}.log"
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the evaluator dies, even by SIGKILL (Linux)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if os.getppid() == 1:  # the evaluator died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def start_child(name: str, command: list[str], log_dir: Path, environment: Mapping[str, str],
+                attempt: int = 0) -> Child:
+    log_path = log_dir / (f"{name}.log" if attempt == 0 else f"{name}.{attempt}.log")
     with log_path.open("wb") as log:
         process = subprocess.Popen(command, env=dict(environment), stdout=log, stderr=subprocess.STDOUT,
-                                   stdin=subprocess.DEVNULL)
+                                   stdin=subprocess.DEVNULL,
+                                   preexec_fn=_die_with_parent if sys.platform == "linux" else None)
     return Child(name, process, log_path)
 
 
@@ -346,8 +380,10 @@ def _checkpoint_limits(args: argparse.Namespace) -> CheckpointLimits:
 class _Recording:
     """The in-process recorder: one raw subscription per topic, written to the bag as it arrives."""
 
-    def __init__(self, writer: BagWriter, expected_ids: set[str], on_episode: Callable[[dict[str, Any]], None]):
+    def __init__(self, writer: BagWriter, expected_ids: set[str], on_episode: Callable[[dict[str, Any]], None],
+                 domain_id: int):
         import rclpy
+        from diagnostic_msgs.msg import KeyValue
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from rclpy.serialization import deserialize_message
@@ -356,17 +392,27 @@ class _Recording:
         from std_msgs.msg import Float32, Float32MultiArray, String
 
         classes = {"std_msgs/msg/String": String, "sensor_msgs/msg/JointState": JointState,
-                   "std_msgs/msg/Float32MultiArray": Float32MultiArray, "std_msgs/msg/Float32": Float32}
+                   "std_msgs/msg/Float32MultiArray": Float32MultiArray, "std_msgs/msg/Float32": Float32,
+                   "diagnostic_msgs/msg/KeyValue": KeyValue}
         self._deserialize = partial(deserialize_message, message_type=String)
         self.writer = writer
         self.expected_ids = expected_ids
         self.on_episode = on_episode
         self.results: list[dict[str, Any]] = []
+        self.clashes: list[str] = []  # /sim_status lines of a sim that heard another on the domain
+        self.domain_id = domain_id
         self.context = rclpy.Context()
-        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("evaluate_recorder", context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
+        self._classes = classes
+
+    def record(self) -> None:
+        """Subscribe to every topic (after the domain has been found free: nothing foreign is recorded)."""
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        classes = self._classes
         for topic, msgtype in TOPIC_TYPES.items():
             spec = messages.TOPIC_QOS[topic]
             qos = QoSProfile(
@@ -379,6 +425,11 @@ class _Recording:
 
     def _on_message(self, topic: str, data: bytes) -> None:
         self.writer.write(topic, self.node.get_clock().now().nanoseconds, data)
+        if topic == messages.TOPIC_SIM_STATUS:
+            line = self._deserialize(data).data
+            if line.startswith(messages.EVENT_CLASH + " "):
+                self.clashes.append(line)
+            return
         if topic != messages.TOPIC_EPISODE_RESULT:
             return
         self.writer.flush()  # a finished episode survives a kill from now on
@@ -394,6 +445,12 @@ class _Recording:
 
     def publishers_of(self, *topics: str) -> bool:
         return all(self.node.count_publishers(topic) > 0 for topic in topics)
+
+    def other_nodes(self) -> list[str]:
+        """Nodes of other processes heard on this domain (the recorder's own left out)."""
+        own = (self.node.get_name(), self.node.get_namespace())
+        return sorted(f"{namespace.rstrip('/')}/{name}" for name, namespace in
+                      self.node.get_node_names_and_namespaces() if (name, namespace) != own)
 
     def spin(self, seconds: float = SPIN_PERIOD_S) -> None:
         self.executor.spin_once(timeout_sec=seconds)
@@ -434,12 +491,18 @@ class _StopRequest:
             signal.signal(number, handler)
 
 
+class DomainInUse(EvaluationError):
+    """The ``--domain-id`` named has nodes of another run on it."""
+
+
 def run_live(args: argparse.Namespace) -> int:
     try:
         limits = _checkpoint_limits(args)
         paths = resolve_features(dataset.dataset_from_args(args), limits.view_features, args.features)
         check_view_width(paths, limits.view_dim, limits.view_features)
         selection = select_episodes(paths, args.instr_ids, args.max_episodes)
+        world = paths.load_world(selection.selected)
+        dataset.check_reference_paths(world, selection.selected, _files(paths))
     except (FormatError, FileNotFoundError, ValueError) as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_CONFIG_ERROR
@@ -447,30 +510,10 @@ def run_live(args: argparse.Namespace) -> int:
     if bag_path.exists():
         print(f"{PROG}: error: {bag_path} exists already; name a new bag directory with --bag", file=sys.stderr)
         return EXIT_CONFIG_ERROR
-    bag_path.parent.mkdir(parents=True, exist_ok=True)
-    log_dir = args.log_dir or bag_path.parent / f"{bag_path.name}_logs"
-    log_dir.mkdir(parents=True, exist_ok=True)
-
-    apply_loopback_env()
-    environment = loopback_env()
     expected = [e.instr_id for e in selection.selected]
-    custom = {
-        CUSTOM_PREFIX + "mode": args.mode,
-        CUSTOM_PREFIX + "checkpoint": str(limits.path.resolve()),
-        CUSTOM_PREFIX + "connectivity": str(paths.connectivity.resolve()),
-        CUSTOM_PREFIX + "episode_files": json.dumps([str(p.resolve()) for p in paths.episodes]),
-        CUSTOM_PREFIX + "features": "" if paths.features is None else str(paths.features.resolve()),
-        CUSTOM_PREFIX + "feature_source": paths.feature_source or "",
-        CUSTOM_PREFIX + "episodes": str(len(expected)),
-    }
-    print(f"{PROG}: {len(expected)} episodes, mode {args.mode}, sim max_steps {limits.max_steps}, {paths.feature_source} "
-          f"features; recording to {bag_path} "
-          f"(logs in {log_dir}, ROS_DOMAIN_ID {environment['ROS_DOMAIN_ID']})", file=sys.stderr)
-
     from tqdm import tqdm
 
     stop = _StopRequest()
-    writer = BagWriter(bag_path, custom_data=custom).open()
     progress = tqdm(total=len(expected), unit="episode", desc=args.mode, file=sys.stderr, disable=args.quiet)
     seen: set[str] = set()
 
@@ -479,39 +522,55 @@ def run_live(args: argparse.Namespace) -> int:
             seen.add(result["instr_id"])
             progress.update(1)
 
-    recording = _Recording(writer, set(expected), on_episode)
-    children: list[Child] = []
+    try:
+        recording = _free_domain_recording(set(expected), on_episode, args.domain_id, stop)
+    except EvaluationError as error:
+        progress.close()
+        stop.restore()
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+        return EXIT_CONFIG_ERROR if isinstance(error, DomainInUse) else EXIT_FAILED
+    except KeyboardInterrupt:
+        progress.close()
+        stop.restore()
+        return EXIT_INTERRUPTED
+    domain_id = recording.domain_id
+    apply_loopback_env(domain_id)
+    environment = loopback_env(domain_id=domain_id)
+    bag_path.parent.mkdir(parents=True, exist_ok=True)
+    log_dir = args.log_dir or bag_path.parent / f"{bag_path.name}_logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    custom = {
+        CUSTOM_PREFIX + "mode": args.mode,
+        CUSTOM_PREFIX + "checkpoint": str(limits.path.resolve()),
+        CUSTOM_PREFIX + "connectivity": str(paths.connectivity.resolve()),
+        CUSTOM_PREFIX + "episode_files": json.dumps([str(p.resolve()) for p in paths.episodes]),
+        CUSTOM_PREFIX + "features": "" if paths.features is None else str(paths.features.resolve()),
+        CUSTOM_PREFIX + "feature_source": paths.feature_source or "",
+        CUSTOM_PREFIX + "episodes": str(len(expected)),
+        CUSTOM_PREFIX + "domain_id": str(domain_id),
+    }
+    deadline_s = START_TIMEOUT_S + len(expected) * (limits.max_steps + 1) * args.step_timeout
+    print(f"{PROG}: {len(expected)} episodes, mode {args.mode}, sim max_steps {limits.max_steps}, {paths.feature_source} "
+          f"features, deadline {deadline_s:.0f} s; recording to {bag_path} "
+          f"(logs in {log_dir}, ROS_DOMAIN_ID {domain_id})", file=sys.stderr)
+    writer = BagWriter(bag_path, custom_data=custom).open()
+    recording.writer = writer
+    recording.record()
+    supervisor = _Supervisor(selection, args, limits, log_dir, environment, recording, stop, expected, seen)
     interrupted = False
     failure: str | None = None
+    config_failure = False
     try:
-        # The agent first, and the recorder must see its publishers before the sim starts:
-        # episodes begin as soon as the sim sees the agent, and a recorder that discovered
-        # the agent later would miss the agent's topics of the first episodes.
-        agent = start_child("agent", agent_command(args, limits.path), log_dir, environment)
-        children.append(agent)
-        _wait(recording, lambda: recording.publishers_of(messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
-              [agent], "the agent's publishers", stop)
-        sim = start_child("sim", sim_command(selection, args, limits.max_steps, limits.view_dim), log_dir, environment)
-        children.append(sim)
-        _wait(recording, lambda: recording.publishers_of(messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
-              [sim], "the sim's publishers", stop)
-        while len(seen) < len(expected):
-            stop.check()
-            recording.spin()
-            for child in children:
-                if not child.alive() and len(seen) < len(expected):
-                    recording.spin_for(LAST_MESSAGES_GRACE_S)  # what it sent before exiting
-                    if len(seen) < len(expected):
-                        raise EvaluationError(f"the {child.name} exited with code {child.process.returncode} after "
-                                              f"{len(seen)} of {len(expected)} episodes; last lines of "
-                                              f"{child.log_path}:\n{child.log_tail()}")
-        recording.spin_for(LAST_MESSAGES_GRACE_S)
+        supervisor.start()
+        supervisor.run_until_done(time.monotonic() + deadline_s)
     except KeyboardInterrupt:
         interrupted = True
+    except _ChildConfigError as error:
+        failure, config_failure = str(error), True
     except EvaluationError as error:
         failure = str(error)
     finally:
-        codes = {child.name: child.stop() for child in reversed(children)}
+        codes = supervisor.stop_all()
         progress.close()
         recording.close()
         writer.close()
@@ -523,31 +582,143 @@ def run_live(args: argparse.Namespace) -> int:
     if failure is not None:
         print(f"{PROG}: error: {failure}", file=sys.stderr)
     results = dataset_results(recording.results, set(expected))
-    print(f"{PROG}: bag {bag_path}: {sum(writer.counts.values())} messages, {len(results)} of {len(expected)} "
-          f"episodes{' (interrupted)' if interrupted else ''}", file=sys.stderr)
+    print(f"{PROG}: wrote the bag {bag_path}: {sum(writer.counts.values())} messages, {len(results)} of "
+          f"{len(expected)} episodes{' (interrupted)' if interrupted else ''}", file=sys.stderr)
+    if config_failure:
+        return EXIT_CONFIG_ERROR
     if not results:
         return EXIT_INTERRUPTED if interrupted else EXIT_FAILED
     scored = score_recorded(results)
     print(format_table(f"{args.mode} over ROS", scored), end="")
     _write_json(args.metrics_json, scored, mode=args.mode, bag=str(bag_path), source="live",
                 feature_source=paths.feature_source or "")
+    if args.metrics_json is not None:
+        print(f"{PROG}: wrote {args.metrics_json}", file=sys.stderr)
     if interrupted:
         return EXIT_INTERRUPTED
+    failed = {status: count for status, count in scored.statuses.items() if status in FAILED_STATUSES}
+    if failed:
+        print(f"{PROG}: error: {sum(failed.values())} of {len(results)} episodes ended "
+              + " or ".join(f"{status} ({count})" for status, count in sorted(failed.items())), file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_FAILED if failure is not None else EXIT_OK
 
 
-def _wait(recording: _Recording, condition: Callable[[], bool], children: Sequence[Child], what: str,
-          stop: _StopRequest) -> None:
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while not condition():
-        stop.check()
-        for child in children:
+def _free_domain_recording(expected: set[str], on_episode: Callable[[dict[str, Any]], None],
+                           domain_id: int | None, stop: _StopRequest) -> _Recording:
+    """A recorder on ``domain_id``, or on the first domain where no other node is heard.
+
+    Listening first is what keeps two runs from one shell apart: the recorder's own node then
+    occupies the domain for the next run's probe.
+    """
+    if domain_id is not None:
+        candidates = [domain_id]
+    else:
+        span = DOMAIN_ID_MAX - DOMAIN_ID_MIN + 1
+        first = derived_domain_id() - DOMAIN_ID_MIN
+        candidates = [DOMAIN_ID_MIN + (first + 37 * i) % span for i in range(DOMAIN_PROBE_CANDIDATES)]
+    busy: list[str] = []
+    for candidate in candidates:
+        recording = _Recording(None, expected, on_episode, candidate)
+        deadline = time.monotonic() + DOMAIN_PROBE_S
+        while time.monotonic() < deadline and not recording.other_nodes():
+            stop.check()
+            recording.spin()
+        others = recording.other_nodes()
+        if not others:
+            return recording
+        recording.close()
+        busy.append(f"{candidate} ({', '.join(others[:4])}{', ...' if len(others) > 4 else ''})")
+    if domain_id is not None:
+        raise DomainInUse(f"ROS_DOMAIN_ID {domain_id} (--domain-id) is in use by another run: nodes {busy[0]}; "
+                          f"leave --domain-id out to get a free domain")
+    raise EvaluationError(f"no free ROS_DOMAIN_ID among {len(candidates)} tried: {'; '.join(busy)}")
+
+
+class _ChildConfigError(EvaluationError):
+    """A node refused its parameters or data (exit status 2) -- not worth a restart."""
+
+
+class _Supervisor:
+    """Starts the agent and the sim, restarts a child that dies, watches the deadline and clashes."""
+
+    def __init__(self, selection: Selection, args: argparse.Namespace, limits: CheckpointLimits, log_dir: Path,
+                 environment: Mapping[str, str], recording: _Recording, stop: _StopRequest,
+                 expected: Sequence[str], seen: set[str]) -> None:
+        self.selection, self.args, self.limits = selection, args, limits
+        self.log_dir, self.environment = log_dir, environment
+        self.recording, self.stop = recording, stop
+        self.expected, self.seen = expected, seen
+        self.children: dict[str, Child] = {}
+        self.restarts = {"agent": 0, "sim": 0}
+
+    def _command(self, name: str) -> list[str]:
+        if name == "agent":
+            return agent_command(self.args, self.limits.path)
+        remaining = None if not self.restarts["sim"] else [i for i in self.expected if i not in self.seen]
+        return sim_command(self.selection, self.args, self.limits.max_steps, self.limits.view_dim, remaining)
+
+    def _start(self, name: str) -> Child:
+        child = start_child(name, self._command(name), self.log_dir, self.environment, self.restarts[name])
+        self.children[name] = child
+        return child
+
+    def start(self) -> None:
+        # The agent first, and the recorder must see its publishers before the sim starts:
+        # episodes begin as soon as the sim sees the agent, and a recorder that discovered
+        # the agent later would miss the agent's topics of the first episodes.
+        agent = self._start("agent")
+        self._wait(lambda: self.recording.publishers_of(messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
+                   agent, "the agent's publishers")
+        sim = self._start("sim")
+        self._wait(lambda: self.recording.publishers_of(messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
+                   sim, "the sim's publishers")
+
+    def _wait(self, condition: Callable[[], bool], child: Child, what: str) -> None:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not condition():
+            self.stop.check()
             if not child.alive():
-                raise EvaluationError(f"the {child.name} exited with code {child.process.returncode} before "
-                                      f"{what} appeared; last lines of {child.log_path}:\n{child.log_tail()}")
-        if time.monotonic() > deadline:
-            raise EvaluationError(f"no {what} within {START_TIMEOUT_S:g} s")
-        recording.spin()
+                self._died(child, f"before {what} appeared")
+            if time.monotonic() > deadline:
+                raise EvaluationError(f"no {what} within {START_TIMEOUT_S:g} s")
+            self.recording.spin()
+
+    def _died(self, child: Child, when: str) -> None:
+        code = child.process.returncode
+        message = (f"the {child.name} exited with code {code} {when}; last lines of {child.log_path}:\n"
+                   f"{child.log_tail()}")
+        raise (_ChildConfigError if code == EXIT_CONFIG_ERROR else EvaluationError)(message)
+
+    def run_until_done(self, deadline: float) -> None:
+        while len(self.seen) < len(self.expected):
+            self.stop.check()
+            self.recording.spin()
+            if self.recording.clashes:
+                raise EvaluationError(f"another sim shares ROS_DOMAIN_ID {self.recording.domain_id}: "
+                                      f"{messages.quote(self.recording.clashes[0], 400)}")
+            if time.monotonic() > deadline:
+                missing = [i for i in self.expected if i not in self.seen]
+                raise EvaluationError(f"the run's deadline passed with {len(missing)} of {len(self.expected)} "
+                                      f"episodes without a result: {missing[:10]}{' ...' if len(missing) > 10 else ''}")
+            for name, child in list(self.children.items()):
+                if child.alive():
+                    continue
+                self.recording.spin_for(LAST_MESSAGES_GRACE_S)  # what it sent before exiting
+                if len(self.seen) >= len(self.expected):
+                    return
+                when = f"after {len(self.seen)} of {len(self.expected)} episodes"
+                if child.process.returncode == EXIT_CONFIG_ERROR or self.restarts[name] >= MAX_RESPAWNS:
+                    self._died(child, when)
+                self.restarts[name] += 1
+                print(f"{PROG}: warning: the {name} exited with code {child.process.returncode} {when}; "
+                      f"restarting it ({self.restarts[name]} of at most {MAX_RESPAWNS})", file=sys.stderr)
+                self._start(name)
+                deadline += START_TIMEOUT_S
+        self.recording.spin_for(LAST_MESSAGES_GRACE_S)
+
+    def stop_all(self) -> dict[str, int]:
+        return {name: child.stop() for name, child in reversed(list(self.children.items()))}
 
 
 def _write_json(path: Path | None, scored: Scored, **extra: Any) -> None:
@@ -627,6 +798,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--bag", type=Path, default=None,
                      help=f"bag directory to create (default: {DEFAULT_BAG_DIR}/<mode>_<date>_<time>)")
     run.add_argument("--log-dir", type=Path, default=None, help="where the nodes' logs go (default: beside the bag)")
+    run.add_argument("--domain-id", type=int, default=None, metavar="N",
+                     help="ROS_DOMAIN_ID of the run; a domain with other nodes on it is an error "
+                          "(default: a free one, found by listening; an exported ROS_DOMAIN_ID is not used)")
     parser.add_argument("--metrics-json", type=Path, default=None, metavar="FILE",
                         help="also write the per-episode and aggregate figures as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -635,6 +809,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.domain_id is not None and not 0 <= args.domain_id <= 232:
+        print(f"{PROG}: error: --domain-id must be in 0..232, got {args.domain_id}", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
     if args.max_episodes < 0 or args.max_steps < 0 or args.step_timeout <= 0 or args.max_backtracks < -1:
         print(f"{PROG}: error: --max-episodes and --max-steps must be >= 0, --step-timeout > 0, "
               f"--max-backtracks >= -1", file=sys.stderr)

@@ -6,11 +6,12 @@ contract (topic names, QoS, the observation key, the feature-matrix layout, the 
 without a ROS installation. :mod:`selfmon_ros.ros_messages` turns these values into
 ``std_msgs`` / ``sensor_msgs`` objects and back.
 
-One step's observation is two messages sharing one key ``"<instr_id>/<step>"``:
-``/navigable`` (``sensor_msgs/JointState``: names, relative headings, relative elevations,
-distances, STOP first) and ``/observation`` (``std_msgs/Float32MultiArray``: the
-``(K + 1) x F`` candidate feature matrix, row-major, row 0 = STOP = zeros). See
-``msg_docs/`` for the page of every topic.
+Every message of one episode carries its key: ``/episode_instruction`` announces the
+episode (key = instr_id, value = the instruction) before its first step; one step's
+observation is two messages sharing the key ``"<instr_id>/<step>"`` (``/navigable``,
+``/observation``); the answer ``/chosen_viewpoint`` carries the key of the step it answers,
+and so do ``/progress_keyed`` and ``/text_attention``. A message whose key is not the one
+awaited changes nothing. See ``msg_docs/`` for the page of every topic.
 
 Every check raises :class:`MessageError`, which names the topic, the field and, where one
 is known, the observation key, so a malformed message is traced to its sender at once.
@@ -32,10 +33,13 @@ from graph_sim.panorama import Candidate
 # -- topics --------------------------------------------------------------------------
 
 TOPIC_INSTRUCTION = "/instruction"
+TOPIC_EPISODE_INSTRUCTION = "/episode_instruction"
+TOPIC_SIM_IDENTITY = "/sim_identity"
 TOPIC_NAVIGABLE = "/navigable"
 TOPIC_OBSERVATION = "/observation"
 TOPIC_CHOSEN_VIEWPOINT = "/chosen_viewpoint"
 TOPIC_PROGRESS = "/progress"
+TOPIC_PROGRESS_KEYED = "/progress_keyed"
 TOPIC_TEXT_ATTENTION = "/text_attention"
 TOPIC_EPISODE_RESULT = "/episode_result"
 TOPIC_SIM_STATUS = "/sim_status"
@@ -54,21 +58,22 @@ class TopicQoS:
     depth: int
 
 
-# A late agent must still get the current instruction, and a late recorder every result,
-# hence transient-local there; per-step traffic is volatile (a stale step is worthless).
+# A late agent must still get the current episode, a late sim the identity of another, and a
+# late recorder every result, hence transient-local there; per-step traffic is volatile (a
+# stale step is worthless). /instruction is a person's input: volatile, like `ros2 topic pub`.
 TOPIC_QOS: dict[str, TopicQoS] = {
-    TOPIC_INSTRUCTION: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
+    TOPIC_INSTRUCTION: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_EPISODE_INSTRUCTION: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
+    TOPIC_SIM_IDENTITY: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
     TOPIC_NAVIGABLE: TopicQoS(RELIABLE, VOLATILE, 10),
     TOPIC_OBSERVATION: TopicQoS(RELIABLE, VOLATILE, 10),
     TOPIC_CHOSEN_VIEWPOINT: TopicQoS(RELIABLE, VOLATILE, 10),
     TOPIC_PROGRESS: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_PROGRESS_KEYED: TopicQoS(RELIABLE, VOLATILE, 10),
     TOPIC_TEXT_ATTENTION: TopicQoS(RELIABLE, VOLATILE, 10),
     TOPIC_EPISODE_RESULT: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 100),
     TOPIC_SIM_STATUS: TopicQoS(RELIABLE, VOLATILE, 10),
 }
-# The sim's own /instruction reader is volatile: a transient-local reader would not match
-# the volatile publisher of a plain `ros2 topic pub`, and it has no use for old instructions.
-INSTRUCTION_LISTENER_QOS = TopicQoS(RELIABLE, VOLATILE, 10)
 
 # -- fields ----------------------------------------------------------------------------
 
@@ -94,10 +99,14 @@ EVENT_INTERRUPTED = "interrupted"  # a human instruction replaced the running ep
 EVENT_FINISHED = "finished"  # an episode ended; its result is on /episode_result
 EVENT_ERROR = "error"  # the data of the running episode is broken (e.g. a corrupt feature line)
 EVENT_SUMMARY = "summary"  # every selected dataset episode is done
+EVENT_CLASH = "clash"  # another sim announced itself on this ROS domain
 STATUS_EVENTS = (
     EVENT_WAITING, EVENT_STARTED, EVENT_REJECTED, EVENT_TIMEOUT,
-    EVENT_INTERRUPTED, EVENT_FINISHED, EVENT_ERROR, EVENT_SUMMARY,
+    EVENT_INTERRUPTED, EVENT_FINISHED, EVENT_ERROR, EVENT_SUMMARY, EVENT_CLASH,
 )
+
+# Text that came in from outside is quoted in logs and /sim_status up to this many characters.
+MAX_QUOTED_CHARACTERS = 200
 
 RESULT_KEYS = ("instr_id", "scan", "trajectory", "status")  # plus "metrics" for dataset episodes
 TRAJECTORY_STEP_SIZE = 3  # [viewpoint, heading, elevation]
@@ -110,10 +119,49 @@ class MessageError(ValueError):
         self.topic, self.field, self.problem, self.key = topic, field, problem, key
         where = f"topic {topic}"
         if key is not None:
-            where += f", key {key!r}"
+            where += f", key {quote(key)}"
         if field is not None:
             where += f", field '{field}'"
         super().__init__(f"{where}: {problem}")
+
+
+def quote(text: Any, limit: int = MAX_QUOTED_CHARACTERS) -> str:
+    """``repr`` of outside text, cut to ``limit`` characters with the full length said."""
+    value = text if isinstance(text, str) else str(text)
+    if len(value) <= limit:
+        return repr(value)
+    return f"{value[:limit]!r}... ({len(value)} characters)"
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Sizes past which a message is refused before any work is done on it (node parameters)."""
+
+    max_candidates: int = 64  # navigable viewpoints per step, STOP not counted (R2R: at most 17 per viewpoint)
+    max_feature_values: int = 4096  # values per candidate feature row F (the paper's: 2176)
+    max_instruction_characters: int = 5000  # R2R's longest instruction has under 2,000
+
+    def __post_init__(self) -> None:
+        for name in ("max_candidates", "max_feature_values", "max_instruction_characters"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"parameter '{name}' must be >= 1, got {getattr(self, name)}")
+
+    def check_navigable_size(self, key: str, names: int, topic: str = "/navigable") -> None:
+        if names - 1 > self.max_candidates:
+            raise MessageError(topic, "name", f"{names - 1} candidates, more than max_candidates = "
+                                              f"{self.max_candidates}", key)
+
+    def check_observation_size(self, key: str, rows: int, columns: int, values: int,
+                               topic: str = "/observation") -> None:
+        if rows - 1 > self.max_candidates:
+            raise MessageError(topic, "layout.dim[0].size", f"{rows - 1} candidate rows, more than "
+                                                            f"max_candidates = {self.max_candidates}", key)
+        if columns > self.max_feature_values:
+            raise MessageError(topic, "layout.dim[1].size", f"{columns} values per row, more than "
+                                                            f"max_feature_values = {self.max_feature_values}", key)
+        if values > (self.max_candidates + 1) * self.max_feature_values:
+            raise MessageError(topic, "data", f"{values} values, more than (max_candidates + 1) x "
+                                              f"max_feature_values allow", key)
 
 
 # -- key ---------------------------------------------------------------------------------
@@ -132,7 +180,7 @@ def parse_key(key: str, topic: str, field: str) -> tuple[str, int]:
     """``(instr_id, step)`` of a key; the step is after the *last* separator."""
     instr_id, separator, step_text = key.rpartition(KEY_SEPARATOR)
     if not separator or not instr_id or not step_text.isascii() or not step_text.isdigit():
-        raise MessageError(topic, field, f"expected '<instr_id>{KEY_SEPARATOR}<step>', got {key!r}")
+        raise MessageError(topic, field, f"expected '<instr_id>{KEY_SEPARATOR}<step>', got {quote(key)}")
     return instr_id, int(step_text)
 
 
@@ -193,13 +241,13 @@ def check_navigable(
     parse_key(key, topic, "header.frame_id")
     names = tuple(names)
     if not names or names[0] != STOP_NAME:
-        raise MessageError(topic, "name", f"entry 0 must be {STOP_NAME!r}, got {names[:1]}", key)
+        raise MessageError(topic, "name", f"entry 0 must be {STOP_NAME!r}, got {quote(names[0]) if names else None}", key)
     for index, name in enumerate(names[1:], start=1):
         if not isinstance(name, str) or not name or name != name.strip():
-            raise MessageError(topic, "name", f"entry {index} is not a viewpoint id: {name!r}", key)
+            raise MessageError(topic, "name", f"entry {index} is not a viewpoint id: {quote(name)}", key)
     if len(set(names)) != len(names):
         duplicate = next(name for name, count in Counter(names).items() if count > 1)
-        raise MessageError(topic, "name", f"viewpoint {duplicate!r} appears more than once", key)
+        raise MessageError(topic, "name", f"viewpoint {quote(duplicate)} appears more than once", key)
     count = len(names)
     headings = _finite_vector(position, count, topic, "position", key)
     elevations = _finite_vector(velocity, count, topic, "velocity", key)
@@ -274,7 +322,7 @@ def unflatten_features(
     key = rows_dim.label
     parse_key(key, topic, "layout.dim[0].label")
     if feature_dim.label != FEATURE_DIM_LABEL:
-        raise MessageError(topic, "layout.dim[1].label", f"expected {FEATURE_DIM_LABEL!r}, got {feature_dim.label!r}", key)
+        raise MessageError(topic, "layout.dim[1].label", f"expected {FEATURE_DIM_LABEL!r}, got {quote(feature_dim.label)}", key)
     rows, columns = int(rows_dim.size), int(feature_dim.size)
     if rows < 1 or columns < 1:
         raise MessageError(topic, "layout.dim", f"sizes must be positive, got {rows} x {columns}", key)
@@ -299,7 +347,7 @@ def unflatten_features(
 def check_pair(navigable: NavigableFields, key: str, features: np.ndarray) -> None:
     """The two halves of one step agree: same key, one feature row per name."""
     if navigable.key != key:
-        raise MessageError(TOPIC_OBSERVATION, "layout.dim[0].label", f"key differs from /navigable's {navigable.key!r}", key)
+        raise MessageError(TOPIC_OBSERVATION, "layout.dim[0].label", f"key differs from /navigable's {quote(navigable.key)}", key)
     if features.shape[0] != len(navigable.names):
         raise MessageError(
             TOPIC_OBSERVATION, "layout.dim[0].size",
@@ -307,24 +355,86 @@ def check_pair(navigable: NavigableFields, key: str, features: np.ndarray) -> No
         )
 
 
-# -- /chosen_viewpoint -------------------------------------------------------------------
+# -- /episode_instruction, /chosen_viewpoint ----------------------------------------------
 
 
-def parse_choice(text: Any, topic: str = TOPIC_CHOSEN_VIEWPOINT) -> str:
-    """The viewpoint id (or ``STOP``) in a ``/chosen_viewpoint`` message, surrounding blanks removed.
+@dataclass(frozen=True)
+class EpisodeAnnouncement:
+    """``/episode_instruction`` (``diagnostic_msgs/KeyValue``): the episode whose steps follow."""
 
-    Only the form is checked here; whether the id is navigable is the sim's business.
-    """
+    instr_id: str  # key: the instr_id of every step key of the episode
+    instruction: str  # value: the text the agent follows
+
+
+def check_announcement(key: Any, value: Any, max_characters: int,
+                       topic: str = TOPIC_EPISODE_INSTRUCTION) -> EpisodeAnnouncement:
+    """A received announcement: an id that makes valid keys and a non-empty instruction of bounded size."""
+    if not isinstance(key, str) or not key or key != key.strip() or len(key) > MAX_VIEWPOINT_ID_LENGTH:
+        raise MessageError(topic, "key", f"expected an instr_id (non-empty, no surrounding blanks, at most "
+                                         f"{MAX_VIEWPOINT_ID_LENGTH} characters), got {quote(key)}")
+    check_instruction(value, max_characters, topic, "value")
+    return EpisodeAnnouncement(key, value)
+
+
+def check_instruction(text: Any, max_characters: int, topic: str = TOPIC_INSTRUCTION, field: str = "data") -> str:
+    """An instruction text: a non-empty string of at most ``max_characters``."""
     if not isinstance(text, str):
-        raise MessageError(topic, "data", f"expected a string, got {type(text).__name__}")
-    choice = text.strip()
+        raise MessageError(topic, field, f"expected a string, got {type(text).__name__}")
+    if not text.strip():
+        raise MessageError(topic, field, "empty instruction")
+    if len(text) > max_characters:
+        raise MessageError(topic, field, f"{len(text)} characters, more than the limit of {max_characters}: "
+                                         f"{quote(text)}")
+    return text
+
+
+@dataclass(frozen=True)
+class Choice:
+    """``/chosen_viewpoint`` (``diagnostic_msgs/KeyValue``): the answer to the step ``key``."""
+
+    key: str  # "<instr_id>/<step>" of the observation answered
+    viewpoint: str  # a viewpoint id of that step's /navigable, or STOP
+
+
+def parse_choice(key: Any, value: Any, topic: str = TOPIC_CHOSEN_VIEWPOINT) -> Choice:
+    """The key and viewpoint id (or ``STOP``) of a ``/chosen_viewpoint`` message, blanks around the id removed.
+
+    Only the form is checked here; whether the key is awaited and the id navigable is the sim's business.
+    """
+    if not isinstance(key, str):
+        raise MessageError(topic, "key", f"expected a string, got {type(key).__name__}")
+    if len(key) > MAX_VIEWPOINT_ID_LENGTH + 32:
+        raise MessageError(topic, "key", f"{len(key)} characters, longer than any step key: {quote(key)}")
+    parse_key(key, topic, "key")
+    if not isinstance(value, str):
+        raise MessageError(topic, "value", f"expected a string, got {type(value).__name__}", key)
+    choice = value.strip()
     if not choice:
-        raise MessageError(topic, "data", f"empty: expected a viewpoint id or {STOP_NAME!r}")
+        raise MessageError(topic, "value", f"empty: expected a viewpoint id or {STOP_NAME!r}", key)
     if len(choice) > MAX_VIEWPOINT_ID_LENGTH:
-        raise MessageError(topic, "data", f"{len(choice)} characters, longer than any viewpoint id ({MAX_VIEWPOINT_ID_LENGTH})")
+        raise MessageError(topic, "value", f"{len(choice)} characters, longer than any viewpoint id "
+                                           f"({MAX_VIEWPOINT_ID_LENGTH}): {quote(choice)}", key)
     if not choice.isprintable() or any(character.isspace() for character in choice):
-        raise MessageError(topic, "data", f"expected one viewpoint id or {STOP_NAME!r}, got {choice!r}")
-    return choice
+        raise MessageError(topic, "value", f"expected one viewpoint id or {STOP_NAME!r}, got {quote(choice)}", key)
+    return Choice(key, choice)
+
+
+# -- /sim_identity -------------------------------------------------------------------------
+
+
+def identity_json(identity: str, host: str, pid: int, episodes: str) -> str:
+    """What a sim announces on ``/sim_identity``, so that a second sim on the domain is named."""
+    return json.dumps({"id": identity, "host": host, "pid": pid, "episodes": episodes}, ensure_ascii=False)
+
+
+def parse_identity(text: str, topic: str = TOPIC_SIM_IDENTITY) -> dict[str, Any]:
+    try:
+        identity = json.loads(text)
+    except (json.JSONDecodeError, TypeError) as error:
+        raise MessageError(topic, "data", f"invalid JSON: {error}") from None
+    if not isinstance(identity, dict) or not isinstance(identity.get("id"), str) or not identity["id"]:
+        raise MessageError(topic, "data", f"expected an object with a non-empty 'id', got {quote(text)}")
+    return identity
 
 
 # -- /progress, /text_attention -----------------------------------------------------------
@@ -365,6 +475,31 @@ def _check_attention(vector: np.ndarray, topic: str, key: str) -> None:
     total = float(vector.sum(dtype=np.float64))
     if abs(total - 1.0) > ATTENTION_SUM_TOLERANCE:
         raise MessageError(topic, "data", f"weights sum to {total:.6f}, expected 1", key)
+
+
+def progress_keyed_fields(key: str, progress_unit: float, topic: str = TOPIC_PROGRESS_KEYED) -> ArrayFields:
+    """``/progress_keyed``: the value of ``/progress`` (in [0, 1]) with the key of the step it belongs to.
+
+    One dimension ``(key, 1, 1)``, like ``/text_attention``'s.
+    """
+    parse_key(key, topic, "layout.dim[0].label")
+    value = float(progress_unit)
+    if not math.isfinite(value) or not 0.0 <= value <= 1.0:
+        raise MessageError(topic, "data", f"expected a finite value in [0, 1], got {value}", key)
+    return ArrayFields((ArrayDimension(key, 1, 1),), np.asarray([value], dtype=np.float32))
+
+
+def check_progress_keyed(dims: Sequence[ArrayDimension], data: Any,
+                         topic: str = TOPIC_PROGRESS_KEYED) -> tuple[str, float]:
+    """``(key, progress in [0, 1])`` of a received ``/progress_keyed`` message."""
+    if len(dims) != 1 or dims[0].size != 1 or dims[0].stride != 1:
+        raise MessageError(topic, "layout.dim", "expected one dimension (key, 1, 1)")
+    key = dims[0].label
+    parse_key(key, topic, "layout.dim[0].label")
+    vector = np.asarray(data, dtype=np.float32).reshape(-1)
+    if vector.size != 1 or not math.isfinite(float(vector[0])) or not 0.0 <= float(vector[0]) <= 1.0:
+        raise MessageError(topic, "data", f"expected one finite value in [0, 1], got {vector[:4].tolist()}", key)
+    return key, float(vector[0])
 
 
 def check_progress(value: Any, topic: str = TOPIC_PROGRESS) -> float:

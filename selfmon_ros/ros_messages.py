@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import yaml
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import KeyValue
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
@@ -27,13 +28,19 @@ from selfmon_ros.messages import (
     TRANSIENT_LOCAL,
     ArrayDimension,
     ArrayFields,
+    Choice,
+    Limits,
     MessageError,
     NavigableFields,
     TopicQoS,
     check_navigable,
+    check_progress_keyed,
     check_text_attention,
+    parse_choice,
     unflatten_features,
 )
+
+DEFAULT_LIMITS = Limits()
 
 ECHO_TRUNCATE_LENGTH = 128  # ros2 topic echo's default --truncate-length
 ECHO_SEPARATOR = "---\n"
@@ -76,18 +83,43 @@ def array_msg(fields: ArrayFields) -> Float32MultiArray:
     return message
 
 
-def navigable_from_msg(message: JointState) -> NavigableFields:
-    """Validated field values of a received ``/navigable`` message."""
-    return check_navigable(
-        message.header.frame_id, list(message.name), message.position, message.velocity, message.effort
-    )
+def key_value_msg(key: str, value: str) -> KeyValue:
+    """``/chosen_viewpoint`` and ``/episode_instruction``: a key and what it maps to."""
+    return KeyValue(key=key, value=value)
 
 
-def features_from_msg(message: Float32MultiArray) -> tuple[str, np.ndarray]:
-    """``(key, (K + 1) x F matrix)`` of a received ``/observation`` message, validated."""
+def choice_from_msg(message: KeyValue) -> Choice:
+    """The validated key and viewpoint of a received ``/chosen_viewpoint``."""
+    return parse_choice(message.key, message.value)
+
+
+def navigable_from_msg(message: JointState, limits: Limits = DEFAULT_LIMITS) -> NavigableFields:
+    """Validated field values of a received ``/navigable`` message; an oversized one is refused first."""
+    key = message.header.frame_id
+    limits.check_navigable_size(key, len(message.name))
+    return check_navigable(key, list(message.name), message.position, message.velocity, message.effort)
+
+
+def features_from_msg(message: Float32MultiArray, limits: Limits = DEFAULT_LIMITS) -> tuple[str, np.ndarray]:
+    """``(key, (K + 1) x F matrix)`` of a received ``/observation`` message, validated.
+
+    The sizes are checked against ``limits`` before the values are read, so an oversized
+    message costs no more than its delivery.
+    """
     dims = [ArrayDimension(d.label, d.size, d.stride) for d in message.layout.dim]
+    if len(dims) == 2:
+        limits.check_observation_size(dims[0].label, int(dims[0].size), int(dims[1].size), len(message.data))
+    elif len(message.data) > (limits.max_candidates + 1) * limits.max_feature_values:
+        raise MessageError("/observation", "data", f"{len(message.data)} values, more than the limits allow "
+                                                   f"(layout of {len(dims)} dimensions)")
     data = np.frombuffer(message.data, dtype=np.float32) if isinstance(message.data, array.array) else message.data
     return unflatten_features(dims, data, message.layout.data_offset)
+
+
+def progress_keyed_from_msg(message: Float32MultiArray) -> tuple[str, float]:
+    """``(key, progress in [0, 1])`` of a received ``/progress_keyed`` message, validated."""
+    dims = [ArrayDimension(d.label, d.size, d.stride) for d in message.layout.dim]
+    return check_progress_keyed(dims, list(message.data))
 
 
 def text_attention_from_msg(message: Float32MultiArray) -> tuple[str, np.ndarray]:

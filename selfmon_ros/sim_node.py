@@ -8,15 +8,19 @@ stays silent for ``step_timeout`` seconds, the episode's trajectory, metrics and
 to ``/episode_result`` and the next episode starts. Refused choices and every other event
 are reported on ``/sim_status``; nothing an agent sends can crash the node.
 
-Own versus human instructions: ``/instruction`` is shared by the sim and people
-(``ros2 topic pub --once /instruction std_msgs/msg/String "data: '...'"``). The sim
-remembers the texts it has published whose echo (its own subscription receives them too)
-has not come back yet; a message matching one of them is its own echo, anything else is a
-human's. A human instruction starts a *free* episode (id ``free_<n>``) from wherever the
-agent stands, with no reference path and therefore no metrics; the sim relays its text on
-``/instruction`` before the first step, so every agent gets it whatever QoS the human's
-publisher offered. A dataset episode it interrupts is restarted from its start afterwards,
-and publishes no result for the interrupted attempt.
+Keys: every episode is announced on ``/episode_instruction`` (key = its instr_id, value =
+the instruction) before its first step, and the node applies only a ``/chosen_viewpoint``
+whose key is the step it awaits; any other answer is refused on ``/sim_status`` and changes
+nothing. A person's ``/instruction`` (``ros2 topic pub --once /instruction ...``) starts a
+*free* episode (id ``free_<n>``) from wherever the agent stands, with no reference path and
+therefore no metrics; a dataset episode it interrupts is restarted from its start
+afterwards and publishes no result for the interrupted attempt. The node never publishes
+on ``/instruction``, so another sim's episodes are never taken for a person's; every sim
+announces itself on ``/sim_identity`` and a second one on the domain is named on
+``/sim_status`` and in the log.
+
+One episode's data never stops the node: reference paths are checked at start, and any
+error met while running or scoring an episode ends that episode with status ``error``.
 
 View features (``feature_source``, :mod:`graph_sim.features`): empty or ``tsv`` reads a
 features TSV (``features_file``, else the dataset's ``features.tsv``); ``synthetic`` the
@@ -33,8 +37,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import socket
 import sys
 import time
+import uuid
 from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -48,6 +55,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
+from diagnostic_msgs.msg import KeyValue
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
 
@@ -59,6 +67,7 @@ from graph_sim.world import World
 from selfmon_ros import messages
 from selfmon_ros.node_main import EXIT_CONFIG_ERROR, run_node  # noqa: F401  (exit status of main)
 from selfmon_ros.messages import (
+    EVENT_CLASH,
     EVENT_ERROR,
     EVENT_FINISHED,
     EVENT_INTERRUPTED,
@@ -72,20 +81,24 @@ from selfmon_ros.messages import (
     STATUS_STOPPED,
     STATUS_TIMEOUT,
     STOP_NAME,
+    Limits,
     MessageError,
+    quote,
 )
-from selfmon_ros.ros_messages import array_msg, navigable_msg, qos_profile, string_msg
+from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, navigable_msg, qos_profile, string_msg
 
 NODE_NAME = "sim"
 FREE_EPISODE_PREFIX = "free_"
 TICK_PERIOD_S = 0.05  # how often step deadlines and the start of the next episode are checked
-# Bounded waits for reliable delivery: the instruction reaches the agent before its first
+# Bounded waits for reliable delivery: the announcement reaches the agent before its first
 # observation, and the results reach their readers before the node exits.
 INSTRUCTION_ACK_TIMEOUT_S = 1.0
 RESULT_ACK_TIMEOUT_S = 5.0
 MAX_NAMES_IN_STATUS = 12  # navigable ids listed in a rejection before "and N more"
+# Feature lines of the selected scans are decoded and checked at start up to this many
+# panoramas; past it (a multi-GB TSV) a bad line fails only the episode that meets it.
+FEATURE_PRECHECK_PANORAMAS = 20000
 
-DATA_ERRORS = (FormatError, KeyError)  # a corrupt or missing feature line met during an episode
 CONFIG_ERRORS = (FormatError, FileNotFoundError, ValueError, KeyError, ParameterException)
 
 
@@ -121,6 +134,8 @@ PARAMETERS: dict[str, ParameterSpec] = {
     "exit_when_done": ParameterSpec(False, "exit after the last selected episode instead of staying idle"),
     "wait_for_agent": ParameterSpec(True, "start an episode only while an agent is connected (a subscriber of "
                                           "/navigable and /observation and a publisher of /chosen_viewpoint)"),
+    "max_instruction_characters": ParameterSpec(Limits.max_instruction_characters,
+                                                "a longer /instruction is refused before any work"),
 }
 
 
@@ -142,9 +157,11 @@ class SimConfig:
     feature_dim: int
     exit_when_done: bool
     wait_for_agent: bool
+    max_instruction_characters: int
 
     def __post_init__(self) -> None:
-        minimums = {"max_episodes": 0, "max_steps": 1, "start_delay": 0.0, "feature_dim": 0}
+        minimums = {"max_episodes": 0, "max_steps": 1, "start_delay": 0.0, "feature_dim": 0,
+                    "max_instruction_characters": 1}
         for name, minimum in minimums.items():
             if getattr(self, name) < minimum:
                 raise ValueError(f"parameter '{name}' must be >= {minimum}, got {getattr(self, name)}")
@@ -267,6 +284,8 @@ def _check_selection(
                 raise FormatError(files, ep.instr_id, "path", f"{role} {viewpoint!r} is not a viewpoint of scan {ep.scan!r}")
         if scan.distance(ep.path[0], ep.path[-1]) == float("inf"):
             raise FormatError(files, ep.instr_id, "path", f"goal {ep.path[-1]!r} is unreachable from {ep.path[0]!r}")
+    dataset.check_reference_paths(world, episodes, files)
+    panoramas: list[tuple[str, str]] = []
     for name in sorted({e.scan for e in episodes}):
         scan = world[name]
         if STOP_NAME in scan:
@@ -276,6 +295,9 @@ def _check_selection(
         if missing:
             raise FormatError(store.path, None, "viewpointId",
                               f"no features for {len(missing)} viewpoints of scan {name!r}, e.g. {missing[:3]}")
+        panoramas += [(name, vp) for vp in scan.viewpoints]
+    if len(panoramas) <= FEATURE_PRECHECK_PANORAMAS:
+        store.check_lines(panoramas)
 
 
 # -- the node ----------------------------------------------------------------------------
@@ -313,40 +335,44 @@ class SimNode(Node):
             raise
         self.env = BatchEnv(self.data.world, self.data.features.get, max_steps=self.config.max_steps)
         self.done: Future = Future()  # completed only with exit_when_done, after the last episode
+        self.identity = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
 
-        self._instruction_pub = self.create_publisher(String, messages.TOPIC_INSTRUCTION,
-                                                      qos_profile(messages.TOPIC_INSTRUCTION))
-        self._navigable_pub = self.create_publisher(JointState, messages.TOPIC_NAVIGABLE,
-                                                    qos_profile(messages.TOPIC_NAVIGABLE))
-        self._observation_pub = self.create_publisher(Float32MultiArray, messages.TOPIC_OBSERVATION,
-                                                      qos_profile(messages.TOPIC_OBSERVATION))
-        self._result_pub = self.create_publisher(String, messages.TOPIC_EPISODE_RESULT,
-                                                 qos_profile(messages.TOPIC_EPISODE_RESULT))
-        self._status_pub = self.create_publisher(String, messages.TOPIC_SIM_STATUS,
-                                                 qos_profile(messages.TOPIC_SIM_STATUS))
-        self._choice_sub = self.create_subscription(String, messages.TOPIC_CHOSEN_VIEWPOINT, self._on_choice,
+        def publisher(kind: type, topic: str) -> Any:
+            return self.create_publisher(kind, topic, qos_profile(topic))
+
+        self._announce_pub = publisher(KeyValue, messages.TOPIC_EPISODE_INSTRUCTION)
+        self._navigable_pub = publisher(JointState, messages.TOPIC_NAVIGABLE)
+        self._observation_pub = publisher(Float32MultiArray, messages.TOPIC_OBSERVATION)
+        self._result_pub = publisher(String, messages.TOPIC_EPISODE_RESULT)
+        self._status_pub = publisher(String, messages.TOPIC_SIM_STATUS)
+        self._identity_pub = publisher(String, messages.TOPIC_SIM_IDENTITY)
+        self._choice_sub = self.create_subscription(KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT,
+                                                    self._guarded(self._on_choice),
                                                     qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT))
-        self._instruction_sub = self.create_subscription(
-            String, messages.TOPIC_INSTRUCTION, self._on_instruction, qos_profile(messages.INSTRUCTION_LISTENER_QOS)
-        )
+        self.create_subscription(String, messages.TOPIC_INSTRUCTION, self._guarded(self._on_instruction),
+                                 qos_profile(messages.TOPIC_INSTRUCTION))
+        self.create_subscription(String, messages.TOPIC_SIM_IDENTITY, self._guarded(self._on_identity),
+                                 qos_profile(messages.TOPIC_SIM_IDENTITY))
 
         self._queue: deque[InstructionEpisode] = deque(self.data.episodes)
         self._dataset_ids = {e.instr_id for e in self.data.episodes}
         self._current: _Running | None = None
         self._pending_human: str | None = None
-        self._own_echoes: Counter[str] = Counter()
         self._free_count = 0
+        self._others: set[str] = set()  # identities of other sims heard on this domain
         first = self.data.episodes[0]
         self._pose = _Pose(first.scan, first.path[0], float(first.heading))
-        self._results: list[tuple[str, metrics.EpisodeMetrics]] = []  # (status, metrics) of dataset episodes
+        self._results: list[tuple[str, metrics.EpisodeMetrics | None]] = []  # (status, metrics) of dataset episodes
         self._summarised = False
         self._waiting_reported = False
         self._start_after = time.monotonic() + self.config.start_delay
-        self._tick_timer = self.create_timer(TICK_PERIOD_S, self._tick)
+        self._tick_timer = self.create_timer(TICK_PERIOD_S, self._guarded(self._tick))
+        self._identity_pub.publish(string_msg(messages.identity_json(
+            self.identity, socket.gethostname(), os.getpid(), self.data.episode_files)))
         origin = "computed from the graphs" if self.data.feature_source in COMPUTED_SOURCES \
             else f"from {self.data.features.path}"
         self.get_logger().info(
-            f"serving {len(self.data.episodes)} episodes of {self.data.episode_files} "
+            f"sim {self.identity} serving {len(self.data.episodes)} episodes of {self.data.episode_files} "
             f"({len(self.data.world)} scans, {self.data.feature_source} features D = {self.data.features.dim} "
             f"{origin}); "
             f"max_steps {self.config.max_steps}, step_timeout {self.config.step_timeout:g} s"
@@ -357,6 +383,21 @@ class SimNode(Node):
         if data is not None:
             data.features.close()
         super().destroy_node()
+
+    def _guarded(self, callback: Any) -> Any:
+        """``callback`` that turns any exception into an ``error`` of the running episode: the node goes on."""
+
+        def guarded(*args: Any) -> None:
+            try:
+                callback(*args)
+            except Exception as error:  # noqa: BLE001  (one episode's data must never stop the node)
+                reason = f"{type(error).__name__}: {quote(str(error), 400)}"
+                if self._current is not None:
+                    self._fail(reason)
+                else:
+                    self._status(EVENT_ERROR, "-", reason, warn=True)
+
+        return guarded
 
     # -- scheduling -----------------------------------------------------------------------
 
@@ -407,19 +448,14 @@ class SimNode(Node):
 
     def _begin(self, episode: InstructionEpisode, free: bool) -> None:
         self._current = _Running(episode, free)
-        # A human's instruction is relayed too: an agent whose transient-local reader does not
-        # match a plain (volatile) `ros2 topic pub` still gets it, and so does a late agent.
-        self._own_echoes[episode.instruction] += 1
-        self._instruction_pub.publish(string_msg(episode.instruction))
-        self._instruction_pub.wait_for_all_acked(Duration(seconds=INSTRUCTION_ACK_TIMEOUT_S))
-        try:
-            observation = self.env.reset([episode])[0]
-        except DATA_ERRORS as error:
-            self._fail(str(error))
-            return
+        # The announcement is acknowledged (or 1 s passes) before step 0 goes out, so an
+        # agent knows the episode of its first key; a late agent gets it transient-local.
+        self._announce_pub.publish(key_value_msg(episode.instr_id, episode.instruction))
+        self._announce_pub.wait_for_all_acked(Duration(seconds=INSTRUCTION_ACK_TIMEOUT_S))
+        observation = self.env.reset([episode])[0]
         kind = "free episode" if free else "episode"
         self._status(EVENT_STARTED, episode.instr_id,
-                     f"{kind} in scan {episode.scan} at {episode.path[0]}: {episode.instruction!r}")
+                     f"{kind} in scan {episode.scan} at {episode.path[0]}: {quote(episode.instruction)}")
         self._publish_step(observation)
 
     def _publish_step(self, observation: Observation) -> None:
@@ -427,12 +463,8 @@ class SimNode(Node):
         running = self._current
         assert running is not None
         key = messages.make_key(observation.instr_id, observation.step)
-        try:
-            navigable = messages.navigable_fields(key, observation.candidates)
-            features = messages.flatten_features(key, observation.features)
-        except MessageError as error:
-            self._fail(str(error))
-            return
+        navigable = messages.navigable_fields(key, observation.candidates)
+        features = messages.flatten_features(key, observation.features)
         for viewpoint in navigable.viewpoints:
             running.offered_at[viewpoint] = observation.step
         running.key, running.names = key, navigable.names
@@ -440,31 +472,32 @@ class SimNode(Node):
         self._observation_pub.publish(array_msg(features))
         running.deadline = time.monotonic() + self.config.step_timeout
 
-    def _on_choice(self, message: String) -> None:
+    def _on_choice(self, message: KeyValue) -> None:
         running = self._current
-        if running is None or not running.key:
-            shown = message.data[: messages.MAX_VIEWPOINT_ID_LENGTH]
-            self._reject("idle", f"{messages.TOPIC_CHOSEN_VIEWPOINT} {shown!r} is stale: no step awaits a choice")
-            return
         try:
-            choice = messages.parse_choice(message.data)
+            choice = choice_from_msg(message)
         except MessageError as error:
-            self._reject(running.key, str(error))
+            self._reject(running.key if running is not None and running.key else "idle", str(error))
             return
-        try:
-            if choice == STOP_NAME:
-                self.env.stop(0)
-                self._finish(STATUS_STOPPED)
-            elif choice in running.names:
-                observation = self.env.move_to(0, choice)
-                if observation.done:
-                    self._finish(STATUS_MAX_STEPS)
-                else:
-                    self._publish_step(observation)
+        if running is None or not running.key:
+            self._reject("idle", f"{messages.TOPIC_CHOSEN_VIEWPOINT} for key {quote(choice.key)} is stale: "
+                                 f"no step awaits a choice")
+            return
+        if choice.key != running.key:
+            self._reject(running.key, f"{messages.TOPIC_CHOSEN_VIEWPOINT} for key {quote(choice.key)} is stale or "
+                                      f"foreign: the step awaiting a choice is {running.key!r}")
+            return
+        if choice.viewpoint == STOP_NAME:
+            self.env.stop(0)
+            self._finish(STATUS_STOPPED)
+        elif choice.viewpoint in running.names:
+            observation = self.env.move_to(0, choice.viewpoint)
+            if observation.done:
+                self._finish(STATUS_MAX_STEPS)
             else:
-                self._reject(running.key, self._refusal(running, choice))
-        except DATA_ERRORS as error:
-            self._fail(str(error))
+                self._publish_step(observation)
+        else:
+            self._reject(running.key, self._refusal(running, choice.viewpoint))
 
     def _refusal(self, running: _Running, choice: str) -> str:
         """Why ``choice`` (well formed, neither STOP nor navigable now) is refused."""
@@ -473,7 +506,7 @@ class SimNode(Node):
         shown = ", ".join(running.names[:MAX_NAMES_IN_STATUS])
         hidden = len(running.names) - MAX_NAMES_IN_STATUS
         navigable = f"navigable: {shown}" + (f" and {hidden} more" if hidden > 0 else "")
-        subject = f"{messages.TOPIC_CHOSEN_VIEWPOINT} {choice!r}"
+        subject = f"{messages.TOPIC_CHOSEN_VIEWPOINT} {quote(choice)}"
         step = running.key.rpartition(messages.KEY_SEPARATOR)[2]
         if choice == here:
             return f"{subject} is where the agent stands at step {step}: not a move ({navigable})"
@@ -491,21 +524,31 @@ class SimNode(Node):
         self._finish(STATUS_ERROR)
 
     def _finish(self, status: str) -> None:
-        """Publish the result of the running episode and free the slot for the next one."""
+        """Publish the result of the running episode and free the slot for the next one.
+
+        The slot is freed first, so nothing that fails below can leave an episode running.
+        """
         running = self._current
         assert running is not None
+        self._current = None
         episode = running.episode
         start = [(episode.path[0], float(episode.heading), 0.0)]  # if the reset itself failed
         trajectory = self.env.trajectories().get(episode.instr_id, start)
-        scores = None if running.free else self._score(episode, trajectory, status)
+        self._pose = _Pose(episode.scan, trajectory[-1][0], float(trajectory[-1][1]))
+        scores: metrics.EpisodeMetrics | None = None
+        if not running.free:
+            try:
+                scores = self._score(episode, trajectory, status)
+            except Exception as error:  # noqa: BLE001  (recorded as an error without metrics)
+                self._status(EVENT_ERROR, episode.instr_id, f"not scored: {type(error).__name__}: "
+                             f"{quote(str(error), 400)}", warn=True)
+                status = STATUS_ERROR
         self._result_pub.publish(string_msg(messages.episode_result_json(
             episode.instr_id, episode.scan, trajectory, status, None if scores is None else scores.as_dict()
         )))
         summary = "" if scores is None else f", SR {scores.success:d}, NE {scores.nav_error:.2f} m, SPL {scores.spl:.3f}"
         self._status(EVENT_FINISHED, episode.instr_id, f"{status} after {len(trajectory) - 1} moves{summary}")
-        self._pose = _Pose(episode.scan, trajectory[-1][0], float(trajectory[-1][1]))
-        self._current = None
-        if scores is not None:
+        if not running.free:
             self._results.append((status, scores))
             if not self._queue:
                 self._summarise()
@@ -524,27 +567,27 @@ class SimNode(Node):
         if self._summarised:
             return
         self._summarised = True
-        aggregate = metrics.aggregate([scores for _, scores in self._results])
+        scored = [scores for _, scores in self._results if scores is not None]
         statuses = Counter(status for status, _ in self._results)
-        table = metrics.format_table({NODE_NAME: aggregate}, columns=metrics.DEFAULT_TABLE_COLUMNS + ("episodes",))
-        self.get_logger().info(f"all {len(self._results)} episodes done ({dict(statuses)}):\n{table}")
-        self._status(EVENT_SUMMARY, "all", f"{len(self._results)} episodes ({dict(statuses)}): "
-                     + ", ".join(f"{name} {aggregate[name]:.3f}" for name in ("success", "spl", "nav_error", "ndtw")))
+        if scored:
+            aggregate = metrics.aggregate(scored)
+            table = metrics.format_table({NODE_NAME: aggregate}, columns=metrics.DEFAULT_TABLE_COLUMNS + ("episodes",))
+            self.get_logger().info(f"all {len(self._results)} episodes done ({dict(statuses)}):\n{table}")
+            figures = ", ".join(f"{name} {aggregate[name]:.3f}" for name in ("success", "spl", "nav_error", "ndtw"))
+        else:
+            figures = "none scored"
+        self._status(EVENT_SUMMARY, "all", f"{len(self._results)} episodes ({dict(statuses)}): {figures}")
         if self.config.exit_when_done:
             self._result_pub.wait_for_all_acked(Duration(seconds=RESULT_ACK_TIMEOUT_S))
             self.done.set_result(True)
 
-    # -- human instructions ---------------------------------------------------------------
+    # -- a person's instructions, other sims ----------------------------------------------
 
     def _on_instruction(self, message: String) -> None:
-        text = message.data
-        if self._own_echoes[text] > 0:
-            self._own_echoes[text] -= 1
-            if not self._own_echoes[text]:
-                del self._own_echoes[text]
-            return
-        if not text.strip():
-            self._reject("instruction", f"empty {messages.TOPIC_INSTRUCTION} ignored")
+        try:
+            text = messages.check_instruction(message.data, self.config.max_instruction_characters)
+        except MessageError as error:
+            self._reject("instruction", f"{error} (ignored)")
             return
         running = self._current
         if running is not None:
@@ -552,13 +595,28 @@ class SimNode(Node):
             self._pose = _Pose(running.episode.scan, trajectory[-1][0], float(trajectory[-1][1]))
             then = "it restarts after the free episode" if not running.free else "it publishes no result"
             self._status(EVENT_INTERRUPTED, running.episode.instr_id,
-                         f"a human {messages.TOPIC_INSTRUCTION} replaces it ({then})")
+                         f"a person's {messages.TOPIC_INSTRUCTION} replaces it ({then})")
             if not running.free:
                 self._queue.appendleft(running.episode)
             self._current = None
         elif self._pending_human is not None:
-            self._status(EVENT_INTERRUPTED, "instruction", f"{self._pending_human!r} replaced before it started")
+            self._status(EVENT_INTERRUPTED, "instruction", f"{quote(self._pending_human)} replaced before it started")
         self._pending_human = text
+
+    def _on_identity(self, message: String) -> None:
+        try:
+            identity = messages.parse_identity(message.data)
+        except MessageError as error:
+            self._reject("identity", str(error))
+            return
+        other = identity["id"]
+        if other == self.identity or other in self._others:
+            return
+        self._others.add(other)
+        self._status(EVENT_CLASH, quote(other), f"another sim on ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID', '0')} "
+                     f"(host {quote(identity.get('host', '?'))}, pid {identity.get('pid', '?')}, serving "
+                     f"{quote(identity.get('episodes', '?'))}); this sim is {self.identity}: their episodes and "
+                     f"answers mix, give each run a domain of its own", warn=True)
 
     # -- reporting ------------------------------------------------------------------------
 

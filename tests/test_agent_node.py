@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from diagnostic_msgs.msg import KeyValue
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray, String
 
@@ -42,7 +43,13 @@ from selfmon_ros.agent.inference import PROGRESS
 from selfmon_ros.agent.stepper import ActionSet, EpisodeStepper, report_warnings
 from selfmon_ros.agent_node import AgentNodeConfig, progress_to_unit
 from selfmon_ros.messages import STOP_NAME
-from selfmon_ros.ros_messages import array_msg, navigable_msg, qos_profile, text_attention_from_msg
+from selfmon_ros.ros_messages import (
+    array_msg,
+    navigable_msg,
+    progress_keyed_from_msg,
+    qos_profile,
+    text_attention_from_msg,
+)
 
 SPIN_PERIOD_S = 0.02
 LONG_STEP_TIMEOUT_S = 30.0
@@ -70,11 +77,12 @@ class FakeSim:
 
     node: rclpy.node.Node
     executor: SingleThreadedExecutor
-    instruction: rclpy.publisher.Publisher | None
+    announcement: rclpy.publisher.Publisher | None
     navigable: rclpy.publisher.Publisher | None
     observation: rclpy.publisher.Publisher | None
-    chosen: list[str] = field(default_factory=list)
+    chosen: list[tuple[str, str]] = field(default_factory=list)  # (key, viewpoint or STOP)
     progress: list[float] = field(default_factory=list)
+    progress_keyed: list[tuple[str, float]] = field(default_factory=list)
     attention: list[tuple[str, np.ndarray]] = field(default_factory=list)
     keys_seen: list[str] = field(default_factory=list)  # of /navigable (a real sim's steps)
     results: list[dict] = field(default_factory=list)
@@ -93,6 +101,9 @@ class FakeSim:
         deadline = time.monotonic() + seconds
         while time.monotonic() < deadline:
             self.spin()
+
+    def announce(self, instr_id: str, instruction: str) -> None:
+        self.announcement.publish(KeyValue(key=instr_id, value=instruction))
 
     def send_pair(self, navigable: JointState | None, observation: Float32MultiArray | None) -> None:
         if navigable is not None:
@@ -113,13 +124,16 @@ def fake_sim(publishing: bool = True) -> Iterator[FakeSim]:
     def publisher(kind: type, topic: str) -> rclpy.publisher.Publisher | None:
         return node.create_publisher(kind, topic, qos_profile(topic)) if publishing else None
 
-    sim = FakeSim(node, executor, instruction=publisher(String, messages.TOPIC_INSTRUCTION),
+    sim = FakeSim(node, executor, announcement=publisher(KeyValue, messages.TOPIC_EPISODE_INSTRUCTION),
                   navigable=publisher(JointState, messages.TOPIC_NAVIGABLE),
                   observation=publisher(Float32MultiArray, messages.TOPIC_OBSERVATION))
-    node.create_subscription(String, messages.TOPIC_CHOSEN_VIEWPOINT, lambda m: sim.chosen.append(m.data),
+    node.create_subscription(KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, lambda m: sim.chosen.append((m.key, m.value)),
                              qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT))
     node.create_subscription(Float32, messages.TOPIC_PROGRESS, lambda m: sim.progress.append(m.data),
                              qos_profile(messages.TOPIC_PROGRESS))
+    node.create_subscription(Float32MultiArray, messages.TOPIC_PROGRESS_KEYED,
+                             lambda m: sim.progress_keyed.append(progress_keyed_from_msg(m)),
+                             qos_profile(messages.TOPIC_PROGRESS_KEYED))
     node.create_subscription(Float32MultiArray, messages.TOPIC_TEXT_ATTENTION,
                              lambda m: sim.attention.append(text_attention_from_msg(m)),
                              qos_profile(messages.TOPIC_TEXT_ATTENTION))
@@ -167,73 +181,97 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
             agent.wait_log(text, spin=sim.spin)
 
         sim.send_pair(*step_messages(sim.node, f"{instr_id}/3", first))
-        expect(f"dropped key '{instr_id}/3': no /instruction received yet")
-        sim.instruction.publish(String(data="  "))
-        expect("field 'data': empty instruction ignored")
+        expect(f"dropped key '{instr_id}/3': of episode '{instr_id}', but the last /episode_instruction "
+               f"announced no episode")
+        sim.announce(instr_id, "  ")
+        expect("topic /episode_instruction, field 'value': empty instruction (the current episode goes on)")
+        sim.announce(instr_id, "x" * 6000)
+        expect("field 'value': 6000 characters, more than the limit of 5000")
         sim.send_pair(*step_messages(sim.node, f"{instr_id}/0", first))
-        expect(f"key '{instr_id}/0' held until the next /instruction")
+        expect(f"key '{instr_id}/0' held until its /episode_instruction")
 
-        # The instruction arrives late: the held step 0 is answered at once.
-        sim.instruction.publish(String(data=long_text))
+        # The announcement arrives late: the held step 0 is answered at once.
+        sim.announce(instr_id, long_text)
         stepper = EpisodeStepper(tiny.model, tiny.vocab, tiny.cfg, PROGRESS)
         report = stepper.start(long_text)
         assert report.unknown_words[:2] == ("zyzzyva", "qwxlrp") and report.truncated
         unknown_line, truncated_line = report_warnings(report, tiny.cfg.max_words)
         expect(unknown_line)
         expect(truncated_line)
-        sim.spin_until(lambda: sim.chosen and sim.progress and sim.attention, "the answer to the held step 0")
+        sim.spin_until(lambda: sim.chosen and sim.progress and sim.attention and sim.progress_keyed,
+                       "the answer to the held step 0")
         decision = stepper.step(ActionSet.from_observation(first))
-        assert sim.chosen == [decision.viewpoint or STOP_NAME]
+        assert sim.chosen == [(f"{instr_id}/0", decision.viewpoint or STOP_NAME)]
         assert sim.progress == [np.float32(progress_to_unit(decision.progress))]
+        assert sim.progress_keyed == [(f"{instr_id}/0", sim.progress[0])]
         ((key, weights),) = sim.attention
         assert key == f"{instr_id}/0" and weights.size == tiny.cfg.max_words  # 79 kept tokens + <eos>
         np.testing.assert_array_equal(weights, decision.text_attention)
 
-        # Malformed halves: each dropped with the topic, key and field named.
-        navigable, observation = step_messages(sim.node, f"{instr_id}/1", first)
+        # Malformed halves of the awaited step 1: each dropped with the topic, key and field named.
+        step1 = f"{instr_id}/1"
+        assert decision.viewpoint is not None, "the seed's agent stops at step 0: pick an episode it walks"
+        after = env.move_to(0, decision.viewpoint)
+        navigable, observation = step_messages(sim.node, step1, after)
         navigable.position = list(navigable.position)[:-1]
         sim.send_pair(navigable, None)
-        count = len(first.candidates) + 1
-        expect(f"topic /navigable, key '{instr_id}/1', field 'position': has {count - 1} entries, expected {count}")
-        _, observation = step_messages(sim.node, f"{instr_id}/2", first)
+        count = len(after.candidates) + 1
+        expect(f"topic /navigable, key '{step1}', field 'position': has {count - 1} entries, expected {count}")
+        _, observation = step_messages(sim.node, step1, after)
         observation.data = list(observation.data)[:-1]
         sim.send_pair(None, observation)
-        expect(f"topic /observation, key '{instr_id}/2', field 'data': has {first.features.size - 1} values")
-        _, observation = step_messages(sim.node, f"{instr_id}/3", first)
+        expect(f"topic /observation, key '{step1}', field 'data': has {after.features.size - 1} values")
+        _, observation = step_messages(sim.node, step1, after)
         values = list(observation.data)
-        values[first.features.shape[1] + 2] = math.nan
+        values[after.features.shape[1] + 2] = math.nan
         observation.data = values
         sim.send_pair(None, observation)
-        expect(f"topic /observation, key '{instr_id}/3', field 'data': value at row 1, column 2 is not finite: nan")
-        navigable, _ = step_messages(sim.node, f"{instr_id}/4", first)
+        expect(f"topic /observation, key '{step1}', field 'data': value at row 1, column 2 is not finite: nan")
+        navigable, _ = step_messages(sim.node, step1, after)
         navigable.effort = [0.0] + [math.inf] * (count - 1)
         sim.send_pair(navigable, None)
-        expect(f"topic /navigable, key '{instr_id}/4', field 'effort': entry 1 is not finite: inf")
-        navigable, _ = step_messages(sim.node, f"{instr_id}/5", first)
-        _, observation = step_messages(sim.node, f"{instr_id}/5", first, first.features[:-1])
-        sim.send_pair(navigable, observation)
-        expect(f"rows, but /navigable names {count} actions")
+        expect(f"topic /navigable, key '{step1}', field 'effort': entry 1 is not finite: inf")
+        big = np.zeros((messages.Limits.max_candidates + 2, after.features.shape[1]), dtype=np.float32)
+        _, oversized = step_messages(sim.node, step1, after, big)
+        sim.send_pair(None, oversized)
+        expect(f"key '{step1}', field 'layout.dim[0].size': {messages.Limits.max_candidates + 1} candidate rows, "
+               f"more than max_candidates = {messages.Limits.max_candidates}")
+        # A well-formed navigable with features that disagree with it (a foreign publisher's), then the
+        # sim's own features: the good half is not spoilt by the bad one.
+        navigable, _ = step_messages(sim.node, step1, after)
+        _, short = step_messages(sim.node, step1, after, after.features[:-1])
+        sim.send_pair(navigable, short)
+        expect(f"not paired: topic /observation, key '{step1}', field 'layout.dim[0].size': {count - 1} rows, "
+               f"but /navigable names {count} actions")
+        assert len(sim.chosen) == 1
+        sim.send_pair(None, step_messages(sim.node, step1, after)[1])
+        sim.spin_until(lambda: len(sim.chosen) == 2, "the answer to the well-formed step 1")
+        assert sim.chosen[1] == (step1, stepper.step(ActionSet.from_observation(after)).viewpoint or STOP_NAME)
 
         # A new episode; features of the wrong width; then the same step, well formed.
         second = env.reset([other])[0]
-        sim.instruction.publish(String(data=other.instruction))
-        expect(f"new episode (episode {instr_id} interrupted)" if decision.viewpoint else "new episode: ")
+        sim.announce(other.instr_id, other.instruction)
+        expect(f"new episode '{other.instr_id}' (episode {instr_id} interrupted)")
         sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second, second.features[:, :-1]))
         expect(f"dropped key '{other.instr_id}/0': candidate features have {tiny.cfg.feature_dim - 1} columns, "
                f"the checkpoint's model expects feature_dim = {tiny.cfg.feature_dim}")
         sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second))
-        sim.spin_until(lambda: len(sim.chosen) == 2, "the answer to the well-formed step")
+        sim.spin_until(lambda: len(sim.chosen) == 3, "the answer to the well-formed step")
         stepper.start(other.instruction)
-        assert sim.chosen[1] == (stepper.step(ActionSet.from_observation(second)).viewpoint or STOP_NAME)
+        assert sim.chosen[2] == (f"{other.instr_id}/0",
+                                 stepper.step(ActionSet.from_observation(second)).viewpoint or STOP_NAME)
 
-        # Stale keys: a step answered already, a step of another episode.
+        # Stale keys: a step answered already, a step not yet due, a step of another episode.
         sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second))
-        expect(f"stale: step 0 of episode '{other.instr_id}' is answered already")
-        sim.send_pair(*step_messages(sim.node, f"{instr_id}/1", first))
-        expect(f"dropped key '{instr_id}/1': stale: of episode '{instr_id}', but the last /instruction "
-               f"began episode '{other.instr_id}'")
+        expect(f"dropped key '{other.instr_id}/0': not the awaited step 1 of episode '{other.instr_id}' "
+               f"(answered already)")
+        sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/4", second))
+        expect(f"dropped key '{other.instr_id}/4': not the awaited step 1 of episode '{other.instr_id}'")
+        sim.send_pair(*step_messages(sim.node, f"{instr_id}/2", first))
+        expect(f"dropped key '{instr_id}/2': of episode '{instr_id}', but the last /episode_instruction "
+               f"announced '{other.instr_id}'")
         sim.spin_for(QUIET_PERIOD_S)
-        assert len(sim.chosen) == 2 and agent.process.poll() is None
+        assert len(sim.chosen) == 3 and agent.process.poll() is None
         returncode = agent.interrupt()  # Ctrl-C
     assert_clean_exit(agent, returncode)
 
@@ -259,7 +297,7 @@ def test_agent_resets_when_the_sim_is_restarted_mid_episode(tiny: TinyAgent, nod
                           node_env, tmp_path) as sim2:
             watcher.spin_until(lambda: watcher.results, "the restarted episode's result")
             sim2_code = sim2.process.wait(timeout=START_TIMEOUT_S)
-        agent.wait_log(f"new episode (episode {instr_id} interrupted)")
+        agent.wait_log(f"new episode '{instr_id}' (episode {instr_id} interrupted)")
         returncode = agent.interrupt()
     assert_clean_exit(agent, returncode)
     assert_clean_exit(sim2, sim2_code)
@@ -277,6 +315,8 @@ def test_bad_parameters_stop_the_node_with_a_reason(tiny: TinyAgent, node_env, t
         AgentNodeConfig("", PROGRESS, "cpu", -1, 0).checkpoint_path()
     with pytest.raises(ValueError, match="parameter 'mode' must be one of"):
         AgentNodeConfig("", "beam", "cpu", -1, 0)
+    with pytest.raises(ValueError, match="parameter 'max_candidates' must be >= 1"):
+        AgentNodeConfig("", PROGRESS, "cpu", -1, 0, max_candidates=0)
 
     with node_process("agent", agent_command(tmp_path / "nothing.pt", PROGRESS), node_env, tmp_path) as agent:
         code = agent.process.wait(timeout=START_TIMEOUT_S)

@@ -35,9 +35,11 @@ from selfmon_ros.agent.inference import EVENT_BACKTRACK, GREEDY, PROGRESS, Infer
 from selfmon_ros.agent.inference import run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.bag import TOPIC_TYPES, BagWriter, read_bag
+from selfmon_ros.bag import main as bag_main
 from selfmon_ros.ros_messages import text_attention_from_msg
 
 RUN_TIMEOUT_S = 80.0
+CHILD_EXIT_S = 2.0  # how soon the nodes follow a killed evaluator
 POLL_PERIOD_S = 0.01
 
 
@@ -102,7 +104,8 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
         assert sum(e.backtracks for e in reference.episodes) > 0
     # Every topic was recorded: one choice per decision record (a walk back and a STOP at the
     # step limit included), one estimate and one attention vector per decoder step.
-    assert {m.topic for m in contents.messages} == set(TOPIC_TYPES)
+    # (/instruction is a person's input: nobody typed one.)
+    assert {m.topic for m in contents.messages} == set(TOPIC_TYPES) - {messages.TOPIC_INSTRUCTION}
     decisions = sum(len(e.records) for e in reference.episodes)
     assert len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)) == decisions
     progress = [m.decode().data for m in contents.on(messages.TOPIC_PROGRESS)]
@@ -124,18 +127,28 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
     assert table.splitlines()[2].replace("from bag bag", f"{mode} over ROS") == live_table
 
 
-def test_a_killed_run_leaves_a_bag_readable_up_to_its_last_episode(
+def test_kill_9_of_the_evaluator_takes_its_nodes_down_and_leaves_a_bag_that_scores_and_repairs(
     tiny: TinyAgent, run_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     bag = tmp_path / "bag"
     with node_process("evaluate", evaluate_command(tiny, PROGRESS, bag), run_env, tmp_path, new_session=True) as run:
         first_size = _wait_for_first_flush(bag, run.process)
-        os.killpg(run.process.pid, signal.SIGKILL)  # the evaluator, the sim and the agent, mid-run
+        children = [_child_running(run.process.pid, module)
+                    for module in ("selfmon_ros.agent_node", "selfmon_ros.sim_node")]
+        run.process.send_signal(signal.SIGKILL)  # the evaluator alone, mid-run
         run.process.wait(timeout=EXIT_TIMEOUT_S)
+        killed_at = time.monotonic()
+        while any(_alive(pid) for pid in children) and time.monotonic() < killed_at + CHILD_EXIT_S:
+            time.sleep(POLL_PERIOD_S)
+        orphans = [pid for pid in children if _alive(pid)]
+        for pid in orphans:
+            os.kill(pid, signal.SIGKILL)
+    assert not orphans, f"children still running {CHILD_EXIT_S} s after the evaluator was killed: {orphans}"
     assert first_size > 0
-    assert not (bag / "metadata.yaml").exists()
+    assert (bag / "metadata.yaml").exists()  # written at the start: the run's dataset survives the kill
     contents = read_bag(bag)
-    assert not contents.complete and "no metadata.yaml" in contents.problem
+    assert not contents.complete and "the writer never closed the bag" in contents.problem
+    assert contents.custom_data["selfmon_ros.mode"] == PROGRESS
     results = [messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)]
     reference = tiny.reference(PROGRESS)
     assert 1 <= len(results) < len(tiny.episodes)
@@ -143,15 +156,37 @@ def test_a_killed_run_leaves_a_bag_readable_up_to_its_last_episode(
         assert result["instr_id"] == episode.instr_id
         assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard
 
+    # Scored against the dataset its metadata names: no dataset options.
     capsys.readouterr()
     figures = tmp_path / "figures.json"
-    code = evaluate.main(["--from-bag", str(bag), "--dataset", str(tiny.root), "--metrics-json", str(figures)])
+    code = evaluate.main(["--from-bag", str(bag), "--metrics-json", str(figures)])
     assert code == 0
     expected_episodes, _ = reference_figures(tiny, reference)
     recovered = json.loads(figures.read_text())
     assert recovered["episodes"] == {r["instr_id"]: expected_episodes[r["instr_id"]] for r in results}
     assert recovered["complete"] is False
     assert f"{len(results)} episode results" in capsys.readouterr().err
+
+    # repair: a complete, indexed bag the mcap library's indexed reader and rosbags both open.
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    assert bag_main(["repair", str(bag), "--out", str(tmp_path / "repaired")]) == 0
+    (mcap_file,) = (tmp_path / "repaired").glob("*.mcap")
+    with mcap_file.open("rb") as stream:
+        indexed = list(make_reader(stream).iter_messages())
+    assert len(indexed) == len(contents.messages)
+    with Reader(tmp_path / "repaired") as reader:
+        assert sum(1 for _ in reader.messages()) == len(contents.messages)
+    assert read_bag(tmp_path / "repaired").custom_data == contents.custom_data
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, dead but not yet reaped by init, counts as gone)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
 
 
 def _wait_for_first_flush(bag: Path, process) -> int:

@@ -213,27 +213,78 @@ def test_corridor_features_reach_the_matrix_unchanged(world) -> None:
 # ------------------------------------------------------------------------ /chosen_viewpoint
 
 
-def test_choice_is_one_token_with_surrounding_blanks_removed() -> None:
-    assert parse_choice("abc123") == "abc123"
-    assert parse_choice("  STOP\n") == STOP_NAME
+def test_choice_is_one_token_with_surrounding_blanks_removed_under_the_step_key() -> None:
+    assert parse_choice(KEY, "abc123") == messages.Choice(KEY, "abc123")
+    assert parse_choice(KEY, "  STOP\n").viewpoint == STOP_NAME
 
 
 @pytest.mark.parametrize(
-    ("text", "problem"),
+    ("key", "text", "field", "problem"),
     [
-        ("", "empty"),
-        (" \t\n", "empty"),
-        ("two words", "expected one viewpoint id or 'STOP', got 'two words'"),
-        ("a\x00b", "expected one viewpoint id"),
-        ("x" * (messages.MAX_VIEWPOINT_ID_LENGTH + 1), "longer than any viewpoint id"),
-        (42, "expected a string, got int"),
+        (KEY, "", "value", "empty"),
+        (KEY, " \t\n", "value", "empty"),
+        (KEY, "two words", "value", "expected one viewpoint id or 'STOP', got 'two words'"),
+        (KEY, "a\x00b", "value", "expected one viewpoint id"),
+        (KEY, "x" * (messages.MAX_VIEWPOINT_ID_LENGTH + 1), "value", "longer than any viewpoint id"),
+        (KEY, 42, "value", "expected a string, got int"),
+        ("7_2", "STOP", "key", "expected '<instr_id>/<step>'"),
+        ("", "STOP", "key", "expected '<instr_id>/<step>'"),
+        (None, "STOP", "key", "expected a string, got NoneType"),
+        ("k" * 100_000 + "/1", "STOP", "key", "longer than any step key"),
     ],
 )
-def test_malformed_choices_are_refused(text: object, problem: str) -> None:
+def test_malformed_choices_are_refused(key: object, text: object, field: str, problem: str) -> None:
     with pytest.raises(MessageError) as raised:
-        parse_choice(text)
-    assert str(raised.value).startswith(f"topic {TOPIC_CHOSEN_VIEWPOINT}, field 'data': ")
-    assert problem in str(raised.value)
+        parse_choice(key, text)
+    assert str(raised.value).startswith(f"topic {TOPIC_CHOSEN_VIEWPOINT}, ")
+    assert f"field '{field}'" in str(raised.value) and problem in str(raised.value)
+    assert len(str(raised.value)) < 600  # outside text is quoted, never whole
+
+
+def test_outside_text_is_quoted_to_200_characters_with_its_length() -> None:
+    assert messages.quote("short") == "'short'"
+    quoted = messages.quote("x" * 1_000_000)
+    assert quoted.startswith("'" + "x" * 200 + "'...") and "(1000000 characters)" in quoted
+    with pytest.raises(MessageError) as raised:
+        messages.parse_key("y" * 50_000, "/navigable", "header.frame_id")
+    assert len(str(raised.value)) < 400 and "50000 characters" in str(raised.value)
+
+
+def test_announcements_and_instructions_are_bounded() -> None:
+    announced = messages.check_announcement("7_2", "walk to the kitchen", 100)
+    assert announced == messages.EpisodeAnnouncement("7_2", "walk to the kitchen")
+    for key, value, problem in [("", "go", "field 'key'"), (" 7_2", "go", "field 'key'"),
+                                ("7_2", "  ", "empty instruction"), ("7_2", "x" * 101, "101 characters")]:
+        with pytest.raises(MessageError, match=problem):
+            messages.check_announcement(key, value, 100)
+    with pytest.raises(MessageError, match="topic /instruction, field 'data': 2000 characters, more than the limit"):
+        messages.check_instruction("w" * 2000, 1000)
+
+
+def test_limits_refuse_oversized_steps_before_reading_them() -> None:
+    limits = messages.Limits(max_candidates=4, max_feature_values=8, max_instruction_characters=10)
+    limits.check_observation_size(KEY, 5, 8, 40)
+    with pytest.raises(MessageError, match="5 candidate rows, more than max_candidates = 4"):
+        limits.check_observation_size(KEY, 6, 8, 48)
+    with pytest.raises(MessageError, match="9 values per row, more than max_feature_values = 8"):
+        limits.check_observation_size(KEY, 2, 9, 18)
+    with pytest.raises(MessageError, match="more than \\(max_candidates \\+ 1\\) x max_feature_values"):
+        limits.check_observation_size(KEY, 2, 8, 10_000_000)
+    with pytest.raises(MessageError, match="field 'name': 5 candidates, more than max_candidates = 4"):
+        limits.check_navigable_size(KEY, 6)
+    with pytest.raises(ValueError, match="parameter 'max_candidates' must be >= 1"):
+        messages.Limits(max_candidates=0)
+
+
+def test_keyed_progress_and_sim_identity_round_trip() -> None:
+    fields = messages.progress_keyed_fields(KEY, 0.25)
+    assert messages.check_progress_keyed(fields.dims, fields.data) == (KEY, 0.25)
+    with pytest.raises(MessageError, match="expected a finite value in \\[0, 1\\]"):
+        messages.progress_keyed_fields(KEY, 1.5)
+    text = messages.identity_json("host:1:ab", "host", 1, "R2R_x.json")
+    assert messages.parse_identity(text)["id"] == "host:1:ab"
+    with pytest.raises(MessageError, match="topic /sim_identity"):
+        messages.parse_identity("{}")
 
 
 # -------------------------------------------------------------------------- /episode_result
@@ -295,11 +346,14 @@ def test_status_line_starts_with_its_event() -> None:
 
 def test_qos_table_matches_the_topic_design() -> None:
     expected = {
-        "/instruction": ("reliable", "transient_local", 1),
+        "/instruction": ("reliable", "volatile", 10),
+        "/episode_instruction": ("reliable", "transient_local", 1),
+        "/sim_identity": ("reliable", "transient_local", 1),
         "/navigable": ("reliable", "volatile", 10),
         "/observation": ("reliable", "volatile", 10),
         "/chosen_viewpoint": ("reliable", "volatile", 10),
         "/progress": ("reliable", "volatile", 10),
+        "/progress_keyed": ("reliable", "volatile", 10),
         "/text_attention": ("reliable", "volatile", 10),
         "/episode_result": ("reliable", "transient_local", 100),
         "/sim_status": ("reliable", "volatile", 10),
@@ -353,8 +407,11 @@ TOPIC_TYPES = {
     "/instruction": ("std_msgs/msg/String", {"data"}),
     "/navigable": ("sensor_msgs/msg/JointState", {"header", "name", "position", "velocity", "effort"}),
     "/observation": ("std_msgs/msg/Float32MultiArray", {"layout", "data"}),
-    "/chosen_viewpoint": ("std_msgs/msg/String", {"data"}),
+    "/chosen_viewpoint": ("diagnostic_msgs/msg/KeyValue", {"key", "value"}),
+    "/episode_instruction": ("diagnostic_msgs/msg/KeyValue", {"key", "value"}),
+    "/sim_identity": ("std_msgs/msg/String", {"data"}),
     "/progress": ("std_msgs/msg/Float32", {"data"}),
+    "/progress_keyed": ("std_msgs/msg/Float32MultiArray", {"layout", "data"}),
     "/text_attention": ("std_msgs/msg/Float32MultiArray", {"layout", "data"}),
     "/episode_result": ("std_msgs/msg/String", {"data"}),
     "/sim_status": ("std_msgs/msg/String", {"data"}),

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from diagnostic_msgs.msg import KeyValue
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
 
@@ -117,7 +118,8 @@ class Client:
     results: list[dict] = field(default_factory=list)
     result_times: list[float] = field(default_factory=list)
     statuses: list[str] = field(default_factory=list)
-    instructions: list[str] = field(default_factory=list)
+    instructions: list[tuple[str, str]] = field(default_factory=list)  # /episode_instruction (key, value)
+    last_key: str = ""  # of the latest /navigable: the step a person answers by hand
     sim: SimProcess | None = None  # fail fast, with its stderr, if it dies
 
     def spin_until(self, condition: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -147,8 +149,9 @@ class Client:
         assert step is not None
         return step
 
-    def choose(self, text: str) -> None:
-        self.chosen.publish(String(data=text))
+    def choose(self, text: str, key: str | None = None) -> None:
+        """Answer ``key`` (default: the latest /navigable's, as a person driving by hand does)."""
+        self.chosen.publish(KeyValue(key=self.last_key if key is None else key, value=text))
 
     def wait_status(self, prefix: str, timeout_s: float = RUN_TIMEOUT_S) -> str:
         def found() -> str | None:
@@ -169,7 +172,8 @@ def agent_client(sim: SimProcess) -> Iterator[Client]:
     executor.add_node(node)
     client = Client(
         context, node, executor,
-        chosen=node.create_publisher(String, messages.TOPIC_CHOSEN_VIEWPOINT, qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT)),
+        chosen=node.create_publisher(KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT,
+                                     qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT)),
         # rclpy's default QoS (reliable, volatile, depth 10) is what a plain `ros2 topic pub` offers.
         instruction=node.create_publisher(String, messages.TOPIC_INSTRUCTION, 10),
         sim=sim,
@@ -178,6 +182,7 @@ def agent_client(sim: SimProcess) -> Iterator[Client]:
     def on_navigable(message: JointState) -> None:
         fields = navigable_from_msg(message)
         client.navigable[fields.key] = fields
+        client.last_key = fields.key
         client.arrival[fields.key + "#n"] = time.monotonic()
 
     def on_observation(message: Float32MultiArray) -> None:
@@ -195,8 +200,9 @@ def agent_client(sim: SimProcess) -> Iterator[Client]:
     node.create_subscription(String, messages.TOPIC_EPISODE_RESULT, on_result, qos_profile(messages.TOPIC_EPISODE_RESULT))
     node.create_subscription(String, messages.TOPIC_SIM_STATUS, lambda m: client.statuses.append(m.data),
                              qos_profile(messages.TOPIC_SIM_STATUS))
-    node.create_subscription(String, messages.TOPIC_INSTRUCTION, lambda m: client.instructions.append(m.data),
-                             qos_profile(messages.TOPIC_INSTRUCTION))
+    node.create_subscription(KeyValue, messages.TOPIC_EPISODE_INSTRUCTION,
+                             lambda m: client.instructions.append((m.key, m.value)),
+                             qos_profile(messages.TOPIC_EPISODE_INSTRUCTION))
     try:
         yield client
     finally:
@@ -225,7 +231,7 @@ def play_oracle(client: Client, tiny: TinyDataset, instr_id: str, start: str, fi
         keys.append(key)
         reply = oracle_reply(tiny, key, here)
         assert reply in observed.navigable.names, (key, reply, observed.navigable.names)
-        client.choose(reply)
+        client.choose(reply, key)
         if reply == STOP_NAME:
             return keys
         here, step = reply, step + 1
@@ -253,7 +259,8 @@ def test_oracle_agent_succeeds_everywhere_and_results_match_graph_sim(
     assert_clean_exit(sim, returncode)
     assert f"all {len(expected_ids)} episodes done" in sim.log()
     assert [r["instr_id"] for r in client.results] == expected_ids
-    assert client.instructions[-1] == tiny.episodes[expected_ids[-1]].instruction  # transient-local, latest
+    last = tiny.episodes[expected_ids[-1]]
+    assert client.instructions[-1] == (last.instr_id, last.instruction)  # transient-local, latest
 
     env = BatchEnv(tiny.world, tiny.store.get, max_steps=20)
     for result in client.results:
@@ -291,8 +298,8 @@ def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
         rejections = {
             far: "is not navigable from",
             "no_such_viewpoint": "is unknown: not a viewpoint of scan",
-            "two words": "field 'data': expected one viewpoint id",
-            "   ": "field 'data': empty",
+            "two words": "field 'value': expected one viewpoint id",
+            "   ": "field 'value': empty",
         }
         for choice, reason in rejections.items():
             client.choose(choice)
@@ -303,6 +310,15 @@ def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
         hop = scan.next_step(start, goal)
         client.choose(f" {hop}\n")  # surrounding blanks are tolerated
         second = client.wait_step(f"{instr_id}/1")
+        # Answers to another step change nothing: the step already answered, another episode, no key.
+        onward = scan.next_step(hop, goal) if hop != goal else STOP_NAME
+        for key in (f"{instr_id}/0", "other_episode/1", f"{instr_id}/2"):
+            client.choose(onward, key)
+            line = client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/1:")
+            assert f"for key '{key}' is stale or foreign: the step awaiting a choice is '{instr_id}/1'" in line
+        client.choose(onward, "")
+        assert "field 'key': expected '<instr_id>/<step>'" in client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/1:")
+        assert f"{instr_id}/2" not in client.navigable and not client.results
         client.choose(hop)  # offered at step 0, but that is where the agent now stands
         assert "is where the agent stands" in client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/1:")
         stale = next((v for v in first.navigable.viewpoints if v not in second.navigable.names and v != hop), None)
@@ -312,7 +328,7 @@ def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
 
         keys = play_oracle(client, tiny, instr_id, hop, first_step=1)
         client.spin_until(lambda: len(client.results) == 1, RUN_TIMEOUT_S, "the result")
-        client.choose(hop)  # nothing awaits a choice any more
+        client.choose(hop, keys[-1])  # nothing awaits a choice any more
         assert "is stale: no step awaits a choice" in client.wait_status(f"{messages.EVENT_REJECTED} idle:")
         assert sim.process.poll() is None, sim.log()
         returncode = sim.interrupt()
@@ -360,7 +376,7 @@ def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
         client.instruction.publish(String(data=HUMAN_INSTRUCTION))
         assert "restarts after the free episode" in client.wait_status(f"{messages.EVENT_INTERRUPTED} {instr_id}:")
         free = client.wait_step("free_1/0")
-        assert client.instructions[-1] == HUMAN_INSTRUCTION  # relayed to a transient-local reader
+        assert client.instructions[-1] == ("free_1", HUMAN_INSTRUCTION)  # announced under the free episode's id
         heading = next(c.heading for c in navigable(scan, episode.path[0], episode.heading) if c.viewpoint == hop)
         assert free.navigable.viewpoints == tuple(c.viewpoint for c in navigable(scan, hop, heading))
         stopped_free_at = time.monotonic()
