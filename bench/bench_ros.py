@@ -108,7 +108,8 @@ def round_trips(contents: BagContents) -> list[float]:
             halves[message.topic] = message.timestamp
             if len(halves) == 2:
                 waiting = (key, max(halves.values()))
-        elif message.topic == messages.TOPIC_CHOSEN_VIEWPOINT and waiting is not None:
+        elif message.topic == messages.TOPIC_CHOSEN_VIEWPOINT and waiting is not None \
+                and message.decode().key == waiting[0]:
             trips.append((message.timestamp - waiting[1]) / 1e9)
             waiting = None
     return trips  # a choice that reached the recorder before the later half of its step is not measured
@@ -120,8 +121,8 @@ def replay(contents: BagContents, stepper: EpisodeStepper, chosen: list[str]) ->
     seconds: list[float] = []
     answers: list[str] = []
     for message in contents.messages:
-        if message.topic == messages.TOPIC_INSTRUCTION:
-            stepper.start(message.decode().data)
+        if message.topic == messages.TOPIC_EPISODE_INSTRUCTION:
+            stepper.start(message.decode().value)
             continue
         if message.topic not in (messages.TOPIC_NAVIGABLE, messages.TOPIC_OBSERVATION):
             continue
@@ -295,12 +296,12 @@ def main() -> int:
         size = sum(p.stat().st_size for p in bag.iterdir())
     trips = round_trips(contents)
     episodes = len(contents.on(messages.TOPIC_EPISODE_RESULT))
-    first = contents.on(messages.TOPIC_INSTRUCTION)[0].timestamp
+    first = contents.on(messages.TOPIC_EPISODE_INSTRUCTION)[0].timestamp
     last = contents.on(messages.TOPIC_EPISODE_RESULT)[-1].timestamp
     torch.set_num_threads(args.threads)
     model, loaded = load_agent(checkpoint)
     stepper = EpisodeStepper(model, loaded.vocab, loaded.config, args.mode)
-    decoding, same, different = replay(contents, stepper, [m.decode().data for m in
+    decoding, same, different = replay(contents, stepper, [m.decode().value for m in
                                                                    contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)])
     figures = {
         "episodes": episodes, "steps": len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)), "round_trips": len(trips), "mode": args.mode, "threads": args.threads,

@@ -34,3 +34,4 @@ sim:
     exit_when_done: false  # exit after the last episode (true) or stay idle for free episodes
     wait_for_agent: true   # start episodes only while an agent is connected
     max_instruction_characters: 5000  # a longer /instruction is refused before any work
+    feature_check_limit: 20000        # decode every feature line of the selected scans at start up to this many panoramas

@@ -502,7 +502,7 @@ def run_live(args: argparse.Namespace) -> int:
         check_view_width(paths, limits.view_dim, limits.view_features)
         selection = select_episodes(paths, args.instr_ids, args.max_episodes)
         world = paths.load_world(selection.selected)
-        dataset.check_reference_paths(world, selection.selected, _files(paths))
+        dataset.check_reference_paths(world, selection.selected, ", ".join(str(p) for p in paths.episodes))
     except (FormatError, FileNotFoundError, ValueError) as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_CONFIG_ERROR

@@ -95,9 +95,6 @@ TICK_PERIOD_S = 0.05  # how often step deadlines and the start of the next episo
 INSTRUCTION_ACK_TIMEOUT_S = 1.0
 RESULT_ACK_TIMEOUT_S = 5.0
 MAX_NAMES_IN_STATUS = 12  # navigable ids listed in a rejection before "and N more"
-# Feature lines of the selected scans are decoded and checked at start up to this many
-# panoramas; past it (a multi-GB TSV) a bad line fails only the episode that meets it.
-FEATURE_PRECHECK_PANORAMAS = 20000
 
 CONFIG_ERRORS = (FormatError, FileNotFoundError, ValueError, KeyError, ParameterException)
 
@@ -136,6 +133,9 @@ PARAMETERS: dict[str, ParameterSpec] = {
                                           "/navigable and /observation and a publisher of /chosen_viewpoint)"),
     "max_instruction_characters": ParameterSpec(Limits.max_instruction_characters,
                                                 "a longer /instruction is refused before any work"),
+    "feature_check_limit": ParameterSpec(20000, "the feature lines of the selected scans are decoded and checked "
+                                                "at start when there are at most this many panoramas; past it (a "
+                                                "multi-GB TSV) a bad line fails only the episode that meets it"),
 }
 
 
@@ -158,10 +158,11 @@ class SimConfig:
     exit_when_done: bool
     wait_for_agent: bool
     max_instruction_characters: int
+    feature_check_limit: int
 
     def __post_init__(self) -> None:
         minimums = {"max_episodes": 0, "max_steps": 1, "start_delay": 0.0, "feature_dim": 0,
-                    "max_instruction_characters": 1}
+                    "max_instruction_characters": 1, "feature_check_limit": 0}
         for name, minimum in minimums.items():
             if getattr(self, name) < minimum:
                 raise ValueError(f"parameter '{name}' must be >= {minimum}, got {getattr(self, name)}")
@@ -296,7 +297,7 @@ def _check_selection(
             raise FormatError(store.path, None, "viewpointId",
                               f"no features for {len(missing)} viewpoints of scan {name!r}, e.g. {missing[:3]}")
         panoramas += [(name, vp) for vp in scan.viewpoints]
-    if len(panoramas) <= FEATURE_PRECHECK_PANORAMAS:
+    if len(panoramas) <= config.feature_check_limit:
         store.check_lines(panoramas)
 
 

@@ -32,6 +32,11 @@ if "SELFMON_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, _graph_cache, ignore_errors=True)
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "ros: starts ROS 2 processes over DDS (or colcon, torchrun)")
+    config.addinivalue_line("markers", "slow: takes minutes; left out of the quick loop")
+
+
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     """The checkout's root (which is also the ROS package's root)."""
