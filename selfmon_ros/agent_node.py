@@ -72,10 +72,12 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "compact_synthet
 # Halves of one key kept while their other half is awaited: a sim sends one of each, so
 # more only come from a foreign publisher, and a few are enough to find the pair that agrees.
 MAX_HALVES_PER_KEY = 3
-# Step 0 keys held for an announcement that has not arrived yet (the sim waits at most 1 s
-# for the announcement's acknowledgement before publishing step 0), and for how long.
+# Step 0 keys held for an announcement that has not arrived yet, and for how long. The sim
+# waits at most 1 s for the announcement's acknowledgement before publishing step 0, but a
+# reader that stalled gets what it missed only when DDS repairs it (up to Fast DDS's 3 s
+# heartbeat period), so the hold outlasts both.
 MAX_PARKED_KEYS = 4
-PARKED_KEY_LIFETIME_S = 2.0
+PARKED_KEY_LIFETIME_S = 10.0
 HEARING_CHECK_PERIOD_S = 0.05  # how often, until a sim is heard, the observation readers' matches are checked
 CONFIG_ERRORS = (FormatError, FileNotFoundError, ValueError, ParameterException, RuntimeError)
 

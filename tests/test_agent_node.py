@@ -26,7 +26,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from diagnostic_msgs.msg import KeyValue
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float32, Float32MultiArray, String
+from std_msgs.msg import Float32, Float32MultiArray, MultiArrayDimension, String
 
 from agent_processes import (
     START_TIMEOUT_S,
@@ -236,6 +236,12 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
         sim.send_pair(None, oversized)
         expect(f"key '{step1}', field 'layout.dim[0].size': {messages.Limits.max_candidates + 1} candidate rows, "
                f"more than max_candidates = {messages.Limits.max_candidates}")
+        huge = Float32MultiArray()  # 50 MB: refused from its layout, its values never read
+        huge.layout.dim = [MultiArrayDimension(label=step1, size=2, stride=12_500_000),
+                           MultiArrayDimension(label=messages.FEATURE_DIM_LABEL, size=6_250_000, stride=6_250_000)]
+        huge.data = np.zeros(12_500_000, dtype=np.float32)
+        sim.send_pair(None, huge)
+        expect(f"key '{step1}', field 'layout.dim[1].size': 6250000 values per row, more than max_feature_values")
         # A well-formed navigable with features that disagree with it (a foreign publisher's), then the
         # sim's own features: the good half is not spoilt by the bad one.
         navigable, _ = step_messages(sim.node, step1, after)

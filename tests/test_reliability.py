@@ -47,6 +47,7 @@ RUN_TIMEOUT_S = 120.0
 TYPED_INSTRUCTIONS = 20
 PERSON_QOS = 10  # rclpy's default profile (reliable, volatile, depth 10): what `ros2 topic pub` offers
 ENDED_BY_THE_AGENT = (messages.STATUS_STOPPED, messages.STATUS_MAX_STEPS)
+STALL_START_DELAY_S = 6.0
 
 
 @pytest.fixture(scope="module")
@@ -96,8 +97,11 @@ class Person:
     def type(self, text: str) -> None:
         self.instruction.publish(String(data=text))
 
-    def send_malformed_step(self, key: str) -> None:
-        """A /navigable + /observation pair of ``key`` whose halves disagree (3 names, 2 feature rows)."""
+    def send_malformed_step(self, key: str, rows: int = 2) -> None:
+        """A /navigable + /observation pair of ``key`` with 3 names and ``rows`` feature rows of width 4.
+
+        With 2 rows the halves disagree; with 3 they agree, but no checkpoint reads rows of 4 values.
+        """
         navigable = JointState()
         navigable.header.frame_id = key
         navigable.name = [messages.STOP_NAME, "ghost_a", "ghost_b"]
@@ -105,9 +109,9 @@ class Person:
         navigable.velocity = [0.0, 0.0, 0.0]
         navigable.effort = [0.0, 1.0, 1.0]
         observation = Float32MultiArray()
-        observation.layout.dim = [MultiArrayDimension(label=key, size=2, stride=2 * 4),
+        observation.layout.dim = [MultiArrayDimension(label=key, size=rows, stride=rows * 4),
                                   MultiArrayDimension(label="feature", size=4, stride=4)]
-        observation.data = [0.0] * 4 + [0.5] * 4
+        observation.data = [0.0] * 4 + [0.5] * 4 * (rows - 1)
         self.navigable.publish(navigable)
         self.observation.publish(observation)
 
@@ -162,9 +166,10 @@ def test_a_person_typing_at_random_steps_never_costs_an_episode(tiny: TinyAgent,
             if running_dataset or dataset_done():
                 used_keys.add(key)
                 someone.type(f"{rng.choice(texts)} ({typed})")
-                # A foreign publisher's malformed step, under the key the free episode will have and another.
+                # A foreign publisher's malformed steps, under the key the free episode will have and another.
                 someone.send_malformed_step(f"free_{typed + 1}/0")
-                someone.send_malformed_step(f"intruder_{typed}/0")
+                someone.send_malformed_step(f"free_{typed + 1}/0", rows=3)
+                someone.send_malformed_step(f"intruder_{typed}/0", rows=3)
                 typed, target = typed + 1, rng.randrange(4)
         assert typed == TYPED_INSTRUCTIONS, f"typed {typed} instructions in {RUN_TIMEOUT_S} s"
         someone.spin_until(lambda: len(free_results()) == typed and dataset_done(),
@@ -184,27 +189,33 @@ def test_a_person_typing_at_random_steps_never_costs_an_episode(tiny: TinyAgent,
 
 def test_a_late_answer_after_a_timeout_never_moves_the_next_episode(tiny: TinyAgent, node_env, tmp_path: Path) -> None:
     walking = [e for e in tiny.reference(GREEDY).episodes if len(e.leaderboard) >= 3]
-    stalled_id = walking[0].instr_id
-    order = [stalled_id] + [e.instr_id for e in tiny.episodes if e.instr_id != stalled_id]
+    stalled = tiny.by_id[walking[0].instr_id]
+    # The same path's other instructions next: they start where the stalled one did, so an answer
+    # to the stalled step would be a move that the next episode's first step also offers.
+    same_path = [e.instr_id for e in tiny.episodes if e.path_id == stalled.path_id and e is not stalled]
+    order = [stalled.instr_id, *same_path] + [e.instr_id for e in tiny.episodes
+                                              if e.path_id != stalled.path_id][:2]
     reference = {e.instr_id: e for e in tiny.reference(GREEDY, [tiny.by_id[i] for i in order]).episodes}
-    parameters = ("-p", "step_timeout:=2.0", "-p", f"episodes:={json.dumps(order)}", "-p", "max_steps:=5",
-                  "-p", "start_delay:=1.0")
+    # step_timeout above the 3 s in which DDS repairs what a stopped reader missed (Fast DDS's
+    # heartbeat period), so the next episode's step 0 reaches the resumed agent in time; the
+    # start delay leaves time to stop the agent once sim and agent have found each other.
+    parameters = ("-p", "step_timeout:=5.0", "-p", f"episodes:={json.dumps(order)}", "-p", "max_steps:=5",
+                  "-p", f"start_delay:={STALL_START_DELAY_S}")
     with node_process("agent", agent_command(tiny.checkpoint, GREEDY), node_env, tmp_path) as agent, \
-            node_process("sim", sim_command(tiny.root, *parameters), node_env, tmp_path), person() as someone:
-        someone.spin_until(lambda: f"{stalled_id}/1" in someone.keys, "step 1 of the first episode")
-        agent.process.send_signal(signal.SIGSTOP)  # the agent stalls past step_timeout
+            node_process("sim", sim_command(tiny.root, *parameters), node_env, tmp_path) as sim, person() as someone:
+        sim.wait_log("serving")
+        agent.wait_log("/chosen_viewpoint advertised")  # the two have found each other
+        agent.process.send_signal(signal.SIGSTOP)  # stalled before the first episode begins
         try:
-            someone.spin_until(lambda: any(r["instr_id"] == stalled_id for r in someone.results),
+            someone.spin_until(lambda: any(r["instr_id"] == stalled.instr_id for r in someone.results),
                                "the stalled episode's timeout", timeout_s=30.0)
-            time.sleep(0.5)  # the next episode has begun; its first step waits on the stalled agent
+            someone.spin_until(lambda: f"{order[1]}/0" in someone.keys, "the next episode's first step")
         finally:
-            agent.process.send_signal(signal.SIGCONT)  # its late answers come now
+            agent.process.send_signal(signal.SIGCONT)  # it now reads the stalled step, then the new one
         someone.spin_until(lambda: {r["instr_id"] for r in someone.results} >= set(order), "every result")
         results = {r["instr_id"]: r for r in someone.results}
-    assert results[stalled_id]["status"] == messages.STATUS_TIMEOUT
-    second = order[1]
-    # The episode the agent was silent at can time out too; every later one walks exactly the reference.
-    for instr_id in order[2:] + ([second] if results[second]["status"] != messages.STATUS_TIMEOUT else []):
+    assert results[stalled.instr_id]["status"] == messages.STATUS_TIMEOUT
+    for instr_id in order[1:]:  # every later episode walks exactly the reference
         assert results[instr_id]["status"] in ENDED_BY_THE_AGENT, (instr_id, results[instr_id])
         assert [tuple(s) for s in results[instr_id]["trajectory"]] == reference[instr_id].leaderboard, instr_id
 

@@ -373,6 +373,10 @@ def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
         client.wait_step(f"{instr_id}/1")
         assert not any(key.startswith("free_") for key in client.navigable)  # its own instruction is no human's
 
+        client.instruction.publish(String(data="walk " * 200_000))  # 1 MB: refused, quoted, nothing changes
+        refused = client.wait_status(f"{messages.EVENT_REJECTED} instruction:")
+        assert "1000000 characters, more than the limit of 5000" in refused and len(refused) < 500, refused[:600]
+        assert not any(key.startswith("free_") for key in client.navigable)
         client.instruction.publish(String(data=HUMAN_INSTRUCTION))
         assert "restarts after the free episode" in client.wait_status(f"{messages.EVENT_INTERRUPTED} {instr_id}:")
         free = client.wait_step("free_1/0")
