@@ -17,6 +17,7 @@ agent:
     max_backtracks: -1     # progress mode: walk-backs per episode at most; -1 = the checkpoint's max_steps
     device: cpu            # torch device of the model (cpu, cuda, cuda:1, ...)
     threads: 0             # torch intra-op threads; 0 = torch's default
+    cache_mb: 2.0          # projection cache (viewpoints seen, reused on revisits): bounds memory; 0 = 4096 viewpoints
     # Sizes past which a message is refused unread (logged, nothing changes).
     max_candidates: 64                # navigable candidates per step (R2R: at most 17)
     max_feature_values: 4096          # values per candidate feature row (the paper's: 2176)

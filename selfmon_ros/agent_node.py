@@ -33,6 +33,7 @@ Parameters are read once at start (``--ros-args --params-file config/agent.yaml`
 
 from __future__ import annotations
 
+import ctypes
 import sys
 import time
 from collections.abc import Sequence
@@ -82,6 +83,18 @@ HEARING_CHECK_PERIOD_S = 0.05  # how often, until a sim is heard, the observatio
 CONFIG_ERRORS = (FormatError, FileNotFoundError, ValueError, ParameterException, RuntimeError)
 
 
+def release_free_memory() -> None:
+    """glibc's ``malloc_trim``: hand freed heap pages back, so a long-running node's RSS stays flat."""
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
+
+
+try:
+    _LIBC: ctypes.CDLL | None = ctypes.CDLL("libc.so.6") if sys.platform == "linux" else None
+except OSError:
+    _LIBC = None
+
+
 def progress_to_unit(progress: float) -> float:
     """The monitor's tanh output p in [-1, 1] as a completeness fraction (p + 1) / 2 in [0, 1]."""
     return min(1.0, max(0.0, (float(progress) + 1.0) / 2.0))
@@ -105,6 +118,9 @@ PARAMETERS: dict[str, ParameterSpec] = {
     "max_backtracks": ParameterSpec(-1, "progress inference: moves walked back per episode at most; "
                                         "-1 = the checkpoint's max_steps"),
     "threads": ParameterSpec(0, "torch intra-op threads; 0 = torch's default"),
+    "cache_mb": ParameterSpec(2.0, "megabytes of the projection cache (g(v) and tables of viewpoints seen, reused "
+                                   "on revisits); bounds the node's memory; 0 = bounded only by its 4096 "
+                                   "viewpoints, as in-process inference, whose results it then equals bit for bit"),
     "max_candidates": ParameterSpec(Limits.max_candidates, "navigable candidates per step; a larger "
                                                            "/navigable or /observation is refused unread"),
     "max_feature_values": ParameterSpec(Limits.max_feature_values, "values per candidate feature row; a wider "
@@ -123,6 +139,7 @@ class AgentNodeConfig:
     device: str
     max_backtracks: int
     threads: int
+    cache_mb: float = 2.0
     max_candidates: int = Limits.max_candidates
     max_feature_values: int = Limits.max_feature_values
     max_instruction_characters: int = Limits.max_instruction_characters
@@ -137,6 +154,8 @@ class AgentNodeConfig:
             raise ValueError(f"parameter 'mode' must be one of {NODE_MODES}, got {self.mode!r}")
         if self.max_backtracks < -1:
             raise ValueError(f"parameter 'max_backtracks' must be >= 0, or -1 for max_steps, got {self.max_backtracks}")
+        if self.cache_mb < 0:
+            raise ValueError(f"parameter 'cache_mb' must be >= 0, got {self.cache_mb}")
         if self.threads < 0:
             raise ValueError(f"parameter 'threads' must be >= 0, got {self.threads}")
 
@@ -180,7 +199,8 @@ def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
     model, checkpoint = load_agent(path, config.torch_device())
     cfg = checkpoint.config
     stepper = EpisodeStepper(model, checkpoint.vocab, cfg, config.mode,
-                             None if config.max_backtracks < 0 else config.max_backtracks)
+                             None if config.max_backtracks < 0 else config.max_backtracks,
+                             cache_bytes=int(config.cache_mb * 2**20) if config.cache_mb else None)
     summary = (f"checkpoint {path} (arch {cfg.arch}, iteration {checkpoint.iteration}, {len(checkpoint.vocab)} words, "
                f"feature_dim {cfg.feature_dim}, max_steps {cfg.max_steps}); mode {config.mode}"
                + (f", max_backtracks {stepper.max_backtracks}" if config.mode == PROGRESS else "")
@@ -275,6 +295,7 @@ class AgentNode(Node):
             return
         interrupted = self._episode_id if self._episode_id is not None and self.stepper.active \
             and self._next_step > 0 else None
+        release_free_memory()  # between episodes: what the last one freed goes back to the system
         report = self.stepper.start(announced.instruction)
         self._episode_id, self._instruction, self._next_step = announced.instr_id, announced.instruction, 0
         first_key = messages.make_key(announced.instr_id, 0)

@@ -329,6 +329,7 @@ def agent_command(args: argparse.Namespace, checkpoint: Path) -> list[str]:
     command += _parameter("device", args.device)
     command += _parameter("max_backtracks", args.max_backtracks)
     command += _parameter("threads", args.agent_threads)
+    command += _parameter("cache_mb", float(args.agent_cache_mb))
     return command
 
 
@@ -790,6 +791,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--max-backtracks", type=int, default=-1,
                      help="progress inference: walk-backs per episode; -1 = the checkpoint's max_steps")
     run.add_argument("--agent-threads", type=int, default=0, help="torch threads of the agent; 0 = torch's default")
+    run.add_argument("--agent-cache-mb", type=float, default=0.0,
+                     help="the agent's projection cache in MB; 0 (default) = as in-process inference, so the "
+                          "figures equal `agent eval` bit for bit")
     run.add_argument("--instr-ids", nargs="+", default=None, metavar="ID", help="episodes to run, in this order")
     run.add_argument("--max-episodes", type=int, default=0, help="run at most this many episodes; 0 = all")
     run.add_argument("--max-steps", type=int, default=0,

@@ -528,12 +528,13 @@ def combine_losses(terms: Sequence[LossTerms], loss_lambda: float) -> Tensor:
 
 
 class _CacheEntry:
-    __slots__ = ("projected", "table", "visits")
+    __slots__ = ("projected", "table", "visits", "nbytes")
 
     def __init__(self, projected: Tensor) -> None:
         self.projected = projected  # (1, n, P) g(v) of the viewpoint's n actions
         self.table: CandidateTable | None = None
         self.visits = 0
+        self.nbytes = projected.nelement() * projected.element_size()
 
 
 class ProjectionCache:
@@ -549,16 +550,22 @@ class ProjectionCache:
     viewpoint is seen again: a key gets its table on its ``table_after``-th lookup (1 =
     at once). Until every key of a batch has one, the batch gets plain g(v) tensors.
     The cache empties itself when the model's weights or statistics change, and keeps
-    at most ``max_entries`` viewpoints, dropping the least recently used (at the paper
-    preset an entry with its table is ~30 KB per action).
+    at most ``max_entries`` viewpoints and, if given, ``max_bytes`` of tensors, dropping
+    the least recently used (at the paper preset an entry with its table is ~30 KB per
+    action; a long-running node bounds its memory with ``max_bytes``).
     """
 
-    def __init__(self, model: SelfMonitoringAgent, table_after: int = 2, max_entries: int = 4096) -> None:
+    def __init__(self, model: SelfMonitoringAgent, table_after: int = 2, max_entries: int = 4096,
+                 max_bytes: int | None = None) -> None:
         if table_after < 1 or max_entries < 1:
             raise ValueError(f"table_after and max_entries must be >= 1, got {table_after} and {max_entries}")
+        if max_bytes is not None and max_bytes < 1:
+            raise ValueError(f"max_bytes must be >= 1 or None, got {max_bytes}")
         self.model = model
         self.table_after = table_after
         self.max_entries = max_entries
+        self.max_bytes = max_bytes
+        self.nbytes = 0  # tensors held, g(v) and tables
         self._entries: OrderedDict[Hashable, _CacheEntry] = OrderedDict()
         self._signature: tuple | None = None
         self.hits = 0  # lookups of a viewpoint whose g(v) was cached
@@ -570,6 +577,15 @@ class ProjectionCache:
 
     def clear(self) -> None:
         self._entries.clear()
+        self.nbytes = 0
+
+    def _evict(self, keep: int) -> None:
+        """Drop the least recently used entries past the limits, never the ``keep`` most recent."""
+        while len(self._entries) > keep and (
+            len(self._entries) > self.max_entries or (self.max_bytes is not None and self.nbytes > self.max_bytes)
+        ):
+            _, entry = self._entries.popitem(last=False)
+            self.nbytes -= entry.nbytes
 
     def lookup(self, keys: Sequence[Hashable], candidates: Tensor, mask: Tensor) -> Tensor | CandidateTable:
         """g(v) (B, K+1, P) or tables for a batch: ``keys`` (B,), ``candidates`` (B, K+1, F), ``mask``."""
@@ -579,7 +595,7 @@ class ProjectionCache:
             raise ValueError(f"got {len(keys)} keys for candidates {tuple(candidates.shape)} and mask {tuple(mask.shape)}")
         signature = self.model.weights_signature()
         if signature != self._signature:
-            self._entries.clear()
+            self.clear()
             self._signature = signature
         first_row: dict[Hashable, int] = {}
         for b, key in enumerate(keys):
@@ -594,12 +610,13 @@ class ProjectionCache:
                 projected = self.model.project(candidates[index], mask[index])
                 for row, ((key, _), n) in enumerate(zip(missing, mask[index].sum(dim=1).tolist())):
                     self._entries[key] = _CacheEntry(projected[row : row + 1, :n])
+                    self.nbytes += self._entries[key].nbytes
             entries = [self._entries[key] for key in keys]
             for key in dict.fromkeys(keys):
                 self._entries[key].visits += 1
                 self._entries.move_to_end(key)
-            while len(self._entries) > self.max_entries:
-                self._entries.popitem(last=False)
+            used = len(dict.fromkeys(keys))
+            self._evict(keep=used)
             if any(entry.visits < self.table_after for entry in entries):
                 return _stack_rows([entry.projected for entry in entries], candidates.shape[1])
             pending = list({id(e): e for e in entries if e.table is None}.values())
@@ -609,7 +626,11 @@ class ProjectionCache:
                 for row, entry in enumerate(pending):
                     n = entry.projected.shape[1]
                     entry.table = CandidateTable(*(t[row : row + 1, :n] for t in tables))
+                    table_bytes = sum(t.nelement() * t.element_size() for t in entry.table)
+                    entry.nbytes += table_bytes
+                    self.nbytes += table_bytes
                 self.tables_built += len(pending)
+                self._evict(keep=used)
         if len(entries) == 1 and entries[0].projected.shape[1] == candidates.shape[1]:
             return entries[0].table
         return CandidateTable(*(_stack_rows([e.table[field] for e in entries], candidates.shape[1])

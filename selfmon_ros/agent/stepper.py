@@ -174,11 +174,12 @@ class EpisodeStepper:
     """Decodes one instruction at a time, one observation per :meth:`step`.
 
     The projection cache lives as long as the stepper, across episodes, like
-    ``run_inference``'s across the episodes of a run.
+    ``run_inference``'s across the episodes of a run; ``cache_bytes`` bounds it for a
+    long-running node.
     """
 
     def __init__(self, model: SelfMonitoringAgent, vocab: Vocabulary, cfg: AgentConfig, mode: str,
-                 max_backtracks: int | None = None, cache_poses: int = 4096) -> None:
+                 max_backtracks: int | None = None, cache_poses: int = 4096, cache_bytes: int | None = None) -> None:
         if mode not in STEPPER_MODES:
             raise ValueError(f"unknown stepping mode {mode!r}; choose one of {STEPPER_MODES}")
         if mode == PROGRESS and not model.has_progress_monitor:
@@ -191,7 +192,7 @@ class EpisodeStepper:
         self.cfg = cfg
         self.mode = mode
         self.device = next(model.parameters()).device
-        self.cache = ProjectionCache(model, max_entries=cache_poses)
+        self.cache = ProjectionCache(model, max_entries=cache_poses, max_bytes=cache_bytes)
         self._episode: _Episode | None = None
 
     @property
