@@ -47,3 +47,19 @@ def repo_root() -> Path:
 def ros_env() -> dict[str, str]:
     """Environment for a ROS 2 child process: this process's, with this run's loopback settings."""
     return loopback_env(domain_id=int(LOOPBACK_SETTINGS["ROS_DOMAIN_ID"]))
+
+
+@pytest.fixture
+def node_env(ros_env: dict[str, str], tmp_path: Path) -> dict[str, str]:
+    """``ros_env`` with a graph cache of the test's own, for node processes."""
+    return dict(ros_env, SELFMON_CACHE_DIR=str(tmp_path / "graph_cache"))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory):
+    """The tiny dataset and untrained checkpoint of ``agent_processes``, one per test module."""
+    from agent_processes import make_tiny_agent
+
+    agent = make_tiny_agent(tmp_path_factory.mktemp("tiny_agent"))
+    yield agent
+    agent.store.close()

@@ -8,10 +8,12 @@ with the :mod:`graph_sim.formats` writers, the layout the CLI reads.
 
 from __future__ import annotations
 
+import base64
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from graph_sim import formats
 from graph_sim.formats import Episode, InstructionEpisode, ViewpointRecord
@@ -173,3 +175,24 @@ def write_dataset(
         ]
         formats.write_features_tsv(root / "features.tsv", items)
     return root
+
+
+@pytest.fixture
+def isolated_dirs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Graph cache and default dataset inside tmp_path (the default dataset does not exist)."""
+    monkeypatch.setenv("SELFMON_CACHE_DIR", str(tmp_path / "graph-cache"))
+    monkeypatch.setenv("SELFMON_DATA_DIR", str(tmp_path / "no-default-dataset"))
+
+
+@pytest.fixture
+def decodes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The lengths of the base64 fields formats decodes, in order, while the test runs."""
+    seen: list[int] = []
+    real_decode = base64.b64decode
+
+    def counting_decode(data: bytes, validate: bool = False) -> bytes:
+        seen.append(len(data))
+        return real_decode(data, validate=validate)
+
+    monkeypatch.setattr(formats.base64, "b64decode", counting_decode)
+    return seen

@@ -33,7 +33,6 @@ from agent_processes import (
     TinyAgent,
     agent_command,
     assert_clean_exit,
-    make_tiny_agent,
     node_process,
     sim_command,
 )
@@ -56,16 +55,6 @@ LONG_STEP_TIMEOUT_S = 30.0
 QUIET_PERIOD_S = 0.3  # no further answer may arrive meanwhile
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TinyAgent]:
-    agent = make_tiny_agent(tmp_path_factory.mktemp("agent_node"))
-    yield agent
-    agent.store.close()
-
-
-@pytest.fixture
-def node_env(ros_env: dict[str, str], tmp_path: Path) -> dict[str, str]:
-    return dict(ros_env, SELFMON_CACHE_DIR=str(tmp_path / "graph_cache"))
 
 
 # ----------------------------------------------------------------------------- the fake sim

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from fixtures import CORRIDOR, DEADEND, STAR, FEATURE_DIM, episode, make_world, write_dataset
+from fixtures import isolated_dirs  # noqa: F401  (a fixture)
 from graph_sim import formats
 from graph_sim.cli import build_parser, main
 from graph_sim.dataset import (
@@ -36,11 +37,7 @@ VAL_INSTRUCTIONS = 6
 TRAIN_EPISODES = [episode(10, CORRIDOR, ("a2", "a3"), heading=0.0)]
 
 
-@pytest.fixture(autouse=True)
-def isolated_dirs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Graph cache and default dataset inside tmp_path (the default dataset does not exist)."""
-    monkeypatch.setenv("SELFMON_CACHE_DIR", str(tmp_path / "graph-cache"))
-    monkeypatch.setenv("SELFMON_DATA_DIR", str(tmp_path / "no-default-dataset"))
+pytestmark = pytest.mark.usefixtures("isolated_dirs")
 
 
 @pytest.fixture

@@ -19,6 +19,7 @@ import pytest
 import torch
 
 from fixtures import CORRIDOR, DEADEND, FEATURE_DIM, LAYOUTS, episode, make_world, write_dataset
+from fixtures import decodes, isolated_dirs  # noqa: F401  (fixtures)
 from graph_sim import formats
 from graph_sim.cli import main as graph_sim_main
 from graph_sim.dataset import check_reference_paths, path_problems
@@ -53,11 +54,7 @@ def assert_names(error: FormatError, file: Path, record: str, field: str) -> Non
     assert error.field == field and f"field '{field}'" in message
 
 
-@pytest.fixture(autouse=True)
-def isolated_dirs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Graph cache and default dataset inside tmp_path (the default dataset does not exist)."""
-    monkeypatch.setenv("SELFMON_CACHE_DIR", str(tmp_path / "graph-cache"))
-    monkeypatch.setenv("SELFMON_DATA_DIR", str(tmp_path / "no-default-dataset"))
+pytestmark = pytest.mark.usefixtures("isolated_dirs")
 
 
 @pytest.fixture
@@ -127,16 +124,7 @@ def test_stats_and_check_reference_paths_judge_paths_alike(tmp_path: Path) -> No
 # ---------------------------------------------------------------------------- features lines
 
 
-def test_check_lines_decodes_every_line_and_leaves_the_cache_alone(dataset: Path,
-                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
-    decodes: list[int] = []
-    real_decode = base64.b64decode
-
-    def counting_decode(data: bytes, validate: bool = False) -> bytes:
-        decodes.append(len(data))
-        return real_decode(data, validate=validate)
-
-    monkeypatch.setattr(formats.base64, "b64decode", counting_decode)
+def test_check_lines_decodes_every_line_and_leaves_the_cache_alone(dataset: Path, decodes: list[int]) -> None:
     with FeatureStore(dataset / "features.tsv", cache_size=4) as store:
         assert store.check_lines() == FEATURE_LINES == len(decodes)
         keys = [(CORRIDOR, "a1"), (DEADEND, "b0"), (CORRIDOR, "a1")]

@@ -18,13 +18,12 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import torch
 
-from agent_processes import EXIT_TIMEOUT_S, SEED, TinyAgent, make_tiny_agent, node_process
+from agent_processes import EXIT_TIMEOUT_S, SEED, TinyAgent, node_process
 from graph_sim import dataset
 from graph_sim.features import GEOMETRY_DIM
 from graph_sim.metrics import aggregate, episode_metrics
@@ -43,16 +42,6 @@ CHILD_EXIT_S = 2.0  # how soon the nodes follow a killed evaluator
 POLL_PERIOD_S = 0.01
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TinyAgent]:
-    agent = make_tiny_agent(tmp_path_factory.mktemp("evaluate"))
-    yield agent
-    agent.store.close()
-
-
-@pytest.fixture
-def run_env(ros_env: dict[str, str], tmp_path: Path) -> dict[str, str]:
-    return dict(ros_env, SELFMON_CACHE_DIR=str(tmp_path / "graph_cache"))
 
 
 def evaluate_command(tiny: TinyAgent, mode: str, bag: Path, *extra: str) -> list[str]:
@@ -76,12 +65,12 @@ def evaluations(result: InferenceResult) -> int:
 
 @pytest.mark.parametrize("mode", [GREEDY, PROGRESS])
 def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
-    tiny: TinyAgent, run_env, tmp_path: Path, mode: str, capsys: pytest.CaptureFixture[str]
+    tiny: TinyAgent, node_env, tmp_path: Path, mode: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     bag = tmp_path / "bag"
     live_json = tmp_path / "live.json"
     with node_process("evaluate", evaluate_command(tiny, mode, bag, "--metrics-json", str(live_json)),
-                      run_env, tmp_path) as run:
+                      node_env, tmp_path) as run:
         code = run.process.wait(timeout=RUN_TIMEOUT_S)
     log = run.log()
     assert code == 0, log
@@ -128,10 +117,10 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
 
 
 def test_kill_9_of_the_evaluator_takes_its_nodes_down_and_leaves_a_bag_that_scores_and_repairs(
-    tiny: TinyAgent, run_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tiny: TinyAgent, node_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     bag = tmp_path / "bag"
-    with node_process("evaluate", evaluate_command(tiny, PROGRESS, bag), run_env, tmp_path, new_session=True) as run:
+    with node_process("evaluate", evaluate_command(tiny, PROGRESS, bag), node_env, tmp_path, new_session=True) as run:
         first_size = _wait_for_first_flush(bag, run.process)
         children = [_child_running(run.process.pid, module)
                     for module in ("selfmon_ros.agent_node", "selfmon_ros.sim_node")]
@@ -201,9 +190,9 @@ def _wait_for_first_flush(bag: Path, process) -> int:
     raise AssertionError(f"nothing flushed into {bag} within {RUN_TIMEOUT_S} s")
 
 
-def test_ctrl_c_mid_run_stops_the_nodes_and_closes_the_bag(tiny: TinyAgent, run_env, tmp_path: Path) -> None:
+def test_ctrl_c_mid_run_stops_the_nodes_and_closes_the_bag(tiny: TinyAgent, node_env, tmp_path: Path) -> None:
     bag = tmp_path / "bag"
-    with node_process("evaluate", evaluate_command(tiny, PROGRESS, bag, "--step-timeout", "60"), run_env,
+    with node_process("evaluate", evaluate_command(tiny, PROGRESS, bag, "--step-timeout", "60"), node_env,
                       tmp_path) as run:
         _wait_for_first_flush(bag, run.process)
         agent = _child_running(run.process.pid, "selfmon_ros.agent_node")
@@ -256,7 +245,7 @@ def _read(path: Path) -> str:
 
 
 def test_a_geometry_checkpoint_is_evaluated_on_geometry_features_by_default(
-    tiny: TinyAgent, run_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tiny: TinyAgent, node_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     cfg = tiny.cfg.replace(feature_dim=GEOMETRY_DIM + ORIENTATION_DIM, view_features="geometry")
     torch.manual_seed(SEED)
@@ -265,7 +254,7 @@ def test_a_geometry_checkpoint_is_evaluated_on_geometry_features_by_default(
     episodes = tiny.episodes[:3]
     command = evaluate_command(tiny, GREEDY, tmp_path / "bag", "--max-episodes", str(len(episodes)))
     command[command.index("--checkpoint") + 1] = str(checkpoint)
-    with node_process("evaluate", command, run_env, tmp_path) as run:
+    with node_process("evaluate", command, node_env, tmp_path) as run:
         code = run.process.wait(timeout=RUN_TIMEOUT_S)
     log = run.log()
     assert code == 0, log

@@ -12,6 +12,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from fixtures import decodes  # noqa: F401  (a fixture)
+
 from graph_sim import formats
 from graph_sim.formats import (
     Episode,
@@ -490,15 +492,7 @@ def test_feature_tsv_reads_crlf_lines_and_custom_camera(tmp_path: Path) -> None:
         np.testing.assert_array_equal(store.get("s", "b"), panorama(2))
 
 
-def test_feature_store_decodes_only_on_get_and_caches(feature_file: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    decodes: list[int] = []
-    real_decode = base64.b64decode
-
-    def counting_decode(data: bytes, validate: bool = False) -> bytes:
-        decodes.append(len(data))
-        return real_decode(data, validate=validate)
-
-    monkeypatch.setattr(formats.base64, "b64decode", counting_decode)
+def test_feature_store_decodes_only_on_get_and_caches(feature_file: Path, decodes: list[int]) -> None:
     store = FeatureStore(feature_file, cache_size=2)
     assert decodes == []  # the index is built without decoding anything
     store.get("scanA", "vp0")

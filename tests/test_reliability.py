@@ -32,7 +32,6 @@ from agent_processes import (
     START_TIMEOUT_S,
     TinyAgent,
     agent_command,
-    make_tiny_agent,
     node_process,
     sim_command,
 )
@@ -50,16 +49,6 @@ ENDED_BY_THE_AGENT = (messages.STATUS_STOPPED, messages.STATUS_MAX_STEPS)
 STALL_START_DELAY_S = 6.0
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TinyAgent]:
-    agent = make_tiny_agent(tmp_path_factory.mktemp("reliability"))
-    yield agent
-    agent.store.close()
-
-
-@pytest.fixture
-def node_env(ros_env: dict[str, str], tmp_path: Path) -> dict[str, str]:
-    return dict(ros_env, SELFMON_CACHE_DIR=str(tmp_path / "graph_cache"))
 
 
 @dataclass
