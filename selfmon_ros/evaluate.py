@@ -84,6 +84,7 @@ START_TIMEOUT_S = 60.0  # process start + discovery on a loaded machine
 DOMAIN_PROBE_S = 1.5  # how long a domain is listened to for other nodes (participants announce every 0.5 s)
 DOMAIN_PROBE_CANDIDATES = 12  # domains tried before giving up on finding a free one
 MAX_RESPAWNS = 5  # restarts of each child per run
+DEADLINE_GRACE_S = 10.0  # beyond the run's steps: delivery, the last episode's result
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 SPIN_PERIOD_S = 0.05
 EXIT_TIMEOUT_S = 15.0
@@ -550,9 +551,10 @@ def run_live(args: argparse.Namespace) -> int:
         CUSTOM_PREFIX + "episodes": str(len(expected)),
         CUSTOM_PREFIX + "domain_id": str(domain_id),
     }
-    deadline_s = START_TIMEOUT_S + len(expected) * (limits.max_steps + 1) * args.step_timeout
+    # Every step ends within step_timeout, so the sim's own timeouts end every episode before this.
+    deadline_s = DEADLINE_GRACE_S + len(expected) * (limits.max_steps + 1) * args.step_timeout
     print(f"{PROG}: {len(expected)} episodes, mode {args.mode}, sim max_steps {limits.max_steps}, {paths.feature_source} "
-          f"features, deadline {deadline_s:.0f} s; recording to {bag_path} "
+          f"features, deadline {deadline_s:.0f} s after start-up; recording to {bag_path} "
           f"(logs in {log_dir}, ROS_DOMAIN_ID {domain_id})", file=sys.stderr)
     writer = BagWriter(bag_path, custom_data=custom).open()
     recording.writer = writer
@@ -563,7 +565,7 @@ def run_live(args: argparse.Namespace) -> int:
     config_failure = False
     try:
         supervisor.start()
-        supervisor.run_until_done(time.monotonic() + deadline_s)
+        supervisor.run_until_done(time.monotonic() + deadline_s, deadline_s)
     except KeyboardInterrupt:
         interrupted = True
     except _ChildConfigError as error:
@@ -691,7 +693,7 @@ class _Supervisor:
                    f"{child.log_tail()}")
         raise (_ChildConfigError if code == EXIT_CONFIG_ERROR else EvaluationError)(message)
 
-    def run_until_done(self, deadline: float) -> None:
+    def run_until_done(self, deadline: float, deadline_s: float) -> None:
         while len(self.seen) < len(self.expected):
             self.stop.check()
             self.recording.spin()
@@ -700,8 +702,10 @@ class _Supervisor:
                                       f"{messages.quote(self.recording.clashes[0], 400)}")
             if time.monotonic() > deadline:
                 missing = [i for i in self.expected if i not in self.seen]
-                raise EvaluationError(f"the run's deadline passed with {len(missing)} of {len(self.expected)} "
-                                      f"episodes without a result: {missing[:10]}{' ...' if len(missing) > 10 else ''}")
+                raise EvaluationError(f"the run's deadline ({deadline_s:.0f} s = episodes x (max_steps + 1) x "
+                                      f"step_timeout + {DEADLINE_GRACE_S:g} s, plus restarts) passed with "
+                                      f"{len(missing)} of {len(self.expected)} episodes without a result: "
+                                      f"{missing[:10]}{' ...' if len(missing) > 10 else ''}")
             for name, child in list(self.children.items()):
                 if child.alive():
                     continue

@@ -10,6 +10,7 @@ standard messages and command lines, so it runs unchanged against any version of
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -342,6 +343,32 @@ def test_a_second_sim_on_the_domain_is_named_and_a_run_on_a_busy_domain_fails_at
     assert f"ROS_DOMAIN_ID {domain}" in run.log() and "/sim" in run.log(), run.log()
 
 
+def test_a_run_that_stops_moving_ends_at_its_deadline_naming_what_is_missing(tiny: TinyAgent, node_env,
+                                                                             tmp_path: Path) -> None:
+    ids = [e.instr_id for e in tiny.episodes[:2]]
+    command = [sys.executable, "-m", "selfmon_ros.evaluate", "--dataset", str(tiny.root), "--split", "val_unseen",
+               "--checkpoint", str(tiny.checkpoint), "--mode", GREEDY, "--instr-ids", *ids, "--max-steps", "2",
+               "--step-timeout", "1", "--bag", str(tmp_path / "bag"), "--quiet"]
+    logs = tmp_path / "bag_logs"
+    with node_process("evaluate", command, node_env, tmp_path, new_session=True) as run:
+        agent = _wait_child(run, "selfmon_ros.agent_node")
+        _wait_text(logs / "agent.log", "/chosen_viewpoint advertised", run)
+        os.kill(agent, signal.SIGSTOP)  # the first step waits on the agent...
+        _wait_text(logs / "sim.log", "started", run)
+        sim = _wait_child(run, "selfmon_ros.sim_node")
+        os.kill(sim, signal.SIGSTOP)  # ...and the sim never times it out: only the deadline ends the run
+        os.kill(agent, signal.SIGCONT)
+        try:
+            code = run.process.wait(timeout=60.0)
+        finally:
+            with contextlib.suppress(ProcessLookupError):  # the evaluator stopped it (SIGKILL after SIGINT)
+                os.kill(sim, signal.SIGCONT)
+    log = run.log()
+    assert code == 1, log
+    assert "deadline (16 s = episodes x (max_steps + 1) x step_timeout + 10 s" in log, log
+    assert "2 of 2 episodes without a result" in log and all(i in log for i in ids), log
+
+
 # ------------------------------------------------------------------ chaos
 
 
@@ -402,6 +429,8 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
             code = run.process.wait(timeout=RUN_TIMEOUT_S)
     log = run.log()
     assert code in (0, 1), log  # 1: episodes of a killed agent time out, and say so
+    if code == 1:
+        assert re.search(r"error: \d+ of 60 episodes ended timeout \(\d+\)", log), log
     assert "Traceback" not in log
     from selfmon_ros.bag import read_bag
 
@@ -414,6 +443,21 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
     assert sum(kills.values()) >= 3 and typed >= 3, (kills, typed)
     leftovers = [pid for pid in _all_pids() if _runs_node(pid, str(checkpoint)) or _runs_node(pid, str(root))]
     assert not leftovers, f"orphan processes: {leftovers}"
+
+
+def _wait_child(run, module: str) -> int:
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while (pid := _child(run.process.pid, module)) is None:
+        assert run.process.poll() is None and time.monotonic() < deadline, run.log()
+        time.sleep(0.01)
+    return pid
+
+
+def _wait_text(path: Path, text: str, run) -> None:
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while not (path.is_file() and text in path.read_text(errors="replace")):
+        assert run.process.poll() is None and time.monotonic() < deadline, run.log()
+        time.sleep(0.01)
 
 
 def _child(parent: int, module: str) -> int | None:
