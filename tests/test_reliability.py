@@ -343,6 +343,7 @@ def test_a_second_sim_on_the_domain_is_named_and_a_run_on_a_busy_domain_fails_at
     assert f"ROS_DOMAIN_ID {domain}" in run.log() and "/sim" in run.log(), run.log()
 
 
+@pytest.mark.slow
 def test_a_run_that_stops_moving_ends_at_its_deadline_naming_what_is_missing(tiny: TinyAgent, node_env,
                                                                              tmp_path: Path) -> None:
     ids = [e.instr_id for e in tiny.episodes[:2]]
@@ -353,8 +354,9 @@ def test_a_run_that_stops_moving_ends_at_its_deadline_naming_what_is_missing(tin
     with node_process("evaluate", command, node_env, tmp_path, new_session=True) as run:
         agent = _wait_child(run, "selfmon_ros.agent_node")
         _wait_text(logs / "agent.log", "/chosen_viewpoint advertised", run)
-        os.kill(agent, signal.SIGSTOP)  # the first step waits on the agent...
-        _wait_text(logs / "sim.log", "started", run)
+        os.kill(agent, signal.SIGSTOP)  # the first step waits on the agent (or the sim waits for one)...
+        _wait_text(logs / "sim.log", ("started", "waiting agent"), run)
+        time.sleep(0.5)  # the recorder hears the sim's publishers: start-up is over
         sim = _wait_child(run, "selfmon_ros.sim_node")
         os.kill(sim, signal.SIGSTOP)  # ...and the sim never times it out: only the deadline ends the run
         os.kill(agent, signal.SIGCONT)
@@ -453,9 +455,11 @@ def _wait_child(run, module: str) -> int:
     return pid
 
 
-def _wait_text(path: Path, text: str, run) -> None:
+def _wait_text(path: Path, texts: str | tuple[str, ...], run) -> None:
+    """Until ``path`` holds one of ``texts``."""
+    texts = (texts,) if isinstance(texts, str) else texts
     deadline = time.monotonic() + START_TIMEOUT_S
-    while not (path.is_file() and text in path.read_text(errors="replace")):
+    while not (path.is_file() and any(text in path.read_text(errors="replace") for text in texts)):
         assert run.process.poll() is None and time.monotonic() < deadline, run.log()
         time.sleep(0.01)
 
