@@ -47,8 +47,7 @@ setup(
     maintainer_email="maintainer@selfmon-ros.org",
     python_requires=">=3.11",
     packages=find_packages(
-        include=[PACKAGE_NAME, f"{PACKAGE_NAME}.*", "graph_sim", "graph_sim.*"],
-        exclude=["tests", "tests.*"],
+        include=[PACKAGE_NAME, f"{PACKAGE_NAME}.*", "graph_sim", "graph_sim.*"], exclude=["tests", "tests.*"]
     ),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE_NAME}"]),

@@ -82,8 +82,9 @@ class NaiveAgent:
         for b, n in enumerate(lengths):
             mask[b, :n] = True
         embedded = m.encoder_dropout(m.embedding(tokens))
-        packed = torch.nn.utils.rnn.pack_padded_sequence(embedded, torch.tensor(lengths), batch_first=True,
-                                                         enforce_sorted=False)
+        packed = torch.nn.utils.rnn.pack_padded_sequence(
+            embedded, torch.tensor(lengths), batch_first=True, enforce_sorted=False
+        )
         out, (h_n, c_n) = m.encoder(packed)
         context, _ = torch.nn.utils.rnn.pad_packed_sequence(out, batch_first=True, total_length=tokens.shape[1])
         return context, mask, torch.tanh(m.init_state(h_n[-1])), c_n[-1]
@@ -189,8 +190,13 @@ def model_decode(model: SelfMonitoringAgent, w: Workload, encoded, source: Calla
     return outputs
 
 
-def model_episode(model: SelfMonitoringAgent, w: Workload, cache: ProjectionCache | None = None,
-                  keys: list | None = None, fold: bool = True) -> list:
+def model_episode(
+    model: SelfMonitoringAgent,
+    w: Workload,
+    cache: ProjectionCache | None = None,
+    keys: list | None = None,
+    fold: bool = True,
+) -> list:
     """Encode + decode: with ``cache`` (eval) the inference path -- per-viewpoint g(v) and
     tables (+ folded instructions when ``fold``); without, g(v) at every step (training)."""
     encoded = model.encode(w.tokens, w.lengths)
@@ -245,7 +251,8 @@ def check_agreement(model: SelfMonitoringAgent, train_w: Workload, infer_w: Work
     with torch.no_grad():
         cache = ProjectionCache(model)
         keys = [[("walk", t, b) for b in range(len(infer_w.lengths))] for t in range(len(infer_w.features))]
-        for ours, theirs in zip(model_episode(model, infer_w, cache, keys), naive_episode(naive, infer_w)):
+        ours_and_theirs = zip(model_episode(model, infer_w, cache, keys), naive_episode(naive, infer_w), strict=False)
+        for ours, theirs in ours_and_theirs:
             real = torch.isfinite(theirs[0])
             assert torch.equal(real, torch.isfinite(ours.logits)), "masks differ"
             assert torch.allclose(ours.logits[real], theirs[0][real], rtol=1e-4, atol=1e-3), "eval logits differ"
@@ -263,8 +270,10 @@ def check_agreement(model: SelfMonitoringAgent, train_w: Workload, infer_w: Work
         model.zero_grad(set_to_none=True)
         loss = episode_loss(run(), train_w, model.cfg)
         loss.backward()
-        grads.append((loss.item(), model.project_features[1].weight.grad.clone(), model.decoder_cell.weight_hh.grad.clone()))
-    for d, p in zip(dropouts, saved):
+        grads.append(
+            (loss.item(), model.project_features[1].weight.grad.clone(), model.decoder_cell.weight_hh.grad.clone())
+        )
+    for d, p in zip(dropouts, saved, strict=False):
         d.p = p
     model.load_state_dict(state)
     (loss_a, fc_a, hh_a), (loss_b, fc_b, hh_b) = grads
@@ -327,11 +336,15 @@ def main() -> int:
     agreement = check_agreement(model, train_w, infer_w)
 
     real = train_counts.sum() / train_counts.size
-    print(f"paper preset ({sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters), torch "
-          f"{torch.__version__}, {os.cpu_count()} CPUs; {agreement}")
-    print(f"training batch: {args.batch} x {args.steps} steps, actions per row mean {real:.2f}, padded width per "
-          f"step mean {train_counts.max(1).mean():.1f}; inference walk actions per step {walk_counts[:, 0].tolist()}; "
-          f"best of {args.repeats} (median)")
+    print(
+        f"paper preset ({sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters), torch "
+        f"{torch.__version__}, {os.cpu_count()} CPUs; {agreement}"
+    )
+    print(
+        f"training batch: {args.batch} x {args.steps} steps, actions per row mean {real:.2f}, padded width per "
+        f"step mean {train_counts.max(1).mean():.1f}; inference walk actions per step {walk_counts[:, 0].tolist()}; "
+        f"best of {args.repeats} (median)"
+    )
     print()
     print("| threads | measurement | model | naive reference | naive / model |")
     print("|---:|---|---:|---:|---:|")
@@ -349,7 +362,7 @@ def main() -> int:
                 model_episode(model, infer_w, warm, keys)
             assert warm.tables_built == steps
             masks = [torch.ones(1, int(n), dtype=torch.bool) for n in walk_counts[:, 0]]
-            projected = [model.project(f, m) for f, m in zip(infer_w.features, masks)]
+            projected = [model.project(f, m) for f, m in zip(infer_w.features, masks, strict=False)]
             fns = {
                 "step_cached": lambda: model_decode(model, infer_w, folded, lambda t, f, m: warm.lookup(keys[t], f, m)),
                 "step_plain": lambda: model_decode(model, infer_w, encoded, lambda t, f, m: projected[t]),
@@ -384,18 +397,41 @@ def main() -> int:
             return f"{min(slow) / min(fast):.2f}x ({statistics.median(slow) / statistics.median(fast):.2f}x)"
 
         rows = [
-            ("inference ms/step, batch 1, cached tables + folded instruction", inference["step_cached"], inference["naive_step"], steps),
-            ("inference ms/step, batch 1, g(v) cached, unfolded step", inference["step_plain"], inference["naive_step"], steps),
-            (f"inference ms/episode, batch 1, encode + {steps} steps, all viewpoints new (cold cache)",
-             inference["episode_cold"], inference["naive_episode"], 1),
-            (f"training ms/episode, batch {args.batch}, {steps} steps, fwd+bwd", training["model"], training["naive"], 1),
+            (
+                "inference ms/step, batch 1, cached tables + folded instruction",
+                inference["step_cached"],
+                inference["naive_step"],
+                steps,
+            ),
+            (
+                "inference ms/step, batch 1, g(v) cached, unfolded step",
+                inference["step_plain"],
+                inference["naive_step"],
+                steps,
+            ),
+            (
+                f"inference ms/episode, batch 1, encode + {steps} steps, all viewpoints new (cold cache)",
+                inference["episode_cold"],
+                inference["naive_episode"],
+                1,
+            ),
+            (
+                f"training ms/episode, batch {args.batch}, {steps} steps, fwd+bwd",
+                training["model"],
+                training["naive"],
+                1,
+            ),
         ]
         for label, ours, theirs, per in rows:
             print(f"| {threads} | {label} | {cell(ours, per)} | {cell(theirs, per)} | {ratio(theirs, ours)} |")
-        print(f"| {threads} | once per viewpoint ({walk_counts[0, 0]} actions): g(v) / its table, ms | "
-              f"{cell(fill_g)} / {cell(fill_table)} | - | - |")
-        print(f"| {threads} | once per instruction ({int(infer_w.lengths[0])} words): fold_instructions, ms | "
-              f"{cell(fold_text)} | - | - |")
+        print(
+            f"| {threads} | once per viewpoint ({walk_counts[0, 0]} actions): g(v) / its table, ms | "
+            f"{cell(fill_g)} / {cell(fill_table)} | - | - |"
+        )
+        print(
+            f"| {threads} | once per instruction ({int(infer_w.lengths[0])} words): fold_instructions, ms | "
+            f"{cell(fold_text)} | - | - |"
+        )
     return 0
 
 

@@ -57,7 +57,11 @@ def main() -> int:
 
     tmp = None
     by_files = args.connectivity is not None or args.episodes
-    if not by_files and args.dataset is None and not split_file(default_dataset_dir(), (args.split or ["train"])[0]).is_file():
+    if (
+        not by_files
+        and args.dataset is None
+        and not split_file(default_dataset_dir(), (args.split or ["train"])[0]).is_file()
+    ):
         cfg = SyntheticConfig(scale=args.scale)
         tmp = tempfile.TemporaryDirectory()
         generate(Path(tmp.name), cfg, progress=False)
@@ -74,7 +78,7 @@ def main() -> int:
     feature_seconds = time.perf_counter() - start
     rng = np.random.default_rng(0)
     order = rng.permutation(len(items))
-    batches = [[items[i] for i in order[k * args.batch:(k + 1) * args.batch]] for k in range(args.batches)]
+    batches = [[items[i] for i in order[k * args.batch : (k + 1) * args.batch]] for k in range(args.batches)]
     batches = [b for b in batches if b]
 
     rows = []
@@ -90,8 +94,10 @@ def main() -> int:
                 elapsed = time.perf_counter() - start
                 episodes = sum(len(b) for b in batches)
                 rows.append((label, policy, episodes / elapsed, steps / elapsed, 1e3 * elapsed / steps * args.batch))
-    print(f"episodes {', '.join(map(str, paths.episodes))}  batch {args.batch}  batches {len(batches)}  "
-          f"features {store.path} (D = {store.dim})")
+    print(
+        f"episodes {', '.join(map(str, paths.episodes))}  batch {args.batch}  batches {len(batches)}  "
+        f"features {store.path} (D = {store.dim})"
+    )
     print(f"set-up: graphs + shortest paths {graph_seconds:.2f} s, features opened/computed {feature_seconds:.2f} s")
     print("| features | policy | episodes/s | env steps/s | ms per batch step |")
     print("|---|---|---:|---:|---:|")

@@ -54,8 +54,8 @@ import torch  # noqa: E402
 
 from graph_sim.features import FEATURE_SOURCES  # noqa: E402
 from selfmon_ros import messages  # noqa: E402
-from selfmon_ros.agent.inference import run_inference  # noqa: E402
 from selfmon_ros.agent.checkpoint import load_agent  # noqa: E402
+from selfmon_ros.agent.inference import run_inference  # noqa: E402
 from selfmon_ros.agent.stepper import ActionSet, EpisodeStepper  # noqa: E402
 from selfmon_ros.agent_node import AgentNodeConfig  # noqa: E402
 from selfmon_ros.bag import BagContents, read_bag  # noqa: E402
@@ -108,8 +108,11 @@ def round_trips(contents: BagContents) -> list[float]:
             halves[message.topic] = message.timestamp
             if len(halves) == 2:
                 waiting = (key, max(halves.values()))
-        elif message.topic == messages.TOPIC_CHOSEN_VIEWPOINT and waiting is not None \
-                and message.decode().key == waiting[0]:
+        elif (
+            message.topic == messages.TOPIC_CHOSEN_VIEWPOINT
+            and waiting is not None
+            and message.decode().key == waiting[0]
+        ):
             trips.append((message.timestamp - waiting[1]) / 1e9)
             waiting = None
     return trips  # a choice that reached the recorder before the later half of its step is not measured
@@ -138,13 +141,18 @@ def replay(contents: BagContents, stepper: EpisodeStepper, chosen: list[str]) ->
             continue
         step = halves.pop(key)
         nav = step["navigable"]
-        observed = ActionSet(tuple(nav.name), np.asarray(nav.position), np.asarray(nav.velocity),
-                             np.asarray(nav.effort), step["features"])
+        observed = ActionSet(
+            tuple(nav.name),
+            np.asarray(nav.position),
+            np.asarray(nav.velocity),
+            np.asarray(nav.effort),
+            step["features"],
+        )
         start = time.perf_counter()
         decision = stepper.step(observed)
         seconds.append(time.perf_counter() - start)
         answers.append(decision.viewpoint or messages.STOP_NAME)
-    same = sum(a == b for a, b in zip(answers, chosen))
+    same = sum(a == b for a, b in zip(answers, chosen, strict=False))
     return seconds, same, max(len(answers), len(chosen)) - same
 
 
@@ -163,9 +171,14 @@ def echo_round_trips(shapes: list[tuple[int, int]], count: int) -> dict[tuple[in
 
     unique = f"bench_echo_{os.getpid()}_{uuid.uuid4().hex[:8]}"
     request, reply = f"/{unique}/request", f"/{unique}/reply"
-    echo = subprocess.Popen([sys.executable, "-c", ECHO_SOURCE, request, reply, str(ECHO_LIFETIME_S)],
-                            env=loopback_env(), stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    echo = subprocess.Popen(
+        [sys.executable, "-c", ECHO_SOURCE, request, reply, str(ECHO_LIFETIME_S)],
+        env=loopback_env(),
+        stdin=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     context = rclpy.Context()
     rclpy.init(context=context)
     try:
@@ -174,27 +187,35 @@ def echo_round_trips(shapes: list[tuple[int, int]], count: int) -> dict[tuple[in
         executor.add_node(node)
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
         received: dict[str, float] = {}
-        node.create_subscription(Float32MultiArray, reply,
-                                 lambda m: received.setdefault(m.layout.dim[0].label, time.perf_counter()), qos)
+        node.create_subscription(
+            Float32MultiArray, reply, lambda m: received.setdefault(m.layout.dim[0].label, time.perf_counter()), qos
+        )
         publisher = node.create_publisher(Float32MultiArray, request, qos)
 
         def wait_until(done, timeout: float, what: str) -> None:
             deadline = time.monotonic() + timeout
             while not done():
                 if echo.poll() is not None:
-                    raise RuntimeError(f"echo process exited ({echo.returncode}) while waiting for {what}: "
-                                       f"{echo.stderr.read()[-2000:]}")
+                    raise RuntimeError(
+                        f"echo process exited ({echo.returncode}) while waiting for {what}: "
+                        f"{echo.stderr.read()[-2000:]}"
+                    )
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"no {what} within {timeout:g} s")
                 executor.spin_once(timeout_sec=0.001)
 
-        wait_until(lambda: publisher.get_subscription_count() > 0 and node.count_publishers(reply) > 0,
-                   ECHO_MATCH_TIMEOUT_S, "echo process discovered")
+        wait_until(
+            lambda: publisher.get_subscription_count() > 0 and node.count_publishers(reply) > 0,
+            ECHO_MATCH_TIMEOUT_S,
+            "echo process discovered",
+        )
         results: dict[tuple[int, int], list[float]] = {}
         for rows, columns in shapes:
             message = Float32MultiArray()
-            message.layout.dim = [MultiArrayDimension(label="", size=rows, stride=rows * columns),
-                                  MultiArrayDimension(label="feature", size=columns, stride=columns)]
+            message.layout.dim = [
+                MultiArrayDimension(label="", size=rows, stride=rows * columns),
+                MultiArrayDimension(label="feature", size=columns, stride=columns),
+            ]
             message.data = array.array("f", np.random.default_rng(0).random(rows * columns, dtype=np.float32).tobytes())
             trips = []
             for index in range(ECHO_WARMUP + count):
@@ -228,8 +249,9 @@ def observation_shape(contents: BagContents) -> tuple[int, int]:
     return rows, columns.pop()
 
 
-def in_process(args: argparse.Namespace, checkpoint: Path, contents: BagContents,
-               ros_paths: dict[str, list[str]]) -> tuple[float, int, int]:
+def in_process(
+    args: argparse.Namespace, checkpoint: Path, contents: BagContents, ros_paths: dict[str, list[str]]
+) -> tuple[float, int, int]:
     """Episodes per second of ``run_inference`` on the run's episodes, and how many walked the same / another path.
 
     The dataset, feature source and features file are the ones the bag records, so both
@@ -247,8 +269,9 @@ def in_process(args: argparse.Namespace, checkpoint: Path, contents: BagContents
     model, loaded = load_agent(checkpoint)
     try:
         started = time.perf_counter()
-        result = run_inference(model, loaded.vocab, world, store.get, selection.selected, args.mode, loaded.config,
-                               batch_size=1)
+        result = run_inference(
+            model, loaded.vocab, world, store.get, selection.selected, args.mode, loaded.config, batch_size=1
+        )
         seconds = time.perf_counter() - started
     finally:
         store.close()
@@ -265,10 +288,16 @@ def summary(values: list[float]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default="", help="agent checkpoint (default: the shipped one)")
-    parser.add_argument("--dataset", type=Path, default=None, help="dataset directory (default: the synthetic benchmark)")
+    parser.add_argument(
+        "--dataset", type=Path, default=None, help="dataset directory (default: the synthetic benchmark)"
+    )
     parser.add_argument("--split", default="val_unseen")
-    parser.add_argument("--feature-source", choices=FEATURE_SOURCES, default=None,
-                        help="view features (graph_sim.features; default: the checkpoint's view_features)")
+    parser.add_argument(
+        "--feature-source",
+        choices=FEATURE_SOURCES,
+        default=None,
+        help="view features (graph_sim.features; default: the checkpoint's view_features)",
+    )
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--mode", choices=("greedy", "progress"), default="progress")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the agent and of the replay")
@@ -279,9 +308,24 @@ def main() -> int:
     checkpoint = AgentNodeConfig(args.checkpoint, args.mode, "cpu", -1, args.threads).checkpoint_path()
     with tempfile.TemporaryDirectory() as tmp:
         bag = Path(tmp) / "bag"
-        command = [sys.executable, "-m", "selfmon_ros.evaluate", "--checkpoint", str(checkpoint), "--mode", args.mode,
-                   "--agent-threads", str(args.threads), "--max-episodes", str(args.episodes), "--split", args.split,
-                   "--bag", str(bag), "--quiet"]
+        command = [
+            sys.executable,
+            "-m",
+            "selfmon_ros.evaluate",
+            "--checkpoint",
+            str(checkpoint),
+            "--mode",
+            args.mode,
+            "--agent-threads",
+            str(args.threads),
+            "--max-episodes",
+            str(args.episodes),
+            "--split",
+            args.split,
+            "--bag",
+            str(bag),
+            "--quiet",
+        ]
         if args.dataset is not None:
             command += ["--dataset", str(args.dataset)]
         if args.feature_source is not None:
@@ -301,31 +345,47 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     model, loaded = load_agent(checkpoint)
     stepper = EpisodeStepper(model, loaded.vocab, loaded.config, args.mode)
-    decoding, same, different = replay(contents, stepper, [m.decode().value for m in
-                                                                   contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)])
+    decoding, same, different = replay(
+        contents, stepper, [m.decode().value for m in contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)]
+    )
     figures = {
-        "episodes": episodes, "steps": len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)), "round_trips": len(trips), "mode": args.mode, "threads": args.threads,
+        "episodes": episodes,
+        "steps": len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)),
+        "round_trips": len(trips),
+        "mode": args.mode,
+        "threads": args.threads,
         "feature_source": contents.custom_data.get(CUSTOM_PREFIX + "feature_source", ""),
         "round_trip_ms_p50_p90_max": [float(x) for x in np.percentile(np.asarray(trips) * MS, PERCENTILES)],
         "decoder_ms_p50_p90_max": [float(x) for x in np.percentile(np.asarray(decoding) * MS, PERCENTILES)],
-        "episodes_per_s": episodes / ((last - first) / 1e9), "evaluate_wall_s": wall,
-        "bag_bytes_per_step": size / max(1, len(trips)), "replayed_choices_equal": same,
+        "episodes_per_s": episodes / ((last - first) / 1e9),
+        "evaluate_wall_s": wall,
+        "bag_bytes_per_step": size / max(1, len(trips)),
+        "replayed_choices_equal": same,
         "replayed_choices_different": different,
     }
     choices = len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT))
-    print(f"{episodes} episodes, {choices} steps, {len(trips)} round trips measured ({args.mode}, {args.threads} torch thread(s)), "
-          f"checkpoint {checkpoint.name}, {figures['feature_source'] or 'unrecorded'} features")
+    print(
+        f"{episodes} episodes, {choices} steps, {len(trips)} round trips measured "
+        f"({args.mode}, {args.threads} torch thread(s)), "
+        f"checkpoint {checkpoint.name}, {figures['feature_source'] or 'unrecorded'} features"
+    )
     print(f"round trip at the recorder, ms (p50 / p90 / max): {summary(trips)}")
     print(f"decoder step in-process, ms (p50 / p90 / max):    {summary(decoding)}")
-    print(f"episodes/s (first instruction to last result): {figures['episodes_per_s']:.1f}; "
-          f"evaluate wall time {wall:.1f} s (process start included)")
-    print(f"bag: {figures['bag_bytes_per_step']:.0f} bytes per step; replayed choices equal to the recorded ones: "
-          f"{same} of {same + different}")
+    print(
+        f"episodes/s (first instruction to last result): {figures['episodes_per_s']:.1f}; "
+        f"evaluate wall time {wall:.1f} s (process start included)"
+    )
+    print(
+        f"bag: {figures['bag_bytes_per_step']:.0f} bytes per step; replayed choices equal to the recorded ones: "
+        f"{same} of {same + different}"
+    )
 
     run_shape = observation_shape(contents)
     floors = echo_round_trips([REFERENCE_SHAPE, run_shape], args.echo_messages)
-    ros_paths = {r["instr_id"]: [step[0] for step in r["trajectory"]] for r in
-                 (messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT))}
+    ros_paths = {
+        r["instr_id"]: [step[0] for step in r["trajectory"]]
+        for r in (messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT))
+    }
     local_rate, same_paths, other_paths = in_process(args, checkpoint, contents, ros_paths)
 
     def p50_p90(values: list[float]) -> tuple[float, float]:
@@ -335,10 +395,14 @@ def main() -> int:
     rows = [("ROS round trip (recorder)", trip), ("decoder step in-process", step)]
     for shape in (REFERENCE_SHAPE, run_shape):
         rows.append((f"transport floor {shape[0]}x{shape[1]} (echo)", p50_p90(floors[shape])))
-    print(f"\ntransport floor: {args.echo_messages} messages per size, one in flight, after {ECHO_WARMUP} untimed; "
-          f"run's observation size = median K+1 {run_shape[0]} x F {run_shape[1]}")
-    print(f"in-process run_inference ({args.mode}, batch 1, {args.threads} thread(s)): paths equal to the ROS run's "
-          f"{same_paths} of {same_paths + other_paths}\n")
+    print(
+        f"\ntransport floor: {args.echo_messages} messages per size, one in flight, after {ECHO_WARMUP} untimed; "
+        f"run's observation size = median K+1 {run_shape[0]} x F {run_shape[1]}"
+    )
+    print(
+        f"in-process run_inference ({args.mode}, batch 1, {args.threads} thread(s)): paths equal to the ROS run's "
+        f"{same_paths} of {same_paths + other_paths}\n"
+    )
     print("| measurement | p50 | p90 |")
     print("|---|---|---|")
     for name, (p50, p90) in rows:
@@ -349,17 +413,26 @@ def main() -> int:
         bound = TARGET_FLOOR_FACTOR * floor + step[0]
         checks[f"{shape[0]}x{shape[1]}"] = {"bound_ms": bound, "pass": trip[0] <= bound}
         verdict = "PASS" if trip[0] <= bound else "FAIL"
-        print(f"| target p50 <= {TARGET_FLOOR_FACTOR:g} x floor({shape[0]}x{shape[1]}) + step: "
-              f"{trip[0]:.3f} <= {TARGET_FLOOR_FACTOR:g} x {floor:.3f} + {step[0]:.3f} = {bound:.3f} | {verdict} | |")
+        print(
+            f"| target p50 <= {TARGET_FLOOR_FACTOR:g} x floor({shape[0]}x{shape[1]}) + step: "
+            f"{trip[0]:.3f} <= {TARGET_FLOOR_FACTOR:g} x {floor:.3f} + {step[0]:.3f} = {bound:.3f} | {verdict} | |"
+        )
     ratio = figures["episodes_per_s"] / local_rate
-    print(f"| episodes/s: ROS {figures['episodes_per_s']:.1f} vs in-process {local_rate:.1f} | ratio ROS/in-process "
-          f"{ratio:.2f} | |")
-    figures.update({
-        "observation_shape": list(run_shape),
-        "transport_floor_ms_p50_p90": {f"{r}x{c}": list(p50_p90(v)) for (r, c), v in floors.items()},
-        "target_checks": checks, "in_process_episodes_per_s": local_rate, "ros_over_in_process": ratio,
-        "in_process_paths_equal": same_paths, "in_process_paths_different": other_paths,
-    })
+    print(
+        f"| episodes/s: ROS {figures['episodes_per_s']:.1f} vs in-process {local_rate:.1f} | ratio ROS/in-process "
+        f"{ratio:.2f} | |"
+    )
+    figures.update(
+        {
+            "observation_shape": list(run_shape),
+            "transport_floor_ms_p50_p90": {f"{r}x{c}": list(p50_p90(v)) for (r, c), v in floors.items()},
+            "target_checks": checks,
+            "in_process_episodes_per_s": local_rate,
+            "ros_over_in_process": ratio,
+            "in_process_paths_equal": same_paths,
+            "in_process_paths_different": other_paths,
+        }
+    )
     if args.json is not None:
         args.json.write_text(json.dumps(figures, indent=1) + "\n")
     return 0 if different == 0 else 1

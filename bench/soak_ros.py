@@ -64,12 +64,33 @@ def main(argv: list[str] | None = None) -> int:
     from selfmon_ros.ros_messages import qos_profile
 
     logs = Path(tempfile.mkdtemp(prefix="selfmon_soak_"))
-    agent_cmd = [sys.executable, "-m", "selfmon_ros.agent_node", "--ros-args", "-p", f"mode:={args.mode}",
-                 "-p", f"cache_mb:={float(args.cache_mb)}",
-                 "-p", f"threads:={args.threads}"] + (["-p", f"checkpoint:={args.checkpoint}"] if args.checkpoint else [])
+    agent_cmd = [
+        sys.executable,
+        "-m",
+        "selfmon_ros.agent_node",
+        "--ros-args",
+        "-p",
+        f"mode:={args.mode}",
+        "-p",
+        f"cache_mb:={float(args.cache_mb)}",
+        "-p",
+        f"threads:={args.threads}",
+    ] + (["-p", f"checkpoint:={args.checkpoint}"] if args.checkpoint else [])
     max_steps = 30 if args.mode == "progress" else 10
-    sim_cmd = [sys.executable, "-m", "selfmon_ros.sim_node", "--ros-args", "-p", f"split:={args.split}",
-               "-p", f"max_episodes:={args.episodes}", "-p", f"max_steps:={max_steps}", "-p", "exit_when_done:=true"]
+    sim_cmd = [
+        sys.executable,
+        "-m",
+        "selfmon_ros.sim_node",
+        "--ros-args",
+        "-p",
+        f"split:={args.split}",
+        "-p",
+        f"max_episodes:={args.episodes}",
+        "-p",
+        f"max_steps:={max_steps}",
+        "-p",
+        "exit_when_done:=true",
+    ]
     if args.dataset:
         sim_cmd += ["-p", f"dataset_dir:={args.dataset}"]
     children = {}
@@ -89,8 +110,9 @@ def main(argv: list[str] | None = None) -> int:
         status = messages.parse_episode_result(message.data)["status"]
         statuses[status] = statuses.get(status, 0) + 1
 
-    node.create_subscription(String, messages.TOPIC_EPISODE_RESULT, on_result,
-                             qos_profile(messages.TOPIC_EPISODE_RESULT))
+    node.create_subscription(
+        String, messages.TOPIC_EPISODE_RESULT, on_result, qos_profile(messages.TOPIC_EPISODE_RESULT)
+    )
     readings: list[dict[str, float]] = []
     from tqdm import tqdm
 
@@ -105,9 +127,13 @@ def main(argv: list[str] | None = None) -> int:
                 progress.update(count - done)
                 done, last_result = count, time.monotonic()
                 if done % args.every == 0 or done == args.episodes:
-                    readings.append({"episodes": done, "seconds": round(time.monotonic() - started, 1),
-                                     **{f"{name}_mb": rss_kb(p.pid) / MB for name, p in children.items()
-                                        if p.poll() is None}})
+                    readings.append(
+                        {
+                            "episodes": done,
+                            "seconds": round(time.monotonic() - started, 1),
+                            **{f"{name}_mb": rss_kb(p.pid) / MB for name, p in children.items() if p.poll() is None},
+                        }
+                    )
             limit = START_TIMEOUT_S if done == 0 else STALL_TIMEOUT_S
             if time.monotonic() - last_result > limit:
                 raise SystemExit(f"soak_ros: no result for {limit:g} s after {done} episodes; logs in {logs}")
@@ -131,13 +157,17 @@ def main(argv: list[str] | None = None) -> int:
     print("| episodes | s | agent RSS MB | sim RSS MB |")
     print("|---:|---:|---:|---:|")
     for r in readings:
-        print(f"| {r['episodes']} | {r['seconds']:.0f} | {r.get('agent_mb', float('nan')):.1f} | "
-              f"{r.get('sim_mb', float('nan')):.1f} |")
+        print(
+            f"| {r['episodes']} | {r['seconds']:.0f} | {r.get('agent_mb', float('nan')):.1f} | "
+            f"{r.get('sim_mb', float('nan')):.1f} |"
+        )
     base = next(r for r in readings if r["episodes"] >= args.warmup)
     last = [r for r in readings if "sim_mb" in r][-1]
     growth = {name: last[f"{name}_mb"] - base[f"{name}_mb"] for name in ("agent", "sim")}
-    print(f"\ngrowth from episode {base['episodes']} to {last['episodes']}: agent {growth['agent']:+.1f} MB, "
-          f"sim {growth['sim']:+.1f} MB (target: at most +5 MB each)")
+    print(
+        f"\ngrowth from episode {base['episodes']} to {last['episodes']}: agent {growth['agent']:+.1f} MB, "
+        f"sim {growth['sim']:+.1f} MB (target: at most +5 MB each)"
+    )
     if args.out is not None:
         args.out.write_text(json.dumps({"readings": readings, "statuses": statuses, "growth_mb": growth}, indent=1))
         print(f"soak_ros: wrote {args.out}", file=sys.stderr)

@@ -13,4 +13,18 @@ Conventions (identical to the Matterport3D simulator):
   elevation levels -30, 0, +30 degrees (0, 1, 2), heading bins 0, 30, ..., 330 degrees.
 """
 
-__version__ = "0.1.0"
+from importlib import metadata as _metadata
+from pathlib import Path as _Path
+from xml.etree import ElementTree as _ElementTree
+
+
+def package_version() -> str:
+    """The version in package.xml (its only home): installed metadata, else the checkout's file."""
+    try:
+        return _metadata.version("selfmon_ros")
+    except _metadata.PackageNotFoundError:
+        package_xml = _Path(__file__).resolve().parent.parent / "package.xml"
+        return (_ElementTree.parse(package_xml).getroot().findtext("version") or "unknown").strip()
+
+
+__version__ = package_version()

@@ -20,8 +20,9 @@ RANDOM_FORWARD_STEPS = 5
 FORWARD_HALF_FOV = np.radians(37.5)  # half the horizontal field of view of a 640x480, 60-degree-vfov camera
 
 
-def random_walk(world: World, episode: InstructionEpisode, rng: np.random.Generator,
-                forward_steps: int = RANDOM_FORWARD_STEPS) -> list[TrajectoryStep]:
+def random_walk(
+    world: World, episode: InstructionEpisode, rng: np.random.Generator, forward_steps: int = RANDOM_FORWARD_STEPS
+) -> list[TrajectoryStep]:
     """Anderson et al.'s random agent: random heading, then ``forward_steps`` forward moves."""
     scan = world[episode.scan]
     viewpoint, heading = episode.path[0], float(rng.uniform(0.0, 2 * np.pi))
@@ -45,13 +46,15 @@ def oracle_path(world: World, episode: InstructionEpisode) -> list[TrajectorySte
     scan = world[episode.scan]
     path = scan.shortest_path(episode.path[0], episode.path[-1])
     steps: list[TrajectoryStep] = [(path[0], float(episode.heading), 0.0)]
-    for here, there in zip(path, path[1:]):
+    for here, there in zip(path, path[1:], strict=False):
         cand = next(c for c in navigable(scan, here, steps[-1][1]) if c.viewpoint == there)
         steps.append((there, cand.heading, 0.0))
     return steps
 
 
-def random_submission(world: World, episodes: Iterable[InstructionEpisode], seed: int = 0) -> dict[str, list[TrajectoryStep]]:
+def random_submission(
+    world: World, episodes: Iterable[InstructionEpisode], seed: int = 0
+) -> dict[str, list[TrajectoryStep]]:
     rng = np.random.default_rng(seed)
     return {e.instr_id: random_walk(world, e, rng) for e in episodes}
 

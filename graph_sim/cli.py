@@ -105,8 +105,11 @@ def _eval(args: argparse.Namespace) -> int:
         allow_missing=args.allow_missing,
     )
     name = args.name or Path(args.submission).stem
-    print(metrics.format_table({name: metrics.aggregate(list(results.values()))},
-                               columns=metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)))
+    print(
+        metrics.format_table(
+            {name: metrics.aggregate(list(results.values()))}, columns=metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
+        )
+    )
     if args.per_episode:
         Path(args.per_episode).write_text(json.dumps({k: m.as_dict() for k, m in results.items()}, indent=1))
     return 0
@@ -121,24 +124,32 @@ def _holdout(args: argparse.Namespace) -> int:
     if args.scans is not None:
         scans = sorted({e.scan for e in episodes})
         if not 0 < args.scans < len(scans):
-            raise ValueError(f"--scans must be between 1 and {len(scans) - 1} for {args.episodes} "
-                             f"({len(scans)} scans), got {args.scans}")
+            raise ValueError(
+                f"--scans must be between 1 and {len(scans) - 1} for {args.episodes} "
+                f"({len(scans)} scans), got {args.scans}"
+            )
         held_scans = set(rng.choice(scans, size=args.scans, replace=False).tolist())
         held = {i for i, e in enumerate(episodes) if e.scan in held_scans}
     else:
         if not 0 < args.paths < len(episodes):
-            raise ValueError(f"--paths must be between 1 and {len(episodes) - 1} for {args.episodes} "
-                             f"({len(episodes)} paths), got {args.paths}")
+            raise ValueError(
+                f"--paths must be between 1 and {len(episodes) - 1} for {args.episodes} "
+                f"({len(episodes)} paths), got {args.paths}"
+            )
         held = set(rng.choice(len(episodes), size=args.paths, replace=False).tolist())
     stem = Path(args.episodes).stem
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    outputs = {"holdout": [e for i, e in enumerate(episodes) if i in held],
-               "rest": [e for i, e in enumerate(episodes) if i not in held]}
+    outputs = {
+        "holdout": [e for i, e in enumerate(episodes) if i in held],
+        "rest": [e for i, e in enumerate(episodes) if i not in held],
+    }
     for part, chosen in outputs.items():
         path = args.out_dir / f"{stem}_{part}.json"
         formats.write_episodes(path, chosen)
-        print(f"wrote {path}: {len(chosen)} paths, {sum(len(e.instructions) for e in chosen)} instructions, "
-              f"{len({e.scan for e in chosen})} scans")
+        print(
+            f"wrote {path}: {len(chosen)} paths, {sum(len(e.instructions) for e in chosen)} instructions, "
+            f"{len({e.scan for e in chosen})} scans"
+        )
     return 0
 
 
@@ -147,12 +158,22 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     gen = sub.add_parser("generate", help="generate the synthetic benchmark")
-    gen.add_argument("--out", type=Path, default=None, help="output directory (default: $SELFMON_DATA_DIR or ~/.cache/selfmon_ros/synthetic)")
+    gen.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output directory (default: $SELFMON_DATA_DIR or ~/.cache/selfmon_ros/synthetic)",
+    )
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--scale", type=float, default=1.0, help="multiply the number of houses")
     gen.add_argument("--dim", type=int, default=128, help="view feature dimension D")
-    gen.add_argument("--splits", nargs="+", default=None, metavar="SPLIT",
-                     help="write only these splits (identical to the same splits of the full benchmark)")
+    gen.add_argument(
+        "--splits",
+        nargs="+",
+        default=None,
+        metavar="SPLIT",
+        help="write only these splits (identical to the same splits of the full benchmark)",
+    )
     gen.add_argument("--if-absent", action="store_true", help="do nothing if the same benchmark is already there")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=_generate)
@@ -164,7 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
     stats.add_argument("--quiet", action="store_true", help="no progress bar while --features is decoded")
     stats.set_defaults(func=_stats)
 
-    for name, text in (("random", "the random-walk baseline's submission"), ("oracle", "the shortest-path oracle's submission")):
+    for name, text in (
+        ("random", "the random-walk baseline's submission"),
+        ("oracle", "the shortest-path oracle's submission"),
+    ):
         p = sub.add_parser(name, help=text)
         add_dataset_arguments(p)
         p.add_argument("--out", type=Path, required=True, help="submission JSON to write")

@@ -51,7 +51,7 @@ def split_file(dataset_dir: Path, split: str) -> Path:
 def split_name(path: Path) -> str:
     """A split's name from its file: ``R2R_val_seen.json`` -> ``val_seen``, ``walks.json`` -> ``walks``."""
     stem = Path(path).stem
-    return stem[len(SPLIT_FILE_PREFIX):] if stem.startswith(SPLIT_FILE_PREFIX) else stem
+    return stem[len(SPLIT_FILE_PREFIX) :] if stem.startswith(SPLIT_FILE_PREFIX) else stem
 
 
 def named_episode_files(values: Sequence[str]) -> dict[str, tuple[Path, ...]]:
@@ -98,29 +98,45 @@ class DatasetPaths:
         scans = sorted({e.scan for e in episodes}) if episodes is not None else None
         return World.from_connectivity_dir(self.connectivity, scans)
 
-    def open_features(self, episodes: Sequence[formats.Episode] | None = None,
-                      default_source: str | None = None) -> formats.FeatureStore | ComputedFeatures:
+    def open_features(
+        self, episodes: Sequence[formats.Episode] | None = None, default_source: str | None = None
+    ) -> formats.FeatureStore | ComputedFeatures:
         """A reader of the view features of the episodes' scans (all scans when none are given)."""
         spec = self.feature_spec(default_source)
         if spec.path is None:
-            scans = ({e.scan for e in episodes} if episodes is not None
-                     else {formats.scan_name_from_path(p) for p in self.connectivity.glob(f"*{formats.CONNECTIVITY_SUFFIX}")})
+            scans = (
+                {e.scan for e in episodes}
+                if episodes is not None
+                else {formats.scan_name_from_path(p) for p in self.connectivity.glob(f"*{formats.CONNECTIVITY_SUFFIX}")}
+            )
             return spec.open(self.connectivity, scans)
         return spec.open(self.connectivity, ())
 
 
 def add_dataset_arguments(parser: argparse.ArgumentParser, default_split: str | None = "val_unseen") -> None:
     group = parser.add_argument_group("dataset (by directory and split, or by files)")
-    group.add_argument("--dataset", type=Path, default=None,
-                       help="dataset directory (default: the synthetic benchmark, $SELFMON_DATA_DIR)")
-    group.add_argument("--split", action="append", default=None,
-                       help=f"split name: reads DATASET/R2R_<split>.json; repeatable (default: {default_split})")
+    group.add_argument(
+        "--dataset",
+        type=Path,
+        default=None,
+        help="dataset directory (default: the synthetic benchmark, $SELFMON_DATA_DIR)",
+    )
+    group.add_argument(
+        "--split",
+        action="append",
+        default=None,
+        help=f"split name: reads DATASET/R2R_<split>.json; repeatable (default: {default_split})",
+    )
     group.add_argument("--connectivity", type=Path, default=None, help="connectivity directory (overrides --dataset)")
     group.add_argument("--episodes", type=Path, nargs="+", default=None, help="R2R episode file(s) (override --split)")
     group.add_argument("--features", type=Path, default=None, help="view features TSV (default: DATASET/features.tsv)")
-    group.add_argument("--feature-source", choices=FEATURE_SOURCES, default=None,
-                       help="where view features come from: tsv (--features), synthetic (the embedded world), "
-                            "geometry or orientation (computed from the graphs, no images; see graph_sim.features)")
+    group.add_argument(
+        "--feature-source",
+        choices=FEATURE_SOURCES,
+        default=None,
+        help="where view features come from: tsv (--features), synthetic (the embedded world), "
+        "geometry or orientation (computed from the graphs, no images; see graph_sim.features)",
+    )
     parser.set_defaults(_default_split=default_split)
 
 
@@ -180,22 +196,44 @@ def path_problems(world: World, scan: str, path: Sequence[str]) -> list[PathProb
     problems: list[PathProblem] = []
     for index, viewpoint in enumerate(path):
         if viewpoint in graph.excluded:
-            problems.append(PathProblem("excluded", index, viewpoint, f"viewpoint {viewpoint!r} at index {index} "
-                                        f"is excluded (not navigable) in scan {scan!r}"))
+            problems.append(
+                PathProblem(
+                    "excluded",
+                    index,
+                    viewpoint,
+                    f"viewpoint {viewpoint!r} at index {index} is excluded (not navigable) in scan {scan!r}",
+                )
+            )
         elif not graph.has(viewpoint):
-            problems.append(PathProblem("viewpoint", index, viewpoint,
-                                        f"unknown viewpoint {viewpoint!r} at index {index} in scan {scan!r}"))
+            problems.append(
+                PathProblem(
+                    "viewpoint", index, viewpoint, f"unknown viewpoint {viewpoint!r} at index {index} in scan {scan!r}"
+                )
+            )
     if problems:
         return problems
-    for index, (a, b) in enumerate(zip(path, path[1:])):
+    for index, (a, b) in enumerate(zip(path, path[1:], strict=False)):
         if a != b and not graph.is_neighbor(a, b):  # staying put is a zero-length step, as in the simulator
-            return [PathProblem("hop", index, a, f"hop {index} from {a!r} (index {index}) to {b!r} "
-                                f"(index {index + 1}) is not a navigable edge of scan {scan!r}")]
+            return [
+                PathProblem(
+                    "hop",
+                    index,
+                    a,
+                    f"hop {index} from {a!r} (index {index}) to {b!r} "
+                    f"(index {index + 1}) is not a navigable edge of scan {scan!r}",
+                )
+            ]
     # Implied by the hops above; kept so a path is never accepted that the sim cannot score.
     if path and not math.isfinite(graph.distance(path[0], path[-1])):
         last = len(path) - 1
-        return [PathProblem("unreachable", last, path[-1], f"goal {path[-1]!r} (index {last}) is unreachable "
-                            f"from start {path[0]!r} (index 0) in scan {scan!r}")]
+        return [
+            PathProblem(
+                "unreachable",
+                last,
+                path[-1],
+                f"goal {path[-1]!r} (index {last}) is unreachable from start {path[0]!r} (index 0) in scan {scan!r}",
+            )
+        ]
     return []
 
 

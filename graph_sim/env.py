@@ -110,7 +110,7 @@ class BatchEnv:
         if len(actions) != len(self._states):
             raise ValueError(f"got {len(actions)} actions for a batch of {len(self._states)} episodes")
         actions = [int(a) for a in actions]
-        live = [(s, a) for s, a in zip(self._states, actions) if not s.done]
+        live = [(s, a) for s, a in zip(self._states, actions, strict=False) if not s.done]
         for state, action in live:  # validate the whole batch first: a bad action moves nobody
             self._check(state, action)
         for state, action in live:

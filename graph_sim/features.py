@@ -59,7 +59,10 @@ GEOMETRY_FIELDS: tuple[tuple[str, str], ...] = (
     ("below_fraction", "fraction of this view's visible viewpoints more than 0.8 m lower (stairs down)"),
     ("navigable_count", "log(1 + navigable neighbours in this view)"),
     ("nearest_navigable", "distance to the nearest navigable neighbour in this view / 10 m"),
-    ("navigable_rise", "height change towards that nearest navigable neighbour / 3 m, clipped to [-1, 1] (a stair step)"),
+    (
+        "navigable_rise",
+        "height change towards that nearest navigable neighbour / 3 m, clipped to [-1, 1] (a stair step)",
+    ),
     ("panorama_visible", "log(1 + viewpoints visible in the whole panorama) (room size, same in every view)"),
     ("panorama_navigable", "log(1 + navigable neighbours of the viewpoint) (same in every view)"),
     ("visible_fraction", "fraction of the building's viewpoints visible from here (same in every view)"),
@@ -86,8 +89,9 @@ def geometry_panoramas(scan: str, records: list[ViewpointRecord], source: str | 
     count = len(records)
     for record in records:
         if len(record.visible) != count:
-            raise FormatError(source, record.image_id, "visible",
-                              f"expected one flag per record ({count}), got {len(record.visible)}")
+            raise FormatError(
+                source, record.image_id, "visible", f"expected one flag per record ({count}), got {len(record.visible)}"
+            )
     included = np.array([r.included for r in records], dtype=bool)
     kept = np.flatnonzero(included)
     if kept.size == 0:
@@ -295,8 +299,10 @@ def feature_spec(source: str | None, path: Path | None, default_tsv: Path | None
     if source is None:
         tsv = path if path is not None else default_tsv
         if tsv is None:
-            raise FileNotFoundError("no features file given or found; name a TSV with --features, "
-                                    "or choose --feature-source geometry or orientation (no images needed)")
+            raise FileNotFoundError(
+                "no features file given or found; name a TSV with --features, "
+                "or choose --feature-source geometry or orientation (no images needed)"
+            )
         return FeatureSpec("tsv", Path(tsv))
     if source in COMPUTED_SOURCES:
         if path is not None:

@@ -119,7 +119,9 @@ def read_json(path: PathLike) -> Any:
             return json.load(stream)
     except json.JSONDecodeError as error:
         raise FormatError(
-            path, None, None,
+            path,
+            None,
+            None,
             f"invalid JSON at line {error.lineno}, column {error.colno} (character {error.pos}): {error.msg}",
         ) from error
     except UnicodeDecodeError as error:
@@ -242,7 +244,9 @@ def _flags(value: Any, expected_length: int, file: PathLike, record: str | int, 
         raise FormatError(file, record, field_name, f"expected a list of booleans, got {type(value).__name__}")
     if len(value) != expected_length:
         raise FormatError(
-            file, record, field_name,
+            file,
+            record,
+            field_name,
             f"has {len(value)} entries, expected one per record of the file ({expected_length})",
         )
     if set(map(type, value)) <= {bool}:
@@ -264,10 +268,9 @@ def _pose(value: Any, file: PathLike, record: str | int) -> tuple[float, ...]:
     if not all(map(math.isfinite, pose)):
         position = next(i for i, entry in enumerate(pose) if not math.isfinite(entry))
         raise FormatError(file, record, "pose", f"entry {position} is not finite: {value[position]!r}")
-    if any(abs(a - b) > POSE_LAST_ROW_TOLERANCE for a, b in zip(pose[12:], POSE_LAST_ROW)):
+    if any(abs(a - b) > POSE_LAST_ROW_TOLERANCE for a, b in zip(pose[12:], POSE_LAST_ROW, strict=False)):
         raise FormatError(
-            file, record, "pose",
-            f"last row is {pose[12:]}, expected {POSE_LAST_ROW} (a row-major rigid transform)",
+            file, record, "pose", f"last row is {pose[12:]}, expected {POSE_LAST_ROW} (a row-major rigid transform)"
         )
     return pose
 
@@ -458,7 +461,9 @@ def _episodes_from_json(data: Any, file: PathLike) -> list[Episode]:
         episode = _episode_from_json(raw, file, index)
         if episode.path_id in first_index_of:
             raise FormatError(
-                file, _record_label(index, "path_id", episode.path_id), "path_id",
+                file,
+                _record_label(index, "path_id", episode.path_id),
+                "path_id",
                 f"duplicate of record {first_index_of[episode.path_id]}",
             )
         first_index_of[episode.path_id] = index
@@ -480,7 +485,9 @@ def load_episodes_many(paths: Iterable[PathLike]) -> list[Episode]:
             if episode.path_id in origin_of:
                 first_file, first_index = origin_of[episode.path_id]
                 raise FormatError(
-                    path, _record_label(index, "path_id", episode.path_id), "path_id",
+                    path,
+                    _record_label(index, "path_id", episode.path_id),
+                    "path_id",
                     f"duplicate of {first_file}, record {first_index}",
                 )
             origin_of[episode.path_id] = (path, index)
@@ -559,8 +566,7 @@ def _submission_from_json(data: Any, file: PathLike) -> dict[str, list[Trajector
 
 def _submission_to_json(trajectories: Mapping[str, Sequence[TrajectoryStep]]) -> list[dict[str, Any]]:
     return [
-        {"instr_id": instr_id, "trajectory": [list(step) for step in steps]}
-        for instr_id, steps in trajectories.items()
+        {"instr_id": instr_id, "trajectory": [list(step) for step in steps]} for instr_id, steps in trajectories.items()
     ]
 
 
@@ -672,7 +678,9 @@ class FeatureStore:
             if tab < 0:
                 columns = len(tabs) + 1
                 raise FormatError(
-                    self.path, line_number, TSV_FIELDS[columns],
+                    self.path,
+                    line_number,
+                    TSV_FIELDS[columns],
                     f"missing: wrong number of columns, {columns} instead of {len(TSV_FIELDS)} "
                     f"({', '.join(TSV_FIELDS)})",
                 )
@@ -810,8 +818,14 @@ class FeatureStore:
         from tqdm import tqdm  # only here: reading features needs no progress bar
 
         total_bytes = sum(location.length for _, location in locations)
-        with tqdm(total=total_bytes, desc=f"checking {self.path.name}", unit="B", unit_scale=True,
-                  file=sys.stderr, disable=not progress) as bar:
+        with tqdm(
+            total=total_bytes,
+            desc=f"checking {self.path.name}",
+            unit="B",
+            unit_scale=True,
+            file=sys.stderr,
+            disable=not progress,
+        ) as bar:
             for key, location in locations:
                 self._decode(key, location)
                 bar.update(location.length)

@@ -125,18 +125,14 @@ def _cost_matrix(rows: Sequence[str], cols: Sequence[str], distance: DistanceFn)
     unique_rows, row_index = _unique_with_index(rows)
     unique_cols, col_index = _unique_with_index(cols)
     unique_cost = np.array(
-        [
-            [_checked_distance(distance, r, c, "cost matrix") for c in unique_cols]
-            for r in unique_rows
-        ],
-        dtype=float,
+        [[_checked_distance(distance, r, c, "cost matrix") for c in unique_cols] for r in unique_rows], dtype=float
     ).reshape(len(unique_rows), len(unique_cols))
     return unique_cost[np.ix_(row_index, col_index)]
 
 
 def path_length(path: Sequence[str], edge_length: DistanceFn) -> float:
     """Sum of ``edge_length`` over consecutive viewpoints of ``path`` (0 for one viewpoint)."""
-    hops = zip(path[:-1], path[1:])
+    hops = zip(path[:-1], path[1:], strict=False)
     return float(sum(_checked_distance(edge_length, a, b, "path length") for a, b in hops))
 
 
@@ -192,18 +188,14 @@ def episode_metrics(
     if len(reference) == 0:
         raise ValueError("reference path is empty: it needs at least the goal viewpoint")
     if not (math.isfinite(success_radius) and success_radius > 0.0):
-        raise ValueError(
-            f"success_radius must be a positive number of metres, got {success_radius}"
-        )
+        raise ValueError(f"success_radius must be a positive number of metres, got {success_radius}")
     measure = distance if edge_length is None else edge_length
 
     path = collapse_repeats(trajectory)
     reference = list(reference)
     goal = reference[-1]
 
-    goal_distances = np.array(
-        [_checked_distance(distance, viewpoint, goal, "distance to goal") for viewpoint in path]
-    )
+    goal_distances = np.array([_checked_distance(distance, viewpoint, goal, "distance to goal") for viewpoint in path])
     nav_error = float(goal_distances[-1])
     oracle_nav_error = float(goal_distances.min())
     success = nav_error < success_radius
@@ -242,15 +234,13 @@ def aggregate(metrics: Sequence[EpisodeMetrics]) -> dict[str, float]:
         raise ValueError("cannot aggregate zero episodes: the means are undefined")
     names = [field.name for field in fields(EpisodeMetrics)]
     values = np.array([[float(getattr(m, name)) for name in names] for m in metrics], dtype=float)
-    summary = {name: float(mean) for name, mean in zip(names, values.mean(axis=0))}
+    summary = {name: float(mean) for name, mean in zip(names, values.mean(axis=0), strict=False)}
     summary["episodes"] = float(len(metrics))
     return summary
 
 
 def format_table(
-    rows: Mapping[str, Mapping[str, float]],
-    columns: Sequence[str] = DEFAULT_TABLE_COLUMNS,
-    row_header: str = "",
+    rows: Mapping[str, Mapping[str, float]], columns: Sequence[str] = DEFAULT_TABLE_COLUMNS, row_header: str = ""
 ) -> str:
     """Markdown table, one row per entry of ``rows`` (e.g. per split or per model).
 
@@ -261,10 +251,7 @@ def format_table(
     if unknown:
         raise ValueError(f"unknown table columns {unknown}; known: {sorted(_COLUMN_SPECS)}")
     headers = [row_header] + [_COLUMN_SPECS[column][0] for column in columns]
-    lines = [
-        "| " + " | ".join(headers) + " |",
-        "|" + "|".join(["---"] + ["---:"] * len(columns)) + "|",
-    ]
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join(["---"] + ["---:"] * len(columns)) + "|"]
     for row_name, values in rows.items():
         cells = [str(row_name)]
         for column in columns:
@@ -301,9 +288,7 @@ def evaluate_trajectories(
     """
     unknown = [instr_id for instr_id in trajectories if instr_id not in references]
     if unknown:
-        raise ValueError(
-            f"trajectories for instruction ids with no reference path: {_id_list(unknown)}"
-        )
+        raise ValueError(f"trajectories for instruction ids with no reference path: {_id_list(unknown)}")
     missing = [instr_id for instr_id in references if instr_id not in trajectories]
     if missing and not allow_missing:
         raise ValueError(

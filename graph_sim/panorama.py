@@ -45,9 +45,7 @@ def orientation_features(rel_heading: np.ndarray, rel_elevation: np.ndarray) -> 
     """The paper's orientation code, tiled 32x: shape (..., 128), float32."""
     rel_heading = np.asarray(rel_heading, dtype=np.float64)
     rel_elevation = np.asarray(rel_elevation, dtype=np.float64)
-    code = np.stack(
-        [np.sin(rel_heading), np.cos(rel_heading), np.sin(rel_elevation), np.cos(rel_elevation)], axis=-1
-    )
+    code = np.stack([np.sin(rel_heading), np.cos(rel_heading), np.sin(rel_elevation), np.cos(rel_elevation)], axis=-1)
     return np.tile(code, ORIENTATION_REPEAT).astype(np.float32)
 
 
@@ -102,7 +100,7 @@ def navigable(scan: Scan, viewpoint: str, heading: float, elevation: float = 0.0
     return [
         Candidate(vp, int(v), float(h), float(e), float(rh), float(re), float(d))
         for vp, v, h, e, rh, re, d in zip(
-            geo.viewpoints, geo.views, geo.headings, geo.elevations, rel_h, rel_e, geo.distances
+            geo.viewpoints, geo.views, geo.headings, geo.elevations, rel_h, rel_e, geo.distances, strict=False
         )
     ]
 

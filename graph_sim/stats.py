@@ -46,8 +46,9 @@ class EpisodeFileStats:
 
 def check_episodes(world: World, path: Path, episodes: Sequence[formats.Episode]) -> EpisodeFileStats:
     """Counts and consistency problems of one episode file; paths are judged by :func:`path_problems`."""
-    stats = EpisodeFileStats(Path(path), len(episodes), sum(len(e.instructions) for e in episodes),
-                             len({e.scan for e in episodes}))
+    stats = EpisodeFileStats(
+        Path(path), len(episodes), sum(len(e.instructions) for e in episodes), len({e.scan for e in episodes})
+    )
     hops: list[int] = []
     lengths: list[float] = []
     for ep in episodes:
@@ -76,8 +77,9 @@ def check_episodes(world: World, path: Path, episodes: Sequence[formats.Episode]
     return stats
 
 
-def per_scan_table(records: dict[str, list[formats.ViewpointRecord]], world: World,
-                   episodes: Sequence[formats.Episode] = ()) -> str:
+def per_scan_table(
+    records: dict[str, list[formats.ViewpointRecord]], world: World, episodes: Sequence[formats.Episode] = ()
+) -> str:
     """One line per scan: viewpoints (all / included / excluded), edges, episodes using it."""
     used: dict[str, int] = {}
     for ep in episodes:
@@ -104,8 +106,12 @@ def format_report(world: World, total_records: int, files: Sequence[EpisodeFileS
             f"{s.path.name}:",
             f"  episodes {s.episodes}, instructions {s.instructions}, scans {s.scans}, "
             f"mean hops {s.mean_hops:.2f}, mean path length {s.mean_distance:.2f} m",
-            f"  distance == reference path length: "
-            f"{f'yes, all {s.checked} checked' if not s.distance_mismatches else f'NO, {len(s.distance_mismatches)} of {s.checked} checked'}",
+            "  distance == reference path length: "
+            + (
+                f"yes, all {s.checked} checked"
+                if not s.distance_mismatches
+                else f"NO, {len(s.distance_mismatches)} of {s.checked} checked"
+            ),
             f"  broken paths {len(s.broken_paths)}, excluded viewpoints used {len(s.excluded_viewpoints)}, "
             f"unknown scans/viewpoints {len(s.unknown)}  -> {'OK' if ok else 'PROBLEMS'}",
         ]

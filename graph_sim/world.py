@@ -316,11 +316,7 @@ class Scan:
 
     @classmethod
     def from_records(
-        cls,
-        name: str,
-        records: Sequence[ViewpointRecord],
-        cache_dir: CacheDir = None,
-        source: str | None = None,
+        cls, name: str, records: Sequence[ViewpointRecord], cache_dir: CacheDir = None, source: str | None = None
     ) -> Scan:
         """Build from connectivity records (all of one file, in file order).
 
@@ -459,11 +455,11 @@ class Scan:
         graph = nx.Graph(name=self.name)
         graph.add_nodes_from(
             (viewpoint, {"position": tuple(position)})
-            for viewpoint, position in zip(self.viewpoints, self.positions.tolist())
+            for viewpoint, position in zip(self.viewpoints, self.positions.tolist(), strict=False)
         )
         graph.add_weighted_edges_from(
             (self.viewpoints[i], self.viewpoints[j], float(length))
-            for (i, j), length in zip(self.edges.tolist(), self.edge_lengths.tolist())
+            for (i, j), length in zip(self.edges.tolist(), self.edge_lengths.tolist(), strict=False)
         )
         return graph
 

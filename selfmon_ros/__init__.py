@@ -5,4 +5,4 @@ The ROS-free world model lives in :mod:`graph_sim`; this package holds the ROS 2
 loopback interface unless a multi-host setup is asked for explicitly.
 """
 
-__version__ = "0.1.0"
+from graph_sim import __version__  # noqa: F401  (package.xml's, one package)

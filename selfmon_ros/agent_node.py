@@ -44,28 +44,22 @@ from typing import Any
 import numpy as np
 import rclpy
 import torch
+from diagnostic_msgs.msg import KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.publisher import Publisher
-from diagnostic_msgs.msg import KeyValue
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray
 
 from graph_sim.formats import FormatError
 from selfmon_ros import messages
-from selfmon_ros.node_main import EXIT_CONFIG_ERROR, run_node  # noqa: F401  (exit status of main)
 from selfmon_ros.agent.checkpoint import load_agent
 from selfmon_ros.agent.inference import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import ActionSet, Decision, EpisodeStepper, StepperError, report_warnings
 from selfmon_ros.messages import STOP_NAME, Limits, MessageError, NavigableFields, quote
-from selfmon_ros.ros_messages import (
-    array_msg,
-    features_from_msg,
-    key_value_msg,
-    navigable_from_msg,
-    qos_profile,
-)
+from selfmon_ros.node_main import EXIT_CONFIG_ERROR, run_node  # noqa: F401  (exit status of main)
+from selfmon_ros.ros_messages import array_msg, features_from_msg, key_value_msg, navigable_from_msg, qos_profile
 
 NODE_NAME = "agent"
 NODE_MODES = (GREEDY, PROGRESS)
@@ -110,23 +104,35 @@ class ParameterSpec:
 
 
 PARAMETERS: dict[str, ParameterSpec] = {
-    "checkpoint": ParameterSpec("", "agent checkpoint (a .pt written by `python -m selfmon_ros.agent train`); "
-                                    f"empty = the shipped {DEFAULT_CHECKPOINT.parent.name}/{DEFAULT_CHECKPOINT.name}"),
-    "mode": ParameterSpec(PROGRESS, "greedy (most probable action) | progress (progress inference: walk back "
-                                    "when the monitor's estimate falls)"),
+    "checkpoint": ParameterSpec(
+        "",
+        "agent checkpoint (a .pt written by `python -m selfmon_ros.agent train`); "
+        f"empty = the shipped {DEFAULT_CHECKPOINT.parent.name}/{DEFAULT_CHECKPOINT.name}",
+    ),
+    "mode": ParameterSpec(
+        PROGRESS,
+        "greedy (most probable action) | progress (progress inference: walk back when the monitor's estimate falls)",
+    ),
     "device": ParameterSpec("cpu", "torch device of the model: cpu, cuda, cuda:<n>"),
-    "max_backtracks": ParameterSpec(-1, "progress inference: moves walked back per episode at most; "
-                                        "-1 = the checkpoint's max_steps"),
+    "max_backtracks": ParameterSpec(
+        -1, "progress inference: moves walked back per episode at most; -1 = the checkpoint's max_steps"
+    ),
     "threads": ParameterSpec(0, "torch intra-op threads; 0 = torch's default"),
-    "cache_mb": ParameterSpec(2.0, "megabytes of the projection cache (g(v) and tables of viewpoints seen, reused "
-                                   "on revisits); bounds the node's memory; 0 = bounded only by its 4096 "
-                                   "viewpoints, as in-process inference, whose results it then equals bit for bit"),
-    "max_candidates": ParameterSpec(Limits.max_candidates, "navigable candidates per step; a larger "
-                                                           "/navigable or /observation is refused unread"),
-    "max_feature_values": ParameterSpec(Limits.max_feature_values, "values per candidate feature row; a wider "
-                                                                   "/observation is refused unread"),
-    "max_instruction_characters": ParameterSpec(Limits.max_instruction_characters,
-                                                "a longer /episode_instruction is refused"),
+    "cache_mb": ParameterSpec(
+        2.0,
+        "megabytes of the projection cache (g(v) and tables of viewpoints seen, reused "
+        "on revisits); bounds the node's memory; 0 = bounded only by its 4096 "
+        "viewpoints, as in-process inference, whose results it then equals bit for bit",
+    ),
+    "max_candidates": ParameterSpec(
+        Limits.max_candidates, "navigable candidates per step; a larger /navigable or /observation is refused unread"
+    ),
+    "max_feature_values": ParameterSpec(
+        Limits.max_feature_values, "values per candidate feature row; a wider /observation is refused unread"
+    ),
+    "max_instruction_characters": ParameterSpec(
+        Limits.max_instruction_characters, "a longer /episode_instruction is refused"
+    ),
 }
 
 
@@ -198,13 +204,20 @@ def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
     path = config.checkpoint_path()
     model, checkpoint = load_agent(path, config.torch_device())
     cfg = checkpoint.config
-    stepper = EpisodeStepper(model, checkpoint.vocab, cfg, config.mode,
-                             None if config.max_backtracks < 0 else config.max_backtracks,
-                             cache_bytes=int(config.cache_mb * 2**20) if config.cache_mb else None)
-    summary = (f"checkpoint {path} (arch {cfg.arch}, iteration {checkpoint.iteration}, {len(checkpoint.vocab)} words, "
-               f"feature_dim {cfg.feature_dim}, max_steps {cfg.max_steps}); mode {config.mode}"
-               + (f", max_backtracks {stepper.max_backtracks}" if config.mode == PROGRESS else "")
-               + f", device {config.device}; at most {stepper.max_moves} moves per episode")
+    stepper = EpisodeStepper(
+        model,
+        checkpoint.vocab,
+        cfg,
+        config.mode,
+        None if config.max_backtracks < 0 else config.max_backtracks,
+        cache_bytes=int(config.cache_mb * 2**20) if config.cache_mb else None,
+    )
+    summary = (
+        f"checkpoint {path} (arch {cfg.arch}, iteration {checkpoint.iteration}, {len(checkpoint.vocab)} words, "
+        f"feature_dim {cfg.feature_dim}, max_steps {cfg.max_steps}); mode {config.mode}"
+        + (f", max_backtracks {stepper.max_backtracks}" if config.mode == PROGRESS else "")
+        + f", device {config.device}; at most {stepper.max_moves} moves per episode"
+    )
     return stepper, path, summary
 
 
@@ -232,17 +245,27 @@ class AgentNode(Node):
             raise
         self.limits = self.config.limits
         self._chosen_pub: Publisher | None = None  # created by _advertise_when_heard
-        self._progress_pub = self.create_publisher(Float32, messages.TOPIC_PROGRESS, qos_profile(messages.TOPIC_PROGRESS))
-        self._progress_keyed_pub = self.create_publisher(Float32MultiArray, messages.TOPIC_PROGRESS_KEYED,
-                                                         qos_profile(messages.TOPIC_PROGRESS_KEYED))
-        self._attention_pub = self.create_publisher(Float32MultiArray, messages.TOPIC_TEXT_ATTENTION,
-                                                    qos_profile(messages.TOPIC_TEXT_ATTENTION))
-        self.create_subscription(KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, self._on_announcement,
-                                 qos_profile(messages.TOPIC_EPISODE_INSTRUCTION))
-        self._navigable_sub = self.create_subscription(JointState, messages.TOPIC_NAVIGABLE, self._on_navigable,
-                                                       qos_profile(messages.TOPIC_NAVIGABLE))
-        self._observation_sub = self.create_subscription(Float32MultiArray, messages.TOPIC_OBSERVATION,
-                                                         self._on_observation, qos_profile(messages.TOPIC_OBSERVATION))
+        self._progress_pub = self.create_publisher(
+            Float32, messages.TOPIC_PROGRESS, qos_profile(messages.TOPIC_PROGRESS)
+        )
+        self._progress_keyed_pub = self.create_publisher(
+            Float32MultiArray, messages.TOPIC_PROGRESS_KEYED, qos_profile(messages.TOPIC_PROGRESS_KEYED)
+        )
+        self._attention_pub = self.create_publisher(
+            Float32MultiArray, messages.TOPIC_TEXT_ATTENTION, qos_profile(messages.TOPIC_TEXT_ATTENTION)
+        )
+        self.create_subscription(
+            KeyValue,
+            messages.TOPIC_EPISODE_INSTRUCTION,
+            self._on_announcement,
+            qos_profile(messages.TOPIC_EPISODE_INSTRUCTION),
+        )
+        self._navigable_sub = self.create_subscription(
+            JointState, messages.TOPIC_NAVIGABLE, self._on_navigable, qos_profile(messages.TOPIC_NAVIGABLE)
+        )
+        self._observation_sub = self.create_subscription(
+            Float32MultiArray, messages.TOPIC_OBSERVATION, self._on_observation, qos_profile(messages.TOPIC_OBSERVATION)
+        )
         self._hearing_timer = self.create_timer(HEARING_CHECK_PERIOD_S, self._advertise_when_heard)
 
         self._episode_id: str | None = None  # instr_id of the last announcement
@@ -261,11 +284,14 @@ class AgentNode(Node):
 
     def _advertise(self) -> Publisher:
         if self._chosen_pub is None:
-            self._chosen_pub = self.create_publisher(KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT,
-                                                     qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT))
+            self._chosen_pub = self.create_publisher(
+                KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT)
+            )
             self._hearing_timer.cancel()
-            self._info(f"hearing {messages.TOPIC_NAVIGABLE} and {messages.TOPIC_OBSERVATION}: "
-                       f"{messages.TOPIC_CHOSEN_VIEWPOINT} advertised")
+            self._info(
+                f"hearing {messages.TOPIC_NAVIGABLE} and {messages.TOPIC_OBSERVATION}: "
+                f"{messages.TOPIC_CHOSEN_VIEWPOINT} advertised"
+            )
         return self._chosen_pub
 
     # -- logging (rclpy fixes a call site's severity at its first call: one site per level)
@@ -284,17 +310,19 @@ class AgentNode(Node):
     # -- the episode -----------------------------------------------------------------------
     def _on_announcement(self, message: KeyValue) -> None:
         try:
-            announced = messages.check_announcement(message.key, message.value,
-                                                    self.limits.max_instruction_characters)
+            announced = messages.check_announcement(message.key, message.value, self.limits.max_instruction_characters)
         except MessageError as error:
             self._error(f"dropped: {error} (the current episode goes on)")
             return
-        if (announced.instr_id, announced.instruction) == (self._episode_id, self._instruction) \
-                and self._next_step == 0:
+        if (announced.instr_id, announced.instruction) == (
+            self._episode_id,
+            self._instruction,
+        ) and self._next_step == 0:
             self._debug(f"{messages.TOPIC_EPISODE_INSTRUCTION} {announced.instr_id!r} repeated before its first step")
             return
-        interrupted = self._episode_id if self._episode_id is not None and self.stepper.active \
-            and self._next_step > 0 else None
+        interrupted = (
+            self._episode_id if self._episode_id is not None and self.stepper.active and self._next_step > 0 else None
+        )
         release_free_memory()  # between episodes: what the last one freed goes back to the system
         report = self.stepper.start(announced.instruction)
         self._episode_id, self._instruction, self._next_step = announced.instr_id, announced.instruction, 0
@@ -304,14 +332,16 @@ class AgentNode(Node):
         parked_at = self._parked.pop(first_key, None)
         self._parked.clear()
         reset = f" (episode {interrupted} interrupted)" if interrupted is not None else ""
-        self._info(f"new episode {announced.instr_id!r}{reset}: {report.token_count} tokens: "
-                   f"{quote(announced.instruction)}")
+        self._info(
+            f"new episode {announced.instr_id!r}{reset}: {report.token_count} tokens: {quote(announced.instruction)}"
+        )
         for line in report_warnings(report, self.stepper.cfg.max_words):
             self._warn(f"{messages.TOPIC_EPISODE_INSTRUCTION}: {line}")
         if first_key in self._open:
             if parked_at is not None and time.monotonic() - parked_at > PARKED_KEY_LIFETIME_S:
-                self._error(f"dropped key {first_key!r}: its announcement came more than "
-                            f"{PARKED_KEY_LIFETIME_S:g} s after it")
+                self._error(
+                    f"dropped key {first_key!r}: its announcement came more than {PARKED_KEY_LIFETIME_S:g} s after it"
+                )
                 del self._open[first_key]
             else:
                 self._try_pair(first_key)
@@ -348,8 +378,10 @@ class AgentNode(Node):
             if step == self._next_step:
                 self._open[key] = _Halves()
                 return self._open[key]
-            self._error(f"dropped key {quote(key)}: not the awaited step {self._next_step} of episode "
-                        f"{instr_id!r}" + (" (answered already)" if step < self._next_step else ""))
+            self._error(
+                f"dropped key {quote(key)}: not the awaited step {self._next_step} of episode "
+                f"{instr_id!r}" + (" (answered already)" if step < self._next_step else "")
+            )
             return None
         if step == 0:  # an episode whose announcement may still be on its way
             if key not in self._parked:
@@ -358,12 +390,16 @@ class AgentNode(Node):
                     del self._parked[oldest]
                     self._open.pop(oldest, None)
                 self._parked[key] = time.monotonic()
-                self._warn(f"key {quote(key)} held until its {messages.TOPIC_EPISODE_INSTRUCTION}: the last one "
-                           f"announced " + ("no episode" if self._episode_id is None else repr(self._episode_id)))
+                self._warn(
+                    f"key {quote(key)} held until its {messages.TOPIC_EPISODE_INSTRUCTION}: the last one "
+                    f"announced " + ("no episode" if self._episode_id is None else repr(self._episode_id))
+                )
             return self._open.setdefault(key, _Halves())
-        self._error(f"dropped key {quote(key)}: of episode {quote(instr_id)}, but the last "
-                    f"{messages.TOPIC_EPISODE_INSTRUCTION} announced "
-                    + ("no episode" if self._episode_id is None else repr(self._episode_id)))
+        self._error(
+            f"dropped key {quote(key)}: of episode {quote(instr_id)}, but the last "
+            f"{messages.TOPIC_EPISODE_INSTRUCTION} announced "
+            + ("no episode" if self._episode_id is None else repr(self._episode_id))
+        )
         return None
 
     def _try_pair(self, key: str) -> None:

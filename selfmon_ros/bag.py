@@ -26,8 +26,8 @@ complete, indexed bag.
 from __future__ import annotations
 
 import os
-import sys
 import struct
+import sys
 import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -108,7 +108,8 @@ def offered_qos(spec: TopicQoS) -> Qos:
         history=QosHistory.KEEP_LAST,
         depth=spec.depth,
         reliability=QosReliability.RELIABLE if spec.reliability == messages.RELIABLE else QosReliability.BEST_EFFORT,
-        durability=QosDurability.TRANSIENT_LOCAL if spec.durability == messages.TRANSIENT_LOCAL
+        durability=QosDurability.TRANSIENT_LOCAL
+        if spec.durability == messages.TRANSIENT_LOCAL
         else QosDurability.VOLATILE,
         deadline=INFINITE_DURATION,
         lifespan=INFINITE_DURATION,
@@ -135,8 +136,12 @@ class BagWriter:
     writer is killed still names its run.
     """
 
-    def __init__(self, path: str | os.PathLike[str], topics: Mapping[str, str] | None = None,
-                 custom_data: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        topics: Mapping[str, str] | None = None,
+        custom_data: Mapping[str, str] | None = None,
+    ) -> None:
         self.path = Path(path)
         self.topics = dict(TOPIC_TYPES if topics is None else topics)
         self.custom_data = dict(custom_data or {})
@@ -197,20 +202,38 @@ class BagWriter:
         count = sum(writer.counts.values())
         start, duration = writer.min_timestamp, max(0, writer.max_timestamp - writer.min_timestamp)
         topics = [
-            {"topic_metadata": {"name": c.topic, "type": c.msgtype, "serialization_format": c.ext.serialization_format,
-                                "offered_qos_profiles": dump_qos_v9(c.ext.offered_qos_profiles),
-                                "type_description_hash": c.digest},
-             "message_count": writer.counts[c.id]}
+            {
+                "topic_metadata": {
+                    "name": c.topic,
+                    "type": c.msgtype,
+                    "serialization_format": c.ext.serialization_format,
+                    "offered_qos_profiles": dump_qos_v9(c.ext.offered_qos_profiles),
+                    "type_description_hash": c.digest,
+                },
+                "message_count": writer.counts[c.id],
+            }
             for c in writer.connections
         ]
         info = {
-            "version": writer.version, "storage_identifier": writer.storage_plugin.name.lower(),
-            "duration": {"nanoseconds": duration}, "starting_time": {"nanoseconds_since_epoch": start},
-            "message_count": count, "topics_with_message_count": topics,
-            "compression_format": "", "compression_mode": "", "relative_file_paths": [name],
-            "files": [{"path": name, "starting_time": {"nanoseconds_since_epoch": start},
-                       "duration": {"nanoseconds": duration}, "message_count": count}],
-            "custom_data": {**self.custom_data, BAG_STATE_KEY: STATE_RECORDING}, "ros_distro": ROS_DISTRO,
+            "version": writer.version,
+            "storage_identifier": writer.storage_plugin.name.lower(),
+            "duration": {"nanoseconds": duration},
+            "starting_time": {"nanoseconds_since_epoch": start},
+            "message_count": count,
+            "topics_with_message_count": topics,
+            "compression_format": "",
+            "compression_mode": "",
+            "relative_file_paths": [name],
+            "files": [
+                {
+                    "path": name,
+                    "starting_time": {"nanoseconds_since_epoch": start},
+                    "duration": {"nanoseconds": duration},
+                    "message_count": count,
+                }
+            ],
+            "custom_data": {**self.custom_data, BAG_STATE_KEY: STATE_RECORDING},
+            "ros_distro": ROS_DISTRO,
         }
         _write_metadata(self.path / METADATA_FILE, info, sync=True)
 
@@ -250,12 +273,32 @@ class BagWriter:
 
 
 # Key order of rosbag2's own metadata.yaml (rosbag2_storage's YAML emitter), for readers that diff it.
-_INFO_KEYS = ("version", "storage_identifier", "duration", "starting_time", "message_count",
-              "topics_with_message_count", "compression_format", "compression_mode", "relative_file_paths",
-              "files", "custom_data", "ros_distro")
+_INFO_KEYS = (
+    "version",
+    "storage_identifier",
+    "duration",
+    "starting_time",
+    "message_count",
+    "topics_with_message_count",
+    "compression_format",
+    "compression_mode",
+    "relative_file_paths",
+    "files",
+    "custom_data",
+    "ros_distro",
+)
 _TOPIC_KEYS = ("name", "type", "serialization_format", "offered_qos_profiles", "type_description_hash")
-_QOS_KEYS = ("history", "depth", "reliability", "durability", "deadline", "lifespan", "liveliness",
-             "liveliness_lease_duration", "avoid_ros_namespace_conventions")
+_QOS_KEYS = (
+    "history",
+    "depth",
+    "reliability",
+    "durability",
+    "deadline",
+    "lifespan",
+    "liveliness",
+    "liveliness_lease_duration",
+    "avoid_ros_namespace_conventions",
+)
 _FILE_KEYS = ("path", "starting_time", "duration", "message_count")
 
 
@@ -277,10 +320,15 @@ def _write_metadata(path: Path, info: Mapping[str, Any], sync: bool = False) -> 
 
 def _in_rosbag2_order(info: Mapping[str, Any]) -> dict[str, Any]:
     topics = [
-        {"topic_metadata": {**_ordered(entry["topic_metadata"], _TOPIC_KEYS),
-                            "offered_qos_profiles": [_ordered(q, _QOS_KEYS)
-                                                     for q in entry["topic_metadata"].get("offered_qos_profiles", [])]},
-         "message_count": entry["message_count"]}
+        {
+            "topic_metadata": {
+                **_ordered(entry["topic_metadata"], _TOPIC_KEYS),
+                "offered_qos_profiles": [
+                    _ordered(q, _QOS_KEYS) for q in entry["topic_metadata"].get("offered_qos_profiles", [])
+                ],
+            },
+            "message_count": entry["message_count"],
+        }
         for entry in info.get("topics_with_message_count", [])
     ]
     files = [_ordered(entry, _FILE_KEYS) for entry in info.get("files", [])]
@@ -338,16 +386,25 @@ def read_bag(path: str | os.PathLike[str]) -> BagContents:
         custom = _custom_data(info)
         if (info.get("custom_data") or {}).get(BAG_STATE_KEY) == STATE_RECORDING:
             mcap_file = _recorded_file(bag, info)
-            return _recover(bag, mcap_file, f"{metadata_path}: the writer never closed the bag (killed, or still "
-                                            f"recording); recovered the complete chunks of {mcap_file.name}", custom)
+            return _recover(
+                bag,
+                mcap_file,
+                f"{metadata_path}: the writer never closed the bag (killed, or still "
+                f"recording); recovered the complete chunks of {mcap_file.name}",
+                custom,
+            )
         try:
             return _read_complete(bag, custom)
         except (ReaderError, OSError, KeyError, ValueError) as error:
             problem = f"{bag}: not readable as a complete bag ({error}); recovered what the MCAP file holds"
             return _recover(bag, _mcap_file(bag), problem, custom)
     mcap_file = _mcap_file(bag) if bag.is_dir() else bag
-    return _recover(bag, mcap_file, f"{metadata_path if bag.is_dir() else bag}: no metadata.yaml; "
-                                    f"recovered the complete chunks of {mcap_file.name}")
+    return _recover(
+        bag,
+        mcap_file,
+        f"{metadata_path if bag.is_dir() else bag}: no metadata.yaml; "
+        f"recovered the complete chunks of {mcap_file.name}",
+    )
 
 
 def _bag_info(metadata_path: Path) -> dict[str, Any]:
@@ -398,12 +455,14 @@ def _recover(bag: Path, mcap_file: Path, problem: str, custom_data: dict[str, st
     if not data.startswith(MCAP_MAGIC):
         raise BagError(f"{mcap_file}: not an MCAP file (no MCAP magic at its start)")
     scan = _Scan(mcap_file)
-    end = len(MCAP_MAGIC) + scan.records(memoryview(data)[len(MCAP_MAGIC):], top_level=True)
+    end = len(MCAP_MAGIC) + scan.records(memoryview(data)[len(MCAP_MAGIC) :], top_level=True)
     if scan.footer_seen:
         problem += " (the MCAP file itself is complete)"
     elif end < len(data):
-        problem += (f"; the file is cut inside a record at byte {end} of {len(data)}: messages after the "
-                    f"last complete chunk are lost")
+        problem += (
+            f"; the file is cut inside a record at byte {end} of {len(data)}: messages after the "
+            f"last complete chunk are lost"
+        )
     else:
         problem += "; the file has no summary or footer"
     return BagContents(bag, scan.messages, complete=False, custom_data=dict(custom_data or {}), problem=problem)
@@ -503,8 +562,20 @@ def repair_bag(source: str | os.PathLike[str], target: str | os.PathLike[str]) -
 
 
 __all__: Sequence[str] = (
-    "BAG_FORMAT_VERSION", "BAG_STATE_KEY", "BagContents", "BagError", "BagMessage", "BagWriter", "ROS_DISTRO",
-    "TOPIC_TYPES", "offered_qos", "read_bag", "repair_bag", "repaired_path", "serialize", "storage_file",
+    "BAG_FORMAT_VERSION",
+    "BAG_STATE_KEY",
+    "BagContents",
+    "BagError",
+    "BagMessage",
+    "BagWriter",
+    "ROS_DISTRO",
+    "TOPIC_TYPES",
+    "offered_qos",
+    "read_bag",
+    "repair_bag",
+    "repaired_path",
+    "serialize",
+    "storage_file",
     "typestore",
 )
 
@@ -547,8 +618,12 @@ def _repair_main(argv: Sequence[str]) -> int:
 
     parser = argparse.ArgumentParser(prog=f"{PROG} {REPAIR_COMMAND}", description=_repair_main.__doc__)
     parser.add_argument("bag", type=Path, help="the bag directory (or a bare .mcap file) to repair")
-    parser.add_argument("--out", type=Path, default=None,
-                        help=f"the new bag directory (default: BAG{REPAIRED_SUFFIX} beside BAG); must not exist")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help=f"the new bag directory (default: BAG{REPAIRED_SUFFIX} beside BAG); must not exist",
+    )
     args = parser.parse_args(argv)
     target = args.out if args.out is not None else repaired_path(args.bag)
     try:
@@ -560,8 +635,10 @@ def _repair_main(argv: Sequence[str]) -> int:
         print(f"{ERROR_PREFIX} {args.bag}: not readable as a bag ({error})", file=sys.stderr)
         return 2
     per_topic = {topic: len(contents.on(topic)) for topic in dict.fromkeys(m.topic for m in contents.messages)}
-    print(f"selfmon_ros.bag: wrote {target}: {len(contents.messages)} messages recovered from {args.bag}"
-          + (f" ({', '.join(f'{t} {n}' for t, n in per_topic.items())})" if per_topic else ""))
+    print(
+        f"selfmon_ros.bag: wrote {target}: {len(contents.messages)} messages recovered from {args.bag}"
+        + (f" ({', '.join(f'{t} {n}' for t, n in per_topic.items())})" if per_topic else "")
+    )
     if contents.complete:
         print(f"selfmon_ros.bag: {args.bag} was complete already; nothing was lost")
     else:
@@ -573,9 +650,12 @@ def _echo_main(argv: Sequence[str]) -> int:
     """``python -m selfmon_ros.bag BAG --topic /progress``: echo a recorded topic."""
     import argparse
 
-    parser = argparse.ArgumentParser(prog=PROG, description=_echo_main.__doc__,
-                                     epilog=f"{PROG} {REPAIR_COMMAND} BAG [--out NEW]: rewrite a bag whose "
-                                            "writer was killed as a complete one (see its --help)")
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description=_echo_main.__doc__,
+        epilog=f"{PROG} {REPAIR_COMMAND} BAG [--out NEW]: rewrite a bag whose "
+        "writer was killed as a complete one (see its --help)",
+    )
     parser.add_argument("bag", type=Path)
     parser.add_argument("--topic", required=True)
     parser.add_argument("--count", type=int, default=0, help="at most this many messages (0 = all)")

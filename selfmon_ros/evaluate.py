@@ -3,7 +3,8 @@
 Live (``ros2 run selfmon_ros evaluate [options]`` or ``python -m selfmon_ros.evaluate``):
 starts the ``sim`` node (``exit_when_done``) and the ``agent`` node as child processes on
 the loopback DDS environment of :mod:`selfmon_ros.ros_env` (a free ``ROS_DOMAIN_ID`` of its
-own, probed for other nodes first, unless ``--domain-id`` names one), subscribes to every topic of the project in-process and writes
+own, probed for other nodes first, unless ``--domain-id`` names one), subscribes to every
+topic of the project in-process and writes
 each message, as the serialised CDR bytes it arrived as and with its receive time, into a
 rosbag2 bag (:mod:`selfmon_ros.bag`: MCAP + ``metadata.yaml``). A progress bar counts the
 episodes; the bag is flushed after every ``/episode_result``, so a run that is killed
@@ -147,20 +148,26 @@ def score_recorded(results: Mapping[str, Mapping[str, Any]]) -> Scored:
     return _scored({i: dict(r["metrics"]) for i, r in results.items() if "metrics" in r}, results)
 
 
-def score_trajectories(results: Mapping[str, Mapping[str, Any]], episodes: Mapping[str, InstructionEpisode],
-                       world: World) -> tuple[Scored, list[str]]:
+def score_trajectories(
+    results: Mapping[str, Mapping[str, Any]], episodes: Mapping[str, InstructionEpisode], world: World
+) -> tuple[Scored, list[str]]:
     """The figures recomputed from the trajectories; also the ids whose recorded metrics differ."""
     per_episode: dict[str, dict[str, float]] = {}
     distances: dict[str, Callable[[str, str], float]] = {}
     for instr_id, result in results.items():
         episode = episodes[instr_id]
         if result["scan"] != episode.scan:
-            raise FormatError(messages.TOPIC_EPISODE_RESULT, instr_id, "scan",
-                              f"{result['scan']!r}, but the dataset's episode is in scan {episode.scan!r}")
+            raise FormatError(
+                messages.TOPIC_EPISODE_RESULT,
+                instr_id,
+                "scan",
+                f"{result['scan']!r}, but the dataset's episode is in scan {episode.scan!r}",
+            )
         if episode.scan not in distances:
             distances[episode.scan] = world.distance_fn(episode.scan)
-        scores = metrics.episode_metrics([step[0] for step in result["trajectory"]], episode.path,
-                                         distances[episode.scan])
+        scores = metrics.episode_metrics(
+            [step[0] for step in result["trajectory"]], episode.path, distances[episode.scan]
+        )
         if result["status"] in FAILED_STATUSES:
             scores = dataclasses.replace(scores, success=False, spl=0.0, sdtw=0.0)
         per_episode[instr_id] = scores.as_dict()
@@ -218,8 +225,9 @@ def select_episodes(paths: dataset.DatasetPaths, instr_ids: Sequence[str] | None
     return Selection(paths, episodes)
 
 
-def resolve_features(paths: dataset.DatasetPaths, view_features: str,
-                     features_option: Path | None = None) -> dataset.DatasetPaths:
+def resolve_features(
+    paths: dataset.DatasetPaths, view_features: str, features_option: Path | None = None
+) -> dataset.DatasetPaths:
     """``paths`` with the feature source settled: the one named, else the checkpoint's ``view_features``.
 
     The result names its source and file explicitly, so the sim reads exactly what the bag
@@ -227,8 +235,10 @@ def resolve_features(paths: dataset.DatasetPaths, view_features: str,
     and a checkpoint trained on a computed source it would be silently unread, so it is refused.
     """
     if paths.feature_source is None and view_features in COMPUTED_SOURCES and features_option is not None:
-        raise ValueError(f"--features {features_option} is not read: the checkpoint's view_features is "
-                         f"{view_features!r} (computed from the graphs); add --feature-source tsv to use the file")
+        raise ValueError(
+            f"--features {features_option} is not read: the checkpoint's view_features is "
+            f"{view_features!r} (computed from the graphs); add --feature-source tsv to use the file"
+        )
     spec = paths.feature_spec(view_features)
     spec.check()
     return dataclasses.replace(paths, features=spec.path, feature_source=spec.source)
@@ -238,9 +248,11 @@ def check_view_width(paths: dataset.DatasetPaths, view_dim: int, view_features: 
     """A computed source's D against the checkpoint's, before any process starts (a file's D the sim checks)."""
     source = paths.feature_source
     if source in COMPUTED_SOURCES and SOURCE_DIMS[source] != view_dim:
-        raise ValueError(f"--feature-source {source} gives D = {SOURCE_DIMS[source]} values per view, but the "
-                         f"checkpoint expects D = {view_dim} (feature_dim {view_dim + ORIENTATION_DIM}, "
-                         f"view_features {view_features!r})")
+        raise ValueError(
+            f"--feature-source {source} gives D = {SOURCE_DIMS[source]} values per view, but the "
+            f"checkpoint expects D = {view_dim} (feature_dim {view_dim + ORIENTATION_DIM}, "
+            f"view_features {view_features!r})"
+        )
 
 
 def _dataset_given(args: argparse.Namespace) -> bool:
@@ -251,10 +263,12 @@ def recorded_paths(custom: Mapping[str, str]) -> dataset.DatasetPaths | None:
     """The dataset a bag's run used (its metadata's custom data), or None if it is not recorded."""
     try:
         features = custom.get(CUSTOM_PREFIX + "features") or None
-        return dataset.DatasetPaths(Path(custom[CUSTOM_PREFIX + "connectivity"]),
-                                    tuple(Path(p) for p in json.loads(custom[CUSTOM_PREFIX + "episode_files"])),
-                                    Path(features) if features else None,
-                                    custom.get(CUSTOM_PREFIX + "feature_source") or None)
+        return dataset.DatasetPaths(
+            Path(custom[CUSTOM_PREFIX + "connectivity"]),
+            tuple(Path(p) for p in json.loads(custom[CUSTOM_PREFIX + "episode_files"])),
+            Path(features) if features else None,
+            custom.get(CUSTOM_PREFIX + "feature_source") or None,
+        )
     except (KeyError, ValueError, TypeError):
         return None
 
@@ -296,8 +310,13 @@ def _parameter(name: str, value: Any) -> list[str]:
     return ["-p", f"{name}:={text}"]
 
 
-def sim_command(selection: Selection, args: argparse.Namespace, max_steps: int, view_dim: int = 0,
-                instr_ids: Sequence[str] | None = None) -> list[str]:
+def sim_command(
+    selection: Selection,
+    args: argparse.Namespace,
+    max_steps: int,
+    view_dim: int = 0,
+    instr_ids: Sequence[str] | None = None,
+) -> list[str]:
     """The sim's command line; ``view_dim`` > 0 makes it check the features' D (0 = no check).
 
     ``instr_ids`` (a restarted sim: the episodes without a result yet) replaces the selection options.
@@ -342,13 +361,19 @@ def _die_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
-def start_child(name: str, command: list[str], log_dir: Path, environment: Mapping[str, str],
-                attempt: int = 0) -> Child:
+def start_child(
+    name: str, command: list[str], log_dir: Path, environment: Mapping[str, str], attempt: int = 0
+) -> Child:
     log_path = log_dir / (f"{name}.log" if attempt == 0 else f"{name}.{attempt}.log")
     with log_path.open("wb") as log:
-        process = subprocess.Popen(command, env=dict(environment), stdout=log, stderr=subprocess.STDOUT,
-                                   stdin=subprocess.DEVNULL,
-                                   preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+        process = subprocess.Popen(
+            command,
+            env=dict(environment),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+        )
     return Child(name, process, log_path)
 
 
@@ -370,8 +395,9 @@ def _checkpoint_limits(args: argparse.Namespace) -> CheckpointLimits:
     from selfmon_ros.agent.checkpoint import read_checkpoint
     from selfmon_ros.agent_node import AgentNodeConfig
 
-    node_config = AgentNodeConfig(args.checkpoint or "", args.mode, args.device, args.max_backtracks,
-                                  args.agent_threads)
+    node_config = AgentNodeConfig(
+        args.checkpoint or "", args.mode, args.device, args.max_backtracks, args.agent_threads
+    )
     path = node_config.checkpoint_path()
     cfg = read_checkpoint(path).config
     backtracks = cfg.max_steps if args.max_backtracks < 0 else args.max_backtracks
@@ -382,20 +408,24 @@ def _checkpoint_limits(args: argparse.Namespace) -> CheckpointLimits:
 class _Recording:
     """The in-process recorder: one raw subscription per topic, written to the bag as it arrives."""
 
-    def __init__(self, writer: BagWriter, expected_ids: set[str], on_episode: Callable[[dict[str, Any]], None],
-                 domain_id: int):
+    def __init__(
+        self, writer: BagWriter, expected_ids: set[str], on_episode: Callable[[dict[str, Any]], None], domain_id: int
+    ):
         import rclpy
         from diagnostic_msgs.msg import KeyValue
         from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from rclpy.serialization import deserialize_message
         from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float32, Float32MultiArray, String
 
-        classes = {"std_msgs/msg/String": String, "sensor_msgs/msg/JointState": JointState,
-                   "std_msgs/msg/Float32MultiArray": Float32MultiArray, "std_msgs/msg/Float32": Float32,
-                   "diagnostic_msgs/msg/KeyValue": KeyValue}
+        classes = {
+            "std_msgs/msg/String": String,
+            "sensor_msgs/msg/JointState": JointState,
+            "std_msgs/msg/Float32MultiArray": Float32MultiArray,
+            "std_msgs/msg/Float32": Float32,
+            "diagnostic_msgs/msg/KeyValue": KeyValue,
+        }
         self._deserialize = partial(deserialize_message, message_type=String)
         self.writer = writer
         self.expected_ids = expected_ids
@@ -418,9 +448,11 @@ class _Recording:
         for topic, msgtype in TOPIC_TYPES.items():
             spec = messages.TOPIC_QOS[topic]
             qos = QoSProfile(
-                history=HistoryPolicy.KEEP_LAST, depth=max(spec.depth, RECORD_DEPTH),
+                history=HistoryPolicy.KEEP_LAST,
+                depth=max(spec.depth, RECORD_DEPTH),
                 reliability=ReliabilityPolicy.RELIABLE,
-                durability=DurabilityPolicy.TRANSIENT_LOCAL if spec.durability == messages.TRANSIENT_LOCAL
+                durability=DurabilityPolicy.TRANSIENT_LOCAL
+                if spec.durability == messages.TRANSIENT_LOCAL
                 else DurabilityPolicy.VOLATILE,
             )
             self.node.create_subscription(classes[msgtype], topic, partial(self._on_message, topic), qos, raw=True)
@@ -451,8 +483,11 @@ class _Recording:
     def other_nodes(self) -> list[str]:
         """Nodes of other processes heard on this domain (the recorder's own left out)."""
         own = (self.node.get_name(), self.node.get_namespace())
-        return sorted(f"{namespace.rstrip('/')}/{name}" for name, namespace in
-                      self.node.get_node_names_and_namespaces() if (name, namespace) != own)
+        return sorted(
+            f"{namespace.rstrip('/')}/{name}"
+            for name, namespace in self.node.get_node_names_and_namespaces()
+            if (name, namespace) != own
+        )
 
     def spin(self, seconds: float = SPIN_PERIOD_S) -> None:
         self.executor.spin_once(timeout_sec=seconds)
@@ -553,9 +588,12 @@ def run_live(args: argparse.Namespace) -> int:
     }
     # Every step ends within step_timeout, so the sim's own timeouts end every episode before this.
     deadline_s = DEADLINE_GRACE_S + len(expected) * (limits.max_steps + 1) * args.step_timeout
-    print(f"{PROG}: {len(expected)} episodes, mode {args.mode}, sim max_steps {limits.max_steps}, {paths.feature_source} "
-          f"features, deadline {deadline_s:.0f} s after start-up; recording to {bag_path} "
-          f"(logs in {log_dir}, ROS_DOMAIN_ID {domain_id})", file=sys.stderr)
+    print(
+        f"{PROG}: {len(expected)} episodes, mode {args.mode}, sim max_steps {limits.max_steps}, {paths.feature_source} "
+        f"features, deadline {deadline_s:.0f} s after start-up; recording to {bag_path} "
+        f"(logs in {log_dir}, ROS_DOMAIN_ID {domain_id})",
+        file=sys.stderr,
+    )
     writer = BagWriter(bag_path, custom_data=custom).open()
     recording.writer = writer
     recording.record()
@@ -580,35 +618,50 @@ def run_live(args: argparse.Namespace) -> int:
         stop.restore()
     for name, code in codes.items():
         if code not in (0, -signal.SIGINT) and not interrupted and failure is None:
-            print(f"{PROG}: warning: the {name} exited with code {code} (log: {log_dir / (name + '.log')})",
-                  file=sys.stderr)
+            print(
+                f"{PROG}: warning: the {name} exited with code {code} (log: {log_dir / (name + '.log')})",
+                file=sys.stderr,
+            )
     if failure is not None:
         print(f"{PROG}: error: {failure}", file=sys.stderr)
     results = dataset_results(recording.results, set(expected))
-    print(f"{PROG}: wrote the bag {bag_path}: {sum(writer.counts.values())} messages, {len(results)} of "
-          f"{len(expected)} episodes{' (interrupted)' if interrupted else ''}", file=sys.stderr)
+    print(
+        f"{PROG}: wrote the bag {bag_path}: {sum(writer.counts.values())} messages, {len(results)} of "
+        f"{len(expected)} episodes{' (interrupted)' if interrupted else ''}",
+        file=sys.stderr,
+    )
     if config_failure:
         return EXIT_CONFIG_ERROR
     if not results:
         return EXIT_INTERRUPTED if interrupted else EXIT_FAILED
     scored = score_recorded(results)
     print(format_table(f"{args.mode} over ROS", scored), end="")
-    _write_json(args.metrics_json, scored, mode=args.mode, bag=str(bag_path), source="live",
-                feature_source=paths.feature_source or "")
+    _write_json(
+        args.metrics_json,
+        scored,
+        mode=args.mode,
+        bag=str(bag_path),
+        source="live",
+        feature_source=paths.feature_source or "",
+    )
     if args.metrics_json is not None:
         print(f"{PROG}: wrote {args.metrics_json}", file=sys.stderr)
     if interrupted:
         return EXIT_INTERRUPTED
     failed = {status: count for status, count in scored.statuses.items() if status in FAILED_STATUSES}
     if failed:
-        print(f"{PROG}: error: {sum(failed.values())} of {len(results)} episodes ended "
-              + " or ".join(f"{status} ({count})" for status, count in sorted(failed.items())), file=sys.stderr)
+        print(
+            f"{PROG}: error: {sum(failed.values())} of {len(results)} episodes ended "
+            + " or ".join(f"{status} ({count})" for status, count in sorted(failed.items())),
+            file=sys.stderr,
+        )
         return EXIT_FAILED
     return EXIT_FAILED if failure is not None else EXIT_OK
 
 
-def _free_domain_recording(expected: set[str], on_episode: Callable[[dict[str, Any]], None],
-                           domain_id: int | None, stop: _StopRequest) -> _Recording:
+def _free_domain_recording(
+    expected: set[str], on_episode: Callable[[dict[str, Any]], None], domain_id: int | None, stop: _StopRequest
+) -> _Recording:
     """A recorder on ``domain_id``, or on the first domain where no other node is heard.
 
     Listening first is what keeps two runs from one shell apart: the recorder's own node then
@@ -633,8 +686,10 @@ def _free_domain_recording(expected: set[str], on_episode: Callable[[dict[str, A
         recording.close()
         busy.append(f"{candidate} ({', '.join(others[:4])}{', ...' if len(others) > 4 else ''})")
     if domain_id is not None:
-        raise DomainInUse(f"ROS_DOMAIN_ID {domain_id} (--domain-id) is in use by another run: nodes {busy[0]}; "
-                          f"leave --domain-id out to get a free domain")
+        raise DomainInUse(
+            f"ROS_DOMAIN_ID {domain_id} (--domain-id) is in use by another run: nodes {busy[0]}; "
+            f"leave --domain-id out to get a free domain"
+        )
     raise EvaluationError(f"no free ROS_DOMAIN_ID among {len(candidates)} tried: {'; '.join(busy)}")
 
 
@@ -645,9 +700,18 @@ class _ChildConfigError(EvaluationError):
 class _Supervisor:
     """Starts the agent and the sim, restarts a child that dies, watches the deadline and clashes."""
 
-    def __init__(self, selection: Selection, args: argparse.Namespace, limits: CheckpointLimits, log_dir: Path,
-                 environment: Mapping[str, str], recording: _Recording, stop: _StopRequest,
-                 expected: Sequence[str], seen: set[str]) -> None:
+    def __init__(
+        self,
+        selection: Selection,
+        args: argparse.Namespace,
+        limits: CheckpointLimits,
+        log_dir: Path,
+        environment: Mapping[str, str],
+        recording: _Recording,
+        stop: _StopRequest,
+        expected: Sequence[str],
+        seen: set[str],
+    ) -> None:
         self.selection, self.args, self.limits = selection, args, limits
         self.log_dir, self.environment = log_dir, environment
         self.recording, self.stop = recording, stop
@@ -671,11 +735,17 @@ class _Supervisor:
         # episodes begin as soon as the sim sees the agent, and a recorder that discovered
         # the agent later would miss the agent's topics of the first episodes.
         agent = self._start("agent")
-        self._wait(lambda: self.recording.publishers_of(messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
-                   agent, "the agent's publishers")
+        self._wait(
+            lambda: self.recording.publishers_of(messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
+            agent,
+            "the agent's publishers",
+        )
         sim = self._start("sim")
-        self._wait(lambda: self.recording.publishers_of(messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
-                   sim, "the sim's publishers")
+        self._wait(
+            lambda: self.recording.publishers_of(messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
+            sim,
+            "the sim's publishers",
+        )
 
     def _wait(self, condition: Callable[[], bool], child: Child, what: str) -> None:
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -689,8 +759,9 @@ class _Supervisor:
 
     def _died(self, child: Child, when: str) -> None:
         code = child.process.returncode
-        message = (f"the {child.name} exited with code {code} {when}; last lines of {child.log_path}:\n"
-                   f"{child.log_tail()}")
+        message = (
+            f"the {child.name} exited with code {code} {when}; last lines of {child.log_path}:\n{child.log_tail()}"
+        )
         raise (_ChildConfigError if code == EXIT_CONFIG_ERROR else EvaluationError)(message)
 
     def run_until_done(self, deadline: float, deadline_s: float) -> None:
@@ -698,14 +769,18 @@ class _Supervisor:
             self.stop.check()
             self.recording.spin()
             if self.recording.clashes:
-                raise EvaluationError(f"another sim shares ROS_DOMAIN_ID {self.recording.domain_id}: "
-                                      f"{messages.quote(self.recording.clashes[0], 400)}")
+                raise EvaluationError(
+                    f"another sim shares ROS_DOMAIN_ID {self.recording.domain_id}: "
+                    f"{messages.quote(self.recording.clashes[0], 400)}"
+                )
             if time.monotonic() > deadline:
                 missing = [i for i in self.expected if i not in self.seen]
-                raise EvaluationError(f"the run's deadline ({deadline_s:.0f} s = episodes x (max_steps + 1) x "
-                                      f"step_timeout + {DEADLINE_GRACE_S:g} s, plus restarts) passed with "
-                                      f"{len(missing)} of {len(self.expected)} episodes without a result: "
-                                      f"{missing[:10]}{' ...' if len(missing) > 10 else ''}")
+                raise EvaluationError(
+                    f"the run's deadline ({deadline_s:.0f} s = episodes x (max_steps + 1) x "
+                    f"step_timeout + {DEADLINE_GRACE_S:g} s, plus restarts) passed with "
+                    f"{len(missing)} of {len(self.expected)} episodes without a result: "
+                    f"{missing[:10]}{' ...' if len(missing) > 10 else ''}"
+                )
             for name, child in list(self.children.items()):
                 if child.alive():
                     continue
@@ -716,8 +791,11 @@ class _Supervisor:
                 if child.process.returncode == EXIT_CONFIG_ERROR or self.restarts[name] >= MAX_RESPAWNS:
                     self._died(child, when)
                 self.restarts[name] += 1
-                print(f"{PROG}: warning: the {name} exited with code {child.process.returncode} {when}; "
-                      f"restarting it ({self.restarts[name]} of at most {MAX_RESPAWNS})", file=sys.stderr)
+                print(
+                    f"{PROG}: warning: the {name} exited with code {child.process.returncode} {when}; "
+                    f"restarting it ({self.restarts[name]} of at most {MAX_RESPAWNS})",
+                    file=sys.stderr,
+                )
                 self._start(name)
                 deadline += START_TIMEOUT_S
         self.recording.spin_for(LAST_MESSAGES_GRACE_S)
@@ -756,21 +834,33 @@ def run_from_bag(args: argparse.Namespace) -> int:
     expected = contents.custom_data.get(CUSTOM_PREFIX + "episodes")
     # The run's feature source, as a label of the figures (an older bag does not record it).
     feature_source = (recorded.feature_source if recorded is not None else None) or args.feature_source or ""
-    print(f"{PROG}: {args.from_bag}: {len(chosen)} episode results"
-          + (f" of {expected} selected" if expected else "")
-          + (f" ({feature_source} features)" if feature_source else "")
-          + f" ({len(results) - len(chosen)} other results: free episodes or ids outside {_files(paths)})",
-          file=sys.stderr)
+    print(
+        f"{PROG}: {args.from_bag}: {len(chosen)} episode results"
+        + (f" of {expected} selected" if expected else "")
+        + (f" ({feature_source} features)" if feature_source else "")
+        + f" ({len(results) - len(chosen)} other results: free episodes or ids outside {_files(paths)})",
+        file=sys.stderr,
+    )
     if world is None:
         print(f"{PROG}: error: the bag holds no result of a dataset episode", file=sys.stderr)
         return EXIT_FAILED
     scored, disagreeing = score_trajectories(chosen, episodes, world)
     if disagreeing:
-        print(f"{PROG}: warning: the recorded metrics of {len(disagreeing)} episodes differ from the recomputed "
-              f"ones, e.g. {disagreeing[:5]}", file=sys.stderr)
+        print(
+            f"{PROG}: warning: the recorded metrics of {len(disagreeing)} episodes differ from the recomputed "
+            f"ones, e.g. {disagreeing[:5]}",
+            file=sys.stderr,
+        )
     print(format_table(f"from bag {Path(args.from_bag).name}", scored), end="")
-    _write_json(args.metrics_json, scored, bag=str(args.from_bag), source="bag", feature_source=feature_source,
-                mode=contents.custom_data.get(CUSTOM_PREFIX + "mode", ""), complete=contents.complete)
+    _write_json(
+        args.metrics_json,
+        scored,
+        bag=str(args.from_bag),
+        source="bag",
+        feature_source=feature_source,
+        mode=contents.custom_data.get(CUSTOM_PREFIX + "mode", ""),
+        complete=contents.complete,
+    )
     return EXIT_OK
 
 
@@ -783,34 +873,64 @@ def _files(paths: dataset.DatasetPaths) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog=PROG, description="Run the sim and the agent as ROS 2 nodes, record every topic to a rosbag2 "
-                               "bag (MCAP) and print the VLN metrics; or recompute them from a bag.")
+        prog=PROG,
+        description="Run the sim and the agent as ROS 2 nodes, record every topic to a rosbag2 "
+        "bag (MCAP) and print the VLN metrics; or recompute them from a bag.",
+    )
     dataset.add_dataset_arguments(parser, default_split="val_unseen")
-    parser.add_argument("--from-bag", type=Path, default=None, metavar="BAG",
-                        help="recompute the metrics from a recorded bag instead of running the nodes")
+    parser.add_argument(
+        "--from-bag",
+        type=Path,
+        default=None,
+        metavar="BAG",
+        help="recompute the metrics from a recorded bag instead of running the nodes",
+    )
     run = parser.add_argument_group("live run")
     run.add_argument("--checkpoint", default="", help="agent checkpoint (default: the shipped one)")
     run.add_argument("--mode", choices=MODES, default="progress", help="agent decoding (default: progress)")
     run.add_argument("--device", default="cpu", help="torch device of the agent (default: cpu)")
-    run.add_argument("--max-backtracks", type=int, default=-1,
-                     help="progress inference: walk-backs per episode; -1 = the checkpoint's max_steps")
+    run.add_argument(
+        "--max-backtracks",
+        type=int,
+        default=-1,
+        help="progress inference: walk-backs per episode; -1 = the checkpoint's max_steps",
+    )
     run.add_argument("--agent-threads", type=int, default=0, help="torch threads of the agent; 0 = torch's default")
-    run.add_argument("--agent-cache-mb", type=float, default=0.0,
-                     help="the agent's projection cache in MB; 0 (default) = as in-process inference, so the "
-                          "figures equal `agent eval` bit for bit")
+    run.add_argument(
+        "--agent-cache-mb",
+        type=float,
+        default=0.0,
+        help="the agent's projection cache in MB; 0 (default) = as in-process inference, so the "
+        "figures equal `agent eval` bit for bit",
+    )
     run.add_argument("--instr-ids", nargs="+", default=None, metavar="ID", help="episodes to run, in this order")
     run.add_argument("--max-episodes", type=int, default=0, help="run at most this many episodes; 0 = all")
-    run.add_argument("--max-steps", type=int, default=0,
-                     help="the sim's moves per episode; 0 = what the checkpoint and mode can use")
+    run.add_argument(
+        "--max-steps", type=int, default=0, help="the sim's moves per episode; 0 = what the checkpoint and mode can use"
+    )
     run.add_argument("--step-timeout", type=float, default=5.0, help="seconds the agent has per step (default 5)")
-    run.add_argument("--bag", type=Path, default=None,
-                     help=f"bag directory to create (default: {DEFAULT_BAG_DIR}/<mode>_<date>_<time>)")
+    run.add_argument(
+        "--bag",
+        type=Path,
+        default=None,
+        help=f"bag directory to create (default: {DEFAULT_BAG_DIR}/<mode>_<date>_<time>)",
+    )
     run.add_argument("--log-dir", type=Path, default=None, help="where the nodes' logs go (default: beside the bag)")
-    run.add_argument("--domain-id", type=int, default=None, metavar="N",
-                     help="ROS_DOMAIN_ID of the run; a domain with other nodes on it is an error "
-                          "(default: a free one, found by listening; an exported ROS_DOMAIN_ID is not used)")
-    parser.add_argument("--metrics-json", type=Path, default=None, metavar="FILE",
-                        help="also write the per-episode and aggregate figures as JSON")
+    run.add_argument(
+        "--domain-id",
+        type=int,
+        default=None,
+        metavar="N",
+        help="ROS_DOMAIN_ID of the run; a domain with other nodes on it is an error "
+        "(default: a free one, found by listening; an exported ROS_DOMAIN_ID is not used)",
+    )
+    parser.add_argument(
+        "--metrics-json",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="also write the per-episode and aggregate figures as JSON",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
@@ -821,8 +941,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: error: --domain-id must be in 0..232, got {args.domain_id}", file=sys.stderr)
         return EXIT_CONFIG_ERROR
     if args.max_episodes < 0 or args.max_steps < 0 or args.step_timeout <= 0 or args.max_backtracks < -1:
-        print(f"{PROG}: error: --max-episodes and --max-steps must be >= 0, --step-timeout > 0, "
-              f"--max-backtracks >= -1", file=sys.stderr)
+        print(
+            f"{PROG}: error: --max-episodes and --max-steps must be >= 0, --step-timeout > 0, --max-backtracks >= -1",
+            file=sys.stderr,
+        )
         return EXIT_CONFIG_ERROR
     if args.from_bag is not None:
         return run_from_bag(args)

@@ -101,8 +101,15 @@ EVENT_ERROR = "error"  # the data of the running episode is broken (e.g. a corru
 EVENT_SUMMARY = "summary"  # every selected dataset episode is done
 EVENT_CLASH = "clash"  # another sim announced itself on this ROS domain
 STATUS_EVENTS = (
-    EVENT_WAITING, EVENT_STARTED, EVENT_REJECTED, EVENT_TIMEOUT,
-    EVENT_INTERRUPTED, EVENT_FINISHED, EVENT_ERROR, EVENT_SUMMARY, EVENT_CLASH,
+    EVENT_WAITING,
+    EVENT_STARTED,
+    EVENT_REJECTED,
+    EVENT_TIMEOUT,
+    EVENT_INTERRUPTED,
+    EVENT_FINISHED,
+    EVENT_ERROR,
+    EVENT_SUMMARY,
+    EVENT_CLASH,
 )
 
 # Text that came in from outside is quoted in logs and /sim_status up to this many characters.
@@ -148,20 +155,31 @@ class Limits:
 
     def check_navigable_size(self, key: str, names: int, topic: str = "/navigable") -> None:
         if names - 1 > self.max_candidates:
-            raise MessageError(topic, "name", f"{names - 1} candidates, more than max_candidates = "
-                                              f"{self.max_candidates}", key)
+            raise MessageError(
+                topic, "name", f"{names - 1} candidates, more than max_candidates = {self.max_candidates}", key
+            )
 
-    def check_observation_size(self, key: str, rows: int, columns: int, values: int,
-                               topic: str = "/observation") -> None:
+    def check_observation_size(
+        self, key: str, rows: int, columns: int, values: int, topic: str = "/observation"
+    ) -> None:
         if rows - 1 > self.max_candidates:
-            raise MessageError(topic, "layout.dim[0].size", f"{rows - 1} candidate rows, more than "
-                                                            f"max_candidates = {self.max_candidates}", key)
+            raise MessageError(
+                topic,
+                "layout.dim[0].size",
+                f"{rows - 1} candidate rows, more than max_candidates = {self.max_candidates}",
+                key,
+            )
         if columns > self.max_feature_values:
-            raise MessageError(topic, "layout.dim[1].size", f"{columns} values per row, more than "
-                                                            f"max_feature_values = {self.max_feature_values}", key)
+            raise MessageError(
+                topic,
+                "layout.dim[1].size",
+                f"{columns} values per row, more than max_feature_values = {self.max_feature_values}",
+                key,
+            )
         if values > (self.max_candidates + 1) * self.max_feature_values:
-            raise MessageError(topic, "data", f"{values} values, more than (max_candidates + 1) x "
-                                              f"max_feature_values allow", key)
+            raise MessageError(
+                topic, "data", f"{values} values, more than (max_candidates + 1) x max_feature_values allow", key
+            )
 
 
 # -- key ---------------------------------------------------------------------------------
@@ -241,7 +259,9 @@ def check_navigable(
     parse_key(key, topic, "header.frame_id")
     names = tuple(names)
     if not names or names[0] != STOP_NAME:
-        raise MessageError(topic, "name", f"entry 0 must be {STOP_NAME!r}, got {quote(names[0]) if names else None}", key)
+        raise MessageError(
+            topic, "name", f"entry 0 must be {STOP_NAME!r}, got {quote(names[0]) if names else None}", key
+        )
     for index, name in enumerate(names[1:], start=1):
         if not isinstance(name, str) or not name or name != name.strip():
             raise MessageError(topic, "name", f"entry {index} is not a viewpoint id: {quote(name)}", key)
@@ -259,7 +279,9 @@ def check_navigable(
         )
     negative = np.flatnonzero(distances < 0.0)
     if negative.size:
-        raise MessageError(topic, "effort", f"entry {negative[0]} is a negative distance: {distances[negative[0]]}", key)
+        raise MessageError(
+            topic, "effort", f"entry {negative[0]} is a negative distance: {distances[negative[0]]}", key
+        )
     for field, values in (("position", headings), ("velocity", elevations), ("effort", distances)):
         if values[0] != 0.0:
             raise MessageError(topic, field, f"entry 0 ({STOP_NAME}) must be 0, got {values[0]}", key)
@@ -307,7 +329,9 @@ def _check_feature_matrix(matrix: np.ndarray, topic: str, key: str) -> None:
     bad = np.argwhere(~np.isfinite(matrix))
     if bad.size:
         row, column = bad[0]
-        raise MessageError(topic, "data", f"value at row {row}, column {column} is not finite: {matrix[row, column]}", key)
+        raise MessageError(
+            topic, "data", f"value at row {row}, column {column} is not finite: {matrix[row, column]}", key
+        )
     if np.any(matrix[0] != 0.0):
         raise MessageError(topic, "data", f"row 0 ({STOP_NAME}) must be all zeros", key)
 
@@ -317,12 +341,16 @@ def unflatten_features(
 ) -> tuple[str, np.ndarray]:
     """``(key, (K + 1) x F float32 matrix)`` from the values of an ``/observation`` message."""
     if len(dims) != OBSERVATION_DIMS:
-        raise MessageError(topic, "layout.dim", f"expected {OBSERVATION_DIMS} dimensions (key, feature), got {len(dims)}")
+        raise MessageError(
+            topic, "layout.dim", f"expected {OBSERVATION_DIMS} dimensions (key, feature), got {len(dims)}"
+        )
     rows_dim, feature_dim = dims
     key = rows_dim.label
     parse_key(key, topic, "layout.dim[0].label")
     if feature_dim.label != FEATURE_DIM_LABEL:
-        raise MessageError(topic, "layout.dim[1].label", f"expected {FEATURE_DIM_LABEL!r}, got {quote(feature_dim.label)}", key)
+        raise MessageError(
+            topic, "layout.dim[1].label", f"expected {FEATURE_DIM_LABEL!r}, got {quote(feature_dim.label)}", key
+        )
     rows, columns = int(rows_dim.size), int(feature_dim.size)
     if rows < 1 or columns < 1:
         raise MessageError(topic, "layout.dim", f"sizes must be positive, got {rows} x {columns}", key)
@@ -330,7 +358,10 @@ def unflatten_features(
         raise MessageError(topic, "layout.dim[1].stride", f"expected {columns} (= size), got {feature_dim.stride}", key)
     if rows_dim.stride != rows * columns:
         raise MessageError(
-            topic, "layout.dim[0].stride", f"expected {rows * columns} (= {rows} x {columns}), got {rows_dim.stride}", key
+            topic,
+            "layout.dim[0].stride",
+            f"expected {rows * columns} (= {rows} x {columns}), got {rows_dim.stride}",
+            key,
         )
     if data_offset != 0:
         raise MessageError(topic, "layout.data_offset", f"expected 0, got {data_offset}", key)
@@ -347,11 +378,15 @@ def unflatten_features(
 def check_pair(navigable: NavigableFields, key: str, features: np.ndarray) -> None:
     """The two halves of one step agree: same key, one feature row per name."""
     if navigable.key != key:
-        raise MessageError(TOPIC_OBSERVATION, "layout.dim[0].label", f"key differs from /navigable's {quote(navigable.key)}", key)
+        raise MessageError(
+            TOPIC_OBSERVATION, "layout.dim[0].label", f"key differs from /navigable's {quote(navigable.key)}", key
+        )
     if features.shape[0] != len(navigable.names):
         raise MessageError(
-            TOPIC_OBSERVATION, "layout.dim[0].size",
-            f"{features.shape[0]} rows, but /navigable names {len(navigable.names)} actions (STOP + candidates)", key,
+            TOPIC_OBSERVATION,
+            "layout.dim[0].size",
+            f"{features.shape[0]} rows, but /navigable names {len(navigable.names)} actions (STOP + candidates)",
+            key,
         )
 
 
@@ -366,12 +401,17 @@ class EpisodeAnnouncement:
     instruction: str  # value: the text the agent follows
 
 
-def check_announcement(key: Any, value: Any, max_characters: int,
-                       topic: str = TOPIC_EPISODE_INSTRUCTION) -> EpisodeAnnouncement:
+def check_announcement(
+    key: Any, value: Any, max_characters: int, topic: str = TOPIC_EPISODE_INSTRUCTION
+) -> EpisodeAnnouncement:
     """A received announcement: an id that makes valid keys and a non-empty instruction of bounded size."""
     if not isinstance(key, str) or not key or key != key.strip() or len(key) > MAX_VIEWPOINT_ID_LENGTH:
-        raise MessageError(topic, "key", f"expected an instr_id (non-empty, no surrounding blanks, at most "
-                                         f"{MAX_VIEWPOINT_ID_LENGTH} characters), got {quote(key)}")
+        raise MessageError(
+            topic,
+            "key",
+            f"expected an instr_id (non-empty, no surrounding blanks, at most "
+            f"{MAX_VIEWPOINT_ID_LENGTH} characters), got {quote(key)}",
+        )
     check_instruction(value, max_characters, topic, "value")
     return EpisodeAnnouncement(key, value)
 
@@ -383,8 +423,9 @@ def check_instruction(text: Any, max_characters: int, topic: str = TOPIC_INSTRUC
     if not text.strip():
         raise MessageError(topic, field, "empty instruction")
     if len(text) > max_characters:
-        raise MessageError(topic, field, f"{len(text)} characters, more than the limit of {max_characters}: "
-                                         f"{quote(text)}")
+        raise MessageError(
+            topic, field, f"{len(text)} characters, more than the limit of {max_characters}: {quote(text)}"
+        )
     return text
 
 
@@ -412,8 +453,12 @@ def parse_choice(key: Any, value: Any, topic: str = TOPIC_CHOSEN_VIEWPOINT) -> C
     if not choice:
         raise MessageError(topic, "value", f"empty: expected a viewpoint id or {STOP_NAME!r}", key)
     if len(choice) > MAX_VIEWPOINT_ID_LENGTH:
-        raise MessageError(topic, "value", f"{len(choice)} characters, longer than any viewpoint id "
-                                           f"({MAX_VIEWPOINT_ID_LENGTH}): {quote(choice)}", key)
+        raise MessageError(
+            topic,
+            "value",
+            f"{len(choice)} characters, longer than any viewpoint id ({MAX_VIEWPOINT_ID_LENGTH}): {quote(choice)}",
+            key,
+        )
     if not choice.isprintable() or any(character.isspace() for character in choice):
         raise MessageError(topic, "value", f"expected one viewpoint id or {STOP_NAME!r}, got {quote(choice)}", key)
     return Choice(key, choice)
@@ -453,7 +498,9 @@ def text_attention_fields(key: str, weights: Any, topic: str = TOPIC_TEXT_ATTENT
     return ArrayFields((ArrayDimension(key, vector.size, vector.size),), vector)
 
 
-def check_text_attention(dims: Sequence[ArrayDimension], data: Any, topic: str = TOPIC_TEXT_ATTENTION) -> tuple[str, np.ndarray]:
+def check_text_attention(
+    dims: Sequence[ArrayDimension], data: Any, topic: str = TOPIC_TEXT_ATTENTION
+) -> tuple[str, np.ndarray]:
     """``(key, weights)`` of a received ``/text_attention`` message, validated."""
     if len(dims) != 1:
         raise MessageError(topic, "layout.dim", f"expected 1 dimension (key), got {len(dims)}")
@@ -461,7 +508,9 @@ def check_text_attention(dims: Sequence[ArrayDimension], data: Any, topic: str =
     parse_key(key, topic, "layout.dim[0].label")
     vector = np.asarray(data, dtype=np.float32).reshape(-1)
     if dims[0].size != vector.size or dims[0].stride != vector.size:
-        raise MessageError(topic, "layout.dim[0]", f"size/stride {dims[0].size}/{dims[0].stride} but {vector.size} values", key)
+        raise MessageError(
+            topic, "layout.dim[0]", f"size/stride {dims[0].size}/{dims[0].stride} but {vector.size} values", key
+        )
     _check_attention(vector, topic, key)
     return key, vector
 
@@ -489,8 +538,9 @@ def progress_keyed_fields(key: str, progress_unit: float, topic: str = TOPIC_PRO
     return ArrayFields((ArrayDimension(key, 1, 1),), np.asarray([value], dtype=np.float32))
 
 
-def check_progress_keyed(dims: Sequence[ArrayDimension], data: Any,
-                         topic: str = TOPIC_PROGRESS_KEYED) -> tuple[str, float]:
+def check_progress_keyed(
+    dims: Sequence[ArrayDimension], data: Any, topic: str = TOPIC_PROGRESS_KEYED
+) -> tuple[str, float]:
     """``(key, progress in [0, 1])`` of a received ``/progress_keyed`` message."""
     if len(dims) != 1 or dims[0].size != 1 or dims[0].stride != 1:
         raise MessageError(topic, "layout.dim", "expected one dimension (key, 1, 1)")
@@ -543,7 +593,9 @@ def parse_episode_result(text: str) -> dict[str, Any]:
     try:
         result = json.loads(text)
     except json.JSONDecodeError as error:
-        raise MessageError(TOPIC_EPISODE_RESULT, "data", f"invalid JSON at character {error.pos}: {error.msg}") from error
+        raise MessageError(
+            TOPIC_EPISODE_RESULT, "data", f"invalid JSON at character {error.pos}: {error.msg}"
+        ) from error
     check_episode_result(result)
     return result
 
@@ -565,7 +617,9 @@ def check_episode_result(result: Any) -> None:
         raise MessageError(topic, "trajectory", "expected a non-empty list of [viewpoint, heading, elevation]")
     for index, step in enumerate(trajectory):
         valid = (
-            isinstance(step, (list, tuple)) and len(step) == TRAJECTORY_STEP_SIZE and isinstance(step[0], str)
+            isinstance(step, (list, tuple))
+            and len(step) == TRAJECTORY_STEP_SIZE
+            and isinstance(step[0], str)
             and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in step[1:])
         )
         if not valid:

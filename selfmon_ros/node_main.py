@@ -19,8 +19,13 @@ EXIT_CONFIG_ERROR = 2
 NodeT = TypeVar("NodeT", bound=Node)
 
 
-def run_node(name: str, build: Callable[[], NodeT], spin: Callable[[NodeT], None],
-             config_errors: tuple[type[BaseException], ...], args: Sequence[str] | None = None) -> int:
+def run_node(
+    name: str,
+    build: Callable[[], NodeT],
+    spin: Callable[[NodeT], None],
+    config_errors: tuple[type[BaseException], ...],
+    args: Sequence[str] | None = None,
+) -> int:
     """Run one node until ``spin`` returns or Ctrl-C; 0 on a clean stop, 2 on a config error."""
     rclpy.init(args=args)
     node: NodeT | None = None

@@ -53,7 +53,9 @@ def qos_profile(topic: str | TopicQoS) -> QoSProfile:
         history=HistoryPolicy.KEEP_LAST,
         depth=spec.depth,
         reliability=ReliabilityPolicy.RELIABLE if spec.reliability == RELIABLE else ReliabilityPolicy.BEST_EFFORT,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL if spec.durability == TRANSIENT_LOCAL else DurabilityPolicy.VOLATILE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL
+        if spec.durability == TRANSIENT_LOCAL
+        else DurabilityPolicy.VOLATILE,
     )
 
 
@@ -110,8 +112,11 @@ def features_from_msg(message: Float32MultiArray, limits: Limits = DEFAULT_LIMIT
     if len(dims) == 2:
         limits.check_observation_size(dims[0].label, int(dims[0].size), int(dims[1].size), len(message.data))
     elif len(message.data) > (limits.max_candidates + 1) * limits.max_feature_values:
-        raise MessageError("/observation", "data", f"{len(message.data)} values, more than the limits allow "
-                                                   f"(layout of {len(dims)} dimensions)")
+        raise MessageError(
+            "/observation",
+            "data",
+            f"{len(message.data)} values, more than the limits allow (layout of {len(dims)} dimensions)",
+        )
     data = np.frombuffer(message.data, dtype=np.float32) if isinstance(message.data, array.array) else message.data
     return unflatten_features(dims, data, message.layout.data_offset)
 
@@ -151,14 +156,18 @@ def _echo_value(value: Any, truncate_length: int | None) -> Any:
         text = "".join(chr(c) for c in value)
         return text[:truncate_length] + "..." if truncate_length is not None and len(text) > truncate_length else text
     if isinstance(value, str):
-        return value[:truncate_length] + "..." if truncate_length is not None and len(value) > truncate_length else value
+        return (
+            value[:truncate_length] + "..." if truncate_length is not None and len(value) > truncate_length else value
+        )
     if isinstance(value, (array.array, list, tuple, np.ndarray)):
         container = tuple if isinstance(value, tuple) else list
         items = list(value)
         truncated = truncate_length is not None and len(items) > truncate_length
         if truncated:
             items = items[:truncate_length]
-        converted = [_echo_value(item.item() if isinstance(item, np.generic) else item, truncate_length) for item in items]
+        converted = [
+            _echo_value(item.item() if isinstance(item, np.generic) else item, truncate_length) for item in items
+        ]
         return container(converted + ["..."] if truncated else converted)
     if isinstance(value, (bool, float, int)):
         return value
@@ -180,8 +189,11 @@ def message_to_yaml(message: Any, truncate_length: int | None = ECHO_TRUNCATE_LE
         from rosidl_runtime_py import message_to_yaml as ros_message_to_yaml
     except ImportError:
         body = yaml.dump(
-            _echo_dict(message, truncate_length), Dumper=_EchoDumper, allow_unicode=True,
-            width=sys.maxsize, default_flow_style=False,
+            _echo_dict(message, truncate_length),
+            Dumper=_EchoDumper,
+            allow_unicode=True,
+            width=sys.maxsize,
+            default_flow_style=False,
         )
     else:
         body = ros_message_to_yaml(message, truncate_length=truncate_length)

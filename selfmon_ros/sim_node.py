@@ -49,13 +49,13 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
+from diagnostic_msgs.msg import KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
-from diagnostic_msgs.msg import KeyValue
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
 
@@ -65,7 +65,6 @@ from graph_sim.features import COMPUTED_SOURCES, FEATURE_SOURCES, ComputedFeatur
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import messages
-from selfmon_ros.node_main import EXIT_CONFIG_ERROR, run_node  # noqa: F401  (exit status of main)
 from selfmon_ros.messages import (
     EVENT_CLASH,
     EVENT_ERROR,
@@ -85,6 +84,7 @@ from selfmon_ros.messages import (
     MessageError,
     quote,
 )
+from selfmon_ros.node_main import EXIT_CONFIG_ERROR, run_node  # noqa: F401  (exit status of main)
 from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, navigable_msg, qos_profile, string_msg
 
 NODE_NAME = "sim"
@@ -111,31 +111,48 @@ class ParameterSpec:
 
 
 PARAMETERS: dict[str, ParameterSpec] = {
-    "dataset_dir": ParameterSpec("", "dataset directory (connectivity/, R2R_<split>.json, features.tsv); "
-                                     "empty = graph_sim.dataset.default_dataset_dir(), the synthetic benchmark"),
+    "dataset_dir": ParameterSpec(
+        "",
+        "dataset directory (connectivity/, R2R_<split>.json, features.tsv); "
+        "empty = graph_sim.dataset.default_dataset_dir(), the synthetic benchmark",
+    ),
     "split": ParameterSpec("val_unseen", "split name: reads <dataset_dir>/R2R_<split>.json"),
     "connectivity_dir": ParameterSpec("", "connectivity directory (overrides <dataset_dir>/connectivity)"),
     "episodes_files": ParameterSpec(Parameter.Type.STRING_ARRAY, "R2R episode files (override split)"),
-    "features_file": ParameterSpec("", "view features TSV (default: <dataset_dir>/features.tsv; files named "
-                                       "by path never pick up the default dataset's features)"),
+    "features_file": ParameterSpec(
+        "",
+        "view features TSV (default: <dataset_dir>/features.tsv; files named "
+        "by path never pick up the default dataset's features)",
+    ),
     "episodes": ParameterSpec(Parameter.Type.STRING_ARRAY, "instr_ids to run, in this order; unset or empty = all"),
     "max_episodes": ParameterSpec(0, "run at most this many of the selected episodes; 0 = all"),
     "max_steps": ParameterSpec(20, "moves per episode before it ends with status max_steps"),
-    "step_timeout": ParameterSpec(5.0, "seconds an agent has to answer one step; then the episode ends "
-                                       "with status timeout"),
+    "step_timeout": ParameterSpec(
+        5.0, "seconds an agent has to answer one step; then the episode ends with status timeout"
+    ),
     "start_delay": ParameterSpec(0.5, "seconds after start before the first episode"),
-    "feature_source": ParameterSpec("", "where view features come from: tsv (features_file, else the dataset's "
-                                        "features.tsv), synthetic (the embedded world's file), geometry (D = 18) or "
-                                        "orientation (D = 0), both computed from the connectivity graphs; empty = tsv"),
+    "feature_source": ParameterSpec(
+        "",
+        "where view features come from: tsv (features_file, else the dataset's "
+        "features.tsv), synthetic (the embedded world's file), geometry (D = 18) or "
+        "orientation (D = 0), both computed from the connectivity graphs; empty = tsv",
+    ),
     "feature_dim": ParameterSpec(0, "expected values per view D of the feature source; 0 = whatever it gives"),
     "exit_when_done": ParameterSpec(False, "exit after the last selected episode instead of staying idle"),
-    "wait_for_agent": ParameterSpec(True, "start an episode only while an agent is connected (a subscriber of "
-                                          "/navigable and /observation and a publisher of /chosen_viewpoint)"),
-    "max_instruction_characters": ParameterSpec(Limits.max_instruction_characters,
-                                                "a longer /instruction is refused before any work"),
-    "feature_check_limit": ParameterSpec(20000, "the feature lines of the selected scans are decoded and checked "
-                                                "at start when there are at most this many panoramas; past it (a "
-                                                "multi-GB TSV) a bad line fails only the episode that meets it"),
+    "wait_for_agent": ParameterSpec(
+        True,
+        "start an episode only while an agent is connected (a subscriber of "
+        "/navigable and /observation and a publisher of /chosen_viewpoint)",
+    ),
+    "max_instruction_characters": ParameterSpec(
+        Limits.max_instruction_characters, "a longer /instruction is refused before any work"
+    ),
+    "feature_check_limit": ParameterSpec(
+        20000,
+        "the feature lines of the selected scans are decoded and checked "
+        "at start when there are at most this many panoramas; past it (a "
+        "multi-GB TSV) a bad line fails only the episode that meets it",
+    ),
 }
 
 
@@ -161,19 +178,29 @@ class SimConfig:
     feature_check_limit: int
 
     def __post_init__(self) -> None:
-        minimums = {"max_episodes": 0, "max_steps": 1, "start_delay": 0.0, "feature_dim": 0,
-                    "max_instruction_characters": 1, "feature_check_limit": 0}
+        minimums = {
+            "max_episodes": 0,
+            "max_steps": 1,
+            "start_delay": 0.0,
+            "feature_dim": 0,
+            "max_instruction_characters": 1,
+            "feature_check_limit": 0,
+        }
         for name, minimum in minimums.items():
             if getattr(self, name) < minimum:
                 raise ValueError(f"parameter '{name}' must be >= {minimum}, got {getattr(self, name)}")
         if not self.step_timeout > 0.0:
             raise ValueError(f"parameter 'step_timeout' must be > 0 seconds, got {self.step_timeout}")
         if self.feature_source and self.feature_source not in FEATURE_SOURCES:
-            raise ValueError(f"parameter 'feature_source' must be empty or one of {', '.join(FEATURE_SOURCES)}, "
-                             f"got {self.feature_source!r}")
+            raise ValueError(
+                f"parameter 'feature_source' must be empty or one of {', '.join(FEATURE_SOURCES)}, "
+                f"got {self.feature_source!r}"
+            )
         if self.feature_source in COMPUTED_SOURCES and self.features_file:
-            raise ValueError(f"parameter 'features_file' ({self.features_file}) is not read with feature_source "
-                             f"{self.feature_source}, which is computed from the connectivity graphs; leave it empty")
+            raise ValueError(
+                f"parameter 'features_file' ({self.features_file}) is not read with feature_source "
+                f"{self.feature_source}, which is computed from the connectivity graphs; leave it empty"
+            )
 
     def dataset_paths(self) -> dataset.DatasetPaths:
         """The files to load, resolved by the same rules as the graph_sim command line."""
@@ -270,19 +297,27 @@ def _select_episodes(episodes: list[InstructionEpisode], config: SimConfig, file
 
 
 def _check_selection(
-    world: World, store: formats.FeatureStore | ComputedFeatures, episodes: Sequence[InstructionEpisode], config: SimConfig, files: str,
+    world: World,
+    store: formats.FeatureStore | ComputedFeatures,
+    episodes: Sequence[InstructionEpisode],
+    config: SimConfig,
+    files: str,
     connectivity_dir: Path,
 ) -> None:
     if config.feature_dim and store.dim != config.feature_dim:
         raise FormatError(
-            store.path, None, "features",
+            store.path,
+            None,
+            "features",
             f"D = {store.dim} values per view, but parameter 'feature_dim' is {config.feature_dim}",
         )
     for ep in episodes:
         scan = world[ep.scan]
         for role, viewpoint in (("start", ep.path[0]), ("goal", ep.path[-1])):
             if not scan.has(viewpoint):
-                raise FormatError(files, ep.instr_id, "path", f"{role} {viewpoint!r} is not a viewpoint of scan {ep.scan!r}")
+                raise FormatError(
+                    files, ep.instr_id, "path", f"{role} {viewpoint!r} is not a viewpoint of scan {ep.scan!r}"
+                )
         if scan.distance(ep.path[0], ep.path[-1]) == float("inf"):
             raise FormatError(files, ep.instr_id, "path", f"goal {ep.path[-1]!r} is unreachable from {ep.path[0]!r}")
     dataset.check_reference_paths(world, episodes, files)
@@ -290,12 +325,20 @@ def _check_selection(
     for name in sorted({e.scan for e in episodes}):
         scan = world[name]
         if STOP_NAME in scan:
-            raise FormatError(formats.connectivity_path(connectivity_dir, name), STOP_NAME, "image_id",
-                              f"a viewpoint named {STOP_NAME!r} clashes with the STOP action")
+            raise FormatError(
+                formats.connectivity_path(connectivity_dir, name),
+                STOP_NAME,
+                "image_id",
+                f"a viewpoint named {STOP_NAME!r} clashes with the STOP action",
+            )
         missing = [vp for vp in scan.viewpoints if (name, vp) not in store]
         if missing:
-            raise FormatError(store.path, None, "viewpointId",
-                              f"no features for {len(missing)} viewpoints of scan {name!r}, e.g. {missing[:3]}")
+            raise FormatError(
+                store.path,
+                None,
+                "viewpointId",
+                f"no features for {len(missing)} viewpoints of scan {name!r}, e.g. {missing[:3]}",
+            )
         panoramas += [(name, vp) for vp in scan.viewpoints]
     if len(panoramas) <= config.feature_check_limit:
         store.check_lines(panoramas)
@@ -347,13 +390,24 @@ class SimNode(Node):
         self._result_pub = publisher(String, messages.TOPIC_EPISODE_RESULT)
         self._status_pub = publisher(String, messages.TOPIC_SIM_STATUS)
         self._identity_pub = publisher(String, messages.TOPIC_SIM_IDENTITY)
-        self._choice_sub = self.create_subscription(KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT,
-                                                    self._guarded(self._on_choice),
-                                                    qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT))
-        self.create_subscription(String, messages.TOPIC_INSTRUCTION, self._guarded(self._on_instruction),
-                                 qos_profile(messages.TOPIC_INSTRUCTION))
-        self.create_subscription(String, messages.TOPIC_SIM_IDENTITY, self._guarded(self._on_identity),
-                                 qos_profile(messages.TOPIC_SIM_IDENTITY))
+        self._choice_sub = self.create_subscription(
+            KeyValue,
+            messages.TOPIC_CHOSEN_VIEWPOINT,
+            self._guarded(self._on_choice),
+            qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT),
+        )
+        self.create_subscription(
+            String,
+            messages.TOPIC_INSTRUCTION,
+            self._guarded(self._on_instruction),
+            qos_profile(messages.TOPIC_INSTRUCTION),
+        )
+        self.create_subscription(
+            String,
+            messages.TOPIC_SIM_IDENTITY,
+            self._guarded(self._on_identity),
+            qos_profile(messages.TOPIC_SIM_IDENTITY),
+        )
 
         self._queue: deque[InstructionEpisode] = deque(self.data.episodes)
         self._dataset_ids = {e.instr_id for e in self.data.episodes}
@@ -368,10 +422,16 @@ class SimNode(Node):
         self._waiting_reported = False
         self._start_after = time.monotonic() + self.config.start_delay
         self._tick_timer = self.create_timer(TICK_PERIOD_S, self._guarded(self._tick))
-        self._identity_pub.publish(string_msg(messages.identity_json(
-            self.identity, socket.gethostname(), os.getpid(), self.data.episode_files)))
-        origin = "computed from the graphs" if self.data.feature_source in COMPUTED_SOURCES \
+        self._identity_pub.publish(
+            string_msg(
+                messages.identity_json(self.identity, socket.gethostname(), os.getpid(), self.data.episode_files)
+            )
+        )
+        origin = (
+            "computed from the graphs"
+            if self.data.feature_source in COMPUTED_SOURCES
             else f"from {self.data.features.path}"
+        )
         self.get_logger().info(
             f"sim {self.identity} serving {len(self.data.episodes)} episodes of {self.data.episode_files} "
             f"({len(self.data.world)} scans, {self.data.feature_source} features D = {self.data.features.dim} "
@@ -408,7 +468,9 @@ class SimNode(Node):
         if self._current is not None:
             if now >= self._current.deadline:
                 key = self._current.key
-                reason = f"no valid {messages.TOPIC_CHOSEN_VIEWPOINT} within step_timeout = {self.config.step_timeout:g} s"
+                reason = (
+                    f"no valid {messages.TOPIC_CHOSEN_VIEWPOINT} within step_timeout = {self.config.step_timeout:g} s"
+                )
                 self._status(EVENT_TIMEOUT, key, reason, warn=True)
                 self._finish(STATUS_TIMEOUT)
             return
@@ -416,8 +478,12 @@ class SimNode(Node):
             return
         if self.config.wait_for_agent and not self._agent_connected():
             if not self._waiting_reported:
-                self._status(EVENT_WAITING, "agent", f"no agent connected (needs a subscriber of {messages.TOPIC_NAVIGABLE} "
-                             f"and {messages.TOPIC_OBSERVATION} and a publisher of {messages.TOPIC_CHOSEN_VIEWPOINT})")
+                self._status(
+                    EVENT_WAITING,
+                    "agent",
+                    f"no agent connected (needs a subscriber of {messages.TOPIC_NAVIGABLE} "
+                    f"and {messages.TOPIC_OBSERVATION} and a publisher of {messages.TOPIC_CHOSEN_VIEWPOINT})",
+                )
                 self._waiting_reported = True
             return
         self._waiting_reported = False
@@ -441,8 +507,13 @@ class SimNode(Node):
             self._free_count += 1
         pose = self._pose
         return InstructionEpisode(
-            instr_id=f"{FREE_EPISODE_PREFIX}{self._free_count}", path_id=-1, scan=pose.scan,
-            path=(pose.viewpoint,), heading=pose.heading, distance=0.0, instruction=text,
+            instr_id=f"{FREE_EPISODE_PREFIX}{self._free_count}",
+            path_id=-1,
+            scan=pose.scan,
+            path=(pose.viewpoint,),
+            heading=pose.heading,
+            distance=0.0,
+            instruction=text,
         )
 
     # -- episodes -------------------------------------------------------------------------
@@ -455,8 +526,11 @@ class SimNode(Node):
         self._announce_pub.wait_for_all_acked(Duration(seconds=INSTRUCTION_ACK_TIMEOUT_S))
         observation = self.env.reset([episode])[0]
         kind = "free episode" if free else "episode"
-        self._status(EVENT_STARTED, episode.instr_id,
-                     f"{kind} in scan {episode.scan} at {episode.path[0]}: {quote(episode.instruction)}")
+        self._status(
+            EVENT_STARTED,
+            episode.instr_id,
+            f"{kind} in scan {episode.scan} at {episode.path[0]}: {quote(episode.instruction)}",
+        )
         self._publish_step(observation)
 
     def _publish_step(self, observation: Observation) -> None:
@@ -481,12 +555,17 @@ class SimNode(Node):
             self._reject(running.key if running is not None and running.key else "idle", str(error))
             return
         if running is None or not running.key:
-            self._reject("idle", f"{messages.TOPIC_CHOSEN_VIEWPOINT} for key {quote(choice.key)} is stale: "
-                                 f"no step awaits a choice")
+            self._reject(
+                "idle",
+                f"{messages.TOPIC_CHOSEN_VIEWPOINT} for key {quote(choice.key)} is stale: no step awaits a choice",
+            )
             return
         if choice.key != running.key:
-            self._reject(running.key, f"{messages.TOPIC_CHOSEN_VIEWPOINT} for key {quote(choice.key)} is stale or "
-                                      f"foreign: the step awaiting a choice is {running.key!r}")
+            self._reject(
+                running.key,
+                f"{messages.TOPIC_CHOSEN_VIEWPOINT} for key {quote(choice.key)} is stale or "
+                f"foreign: the step awaiting a choice is {running.key!r}",
+            )
             return
         if choice.viewpoint == STOP_NAME:
             self.env.stop(0)
@@ -512,8 +591,10 @@ class SimNode(Node):
         if choice == here:
             return f"{subject} is where the agent stands at step {step}: not a move ({navigable})"
         if choice in running.offered_at:
-            return (f"{subject} is stale: it was navigable at step {running.offered_at[choice]}, "
-                    f"not from {here!r} at step {step} ({navigable})")
+            return (
+                f"{subject} is stale: it was navigable at step {running.offered_at[choice]}, "
+                f"not from {here!r} at step {step} ({navigable})"
+            )
         if scan.has(choice):
             return f"{subject} is not navigable from {here!r} ({navigable})"
         if choice in scan.excluded:
@@ -541,21 +622,32 @@ class SimNode(Node):
             try:
                 scores = self._score(episode, trajectory, status)
             except Exception as error:  # noqa: BLE001  (recorded as an error without metrics)
-                self._status(EVENT_ERROR, episode.instr_id, f"not scored: {type(error).__name__}: "
-                             f"{quote(str(error), 400)}", warn=True)
+                self._status(
+                    EVENT_ERROR,
+                    episode.instr_id,
+                    f"not scored: {type(error).__name__}: {quote(str(error), 400)}",
+                    warn=True,
+                )
                 status = STATUS_ERROR
-        self._result_pub.publish(string_msg(messages.episode_result_json(
-            episode.instr_id, episode.scan, trajectory, status, None if scores is None else scores.as_dict()
-        )))
-        summary = "" if scores is None else f", SR {scores.success:d}, NE {scores.nav_error:.2f} m, SPL {scores.spl:.3f}"
+        self._result_pub.publish(
+            string_msg(
+                messages.episode_result_json(
+                    episode.instr_id, episode.scan, trajectory, status, None if scores is None else scores.as_dict()
+                )
+            )
+        )
+        summary = (
+            "" if scores is None else f", SR {scores.success:d}, NE {scores.nav_error:.2f} m, SPL {scores.spl:.3f}"
+        )
         self._status(EVENT_FINISHED, episode.instr_id, f"{status} after {len(trajectory) - 1} moves{summary}")
         if not running.free:
             self._results.append((status, scores))
             if not self._queue:
                 self._summarise()
 
-    def _score(self, episode: InstructionEpisode, trajectory: Sequence[tuple[str, float, float]],
-               status: str) -> metrics.EpisodeMetrics:
+    def _score(
+        self, episode: InstructionEpisode, trajectory: Sequence[tuple[str, float, float]], status: str
+    ) -> metrics.EpisodeMetrics:
         """graph_sim's metrics of the trajectory; an episode the agent did not end is a failure."""
         scores = metrics.episode_metrics(
             [step[0] for step in trajectory], episode.path, self.data.world.distance_fn(episode.scan)
@@ -595,8 +687,11 @@ class SimNode(Node):
             trajectory = self.env.trajectories()[running.episode.instr_id]
             self._pose = _Pose(running.episode.scan, trajectory[-1][0], float(trajectory[-1][1]))
             then = "it restarts after the free episode" if not running.free else "it publishes no result"
-            self._status(EVENT_INTERRUPTED, running.episode.instr_id,
-                         f"a person's {messages.TOPIC_INSTRUCTION} replaces it ({then})")
+            self._status(
+                EVENT_INTERRUPTED,
+                running.episode.instr_id,
+                f"a person's {messages.TOPIC_INSTRUCTION} replaces it ({then})",
+            )
             if not running.free:
                 self._queue.appendleft(running.episode)
             self._current = None
@@ -614,10 +709,15 @@ class SimNode(Node):
         if other == self.identity or other in self._others:
             return
         self._others.add(other)
-        self._status(EVENT_CLASH, quote(other), f"another sim on ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID', '0')} "
-                     f"(host {quote(identity.get('host', '?'))}, pid {identity.get('pid', '?')}, serving "
-                     f"{quote(identity.get('episodes', '?'))}); this sim is {self.identity}: their episodes and "
-                     f"answers mix, give each run a domain of its own", warn=True)
+        self._status(
+            EVENT_CLASH,
+            quote(other),
+            f"another sim on ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID', '0')} "
+            f"(host {quote(identity.get('host', '?'))}, pid {identity.get('pid', '?')}, serving "
+            f"{quote(identity.get('episodes', '?'))}); this sim is {self.identity}: their episodes and "
+            f"answers mix, give each run a domain of its own",
+            warn=True,
+        )
 
     # -- reporting ------------------------------------------------------------------------
 
@@ -636,7 +736,9 @@ class SimNode(Node):
 
 def main(args: Sequence[str] | None = None) -> int:
     """``ros2 run selfmon_ros sim [--ros-args --params-file config/sim.yaml]``."""
-    return run_node(NODE_NAME, SimNode, lambda node: rclpy.spin_until_future_complete(node, node.done), CONFIG_ERRORS, args)
+    return run_node(
+        NODE_NAME, SimNode, lambda node: rclpy.spin_until_future_complete(node, node.done), CONFIG_ERRORS, args
+    )
 
 
 if __name__ == "__main__":

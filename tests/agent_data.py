@@ -19,8 +19,9 @@ from selfmon_ros.agent.vocab import Vocabulary
 
 VIEW_DIM = 16
 # One training house (8 + 2 paths) and one held-out house per evaluation split (4 paths).
-TRAINING_DATASET = SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=8, val_seen_paths_per_house=2,
-                                   eval_paths_per_house=4)
+TRAINING_DATASET = SyntheticConfig(
+    scale=0.05, dim=VIEW_DIM, train_paths_per_house=8, val_seen_paths_per_house=2, eval_paths_per_house=4
+)
 
 
 @pytest.fixture(scope="module", autouse=True)

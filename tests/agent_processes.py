@@ -29,8 +29,9 @@ from selfmon_ros.agent.inference import InferenceResult, run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
 
-TINY_CONFIG = SyntheticConfig(scale=0.05, dim=16, train_paths_per_house=4, val_seen_paths_per_house=2,
-                              eval_paths_per_house=3)
+TINY_CONFIG = SyntheticConfig(
+    scale=0.05, dim=16, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=3
+)
 SPLIT = "val_unseen"
 MAX_STEPS = 5
 SEED = 1
@@ -58,8 +59,9 @@ class TinyAgent:
 
     def reference(self, mode: str, episodes: list[formats.InstructionEpisode] | None = None) -> InferenceResult:
         """run_inference in-process, one instruction per batch (what one agent node does)."""
-        return run_inference(self.model, self.vocab, self.world, self.store.get, episodes or self.episodes, mode,
-                             self.cfg, batch_size=1)
+        return run_inference(
+            self.model, self.vocab, self.world, self.store.get, episodes or self.episodes, mode, self.cfg, batch_size=1
+        )
 
 
 def make_tiny_agent(root: Path) -> TinyAgent:
@@ -74,8 +76,9 @@ def make_tiny_agent(root: Path) -> TinyAgent:
     episodes = formats.expand_instructions(formats.load_episodes(dataset / f"R2R_{SPLIT}.json"))
     episodes.sort(key=lambda e: e.scan)  # run_inference's order (stable), so both see the same history
     world = World.from_connectivity_dir(dataset / "connectivity", cache_dir=None)
-    return TinyAgent(dataset, checkpoint, world, formats.FeatureStore(dataset / "features.tsv"), episodes, vocab,
-                     cfg, model)
+    return TinyAgent(
+        dataset, checkpoint, world, formats.FeatureStore(dataset / "features.tsv"), episodes, vocab, cfg, model
+    )
 
 
 @dataclass
@@ -99,8 +102,9 @@ class NodeProcess:
         deadline = time.monotonic() + timeout_s
         while text not in self.log():
             if self.process.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"{self.name}: no {text!r} in its log "
-                                     f"(exit code {self.process.poll()}):\n{self.log()}")
+                raise AssertionError(
+                    f"{self.name}: no {text!r} in its log (exit code {self.process.poll()}):\n{self.log()}"
+                )
             if spin is not None:
                 spin()
             else:
@@ -108,13 +112,20 @@ class NodeProcess:
 
 
 @contextmanager
-def node_process(name: str, command: list[str], environment: Mapping[str, str], log_dir: Path,
-                 new_session: bool = False, cwd: Path | None = None) -> Iterator[NodeProcess]:
+def node_process(
+    name: str,
+    command: list[str],
+    environment: Mapping[str, str],
+    log_dir: Path,
+    new_session: bool = False,
+    cwd: Path | None = None,
+) -> Iterator[NodeProcess]:
     """Start ``command``; whatever happens, it (and, with ``new_session``, its children) is gone afterwards."""
     log_path = log_dir / f"{name}.log"
     with log_path.open("wb") as log:
-        process = subprocess.Popen(command, env=dict(environment), stdout=log, stderr=subprocess.STDOUT,
-                                   start_new_session=new_session, cwd=cwd)
+        process = subprocess.Popen(
+            command, env=dict(environment), stdout=log, stderr=subprocess.STDOUT, start_new_session=new_session, cwd=cwd
+        )
     try:
         yield NodeProcess(name, process, log_path)
     finally:
@@ -128,13 +139,33 @@ def node_process(name: str, command: list[str], environment: Mapping[str, str], 
 
 
 def agent_command(checkpoint: Path, mode: str, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "selfmon_ros.agent_node", "--ros-args", "-p", f"checkpoint:={checkpoint}",
-            "-p", f"mode:={mode}", "-p", "threads:=1", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "selfmon_ros.agent_node",
+        "--ros-args",
+        "-p",
+        f"checkpoint:={checkpoint}",
+        "-p",
+        f"mode:={mode}",
+        "-p",
+        "threads:=1",
+        *extra,
+    ]
 
 
 def sim_command(dataset: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "selfmon_ros.sim_node", "--ros-args", "-p", f"dataset_dir:={dataset}",
-            "-p", f"split:={SPLIT}", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "selfmon_ros.sim_node",
+        "--ros-args",
+        "-p",
+        f"dataset_dir:={dataset}",
+        "-p",
+        f"split:={SPLIT}",
+        *extra,
+    ]
 
 
 def assert_clean_exit(node: NodeProcess, returncode: int) -> None:

@@ -32,11 +32,6 @@ if "SELFMON_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, _graph_cache, ignore_errors=True)
 
 
-def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line("markers", "ros: starts ROS 2 processes over DDS (or colcon, torchrun)")
-    config.addinivalue_line("markers", "slow: takes minutes; left out of the quick loop")
-
-
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     """The checkout's root (which is also the ROS package's root)."""
@@ -63,3 +58,28 @@ def tiny(tmp_path_factory: pytest.TempPathFactory):
     agent = make_tiny_agent(tmp_path_factory.mktemp("tiny_agent"))
     yield agent
     agent.store.close()
+
+
+@pytest.fixture
+def isolated_dirs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Graph cache and default dataset inside tmp_path (the default dataset does not exist)."""
+    monkeypatch.setenv("SELFMON_CACHE_DIR", str(tmp_path / "graph-cache"))
+    monkeypatch.setenv("SELFMON_DATA_DIR", str(tmp_path / "no-default-dataset"))
+
+
+@pytest.fixture
+def decodes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The lengths of the base64 fields formats decodes, in order, while the test runs."""
+    import base64
+
+    from graph_sim import formats
+
+    seen: list[int] = []
+    real_decode = base64.b64decode
+
+    def counting_decode(data: bytes, validate: bool = False) -> bytes:
+        seen.append(len(data))
+        return real_decode(data, validate=validate)
+
+    monkeypatch.setattr(formats.base64, "b64decode", counting_decode)
+    return seen

@@ -8,12 +8,10 @@ with the :mod:`graph_sim.formats` writers, the layout the CLI reads.
 
 from __future__ import annotations
 
-import base64
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from graph_sim import formats
 from graph_sim.formats import Episode, InstructionEpisode, ViewpointRecord
@@ -78,11 +76,7 @@ CORRIDOR_EXCLUDED = ("ax",)
 # "deadend": b0 whose only neighbour b1 lies straight behind an agent facing +y (south),
 # and b2, an isolated viewpoint with no neighbour at all.
 DEADEND = "deadend"
-DEADEND_POSITIONS: dict[str, Position] = {
-    "b0": (0.0, 0.0, 0.0),
-    "b1": (0.0, -2.0, 0.0),
-    "b2": (10.0, 10.0, 0.0),
-}
+DEADEND_POSITIONS: dict[str, Position] = {"b0": (0.0, 0.0, 0.0), "b1": (0.0, -2.0, 0.0), "b2": (10.0, 10.0, 0.0)}
 DEADEND_EDGES = [("b0", "b1")]
 
 # "star": a hub c with neighbours in every direction, two in one view (e, e_far), one
@@ -139,8 +133,14 @@ def feature_source(scan: str, viewpoint: str) -> np.ndarray:
 # ---------------------------------------------------------------------------- episodes
 
 
-def episode(path_id: int, scan: str, path: Sequence[str], heading: float = 0.0,
-            distance: float | None = None, instructions: Sequence[str] = ("walk ahead",)) -> Episode:
+def episode(
+    path_id: int,
+    scan: str,
+    path: Sequence[str],
+    heading: float = 0.0,
+    distance: float | None = None,
+    instructions: Sequence[str] = ("walk ahead",),
+) -> Episode:
     """An R2R episode; ``distance`` defaults to the path's true length on the graph."""
     if distance is None:
         distance = make_scan(scan).path_length(list(path))
@@ -168,31 +168,6 @@ def write_dataset(
     for split, episodes in splits.items():
         formats.write_episodes(root / f"R2R_{split}.json", episodes)
     if with_features:
-        items = [
-            (scan, viewpoint, panorama(scan, viewpoint))
-            for scan in scans
-            for viewpoint in LAYOUTS[scan][0]
-        ]
+        items = [(scan, viewpoint, panorama(scan, viewpoint)) for scan in scans for viewpoint in LAYOUTS[scan][0]]
         formats.write_features_tsv(root / "features.tsv", items)
     return root
-
-
-@pytest.fixture
-def isolated_dirs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Graph cache and default dataset inside tmp_path (the default dataset does not exist)."""
-    monkeypatch.setenv("SELFMON_CACHE_DIR", str(tmp_path / "graph-cache"))
-    monkeypatch.setenv("SELFMON_DATA_DIR", str(tmp_path / "no-default-dataset"))
-
-
-@pytest.fixture
-def decodes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """The lengths of the base64 fields formats decodes, in order, while the test runs."""
-    seen: list[int] = []
-    real_decode = base64.b64decode
-
-    def counting_decode(data: bytes, validate: bool = False) -> bytes:
-        seen.append(len(data))
-        return real_decode(data, validate=validate)
-
-    monkeypatch.setattr(formats.base64, "b64decode", counting_decode)
-    return seen

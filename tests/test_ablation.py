@@ -13,8 +13,10 @@ def _row(sr: float) -> dict:
 
 def test_table_has_every_row_with_mean_and_spread():
     names = ["random", *[n for n, _, _ in EVALUATED]]
-    results = {n: {s: {"final": _row(0.1 * i), "final_std": _row(0.01), "leaderboard": _row(0.1 * i)}
-                   for s in SPLITS} for i, n in enumerate(names)}
+    results = {
+        n: {s: {"final": _row(0.1 * i), "final_std": _row(0.01), "leaderboard": _row(0.1 * i)} for s in SPLITS}
+        for i, n in enumerate(names)
+    }
     table = format_tables(results, iterations=2000, seeds=[0, 1])
     assert "2 seed(s) (0, 1)" in table and "2000 training iterations" in table
     for name in names:

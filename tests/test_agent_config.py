@@ -35,16 +35,19 @@ def test_compact_preset_fits_the_synthetic_features_and_takes_overrides() -> Non
         AgentConfig.preset("compact", hiden=3)
 
 
-@pytest.mark.parametrize(("field", "value", "message"), [
-    ("arch", "transformer", "arch must be one of"),
-    ("feedback", "random", "feedback must be one of"),
-    ("hidden", 0, "hidden must be >= 1"),
-    ("feature_dim", 127, "feature_dim must hold the 128-d orientation code"),
-    ("view_features", "resnet", "view_features must be one of"),
-    ("encoder_dropout", 1.0, r"encoder_dropout must be in \[0, 1\)"),
-    ("loss_lambda", 1.5, "loss_lambda"),
-    ("lr", 0.0, "lr must be > 0"),
-])
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("arch", "transformer", "arch must be one of"),
+        ("feedback", "random", "feedback must be one of"),
+        ("hidden", 0, "hidden must be >= 1"),
+        ("feature_dim", 127, "feature_dim must hold the 128-d orientation code"),
+        ("view_features", "resnet", "view_features must be one of"),
+        ("encoder_dropout", 1.0, r"encoder_dropout must be in \[0, 1\)"),
+        ("loss_lambda", 1.5, "loss_lambda"),
+        ("lr", 0.0, "lr must be > 0"),
+    ],
+)
 def test_invalid_values_are_rejected(field: str, value: object, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         AgentConfig(**{field: value})
@@ -78,12 +81,15 @@ def test_yaml_unknown_key_names_key_and_file(tmp_path: Path) -> None:
     assert str(path) in str(info.value) and "hiden_size" in str(info.value) and "unknown config key" in str(info.value)
 
 
-@pytest.mark.parametrize(("text", "field", "problem"), [
-    ("hidden: big\n", "hidden", "expected int"),
-    ("use_vision: 1\n", "use_vision", "expected bool"),
-    ("preset: giant\n", "preset", "unknown preset"),
-    ("arch: rnn\n", None, "arch must be one of"),
-])
+@pytest.mark.parametrize(
+    ("text", "field", "problem"),
+    [
+        ("hidden: big\n", "hidden", "expected int"),
+        ("use_vision: 1\n", "use_vision", "expected bool"),
+        ("preset: giant\n", "preset", "unknown preset"),
+        ("arch: rnn\n", None, "arch must be one of"),
+    ],
+)
 def test_yaml_bad_values_name_the_file(tmp_path: Path, text: str, field: str | None, problem: str) -> None:
     path = tmp_path / "bad.yaml"
     path.write_text(text)
@@ -130,7 +136,10 @@ def test_cli_set_errors_name_the_key() -> None:
     with pytest.raises(FormatError, match="expected int"):
         parse(["--set", "hidden=3.5"])
     assert parse_overrides(["lr=1e-3", "use_vision=false", "device=cuda:0"]) == {
-        "lr": "1e-3", "use_vision": False, "device": "cuda:0"}
+        "lr": "1e-3",
+        "use_vision": False,
+        "device": "cuda:0",
+    }
     assert parse(["--set", "lr=1e-3"]).lr == 1e-3
 
 
@@ -182,12 +191,15 @@ def test_vocabulary_round_trip() -> None:
         assert vocab.decode(vocab.encode(text)[0]) == tokenize(text)
 
 
-@pytest.mark.parametrize(("data", "field"), [
-    ([], "vocabulary"),
-    ({"words": ["a", "b"]}, "words"),
-    ({"words": ["<pad>", "<unk>", "<eos>", "a", "a"]}, "words"),
-    ({"words": ["<pad>", "<unk>", "<eos>"], "max_words": 0}, "max_words"),
-])
+@pytest.mark.parametrize(
+    ("data", "field"),
+    [
+        ([], "vocabulary"),
+        ({"words": ["a", "b"]}, "words"),
+        ({"words": ["<pad>", "<unk>", "<eos>", "a", "a"]}, "words"),
+        ({"words": ["<pad>", "<unk>", "<eos>"], "max_words": 0}, "max_words"),
+    ],
+)
 def test_vocabulary_from_bad_dict_names_source_and_field(data: object, field: str) -> None:
     with pytest.raises(FormatError) as info:
         Vocabulary.from_dict(data, source="ckpt.pt")

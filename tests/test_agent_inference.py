@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from agent_data import VIEW_DIM, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
 from graph_sim import formats
 from graph_sim.metrics import episode_metrics
 from graph_sim.panorama import ORIENTATION_DIM
@@ -32,8 +33,6 @@ from selfmon_ros.agent.inference import (
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
 
-from agent_data import VIEW_DIM, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
-
 MAX_STEPS = 6
 BEAM_SIZE = 4
 BATCH_SIZE = 5  # not a divisor of the episode count, so the last batch is partial
@@ -43,8 +42,13 @@ SEED = 0
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("synthetic")
-    generate(out, SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=4,
-                                  val_seen_paths_per_house=2, eval_paths_per_house=4), progress=False)
+    generate(
+        out,
+        SyntheticConfig(
+            scale=0.05, dim=VIEW_DIM, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=4
+        ),
+        progress=False,
+    )
     return out
 
 
@@ -56,8 +60,13 @@ def episodes(dataset: Path) -> list[formats.InstructionEpisode]:
 
 @pytest.fixture(scope="module")
 def cfg() -> AgentConfig:
-    return AgentConfig.preset("compact", feature_dim=VIEW_DIM + ORIENTATION_DIM, max_steps=MAX_STEPS,
-                              beam_size=BEAM_SIZE, batch_size=BATCH_SIZE)
+    return AgentConfig.preset(
+        "compact",
+        feature_dim=VIEW_DIM + ORIENTATION_DIM,
+        max_steps=MAX_STEPS,
+        beam_size=BEAM_SIZE,
+        batch_size=BATCH_SIZE,
+    )
 
 
 @pytest.fixture
@@ -68,9 +77,11 @@ def model(cfg: AgentConfig, vocab: Vocabulary) -> SelfMonitoringAgent:
 
 @pytest.fixture
 def infer(model, vocab, world, store, episodes, cfg):
-    def run(mode: str, config: AgentConfig = cfg, agent: SelfMonitoringAgent | None = None,
-            **kwargs) -> InferenceResult:
+    def run(
+        mode: str, config: AgentConfig = cfg, agent: SelfMonitoringAgent | None = None, **kwargs
+    ) -> InferenceResult:
         return run_inference(agent or model, vocab, world, store.get, episodes, mode, config, **kwargs)
+
     return run
 
 
@@ -100,7 +111,8 @@ def assert_walks_graph_edges(result: InferenceResult, world: World) -> None:
         scan = world[episode.scan]
         for trajectory in (episode.final, episode.leaderboard):
             path = viewpoints(trajectory)
-            assert all(a != b for a, b in zip(path, path[1:])), f"{episode.instr_id}: a move that stays put"
+            stays = [a for a, b in zip(path, path[1:], strict=False) if a == b]
+            assert not stays, f"{episode.instr_id}: a move that stays put"
             scan.path_length(path)  # raises on a step that is not a navigable edge
 
 
@@ -109,7 +121,7 @@ def test_every_mode_terminates_within_bounds_on_graph_edges(infer, world, episod
     result = infer(mode)
     assert [e.instr_id for e in result.episodes] == [e.instr_id for e in episodes]
     assert_walks_graph_edges(result, world)
-    for episode, source in zip(result.episodes, episodes):
+    for episode, source in zip(result.episodes, episodes, strict=False):
         assert episode.final[0] == (source.path[0], pytest.approx(source.heading), 0.0)
         assert episode.leaderboard[0][0] == source.path[0]
         assert episode.leaderboard[-1][0] == episode.final[-1][0]
@@ -173,16 +185,16 @@ def test_beam_of_one_is_greedy(infer, cfg):
     beam = infer("beam", cfg.replace(beam_size=1))
     assert beam.final_trajectories() == greedy.final_trajectories()
     assert beam.leaderboard_trajectories() == greedy.leaderboard_trajectories()
-    for b, g in zip(beam.episodes, greedy.episodes):
+    for b, g in zip(beam.episodes, greedy.episodes, strict=False):
         assert [r["action"] for r in b.records][: len(g.records)] == [r["action"] for r in g.records]
 
 
 def test_beam_leaderboard_ends_with_final_path_with_same_ne_and_sr(infer, world, episodes):
     result = infer("beam")
     longer = 0
-    for episode, source in zip(result.episodes, episodes):
+    for episode, source in zip(result.episodes, episodes, strict=False):
         final, walked = viewpoints(episode.final), viewpoints(episode.leaderboard)
-        assert walked[-len(final):] == final
+        assert walked[-len(final) :] == final
         distance = world.distance_fn(source.scan)
         m_final = episode_metrics(final, source.path, distance)
         m_walked = episode_metrics(walked, source.path, distance)
@@ -205,8 +217,9 @@ def test_beam_leaderboard_ends_with_final_path_with_same_ne_and_sr(infer, world,
 def test_beam_score_sums_action_and_normalised_progress_logs(infer):
     result = infer("beam")
     for episode in result.episodes:
-        expected = sum(math.log(r["action_probability"]) + math.log((r["progress"] + 1.0) / 2.0)
-                       for r in episode.records)
+        expected = sum(
+            math.log(r["action_probability"]) + math.log((r["progress"] + 1.0) / 2.0) for r in episode.records
+        )
         assert episode.records[-1]["action"] == 0  # every final path ends with STOP
         assert episode.score == pytest.approx(expected, abs=1e-3)
     assert len({e.score for e in result.episodes}) > 1

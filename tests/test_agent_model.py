@@ -52,8 +52,16 @@ def make_batch(cfg: AgentConfig, counts: list[int], lengths: list[int], seed: in
     return tokens, lengths_t, features, mask
 
 
-def run_steps(model: SelfMonitoringAgent, tokens, lengths, features, mask, steps: int, use_table: bool,
-              fold_instructions: bool = False):
+def run_steps(
+    model: SelfMonitoringAgent,
+    tokens,
+    lengths,
+    features,
+    mask,
+    steps: int,
+    use_table: bool,
+    fold_instructions: bool = False,
+):
     """Decode ``steps`` steps on fixed candidates, always taking the last real candidate."""
     encoded = model.encode(tokens, lengths)
     if fold_instructions:
@@ -192,13 +200,17 @@ def test_masked_loop_encoder_equals_packed_lstm() -> None:
         else:
             packed = pack_padded_sequence(embedded, lengths, batch_first=True, enforce_sorted=False)
             out, (h_n, c_n) = model.encoder(packed)
-            context, h, c = pad_packed_sequence(out, batch_first=True, total_length=tokens.shape[1])[0], h_n[-1], c_n[-1]
+            context, h, c = (
+                pad_packed_sequence(out, batch_first=True, total_length=tokens.shape[1])[0],
+                h_n[-1],
+                c_n[-1],
+            )
         (context.sum() + (h * 2).sum() + (c * 3).sum()).backward()
         results.append((context, h, c, [p.grad.clone() for p in model.encoder.parameters()]))
     (ctx_a, h_a, c_a, g_a), (ctx_b, h_b, c_b, g_b) = results
     assert torch.allclose(ctx_a, ctx_b, atol=1e-6) and (ctx_a[1, 2:] == 0).all()
     assert torch.allclose(h_a, h_b, atol=1e-6) and torch.allclose(c_a, c_b, atol=1e-6)
-    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(g_a, g_b))
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(g_a, g_b, strict=False))
     # encode() picks the loop under autograd on CPU and the packed call otherwise; same numbers
     with_grad = model.encode(tokens, lengths)
     with torch.no_grad():
@@ -225,8 +237,9 @@ def sigmoid(x: float) -> float:
 
 def test_progress_monitor_matches_hand_computation() -> None:
     """H = P = 2, max_words = 3, two real words and one padded; weights set by hand."""
-    cfg = AgentConfig.preset("compact", word_embedding=2, hidden=2, projected=2, feature_dim=ORIENTATION_DIM + 2,
-                             max_words=3)
+    cfg = AgentConfig.preset(
+        "compact", word_embedding=2, hidden=2, projected=2, feature_dim=ORIENTATION_DIM + 2, max_words=3
+    )
     model = SelfMonitoringAgent(cfg, VOCAB).eval()
     with torch.no_grad():
         model.text_query.weight.copy_(torch.eye(2))  # W_x = I
@@ -261,10 +274,11 @@ def test_progress_monitor_matches_hand_computation() -> None:
     c_t = [sigmoid(b[2 + i]) * c_prev[i] + sigmoid(b[i]) * math.tanh(b[4 + i]) for i in range(2)]
     w_h = [[0.1, 0.2, 0.3, -0.4], [-0.2, 0.5, 0.1, 0.1]]
     gate_in = h_prev + v_hat
-    h_pm = [sigmoid(sum(w_h[j][i] * gate_in[i] for i in range(4)) + [0.05, -0.1][j]) * math.tanh(c_t[j])
-            for j in range(2)]
+    h_pm = [
+        sigmoid(sum(w_h[j][i] * gate_in[i] for i in range(4)) + [0.05, -0.1][j]) * math.tanh(c_t[j]) for j in range(2)
+    ]
     w_pm = [0.3, -0.2, 0.7, 0.4, -0.6]
-    p_pm = math.tanh(sum(w * v for w, v in zip(w_pm, alpha + h_pm)) + 0.1)
+    p_pm = math.tanh(sum(w * v for w, v in zip(w_pm, alpha + h_pm, strict=False)) + 0.1)
 
     with torch.no_grad():
         for projected_input in (projected, model.candidate_table(projected)):
@@ -290,10 +304,10 @@ def test_loss_terms_and_combination() -> None:
     ce0 = -(2.0 - math.log(math.exp(1.0) + math.exp(2.0)))
     ce1 = 0.0  # a single valid action
     assert terms.cross_entropy.item() == pytest.approx(ce0 + ce1, abs=1e-6)
-    assert terms.progress_mse.item() == pytest.approx(0.8 ** 2 + 0.5 ** 2, abs=1e-6)
+    assert terms.progress_mse.item() == pytest.approx(0.8**2 + 0.5**2, abs=1e-6)
     assert terms.count.item() == 2
     total = combine_losses([terms, terms], loss_lambda=0.3)
-    assert total.item() == pytest.approx(0.3 * (ce0 + ce1) / 2 + 0.7 * (0.8 ** 2 + 0.5 ** 2) / 2, abs=1e-6)
+    assert total.item() == pytest.approx(0.3 * (ce0 + ce1) / 2 + 0.7 * (0.8**2 + 0.5**2) / 2, abs=1e-6)
     with pytest.raises(ValueError, match="padded"):
         loss_terms(output, torch.tensor([2, 0, 0]), target_progress, active)
     no_monitor = output._replace(progress=None)
@@ -312,14 +326,14 @@ def test_use_vision_zeroes_only_the_view_part() -> None:
     other_views[..., : cfg.view_dim] = torch.randn_like(other_views[..., : cfg.view_dim])
     assert torch.equal(model.project(features, mask), model.project(other_views, mask))
     other_orientation = features.clone()
-    other_orientation[:, 1:, cfg.view_dim:] += 1.0
+    other_orientation[:, 1:, cfg.view_dim :] += 1.0
     assert not torch.allclose(model.project(features, mask)[:, 1:], model.project(other_orientation, mask)[:, 1:])
     seeing = SelfMonitoringAgent(tiny(), VOCAB).eval()
     assert not torch.equal(seeing.project(features, mask), seeing.project(other_views, mask))
     # the collator's switch does the same on the numpy side
     array = np.ones((3, cfg.feature_dim), dtype=np.float32)
     blind, _ = collate_feature_arrays([array], cfg.feature_dim, use_vision=False)
-    assert (blind[0, :, : cfg.view_dim] == 0).all() and (blind[0, :, cfg.view_dim:] == 1).all()
+    assert (blind[0, :, : cfg.view_dim] == 0).all() and (blind[0, :, cfg.view_dim :] == 1).all()
 
 
 def test_use_language_false_ignores_the_instruction() -> None:
@@ -343,8 +357,10 @@ def test_progress_monitor_switch_and_follower_arch() -> None:
         outputs = run_steps(model, tokens, lengths, features, mask, steps=3, use_table=False)
         assert all(o.progress is None for o in outputs)
         assert outputs[-1].logits.shape == (2, 4) and torch.isneginf(outputs[-1].logits[1, 3])
-        terms = [loss_terms(o, torch.zeros(2, dtype=torch.long), torch.zeros(2), torch.ones(2, dtype=torch.bool))
-                 for o in outputs]
+        terms = [
+            loss_terms(o, torch.zeros(2, dtype=torch.long), torch.zeros(2), torch.ones(2, dtype=torch.bool))
+            for o in outputs
+        ]
         combine_losses(terms, cfg.loss_lambda).backward()
         grads = {name: p.grad for name, p in model.named_parameters()}
         missing = [name for name, grad in grads.items() if grad is None or not grad.abs().sum() > 0]
@@ -394,7 +410,7 @@ def test_candidate_table_steps_equal_tensor_steps(arch: str, monitor: bool) -> N
         plain = run_steps(model, tokens, lengths, features, mask, steps=4, use_table=False)
         folded = run_steps(model, tokens, lengths, features, mask, steps=4, use_table=True)
         both = run_steps(model, tokens, lengths, features, mask, steps=4, use_table=True, fold_instructions=True)
-    for a, b in [*zip(plain, folded), *zip(plain, both)]:
+    for a, b in [*zip(plain, folded, strict=False), *zip(plain, both, strict=False)]:
         assert torch.equal(torch.isneginf(a.logits), torch.isneginf(b.logits))
         assert torch.allclose(a.logits[mask], b.logits[mask], atol=1e-5)
         assert torch.allclose(a.state.h, b.state.h, atol=1e-6) and torch.allclose(a.state.c, b.state.c, atol=1e-6)
@@ -427,10 +443,10 @@ def test_folded_batch_norm_training_equals_the_module_chain() -> None:
         assert torch.allclose(ours, theirs, atol=1e-5)
         (ours * weights).sum().backward()
         (theirs * weights).sum().backward()
-        for (name, p), q in zip(model.named_parameters(), reference.parameters()):
+        for (name, p), q in zip(model.named_parameters(), reference.parameters(), strict=False):
             if p.grad is not None or q.grad is not None:
                 assert torch.allclose(p.grad, q.grad, atol=1e-5, rtol=1e-4), name
-        for (name, buffer), other in zip(model.named_buffers(), reference.buffers()):
+        for (name, buffer), other in zip(model.named_buffers(), reference.buffers(), strict=False):
             assert torch.allclose(buffer.float(), other.float(), atol=1e-6), name
     with pytest.raises(ValueError, match="more than one candidate row"):
         model.project(features[:1, :1], mask[:1, :1])
@@ -566,8 +582,11 @@ def test_episode_on_the_synthetic_world_trains(tiny_dataset: Path) -> None:
             projected = model.project(features, mask)
             out = model.step(encoded, state, projected, mask)
             active = torch.tensor([not o.done for o in obs])
-            terms.append(loss_terms(out, torch.tensor([o.teacher_action for o in obs]),
-                                    torch.tensor([o.progress for o in obs]), active))
+            terms.append(
+                loss_terms(
+                    out, torch.tensor([o.teacher_action for o in obs]), torch.tensor([o.progress for o in obs]), active
+                )
+            )
             chosen = torch.distributions.Categorical(logits=out.logits).sample()
             assert (chosen < mask.sum(1)).all()
             state = model.advance(out, projected, chosen)

@@ -23,19 +23,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from diagnostic_msgs.msg import KeyValue
+from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray, MultiArrayDimension, String
 
-from agent_processes import (
-    START_TIMEOUT_S,
-    TinyAgent,
-    agent_command,
-    assert_clean_exit,
-    node_process,
-    sim_command,
-)
+from agent_processes import START_TIMEOUT_S, TinyAgent, agent_command, assert_clean_exit, node_process, sim_command
 from graph_sim.env import BatchEnv, Observation
 from selfmon_ros import agent_node, messages
 from selfmon_ros.agent.inference import PROGRESS
@@ -53,8 +46,6 @@ from selfmon_ros.ros_messages import (
 SPIN_PERIOD_S = 0.02
 LONG_STEP_TIMEOUT_S = 30.0
 QUIET_PERIOD_S = 0.3  # no further answer may arrive meanwhile
-
-
 
 
 # ----------------------------------------------------------------------------- the fake sim
@@ -113,24 +104,46 @@ def fake_sim(publishing: bool = True) -> Iterator[FakeSim]:
     def publisher(kind: type, topic: str) -> rclpy.publisher.Publisher | None:
         return node.create_publisher(kind, topic, qos_profile(topic)) if publishing else None
 
-    sim = FakeSim(node, executor, announcement=publisher(KeyValue, messages.TOPIC_EPISODE_INSTRUCTION),
-                  navigable=publisher(JointState, messages.TOPIC_NAVIGABLE),
-                  observation=publisher(Float32MultiArray, messages.TOPIC_OBSERVATION))
-    node.create_subscription(KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, lambda m: sim.chosen.append((m.key, m.value)),
-                             qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT))
-    node.create_subscription(Float32, messages.TOPIC_PROGRESS, lambda m: sim.progress.append(m.data),
-                             qos_profile(messages.TOPIC_PROGRESS))
-    node.create_subscription(Float32MultiArray, messages.TOPIC_PROGRESS_KEYED,
-                             lambda m: sim.progress_keyed.append(progress_keyed_from_msg(m)),
-                             qos_profile(messages.TOPIC_PROGRESS_KEYED))
-    node.create_subscription(Float32MultiArray, messages.TOPIC_TEXT_ATTENTION,
-                             lambda m: sim.attention.append(text_attention_from_msg(m)),
-                             qos_profile(messages.TOPIC_TEXT_ATTENTION))
-    node.create_subscription(JointState, messages.TOPIC_NAVIGABLE, lambda m: sim.keys_seen.append(m.header.frame_id),
-                             qos_profile(messages.TOPIC_NAVIGABLE))
-    node.create_subscription(String, messages.TOPIC_EPISODE_RESULT,
-                             lambda m: sim.results.append(messages.parse_episode_result(m.data)),
-                             qos_profile(messages.TOPIC_EPISODE_RESULT))
+    sim = FakeSim(
+        node,
+        executor,
+        announcement=publisher(KeyValue, messages.TOPIC_EPISODE_INSTRUCTION),
+        navigable=publisher(JointState, messages.TOPIC_NAVIGABLE),
+        observation=publisher(Float32MultiArray, messages.TOPIC_OBSERVATION),
+    )
+    node.create_subscription(
+        KeyValue,
+        messages.TOPIC_CHOSEN_VIEWPOINT,
+        lambda m: sim.chosen.append((m.key, m.value)),
+        qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT),
+    )
+    node.create_subscription(
+        Float32, messages.TOPIC_PROGRESS, lambda m: sim.progress.append(m.data), qos_profile(messages.TOPIC_PROGRESS)
+    )
+    node.create_subscription(
+        Float32MultiArray,
+        messages.TOPIC_PROGRESS_KEYED,
+        lambda m: sim.progress_keyed.append(progress_keyed_from_msg(m)),
+        qos_profile(messages.TOPIC_PROGRESS_KEYED),
+    )
+    node.create_subscription(
+        Float32MultiArray,
+        messages.TOPIC_TEXT_ATTENTION,
+        lambda m: sim.attention.append(text_attention_from_msg(m)),
+        qos_profile(messages.TOPIC_TEXT_ATTENTION),
+    )
+    node.create_subscription(
+        JointState,
+        messages.TOPIC_NAVIGABLE,
+        lambda m: sim.keys_seen.append(m.header.frame_id),
+        qos_profile(messages.TOPIC_NAVIGABLE),
+    )
+    node.create_subscription(
+        String,
+        messages.TOPIC_EPISODE_RESULT,
+        lambda m: sim.results.append(messages.parse_episode_result(m.data)),
+        qos_profile(messages.TOPIC_EPISODE_RESULT),
+    )
     try:
         yield sim
     finally:
@@ -139,18 +152,22 @@ def fake_sim(publishing: bool = True) -> Iterator[FakeSim]:
         rclpy.try_shutdown(context=context)
 
 
-def step_messages(node: rclpy.node.Node, key: str, observation: Observation,
-                  features: np.ndarray | None = None) -> tuple[JointState, Float32MultiArray]:
+def step_messages(
+    node: rclpy.node.Node, key: str, observation: Observation, features: np.ndarray | None = None
+) -> tuple[JointState, Float32MultiArray]:
     """The two halves of one step, as the sim builds them."""
     navigable = messages.navigable_fields(key, observation.candidates)
     matrix = observation.features if features is None else features
-    return (navigable_msg(navigable, node.get_clock().now().to_msg()),
-            array_msg(messages.flatten_features(key, matrix)))
+    return (
+        navigable_msg(navigable, node.get_clock().now().to_msg()),
+        array_msg(messages.flatten_features(key, matrix)),
+    )
 
 
 # -------------------------------------------------------------------------------- tests
 
 
+@pytest.mark.ros
 def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node_env, tmp_path: Path) -> None:
     episode, other = tiny.episodes[0], tiny.episodes[1]
     env = BatchEnv(tiny.world, tiny.store.get)
@@ -159,19 +176,28 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
     known = tiny.vocab.words[3]
     long_text = "zyzzyva qwxlrp " + episode.instruction + f" {known}" * 90  # > 80 tokens, two unknown words
 
-    with node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent, \
-            fake_sim() as sim:
+    with (
+        node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent,
+        fake_sim() as sim,
+    ):
         agent.wait_log("ready: checkpoint")
         agent.wait_log("/chosen_viewpoint advertised", spin=sim.spin)  # it hears the fake sim's publishers
-        sim.spin_until(lambda: sim.node.count_subscribers(messages.TOPIC_NAVIGABLE) > 0
-                       and sim.node.count_publishers(messages.TOPIC_CHOSEN_VIEWPOINT) > 0, "agent discovery")
+        sim.spin_until(
+            lambda: (
+                sim.node.count_subscribers(messages.TOPIC_NAVIGABLE) > 0
+                and sim.node.count_publishers(messages.TOPIC_CHOSEN_VIEWPOINT) > 0
+            ),
+            "agent discovery",
+        )
 
         def expect(text: str) -> None:
             agent.wait_log(text, spin=sim.spin)
 
         sim.send_pair(*step_messages(sim.node, f"{instr_id}/3", first))
-        expect(f"dropped key '{instr_id}/3': of episode '{instr_id}', but the last /episode_instruction "
-               f"announced no episode")
+        expect(
+            f"dropped key '{instr_id}/3': of episode '{instr_id}', but the last /episode_instruction "
+            f"announced no episode"
+        )
         sim.announce(instr_id, "  ")
         expect("topic /episode_instruction, field 'value': empty instruction (the current episode goes on)")
         sim.announce(instr_id, "x" * 6000)
@@ -187,8 +213,10 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
         unknown_line, truncated_line = report_warnings(report, tiny.cfg.max_words)
         expect(unknown_line)
         expect(truncated_line)
-        sim.spin_until(lambda: sim.chosen and sim.progress and sim.attention and sim.progress_keyed,
-                       "the answer to the held step 0")
+        sim.spin_until(
+            lambda: sim.chosen and sim.progress and sim.attention and sim.progress_keyed,
+            "the answer to the held step 0",
+        )
         decision = stepper.step(ActionSet.from_observation(first))
         assert sim.chosen == [(f"{instr_id}/0", decision.viewpoint or STOP_NAME)]
         assert sim.progress == [np.float32(progress_to_unit(decision.progress))]
@@ -223,11 +251,15 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
         big = np.zeros((messages.Limits.max_candidates + 2, after.features.shape[1]), dtype=np.float32)
         _, oversized = step_messages(sim.node, step1, after, big)
         sim.send_pair(None, oversized)
-        expect(f"key '{step1}', field 'layout.dim[0].size': {messages.Limits.max_candidates + 1} candidate rows, "
-               f"more than max_candidates = {messages.Limits.max_candidates}")
+        expect(
+            f"key '{step1}', field 'layout.dim[0].size': {messages.Limits.max_candidates + 1} candidate rows, "
+            f"more than max_candidates = {messages.Limits.max_candidates}"
+        )
         huge = Float32MultiArray()  # 50 MB: refused from its layout, its values never read
-        huge.layout.dim = [MultiArrayDimension(label=step1, size=2, stride=12_500_000),
-                           MultiArrayDimension(label=messages.FEATURE_DIM_LABEL, size=6_250_000, stride=6_250_000)]
+        huge.layout.dim = [
+            MultiArrayDimension(label=step1, size=2, stride=12_500_000),
+            MultiArrayDimension(label=messages.FEATURE_DIM_LABEL, size=6_250_000, stride=6_250_000),
+        ]
         huge.data = np.zeros(12_500_000, dtype=np.float32)
         sim.send_pair(None, huge)
         expect(f"key '{step1}', field 'layout.dim[1].size': 6250000 values per row, more than max_feature_values")
@@ -236,8 +268,10 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
         navigable, _ = step_messages(sim.node, step1, after)
         _, short = step_messages(sim.node, step1, after, after.features[:-1])
         sim.send_pair(navigable, short)
-        expect(f"not paired: topic /observation, key '{step1}', field 'layout.dim[0].size': {count - 1} rows, "
-               f"but /navigable names {count} actions")
+        expect(
+            f"not paired: topic /observation, key '{step1}', field 'layout.dim[0].size': {count - 1} rows, "
+            f"but /navigable names {count} actions"
+        )
         assert len(sim.chosen) == 1
         sim.send_pair(None, step_messages(sim.node, step1, after)[1])
         sim.spin_until(lambda: len(sim.chosen) == 2, "the answer to the well-formed step 1")
@@ -248,29 +282,37 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
         sim.announce(other.instr_id, other.instruction)
         expect(f"new episode '{other.instr_id}' (episode {instr_id} interrupted)")
         sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second, second.features[:, :-1]))
-        expect(f"dropped key '{other.instr_id}/0': candidate features have {tiny.cfg.feature_dim - 1} columns, "
-               f"the checkpoint's model expects feature_dim = {tiny.cfg.feature_dim}")
+        expect(
+            f"dropped key '{other.instr_id}/0': candidate features have {tiny.cfg.feature_dim - 1} columns, "
+            f"the checkpoint's model expects feature_dim = {tiny.cfg.feature_dim}"
+        )
         sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second))
         sim.spin_until(lambda: len(sim.chosen) == 3, "the answer to the well-formed step")
         stepper.start(other.instruction)
-        assert sim.chosen[2] == (f"{other.instr_id}/0",
-                                 stepper.step(ActionSet.from_observation(second)).viewpoint or STOP_NAME)
+        assert sim.chosen[2] == (
+            f"{other.instr_id}/0",
+            stepper.step(ActionSet.from_observation(second)).viewpoint or STOP_NAME,
+        )
 
         # Stale keys: a step answered already, a step not yet due, a step of another episode.
         sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second))
-        expect(f"dropped key '{other.instr_id}/0': not the awaited step 1 of episode '{other.instr_id}' "
-               f"(answered already)")
+        expect(
+            f"dropped key '{other.instr_id}/0': not the awaited step 1 of episode '{other.instr_id}' (answered already)"
+        )
         sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/4", second))
         expect(f"dropped key '{other.instr_id}/4': not the awaited step 1 of episode '{other.instr_id}'")
         sim.send_pair(*step_messages(sim.node, f"{instr_id}/2", first))
-        expect(f"dropped key '{instr_id}/2': of episode '{instr_id}', but the last /episode_instruction "
-               f"announced '{other.instr_id}'")
+        expect(
+            f"dropped key '{instr_id}/2': of episode '{instr_id}', but the last /episode_instruction "
+            f"announced '{other.instr_id}'"
+        )
         sim.spin_for(QUIET_PERIOD_S)
         assert len(sim.chosen) == 3 and agent.process.poll() is None
         returncode = agent.interrupt()  # Ctrl-C
     assert_clean_exit(agent, returncode)
 
 
+@pytest.mark.ros
 def test_agent_resets_when_the_sim_is_restarted_mid_episode(tiny: TinyAgent, node_env, tmp_path: Path) -> None:
     walked = [e for e in tiny.reference(PROGRESS).episodes if len(e.leaderboard) >= 4]
     assert walked, "the seed gives no episode with three moves"
@@ -278,18 +320,29 @@ def test_agent_resets_when_the_sim_is_restarted_mid_episode(tiny: TinyAgent, nod
     (expected,) = tiny.reference(PROGRESS, [tiny.by_id[instr_id]]).episodes  # a fresh decoder on it alone
     # The sim starts its episode once the agent is there; the delay gives the listening
     # watcher time to discover the sim too, or it could miss the first steps.
-    episode_parameters = ("-p", f'episodes:=["{instr_id}"]', "-p", f"step_timeout:={LONG_STEP_TIMEOUT_S}",
-                          "-p", "max_steps:=20", "-p", "start_delay:=3.0")
-    with node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent, \
-            fake_sim(publishing=False) as watcher:
+    episode_parameters = (
+        "-p",
+        f'episodes:=["{instr_id}"]',
+        "-p",
+        f"step_timeout:={LONG_STEP_TIMEOUT_S}",
+        "-p",
+        "max_steps:=20",
+        "-p",
+        "start_delay:=3.0",
+    )
+    with (
+        node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent,
+        fake_sim(publishing=False) as watcher,
+    ):
         with node_process("sim1", sim_command(tiny.root, *episode_parameters), node_env, tmp_path) as sim1:
             watcher.spin_until(lambda: f"{instr_id}/2" in watcher.keys_seen, "step 2 of the first sim's episode")
             sim1.process.send_signal(signal.SIGKILL)  # the sim crashes mid-episode
             sim1.process.wait(timeout=START_TIMEOUT_S)
         assert not watcher.results
         restarted_at = len(watcher.keys_seen)
-        with node_process("sim2", sim_command(tiny.root, *episode_parameters, "-p", "exit_when_done:=true"),
-                          node_env, tmp_path) as sim2:
+        with node_process(
+            "sim2", sim_command(tiny.root, *episode_parameters, "-p", "exit_when_done:=true"), node_env, tmp_path
+        ) as sim2:
             watcher.spin_until(lambda: watcher.results, "the restarted episode's result")
             sim2_code = sim2.process.wait(timeout=START_TIMEOUT_S)
         agent.wait_log(f"new episode '{instr_id}' (episode {instr_id} interrupted)")
@@ -302,8 +355,10 @@ def test_agent_resets_when_the_sim_is_restarted_mid_episode(tiny: TinyAgent, nod
     assert "dropped key" not in agent.log()
 
 
-def test_bad_parameters_stop_the_node_with_a_reason(tiny: TinyAgent, node_env, tmp_path: Path,
-                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.ros
+def test_bad_parameters_stop_the_node_with_a_reason(
+    tiny: TinyAgent, node_env, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     missing = tmp_path / "data" / "compact_synthetic.pt"
     monkeypatch.setattr(agent_node, "DEFAULT_CHECKPOINT", missing)
     with pytest.raises(FileNotFoundError, match=f"shipped default checkpoint is missing: {missing}"):

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from agent_data import VIEW_DIM, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
 from graph_sim import formats
 from graph_sim.env import BatchEnv
 from graph_sim.panorama import ORIENTATION_DIM
@@ -26,12 +27,11 @@ from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.stepper import ActionSet, Decision, EpisodeStepper, StepperError, report_warnings
 from selfmon_ros.agent.vocab import Vocabulary
 
-from agent_data import VIEW_DIM, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
-
 MAX_STEPS = 5
 SEED = 1  # see the module docstring
-TINY_CONFIG = SyntheticConfig(scale=0.05, dim=VIEW_DIM, train_paths_per_house=4, val_seen_paths_per_house=2,
-                              eval_paths_per_house=3)
+TINY_CONFIG = SyntheticConfig(
+    scale=0.05, dim=VIEW_DIM, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=3
+)
 
 
 @pytest.fixture(scope="module")
@@ -151,8 +151,9 @@ def test_bad_observations_and_modes_are_refused(model, vocab, cfg, world, store,
     with pytest.raises(StepperError, match="no instruction yet"):
         stepper.step(observed)
     stepper.start(episodes[0].instruction)
-    narrow = ActionSet(observed.names, observed.rel_headings, observed.rel_elevations, observed.distances,
-                       observed.features[:, :-1])
+    narrow = ActionSet(
+        observed.names, observed.rel_headings, observed.rel_elevations, observed.distances, observed.features[:, :-1]
+    )
     with pytest.raises(StepperError, match=f"expects feature_dim = {cfg.feature_dim}"):
         stepper.step(narrow)
     with pytest.raises(StepperError, match="distances has shape"):

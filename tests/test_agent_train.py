@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from agent_data import VIEW_DIM, dataset, graph_cache  # noqa: F401  (fixtures)
 from graph_sim import formats
 from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros.agent.__main__ import main
@@ -35,12 +36,18 @@ from selfmon_ros.agent.train import (
     train,
 )
 
-from agent_data import VIEW_DIM, dataset, graph_cache  # noqa: F401  (fixtures)
-
 
 def tiny_config(**overrides) -> AgentConfig:
-    values = dict(feature_dim=VIEW_DIM + ORIENTATION_DIM, word_embedding=16, hidden=32, projected=32,
-                  batch_size=8, max_steps=6, iterations=6, eval_every=3)
+    values = dict(
+        feature_dim=VIEW_DIM + ORIENTATION_DIM,
+        word_embedding=16,
+        hidden=32,
+        projected=32,
+        batch_size=8,
+        max_steps=6,
+        iterations=6,
+        eval_every=3,
+    )
     return AgentConfig.preset("compact", **{**values, **overrides})
 
 
@@ -59,7 +66,7 @@ def test_batch_sampler_covers_each_epoch_once_and_resumes_exactly() -> None:
     expected = [sampler.next_batch() for _ in range(3)]
     again = BatchSampler(10, 4, seed=3)
     again.load_state_dict(state)
-    assert all(np.array_equal(a, b) for a, b in zip(expected, [again.next_batch() for _ in range(3)]))
+    assert all(np.array_equal(a, b) for a, b in zip(expected, [again.next_batch() for _ in range(3)], strict=False))
     assert not np.array_equal(BatchSampler(10, 10, seed=3).next_batch(), BatchSampler(10, 10, seed=4).next_batch())
 
 
@@ -170,21 +177,67 @@ def test_feature_width_mismatch_is_explained(dataset: Path, tmp_path: Path) -> N
 
 def test_cli_train_resume_and_eval(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
-    overrides = ["--set", f"feature_dim={VIEW_DIM + 128}", "--set", "hidden=32", "--set", "projected=32",
-                 "--set", "word_embedding=16", "--set", "batch_size=8", "--set", "max_steps=6"]
-    assert main(["train", "--preset", "compact", *overrides, "--set", "iterations=2", "--set", "eval_every=2",
-                 "--dataset", str(dataset), "--out", str(out), "--quiet"]) == 0
-    assert main(["train", "--resume", "--set", "iterations=4", "--dataset", str(dataset), "--out", str(out),
-                 "--quiet"]) == 0
+    overrides = [
+        "--set",
+        f"feature_dim={VIEW_DIM + 128}",
+        "--set",
+        "hidden=32",
+        "--set",
+        "projected=32",
+        "--set",
+        "word_embedding=16",
+        "--set",
+        "batch_size=8",
+        "--set",
+        "max_steps=6",
+    ]
+    assert (
+        main(
+            [
+                "train",
+                "--preset",
+                "compact",
+                *overrides,
+                "--set",
+                "iterations=2",
+                "--set",
+                "eval_every=2",
+                "--dataset",
+                str(dataset),
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(["train", "--resume", "--set", "iterations=4", "--dataset", str(dataset), "--out", str(out), "--quiet"])
+        == 0
+    )
     assert read_checkpoint(out / LAST_CHECKPOINT).iteration == 4
     assert main(["train", "--resume", "--preset", "compact", "--out", str(out), "--quiet"]) == 2
-    assert main(["train", "--preset", "compact", *overrides, "--dataset", str(dataset), "--out", str(out),
-                 "--quiet"]) == 2  # a fresh run never appends to another run's logs
+    assert (
+        main(["train", "--preset", "compact", *overrides, "--dataset", str(dataset), "--out", str(out), "--quiet"]) == 2
+    )  # a fresh run never appends to another run's logs
     assert "already holds a training run" in capsys.readouterr().err
 
     evaluated = tmp_path / "eval"
-    assert main(["eval", str(out / LAST_CHECKPOINT), "--dataset", str(dataset), "--split", "val_unseen",
-                 "--out", str(evaluated)]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                str(out / LAST_CHECKPOINT),
+                "--dataset",
+                str(dataset),
+                "--split",
+                "val_unseen",
+                "--out",
+                str(evaluated),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "| val_unseen |" in printed and "iteration 4" in printed
     submission = formats.load_submission(evaluated / "val_unseen_submission.json")

@@ -28,16 +28,19 @@ def joint_state(key: str, count: int) -> object:
     return TYPES["sensor_msgs/msg/JointState"](
         header=Header(stamp=Time(sec=7, nanosec=11), frame_id=key),
         name=["STOP", *(f"vp{i}" for i in range(1, count))],
-        position=np.linspace(0.0, 1.0, count), velocity=np.zeros(count), effort=np.arange(count, dtype=np.float64),
+        position=np.linspace(0.0, 1.0, count),
+        velocity=np.zeros(count),
+        effort=np.arange(count, dtype=np.float64),
     )
 
 
 def float_array(key: str, rows: int, columns: int) -> object:
     Dim, Layout = TYPES["std_msgs/msg/MultiArrayDimension"], TYPES["std_msgs/msg/MultiArrayLayout"]
-    layout = Layout(dim=[Dim(label=key, size=rows, stride=rows * columns), Dim(label="feature", size=columns,
-                                                                              stride=columns)], data_offset=0)
-    return TYPES["std_msgs/msg/Float32MultiArray"](layout=layout,
-                                                    data=np.arange(rows * columns, dtype=np.float32) / 7)
+    layout = Layout(
+        dim=[Dim(label=key, size=rows, stride=rows * columns), Dim(label="feature", size=columns, stride=columns)],
+        data_offset=0,
+    )
+    return TYPES["std_msgs/msg/Float32MultiArray"](layout=layout, data=np.arange(rows * columns, dtype=np.float32) / 7)
 
 
 def chosen_viewpoint(key: str, viewpoint: str) -> object:
@@ -54,13 +57,19 @@ def episode_messages(episode: int) -> list[tuple[str, object]]:
     out: list[tuple[str, object]] = [(messages.TOPIC_INSTRUCTION, String(data=f"walk to room {episode}"))]
     for step in range(STEPS_PER_EPISODE):
         key = f"{episode}_0/{step}"
-        out += [(messages.TOPIC_NAVIGABLE, joint_state(key, 3 + step)),
-                (messages.TOPIC_OBSERVATION, float_array(key, 3 + step, 5)),
-                (messages.TOPIC_CHOSEN_VIEWPOINT, chosen_viewpoint(key, "vp1")),
-                (messages.TOPIC_PROGRESS, TYPES["std_msgs/msg/Float32"](data=np.float32(0.25 * step))),
-                (messages.TOPIC_TEXT_ATTENTION, TYPES["std_msgs/msg/Float32MultiArray"](
+        out += [
+            (messages.TOPIC_NAVIGABLE, joint_state(key, 3 + step)),
+            (messages.TOPIC_OBSERVATION, float_array(key, 3 + step, 5)),
+            (messages.TOPIC_CHOSEN_VIEWPOINT, chosen_viewpoint(key, "vp1")),
+            (messages.TOPIC_PROGRESS, TYPES["std_msgs/msg/Float32"](data=np.float32(0.25 * step))),
+            (
+                messages.TOPIC_TEXT_ATTENTION,
+                TYPES["std_msgs/msg/Float32MultiArray"](
                     layout=TYPES["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0),
-                    data=np.full(4, 0.25, dtype=np.float32)))]
+                    data=np.full(4, 0.25, dtype=np.float32),
+                ),
+            ),
+        ]
     out.append((messages.TOPIC_EPISODE_RESULT, String(data=f'{{"instr_id": "{episode}_0"}}')))
     return out
 
@@ -210,8 +219,10 @@ def _indexed_messages(mcap_file: Path) -> list[bag.BagMessage]:
     with mcap_file.open("rb") as stream:
         reader = make_reader(stream)
         assert reader.get_summary() is not None
-        return [bag.BagMessage(channel.topic, schema.name, message.log_time, message.data)
-                for schema, channel, message in reader.iter_messages()]
+        return [
+            bag.BagMessage(channel.topic, schema.name, message.log_time, message.data)
+            for schema, channel, message in reader.iter_messages()
+        ]
 
 
 def _files(path: Path) -> dict[str, bytes]:
@@ -241,7 +252,9 @@ def test_the_bag_holds_its_metadata_from_open_on(tmp_path: Path) -> None:
     writer.flush()
     flushed = _info(path)
     assert flushed["message_count"] == 2 and flushed["files"][0]["message_count"] == 2
-    assert flushed["starting_time"] == {"nanoseconds_since_epoch": 5_000} and flushed["duration"] == {"nanoseconds": 2_000}
+    assert flushed["starting_time"] == {"nanoseconds_since_epoch": 5_000} and flushed["duration"] == {
+        "nanoseconds": 2_000
+    }
     counts = {t["topic_metadata"]["name"]: t["message_count"] for t in flushed["topics_with_message_count"]}
     assert counts == {**dict.fromkeys(bag.TOPIC_TYPES, 0), messages.TOPIC_INSTRUCTION: 2}
     assert not (path / "metadata.yaml.tmp").exists()
@@ -252,8 +265,9 @@ def test_the_bag_holds_its_metadata_from_open_on(tmp_path: Path) -> None:
     assert [t["topic_metadata"] for t in final["topics_with_message_count"]] == list(topics.values())
     assert final["relative_file_paths"] == ["run_0.mcap"] and (path / "run_0.mcap").is_file()
     assert final["custom_data"] == {"mode": "progress", bag.BAG_STATE_KEY: "closed"}
-    assert {k: final[k] for k in ("message_count", "starting_time", "duration")} == \
-        {k: flushed[k] for k in ("message_count", "starting_time", "duration")}
+    assert {k: final[k] for k in ("message_count", "starting_time", "duration")} == {
+        k: flushed[k] for k in ("message_count", "starting_time", "duration")
+    }
     contents = read_bag(path)
     assert contents.complete and contents.custom_data == {"mode": "progress"}
 
@@ -283,8 +297,9 @@ def test_a_killed_bag_keeps_its_metadata_and_is_repaired(tmp_path: Path, capsys:
     assert sorted(p.name for p in repaired.iterdir()) == ["killed_repaired_0.mcap", "metadata.yaml"]
     with Reader(repaired) as reader:
         assert reader.message_count == len(written)
-        assert [(c.topic, t, bytes(d)) for c, t, d in reader.messages()] == [(m.topic, m.timestamp, m.data)
-                                                                              for m in written]
+        assert [(c.topic, t, bytes(d)) for c, t, d in reader.messages()] == [
+            (m.topic, m.timestamp, m.data) for m in written
+        ]
     assert _info(repaired)["custom_data"] == {"mode": "progress", bag.BAG_STATE_KEY: "closed"}
     assert _indexed_messages(storage_file(repaired)) == written
     again = read_bag(repaired)
@@ -299,11 +314,17 @@ def test_a_killed_bag_keeps_its_metadata_and_is_repaired(tmp_path: Path, capsys:
     assert read_bag(repaired).messages == written and _files(path) == before
 
 
-@pytest.mark.parametrize("cut_episodes", [(lambda sizes: sizes[3] - 5, EPISODES),  # inside the last message index
-                                          (lambda sizes: sizes[2] + 10, EPISODES - 1)],  # inside the last chunk
-                         ids=["few-bytes", "mid-chunk"])
-def test_a_killed_bag_cut_inside_a_record_is_repaired(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                      cut_episodes) -> None:
+@pytest.mark.parametrize(
+    "cut_episodes",
+    [
+        (lambda sizes: sizes[3] - 5, EPISODES),  # inside the last message index
+        (lambda sizes: sizes[2] + 10, EPISODES - 1),
+    ],  # inside the last chunk
+    ids=["few-bytes", "mid-chunk"],
+)
+def test_a_killed_bag_cut_inside_a_record_is_repaired(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], cut_episodes
+) -> None:
     cut_at, surviving = cut_episodes
     path = tmp_path / "killed"
     written, sizes = write_episodes(path, close=False)

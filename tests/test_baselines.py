@@ -9,7 +9,6 @@ import pytest
 
 from fixtures import CORRIDOR, DEADEND, STAR, instruction, make_records, make_world
 from graph_sim import metrics
-from graph_sim.formats import InstructionEpisode
 from graph_sim.baselines import (
     FORWARD_HALF_FOV,
     RANDOM_FORWARD_STEPS,
@@ -18,6 +17,7 @@ from graph_sim.baselines import (
     random_submission,
     random_walk,
 )
+from graph_sim.formats import InstructionEpisode
 from graph_sim.panorama import VIEW_STEP
 from graph_sim.world import Scan, World, heading_between, wrap_angle
 
@@ -52,7 +52,7 @@ def world() -> World:
 
 def moves_of(trajectory) -> list[tuple[tuple, tuple]]:
     """Consecutive (before, after) steps where the viewpoint changed."""
-    return [(a, b) for a, b in zip(trajectory, trajectory[1:]) if a[0] != b[0]]
+    return [(a, b) for a, b in zip(trajectory, trajectory[1:], strict=False) if a[0] != b[0]]
 
 
 def assert_headings_face_moves(scan: Scan, trajectory) -> None:
@@ -115,7 +115,7 @@ def test_random_walk_turns_right_until_the_neighbour_behind_is_ahead(world) -> N
     expected_viewpoints = ["b0", "b0"] + (["b0"] * 5 + ["b1"] + ["b1"] * 5 + ["b0"]) * 2 + ["b0"] * 5 + ["b1"]
     assert [step[0] for step in trajectory] == expected_viewpoints
     assert len(moves_of(trajectory)) == RANDOM_FORWARD_STEPS
-    for before, after in zip(trajectory[1:], trajectory[2:]):
+    for before, after in zip(trajectory[1:], trajectory[2:], strict=False):
         if before[0] == after[0]:  # a turn: +30 degrees, i.e. clockwise = to the right
             assert wrap_angle(after[1] - before[1]) == pytest.approx(VIEW_STEP)
     assert_headings_face_moves(world[DEADEND], trajectory)

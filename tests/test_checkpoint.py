@@ -72,9 +72,16 @@ def trained_parts(
 @pytest.fixture
 def saved(tmp_path: Path) -> tuple[Path, AgentConfig, Vocabulary, SelfMonitoringAgent, torch.optim.Adam]:
     cfg, vocab, model, optimizer = trained_parts()
-    path = save_checkpoint(tmp_path / "agent.pt", cfg, vocab, model, iteration=7, optimizer=optimizer,
-                           best={"iteration": 5, "split": "val_unseen", "metrics": {"success": 0.5, "spl": 0.4}},
-                           train_state={"sampler": {"epoch": 1, "position": 3}})
+    path = save_checkpoint(
+        tmp_path / "agent.pt",
+        cfg,
+        vocab,
+        model,
+        iteration=7,
+        optimizer=optimizer,
+        best={"iteration": 5, "split": "val_unseen", "metrics": {"success": 0.5, "spl": 0.4}},
+        train_state={"sampler": {"epoch": 1, "position": 3}},
+    )
     return path, cfg, vocab, model, optimizer
 
 

@@ -13,8 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from fixtures import CORRIDOR, DEADEND, STAR, FEATURE_DIM, episode, make_world, write_dataset
-from fixtures import isolated_dirs  # noqa: F401  (a fixture)
+from fixtures import CORRIDOR, DEADEND, FEATURE_DIM, STAR, episode, make_world, write_dataset
 from graph_sim import formats
 from graph_sim.cli import build_parser, main
 from graph_sim.dataset import (
@@ -91,19 +90,31 @@ def test_dataset_from_args_by_files(dataset: Path, tmp_path: Path) -> None:
     paths = dataset_from_args(parse_dataset_args("--connectivity", dataset / "connectivity", "--episodes", episodes))
     assert paths.connectivity == dataset / "connectivity" and paths.episodes == (episodes,)
     assert paths.features is None  # the (missing) default dataset has no features file
-    explicit = dataset_from_args(parse_dataset_args("--dataset", tmp_path, "--connectivity", dataset / "connectivity",
-                                                    "--episodes", episodes, "--features", dataset / FEATURES_FILE))
+    explicit = dataset_from_args(
+        parse_dataset_args(
+            "--dataset",
+            tmp_path,
+            "--connectivity",
+            dataset / "connectivity",
+            "--episodes",
+            episodes,
+            "--features",
+            dataset / FEATURES_FILE,
+        )
+    )
     assert explicit.features == dataset / FEATURES_FILE
     with explicit.open_features() as store:
         assert store.dim == FEATURE_DIM and (CORRIDOR, "a3") in store
 
 
-def test_dataset_by_files_ignores_default_dataset_features(dataset: Path, tmp_path: Path,
-                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+def test_dataset_by_files_ignores_default_dataset_features(
+    dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     other = write_dataset(tmp_path / "other", {"train": [episode(5, STAR, ("n", "c", "s"))]}, scans=(STAR,))
     monkeypatch.setenv("SELFMON_DATA_DIR", str(other))
-    paths = dataset_from_args(parse_dataset_args("--connectivity", dataset / "connectivity",
-                                                 "--episodes", dataset / "R2R_train.json"))
+    paths = dataset_from_args(
+        parse_dataset_args("--connectivity", dataset / "connectivity", "--episodes", dataset / "R2R_train.json")
+    )
     assert paths.features is None
 
 
@@ -200,13 +211,15 @@ def test_cli_stats_flags_problems(capsys, dataset: Path) -> None:
 
 
 def test_cli_stats_explicit_episode_file(capsys, dataset: Path) -> None:
-    code, out, _ = run(capsys, "stats", "--connectivity", dataset / "connectivity",
-                       "--episodes", dataset / "R2R_train.json")
+    code, out, _ = run(
+        capsys, "stats", "--connectivity", dataset / "connectivity", "--episodes", dataset / "R2R_train.json"
+    )
     assert code == 0 and "R2R_train.json:" in out and "R2R_val_unseen" not in out
 
 
-def test_cli_stats_connectivity_only_ignores_default_dataset(capsys, dataset: Path, tmp_path: Path,
-                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+def test_cli_stats_connectivity_only_ignores_default_dataset(
+    capsys, dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     other = write_dataset(tmp_path / "other", {"train": [episode(5, STAR, ("n", "c", "s"))]}, scans=(STAR,))
     monkeypatch.setenv("SELFMON_DATA_DIR", str(other))
     code, out, _ = run(capsys, "stats", "--connectivity", dataset / "connectivity")
@@ -302,8 +315,20 @@ def test_cli_malformed_submission(capsys, dataset: Path, tmp_path: Path) -> None
 def test_cli_random_writes_valid_deterministic_submissions(capsys, dataset: Path, tmp_path: Path) -> None:
     first, again, other = tmp_path / "r1.json", tmp_path / "r2.json", tmp_path / "r3.json"
     for path, seed in ((first, 5), (again, 5), (other, 6)):
-        code, out, _ = run(capsys, "random", "--dataset", dataset, "--split", "val_unseen", "--split", "train",
-                           "--out", path, "--seed", seed)
+        code, out, _ = run(
+            capsys,
+            "random",
+            "--dataset",
+            dataset,
+            "--split",
+            "val_unseen",
+            "--split",
+            "train",
+            "--out",
+            path,
+            "--seed",
+            seed,
+        )
         assert code == 0 and f"wrote {VAL_INSTRUCTIONS + 1} random trajectories" in out
     submission = formats.load_submission(first)
     assert formats.load_submission(again) == submission
@@ -315,7 +340,7 @@ def test_cli_random_writes_valid_deterministic_submissions(capsys, dataset: Path
         scan = world[starts[instr_id].scan]
         assert trajectory[0][0] == starts[instr_id].path[0]
         viewpoints = [step[0] for step in trajectory]
-        moves = [(a, b) for a, b in zip(viewpoints, viewpoints[1:]) if a != b]
+        moves = [(a, b) for a, b in zip(viewpoints, viewpoints[1:], strict=False) if a != b]
         assert len(moves) == 5 and all(scan.is_neighbor(a, b) for a, b in moves)
     code, out, _ = run(capsys, "eval", first, "--dataset", dataset, "--split", "val_unseen", "--split", "train")
     assert code == 0 and table_value(out, "Episodes") == VAL_INSTRUCTIONS + 1

@@ -8,7 +8,6 @@ Datasets are the tiny hand-made layouts of tests/fixtures.py (corridor: a0 -2- a
 
 from __future__ import annotations
 
-import base64
 import os
 import subprocess
 import sys
@@ -19,7 +18,6 @@ import pytest
 import torch
 
 from fixtures import CORRIDOR, DEADEND, FEATURE_DIM, LAYOUTS, episode, make_world, write_dataset
-from fixtures import decodes, isolated_dirs  # noqa: F401  (fixtures)
 from graph_sim import formats
 from graph_sim.cli import main as graph_sim_main
 from graph_sim.dataset import check_reference_paths, path_problems
@@ -89,8 +87,9 @@ def test_check_reference_paths_accepts_valid_paths(tmp_path: Path) -> None:
     ],
     ids=["unknown-middle-viewpoint", "non-edge-hop", "excluded-viewpoint", "unknown-scan"],
 )
-def test_check_reference_paths_names_file_record_and_field(tmp_path: Path, scan: str, path: tuple[str, ...],
-                                                           problem: str) -> None:
+def test_check_reference_paths_names_file_record_and_field(
+    tmp_path: Path, scan: str, path: tuple[str, ...], problem: str
+) -> None:
     world = make_world([CORRIDOR, DEADEND])
     file = tmp_path / "R2R_bad.json"
     items = formats.expand_instructions([GOOD_EPISODES[0], bad_episode(path, scan)])
@@ -196,21 +195,38 @@ def test_cli_stats_features_exits_1_on_a_corrupt_line(dataset: Path, capsys: pyt
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An untrained, seeded tiny agent for the hand-made layouts (candidate width D + orientation code)."""
     vocab = Vocabulary.build([text for e in GOOD_EPISODES for text in e.instructions])
-    cfg = AgentConfig.preset("compact", feature_dim=FEATURE_DIM + ORIENTATION_DIM, max_steps=3, hidden=16,
-                             projected=16, word_embedding=8)
+    cfg = AgentConfig.preset(
+        "compact", feature_dim=FEATURE_DIM + ORIENTATION_DIM, max_steps=3, hidden=16, projected=16, word_embedding=8
+    )
     torch.manual_seed(0)
     model = SelfMonitoringAgent(cfg, len(vocab)).eval()
     return save_checkpoint(tmp_path_factory.mktemp("agent") / "agent.pt", cfg, vocab, model, iteration=0)
 
 
-def test_agent_eval_of_an_unknown_middle_viewpoint_is_a_one_line_error(dataset: Path, checkpoint: Path,
-                                                                       tmp_path: Path) -> None:
+def test_agent_eval_of_an_unknown_middle_viewpoint_is_a_one_line_error(
+    dataset: Path, checkpoint: Path, tmp_path: Path
+) -> None:
     bad = dataset / "R2R_bad.json"
     formats.write_episodes(bad, [GOOD_EPISODES[0], bad_episode(("a0", "zz", "a2"))])
     result = subprocess.run(
-        [sys.executable, "-m", "selfmon_ros.agent", "eval", str(checkpoint), "--dataset", str(dataset),
-         "--split", "bad", "--out", str(tmp_path / "eval")],
-        capture_output=True, text=True, timeout=300, cwd=REPO_ROOT, env=dict(os.environ),
+        [
+            sys.executable,
+            "-m",
+            "selfmon_ros.agent",
+            "eval",
+            str(checkpoint),
+            "--dataset",
+            str(dataset),
+            "--split",
+            "bad",
+            "--out",
+            str(tmp_path / "eval"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO_ROOT,
+        env=dict(os.environ),
     )
     assert result.returncode == 2, result.stderr
     assert "Traceback" not in result.stderr
@@ -221,8 +237,9 @@ def test_agent_eval_of_an_unknown_middle_viewpoint_is_a_one_line_error(dataset: 
     assert not (tmp_path / "eval" / "bad_submission.json").exists()
 
 
-def test_agent_eval_checks_the_features_lines_up_front(dataset: Path, checkpoint: Path, tmp_path: Path,
-                                                       capsys: pytest.CaptureFixture[str]) -> None:
+def test_agent_eval_checks_the_features_lines_up_front(
+    dataset: Path, checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     path = dataset / "features.tsv"
     corrupt_features_line(path, CORRUPT_LINE)
     out = tmp_path / "eval"
@@ -232,8 +249,9 @@ def test_agent_eval_checks_the_features_lines_up_front(dataset: Path, checkpoint
     assert not out.exists()
 
 
-def test_agent_eval_of_valid_data_runs(dataset: Path, checkpoint: Path, tmp_path: Path,
-                                       capsys: pytest.CaptureFixture[str]) -> None:
+def test_agent_eval_of_valid_data_runs(
+    dataset: Path, checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "eval"
     assert agent_main(["eval", str(checkpoint), "--dataset", str(dataset), "--out", str(out), "--quiet"]) == 0
     assert "| val_unseen |" in capsys.readouterr().out

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from agent_data import graph_cache, one_torch_thread  # noqa: F401  (fixtures)
+from fixtures import CORRIDOR, DEADEND, FEATURE_DIM, LAYOUTS, episode, layout_records, panorama
 from graph_sim import formats
 from graph_sim.cli import main as graph_sim_main
 from graph_sim.formats import InstructionEpisode
@@ -22,26 +24,42 @@ from selfmon_ros.agent.checkpoint import read_checkpoint
 from selfmon_ros.agent.train import BEST_CHECKPOINT, DATA_FACTS, LAST_CHECKPOINT, LOG_JSONL, language_report
 from selfmon_ros.agent.vocab import Vocabulary
 
-from agent_data import graph_cache, one_torch_thread  # noqa: F401  (fixtures)
-from fixtures import CORRIDOR, DEADEND, FEATURE_DIM, LAYOUTS, episode, layout_records, panorama
-
 TRAIN_WALKS = [
-    episode(1, CORRIDOR, ["a0", "a1", "a2"], instructions=("Walk forward to the end of the hall.",
-                                                           "go straight ahead")),
-    episode(2, CORRIDOR, ["a2", "a3", "a4"], heading=1.57, instructions=("Turn right and walk past the sofa.",
-                                                                          "go right, then straight")),
+    episode(
+        1, CORRIDOR, ["a0", "a1", "a2"], instructions=("Walk forward to the end of the hall.", "go straight ahead")
+    ),
+    episode(
+        2,
+        CORRIDOR,
+        ["a2", "a3", "a4"],
+        heading=1.57,
+        instructions=("Turn right and walk past the sofa.", "go right, then straight"),
+    ),
     episode(3, CORRIDOR, ["a3", "a4", "a5"], instructions=("Walk straight to the door.", "go ahead to the door")),
-    episode(4, CORRIDOR, ["a5", "a4", "a3", "a2"], heading=3.14, instructions=("Turn around and go back to the hall.",
-                                                                               "walk back, then left")),
+    episode(
+        4,
+        CORRIDOR,
+        ["a5", "a4", "a3", "a2"],
+        heading=3.14,
+        instructions=("Turn around and go back to the hall.", "walk back, then left"),
+    ),
     episode(5, CORRIDOR, ["a1", "a0"], heading=3.14, instructions=("Turn around and stop.",)),
-    episode(6, CORRIDOR, ["a0", "a1", "a2", "a3"], instructions=("Walk forward, then turn right.",
-                                                                 "go ahead and right", "straight then right")),
+    episode(
+        6,
+        CORRIDOR,
+        ["a0", "a1", "a2", "a3"],
+        instructions=("Walk forward, then turn right.", "go ahead and right", "straight then right"),
+    ),
     episode(7, DEADEND, ["b0", "b1"], heading=3.14, instructions=("Turn around and walk forward.", "go back")),
     episode(8, DEADEND, ["b1", "b0"], instructions=("Walk straight ahead and stop.", "go ahead")),
 ]
 OTHER_WALKS = [
-    episode(11, CORRIDOR, ["a1", "a2", "a3"], instructions=("Walk to the crimson door, then turn right.",
-                                                            "go ahead then right")),
+    episode(
+        11,
+        CORRIDOR,
+        ["a1", "a2", "a3"],
+        instructions=("Walk to the crimson door, then turn right.", "go ahead then right"),
+    ),
     episode(12, CORRIDOR, ["a4", "a5"], instructions=("Walk straight ahead.",)),
     episode(13, DEADEND, ["b0", "b1"], heading=3.14, instructions=("Turn around and walk forward.",)),
 ]
@@ -72,10 +90,13 @@ def files(tmp_path: Path) -> Files:
     formats.write_episodes(tmp_path / "b" / "my_walks.json", TRAIN_WALKS)
     formats.write_episodes(tmp_path / "b" / "other.json", OTHER_WALKS)
     (tmp_path / "c").mkdir()
-    formats.write_features_tsv(tmp_path / "c" / "feats.tsv", [(scan, v, panorama(scan, v))
-                                                             for scan in (CORRIDOR, DEADEND) for v in LAYOUTS[scan][0]])
-    return Files(connectivity, tmp_path / "b" / "my_walks.json", tmp_path / "b" / "other.json",
-                 tmp_path / "c" / "feats.tsv")
+    formats.write_features_tsv(
+        tmp_path / "c" / "feats.tsv",
+        [(scan, v, panorama(scan, v)) for scan in (CORRIDOR, DEADEND) for v in LAYOUTS[scan][0]],
+    )
+    return Files(
+        connectivity, tmp_path / "b" / "my_walks.json", tmp_path / "b" / "other.json", tmp_path / "c" / "feats.tsv"
+    )
 
 
 def instruction_count(episodes) -> int:
@@ -86,8 +107,12 @@ def instruction_count(episodes) -> int:
 
 
 def test_stats_by_path_prints_the_checks_of_each_file(files: Files, capsys: pytest.CaptureFixture[str]) -> None:
-    assert graph_sim_main(["stats", "--connectivity", str(files.connectivity),
-                           "--episodes", str(files.train), str(files.other)]) == 0
+    assert (
+        graph_sim_main(
+            ["stats", "--connectivity", str(files.connectivity), "--episodes", str(files.train), str(files.other)]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "scans:       2" in out
     assert "viewpoints:  10 (9 included, 1 excluded)" in out  # ax of the corridor is excluded
@@ -107,8 +132,9 @@ def test_stats_of_graphs_alone(files: Files, capsys: pytest.CaptureFixture[str])
 
 def test_stats_reports_a_wrong_distance(files: Files, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "b" / "wrong_distance.json"
-    formats.write_episodes(bad, [episode(21, CORRIDOR, ["a0", "a1"]), episode(22, CORRIDOR, ["a1", "a2", "a3"],
-                                                                              distance=4.5)])
+    formats.write_episodes(
+        bad, [episode(21, CORRIDOR, ["a0", "a1"]), episode(22, CORRIDOR, ["a1", "a2", "a3"], distance=4.5)]
+    )
     assert graph_sim_main(["stats", "--connectivity", str(files.connectivity), "--episodes", str(bad)]) == 1
     out = capsys.readouterr().out
     assert "distance == reference path length: NO, 1 of 2 checked" in out
@@ -147,15 +173,31 @@ def test_random_oracle_and_eval_by_path(files: Files, tmp_path: Path, capsys: py
     assert graph_sim_main(["eval", str(random_file), *dataset]) == 0
     # Scored against one of the two files, the other file's trajectories have no reference.
     capsys.readouterr()
-    assert graph_sim_main(["eval", str(oracle_file), "--connectivity", str(files.connectivity),
-                           "--episodes", str(files.other)]) == 2
+    assert (
+        graph_sim_main(
+            ["eval", str(oracle_file), "--connectivity", str(files.connectivity), "--episodes", str(files.other)]
+        )
+        == 2
+    )
     assert "trajectories for instruction ids with no reference path: '1_0', '1_1'" in capsys.readouterr().err
 
 
 def test_a_missing_episode_file_is_named(files: Files, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     missing = tmp_path / "b" / "nowhere.json"
-    assert graph_sim_main(["oracle", "--connectivity", str(files.connectivity), "--episodes", str(missing),
-                           "--out", str(tmp_path / "o.json")]) == 2
+    assert (
+        graph_sim_main(
+            [
+                "oracle",
+                "--connectivity",
+                str(files.connectivity),
+                "--episodes",
+                str(missing),
+                "--out",
+                str(tmp_path / "o.json"),
+            ]
+        )
+        == 2
+    )
     assert f"episode file not found: {missing}" in capsys.readouterr().err
 
 
@@ -182,8 +224,10 @@ def test_holdout_splits_paths_without_overlap_and_keeps_instructions_together(
 def test_holdout_is_deterministic_by_seed(files: Files, tmp_path: Path) -> None:
     def held_ids(seed: int, name: str) -> list[int]:
         out = tmp_path / name
-        assert graph_sim_main(["holdout", str(files.train), "--paths", "3", "--out-dir", str(out),
-                               "--seed", str(seed)]) == 0
+        assert (
+            graph_sim_main(["holdout", str(files.train), "--paths", "3", "--out-dir", str(out), "--seed", str(seed)])
+            == 0
+        )
         return [e.path_id for e in formats.load_episodes(out / "my_walks_holdout.json")]
 
     first = held_ids(7, "one")
@@ -193,8 +237,9 @@ def test_holdout_is_deterministic_by_seed(files: Files, tmp_path: Path) -> None:
     assert any(sorted(held_ids(seed, f"seed{seed}")) != sorted(first) for seed in range(5))
 
 
-def test_holdout_by_scan_keeps_whole_houses_apart(files: Files, tmp_path: Path,
-                                                  capsys: pytest.CaptureFixture[str]) -> None:
+def test_holdout_by_scan_keeps_whole_houses_apart(
+    files: Files, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "houses"
     scans = sorted({e.scan for e in TRAIN_WALKS})
     assert len(scans) >= 2
@@ -208,8 +253,9 @@ def test_holdout_by_scan_keeps_whole_houses_apart(files: Files, tmp_path: Path,
 
 
 @pytest.mark.parametrize("paths", ["0", "8", "-1"])
-def test_holdout_refuses_a_bad_path_count(files: Files, tmp_path: Path, paths: str,
-                                          capsys: pytest.CaptureFixture[str]) -> None:
+def test_holdout_refuses_a_bad_path_count(
+    files: Files, tmp_path: Path, paths: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert graph_sim_main(["holdout", str(files.train), "--paths", paths, "--out-dir", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert f"--paths must be between 1 and 7 for {files.train} (8 paths), got {paths}" in err
@@ -218,14 +264,43 @@ def test_holdout_refuses_a_bad_path_count(files: Files, tmp_path: Path, paths: s
 
 # ---------------------------------------------------------------------------- training by path
 
-TINY = ["--set", "iterations=2", "--set", "eval_every=2", "--set", "batch_size=4", "--set", "hidden=16",
-        "--set", "word_embedding=8", "--set", "projected=16", "--set", "max_steps=4"]
+TINY = [
+    "--set",
+    "iterations=2",
+    "--set",
+    "eval_every=2",
+    "--set",
+    "batch_size=4",
+    "--set",
+    "hidden=16",
+    "--set",
+    "word_embedding=8",
+    "--set",
+    "projected=16",
+    "--set",
+    "max_steps=4",
+]
 
 
 def train_args(files: Files, out: Path, *extra: str, feature_dim: int = 146) -> list[str]:
-    return ["train", "--preset", "compact", "--connectivity", str(files.connectivity),
-            "--train-episodes", str(files.train), "--val-episodes", f"held={files.other}",
-            "--set", f"feature_dim={feature_dim}", *TINY, *extra, "--out", str(out), "--quiet"]
+    return [
+        "train",
+        "--preset",
+        "compact",
+        "--connectivity",
+        str(files.connectivity),
+        "--train-episodes",
+        str(files.train),
+        "--val-episodes",
+        f"held={files.other}",
+        "--set",
+        f"feature_dim={feature_dim}",
+        *TINY,
+        *extra,
+        "--out",
+        str(out),
+        "--quiet",
+    ]
 
 
 def test_train_by_path_on_geometry_features_then_eval_with_the_checkpoints_source(
@@ -235,9 +310,14 @@ def test_train_by_path_on_geometry_features_then_eval_with_the_checkpoints_sourc
     assert agent_main(train_args(files, out, "--feature-source", "geometry")) == 0
     assert (out / BEST_CHECKPOINT).is_file() and (out / LAST_CHECKPOINT).is_file()
     facts = json.loads((out / DATA_FACTS).read_text())
-    assert facts["data"] == {"connectivity": str(files.connectivity), "train": [str(files.train)],
-                             "validation": {"held": [str(files.other)]}, "feature_source": "geometry",
-                             "features": None, "select": "held"}
+    assert facts["data"] == {
+        "connectivity": str(files.connectivity),
+        "train": [str(files.train)],
+        "validation": {"held": [str(files.other)]},
+        "feature_source": "geometry",
+        "features": None,
+        "select": "held",
+    }
     assert facts["view_dim"] == 18 and facts["panoramas"] == 9  # every included viewpoint of both scans
     language = facts["language"]
     assert set(language) == {"train", "held"}
@@ -253,24 +333,58 @@ def test_train_by_path_on_geometry_features_then_eval_with_the_checkpoints_sourc
 
     evaluated = tmp_path / "eval"
     capsys.readouterr()
-    assert agent_main(["eval", str(out / BEST_CHECKPOINT), "--connectivity", str(files.connectivity),
-                       "--episodes", str(files.other), "--out", str(evaluated)]) == 0
+    assert (
+        agent_main(
+            [
+                "eval",
+                str(out / BEST_CHECKPOINT),
+                "--connectivity",
+                str(files.connectivity),
+                "--episodes",
+                str(files.other),
+                "--out",
+                str(evaluated),
+            ]
+        )
+        == 0
+    )
     scores = json.loads((evaluated / "metrics.json").read_text())
     assert set(scores) == {"other"}  # the split is named after the file
     assert scores["other"] == pytest.approx(rows[0]["held"])  # the same greedy decoding as in training
     assert formats.load_submission(evaluated / "other_submission.json").keys() == {
-        e.instr_id for e in formats.expand_instructions(OTHER_WALKS)}
+        e.instr_id for e in formats.expand_instructions(OTHER_WALKS)
+    }
     # Naming another source overrides the checkpoint's, and the width check says what is wrong.
-    assert agent_main(["eval", str(out / BEST_CHECKPOINT), "--connectivity", str(files.connectivity),
-                       "--episodes", str(files.other), "--feature-source", "orientation",
-                       "--out", str(tmp_path / "eval2")]) == 2
+    assert (
+        agent_main(
+            [
+                "eval",
+                str(out / BEST_CHECKPOINT),
+                "--connectivity",
+                str(files.connectivity),
+                "--episodes",
+                str(files.other),
+                "--feature-source",
+                "orientation",
+                "--out",
+                str(tmp_path / "eval2"),
+            ]
+        )
+        == 2
+    )
     assert "(set feature_dim=128)" in capsys.readouterr().err
 
 
 def test_train_by_path_on_a_features_file(files: Files, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    assert agent_main(train_args(files, out, "--feature-source", "tsv", "--features", str(files.features),
-                                 feature_dim=FEATURE_DIM + 128)) == 0
+    assert (
+        agent_main(
+            train_args(
+                files, out, "--feature-source", "tsv", "--features", str(files.features), feature_dim=FEATURE_DIM + 128
+            )
+        )
+        == 0
+    )
     facts = json.loads((out / DATA_FACTS).read_text())
     assert facts["data"]["feature_source"] == "tsv" and facts["data"]["features"] == str(files.features)
     assert facts["view_dim"] == FEATURE_DIM
@@ -282,16 +396,23 @@ def test_train_by_path_errors(case: str, files: Files, tmp_path: Path, capsys: p
     out = tmp_path / "run"
     geometry = ["--feature-source", "geometry"]
     args, message = {
-        "no-validation": ([a for a in train_args(files, out, *geometry)
-                           if a not in ("--val-episodes", f"held={files.other}")],
-                          "training data by path needs --val-episodes as well"),
-        "unknown-select": (train_args(files, out, *geometry, "--select", "val_unseen"),
-                           "selection split 'val_unseen' is not one of the validation splits ['held']"),
-        "features-with-geometry": (train_args(files, out, *geometry, "--features", str(files.features)),
-                                   f"--features {files.features} is not read by --feature-source geometry"),
-        "feature-dim": (train_args(files, out, *geometry, feature_dim=256),
-                        "views have D = 18, so candidate features are 146 wide, but the config has "
-                        "feature_dim = 256 (set feature_dim=146)"),
+        "no-validation": (
+            [a for a in train_args(files, out, *geometry) if a not in ("--val-episodes", f"held={files.other}")],
+            "training data by path needs --val-episodes as well",
+        ),
+        "unknown-select": (
+            train_args(files, out, *geometry, "--select", "val_unseen"),
+            "selection split 'val_unseen' is not one of the validation splits ['held']",
+        ),
+        "features-with-geometry": (
+            train_args(files, out, *geometry, "--features", str(files.features)),
+            f"--features {files.features} is not read by --feature-source geometry",
+        ),
+        "feature-dim": (
+            train_args(files, out, *geometry, feature_dim=256),
+            "views have D = 18, so candidate features are 146 wide, but the config has "
+            "feature_dim = 256 (set feature_dim=146)",
+        ),
     }[case]
     assert agent_main(args) == 2
     assert message in capsys.readouterr().err
@@ -312,8 +433,9 @@ def test_language_report_counts_tokens_truncation_and_unknown_words() -> None:
         "Walk past the sofa, stop.",  # 7 tokens: exactly fits
         "Wait... STOP!?",  # wait ... stop ! ? -> 5 tokens, "!" and "?" unknown
     ]
-    report = language_report(vocab, {"mine": [instruction_episode(f"{k}_0", t) for k, t in enumerate(texts)],
-                                     "empty": []})
+    report = language_report(
+        vocab, {"mine": [instruction_episode(f"{k}_0", t) for k, t in enumerate(texts)], "empty": []}
+    )
     mine = report["mine"]
     assert mine["instructions"] == 3
     assert mine["max_tokens"] == 8 and mine["mean_tokens"] == pytest.approx((8 + 7 + 5) / 3)

@@ -13,18 +13,19 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
+from agent_data import VIEW_DIM, dataset, graph_cache  # noqa: F401  (fixtures)
 from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros.agent.checkpoint import read_checkpoint
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.train import LAST_CHECKPOINT, LOG_JSONL, train
 
-from agent_data import VIEW_DIM, dataset, graph_cache  # noqa: F401  (fixtures)
-
+pytestmark = pytest.mark.ros  # torch.distributed ranks as processes, and torchrun
 
 WORLD_SIZE = 2
 LOOPBACK = "127.0.0.1"
@@ -39,14 +40,30 @@ def free_port() -> int:
 
 
 def tiny_config() -> AgentConfig:
-    return AgentConfig.preset("compact", feature_dim=VIEW_DIM + ORIENTATION_DIM, word_embedding=16, hidden=32,
-                              projected=32, batch_size=8, max_steps=6, iterations=4, eval_every=2)
+    return AgentConfig.preset(
+        "compact",
+        feature_dim=VIEW_DIM + ORIENTATION_DIM,
+        word_embedding=16,
+        hidden=32,
+        projected=32,
+        batch_size=8,
+        max_steps=6,
+        iterations=4,
+        eval_every=2,
+    )
 
 
 def _worker(rank: int, port: int, config: dict, dataset: Path, out: Path) -> None:
     """One rank: join the group through the environment, as torchrun would set it up."""
-    os.environ.update(MASTER_ADDR=LOOPBACK, MASTER_PORT=str(port), RANK=str(rank), LOCAL_RANK=str(rank),
-                      WORLD_SIZE=str(WORLD_SIZE), LOCAL_WORLD_SIZE=str(WORLD_SIZE), GLOO_SOCKET_IFNAME="lo")
+    os.environ.update(
+        MASTER_ADDR=LOOPBACK,
+        MASTER_PORT=str(port),
+        RANK=str(rank),
+        LOCAL_RANK=str(rank),
+        WORLD_SIZE=str(WORLD_SIZE),
+        LOCAL_WORLD_SIZE=str(WORLD_SIZE),
+        GLOO_SOCKET_IFNAME="lo",
+    )
     try:
         result = train(AgentConfig.from_dict(config), dataset, out, progress=False)
         torch.save({"state": result.model.state_dict(), "losses": result.losses}, out / f"rank{rank}.pt")
@@ -86,14 +103,46 @@ def test_two_cpu_ranks_keep_identical_replicas(dataset: Path, tmp_path: Path) ->
 
 def test_torchrun_cli(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "torchrun"
-    overrides = [f"feature_dim={VIEW_DIM + ORIENTATION_DIM}", "word_embedding=16", "hidden=32", "projected=32",
-                 "batch_size=8", "max_steps=6", "iterations=2", "eval_every=2"]
-    command = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", str(WORLD_SIZE),
-               "--master_addr", LOOPBACK, "--master_port", str(free_port()),
-               "-m", "selfmon_ros.agent", "train", "--preset", "compact", "--dataset", str(dataset),
-               "--out", str(out), "--quiet", *[arg for pair in overrides for arg in ("--set", pair)]]
-    env = {**os.environ, "GLOO_SOCKET_IFNAME": "lo", "OMP_NUM_THREADS": "1",
-           "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")])}
+    overrides = [
+        f"feature_dim={VIEW_DIM + ORIENTATION_DIM}",
+        "word_embedding=16",
+        "hidden=32",
+        "projected=32",
+        "batch_size=8",
+        "max_steps=6",
+        "iterations=2",
+        "eval_every=2",
+    ]
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nnodes",
+        "1",
+        "--nproc_per_node",
+        str(WORLD_SIZE),
+        "--master_addr",
+        LOOPBACK,
+        "--master_port",
+        str(free_port()),
+        "-m",
+        "selfmon_ros.agent",
+        "train",
+        "--preset",
+        "compact",
+        "--dataset",
+        str(dataset),
+        "--out",
+        str(out),
+        "--quiet",
+        *[arg for pair in overrides for arg in ("--set", pair)],
+    ]
+    env = {
+        **os.environ,
+        "GLOO_SOCKET_IFNAME": "lo",
+        "OMP_NUM_THREADS": "1",
+        "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]),
+    }
     done = subprocess.run(command, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.count("trained 2 iterations") == 1  # only rank 0 reports

@@ -164,10 +164,12 @@ def test_apply_loopback_env_updates_os_environ(monkeypatch: pytest.MonkeyPatch) 
     assert "ROS_LOCALHOST_ONLY" not in os.environ
 
 
+@pytest.mark.ros
 def test_cli_prints_shell_exports_that_bash_can_eval(ros_env: dict[str, str], repo_root: Path) -> None:
     command = (
         f'eval "$({shlex.quote(sys.executable)} -m selfmon_ros.ros_env --domain-id 33)"; '
-        'echo "$ROS_DOMAIN_ID|$ROS_AUTOMATIC_DISCOVERY_RANGE|$FASTRTPS_DEFAULT_PROFILES_FILE|${ROS_LOCALHOST_ONLY-unset}"'
+        'echo "$ROS_DOMAIN_ID|$ROS_AUTOMATIC_DISCOVERY_RANGE|'
+        '$FASTRTPS_DEFAULT_PROFILES_FILE|${ROS_LOCALHOST_ONLY-unset}"'
     )
     environment = dict(ros_env, ROS_LOCALHOST_ONLY="1")
     result = subprocess.run(
@@ -197,6 +199,7 @@ def _source_ros_env_sh(repo_root: Path, environment: dict[str, str], then: str) 
     )
 
 
+@pytest.mark.ros
 def test_ros_env_sh_sets_the_same_variables_as_the_python_side(repo_root: Path) -> None:
     names = sorted(loopback_settings(domain_id=17)) + list(REMOVED_ENV_VARS)
     printer = "; ".join(f'echo "{name}=${{{name}-<unset>}}"' for name in names)
@@ -211,6 +214,7 @@ def test_ros_env_sh_sets_the_same_variables_as_the_python_side(repo_root: Path) 
     assert shell_values == expected
 
 
+@pytest.mark.ros
 def test_ros_env_sh_derives_the_domain_from_the_shell_pid_like_python(repo_root: Path) -> None:
     result = _source_ros_env_sh(repo_root, {"PATH": os.environ["PATH"]}, 'echo "$$ $ROS_DOMAIN_ID"')
     assert result.returncode == 0, result.stderr
@@ -218,6 +222,7 @@ def test_ros_env_sh_derives_the_domain_from_the_shell_pid_like_python(repo_root:
     assert domain_id == derived_domain_id(shell_pid)
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("bad_value", ["abc", "233", "-1"])
 def test_ros_env_sh_rejects_an_invalid_domain_id(repo_root: Path, bad_value: str) -> None:
     result = _source_ros_env_sh(repo_root, {"PATH": os.environ["PATH"], "ROS_DOMAIN_ID": bad_value}, "echo sourced")
@@ -266,7 +271,9 @@ def test_profile_default_participant_uses_only_the_declared_transports_and_unica
     builtin = rtps.find("dds:builtin", FASTDDS_NAMESPACE)
     assert builtin is not None
     for list_name in ("metatrafficUnicastLocatorList", "initialPeersList"):
-        addresses = [a.text for a in builtin.findall(f"dds:{list_name}/dds:locator/dds:udpv4/dds:address", FASTDDS_NAMESPACE)]
+        addresses = [
+            a.text for a in builtin.findall(f"dds:{list_name}/dds:locator/dds:udpv4/dds:address", FASTDDS_NAMESPACE)
+        ]
         assert addresses == [LOOPBACK_ADDRESS], list_name
     assert builtin.find("dds:metatrafficMulticastLocatorList", FASTDDS_NAMESPACE) is None
 
@@ -346,6 +353,7 @@ def _wait_for_line(process: subprocess.Popen[bytes], log_path: Path, prefix: str
     return None
 
 
+@pytest.mark.ros
 def test_two_processes_exchange_a_message_over_loopback_only(ros_env: dict[str, str], tmp_path: Path) -> None:
     unique = f"{os.getpid()}_{uuid.uuid4().hex[:12]}"
     topic = f"/selfmon_loopback_test_{unique}"
@@ -362,7 +370,10 @@ def test_two_processes_exchange_a_message_over_loopback_only(ros_env: dict[str, 
         line = _wait_for_line(subscriber, subscriber_log, "RECEIVED", EXCHANGE_TIMEOUT_S)
         sockets = {"publisher": _bound_ip_sockets(publisher.pid), "subscriber": _bound_ip_sockets(subscriber.pid)}
 
-    logs = {"publisher": publisher_log.read_text(errors="replace"), "subscriber": subscriber_log.read_text(errors="replace")}
+    logs = {
+        "publisher": publisher_log.read_text(errors="replace"),
+        "subscriber": subscriber_log.read_text(errors="replace"),
+    }
     for name, text in logs.items():
         assert FASTDDS_XML_ERROR_TAG not in text, f"{name}: Fast DDS rejected the profile:\n{text}"
     assert line is not None, f"no message within {EXCHANGE_TIMEOUT_S} s; output: {logs}"

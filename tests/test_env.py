@@ -69,8 +69,10 @@ def test_progress_target_radius_parameter() -> None:
 
 
 def test_reset_places_agents_at_start_with_heading(env) -> None:
-    episodes = [instruction(CORRIDOR, FORWARD_PATH, heading=0.3, instr_id="1_0"),
-                instruction(CORRIDOR, BACKWARD_PATH, heading=4.0, instr_id="2_0")]
+    episodes = [
+        instruction(CORRIDOR, FORWARD_PATH, heading=0.3, instr_id="1_0"),
+        instruction(CORRIDOR, BACKWARD_PATH, heading=4.0, instr_id="2_0"),
+    ]
     first, second = env.reset(episodes)
     assert (first.instr_id, first.viewpoint, first.heading, first.elevation, first.step) == ("1_0", "a0", 0.3, 0.0, 0)
     assert (second.viewpoint, second.heading) == ("a2", 4.0)
@@ -201,8 +203,9 @@ def test_max_steps_ends_episode(world) -> None:
 
 
 def test_finished_episodes_ignore_actions_even_invalid_ones(env) -> None:
-    env.reset([instruction(CORRIDOR, FORWARD_PATH, instr_id="1_0"),
-               instruction(CORRIDOR, BACKWARD_PATH, instr_id="2_0")])
+    env.reset(
+        [instruction(CORRIDOR, FORWARD_PATH, instr_id="1_0"), instruction(CORRIDOR, BACKWARD_PATH, instr_id="2_0")]
+    )
     first, second = env.step([STOP, 2])
     assert first.done and not second.done and second.viewpoint == "a1"
     first, second = env.step([99, 1])  # 99 would be out of range if it were applied
@@ -225,16 +228,18 @@ def test_wrong_number_of_actions(env) -> None:
 
 
 def test_invalid_action_leaves_the_whole_batch_unchanged(env) -> None:
-    env.reset([instruction(CORRIDOR, FORWARD_PATH, instr_id="1_0"),
-               instruction(CORRIDOR, BACKWARD_PATH, instr_id="2_0")])
+    env.reset(
+        [instruction(CORRIDOR, FORWARD_PATH, instr_id="1_0"), instruction(CORRIDOR, BACKWARD_PATH, instr_id="2_0")]
+    )
     with pytest.raises(ValueError, match="2_0"):
         env.step([1, 9])
     assert [o.viewpoint for o in env.observe()] == ["a0", "a2"]
 
 
 def test_stop_ends_episode_where_it_stands(env) -> None:
-    env.reset([instruction(CORRIDOR, FORWARD_PATH, instr_id="1_0"),
-               instruction(CORRIDOR, BACKWARD_PATH, instr_id="2_0")])
+    env.reset(
+        [instruction(CORRIDOR, FORWARD_PATH, instr_id="1_0"), instruction(CORRIDOR, BACKWARD_PATH, instr_id="2_0")]
+    )
     env.step([1, 2])  # a0 -> a1; a2 -> a1
     obs = env.stop(0)
     assert obs.done and obs.viewpoint == "a1" and obs.instr_id == "1_0"

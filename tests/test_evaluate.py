@@ -30,8 +30,14 @@ from graph_sim.metrics import aggregate, episode_metrics
 from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros import evaluate, messages
 from selfmon_ros.agent.checkpoint import save_checkpoint
-from selfmon_ros.agent.inference import EVENT_BACKTRACK, GREEDY, PROGRESS, InferenceResult, metrics_per_episode
-from selfmon_ros.agent.inference import run_inference
+from selfmon_ros.agent.inference import (
+    EVENT_BACKTRACK,
+    GREEDY,
+    PROGRESS,
+    InferenceResult,
+    metrics_per_episode,
+    run_inference,
+)
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.bag import TOPIC_TYPES, BagWriter, read_bag
 from selfmon_ros.bag import main as bag_main
@@ -42,35 +48,55 @@ CHILD_EXIT_S = 2.0  # how soon the nodes follow a killed evaluator
 POLL_PERIOD_S = 0.01
 
 
-
-
 def evaluate_command(tiny: TinyAgent, mode: str, bag: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "selfmon_ros.evaluate", "--dataset", str(tiny.root), "--split", "val_unseen",
-            "--checkpoint", str(tiny.checkpoint), "--mode", mode, "--agent-threads", "1", "--bag", str(bag),
-            "--instr-ids", *(e.instr_id for e in tiny.episodes), "--quiet", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "selfmon_ros.evaluate",
+        "--dataset",
+        str(tiny.root),
+        "--split",
+        "val_unseen",
+        "--checkpoint",
+        str(tiny.checkpoint),
+        "--mode",
+        mode,
+        "--agent-threads",
+        "1",
+        "--bag",
+        str(bag),
+        "--instr-ids",
+        *(e.instr_id for e in tiny.episodes),
+        "--quiet",
+        *extra,
+    ]
 
 
 def reference_figures(tiny: TinyAgent, result: InferenceResult) -> tuple[dict, dict]:
     """Per-episode metrics of what the agent walked (its leaderboard trajectories), and their means."""
     per_episode = metrics_per_episode(result, tiny.world, tiny.episodes)["leaderboard"]
     ordered = [per_episode[e.instr_id] for e in tiny.episodes]
-    return {e.instr_id: m.as_dict() for e, m in zip(tiny.episodes, ordered)}, aggregate(ordered)
+    return {e.instr_id: m.as_dict() for e, m in zip(tiny.episodes, ordered, strict=False)}, aggregate(ordered)
 
 
 def evaluations(result: InferenceResult) -> int:
     """Decoder steps of a run: every record but the decision right after a walk back."""
-    return sum(sum(1 for k, r in enumerate(e.records) if k == 0 or e.records[k - 1]["event"] != EVENT_BACKTRACK)
-               for e in result.episodes)
+    return sum(
+        sum(1 for k, r in enumerate(e.records) if k == 0 or e.records[k - 1]["event"] != EVENT_BACKTRACK)
+        for e in result.episodes
+    )
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("mode", [GREEDY, PROGRESS])
 def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
     tiny: TinyAgent, node_env, tmp_path: Path, mode: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     bag = tmp_path / "bag"
     live_json = tmp_path / "live.json"
-    with node_process("evaluate", evaluate_command(tiny, mode, bag, "--metrics-json", str(live_json)),
-                      node_env, tmp_path) as run:
+    with node_process(
+        "evaluate", evaluate_command(tiny, mode, bag, "--metrics-json", str(live_json)), node_env, tmp_path
+    ) as run:
         code = run.process.wait(timeout=RUN_TIMEOUT_S)
     log = run.log()
     assert code == 0, log
@@ -87,7 +113,7 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
     assert contents.complete and contents.custom_data["selfmon_ros.mode"] == mode
     results = [messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)]
     assert [r["instr_id"] for r in results] == [e.instr_id for e in tiny.episodes]
-    for result, episode in zip(results, reference.episodes):
+    for result, episode in zip(results, reference.episodes, strict=False):
         assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard, result["instr_id"]
     if mode == PROGRESS:
         assert sum(e.backtracks for e in reference.episodes) > 0
@@ -112,18 +138,20 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
     from_bag = json.loads(bag_json.read_text())
     assert from_bag["episodes"] == live["episodes"] and from_bag["aggregate"] == live["aggregate"]
     assert from_bag["statuses"] == live["statuses"]
-    live_table = log[log.index(f"| {mode} over ROS |"):].splitlines()[0]
+    live_table = log[log.index(f"| {mode} over ROS |") :].splitlines()[0]
     assert table.splitlines()[2].replace("from bag bag", f"{mode} over ROS") == live_table
 
 
+@pytest.mark.ros
 def test_kill_9_of_the_evaluator_takes_its_nodes_down_and_leaves_a_bag_that_scores_and_repairs(
     tiny: TinyAgent, node_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     bag = tmp_path / "bag"
     with node_process("evaluate", evaluate_command(tiny, PROGRESS, bag), node_env, tmp_path, new_session=True) as run:
         first_size = _wait_for_first_flush(bag, run.process)
-        children = [_child_running(run.process.pid, module)
-                    for module in ("selfmon_ros.agent_node", "selfmon_ros.sim_node")]
+        children = [
+            _child_running(run.process.pid, module) for module in ("selfmon_ros.agent_node", "selfmon_ros.sim_node")
+        ]
         run.process.send_signal(signal.SIGKILL)  # the evaluator alone, mid-run
         run.process.wait(timeout=EXIT_TIMEOUT_S)
         killed_at = time.monotonic()
@@ -141,7 +169,7 @@ def test_kill_9_of_the_evaluator_takes_its_nodes_down_and_leaves_a_bag_that_scor
     results = [messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)]
     reference = tiny.reference(PROGRESS)
     assert 1 <= len(results) < len(tiny.episodes)
-    for result, episode in zip(results, reference.episodes):  # a prefix of the run, each episode whole
+    for result, episode in zip(results, reference.episodes, strict=False):  # a prefix of the run, each episode whole
         assert result["instr_id"] == episode.instr_id
         assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard
 
@@ -190,10 +218,12 @@ def _wait_for_first_flush(bag: Path, process) -> int:
     raise AssertionError(f"nothing flushed into {bag} within {RUN_TIMEOUT_S} s")
 
 
+@pytest.mark.ros
 def test_ctrl_c_mid_run_stops_the_nodes_and_closes_the_bag(tiny: TinyAgent, node_env, tmp_path: Path) -> None:
     bag = tmp_path / "bag"
-    with node_process("evaluate", evaluate_command(tiny, PROGRESS, bag, "--step-timeout", "60"), node_env,
-                      tmp_path) as run:
+    with node_process(
+        "evaluate", evaluate_command(tiny, PROGRESS, bag, "--step-timeout", "60"), node_env, tmp_path
+    ) as run:
         _wait_for_first_flush(bag, run.process)
         agent = _child_running(run.process.pid, "selfmon_ros.agent_node")
         os.kill(agent, signal.SIGSTOP)  # hold the run mid-episode, so Ctrl-C surely comes before its end
@@ -224,15 +254,20 @@ def _child_running(parent: int, module: str) -> int:
     raise AssertionError(f"no child of {parent} runs {module}")
 
 
-def test_bad_options_and_bags_are_refused_with_a_reason(tiny: TinyAgent, tmp_path: Path,
-                                                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_options_and_bags_are_refused_with_a_reason(
+    tiny: TinyAgent, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert evaluate.main(["--from-bag", str(tmp_path / "none")]) == evaluate.EXIT_CONFIG_ERROR
     assert f"bag not found: {tmp_path / 'none'}" in capsys.readouterr().err
-    assert evaluate.main(["--dataset", str(tiny.root), "--checkpoint", str(tmp_path / "x.pt")]) \
+    assert (
+        evaluate.main(["--dataset", str(tiny.root), "--checkpoint", str(tmp_path / "x.pt")])
         == evaluate.EXIT_CONFIG_ERROR
+    )
     assert f"parameter 'checkpoint': no such file: {tmp_path / 'x.pt'}" in capsys.readouterr().err
-    assert evaluate.main(["--dataset", str(tiny.root), "--checkpoint", str(tiny.checkpoint),
-                          "--instr-ids", "no_such_id"]) == evaluate.EXIT_CONFIG_ERROR
+    assert (
+        evaluate.main(["--dataset", str(tiny.root), "--checkpoint", str(tiny.checkpoint), "--instr-ids", "no_such_id"])
+        == evaluate.EXIT_CONFIG_ERROR
+    )
     assert "--instr-ids: not in" in capsys.readouterr().err
     assert evaluate.main(["--max-episodes", "-1"]) == evaluate.EXIT_CONFIG_ERROR
 
@@ -244,6 +279,7 @@ def _read(path: Path) -> str:
 # -------------------------------------------------------------------------- feature sources
 
 
+@pytest.mark.ros
 def test_a_geometry_checkpoint_is_evaluated_on_geometry_features_by_default(
     tiny: TinyAgent, node_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -269,7 +305,7 @@ def test_a_geometry_checkpoint_is_evaluated_on_geometry_features_by_default(
     reference = run_inference(model, tiny.vocab, tiny.world, store.get, episodes, GREEDY, cfg, batch_size=1)
     results = [messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)]
     assert [r["instr_id"] for r in results] == [e.instr_id for e in episodes]
-    for result, episode in zip(results, reference.episodes):
+    for result, episode in zip(results, reference.episodes, strict=False):
         assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard, result["instr_id"]
 
     capsys.readouterr()
@@ -297,8 +333,9 @@ def test_the_feature_source_option_overrides_the_checkpoint_and_reaches_the_sim(
     assert by_checkpoint["feature_source"] == "geometry" and "features_file" not in by_checkpoint
     by_option = sim_parameters("--feature-source", "orientation", view_features="tsv")
     assert by_option["feature_source"] == "orientation" and "features_file" not in by_option
-    explicit_file = sim_parameters("--feature-source", "tsv", "--features", str(tiny.root / "features.tsv"),
-                                   view_features="geometry")
+    explicit_file = sim_parameters(
+        "--feature-source", "tsv", "--features", str(tiny.root / "features.tsv"), view_features="geometry"
+    )
     assert explicit_file["feature_source"] == "tsv"
     with pytest.raises(ValueError, match="--features .* is not read: the checkpoint's view_features is 'geometry'"):
         sim_parameters("--features", str(tiny.root / "features.tsv"), view_features="geometry")
@@ -308,10 +345,25 @@ def test_a_computed_source_of_another_width_than_the_checkpoint_is_refused_befor
     tiny: TinyAgent, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     bag = tmp_path / "bag"
-    assert evaluate.main(["--dataset", str(tiny.root), "--checkpoint", str(tiny.checkpoint), "--feature-source",
-                          "geometry", "--bag", str(bag)]) == evaluate.EXIT_CONFIG_ERROR
-    assert "--feature-source geometry gives D = 18 values per view, but the checkpoint expects D = 16" \
+    assert (
+        evaluate.main(
+            [
+                "--dataset",
+                str(tiny.root),
+                "--checkpoint",
+                str(tiny.checkpoint),
+                "--feature-source",
+                "geometry",
+                "--bag",
+                str(bag),
+            ]
+        )
+        == evaluate.EXIT_CONFIG_ERROR
+    )
+    assert (
+        "--feature-source geometry gives D = 18 values per view, but the checkpoint expects D = 16"
         in capsys.readouterr().err
+    )
     assert not bag.exists()
 
 
@@ -331,8 +383,9 @@ def test_from_bag_reads_no_features(tiny: TinyAgent, tmp_path: Path, capsys: pyt
         text = messages.episode_result_json(episode.instr_id, episode.scan, trajectory, messages.STATUS_STOPPED)
         writer.write(messages.TOPIC_EPISODE_RESULT, 1, serialize_message(String(data=text)))
     figures = tmp_path / "figures.json"
-    assert evaluate.main(["--from-bag", str(tmp_path / "bag"), "--metrics-json", str(figures)]) == 0, \
+    assert evaluate.main(["--from-bag", str(tmp_path / "bag"), "--metrics-json", str(figures)]) == 0, (
         capsys.readouterr().err
+    )
     recovered = json.loads(figures.read_text())
     assert list(recovered["episodes"]) == [episode.instr_id] and recovered["feature_source"] == "tsv"
     expected = episode_metrics([episode.path[0]], episode.path, tiny.world.distance_fn(episode.scan))

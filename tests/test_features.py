@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import fixtures
+from fixtures import CAMERA_HEIGHT, CORRIDOR, DEADEND, STAR, layout_records, panorama, write_dataset
 from graph_sim import formats
 from graph_sim.dataset import FEATURES_FILE, DatasetPaths
 from graph_sim.features import (
@@ -34,9 +36,6 @@ from graph_sim.formats import FormatError, ViewpointRecord
 from graph_sim.panorama import N_VIEWS, ORIENTATION_DIM, candidate_features, navigable
 from graph_sim.panorama import orientation_features as orientation_code
 from graph_sim.world import Scan
-
-import fixtures
-from fixtures import CAMERA_HEIGHT, CORRIDOR, DEADEND, STAR, layout_records, panorama, write_dataset
 
 FIELD = {name: k for k, (name, _) in enumerate(GEOMETRY_FIELDS)}
 PER_VIEW = [name for name, _ in GEOMETRY_FIELDS[:14]]
@@ -62,27 +61,54 @@ TOWER_POSITIONS = {
     "w": (-2.0, 0.0, 0.0),
     "x": (0.0, 3.0, 0.0),
 }
-TOWER_VISIBLE = {"h": {"n", "n3", "stair", "x"}, "n": {"h"}, "n2": set(), "n3": {"h"}, "stair": {"h"},
-                 "w": set(), "x": {"h"}}
-TOWER_UNOBSTRUCTED = {"h": {"stair", "x"}, "n": set(), "n2": {"h"}, "n3": set(), "stair": {"h"},
-                      "w": set(), "x": {"h"}}
+TOWER_VISIBLE = {
+    "h": {"n", "n3", "stair", "x"},
+    "n": {"h"},
+    "n2": set(),
+    "n3": {"h"},
+    "stair": {"h"},
+    "w": set(),
+    "x": {"h"},
+}
+TOWER_UNOBSTRUCTED = {"h": {"stair", "x"}, "n": set(), "n2": {"h"}, "n3": set(), "stair": {"h"}, "w": set(), "x": {"h"}}
 TOWER_EXCLUDED = {"x"}
 VIEW_AHEAD, VIEW_STAIR, VIEW_WALL = 12, 27, 21
 
 
-def viewpoint_record(image_id: str, position: tuple[float, float, float], names: list[str],
-                     visible: set[str], unobstructed: set[str], included: bool = True) -> ViewpointRecord:
+def viewpoint_record(
+    image_id: str,
+    position: tuple[float, float, float],
+    names: list[str],
+    visible: set[str],
+    unobstructed: set[str],
+    included: bool = True,
+) -> ViewpointRecord:
     """A record whose visible and unobstructed flags are set independently."""
     x, y, z = position
     pose = (1.0, 0.0, 0.0, x, 0.0, 1.0, 0.0, y, 0.0, 0.0, 1.0, z, 0.0, 0.0, 0.0, 1.0)
-    return ViewpointRecord(image_id, pose, included, tuple(n in unobstructed for n in names),
-                           tuple(n in visible for n in names), CAMERA_HEIGHT)
+    return ViewpointRecord(
+        image_id,
+        pose,
+        included,
+        tuple(n in unobstructed for n in names),
+        tuple(n in visible for n in names),
+        CAMERA_HEIGHT,
+    )
 
 
 def tower_records() -> list[ViewpointRecord]:
     names = list(TOWER_POSITIONS)
-    return [viewpoint_record(name, TOWER_POSITIONS[name], names, TOWER_VISIBLE[name], TOWER_UNOBSTRUCTED[name],
-                             name not in TOWER_EXCLUDED) for name in names]
+    return [
+        viewpoint_record(
+            name,
+            TOWER_POSITIONS[name],
+            names,
+            TOWER_VISIBLE[name],
+            TOWER_UNOBSTRUCTED[name],
+            name not in TOWER_EXCLUDED,
+        )
+        for name in names
+    ]
 
 
 def write_tower(directory: Path) -> Path:
@@ -92,8 +118,12 @@ def write_tower(directory: Path) -> Path:
 
 def panorama_wide_values() -> dict[str, float]:
     """h sees n, n2, n3 and stair; walks to n2 and stair; 6 included viewpoints; lowest is n3 (z = -1)."""
-    return {"panorama_visible": math.log1p(4), "panorama_navigable": math.log1p(2),
-            "visible_fraction": 4 / 5, "floor_level": (0.0 - -1.0) / 3}
+    return {
+        "panorama_visible": math.log1p(4),
+        "panorama_navigable": math.log1p(2),
+        "visible_fraction": 4 / 5,
+        "floor_level": (0.0 - -1.0) / 3,
+    }
 
 
 def expected_hub_views() -> dict[int, dict[str, float]]:
@@ -175,16 +205,24 @@ def test_excluded_viewpoints_count_nowhere_and_get_no_panorama() -> None:
     assert set(panoramas) == {(TOWER, name) for name in TOWER_POSITIONS if name not in TOWER_EXCLUDED}
     # Dropping x altogether changes nothing for anyone: it was never counted.
     names = [name for name in TOWER_POSITIONS if name not in TOWER_EXCLUDED]
-    without = geometry_panoramas(TOWER, [
-        viewpoint_record(name, TOWER_POSITIONS[name], names, TOWER_VISIBLE[name], TOWER_UNOBSTRUCTED[name])
-        for name in names])
+    without = geometry_panoramas(
+        TOWER,
+        [
+            viewpoint_record(name, TOWER_POSITIONS[name], names, TOWER_VISIBLE[name], TOWER_UNOBSTRUCTED[name])
+            for name in names
+        ],
+    )
     assert without.keys() == panoramas.keys()
     for key, value in panoramas.items():
         np.testing.assert_array_equal(value, without[key], err_msg=str(key))
     # Including x instead puts a fourth visible viewpoint into h's view ahead.
-    with_x = geometry_panoramas(TOWER, [r if r.image_id != "x" else
-                                        ViewpointRecord(r.image_id, r.pose, True, r.unobstructed, r.visible, r.height)
-                                        for r in records])
+    with_x = geometry_panoramas(
+        TOWER,
+        [
+            r if r.image_id != "x" else ViewpointRecord(r.image_id, r.pose, True, r.unobstructed, r.visible, r.height)
+            for r in records
+        ],
+    )
     assert with_x[(TOWER, "h")][VIEW_AHEAD, FIELD["visible_count"]] == pytest.approx(math.log1p(4))
 
 
@@ -217,8 +255,9 @@ def test_navigable_neighbours_lie_in_the_view_the_candidates_use(scan: str) -> N
 
 def test_a_visible_list_of_the_wrong_length_is_a_format_error() -> None:
     records = tower_records()
-    records[2] = ViewpointRecord(records[2].image_id, records[2].pose, True, records[2].unobstructed,
-                                 records[2].visible[:-1], records[2].height)
+    records[2] = ViewpointRecord(
+        records[2].image_id, records[2].pose, True, records[2].unobstructed, records[2].visible[:-1], records[2].height
+    )
     expected = r"a/tower_connectivity\.json, record n2, field 'visible'.*\(7\), got 6"
     with pytest.raises(FormatError, match=expected) as err:
         geometry_panoramas(TOWER, records, source="a/tower_connectivity.json")
@@ -264,8 +303,9 @@ def test_orientation_source_gives_empty_panoramas_and_candidates_carry_the_code_
         features = candidate_features(view, candidates)
         assert features.shape == (1 + len(candidates), ORIENTATION_DIM) == (1 + len(candidates), 128)
         assert not features[0].any()  # STOP
-        code = orientation_code(np.array([c.rel_heading for c in candidates]),
-                                np.array([c.rel_elevation for c in candidates]))
+        code = orientation_code(
+            np.array([c.rel_heading for c in candidates]), np.array([c.rel_elevation for c in candidates])
+        )
         np.testing.assert_array_equal(features[1:], code.reshape(len(candidates), ORIENTATION_DIM))
     assert len(navigable(scan, "h", 0.0)) == 2  # the check above covered real candidates
 

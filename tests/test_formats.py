@@ -12,9 +12,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fixtures import decodes  # noqa: F401  (a fixture)
-
-from graph_sim import formats
 from graph_sim.formats import (
     Episode,
     FeatureStore,
@@ -166,8 +163,20 @@ CONNECTIVITY_ERRORS = [
     ("pose infinite", set_pose_entry(2, 3, math.inf), "2 (image_id 'vp2')", "pose", "entry 3 is not finite"),
     ("pose column-major", transpose_pose(1), "1 (image_id 'vp1')", "pose", "last row"),
     ("included not bool", mutate(0, "included", 1), "0 (image_id 'vp0')", "included", "true or false"),
-    ("unobstructed too long", mutate(1, "unobstructed", [False] * 4), "1 (image_id 'vp1')", "unobstructed", "4 entries"),
-    ("unobstructed entry int", mutate(1, "unobstructed", [False, 0, True]), "1 (image_id 'vp1')", "unobstructed", "entry 1"),
+    (
+        "unobstructed too long",
+        mutate(1, "unobstructed", [False] * 4),
+        "1 (image_id 'vp1')",
+        "unobstructed",
+        "4 entries",
+    ),
+    (
+        "unobstructed entry int",
+        mutate(1, "unobstructed", [False, 0, True]),
+        "1 (image_id 'vp1')",
+        "unobstructed",
+        "entry 1",
+    ),
     ("visible not a list", mutate(2, "visible", None), "2 (image_id 'vp2')", "visible", "list of booleans"),
     ("visible too short", mutate(2, "visible", [True]), "2 (image_id 'vp2')", "visible", "1 entries"),
     ("height string", mutate(0, "height", "1.5"), "0 (image_id 'vp0')", "height", "expected a number"),
@@ -386,10 +395,7 @@ def test_write_episodes_validates(tmp_path: Path) -> None:
 
 
 def test_submission_round_trip(tmp_path: Path) -> None:
-    trajectories = {
-        "5_0": [("vp0", 0.5, 0.0), ("vp1", 1.0, -0.1)],
-        "5_1": [("vp0", np.float32(0.25), 0)],
-    }
+    trajectories = {"5_0": [("vp0", 0.5, 0.0), ("vp1", 1.0, -0.1)], "5_1": [("vp0", np.float32(0.25), 0)]}
     path = tmp_path / "submit.json"
     write_submission(path, trajectories)
     raw = json.loads(path.read_text())
@@ -405,15 +411,41 @@ SUBMISSION_ERRORS = [
     ("trajectory missing", {"instr_id": "x"}, "1 (instr_id 'x')", "trajectory", "missing"),
     ("trajectory empty", {"instr_id": "x", "trajectory": []}, "1 (instr_id 'x')", "trajectory", "at least one"),
     ("step too short", {"instr_id": "x", "trajectory": [["a", 0]]}, "1 (instr_id 'x')", "trajectory[0]", "[viewpoint"),
-    ("heading string", {"instr_id": "x", "trajectory": [["a", 0, 0], ["b", "0", 0]]}, "1 (instr_id 'x')", "trajectory[1][1] (heading)", "number"),
-    ("elevation NaN", {"instr_id": "x", "trajectory": [["a", 0, math.nan]]}, "1 (instr_id 'x')", "trajectory[0][2] (elevation)", "finite"),
-    ("viewpoint empty", {"instr_id": "x", "trajectory": [["", 0, 0]]}, "1 (instr_id 'x')", "trajectory[0][0] (viewpoint)", "empty"),
-    ("duplicate instr_id", {"instr_id": "1_0", "trajectory": [["a", 0, 0]]}, "1 (instr_id '1_0')", "instr_id", "duplicate of record 0"),
+    (
+        "heading string",
+        {"instr_id": "x", "trajectory": [["a", 0, 0], ["b", "0", 0]]},
+        "1 (instr_id 'x')",
+        "trajectory[1][1] (heading)",
+        "number",
+    ),
+    (
+        "elevation NaN",
+        {"instr_id": "x", "trajectory": [["a", 0, math.nan]]},
+        "1 (instr_id 'x')",
+        "trajectory[0][2] (elevation)",
+        "finite",
+    ),
+    (
+        "viewpoint empty",
+        {"instr_id": "x", "trajectory": [["", 0, 0]]},
+        "1 (instr_id 'x')",
+        "trajectory[0][0] (viewpoint)",
+        "empty",
+    ),
+    (
+        "duplicate instr_id",
+        {"instr_id": "1_0", "trajectory": [["a", 0, 0]]},
+        "1 (instr_id '1_0')",
+        "instr_id",
+        "duplicate of record 0",
+    ),
 ]
 
 
 @pytest.mark.parametrize(
-    "entry, record, field, problem", [case[1:] for case in SUBMISSION_ERRORS], ids=[case[0] for case in SUBMISSION_ERRORS]
+    "entry, record, field, problem",
+    [case[1:] for case in SUBMISSION_ERRORS],
+    ids=[case[0] for case in SUBMISSION_ERRORS],
 )
 def test_submission_errors_name_file_record_field(
     tmp_path: Path, entry: dict[str, Any], record: str, field: str, problem: str
@@ -541,15 +573,39 @@ def test_feature_index_errors_at_open(tmp_path: Path) -> None:
     cases: list[tuple[str, list[bytes], Any, str | None, str]] = [
         ("too few columns", [good, b"s\tb\t640\t480\t60\n"], 2, "features", "wrong number of columns, 5"),
         ("blank line", [good, b"\n", good], 2, "viewpointId", "wrong number of columns, 1"),
-        ("extra column", [good, tsv_line("s", "b", panorama(1)).rstrip(b"\n") + b"\textra\n"], "2 (s/b)", "features", "wrong number of columns, 7"),
-        ("image_w not an integer", [good, tsv_line("s", "b", panorama(1), w="64.0")], "2 (s/b)", "image_w", "positive integer"),
+        (
+            "extra column",
+            [good, tsv_line("s", "b", panorama(1)).rstrip(b"\n") + b"\textra\n"],
+            "2 (s/b)",
+            "features",
+            "wrong number of columns, 7",
+        ),
+        (
+            "image_w not an integer",
+            [good, tsv_line("s", "b", panorama(1), w="64.0")],
+            "2 (s/b)",
+            "image_w",
+            "positive integer",
+        ),
         ("image_h not a number", [tsv_line("s", "b", panorama(1), h="tall")], "1 (s/b)", "image_h", "positive integer"),
         ("vfov not a number", [tsv_line("s", "b", panorama(1), vfov="wide")], "1 (s/b)", "vfov", "degrees"),
         ("empty viewpoint", [tsv_line("s", "", panorama(1))], 1, "viewpointId", "empty"),
-        ("base64 length", [good, tsv_line("s", "b", base64.b64encode(panorama(1).tobytes())[:-1])], "2 (s/b)", "features", "multiple of 4"),
+        (
+            "base64 length",
+            [good, tsv_line("s", "b", base64.b64encode(panorama(1).tobytes())[:-1])],
+            "2 (s/b)",
+            "features",
+            "multiple of 4",
+        ),
         ("bytes not whole views", [tsv_line("s", "b", odd_bytes)], "1 (s/b)", "features", "not a multiple of 144"),
         ("inconsistent D", [good, tsv_line("s", "b", panorama(1, dim=DIM + 1))], "2 (s/b)", "features", "line 1 has 8"),
-        ("duplicate key", [good, tsv_line("t", "a", panorama(1)), good], "3 (s/a)", "viewpointId", "duplicate of line 1"),
+        (
+            "duplicate key",
+            [good, tsv_line("t", "a", panorama(1)), good],
+            "3 (s/a)",
+            "viewpointId",
+            "duplicate of line 1",
+        ),
     ]
     for name, lines, record, field, problem in cases:
         path = write_lines(tmp_path / f"{name.replace(' ', '_')}.tsv", lines)

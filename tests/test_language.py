@@ -39,8 +39,16 @@ STAIRS_PATTERN = re.compile(r"\b(stairs|staircase|steps|upstairs|downstairs)\b")
 
 
 def step(
-    index: int, room_id: int, room_type: str, *, floor: int = 0, turn_deg: float = 0.0, climb: float = 0.0,
-    door: bool = False, nearby: tuple[str, ...] = (), room_objects: tuple[str, ...] | None = None,
+    index: int,
+    room_id: int,
+    room_type: str,
+    *,
+    floor: int = 0,
+    turn_deg: float = 0.0,
+    climb: float = 0.0,
+    door: bool = False,
+    nearby: tuple[str, ...] = (),
+    room_objects: tuple[str, ...] | None = None,
 ) -> StepFacts:
     objects = room_objects if room_objects is not None else OBJECTS_BY_ROOM[room_type][:3]
     return StepFacts(f"vp{index}", room_id, room_type, floor, turn_deg * DEG, climb, door, nearby, objects)
@@ -54,8 +62,16 @@ def stairs_path() -> PathFacts:
         step(2, 2, "hallway", turn_deg=90, door=True, nearby=("painting",)),
         step(3, 3, "landing", turn_deg=10),
         step(4, 4, "landing", floor=1, turn_deg=5, climb=3.0),
-        step(5, 5, "kitchen", floor=1, turn_deg=-100, door=True, nearby=("fridge", "table"),
-             room_objects=("fridge", "table", "stove")),
+        step(
+            5,
+            5,
+            "kitchen",
+            floor=1,
+            turn_deg=-100,
+            door=True,
+            nearby=("fridge", "table"),
+            room_objects=("fridge", "table", "stove"),
+        ),
     )
     return PathFacts(steps, first_turn=-90 * DEG)
 
@@ -131,8 +147,11 @@ def random_path(rng: np.random.Generator) -> PathFacts:
         nearby = tuple(rng.choice(objects, size=int(rng.integers(0, 3)), replace=False).tolist())
         big = rng.random() < 0.4
         turn = 0.0 if index == 0 else float(rng.uniform(-math.pi, math.pi) if big else rng.normal(0, 0.3))
-        steps.append(StepFacts(f"vp{index}", room_id, room_type, floor, float(np.clip(turn, -3.14, 3.14)),
-                               climb, door, nearby, objects))
+        steps.append(
+            StepFacts(
+                f"vp{index}", room_id, room_type, floor, float(np.clip(turn, -3.14, 3.14)), climb, door, nearby, objects
+            )
+        )
     return PathFacts(tuple(steps), first_turn=float(rng.uniform(-3.14, 3.14)))
 
 
@@ -150,8 +169,11 @@ def side_words(text: str) -> list[str]:
 def check_sides(text: str, facts: PathFacts) -> None:
     """Said sides match the path's turns in order: every turn of FULL_TURN or more (short of
     turning around) is said, a slight turn may be left out, and no other side is said."""
-    candidates = [("right" if t > 0 else "left", abs(t) * DEG >= FULL_TURN)
-                  for t in move_turns_deg(facts) if SLIGHT_TURN <= abs(t) * DEG < math.radians(135)]
+    candidates = [
+        ("right" if t > 0 else "left", abs(t) * DEG >= FULL_TURN)
+        for t in move_turns_deg(facts)
+        if SLIGHT_TURN <= abs(t) * DEG < math.radians(135)
+    ]
     said = side_words(text)
 
     def fits(word_index: int, turn_index: int) -> bool:
@@ -203,8 +225,9 @@ def check_mentions(text: str, facts: PathFacts) -> None:
     visits = [s.room_type for i, s in enumerate(facts.steps) if i == 0 or facts.steps[i - 1].room_id != s.room_id]
     remaining = iter(visits)
     assert all(room in remaining for room in said), f"rooms said as {said}, visited {visits}: {text!r}"
-    objects, _ = find_names(rest, {k: v for k, v in OBJECT_SYNONYMS.items() if k not in ("door", "stairs up",
-                                                                                     "stairs down")})
+    objects, _ = find_names(
+        rest, {k: v for k, v in OBJECT_SYNONYMS.items() if k not in ("door", "stairs up", "stairs down")}
+    )
     known = {o for s in facts.steps for o in (*s.nearby_objects, *s.room_objects)}
     for _, canonical in objects:
         assert canonical in known, f"{canonical} is not on the path: {text!r}"

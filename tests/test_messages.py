@@ -148,7 +148,9 @@ def test_features_flatten_row_major_and_unflatten_exactly(star_observation) -> N
 def test_non_finite_features_are_refused_naming_row_and_column(star_observation, bad_value: float) -> None:
     features = star_observation.features.copy()
     features[2, 5] = bad_value
-    with pytest.raises(MessageError, match=r"topic /observation, key '7_2/3', field 'data': value at row 2, column 5 is not finite"):
+    with pytest.raises(
+        MessageError, match=r"topic /observation, key '7_2/3', field 'data': value at row 2, column 5 is not finite"
+    ):
         flatten_features(KEY, features)
     fields = flatten_features(KEY, star_observation.features)
     corrupted = fields.data.copy()
@@ -253,8 +255,12 @@ def test_outside_text_is_quoted_to_200_characters_with_its_length() -> None:
 def test_announcements_and_instructions_are_bounded() -> None:
     announced = messages.check_announcement("7_2", "walk to the kitchen", 100)
     assert announced == messages.EpisodeAnnouncement("7_2", "walk to the kitchen")
-    for key, value, problem in [("", "go", "field 'key'"), (" 7_2", "go", "field 'key'"),
-                                ("7_2", "  ", "empty instruction"), ("7_2", "x" * 101, "101 characters")]:
+    for key, value, problem in [
+        ("", "go", "field 'key'"),
+        (" 7_2", "go", "field 'key'"),
+        ("7_2", "  ", "empty instruction"),
+        ("7_2", "x" * 101, "101 characters"),
+    ]:
         with pytest.raises(MessageError, match=problem):
             messages.check_announcement(key, value, 100)
     with pytest.raises(MessageError, match="topic /instruction, field 'data': 2000 characters, more than the limit"):
@@ -297,8 +303,11 @@ def test_episode_result_round_trips_and_omits_metrics_without_a_reference() -> N
     text = episode_result_json("7_2", CORRIDOR, TRAJECTORY, messages.STATUS_STOPPED, {"success": True, "spl": 0.5})
     result = parse_episode_result(text)
     assert result == {
-        "instr_id": "7_2", "scan": CORRIDOR, "trajectory": [list(step) for step in TRAJECTORY],
-        "status": "stopped", "metrics": {"success": 1.0, "spl": 0.5},
+        "instr_id": "7_2",
+        "scan": CORRIDOR,
+        "trajectory": [list(step) for step in TRAJECTORY],
+        "status": "stopped",
+        "metrics": {"success": 1.0, "spl": 0.5},
     }
     free = parse_episode_result(episode_result_json("free_1", CORRIDOR, TRAJECTORY[:1], messages.STATUS_TIMEOUT))
     assert "metrics" not in free
@@ -391,8 +400,19 @@ def test_bad_text_attention_is_refused(weights: list[float], problem: str) -> No
         messages.check_text_attention([ArrayDimension(KEY, 3, 3)], [0.5, 0.5])
 
 
-@pytest.mark.parametrize(("value", "ok"), [(0.25, True), (-1.0, True), (1.0, True), (1.5, False),
-                                           (math.nan, False), (math.inf, False), (True, False), ("0.5", False)])
+@pytest.mark.parametrize(
+    ("value", "ok"),
+    [
+        (0.25, True),
+        (-1.0, True),
+        (1.0, True),
+        (1.5, False),
+        (math.nan, False),
+        (math.inf, False),
+        (True, False),
+        ("0.5", False),
+    ],
+)
 def test_progress_is_a_finite_value_in_minus_one_to_one(value: object, ok: bool) -> None:
     if ok:
         assert messages.check_progress(value) == value
@@ -443,5 +463,6 @@ def test_every_topic_has_a_page_with_type_qos_conventions_and_an_echo_sample(rep
             parse_episode_result(sample["data"])
     if topic == TOPIC_NAVIGABLE:
         sample = samples[0]
-        check_navigable(sample["header"]["frame_id"], sample["name"], sample["position"], sample["velocity"],
-                        sample["effort"])
+        check_navigable(
+            sample["header"]["frame_id"], sample["name"], sample["position"], sample["velocity"], sample["effort"]
+        )

@@ -41,7 +41,7 @@ def _distance_fn(graph: nx.Graph):
 def _line_with_branch() -> nx.Graph:
     graph = nx.Graph()
     line = ["A", "B", "C", "D", "E", "F"]
-    for a, b in zip(line[:-1], line[1:]):
+    for a, b in zip(line[:-1], line[1:], strict=False):
         graph.add_edge(a, b, weight=2.0)
     graph.add_edge("B", "X", weight=3.0)
     return graph
@@ -192,8 +192,16 @@ def test_vectorised_dtw_matches_textbook_recurrence():
 def test_as_dict_has_every_field_as_float():
     d = episode_metrics(REFERENCE, REFERENCE, DIST).as_dict()
     assert set(d) == {
-        "nav_error", "success", "oracle_success", "spl", "length", "steps",
-        "ndtw", "sdtw", "cls", "oracle_nav_error",
+        "nav_error",
+        "success",
+        "oracle_success",
+        "spl",
+        "length",
+        "steps",
+        "ndtw",
+        "sdtw",
+        "cls",
+        "oracle_nav_error",
     }
     assert d["success"] == 1.0 and d["steps"] == 3.0
     assert all(isinstance(v, float) for v in d.values())
@@ -233,9 +241,7 @@ def test_format_table_renders_markdown():
     assert lines[1] == "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
     # NE 2.00 m, SR 2/3, OSR 1, SPL 1.6/3, nDTW (1 + 0.606531 + 0.659241)/3 = 0.755257,
     # SDTW (1 + 0 + 0.659241)/3 = 0.553080, CLS 0.687634, TL 26/3 m, 4 steps.
-    assert lines[2] == (
-        "| val_seen | 2.00 | 0.667 | 1.000 | 0.533 | 0.755 | 0.553 | 0.688 | 8.67 | 4.00 |"
-    )
+    assert lines[2] == ("| val_seen | 2.00 | 0.667 | 1.000 | 0.533 | 0.755 | 0.553 | 0.688 | 8.67 | 4.00 |")
     assert len(lines) == 3
 
 
@@ -298,21 +304,18 @@ def test_evaluate_trajectories_per_scan_distances():
 def test_evaluate_trajectories_rejects_unknown_and_missing_ids():
     distance_for, _, references, scan_of = _two_scans()
     with pytest.raises(ValueError, match="no reference path: '9_9'"):
-        evaluate_trajectories({"9_9": ["A"], **{k: v for k, v in references.items()}},
-                              references, distance_for, scan_of)
+        evaluate_trajectories(
+            {"9_9": ["A"], **{k: v for k, v in references.items()}}, references, distance_for, scan_of
+        )
     with pytest.raises(ValueError, match=r"2 of 3 reference episodes have no trajectory: '1_1', '2_0'"):
         evaluate_trajectories({"1_0": REFERENCE}, references, distance_for, scan_of)
-    partial = evaluate_trajectories({"1_0": REFERENCE}, references, distance_for, scan_of,
-                                    allow_missing=True)
+    partial = evaluate_trajectories({"1_0": REFERENCE}, references, distance_for, scan_of, allow_missing=True)
     assert list(partial) == ["1_0"]
 
 
 def test_evaluate_trajectories_names_the_failing_episode():
     distance_for, _, references, scan_of = _two_scans()
     with pytest.raises(ValueError, match="instruction '2_0' .*trajectory is empty"):
-        evaluate_trajectories({"1_0": REFERENCE, "1_1": REFERENCE, "2_0": []},
-                              references, distance_for, scan_of)
+        evaluate_trajectories({"1_0": REFERENCE, "1_1": REFERENCE, "2_0": []}, references, distance_for, scan_of)
     with pytest.raises(ValueError, match="no scan known for instruction ids: '2_0'"):
-        evaluate_trajectories(
-            {"2_0": ["p"]}, references, distance_for, {"1_0": "scan_line"}, allow_missing=True
-        )
+        evaluate_trajectories({"2_0": ["p"]}, references, distance_for, {"1_0": "scan_line"}, allow_missing=True)

@@ -55,9 +55,11 @@ def test_package_xml_is_format_3_ament_python_with_the_declared_dependencies(rep
 
     assert package.name == PACKAGE_NAME
     assert package.package_format == 3
-    assert package.version == selfmon_ros.__version__ == "0.1.0"
+    assert package.version == selfmon_ros.__version__  # package.xml is the version's only home
     assert package.licenses == ["Apache-2.0"]
-    assert [(m.name, m.email) for m in package.maintainers] == [("selfmon_ros maintainers", "maintainer@selfmon-ros.org")]
+    assert [(m.name, m.email) for m in package.maintainers] == [
+        ("selfmon_ros maintainers", "maintainer@selfmon-ros.org")
+    ]
     assert [(e.tagname, e.content) for e in package.exports] == [("build_type", "ament_python")]
     assert {d.name for d in package.exec_depends} == EXPECTED_EXEC_DEPENDS
     assert {d.name for d in package.test_depends} == EXPECTED_TEST_DEPENDS
@@ -117,6 +119,7 @@ def colcon_install(colcon_build: ColconBuild) -> Path:
     return colcon_build.install_prefix
 
 
+@pytest.mark.ros
 def test_colcon_build_raises_no_packaging_warnings(colcon_build: ColconBuild) -> None:
     # colcon-ros installs a missing ament index marker or manifest implicitly, but warns:
     # setup.py must install them itself so that a plain setuptools/pip install has them too.
@@ -124,6 +127,7 @@ def test_colcon_build_raises_no_packaging_warnings(colcon_build: ColconBuild) ->
     assert warnings == []
 
 
+@pytest.mark.ros
 def test_colcon_installs_the_ament_index_marker_and_package_xml(colcon_install: Path, repo_root: Path) -> None:
     marker = colcon_install / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE_NAME
     assert marker.is_file()
@@ -131,6 +135,7 @@ def test_colcon_installs_the_ament_index_marker_and_package_xml(colcon_install: 
     assert installed_manifest.read_bytes() == (repo_root / "package.xml").read_bytes()
 
 
+@pytest.mark.ros
 def test_colcon_installs_every_config_file(colcon_install: Path, repo_root: Path) -> None:
     sources = sorted(path for path in (repo_root / "config").iterdir() if path.is_file())
     assert sources, "config/ should ship at least the Fast DDS profile"
@@ -147,11 +152,10 @@ def _ros2_run_executables(install_prefix: Path, monkeypatch: pytest.MonkeyPatch)
     prefix = Path(get_package_prefix(PACKAGE_NAME))
     assert prefix == install_prefix
     executable_dir = prefix / "lib" / PACKAGE_NAME
-    return {
-        path.name: path for path in executable_dir.iterdir() if path.is_file() and os.access(path, os.X_OK)
-    }
+    return {path.name: path for path in executable_dir.iterdir() if path.is_file() and os.access(path, os.X_OK)}
 
 
+@pytest.mark.ros
 def test_console_scripts_resolve_like_ros2_run(colcon_install: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     executables = _ros2_run_executables(colcon_install, monkeypatch)
     assert EXPECTED_EXECUTABLES <= set(executables), sorted(executables)
@@ -165,6 +169,7 @@ def _installed_environment(install_prefix: Path) -> dict[str, str]:
     return environment
 
 
+@pytest.mark.ros
 def test_installed_loopback_env_runs_and_finds_the_installed_profile(
     colcon_install: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
@@ -187,6 +192,7 @@ def test_installed_loopback_env_runs_and_finds_the_installed_profile(
     assert "export ROS_DOMAIN_ID=23" in result.stdout.splitlines()
 
 
+@pytest.mark.ros
 @pytest.mark.skipif(
     importlib.util.find_spec("graph_sim.cli") is None, reason="graph_sim.cli (the graph_sim entry point) not present"
 )
@@ -199,6 +205,7 @@ def test_installed_graph_sim_help_runs(colcon_install: Path, monkeypatch: pytest
     assert result.returncode == 0, result.stderr
 
 
+@pytest.mark.ros
 def test_installed_evaluate_help_runs_and_the_checkpoint_is_installed(
     colcon_install: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:

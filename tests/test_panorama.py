@@ -46,8 +46,22 @@ def star():
 
 @pytest.mark.parametrize(
     ("heading_deg", "expected_bin"),
-    [(0, 0), (14, 0), (16, 1), (31, 1), (90, 3), (180, 6), (329, 11), (344, 11), (346, 0), (359, 0),
-     (-5, 0), (-30, 11), (360 + 31, 1), (720 + 90, 3)],
+    [
+        (0, 0),
+        (14, 0),
+        (16, 1),
+        (31, 1),
+        (90, 3),
+        (180, 6),
+        (329, 11),
+        (344, 11),
+        (346, 0),
+        (359, 0),
+        (-5, 0),
+        (-30, 11),
+        (360 + 31, 1),
+        (720 + 90, 3),
+    ],
 )
 def test_view_index_heading_bins_level_view(heading_deg: float, expected_bin: int) -> None:
     assert int(view_index(heading_deg * DEG, 0.0)) == 12 + expected_bin
@@ -113,9 +127,7 @@ def test_navigable_order_views_and_world_angles(star) -> None:
     assert [c.view_index for c in candidates] == [row[1] for row in STAR_EXPECTED]
     np.testing.assert_allclose([c.heading for c in candidates], [row[2] for row in STAR_EXPECTED], atol=1e-12)
     np.testing.assert_allclose([c.distance for c in candidates], [row[3] for row in STAR_EXPECTED], atol=1e-12)
-    np.testing.assert_allclose(
-        [c.elevation for c in candidates], [-TILT, 0, 0, 0, 0, 0, TILT], atol=1e-12
-    )
+    np.testing.assert_allclose([c.elevation for c in candidates], [-TILT, 0, 0, 0, 0, 0, TILT], atol=1e-12)
 
 
 def test_navigable_relative_heading_facing_north(star) -> None:

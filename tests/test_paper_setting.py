@@ -17,8 +17,9 @@ from graph_sim.synthetic.generate import SyntheticConfig, generate
 from selfmon_ros.agent.__main__ import main as agent_main
 from selfmon_ros.agent.checkpoint import read_checkpoint
 
-PAPER_WIDTH = SyntheticConfig(scale=0.05, dim=2048, train_paths_per_house=4, val_seen_paths_per_house=1,
-                              eval_paths_per_house=2)
+PAPER_WIDTH = SyntheticConfig(
+    scale=0.05, dim=2048, train_paths_per_house=4, val_seen_paths_per_house=1, eval_paths_per_house=2
+)
 
 
 @pytest.fixture(scope="module")
@@ -33,17 +34,44 @@ def scattered(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     shutil.copy(root / "R2R_val_unseen.json", base / "episodes" / "walks_new_houses.json")
     (base / "img").mkdir()
     shutil.copy(root / "features.tsv", base / "img" / "ResNet-152-imagenet.tsv")
-    return {"graphs": base / "graphs", "train": base / "episodes" / "walks_train.json",
-            "val": base / "episodes" / "walks_new_houses.json", "tsv": base / "img" / "ResNet-152-imagenet.tsv"}
+    return {
+        "graphs": base / "graphs",
+        "train": base / "episodes" / "walks_train.json",
+        "val": base / "episodes" / "walks_new_houses.json",
+        "tsv": base / "img" / "ResNet-152-imagenet.tsv",
+    }
 
 
 def test_paper_preset_trains_and_evaluates_on_a_2048_d_tsv_by_path(scattered, tmp_path, capsys) -> None:
     out = tmp_path / "paper"
-    code = agent_main(["train", "--preset", "paper", "--connectivity", str(scattered["graphs"]),
-                       "--train-episodes", str(scattered["train"]), "--val-episodes", f"unseen={scattered['val']}",
-                       "--feature-source", "tsv", "--features", str(scattered["tsv"]), "--out", str(out), "--quiet",
-                       "--set", "iterations=1", "--set", "eval_every=1", "--set", "batch_size=4",
-                       "--set", "max_steps=3"])
+    code = agent_main(
+        [
+            "train",
+            "--preset",
+            "paper",
+            "--connectivity",
+            str(scattered["graphs"]),
+            "--train-episodes",
+            str(scattered["train"]),
+            "--val-episodes",
+            f"unseen={scattered['val']}",
+            "--feature-source",
+            "tsv",
+            "--features",
+            str(scattered["tsv"]),
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "iterations=1",
+            "--set",
+            "eval_every=1",
+            "--set",
+            "batch_size=4",
+            "--set",
+            "max_steps=3",
+        ]
+    )
     assert code == 0
     checkpoint = read_checkpoint(out / "best.pt")
     cfg = checkpoint.config
@@ -55,9 +83,20 @@ def test_paper_preset_trains_and_evaluates_on_a_2048_d_tsv_by_path(scattered, tm
     capsys.readouterr()
 
     evaluated = tmp_path / "eval"
-    code = agent_main(["eval", str(out / "best.pt"), "--connectivity", str(scattered["graphs"]),
-                       "--episodes", str(scattered["val"]), "--features", str(scattered["tsv"]),
-                       "--out", str(evaluated)])
+    code = agent_main(
+        [
+            "eval",
+            str(out / "best.pt"),
+            "--connectivity",
+            str(scattered["graphs"]),
+            "--episodes",
+            str(scattered["val"]),
+            "--features",
+            str(scattered["tsv"]),
+            "--out",
+            str(evaluated),
+        ]
+    )
     assert code == 0
     rows = json.loads((evaluated / "metrics.json").read_text())
     assert list(rows) == ["walks_new_houses"] and rows["walks_new_houses"]["episodes"] > 0
@@ -66,9 +105,28 @@ def test_paper_preset_trains_and_evaluates_on_a_2048_d_tsv_by_path(scattered, tm
 
 def test_paper_checkpoint_refuses_features_of_another_width(scattered, tmp_path, capsys) -> None:
     out = tmp_path / "paper"
-    assert agent_main(["train", "--preset", "paper", "--connectivity", str(scattered["graphs"]),
-                       "--train-episodes", str(scattered["train"]), "--val-episodes", str(scattered["val"]),
-                       "--feature-source", "geometry", "--out", str(out), "--quiet",
-                       "--set", "iterations=1"]) == 2
+    assert (
+        agent_main(
+            [
+                "train",
+                "--preset",
+                "paper",
+                "--connectivity",
+                str(scattered["graphs"]),
+                "--train-episodes",
+                str(scattered["train"]),
+                "--val-episodes",
+                str(scattered["val"]),
+                "--feature-source",
+                "geometry",
+                "--out",
+                str(out),
+                "--quiet",
+                "--set",
+                "iterations=1",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "geometry features: views have D = 18" in err and "set feature_dim=146" in err

@@ -29,13 +29,7 @@ from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
 
-from agent_processes import (
-    START_TIMEOUT_S,
-    TinyAgent,
-    agent_command,
-    node_process,
-    sim_command,
-)
+from agent_processes import START_TIMEOUT_S, TinyAgent, agent_command, node_process, sim_command
 from selfmon_ros import messages
 from selfmon_ros.agent.inference import GREEDY, PROGRESS
 from selfmon_ros.ros_messages import qos_profile
@@ -47,9 +41,8 @@ RUN_TIMEOUT_S = 120.0
 TYPED_INSTRUCTIONS = 20
 PERSON_QOS = 10  # rclpy's default profile (reliable, volatile, depth 10): what `ros2 topic pub` offers
 ENDED_BY_THE_AGENT = (messages.STATUS_STOPPED, messages.STATUS_MAX_STEPS)
-STALL_START_DELAY_S = 6.0
-
-
+STALL_START_DELAY_S = 10.0
+STALL_DISCOVERY_S = 2.0
 
 
 @dataclass
@@ -64,18 +57,30 @@ class Person:
 
     def __post_init__(self) -> None:
         self.instruction = self.node.create_publisher(String, messages.TOPIC_INSTRUCTION, PERSON_QOS)
-        self.navigable = self.node.create_publisher(JointState, messages.TOPIC_NAVIGABLE,
-                                                    qos_profile(messages.TOPIC_NAVIGABLE))
-        self.observation = self.node.create_publisher(Float32MultiArray, messages.TOPIC_OBSERVATION,
-                                                      qos_profile(messages.TOPIC_OBSERVATION))
-        self.node.create_subscription(JointState, messages.TOPIC_NAVIGABLE,
-                                      lambda m: self.keys.append(m.header.frame_id),
-                                      qos_profile(messages.TOPIC_NAVIGABLE))
-        self.node.create_subscription(String, messages.TOPIC_EPISODE_RESULT,
-                                      lambda m: self.results.append(json.loads(m.data)),
-                                      qos_profile(messages.TOPIC_EPISODE_RESULT))
-        self.node.create_subscription(String, messages.TOPIC_SIM_STATUS, lambda m: self.statuses.append(m.data),
-                                      qos_profile(messages.TOPIC_SIM_STATUS))
+        self.navigable = self.node.create_publisher(
+            JointState, messages.TOPIC_NAVIGABLE, qos_profile(messages.TOPIC_NAVIGABLE)
+        )
+        self.observation = self.node.create_publisher(
+            Float32MultiArray, messages.TOPIC_OBSERVATION, qos_profile(messages.TOPIC_OBSERVATION)
+        )
+        self.node.create_subscription(
+            JointState,
+            messages.TOPIC_NAVIGABLE,
+            lambda m: self.keys.append(m.header.frame_id),
+            qos_profile(messages.TOPIC_NAVIGABLE),
+        )
+        self.node.create_subscription(
+            String,
+            messages.TOPIC_EPISODE_RESULT,
+            lambda m: self.results.append(json.loads(m.data)),
+            qos_profile(messages.TOPIC_EPISODE_RESULT),
+        )
+        self.node.create_subscription(
+            String,
+            messages.TOPIC_SIM_STATUS,
+            lambda m: self.statuses.append(m.data),
+            qos_profile(messages.TOPIC_SIM_STATUS),
+        )
 
     def spin_until(self, condition, what: str, timeout_s: float = RUN_TIMEOUT_S) -> None:
         deadline = time.monotonic() + timeout_s
@@ -99,8 +104,10 @@ class Person:
         navigable.velocity = [0.0, 0.0, 0.0]
         navigable.effort = [0.0, 1.0, 1.0]
         observation = Float32MultiArray()
-        observation.layout.dim = [MultiArrayDimension(label=key, size=rows, stride=rows * 4),
-                                  MultiArrayDimension(label="feature", size=4, stride=4)]
+        observation.layout.dim = [
+            MultiArrayDimension(label=key, size=rows, stride=rows * 4),
+            MultiArrayDimension(label="feature", size=4, stride=4),
+        ]
         observation.data = [0.0] * 4 + [0.5] * 4 * (rows - 1)
         self.navigable.publish(navigable)
         self.observation.publish(observation)
@@ -134,13 +141,15 @@ def test_a_person_typing_at_random_steps_never_costs_an_episode(tiny: TinyAgent,
     dataset_ids = [e.instr_id for e in tiny.episodes]
     texts = [e.instruction for e in tiny.episodes]
     sim_parameters = ("-p", "step_timeout:=5.0", "-p", "max_steps:=15", "-p", "start_delay:=1.0")
-    with node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent, \
-            node_process("sim", sim_command(tiny.root, *sim_parameters), node_env, tmp_path) as sim, \
-            person() as someone:
+    with (
+        node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent,
+        node_process("sim", sim_command(tiny.root, *sim_parameters), node_env, tmp_path) as sim,
+        person() as someone,
+    ):
         typed, target, used_keys = 0, rng.randrange(4), set()
 
         def free_results() -> list[dict]:
-            return [r for r in someone.results if not r["instr_id"] in dataset_ids]
+            return [r for r in someone.results if r["instr_id"] not in dataset_ids]
 
         def dataset_done() -> bool:
             return {r["instr_id"] for r in someone.results} >= set(dataset_ids)
@@ -162,8 +171,9 @@ def test_a_person_typing_at_random_steps_never_costs_an_episode(tiny: TinyAgent,
                 someone.send_malformed_step(f"intruder_{typed}/0", rows=3)
                 typed, target = typed + 1, rng.randrange(4)
         assert typed == TYPED_INSTRUCTIONS, f"typed {typed} instructions in {RUN_TIMEOUT_S} s"
-        someone.spin_until(lambda: len(free_results()) == typed and dataset_done(),
-                           "the results of every free and dataset episode")
+        someone.spin_until(
+            lambda: len(free_results()) == typed and dataset_done(), "the results of every free and dataset episode"
+        )
         assert sim.process.poll() is None and agent.process.poll() is None
         results = list(someone.results)
     free = [r for r in results if r["instr_id"] not in dataset_ids]
@@ -183,22 +193,36 @@ def test_a_late_answer_after_a_timeout_never_moves_the_next_episode(tiny: TinyAg
     # The same path's other instructions next: they start where the stalled one did, so an answer
     # to the stalled step would be a move that the next episode's first step also offers.
     same_path = [e.instr_id for e in tiny.episodes if e.path_id == stalled.path_id and e is not stalled]
-    order = [stalled.instr_id, *same_path] + [e.instr_id for e in tiny.episodes
-                                              if e.path_id != stalled.path_id][:2]
+    order = [stalled.instr_id, *same_path] + [e.instr_id for e in tiny.episodes if e.path_id != stalled.path_id][:2]
     reference = {e.instr_id: e for e in tiny.reference(GREEDY, [tiny.by_id[i] for i in order]).episodes}
     # step_timeout above the 3 s in which DDS repairs what a stopped reader missed (Fast DDS's
     # heartbeat period), so the next episode's step 0 reaches the resumed agent in time; the
     # start delay leaves time to stop the agent once sim and agent have found each other.
-    parameters = ("-p", "step_timeout:=5.0", "-p", f"episodes:={json.dumps(order)}", "-p", "max_steps:=5",
-                  "-p", f"start_delay:={STALL_START_DELAY_S}")
-    with node_process("agent", agent_command(tiny.checkpoint, GREEDY), node_env, tmp_path) as agent, \
-            node_process("sim", sim_command(tiny.root, *parameters), node_env, tmp_path) as sim, person() as someone:
+    parameters = (
+        "-p",
+        "step_timeout:=5.0",
+        "-p",
+        f"episodes:={json.dumps(order)}",
+        "-p",
+        "max_steps:=5",
+        "-p",
+        f"start_delay:={STALL_START_DELAY_S}",
+    )
+    with (
+        node_process("agent", agent_command(tiny.checkpoint, GREEDY), node_env, tmp_path) as agent,
+        node_process("sim", sim_command(tiny.root, *parameters), node_env, tmp_path) as sim,
+        person() as someone,
+    ):
         sim.wait_log("serving")
-        agent.wait_log("/chosen_viewpoint advertised")  # the two have found each other
+        agent.wait_log("/chosen_viewpoint advertised")  # the agent has found the sim...
+        time.sleep(STALL_DISCOVERY_S)  # ...and the sim the agent (participants announce every 0.5 s)
         agent.process.send_signal(signal.SIGSTOP)  # stalled before the first episode begins
         try:
-            someone.spin_until(lambda: any(r["instr_id"] == stalled.instr_id for r in someone.results),
-                               "the stalled episode's timeout", timeout_s=30.0)
+            someone.spin_until(
+                lambda: any(r["instr_id"] == stalled.instr_id for r in someone.results),
+                "the stalled episode's timeout",
+                timeout_s=30.0,
+            )
             someone.spin_until(lambda: f"{order[1]}/0" in someone.keys, "the next episode's first step")
         finally:
             agent.process.send_signal(signal.SIGCONT)  # it now reads the stalled step, then the new one
@@ -234,8 +258,20 @@ def test_a_reference_path_through_an_unknown_viewpoint_stops_evaluate_and_the_si
     expected = [str(root / "R2R_val_unseen.json"), f"{broken['path_id']}_0", "'path'", "no_such_viewpoint"]
 
     bag = tmp_path / "bag"
-    command = [sys.executable, "-m", "selfmon_ros.evaluate", "--dataset", str(root), "--split", "val_unseen",
-               "--checkpoint", str(tiny.checkpoint), "--bag", str(bag), "--quiet"]
+    command = [
+        sys.executable,
+        "-m",
+        "selfmon_ros.evaluate",
+        "--dataset",
+        str(root),
+        "--split",
+        "val_unseen",
+        "--checkpoint",
+        str(tiny.checkpoint),
+        "--bag",
+        str(bag),
+        "--quiet",
+    ]
     with node_process("evaluate", command, node_env, tmp_path) as run:
         code = run.process.wait(timeout=START_TIMEOUT_S)
     assert code == 2, run.log()
@@ -273,8 +309,22 @@ def test_bad_features_stop_evaluate_at_start_or_fail_one_episode_and_the_sim_goe
     line = _corrupt_feature_line(root, scan, second_viewpoint)
 
     bag = tmp_path / "bag"
-    command = [sys.executable, "-m", "selfmon_ros.evaluate", "--dataset", str(root), "--split", "val_unseen",
-               "--checkpoint", str(tiny.checkpoint), "--mode", GREEDY, "--bag", str(bag), "--quiet"]
+    command = [
+        sys.executable,
+        "-m",
+        "selfmon_ros.evaluate",
+        "--dataset",
+        str(root),
+        "--split",
+        "val_unseen",
+        "--checkpoint",
+        str(tiny.checkpoint),
+        "--mode",
+        GREEDY,
+        "--bag",
+        str(bag),
+        "--quiet",
+    ]
     with node_process("evaluate", command, node_env, tmp_path) as run:
         code = run.process.wait(timeout=RUN_TIMEOUT_S)
     assert code == 2, run.log()
@@ -283,8 +333,11 @@ def test_bad_features_stop_evaluate_at_start_or_fail_one_episode_and_the_sim_goe
     # Past the start-up check (a multi-GB file): that episode is an error, the others run.
     order = [victim.instr_id] + [e.instr_id for e in tiny.episodes if e.instr_id != victim.instr_id][:3]
     parameters = ("-p", "feature_check_limit:=0", "-p", f"episodes:={json.dumps(order)}", "-p", "max_steps:=5")
-    with node_process("agent", agent_command(tiny.checkpoint, GREEDY), node_env, tmp_path), \
-            node_process("sim", sim_command(root, *parameters), node_env, tmp_path) as sim, person() as someone:
+    with (
+        node_process("agent", agent_command(tiny.checkpoint, GREEDY), node_env, tmp_path),
+        node_process("sim", sim_command(root, *parameters), node_env, tmp_path) as sim,
+        person() as someone,
+    ):
         someone.spin_until(lambda: {r["instr_id"] for r in someone.results} >= set(order), "every result")
         alive = sim.process.poll() is None
     results = {r["instr_id"]: r for r in someone.results}
@@ -304,18 +357,34 @@ def _domain_of(log: str) -> int:
     return int(found.group(1))
 
 
-def test_two_evaluate_runs_from_one_shell_take_domains_of_their_own(tiny: TinyAgent, node_env,
-                                                                      tmp_path: Path) -> None:
+def test_two_evaluate_runs_from_one_shell_take_domains_of_their_own(tiny: TinyAgent, node_env, tmp_path: Path) -> None:
     def command(name: str) -> list[str]:
-        return [sys.executable, "-m", "selfmon_ros.evaluate", "--dataset", str(tiny.root), "--split", "val_unseen",
-                "--checkpoint", str(tiny.checkpoint), "--mode", GREEDY, "--agent-threads", "1",
-                "--bag", str(tmp_path / name), "--quiet"]
+        return [
+            sys.executable,
+            "-m",
+            "selfmon_ros.evaluate",
+            "--dataset",
+            str(tiny.root),
+            "--split",
+            "val_unseen",
+            "--checkpoint",
+            str(tiny.checkpoint),
+            "--mode",
+            GREEDY,
+            "--agent-threads",
+            "1",
+            "--bag",
+            str(tmp_path / name),
+            "--quiet",
+        ]
 
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     # node_env exports one ROS_DOMAIN_ID, as a shell that sourced ros_env.sh does.
-    with node_process("first", command("a/bag"), node_env, tmp_path / "a") as first, \
-            node_process("second", command("b/bag"), node_env, tmp_path / "b") as second:
+    with (
+        node_process("first", command("a/bag"), node_env, tmp_path / "a") as first,
+        node_process("second", command("b/bag"), node_env, tmp_path / "b") as second,
+    ):
         codes = (first.process.wait(timeout=RUN_TIMEOUT_S), second.process.wait(timeout=RUN_TIMEOUT_S))
     assert codes == (0, 0), first.log() + second.log()
     assert _domain_of(first.log()) != _domain_of(second.log())
@@ -327,13 +396,27 @@ def test_a_second_sim_on_the_domain_is_named_and_a_run_on_a_busy_domain_fails_at
 ) -> None:
     (tmp_path / "one").mkdir()
     (tmp_path / "two").mkdir()
-    with node_process("sim1", sim_command(tiny.root), node_env, tmp_path / "one") as one, \
-            node_process("sim2", sim_command(tiny.root), node_env, tmp_path / "two") as two:
-        one.wait_log("clash", timeout_s=15.0)
-        two.wait_log("clash", timeout_s=15.0)
+    with (
+        node_process("sim1", sim_command(tiny.root), node_env, tmp_path / "one") as one,
+        node_process("sim2", sim_command(tiny.root), node_env, tmp_path / "two") as two,
+    ):
+        one.wait_log("clash", timeout_s=30.0)
+        two.wait_log("clash", timeout_s=30.0)
         domain = int(node_env["ROS_DOMAIN_ID"])
-        command = [sys.executable, "-m", "selfmon_ros.evaluate", "--dataset", str(tiny.root), "--checkpoint",
-                   str(tiny.checkpoint), "--domain-id", str(domain), "--bag", str(tmp_path / "bag"), "--quiet"]
+        command = [
+            sys.executable,
+            "-m",
+            "selfmon_ros.evaluate",
+            "--dataset",
+            str(tiny.root),
+            "--checkpoint",
+            str(tiny.checkpoint),
+            "--domain-id",
+            str(domain),
+            "--bag",
+            str(tmp_path / "bag"),
+            "--quiet",
+        ]
         started = time.monotonic()
         with node_process("evaluate", command, node_env, tmp_path) as run:
             code = run.process.wait(timeout=30.0)
@@ -344,12 +427,32 @@ def test_a_second_sim_on_the_domain_is_named_and_a_run_on_a_busy_domain_fails_at
 
 
 @pytest.mark.slow
-def test_a_run_that_stops_moving_ends_at_its_deadline_naming_what_is_missing(tiny: TinyAgent, node_env,
-                                                                             tmp_path: Path) -> None:
+def test_a_run_that_stops_moving_ends_at_its_deadline_naming_what_is_missing(
+    tiny: TinyAgent, node_env, tmp_path: Path
+) -> None:
     ids = [e.instr_id for e in tiny.episodes[:2]]
-    command = [sys.executable, "-m", "selfmon_ros.evaluate", "--dataset", str(tiny.root), "--split", "val_unseen",
-               "--checkpoint", str(tiny.checkpoint), "--mode", GREEDY, "--instr-ids", *ids, "--max-steps", "2",
-               "--step-timeout", "1", "--bag", str(tmp_path / "bag"), "--quiet"]
+    command = [
+        sys.executable,
+        "-m",
+        "selfmon_ros.evaluate",
+        "--dataset",
+        str(tiny.root),
+        "--split",
+        "val_unseen",
+        "--checkpoint",
+        str(tiny.checkpoint),
+        "--mode",
+        GREEDY,
+        "--instr-ids",
+        *ids,
+        "--max-steps",
+        "2",
+        "--step-timeout",
+        "1",
+        "--bag",
+        str(tmp_path / "bag"),
+        "--quiet",
+    ]
     logs = tmp_path / "bag_logs"
     with node_process("evaluate", command, node_env, tmp_path, new_session=True) as run:
         agent = _wait_child(run, "selfmon_ros.agent_node")
@@ -379,8 +482,9 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
     """60 episodes under evaluate while agent and sim are killed at random and a person types."""
     from graph_sim.synthetic.generate import SyntheticConfig, generate
 
-    config = SyntheticConfig(scale=0.1, dim=16, train_paths_per_house=4, val_seen_paths_per_house=2,
-                             eval_paths_per_house=20)
+    config = SyntheticConfig(
+        scale=0.1, dim=16, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=20
+    )
     root = tmp_path / "dataset"
     generate(root, config, progress=False)
     import torch
@@ -396,15 +500,35 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
     vocab = Vocabulary.build([e.instruction for e in train])
     cfg = AgentConfig.preset("compact", feature_dim=config.dim + ORIENTATION_DIM, max_steps=5)
     torch.manual_seed(1)
-    checkpoint = save_checkpoint(tmp_path / "agent.pt", cfg, vocab, SelfMonitoringAgent(cfg, len(vocab)).eval(),
-                                 iteration=0)
+    checkpoint = save_checkpoint(
+        tmp_path / "agent.pt", cfg, vocab, SelfMonitoringAgent(cfg, len(vocab)).eval(), iteration=0
+    )
     episodes = formats.expand_instructions(formats.load_episodes(root / "R2R_val_unseen.json"))[:60]
     assert len(episodes) == 60
     ids = [e.instr_id for e in episodes]
     bag = tmp_path / "bag"
-    command = [sys.executable, "-m", "selfmon_ros.evaluate", "--dataset", str(root), "--split", "val_unseen",
-               "--checkpoint", str(checkpoint), "--mode", PROGRESS, "--agent-threads", "1", "--step-timeout", "1.5",
-               "--instr-ids", *ids, "--bag", str(bag), "--quiet"]
+    command = [
+        sys.executable,
+        "-m",
+        "selfmon_ros.evaluate",
+        "--dataset",
+        str(root),
+        "--split",
+        "val_unseen",
+        "--checkpoint",
+        str(checkpoint),
+        "--mode",
+        PROGRESS,
+        "--agent-threads",
+        "1",
+        "--step-timeout",
+        "1.5",
+        "--instr-ids",
+        *ids,
+        "--bag",
+        str(bag),
+        "--quiet",
+    ]
     rng = random.Random(3)
     with node_process("evaluate", command, node_env, tmp_path, new_session=True) as run:
         run.wait_log("ROS_DOMAIN_ID")

@@ -36,12 +36,20 @@ def test_shipped_checkpoint_beats_the_random_agent(val_unseen):
     assert checkpoint.config.arch == "selfmon" and checkpoint.config.progress_monitor
     result = run_inference(model, checkpoint.vocab, world, store.get, items, "greedy", checkpoint.config)
     agent_sr = evaluate_result(result, world, items)["final"]["success"]
-    random_sr = np.mean([
-        metrics.aggregate(list(metrics.evaluate_trajectories(
-            {k: [s[0] for s in t] for k, t in random_submission(world, items, seed=seed).items()},
-            {e.instr_id: e.path for e in items}, world.distance_fn, {e.instr_id: e.scan for e in items},
-        ).values()))["success"]
-        for seed in range(3)
-    ])
+    random_sr = np.mean(
+        [
+            metrics.aggregate(
+                list(
+                    metrics.evaluate_trajectories(
+                        {k: [s[0] for s in t] for k, t in random_submission(world, items, seed=seed).items()},
+                        {e.instr_id: e.path for e in items},
+                        world.distance_fn,
+                        {e.instr_id: e.scan for e in items},
+                    ).values()
+                )
+            )["success"]
+            for seed in range(3)
+        ]
+    )
     assert random_sr < 0.2
     assert agent_sr >= random_sr + 0.3, f"shipped agent SR {agent_sr:.3f} vs random {random_sr:.3f}"

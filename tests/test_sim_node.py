@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from diagnostic_msgs.msg import KeyValue
+from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
 
@@ -41,8 +41,9 @@ from selfmon_ros import messages
 from selfmon_ros.messages import STOP_NAME, NavigableFields
 from selfmon_ros.ros_messages import features_from_msg, navigable_from_msg, qos_profile
 
-TINY_CONFIG = SyntheticConfig(scale=0.05, dim=16, train_paths_per_house=4, val_seen_paths_per_house=2,
-                              eval_paths_per_house=3)
+TINY_CONFIG = SyntheticConfig(
+    scale=0.05, dim=16, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=3
+)
 SPLIT = "val_unseen"
 START_TIMEOUT_S = 30.0  # process start + discovery on a loaded 2-core machine
 RUN_TIMEOUT_S = 40.0
@@ -85,11 +86,18 @@ def sim_env(ros_env: dict[str, str], tmp_path: Path) -> dict[str, str]:
 SimProcess = NodeProcess  # the sim as a child process; its log holds stdout and stderr
 
 
-def running_sim(repo_root: Path, environment: dict[str, str], log_dir: Path, dataset: Path,
-                **parameters: object):
+def running_sim(repo_root: Path, environment: dict[str, str], log_dir: Path, dataset: Path, **parameters: object):
     """The sim node as a child process; whatever happens, it is gone afterwards."""
-    command = [sys.executable, "-m", "selfmon_ros.sim_node", "--ros-args",
-               "--params-file", str(repo_root / "config" / "sim.yaml"), "-p", f"dataset_dir:={dataset}"]
+    command = [
+        sys.executable,
+        "-m",
+        "selfmon_ros.sim_node",
+        "--ros-args",
+        "--params-file",
+        str(repo_root / "config" / "sim.yaml"),
+        "-p",
+        f"dataset_dir:={dataset}",
+    ]
     for name, value in parameters.items():
         text = json.dumps(value) if isinstance(value, (list, bool)) else str(value)
         command += ["-p", f"{name}:={text}"]
@@ -130,8 +138,11 @@ class Client:
             if self.sim is not None and not exited and self.sim.process.poll() is not None:
                 exited, deadline = True, min(deadline, now + EXIT_GRACE_S)  # what it sent may still arrive
             if now > deadline:
-                cause = (f"the sim exited with {self.sim.process.returncode}:\n{self.sim.log()}" if exited
-                         else f"after {timeout_s} s; status lines: {self.statuses}")
+                cause = (
+                    f"the sim exited with {self.sim.process.returncode}:\n{self.sim.log()}"
+                    if exited
+                    else f"after {timeout_s} s; status lines: {self.statuses}"
+                )
                 raise AssertionError(f"no {what}: {cause}")
             self.executor.spin_once(timeout_sec=SPIN_PERIOD_S)
 
@@ -156,6 +167,7 @@ class Client:
     def wait_status(self, prefix: str, timeout_s: float = RUN_TIMEOUT_S) -> str:
         def found() -> str | None:
             return next((s for s in self.statuses if s.startswith(prefix)), None)
+
         self.spin_until(lambda: found() is not None, timeout_s, f"a /sim_status line starting {prefix!r}")
         line = found()
         assert line is not None
@@ -171,9 +183,12 @@ def agent_client(sim: SimProcess) -> Iterator[Client]:
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     client = Client(
-        context, node, executor,
-        chosen=node.create_publisher(KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT,
-                                     qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT)),
+        context,
+        node,
+        executor,
+        chosen=node.create_publisher(
+            KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT)
+        ),
         # rclpy's default QoS (reliable, volatile, depth 10) is what a plain `ros2 topic pub` offers.
         instruction=node.create_publisher(String, messages.TOPIC_INSTRUCTION, 10),
         sim=sim,
@@ -195,14 +210,24 @@ def agent_client(sim: SimProcess) -> Iterator[Client]:
         client.result_times.append(time.monotonic())
 
     node.create_subscription(JointState, messages.TOPIC_NAVIGABLE, on_navigable, qos_profile(messages.TOPIC_NAVIGABLE))
-    node.create_subscription(Float32MultiArray, messages.TOPIC_OBSERVATION, on_observation,
-                             qos_profile(messages.TOPIC_OBSERVATION))
-    node.create_subscription(String, messages.TOPIC_EPISODE_RESULT, on_result, qos_profile(messages.TOPIC_EPISODE_RESULT))
-    node.create_subscription(String, messages.TOPIC_SIM_STATUS, lambda m: client.statuses.append(m.data),
-                             qos_profile(messages.TOPIC_SIM_STATUS))
-    node.create_subscription(KeyValue, messages.TOPIC_EPISODE_INSTRUCTION,
-                             lambda m: client.instructions.append((m.key, m.value)),
-                             qos_profile(messages.TOPIC_EPISODE_INSTRUCTION))
+    node.create_subscription(
+        Float32MultiArray, messages.TOPIC_OBSERVATION, on_observation, qos_profile(messages.TOPIC_OBSERVATION)
+    )
+    node.create_subscription(
+        String, messages.TOPIC_EPISODE_RESULT, on_result, qos_profile(messages.TOPIC_EPISODE_RESULT)
+    )
+    node.create_subscription(
+        String,
+        messages.TOPIC_SIM_STATUS,
+        lambda m: client.statuses.append(m.data),
+        qos_profile(messages.TOPIC_SIM_STATUS),
+    )
+    node.create_subscription(
+        KeyValue,
+        messages.TOPIC_EPISODE_INSTRUCTION,
+        lambda m: client.instructions.append((m.key, m.value)),
+        qos_profile(messages.TOPIC_EPISODE_INSTRUCTION),
+    )
     try:
         yield client
     finally:
@@ -218,8 +243,9 @@ def oracle_reply(tiny: TinyDataset, key: str, here: str) -> str:
     return STOP_NAME if here == goal else tiny.world[tiny.episodes[instr_id].scan].next_step(here, goal)
 
 
-def play_oracle(client: Client, tiny: TinyDataset, instr_id: str, start: str, first_step: int = 0,
-                since: float = 0.0) -> list[str]:
+def play_oracle(
+    client: Client, tiny: TinyDataset, instr_id: str, start: str, first_step: int = 0, since: float = 0.0
+) -> list[str]:
     """Answer every step of one episode from ``first_step`` on with the oracle until it stops; the keys seen.
 
     Only observations received after ``since`` count.
@@ -246,12 +272,17 @@ def assert_clean_exit(sim: SimProcess, returncode: int) -> None:
 # -------------------------------------------------------------------------------- tests
 
 
+@pytest.mark.ros
 def test_oracle_agent_succeeds_everywhere_and_results_match_graph_sim(
     tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
 ) -> None:
     expected_ids = list(tiny.episodes)
-    with running_sim(repo_root, sim_env, tmp_path, tiny.root, exit_when_done=True,
-                     step_timeout=LONG_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+    with (
+        running_sim(
+            repo_root, sim_env, tmp_path, tiny.root, exit_when_done=True, step_timeout=LONG_STEP_TIMEOUT_S
+        ) as sim,
+        agent_client(sim) as client,
+    ):
         for instr_id in expected_ids:
             play_oracle(client, tiny, instr_id, tiny.episodes[instr_id].path[0])
         client.spin_until(lambda: len(client.results) == len(expected_ids), RUN_TIMEOUT_S, "every result")
@@ -274,16 +305,18 @@ def test_oracle_agent_succeeds_everywhere_and_results_match_graph_sim(
         assert result["metrics"]["success"] == 1.0
         # Every step's two halves are exactly graph_sim's observation at that pose.
         observation = env.reset([episode])[0]
-        for step, viewpoint in enumerate(viewpoints):
+        for step, _viewpoint in enumerate(viewpoints):
             key = messages.make_key(episode.instr_id, step)
             assert client.navigable[key].viewpoints == tuple(c.viewpoint for c in observation.candidates)
-            np.testing.assert_array_equal(client.navigable[key].headings[1:],
-                                          [c.rel_heading for c in observation.candidates])
+            np.testing.assert_array_equal(
+                client.navigable[key].headings[1:], [c.rel_heading for c in observation.candidates]
+            )
             np.testing.assert_array_equal(client.features[key], observation.features)
             if step + 1 < len(viewpoints):
                 observation = env.move_to(0, viewpoints[step + 1])
 
 
+@pytest.mark.ros
 def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
     tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
 ) -> None:
@@ -291,8 +324,12 @@ def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
     episode = tiny.episodes[instr_id]
     scan = tiny.world[episode.scan]
     start, goal = episode.path[0], episode.path[-1]
-    with running_sim(repo_root, sim_env, tmp_path, tiny.root, episodes=[instr_id],
-                     step_timeout=LONG_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+    with (
+        running_sim(
+            repo_root, sim_env, tmp_path, tiny.root, episodes=[instr_id], step_timeout=LONG_STEP_TIMEOUT_S
+        ) as sim,
+        agent_client(sim) as client,
+    ):
         first = client.wait_step(f"{instr_id}/0")
         far = next(v for v in scan.viewpoints if v != start and v not in first.navigable.names)
         rejections = {
@@ -317,14 +354,18 @@ def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
             line = client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/1:")
             assert f"for key '{key}' is stale or foreign: the step awaiting a choice is '{instr_id}/1'" in line
         client.choose(onward, "")
-        assert "field 'key': expected '<instr_id>/<step>'" in client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/1:")
+        assert "field 'key': expected '<instr_id>/<step>'" in client.wait_status(
+            f"{messages.EVENT_REJECTED} {instr_id}/1:"
+        )
         assert f"{instr_id}/2" not in client.navigable and not client.results
         client.choose(hop)  # offered at step 0, but that is where the agent now stands
         assert "is where the agent stands" in client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/1:")
         stale = next((v for v in first.navigable.viewpoints if v not in second.navigable.names and v != hop), None)
         if stale is not None:
             client.choose(stale)
-            assert "is stale: it was navigable at step 0" in client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/1:")
+            assert "is stale: it was navigable at step 0" in client.wait_status(
+                f"{messages.EVENT_REJECTED} {instr_id}/1:"
+            )
 
         keys = play_oracle(client, tiny, instr_id, hop, first_step=1)
         client.spin_until(lambda: len(client.results) == 1, RUN_TIMEOUT_S, "the result")
@@ -338,12 +379,17 @@ def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
     assert len(client.results[0]["trajectory"]) == len(keys) + 1  # start, the first hop, one move per later step
 
 
+@pytest.mark.ros
 def test_silent_agent_times_out_within_step_timeout_and_the_next_episode_starts(
     tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
 ) -> None:
     silent_id, next_id = list(tiny.episodes)[:2]
-    with running_sim(repo_root, sim_env, tmp_path, tiny.root, episodes=[silent_id, next_id],
-                     step_timeout=SHORT_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+    with (
+        running_sim(
+            repo_root, sim_env, tmp_path, tiny.root, episodes=[silent_id, next_id], step_timeout=SHORT_STEP_TIMEOUT_S
+        ) as sim,
+        agent_client(sim) as client,
+    ):
         step = client.wait_step(f"{silent_id}/0")
         client.spin_until(lambda: bool(client.results), SHORT_STEP_TIMEOUT_S + TIMEOUT_SLACK_S, "the timeout result")
         waited = client.result_times[0] - step.received_at
@@ -359,6 +405,7 @@ def test_silent_agent_times_out_within_step_timeout_and_the_next_episode_starts(
     assert len(client.results) == 1  # the interrupted second episode has no result
 
 
+@pytest.mark.ros
 def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
     tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
 ) -> None:
@@ -366,8 +413,12 @@ def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
     episode = tiny.episodes[instr_id]
     scan = tiny.world[episode.scan]
     hop = scan.next_step(episode.path[0], episode.path[-1])
-    with running_sim(repo_root, sim_env, tmp_path, tiny.root, episodes=[instr_id],
-                     step_timeout=LONG_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+    with (
+        running_sim(
+            repo_root, sim_env, tmp_path, tiny.root, episodes=[instr_id], step_timeout=LONG_STEP_TIMEOUT_S
+        ) as sim,
+        agent_client(sim) as client,
+    ):
         client.wait_step(f"{instr_id}/0")
         client.choose(hop)
         client.wait_step(f"{instr_id}/1")
@@ -394,12 +445,17 @@ def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
         returncode = sim.interrupt()
     assert_clean_exit(sim, returncode)
     free_result, dataset_result = client.results
-    assert free_result == {"instr_id": "free_1", "scan": episode.scan, "trajectory": [[hop, heading, 0.0]],
-                           "status": messages.STATUS_STOPPED}  # no reference path: no metrics
+    assert free_result == {
+        "instr_id": "free_1",
+        "scan": episode.scan,
+        "trajectory": [[hop, heading, 0.0]],
+        "status": messages.STATUS_STOPPED,
+    }  # no reference path: no metrics
     assert dataset_result["instr_id"] == instr_id and dataset_result["metrics"]["success"] == 1.0
     assert dataset_result["trajectory"][0][0] == episode.path[0]
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize(
     ("parameters", "expected"),
     [
@@ -410,14 +466,24 @@ def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
     ids=["feature_dim", "unknown_episode", "bad_timeout"],
 )
 def test_configuration_errors_exit_with_a_clear_message(
-    tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path,
-    parameters: dict[str, object], expected: list[str],
+    tiny: TinyDataset,
+    repo_root: Path,
+    sim_env: dict[str, str],
+    tmp_path: Path,
+    parameters: dict[str, object],
+    expected: list[str],
 ) -> None:
     assert_start_fails(repo_root, sim_env, tmp_path, tiny.root, parameters, expected)
 
 
-def assert_start_fails(repo_root: Path, sim_env: dict[str, str], tmp_path: Path, dataset_root: Path,
-                       parameters: dict[str, object], expected: list[str]) -> None:
+def assert_start_fails(
+    repo_root: Path,
+    sim_env: dict[str, str],
+    tmp_path: Path,
+    dataset_root: Path,
+    parameters: dict[str, object],
+    expected: list[str],
+) -> None:
     """The sim exits 2 at start, without a traceback, saying each of ``expected``."""
     with running_sim(repo_root, sim_env, tmp_path, dataset_root, **parameters) as sim:
         returncode = sim.process.wait(timeout=START_TIMEOUT_S)
@@ -442,7 +508,7 @@ def hand_made(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def walk_two_steps(client: Client) -> list[tuple[str, float, Step]]:
-    """Steps 0 and 1 of the hand-made episode (the first move is the oracle's), with pose: (viewpoint, heading, step)."""
+    """Steps 0 and 1 of the hand-made episode (the first move is the oracle's): (viewpoint, heading, step)."""
     scan = fixtures.make_scan(fixtures.CORRIDOR)
     first = client.wait_step(f"{HAND_MADE_ID}/0")
     assert first.navigable.names == (STOP_NAME, "a1")
@@ -455,17 +521,23 @@ def walk_two_steps(client: Client) -> list[tuple[str, float, Step]]:
 def expected_orientation(viewpoint: str, heading: float) -> tuple[list[str], list[int], np.ndarray]:
     """The candidates' ids, views and orientation codes, from graph_sim in-process."""
     candidates = navigable(fixtures.make_scan(fixtures.CORRIDOR), viewpoint, heading)
-    codes = orientation_features(np.array([c.rel_heading for c in candidates]),
-                                 np.array([c.rel_elevation for c in candidates]))
+    codes = orientation_features(
+        np.array([c.rel_heading for c in candidates]), np.array([c.rel_elevation for c in candidates])
+    )
     return [c.viewpoint for c in candidates], [c.view_index for c in candidates], codes
 
 
+@pytest.mark.ros
 def test_geometry_features_are_served_as_rows_of_18_plus_128(
     hand_made: Path, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
 ) -> None:
     panoramas = geometry_panoramas(fixtures.CORRIDOR, fixtures.layout_records(fixtures.CORRIDOR))
-    with running_sim(repo_root, sim_env, tmp_path, hand_made, feature_source="geometry",
-                     step_timeout=LONG_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+    with (
+        running_sim(
+            repo_root, sim_env, tmp_path, hand_made, feature_source="geometry", step_timeout=LONG_STEP_TIMEOUT_S
+        ) as sim,
+        agent_client(sim) as client,
+    ):
         steps = walk_two_steps(client)
         returncode = sim.interrupt()
     assert_clean_exit(sim, returncode)
@@ -481,11 +553,16 @@ def test_geometry_features_are_served_as_rows_of_18_plus_128(
         np.testing.assert_array_equal(step.features[1:, GEOMETRY_DIM:], codes)
 
 
+@pytest.mark.ros
 def test_orientation_features_are_served_as_rows_of_128(
     hand_made: Path, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
 ) -> None:
-    with running_sim(repo_root, sim_env, tmp_path, hand_made, feature_source="orientation",
-                     step_timeout=LONG_STEP_TIMEOUT_S) as sim, agent_client(sim) as client:
+    with (
+        running_sim(
+            repo_root, sim_env, tmp_path, hand_made, feature_source="orientation", step_timeout=LONG_STEP_TIMEOUT_S
+        ) as sim,
+        agent_client(sim) as client,
+    ):
         steps = walk_two_steps(client)
         returncode = sim.interrupt()
     assert_clean_exit(sim, returncode)
@@ -495,20 +572,29 @@ def test_orientation_features_are_served_as_rows_of_128(
         np.testing.assert_array_equal(step.features[1:], codes)
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize(
     ("parameters", "expected"),
     [
         ({"feature_source": "resnet"}, ["parameter 'feature_source'", "'resnet'", "geometry"]),
-        ({"feature_source": "geometry", "features_file": "/x/features.tsv"},
-         ["parameter 'features_file'", "/x/features.tsv", "feature_source geometry"]),
-        ({"feature_source": "geometry", "feature_dim": fixtures.FEATURE_DIM},
-         ["geometry features", f"D = {GEOMETRY_DIM}", f"parameter 'feature_dim' is {fixtures.FEATURE_DIM}"]),
+        (
+            {"feature_source": "geometry", "features_file": "/x/features.tsv"},
+            ["parameter 'features_file'", "/x/features.tsv", "feature_source geometry"],
+        ),
+        (
+            {"feature_source": "geometry", "feature_dim": fixtures.FEATURE_DIM},
+            ["geometry features", f"D = {GEOMETRY_DIM}", f"parameter 'feature_dim' is {fixtures.FEATURE_DIM}"],
+        ),
     ],
     ids=["unknown_source", "file_with_computed_source", "feature_dim"],
 )
 def test_bad_feature_source_parameters_exit_2_naming_the_parameter(
-    hand_made: Path, repo_root: Path, sim_env: dict[str, str], tmp_path: Path,
-    parameters: dict[str, object], expected: list[str],
+    hand_made: Path,
+    repo_root: Path,
+    sim_env: dict[str, str],
+    tmp_path: Path,
+    parameters: dict[str, object],
+    expected: list[str],
 ) -> None:
     assert_start_fails(repo_root, sim_env, tmp_path, hand_made, parameters, expected)
 
@@ -534,8 +620,9 @@ def test_messages_carry_the_fields_exactly(tiny: TinyDataset) -> None:
 
     multi_array = array_msg(messages.flatten_features(key, observation.features))
     assert [(d.label, d.size, d.stride) for d in multi_array.layout.dim] == [
-        (key, observation.action_count, observation.features.size), ("feature", observation.features.shape[1],
-                                                                      observation.features.shape[1])]
+        (key, observation.action_count, observation.features.size),
+        ("feature", observation.features.shape[1], observation.features.shape[1]),
+    ]
     back_key, matrix = features_from_msg(multi_array)
     assert back_key == key
     np.testing.assert_array_equal(matrix, observation.features)

@@ -18,14 +18,16 @@ from graph_sim.synthetic.render import CONCEPT_INDEX, concept_activations
 from graph_sim.world import World, heading_between
 
 # Small enough to generate in about a second, large enough for calibration figures.
-SMALL = SyntheticConfig(seed=7, scale=0.06, dim=16, train_paths_per_house=12, val_seen_paths_per_house=4,
-                        eval_paths_per_house=30)
+SMALL = SyntheticConfig(
+    seed=7, scale=0.06, dim=16, train_paths_per_house=12, val_seen_paths_per_house=4, eval_paths_per_house=30
+)
 
 
 def _digest(directory: Path) -> dict[str, str]:
     return {
         str(p.relative_to(directory)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(directory.rglob("*")) if p.is_file()
+        for p in sorted(directory.rglob("*"))
+        if p.is_file()
     }
 
 
@@ -94,7 +96,8 @@ def test_calibration_path_shape_oracle_and_random(small):
 
     def score(trajectories):
         result = metrics.evaluate_trajectories(
-            {k: [s[0] for s in t] for k, t in trajectories.items()}, refs, world.distance_fn, scan_of)
+            {k: [s[0] for s in t] for k, t in trajectories.items()}, refs, world.distance_fn, scan_of
+        )
         return metrics.aggregate(list(result.values()))
 
     assert score(oracle_submission(world, items))["success"] == 1.0
@@ -139,8 +142,11 @@ def test_closed_doors_hide_the_room_beyond_and_open_ones_show_it():
             hall, other = house.rooms[door.room_a], house.rooms[door.room_b]
             if other.room_type in (hall.room_type, "landing"):
                 continue
-            if any(r.room_type == other.room_type for r in house.rooms
-                   if r.floor == hall.floor and r.room_id in (d.room_a for d in house.doors if d.room_b == hall.room_id)):
+            if any(
+                r.room_type == other.room_type
+                for r in house.rooms
+                if r.floor == hall.floor and r.room_id in (d.room_a for d in house.doors if d.room_b == hall.room_id)
+            ):
                 continue  # another door of the hallway leads to the same room type
             for i, vp in enumerate(house.viewpoints):
                 if vp.room_id == hall.room_id and math.hypot(door.x - vp.x, door.y - vp.y) < 2.5:
@@ -153,8 +159,11 @@ def test_closed_doors_hide_the_room_beyond_and_open_ones_show_it():
     here = house.rooms[house.viewpoints[i].room_id].room_type
     visible_types = {t for t in ROOM_TYPES if concept_activations(house, i)[:, CONCEPT_INDEX[t]].max() > 0}
     assert here in visible_types
-    others_open = {house.rooms[d.room_a if d.room_b == house.viewpoints[i].room_id else d.room_b].room_type
-                   for d in house.doors if d.see_through and house.viewpoints[i].room_id in (d.room_a, d.room_b)}
+    others_open = {
+        house.rooms[d.room_a if d.room_b == house.viewpoints[i].room_id else d.room_b].room_type
+        for d in house.doors
+        if d.see_through and house.viewpoints[i].room_id in (d.room_a, d.room_b)
+    }
     if room_type not in others_open:
         assert room_type not in visible_types
 

@@ -6,9 +6,9 @@ import math
 
 import pytest
 
+from fixtures import CORRIDOR, episode, make_world, write_dataset
 from graph_sim import formats
 from selfmon_ros.agent import words
-from fixtures import CORRIDOR, episode, make_world, write_dataset
 
 
 def test_every_word_has_at_most_one_class() -> None:
@@ -51,8 +51,12 @@ def test_attention_over_other_tokens_is_left_out() -> None:
 
 
 def test_success_by_content_splits_instructions() -> None:
-    texts = {"1": "Go up the stairs and stop.", "2": "Walk past the red sofa into the kitchen.",
-             "3": "Turn left and wait.", "4": "Go down the stairs by the table."}
+    texts = {
+        "1": "Go up the stairs and stop.",
+        "2": "Walk past the red sofa into the kitchen.",
+        "3": "Turn left and wait.",
+        "4": "Go down the stairs by the table.",
+    }
     success = {"1": True, "2": False, "3": True, "4": False}
     table = words.success_by_content(success, texts)
     assert table["with vertical (stairs)"] == {"instructions": 2, "sr": 0.5}
@@ -74,13 +78,35 @@ def test_cli_reads_written_results(tmp_path, capsys) -> None:
     formats.write_submission(result / "greedy_final.json", {"7_0": [(v, 0.0, 0.0) for v in path]})
     tokens = words.attended_tokens(text)
     (result / "greedy_records.jsonl").write_text(
-        '{"instr_id": "7_0", "text_attention": %s}\n' % ([1 / len(tokens)] * len(tokens)))
+        '{"instr_id": "7_0", "text_attention": %s}\n' % ([1 / len(tokens)] * len(tokens))
+    )
     out = tmp_path / "words.md"
-    code = words.main(["--connectivity", str(root / "connectivity"), "--episodes", str(root / "R2R_walks.json"),
-                       "--result", f"agent={result}", "--out", str(out)])
+    code = words.main(
+        [
+            "--connectivity",
+            str(root / "connectivity"),
+            "--episodes",
+            str(root / "R2R_walks.json"),
+            "--result",
+            f"agent={result}",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     text = out.read_text()
     assert "| turn / direction |" in text and "agent SR" in text
-    assert words.main(["--connectivity", str(root / "connectivity"), "--episodes", str(root / "R2R_walks.json"),
-                       "--result", str(result)]) == 2
+    assert (
+        words.main(
+            [
+                "--connectivity",
+                str(root / "connectivity"),
+                "--episodes",
+                str(root / "R2R_walks.json"),
+                "--result",
+                str(result),
+            ]
+        )
+        == 2
+    )
     assert "expected NAME=DIR" in capsys.readouterr().err

@@ -11,14 +11,7 @@ import pytest
 
 from graph_sim import formats, world
 from graph_sim.formats import FormatError, ViewpointRecord
-from graph_sim.world import (
-    Scan,
-    World,
-    default_cache_dir,
-    elevation_between,
-    heading_between,
-    wrap_angle,
-)
+from graph_sim.world import Scan, World, default_cache_dir, elevation_between, heading_between, wrap_angle
 
 CAMERA_HEIGHT = 1.5
 
@@ -58,8 +51,17 @@ L_POSITIONS = {
 }
 # c -> d is flagged in one direction only: either direction makes the edge.
 L_FLAGS = [
-    ("a", "b"), ("b", "a"), ("b", "c"), ("c", "b"), ("c", "d"),
-    ("d", "e"), ("e", "d"), ("a", "d"), ("d", "a"), ("a", "x"), ("x", "a"),
+    ("a", "b"),
+    ("b", "a"),
+    ("b", "c"),
+    ("c", "b"),
+    ("c", "d"),
+    ("d", "e"),
+    ("e", "d"),
+    ("a", "d"),
+    ("d", "a"),
+    ("a", "x"),
+    ("x", "a"),
 ]
 
 
@@ -188,7 +190,7 @@ def test_distances_agree_with_networkx_on_random_graph() -> None:
 
     reference = nx.Graph()
     reference.add_nodes_from(names)
-    for i, j in zip(*np.nonzero(keep)):
+    for i, j in zip(*np.nonzero(keep), strict=False):
         reference.add_edge(names[i], names[j], weight=float(np.linalg.norm(coordinates[i] - coordinates[j])))
     assert edge_set(scan) == {frozenset(edge) for edge in reference.edges}
     assert nx.number_connected_components(reference) > 1  # unreachable pairs are exercised
@@ -198,7 +200,7 @@ def test_distances_agree_with_networkx_on_random_graph() -> None:
             expected[scan.index[source], scan.index[target]] = length
     np.testing.assert_allclose(scan.distances, expected, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(scan.next_hop == -1, np.isinf(expected))
-    for i, j in zip(*np.nonzero(np.isfinite(expected))):
+    for i, j in zip(*np.nonzero(np.isfinite(expected)), strict=False):
         path = scan.shortest_path(names[i], names[j])
         assert scan.path_length(path) == pytest.approx(expected[i, j], abs=1e-9)
 

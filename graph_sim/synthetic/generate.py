@@ -86,9 +86,16 @@ def connectivity_records(house: House) -> list[ViewpointRecord]:
     for i, vp in enumerate(house.viewpoints):
         pose = (1.0, 0.0, 0.0, vp.x, 0.0, 1.0, 0.0, vp.y, 0.0, 0.0, 1.0, vp.z, 0.0, 0.0, 0.0, 1.0)
         floor_z = house.rooms[vp.room_id].floor * 3.0
-        records.append(ViewpointRecord(vp.vid, pose, True, tuple(bool(x) for x in unobstructed[i]),
-                                       tuple(bool(x) for x in visible[i]),
-                                       CAMERA_HEIGHT if abs(vp.z - floor_z - CAMERA_HEIGHT) < 1e-6 else vp.z - floor_z))
+        records.append(
+            ViewpointRecord(
+                vp.vid,
+                pose,
+                True,
+                tuple(bool(x) for x in unobstructed[i]),
+                tuple(bool(x) for x in visible[i]),
+                CAMERA_HEIGHT if abs(vp.z - floor_z - CAMERA_HEIGHT) < 1e-6 else vp.z - floor_z,
+            )
+        )
     return records
 
 
@@ -112,17 +119,27 @@ def path_facts(house: House, scan: Scan, path: list[str], start_heading: float) 
             heading = new_heading
             climb = vp.z - prev.z
             through_door = prev.room_id != vp.room_id and abs(climb) < 1e-6
-        near = sorted(
-            ((math.hypot(o.x - vp.x, o.y - vp.y), o.name) for o in room.objects),
-        )
+        near = sorted((math.hypot(o.x - vp.x, o.y - vp.y), o.name) for o in room.objects)
         nearby = tuple(dict.fromkeys(name for d, name in near if d <= NEARBY_RADIUS))
-        steps.append(StepFacts(vid, room.room_id, room.room_type, room.floor, turn, climb, through_door,
-                               nearby, tuple(dict.fromkeys(o.name for o in room.objects))))
+        steps.append(
+            StepFacts(
+                vid,
+                room.room_id,
+                room.room_type,
+                room.floor,
+                turn,
+                climb,
+                through_door,
+                nearby,
+                tuple(dict.fromkeys(o.name for o in room.objects)),
+            )
+        )
     return PathFacts(tuple(steps), first_turn)
 
 
-def sample_paths(scan: Scan, rng: np.random.Generator, count: int, cfg: SyntheticConfig,
-                 taken: set[tuple[str, str]]) -> Iterator[list[str]]:
+def sample_paths(
+    scan: Scan, rng: np.random.Generator, count: int, cfg: SyntheticConfig, taken: set[tuple[str, str]]
+) -> Iterator[list[str]]:
     """Up to ``count`` shortest paths between new start/goal pairs, hop counts drawn from ``hop_weights``."""
     dist = scan.distances
     weights = np.asarray(cfg.hop_weights, dtype=float)
@@ -149,8 +166,9 @@ def sample_paths(scan: Scan, rng: np.random.Generator, count: int, cfg: Syntheti
 PATHS_PER_HOUSE_LIMIT = 1000  # path ids are (stream * 10_000 + house) * 1000 + k
 
 
-def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress: bool = True,
-             splits: Sequence[str] = SPLITS) -> dict:
+def generate(
+    out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress: bool = True, splits: Sequence[str] = SPLITS
+) -> dict:
     """Write the benchmark (all splits, or only ``splits``) under ``out``; returns its manifest.
 
     A split's houses, paths, instructions and path ids do not depend on which other splits
@@ -166,8 +184,9 @@ def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress: bool
     appearance = Appearance.create(house_rng(cfg.seed, "appearance", 0), cfg.dim)
     episodes: dict[str, list[Episode]] = {s: [] for s in SPLITS}
     scans: list[str] = []
-    house_splits = [h for h in ("train", "val_unseen", "test")
-                    if h in splits or (h == "train" and "val_seen" in splits)]  # val_seen lives in train houses
+    house_splits = [
+        h for h in ("train", "val_unseen", "test") if h in splits or (h == "train" and "val_seen" in splits)
+    ]  # val_seen lives in train houses
     jobs = [(split, i) for split in house_splits for i in range(cfg.houses(split))]
     features_tmp = out / "features.tsv.partial"
 
@@ -183,16 +202,27 @@ def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress: bool
                 raise RuntimeError(f"generated house {house.scan} ({split} #{i}) is not connected")
             taken: set[tuple[str, str]] = set()
             path_id = (_STREAM[split] * 10_000 + i) * PATHS_PER_HOUSE_LIMIT
-            plan = [("train", cfg.train_paths_per_house), ("val_seen", cfg.val_seen_paths_per_house)] \
-                if split == "train" else [(split, cfg.eval_paths_per_house)]
+            plan = (
+                [("train", cfg.train_paths_per_house), ("val_seen", cfg.val_seen_paths_per_house)]
+                if split == "train"
+                else [(split, cfg.eval_paths_per_house)]
+            )
             for target, count in plan:
                 for path in sample_paths(scan, rng, count, cfg, taken):
                     heading = float(rng.uniform(0, 2 * math.pi))
                     facts = path_facts(house, scan, path, heading)
                     texts = generate_instructions(facts, rng, cfg.instructions_per_path)
                     if target in splits:  # the rng is drawn either way, so other splits stay the same
-                        episodes[target].append(Episode(path_id, house.scan, tuple(path), round(heading, 4),
-                                                        scan.path_length(path), tuple(texts)))
+                        episodes[target].append(
+                            Episode(
+                                path_id,
+                                house.scan,
+                                tuple(path),
+                                round(heading, 4),
+                                scan.path_length(path),
+                                tuple(texts),
+                            )
+                        )
                     path_id += 1
             for vid, feats in render_house(house, appearance, rng).items():
                 yield house.scan, vid, feats

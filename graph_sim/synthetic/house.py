@@ -31,10 +31,17 @@ FLOOR_COUNT_P = (0.3, 0.5, 0.2)  # houses with 1, 2 or 3 floors
 
 # Room types by floor: the ground floor holds the living rooms, upper floors the private
 # rooms. Weights make duplicates (two bedrooms, two bathrooms) common, as in real houses.
-GROUND_ROOMS = {"kitchen": 3, "living room": 3, "dining room": 2, "bathroom": 2, "office": 1.5,
-                "laundry room": 1, "closet": 1, "bedroom": 1}
-UPPER_ROOMS = {"bedroom": 4, "bathroom": 2.5, "office": 1.5, "closet": 1.5, "living room": 0.7,
-               "laundry room": 0.5}
+GROUND_ROOMS = {
+    "kitchen": 3,
+    "living room": 3,
+    "dining room": 2,
+    "bathroom": 2,
+    "office": 1.5,
+    "laundry room": 1,
+    "closet": 1,
+    "bedroom": 1,
+}
+UPPER_ROOMS = {"bedroom": 4, "bathroom": 2.5, "office": 1.5, "closet": 1.5, "living room": 0.7, "laundry room": 0.5}
 
 
 @dataclass
@@ -117,7 +124,7 @@ def _partition(rng: np.random.Generator, start: float, stop: float, fixed: tuple
         count = max(1, int(length // (ROOM_WIDTH[0] * 1.3)))
         widths = rng.uniform(0.8, 1.2, size=count)
         edges = a + np.concatenate([[0.0], np.cumsum(widths / widths.sum() * length)])
-        pieces.extend((float(x0), float(x1)) for x0, x1 in zip(edges, edges[1:]))
+        pieces.extend((float(x0), float(x1)) for x0, x1 in zip(edges, edges[1:], strict=False))
     if fixed is not None:
         pieces.append(fixed)
     return sorted(pieces)
@@ -147,7 +154,9 @@ def _furnish(rng: np.random.Generator, room: Room) -> None:
             side = rng.integers(4)
             x = (room.x0 + 0.4, room.x1 - 0.4, x, x)[side]
             y = (y, y, room.y0 + 0.4, room.y1 - 0.4)[side]
-        room.objects.append(PlacedObject(str(name), float(x), float(y), OBJECT_HEIGHT[str(name)], float(rng.uniform(0.5, 1.5))))
+        room.objects.append(
+            PlacedObject(str(name), float(x), float(y), OBJECT_HEIGHT[str(name)], float(rng.uniform(0.5, 1.5)))
+        )
 
 
 def _grid_points(rng: np.random.Generator, lo: float, hi: float) -> np.ndarray:
@@ -167,7 +176,9 @@ def generate_house(rng: np.random.Generator) -> House:
     hall_y0, hall_y1 = depth_south, depth_south + HALLWAY_DEPTH
     landing_w = rng.uniform(3.4, 4.4)
     # The landing sits flush with an end of the house or leaves at least a room's width beside it.
-    landing_x0 = float(rng.choice([0.0, width - landing_w, rng.uniform(ROOM_WIDTH[0], width - landing_w - ROOM_WIDTH[0])]))
+    landing_x0 = float(
+        rng.choice([0.0, width - landing_w, rng.uniform(ROOM_WIDTH[0], width - landing_w - ROOM_WIDTH[0])])
+    )
     landing_span = (landing_x0, landing_x0 + landing_w) if floors > 1 else None
 
     rooms: list[Room] = []
@@ -183,7 +194,7 @@ def generate_house(rng: np.random.Generator) -> House:
         for pieces, y0, y1, door_y in rows:
             types = _pick_types(rng, weights, len(pieces))
             row_rooms: list[Room] = []
-            for (x0, x1), room_type in zip(pieces, types):
+            for (x0, x1), room_type in zip(pieces, types, strict=False):
                 is_landing = landing_span is not None and (x0, x1) == landing_span and y0 == hall_y1
                 room = Room(len(rooms), "landing" if is_landing else room_type, floor, x0, y0, x1, y1)
                 if is_landing:
@@ -191,12 +202,28 @@ def generate_house(rng: np.random.Generator) -> House:
                 rooms.append(room)
                 row_rooms.append(room)
                 door_x = rng.uniform(x0 + 0.8, x1 - 0.8) if x1 - x0 > 1.6 else (x0 + x1) / 2
-                doors.append(Door(hall.room_id, room.room_id, float(door_x), door_y, False,
-                                  bool(rng.random() < SEE_THROUGH_DOOR_P) or is_landing))
-            for left, right in zip(row_rooms, row_rooms[1:]):
+                doors.append(
+                    Door(
+                        hall.room_id,
+                        room.room_id,
+                        float(door_x),
+                        door_y,
+                        False,
+                        bool(rng.random() < SEE_THROUGH_DOOR_P) or is_landing,
+                    )
+                )
+            for left, right in zip(row_rooms, row_rooms[1:], strict=False):
                 if "landing" not in (left.room_type, right.room_type) and rng.random() < SIDE_DOOR_P:
-                    doors.append(Door(left.room_id, right.room_id, left.x1, float(rng.uniform(y0 + 0.8, y1 - 0.8)),
-                                      True, bool(rng.random() < SEE_THROUGH_DOOR_P)))
+                    doors.append(
+                        Door(
+                            left.room_id,
+                            right.room_id,
+                            left.x1,
+                            float(rng.uniform(y0 + 0.8, y1 - 0.8)),
+                            True,
+                            bool(rng.random() < SEE_THROUGH_DOOR_P),
+                        )
+                    )
     for room in rooms:
         _furnish(rng, room)
 
@@ -213,9 +240,16 @@ def generate_house(rng: np.random.Generator) -> House:
                 z = room.floor * FLOOR_HEIGHT + CAMERA_HEIGHT
                 by_room.setdefault(room.room_id, []).append(len(viewpoints))
                 grid.setdefault(room.room_id, {})[(i, j)] = len(viewpoints)
-                viewpoints.append(Viewpoint(random_id(rng, 32, hex_digits), room.room_id, room.floor,
-                                            float(np.clip(x + jx, room.x0 + 0.3, room.x1 - 0.3)),
-                                            float(np.clip(y + jy, room.y0 + 0.3, room.y1 - 0.3)), z))
+                viewpoints.append(
+                    Viewpoint(
+                        random_id(rng, 32, hex_digits),
+                        room.room_id,
+                        room.floor,
+                        float(np.clip(x + jx, room.x0 + 0.3, room.x1 - 0.3)),
+                        float(np.clip(y + jy, room.y0 + 0.3, room.y1 - 0.3)),
+                        z,
+                    )
+                )
     xy = np.array([[v.x, v.y] for v in viewpoints])
     edges: set[tuple[int, int]] = set()
     # Inside a room, each capture point sees its grid neighbours, diagonals included.
@@ -235,10 +269,16 @@ def generate_house(rng: np.random.Generator) -> House:
     # the lower landing and arrives near the east side of the upper one, via a mid-flight
     # viewpoint halfway up.
     landings = [r for r in rooms if r.room_type == "landing"]
-    for lower, upper in zip(landings, landings[1:]):
+    for lower, upper in zip(landings, landings[1:], strict=False):
         sx, sy = lower.stairwell
-        mid = Viewpoint(random_id(rng, 32, hex_digits), lower.room_id, lower.floor, sx, sy,
-                        lower.floor * FLOOR_HEIGHT + CAMERA_HEIGHT + FLOOR_HEIGHT / 2)
+        mid = Viewpoint(
+            random_id(rng, 32, hex_digits),
+            lower.room_id,
+            lower.floor,
+            sx,
+            sy,
+            lower.floor * FLOOR_HEIGHT + CAMERA_HEIGHT + FLOOR_HEIGHT / 2,
+        )
         mid_index = len(viewpoints)
         viewpoints.append(mid)
         for room, end_x in ((lower, sx - STAIR_RUN / 2), (upper, sx + STAIR_RUN / 2)):

@@ -16,8 +16,8 @@ from __future__ import annotations
 import math
 import re
 import string
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -101,28 +101,40 @@ OBJECT_SYNONYMS: dict[str, tuple[str, ...]] = {
 
 WALK_VERBS: tuple[str, ...] = ("walk", "go", "head", "move", "proceed")
 TURN_SIDE_TEMPLATES: tuple[str, ...] = (
-    "turn {side}", "make a {side}", "go {side}", "hang a {side}", "take a {side}", "turn to your {side}",
+    "turn {side}",
+    "make a {side}",
+    "go {side}",
+    "hang a {side}",
+    "take a {side}",
+    "turn to your {side}",
 )
 SLIGHT_TURN_TEMPLATES: tuple[str, ...] = (
-    "turn slightly {side}", "make a slight {side}", "bear {side}", "veer {side}", "go slightly {side}",
+    "turn slightly {side}",
+    "make a slight {side}",
+    "bear {side}",
+    "veer {side}",
+    "go slightly {side}",
 )
 TURN_AROUND_TEMPLATES: tuple[str, ...] = ("turn around", "turn all the way around", "make a u-turn")
 STRAIGHT_WORDS: tuple[str, ...] = ("straight", "straight ahead", "forward")
 STAIRS_NOUNS: tuple[str, ...] = ("stairs", "staircase", "steps")
-REPEAT_STRAIGHT: tuple[str, ...] = (
-    "then {v} straight again", "then keep going straight", "and continue straight",
-)
+REPEAT_STRAIGHT: tuple[str, ...] = ("then {v} straight again", "then keep going straight", "and continue straight")
 STOP_VERBS: tuple[str, ...] = ("stop", "wait")
 STOP_AT_OBJECT: tuple[str, ...] = (
-    "{stop} next to {obj}", "{stop} by {obj}", "{stop} in front of {obj}", "{stop} near {obj}",
-    "{stop} beside {obj}", "stop when you reach {obj}", "stop once you get to {obj}", "stand next to {obj}",
+    "{stop} next to {obj}",
+    "{stop} by {obj}",
+    "{stop} in front of {obj}",
+    "{stop} near {obj}",
+    "{stop} beside {obj}",
+    "stop when you reach {obj}",
+    "stop once you get to {obj}",
+    "stand next to {obj}",
 )
 STOP_AT_IT: tuple[str, ...] = ("{stop} next to it", "{stop} there", "{stop} in front of it")
-STOP_IN_ROOM: tuple[str, ...] = (
-    "{stop} in {room}", "{stop} once you are in {room}", "{stop} inside {room}",
-)
+STOP_IN_ROOM: tuple[str, ...] = ("{stop} in {room}", "{stop} once you are in {room}", "{stop} inside {room}")
 STOP_AFTER_DOOR: tuple[str, ...] = (
-    "{stop} just inside the door of {room}", "{stop} in the doorway of {room}",
+    "{stop} just inside the door of {room}",
+    "{stop} in the doorway of {room}",
     "{stop} just inside {room}",
 )
 STAIRS_END = {1: "top", -1: "bottom"}
@@ -238,7 +250,9 @@ def _validate(facts: PathFacts) -> None:
         seen = room_of_id.setdefault(step.room_id, (step.room_type, step.floor))
         if seen != (step.room_type, step.floor):
             raise FormatError(
-                FACTS_NAME, record, "room_id",
+                FACTS_NAME,
+                record,
+                "room_id",
                 f"room {step.room_id} is a {seen[0]} on floor {seen[1]} earlier in the path, "
                 f"here a {step.room_type} on floor {step.floor}",
             )
@@ -304,7 +318,7 @@ def segment_path(facts: PathFacts) -> list[Segment]:
                 kind=kind,
                 moves=tuple(range(move + 1, end + 1)),
                 turn=float(turns[move]),
-                inner_turns=tuple(float(t) for t in turns[move + 1:end]),
+                inner_turns=tuple(float(t) for t in turns[move + 1 : end]),
                 climb_sign=int(climb_signs[move]),
             )
         )
@@ -431,8 +445,10 @@ class _Realizer:
                 room_known = True
                 plain = False
                 where = self.room_name(room)
-                preposition = self.pick(("down", "along", "through")) if room.room_type == "hallway" else self.pick(
-                    ("across", "through")
+                preposition = (
+                    self.pick(("down", "along", "through"))
+                    if room.room_type == "hallway"
+                    else self.pick(("across", "through"))
                 )
                 parts.append(f"{preposition} {where}")
             if passed and self.chance(P_LANDMARK):
@@ -481,16 +497,20 @@ class _Realizer:
         if returning:
             options += [(f"go back into {target_name}", True), (f"return to {target_name}", True)]
         else:
-            options += [(f"{verb} {target_name}", True)
-                        for verb in ("enter", "walk into", "go into", "step into", "continue into")]
+            options += [
+                (f"{verb} {target_name}", True)
+                for verb in ("enter", "walk into", "go into", "step into", "continue into")
+            ]
             out = self.pick(("exit", "leave", "walk out of", "go out of")) if leaves_start else "exit"
             options += [(f"{out} {source_name} into {target_name}", True)]
             if leaves_start:
                 options += [(f"{out} {source_name}", False)]
         if target.through_door:
-            options += [(f"go through the door into {target_name}", True),
-                        (f"walk through the doorway into {target_name}", True),
-                        (f"pass through the door to {target_name}", True)]
+            options += [
+                (f"go through the door into {target_name}", True),
+                (f"walk through the doorway into {target_name}", True),
+                (f"pass through the door to {target_name}", True),
+            ]
             if leaves_start:
                 options += [(f"exit {source_name} through the door", False)]
         action, names_target = options[int(self.rng.integers(len(options)))]
@@ -540,8 +560,12 @@ class _Realizer:
         direction = "up" if segment.climb_sign > 0 else "down"
         noun = self.pick(STAIRS_NOUNS)
         action = self.pick(
-            (f"{self.pick(WALK_VERBS)} {direction} the {noun}", f"take the {noun} {direction}",
-             f"head {direction}stairs", "climb the stairs" if direction == "up" else "descend the stairs")
+            (
+                f"{self.pick(WALK_VERBS)} {direction} the {noun}",
+                f"take the {noun} {direction}",
+                f"head {direction}stairs",
+                "climb the stairs" if direction == "up" else "descend the stairs",
+            )
         )
         before, after = steps[segment.moves[0] - 1], steps[segment.moves[-1]]
         floors = after.floor - before.floor

@@ -40,7 +40,7 @@ class Appearance:
     view_noise: float = 0.25
 
     @classmethod
-    def create(cls, rng: np.random.Generator, dim: int) -> "Appearance":
+    def create(cls, rng: np.random.Generator, dim: int) -> Appearance:
         return cls(rng.standard_normal((len(CONCEPTS), dim)).astype(np.float64))
 
     @property
@@ -58,7 +58,9 @@ def _in_views(bearing, dist, z_low, z_high, half_width, cam_z) -> np.ndarray:
     horizontal = _angle_diff(VIEW_HEADINGS[:, None], bearing[None, :]) <= HALF_VIEW + half_width[None, :]
     lo = np.arctan2(z_low - cam_z, dist)
     hi = np.arctan2(z_high - cam_z, dist)
-    vertical = (VIEW_ELEVATIONS[:, None] + HALF_VIEW >= lo[None, :]) & (VIEW_ELEVATIONS[:, None] - HALF_VIEW <= hi[None, :])
+    vertical = (VIEW_ELEVATIONS[:, None] + HALF_VIEW >= lo[None, :]) & (
+        VIEW_ELEVATIONS[:, None] - HALF_VIEW <= hi[None, :]
+    )
     return horizontal & vertical
 
 
@@ -90,8 +92,9 @@ def _room_items(house: House, room: Room, weight: float) -> _Item:
     items = _Item()
     base = room.floor * FLOOR_HEIGHT
     for obj in room.objects:
-        items.add(obj.name, obj.x, obj.y, base + obj.height - obj.size / 2, base + obj.height + obj.size / 2,
-                  obj.size, weight)
+        items.add(
+            obj.name, obj.x, obj.y, base + obj.height - obj.size / 2, base + obj.height + obj.size / 2, obj.size, weight
+        )
     if room.stairwell is not None:
         sx, sy = room.stairwell
         if room.floor < house.floors - 1:

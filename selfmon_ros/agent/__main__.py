@@ -46,15 +46,16 @@ from selfmon_ros.agent.train import (
     LAST_CHECKPOINT,
     LOGGED_METRICS,
     Distributed,
-    check_feature_width,
-    greedy_decode,
     TrainingData,
+    check_feature_width,
     default_selection_split,
+    greedy_decode,
     load_navigation_data,
     resolve_device,
     score,
     train,
 )
+
 
 def _train(args: argparse.Namespace) -> int:
     resume = None
@@ -72,8 +73,10 @@ def _train(args: argparse.Namespace) -> int:
     result = train(cfg, training_data(args, cfg), args.out, resume=resume, progress=not args.quiet)
     if result.history:
         best = result.best
-        print(f"trained {result.iteration} iterations; best {best['split']} SR {best['metrics']['success']:.3f} "
-              f"SPL {best['metrics']['spl']:.3f} at iteration {best['iteration']} ({args.out})")
+        print(
+            f"trained {result.iteration} iterations; best {best['split']} SR {best['metrics']['success']:.3f} "
+            f"SPL {best['metrics']['spl']:.3f} at iteration {best['iteration']} ({args.out})"
+        )
     return 0
 
 
@@ -85,16 +88,28 @@ def training_data(args: argparse.Namespace, cfg: AgentConfig) -> TrainingData:
             raise ValueError("--features goes with --connectivity/--train-episodes; a --dataset reads its features.tsv")
         root = args.dataset if args.dataset is not None else default_dataset_dir()
         return TrainingData.from_dataset_dir(root, args.feature_source or cfg.view_features, args.select)
-    missing = [flag for flag, value in (("--connectivity", args.connectivity), ("--train-episodes", args.train_episodes),
-                                        ("--val-episodes", args.val_episodes)) if not value]
+    missing = [
+        flag
+        for flag, value in (
+            ("--connectivity", args.connectivity),
+            ("--train-episodes", args.train_episodes),
+            ("--val-episodes", args.val_episodes),
+        )
+        if not value
+    ]
     if missing:
         raise ValueError(f"training data by path needs {', '.join(missing)} as well")
     if args.dataset is not None:
         raise ValueError("give either --dataset or --connectivity/--train-episodes/--val-episodes, not both")
     validation = named_episode_files(args.val_episodes)
     paths = DatasetPaths(args.connectivity, (), args.features, args.feature_source)
-    return TrainingData(args.connectivity, tuple(args.train_episodes), validation,
-                        paths.feature_spec(cfg.view_features), args.select or default_selection_split(list(validation)))
+    return TrainingData(
+        args.connectivity,
+        tuple(args.train_episodes),
+        validation,
+        paths.feature_spec(cfg.view_features),
+        args.select or default_selection_split(list(validation)),
+    )
 
 
 def _write_jsonl(path: Path, records: list[dict]) -> None:
@@ -150,8 +165,10 @@ def _export(args: argparse.Namespace) -> int:
     """Keep what inference needs (config, vocabulary, weights, best metrics), drop the optimizer."""
     model, checkpoint = load_agent(args.checkpoint)
     save_checkpoint(args.out, checkpoint.config, checkpoint.vocab, model, checkpoint.iteration, best=checkpoint.best)
-    print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB) from {args.checkpoint} "
-          f"(iteration {checkpoint.iteration})")
+    print(
+        f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB) from {args.checkpoint} "
+        f"(iteration {checkpoint.iteration})"
+    )
     return 0
 
 
@@ -162,19 +179,37 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train an agent (torchrun for several processes)")
     AgentConfig.add_cli_arguments(tr)
     data = tr.add_argument_group("training data (a dataset directory, or files by path)")
-    data.add_argument("--dataset", type=Path, default=None,
-                      help="dataset directory in the R2R layout: R2R_train.json for training, R2R_val_seen/"
-                           "R2R_val_unseen.json for validation (default: the synthetic benchmark, $SELFMON_DATA_DIR)")
+    data.add_argument(
+        "--dataset",
+        type=Path,
+        default=None,
+        help="dataset directory in the R2R layout: R2R_train.json for training, R2R_val_seen/"
+        "R2R_val_unseen.json for validation (default: the synthetic benchmark, $SELFMON_DATA_DIR)",
+    )
     data.add_argument("--connectivity", type=Path, default=None, help="connectivity directory")
-    data.add_argument("--train-episodes", nargs="+", type=Path, default=None, metavar="FILE",
-                      help="R2R episode file(s) to train on")
-    data.add_argument("--val-episodes", nargs="+", default=None, metavar="[NAME=]FILE",
-                      help="validation episode file(s); NAME defaults to the file's split name (R2R_val_seen.json -> val_seen)")
+    data.add_argument(
+        "--train-episodes", nargs="+", type=Path, default=None, metavar="FILE", help="R2R episode file(s) to train on"
+    )
+    data.add_argument(
+        "--val-episodes",
+        nargs="+",
+        default=None,
+        metavar="[NAME=]FILE",
+        help="validation episode file(s); NAME defaults to the file's split name (R2R_val_seen.json -> val_seen)",
+    )
     data.add_argument("--features", type=Path, default=None, help="view features TSV (tsv / synthetic sources)")
-    data.add_argument("--feature-source", choices=FEATURE_SOURCES, default=None,
-                      help="where view features come from (default: the config's view_features)")
-    data.add_argument("--select", default=None, metavar="NAME",
-                      help="validation split that selects best.pt (default: val_unseen, else val_seen)")
+    data.add_argument(
+        "--feature-source",
+        choices=FEATURE_SOURCES,
+        default=None,
+        help="where view features come from (default: the config's view_features)",
+    )
+    data.add_argument(
+        "--select",
+        default=None,
+        metavar="NAME",
+        help="validation split that selects best.pt (default: val_unseen, else val_seen)",
+    )
     tr.add_argument("--out", type=Path, required=True, help="directory for checkpoints and logs")
     tr.add_argument("--resume", action="store_true", help=f"continue from OUT/{LAST_CHECKPOINT}")
     tr.add_argument("--device", default=None, help="cpu or cuda (same as --set device=...)")

@@ -99,12 +99,29 @@ class Experiment:
         return tuple(self.evaluation)
 
 
-def _train_command(row: TrainedRow, experiment: Experiment, out: Path, iterations: int, eval_every: int,
-                   seed: int) -> list[str]:
-    sets = [*row.overrides, f"iterations={iterations}", f"eval_every={eval_every}", f"seed={seed}",
-            *experiment.extra_sets]
-    return [sys.executable, "-m", "selfmon_ros.agent", "train", "--preset", "compact", *experiment.data_args,
-            "--out", str(out), "--quiet", *[a for s in sets for a in ("--set", s)]]
+def _train_command(
+    row: TrainedRow, experiment: Experiment, out: Path, iterations: int, eval_every: int, seed: int
+) -> list[str]:
+    sets = [
+        *row.overrides,
+        f"iterations={iterations}",
+        f"eval_every={eval_every}",
+        f"seed={seed}",
+        *experiment.extra_sets,
+    ]
+    return [
+        sys.executable,
+        "-m",
+        "selfmon_ros.agent",
+        "train",
+        "--preset",
+        "compact",
+        *experiment.data_args,
+        "--out",
+        str(out),
+        "--quiet",
+        *[a for s in sets for a in ("--set", s)],
+    ]
 
 
 def run_name(run: str, seed: int) -> str:
@@ -120,11 +137,20 @@ def _finished(run_dir: Path, iterations: int) -> bool:
     return bool(lines) and json.loads(lines[-1]).get("iteration", 0) >= iterations
 
 
-def train_rows(rows: Sequence[TrainedRow], experiment: Experiment, runs: Path, iterations: int, eval_every: int,
-               seeds: Sequence[int], jobs: int) -> dict[str, float]:
+def train_rows(
+    rows: Sequence[TrainedRow],
+    experiment: Experiment,
+    runs: Path,
+    iterations: int,
+    eval_every: int,
+    seeds: Sequence[int],
+    jobs: int,
+) -> dict[str, float]:
     """Run every (seed, row) training ``jobs`` at a time (1 torch thread each); wall seconds per run."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    pending = [(row, seed) for seed in seeds for row in rows if not _finished(runs / run_name(row.run, seed), iterations)]
+    pending = [
+        (row, seed) for seed in seeds for row in rows if not _finished(runs / run_name(row.run, seed), iterations)
+    ]
     running: list[tuple[str, str, subprocess.Popen, float]] = []
     seconds: dict[str, float] = {}
     while pending or running:
@@ -133,15 +159,27 @@ def train_rows(rows: Sequence[TrainedRow], experiment: Experiment, runs: Path, i
             name = run_name(row.run, seed)
             out = runs / name
             if (out / "last.pt").exists():  # an interrupted or shorter run: resume it
-                cmd = [sys.executable, "-m", "selfmon_ros.agent", "train", "--out", str(out), "--resume", "--quiet",
-                       *experiment.data_args, "--set", f"iterations={iterations}"]
+                cmd = [
+                    sys.executable,
+                    "-m",
+                    "selfmon_ros.agent",
+                    "train",
+                    "--out",
+                    str(out),
+                    "--resume",
+                    "--quiet",
+                    *experiment.data_args,
+                    "--set",
+                    f"iterations={iterations}",
+                ]
             else:
                 cmd = _train_command(row, experiment, out, iterations, eval_every, seed)
             runs.mkdir(parents=True, exist_ok=True)
             log = open(runs / f"{name}.train.log", "a")
             print(f"training {row.name} (seed {seed}): {' '.join(cmd[1:])}", flush=True)
-            running.append((row.name, name, subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT),
-                            time.time()))
+            running.append(
+                (row.name, name, subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT), time.time())
+            )
         time.sleep(2.0)
         for item in list(running):
             label, name, proc, start = item
@@ -149,21 +187,32 @@ def train_rows(rows: Sequence[TrainedRow], experiment: Experiment, runs: Path, i
                 running.remove(item)
                 seconds[name] = time.time() - start
                 if proc.returncode != 0:
-                    raise RuntimeError(f"training {label} failed (exit {proc.returncode}); see {runs / (name + '.train.log')}")
+                    raise RuntimeError(
+                        f"training {label} failed (exit {proc.returncode}); see {runs / (name + '.train.log')}"
+                    )
                 print(f"trained {name} in {seconds[name]:.0f} s", flush=True)
     return seconds
 
 
 def _baseline_row(data, split: str, trajectories) -> dict:
     items = data.splits[split]
-    per = metrics.evaluate_trajectories({k: [s[0] for s in t] for k, t in trajectories.items()},
-                                        {e.instr_id: e.path for e in items}, data.world.distance_fn,
-                                        {e.instr_id: e.scan for e in items})
+    per = metrics.evaluate_trajectories(
+        {k: [s[0] for s in t] for k, t in trajectories.items()},
+        {e.instr_id: e.path for e in items},
+        data.world.distance_fn,
+        {e.instr_id: e.scan for e in items},
+    )
     return {"final": metrics.aggregate(list(per.values()))}
 
 
-def evaluate_rows(experiment: Experiment, runs: Path, seeds: Sequence[int], beam_size: int,
-                  evaluated: Sequence[tuple[str, str, str]] = EVALUATED, oracle: bool = False) -> dict[str, dict]:
+def evaluate_rows(
+    experiment: Experiment,
+    runs: Path,
+    seeds: Sequence[int],
+    beam_size: int,
+    evaluated: Sequence[tuple[str, str, str]] = EVALUATED,
+    oracle: bool = False,
+) -> dict[str, dict]:
     """Every row on every evaluation split for every seed, then the mean and spread over seeds.
 
     Also keeps seed 0's per-step records of the full agent (greedy) on the last split for the figures.
@@ -177,7 +226,9 @@ def evaluate_rows(experiment: Experiment, runs: Path, seeds: Sequence[int], beam
     results: dict[str, dict] = {}
     for split in experiment.splits:
         items = data.splits[split]
-        results.setdefault("random", {})[split] = _baseline_row(data, split, random_submission(data.world, items, seed=0))
+        results.setdefault("random", {})[split] = _baseline_row(
+            data, split, random_submission(data.world, items, seed=0)
+        )
         if oracle:
             results.setdefault("oracle", {})[split] = _baseline_row(data, split, oracle_submission(data.world, items))
     per_seed: dict[str, dict[str, list[dict]]] = {}
@@ -194,8 +245,16 @@ def evaluate_rows(experiment: Experiment, runs: Path, seeds: Sequence[int], beam
     return results
 
 
-def _evaluate_seed(data, splits: Sequence[str], runs: Path, seed: int, beam_size: int,
-                   evaluated: Sequence[tuple[str, str, str]], per_seed: dict, results: dict) -> None:
+def _evaluate_seed(
+    data,
+    splits: Sequence[str],
+    runs: Path,
+    seed: int,
+    beam_size: int,
+    evaluated: Sequence[tuple[str, str, str]],
+    per_seed: dict,
+    results: dict,
+) -> None:
     from selfmon_ros.agent.checkpoint import load_agent
     from selfmon_ros.agent.inference import evaluate_result, metrics_per_episode, run_inference, write_outputs
 
@@ -217,11 +276,17 @@ def _evaluate_seed(data, splits: Sequence[str], runs: Path, seed: int, beam_size
             per_seed.setdefault(name, {}).setdefault(split, []).append(row)
             write_outputs(result, runs / "outputs" / f"{run}_{mode}_{split}")
             if seed == 0 and base_run == "selfmon" and mode == "greedy" and split == figure_split:
-                success = {k: m.success for k, m in metrics_per_episode(result, data.world, data.splits[split])["final"].items()}
+                success = {
+                    k: m.success
+                    for k, m in metrics_per_episode(result, data.world, data.splits[split])["final"].items()
+                }
                 results["_records"] = [(e.instr_id, success[e.instr_id], e.records) for e in result.episodes]
                 results["_figure_split"] = split
-            print(f"evaluated {name} [{mode}] seed {seed} on {split}: SR {row['final']['success']:.3f} "
-                  f"in {row['seconds']:.1f} s", flush=True)
+            print(
+                f"evaluated {name} [{mode}] seed {seed} on {split}: SR {row['final']['success']:.3f} "
+                f"in {row['seconds']:.1f} s",
+                flush=True,
+            )
 
 
 def run_costs(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int]) -> dict[str, dict[str, float]]:
@@ -235,22 +300,34 @@ def run_costs(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int]) -> d
                 continue
             lines = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
             last = lines[-1]
-            costs[name] = {"iterations": last["iteration"], "elapsed_s": last["elapsed_s"],
-                           "max_rss_mb": max(r.get("max_rss_mb", 0.0) for r in lines),
-                           "iterations_per_s": float(np.mean([r["iterations_per_s"] for r in lines])),
-                           "best_iteration": max((r["iteration"] for r in lines if r.get("best")), default=0)}
+            costs[name] = {
+                "iterations": last["iteration"],
+                "elapsed_s": last["elapsed_s"],
+                "max_rss_mb": max(r.get("max_rss_mb", 0.0) for r in lines),
+                "iterations_per_s": float(np.mean([r["iterations_per_s"] for r in lines])),
+                "best_iteration": max((r["iteration"] for r in lines if r.get("best")), default=0),
+            }
     return costs
 
 
-def format_tables(results: Mapping[str, Mapping], iterations: int, seeds: Sequence[int], beam_size: int = 15,
-                  splits: Sequence[str] = SPLITS, evaluated: Sequence[tuple[str, str, str]] = EVALUATED) -> str:
+def format_tables(
+    results: Mapping[str, Mapping],
+    iterations: int,
+    seeds: Sequence[int],
+    beam_size: int = 15,
+    splits: Sequence[str] = SPLITS,
+    evaluated: Sequence[tuple[str, str, str]] = EVALUATED,
+) -> str:
     names = [n for n in ("random", "oracle") if n in results] + [n for n, _, _ in evaluated]
     spread = len(seeds) > 1
-    lines = [f"Compact preset, {iterations} training iterations (batch 64), {len(seeds)} seed(s) "
-             f"({', '.join(map(str, seeds))}); greedy decoding unless the row says otherwise; "
-             + ("mean ± standard deviation over seeds; " if spread else "")
-             + f"beam rows with {beam_size} beams; random is one run of graph_sim's random agent"
-             + ("; oracle follows the shortest path." if "oracle" in results else "."), ""]
+    lines = [
+        f"Compact preset, {iterations} training iterations (batch 64), {len(seeds)} seed(s) "
+        f"({', '.join(map(str, seeds))}); greedy decoding unless the row says otherwise; "
+        + ("mean ± standard deviation over seeds; " if spread else "")
+        + f"beam rows with {beam_size} beams; random is one run of graph_sim's random agent"
+        + ("; oracle follows the shortest path." if "oracle" in results else "."),
+        "",
+    ]
     head = "| row | " + " | ".join(f"{s} {c}" for s in splits for c in ("NE", "SR", "OSR", "SPL", "nDTW")) + " |"
     lines += [head, "|---|" + "---:|" * (len(splits) * len(TABLE_COLUMNS))]
 
@@ -265,13 +342,20 @@ def format_tables(results: Mapping[str, Mapping], iterations: int, seeds: Sequen
             row, std = entry["final"], entry.get("final_std")
             cells += [cell(row, std, "nav_error", 2)] + [cell(row, std, c, 3) for c in TABLE_COLUMNS[1:]]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "Leaderboard-style trajectories (every traversed viewpoint logged; final path last):", "",
-              "| row | split | NE | SR | OSR | SPL | TL |", "|---|---|---:|---:|---:|---:|---:|"]
+    lines += [
+        "",
+        "Leaderboard-style trajectories (every traversed viewpoint logged; final path last):",
+        "",
+        "| row | split | NE | SR | OSR | SPL | TL |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
     for name in [n for n in ("+ progress inference", "beam w/o PM", "beam + PM") if n in names]:
         for split in splits:
             lb = results[name][split]["leaderboard"]
-            lines.append(f"| {name} | {split} | {lb['nav_error']:.2f} | {lb['success']:.3f} | {lb['oracle_success']:.3f} "
-                         f"| {lb['spl']:.3f} | {lb['length']:.1f} |")
+            lines.append(
+                f"| {name} | {split} | {lb['nav_error']:.2f} | {lb['success']:.3f} | {lb['oracle_success']:.3f} "
+                f"| {lb['spl']:.3f} | {lb['length']:.1f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -337,14 +421,23 @@ def experiment_from_args(args: argparse.Namespace) -> Experiment:
         data_args = ["--dataset", str(dataset)]
         if args.feature_source:
             data_args += ["--feature-source", args.feature_source]
-        evaluation = (named_episode_files(args.eval_episodes) if args.eval_episodes
-                      else {s: (split_file(dataset, s),) for s in SPLITS})
+        evaluation = (
+            named_episode_files(args.eval_episodes)
+            if args.eval_episodes
+            else {s: (split_file(dataset, s),) for s in SPLITS}
+        )
         source = args.feature_source or "synthetic"
         return Experiment(tuple(data_args), paths.connectivity, evaluation, paths.feature_spec(source), extra)
     if not (args.train_episodes and args.val_episodes and args.eval_episodes):
         raise SystemExit("--connectivity needs --train-episodes, --val-episodes and --eval-episodes")
-    data_args = ["--connectivity", str(args.connectivity), "--train-episodes", *map(str, args.train_episodes),
-                 "--val-episodes", *args.val_episodes]
+    data_args = [
+        "--connectivity",
+        str(args.connectivity),
+        "--train-episodes",
+        *map(str, args.train_episodes),
+        "--val-episodes",
+        *args.val_episodes,
+    ]
     if args.feature_source:
         data_args += ["--feature-source", args.feature_source]
     if args.features:
@@ -352,8 +445,9 @@ def experiment_from_args(args: argparse.Namespace) -> Experiment:
     if args.select:
         data_args += ["--select", args.select]
     paths = DatasetPaths(args.connectivity, (), args.features, args.feature_source)
-    return Experiment(tuple(data_args), args.connectivity, named_episode_files(args.eval_episodes),
-                      paths.feature_spec("tsv"), extra)
+    return Experiment(
+        tuple(data_args), args.connectivity, named_episode_files(args.eval_episodes), paths.feature_spec("tsv"), extra
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -361,15 +455,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--dataset", type=Path, default=None, help="default: the synthetic benchmark")
     parser.add_argument("--connectivity", type=Path, default=None, help="graphs of a dataset named by path")
     parser.add_argument("--train-episodes", type=Path, nargs="+", default=None, metavar="FILE")
-    parser.add_argument("--val-episodes", nargs="+", default=None, metavar="[NAME=]FILE",
-                        help="validation split(s) the training runs log and select by")
-    parser.add_argument("--eval-episodes", nargs="+", default=None, metavar="[NAME=]FILE",
-                        help="split(s) the table reports (default: the dataset's val_seen and val_unseen)")
+    parser.add_argument(
+        "--val-episodes",
+        nargs="+",
+        default=None,
+        metavar="[NAME=]FILE",
+        help="validation split(s) the training runs log and select by",
+    )
+    parser.add_argument(
+        "--eval-episodes",
+        nargs="+",
+        default=None,
+        metavar="[NAME=]FILE",
+        help="split(s) the table reports (default: the dataset's val_seen and val_unseen)",
+    )
     parser.add_argument("--features", type=Path, default=None)
     parser.add_argument("--feature-source", choices=FEATURE_SOURCES, default=None)
     parser.add_argument("--select", default=None, metavar="NAME", help="validation split that selects best.pt")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="config override shared by every trained row (e.g. feature_dim=146)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override shared by every trained row (e.g. feature_dim=146)",
+    )
     parser.add_argument("--skip", action="append", default=[], metavar="ROW", help="leave a row out (repeatable)")
     parser.add_argument("--oracle", action="store_true", help="add the shortest-path oracle row")
     parser.add_argument("--runs", type=Path, required=True, help="where training runs are written / reused")
@@ -395,14 +505,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     table = format_tables(results, args.iterations, args.seeds, args.beam_size, experiment.splits, evaluated)
     (args.out / "table.md").write_text(table)
     costs = run_costs(args.runs, rows, args.seeds)
-    (args.out / "results.json").write_text(json.dumps({"results": results, "train_seconds": seconds,
-                                                        "runs": costs, "iterations": args.iterations,
-                                                        "seeds": args.seeds}, indent=1))
+    (args.out / "results.json").write_text(
+        json.dumps(
+            {
+                "results": results,
+                "train_seconds": seconds,
+                "runs": costs,
+                "iterations": args.iterations,
+                "seeds": args.seeds,
+            },
+            indent=1,
+        )
+    )
     print(table)
     for name, cost in costs.items():
-        print(f"{name}: {cost['iterations']} iterations in {cost['elapsed_s'] / 60:.1f} min "
-              f"({cost['iterations_per_s']:.2f} it/s), peak memory {cost['max_rss_mb']:.0f} MB, "
-              f"best at iteration {cost['best_iteration']}")
+        print(
+            f"{name}: {cost['iterations']} iterations in {cost['elapsed_s'] / 60:.1f} min "
+            f"({cost['iterations_per_s']:.2f} it/s), peak memory {cost['max_rss_mb']:.0f} MB, "
+            f"best at iteration {cost['best_iteration']}"
+        )
     return 0
 
 

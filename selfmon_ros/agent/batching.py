@@ -30,16 +30,19 @@ def pad_rows(rows: Sequence[np.ndarray], fill: float = 0.0) -> tuple[np.ndarray,
     return out, counts
 
 
-def collate_feature_arrays(features: Sequence[np.ndarray], feature_dim: int,
-                           use_vision: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+def collate_feature_arrays(
+    features: Sequence[np.ndarray], feature_dim: int, use_vision: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Candidate feature arrays (1+K_b, F) -> padded (B, Kmax+1, F) float tensor and mask.
 
     ``use_vision=False`` zeroes the view part (everything but the trailing orientation code).
     """
     for b, array in enumerate(features):
         if array.ndim != 2 or array.shape[1] != feature_dim or array.shape[0] < 1:
-            raise ValueError(f"candidate features of batch row {b} have shape {array.shape}; "
-                             f"expected (1 + K, {feature_dim}) with the STOP row first")
+            raise ValueError(
+                f"candidate features of batch row {b} have shape {array.shape}; "
+                f"expected (1 + K, {feature_dim}) with the STOP row first"
+            )
     padded, counts = pad_rows([np.asarray(a, dtype=np.float32) for a in features])
     if not use_vision:
         padded[..., : feature_dim - ORIENTATION_DIM] = 0.0
@@ -47,18 +50,22 @@ def collate_feature_arrays(features: Sequence[np.ndarray], feature_dim: int,
     return torch.from_numpy(padded), torch.from_numpy(mask)
 
 
-def collate_candidates(observations: Sequence[Observation], feature_dim: int,
-                       use_vision: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+def collate_candidates(
+    observations: Sequence[Observation], feature_dim: int, use_vision: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The batch's STOP + candidate features (B, Kmax+1, F) and action mask (B, Kmax+1)."""
     for obs in observations:
         if obs.features.ndim != 2 or obs.features.shape[1] != feature_dim:
-            raise ValueError(f"episode {obs.instr_id} at viewpoint {obs.viewpoint}: candidate features have "
-                             f"shape {obs.features.shape}, expected (1 + K, {feature_dim})")
+            raise ValueError(
+                f"episode {obs.instr_id} at viewpoint {obs.viewpoint}: candidate features have "
+                f"shape {obs.features.shape}, expected (1 + K, {feature_dim})"
+            )
     return collate_feature_arrays([obs.features for obs in observations], feature_dim, use_vision)
 
 
-def encode_instructions(vocab: Vocabulary, texts: Sequence[str],
-                        max_words: int | None = None) -> tuple[torch.Tensor, torch.Tensor, int]:
+def encode_instructions(
+    vocab: Vocabulary, texts: Sequence[str], max_words: int | None = None
+) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Padded token ids (B, Lmax) long, lengths (B,) long, and how many texts were truncated."""
     encoded = [vocab.encode(text, max_words) for text in texts]
     ids, lengths = pad_rows([np.asarray(e[0], dtype=np.int64) for e in encoded], fill=PAD_ID)

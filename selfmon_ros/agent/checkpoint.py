@@ -205,7 +205,8 @@ def _torch_load(path: Path) -> Any:
         if not refused:
             raise _load_failed(path, type(error).__name__, _unpickler_reason(message)) from None
         raise CheckpointError(
-            path, None,
+            path,
+            None,
             f"holds pickled Python objects that are not tensors: torch refused the global "
             f"{'; '.join(refused)} (torch stops at the first global it refuses, so there may be more). "
             f"The file was not loaded, for safety: unpickling such objects can run arbitrary code. "
@@ -219,7 +220,8 @@ def _torch_load(path: Path) -> Any:
 def _load_failed(path: Path, kind: str, detail: str) -> CheckpointError:
     detail = detail.strip()
     return CheckpointError(
-        path, None,
+        path,
+        None,
         f"torch.load failed, the file is truncated, corrupt or not a checkpoint "
         f"({kind}: {detail.splitlines()[0] if detail else 'no detail'})",
     )
@@ -360,11 +362,12 @@ def restore_optimizer(checkpoint: Checkpoint, optimizer: torch.optim.Optimizer) 
         raise CheckpointError(
             path, "optimizer", f"state is for {len(saved_ids)} parameters, the model has {len(params)}"
         )
-    for position, (saved_id, param) in enumerate(zip(saved_ids, params)):
+    for position, (saved_id, param) in enumerate(zip(saved_ids, params, strict=False)):
         for name, value in saved["state"].get(saved_id, {}).items():
             if isinstance(value, torch.Tensor) and value.dim() > 0 and value.shape != param.shape:
                 raise CheckpointError(
-                    path, "optimizer",
+                    path,
+                    "optimizer",
                     f"state '{name}' of parameter {position} has shape {tuple(value.shape)}, "
                     f"the parameter has {tuple(param.shape)}",
                 )

@@ -34,8 +34,8 @@ from typing import Any
 
 import yaml
 
-from graph_sim.formats import FormatError
 from graph_sim.features import FEATURE_SOURCES
+from graph_sim.formats import FormatError
 from graph_sim.panorama import ORIENTATION_DIM
 
 ARCHS = ("selfmon", "follower")
@@ -102,7 +102,9 @@ class AgentConfig:
         preset_name = values.pop(PRESET_KEY, None)
         if preset_name is not None:
             if preset_name not in PRESETS:
-                raise FormatError(source, None, PRESET_KEY, f"unknown preset {preset_name!r}; choose one of {sorted(PRESETS)}")
+                raise FormatError(
+                    source, None, PRESET_KEY, f"unknown preset {preset_name!r}; choose one of {sorted(PRESETS)}"
+                )
             base = cls.preset(preset_name)
         base = base if base is not None else cls()
         known = field_names()
@@ -141,12 +143,27 @@ class AgentConfig:
     @staticmethod
     def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
         """``--preset NAME``, ``--config FILE`` and repeated ``--set key=value``."""
-        parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                            help="start from this preset (default: the config file's, else paper)")
-        parser.add_argument("--config", type=Path, default=None, metavar="FILE",
-                            help="YAML file with an optional 'preset:' key and config overrides")
-        parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                            help="override one config field (YAML value syntax); repeatable")
+        parser.add_argument(
+            "--preset",
+            choices=sorted(PRESETS),
+            default=None,
+            help="start from this preset (default: the config file's, else paper)",
+        )
+        parser.add_argument(
+            "--config",
+            type=Path,
+            default=None,
+            metavar="FILE",
+            help="YAML file with an optional 'preset:' key and config overrides",
+        )
+        parser.add_argument(
+            "--set",
+            dest="overrides",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help="override one config field (YAML value syntax); repeatable",
+        )
 
     @classmethod
     def from_cli(cls, args: argparse.Namespace) -> AgentConfig:
@@ -178,8 +195,18 @@ class AgentConfig:
             raise ValueError(f"arch must be one of {ARCHS}, got {self.arch!r}")
         if self.feedback not in FEEDBACKS:
             raise ValueError(f"feedback must be one of {FEEDBACKS}, got {self.feedback!r}")
-        for name in ("word_embedding", "hidden", "max_words", "projected", "batch_size", "iterations",
-                     "max_steps", "eval_every", "beam_size", "min_word_count"):
+        for name in (
+            "word_embedding",
+            "hidden",
+            "max_words",
+            "projected",
+            "batch_size",
+            "iterations",
+            "max_steps",
+            "eval_every",
+            "beam_size",
+            "min_word_count",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.feature_dim < ORIENTATION_DIM:

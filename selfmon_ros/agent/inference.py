@@ -193,14 +193,13 @@ def run_inference(
                     chunk_results = decoder.progress(chunk, max_backtracks)
                 else:
                     chunk_results = decoder.beam(chunk, cfg.beam_size)
-                for i, result in zip(chunk_index, chunk_results):
+                for i, result in zip(chunk_index, chunk_results, strict=False):
                     results[i] = result
                 if len(decoder.cache) > cache_poses:
                     decoder.clear()
     finally:
         model.train(was_training)
-    return InferenceResult(mode, [r for r in results if r is not None],
-                           decoder.cache.hits, decoder.cache.misses)
+    return InferenceResult(mode, [r for r in results if r is not None], decoder.cache.hits, decoder.cache.misses)
 
 
 def write_outputs(result: InferenceResult, out_dir: str | Path) -> dict[str, Path]:
@@ -224,22 +223,25 @@ def write_outputs(result: InferenceResult, out_dir: str | Path) -> dict[str, Pat
     return paths
 
 
-def evaluate_result(result: InferenceResult, world: World,
-                    episodes: Sequence[InstructionEpisode]) -> dict[str, dict[str, float]]:
+def evaluate_result(
+    result: InferenceResult, world: World, episodes: Sequence[InstructionEpisode]
+) -> dict[str, dict[str, float]]:
     """Mean graph_sim metrics of the final paths and of the leaderboard trajectories."""
     metrics = metrics_per_episode(result, world, episodes)
     return {kind: aggregate(list(per_episode.values())) for kind, per_episode in metrics.items()}
 
 
-def metrics_per_episode(result: InferenceResult, world: World,
-                    episodes: Sequence[InstructionEpisode]) -> dict[str, dict[str, EpisodeMetrics]]:
+def metrics_per_episode(
+    result: InferenceResult, world: World, episodes: Sequence[InstructionEpisode]
+) -> dict[str, dict[str, EpisodeMetrics]]:
     """Per-instruction metrics, ``{"final": {...}, "leaderboard": {...}}``."""
     references = {e.instr_id: e.path for e in episodes}
     scan_of = {e.instr_id: e.scan for e in episodes}
     kinds = {"final": result.final_trajectories(), "leaderboard": result.leaderboard_trajectories()}
     return {
-        kind: evaluate_trajectories({i: [step[0] for step in t] for i, t in trajectories.items()},
-                                    references, world.distance_fn, scan_of)
+        kind: evaluate_trajectories(
+            {i: [step[0] for step in t] for i, t in trajectories.items()}, references, world.distance_fn, scan_of
+        )
         for kind, trajectories in kinds.items()
     }
 
@@ -301,8 +303,12 @@ def _join_rows(rows: Sequence[tuple[StepOutput, Projected]]) -> tuple[StepOutput
         None if outputs[0].progress is None else torch.cat([o.progress for o in outputs]),
         torch.cat([o.text_attention for o in outputs]),
         _pad_cat([o.visual_attention for o in outputs], 0.0),
-        DecoderState(torch.cat([s.h for s in states]), torch.cat([s.c for s in states]),
-                     torch.cat([s.prev_action for s in states]), gates),
+        DecoderState(
+            torch.cat([s.h for s in states]),
+            torch.cat([s.c for s in states]),
+            torch.cat([s.prev_action for s in states]),
+            gates,
+        ),
     )
     tables = [r[1] for r in rows]
     if all(isinstance(t, CandidateTable) for t in tables):
@@ -343,14 +349,15 @@ class _Headings:
     def walk(self, here: str, there: str) -> list[TrajectoryStep]:
         """Poses after each move of a shortest path ``here -> there`` (empty if already there)."""
         path = self.scan.shortest_path(here, there)
-        return [(b, self(a, b), 0.0) for a, b in zip(path, path[1:])]
+        return [(b, self(a, b), 0.0) for a, b in zip(path, path[1:], strict=False)]
 
 
 class _Decoder:
     """The model, the world and the per-run projection cache shared by the three modes."""
 
-    def __init__(self, model: SelfMonitoringAgent, vocab: Vocabulary, world: World,
-                 features: FeatureSource, cfg: AgentConfig) -> None:
+    def __init__(
+        self, model: SelfMonitoringAgent, vocab: Vocabulary, world: World, features: FeatureSource, cfg: AgentConfig
+    ) -> None:
         self.model = model
         self.vocab = vocab
         self.world = world
@@ -391,9 +398,16 @@ class _Decoder:
             seen = self.observed[key] = (cands, candidate_features(np.asarray(self.features(scan, viewpoint)), cands))
         return seen
 
-    def step(self, encoded: Encoded, rows: Sequence[int], state: DecoderState, keys: Sequence[Hashable],
-             candidates: Tensor, mask: Tensor,
-             cands: list[list[Candidate]]) -> tuple[StepOutput, Projected, _StepView]:
+    def step(
+        self,
+        encoded: Encoded,
+        rows: Sequence[int],
+        state: DecoderState,
+        keys: Sequence[Hashable],
+        candidates: Tensor,
+        mask: Tensor,
+        cands: list[list[Candidate]],
+    ) -> tuple[StepOutput, Projected, _StepView]:
         """One decoder step for ``rows`` of ``encoded`` at the poses named by ``keys``."""
         mask = mask.to(self.device)
         table = self.cache.lookup(list(keys), candidates.to(self.device), mask)
@@ -403,17 +417,33 @@ class _Decoder:
         progress = None if out.progress is None else out.progress.double().cpu().numpy()
         return out, table, _StepView(cands, log_probs, progress, out.text_attention.cpu().numpy())
 
-    def evaluate_poses(self, encoded: Encoded, rows: Sequence[int], state: DecoderState, scans: Sequence[str],
-                       poses: Sequence[TrajectoryStep]) -> tuple[StepOutput, Projected, _StepView]:
+    def evaluate_poses(
+        self,
+        encoded: Encoded,
+        rows: Sequence[int],
+        state: DecoderState,
+        scans: Sequence[str],
+        poses: Sequence[TrajectoryStep],
+    ) -> tuple[StepOutput, Projected, _StepView]:
         """:meth:`step` at poses the search chose, observed as :class:`BatchEnv` would."""
-        observed = [self.observe(scan, pose) for scan, pose in zip(scans, poses)]
+        observed = [self.observe(scan, pose) for scan, pose in zip(scans, poses, strict=False)]
         candidates, mask = collate_feature_arrays([o[1] for o in observed], self.cfg.feature_dim, self.cfg.use_vision)
-        keys = [(scan, *pose) for scan, pose in zip(scans, poses)]
+        keys = [(scan, *pose) for scan, pose in zip(scans, poses, strict=False)]
         return self.step(encoded, rows, state, keys, candidates, mask, [o[0] for o in observed])
 
     @staticmethod
-    def record(episode: InstructionEpisode, step: int, depth: int, viewpoint: str, ev: _StepView, row: int,
-               length: int, action: int | None, event: str, **extra: Any) -> dict[str, Any]:
+    def record(
+        episode: InstructionEpisode,
+        step: int,
+        depth: int,
+        viewpoint: str,
+        ev: _StepView,
+        row: int,
+        length: int,
+        action: int | None,
+        event: str,
+        **extra: Any,
+    ) -> dict[str, Any]:
         """One JSON-ready decision record from row ``row`` of an evaluation."""
         cands = ev.candidates[row]
         progress = None if ev.progress is None else round(float(ev.progress[row]), RECORD_DECIMALS)
@@ -453,16 +483,33 @@ class _Decoder:
             actions[live] = chosen.cpu().numpy()
             for row, i in enumerate(live):
                 action = int(actions[i])
-                records[i].append(self.record(chunk[i], len(records[i]), obs[i].step, obs[i].viewpoint, ev, row,
-                                              lengths[i], action, EVENT_STOP if action == STOP else EVENT_MOVE))
+                records[i].append(
+                    self.record(
+                        chunk[i],
+                        len(records[i]),
+                        obs[i].step,
+                        obs[i].viewpoint,
+                        ev,
+                        row,
+                        lengths[i],
+                        action,
+                        EVENT_STOP if action == STOP else EVENT_MOVE,
+                    )
+                )
             obs = env.step(actions.tolist())
             keep = [row for row, i in enumerate(live) if not obs[i].done]
             state = next_state.select(torch.tensor(keep, dtype=torch.long, device=self.device))
             live = [live[row] for row in keep]
         trajectories = env.trajectories()
         return [
-            EpisodeResult(e.instr_id, e.scan, trajectories[e.instr_id], list(trajectories[e.instr_id]), records[i],
-                          expanded=[(r["depth"], r["viewpoint"]) for r in records[i]])
+            EpisodeResult(
+                e.instr_id,
+                e.scan,
+                trajectories[e.instr_id],
+                list(trajectories[e.instr_id]),
+                records[i],
+                expanded=[(r["depth"], r["viewpoint"]) for r in records[i]],
+            )
             for i, e in enumerate(chunk)
         ]
 
@@ -475,8 +522,9 @@ class _Decoder:
         state = self.model.initial_state(encoded)
         while pending:
             rows = [i for i, _, _ in pending]
-            out, table, ev = self.evaluate_poses(encoded, rows, state, [chunk[i].scan for i in rows],
-                                                 [p for _, p, _ in pending])
+            out, table, ev = self.evaluate_poses(
+                encoded, rows, state, [chunk[i].scan for i in rows], [p for _, p, _ in pending]
+            )
             deciding: list[int] = []
             for row, (i, pose, depth) in enumerate(pending):
                 search = searches[i]
@@ -486,17 +534,39 @@ class _Decoder:
                     search.backtracks += 1
                     back = self.headings_of(chunk[i].scan)(pose[0], parent.pose[0])
                     search.trajectory.append((parent.pose[0], back, 0.0))
-                    search.records.append(self.record(
-                        chunk[i], len(search.records), depth, pose[0], ev, row, lengths[i], None, EVENT_BACKTRACK,
-                        previous_progress=round(parent.progress, RECORD_DECIMALS)))
+                    search.records.append(
+                        self.record(
+                            chunk[i],
+                            len(search.records),
+                            depth,
+                            pose[0],
+                            ev,
+                            row,
+                            lengths[i],
+                            None,
+                            EVENT_BACKTRACK,
+                            previous_progress=round(parent.progress, RECORD_DECIMALS),
+                        )
+                    )
                     deciding.append(i)
                     continue
                 search.current = _ProgressNode(
-                    pose, depth, ev.candidates[row], _single_row(out, table, row, 1 + len(ev.candidates[row])),
-                    progress, _ranked_actions(ev.log_probs[row]), ev, row, parent=parent)
+                    pose,
+                    depth,
+                    ev.candidates[row],
+                    _single_row(out, table, row, 1 + len(ev.candidates[row])),
+                    progress,
+                    _ranked_actions(ev.log_probs[row]),
+                    ev,
+                    row,
+                    parent=parent,
+                )
                 if depth >= self.cfg.max_steps:
-                    search.records.append(self.record(chunk[i], len(search.records), depth, pose[0], ev, row,
-                                                      lengths[i], None, EVENT_MAX_STEPS))
+                    search.records.append(
+                        self.record(
+                            chunk[i], len(search.records), depth, pose[0], ev, row, lengths[i], None, EVENT_MAX_STEPS
+                        )
+                    )
                     continue
                 deciding.append(i)
 
@@ -507,9 +577,20 @@ class _Decoder:
                 rank = node.tried
                 action = node.ranked[rank]
                 node.tried += 1
-                search.records.append(self.record(
-                    chunk[i], len(search.records), node.depth, node.pose[0], node.view, node.row, lengths[i],
-                    action, EVENT_STOP if action == STOP else EVENT_MOVE, action_rank=rank))
+                search.records.append(
+                    self.record(
+                        chunk[i],
+                        len(search.records),
+                        node.depth,
+                        node.pose[0],
+                        node.view,
+                        node.row,
+                        lengths[i],
+                        action,
+                        EVENT_STOP if action == STOP else EVENT_MOVE,
+                        action_rank=rank,
+                    )
+                )
                 if action == STOP:
                     continue
                 cand = node.candidates[action - 1]
@@ -533,10 +614,14 @@ class _Decoder:
             if not live:
                 break
             rows = [n.episode for n in live]
-            out, table, ev = self.evaluate_poses(encoded, rows, state, [chunk[i].scan for i in rows],
-                                                 [n.pose for n in live])
-            progress_term = np.zeros(len(live)) if ev.progress is None else \
-                np.log(np.maximum((ev.progress + 1.0) / 2.0, PROGRESS_FLOOR))
+            out, table, ev = self.evaluate_poses(
+                encoded, rows, state, [chunk[i].scan for i in rows], [n.pose for n in live]
+            )
+            progress_term = (
+                np.zeros(len(live))
+                if ev.progress is None
+                else np.log(np.maximum((ev.progress + 1.0) / 2.0, PROGRESS_FLOOR))
+            )
             proposals = np.array([n.score for n in live])[:, None] + progress_term[:, None] + ev.log_probs
             if depth == self.cfg.max_steps:
                 proposals[:, 1:] = -np.inf  # out of moves: the only choice left is STOP
@@ -567,15 +652,24 @@ class _Decoder:
                         searches[episode].finished.append((float(flat[f]), parent))
                         continue
                     cand = ev.candidates[row][action - 1]
-                    children.append(_BeamNode((cand.viewpoint, cand.heading, 0.0), parent.depth + 1, float(flat[f]),
-                                              episode, parent=parent, action=action))
+                    children.append(
+                        _BeamNode(
+                            (cand.viewpoint, cand.heading, 0.0),
+                            parent.depth + 1,
+                            float(flat[f]),
+                            episode,
+                            parent=parent,
+                            action=action,
+                        )
+                    )
                     parent_rows.append(row)
                     chosen.append(action)
             if children:
                 index = torch.tensor(parent_rows, dtype=torch.long, device=self.device)
                 parents_out, parents_table = _take(out, table, index)
-                state = self.model.advance(parents_out, parents_table,
-                                           torch.tensor(chosen, dtype=torch.long, device=self.device))
+                state = self.model.advance(
+                    parents_out, parents_table, torch.tensor(chosen, dtype=torch.long, device=self.device)
+                )
             live = children
         return [s.result(self.headings_of(chunk[i].scan), lengths[i], self.record) for i, s in enumerate(searches)]
 
@@ -632,8 +726,15 @@ class _ProgressSearch:
             chain.append(node.pose)
             node = node.parent
         chain.reverse()
-        return EpisodeResult(self.episode.instr_id, self.episode.scan, chain, self.trajectory, self.records,
-                             expanded=self.expanded, backtracks=self.backtracks)
+        return EpisodeResult(
+            self.episode.instr_id,
+            self.episode.scan,
+            chain,
+            self.trajectory,
+            self.records,
+            expanded=self.expanded,
+            backtracks=self.backtracks,
+        )
 
 
 @dataclass(eq=False)
@@ -669,10 +770,29 @@ class _BeamSearch:
         records = []
         for position, n in enumerate(chain):
             action = chain[position + 1].action if position + 1 < len(chain) else STOP
-            records.append(record(self.episode, position, n.depth, n.pose[0], n.view, n.row, length, action,
-                                  EVENT_STOP if action == STOP else EVENT_MOVE, score=round(score, RECORD_DECIMALS)))
-        return EpisodeResult(self.episode.instr_id, self.episode.scan, final, self.walk(headings, final), records,
-                             expanded=self.expanded, score=score)
+            records.append(
+                record(
+                    self.episode,
+                    position,
+                    n.depth,
+                    n.pose[0],
+                    n.view,
+                    n.row,
+                    length,
+                    action,
+                    EVENT_STOP if action == STOP else EVENT_MOVE,
+                    score=round(score, RECORD_DECIMALS),
+                )
+            )
+        return EpisodeResult(
+            self.episode.instr_id,
+            self.episode.scan,
+            final,
+            self.walk(headings, final),
+            records,
+            expanded=self.expanded,
+            score=score,
+        )
 
     def walk(self, headings: _Headings, final: list[TrajectoryStep]) -> list[TrajectoryStep]:
         """Visit the expanded viewpoints in order, then end with the final path.
@@ -686,7 +806,7 @@ class _BeamSearch:
         for _, viewpoint in self.expanded[1:]:
             walked.extend(headings.walk(here, viewpoint))
             here = viewpoint
-        if [p[0] for p in walked[-len(final):]] != [p[0] for p in final]:
+        if [p[0] for p in walked[-len(final) :]] != [p[0] for p in final]:
             walked.extend(headings.walk(here, start))
             walked.extend(final[1:])
         return walked

@@ -209,7 +209,9 @@ class SelfMonitoringAgent(nn.Module):
     def encode(self, tokens: Tensor, lengths: Tensor) -> Encoded:
         """Encode padded token ids (B, L) with true ``lengths`` (B,) (each >= 1)."""
         if tokens.dim() != 2 or lengths.shape != tokens.shape[:1]:
-            raise ValueError(f"tokens must be (B, L) and lengths (B,), got {tuple(tokens.shape)} and {tuple(lengths.shape)}")
+            raise ValueError(
+                f"tokens must be (B, L) and lengths (B,), got {tuple(tokens.shape)} and {tuple(lengths.shape)}"
+            )
         if not self.cfg.use_language:  # language-blind: every instruction is a lone <eos>
             tokens = torch.full((tokens.shape[0], 1), EOS_ID, dtype=torch.long, device=tokens.device)
             lengths = torch.ones(tokens.shape[0], dtype=torch.long)
@@ -248,7 +250,7 @@ class SelfMonitoringAgent(nn.Module):
         recurrent = lstm.weight_hh_l0.t()
         running = mask.unsqueeze(2).unbind(1)
         outputs = []
-        for gates_in, alive in zip(input_gates.unbind(1), running):
+        for gates_in, alive in zip(input_gates.unbind(1), running, strict=False):
             i, f, g, o = torch.addmm(gates_in, h, recurrent).chunk(4, dim=1)
             c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
             h_new = torch.sigmoid(o) * torch.tanh(c_new)
@@ -268,7 +270,11 @@ class SelfMonitoringAgent(nn.Module):
         with torch.no_grad():
             keys = encoded.keys
             if keys is None:
-                keys = encoded.context + self.position_codes[: encoded.context.shape[1]] if self.selfmon else encoded.context
+                keys = (
+                    encoded.context + self.position_codes[: encoded.context.shape[1]]
+                    if self.selfmon
+                    else encoded.context
+                )
             folded_keys = keys @ self.text_query.weight
             gates = encoded.context @ self._folded_weights().text_input if self.selfmon else None
         return encoded._replace(keys=keys, folded_keys=folded_keys, folded_text_gates=gates)
@@ -311,7 +317,9 @@ class SelfMonitoringAgent(nn.Module):
         with torch.no_grad():  # what bn_in does, minus its affine part: batch statistics + running update
             bn_in.num_batches_tracked.add_(1)
             momentum = 1.0 / float(bn_in.num_batches_tracked) if bn_in.momentum is None else bn_in.momentum
-            normalised = F.batch_norm(rows, bn_in.running_mean, bn_in.running_var, None, None, True, momentum, bn_in.eps)
+            normalised = F.batch_norm(
+                rows, bn_in.running_mean, bn_in.running_var, None, None, True, momentum, bn_in.eps
+            )
         weight = fc.weight * bn_in.weight
         bias = torch.addmv(fc.bias, fc.weight, bn_in.bias)
         return relu(dropout(bn_out(F.linear(normalised, weight, bias))))
@@ -341,8 +349,9 @@ class SelfMonitoringAgent(nn.Module):
         return CandidateTable(projected, keys, vals, gates, action)
 
     # -- decoder -----------------------------------------------------------------------
-    def step(self, encoded: Encoded, state: DecoderState, projected: Tensor | CandidateTable,
-             action_mask: Tensor) -> StepOutput:
+    def step(
+        self, encoded: Encoded, state: DecoderState, projected: Tensor | CandidateTable, action_mask: Tensor
+    ) -> StepOutput:
         """One decoder step over STOP + candidates; ``action_mask`` (B, K+1) True = real action.
 
         STOP (column 0) is always selectable whatever the mask says.
@@ -355,7 +364,9 @@ class SelfMonitoringAgent(nn.Module):
         action_mask = action_mask | stop_column
         visual_mask = action_mask & ~stop_column
         if encoded.keys is None:
-            keys = encoded.context + self.position_codes[: encoded.context.shape[1]] if self.selfmon else encoded.context
+            keys = (
+                encoded.context + self.position_codes[: encoded.context.shape[1]] if self.selfmon else encoded.context
+            )
             encoded = encoded._replace(keys=keys)
         if isinstance(projected, CandidateTable):
             folded = self._folded_weights()
@@ -370,8 +381,9 @@ class SelfMonitoringAgent(nn.Module):
         """The state for the next step after taking action ``chosen`` (B,)."""
         rows = torch.arange(chosen.shape[0], device=chosen.device)
         if isinstance(projected, CandidateTable):
-            return step.state._replace(prev_action=projected.projected[rows, chosen],
-                                       prev_action_gates=projected.action_gates[rows, chosen])
+            return step.state._replace(
+                prev_action=projected.projected[rows, chosen], prev_action_gates=projected.action_gates[rows, chosen]
+            )
         return step.state._replace(prev_action=projected[rows, chosen], prev_action_gates=None)
 
     def _text_attention(self, encoded: Encoded, query: Tensor) -> tuple[Tensor, Tensor]:
@@ -384,8 +396,9 @@ class SelfMonitoringAgent(nn.Module):
         padded_alpha = F.pad(alpha, (0, self.cfg.max_words - alpha.shape[1]))
         return torch.tanh(self.progress_head(torch.cat([padded_alpha, h_pm], dim=1))).squeeze(1)
 
-    def _selfmon_step(self, encoded: Encoded, state: DecoderState, projected: Tensor,
-                      action_mask: Tensor, visual_mask: Tensor) -> StepOutput:
+    def _selfmon_step(
+        self, encoded: Encoded, state: DecoderState, projected: Tensor, action_mask: Tensor, visual_mask: Tensor
+    ) -> StepOutput:
         alpha, text = self._text_attention(encoded, self.text_query(state.h))
         visual_scores = torch.bmm(projected, self.visual_query(state.h).unsqueeze(2)).squeeze(2)
         beta = masked_softmax(visual_scores, visual_mask)
@@ -398,8 +411,9 @@ class SelfMonitoringAgent(nn.Module):
             progress = self._progress(alpha, self.progress_gate(torch.cat([state.h, visual], dim=1)), c)
         return StepOutput(logits, progress, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
 
-    def _follower_step(self, encoded: Encoded, state: DecoderState, projected: Tensor,
-                       action_mask: Tensor, visual_mask: Tensor) -> StepOutput:
+    def _follower_step(
+        self, encoded: Encoded, state: DecoderState, projected: Tensor, action_mask: Tensor, visual_mask: Tensor
+    ) -> StepOutput:
         visual_scores = torch.bmm(projected, self.visual_query(state.h).unsqueeze(2)).squeeze(2)
         beta = masked_softmax(visual_scores, visual_mask)
         visual = torch.bmm(beta.unsqueeze(1), projected).squeeze(1)
@@ -425,7 +439,7 @@ class SelfMonitoringAgent(nn.Module):
             H, P = self.cfg.hidden, self.cfg.projected
             w_ih = self.decoder_cell.weight_ih
             text_in = H if self.selfmon else 0  # width of the x^ part of the LSTM input
-            w_visual_in, w_action_in = w_ih[:, text_in:text_in + P], w_ih[:, text_in + P:]
+            w_visual_in, w_action_in = w_ih[:, text_in : text_in + P], w_ih[:, text_in + P :]
             state_side = [self.decoder_cell.weight_hh.t()]
             visual_values = [w_visual_in.t()]
             if self.has_progress_monitor:
@@ -443,8 +457,14 @@ class SelfMonitoringAgent(nn.Module):
         self._folded = (signature, folded)
         return folded
 
-    def _folded_recurrence(self, folded: FoldedWeights, state: DecoderState, table: CandidateTable,
-                           visual_mask: Tensor, input_gates: Tensor) -> tuple[Tensor, ...]:
+    def _folded_recurrence(
+        self,
+        folded: FoldedWeights,
+        state: DecoderState,
+        table: CandidateTable,
+        visual_mask: Tensor,
+        input_gates: Tensor,
+    ) -> tuple[Tensor, ...]:
         """Visual attention and the LSTM update from table products.
 
         ``input_gates`` = W_hh h_{t-1} plus the gates of any non-candidate LSTM input.
@@ -468,8 +488,15 @@ class SelfMonitoringAgent(nn.Module):
         alpha = masked_softmax(torch.bmm(encoded.folded_keys, h.unsqueeze(2)).squeeze(2), encoded.mask)
         return alpha, torch.bmm(alpha.unsqueeze(1), encoded.context).squeeze(1)
 
-    def _selfmon_step_folded(self, folded: FoldedWeights, encoded: Encoded, state: DecoderState,
-                             table: CandidateTable, action_mask: Tensor, visual_mask: Tensor) -> StepOutput:
+    def _selfmon_step_folded(
+        self,
+        folded: FoldedWeights,
+        encoded: Encoded,
+        state: DecoderState,
+        table: CandidateTable,
+        action_mask: Tensor,
+        visual_mask: Tensor,
+    ) -> StepOutput:
         H = self.cfg.hidden
         state_products = state.h @ folded.state_side  # [W_hh h | W_h's h part]
         alpha, text = self._folded_text_attention(encoded, state.h)
@@ -483,12 +510,19 @@ class SelfMonitoringAgent(nn.Module):
         logits = torch.bmm(table.action_keys, query.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
         progress = None
         if self.has_progress_monitor:
-            gate = state_products[:, 4 * H:] + visual_values[:, 4 * H:] + self.progress_gate.bias
+            gate = state_products[:, 4 * H :] + visual_values[:, 4 * H :] + self.progress_gate.bias
             progress = self._progress(alpha, gate, c)
         return StepOutput(logits, progress, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
 
-    def _follower_step_folded(self, folded: FoldedWeights, encoded: Encoded, state: DecoderState,
-                              table: CandidateTable, action_mask: Tensor, visual_mask: Tensor) -> StepOutput:
+    def _follower_step_folded(
+        self,
+        folded: FoldedWeights,
+        encoded: Encoded,
+        state: DecoderState,
+        table: CandidateTable,
+        action_mask: Tensor,
+        visual_mask: Tensor,
+    ) -> StepOutput:
         beta, _, h, c = self._folded_recurrence(folded, state, table, visual_mask, state.h @ folded.state_side)
         alpha, text = self._folded_text_attention(encoded, h)
         h_tilde = torch.tanh(self.attention_out(torch.cat([text, h], dim=1)))
@@ -496,8 +530,9 @@ class SelfMonitoringAgent(nn.Module):
         return StepOutput(logits, None, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
 
     # -- losses ------------------------------------------------------------------------
-    def loss_terms(self, output: StepOutput, target_action: Tensor, target_progress: Tensor,
-                   active: Tensor) -> LossTerms:
+    def loss_terms(
+        self, output: StepOutput, target_action: Tensor, target_progress: Tensor, active: Tensor
+    ) -> LossTerms:
         """Cross-entropy of the teacher action and squared progress error over ``active`` rows."""
         return loss_terms(output, target_action, target_progress, active)
 
@@ -555,8 +590,9 @@ class ProjectionCache:
     action; a long-running node bounds its memory with ``max_bytes``).
     """
 
-    def __init__(self, model: SelfMonitoringAgent, table_after: int = 2, max_entries: int = 4096,
-                 max_bytes: int | None = None) -> None:
+    def __init__(
+        self, model: SelfMonitoringAgent, table_after: int = 2, max_entries: int = 4096, max_bytes: int | None = None
+    ) -> None:
         if table_after < 1 or max_entries < 1:
             raise ValueError(f"table_after and max_entries must be >= 1, got {table_after} and {max_entries}")
         if max_bytes is not None and max_bytes < 1:
@@ -592,7 +628,9 @@ class ProjectionCache:
         if self.model.training:
             raise RuntimeError("ProjectionCache needs the model in eval mode (g(v) is random in training)")
         if len(keys) != candidates.shape[0] or mask.shape != candidates.shape[:2]:
-            raise ValueError(f"got {len(keys)} keys for candidates {tuple(candidates.shape)} and mask {tuple(mask.shape)}")
+            raise ValueError(
+                f"got {len(keys)} keys for candidates {tuple(candidates.shape)} and mask {tuple(mask.shape)}"
+            )
         signature = self.model.weights_signature()
         if signature != self._signature:
             self.clear()
@@ -608,7 +646,7 @@ class ProjectionCache:
             if missing:
                 index = torch.tensor([b for _, b in missing], device=candidates.device)
                 projected = self.model.project(candidates[index], mask[index])
-                for row, ((key, _), n) in enumerate(zip(missing, mask[index].sum(dim=1).tolist())):
+                for row, ((key, _), n) in enumerate(zip(missing, mask[index].sum(dim=1).tolist(), strict=False)):
                     self._entries[key] = _CacheEntry(projected[row : row + 1, :n])
                     self.nbytes += self._entries[key].nbytes
             entries = [self._entries[key] for key in keys]
@@ -633,8 +671,12 @@ class ProjectionCache:
                 self._evict(keep=used)
         if len(entries) == 1 and entries[0].projected.shape[1] == candidates.shape[1]:
             return entries[0].table
-        return CandidateTable(*(_stack_rows([e.table[field] for e in entries], candidates.shape[1])
-                                for field in range(len(CandidateTable._fields))))
+        return CandidateTable(
+            *(
+                _stack_rows([e.table[field] for e in entries], candidates.shape[1])
+                for field in range(len(CandidateTable._fields))
+            )
+        )
 
 
 def _stack_rows(rows: Sequence[Tensor], width: int) -> Tensor:
@@ -643,4 +685,3 @@ def _stack_rows(rows: Sequence[Tensor], width: int) -> Tensor:
         return rows[0]
     stacked = pad_sequence([r[0] for r in rows], batch_first=True)
     return F.pad(stacked, (0, 0, 0, width - stacked.shape[1]))
-

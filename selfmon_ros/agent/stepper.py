@@ -106,8 +106,13 @@ class ActionSet:
         def column(attribute: str) -> np.ndarray:
             return np.array([0.0] + [getattr(c, attribute) for c in cands], dtype=np.float64)
 
-        return cls((stop_name, *(c.viewpoint for c in cands)), column("rel_heading"), column("rel_elevation"),
-                   column("distance"), observation.features)
+        return cls(
+            (stop_name, *(c.viewpoint for c in cands)),
+            column("rel_heading"),
+            column("rel_elevation"),
+            column("distance"),
+            observation.features,
+        )
 
 
 @dataclass(frozen=True)
@@ -178,8 +183,16 @@ class EpisodeStepper:
     long-running node.
     """
 
-    def __init__(self, model: SelfMonitoringAgent, vocab: Vocabulary, cfg: AgentConfig, mode: str,
-                 max_backtracks: int | None = None, cache_poses: int = 4096, cache_bytes: int | None = None) -> None:
+    def __init__(
+        self,
+        model: SelfMonitoringAgent,
+        vocab: Vocabulary,
+        cfg: AgentConfig,
+        mode: str,
+        max_backtracks: int | None = None,
+        cache_poses: int = 4096,
+        cache_bytes: int | None = None,
+    ) -> None:
         if mode not in STEPPER_MODES:
             raise ValueError(f"unknown stepping mode {mode!r}; choose one of {STEPPER_MODES}")
         if mode == PROGRESS and not model.has_progress_monitor:
@@ -226,8 +239,10 @@ class EpisodeStepper:
         if episode.finished:
             raise StepperError("the episode already ended (the last decision was STOP)")
         if observed.features.shape[1] != self.cfg.feature_dim:
-            raise StepperError(f"candidate features have {observed.features.shape[1]} columns, "
-                               f"the checkpoint's model expects feature_dim = {self.cfg.feature_dim}")
+            raise StepperError(
+                f"candidate features have {observed.features.shape[1]} columns, "
+                f"the checkpoint's model expects feature_dim = {self.cfg.feature_dim}"
+            )
         with torch.no_grad():
             decision = self._greedy(episode, observed) if self.mode == GREEDY else self._progress(episode, observed)
         episode.finished = decision.viewpoint is None
@@ -274,16 +289,23 @@ class EpisodeStepper:
             episode.returning = True
             back = self._way_back(episode, parent, observed)
             return Decision(back, observed.names[back], EVENT_BACKTRACK, progress, attention)
-        node = _Node(episode.pending_viewpoint, episode.pending_depth, observed.names,
-                     _single_row(output, table, 0, len(observed.names)), progress,
-                     _ranked_actions(log_probs[0]), parent=parent)
+        node = _Node(
+            episode.pending_viewpoint,
+            episode.pending_depth,
+            observed.names,
+            _single_row(output, table, 0, len(observed.names)),
+            progress,
+            _ranked_actions(log_probs[0]),
+            parent=parent,
+        )
         episode.current = node
         if node.depth >= self.cfg.max_steps:
             return Decision(STOP, None, EVENT_MAX_STEPS, progress, attention)
         return self._decide(episode, node, observed, progress, attention)
 
-    def _decide(self, episode: _Episode, node: _Node, observed: ActionSet, progress: float | None,
-                attention: np.ndarray | None) -> Decision:
+    def _decide(
+        self, episode: _Episode, node: _Node, observed: ActionSet, progress: float | None, attention: np.ndarray | None
+    ) -> Decision:
         """Take ``node``'s next untried action, standing at ``node`` (``observed`` is its current view)."""
         action = node.ranked[node.tried]
         node.tried += 1
@@ -291,8 +313,10 @@ class EpisodeStepper:
             return Decision(STOP, None, EVENT_STOP, progress, attention)
         target = node.names[action]
         if target not in observed.names[1:]:
-            raise StepperError(f"viewpoint {target!r}, chosen at depth {node.depth}, is not navigable here "
-                               f"(the observation is not of the viewpoint the agent walked back to)")
+            raise StepperError(
+                f"viewpoint {target!r}, chosen at depth {node.depth}, is not navigable here "
+                f"(the observation is not of the viewpoint the agent walked back to)"
+            )
         joined, table = _join_rows([node.step_row])
         episode.state = self.model.advance(joined, table, torch.tensor([action], dtype=torch.long, device=self.device))
         here = observed.names.index(target, 1)
@@ -315,8 +339,10 @@ class EpisodeStepper:
             & (np.abs(np.asarray(observed.rel_elevations[1:]) + elevation) < BACK_ANGLE_TOLERANCE_RAD)
         )
         if matches.size != 1:
-            raise StepperError(f"cannot walk back to the start: {matches.size} candidates lie straight behind "
-                               f"at {distance:.6f} m (expected exactly one)")
+            raise StepperError(
+                f"cannot walk back to the start: {matches.size} candidates lie straight behind "
+                f"at {distance:.6f} m (expected exactly one)"
+            )
         return int(matches[0]) + 1
 
 
@@ -324,9 +350,13 @@ def report_warnings(report: InstructionReport, max_words: int) -> Sequence[str]:
     """Warnings about an encoded instruction (unknown words, truncation), for a log."""
     lines = []
     if report.unknown_words:
-        lines.append(f"{len(report.unknown_words)} word(s) not in the vocabulary, encoded as <unk>: "
-                     + ", ".join(repr(w) for w in report.unknown_words))
+        lines.append(
+            f"{len(report.unknown_words)} word(s) not in the vocabulary, encoded as <unk>: "
+            + ", ".join(repr(w) for w in report.unknown_words)
+        )
     if report.truncated:
-        lines.append(f"{report.token_count} tokens, more than max_words - 1 = {max_words - 1}: "
-                     f"kept the first {report.kept_tokens}")
+        lines.append(
+            f"{report.token_count} tokens, more than max_words - 1 = {max_words - 1}: "
+            f"kept the first {report.kept_tokens}"
+        )
     return lines

@@ -55,19 +55,14 @@ from tqdm import tqdm
 
 from graph_sim import formats, metrics
 from graph_sim.dataset import FEATURES_FILE, DatasetPaths, split_file
-from graph_sim.features import FeatureSpec
 from graph_sim.env import BatchEnv, Observation
+from graph_sim.features import FeatureSpec
 from graph_sim.formats import InstructionEpisode, TrajectoryStep
 from graph_sim.panorama import ORIENTATION_DIM, STOP
 from graph_sim.synthetic.language import tokenize
 from graph_sim.world import World
 from selfmon_ros.agent.batching import collate_candidates, encode_instructions
-from selfmon_ros.agent.checkpoint import (
-    Checkpoint,
-    build_agent,
-    restore_optimizer,
-    save_checkpoint,
-)
+from selfmon_ros.agent.checkpoint import Checkpoint, build_agent, restore_optimizer, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.model import ProjectionCache, SelfMonitoringAgent, loss_terms
 from selfmon_ros.agent.vocab import EOS, Vocabulary
@@ -118,16 +113,17 @@ class NavigationData:
 SplitFiles = Mapping[str, Path | Sequence[Path]]  # split name -> one or more R2R episode files
 
 
-def load_navigation_data(connectivity: Path, split_files: SplitFiles,
-                         features: FeatureSpec | Path) -> NavigationData:
+def load_navigation_data(connectivity: Path, split_files: SplitFiles, features: FeatureSpec | Path) -> NavigationData:
     """Load the episode files (by split name) with the graphs and view features of their scans.
 
     ``features`` is a :class:`graph_sim.features.FeatureSpec` (a path means a TSV). Every
     panorama is decoded or computed once, here, so an environment step is a look-up.
     """
     spec = features if isinstance(features, FeatureSpec) else FeatureSpec("tsv", Path(features))
-    files = {split: [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
-             for split, paths in split_files.items()}
+    files = {
+        split: [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
+        for split, paths in split_files.items()
+    }
     spec.check()
     for path in (p for group in files.values() for p in group):
         if not path.is_file():
@@ -146,16 +142,18 @@ def load_navigation_data(connectivity: Path, split_files: SplitFiles,
     missing = sorted({(scan, v) for scan in scans for v in world[scan].viewpoints} - panoramas.keys())
     if missing:  # fail at start-up, not at the first episode that walks there
         raise KeyError(f"{spec.label}: no features for {len(missing)} viewpoints of the graphs, e.g. {missing[0]}")
-    return NavigationData(world, panoramas, {s: formats.expand_instructions(e) for s, e in episodes.items()},
-                          spec.label, seconds)
+    return NavigationData(
+        world, panoramas, {s: formats.expand_instructions(e) for s, e in episodes.items()}, spec.label, seconds
+    )
 
 
 def load_dataset_splits(dataset_dir: Path, splits: Sequence[str], feature_source: str | None = None) -> NavigationData:
     """The named splits of a dataset directory in the R2R layout (see :mod:`graph_sim.dataset`)."""
     dataset_dir = Path(dataset_dir)
     paths = DatasetPaths(dataset_dir / "connectivity", (), dataset_dir / FEATURES_FILE)
-    return load_navigation_data(paths.connectivity, {s: split_file(dataset_dir, s) for s in splits},
-                                paths.feature_spec(feature_source))
+    return load_navigation_data(
+        paths.connectivity, {s: split_file(dataset_dir, s) for s in splits}, paths.feature_spec(feature_source)
+    )
 
 
 @dataclass(frozen=True)
@@ -178,28 +176,41 @@ class TrainingData:
         if not self.validation:
             raise ValueError("no validation split given: training needs one to select checkpoints by")
         if self.select not in self.validation:
-            raise ValueError(f"selection split {self.select!r} is not one of the validation splits "
-                             f"{sorted(self.validation)}")
+            raise ValueError(
+                f"selection split {self.select!r} is not one of the validation splits {sorted(self.validation)}"
+            )
 
     @classmethod
-    def from_dataset_dir(cls, dataset_dir: Path, feature_source: str | None = None,
-                         select: str | None = None) -> TrainingData:
+    def from_dataset_dir(
+        cls, dataset_dir: Path, feature_source: str | None = None, select: str | None = None
+    ) -> TrainingData:
         """``R2R_train.json`` for training, ``val_seen`` / ``val_unseen`` (those present) for validation."""
         dataset_dir = Path(dataset_dir)
-        validation = {s: (split_file(dataset_dir, s),) for s in VALIDATION_SPLITS if split_file(dataset_dir, s).is_file()}
+        validation = {
+            s: (split_file(dataset_dir, s),) for s in VALIDATION_SPLITS if split_file(dataset_dir, s).is_file()
+        }
         paths = DatasetPaths(dataset_dir / "connectivity", (), dataset_dir / FEATURES_FILE)
-        return cls(paths.connectivity, (split_file(dataset_dir, TRAIN_SPLIT),), validation,
-                   paths.feature_spec(feature_source), select or default_selection_split(validation))
+        return cls(
+            paths.connectivity,
+            (split_file(dataset_dir, TRAIN_SPLIT),),
+            validation,
+            paths.feature_spec(feature_source),
+            select or default_selection_split(validation),
+        )
 
     def load(self) -> NavigationData:
         return load_navigation_data(self.connectivity, {TRAIN_SPLIT: self.train, **self.validation}, self.features)
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready description, kept in the run directory's ``data.json``."""
-        return {"connectivity": str(self.connectivity), "train": [str(p) for p in self.train],
-                "validation": {k: [str(p) for p in v] for k, v in self.validation.items()},
-                "feature_source": self.features.source,
-                "features": None if self.features.path is None else str(self.features.path), "select": self.select}
+        return {
+            "connectivity": str(self.connectivity),
+            "train": [str(p) for p in self.train],
+            "validation": {k: [str(p) for p in v] for k, v in self.validation.items()},
+            "feature_source": self.features.source,
+            "features": None if self.features.path is None else str(self.features.path),
+            "select": self.select,
+        }
 
 
 def language_report(vocab: Vocabulary, splits: Mapping[str, Sequence[InstructionEpisode]]) -> dict[str, dict[str, Any]]:
@@ -214,10 +225,14 @@ def language_report(vocab: Vocabulary, splits: Mapping[str, Sequence[Instruction
         cut = int(sum(len(t) > vocab.max_words - 1 for t in tokens))
         total = sum(len(t) for t in tokens)
         unknown = sum(w not in vocab for t in tokens for w in t)
-        report[split] = {"instructions": len(episodes), "mean_tokens": float(lengths.mean()),
-                         "max_tokens": int(lengths.max()), "truncated": cut,
-                         "truncated_fraction": cut / max(len(episodes), 1),
-                         "unknown_token_fraction": unknown / max(total, 1)}
+        report[split] = {
+            "instructions": len(episodes),
+            "mean_tokens": float(lengths.mean()),
+            "max_tokens": int(lengths.max()),
+            "truncated": cut,
+            "truncated_fraction": cut / max(len(episodes), 1),
+            "unknown_token_fraction": unknown / max(total, 1),
+        }
     return report
 
 
@@ -492,23 +507,25 @@ def _step_records(
     for b in batch_rows:
         obs, action, actions = observations[b], int(chosen[b]), observations[b].action_count
         words = token_texts[b]
-        records.append({
-            "instr_id": obs.instr_id,
-            "step": obs.step,
-            "viewpoint": obs.viewpoint,
-            "heading": obs.heading,
-            "candidates": [c.viewpoint for c in obs.candidates],
-            "action": action,
-            "action_viewpoint": "STOP" if action == STOP else obs.candidates[action - 1].viewpoint,
-            "teacher_action": obs.teacher_action,
-            "probabilities": _round(probabilities[b, :actions]),
-            "visual_attention": _round(visual_attention[b, :actions]),
-            "tokens": words,
-            "text_attention": _round(text_attention[b, : len(words)]),
-            "progress": None if progress is None else round(float(progress[b]), RECORD_DECIMALS),
-            "progress_target": obs.progress,
-            "distance_to_goal": obs.distance_to_goal,
-        })
+        records.append(
+            {
+                "instr_id": obs.instr_id,
+                "step": obs.step,
+                "viewpoint": obs.viewpoint,
+                "heading": obs.heading,
+                "candidates": [c.viewpoint for c in obs.candidates],
+                "action": action,
+                "action_viewpoint": "STOP" if action == STOP else obs.candidates[action - 1].viewpoint,
+                "teacher_action": obs.teacher_action,
+                "probabilities": _round(probabilities[b, :actions]),
+                "visual_attention": _round(visual_attention[b, :actions]),
+                "tokens": words,
+                "text_attention": _round(text_attention[b, : len(words)]),
+                "progress": None if progress is None else round(float(progress[b]), RECORD_DECIMALS),
+                "progress_target": obs.progress,
+                "distance_to_goal": obs.distance_to_goal,
+            }
+        )
     return records
 
 
@@ -574,8 +591,12 @@ def score(data: NavigationData, split: str, trajectories: Mapping[str, Sequence[
 
 
 def evaluate_splits(
-    model: SelfMonitoringAgent, data: NavigationData, vocab: Vocabulary, cfg: AgentConfig,
-    splits: Sequence[str], ddp: Distributed,
+    model: SelfMonitoringAgent,
+    data: NavigationData,
+    vocab: Vocabulary,
+    cfg: AgentConfig,
+    splits: Sequence[str],
+    ddp: Distributed,
 ) -> dict[str, dict[str, float]] | None:
     """Greedy metrics per split; sharded across ranks, aggregated on rank 0 (None elsewhere)."""
     env = data.env(cfg.max_steps)
@@ -625,9 +646,22 @@ def peak_memory_mb() -> float:
 
 
 def csv_columns(splits: Sequence[str]) -> list[str]:
-    train_columns = ["iteration", "elapsed_s", "iterations_per_s", "loss", "cross_entropy", "progress_mse",
-                     "teacher_accuracy", "steps_per_episode", "env_s", "batching_s", "model_s", "eval_s",
-                     "max_rss_mb", "best"]
+    train_columns = [
+        "iteration",
+        "elapsed_s",
+        "iterations_per_s",
+        "loss",
+        "cross_entropy",
+        "progress_mse",
+        "teacher_accuracy",
+        "steps_per_episode",
+        "env_s",
+        "batching_s",
+        "model_s",
+        "eval_s",
+        "max_rss_mb",
+        "best",
+    ]
     return train_columns + [f"{split}_{name}" for split in splits for name in LOGGED_METRICS]
 
 
@@ -749,31 +783,49 @@ def train(
     feature_mb = sum(a.nbytes for a in data.features.values()) / 2**20
     language = language_report(vocab, data.splits)
     if ddp.is_main:
-        facts = {"data": spec.describe(), "load_seconds": {**data.load_seconds, "total": load_seconds},
-                 "panoramas": len(data.features), "feature_mb": feature_mb, "view_dim": data.view_dim,
-                 "vocabulary": len(vocab), "min_word_count": cfg.min_word_count, "max_words": cfg.max_words,
-                 "language": language, "parameters": sum(p.numel() for p in model.parameters())}
+        facts = {
+            "data": spec.describe(),
+            "load_seconds": {**data.load_seconds, "total": load_seconds},
+            "panoramas": len(data.features),
+            "feature_mb": feature_mb,
+            "view_dim": data.view_dim,
+            "vocabulary": len(vocab),
+            "min_word_count": cfg.min_word_count,
+            "max_words": cfg.max_words,
+            "language": language,
+            "parameters": sum(p.numel() for p in model.parameters()),
+        }
         (out_dir / DATA_FACTS).write_text(json.dumps(facts, indent=1) + "\n")
     if ddp.is_main and progress:
         phases = ", ".join(f"{k} {v:.1f} s" for k, v in data.load_seconds.items())
-        print(f"loaded {', '.join(f'{len(v)} {k}' for k, v in data.splits.items())} instructions and "
-              f"{len(data.features)} panoramas ({spec.features.source}, D = {data.view_dim}, {feature_mb:.0f} MB "
-              f"in memory) in {load_seconds:.1f} s ({phases}); vocabulary {len(vocab)} words "
-              f"(min count {cfg.min_word_count}); {sum(p.numel() for p in model.parameters())} parameters; "
-              f"{ddp.world_size} rank(s) on {device}")
+        print(
+            f"loaded {', '.join(f'{len(v)} {k}' for k, v in data.splits.items())} instructions and "
+            f"{len(data.features)} panoramas ({spec.features.source}, D = {data.view_dim}, {feature_mb:.0f} MB "
+            f"in memory) in {load_seconds:.1f} s ({phases}); vocabulary {len(vocab)} words "
+            f"(min count {cfg.min_word_count}); {sum(p.numel() for p in model.parameters())} parameters; "
+            f"{ddp.world_size} rank(s) on {device}"
+        )
         for split, facts_of in language.items():
-            print(f"  {split}: {facts_of['instructions']} instructions, {facts_of['mean_tokens']:.1f} tokens on average "
-                  f"(max {facts_of['max_tokens']}), {facts_of['truncated']} cut at {cfg.max_words} "
-                  f"({100 * facts_of['truncated_fraction']:.1f}%), {100 * facts_of['unknown_token_fraction']:.2f}% "
-                  f"tokens <unk>")
+            print(
+                f"  {split}: {facts_of['instructions']} instructions, {facts_of['mean_tokens']:.1f} tokens on average "
+                f"(max {facts_of['max_tokens']}), {facts_of['truncated']} cut at {cfg.max_words} "
+                f"({100 * facts_of['truncated_fraction']:.1f}%), {100 * facts_of['unknown_token_fraction']:.2f}% "
+                f"tokens <unk>"
+            )
     env = data.env(cfg.max_steps)
     watch = Stopwatch()
     history: list[dict[str, Any]] = []
     losses: list[float] = []
     window: list[dict[str, float]] = []
     start_time = window_start = time.perf_counter()
-    bar = tqdm(total=cfg.iterations, initial=iteration, desc="train", unit="it",
-               disable=not (progress and ddp.is_main), dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.iterations,
+        initial=iteration,
+        desc="train",
+        unit="it",
+        disable=not (progress and ddp.is_main),
+        dynamic_ncols=True,
+    )
     while iteration < cfg.iterations:
         batch = [train_items[i] for i in sampler.next_batch()]
         stats = train_iteration(model, optimizer, env, vocab, cfg, shard(batch, ddp.rank, ddp.world_size), ddp, watch)
@@ -816,9 +868,11 @@ def train(
             append_logs(out_dir, row, available)
             history.append(row)
             table = metrics.format_table({s: results[s] for s in available}, LOGGED_METRICS, f"it {iteration}")
-            bar.write(f"iteration {iteration}: loss {row['train']['loss']:.4f}, {row['iterations_per_s']:.2f} it/s "
-                      f"(per it: env {row['train']['env_s']:.3f} s, batching {row['train']['batching_s']:.3f} s, "
-                      f"model {row['train']['model_s']:.3f} s), eval {eval_seconds:.1f} s\n{table}")
+            bar.write(
+                f"iteration {iteration}: loss {row['train']['loss']:.4f}, {row['iterations_per_s']:.2f} it/s "
+                f"(per it: env {row['train']['env_s']:.3f} s, batching {row['train']['batching_s']:.3f} s, "
+                f"model {row['train']['model_s']:.3f} s), eval {eval_seconds:.1f} s\n{table}"
+            )
         if ddp.enabled:
             dist.barrier()
         window, window_start = [], time.perf_counter()

@@ -46,8 +46,9 @@ class Vocabulary:
     def build(cls, texts: Iterable[str], min_count: int = 1, max_words: int = DEFAULT_MAX_WORDS) -> Vocabulary:
         """Every token seen at least ``min_count`` times in ``texts`` (a training split)."""
         counts = Counter(tok for text in texts for tok in tokenize(text))
-        kept = sorted((w for w, n in counts.items() if n >= min_count and w not in SPECIALS),
-                      key=lambda w: (-counts[w], w))
+        kept = sorted(
+            (w for w, n in counts.items() if n >= min_count and w not in SPECIALS), key=lambda w: (-counts[w], w)
+        )
         return cls(list(SPECIALS) + kept, max_words=max_words)
 
     def __len__(self) -> int:

@@ -37,22 +37,34 @@ from graph_sim.world import World
 from selfmon_ros.agent.vocab import DEFAULT_MAX_WORDS, EOS
 
 WORD_CLASSES: dict[str, frozenset[str]] = {
-    "turn / direction": frozenset("""left right straight forward forwards ahead around turn turning veer
-        back backwards behind opposite across""".split()),
-    "vertical (stairs)": frozenset("""stairs stair staircase steps step upstairs downstairs up down climb
-        ascend descend top bottom flight landing level floor""".split()),
-    "stop / extent": frozenset("""stop wait until end reach reached halfway first second third last next
-        past before after between beside near towards toward""".split()),
-    "room": frozenset("""room kitchen bedroom bathroom hallway hall living dining office closet laundry
+    "turn / direction": frozenset(
+        """left right straight forward forwards ahead around turn turning veer
+        back backwards behind opposite across""".split()
+    ),
+    "vertical (stairs)": frozenset(
+        """stairs stair staircase steps step upstairs downstairs up down climb
+        ascend descend top bottom flight landing level floor""".split()
+    ),
+    "stop / extent": frozenset(
+        """stop wait until end reach reached halfway first second third last next
+        past before after between beside near towards toward""".split()
+    ),
+    "room": frozenset(
+        """room kitchen bedroom bathroom hallway hall living dining office closet laundry
         porch patio balcony garage foyer entryway entrance lobby corridor den lounge library gym
-        studio nursery pantry basement attic deck yard garden pool spa toilet""".split()),
-    "object": frozenset("""table chair chairs couch sofa bed door doors doorway painting picture pictures
+        studio nursery pantry basement attic deck yard garden pool spa toilet""".split()
+    ),
+    "object": frozenset(
+        """table chair chairs couch sofa bed door doors doorway painting picture pictures
         rug plant plants piano fireplace sink counter window windows mirror lamp tv television desk
         shelf shelves bench railing rail fridge refrigerator shower tub bathtub cabinet cabinets stool
         stools vase statue column columns pillar pillars arch archway wall island armchair
-        dresser nightstand ottoman curtains clock sculpture fountain bar oven stove towel""".split()),
-    "colour / material": frozenset("""white black brown red blue green yellow grey gray orange pink purple
-        wooden wood marble tile tiled carpet carpeted stone brick metal gold silver dark light""".split()),
+        dresser nightstand ottoman curtains clock sculpture fountain bar oven stove towel""".split()
+    ),
+    "colour / material": frozenset(
+        """white black brown red blue green yellow grey gray orange pink purple
+        wooden wood marble tile tiled carpet carpeted stone brick metal gold silver dark light""".split()
+    ),
 }
 LANDMARK_CLASSES = ("room", "object", "colour / material")  # what only pixels show
 
@@ -69,8 +81,9 @@ def attended_tokens(text: str, max_words: int = DEFAULT_MAX_WORDS) -> list[str]:
     return tokenize(text)[: max_words - 1] + [EOS]
 
 
-def attention_lift(records: Sequence[Mapping], texts: Mapping[str, str],
-                   max_words: int = DEFAULT_MAX_WORDS) -> dict[str, dict[str, float]]:
+def attention_lift(
+    records: Sequence[Mapping], texts: Mapping[str, str], max_words: int = DEFAULT_MAX_WORDS
+) -> dict[str, dict[str, float]]:
     """Per class: token share, attention share and their ratio, over every decision record.
 
     Records whose attention does not run over the instruction's tokens (a language-blind
@@ -84,7 +97,7 @@ def attention_lift(records: Sequence[Mapping], texts: Mapping[str, str],
         weights = np.asarray(record["text_attention"], dtype=np.float64)
         if len(weights) != len(words):
             continue
-        for word, weight in zip(words, weights):
+        for word, weight in zip(words, weights, strict=False):
             cls = word_class(word)
             total_attention += weight
             total_tokens += 1.0
@@ -98,8 +111,11 @@ def attention_lift(records: Sequence[Mapping], texts: Mapping[str, str],
             continue
         token_share = tokens[cls] / total_tokens
         attention_share = attention[cls] / max(total_attention, 1e-12)
-        out[cls] = {"token_share": token_share, "attention_share": attention_share,
-                    "lift": attention_share / token_share if token_share else float("nan")}
+        out[cls] = {
+            "token_share": token_share,
+            "attention_share": attention_share,
+            "lift": attention_share / token_share if token_share else float("nan"),
+        }
     return out
 
 
@@ -120,10 +136,13 @@ def success_by_content(success: Mapping[str, bool], texts: Mapping[str, str]) ->
         table[f"without {cls}"] = {"instructions": len(lacks), "sr": _rate(success, lacks)}
     counts = np.array([sum(word_class(t) in LANDMARK_CLASSES for t in tokens[i]) for i in ids])
     edges = np.quantile(counts, [1 / 3, 2 / 3]) if len(ids) else np.zeros(2)
-    buckets = (("few landmark words", counts <= edges[0]), ("some landmark words", (counts > edges[0]) & (counts <= edges[1])),
-               ("many landmark words", counts > edges[1]))
+    buckets = (
+        ("few landmark words", counts <= edges[0]),
+        ("some landmark words", (counts > edges[0]) & (counts <= edges[1])),
+        ("many landmark words", counts > edges[1]),
+    )
     for name, mask in buckets:
-        chosen = [i for i, keep in zip(ids, mask) if keep]
+        chosen = [i for i, keep in zip(ids, mask, strict=False) if keep]
         low, high = (int(counts[mask].min()), int(counts[mask].max())) if chosen else (0, 0)
         table[f"{name} ({low}-{high})"] = {"instructions": len(chosen), "sr": _rate(success, chosen)}
     return table
@@ -136,9 +155,12 @@ def _rate(success: Mapping[str, bool], ids: Sequence[str]) -> float:
 def load_result(directory: Path, mode: str, world: World, episodes: Mapping[str, formats.InstructionEpisode]):
     """(per-instruction success, decision records) of one written inference result."""
     final = formats.load_submission(directory / f"{mode}_final.json")
-    per = metrics.evaluate_trajectories({k: [s[0] for s in t] for k, t in final.items()},
-                                        {k: episodes[k].path for k in final}, world.distance_fn,
-                                        {k: episodes[k].scan for k in final})
+    per = metrics.evaluate_trajectories(
+        {k: [s[0] for s in t] for k, t in final.items()},
+        {k: episodes[k].path for k in final},
+        world.distance_fn,
+        {k: episodes[k].scan for k in final},
+    )
     records_path = directory / f"{mode}_records.jsonl"
     records = [json.loads(line) for line in records_path.read_text().splitlines() if line.strip()]
     return {k: bool(m.success) for k, m in per.items()}, records
@@ -146,17 +168,25 @@ def load_result(directory: Path, mode: str, world: World, episodes: Mapping[str,
 
 def format_report(lifts: Mapping[str, Mapping], content: Mapping[str, Mapping]) -> str:
     names = list(lifts)
-    lines = ["Attention lift (attention share / token share; 1 = no preference):", "",
-             "| word class | token share | " + " | ".join(f"{n} attention | {n} lift" for n in names) + " |",
-             "|---|---:|" + "---:|---:|" * len(names)]
+    lines = [
+        "Attention lift (attention share / token share; 1 = no preference):",
+        "",
+        "| word class | token share | " + " | ".join(f"{n} attention | {n} lift" for n in names) + " |",
+        "|---|---:|" + "---:|---:|" * len(names),
+    ]
     for cls in WORD_CLASSES:
-        share = next((lifts[n][cls]["token_share"] for n in names if not math.isnan(lifts[n][cls]["token_share"])),
-                     float("nan"))
+        share = next(
+            (lifts[n][cls]["token_share"] for n in names if not math.isnan(lifts[n][cls]["token_share"])), float("nan")
+        )
         cells = [f"{lifts[n][cls]['attention_share']:.3f} | {lifts[n][cls]['lift']:.2f}" for n in names]
         lines.append(f"| {cls} | {share:.3f} | " + " | ".join(cells) + " |")
-    lines += ["", "Success rate by what the instruction mentions:", "",
-              "| instructions | count | " + " | ".join(f"{n} SR" for n in names) + " |",
-              "|---|---:|" + "---:|" * len(names)]
+    lines += [
+        "",
+        "Success rate by what the instruction mentions:",
+        "",
+        "| instructions | count | " + " | ".join(f"{n} SR" for n in names) + " |",
+        "|---|---:|" + "---:|" * len(names),
+    ]
     for key in next(iter(content.values())):
         count = next(iter(content.values()))[key]["instructions"]
         lines.append(f"| {key} | {count} | " + " | ".join(f"{content[n][key]['sr']:.3f}" for n in names) + " |")
@@ -167,8 +197,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--connectivity", type=Path, required=True)
     parser.add_argument("--episodes", type=Path, nargs="+", required=True, help="the split the results decode")
-    parser.add_argument("--result", action="append", required=True, metavar="NAME=DIR",
-                        help="a written inference result (repeatable; columns in this order)")
+    parser.add_argument(
+        "--result",
+        action="append",
+        required=True,
+        metavar="NAME=DIR",
+        help="a written inference result (repeatable; columns in this order)",
+    )
     parser.add_argument("--mode", default="greedy", help="which mode's files in each directory (default greedy)")
     parser.add_argument("--max-words", type=int, default=DEFAULT_MAX_WORDS)
     parser.add_argument("--out", type=Path, default=None, help="write the markdown tables here too")
