@@ -54,10 +54,9 @@ import torch  # noqa: E402
 
 from graph_sim.features import FEATURE_SOURCES  # noqa: E402
 from selfmon_ros import messages  # noqa: E402
-from selfmon_ros.agent.checkpoint import load_agent  # noqa: E402
+from selfmon_ros.agent.checkpoint import checkpoint_file, load_agent  # noqa: E402
 from selfmon_ros.agent.inference import run_inference  # noqa: E402
 from selfmon_ros.agent.stepper import ActionSet, EpisodeStepper  # noqa: E402
-from selfmon_ros.agent_node import AgentNodeConfig  # noqa: E402
 from selfmon_ros.bag import BagContents, read_bag  # noqa: E402
 from selfmon_ros.evaluate import CUSTOM_PREFIX, recorded_paths, select_episodes  # noqa: E402
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env  # noqa: E402
@@ -305,7 +304,7 @@ def main() -> int:
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args()
 
-    checkpoint = AgentNodeConfig(args.checkpoint, args.mode, "cpu", -1, args.threads).checkpoint_path()
+    checkpoint = checkpoint_file(args.checkpoint)
     with tempfile.TemporaryDirectory() as tmp:
         bag = Path(tmp) / "bag"
         command = [

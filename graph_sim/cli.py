@@ -22,6 +22,7 @@ from pathlib import Path
 
 from graph_sim import formats, metrics
 from graph_sim.baselines import oracle_submission, random_submission
+from graph_sim.command import run_command
 from graph_sim.dataset import DatasetPaths, add_dataset_arguments, dataset_from_args, default_dataset_dir
 
 
@@ -217,11 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (formats.FormatError, FileNotFoundError, KeyError, ValueError) as err:
-        print(f"graph_sim {args.command}: error: {err}", file=sys.stderr)
-        return 2
+    return run_command(f"graph_sim {args.command}", lambda: args.func(args))
 
 
 if __name__ == "__main__":

@@ -39,13 +39,11 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import rclpy
 import torch
 from diagnostic_msgs.msg import KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.publisher import Publisher
@@ -54,16 +52,15 @@ from std_msgs.msg import Float32, Float32MultiArray
 
 from graph_sim.formats import FormatError
 from selfmon_ros import messages
-from selfmon_ros.agent.checkpoint import load_agent
+from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, checkpoint_file, load_agent
 from selfmon_ros.agent.inference import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import ActionSet, Decision, EpisodeStepper, StepperError, report_warnings
 from selfmon_ros.messages import STOP_NAME, Limits, MessageError, NavigableFields, quote
-from selfmon_ros.node_main import EXIT_CONFIG_ERROR, run_node  # noqa: F401  (exit status of main)
+from selfmon_ros.node_main import EXIT_CONFIG_ERROR, ParameterSpec, declare_parameters, run_node  # noqa: F401
 from selfmon_ros.ros_messages import array_msg, features_from_msg, key_value_msg, navigable_from_msg, qos_profile
 
 NODE_NAME = "agent"
 NODE_MODES = (GREEDY, PROGRESS)
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "compact_synthetic.pt"
 # Halves of one key kept while their other half is awaited: a sim sends one of each, so
 # more only come from a foreign publisher, and a few are enough to find the pair that agrees.
 MAX_HALVES_PER_KEY = 3
@@ -95,12 +92,6 @@ def progress_to_unit(progress: float) -> float:
 
 
 # -- parameters --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ParameterSpec:
-    default: Any
-    description: str
 
 
 PARAMETERS: dict[str, ParameterSpec] = {
@@ -167,17 +158,7 @@ class AgentNodeConfig:
 
     def checkpoint_path(self) -> Path:
         """The checkpoint to load; a missing shipped default is an error that names its path."""
-        if self.checkpoint:
-            path = Path(self.checkpoint).expanduser()
-            if not path.is_file():
-                raise FileNotFoundError(f"parameter 'checkpoint': no such file: {path}")
-            return path
-        if not DEFAULT_CHECKPOINT.is_file():
-            raise FileNotFoundError(
-                f"parameter 'checkpoint' is not set and the shipped default checkpoint is missing: "
-                f"{DEFAULT_CHECKPOINT} (set -p checkpoint:=<file.pt>)"
-            )
-        return DEFAULT_CHECKPOINT
+        return checkpoint_file(self.checkpoint)
 
     def torch_device(self) -> torch.device:
         try:
@@ -187,14 +168,6 @@ class AgentNodeConfig:
         if device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"parameter 'device' is {self.device!r}, but torch sees no CUDA device")
         return device
-
-
-def declare_parameters(node: Node) -> AgentNodeConfig:
-    values = {}
-    for name, spec in PARAMETERS.items():
-        descriptor = ParameterDescriptor(description=spec.description, read_only=True)
-        values[name] = node.declare_parameter(name, spec.default, descriptor).value
-    return AgentNodeConfig(**values)
 
 
 def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
@@ -238,7 +211,7 @@ class AgentNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         try:
-            self.config = declare_parameters(self)
+            self.config = AgentNodeConfig(**declare_parameters(self, PARAMETERS))
             self.stepper, self.checkpoint_path, summary = load_stepper(self.config)
         except BaseException:
             self.destroy_node()

@@ -65,6 +65,7 @@ from pathlib import Path
 from typing import Any
 
 from graph_sim import dataset, formats, metrics
+from graph_sim.command import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, run_command
 from graph_sim.features import COMPUTED_SOURCES, SOURCE_DIMS
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.panorama import ORIENTATION_DIM
@@ -91,7 +92,7 @@ SPIN_PERIOD_S = 0.05
 EXIT_TIMEOUT_S = 15.0
 LAST_MESSAGES_GRACE_S = 0.5  # after the last result: the agent's /progress and /text_attention of it
 RECORD_DEPTH = 1000  # the recorder's history per topic: never the bottleneck of a fast pair
-EXIT_OK, EXIT_FAILED, EXIT_CONFIG_ERROR, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_CONFIG_ERROR = EXIT_USAGE
 LOG_TAIL_LINES = 20
 
 
@@ -392,13 +393,9 @@ class CheckpointLimits:
 
 def _checkpoint_limits(args: argparse.Namespace) -> CheckpointLimits:
     """The checkpoint to give the agent, the sim's max_steps that lets it finish every episode, its features."""
-    from selfmon_ros.agent.checkpoint import read_checkpoint
-    from selfmon_ros.agent_node import AgentNodeConfig
+    from selfmon_ros.agent.checkpoint import checkpoint_file, read_checkpoint
 
-    node_config = AgentNodeConfig(
-        args.checkpoint or "", args.mode, args.device, args.max_backtracks, args.agent_threads
-    )
-    path = node_config.checkpoint_path()
+    path = checkpoint_file(args.checkpoint or "")
     cfg = read_checkpoint(path).config
     backtracks = cfg.max_steps if args.max_backtracks < 0 else args.max_backtracks
     max_steps = cfg.max_steps + (2 * backtracks if args.mode == "progress" else 0)
@@ -937,18 +934,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_command(PROG, lambda: run_from_bag(args) if args.from_bag is not None else run_live(_checked(args)))
+
+
+def _checked(args: argparse.Namespace) -> argparse.Namespace:
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
-        print(f"{PROG}: error: --domain-id must be in 0..232, got {args.domain_id}", file=sys.stderr)
-        return EXIT_CONFIG_ERROR
+        raise ValueError(f"--domain-id must be in 0..232, got {args.domain_id}")
     if args.max_episodes < 0 or args.max_steps < 0 or args.step_timeout <= 0 or args.max_backtracks < -1:
-        print(
-            f"{PROG}: error: --max-episodes and --max-steps must be >= 0, --step-timeout > 0, --max-backtracks >= -1",
-            file=sys.stderr,
-        )
-        return EXIT_CONFIG_ERROR
-    if args.from_bag is not None:
-        return run_from_bag(args)
-    return run_live(args)
+        raise ValueError("--max-episodes and --max-steps must be >= 0, --step-timeout > 0, --max-backtracks >= -1")
+    return args
 
 
 if __name__ == "__main__":

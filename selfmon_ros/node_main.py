@@ -7,16 +7,46 @@ process with exit status 2 and a one-line message naming what was wrong, not a t
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Sequence
-from typing import TypeVar
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 
-EXIT_CONFIG_ERROR = 2
+from graph_sim.command import EXIT_USAGE
+
+EXIT_CONFIG_ERROR = EXIT_USAGE  # graph_sim.command's: the same statuses everywhere
 
 NodeT = TypeVar("NodeT", bound=Node)
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One node parameter: its default (for a list, its type) and what it means.
+
+    The description is the one place a parameter is explained: it is what
+    ``ros2 param describe`` shows, and the YAML files in config/ and the README point here.
+    """
+
+    default: Any
+    description: str
+
+
+def declare_parameters(node: Node, specs: Mapping[str, ParameterSpec]) -> dict[str, Any]:
+    """Declare every parameter read-only (they are read once, at start) and return their values.
+
+    An unset list parameter (or ``[]`` in a params file) reads as None: it becomes an empty tuple.
+    """
+    values: dict[str, Any] = {}
+    for name, spec in specs.items():
+        descriptor = ParameterDescriptor(description=spec.description, read_only=True)
+        value = node.declare_parameter(name, spec.default, descriptor).value
+        values[name] = tuple(value or ()) if spec.default is Parameter.Type.STRING_ARRAY else value
+    return values
 
 
 def run_node(

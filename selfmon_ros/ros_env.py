@@ -43,6 +43,8 @@ import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from graph_sim.command import run_command
+
 PACKAGE_NAME = "selfmon_ros"
 PROFILE_FILE_NAME = "fastdds_localhost.xml"
 PROFILE_SUBDIR = "config"
@@ -188,16 +190,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="ROS_DOMAIN_ID to use (default: $ROS_DOMAIN_ID, else derived from the process id)",
     )
     args = parser.parse_args(argv)
-    try:
-        settings = loopback_settings(args.domain_id)
-    except (ValueError, FileNotFoundError) as error:
-        print(f"loopback_env: {error}", file=sys.stderr)
-        return 1
+    return run_command("loopback_env", lambda: _print_exports(args.domain_id))
+
+
+def _print_exports(domain_id: int | None) -> None:
+    settings = loopback_settings(domain_id)
     for name in REMOVED_ENV_VARS:
         print(f"unset {name}")
     for name, value in settings.items():
         print(f"export {name}={shlex.quote(value)}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -50,7 +50,6 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
@@ -84,7 +83,7 @@ from selfmon_ros.messages import (
     MessageError,
     quote,
 )
-from selfmon_ros.node_main import EXIT_CONFIG_ERROR, run_node  # noqa: F401  (exit status of main)
+from selfmon_ros.node_main import EXIT_CONFIG_ERROR, ParameterSpec, declare_parameters, run_node  # noqa: F401
 from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, navigable_msg, qos_profile, string_msg
 
 NODE_NAME = "sim"
@@ -100,14 +99,6 @@ CONFIG_ERRORS = (FormatError, FileNotFoundError, ValueError, KeyError, Parameter
 
 
 # -- parameters --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ParameterSpec:
-    """One node parameter: its default (or, for lists, its type) and what it means."""
-
-    default: Any
-    description: str
 
 
 PARAMETERS: dict[str, ParameterSpec] = {
@@ -220,17 +211,6 @@ class SimConfig:
         parser = argparse.ArgumentParser(prog=NODE_NAME, add_help=False)
         dataset.add_dataset_arguments(parser, default_split=PARAMETERS["split"].default)
         return dataset.dataset_from_args(parser.parse_args(argv))
-
-
-def declare_parameters(node: Node) -> SimConfig:
-    """Declare every parameter (read-only: they are read once, at start) and read them."""
-    values: dict[str, Any] = {}
-    for name, spec in PARAMETERS.items():
-        descriptor = ParameterDescriptor(description=spec.description, read_only=True)
-        value = node.declare_parameter(name, spec.default, descriptor).value
-        # An unset list parameter (or `[]` in a params file) reads as None: no entries.
-        values[name] = tuple(value or ()) if spec.default is Parameter.Type.STRING_ARRAY else value
-    return SimConfig(**values)
 
 
 # -- data ----------------------------------------------------------------------------------
@@ -372,7 +352,7 @@ class SimNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         try:
-            self.config = declare_parameters(self)
+            self.config = SimConfig(**declare_parameters(self, PARAMETERS))
             self.data = load_sim_data(self.config)
         except BaseException:
             self.destroy_node()

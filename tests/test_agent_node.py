@@ -31,6 +31,7 @@ from std_msgs.msg import Float32, Float32MultiArray, MultiArrayDimension, String
 from agent_processes import START_TIMEOUT_S, TinyAgent, agent_command, assert_clean_exit, node_process, sim_command
 from graph_sim.env import BatchEnv, Observation
 from selfmon_ros import agent_node, messages
+from selfmon_ros.agent import checkpoint
 from selfmon_ros.agent.inference import PROGRESS
 from selfmon_ros.agent.stepper import ActionSet, EpisodeStepper, report_warnings
 from selfmon_ros.agent_node import AgentNodeConfig, progress_to_unit
@@ -360,7 +361,7 @@ def test_bad_parameters_stop_the_node_with_a_reason(
     tiny: TinyAgent, node_env, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     missing = tmp_path / "data" / "compact_synthetic.pt"
-    monkeypatch.setattr(agent_node, "DEFAULT_CHECKPOINT", missing)
+    monkeypatch.setattr(checkpoint, "DEFAULT_CHECKPOINT", missing)
     with pytest.raises(FileNotFoundError, match=f"shipped default checkpoint is missing: {missing}"):
         AgentNodeConfig("", PROGRESS, "cpu", -1, 0).checkpoint_path()
     with pytest.raises(ValueError, match="parameter 'mode' must be one of"):

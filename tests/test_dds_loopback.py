@@ -180,7 +180,7 @@ def test_cli_prints_shell_exports_that_bash_can_eval(ros_env: dict[str, str], re
 
 
 def test_cli_reports_an_invalid_domain_id_without_a_traceback(capsys: pytest.CaptureFixture[str]) -> None:
-    assert loopback_env_main(["--domain-id", "500"]) == 1
+    assert loopback_env_main(["--domain-id", "500"]) == 2  # a usage error, like every command's
     error_output = capsys.readouterr().err
     assert "ROS_DOMAIN_ID" in error_output and "Traceback" not in error_output
 

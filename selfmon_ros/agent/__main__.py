@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from graph_sim import formats, metrics
+from graph_sim.command import run_command
 from graph_sim.dataset import (
     DatasetPaths,
     add_dataset_arguments,
@@ -39,7 +40,7 @@ from graph_sim.dataset import (
     named_episode_files,
 )
 from graph_sim.features import FEATURE_SOURCES, FeatureSpec
-from selfmon_ros.agent.checkpoint import CheckpointError, atomic_file, load_agent, read_checkpoint, save_checkpoint
+from selfmon_ros.agent.checkpoint import atomic_file, load_agent, read_checkpoint, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig, parse_overrides
 from selfmon_ros.agent.train import (
     EVAL_BATCH_SIZE,
@@ -234,11 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (CheckpointError, formats.FormatError, FileNotFoundError, KeyError, ValueError) as err:
-        print(f"selfmon_ros.agent {args.command}: error: {err}", file=sys.stderr)
-        return 2
+    return run_command(f"selfmon_ros.agent {args.command}", lambda: args.func(args))
 
 
 if __name__ == "__main__":

@@ -45,6 +45,7 @@ import numpy as np
 
 from graph_sim import metrics
 from graph_sim.baselines import oracle_submission, random_submission
+from graph_sim.command import run_command
 from graph_sim.dataset import FEATURES_FILE, DatasetPaths, default_dataset_dir, named_episode_files, split_file
 from graph_sim.features import FEATURE_SOURCES, FeatureSpec
 
@@ -495,6 +496,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown:
         parser.error(f"--skip: unknown row(s) {unknown}; rows are {sorted(known)}")
     evaluated = [e for e in EVALUATED if e[0] not in args.skip]
+    return run_command("selfmon_ros.agent.ablation", lambda: _ablation(args, evaluated))
+
+
+def _ablation(args: argparse.Namespace, evaluated: list) -> int:
     needed = {run for _, run, _ in evaluated}
     rows = [r for r in TRAINED if r.run in needed]
     experiment = experiment_from_args(args)
@@ -518,6 +523,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     )
     print(table)
+    print(
+        f"selfmon_ros.agent.ablation: wrote {args.out / 'table.md'}, {args.out / 'results.json'} and the "
+        f"figures in {args.out}",
+        file=sys.stderr,
+    )
     for name, cost in costs.items():
         print(
             f"{name}: {cost['iterations']} iterations in {cost['elapsed_s'] / 60:.1f} min "

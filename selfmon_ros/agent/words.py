@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from graph_sim import formats, metrics
+from graph_sim.command import run_command
 from graph_sim.synthetic.language import tokenize
 from graph_sim.world import World
 from selfmon_ros.agent.vocab import DEFAULT_MAX_WORDS, EOS
@@ -208,25 +209,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--max-words", type=int, default=DEFAULT_MAX_WORDS)
     parser.add_argument("--out", type=Path, default=None, help="write the markdown tables here too")
     args = parser.parse_args(argv)
-    try:
-        episodes = {e.instr_id: e for e in formats.expand_instructions(formats.load_episodes_many(args.episodes))}
-        world = World.from_connectivity_dir(args.connectivity, sorted({e.scan for e in episodes.values()}))
-        texts = {k: e.instruction for k, e in episodes.items()}
-        lifts, content = {}, {}
-        for item in args.result:
-            name, sep, directory = item.partition("=")
-            if not sep:
-                raise ValueError(f"--result {item!r}: expected NAME=DIR")
-            success, records = load_result(Path(directory), args.mode, world, episodes)
-            lifts[name] = attention_lift(records, texts, args.max_words)
-            content[name] = success_by_content(success, texts)
-    except (formats.FormatError, FileNotFoundError, KeyError, ValueError) as err:
-        print(f"selfmon_ros.agent.words: error: {err}", file=sys.stderr)
-        return 2
+    return run_command("selfmon_ros.agent.words", lambda: _report(args))
+
+
+def _report(args: argparse.Namespace) -> int:
+    episodes = {e.instr_id: e for e in formats.expand_instructions(formats.load_episodes_many(args.episodes))}
+    world = World.from_connectivity_dir(args.connectivity, sorted({e.scan for e in episodes.values()}))
+    texts = {k: e.instruction for k, e in episodes.items()}
+    lifts, content = {}, {}
+    for item in args.result:
+        name, sep, directory = item.partition("=")
+        if not sep:
+            raise ValueError(f"--result {item!r}: expected NAME=DIR")
+        success, records = load_result(Path(directory), args.mode, world, episodes)
+        lifts[name] = attention_lift(records, texts, args.max_words)
+        content[name] = success_by_content(success, texts)
     report = format_report(lifts, content)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(report)
+        print(f"selfmon_ros.agent.words: wrote {args.out}", file=sys.stderr)
     print(report)
     return 0
 
