@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -141,23 +142,70 @@ def add_dataset_arguments(parser: argparse.ArgumentParser, default_split: str | 
 
 
 def dataset_from_args(args: argparse.Namespace) -> DatasetPaths:
-    root = args.dataset if args.dataset is not None else default_dataset_dir()
-    connectivity = args.connectivity if args.connectivity is not None else root / "connectivity"
-    if args.episodes:
-        episodes = tuple(args.episodes)
-    else:
-        splits = args.split or ([args._default_split] if args._default_split else [])
-        episodes = tuple(split_file(root, s) for s in splits)
-    features = args.features
-    # Only a dataset directory implies its features: graphs and episodes named by path
-    # must not pick up the default dataset's features.tsv.
-    named_by_files = args.dataset is None and (args.connectivity is not None or bool(args.episodes))
-    if features is None and not named_by_files and (root / FEATURES_FILE).is_file():
-        features = root / FEATURES_FILE
-    source = getattr(args, "feature_source", None)
-    if source in COMPUTED_SOURCES and args.features is None:
-        features = None  # computed sources read no file, not even the dataset's own
-    return DatasetPaths(Path(connectivity), episodes, Path(features) if features else None, source)
+    """The dataset named by the options of :func:`add_dataset_arguments`."""
+    return resolve_dataset(
+        dataset=args.dataset,
+        splits=args.split or ([args._default_split] if args._default_split else []),
+        connectivity=args.connectivity,
+        episodes=args.episodes or (),
+        features=args.features,
+        feature_source=getattr(args, "feature_source", None),
+    )
+
+
+def resolve_dataset(
+    dataset: str | Path | None = None,
+    splits: Sequence[str] = (),
+    connectivity: str | Path | None = None,
+    episodes: Sequence[str | Path] = (),
+    features: str | Path | None = None,
+    feature_source: str | None = None,
+) -> DatasetPaths:
+    """The files of a dataset, from plain keywords: what every command, node and run resolves through.
+
+    ``dataset`` (default: the synthetic benchmark) gives ``connectivity/``, ``R2R_<split>.json``
+    and ``features.tsv``; ``connectivity``, ``episodes`` and ``features`` name each part and
+    override it. Only a dataset directory implies its features: graphs and episodes named by
+    path never pick up the default dataset's features.tsv, and computed feature sources read
+    no file at all.
+    """
+    root = Path(dataset) if dataset else default_dataset_dir()
+    graphs = Path(connectivity) if connectivity else root / "connectivity"
+    files = tuple(Path(p) for p in episodes) if episodes else tuple(split_file(root, s) for s in splits)
+    chosen = Path(features) if features else None
+    named_by_files = not dataset and (bool(connectivity) or bool(episodes))
+    if chosen is None and not named_by_files and (root / FEATURES_FILE).is_file():
+        chosen = root / FEATURES_FILE
+    if feature_source in COMPUTED_SOURCES and not features:
+        chosen = None
+    return DatasetPaths(graphs, files, chosen, feature_source or None)
+
+
+def select_episodes(
+    episodes: Sequence[formats.InstructionEpisode],
+    instr_ids: Sequence[str],
+    max_episodes: int,
+    files: str,
+    option: str = "--instr-ids",
+) -> list[formats.InstructionEpisode]:
+    """The episodes a run serves: ``instr_ids`` in that order (all if empty), then the first ``max_episodes``.
+
+    Errors name ``option`` (a command-line option or a node parameter) and the files.
+    """
+    if instr_ids:
+        by_id = {e.instr_id: e for e in episodes}
+        repeated = sorted(i for i, count in Counter(instr_ids).items() if count > 1)
+        if repeated:
+            raise ValueError(f"{option}: listed more than once: {repeated[:10]}")
+        unknown = [i for i in instr_ids if i not in by_id]
+        if unknown:
+            raise ValueError(f"{option}: not in {files}: {unknown[:10]}")
+        episodes = [by_id[i] for i in instr_ids]
+    if max_episodes:
+        episodes = episodes[:max_episodes]
+    if not episodes:
+        raise ValueError(f"no episodes to run: {files} holds none (or the selection is empty)")
+    return list(episodes)
 
 
 # --------------------------------------------------------------------------------------

@@ -64,6 +64,8 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from graph_sim import dataset, formats, metrics
 from graph_sim.command import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, run_command
 from graph_sim.features import COMPUTED_SOURCES, SOURCE_DIMS
@@ -72,12 +74,11 @@ from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.world import World
 from selfmon_ros import messages
 from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagError, BagWriter, read_bag
-from selfmon_ros.messages import STATUS_ERROR, STATUS_TIMEOUT, MessageError
+from selfmon_ros.messages import STATUS_ERROR, MessageError
 from selfmon_ros.ros_env import DOMAIN_ID_MAX, DOMAIN_ID_MIN, apply_loopback_env, derived_domain_id, loopback_env
 
 PROG = "evaluate"
 MODES = ("greedy", "progress")
-FAILED_STATUSES = (STATUS_TIMEOUT, STATUS_ERROR)  # the sim records these as failures whatever the path
 TABLE_COLUMNS = metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
 DEFAULT_BAG_DIR = Path("evaluation_bags")
 CUSTOM_PREFIX = "selfmon_ros."  # metadata.yaml custom_data keys written by this module
@@ -166,11 +167,9 @@ def score_trajectories(
             )
         if episode.scan not in distances:
             distances[episode.scan] = world.distance_fn(episode.scan)
-        scores = metrics.episode_metrics(
-            [step[0] for step in result["trajectory"]], episode.path, distances[episode.scan]
+        scores = messages.score_episode(
+            [step[0] for step in result["trajectory"]], episode.path, distances[episode.scan], result["status"]
         )
-        if result["status"] in FAILED_STATUSES:
-            scores = dataclasses.replace(scores, success=False, spl=0.0, sdtw=0.0)
         per_episode[instr_id] = scores.as_dict()
     disagreeing = [i for i, r in results.items() if "metrics" in r and r["metrics"] != per_episode[i]]
     return _scored(per_episode, results), disagreeing
@@ -207,23 +206,11 @@ class Selection:
 
 
 def select_episodes(paths: dataset.DatasetPaths, instr_ids: Sequence[str] | None, max_episodes: int) -> Selection:
-    """The sim's rules (``sim_node._select_episodes``): listed ids in order, else all; then the first N."""
+    """The episodes the sim will run, by its rules (:func:`graph_sim.dataset.select_episodes`)."""
     paths.check()
     episodes = formats.expand_instructions(paths.load_episodes())
-    by_id = {e.instr_id: e for e in episodes}
     files = ", ".join(str(p) for p in paths.episodes)
-    if instr_ids:
-        unknown = [i for i in instr_ids if i not in by_id]
-        if unknown:
-            raise ValueError(f"--instr-ids: not in {files}: {unknown[:10]}")
-        if len(set(instr_ids)) != len(instr_ids):
-            raise ValueError("--instr-ids: an id is listed more than once")
-        episodes = [by_id[i] for i in instr_ids]
-    if max_episodes:
-        episodes = episodes[:max_episodes]
-    if not episodes:
-        raise ValueError(f"no episodes to run: {files} holds none (or the selection is empty)")
-    return Selection(paths, episodes)
+    return Selection(paths, dataset.select_episodes(episodes, instr_ids or (), max_episodes, files))
 
 
 def resolve_features(
@@ -306,52 +293,56 @@ class Child:
             return self.process.wait(timeout=EXIT_TIMEOUT_S)
 
 
-def _parameter(name: str, value: Any) -> list[str]:
-    text = json.dumps(value) if isinstance(value, (list, bool)) else str(value)
-    return ["-p", f"{name}:={text}"]
-
-
-def sim_command(
+def sim_parameters(
     selection: Selection,
     args: argparse.Namespace,
     max_steps: int,
     view_dim: int = 0,
     instr_ids: Sequence[str] | None = None,
-) -> list[str]:
-    """The sim's command line; ``view_dim`` > 0 makes it check the features' D (0 = no check).
+) -> dict[str, Any]:
+    """The sim's parameters; ``view_dim`` > 0 makes it check the features' D (0 = no check).
 
     ``instr_ids`` (a restarted sim: the episodes without a result yet) replaces the selection options.
     """
     paths = selection.paths
-    command = [sys.executable, "-m", "selfmon_ros.sim_node", "--ros-args"]
-    command += _parameter("connectivity_dir", str(paths.connectivity))
-    command += _parameter("episodes_files", [str(p) for p in paths.episodes])
+    parameters: dict[str, Any] = {
+        "connectivity_dir": str(paths.connectivity),
+        "episodes_files": [str(p) for p in paths.episodes],
+        "max_episodes": 0 if instr_ids is not None else args.max_episodes,
+        "max_steps": max_steps,
+        "step_timeout": float(args.step_timeout),
+        "exit_when_done": True,
+    }
     if paths.features is not None:
-        command += _parameter("features_file", str(paths.features))
+        parameters["features_file"] = str(paths.features)
     if paths.feature_source is not None:
-        command += _parameter("feature_source", paths.feature_source)
+        parameters["feature_source"] = paths.feature_source
     if view_dim > 0:
-        command += _parameter("feature_dim", view_dim)
-    if instr_ids is not None:
-        command += _parameter("episodes", list(instr_ids))
-    elif args.instr_ids:
-        command += _parameter("episodes", list(args.instr_ids))
-    command += _parameter("max_episodes", 0 if instr_ids is not None else args.max_episodes)
-    command += _parameter("max_steps", max_steps)
-    command += _parameter("step_timeout", float(args.step_timeout))
-    command += _parameter("exit_when_done", True)
-    return command
+        parameters["feature_dim"] = view_dim
+    episodes = instr_ids if instr_ids is not None else args.instr_ids
+    if episodes:
+        parameters["episodes"] = list(episodes)
+    return parameters
 
 
-def agent_command(args: argparse.Namespace, checkpoint: Path) -> list[str]:
-    command = [sys.executable, "-m", "selfmon_ros.agent_node", "--ros-args"]
-    command += _parameter("checkpoint", str(checkpoint))
-    command += _parameter("mode", args.mode)
-    command += _parameter("device", args.device)
-    command += _parameter("max_backtracks", args.max_backtracks)
-    command += _parameter("threads", args.agent_threads)
-    command += _parameter("cache_mb", float(args.agent_cache_mb))
-    return command
+def agent_parameters(args: argparse.Namespace, checkpoint: Path) -> dict[str, Any]:
+    return {
+        "checkpoint": str(checkpoint),
+        "mode": args.mode,
+        "device": args.device,
+        "max_backtracks": args.max_backtracks,
+        "threads": args.agent_threads,
+        "cache_mb": float(args.agent_cache_mb),
+    }
+
+
+NODE_MODULES = {"sim": "selfmon_ros.sim_node", "agent": "selfmon_ros.agent_node"}
+
+
+def node_command(name: str, parameters: Mapping[str, Any], params_file: Path) -> list[str]:
+    """The node's command line, its parameters in a ROS 2 params file (written here, kept with the logs)."""
+    params_file.write_text(yaml.safe_dump({name: {"ros__parameters": dict(parameters)}}, sort_keys=False))
+    return [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", str(params_file)]
 
 
 def _die_with_parent() -> None:
@@ -645,7 +636,7 @@ def run_live(args: argparse.Namespace) -> int:
         print(f"{PROG}: wrote {args.metrics_json}", file=sys.stderr)
     if interrupted:
         return EXIT_INTERRUPTED
-    failed = {status: count for status, count in scored.statuses.items() if status in FAILED_STATUSES}
+    failed = {status: count for status, count in scored.statuses.items() if status in messages.FAILED_STATUSES}
     if failed:
         print(
             f"{PROG}: error: {sum(failed.values())} of {len(results)} episodes ended "
@@ -718,9 +709,14 @@ class _Supervisor:
 
     def _command(self, name: str) -> list[str]:
         if name == "agent":
-            return agent_command(self.args, self.limits.path)
-        remaining = None if not self.restarts["sim"] else [i for i in self.expected if i not in self.seen]
-        return sim_command(self.selection, self.args, self.limits.max_steps, self.limits.view_dim, remaining)
+            parameters = agent_parameters(self.args, self.limits.path)
+        else:
+            remaining = None if not self.restarts["sim"] else [i for i in self.expected if i not in self.seen]
+            parameters = sim_parameters(
+                self.selection, self.args, self.limits.max_steps, self.limits.view_dim, remaining
+            )
+        suffix = f".{self.restarts[name]}" if self.restarts[name] else ""
+        return node_command(name, parameters, self.log_dir / f"{name}{suffix}.params.yaml")
 
     def _start(self, name: str) -> Child:
         child = start_child(name, self._command(name), self.log_dir, self.environment, self.restarts[name])
@@ -731,35 +727,44 @@ class _Supervisor:
         # The agent first, and the recorder must see its publishers before the sim starts:
         # episodes begin as soon as the sim sees the agent, and a recorder that discovered
         # the agent later would miss the agent's topics of the first episodes.
-        agent = self._start("agent")
+        self._start("agent")
         self._wait(
             lambda: self.recording.publishers_of(messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
-            agent,
+            "agent",
             "the agent's publishers",
         )
-        sim = self._start("sim")
+        self._start("sim")
         self._wait(
             lambda: self.recording.publishers_of(messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
-            sim,
+            "sim",
             "the sim's publishers",
         )
 
-    def _wait(self, condition: Callable[[], bool], child: Child, what: str) -> None:
+    def _wait(self, condition: Callable[[], bool], name: str, what: str) -> None:
         deadline = time.monotonic() + START_TIMEOUT_S
         while not condition():
             self.stop.check()
-            if not child.alive():
-                self._died(child, f"before {what} appeared")
+            if not self.children[name].alive():
+                self._restart(name, f"before {what} appeared")
+                deadline = time.monotonic() + START_TIMEOUT_S
             if time.monotonic() > deadline:
                 raise EvaluationError(f"no {what} within {START_TIMEOUT_S:g} s")
             self.recording.spin()
 
-    def _died(self, child: Child, when: str) -> None:
+    def _restart(self, name: str, when: str) -> None:
+        """Start ``name`` again, unless it refused its configuration or was restarted too often."""
+        child = self.children[name]
         code = child.process.returncode
-        message = (
-            f"the {child.name} exited with code {code} {when}; last lines of {child.log_path}:\n{child.log_tail()}"
+        if code == EXIT_CONFIG_ERROR or self.restarts[name] >= MAX_RESPAWNS:
+            message = f"the {name} exited with code {code} {when}; last lines of {child.log_path}:\n{child.log_tail()}"
+            raise (_ChildConfigError if code == EXIT_CONFIG_ERROR else EvaluationError)(message)
+        self.restarts[name] += 1
+        print(
+            f"{PROG}: warning: the {name} exited with code {code} {when}; "
+            f"restarting it ({self.restarts[name]} of at most {MAX_RESPAWNS})",
+            file=sys.stderr,
         )
-        raise (_ChildConfigError if code == EXIT_CONFIG_ERROR else EvaluationError)(message)
+        self._start(name)
 
     def run_until_done(self, deadline: float, deadline_s: float) -> None:
         while len(self.seen) < len(self.expected):
@@ -784,16 +789,7 @@ class _Supervisor:
                 self.recording.spin_for(LAST_MESSAGES_GRACE_S)  # what it sent before exiting
                 if len(self.seen) >= len(self.expected):
                     return
-                when = f"after {len(self.seen)} of {len(self.expected)} episodes"
-                if child.process.returncode == EXIT_CONFIG_ERROR or self.restarts[name] >= MAX_RESPAWNS:
-                    self._died(child, when)
-                self.restarts[name] += 1
-                print(
-                    f"{PROG}: warning: the {name} exited with code {child.process.returncode} {when}; "
-                    f"restarting it ({self.restarts[name]} of at most {MAX_RESPAWNS})",
-                    file=sys.stderr,
-                )
-                self._start(name)
+                self._restart(name, f"after {len(self.seen)} of {len(self.expected)} episodes")
                 deadline += START_TIMEOUT_S
         self.recording.spin_for(LAST_MESSAGES_GRACE_S)
 

@@ -19,6 +19,7 @@ is known, the observation key, so a malformed message is traced to its sender at
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections import Counter
@@ -28,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from graph_sim import metrics
 from graph_sim.panorama import Candidate
 
 # -- topics --------------------------------------------------------------------------
@@ -89,6 +91,8 @@ STATUS_MAX_STEPS = "max_steps"
 STATUS_TIMEOUT = "timeout"
 STATUS_ERROR = "error"
 EPISODE_STATUSES = (STATUS_STOPPED, STATUS_MAX_STEPS, STATUS_TIMEOUT, STATUS_ERROR)
+# The agent did not end these episodes: they count as failed wherever it stood.
+FAILED_STATUSES = (STATUS_TIMEOUT, STATUS_ERROR)
 
 # First word of every /sim_status line, so a script can filter them.
 EVENT_WAITING = "waiting"  # no agent connected yet
@@ -631,6 +635,19 @@ def check_episode_result(result: Any) -> None:
         for name, value in metrics.items():
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise MessageError(topic, f"metrics.{name}", f"expected a finite number, got {value!r}")
+
+
+def score_episode(
+    viewpoints: Sequence[str], reference: Sequence[str], distance: Any, status: str
+) -> metrics.EpisodeMetrics:
+    """graph_sim's metrics of a walk; an episode of a failed status (``FAILED_STATUSES``) fails.
+
+    The one rule by which the sim scores an ``/episode_result`` and ``evaluate`` rescores a bag.
+    """
+    scores = metrics.episode_metrics(list(viewpoints), list(reference), distance)
+    if status in FAILED_STATUSES:
+        scores = dataclasses.replace(scores, success=False, spl=0.0, sdtw=0.0)
+    return scores
 
 
 # -- /sim_status ---------------------------------------------------------------------------

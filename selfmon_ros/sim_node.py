@@ -35,8 +35,6 @@ Parameters are read once at start (``--ros-args --params-file config/sim.yaml``)
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import os
 import socket
 import sys
@@ -194,23 +192,15 @@ class SimConfig:
             )
 
     def dataset_paths(self) -> dataset.DatasetPaths:
-        """The files to load, resolved by the same rules as the graph_sim command line."""
-        argv: list[str] = []
-        if self.dataset_dir:
-            argv += ["--dataset", self.dataset_dir]
-        if self.split:
-            argv += ["--split", self.split]
-        if self.connectivity_dir:
-            argv += ["--connectivity", self.connectivity_dir]
-        if self.episodes_files:
-            argv += ["--episodes", *self.episodes_files]
-        if self.features_file:
-            argv += ["--features", self.features_file]
-        if self.feature_source:
-            argv += ["--feature-source", self.feature_source]
-        parser = argparse.ArgumentParser(prog=NODE_NAME, add_help=False)
-        dataset.add_dataset_arguments(parser, default_split=PARAMETERS["split"].default)
-        return dataset.dataset_from_args(parser.parse_args(argv))
+        """The files to load, resolved by the same rules as every command."""
+        return dataset.resolve_dataset(
+            dataset=self.dataset_dir,
+            splits=[self.split or PARAMETERS["split"].default],
+            connectivity=self.connectivity_dir,
+            episodes=self.episodes_files,
+            features=self.features_file,
+            feature_source=self.feature_source,
+        )
 
 
 # -- data ----------------------------------------------------------------------------------
@@ -233,7 +223,9 @@ def load_sim_data(config: SimConfig) -> SimData:
     paths.check()
     episode_files = ", ".join(str(p) for p in paths.episodes)
     episodes = formats.expand_instructions(paths.load_episodes())
-    selected = _select_episodes(episodes, config, episode_files)
+    selected = dataset.select_episodes(
+        episodes, config.episodes, config.max_episodes, episode_files, option="parameter 'episodes'"
+    )
     world = paths.load_world(selected)
     source = _feature_source(paths)
     store = paths.open_features(selected)  # computed sources: the panoramas of the selected scans only
@@ -257,23 +249,6 @@ def _feature_source(paths: dataset.DatasetPaths) -> str:
             f"name a TSV, or set parameter 'feature_source' to geometry or orientation (computed from the "
             f"connectivity graphs, no images needed)"
         ) from None
-
-
-def _select_episodes(episodes: list[InstructionEpisode], config: SimConfig, files: str) -> list[InstructionEpisode]:
-    by_id = {e.instr_id: e for e in episodes}
-    if config.episodes:
-        repeated = sorted(i for i, count in Counter(config.episodes).items() if count > 1)
-        if repeated:
-            raise ValueError(f"parameter 'episodes': instr_ids listed more than once: {repeated}")
-        unknown = [i for i in config.episodes if i not in by_id]
-        if unknown:
-            raise ValueError(f"parameter 'episodes': instr_ids not in {files}: {unknown}")
-        episodes = [by_id[i] for i in config.episodes]
-    if config.max_episodes:
-        episodes = episodes[: config.max_episodes]
-    if not episodes:
-        raise ValueError(f"no episodes to run: {files} holds none (or the selection is empty)")
-    return episodes
 
 
 def _check_selection(
@@ -629,12 +604,8 @@ class SimNode(Node):
         self, episode: InstructionEpisode, trajectory: Sequence[tuple[str, float, float]], status: str
     ) -> metrics.EpisodeMetrics:
         """graph_sim's metrics of the trajectory; an episode the agent did not end is a failure."""
-        scores = metrics.episode_metrics(
-            [step[0] for step in trajectory], episode.path, self.data.world.distance_fn(episode.scan)
-        )
-        if status in (STATUS_TIMEOUT, STATUS_ERROR):
-            scores = dataclasses.replace(scores, success=False, spl=0.0, sdtw=0.0)
-        return scores
+        distance = self.data.world.distance_fn(episode.scan)
+        return messages.score_episode([step[0] for step in trajectory], episode.path, distance, status)
 
     def _summarise(self) -> None:
         if self._summarised:

@@ -318,16 +318,14 @@ def test_a_geometry_checkpoint_is_evaluated_on_geometry_features_by_default(
 def test_the_feature_source_option_overrides_the_checkpoint_and_reaches_the_sim(tiny: TinyAgent) -> None:
     parser = evaluate.build_parser()
 
-    def sim_parameters(*argv: str, view_features: str = "synthetic") -> dict[str, str]:
+    def sim_parameters(*argv: str, view_features: str = "synthetic") -> dict[str, object]:
         args = parser.parse_args(["--dataset", str(tiny.root), *argv])
         paths = evaluate.resolve_features(dataset.dataset_from_args(args), view_features, args.features)
         selection = evaluate.select_episodes(paths, None, 1)
-        command = evaluate.sim_command(selection, args, max_steps=5, view_dim=16)
-        pairs = [command[i + 1] for i, word in enumerate(command) if word == "-p"]
-        return dict(pair.split(":=", 1) for pair in pairs)
+        return evaluate.sim_parameters(selection, args, max_steps=5, view_dim=16)
 
     default = sim_parameters()
-    assert default["feature_source"] == "synthetic" and default["feature_dim"] == "16"
+    assert default["feature_source"] == "synthetic" and default["feature_dim"] == 16
     assert default["features_file"] == str(tiny.root / "features.tsv")
     by_checkpoint = sim_parameters(view_features="geometry")
     assert by_checkpoint["feature_source"] == "geometry" and "features_file" not in by_checkpoint
