@@ -16,8 +16,8 @@ topics, counts 0, the file being written) and each flush rewrites it with the co
 far; that early metadata carries ``custom_data[BAG_STATE_KEY] == "recording"``, which only
 :meth:`BagWriter.close` turns into ``"closed"``. :func:`read_bag` reads a closed bag
 through ``rosbags``; for a bag whose writer died (state "recording"), without
-``metadata.yaml``, or with the MCAP file cut short it scans the file record by record and
-returns every message of every complete chunk (``complete`` is then False, ``problem`` says
+``metadata.yaml``, or with the MCAP file cut short it reads the file's records in order
+with the ``mcap`` library's stream reader and returns every message of every complete chunk (``complete`` is then False, ``problem`` says
 what was missing, ``custom_data`` is the early metadata's). :func:`repair_bag`
 (``python -m selfmon_ros.bag repair BAG``) writes such a bag's recovered messages to a new,
 complete, indexed bag.
@@ -28,7 +28,6 @@ from __future__ import annotations
 import os
 import struct
 import sys
-import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -45,11 +44,6 @@ from rosbags.typesys.store import Typestore
 
 from selfmon_ros import messages
 from selfmon_ros.messages import TopicQoS
-
-try:  # the compressor rosbags itself uses for zstd chunks
-    from compression import zstd  # type: ignore[import-not-found]  # Python >= 3.14
-except ImportError:
-    from backports import zstd
 
 ROS_DISTRO = "jazzy"
 BAG_FORMAT_VERSION = 9  # rosbag2's metadata version in Jazzy
@@ -82,14 +76,6 @@ TOPIC_TYPES: dict[str, str] = {
 
 # rmw's "infinite" duration, as ros2 bag record writes unset deadlines and lifespans.
 INFINITE_DURATION = QosTime(sec=9223372036, nsec=854775807)
-
-# -- MCAP records (https://mcap.dev/spec), what the recovery scan needs ---------------------
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
-RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
-MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
-CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, uncompressed crc
-UINT16, UINT32, UINT64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 
 
 class BagError(ValueError):
@@ -447,93 +433,52 @@ def _mcap_file(bag: Path) -> Path:
 
 
 def _recover(bag: Path, mcap_file: Path, problem: str, custom_data: dict[str, str] | None = None) -> BagContents:
-    """Scan an MCAP file record by record; stop at the first incomplete record.
+    """Read an MCAP file's records in order with the mcap library's stream reader, up to the first incomplete one.
 
-    The whole file is read into memory: recovery is for the (rare) bag of a killed run.
+    Every message of every complete chunk is kept; a chunk the file ends inside is lost.
     """
-    data = mcap_file.read_bytes()
-    if not data.startswith(MCAP_MAGIC):
-        raise BagError(f"{mcap_file}: not an MCAP file (no MCAP magic at its start)")
-    scan = _Scan(mcap_file)
-    end = len(MCAP_MAGIC) + scan.records(memoryview(data)[len(MCAP_MAGIC) :], top_level=True)
-    if scan.footer_seen:
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Footer, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    size = mcap_file.stat().st_size
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}  # id -> (topic, msgtype)
+    found: list[BagMessage] = []
+    footer_seen, end, cut = False, 0, None
+    with mcap_file.open("rb") as stream:
+        # A record longer than the file is one the file is cut inside.
+        reader = StreamReader(stream, record_size_limit=size)
+        try:
+            for record in reader.records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record.name
+                elif isinstance(record, Channel):
+                    channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+                elif isinstance(record, Message):
+                    if record.channel_id not in channels:
+                        raise BagError(f"{mcap_file}: a message of channel {record.channel_id} before that channel")
+                    topic, msgtype = channels[record.channel_id]
+                    found.append(BagMessage(topic, msgtype, record.log_time, bytes(record.data)))
+                elif isinstance(record, Footer):
+                    footer_seen = True
+                end = stream.tell()
+        except McapError as error:
+            if end == 0:
+                raise BagError(f"{mcap_file}: not an MCAP file ({error})") from None
+            cut = error
+        except (EOFError, struct.error) as error:  # a length or field the file ends inside
+            cut = error
+    if footer_seen:
         problem += " (the MCAP file itself is complete)"
-    elif end < len(data):
+    elif cut is not None and end < size:
         problem += (
-            f"; the file is cut inside a record at byte {end} of {len(data)}: messages after the "
+            f"; the file is cut inside a record at byte {end} of {size}: messages after the "
             f"last complete chunk are lost"
         )
     else:
         problem += "; the file has no summary or footer"
-    return BagContents(bag, scan.messages, complete=False, custom_data=dict(custom_data or {}), problem=problem)
-
-
-class _Scan:
-    """MCAP records in file order: schemas and channels remembered, messages collected."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.schemas: dict[int, str] = {}
-        self.channels: dict[int, tuple[str, str]] = {}  # id -> (topic, msgtype)
-        self.messages: list[BagMessage] = []
-        self.footer_seen = False
-
-    def records(self, data: memoryview, top_level: bool) -> int:
-        """Read the complete records of ``data``; the byte offset where reading stopped."""
-        offset = 0
-        while offset + RECORD_HEAD.size <= len(data):
-            opcode, length = RECORD_HEAD.unpack_from(data, offset)
-            body_start = offset + RECORD_HEAD.size
-            if body_start + length > len(data):
-                if not top_level:
-                    raise BagError(f"{self.path}: a record inside a chunk overruns the chunk")
-                break
-            body = data[body_start : body_start + length]
-            if opcode == OP_FOOTER:
-                self.footer_seen = True
-                return body_start + length
-            self._record(opcode, body)
-            offset = body_start + length
-        return offset
-
-    def _record(self, opcode: int, body: memoryview) -> None:
-        if opcode == OP_SCHEMA:
-            (schema_id,) = UINT16.unpack_from(body, 0)
-            name, _ = _string(body, UINT16.size)
-            self.schemas[schema_id] = name
-        elif opcode == OP_CHANNEL:
-            channel_id, schema_id = struct.unpack_from("<HH", body, 0)
-            topic, _ = _string(body, 4)
-            self.channels[channel_id] = (topic, self.schemas.get(schema_id, ""))
-        elif opcode == OP_MESSAGE:
-            channel_id, _, log_time, _ = MESSAGE_HEAD.unpack_from(body, 0)
-            if channel_id not in self.channels:
-                raise BagError(f"{self.path}: a message of channel {channel_id} before that channel's record")
-            topic, msgtype = self.channels[channel_id]
-            self.messages.append(BagMessage(topic, msgtype, log_time, bytes(body[MESSAGE_HEAD.size :])))
-        elif opcode == OP_CHUNK:
-            self.records(self._chunk_records(body), top_level=False)
-
-    def _chunk_records(self, body: memoryview) -> memoryview:
-        _, _, uncompressed_size, crc = CHUNK_HEAD.unpack_from(body, 0)
-        compression, offset = _string(body, CHUNK_HEAD.size)
-        (compressed_size,) = UINT64.unpack_from(body, offset)
-        payload = body[offset + UINT64.size : offset + UINT64.size + compressed_size]
-        if compression == "":
-            records = bytes(payload)
-        elif compression == "zstd":
-            records = zstd.decompress(payload)
-        else:
-            raise BagError(f"{self.path}: chunk compression {compression!r} is not supported")
-        if len(records) != uncompressed_size or (crc and zlib.crc32(records) != crc):
-            raise BagError(f"{self.path}: a chunk's size or CRC does not match its header")
-        return memoryview(records)
-
-
-def _string(data: memoryview, offset: int) -> tuple[str, int]:
-    (length,) = UINT32.unpack_from(data, offset)
-    start = offset + UINT32.size
-    return bytes(data[start : start + length]).decode("utf-8"), start + length
+    return BagContents(bag, found, complete=False, custom_data=dict(custom_data or {}), problem=problem)
 
 
 def repaired_path(source: str | os.PathLike[str]) -> Path:
@@ -631,7 +576,7 @@ def _repair_main(argv: Sequence[str]) -> int:
     except (BagError, OSError, WriterError) as error:  # their messages name the path
         print(f"{ERROR_PREFIX} {error}", file=sys.stderr)
         return 2
-    except (ValueError, struct.error, zstd.ZstdError) as error:  # what the recovery scan meets in a garbled file
+    except ValueError as error:  # what the recovery meets in a garbled file
         print(f"{ERROR_PREFIX} {args.bag}: not readable as a bag ({error})", file=sys.stderr)
         return 2
     per_topic = {topic: len(contents.on(topic)) for topic in dict.fromkeys(m.topic for m in contents.messages)}
