@@ -17,10 +17,10 @@ far; that early metadata carries ``custom_data[BAG_STATE_KEY] == "recording"``, 
 :meth:`BagWriter.close` turns into ``"closed"``. :func:`read_bag` reads a closed bag
 through ``rosbags``; for a bag whose writer died (state "recording"), without
 ``metadata.yaml``, or with the MCAP file cut short it reads the file's records in order
-with the ``mcap`` library's stream reader and returns every message of every complete chunk (``complete`` is then False, ``problem`` says
-what was missing, ``custom_data`` is the early metadata's). :func:`repair_bag`
-(``python -m selfmon_ros.bag repair BAG``) writes such a bag's recovered messages to a new,
-complete, indexed bag.
+with the ``mcap`` library's stream reader and returns every message of every complete
+chunk (``complete`` is then False, ``problem`` says what was missing, ``custom_data`` is
+the early metadata's). :func:`repair_bag` (``python -m selfmon_ros.bag repair BAG``) writes
+such a bag's recovered messages to a new, complete, indexed bag.
 """
 
 from __future__ import annotations

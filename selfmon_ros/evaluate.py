@@ -49,22 +49,16 @@ backtrack for progress inference.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import dataclasses
 import json
-import os
 import signal
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from functools import partial
 from pathlib import Path
 from typing import Any
-
-import yaml
 
 from graph_sim import dataset, formats, metrics
 from graph_sim.command import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, run_command
@@ -73,9 +67,11 @@ from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.world import World
 from selfmon_ros import messages
-from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagError, BagWriter, read_bag
+from selfmon_ros.bag import BagContents, BagError, BagWriter, read_bag
 from selfmon_ros.messages import STATUS_ERROR, MessageError
-from selfmon_ros.ros_env import DOMAIN_ID_MAX, DOMAIN_ID_MIN, apply_loopback_env, derived_domain_id, loopback_env
+from selfmon_ros.recorder import DomainInUse, NoFreeDomain, free_domain_recording
+from selfmon_ros.ros_env import apply_loopback_env, loopback_env
+from selfmon_ros.supervisor import DEADLINE_GRACE_S, ChildConfigError, RunError, StopRequest, Supervisor, node_command
 
 PROG = "evaluate"
 MODES = ("greedy", "progress")
@@ -83,22 +79,7 @@ TABLE_COLUMNS = metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
 DEFAULT_BAG_DIR = Path("evaluation_bags")
 CUSTOM_PREFIX = "selfmon_ros."  # metadata.yaml custom_data keys written by this module
 
-START_TIMEOUT_S = 60.0  # process start + discovery on a loaded machine
-DOMAIN_PROBE_S = 1.5  # how long a domain is listened to for other nodes (participants announce every 0.5 s)
-DOMAIN_PROBE_CANDIDATES = 12  # domains tried before giving up on finding a free one
-MAX_RESPAWNS = 5  # restarts of each child per run
-DEADLINE_GRACE_S = 10.0  # beyond the run's steps: delivery, the last episode's result
-PR_SET_PDEATHSIG = 1  # linux/prctl.h
-SPIN_PERIOD_S = 0.05
-EXIT_TIMEOUT_S = 15.0
-LAST_MESSAGES_GRACE_S = 0.5  # after the last result: the agent's /progress and /text_attention of it
-RECORD_DEPTH = 1000  # the recorder's history per topic: never the bottleneck of a fast pair
 EXIT_CONFIG_ERROR = EXIT_USAGE
-LOG_TAIL_LINES = 20
-
-
-class EvaluationError(RuntimeError):
-    """The run could not finish (a child died, discovery timed out); the message says why."""
 
 
 # -- results and metrics (no ROS) -----------------------------------------------------------
@@ -264,35 +245,6 @@ def recorded_paths(custom: Mapping[str, str]) -> dataset.DatasetPaths | None:
 # -- child processes ----------------------------------------------------------------------
 
 
-@dataclass
-class Child:
-    """A node running as a child process, its output in a log file."""
-
-    name: str
-    process: subprocess.Popen[bytes]
-    log_path: Path
-
-    def alive(self) -> bool:
-        return self.process.poll() is None
-
-    def log_tail(self) -> str:
-        try:
-            lines = self.log_path.read_text(errors="replace").splitlines()
-        except OSError:
-            return ""
-        return "\n".join(lines[-LOG_TAIL_LINES:])
-
-    def stop(self) -> int:
-        """SIGINT (what Ctrl-C sends), then SIGKILL if it does not exit in time; the exit code."""
-        if self.alive():
-            self.process.send_signal(signal.SIGINT)
-        try:
-            return self.process.wait(timeout=EXIT_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            return self.process.wait(timeout=EXIT_TIMEOUT_S)
-
-
 def sim_parameters(
     selection: Selection,
     args: argparse.Namespace,
@@ -336,39 +288,6 @@ def agent_parameters(args: argparse.Namespace, checkpoint: Path) -> dict[str, An
     }
 
 
-NODE_MODULES = {"sim": "selfmon_ros.sim_node", "agent": "selfmon_ros.agent_node"}
-
-
-def node_command(name: str, parameters: Mapping[str, Any], params_file: Path) -> list[str]:
-    """The node's command line, its parameters in a ROS 2 params file (written here, kept with the logs)."""
-    params_file.write_text(yaml.safe_dump({name: {"ros__parameters": dict(parameters)}}, sort_keys=False))
-    return [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", str(params_file)]
-
-
-def _die_with_parent() -> None:
-    """In the child, before exec: SIGTERM when the evaluator dies, even by SIGKILL (Linux)."""
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    if os.getppid() == 1:  # the evaluator died before prctl took effect
-        os.kill(os.getpid(), signal.SIGTERM)
-
-
-def start_child(
-    name: str, command: list[str], log_dir: Path, environment: Mapping[str, str], attempt: int = 0
-) -> Child:
-    log_path = log_dir / (f"{name}.log" if attempt == 0 else f"{name}.{attempt}.log")
-    with log_path.open("wb") as log:
-        process = subprocess.Popen(
-            command,
-            env=dict(environment),
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            preexec_fn=_die_with_parent if sys.platform == "linux" else None,
-        )
-    return Child(name, process, log_path)
-
-
 # -- live run -----------------------------------------------------------------------------
 
 
@@ -393,133 +312,6 @@ def _checkpoint_limits(args: argparse.Namespace) -> CheckpointLimits:
     return CheckpointLimits(path, args.max_steps or max_steps, cfg.view_features, cfg.view_dim)
 
 
-class _Recording:
-    """The in-process recorder: one raw subscription per topic, written to the bag as it arrives."""
-
-    def __init__(
-        self, writer: BagWriter, expected_ids: set[str], on_episode: Callable[[dict[str, Any]], None], domain_id: int
-    ):
-        import rclpy
-        from diagnostic_msgs.msg import KeyValue
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.serialization import deserialize_message
-        from rclpy.signals import SignalHandlerOptions
-        from sensor_msgs.msg import JointState
-        from std_msgs.msg import Float32, Float32MultiArray, String
-
-        classes = {
-            "std_msgs/msg/String": String,
-            "sensor_msgs/msg/JointState": JointState,
-            "std_msgs/msg/Float32MultiArray": Float32MultiArray,
-            "std_msgs/msg/Float32": Float32,
-            "diagnostic_msgs/msg/KeyValue": KeyValue,
-        }
-        self._deserialize = partial(deserialize_message, message_type=String)
-        self.writer = writer
-        self.expected_ids = expected_ids
-        self.on_episode = on_episode
-        self.results: list[dict[str, Any]] = []
-        self.clashes: list[str] = []  # /sim_status lines of a sim that heard another on the domain
-        self.domain_id = domain_id
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("evaluate_recorder", context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._classes = classes
-
-    def record(self) -> None:
-        """Subscribe to every topic (after the domain has been found free: nothing foreign is recorded)."""
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-        classes = self._classes
-        for topic, msgtype in TOPIC_TYPES.items():
-            spec = messages.TOPIC_QOS[topic]
-            qos = QoSProfile(
-                history=HistoryPolicy.KEEP_LAST,
-                depth=max(spec.depth, RECORD_DEPTH),
-                reliability=ReliabilityPolicy.RELIABLE,
-                durability=DurabilityPolicy.TRANSIENT_LOCAL
-                if spec.durability == messages.TRANSIENT_LOCAL
-                else DurabilityPolicy.VOLATILE,
-            )
-            self.node.create_subscription(classes[msgtype], topic, partial(self._on_message, topic), qos, raw=True)
-
-    def _on_message(self, topic: str, data: bytes) -> None:
-        self.writer.write(topic, self.node.get_clock().now().nanoseconds, data)
-        if topic == messages.TOPIC_SIM_STATUS:
-            line = self._deserialize(data).data
-            if line.startswith(messages.EVENT_CLASH + " "):
-                self.clashes.append(line)
-            return
-        if topic != messages.TOPIC_EPISODE_RESULT:
-            return
-        self.writer.flush()  # a finished episode survives a kill from now on
-        text = self._deserialize(data).data
-        try:
-            result = messages.parse_episode_result(text)
-        except MessageError as error:
-            print(f"{PROG}: warning: ignored a malformed {messages.TOPIC_EPISODE_RESULT}: {error}", file=sys.stderr)
-            return
-        self.results.append(result)
-        if result["instr_id"] in self.expected_ids:
-            self.on_episode(result)
-
-    def publishers_of(self, *topics: str) -> bool:
-        return all(self.node.count_publishers(topic) > 0 for topic in topics)
-
-    def other_nodes(self) -> list[str]:
-        """Nodes of other processes heard on this domain (the recorder's own left out)."""
-        own = (self.node.get_name(), self.node.get_namespace())
-        return sorted(
-            f"{namespace.rstrip('/')}/{name}"
-            for name, namespace in self.node.get_node_names_and_namespaces()
-            if (name, namespace) != own
-        )
-
-    def spin(self, seconds: float = SPIN_PERIOD_S) -> None:
-        self.executor.spin_once(timeout_sec=seconds)
-
-    def spin_for(self, seconds: float) -> None:
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            self.spin()
-
-    def close(self) -> None:
-        import rclpy
-
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-
-class _StopRequest:
-    """Ctrl-C (SIGINT) and ``kill`` (SIGTERM) as a flag the run loop polls.
-
-    A KeyboardInterrupt raised by the default handler may surface inside an rclpy call
-    (as a RuntimeError from its bindings); polling a flag stops the loop between calls.
-    """
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._previous = {number: signal.signal(number, self._handle) for number in (signal.SIGINT, signal.SIGTERM)}
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        self.requested = True
-
-    def check(self) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-
-    def restore(self) -> None:
-        for number, handler in self._previous.items():
-            signal.signal(number, handler)
-
-
-class DomainInUse(EvaluationError):
-    """The ``--domain-id`` named has nodes of another run on it."""
-
-
 def run_live(args: argparse.Namespace) -> int:
     try:
         limits = _checkpoint_limits(args)
@@ -538,7 +330,7 @@ def run_live(args: argparse.Namespace) -> int:
     expected = [e.instr_id for e in selection.selected]
     from tqdm import tqdm
 
-    stop = _StopRequest()
+    stop = StopRequest()
     progress = tqdm(total=len(expected), unit="episode", desc=args.mode, file=sys.stderr, disable=args.quiet)
     seen: set[str] = set()
 
@@ -548,8 +340,8 @@ def run_live(args: argparse.Namespace) -> int:
             progress.update(1)
 
     try:
-        recording = _free_domain_recording(set(expected), on_episode, args.domain_id, stop)
-    except EvaluationError as error:
+        recording = free_domain_recording(set(expected), on_episode, args.domain_id, stop)
+    except NoFreeDomain as error:
         progress.close()
         stop.restore()
         print(f"{PROG}: error: {error}", file=sys.stderr)
@@ -585,7 +377,16 @@ def run_live(args: argparse.Namespace) -> int:
     writer = BagWriter(bag_path, custom_data=custom).open()
     recording.writer = writer
     recording.record()
-    supervisor = _Supervisor(selection, args, limits, log_dir, environment, recording, stop, expected, seen)
+
+    def commands(name: str, restarts: int) -> list[str]:
+        if name == "agent":
+            parameters = agent_parameters(args, limits.path)
+        else:  # a restarted sim runs the episodes without a result yet
+            remaining = [i for i in expected if i not in seen] if restarts else None
+            parameters = sim_parameters(selection, args, limits.max_steps, limits.view_dim, remaining)
+        return node_command(name, parameters, log_dir / f"{name}{f'.{restarts}' if restarts else ''}.params.yaml")
+
+    supervisor = Supervisor(commands, log_dir, environment, recording, stop, expected, seen)
     interrupted = False
     failure: str | None = None
     config_failure = False
@@ -594,9 +395,9 @@ def run_live(args: argparse.Namespace) -> int:
         supervisor.run_until_done(time.monotonic() + deadline_s, deadline_s)
     except KeyboardInterrupt:
         interrupted = True
-    except _ChildConfigError as error:
+    except ChildConfigError as error:
         failure, config_failure = str(error), True
-    except EvaluationError as error:
+    except RunError as error:
         failure = str(error)
     finally:
         codes = supervisor.stop_all()
@@ -645,156 +446,6 @@ def run_live(args: argparse.Namespace) -> int:
         )
         return EXIT_FAILED
     return EXIT_FAILED if failure is not None else EXIT_OK
-
-
-def _free_domain_recording(
-    expected: set[str], on_episode: Callable[[dict[str, Any]], None], domain_id: int | None, stop: _StopRequest
-) -> _Recording:
-    """A recorder on ``domain_id``, or on the first domain where no other node is heard.
-
-    Listening first is what keeps two runs from one shell apart: the recorder's own node then
-    occupies the domain for the next run's probe.
-    """
-    if domain_id is not None:
-        candidates = [domain_id]
-    else:
-        span = DOMAIN_ID_MAX - DOMAIN_ID_MIN + 1
-        first = derived_domain_id() - DOMAIN_ID_MIN
-        candidates = [DOMAIN_ID_MIN + (first + 37 * i) % span for i in range(DOMAIN_PROBE_CANDIDATES)]
-    busy: list[str] = []
-    for candidate in candidates:
-        recording = _Recording(None, expected, on_episode, candidate)
-        deadline = time.monotonic() + DOMAIN_PROBE_S
-        while time.monotonic() < deadline and not recording.other_nodes():
-            stop.check()
-            recording.spin()
-        others = recording.other_nodes()
-        if not others:
-            return recording
-        recording.close()
-        busy.append(f"{candidate} ({', '.join(others[:4])}{', ...' if len(others) > 4 else ''})")
-    if domain_id is not None:
-        raise DomainInUse(
-            f"ROS_DOMAIN_ID {domain_id} (--domain-id) is in use by another run: nodes {busy[0]}; "
-            f"leave --domain-id out to get a free domain"
-        )
-    raise EvaluationError(f"no free ROS_DOMAIN_ID among {len(candidates)} tried: {'; '.join(busy)}")
-
-
-class _ChildConfigError(EvaluationError):
-    """A node refused its parameters or data (exit status 2) -- not worth a restart."""
-
-
-class _Supervisor:
-    """Starts the agent and the sim, restarts a child that dies, watches the deadline and clashes."""
-
-    def __init__(
-        self,
-        selection: Selection,
-        args: argparse.Namespace,
-        limits: CheckpointLimits,
-        log_dir: Path,
-        environment: Mapping[str, str],
-        recording: _Recording,
-        stop: _StopRequest,
-        expected: Sequence[str],
-        seen: set[str],
-    ) -> None:
-        self.selection, self.args, self.limits = selection, args, limits
-        self.log_dir, self.environment = log_dir, environment
-        self.recording, self.stop = recording, stop
-        self.expected, self.seen = expected, seen
-        self.children: dict[str, Child] = {}
-        self.restarts = {"agent": 0, "sim": 0}
-
-    def _command(self, name: str) -> list[str]:
-        if name == "agent":
-            parameters = agent_parameters(self.args, self.limits.path)
-        else:
-            remaining = None if not self.restarts["sim"] else [i for i in self.expected if i not in self.seen]
-            parameters = sim_parameters(
-                self.selection, self.args, self.limits.max_steps, self.limits.view_dim, remaining
-            )
-        suffix = f".{self.restarts[name]}" if self.restarts[name] else ""
-        return node_command(name, parameters, self.log_dir / f"{name}{suffix}.params.yaml")
-
-    def _start(self, name: str) -> Child:
-        child = start_child(name, self._command(name), self.log_dir, self.environment, self.restarts[name])
-        self.children[name] = child
-        return child
-
-    def start(self) -> None:
-        # The agent first, and the recorder must see its publishers before the sim starts:
-        # episodes begin as soon as the sim sees the agent, and a recorder that discovered
-        # the agent later would miss the agent's topics of the first episodes.
-        self._start("agent")
-        self._wait(
-            lambda: self.recording.publishers_of(messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
-            "agent",
-            "the agent's publishers",
-        )
-        self._start("sim")
-        self._wait(
-            lambda: self.recording.publishers_of(messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
-            "sim",
-            "the sim's publishers",
-        )
-
-    def _wait(self, condition: Callable[[], bool], name: str, what: str) -> None:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while not condition():
-            self.stop.check()
-            if not self.children[name].alive():
-                self._restart(name, f"before {what} appeared")
-                deadline = time.monotonic() + START_TIMEOUT_S
-            if time.monotonic() > deadline:
-                raise EvaluationError(f"no {what} within {START_TIMEOUT_S:g} s")
-            self.recording.spin()
-
-    def _restart(self, name: str, when: str) -> None:
-        """Start ``name`` again, unless it refused its configuration or was restarted too often."""
-        child = self.children[name]
-        code = child.process.returncode
-        if code == EXIT_CONFIG_ERROR or self.restarts[name] >= MAX_RESPAWNS:
-            message = f"the {name} exited with code {code} {when}; last lines of {child.log_path}:\n{child.log_tail()}"
-            raise (_ChildConfigError if code == EXIT_CONFIG_ERROR else EvaluationError)(message)
-        self.restarts[name] += 1
-        print(
-            f"{PROG}: warning: the {name} exited with code {code} {when}; "
-            f"restarting it ({self.restarts[name]} of at most {MAX_RESPAWNS})",
-            file=sys.stderr,
-        )
-        self._start(name)
-
-    def run_until_done(self, deadline: float, deadline_s: float) -> None:
-        while len(self.seen) < len(self.expected):
-            self.stop.check()
-            self.recording.spin()
-            if self.recording.clashes:
-                raise EvaluationError(
-                    f"another sim shares ROS_DOMAIN_ID {self.recording.domain_id}: "
-                    f"{messages.quote(self.recording.clashes[0], 400)}"
-                )
-            if time.monotonic() > deadline:
-                missing = [i for i in self.expected if i not in self.seen]
-                raise EvaluationError(
-                    f"the run's deadline ({deadline_s:.0f} s = episodes x (max_steps + 1) x "
-                    f"step_timeout + {DEADLINE_GRACE_S:g} s, plus restarts) passed with "
-                    f"{len(missing)} of {len(self.expected)} episodes without a result: "
-                    f"{missing[:10]}{' ...' if len(missing) > 10 else ''}"
-                )
-            for name, child in list(self.children.items()):
-                if child.alive():
-                    continue
-                self.recording.spin_for(LAST_MESSAGES_GRACE_S)  # what it sent before exiting
-                if len(self.seen) >= len(self.expected):
-                    return
-                self._restart(name, f"after {len(self.seen)} of {len(self.expected)} episodes")
-                deadline += START_TIMEOUT_S
-        self.recording.spin_for(LAST_MESSAGES_GRACE_S)
-
-    def stop_all(self) -> dict[str, int]:
-        return {name: child.stop() for name, child in reversed(list(self.children.items()))}
 
 
 def _write_json(path: Path | None, scored: Scored, **extra: Any) -> None:

@@ -1,0 +1,167 @@
+"""The in-process recorder of a run: every topic of the project written to a bag as it arrives.
+
+It listens before it records: a domain with other nodes on it is not the run's (two runs
+from one shell would take each other's messages), so :func:`free_domain_recording` picks one
+where nothing else is heard, and the recorder's own node then occupies it for the next run.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from functools import partial
+from typing import Any
+
+from selfmon_ros import messages
+from selfmon_ros.bag import TOPIC_TYPES, BagWriter
+from selfmon_ros.messages import MessageError
+from selfmon_ros.ros_env import DOMAIN_ID_MAX, DOMAIN_ID_MIN, derived_domain_id
+
+DOMAIN_PROBE_S = 1.5  # how long a domain is listened to for other nodes (participants announce every 0.5 s)
+DOMAIN_PROBE_CANDIDATES = 12  # domains tried before giving up on finding a free one
+SPIN_PERIOD_S = 0.05
+RECORD_DEPTH = 1000  # the recorder's history per topic: never the bottleneck of a fast pair
+PROG = "evaluate"  # the command these serve, in what they print
+
+
+class NoFreeDomain(RuntimeError):
+    """No domain without other nodes was found."""
+
+
+class Recording:
+    """The in-process recorder: one raw subscription per topic, written to the bag as it arrives."""
+
+    def __init__(
+        self, writer: BagWriter, expected_ids: set[str], on_episode: Callable[[dict[str, Any]], None], domain_id: int
+    ):
+        import rclpy
+        from diagnostic_msgs.msg import KeyValue
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.serialization import deserialize_message
+        from rclpy.signals import SignalHandlerOptions
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float32, Float32MultiArray, String
+
+        classes = {
+            "std_msgs/msg/String": String,
+            "sensor_msgs/msg/JointState": JointState,
+            "std_msgs/msg/Float32MultiArray": Float32MultiArray,
+            "std_msgs/msg/Float32": Float32,
+            "diagnostic_msgs/msg/KeyValue": KeyValue,
+        }
+        self._deserialize = partial(deserialize_message, message_type=String)
+        self.writer = writer
+        self.expected_ids = expected_ids
+        self.on_episode = on_episode
+        self.results: list[dict[str, Any]] = []
+        self.clashes: list[str] = []  # /sim_status lines of a sim that heard another on the domain
+        self.domain_id = domain_id
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("evaluate_recorder", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._classes = classes
+
+    def record(self) -> None:
+        """Subscribe to every topic (after the domain has been found free: nothing foreign is recorded)."""
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        classes = self._classes
+        for topic, msgtype in TOPIC_TYPES.items():
+            spec = messages.TOPIC_QOS[topic]
+            qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST,
+                depth=max(spec.depth, RECORD_DEPTH),
+                reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL
+                if spec.durability == messages.TRANSIENT_LOCAL
+                else DurabilityPolicy.VOLATILE,
+            )
+            self.node.create_subscription(classes[msgtype], topic, partial(self._on_message, topic), qos, raw=True)
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        self.writer.write(topic, self.node.get_clock().now().nanoseconds, data)
+        if topic == messages.TOPIC_SIM_STATUS:
+            line = self._deserialize(data).data
+            if line.startswith(messages.EVENT_CLASH + " "):
+                self.clashes.append(line)
+            return
+        if topic != messages.TOPIC_EPISODE_RESULT:
+            return
+        self.writer.flush()  # a finished episode survives a kill from now on
+        text = self._deserialize(data).data
+        try:
+            result = messages.parse_episode_result(text)
+        except MessageError as error:
+            print(f"{PROG}: warning: ignored a malformed {messages.TOPIC_EPISODE_RESULT}: {error}", file=sys.stderr)
+            return
+        self.results.append(result)
+        if result["instr_id"] in self.expected_ids:
+            self.on_episode(result)
+
+    def publishers_of(self, *topics: str) -> bool:
+        return all(self.node.count_publishers(topic) > 0 for topic in topics)
+
+    def other_nodes(self) -> list[str]:
+        """Nodes of other processes heard on this domain (the recorder's own left out)."""
+        own = (self.node.get_name(), self.node.get_namespace())
+        return sorted(
+            f"{namespace.rstrip('/')}/{name}"
+            for name, namespace in self.node.get_node_names_and_namespaces()
+            if (name, namespace) != own
+        )
+
+    def spin(self, seconds: float = SPIN_PERIOD_S) -> None:
+        self.executor.spin_once(timeout_sec=seconds)
+
+    def spin_for(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.spin()
+
+    def close(self) -> None:
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+class DomainInUse(NoFreeDomain):
+    """The ``--domain-id`` named has nodes of another run on it."""
+
+
+def free_domain_recording(
+    expected: set[str], on_episode: Callable[[dict[str, Any]], None], domain_id: int | None, stop: Any
+) -> Recording:
+    """A recorder on ``domain_id``, or on the first domain where no other node is heard.
+
+    Listening first is what keeps two runs from one shell apart: the recorder's own node then
+    occupies the domain for the next run's probe.
+    """
+    if domain_id is not None:
+        candidates = [domain_id]
+    else:
+        span = DOMAIN_ID_MAX - DOMAIN_ID_MIN + 1
+        first = derived_domain_id() - DOMAIN_ID_MIN
+        candidates = [DOMAIN_ID_MIN + (first + 37 * i) % span for i in range(DOMAIN_PROBE_CANDIDATES)]
+    busy: list[str] = []
+    for candidate in candidates:
+        recording = Recording(None, expected, on_episode, candidate)
+        deadline = time.monotonic() + DOMAIN_PROBE_S
+        while time.monotonic() < deadline and not recording.other_nodes():
+            stop.check()
+            recording.spin()
+        others = recording.other_nodes()
+        if not others:
+            return recording
+        recording.close()
+        busy.append(f"{candidate} ({', '.join(others[:4])}{', ...' if len(others) > 4 else ''})")
+    if domain_id is not None:
+        raise DomainInUse(
+            f"ROS_DOMAIN_ID {domain_id} (--domain-id) is in use by another run: nodes {busy[0]}; "
+            f"leave --domain-id out to get a free domain"
+        )
+    raise NoFreeDomain(f"no free ROS_DOMAIN_ID among {len(candidates)} tried: {'; '.join(busy)}")

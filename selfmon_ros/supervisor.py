@@ -1,0 +1,228 @@
+"""Node processes of a run, supervised the way a launch file would: start, watch, restart, stop.
+
+Each node runs as a child process with its parameters in a params file and its output in
+a log. A child dies with its parent even on ``kill -9`` of the parent (Linux
+``PR_SET_PDEATHSIG``, set in the child before it runs the node); a child that dies is
+restarted (up to ``MAX_RESPAWNS`` times) unless it refused its configuration (exit 2); the
+run has a deadline past which it stops naming what is missing.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from graph_sim.command import EXIT_USAGE
+from selfmon_ros import messages
+from selfmon_ros.recorder import Recording
+
+START_TIMEOUT_S = 60.0  # process start + discovery on a loaded machine
+MAX_RESPAWNS = 5  # restarts of each child per run
+DEADLINE_GRACE_S = 10.0  # beyond the run's steps: delivery, the last episode's result
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+EXIT_TIMEOUT_S = 15.0
+LAST_MESSAGES_GRACE_S = 0.5  # after the last result: the agent's /progress and /text_attention of it
+LOG_TAIL_LINES = 20
+NODE_MODULES = {"sim": "selfmon_ros.sim_node", "agent": "selfmon_ros.agent_node"}
+PROG = "evaluate"  # the command these serve, in what they print
+
+
+class RunError(RuntimeError):
+    """The run could not finish (a child died, discovery timed out); the message says why."""
+
+
+class StopRequest:
+    """Ctrl-C (SIGINT) and ``kill`` (SIGTERM) as a flag the run loop polls.
+
+    A KeyboardInterrupt raised by the default handler may surface inside an rclpy call
+    (as a RuntimeError from its bindings); polling a flag stops the loop between calls.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = {number: signal.signal(number, self._handle) for number in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.requested = True
+
+    def check(self) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        for number, handler in self._previous.items():
+            signal.signal(number, handler)
+
+
+@dataclass
+class Child:
+    """A node running as a child process, its output in a log file."""
+
+    name: str
+    process: subprocess.Popen[bytes]
+    log_path: Path
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def log_tail(self) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-LOG_TAIL_LINES:])
+
+    def stop(self) -> int:
+        """SIGINT (what Ctrl-C sends), then SIGKILL if it does not exit in time; the exit code."""
+        if self.alive():
+            self.process.send_signal(signal.SIGINT)
+        try:
+            return self.process.wait(timeout=EXIT_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            return self.process.wait(timeout=EXIT_TIMEOUT_S)
+
+
+def node_command(name: str, parameters: Mapping[str, Any], params_file: Path) -> list[str]:
+    """The node's command line, its parameters in a ROS 2 params file (written here, kept with the logs)."""
+    params_file.write_text(yaml.safe_dump({name: {"ros__parameters": dict(parameters)}}, sort_keys=False))
+    return [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", str(params_file)]
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the evaluator dies, even by SIGKILL (Linux)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if os.getppid() == 1:  # the evaluator died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def start_child(
+    name: str, command: list[str], log_dir: Path, environment: Mapping[str, str], attempt: int = 0
+) -> Child:
+    log_path = log_dir / (f"{name}.log" if attempt == 0 else f"{name}.{attempt}.log")
+    with log_path.open("wb") as log:
+        process = subprocess.Popen(
+            command,
+            env=dict(environment),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+        )
+    return Child(name, process, log_path)
+
+
+class ChildConfigError(RunError):
+    """A node refused its parameters or data (exit status 2) -- not worth a restart."""
+
+
+class Supervisor:
+    """Starts the agent and the sim, restarts a child that dies, watches the deadline and clashes."""
+
+    def __init__(
+        self,
+        commands: Callable[[str, int], list[str]],
+        log_dir: Path,
+        environment: Mapping[str, str],
+        recording: Recording,
+        stop: StopRequest,
+        expected: Sequence[str],
+        seen: set[str],
+    ) -> None:
+        """``commands(name, restarts)`` is the command line of node ``name`` on its ``restarts``-th restart."""
+        self.commands = commands
+        self.log_dir, self.environment = log_dir, environment
+        self.recording, self.stop = recording, stop
+        self.expected, self.seen = expected, seen
+        self.children: dict[str, Child] = {}
+        self.restarts = {"agent": 0, "sim": 0}
+
+    def _start(self, name: str) -> Child:
+        command = self.commands(name, self.restarts[name])
+        child = start_child(name, command, self.log_dir, self.environment, self.restarts[name])
+        self.children[name] = child
+        return child
+
+    def start(self) -> None:
+        # The agent first, and the recorder must see its publishers before the sim starts:
+        # episodes begin as soon as the sim sees the agent, and a recorder that discovered
+        # the agent later would miss the agent's topics of the first episodes.
+        self._start("agent")
+        self._wait(
+            lambda: self.recording.publishers_of(messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
+            "agent",
+            "the agent's publishers",
+        )
+        self._start("sim")
+        self._wait(
+            lambda: self.recording.publishers_of(messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
+            "sim",
+            "the sim's publishers",
+        )
+
+    def _wait(self, condition: Callable[[], bool], name: str, what: str) -> None:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not condition():
+            self.stop.check()
+            if not self.children[name].alive():
+                self._restart(name, f"before {what} appeared")
+                deadline = time.monotonic() + START_TIMEOUT_S
+            if time.monotonic() > deadline:
+                raise RunError(f"no {what} within {START_TIMEOUT_S:g} s")
+            self.recording.spin()
+
+    def _restart(self, name: str, when: str) -> None:
+        """Start ``name`` again, unless it refused its configuration or was restarted too often."""
+        child = self.children[name]
+        code = child.process.returncode
+        if code == EXIT_USAGE or self.restarts[name] >= MAX_RESPAWNS:
+            message = f"the {name} exited with code {code} {when}; last lines of {child.log_path}:\n{child.log_tail()}"
+            raise (ChildConfigError if code == EXIT_USAGE else RunError)(message)
+        self.restarts[name] += 1
+        print(
+            f"{PROG}: warning: the {name} exited with code {code} {when}; "
+            f"restarting it ({self.restarts[name]} of at most {MAX_RESPAWNS})",
+            file=sys.stderr,
+        )
+        self._start(name)
+
+    def run_until_done(self, deadline: float, deadline_s: float) -> None:
+        while len(self.seen) < len(self.expected):
+            self.stop.check()
+            self.recording.spin()
+            if self.recording.clashes:
+                raise RunError(
+                    f"another sim shares ROS_DOMAIN_ID {self.recording.domain_id}: "
+                    f"{messages.quote(self.recording.clashes[0], 400)}"
+                )
+            if time.monotonic() > deadline:
+                missing = [i for i in self.expected if i not in self.seen]
+                raise RunError(
+                    f"the run's deadline ({deadline_s:.0f} s = episodes x (max_steps + 1) x "
+                    f"step_timeout + {DEADLINE_GRACE_S:g} s, plus restarts) passed with "
+                    f"{len(missing)} of {len(self.expected)} episodes without a result: "
+                    f"{missing[:10]}{' ...' if len(missing) > 10 else ''}"
+                )
+            for name, child in list(self.children.items()):
+                if child.alive():
+                    continue
+                self.recording.spin_for(LAST_MESSAGES_GRACE_S)  # what it sent before exiting
+                if len(self.seen) >= len(self.expected):
+                    return
+                self._restart(name, f"after {len(self.seen)} of {len(self.expected)} episodes")
+                deadline += START_TIMEOUT_S
+        self.recording.spin_for(LAST_MESSAGES_GRACE_S)
+
+    def stop_all(self) -> dict[str, int]:
+        return {name: child.stop() for name, child in reversed(list(self.children.items()))}
