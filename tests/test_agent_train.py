@@ -21,18 +21,16 @@ from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros.agent.__main__ import main
 from selfmon_ros.agent.checkpoint import read_checkpoint
 from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.data import load_dataset_splits
+from selfmon_ros.agent.distributed import shard
+from selfmon_ros.agent.runlog import LOG_CSV, LOG_JSONL, csv_columns
 from selfmon_ros.agent.train import (
     BEST_CHECKPOINT,
     LAST_CHECKPOINT,
-    LOG_CSV,
-    LOG_JSONL,
     BatchSampler,
     choose_actions,
-    csv_columns,
     greedy_decode,
     is_better,
-    load_dataset_splits,
-    shard,
     train,
 )
 

@@ -21,7 +21,9 @@ from graph_sim.cli import main as graph_sim_main
 from graph_sim.formats import InstructionEpisode
 from selfmon_ros.agent.__main__ import main as agent_main
 from selfmon_ros.agent.checkpoint import read_checkpoint
-from selfmon_ros.agent.train import BEST_CHECKPOINT, DATA_FACTS, LAST_CHECKPOINT, LOG_JSONL, language_report
+from selfmon_ros.agent.data import language_report
+from selfmon_ros.agent.runlog import LOG_JSONL
+from selfmon_ros.agent.train import BEST_CHECKPOINT, DATA_FACTS, LAST_CHECKPOINT
 from selfmon_ros.agent.vocab import Vocabulary
 
 TRAIN_WALKS = [

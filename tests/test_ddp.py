@@ -23,7 +23,8 @@ from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros.agent.checkpoint import read_checkpoint
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.model import SelfMonitoringAgent
-from selfmon_ros.agent.train import LAST_CHECKPOINT, LOG_JSONL, train
+from selfmon_ros.agent.runlog import LOG_JSONL
+from selfmon_ros.agent.train import LAST_CHECKPOINT, train
 
 pytestmark = pytest.mark.ros  # torch.distributed ranks as processes, and torchrun
 

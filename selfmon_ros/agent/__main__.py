@@ -42,20 +42,10 @@ from graph_sim.dataset import (
 from graph_sim.features import FEATURE_SOURCES, FeatureSpec
 from selfmon_ros.agent.checkpoint import atomic_file, load_agent, read_checkpoint, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig, parse_overrides
-from selfmon_ros.agent.train import (
-    EVAL_BATCH_SIZE,
-    LAST_CHECKPOINT,
-    LOGGED_METRICS,
-    Distributed,
-    TrainingData,
-    check_feature_width,
-    default_selection_split,
-    greedy_decode,
-    load_navigation_data,
-    resolve_device,
-    score,
-    train,
-)
+from selfmon_ros.agent.data import TrainingData, check_feature_width, default_selection_split, load_navigation_data
+from selfmon_ros.agent.distributed import Distributed, resolve_device
+from selfmon_ros.agent.runlog import LOGGED_METRICS
+from selfmon_ros.agent.train import EVAL_BATCH_SIZE, LAST_CHECKPOINT, greedy_decode, score, train
 
 
 def _train(args: argparse.Namespace) -> int:

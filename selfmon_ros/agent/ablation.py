@@ -220,7 +220,7 @@ def evaluate_rows(
     """
     import torch
 
-    from selfmon_ros.agent.train import load_navigation_data
+    from selfmon_ros.agent.data import load_navigation_data
 
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     data = load_navigation_data(experiment.connectivity, experiment.evaluation, experiment.features)

@@ -15,21 +15,11 @@ greedily, all graph_sim metrics are computed, a row is appended to ``log.csv`` a
 best so far, ``best.pt`` too. The data is any R2R-format set of files
 (:class:`TrainingData`); in a dataset directory val_unseen selects, else val_seen.
 
-Data loading: every panorama the splits use is decoded from the feature TSV (or computed,
-for the geometry and orientation sources) once, at start-up, into a dictionary of arrays,
-so an environment step is table look-ups plus the candidate feature assembly; the time
-spent in the environment, in batching, and in the model (forward, backward, optimizer,
-gradient exchange) is measured and logged, with the load times, the language statistics
-(:func:`language_report`) and the process's peak memory.
-
-Distributed training (``torchrun --nproc_per_node N``; gloo on CPU, NCCL on CUDA): every
-rank draws the same global batch and rolls out its own strided shard of it. The loss is
-normalised by the *global* number of active steps (one all-reduce of three scalars per
-iteration) and gradients are summed across ranks, so an update is exactly the gradient
-of the global-batch loss; BatchNorm running statistics are averaged after each update,
-so replicas stay identical without wrapping the model in DistributedDataParallel (whose
-hooks only cover ``forward``, while the agent is driven through ``encode``/``step``).
-Evaluation is sharded the same way and gathered on rank 0, which alone writes files.
+The data lives in memory (:mod:`selfmon_ros.agent.data`), the run's logs and phase times
+are :mod:`selfmon_ros.agent.runlog`'s, and ``torchrun --nproc_per_node N`` trains data-parallel
+through :mod:`selfmon_ros.agent.distributed`: the loss is normalised by the *global* number
+of active steps, so an update is exactly the gradient of the global-batch loss. Evaluation
+is sharded the same way and gathered on rank 0, which alone writes files.
 
 Resuming restores the weights, Adam's state, the batch sampler's position and every
 rank's RNG state, so an interrupted run continues exactly as if it had not stopped.
@@ -37,14 +27,12 @@ rank's RNG state, so an interrupted run continues exactly as if it had not stopp
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import os
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -53,197 +41,41 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from graph_sim import formats, metrics
-from graph_sim.dataset import FEATURES_FILE, DatasetPaths, split_file
+from graph_sim import metrics
 from graph_sim.env import BatchEnv, Observation
-from graph_sim.features import FeatureSpec
 from graph_sim.formats import InstructionEpisode, TrajectoryStep
-from graph_sim.panorama import ORIENTATION_DIM, STOP
+from graph_sim.panorama import STOP
 from graph_sim.synthetic.language import tokenize
-from graph_sim.world import World
 from selfmon_ros.agent.batching import collate_candidates, encode_instructions
 from selfmon_ros.agent.checkpoint import Checkpoint, build_agent, restore_optimizer, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.data import TRAIN_SPLIT, NavigationData, TrainingData, check_feature_width, language_report
+from selfmon_ros.agent.distributed import (
+    Distributed,
+    all_rng_states,
+    average_buffers,
+    broadcast_model,
+    gather_dicts,
+    init_distributed,
+    resolve_device,
+    set_rng_states,
+    shard,
+    sum_gradients,
+)
 from selfmon_ros.agent.model import ProjectionCache, SelfMonitoringAgent, loss_terms
+from selfmon_ros.agent.runlog import LOG_CSV, LOG_JSONL, LOGGED_METRICS, Stopwatch, append_logs, peak_memory_mb
 from selfmon_ros.agent.vocab import EOS, Vocabulary
 
-TRAIN_SPLIT = "train"
-VALIDATION_SPLITS = ("val_seen", "val_unseen")
-SELECTION_SPLIT = "val_unseen"  # best checkpoint by this split's SR, then SPL
-FALLBACK_SELECTION_SPLIT = "val_seen"  # real R2R downloads may lack val_unseen
 LAST_CHECKPOINT = "last.pt"
 BEST_CHECKPOINT = "best.pt"
-LOG_CSV = "log.csv"
-LOG_JSONL = "log.jsonl"
 DATA_FACTS = "data.json"  # what the run read: files, load times, language statistics
 EVAL_BATCH_SIZE = 256  # no gradients at evaluation, so larger batches only amortise per-step overhead
-LOGGED_METRICS = metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
 RECORD_DECIMALS = 5  # attention weights and progress estimates in the per-step records
 
 
 # --------------------------------------------------------------------------------------
 # Data: world, features in memory, instruction episodes
 # --------------------------------------------------------------------------------------
-
-
-@dataclass
-class NavigationData:
-    """Everything a rollout needs, loaded once: graphs, features, instructions per split."""
-
-    world: World
-    features: dict[tuple[str, str], np.ndarray]
-    splits: dict[str, list[InstructionEpisode]]
-    feature_label: str  # the features file, or the computed source, for messages
-    load_seconds: dict[str, float] = field(default_factory=dict)  # episodes, graphs, features
-
-    @property
-    def view_dim(self) -> int:
-        return next(iter(self.features.values())).shape[1]
-
-    def feature(self, scan: str, viewpoint: str) -> np.ndarray:
-        try:
-            return self.features[(scan, viewpoint)]
-        except KeyError:
-            raise KeyError(f"{self.feature_label}: no features for scan {scan!r}, viewpoint {viewpoint!r}") from None
-
-    def env(self, max_steps: int) -> BatchEnv:
-        return BatchEnv(self.world, self.feature, max_steps=max_steps)
-
-
-SplitFiles = Mapping[str, Path | Sequence[Path]]  # split name -> one or more R2R episode files
-
-
-def load_navigation_data(connectivity: Path, split_files: SplitFiles, features: FeatureSpec | Path) -> NavigationData:
-    """Load the episode files (by split name) with the graphs and view features of their scans.
-
-    ``features`` is a :class:`graph_sim.features.FeatureSpec` (a path means a TSV). Every
-    panorama is decoded or computed once, here, so an environment step is a look-up.
-    """
-    spec = features if isinstance(features, FeatureSpec) else FeatureSpec("tsv", Path(features))
-    files = {
-        split: [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
-        for split, paths in split_files.items()
-    }
-    spec.check()
-    for path in (p for group in files.values() for p in group):
-        if not path.is_file():
-            raise FileNotFoundError(f"episode file not found: {path}")
-    seconds: dict[str, float] = {}
-    start = time.perf_counter()
-    episodes = {split: formats.load_episodes_many(group) for split, group in files.items()}
-    seconds["episodes"] = time.perf_counter() - start
-    scans = {episode.scan for split in episodes.values() for episode in split}
-    start = time.perf_counter()
-    world = World.from_connectivity_dir(connectivity, sorted(scans))
-    seconds["graphs"] = time.perf_counter() - start
-    start = time.perf_counter()
-    panoramas = spec.load(Path(connectivity), scans)
-    seconds["features"] = time.perf_counter() - start
-    missing = sorted({(scan, v) for scan in scans for v in world[scan].viewpoints} - panoramas.keys())
-    if missing:  # fail at start-up, not at the first episode that walks there
-        raise KeyError(f"{spec.label}: no features for {len(missing)} viewpoints of the graphs, e.g. {missing[0]}")
-    return NavigationData(
-        world, panoramas, {s: formats.expand_instructions(e) for s, e in episodes.items()}, spec.label, seconds
-    )
-
-
-def load_dataset_splits(dataset_dir: Path, splits: Sequence[str], feature_source: str | None = None) -> NavigationData:
-    """The named splits of a dataset directory in the R2R layout (see :mod:`graph_sim.dataset`)."""
-    dataset_dir = Path(dataset_dir)
-    paths = DatasetPaths(dataset_dir / "connectivity", (), dataset_dir / FEATURES_FILE)
-    return load_navigation_data(
-        paths.connectivity, {s: split_file(dataset_dir, s) for s in splits}, paths.feature_spec(feature_source)
-    )
-
-
-@dataclass(frozen=True)
-class TrainingData:
-    """What a training run reads: graphs, training episodes, validation splits, features.
-
-    Any R2R-format files by path; :meth:`from_dataset_dir` is the R2R layout's shorthand.
-    ``select`` names the validation split that picks ``best.pt`` (SR, then SPL).
-    """
-
-    connectivity: Path
-    train: tuple[Path, ...]
-    validation: dict[str, tuple[Path, ...]]
-    features: FeatureSpec
-    select: str
-
-    def __post_init__(self) -> None:
-        if not self.train:
-            raise ValueError("no training episode files given")
-        if not self.validation:
-            raise ValueError("no validation split given: training needs one to select checkpoints by")
-        if self.select not in self.validation:
-            raise ValueError(
-                f"selection split {self.select!r} is not one of the validation splits {sorted(self.validation)}"
-            )
-
-    @classmethod
-    def from_dataset_dir(
-        cls, dataset_dir: Path, feature_source: str | None = None, select: str | None = None
-    ) -> TrainingData:
-        """``R2R_train.json`` for training, ``val_seen`` / ``val_unseen`` (those present) for validation."""
-        dataset_dir = Path(dataset_dir)
-        validation = {
-            s: (split_file(dataset_dir, s),) for s in VALIDATION_SPLITS if split_file(dataset_dir, s).is_file()
-        }
-        paths = DatasetPaths(dataset_dir / "connectivity", (), dataset_dir / FEATURES_FILE)
-        return cls(
-            paths.connectivity,
-            (split_file(dataset_dir, TRAIN_SPLIT),),
-            validation,
-            paths.feature_spec(feature_source),
-            select or default_selection_split(validation),
-        )
-
-    def load(self) -> NavigationData:
-        return load_navigation_data(self.connectivity, {TRAIN_SPLIT: self.train, **self.validation}, self.features)
-
-    def describe(self) -> dict[str, Any]:
-        """JSON-ready description, kept in the run directory's ``data.json``."""
-        return {
-            "connectivity": str(self.connectivity),
-            "train": [str(p) for p in self.train],
-            "validation": {k: [str(p) for p in v] for k, v in self.validation.items()},
-            "feature_source": self.features.source,
-            "features": None if self.features.path is None else str(self.features.path),
-            "select": self.select,
-        }
-
-
-def language_report(vocab: Vocabulary, splits: Mapping[str, Sequence[InstructionEpisode]]) -> dict[str, dict[str, Any]]:
-    """Per split: instruction lengths in tokens, how many were cut at ``max_words``, unknown-word rate.
-
-    R2R instructions are free human text; this is what the tokenisation did to them.
-    """
-    report = {}
-    for split, episodes in splits.items():
-        tokens = [tokenize(e.instruction) for e in episodes]
-        lengths = np.array([len(t) for t in tokens]) if tokens else np.zeros(1)
-        cut = int(sum(len(t) > vocab.max_words - 1 for t in tokens))
-        total = sum(len(t) for t in tokens)
-        unknown = sum(w not in vocab for t in tokens for w in t)
-        report[split] = {
-            "instructions": len(episodes),
-            "mean_tokens": float(lengths.mean()),
-            "max_tokens": int(lengths.max()),
-            "truncated": cut,
-            "truncated_fraction": cut / max(len(episodes), 1),
-            "unknown_token_fraction": unknown / max(total, 1),
-        }
-    return report
-
-
-def check_feature_width(cfg: AgentConfig, data: NavigationData) -> None:
-    """The config's candidate width must be the dataset's view width plus the orientation code."""
-    width = data.view_dim + ORIENTATION_DIM
-    if width != cfg.feature_dim:
-        raise ValueError(
-            f"{data.feature_label}: views have D = {data.view_dim}, so candidate features are {width} wide, "
-            f"but the config has feature_dim = {cfg.feature_dim} (set feature_dim={width})"
-        )
 
 
 # --------------------------------------------------------------------------------------
@@ -283,123 +115,14 @@ class BatchSampler:
         self.epoch, self.position = int(state["epoch"]), int(state["position"])
 
 
-def shard(items: Sequence[Any], rank: int, world_size: int) -> list[Any]:
-    """This rank's strided share of a global batch (every item on exactly one rank)."""
-    return list(items[rank::world_size])
-
-
 # --------------------------------------------------------------------------------------
 # Distributed helpers (no-ops in a single process)
 # --------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class Distributed:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-
-def init_distributed(device_kind: str) -> Distributed:
-    """Join the process group torchrun describes in the environment, if any."""
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    if world_size <= 1:
-        return Distributed()
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo", init_method="env://")
-    return Distributed(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def resolve_device(name: str, ddp: Distributed) -> torch.device:
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ValueError(f"device {name!r} requested but torch finds no CUDA device")
-        return torch.device("cuda", ddp.local_rank) if ddp.enabled else torch.device(name)
-    if name != "cpu":
-        raise ValueError(f"unknown device {name!r}; use 'cpu' or 'cuda'")
-    return torch.device("cpu")
-
-
-def sum_gradients(model: torch.nn.Module, ddp: Distributed) -> None:
-    """All-reduce (sum) every gradient in one flat buffer; missing gradients count as zeros."""
-    if not ddp.enabled:
-        return
-    params = list(model.parameters())
-    flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in params])
-    dist.all_reduce(flat)
-    offset = 0
-    for p in params:
-        count = p.numel()
-        p.grad = flat[offset : offset + count].view_as(p).clone()
-        offset += count
-
-
-def average_buffers(model: torch.nn.Module, ddp: Distributed) -> None:
-    """Average floating-point buffers (BatchNorm running statistics) across ranks."""
-    if not ddp.enabled:
-        return
-    buffers = [b for b in model.buffers() if b.is_floating_point()]
-    flat = torch.cat([b.reshape(-1) for b in buffers])
-    dist.all_reduce(flat)
-    flat /= ddp.world_size
-    offset = 0
-    for b in buffers:
-        b.copy_(flat[offset : offset + b.numel()].view_as(b))
-        offset += b.numel()
-
-
-def broadcast_model(model: torch.nn.Module, ddp: Distributed) -> None:
-    """Start every replica from rank 0's parameters and buffers."""
-    if not ddp.enabled:
-        return
-    for tensor in list(model.parameters()) + list(model.buffers()):
-        dist.broadcast(tensor.data, src=0)
-
-
-def gather_dicts(part: dict, ddp: Distributed) -> dict | None:
-    """Merge every rank's dictionary on rank 0 (other ranks get None)."""
-    if not ddp.enabled:
-        return part
-    parts: list[dict] = [{} for _ in range(ddp.world_size)]
-    dist.all_gather_object(parts, part)
-    if not ddp.is_main:
-        return None
-    merged: dict = {}
-    for p in parts:
-        merged.update(p)
-    return merged
-
-
 # --------------------------------------------------------------------------------------
 # Timing
 # --------------------------------------------------------------------------------------
-
-
-@dataclass
-class Stopwatch:
-    """Seconds accumulated per phase ('env', 'batching', 'model')."""
-
-    seconds: dict[str, float] = field(default_factory=lambda: {"env": 0.0, "batching": 0.0, "model": 0.0})
-
-    @contextmanager
-    def __call__(self, phase: str) -> Iterator[None]:
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds[phase] += time.perf_counter() - start
-
-    def reset(self) -> dict[str, float]:
-        taken, self.seconds = self.seconds, {phase: 0.0 for phase in self.seconds}
-        return taken
 
 
 # --------------------------------------------------------------------------------------
@@ -624,64 +347,6 @@ def is_better(candidate: Mapping[str, float], best: Mapping[str, float] | None) 
     return best is None or not best or selection_key(candidate) > selection_key(best)
 
 
-def default_selection_split(splits: Sequence[str]) -> str:
-    """val_unseen, else val_seen, else the only validation split there is."""
-    if SELECTION_SPLIT in splits:
-        return SELECTION_SPLIT
-    if FALLBACK_SELECTION_SPLIT in splits:
-        return FALLBACK_SELECTION_SPLIT
-    if len(splits) == 1:
-        return next(iter(splits))
-    raise ValueError(
-        f"no validation split to select checkpoints by: need {SELECTION_SPLIT} or {FALLBACK_SELECTION_SPLIT}, "
-        f"or name one (select); have {sorted(splits)}"
-    )
-
-
-def peak_memory_mb() -> float:
-    """This process's peak resident memory so far (Linux reports kilobytes)."""
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def csv_columns(splits: Sequence[str]) -> list[str]:
-    train_columns = [
-        "iteration",
-        "elapsed_s",
-        "iterations_per_s",
-        "loss",
-        "cross_entropy",
-        "progress_mse",
-        "teacher_accuracy",
-        "steps_per_episode",
-        "env_s",
-        "batching_s",
-        "model_s",
-        "eval_s",
-        "max_rss_mb",
-        "best",
-    ]
-    return train_columns + [f"{split}_{name}" for split in splits for name in LOGGED_METRICS]
-
-
-def append_logs(out_dir: Path, row: dict[str, Any], splits: Sequence[str]) -> None:
-    """One line in log.jsonl (nested) and one row in log.csv (flat; header on first write)."""
-    with open(out_dir / LOG_JSONL, "a", encoding="utf-8") as stream:
-        stream.write(json.dumps(row) + "\n")
-    flat = {key: value for key, value in row.items() if not isinstance(value, dict)}
-    flat.update({k: row["train"][k] for k in row["train"]})
-    for split in splits:
-        flat.update({f"{split}_{name}": row[split][name] for name in LOGGED_METRICS})
-    path = out_dir / LOG_CSV
-    new = not path.is_file() or path.stat().st_size == 0
-    with open(path, "a", encoding="utf-8", newline="") as stream:
-        writer = csv.DictWriter(stream, fieldnames=csv_columns(splits))
-        if new:
-            writer.writeheader()
-        writer.writerow(flat)
-
-
 # --------------------------------------------------------------------------------------
 # The loop
 # --------------------------------------------------------------------------------------
@@ -694,28 +359,6 @@ class TrainResult:
     best: dict[str, Any]
     history: list[dict[str, Any]]  # the rows written to the logs (rank 0; empty elsewhere)
     losses: list[float]  # training loss of every iteration run in this call
-
-
-def _rng_states(device: torch.device) -> dict[str, torch.Tensor]:
-    states = {"torch": torch.get_rng_state()}
-    if device.type == "cuda":
-        states["cuda"] = torch.cuda.get_rng_state(device)
-    return states
-
-
-def _set_rng_states(states: Mapping[str, torch.Tensor], device: torch.device) -> None:
-    torch.set_rng_state(states["torch"])
-    if device.type == "cuda" and "cuda" in states:
-        torch.cuda.set_rng_state(states["cuda"], device)
-
-
-def _all_rng_states(device: torch.device, ddp: Distributed) -> list[dict[str, torch.Tensor]]:
-    mine = {k: v.cpu() for k, v in _rng_states(device).items()}
-    if not ddp.enabled:
-        return [mine]
-    everyone: list[dict[str, torch.Tensor]] = [{} for _ in range(ddp.world_size)]
-    dist.all_gather_object(everyone, mine)
-    return everyone
 
 
 def train(
@@ -776,7 +419,7 @@ def train(
             sampler.load_state_dict(state["sampler"])
         rng = state.get("rng", [])
         if len(rng) == ddp.world_size:
-            _set_rng_states(rng[ddp.rank], device)
+            set_rng_states(rng[ddp.rank], device)
         else:  # a different number of ranks: fresh, still deterministic, streams
             torch.manual_seed(cfg.seed + 1 + ddp.rank + iteration)
 
@@ -842,7 +485,7 @@ def train(
         eval_start = time.perf_counter()
         results = evaluate_splits(model, data, vocab, cfg, available, ddp)
         eval_seconds = time.perf_counter() - eval_start
-        rng_states = _all_rng_states(device, ddp)
+        rng_states = all_rng_states(device, ddp)
         if ddp.is_main:
             assert results is not None
             improved = is_better(results[select_by], best.get("metrics"))
