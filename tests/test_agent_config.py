@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from graph_sim.formats import FormatError
-from graph_sim.synthetic.language import tokenize
+from graph_sim.tokens import tokenize
 from selfmon_ros.agent.config import AgentConfig, parse_overrides
 from selfmon_ros.agent.vocab import EOS_ID, PAD_ID, UNK_ID, Vocabulary
 

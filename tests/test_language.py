@@ -21,9 +21,8 @@ from graph_sim.synthetic.language import (
     StepFacts,
     generate_instructions,
     segment_path,
-    tokenize,
-    word_count,
 )
+from graph_sim.tokens import tokenize, word_count
 
 SEEDS = range(25)
 DEG = math.pi / 180.0

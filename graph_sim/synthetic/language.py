@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 import re
-import string
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -23,6 +22,7 @@ import numpy as np
 
 from graph_sim.formats import FormatError
 from graph_sim.synthetic.concepts import ALL_OBJECTS, ROOM_TYPES, STRUCTURE
+from graph_sim.tokens import word_count
 
 # --- What counts as a turn, a climb, an acceptable length --------------------------------
 
@@ -165,8 +165,6 @@ MAX_CLAUSES_PER_SENTENCE = (3, 3, 2, 2)
 P_SWITCH_SYNONYM = 0.1  # chance of calling an already named thing by another word
 P_MISSING_FINAL_PERIOD = 0.08  # annotators often end without punctuation
 
-_TOKEN_SPLIT = re.compile(r"(\W+)")
-
 
 # --- Input -------------------------------------------------------------------------------
 
@@ -195,29 +193,6 @@ class PathFacts:
 
 
 # --- Tokenizer ---------------------------------------------------------------------------
-
-
-def tokenize(text: str) -> list[str]:
-    """Split like R2R's tokenizer, so vocabulary statistics are comparable with R2R.
-
-    Lowercases, splits on runs of non-word characters keeping them, drops whitespace, and
-    breaks punctuation-only runs into single characters (except runs of full stops).
-    """
-    tokens: list[str] = []
-    for piece in _TOKEN_SPLIT.split(text.strip()):
-        word = piece.strip().lower()
-        if not word:
-            continue
-        if all(c in string.punctuation for c in word) and not all(c == "." for c in word):
-            tokens.extend(word)
-        else:
-            tokens.append(word)
-    return tokens
-
-
-def word_count(text: str) -> int:
-    """Words as R2R statistics count them: whitespace-separated pieces."""
-    return len(text.split())
 
 
 # --- Validation --------------------------------------------------------------------------

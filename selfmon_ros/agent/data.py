@@ -22,7 +22,7 @@ from graph_sim.env import BatchEnv
 from graph_sim.features import FeatureSpec
 from graph_sim.formats import InstructionEpisode
 from graph_sim.panorama import ORIENTATION_DIM
-from graph_sim.synthetic.language import tokenize
+from graph_sim.tokens import tokenize
 from graph_sim.world import World
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.vocab import Vocabulary

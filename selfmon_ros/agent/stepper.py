@@ -41,7 +41,7 @@ import torch
 
 from graph_sim.env import Observation
 from graph_sim.panorama import STOP
-from graph_sim.synthetic.language import tokenize
+from graph_sim.tokens import tokenize
 from graph_sim.world import wrap_angle
 from selfmon_ros.agent.batching import collate_feature_arrays, encode_instructions
 from selfmon_ros.agent.config import AgentConfig

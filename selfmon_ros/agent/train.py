@@ -45,7 +45,7 @@ from graph_sim import metrics
 from graph_sim.env import BatchEnv, Observation
 from graph_sim.formats import InstructionEpisode, TrajectoryStep
 from graph_sim.panorama import STOP
-from graph_sim.synthetic.language import tokenize
+from graph_sim.tokens import tokenize
 from selfmon_ros.agent.batching import collate_candidates, encode_instructions
 from selfmon_ros.agent.checkpoint import Checkpoint, build_agent, restore_optimizer, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig

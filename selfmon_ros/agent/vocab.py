@@ -1,6 +1,6 @@
 """Instruction vocabulary, built from a training split and saved inside checkpoints.
 
-Tokenisation is R2R's (:func:`graph_sim.synthetic.language.tokenize`): lowercase, split
+Tokenisation is R2R's (:func:`graph_sim.tokens.tokenize`): lowercase, split
 on runs of non-word characters (``re.split(r"(\\W+)")``) keeping them, drop whitespace,
 and split punctuation runs into single characters (runs of full stops stay one token).
 So ``"Walk past the sofa, then stop."`` -> ``walk past the sofa , then stop .``.
@@ -19,7 +19,7 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 from graph_sim.formats import FormatError
-from graph_sim.synthetic.language import tokenize
+from graph_sim.tokens import tokenize
 
 PAD, UNK, EOS = "<pad>", "<unk>", "<eos>"
 SPECIALS = (PAD, UNK, EOS)

@@ -33,7 +33,7 @@ import numpy as np
 
 from graph_sim import formats, metrics
 from graph_sim.command import run_command
-from graph_sim.synthetic.language import tokenize
+from graph_sim.tokens import tokenize
 from graph_sim.world import World
 from selfmon_ros.agent.vocab import DEFAULT_MAX_WORDS, EOS
 
