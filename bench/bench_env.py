@@ -30,6 +30,7 @@ if str(REPO_ROOT) not in sys.path:
 from graph_sim import formats  # noqa: E402
 from graph_sim.dataset import add_dataset_arguments, dataset_from_args, default_dataset_dir, split_file  # noqa: E402
 from graph_sim.env import BatchEnv  # noqa: E402
+from graph_sim.features import FeatureStore
 from graph_sim.synthetic.generate import SyntheticConfig, generate  # noqa: E402
 
 
@@ -82,9 +83,9 @@ def main() -> int:
     batches = [b for b in batches if b]
 
     rows = []
-    if isinstance(store, formats.FeatureStore):  # keep every decoded panorama for the warm pass
+    if isinstance(store, FeatureStore):  # keep every decoded panorama for the warm pass
         store.close()
-        store = formats.FeatureStore(store.path, cache_size=len(world) * 1000)
+        store = FeatureStore(store.path, cache_size=len(world) * 1000)
     with store:
         for label in ("cold", "warm"):
             for policy in ("teacher", "random"):

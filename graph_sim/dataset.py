@@ -30,7 +30,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from graph_sim import formats
-from graph_sim.features import COMPUTED_SOURCES, FEATURE_SOURCES, ComputedFeatures, FeatureSpec, feature_spec
+from graph_sim.features import (
+    COMPUTED_SOURCES,
+    FEATURE_SOURCES,
+    ComputedFeatures,
+    FeatureSpec,
+    FeatureStore,
+    feature_spec,
+)
 from graph_sim.world import World
 
 FEATURES_FILE = "features.tsv"
@@ -101,7 +108,7 @@ class DatasetPaths:
 
     def open_features(
         self, episodes: Sequence[formats.Episode] | None = None, default_source: str | None = None
-    ) -> formats.FeatureStore | ComputedFeatures:
+    ) -> FeatureStore | ComputedFeatures:
         """A reader of the view features of the episodes' scans (all scans when none are given)."""
         spec = self.feature_spec(default_source)
         if spec.path is None:

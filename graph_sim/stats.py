@@ -19,6 +19,7 @@ import numpy as np
 
 from graph_sim import formats
 from graph_sim.dataset import PathProblem, path_problems
+from graph_sim.features import FeatureStore
 from graph_sim.world import World
 
 # R2R files store distances rounded to 2 decimals; anything beyond rounding is a mismatch.
@@ -139,7 +140,7 @@ def check_features(path: Path, world: World | None = None, progress: bool = Fals
     """
     stats = FeatureFileStats(Path(path))
     try:
-        with formats.FeatureStore(path, cache_size=0) as store:
+        with FeatureStore(path, cache_size=0) as store:
             stats.lines, stats.dim = len(store), store.dim
             if world is not None:
                 stats.missing = [(name, v) for name in world for v in world[name].viewpoints if (name, v) not in store]

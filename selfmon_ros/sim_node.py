@@ -58,7 +58,7 @@ from std_msgs.msg import Float32MultiArray, String
 
 from graph_sim import dataset, formats, metrics
 from graph_sim.env import BatchEnv, Observation
-from graph_sim.features import COMPUTED_SOURCES, FEATURE_SOURCES, ComputedFeatures
+from graph_sim.features import COMPUTED_SOURCES, FEATURE_SOURCES, ComputedFeatures, FeatureStore
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import messages
@@ -211,7 +211,7 @@ class SimData:
     """What the node serves: the world, its features and the episodes to run, all checked."""
 
     world: World
-    features: formats.FeatureStore | ComputedFeatures
+    features: FeatureStore | ComputedFeatures
     feature_source: str
     episodes: list[InstructionEpisode]
     episode_files: str  # for messages
@@ -253,7 +253,7 @@ def _feature_source(paths: dataset.DatasetPaths) -> str:
 
 def _check_selection(
     world: World,
-    store: formats.FeatureStore | ComputedFeatures,
+    store: FeatureStore | ComputedFeatures,
     episodes: Sequence[InstructionEpisode],
     config: SimConfig,
     files: str,

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from graph_sim import formats
+from graph_sim.features import FeatureStore
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
 from selfmon_ros.agent.vocab import Vocabulary
@@ -52,7 +53,7 @@ def world(dataset: Path) -> World:
 
 @pytest.fixture(scope="module")
 def store(dataset: Path):
-    with formats.FeatureStore(dataset / "features.tsv") as features:
+    with FeatureStore(dataset / "features.tsv") as features:
         yield features
 
 

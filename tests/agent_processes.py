@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 from graph_sim import formats
+from graph_sim.features import FeatureStore
 from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
@@ -47,7 +48,7 @@ class TinyAgent:
     root: Path
     checkpoint: Path
     world: World
-    store: formats.FeatureStore
+    store: FeatureStore
     episodes: list[formats.InstructionEpisode]
     vocab: Vocabulary
     cfg: AgentConfig
@@ -76,9 +77,7 @@ def make_tiny_agent(root: Path) -> TinyAgent:
     episodes = formats.expand_instructions(formats.load_episodes(dataset / f"R2R_{SPLIT}.json"))
     episodes.sort(key=lambda e: e.scan)  # run_inference's order (stable), so both see the same history
     world = World.from_connectivity_dir(dataset / "connectivity", cache_dir=None)
-    return TinyAgent(
-        dataset, checkpoint, world, formats.FeatureStore(dataset / "features.tsv"), episodes, vocab, cfg, model
-    )
+    return TinyAgent(dataset, checkpoint, world, FeatureStore(dataset / "features.tsv"), episodes, vocab, cfg, model)
 
 
 @dataclass

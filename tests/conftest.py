@@ -69,10 +69,10 @@ def isolated_dirs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 
 @pytest.fixture
 def decodes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """The lengths of the base64 fields formats decodes, in order, while the test runs."""
+    """The lengths of the base64 fields the TSV reader decodes, in order, while the test runs."""
     import base64
 
-    from graph_sim import formats
+    from graph_sim.features import tsv
 
     seen: list[int] = []
     real_decode = base64.b64decode
@@ -81,5 +81,5 @@ def decodes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
         seen.append(len(data))
         return real_decode(data, validate=validate)
 
-    monkeypatch.setattr(formats.base64, "b64decode", counting_decode)
+    monkeypatch.setattr(tsv.base64, "b64decode", counting_decode)
     return seen

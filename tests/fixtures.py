@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from graph_sim import formats
+from graph_sim.features import write_features_tsv
 from graph_sim.formats import Episode, InstructionEpisode, ViewpointRecord
 from graph_sim.world import Scan, World
 
@@ -169,5 +170,5 @@ def write_dataset(
         formats.write_episodes(root / f"R2R_{split}.json", episodes)
     if with_features:
         items = [(scan, viewpoint, panorama(scan, viewpoint)) for scan in scans for viewpoint in LAYOUTS[scan][0]]
-        formats.write_features_tsv(root / "features.tsv", items)
+        write_features_tsv(root / "features.tsv", items)
     return root

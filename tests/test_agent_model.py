@@ -12,6 +12,7 @@ from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
 from graph_sim import formats
 from graph_sim.env import BatchEnv, Observation
+from graph_sim.features import FeatureStore
 from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
@@ -570,7 +571,7 @@ def test_episode_on_the_synthetic_world_trains(tiny_dataset: Path) -> None:
     cfg = AgentConfig.preset("compact", feature_dim=16 + ORIENTATION_DIM, hidden=16, projected=16, word_embedding=8)
     vocab = Vocabulary.build([e.instruction for e in episodes])
     model = SelfMonitoringAgent(cfg, len(vocab)).train()
-    with formats.FeatureStore(tiny_dataset / "features.tsv") as store:
+    with FeatureStore(tiny_dataset / "features.tsv") as store:
         env = BatchEnv(world, store.get, max_steps=4)
         obs = env.reset(episodes)
         tokens, lengths, _ = encode_instructions(vocab, [o.instruction for o in obs], cfg.max_words)

@@ -24,6 +24,7 @@ from graph_sim.dataset import (
     default_dataset_dir,
     split_file,
 )
+from graph_sim.features import FeatureStore
 from graph_sim.stats import DISTANCE_TOLERANCE, check_episodes, format_report
 
 # corridor: a0 -2- a1 -2- a2 -3- a3 -4- a4 -2.5- a5, ax excluded; deadend: b0 -2- b1, b2 alone
@@ -376,7 +377,7 @@ def test_cli_generate_tiny_benchmark_and_if_absent(capsys, tmp_path: Path) -> No
         assert len(episodes) == manifest["episodes"][split]
         assert sum(len(e.instructions) for e in episodes) == manifest["instructions"][split]
         assert f"{split:<11} {len(episodes):5d} paths" in out
-    with formats.FeatureStore(out_dir / "features.tsv") as store:
+    with FeatureStore(out_dir / "features.tsv") as store:
         assert store.dim == 8 and len(store) == sum(len(records) for records in graphs.values())
 
     stamp = (out_dir / "dataset.json").stat().st_mtime_ns

@@ -21,8 +21,8 @@ from fixtures import CORRIDOR, DEADEND, FEATURE_DIM, LAYOUTS, episode, make_worl
 from graph_sim import formats
 from graph_sim.cli import main as graph_sim_main
 from graph_sim.dataset import check_reference_paths, path_problems
-from graph_sim.features import ComputedFeatures
-from graph_sim.formats import Episode, FeatureStore, FormatError
+from graph_sim.features import ComputedFeatures, FeatureStore
+from graph_sim.formats import Episode, FormatError
 from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.stats import check_episodes
 from selfmon_ros.agent.__main__ import main as agent_main

@@ -18,6 +18,7 @@ from agent_data import graph_cache, one_torch_thread  # noqa: F401  (fixtures)
 from fixtures import CORRIDOR, DEADEND, FEATURE_DIM, LAYOUTS, episode, layout_records, panorama
 from graph_sim import formats
 from graph_sim.cli import main as graph_sim_main
+from graph_sim.features import write_features_tsv
 from graph_sim.formats import InstructionEpisode
 from selfmon_ros.agent.__main__ import main as agent_main
 from selfmon_ros.agent.checkpoint import read_checkpoint
@@ -92,7 +93,7 @@ def files(tmp_path: Path) -> Files:
     formats.write_episodes(tmp_path / "b" / "my_walks.json", TRAIN_WALKS)
     formats.write_episodes(tmp_path / "b" / "other.json", OTHER_WALKS)
     (tmp_path / "c").mkdir()
-    formats.write_features_tsv(
+    write_features_tsv(
         tmp_path / "c" / "feats.tsv",
         [(scan, v, panorama(scan, v)) for scan in (CORRIDOR, DEADEND) for v in LAYOUTS[scan][0]],
     )

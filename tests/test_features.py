@@ -27,6 +27,7 @@ from graph_sim.features import (
     SOURCE_DIMS,
     ComputedFeatures,
     FeatureSpec,
+    FeatureStore,
     feature_spec,
     geometry_features,
     geometry_panoramas,
@@ -368,7 +369,7 @@ def test_tsv_source_opens_a_feature_store_with_the_fixture_panoramas(tmp_path: P
     root = write_dataset(tmp_path / "data", {})
     spec = FeatureSpec("tsv", root / FEATURES_FILE)
     with spec.open(root / "connectivity", [CORRIDOR]) as store:
-        assert isinstance(store, formats.FeatureStore)
+        assert isinstance(store, FeatureStore)
         assert store.dim == fixtures.FEATURE_DIM
         keys = sorted(store.keys())
         assert keys == sorted((scan, v) for scan in (CORRIDOR, DEADEND) for v in fixtures.LAYOUTS[scan][0])
@@ -390,7 +391,7 @@ def test_dataset_paths_open_a_computed_source_for_the_episodes_scans(tmp_path: P
     assert set(store.keys()) == {(DEADEND, v) for v in fixtures.DEADEND_POSITIONS}
     # ...while without one the file is read.
     with paths.open_features(episodes) as features:
-        assert isinstance(features, formats.FeatureStore)
+        assert isinstance(features, FeatureStore)
     # Naming a computed source together with a file is refused, as on the command line.
     with pytest.raises(ValueError, match=r"is not read by --feature-source orientation"):
         DatasetPaths(root / "connectivity", (), root / FEATURES_FILE, "orientation").feature_spec()

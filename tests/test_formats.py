@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from graph_sim.features import FeatureStore, write_features_tsv
 from graph_sim.formats import (
     Episode,
-    FeatureStore,
     FormatError,
     ViewpointRecord,
     expand_instructions,
@@ -27,7 +27,6 @@ from graph_sim.formats import (
     scan_name_from_path,
     write_connectivity,
     write_episodes,
-    write_features_tsv,
     write_submission,
 )
 

@@ -9,6 +9,7 @@ import pytest
 
 from graph_sim import formats, metrics
 from graph_sim.baselines import random_submission
+from graph_sim.features import FeatureStore
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
 from selfmon_ros.agent.checkpoint import load_agent
@@ -25,7 +26,7 @@ def val_unseen(tmp_path_factory):
     generate(out, SyntheticConfig(), progress=False, splits=("val_unseen",))
     items = formats.expand_instructions(formats.load_episodes(out / "R2R_val_unseen.json"))[:SLICE]
     world = World.from_connectivity_dir(out / "connectivity", sorted({e.scan for e in items}), cache_dir=None)
-    store = formats.FeatureStore(out / "features.tsv", cache_size=100_000)
+    store = FeatureStore(out / "features.tsv", cache_size=100_000)
     yield world, store, items
     store.close()
 

@@ -34,7 +34,7 @@ from graph_sim import formats, metrics
 from graph_sim.baselines import oracle_path
 from graph_sim.dataset import DatasetPaths
 from graph_sim.env import BatchEnv
-from graph_sim.features import GEOMETRY_DIM, geometry_panoramas
+from graph_sim.features import GEOMETRY_DIM, FeatureStore, geometry_panoramas
 from graph_sim.panorama import ORIENTATION_DIM, navigable, orientation_features
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from selfmon_ros import messages
@@ -64,7 +64,7 @@ class TinyDataset:
     root: Path
     world: object
     episodes: dict[str, formats.InstructionEpisode]
-    store: formats.FeatureStore
+    store: FeatureStore
 
 
 @pytest.fixture(scope="module")

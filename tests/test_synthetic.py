@@ -11,6 +11,7 @@ import pytest
 
 from graph_sim import formats, metrics
 from graph_sim.baselines import oracle_submission, random_submission
+from graph_sim.features import FeatureStore
 from graph_sim.synthetic.concepts import ROOM_TYPES
 from graph_sim.synthetic.generate import SPLITS, SyntheticConfig, generate, house_rng, is_generated
 from graph_sim.synthetic.house import generate_house
@@ -58,7 +59,7 @@ def test_files_load_with_the_standard_loaders(small):
     assert is_generated(small, SMALL)
     assert not is_generated(small, SyntheticConfig(seed=99))
     world = World.from_connectivity_dir(small / "connectivity", cache_dir=None)
-    with formats.FeatureStore(small / "features.tsv") as store:
+    with FeatureStore(small / "features.tsv") as store:
         assert store.dim == SMALL.dim
         assert len(store) == world.viewpoint_count
         for name in world:
@@ -182,7 +183,7 @@ def test_one_split_alone_equals_that_split_of_the_whole(small, tmp_path):
     assert manifest["splits"] == ["val_unseen"] and not (tmp_path / "R2R_train.json").exists()
     assert not is_generated(tmp_path, SMALL)  # a partial benchmark is not the default world
     assert (tmp_path / "R2R_val_unseen.json").read_bytes() == (small / "R2R_val_unseen.json").read_bytes()
-    with formats.FeatureStore(tmp_path / "features.tsv") as part, formats.FeatureStore(small / "features.tsv") as whole:
+    with FeatureStore(tmp_path / "features.tsv") as part, FeatureStore(small / "features.tsv") as whole:
         for key in part.keys():
             np.testing.assert_array_equal(part.get(*key), whole.get(*key))
     with pytest.raises(ValueError, match="unknown split"):

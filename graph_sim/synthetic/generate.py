@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from graph_sim import formats
+from graph_sim.features import write_features_tsv
 from graph_sim.formats import Episode, ViewpointRecord
 from graph_sim.synthetic.concepts import CAMERA_HEIGHT
 from graph_sim.synthetic.house import House, generate_house
@@ -227,7 +228,7 @@ def generate(
             for vid, feats in render_house(house, appearance, rng).items():
                 yield house.scan, vid, feats
 
-    formats.write_features_tsv(features_tmp, feature_items())
+    write_features_tsv(features_tmp, feature_items())
     features_tmp.replace(out / "features.tsv")
     (out / "connectivity" / "scans.txt").write_text("".join(f"{s}\n" for s in scans))
     for split in splits:

@@ -39,7 +39,7 @@ from graph_sim.dataset import (
     default_dataset_dir,
     named_episode_files,
 )
-from graph_sim.features import FEATURE_SOURCES, FeatureSpec
+from graph_sim.features import FEATURE_SOURCES, FeatureSpec, FeatureStore
 from selfmon_ros.agent.checkpoint import atomic_file, load_agent, read_checkpoint, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig, parse_overrides
 from selfmon_ros.agent.data import TrainingData, check_feature_width, default_selection_split, load_navigation_data
@@ -124,7 +124,7 @@ def check_eval_data(paths: DatasetPaths, spec: FeatureSpec, progress: bool = Tru
     for path, episodes in by_file.items():
         check_reference_paths(world, formats.expand_instructions(episodes), str(path))
     if spec.path is not None:
-        with formats.FeatureStore(spec.path, cache_size=0) as store:
+        with FeatureStore(spec.path, cache_size=0) as store:
             store.check_lines([(scan, v) for scan in world for v in world[scan].viewpoints], progress=progress)
 
 

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from graph_sim import formats
+from graph_sim.features.tsv import FeatureStore, write_features_tsv  # noqa: F401  (the tsv source)
 from graph_sim.formats import FormatError, ViewpointRecord
 from graph_sim.panorama import N_VIEWS, view_index
 from graph_sim.world import elevation_between, heading_between
@@ -184,12 +185,12 @@ def orientation_features(connectivity: Path, scans: Iterable[str]) -> Panoramas:
 def tsv_features(path: Path, scans: Iterable[str]) -> Panoramas:
     """Every panorama of ``scans`` decoded from a features TSV once, into memory."""
     wanted = set(scans)
-    with formats.FeatureStore(path, cache_size=0) as store:
+    with FeatureStore(path, cache_size=0) as store:
         return {key: store.get(*key) for key in store.keys() if key[0] in wanted}
 
 
 class ComputedFeatures:
-    """Panoramas held in memory, with the reading interface of :class:`formats.FeatureStore`.
+    """Panoramas held in memory, with the reading interface of :class:`FeatureStore`.
 
     So the sim node, the benchmarks and inference take a computed source (geometry,
     orientation) exactly as they take a features file.
@@ -219,7 +220,7 @@ class ComputedFeatures:
             raise KeyError(f"no {self.path} for scan {scan!r}, viewpoint {viewpoint!r}") from None
 
     def check_lines(self, keys: Iterable[tuple[str, str]] | None = None, progress: bool = False) -> int:
-        """:meth:`formats.FeatureStore.check_lines` for computed panoramas: nothing can be corrupt.
+        """:meth:`FeatureStore.check_lines` for computed panoramas: nothing can be corrupt.
 
         Returns how many panoramas (of ``keys``, else all) there are, so callers check
         whichever source they hold the same way; a key without a panorama raises the
@@ -277,7 +278,7 @@ class FeatureSpec:
         }
         return loaders[self.source]()
 
-    def open(self, connectivity: Path, scans: Iterable[str]) -> formats.FeatureStore | ComputedFeatures:
+    def open(self, connectivity: Path, scans: Iterable[str]) -> FeatureStore | ComputedFeatures:
         """A reader for ``scans``: a lazily decoding store for a file, computed panoramas otherwise.
 
         A file is not decoded up front because ResNet features of all 90 R2R scans take
@@ -285,7 +286,7 @@ class FeatureSpec:
         """
         self.check()
         if self.path is not None:
-            return formats.FeatureStore(self.path)
+            return FeatureStore(self.path)
         return ComputedFeatures(self.load(connectivity, scans), self.label, SOURCE_DIMS[self.source])
 
 
