@@ -33,6 +33,7 @@ from selfmon_ros.agent.train import (
     is_better,
     train,
 )
+from selfmon_ros.agent.vocab import Vocabulary
 
 
 def tiny_config(**overrides) -> AgentConfig:
@@ -236,26 +237,66 @@ def test_cli_train_resume_and_eval(dataset: Path, tmp_path: Path, capsys: pytest
         )
         == 0
     )
-    printed = capsys.readouterr().out
-    assert "| val_unseen |" in printed and "iteration 4" in printed
-    submission = formats.load_submission(evaluated / "val_unseen_submission.json")
+    printed = capsys.readouterr()
+    assert "| val_unseen |" in printed.out and "iteration 4" in printed.out and "; greedy" in printed.out
+    assert f"wrote {evaluated / 'val_unseen' / 'greedy_submission.json'}" in printed.err
+    assert f"wrote {evaluated / 'metrics.json'}" in printed.err
+    submission = formats.load_submission(evaluated / "val_unseen" / "greedy_submission.json")
     assert len(submission) == 12
     logged = read_jsonl(out / LOG_JSONL)[-1]["val_unseen"]
     assert json.loads((evaluated / "metrics.json").read_text())["val_unseen"] == pytest.approx(logged)
 
-    records = read_jsonl(evaluated / "val_unseen_steps.jsonl")
+    records = read_jsonl(evaluated / "val_unseen" / "greedy_records.jsonl")
     assert {r["instr_id"] for r in records} == set(submission)
     for record in records:
-        assert sum(record["probabilities"]) == pytest.approx(1.0, abs=1e-3)
+        assert 0.0 < record["action_probability"] <= 1.0
         assert sum(record["text_attention"]) == pytest.approx(1.0, abs=1e-3)
-        assert len(record["text_attention"]) == len(record["tokens"]) and record["tokens"][-1] == "<eos>"
-        assert record["visual_attention"][0] == 0.0  # STOP is not attended
-        assert len(record["probabilities"]) == len(record["candidates"]) + 1 == len(record["visual_attention"])
         assert -1.0 <= record["progress"] <= 1.0
     # each episode's records follow its trajectory: the chosen moves are the submission's viewpoints
     first = next(iter(submission))
-    moves = [r["action_viewpoint"] for r in records if r["instr_id"] == first and r["action_viewpoint"] != "STOP"]
+    moves = [r["action_viewpoint"] for r in records if r["instr_id"] == first and r["action"] != 0]
     assert moves == [step[0] for step in submission[first][1:]]
+
+
+@pytest.mark.parametrize("mode", ["greedy", "progress", "beam"])
+def test_cli_eval_equals_run_inference_in_every_mode(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], mode: str
+) -> None:
+    from graph_sim.dataset import DatasetPaths
+    from selfmon_ros.agent.checkpoint import load_agent, save_checkpoint
+    from selfmon_ros.agent.inference import run_inference
+    from selfmon_ros.agent.model import SelfMonitoringAgent
+
+    cfg = tiny_config(max_steps=4, beam_size=3)
+    torch.manual_seed(3)
+    vocab = Vocabulary.build([e.instruction for e in load_dataset_splits(dataset, ["train"]).splits["train"]])
+    checkpoint = save_checkpoint(tmp_path / "agent.pt", cfg, vocab, SelfMonitoringAgent(cfg, len(vocab)), iteration=0)
+    out = tmp_path / "eval"
+    argv = ["eval", str(checkpoint), "--dataset", str(dataset), "--split", "val_unseen", "--out", str(out)]
+    assert main([*argv, "--mode", mode, "--beam-size", "2", "--max-backtracks", "2"]) == 0
+    assert f"; {mode}" in capsys.readouterr().out
+
+    model, loaded = load_agent(checkpoint)
+    paths = DatasetPaths(dataset / "connectivity", (dataset / "R2R_val_unseen.json",), dataset / "features.tsv")
+    episodes = formats.expand_instructions(paths.load_episodes())
+    store = paths.open_features(episodes)
+    expected = run_inference(
+        model,
+        vocab,
+        paths.load_world(episodes),
+        store.get,
+        episodes,
+        mode,
+        loaded.config.replace(beam_size=2),
+        batch_size=256,
+        max_backtracks=2,
+    )
+    assert formats.load_submission(out / "val_unseen" / f"{mode}_submission.json") == {
+        i: [tuple(s) for s in t] for i, t in expected.leaderboard_trajectories().items()
+    }
+    assert formats.load_submission(out / "val_unseen" / f"{mode}_final.json") == {
+        i: [tuple(s) for s in t] for i, t in expected.final_trajectories().items()
+    }
 
 
 def test_cli_eval_reports_a_corrupt_checkpoint(

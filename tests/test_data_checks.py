@@ -234,7 +234,7 @@ def test_agent_eval_of_an_unknown_middle_viewpoint_is_a_one_line_error(
         f"selfmon_ros.agent eval: error: {bad}, record 7_0, field 'path': "
         "unknown viewpoint 'zz' at index 1 in scan 'corridor'"
     ]
-    assert not (tmp_path / "eval" / "bad_submission.json").exists()
+    assert not (tmp_path / "eval" / "bad" / "greedy_submission.json").exists()
 
 
 def test_agent_eval_checks_the_features_lines_up_front(
@@ -255,4 +255,4 @@ def test_agent_eval_of_valid_data_runs(
     out = tmp_path / "eval"
     assert agent_main(["eval", str(checkpoint), "--dataset", str(dataset), "--out", str(out), "--quiet"]) == 0
     assert "| val_unseen |" in capsys.readouterr().out
-    assert len(formats.load_submission(out / "val_unseen_submission.json")) == 3
+    assert len(formats.load_submission(out / "val_unseen" / "greedy_submission.json")) == 3

@@ -354,7 +354,7 @@ def test_train_by_path_on_geometry_features_then_eval_with_the_checkpoints_sourc
     scores = json.loads((evaluated / "metrics.json").read_text())
     assert set(scores) == {"other"}  # the split is named after the file
     assert scores["other"] == pytest.approx(rows[0]["held"])  # the same greedy decoding as in training
-    assert formats.load_submission(evaluated / "other_submission.json").keys() == {
+    assert formats.load_submission(evaluated / "other" / "greedy_submission.json").keys() == {
         e.instr_id for e in formats.expand_instructions(OTHER_WALKS)
     }
     # Naming another source overrides the checkpoint's, and the width check says what is wrong.

@@ -100,7 +100,7 @@ def test_paper_preset_trains_and_evaluates_on_a_2048_d_tsv_by_path(scattered, tm
     assert code == 0
     rows = json.loads((evaluated / "metrics.json").read_text())
     assert list(rows) == ["walks_new_houses"] and rows["walks_new_houses"]["episodes"] > 0
-    assert (evaluated / "walks_new_houses_submission.json").is_file()
+    assert (evaluated / "walks_new_houses" / "greedy_submission.json").is_file()
 
 
 def test_paper_checkpoint_refuses_features_of_another_width(scattered, tmp_path, capsys) -> None:

@@ -40,12 +40,13 @@ from graph_sim.dataset import (
     named_episode_files,
 )
 from graph_sim.features import FEATURE_SOURCES, FeatureSpec, FeatureStore
-from selfmon_ros.agent.checkpoint import atomic_file, load_agent, read_checkpoint, save_checkpoint
+from selfmon_ros.agent.checkpoint import load_agent, read_checkpoint, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig, parse_overrides
 from selfmon_ros.agent.data import TrainingData, check_feature_width, default_selection_split, load_navigation_data
 from selfmon_ros.agent.distributed import Distributed, resolve_device
+from selfmon_ros.agent.inference import GREEDY, MODES, run_inference, write_outputs
 from selfmon_ros.agent.runlog import LOGGED_METRICS
-from selfmon_ros.agent.train import EVAL_BATCH_SIZE, LAST_CHECKPOINT, greedy_decode, score, train
+from selfmon_ros.agent.train import EVAL_BATCH_SIZE, LAST_CHECKPOINT, score, train
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -103,12 +104,6 @@ def training_data(args: argparse.Namespace, cfg: AgentConfig) -> TrainingData:
     )
 
 
-def _write_jsonl(path: Path, records: list[dict]) -> None:
-    with atomic_file(path, "w") as stream:
-        for record in records:
-            stream.write(json.dumps(record) + "\n")
-
-
 def check_eval_data(paths: DatasetPaths, spec: FeatureSpec, progress: bool = True) -> None:
     """Validate the episode files and the features the evaluation will read, before any decoding.
 
@@ -137,18 +132,34 @@ def _eval(args: argparse.Namespace) -> int:
     check_eval_data(paths, spec, progress=not args.quiet)
     data = load_navigation_data(paths.connectivity, named_episode_files([str(p) for p in paths.episodes]), spec)
     check_feature_width(cfg, data)
-    env = data.env(cfg.max_steps)
-    args.out.mkdir(parents=True, exist_ok=True)
+    if args.beam_size is not None:
+        cfg = cfg.replace(beam_size=args.beam_size)
     rows = {}
     for split, episodes in data.splits.items():
-        records: list[dict] = []
-        trajectories = greedy_decode(model, env, checkpoint.vocab, cfg, episodes, args.batch_size, records.extend)
-        formats.write_submission(args.out / f"{split}_submission.json", trajectories)
-        _write_jsonl(args.out / f"{split}_steps.jsonl", records)
-        rows[split] = score(data, split, trajectories)
-    print(f"checkpoint {args.checkpoint} (iteration {checkpoint.iteration}, arch {cfg.arch})")
+        result = run_inference(
+            model,
+            checkpoint.vocab,
+            data.world,
+            data.feature,
+            episodes,
+            args.mode,
+            cfg,
+            batch_size=args.batch_size,
+            max_backtracks=args.max_backtracks,
+        )
+        for path in write_outputs(result, args.out / split).values():
+            print(f"wrote {path}", file=sys.stderr)
+        rows[split] = score(data, split, result.final_trajectories())
+    search = {
+        GREEDY: "",
+        "progress": f", max_backtracks {cfg.max_steps if args.max_backtracks is None else args.max_backtracks}",
+        "beam": f", beam size {cfg.beam_size}",
+    }[args.mode]
+    print(f"checkpoint {args.checkpoint} (iteration {checkpoint.iteration}, arch {cfg.arch}); {args.mode}{search}")
     print(metrics.format_table(rows, LOGGED_METRICS))
-    (args.out / "metrics.json").write_text(json.dumps(rows, indent=1) + "\n")
+    metrics_path = args.out / "metrics.json"
+    metrics_path.write_text(json.dumps(rows, indent=1) + "\n")
+    print(f"wrote {metrics_path} (metrics of the final paths)", file=sys.stderr)
     return 0
 
 
@@ -207,10 +218,20 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 
-    ev = sub.add_parser("eval", help="greedy decoding of a checkpoint: submission, step records, metrics")
+    ev = sub.add_parser("eval", help="decode a checkpoint on episode files: submissions, decision records, metrics")
     ev.add_argument("checkpoint", type=Path)
     add_dataset_arguments(ev)
-    ev.add_argument("--out", type=Path, required=True, help="directory for <split>_submission.json and _steps.jsonl")
+    ev.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="directory: OUT/<split>/<mode>_submission.json, _final.json, _records.jsonl and OUT/metrics.json",
+    )
+    ev.add_argument("--mode", choices=MODES, default=GREEDY, help="greedy | progress (inference) | beam (search)")
+    ev.add_argument("--beam-size", type=int, default=None, help="beam width (default: the checkpoint's beam_size)")
+    ev.add_argument(
+        "--max-backtracks", type=int, default=None, help="progress inference: walk-backs (default: max_steps)"
+    )
     ev.add_argument("--device", default="cpu", help="cpu or cuda")
     ev.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE, help="instructions decoded together")
     ev.add_argument("--quiet", action="store_true", help="no progress bar while the features are checked")
