@@ -15,6 +15,7 @@ feature; navigable neighbours follow in increasing view index, then distance.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -60,6 +61,17 @@ class Candidate:
     rel_heading: float  # heading relative to the agent's, in (-pi, pi], + = to the right
     rel_elevation: float  # elevation relative to the agent's
     distance: float  # metres
+
+
+def action_columns(candidates: Sequence[Candidate]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Relative headings, relative elevations and distances of the actions: STOP (zeros) first, then each candidate.
+
+    One step's action set as parallel arrays, as the agent reads it and ``/navigable`` carries it.
+    """
+    columns = np.zeros((3, len(candidates) + 1), dtype=np.float64)
+    for k, c in enumerate(candidates, start=1):
+        columns[:, k] = (c.rel_heading, c.rel_elevation, c.distance)
+    return columns[0], columns[1], columns[2]
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from graph_sim import metrics
-from graph_sim.panorama import Candidate
+from graph_sim.panorama import Candidate, action_columns
 
 # -- topics --------------------------------------------------------------------------
 
@@ -227,19 +227,13 @@ class NavigableFields:
 
 def navigable_fields(key: str, candidates: Sequence[Candidate]) -> NavigableFields:
     """The ``/navigable`` values of one step (``graph_sim.env.Observation.candidates``)."""
-    count = len(candidates) + 1
-
-    def column(attribute: str) -> np.ndarray:
-        values = np.zeros(count, dtype=np.float64)
-        values[1:] = np.fromiter((getattr(c, attribute) for c in candidates), dtype=np.float64, count=count - 1)
-        return values
-
+    headings, elevations, distances = action_columns(candidates)
     fields = NavigableFields(
         key=key,
         names=(STOP_NAME, *(c.viewpoint for c in candidates)),
-        headings=column("rel_heading"),
-        elevations=column("rel_elevation"),
-        distances=column("distance"),
+        headings=headings,
+        elevations=elevations,
+        distances=distances,
     )
     return check_navigable(fields.key, fields.names, fields.headings, fields.elevations, fields.distances)
 

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from graph_sim.env import Observation
-from graph_sim.panorama import STOP
+from graph_sim.panorama import STOP, action_columns
 from graph_sim.tokens import tokenize
 from graph_sim.world import wrap_angle
 from selfmon_ros.agent.batching import collate_feature_arrays, encode_instructions
@@ -102,17 +102,7 @@ class ActionSet:
     def from_observation(cls, observation: Observation, stop_name: str = STOP_LABEL) -> ActionSet:
         """The action set of a :class:`graph_sim.env.Observation` (what the sim publishes)."""
         cands = observation.candidates
-
-        def column(attribute: str) -> np.ndarray:
-            return np.array([0.0] + [getattr(c, attribute) for c in cands], dtype=np.float64)
-
-        return cls(
-            (stop_name, *(c.viewpoint for c in cands)),
-            column("rel_heading"),
-            column("rel_elevation"),
-            column("distance"),
-            observation.features,
-        )
+        return cls((stop_name, *(c.viewpoint for c in cands)), *action_columns(cands), observation.features)
 
 
 @dataclass(frozen=True)
