@@ -167,6 +167,25 @@ def sim_command(dataset: Path, *extra: str) -> list[str]:
     ]
 
 
+def evaluate_command(dataset: Path, checkpoint: Path, bag: Path, *extra: str) -> list[str]:
+    """``python -m selfmon_ros.evaluate`` on the dataset's val_unseen, recording to ``bag``, no progress bar."""
+    return [
+        sys.executable,
+        "-m",
+        "selfmon_ros.evaluate",
+        "--dataset",
+        str(dataset),
+        "--split",
+        SPLIT,
+        "--checkpoint",
+        str(checkpoint),
+        "--bag",
+        str(bag),
+        "--quiet",
+        *extra,
+    ]
+
+
 def assert_clean_exit(node: NodeProcess, returncode: int) -> None:
     log = node.log()
     assert returncode == 0, f"{node.name} exited with {returncode}:\n{log}"

@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import sys
 import time
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import pytest
 import torch
 
 from agent_processes import EXIT_TIMEOUT_S, SEED, TinyAgent, node_process
+from agent_processes import evaluate_command as run_evaluate
 from graph_sim import dataset
 from graph_sim.features import GEOMETRY_DIM
 from graph_sim.metrics import aggregate, episode_metrics
@@ -49,27 +49,18 @@ POLL_PERIOD_S = 0.01
 
 
 def evaluate_command(tiny: TinyAgent, mode: str, bag: Path, *extra: str) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "selfmon_ros.evaluate",
-        "--dataset",
-        str(tiny.root),
-        "--split",
-        "val_unseen",
-        "--checkpoint",
-        str(tiny.checkpoint),
+    return run_evaluate(
+        tiny.root,
+        tiny.checkpoint,
+        bag,
         "--mode",
         mode,
         "--agent-threads",
         "1",
-        "--bag",
-        str(bag),
         "--instr-ids",
         *(e.instr_id for e in tiny.episodes),
-        "--quiet",
         *extra,
-    ]
+    )
 
 
 def reference_figures(tiny: TinyAgent, result: InferenceResult) -> tuple[dict, dict]:

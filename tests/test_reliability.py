@@ -16,7 +16,6 @@ import os
 import random
 import re
 import signal
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -29,7 +28,7 @@ from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
 
-from agent_processes import START_TIMEOUT_S, TinyAgent, agent_command, node_process, sim_command
+from agent_processes import START_TIMEOUT_S, TinyAgent, agent_command, evaluate_command, node_process, sim_command
 from selfmon_ros import messages
 from selfmon_ros.agent.inference import GREEDY, PROGRESS
 from selfmon_ros.ros_messages import qos_profile
@@ -258,20 +257,7 @@ def test_a_reference_path_through_an_unknown_viewpoint_stops_evaluate_and_the_si
     expected = [str(root / "R2R_val_unseen.json"), f"{broken['path_id']}_0", "'path'", "no_such_viewpoint"]
 
     bag = tmp_path / "bag"
-    command = [
-        sys.executable,
-        "-m",
-        "selfmon_ros.evaluate",
-        "--dataset",
-        str(root),
-        "--split",
-        "val_unseen",
-        "--checkpoint",
-        str(tiny.checkpoint),
-        "--bag",
-        str(bag),
-        "--quiet",
-    ]
+    command = evaluate_command(str(root), str(tiny.checkpoint), str(bag))
     with node_process("evaluate", command, node_env, tmp_path) as run:
         code = run.process.wait(timeout=START_TIMEOUT_S)
     assert code == 2, run.log()
@@ -309,22 +295,7 @@ def test_bad_features_stop_evaluate_at_start_or_fail_one_episode_and_the_sim_goe
     line = _corrupt_feature_line(root, scan, second_viewpoint)
 
     bag = tmp_path / "bag"
-    command = [
-        sys.executable,
-        "-m",
-        "selfmon_ros.evaluate",
-        "--dataset",
-        str(root),
-        "--split",
-        "val_unseen",
-        "--checkpoint",
-        str(tiny.checkpoint),
-        "--mode",
-        GREEDY,
-        "--bag",
-        str(bag),
-        "--quiet",
-    ]
+    command = evaluate_command(str(root), str(tiny.checkpoint), str(bag), "--mode", GREEDY)
     with node_process("evaluate", command, node_env, tmp_path) as run:
         code = run.process.wait(timeout=RUN_TIMEOUT_S)
     assert code == 2, run.log()
@@ -359,24 +330,9 @@ def _domain_of(log: str) -> int:
 
 def test_two_evaluate_runs_from_one_shell_take_domains_of_their_own(tiny: TinyAgent, node_env, tmp_path: Path) -> None:
     def command(name: str) -> list[str]:
-        return [
-            sys.executable,
-            "-m",
-            "selfmon_ros.evaluate",
-            "--dataset",
-            str(tiny.root),
-            "--split",
-            "val_unseen",
-            "--checkpoint",
-            str(tiny.checkpoint),
-            "--mode",
-            GREEDY,
-            "--agent-threads",
-            "1",
-            "--bag",
-            str(tmp_path / name),
-            "--quiet",
-        ]
+        return evaluate_command(
+            str(tiny.root), str(tiny.checkpoint), str(tmp_path / name), "--mode", GREEDY, "--agent-threads", "1"
+        )
 
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
@@ -403,20 +359,9 @@ def test_a_second_sim_on_the_domain_is_named_and_a_run_on_a_busy_domain_fails_at
         one.wait_log("clash", timeout_s=30.0)
         two.wait_log("clash", timeout_s=30.0)
         domain = int(node_env["ROS_DOMAIN_ID"])
-        command = [
-            sys.executable,
-            "-m",
-            "selfmon_ros.evaluate",
-            "--dataset",
-            str(tiny.root),
-            "--checkpoint",
-            str(tiny.checkpoint),
-            "--domain-id",
-            str(domain),
-            "--bag",
-            str(tmp_path / "bag"),
-            "--quiet",
-        ]
+        command = evaluate_command(
+            str(tiny.root), str(tiny.checkpoint), str(tmp_path / "bag"), "--domain-id", str(domain)
+        )
         started = time.monotonic()
         with node_process("evaluate", command, node_env, tmp_path) as run:
             code = run.process.wait(timeout=30.0)
@@ -431,16 +376,10 @@ def test_a_run_that_stops_moving_ends_at_its_deadline_naming_what_is_missing(
     tiny: TinyAgent, node_env, tmp_path: Path
 ) -> None:
     ids = [e.instr_id for e in tiny.episodes[:2]]
-    command = [
-        sys.executable,
-        "-m",
-        "selfmon_ros.evaluate",
-        "--dataset",
+    command = evaluate_command(
         str(tiny.root),
-        "--split",
-        "val_unseen",
-        "--checkpoint",
         str(tiny.checkpoint),
+        str(tmp_path / "bag"),
         "--mode",
         GREEDY,
         "--instr-ids",
@@ -449,10 +388,7 @@ def test_a_run_that_stops_moving_ends_at_its_deadline_naming_what_is_missing(
         "2",
         "--step-timeout",
         "1",
-        "--bag",
-        str(tmp_path / "bag"),
-        "--quiet",
-    ]
+    )
     logs = tmp_path / "bag_logs"
     with node_process("evaluate", command, node_env, tmp_path, new_session=True) as run:
         agent = _wait_child(run, "selfmon_ros.agent_node")
@@ -507,16 +443,10 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
     assert len(episodes) == 60
     ids = [e.instr_id for e in episodes]
     bag = tmp_path / "bag"
-    command = [
-        sys.executable,
-        "-m",
-        "selfmon_ros.evaluate",
-        "--dataset",
+    command = evaluate_command(
         str(root),
-        "--split",
-        "val_unseen",
-        "--checkpoint",
         str(checkpoint),
+        str(bag),
         "--mode",
         PROGRESS,
         "--agent-threads",
@@ -525,10 +455,7 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
         "1.5",
         "--instr-ids",
         *ids,
-        "--bag",
-        str(bag),
-        "--quiet",
-    ]
+    )
     rng = random.Random(3)
     with node_process("evaluate", command, node_env, tmp_path, new_session=True) as run:
         run.wait_log("ROS_DOMAIN_ID")
