@@ -47,6 +47,7 @@ from selfmon_ros.ros_messages import (
 SPIN_PERIOD_S = 0.02
 LONG_STEP_TIMEOUT_S = 30.0
 QUIET_PERIOD_S = 0.3  # no further answer may arrive meanwhile
+KILLED_SIM_DRAIN_S = 1.0
 
 
 # ----------------------------------------------------------------------------- the fake sim
@@ -339,6 +340,7 @@ def test_agent_resets_when_the_sim_is_restarted_mid_episode(tiny: TinyAgent, nod
             watcher.spin_until(lambda: f"{instr_id}/2" in watcher.keys_seen, "step 2 of the first sim's episode")
             sim1.process.send_signal(signal.SIGKILL)  # the sim crashes mid-episode
             sim1.process.wait(timeout=START_TIMEOUT_S)
+        watcher.spin_for(KILLED_SIM_DRAIN_S)  # what the killed sim sent just before it died
         assert not watcher.results
         restarted_at = len(watcher.keys_seen)
         with node_process(
