@@ -96,14 +96,9 @@ def _baseline(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     _, episodes, world = _load(args)
-    items = {e.instr_id: e for e in formats.expand_instructions(episodes)}
     submission = formats.load_submission(args.submission)
-    results = metrics.evaluate_trajectories(
-        {k: [step[0] for step in traj] for k, traj in submission.items()},
-        {k: e.path for k, e in items.items()},
-        world.distance_fn,
-        {k: e.scan for k, e in items.items()},
-        allow_missing=args.allow_missing,
+    results = metrics.score_walks(
+        submission, formats.expand_instructions(episodes), world, allow_missing=args.allow_missing
     )
     name = args.name or Path(args.submission).stem
     print(

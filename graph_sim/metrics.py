@@ -30,8 +30,9 @@ one entry, so turning in place changes neither the step count nor the warping co
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
+from typing import Any
 
 import numpy as np
 
@@ -318,3 +319,23 @@ def evaluate_trajectories(
         except ValueError as error:
             raise ValueError(f"instruction {instr_id!r} (scan {scan!r}): {error}") from error
     return results
+
+
+def score_walks(
+    trajectories: Mapping[str, Sequence[Any]], episodes: Iterable[Any], world: Any, allow_missing: bool = False
+) -> dict[str, EpisodeMetrics]:
+    """Per-instruction metrics of walks against their episodes: the one adapter every caller uses.
+
+    ``trajectories`` maps instr_id to ``[(viewpoint, heading, elevation), ...]`` (a submission,
+    an inference result) or to plain viewpoint ids; ``episodes`` are ``InstructionEpisode``-like
+    (``instr_id``, ``scan``, ``path``), each of which must have a walk unless ``allow_missing``;
+    ``world`` gives ``distance_fn``.
+    """
+    items = {e.instr_id: e for e in episodes}
+    return evaluate_trajectories(
+        {k: [step if isinstance(step, str) else step[0] for step in t] for k, t in trajectories.items()},
+        {k: e.path for k, e in items.items()},
+        world.distance_fn,
+        {k: e.scan for k, e in items.items()},
+        allow_missing=allow_missing,
+    )

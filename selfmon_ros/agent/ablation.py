@@ -196,13 +196,7 @@ def train_rows(
 
 
 def _baseline_row(data, split: str, trajectories) -> dict:
-    items = data.splits[split]
-    per = metrics.evaluate_trajectories(
-        {k: [s[0] for s in t] for k, t in trajectories.items()},
-        {e.instr_id: e.path for e in items},
-        data.world.distance_fn,
-        {e.instr_id: e.scan for e in items},
-    )
+    per = metrics.score_walks(trajectories, data.splits[split], data.world)
     return {"final": metrics.aggregate(list(per.values()))}
 
 

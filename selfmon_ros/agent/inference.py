@@ -68,7 +68,7 @@ from torch import Tensor
 from graph_sim import formats
 from graph_sim.env import BatchEnv, FeatureSource, Observation
 from graph_sim.formats import InstructionEpisode, TrajectoryStep
-from graph_sim.metrics import EpisodeMetrics, aggregate, evaluate_trajectories
+from graph_sim.metrics import EpisodeMetrics, aggregate, score_walks
 from graph_sim.panorama import STOP, Candidate, candidate_features, navigable
 from graph_sim.world import Scan, World
 from selfmon_ros.agent.batching import collate_candidates, collate_feature_arrays, encode_instructions
@@ -235,15 +235,8 @@ def metrics_per_episode(
     result: InferenceResult, world: World, episodes: Sequence[InstructionEpisode]
 ) -> dict[str, dict[str, EpisodeMetrics]]:
     """Per-instruction metrics, ``{"final": {...}, "leaderboard": {...}}``."""
-    references = {e.instr_id: e.path for e in episodes}
-    scan_of = {e.instr_id: e.scan for e in episodes}
     kinds = {"final": result.final_trajectories(), "leaderboard": result.leaderboard_trajectories()}
-    return {
-        kind: evaluate_trajectories(
-            {i: [step[0] for step in t] for i, t in trajectories.items()}, references, world.distance_fn, scan_of
-        )
-        for kind, trajectories in kinds.items()
-    }
+    return {kind: score_walks(trajectories, episodes, world) for kind, trajectories in kinds.items()}
 
 
 # --------------------------------------------------------------------------- internals

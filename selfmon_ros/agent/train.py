@@ -303,14 +303,7 @@ def greedy_decode(
 
 def score(data: NavigationData, split: str, trajectories: Mapping[str, Sequence[TrajectoryStep]]) -> dict[str, float]:
     """Aggregate graph_sim metrics of a split's trajectories (every instruction must be there)."""
-    items = {e.instr_id: e for e in data.splits[split]}
-    per_episode = metrics.evaluate_trajectories(
-        {k: [step[0] for step in t] for k, t in trajectories.items()},
-        {k: e.path for k, e in items.items()},
-        data.world.distance_fn,
-        {k: e.scan for k, e in items.items()},
-    )
-    return metrics.aggregate(list(per_episode.values()))
+    return metrics.aggregate(list(metrics.score_walks(trajectories, data.splits[split], data.world).values()))
 
 
 def evaluate_splits(

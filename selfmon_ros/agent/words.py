@@ -156,12 +156,7 @@ def _rate(success: Mapping[str, bool], ids: Sequence[str]) -> float:
 def load_result(directory: Path, mode: str, world: World, episodes: Mapping[str, formats.InstructionEpisode]):
     """(per-instruction success, decision records) of one written inference result."""
     final = formats.load_submission(directory / f"{mode}_final.json")
-    per = metrics.evaluate_trajectories(
-        {k: [s[0] for s in t] for k, t in final.items()},
-        {k: episodes[k].path for k in final},
-        world.distance_fn,
-        {k: episodes[k].scan for k in final},
-    )
+    per = metrics.score_walks(final, [episodes[k] for k in final], world)
     records_path = directory / f"{mode}_records.jsonl"
     records = [json.loads(line) for line in records_path.read_text().splitlines() if line.strip()]
     return {k: bool(m.success) for k, m in per.items()}, records
