@@ -23,16 +23,9 @@ from selfmon_ros.agent.checkpoint import read_checkpoint
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.data import load_dataset_splits
 from selfmon_ros.agent.distributed import shard
+from selfmon_ros.agent.inference import GREEDY, run_inference
 from selfmon_ros.agent.runlog import LOG_CSV, LOG_JSONL, csv_columns
-from selfmon_ros.agent.train import (
-    BEST_CHECKPOINT,
-    LAST_CHECKPOINT,
-    BatchSampler,
-    choose_actions,
-    greedy_decode,
-    is_better,
-    train,
-)
+from selfmon_ros.agent.train import BEST_CHECKPOINT, LAST_CHECKPOINT, BatchSampler, choose_actions, is_better, train
 from selfmon_ros.agent.vocab import Vocabulary
 
 
@@ -161,9 +154,13 @@ def test_batched_greedy_decoding_matches_one_at_a_time(dataset: Path, tmp_path: 
     data = load_dataset_splits(dataset, ["train", "val_unseen"])
     vocab = read_checkpoint(tmp_path / "run" / LAST_CHECKPOINT).vocab
     episodes = data.splits["val_unseen"]
-    batched = greedy_decode(result.model, data.env(cfg.max_steps), vocab, cfg, episodes, batch_size=len(episodes))
-    single = greedy_decode(result.model, data.env(cfg.max_steps), vocab, cfg, episodes, batch_size=1)
-    assert batched == single
+
+    def decode(batch_size: int) -> dict:
+        return run_inference(
+            result.model, vocab, data.world, data.feature, episodes, GREEDY, cfg, batch_size=batch_size
+        ).final_trajectories()
+
+    assert decode(len(episodes)) == decode(1)
 
 
 def test_feature_width_mismatch_is_explained(dataset: Path, tmp_path: Path) -> None:

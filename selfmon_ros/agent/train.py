@@ -31,7 +31,7 @@ import dataclasses
 import json
 import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,8 +44,6 @@ from tqdm import tqdm
 from graph_sim import metrics
 from graph_sim.env import BatchEnv, Observation
 from graph_sim.formats import InstructionEpisode, TrajectoryStep
-from graph_sim.panorama import STOP
-from graph_sim.tokens import tokenize
 from selfmon_ros.agent.batching import collate_candidates, encode_instructions
 from selfmon_ros.agent.checkpoint import Checkpoint, build_agent, restore_optimizer, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig
@@ -62,15 +60,15 @@ from selfmon_ros.agent.distributed import (
     shard,
     sum_gradients,
 )
-from selfmon_ros.agent.model import ProjectionCache, SelfMonitoringAgent, loss_terms
+from selfmon_ros.agent.inference import GREEDY, run_inference
+from selfmon_ros.agent.model import SelfMonitoringAgent, loss_terms
 from selfmon_ros.agent.runlog import LOG_CSV, LOG_JSONL, LOGGED_METRICS, Stopwatch, append_logs, peak_memory_mb
-from selfmon_ros.agent.vocab import EOS, Vocabulary
+from selfmon_ros.agent.vocab import Vocabulary
 
 LAST_CHECKPOINT = "last.pt"
 BEST_CHECKPOINT = "best.pt"
 DATA_FACTS = "data.json"  # what the run read: files, load times, language statistics
 EVAL_BATCH_SIZE = 256  # no gradients at evaluation, so larger batches only amortise per-step overhead
-RECORD_DECIMALS = 5  # attention weights and progress estimates in the per-step records
 
 
 # --------------------------------------------------------------------------------------
@@ -210,97 +208,6 @@ def train_iteration(
     }
 
 
-def _round(values: torch.Tensor) -> list[float]:
-    return [round(float(v), RECORD_DECIMALS) for v in values]
-
-
-def _step_records(
-    observations: Sequence[Observation],
-    output: Any,
-    chosen: torch.Tensor,
-    token_texts: Sequence[list[str]],
-    batch_rows: Sequence[int],
-) -> list[dict[str, Any]]:
-    """One JSON-ready record per still-running episode of one greedy step."""
-    probabilities = torch.softmax(output.logits, dim=1).cpu()
-    text_attention = output.text_attention.cpu()
-    visual_attention = output.visual_attention.cpu()
-    progress = None if output.progress is None else output.progress.cpu()
-    records = []
-    for b in batch_rows:
-        obs, action, actions = observations[b], int(chosen[b]), observations[b].action_count
-        words = token_texts[b]
-        records.append(
-            {
-                "instr_id": obs.instr_id,
-                "step": obs.step,
-                "viewpoint": obs.viewpoint,
-                "heading": obs.heading,
-                "candidates": [c.viewpoint for c in obs.candidates],
-                "action": action,
-                "action_viewpoint": "STOP" if action == STOP else obs.candidates[action - 1].viewpoint,
-                "teacher_action": obs.teacher_action,
-                "probabilities": _round(probabilities[b, :actions]),
-                "visual_attention": _round(visual_attention[b, :actions]),
-                "tokens": words,
-                "text_attention": _round(text_attention[b, : len(words)]),
-                "progress": None if progress is None else round(float(progress[b]), RECORD_DECIMALS),
-                "progress_target": obs.progress,
-                "distance_to_goal": obs.distance_to_goal,
-            }
-        )
-    return records
-
-
-def _attended_tokens(text: str, max_words: int) -> list[str]:
-    """The tokens textual attention runs over, as :meth:`Vocabulary.encode` keeps them."""
-    return tokenize(text)[: max_words - 1] + [EOS]
-
-
-@torch.no_grad()
-def greedy_decode(
-    model: SelfMonitoringAgent,
-    env: BatchEnv,
-    vocab: Vocabulary,
-    cfg: AgentConfig,
-    episodes: Sequence[InstructionEpisode],
-    batch_size: int = EVAL_BATCH_SIZE,
-    record: Callable[[list[dict[str, Any]]], None] | None = None,
-) -> dict[str, list[TrajectoryStep]]:
-    """Argmax-decode every episode in batches; trajectories by instruction id.
-
-    ``record``, if given, receives the per-step records (chosen action, action
-    probabilities, textual and visual attention, progress estimate and target) of each step.
-    """
-    device = next(model.parameters()).device
-    model.eval()
-    cache = ProjectionCache(model)  # g(v) and its weight products once per (viewpoint, heading)
-    trajectories: dict[str, list[TrajectoryStep]] = {}
-    for start in range(0, len(episodes), batch_size):
-        batch = episodes[start : start + batch_size]
-        observations = env.reset(batch)
-        tokens, lengths, _ = encode_instructions(vocab, [e.instruction for e in batch], cfg.max_words)
-        encoded = model.encode(tokens.to(device), lengths.to(device))
-        state = model.initial_state(encoded)
-        words = [_attended_tokens(e.instruction, cfg.max_words) for e in batch] if record else []
-        for _ in range(cfg.max_steps):
-            features, mask = collate_candidates(observations, cfg.feature_dim, cfg.use_vision)
-            features, mask = features.to(device), mask.to(device)
-            keys = [(o.scan, o.viewpoint, o.heading) for o in observations]
-            table = cache.lookup(keys, features, mask)
-            output = model.step(encoded, state, table, mask)
-            chosen = output.logits.argmax(dim=1)
-            state = model.advance(output, table, chosen)
-            if record is not None:
-                running = [b for b, o in enumerate(observations) if not o.done]
-                record(_step_records(observations, output, chosen.cpu(), words, running))
-            observations = env.step(chosen.tolist())
-            if env.done:
-                break
-        trajectories.update(env.trajectories())
-    return trajectories
-
-
 def score(data: NavigationData, split: str, trajectories: Mapping[str, Sequence[TrajectoryStep]]) -> dict[str, float]:
     """Aggregate graph_sim metrics of a split's trajectories (every instruction must be there)."""
     return metrics.aggregate(list(metrics.score_walks(trajectories, data.splits[split], data.world).values()))
@@ -315,11 +222,11 @@ def evaluate_splits(
     ddp: Distributed,
 ) -> dict[str, dict[str, float]] | None:
     """Greedy metrics per split; sharded across ranks, aggregated on rank 0 (None elsewhere)."""
-    env = data.env(cfg.max_steps)
     results: dict[str, dict[str, float]] = {}
     for split in splits:
-        part = greedy_decode(model, env, vocab, cfg, shard(data.splits[split], ddp.rank, ddp.world_size))
-        trajectories = gather_dicts(part, ddp)
+        episodes = shard(data.splits[split], ddp.rank, ddp.world_size)
+        decoded = run_inference(model, vocab, data.world, data.feature, episodes, GREEDY, cfg, EVAL_BATCH_SIZE)
+        trajectories = gather_dicts(decoded.final_trajectories(), ddp)
         if trajectories is not None:
             results[split] = score(data, split, trajectories)
     return results if ddp.is_main else None
