@@ -87,6 +87,7 @@ from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, 
 NODE_NAME = "sim"
 FREE_EPISODE_PREFIX = "free_"
 TICK_PERIOD_S = 0.05  # how often step deadlines and the start of the next episode are checked
+IDENTITY_PERIOD_S = 2.0  # how often a sim repeats its /sim_identity
 # Bounded waits for reliable delivery: the announcement reaches the agent before its first
 # observation, and the results reach their readers before the node exits.
 INSTRUCTION_ACK_TIMEOUT_S = 1.0
@@ -377,11 +378,11 @@ class SimNode(Node):
         self._waiting_reported = False
         self._start_after = time.monotonic() + self.config.start_delay
         self._tick_timer = self.create_timer(TICK_PERIOD_S, self._guarded(self._tick))
-        self._identity_pub.publish(
-            string_msg(
-                messages.identity_json(self.identity, socket.gethostname(), os.getpid(), self.data.episode_files)
-            )
+        self._identity_text = messages.identity_json(
+            self.identity, socket.gethostname(), os.getpid(), self.data.episode_files
         )
+        self._identity_timer = self.create_timer(IDENTITY_PERIOD_S, self._guarded(self._announce_identity))
+        self._announce_identity()
         origin = (
             "computed from the graphs"
             if self.data.feature_source in COMPUTED_SOURCES
@@ -416,6 +417,10 @@ class SimNode(Node):
         return guarded
 
     # -- scheduling -----------------------------------------------------------------------
+
+    def _announce_identity(self) -> None:
+        """Transient-local reaches a sim that starts later; repeating it does not depend on that alone."""
+        self._identity_pub.publish(string_msg(self._identity_text))
 
     def _tick(self) -> None:
         """Time out a silent agent, or start the next episode when one is due."""
