@@ -253,6 +253,6 @@ def test_agent_eval_of_valid_data_runs(
     dataset: Path, checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "eval"
-    assert agent_main(["eval", str(checkpoint), "--dataset", str(dataset), "--out", str(out), "--quiet"]) == 0
+    assert agent_main(["eval", str(checkpoint), "--dataset", str(dataset), "--out", str(out)]) == 0
     assert "| val_unseen |" in capsys.readouterr().out
     assert len(formats.load_submission(out / "val_unseen" / "greedy_submission.json")) == 3

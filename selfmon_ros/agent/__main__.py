@@ -1,11 +1,12 @@
-"""``python -m selfmon_ros.agent``: train an agent, or evaluate a checkpoint greedily.
+"""``python -m selfmon_ros.agent``: train an agent, evaluate a checkpoint, export it.
 
     python -m selfmon_ros.agent train --preset compact [--config FILE] [--set KEY=VALUE ...]
                                       [--dataset DIR | --connectivity DIR --train-episodes FILE...
                                        --val-episodes [NAME=]FILE...] [--feature-source SOURCE]
                                       [--features TSV] [--select NAME] --out DIR [--resume] [--device cuda]
     torchrun --nproc_per_node 2 -m selfmon_ros.agent train ...        (data-parallel)
-    python -m selfmon_ros.agent eval CHECKPOINT [--dataset DIR] [--split NAME ...] --out DIR [--quiet]
+    python -m selfmon_ros.agent eval CHECKPOINT [--dataset DIR] [--split NAME ...] --out DIR
+                                     [--mode greedy|progress|beam] [--beam-size N] [--max-backtracks N]
     python -m selfmon_ros.agent export CHECKPOINT OUT.pt             (inference-only copy)
 
 ``train`` writes ``last.pt``, ``best.pt``, ``log.csv`` and ``log.jsonl`` into ``--out``;
@@ -13,12 +14,12 @@
 still change settings that leave the model's shape alone, e.g. ``iterations``).
 Feature sources (``--feature-source``, :mod:`graph_sim.features`): ``tsv``, ``synthetic``,
 ``geometry``, ``orientation``; ``eval`` uses the checkpoint's ``view_features`` unless told.
-``eval`` writes, per split, ``<split>_submission.json`` (R2R leaderboard layout) and
-``<split>_steps.jsonl`` (one record per decoding step: action probabilities, textual and
-visual attention, progress estimate and target), then prints the metrics table. Before
-any decoding it checks the reference paths of the episode files against the graphs and
-decodes the features of the scans evaluated, so a bad record is a one-line error naming
-file, record and field (exit status 2).
+``eval`` decodes with ``--mode`` (greedy, progress inference or beam search, through
+:func:`selfmon_ros.agent.inference.run_inference`) and writes, per split,
+``<split>/<mode>_submission.json`` (R2R leaderboard layout), ``_final.json`` and
+``_records.jsonl`` (one decision per line), then the metrics table and ``metrics.json``.
+Before any decoding it checks the reference paths against the graphs, so a bad record is a
+one-line error naming file, record and field (exit status 2).
 """
 
 from __future__ import annotations
@@ -26,10 +27,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from graph_sim import formats, metrics
+from graph_sim import metrics
 from graph_sim.command import run_command
 from graph_sim.dataset import (
     DatasetPaths,
@@ -39,10 +40,16 @@ from graph_sim.dataset import (
     default_dataset_dir,
     named_episode_files,
 )
-from graph_sim.features import FEATURE_SOURCES, FeatureSpec, FeatureStore
+from graph_sim.features import FEATURE_SOURCES
 from selfmon_ros.agent.checkpoint import load_agent, read_checkpoint, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig, parse_overrides
-from selfmon_ros.agent.data import TrainingData, check_feature_width, default_selection_split, load_navigation_data
+from selfmon_ros.agent.data import (
+    NavigationData,
+    TrainingData,
+    check_feature_width,
+    default_selection_split,
+    load_navigation_data,
+)
 from selfmon_ros.agent.distributed import Distributed, resolve_device
 from selfmon_ros.agent.inference import GREEDY, MODES, run_inference, write_outputs
 from selfmon_ros.agent.runlog import LOGGED_METRICS
@@ -104,23 +111,14 @@ def training_data(args: argparse.Namespace, cfg: AgentConfig) -> TrainingData:
     )
 
 
-def check_eval_data(paths: DatasetPaths, spec: FeatureSpec, progress: bool = True) -> None:
-    """Validate the episode files and the features the evaluation will read, before any decoding.
+def check_eval_paths(data: NavigationData, split_files: Mapping[str, Sequence[Path]]) -> None:
+    """Every split's reference paths against the graphs, before any decoding, naming file, record and field.
 
-    Each file's reference paths are checked against the graphs of its scans, and, for a
-    TSV, every panorama of those scans' viewpoints is decoded once, so a bad record is a
-    :class:`formats.FormatError` naming file, record and field (reported as a one-line
-    error, exit status 2) instead of a KeyError or a corrupt line met mid-evaluation.
+    Corrupt feature lines need no pass of their own: loading the data decodes every panorama
+    and reports a bad line the same way.
     """
-    paths.check()
-    spec.check()
-    by_file = {path: formats.load_episodes(path) for path in paths.episodes}
-    world = paths.load_world([e for episodes in by_file.values() for e in episodes])
-    for path, episodes in by_file.items():
-        check_reference_paths(world, formats.expand_instructions(episodes), str(path))
-    if spec.path is not None:
-        with FeatureStore(spec.path, cache_size=0) as store:
-            store.check_lines([(scan, v) for scan in world for v in world[scan].viewpoints], progress=progress)
+    for split, files in split_files.items():
+        check_reference_paths(data.world, data.splits[split], ", ".join(str(f) for f in files))
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -128,9 +126,9 @@ def _eval(args: argparse.Namespace) -> int:
     device = resolve_device(args.device, Distributed())
     model, checkpoint = load_agent(args.checkpoint, device)
     cfg = checkpoint.config
-    spec = paths.feature_spec(cfg.view_features)
-    check_eval_data(paths, spec, progress=not args.quiet)
-    data = load_navigation_data(paths.connectivity, named_episode_files([str(p) for p in paths.episodes]), spec)
+    split_files = named_episode_files([str(p) for p in paths.episodes])
+    data = load_navigation_data(paths.connectivity, split_files, paths.feature_spec(cfg.view_features))
+    check_eval_paths(data, split_files)
     check_feature_width(cfg, data)
     if args.beam_size is not None:
         cfg = cfg.replace(beam_size=args.beam_size)
@@ -234,7 +232,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--device", default="cpu", help="cpu or cuda")
     ev.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE, help="instructions decoded together")
-    ev.add_argument("--quiet", action="store_true", help="no progress bar while the features are checked")
     ev.set_defaults(func=_eval)
 
     ex = sub.add_parser("export", help="an inference-only copy of a checkpoint (no optimizer state)")
