@@ -85,6 +85,7 @@ FEATURE_DIM_LABEL = "feature"  # label of the second /observation layout dimensi
 OBSERVATION_DIMS = 2
 # A viewpoint id is one token of printable characters; R2R ids are 32 hex digits.
 MAX_VIEWPOINT_ID_LENGTH = 256
+MAX_KEY_LENGTH = MAX_VIEWPOINT_ID_LENGTH + 1 + 20  # "<instr_id>/<step>", a step of up to 20 digits
 
 STATUS_STOPPED = "stopped"
 STATUS_MAX_STEPS = "max_steps"
@@ -157,14 +158,14 @@ class Limits:
             if getattr(self, name) < 1:
                 raise ValueError(f"parameter '{name}' must be >= 1, got {getattr(self, name)}")
 
-    def check_navigable_size(self, key: str, names: int, topic: str = "/navigable") -> None:
+    def check_navigable_size(self, key: str, names: int, topic: str = TOPIC_NAVIGABLE) -> None:
         if names - 1 > self.max_candidates:
             raise MessageError(
                 topic, "name", f"{names - 1} candidates, more than max_candidates = {self.max_candidates}", key
             )
 
     def check_observation_size(
-        self, key: str, rows: int, columns: int, values: int, topic: str = "/observation"
+        self, key: str, rows: int, columns: int, values: int, topic: str = TOPIC_OBSERVATION
     ) -> None:
         if rows - 1 > self.max_candidates:
             raise MessageError(
@@ -442,7 +443,7 @@ def parse_choice(key: Any, value: Any, topic: str = TOPIC_CHOSEN_VIEWPOINT) -> C
     """
     if not isinstance(key, str):
         raise MessageError(topic, "key", f"expected a string, got {type(key).__name__}")
-    if len(key) > MAX_VIEWPOINT_ID_LENGTH + 32:
+    if len(key) > MAX_KEY_LENGTH:
         raise MessageError(topic, "key", f"{len(key)} characters, longer than any step key: {quote(key)}")
     parse_key(key, topic, "key")
     if not isinstance(value, str):

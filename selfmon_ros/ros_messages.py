@@ -109,14 +109,8 @@ def features_from_msg(message: Float32MultiArray, limits: Limits = DEFAULT_LIMIT
     message costs no more than its delivery.
     """
     dims = [ArrayDimension(d.label, d.size, d.stride) for d in message.layout.dim]
-    if len(dims) == 2:
+    if len(dims) == 2:  # any other layout is refused below before its values are read
         limits.check_observation_size(dims[0].label, int(dims[0].size), int(dims[1].size), len(message.data))
-    elif len(message.data) > (limits.max_candidates + 1) * limits.max_feature_values:
-        raise MessageError(
-            "/observation",
-            "data",
-            f"{len(message.data)} values, more than the limits allow (layout of {len(dims)} dimensions)",
-        )
     data = np.frombuffer(message.data, dtype=np.float32) if isinstance(message.data, array.array) else message.data
     return unflatten_features(dims, data, message.layout.data_offset)
 

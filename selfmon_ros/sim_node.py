@@ -267,16 +267,7 @@ def _check_selection(
             "features",
             f"D = {store.dim} values per view, but parameter 'feature_dim' is {config.feature_dim}",
         )
-    for ep in episodes:
-        scan = world[ep.scan]
-        for role, viewpoint in (("start", ep.path[0]), ("goal", ep.path[-1])):
-            if not scan.has(viewpoint):
-                raise FormatError(
-                    files, ep.instr_id, "path", f"{role} {viewpoint!r} is not a viewpoint of scan {ep.scan!r}"
-                )
-        if scan.distance(ep.path[0], ep.path[-1]) == float("inf"):
-            raise FormatError(files, ep.instr_id, "path", f"goal {ep.path[-1]!r} is unreachable from {ep.path[0]!r}")
-    dataset.check_reference_paths(world, episodes, files)
+    dataset.check_reference_paths(world, episodes, files)  # start, every hop, goal, reachability
     panoramas: list[tuple[str, str]] = []
     for name in sorted({e.scan for e in episodes}):
         scan = world[name]
