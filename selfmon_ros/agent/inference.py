@@ -1,90 +1,85 @@
-"""Decoding a trained agent: greedy, progress inference and state-factored beam search.
+"""Decoding a trained agent over a world: greedy, progress inference and beam search.
 
 All three modes (Ma et al. 2019, section 3.3) run a batch of instructions at once, in
 eval mode, without randomness, so the same model and episodes give the same result.
+Greedy decoding and progress inference are :class:`selfmon_ros.agent.decoding.Decoder`'s
+(the ROS stepper drives the same core); here the world observes for it.
 
-* ``greedy`` -- the most probable action at every step, until STOP or ``max_steps``
-  moves (what training validates with). Stepped through :class:`graph_sim.env.BatchEnv`.
-* ``progress`` -- greedy, but after every move the progress monitor's estimate at the new
-  viewpoint is compared with the one at the previous viewpoint. If it fell, the agent
-  walks back, restores the decoder state it had there, and takes the next most probable
-  action it has not tried there yet (STOP included, so a viewpoint whose every move looked
-  worse ends the episode). A move is accepted when progress did not fall (``p_v >= p_u``),
-  or when the episode has used up ``max_backtracks``. At most ``max_steps`` accepted
-  moves, so an episode makes at most ``max_steps + max_backtracks`` forward moves and
-  ``max_backtracks`` moves back. The final path is the chain of accepted moves; the
-  leaderboard trajectory is what the agent physically walked, moves back included.
-* ``beam`` -- beam search over paths with ``beam_size`` beams per instruction. The score
-  of a path is accumulated in log space: every viewpoint u it decides at (the final one,
-  where it chooses STOP, included) adds ``log pi(a_u | u) + log((p_u + 1) / 2)``, the
-  log-probability of the action it took there plus the log of the progress estimate at u
-  mapped to [0, 1] -- the paper's "action probability x normalised progress", as
-  products over the path. (Without a progress monitor only the action term is used,
-  i.e. Fried et al.'s follower search.) At every step all live beams of all instructions
-  are evaluated as one batch; each beam proposes every valid action, and per instruction
-  the ``beam_size`` best proposals survive. States are factored by viewpoint: of the
-  proposals that move to the same viewpoint in one step only the best is kept (likewise
-  one STOP per viewpoint), so no two beams expand the same viewpoint at once. A later
-  step may enter a viewpoint again (with a different decoder state and fewer steps
-  left; forbidding it would also stop one beam from being greedy decoding). A STOP
-  proposal finishes its path; a beam at ``max_steps`` moves may only stop. The search
-  ends when no beam is live, and the finished path with the best score is the result.
-  With ``beam_size`` 1 this is exactly greedy decoding.
+``beam`` is state-factored beam search with ``beam_size`` beams per instruction. A path's
+score sums, over every viewpoint u it decides at (the STOP one included),
+``log pi(a_u | u) + log((p_u + 1) / 2)``: the paper's "action probability x normalised
+progress" as a product over the path (without a monitor only the action term: Fried et
+al.'s follower search). Every step evaluates all live beams of all instructions as one
+batch; per instruction the ``beam_size`` best proposals survive, at most one per target
+viewpoint (and one STOP per viewpoint). A STOP proposal finishes its path; a beam at
+``max_steps`` moves may only stop; the best finished path is the result. With one beam
+this is greedy decoding. The R2R leaderboard charges beam search for every viewpoint it
+observed (paper Table 1): its leaderboard trajectory walks, along shortest paths, to each
+expanded viewpoint in order, then back to the start and along the final path (unless the
+walk already ends with it): same NE and SR as the final path, larger OSR and length.
 
-  Beam search observes many viewpoints, so the R2R leaderboard charges it for all of
-  them (paper Table 1): the leaderboard trajectory walks, along shortest paths of the
-  graph, from one expanded viewpoint to the next in the order they were expanded (best
-  beam first within a step), then -- unless that walk already ends with the final path,
-  as it does with one beam -- back to the start and along the final path. It therefore
-  ends with the final path: same NE and SR as the final path, larger OSR and length.
-
-Every mode returns, per instruction, both trajectories as ``[(viewpoint, heading,
-elevation), ...]`` (R2R leaderboard layout; for greedy they are the same) and one record
-per decision (viewpoint, candidate count, progress estimate, textual attention over the
-instruction's tokens, chosen action and its probability) for JSONL logs.
-
-g(v) and its products with the decoder's weights are computed once per pose with
-:class:`selfmon_ros.agent.model.ProjectionCache`. The key is ``(scan, viewpoint,
-heading, elevation)``, not ``(scan, viewpoint)``: the orientation half of a candidate
-feature is relative to the agent's heading, which depends on where it came from.
-Instructions are batched grouped by scan (results keep the input order) so that beams
-and episodes in one house share cached poses.
+Every mode returns, per instruction, the final path and the leaderboard trajectory as
+``[(viewpoint, heading, elevation), ...]`` and one JSON-ready record per decision. The
+projection cache key is ``(scan, viewpoint, heading, elevation)``: the orientation half of
+a candidate feature is relative to the heading. Instructions are batched grouped by scan
+(results keep the input order) so that beams and episodes in one house share cached poses.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Hashable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from graph_sim import formats
-from graph_sim.env import BatchEnv, FeatureSource, Observation
+from graph_sim.env import FeatureSource
 from graph_sim.formats import InstructionEpisode, TrajectoryStep
 from graph_sim.metrics import EpisodeMetrics, aggregate, score_walks
 from graph_sim.panorama import STOP, Candidate, candidate_features, navigable
 from graph_sim.world import Scan, World
-from selfmon_ros.agent.batching import collate_candidates, collate_feature_arrays, encode_instructions
+from selfmon_ros.agent.batching import encode_instructions
 from selfmon_ros.agent.config import AgentConfig
-from selfmon_ros.agent.model import (
-    CandidateTable,
-    DecoderState,
-    Encoded,
-    ProjectionCache,
-    SelfMonitoringAgent,
-    StepOutput,
+from selfmon_ros.agent.decoding import (
+    BEAM,
+    EVENT_BACKTRACK,
+    EVENT_MAX_STEPS,
+    EVENT_MOVE,
+    EVENT_STOP,
+    GREEDY,
+    MODES,
+    PROGRESS,
+    Decoder,
+    Evaluation,
+    Projected,
+    View,
+    evaluate,
 )
+from selfmon_ros.agent.model import CandidateTable, Encoded, ProjectionCache, SelfMonitoringAgent, StepOutput
 from selfmon_ros.agent.vocab import Vocabulary
 
-GREEDY, PROGRESS, BEAM = "greedy", "progress", "beam"
-MODES = (GREEDY, PROGRESS, BEAM)
+__all__ = [
+    "BEAM",
+    "EVENT_BACKTRACK",
+    "EVENT_MAX_STEPS",
+    "EVENT_MOVE",
+    "EVENT_STOP",
+    "GREEDY",
+    "MODES",
+    "PROGRESS",
+    "EpisodeResult",
+    "InferenceResult",
+    "evaluate_result",
+    "metrics_per_episode",
+    "run_inference",
+    "write_outputs",
+]
 
 # (p + 1) / 2 is clamped here before the log: tanh can saturate to exactly -1 in float32,
 # and a -inf term would make every path through that viewpoint tie at -inf.
@@ -94,10 +89,6 @@ PROGRESS_FLOOR = 1e-6
 # decoder's weights: (K + 1) x (F + P + 12H) floats at most.
 DEFAULT_CACHE_POSES = 4096
 RECORD_DECIMALS = 6  # rounding of floats in the JSONL records
-
-EVENT_MOVE, EVENT_STOP, EVENT_BACKTRACK, EVENT_MAX_STEPS = "move", "stop", "backtrack", "max_steps"
-
-Projected = Tensor | CandidateTable  # what ProjectionCache.lookup gives: g(v), or g(v) with its weight products
 
 
 # --------------------------------------------------------------------------- results
@@ -187,12 +178,10 @@ def run_inference(
             for start in range(0, len(order), batch_size):
                 chunk_index = order[start : start + batch_size]
                 chunk = [episodes[i] for i in chunk_index]
-                if mode == GREEDY:
-                    chunk_results = decoder.greedy(chunk)
-                elif mode == PROGRESS:
-                    chunk_results = decoder.progress(chunk, max_backtracks)
-                else:
+                if mode == BEAM:
                     chunk_results = decoder.beam(chunk, cfg.beam_size)
+                else:
+                    chunk_results = decoder.walk(chunk, mode, max_backtracks)
                 for i, result in zip(chunk_index, chunk_results, strict=False):
                     results[i] = result
                 if len(decoder.cache) > cache_poses:
@@ -240,74 +229,6 @@ def metrics_per_episode(
 
 
 # --------------------------------------------------------------------------- internals
-
-
-@dataclass
-class _StepView:
-    """The CPU side of one batched decoder step: what decisions and records read.
-
-    Search nodes keep this, not the step's tensors, so a finished step's batch (its
-    candidate tables above all) is freed once its children's states are computed.
-    """
-
-    candidates: list[list[Candidate]]
-    log_probs: np.ndarray  # (N, W) float64, -inf at padding
-    progress: np.ndarray | None  # (N,) float64
-    text_attention: np.ndarray  # (N, L)
-
-
-def _single_row(output: StepOutput, table: Projected, row: int, width: int) -> tuple[StepOutput, Projected]:
-    """Row ``row`` of a step, trimmed to its ``width`` actions and copied out of the batch."""
-    index = torch.tensor([row], device=output.logits.device)
-    single = StepOutput(
-        output.logits[row : row + 1, :width].clone(),
-        None if output.progress is None else output.progress[row : row + 1].clone(),
-        output.text_attention[row : row + 1].clone(),
-        output.visual_attention[row : row + 1, :width].clone(),
-        output.state.select(index),
-    )
-    if isinstance(table, CandidateTable):
-        return single, CandidateTable(*(t[row : row + 1, :width].clone() for t in table))
-    return single, table[row : row + 1, :width].clone()
-
-
-def _pad_cat(tensors: Sequence[Tensor], fill: float) -> Tensor:
-    """Join single rows of different widths (dim 1) into one batch, padding with ``fill``."""
-    width = max(t.shape[1] for t in tensors)
-    padded = []
-    for t in tensors:
-        pad = [0, 0] * (t.dim() - 2) + [0, width - t.shape[1]]
-        padded.append(F.pad(t, pad, value=fill))
-    return torch.cat(padded, dim=0)
-
-
-def _join_rows(rows: Sequence[tuple[StepOutput, Projected]]) -> tuple[StepOutput, Projected]:
-    """Stack stored single-row step outputs and their g(v) into one batch for ``model.advance``.
-
-    Rows kept from different steps may hold a table or a plain g(v) tensor (the cache
-    builds tables only for revisited viewpoints); a mixed batch is joined as g(v) tensors.
-    """
-    outputs = [r[0] for r in rows]
-    states = [o.state for o in outputs]
-    gate_rows = [s.prev_action_gates for s in states]
-    gates = None if any(g is None for g in gate_rows) else torch.cat(gate_rows)
-    joined = StepOutput(
-        _pad_cat([o.logits for o in outputs], -math.inf),
-        None if outputs[0].progress is None else torch.cat([o.progress for o in outputs]),
-        torch.cat([o.text_attention for o in outputs]),
-        _pad_cat([o.visual_attention for o in outputs], 0.0),
-        DecoderState(
-            torch.cat([s.h for s in states]),
-            torch.cat([s.c for s in states]),
-            torch.cat([s.prev_action for s in states]),
-            gates,
-        ),
-    )
-    tables = [r[1] for r in rows]
-    if all(isinstance(t, CandidateTable) for t in tables):
-        fields = range(len(CandidateTable._fields))
-        return joined, CandidateTable(*(_pad_cat([t[k] for t in tables], 0.0) for k in fields))
-    return joined, _pad_cat([t.projected if isinstance(t, CandidateTable) else t for t in tables], 0.0)
 
 
 def _take(output: StepOutput, table: Projected, index: Tensor) -> tuple[StepOutput, Projected]:
@@ -358,8 +279,8 @@ class _Decoder:
         self.cfg = cfg
         self.device = next(model.parameters()).device
         self.cache = ProjectionCache(model)
-        # Candidates and features per pose key, kept as long as the projection cache keeps the pose.
-        self.observed: dict[Hashable, tuple[list[Candidate], np.ndarray]] = {}
+        # Candidates and view per pose key, kept as long as the projection cache keeps the pose.
+        self.observed: dict[tuple[str, str, float, float], tuple[list[Candidate], View]] = {}
         self.headings: dict[str, _Headings] = {}
 
     def clear(self) -> None:
@@ -372,7 +293,6 @@ class _Decoder:
             self.headings[scan] = _Headings(self.world[scan])
         return self.headings[scan]
 
-    # -- shared pieces -------------------------------------------------------------------
     def encode(self, chunk: Sequence[InstructionEpisode]) -> tuple[Encoded, list[int]]:
         """Encoded instructions and each one's token count (for trimming attention)."""
         tokens, lengths, _ = encode_instructions(self.vocab, [e.instruction for e in chunk], self.cfg.max_words)
@@ -381,75 +301,41 @@ class _Decoder:
         encoded = self.model.encode(tokens.to(self.device), lengths.to(self.device))
         return encoded, encoded.mask.sum(dim=1).tolist()
 
-    def observe(self, scan: str, pose: TrajectoryStep) -> tuple[list[Candidate], np.ndarray]:
-        """Candidates and their features at a pose, exactly as :class:`BatchEnv` computes them."""
+    def view(self, scan: str, pose: TrajectoryStep) -> tuple[list[Candidate], View]:
+        """Candidates and the decoder's view at a pose, as :class:`graph_sim.env.BatchEnv` observes them."""
         key = (scan, *pose)
         seen = self.observed.get(key)
         if seen is None:
             viewpoint, heading, elevation = pose
             cands = navigable(self.world[scan], viewpoint, heading, elevation)
-            seen = self.observed[key] = (cands, candidate_features(np.asarray(self.features(scan, viewpoint)), cands))
+            features = candidate_features(np.asarray(self.features(scan, viewpoint)), cands)
+            seen = self.observed[key] = (cands, View(key, viewpoint, tuple(c.viewpoint for c in cands), features))
         return seen
-
-    def step(
-        self,
-        encoded: Encoded,
-        rows: Sequence[int],
-        state: DecoderState,
-        keys: Sequence[Hashable],
-        candidates: Tensor,
-        mask: Tensor,
-        cands: list[list[Candidate]],
-    ) -> tuple[StepOutput, Projected, _StepView]:
-        """One decoder step for ``rows`` of ``encoded`` at the poses named by ``keys``."""
-        mask = mask.to(self.device)
-        table = self.cache.lookup(list(keys), candidates.to(self.device), mask)
-        index = torch.tensor(list(rows), dtype=torch.long, device=self.device)
-        out = self.model.step(encoded.select(index), state, table, mask)
-        log_probs = torch.log_softmax(out.logits.double(), dim=1).cpu().numpy()
-        progress = None if out.progress is None else out.progress.double().cpu().numpy()
-        return out, table, _StepView(cands, log_probs, progress, out.text_attention.cpu().numpy())
-
-    def evaluate_poses(
-        self,
-        encoded: Encoded,
-        rows: Sequence[int],
-        state: DecoderState,
-        scans: Sequence[str],
-        poses: Sequence[TrajectoryStep],
-    ) -> tuple[StepOutput, Projected, _StepView]:
-        """:meth:`step` at poses the search chose, observed as :class:`BatchEnv` would."""
-        observed = [self.observe(scan, pose) for scan, pose in zip(scans, poses, strict=False)]
-        candidates, mask = collate_feature_arrays([o[1] for o in observed], self.cfg.feature_dim, self.cfg.use_vision)
-        keys = [(scan, *pose) for scan, pose in zip(scans, poses, strict=False)]
-        return self.step(encoded, rows, state, keys, candidates, mask, [o[0] for o in observed])
 
     @staticmethod
     def record(
-        episode: InstructionEpisode,
+        instr_id: str,
         step: int,
         depth: int,
-        viewpoint: str,
-        ev: _StepView,
-        row: int,
-        length: int,
+        view: View,
+        evaluation: Evaluation,
         action: int | None,
         event: str,
         **extra: Any,
     ) -> dict[str, Any]:
-        """One JSON-ready decision record from row ``row`` of an evaluation."""
-        cands = ev.candidates[row]
-        progress = None if ev.progress is None else round(float(ev.progress[row]), RECORD_DECIMALS)
-        probability = None if action is None else round(math.exp(ev.log_probs[row, action]), RECORD_DECIMALS)
-        target = None if action is None else viewpoint if action == STOP else cands[action - 1].viewpoint
+        """One JSON-ready decision record."""
+        progress = None if evaluation.progress is None else round(evaluation.progress, RECORD_DECIMALS)
+        probability = None if action is None else round(math.exp(evaluation.log_probs[action]), RECORD_DECIMALS)
+        target = None if action is None else view.viewpoint if action == STOP else view.targets[action - 1]
+        attention = np.round(evaluation.text_attention.astype(np.float64), RECORD_DECIMALS).tolist()
         return {
-            "instr_id": episode.instr_id,
+            "instr_id": instr_id,
             "step": step,
             "depth": depth,
-            "viewpoint": viewpoint,
-            "candidates": len(cands),
+            "viewpoint": view.viewpoint,
+            "candidates": len(view.targets),
             "progress": progress,
-            "text_attention": np.round(ev.text_attention[row, :length].astype(np.float64), RECORD_DECIMALS).tolist(),
+            "text_attention": attention,
             "action": action,
             "action_viewpoint": target,
             "action_probability": probability,
@@ -457,145 +343,66 @@ class _Decoder:
             **extra,
         }
 
-    # -- greedy --------------------------------------------------------------------------
-    def greedy(self, chunk: Sequence[InstructionEpisode]) -> list[EpisodeResult]:
-        encoded, lengths = self.encode(chunk)
-        env = BatchEnv(self.world, self.features, max_steps=self.cfg.max_steps)
-        obs: list[Observation] = env.reset(chunk)
-        live = list(range(len(chunk)))
-        state = self.model.initial_state(encoded)
+    # -- greedy and progress inference ---------------------------------------------------
+    def walk(self, chunk: Sequence[InstructionEpisode], mode: str, max_backtracks: int) -> list[EpisodeResult]:
+        """Drive the decoding core over the world: observe where each decision leads."""
+        encoded, _ = self.encode(chunk)
+        decoder = Decoder(self.model, self.cfg, mode, self.cache, max_backtracks)
+        decoder.begin(encoded)
+        starts = [(e.path[0], float(e.heading), 0.0) for e in chunk]
+        walked = [[pose] for pose in starts]  # what the agent physically traversed
+        accepted = [[pose] for pose in starts]  # the chain of accepted moves
         records: list[list[dict[str, Any]]] = [[] for _ in chunk]
-        while live:
-            live_obs = [obs[i] for i in live]
-            candidates, mask = collate_candidates(live_obs, self.cfg.feature_dim, self.cfg.use_vision)
-            keys = [(o.scan, o.viewpoint, o.heading, o.elevation) for o in live_obs]
-            out, table, ev = self.step(encoded, live, state, keys, candidates, mask, [o.candidates for o in live_obs])
-            chosen = out.logits.argmax(dim=1)
-            next_state = self.model.advance(out, table, chosen)
-            actions = np.zeros(len(chunk), dtype=np.int64)
-            actions[live] = chosen.cpu().numpy()
-            for row, i in enumerate(live):
-                action = int(actions[i])
-                records[i].append(
-                    self.record(
-                        chunk[i],
-                        len(records[i]),
-                        obs[i].step,
-                        obs[i].viewpoint,
-                        ev,
-                        row,
-                        lengths[i],
-                        action,
-                        EVENT_STOP if action == STOP else EVENT_MOVE,
-                    )
-                )
-            obs = env.step(actions.tolist())
-            keep = [row for row, i in enumerate(live) if not obs[i].done]
-            state = next_state.select(torch.tensor(keep, dtype=torch.long, device=self.device))
-            live = [live[row] for row in keep]
-        trajectories = env.trajectories()
+        expanded: list[list[tuple[int, str]]] = [[] for _ in chunk]
+        pending = list(enumerate(starts))
+        while pending:
+            seen = [self.view(chunk[i].scan, pose) for i, pose in pending]
+            answers = decoder.step([i for i, _ in pending], [view for _, view in seen])
+            arrived, pending = pending, []
+            for (i, pose), decisions in zip(arrived, answers, strict=True):
+                first = decisions[0]
+                if first.evaluated:
+                    expanded[i].append((first.depth, pose[0]))
+                if first.depth > 0 and first.event != EVENT_BACKTRACK:
+                    accepted[i].append(pose)
+                for d in decisions:
+                    if d.evaluation is not None:
+                        extra: dict[str, Any] = {}
+                        if d.event == EVENT_BACKTRACK:
+                            extra["previous_progress"] = round(d.previous_progress, RECORD_DECIMALS)
+                        elif mode == PROGRESS and d.action is not None:
+                            extra["action_rank"] = d.rank
+                        records[i].append(
+                            self.record(
+                                chunk[i].instr_id,
+                                len(records[i]),
+                                d.depth,
+                                d.at,
+                                d.evaluation,
+                                d.action,
+                                d.event,
+                                **extra,
+                            )
+                        )
+                    if d.event == EVENT_BACKTRACK:
+                        back = self.headings_of(chunk[i].scan)(pose[0], d.target)
+                        walked[i].append((d.target, back, 0.0))
+                    elif d.event == EVENT_MOVE:
+                        cand = self.observed[d.at.key][0][d.action - 1]
+                        walked[i].append((cand.viewpoint, cand.heading, 0.0))
+                        pending.append((i, walked[i][-1]))
         return [
             EpisodeResult(
                 e.instr_id,
                 e.scan,
-                trajectories[e.instr_id],
-                list(trajectories[e.instr_id]),
+                accepted[i],
+                walked[i],
                 records[i],
-                expanded=[(r["depth"], r["viewpoint"]) for r in records[i]],
+                expanded=expanded[i],
+                backtracks=decoder.walks[i].backtracks,
             )
             for i, e in enumerate(chunk)
         ]
-
-    # -- progress inference --------------------------------------------------------------
-    def progress(self, chunk: Sequence[InstructionEpisode], max_backtracks: int) -> list[EpisodeResult]:
-        encoded, lengths = self.encode(chunk)
-        searches = [_ProgressSearch(e) for e in chunk]
-        # Pending evaluations: (episode, pose, depth), their decoder states batched alongside.
-        pending = [(i, (e.path[0], float(e.heading), 0.0), 0) for i, e in enumerate(chunk)]
-        state = self.model.initial_state(encoded)
-        while pending:
-            rows = [i for i, _, _ in pending]
-            out, table, ev = self.evaluate_poses(
-                encoded, rows, state, [chunk[i].scan for i in rows], [p for _, p, _ in pending]
-            )
-            deciding: list[int] = []
-            for row, (i, pose, depth) in enumerate(pending):
-                search = searches[i]
-                search.expanded.append((depth, pose[0]))
-                progress, parent = float(ev.progress[row]), search.current
-                if parent is not None and progress < parent.progress and search.backtracks < max_backtracks:
-                    search.backtracks += 1
-                    back = self.headings_of(chunk[i].scan)(pose[0], parent.pose[0])
-                    search.trajectory.append((parent.pose[0], back, 0.0))
-                    search.records.append(
-                        self.record(
-                            chunk[i],
-                            len(search.records),
-                            depth,
-                            pose[0],
-                            ev,
-                            row,
-                            lengths[i],
-                            None,
-                            EVENT_BACKTRACK,
-                            previous_progress=round(parent.progress, RECORD_DECIMALS),
-                        )
-                    )
-                    deciding.append(i)
-                    continue
-                search.current = _ProgressNode(
-                    pose,
-                    depth,
-                    ev.candidates[row],
-                    _single_row(out, table, row, 1 + len(ev.candidates[row])),
-                    progress,
-                    _ranked_actions(ev.log_probs[row]),
-                    ev,
-                    row,
-                    parent=parent,
-                )
-                if depth >= self.cfg.max_steps:
-                    search.records.append(
-                        self.record(
-                            chunk[i], len(search.records), depth, pose[0], ev, row, lengths[i], None, EVENT_MAX_STEPS
-                        )
-                    )
-                    continue
-                deciding.append(i)
-
-            pending, moves = [], []
-            for i in deciding:
-                search = searches[i]
-                node = search.current
-                rank = node.tried
-                action = node.ranked[rank]
-                node.tried += 1
-                search.records.append(
-                    self.record(
-                        chunk[i],
-                        len(search.records),
-                        node.depth,
-                        node.pose[0],
-                        node.view,
-                        node.row,
-                        lengths[i],
-                        action,
-                        EVENT_STOP if action == STOP else EVENT_MOVE,
-                        action_rank=rank,
-                    )
-                )
-                if action == STOP:
-                    continue
-                cand = node.candidates[action - 1]
-                pose = (cand.viewpoint, cand.heading, 0.0)
-                search.trajectory.append(pose)
-                pending.append((i, pose, node.depth + 1))
-                moves.append((node.step_row, action))
-            if moves:
-                joined, table = _join_rows([m[0] for m in moves])
-                chosen = torch.tensor([m[1] for m in moves], dtype=torch.long, device=self.device)
-                state = self.model.advance(joined, table, chosen)
-        return [s.result() for s in searches]
 
     # -- beam search ---------------------------------------------------------------------
     def beam(self, chunk: Sequence[InstructionEpisode], beam_size: int) -> list[EpisodeResult]:
@@ -607,19 +414,19 @@ class _Decoder:
             if not live:
                 break
             rows = [n.episode for n in live]
-            out, table, ev = self.evaluate_poses(
-                encoded, rows, state, [chunk[i].scan for i in rows], [n.pose for n in live]
-            )
+            seen = [self.view(chunk[n.episode].scan, n.pose) for n in live]
+            index = torch.tensor(rows, dtype=torch.long, device=self.device)
+            batch = evaluate(self.model, self.cfg, self.cache, encoded.select(index), state, [v for _, v in seen])
             progress_term = (
                 np.zeros(len(live))
-                if ev.progress is None
-                else np.log(np.maximum((ev.progress + 1.0) / 2.0, PROGRESS_FLOOR))
+                if batch.progress is None
+                else np.log(np.maximum((batch.progress + 1.0) / 2.0, PROGRESS_FLOOR))
             )
-            proposals = np.array([n.score for n in live])[:, None] + progress_term[:, None] + ev.log_probs
+            proposals = np.array([n.score for n in live])[:, None] + progress_term[:, None] + batch.log_probs
             if depth == self.cfg.max_steps:
                 proposals[:, 1:] = -np.inf  # out of moves: the only choice left is STOP
             for row, node in enumerate(live):
-                node.view, node.row = ev, row
+                node.view, node.evaluation = seen[row][1], batch.evaluation(row, lengths[node.episode])
                 searches[node.episode].expanded.append((node.depth, node.pose[0]))
 
             children: list[_BeamNode] = []
@@ -637,14 +444,14 @@ class _Decoder:
                         break
                     row, action = rows_of_episode[f // width], int(f % width)
                     parent = live[row]
-                    target = parent.pose[0] if action == STOP else ev.candidates[row][action - 1].viewpoint
+                    target = parent.pose[0] if action == STOP else seen[row][1].targets[action - 1]
                     if (target, action == STOP) in taken:
                         continue  # state factoring: a better proposal already claims this viewpoint
                     taken.add((target, action == STOP))
                     if action == STOP:
                         searches[episode].finished.append((float(flat[f]), parent))
                         continue
-                    cand = ev.candidates[row][action - 1]
+                    cand = seen[row][0][action - 1]
                     children.append(
                         _BeamNode(
                             (cand.viewpoint, cand.heading, 0.0),
@@ -659,18 +466,12 @@ class _Decoder:
                     chosen.append(action)
             if children:
                 index = torch.tensor(parent_rows, dtype=torch.long, device=self.device)
-                parents_out, parents_table = _take(out, table, index)
+                parents_out, parents_table = _take(batch.output, batch.table, index)
                 state = self.model.advance(
                     parents_out, parents_table, torch.tensor(chosen, dtype=torch.long, device=self.device)
                 )
             live = children
-        return [s.result(self.headings_of(chunk[i].scan), lengths[i], self.record) for i, s in enumerate(searches)]
-
-
-def _ranked_actions(log_probs: np.ndarray) -> list[int]:
-    """Valid actions by descending probability (ties: lower index first)."""
-    order = np.argsort(-log_probs, kind="stable")
-    return [int(a) for a in order if np.isfinite(log_probs[a])]
+        return [s.result(self.headings_of(chunk[i].scan), self.record) for i, s in enumerate(searches)]
 
 
 def _episode_runs(rows: Sequence[int]) -> list[list[int]]:
@@ -685,52 +486,6 @@ def _episode_runs(rows: Sequence[int]) -> list[list[int]]:
 
 
 @dataclass(eq=False)
-class _ProgressNode:
-    """An accepted viewpoint of progress inference, with the decoder output to resume from."""
-
-    pose: TrajectoryStep
-    depth: int
-    candidates: list[Candidate]
-    step_row: tuple[StepOutput, Projected]  # to restore the decoder state from
-    progress: float
-    ranked: list[int]  # actions by descending probability
-    view: _StepView  # of the step that evaluated it, for records
-    row: int
-    parent: _ProgressNode | None = None
-    tried: int = 0  # how many of ``ranked`` were taken from here so far
-
-
-@dataclass(eq=False)
-class _ProgressSearch:
-    episode: InstructionEpisode
-    current: _ProgressNode | None = None
-    trajectory: list[TrajectoryStep] = field(default_factory=list)
-    records: list[dict[str, Any]] = field(default_factory=list)
-    expanded: list[tuple[int, str]] = field(default_factory=list)
-    backtracks: int = 0
-
-    def __post_init__(self) -> None:
-        self.trajectory.append((self.episode.path[0], float(self.episode.heading), 0.0))
-
-    def result(self) -> EpisodeResult:
-        chain = []
-        node = self.current
-        while node is not None:
-            chain.append(node.pose)
-            node = node.parent
-        chain.reverse()
-        return EpisodeResult(
-            self.episode.instr_id,
-            self.episode.scan,
-            chain,
-            self.trajectory,
-            self.records,
-            expanded=self.expanded,
-            backtracks=self.backtracks,
-        )
-
-
-@dataclass(eq=False)
 class _BeamNode:
     """A beam: the viewpoint it stands at, its score so far and how it got there."""
 
@@ -740,8 +495,8 @@ class _BeamNode:
     episode: int
     parent: _BeamNode | None = None
     action: int = STOP  # the action the parent took to get here
-    view: _StepView | None = None  # of the step that expanded it, for records
-    row: int = 0
+    view: View | None = None  # where it was expanded, for records
+    evaluation: Evaluation | None = None
 
 
 @dataclass(eq=False)
@@ -750,7 +505,7 @@ class _BeamSearch:
     expanded: list[tuple[int, str]] = field(default_factory=list)  # (depth, viewpoint) in evaluation order
     finished: list[tuple[float, _BeamNode]] = field(default_factory=list)  # (score, node that stopped)
 
-    def result(self, headings: _Headings, length: int, record: Callable[..., dict[str, Any]]) -> EpisodeResult:
+    def result(self, headings: _Headings, record: Callable[..., dict[str, Any]]) -> EpisodeResult:
         # max() keeps the first of equal scores: the earliest, best-ranked finished path
         score, last = max(self.finished, key=lambda item: item[0])
         chain: list[_BeamNode] = []
@@ -765,13 +520,11 @@ class _BeamSearch:
             action = chain[position + 1].action if position + 1 < len(chain) else STOP
             records.append(
                 record(
-                    self.episode,
+                    self.episode.instr_id,
                     position,
                     n.depth,
-                    n.pose[0],
                     n.view,
-                    n.row,
-                    length,
+                    n.evaluation,
                     action,
                     EVENT_STOP if action == STOP else EVENT_MOVE,
                     score=round(score, RECORD_DECIMALS),

@@ -1,0 +1,337 @@
+"""Greedy decoding and progress inference, once, batched, fed observations from outside.
+
+:class:`Decoder` holds a batch of walks (one per encoded instruction) and answers
+:meth:`Decoder.step` with each walk's decisions. It never looks at a world: the caller
+observes (``run_inference`` from the graph, the ROS stepper from messages, a batch of
+one) and moves. Both therefore take the same decisions from the same observations.
+
+* ``greedy``: the most probable action; after ``max_steps`` moves the answer is STOP
+  without another decoder step.
+* ``progress`` (Ma et al. 2019, section 3.3): greedy, but when the monitor's estimate at a
+  new viewpoint is below the one at the viewpoint before (and backtracks remain), walk
+  back there, restore its decoder state and take its next most probable untried action
+  (STOP included). A move is accepted when progress did not fall or the budget is spent;
+  at most ``max_steps`` accepted moves, then STOP (``max_steps``, after a decoder step).
+  A backtrack's answer holds two decisions: the walk back and the one taken on arrival.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Hashable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from graph_sim.panorama import STOP
+from selfmon_ros.agent.batching import collate_feature_arrays
+from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.model import (
+    CandidateTable,
+    DecoderState,
+    Encoded,
+    ProjectionCache,
+    SelfMonitoringAgent,
+    StepOutput,
+)
+
+GREEDY, PROGRESS, BEAM = "greedy", "progress", "beam"
+MODES = (GREEDY, PROGRESS, BEAM)
+WALK_MODES = (GREEDY, PROGRESS)
+EVENT_MOVE, EVENT_STOP, EVENT_BACKTRACK, EVENT_MAX_STEPS = "move", "stop", "backtrack", "max_steps"
+
+Projected = Tensor | CandidateTable  # what ProjectionCache.lookup gives: g(v), or g(v) with its weight products
+
+
+@dataclass(frozen=True)
+class View:
+    """One observation as the decoder reads it."""
+
+    key: Hashable  # projection-cache key: identifies the candidate features
+    viewpoint: str | None  # where it was taken (None where the caller does not know the id)
+    targets: tuple[str, ...]  # candidate viewpoint ids: action k moves to targets[k - 1]
+    features: np.ndarray  # (K + 1, F), row 0 = STOP
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One row of a decoder step, on the CPU."""
+
+    log_probs: np.ndarray  # (W,) float64, -inf at padding
+    progress: float | None  # the monitor's p in [-1, 1]
+    text_attention: np.ndarray  # (L,) float32, trimmed to the instruction's tokens
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One decision of one walk."""
+
+    event: str  # move | stop | backtrack | max_steps
+    action: int | None  # index into ``at.targets`` + 1 (0 = STOP); None for backtrack and max_steps
+    target: str | None  # the viewpoint moved to (move, backtrack); None when the walk stays
+    depth: int  # accepted moves before the viewpoint decided at
+    at: View  # the view decided at (after a walk back: that of the viewpoint walked back to)
+    evaluation: Evaluation | None  # of the step it was decided from; None: the step limit, no step
+    evaluated: bool  # a decoder step ran for this decision (not for the one after a walk back)
+    rank: int | None = None  # progress: the action's rank by probability at ``at``
+    previous_progress: float | None = None  # backtrack: the estimate it fell below
+
+
+@dataclass
+class StepRows:
+    """A batched decoder step with its CPU copies."""
+
+    output: StepOutput
+    table: Projected
+    log_probs: np.ndarray  # (N, W) float64
+    progress: np.ndarray | None  # (N,) float64
+    text_attention: np.ndarray  # (N, L)
+
+    def evaluation(self, row: int, length: int) -> Evaluation:
+        progress = None if self.progress is None else float(self.progress[row])
+        return Evaluation(self.log_probs[row], progress, self.text_attention[row, :length])
+
+
+def evaluate(
+    model: SelfMonitoringAgent,
+    cfg: AgentConfig,
+    cache: ProjectionCache,
+    encoded: Encoded,
+    state: DecoderState,
+    views: Sequence[View],
+) -> StepRows:
+    """One decoder step of ``encoded``'s rows at ``views`` (g(v) through the cache)."""
+    device = state.h.device
+    candidates, mask = collate_feature_arrays([v.features for v in views], cfg.feature_dim, cfg.use_vision)
+    mask = mask.to(device)
+    table = cache.lookup([v.key for v in views], candidates.to(device), mask)
+    out = model.step(encoded, state, table, mask)
+    log_probs = torch.log_softmax(out.logits.double(), dim=1).cpu().numpy()
+    progress = None if out.progress is None else out.progress.double().cpu().numpy()
+    return StepRows(out, table, log_probs, progress, out.text_attention.cpu().numpy())
+
+
+def ranked_actions(log_probs: np.ndarray) -> list[int]:
+    """Valid actions by descending probability (ties: lower index first)."""
+    order = np.argsort(-log_probs, kind="stable")
+    return [int(a) for a in order if np.isfinite(log_probs[a])]
+
+
+def single_row(output: StepOutput, table: Projected, row: int, width: int) -> tuple[StepOutput, Projected]:
+    """Row ``row`` of a step, trimmed to its ``width`` actions and copied out of the batch."""
+    index = torch.tensor([row], device=output.logits.device)
+    single = StepOutput(
+        output.logits[row : row + 1, :width].clone(),
+        None if output.progress is None else output.progress[row : row + 1].clone(),
+        output.text_attention[row : row + 1].clone(),
+        output.visual_attention[row : row + 1, :width].clone(),
+        output.state.select(index),
+    )
+    if isinstance(table, CandidateTable):
+        return single, CandidateTable(*(t[row : row + 1, :width].clone() for t in table))
+    return single, table[row : row + 1, :width].clone()
+
+
+def _pad_cat(tensors: Sequence[Tensor], fill: float) -> Tensor:
+    """Join single rows of different widths (dim 1) into one batch, padding with ``fill``."""
+    width = max(t.shape[1] for t in tensors)
+    return torch.cat([F.pad(t, [0, 0] * (t.dim() - 2) + [0, width - t.shape[1]], value=fill) for t in tensors])
+
+
+def join_rows(rows: Sequence[tuple[StepOutput, Projected]]) -> tuple[StepOutput, Projected]:
+    """Stack stored single-row step outputs and their g(v) into one batch for ``model.advance``.
+
+    Rows kept from different steps may hold a table or a plain g(v) tensor (the cache
+    builds tables only for revisited viewpoints); a mixed batch is joined as g(v) tensors.
+    """
+    outputs = [r[0] for r in rows]
+    states = [o.state for o in outputs]
+    gate_rows = [s.prev_action_gates for s in states]
+    joined = StepOutput(
+        _pad_cat([o.logits for o in outputs], -math.inf),
+        None if outputs[0].progress is None else torch.cat([o.progress for o in outputs]),
+        torch.cat([o.text_attention for o in outputs]),
+        _pad_cat([o.visual_attention for o in outputs], 0.0),
+        DecoderState(
+            torch.cat([s.h for s in states]),
+            torch.cat([s.c for s in states]),
+            torch.cat([s.prev_action for s in states]),
+            None if any(g is None for g in gate_rows) else torch.cat(gate_rows),
+        ),
+    )
+    tables = [r[1] for r in rows]
+    if all(isinstance(t, CandidateTable) for t in tables):
+        fields = range(len(CandidateTable._fields))
+        return joined, CandidateTable(*(_pad_cat([t[k] for t in tables], 0.0) for k in fields))
+    return joined, _pad_cat([t.projected if isinstance(t, CandidateTable) else t for t in tables], 0.0)
+
+
+@dataclass(eq=False)
+class _Node:
+    """A viewpoint progress inference accepted, with the decoder output to resume from."""
+
+    view: View
+    depth: int
+    evaluation: Evaluation
+    step_row: tuple[StepOutput, Projected]
+    ranked: list[int]  # actions by descending probability
+    parent: _Node | None = None
+    tried: int = 0  # how many of ``ranked`` were taken from here so far
+
+
+@dataclass(eq=False)
+class Walk:
+    """Where one instruction's decoding stands."""
+
+    depth: int = 0  # accepted moves before the viewpoint the next step shows
+    finished: bool = False
+    backtracks: int = 0
+    current: _Node | None = None  # progress: the last accepted viewpoint
+
+
+class Decoder:
+    """Decodes a batch of instructions, one :meth:`step` per round of observations."""
+
+    def __init__(
+        self,
+        model: SelfMonitoringAgent,
+        cfg: AgentConfig,
+        mode: str,
+        cache: ProjectionCache,
+        max_backtracks: int | None = None,
+    ) -> None:
+        if mode not in WALK_MODES:
+            raise ValueError(f"unknown stepping mode {mode!r}; choose one of {WALK_MODES}")
+        if mode == PROGRESS and not model.has_progress_monitor:
+            raise ValueError("progress inference needs a progress monitor (arch 'selfmon' with progress_monitor=True)")
+        self.max_backtracks = cfg.max_steps if max_backtracks is None else max_backtracks
+        if self.max_backtracks < 0:
+            raise ValueError(f"max_backtracks must be >= 0, got {self.max_backtracks}")
+        self.model, self.cfg, self.mode, self.cache = model, cfg, mode, cache
+        self.walks: list[Walk] = []
+
+    @property
+    def max_moves(self) -> int:
+        """The most moves one walk can make (progress inference walks back and forth)."""
+        return self.cfg.max_steps + (2 * self.max_backtracks if self.mode == PROGRESS else 0)
+
+    def begin(self, encoded: Encoded) -> None:
+        """Start one walk per row of ``encoded`` (forgetting the previous batch)."""
+        self.encoded = encoded
+        self.lengths = encoded.mask.sum(dim=1).tolist()
+        self.walks = [Walk() for _ in self.lengths]
+        self.state = self.model.initial_state(encoded)
+        self.state_rows = list(range(len(self.walks)))  # the walk of each row of ``state``
+
+    def step(self, rows: Sequence[int], views: Sequence[View]) -> list[list[Decision]]:
+        """The decisions of walks ``rows``, each observing its view (the pose its last decision led to)."""
+        rows = list(rows)
+        for row in rows:
+            if self.walks[row].finished:
+                raise ValueError(f"walk {row} already ended")
+        answers: list[list[Decision]] = [[] for _ in rows]
+        stepped = []
+        for k, row in enumerate(rows):
+            walk = self.walks[row]
+            if self.mode == GREEDY and walk.depth >= self.cfg.max_steps:
+                walk.finished = True
+                answers[k].append(Decision(EVENT_MAX_STEPS, None, None, walk.depth, views[k], None, False))
+            else:
+                stepped.append(k)
+        if not stepped:
+            return answers
+        stepped_rows = [rows[k] for k in stepped]
+        device = self.state.h.device
+        state = self.state
+        if stepped_rows != self.state_rows:
+            position = {row: p for p, row in enumerate(self.state_rows)}
+            state = state.select(torch.tensor([position[r] for r in stepped_rows], dtype=torch.long, device=device))
+        index = torch.tensor(stepped_rows, dtype=torch.long, device=device)
+        batch = evaluate(
+            self.model, self.cfg, self.cache, self.encoded.select(index), state, [views[k] for k in stepped]
+        )
+        if self.mode == GREEDY:
+            self._greedy(rows, views, stepped, batch, answers)
+        else:
+            self._progress(rows, views, stepped, batch, answers)
+        return answers
+
+    def _greedy(self, rows, views, stepped, batch: StepRows, answers: list[list[Decision]]) -> None:
+        chosen = batch.output.logits.argmax(dim=1)
+        self.state = self.model.advance(batch.output, batch.table, chosen)
+        self.state_rows = [rows[k] for k in stepped]
+        for position, (k, action) in enumerate(zip(stepped, chosen.tolist(), strict=True)):
+            walk, view = self.walks[rows[k]], views[k]
+            evaluation = batch.evaluation(position, self.lengths[rows[k]])
+            if action == STOP:
+                walk.finished = True
+                answers[k].append(Decision(EVENT_STOP, STOP, None, walk.depth, view, evaluation, True))
+            else:
+                answers[k].append(
+                    Decision(EVENT_MOVE, action, view.targets[action - 1], walk.depth, view, evaluation, True)
+                )
+                walk.depth += 1
+
+    def _progress(self, rows, views, stepped, batch: StepRows, answers: list[list[Decision]]) -> None:
+        deciding = []
+        for position, k in enumerate(stepped):
+            walk, view = self.walks[rows[k]], views[k]
+            evaluation = batch.evaluation(position, self.lengths[rows[k]])
+            parent = walk.current
+            if (
+                parent is not None
+                and evaluation.progress < parent.evaluation.progress
+                and walk.backtracks < self.max_backtracks
+            ):
+                walk.backtracks += 1
+                answers[k].append(
+                    Decision(
+                        EVENT_BACKTRACK,
+                        None,
+                        parent.view.viewpoint,
+                        walk.depth,
+                        view,
+                        evaluation,
+                        True,
+                        previous_progress=parent.evaluation.progress,
+                    )
+                )
+                deciding.append(k)
+                continue
+            width = len(view.targets) + 1
+            step_row = single_row(batch.output, batch.table, position, width)
+            walk.current = _Node(view, walk.depth, evaluation, step_row, ranked_actions(evaluation.log_probs), parent)
+            if walk.depth >= self.cfg.max_steps:
+                walk.finished = True
+                answers[k].append(Decision(EVENT_MAX_STEPS, None, None, walk.depth, view, evaluation, True))
+                continue
+            deciding.append(k)
+
+        moves, moving_rows = [], []
+        for k in deciding:
+            walk = self.walks[rows[k]]
+            node = walk.current
+            rank, action = node.tried, node.ranked[node.tried]
+            node.tried += 1
+            evaluated = not answers[k]
+            if action == STOP:
+                walk.finished = True
+                answers[k].append(
+                    Decision(EVENT_STOP, STOP, None, node.depth, node.view, node.evaluation, evaluated, rank)
+                )
+                continue
+            target = node.view.targets[action - 1]
+            answers[k].append(
+                Decision(EVENT_MOVE, action, target, node.depth, node.view, node.evaluation, evaluated, rank)
+            )
+            walk.depth = node.depth + 1
+            moves.append((node.step_row, action))
+            moving_rows.append(rows[k])
+        if moves:
+            joined, table = join_rows([m[0] for m in moves])
+            chosen = torch.tensor([m[1] for m in moves], dtype=torch.long, device=self.state.h.device)
+            self.state = self.model.advance(joined, table, chosen)
+            self.state_rows = moving_rows
