@@ -51,10 +51,12 @@ from graph_sim.env import BatchEnv  # noqa: E402
 from graph_sim.panorama import N_VIEWS  # noqa: E402
 from graph_sim.synthetic.generate import SyntheticConfig, generate  # noqa: E402
 from graph_sim.world import World  # noqa: E402
+from selfmon_ros.agent import folded  # noqa: E402
 from selfmon_ros.agent.config import AgentConfig  # noqa: E402
+from selfmon_ros.agent.folded import ProjectionCache  # noqa: E402
 from selfmon_ros.agent.model import (  # noqa: E402
+    CandidateTable,
     DecoderState,
-    ProjectionCache,
     SelfMonitoringAgent,
     StepOutput,
     combine_losses,
@@ -184,7 +186,10 @@ def model_decode(model: SelfMonitoringAgent, w: Workload, encoded, source: Calla
     for t, feats in enumerate(w.features):
         mask = torch.arange(feats.shape[1])[None] < torch.from_numpy(w.counts[t])[:, None]
         projected = source(t, feats, mask)
-        out = model.step(encoded, state, projected, mask)
+        if isinstance(projected, CandidateTable):
+            out = folded.step(model, encoded, state, projected, mask)
+        else:
+            out = model.step(encoded, state, projected, mask)
         outputs.append(out)
         state = model.advance(out, projected, w.actions[t])
     return outputs
@@ -203,7 +208,7 @@ def model_episode(
     if cache is not None:
         source = lambda t, feats, mask: cache.lookup(keys[t], feats, mask)  # noqa: E731
         if fold:
-            encoded = model.fold_instructions(encoded)
+            encoded = folded.fold_instructions(model, encoded)
     else:
         source = lambda t, feats, mask: model.project(feats, mask)  # noqa: E731
     return model_decode(model, w, encoded, source)
@@ -355,7 +360,7 @@ def main() -> int:
         model.eval()
         with torch.no_grad():
             encoded = model.encode(infer_w.tokens, infer_w.lengths)
-            folded = model.fold_instructions(encoded)
+            folded_encoded = folded.fold_instructions(model, encoded)
             naive_encoded = naive.encode(infer_w.tokens, infer_w.lengths.tolist())
             warm = ProjectionCache(model)
             for _ in range(warm.table_after):  # fill: g(v) and a table per viewpoint of the walk
@@ -364,7 +369,9 @@ def main() -> int:
             masks = [torch.ones(1, int(n), dtype=torch.bool) for n in walk_counts[:, 0]]
             projected = [model.project(f, m) for f, m in zip(infer_w.features, masks, strict=False)]
             fns = {
-                "step_cached": lambda: model_decode(model, infer_w, folded, lambda t, f, m: warm.lookup(keys[t], f, m)),
+                "step_cached": lambda: model_decode(
+                    model, infer_w, folded_encoded, lambda t, f, m: warm.lookup(keys[t], f, m)
+                ),
                 "step_plain": lambda: model_decode(model, infer_w, encoded, lambda t, f, m: projected[t]),
                 "naive_step": lambda: naive_decode(naive, infer_w, naive_encoded),
                 "episode_cold": lambda: model_episode(model, infer_w, ProjectionCache(model), keys, fold=False),
@@ -375,8 +382,8 @@ def main() -> int:
             inference = interleaved(fns, args.repeats, inner=20)
             # what the cache computes once per viewpoint (g(v); its table) and per instruction
             fill_g = timed(lambda: model.project(infer_w.features[0], masks[0]), args.repeats, inner=20)
-            fill_table = timed(lambda: model.candidate_table(projected[0]), args.repeats, inner=20)
-            fold_text = timed(lambda: model.fold_instructions(encoded), args.repeats, inner=20)
+            fill_table = timed(lambda: folded.candidate_table(model, projected[0]), args.repeats, inner=20)
+            fold_text = timed(lambda: folded.fold_instructions(model, encoded), args.repeats, inner=20)
         model.train()
 
         def train_model() -> None:

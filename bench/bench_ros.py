@@ -53,10 +53,11 @@ if str(REPO_ROOT) not in sys.path:
 import torch  # noqa: E402
 
 from graph_sim.features import FEATURE_SOURCES  # noqa: E402
+from graph_sim.panorama import ActionSet  # noqa: E402
 from selfmon_ros import messages  # noqa: E402
 from selfmon_ros.agent.checkpoint import checkpoint_file, load_agent  # noqa: E402
 from selfmon_ros.agent.inference import run_inference  # noqa: E402
-from selfmon_ros.agent.stepper import ActionSet, EpisodeStepper  # noqa: E402
+from selfmon_ros.agent.stepper import EpisodeStepper  # noqa: E402
 from selfmon_ros.bag import BagContents, read_bag  # noqa: E402
 from selfmon_ros.evaluate import CUSTOM_PREFIX, recorded_paths, select_episodes  # noqa: E402
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env  # noqa: E402

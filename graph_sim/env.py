@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from graph_sim.formats import InstructionEpisode
-from graph_sim.panorama import STOP, Candidate, candidate_features, navigable
+from graph_sim.panorama import STOP, ActionSet, Candidate, candidate_features, navigable
 from graph_sim.world import World
 
 SUCCESS_RADIUS = 3.0  # metres; the R2R success threshold, also where progress saturates
@@ -56,6 +56,11 @@ class Observation:
     @property
     def action_count(self) -> int:
         return 1 + len(self.candidates)
+
+    @property
+    def actions(self) -> ActionSet:
+        """This step as the agent reads it (and as the sim publishes it)."""
+        return ActionSet.from_candidates(self.candidates, self.features)
 
 
 @dataclass

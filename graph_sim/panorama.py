@@ -15,6 +15,7 @@ feature; navigable neighbours follow in increasing view index, then distance.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -30,6 +31,7 @@ VIEW_STEP = np.pi / 6  # 30 degrees between neighbouring views
 ORIENTATION_REPEAT = 32  # the paper tiles the 4-d orientation code 32x
 ORIENTATION_DIM = 4 * ORIENTATION_REPEAT
 STOP = 0  # action index of STOP in every candidate list
+STOP_NAME = "STOP"  # names[0] of every action set (/navigable's name[0]), the word that ends an episode
 
 VIEW_HEADINGS = (np.arange(N_VIEWS) % HEADING_BINS) * VIEW_STEP
 VIEW_ELEVATIONS = (np.arange(N_VIEWS) // HEADING_BINS - 1) * VIEW_STEP
@@ -63,15 +65,48 @@ class Candidate:
     distance: float  # metres
 
 
-def action_columns(candidates: Sequence[Candidate]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Relative headings, relative elevations and distances of the actions: STOP (zeros) first, then each candidate.
+@dataclass(frozen=True)
+class ActionSet:
+    """One step as the agent reads it, and as ``/navigable`` + ``/observation`` carry it.
 
-    One step's action set as parallel arrays, as the agent reads it and ``/navigable`` carries it.
+    ``names[k]`` is the target of action k (``names[0]`` stands for STOP); the columns have
+    one entry per action, 0 for STOP; ``features`` is (K + 1, F), row 0 = STOP = zeros, or
+    None while only the ``/navigable`` half is known.
     """
-    columns = np.zeros((3, len(candidates) + 1), dtype=np.float64)
-    for k, c in enumerate(candidates, start=1):
-        columns[:, k] = (c.rel_heading, c.rel_elevation, c.distance)
-    return columns[0], columns[1], columns[2]
+
+    names: tuple[str, ...]
+    rel_headings: np.ndarray  # rad, (-pi, pi], + = right
+    rel_elevations: np.ndarray  # rad, + = up
+    distances: np.ndarray  # m
+    features: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        count = len(self.names)
+        if count < 1:
+            raise ValueError("an action set needs at least STOP")
+        for name in ("rel_headings", "rel_elevations", "distances"):
+            if np.shape(getattr(self, name)) != (count,):
+                raise ValueError(f"{name} has shape {np.shape(getattr(self, name))}, expected ({count},)")
+        if self.features is not None and (self.features.ndim != 2 or self.features.shape[0] != count):
+            raise ValueError(f"features have shape {self.features.shape}, expected ({count}, F)")
+
+    @classmethod
+    def from_candidates(
+        cls, candidates: Sequence[Candidate], features: np.ndarray | None = None, stop_name: str = STOP_NAME
+    ) -> ActionSet:
+        """The action set of a pose's navigable candidates (``graph_sim.env.Observation``)."""
+        columns = np.zeros((3, len(candidates) + 1), dtype=np.float64)
+        for k, c in enumerate(candidates, start=1):
+            columns[:, k] = (c.rel_heading, c.rel_elevation, c.distance)
+        return cls((stop_name, *(c.viewpoint for c in candidates)), *columns, features)
+
+    @property
+    def viewpoints(self) -> tuple[str, ...]:
+        """Candidate viewpoint ids, without STOP (candidate k is action k + 1)."""
+        return self.names[1:]
+
+    def with_features(self, features: np.ndarray) -> ActionSet:
+        return dataclasses.replace(self, features=features)
 
 
 @dataclass(frozen=True)

@@ -1,34 +1,10 @@
 """The ``agent`` node: the self-monitoring agent answering the sim's observations over ROS 2.
 
-It subscribes ``/episode_instruction`` (``diagnostic_msgs/KeyValue``: key = the episode's
-instr_id, value = its instruction; transient-local, so a late agent still gets the current
-one) and the two halves of every step's observation (``/navigable`` and ``/observation``),
-pairs the halves by their key ``"<instr_id>/<step>"``, and runs one decoder step of the
-agent core (:class:`selfmon_ros.agent.stepper.EpisodeStepper`: co-grounding + progress
-monitor, greedy or progress inference) per observation. Per answered step it publishes
-``/chosen_viewpoint`` (``diagnostic_msgs/KeyValue``: the step's key and a viewpoint id of
-its ``/navigable`` or ``STOP``), then, when the decoder ran on the step, ``/progress`` (the
-monitor's estimate p in [-1, 1] mapped to (p + 1) / 2 in [0, 1]), the same value keyed on
-``/progress_keyed``, and ``/text_attention`` (one weight per instruction token, keyed).
-
-Only the announced episode's next step is answered: every announcement starts a new
-episode (the decoder state is dropped) and the agent then takes ``<instr_id>/0``,
-``<instr_id>/1``, ... in order. A message of another episode, a step already answered or
-not yet due, a malformed message (wrong array length, NaN or inf, a key that does not
-parse, halves that disagree, features of the wrong width, more candidates or values than
-the limits allow) changes no state: it is logged with the reason and dropped, and a
-malformed half never spoils the well-formed half of the same key. Words outside the
-checkpoint's vocabulary are encoded as ``<unk>`` and named in a warning; an instruction
-longer than ``max_words`` tokens is truncated with a warning.
-
-The agent advertises ``/chosen_viewpoint`` -- which is what makes a sim consider it
-connected (``wait_for_agent``) -- only once its ``/navigable`` and ``/observation`` readers
-have matched a publisher each: DDS drops volatile messages from a writer the reader has not
-matched yet, so a sim that saw the agent before the agent saw the sim could publish a
-first step the agent never receives.
-
-Parameters are read once at start (``--ros-args --params-file config/agent.yaml``); see
-:data:`PARAMETERS`.
+A thin adapter around :class:`selfmon_ros.agent.stepper.EpisodeStepper`: it pairs the
+two halves of each step by key, answers only the announced episode's next step, and
+publishes ``/chosen_viewpoint``, ``/progress``, ``/progress_keyed`` and
+``/text_attention``. Whatever is stale, foreign or malformed is logged with its reason and
+changes no state. Topics: msg_docs/; parameters: :data:`PARAMETERS`.
 """
 
 from __future__ import annotations
@@ -51,13 +27,14 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray
 
 from graph_sim.formats import FormatError
+from graph_sim.panorama import ActionSet
 from selfmon_ros import messages
 from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, checkpoint_file, load_agent
 from selfmon_ros.agent.inference import GREEDY, PROGRESS
-from selfmon_ros.agent.stepper import ActionSet, Decision, EpisodeStepper, StepperError, report_warnings
-from selfmon_ros.messages import STOP_NAME, Limits, MessageError, NavigableFields, quote
-from selfmon_ros.node_main import EXIT_CONFIG_ERROR, ParameterSpec, declare_parameters, run_node  # noqa: F401
-from selfmon_ros.ros_messages import array_msg, features_from_msg, key_value_msg, navigable_from_msg, qos_profile
+from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings
+from selfmon_ros.messages import STOP_NAME, Limits, MessageError, NavigableFields, check_minimums, quote
+from selfmon_ros.node_main import ParameterSpec, declare_parameters, publisher, run_node, subscriber
+from selfmon_ros.ros_messages import array_msg, features_from_msg, key_value_msg, navigable_from_msg
 
 NODE_NAME = "agent"
 NODE_MODES = (GREEDY, PROGRESS)
@@ -151,10 +128,7 @@ class AgentNodeConfig:
             raise ValueError(f"parameter 'mode' must be one of {NODE_MODES}, got {self.mode!r}")
         if self.max_backtracks < -1:
             raise ValueError(f"parameter 'max_backtracks' must be >= 0, or -1 for max_steps, got {self.max_backtracks}")
-        if self.cache_mb < 0:
-            raise ValueError(f"parameter 'cache_mb' must be >= 0, got {self.cache_mb}")
-        if self.threads < 0:
-            raise ValueError(f"parameter 'threads' must be >= 0, got {self.threads}")
+        check_minimums(self, cache_mb=0, threads=0)
 
     def checkpoint_path(self) -> Path:
         """The checkpoint to load; a missing shipped default is an error that names its path."""
@@ -218,27 +192,12 @@ class AgentNode(Node):
             raise
         self.limits = self.config.limits
         self._chosen_pub: Publisher | None = None  # created by _advertise_when_heard
-        self._progress_pub = self.create_publisher(
-            Float32, messages.TOPIC_PROGRESS, qos_profile(messages.TOPIC_PROGRESS)
-        )
-        self._progress_keyed_pub = self.create_publisher(
-            Float32MultiArray, messages.TOPIC_PROGRESS_KEYED, qos_profile(messages.TOPIC_PROGRESS_KEYED)
-        )
-        self._attention_pub = self.create_publisher(
-            Float32MultiArray, messages.TOPIC_TEXT_ATTENTION, qos_profile(messages.TOPIC_TEXT_ATTENTION)
-        )
-        self.create_subscription(
-            KeyValue,
-            messages.TOPIC_EPISODE_INSTRUCTION,
-            self._on_announcement,
-            qos_profile(messages.TOPIC_EPISODE_INSTRUCTION),
-        )
-        self._navigable_sub = self.create_subscription(
-            JointState, messages.TOPIC_NAVIGABLE, self._on_navigable, qos_profile(messages.TOPIC_NAVIGABLE)
-        )
-        self._observation_sub = self.create_subscription(
-            Float32MultiArray, messages.TOPIC_OBSERVATION, self._on_observation, qos_profile(messages.TOPIC_OBSERVATION)
-        )
+        self._progress_pub = publisher(self, Float32, messages.TOPIC_PROGRESS)
+        self._progress_keyed_pub = publisher(self, Float32MultiArray, messages.TOPIC_PROGRESS_KEYED)
+        self._attention_pub = publisher(self, Float32MultiArray, messages.TOPIC_TEXT_ATTENTION)
+        subscriber(self, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, self._on_announcement)
+        self._navigable_sub = subscriber(self, JointState, messages.TOPIC_NAVIGABLE, self._on_navigable)
+        self._observation_sub = subscriber(self, Float32MultiArray, messages.TOPIC_OBSERVATION, self._on_observation)
         self._hearing_timer = self.create_timer(HEARING_CHECK_PERIOD_S, self._advertise_when_heard)
 
         self._episode_id: str | None = None  # instr_id of the last announcement
@@ -251,15 +210,18 @@ class AgentNode(Node):
             self._warn(f"the model has no progress monitor: nothing is published on {messages.TOPIC_PROGRESS}")
 
     def _advertise_when_heard(self) -> None:
-        """Create the /chosen_viewpoint publisher once both observation readers hear a publisher."""
+        """Create the /chosen_viewpoint publisher once both observation readers hear a publisher.
+
+        A sim counts an agent as connected when it hears /chosen_viewpoint, and DDS drops
+        volatile messages from writers a reader has not matched yet: advertising earlier
+        could let the sim publish a first step this node never receives.
+        """
         if self._navigable_sub.get_publisher_count() and self._observation_sub.get_publisher_count():
             self._advertise()
 
     def _advertise(self) -> Publisher:
         if self._chosen_pub is None:
-            self._chosen_pub = self.create_publisher(
-                KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT)
-            )
+            self._chosen_pub = publisher(self, KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT)
             self._hearing_timer.cancel()
             self._info(
                 f"hearing {messages.TOPIC_NAVIGABLE} and {messages.TOPIC_OBSERVATION}: "
@@ -287,15 +249,12 @@ class AgentNode(Node):
         except MessageError as error:
             self._error(f"dropped: {error} (the current episode goes on)")
             return
-        if (announced.instr_id, announced.instruction) == (
-            self._episode_id,
-            self._instruction,
-        ) and self._next_step == 0:
+        repeated = (announced.instr_id, announced.instruction) == (self._episode_id, self._instruction)
+        if repeated and self._next_step == 0:
             self._debug(f"{messages.TOPIC_EPISODE_INSTRUCTION} {announced.instr_id!r} repeated before its first step")
             return
-        interrupted = (
-            self._episode_id if self._episode_id is not None and self.stepper.active and self._next_step > 0 else None
-        )
+        active = self._episode_id is not None and self.stepper.active and self._next_step > 0
+        interrupted = self._episode_id if active else None
         release_free_memory()  # between episodes: what the last one freed goes back to the system
         report = self.stepper.start(announced.instruction)
         self._episode_id, self._instruction, self._next_step = announced.instr_id, announced.instruction, 0
@@ -356,6 +315,7 @@ class AgentNode(Node):
                 f"{instr_id!r}" + (" (answered already)" if step < self._next_step else "")
             )
             return None
+        announced = "no episode" if self._episode_id is None else repr(self._episode_id)
         if step == 0:  # an episode whose announcement may still be on its way
             if key not in self._parked:
                 while len(self._parked) >= MAX_PARKED_KEYS:
@@ -364,14 +324,13 @@ class AgentNode(Node):
                     self._open.pop(oldest, None)
                 self._parked[key] = time.monotonic()
                 self._warn(
-                    f"key {quote(key)} held until its {messages.TOPIC_EPISODE_INSTRUCTION}: the last one "
-                    f"announced " + ("no episode" if self._episode_id is None else repr(self._episode_id))
+                    f"key {quote(key)} held until its {messages.TOPIC_EPISODE_INSTRUCTION}: "
+                    f"the last one announced {announced}"
                 )
             return self._open.setdefault(key, _Halves())
         self._error(
             f"dropped key {quote(key)}: of episode {quote(instr_id)}, but the last "
-            f"{messages.TOPIC_EPISODE_INSTRUCTION} announced "
-            + ("no episode" if self._episode_id is None else repr(self._episode_id))
+            f"{messages.TOPIC_EPISODE_INSTRUCTION} announced {announced}"
         )
         return None
 
@@ -384,17 +343,16 @@ class AgentNode(Node):
         for navigable in reversed(halves.navigables):
             for features in reversed(halves.features):
                 try:
-                    messages.check_pair(navigable, key, features)
+                    observed = messages.pair(navigable, key, features)
                 except MessageError as error:
                     self._error(f"not paired: {error}")
                     continue
                 del self._open[key]
-                self._act(key, navigable, features)
+                self._act(key, observed)
                 return
 
     # -- acting ---------------------------------------------------------------------------
-    def _act(self, key: str, navigable: NavigableFields, features: np.ndarray) -> None:
-        observed = ActionSet(navigable.names, navigable.headings, navigable.elevations, navigable.distances, features)
+    def _act(self, key: str, observed: ActionSet) -> None:
         try:
             decision = self.stepper.step(observed)
         except StepperError as error:

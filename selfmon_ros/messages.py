@@ -1,20 +1,11 @@
 """The topic contract between the sim and an agent, as plain Python values (no ROS).
 
-Everything the nodes put into or read out of a message goes through here, so the
-contract (topic names, QoS, the observation key, the feature-matrix layout, the JSON of
-``/episode_result``, the vocabulary of ``/sim_status``) lives in one place and is tested
-without a ROS installation. :mod:`selfmon_ros.ros_messages` turns these values into
-``std_msgs`` / ``sensor_msgs`` objects and back.
-
-Every message of one episode carries its key: ``/episode_instruction`` announces the
-episode (key = instr_id, value = the instruction) before its first step; one step's
-observation is two messages sharing the key ``"<instr_id>/<step>"`` (``/navigable``,
-``/observation``); the answer ``/chosen_viewpoint`` carries the key of the step it answers,
-and so do ``/progress_keyed`` and ``/text_attention``. A message whose key is not the one
-awaited changes nothing. See ``msg_docs/`` for the page of every topic.
-
-Every check raises :class:`MessageError`, which names the topic, the field and, where one
-is known, the observation key, so a malformed message is traced to its sender at once.
+Everything the nodes put into or read out of a message goes through here, so the contract
+(topic names, QoS, the key ``"<instr_id>/<step>"`` every message of a step carries, the
+feature-matrix layout, the ``/episode_result`` JSON, the ``/sim_status`` vocabulary) lives in
+one place, tested without ROS; :mod:`selfmon_ros.ros_messages` turns the values into ROS
+messages and back. Every check raises :class:`MessageError`, naming topic, field and key, so
+a malformed message is traced to its sender at once. Topics: msg_docs/topics.md.
 """
 
 from __future__ import annotations
@@ -30,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from graph_sim import metrics
-from graph_sim.panorama import Candidate, action_columns
+from graph_sim.panorama import STOP_NAME, ActionSet, Candidate
 
 # -- topics --------------------------------------------------------------------------
 
@@ -79,7 +70,6 @@ TOPIC_QOS: dict[str, TopicQoS] = {
 
 # -- fields ----------------------------------------------------------------------------
 
-STOP_NAME = "STOP"  # name[0] of every /navigable message, and the word that ends an episode
 KEY_SEPARATOR = "/"
 FEATURE_DIM_LABEL = "feature"  # label of the second /observation layout dimension
 OBSERVATION_DIMS = 2
@@ -145,6 +135,13 @@ def quote(text: Any, limit: int = MAX_QUOTED_CHARACTERS) -> str:
     return f"{value[:limit]!r}... ({len(value)} characters)"
 
 
+def check_minimums(parameters: Any, **minimums: float) -> None:
+    """Refuse the first attribute of ``parameters`` (a node's parameters) below its minimum."""
+    for name, minimum in minimums.items():
+        if getattr(parameters, name) < minimum:
+            raise ValueError(f"parameter '{name}' must be >= {minimum}, got {getattr(parameters, name)}")
+
+
 @dataclass(frozen=True)
 class Limits:
     """Sizes past which a message is refused before any work is done on it (node parameters)."""
@@ -154,37 +151,25 @@ class Limits:
     max_instruction_characters: int = 5000  # R2R's longest instruction has under 2,000
 
     def __post_init__(self) -> None:
-        for name in ("max_candidates", "max_feature_values", "max_instruction_characters"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"parameter '{name}' must be >= 1, got {getattr(self, name)}")
+        check_minimums(self, max_candidates=1, max_feature_values=1, max_instruction_characters=1)
 
     def check_navigable_size(self, key: str, names: int, topic: str = TOPIC_NAVIGABLE) -> None:
         if names - 1 > self.max_candidates:
-            raise MessageError(
-                topic, "name", f"{names - 1} candidates, more than max_candidates = {self.max_candidates}", key
-            )
+            problem = f"{names - 1} candidates, more than max_candidates = {self.max_candidates}"
+            raise MessageError(topic, "name", problem, key)
 
     def check_observation_size(
         self, key: str, rows: int, columns: int, values: int, topic: str = TOPIC_OBSERVATION
     ) -> None:
         if rows - 1 > self.max_candidates:
-            raise MessageError(
-                topic,
-                "layout.dim[0].size",
-                f"{rows - 1} candidate rows, more than max_candidates = {self.max_candidates}",
-                key,
-            )
+            problem = f"{rows - 1} candidate rows, more than max_candidates = {self.max_candidates}"
+            raise MessageError(topic, "layout.dim[0].size", problem, key)
         if columns > self.max_feature_values:
-            raise MessageError(
-                topic,
-                "layout.dim[1].size",
-                f"{columns} values per row, more than max_feature_values = {self.max_feature_values}",
-                key,
-            )
+            problem = f"{columns} values per row, more than max_feature_values = {self.max_feature_values}"
+            raise MessageError(topic, "layout.dim[1].size", problem, key)
         if values > (self.max_candidates + 1) * self.max_feature_values:
-            raise MessageError(
-                topic, "data", f"{values} values, more than (max_candidates + 1) x max_feature_values allow", key
-            )
+            problem = f"{values} values, more than (max_candidates + 1) x max_feature_values allow"
+            raise MessageError(topic, "data", problem, key)
 
 
 # -- key ---------------------------------------------------------------------------------
@@ -212,31 +197,24 @@ def parse_key(key: str, topic: str, field: str) -> tuple[str, int]:
 
 @dataclass(frozen=True)
 class NavigableFields:
-    """The values of one ``/navigable`` JointState: entry 0 is STOP, then the candidates."""
+    """One ``/navigable`` JointState: the step's action set (without features) under its key."""
 
     key: str  # header.frame_id
-    names: tuple[str, ...]  # name: "STOP", then candidate viewpoint ids
-    headings: np.ndarray  # position: relative headings, rad, (-pi, pi], + = right; 0 for STOP
-    elevations: np.ndarray  # velocity: relative elevations, rad, + = up; 0 for STOP
-    distances: np.ndarray  # effort: metres to each candidate; 0 for STOP
+    actions: ActionSet  # name, position (relative headings), velocity (elevations), effort (distances)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.actions.names
 
     @property
     def viewpoints(self) -> tuple[str, ...]:
-        """Candidate viewpoint ids, without STOP (candidate k is action k + 1)."""
-        return self.names[1:]
+        return self.actions.viewpoints
 
 
 def navigable_fields(key: str, candidates: Sequence[Candidate]) -> NavigableFields:
     """The ``/navigable`` values of one step (``graph_sim.env.Observation.candidates``)."""
-    headings, elevations, distances = action_columns(candidates)
-    fields = NavigableFields(
-        key=key,
-        names=(STOP_NAME, *(c.viewpoint for c in candidates)),
-        headings=headings,
-        elevations=elevations,
-        distances=distances,
-    )
-    return check_navigable(fields.key, fields.names, fields.headings, fields.elevations, fields.distances)
+    actions = ActionSet.from_candidates(candidates)
+    return check_navigable(key, actions.names, actions.rel_headings, actions.rel_elevations, actions.distances)
 
 
 def _finite_vector(values: Any, expected: int, topic: str, field: str, key: str | None) -> np.ndarray:
@@ -258,9 +236,8 @@ def check_navigable(
     parse_key(key, topic, "header.frame_id")
     names = tuple(names)
     if not names or names[0] != STOP_NAME:
-        raise MessageError(
-            topic, "name", f"entry 0 must be {STOP_NAME!r}, got {quote(names[0]) if names else None}", key
-        )
+        got = quote(names[0]) if names else None
+        raise MessageError(topic, "name", f"entry 0 must be {STOP_NAME!r}, got {got}", key)
     for index, name in enumerate(names[1:], start=1):
         if not isinstance(name, str) or not name or name != name.strip():
             raise MessageError(topic, "name", f"entry {index} is not a viewpoint id: {quote(name)}", key)
@@ -273,18 +250,16 @@ def check_navigable(
     distances = _finite_vector(effort, count, topic, "effort", key)
     outside = np.flatnonzero((headings <= -math.pi) | (headings > math.pi))
     if outside.size:
-        raise MessageError(
-            topic, "position", f"entry {outside[0]} = {headings[outside[0]]} rad is outside (-pi, pi]", key
-        )
+        index = outside[0]
+        raise MessageError(topic, "position", f"entry {index} = {headings[index]} rad is outside (-pi, pi]", key)
     negative = np.flatnonzero(distances < 0.0)
     if negative.size:
-        raise MessageError(
-            topic, "effort", f"entry {negative[0]} is a negative distance: {distances[negative[0]]}", key
-        )
+        index = negative[0]
+        raise MessageError(topic, "effort", f"entry {index} is a negative distance: {distances[index]}", key)
     for field, values in (("position", headings), ("velocity", elevations), ("effort", distances)):
         if values[0] != 0.0:
             raise MessageError(topic, field, f"entry 0 ({STOP_NAME}) must be 0, got {values[0]}", key)
-    return NavigableFields(key, names, headings, elevations, distances)
+    return NavigableFields(key, ActionSet(names, headings, elevations, distances))
 
 
 # -- /observation --------------------------------------------------------------------------
@@ -328,9 +303,8 @@ def _check_feature_matrix(matrix: np.ndarray, topic: str, key: str) -> None:
     bad = np.argwhere(~np.isfinite(matrix))
     if bad.size:
         row, column = bad[0]
-        raise MessageError(
-            topic, "data", f"value at row {row}, column {column} is not finite: {matrix[row, column]}", key
-        )
+        problem = f"value at row {row}, column {column} is not finite: {matrix[row, column]}"
+        raise MessageError(topic, "data", problem, key)
     if np.any(matrix[0] != 0.0):
         raise MessageError(topic, "data", f"row 0 ({STOP_NAME}) must be all zeros", key)
 
@@ -340,53 +314,42 @@ def unflatten_features(
 ) -> tuple[str, np.ndarray]:
     """``(key, (K + 1) x F float32 matrix)`` from the values of an ``/observation`` message."""
     if len(dims) != OBSERVATION_DIMS:
-        raise MessageError(
-            topic, "layout.dim", f"expected {OBSERVATION_DIMS} dimensions (key, feature), got {len(dims)}"
-        )
+        problem = f"expected {OBSERVATION_DIMS} dimensions (key, feature), got {len(dims)}"
+        raise MessageError(topic, "layout.dim", problem)
     rows_dim, feature_dim = dims
     key = rows_dim.label
     parse_key(key, topic, "layout.dim[0].label")
     if feature_dim.label != FEATURE_DIM_LABEL:
-        raise MessageError(
-            topic, "layout.dim[1].label", f"expected {FEATURE_DIM_LABEL!r}, got {quote(feature_dim.label)}", key
-        )
+        problem = f"expected {FEATURE_DIM_LABEL!r}, got {quote(feature_dim.label)}"
+        raise MessageError(topic, "layout.dim[1].label", problem, key)
     rows, columns = int(rows_dim.size), int(feature_dim.size)
     if rows < 1 or columns < 1:
         raise MessageError(topic, "layout.dim", f"sizes must be positive, got {rows} x {columns}", key)
     if feature_dim.stride != columns:
         raise MessageError(topic, "layout.dim[1].stride", f"expected {columns} (= size), got {feature_dim.stride}", key)
     if rows_dim.stride != rows * columns:
-        raise MessageError(
-            topic,
-            "layout.dim[0].stride",
-            f"expected {rows * columns} (= {rows} x {columns}), got {rows_dim.stride}",
-            key,
-        )
+        problem = f"expected {rows * columns} (= {rows} x {columns}), got {rows_dim.stride}"
+        raise MessageError(topic, "layout.dim[0].stride", problem, key)
     if data_offset != 0:
         raise MessageError(topic, "layout.data_offset", f"expected 0, got {data_offset}", key)
     flat = np.asarray(data, dtype=np.float32).reshape(-1)
     if flat.size != rows * columns:
-        raise MessageError(
-            topic, "data", f"has {flat.size} values, layout says {rows} x {columns} = {rows * columns}", key
-        )
+        problem = f"has {flat.size} values, layout says {rows} x {columns} = {rows * columns}"
+        raise MessageError(topic, "data", problem, key)
     matrix = flat.reshape(rows, columns)
     _check_feature_matrix(matrix, topic, key)
     return key, matrix
 
 
-def check_pair(navigable: NavigableFields, key: str, features: np.ndarray) -> None:
-    """The two halves of one step agree: same key, one feature row per name."""
+def pair(navigable: NavigableFields, key: str, features: np.ndarray) -> ActionSet:
+    """The two halves of one step joined, once they agree: same key, one feature row per name."""
     if navigable.key != key:
-        raise MessageError(
-            TOPIC_OBSERVATION, "layout.dim[0].label", f"key differs from /navigable's {quote(navigable.key)}", key
-        )
+        problem = f"key differs from /navigable's {quote(navigable.key)}"
+        raise MessageError(TOPIC_OBSERVATION, "layout.dim[0].label", problem, key)
     if features.shape[0] != len(navigable.names):
-        raise MessageError(
-            TOPIC_OBSERVATION,
-            "layout.dim[0].size",
-            f"{features.shape[0]} rows, but /navigable names {len(navigable.names)} actions (STOP + candidates)",
-            key,
-        )
+        problem = f"{features.shape[0]} rows, but /navigable names {len(navigable.names)} actions (STOP + candidates)"
+        raise MessageError(TOPIC_OBSERVATION, "layout.dim[0].size", problem, key)
+    return navigable.actions.with_features(features)
 
 
 # -- /episode_instruction, /chosen_viewpoint ----------------------------------------------
@@ -405,12 +368,8 @@ def check_announcement(
 ) -> EpisodeAnnouncement:
     """A received announcement: an id that makes valid keys and a non-empty instruction of bounded size."""
     if not isinstance(key, str) or not key or key != key.strip() or len(key) > MAX_VIEWPOINT_ID_LENGTH:
-        raise MessageError(
-            topic,
-            "key",
-            f"expected an instr_id (non-empty, no surrounding blanks, at most "
-            f"{MAX_VIEWPOINT_ID_LENGTH} characters), got {quote(key)}",
-        )
+        expected = f"an instr_id (non-empty, no surrounding blanks, at most {MAX_VIEWPOINT_ID_LENGTH} characters)"
+        raise MessageError(topic, "key", f"expected {expected}, got {quote(key)}")
     check_instruction(value, max_characters, topic, "value")
     return EpisodeAnnouncement(key, value)
 
@@ -422,9 +381,8 @@ def check_instruction(text: Any, max_characters: int, topic: str = TOPIC_INSTRUC
     if not text.strip():
         raise MessageError(topic, field, "empty instruction")
     if len(text) > max_characters:
-        raise MessageError(
-            topic, field, f"{len(text)} characters, more than the limit of {max_characters}: {quote(text)}"
-        )
+        problem = f"{len(text)} characters, more than the limit of {max_characters}: {quote(text)}"
+        raise MessageError(topic, field, problem)
     return text
 
 
@@ -452,12 +410,8 @@ def parse_choice(key: Any, value: Any, topic: str = TOPIC_CHOSEN_VIEWPOINT) -> C
     if not choice:
         raise MessageError(topic, "value", f"empty: expected a viewpoint id or {STOP_NAME!r}", key)
     if len(choice) > MAX_VIEWPOINT_ID_LENGTH:
-        raise MessageError(
-            topic,
-            "value",
-            f"{len(choice)} characters, longer than any viewpoint id ({MAX_VIEWPOINT_ID_LENGTH}): {quote(choice)}",
-            key,
-        )
+        problem = f"{len(choice)} characters, longer than any viewpoint id ({MAX_VIEWPOINT_ID_LENGTH}): {quote(choice)}"
+        raise MessageError(topic, "value", problem, key)
     if not choice.isprintable() or any(character.isspace() for character in choice):
         raise MessageError(topic, "value", f"expected one viewpoint id or {STOP_NAME!r}, got {quote(choice)}", key)
     return Choice(key, choice)
@@ -507,9 +461,8 @@ def check_text_attention(
     parse_key(key, topic, "layout.dim[0].label")
     vector = np.asarray(data, dtype=np.float32).reshape(-1)
     if dims[0].size != vector.size or dims[0].stride != vector.size:
-        raise MessageError(
-            topic, "layout.dim[0]", f"size/stride {dims[0].size}/{dims[0].stride} but {vector.size} values", key
-        )
+        problem = f"size/stride {dims[0].size}/{dims[0].stride} but {vector.size} values"
+        raise MessageError(topic, "layout.dim[0]", problem, key)
     _check_attention(vector, topic, key)
     return key, vector
 
@@ -592,9 +545,8 @@ def parse_episode_result(text: str) -> dict[str, Any]:
     try:
         result = json.loads(text)
     except json.JSONDecodeError as error:
-        raise MessageError(
-            TOPIC_EPISODE_RESULT, "data", f"invalid JSON at character {error.pos}: {error.msg}"
-        ) from error
+        problem = f"invalid JSON at character {error.pos}: {error.msg}"
+        raise MessageError(TOPIC_EPISODE_RESULT, "data", problem) from error
     check_episode_result(result)
     return result
 

@@ -1,4 +1,5 @@
-"""The ``main()`` every node shares: init, build, spin, stop cleanly on Ctrl-C, shut down.
+"""What every node shares: its parameters, its topic endpoints, and ``main()``: init, build,
+spin, stop cleanly on Ctrl-C, shut down.
 
 Building the node is where bad parameters and data files are found; those end the
 process with exit status 2 and a one-line message naming what was wrong, not a traceback.
@@ -16,8 +17,11 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
+from rclpy.subscription import Subscription
 
 from graph_sim.command import EXIT_USAGE
+from selfmon_ros.ros_messages import qos_profile
 
 EXIT_CONFIG_ERROR = EXIT_USAGE  # graph_sim.command's: the same statuses everywhere
 
@@ -47,6 +51,16 @@ def declare_parameters(node: Node, specs: Mapping[str, ParameterSpec]) -> dict[s
         value = node.declare_parameter(name, spec.default, descriptor).value
         values[name] = tuple(value or ()) if spec.default is Parameter.Type.STRING_ARRAY else value
     return values
+
+
+def publisher(node: Node, kind: type, topic: str) -> Publisher:
+    """A publisher of ``topic`` with the QoS of the topic contract."""
+    return node.create_publisher(kind, topic, qos_profile(topic))
+
+
+def subscriber(node: Node, kind: type, topic: str, callback: Callable[[Any], None]) -> Subscription:
+    """A subscription to ``topic`` with the QoS of the topic contract."""
+    return node.create_subscription(kind, topic, callback, qos_profile(topic))
 
 
 def run_node(

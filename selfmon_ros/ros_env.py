@@ -1,37 +1,8 @@
 """DDS environment that keeps every ROS 2 process of this project on the loopback interface.
 
-Nodes, tests and scripts run with this environment, so that a test run never talks to (or
-is disturbed by) ROS 2 processes elsewhere on the network or of another run on the same
-host. It imports no ROS module: it only computes environment variables, so it can be used
-before ``rclpy`` is imported and for child processes.
-
-What :func:`loopback_env` sets, and why:
-
-* ``RMW_IMPLEMENTATION=rmw_fastrtps_cpp`` -- the profile below is a Fast DDS profile.
-* ``FASTRTPS_DEFAULT_PROFILES_FILE`` / ``FASTDDS_DEFAULT_PROFILES_FILE`` = the shipped
-  ``config/fastdds_localhost.xml`` (Fast DDS 2.x, as in Jazzy, reads the first name; 3.x
-  the second). Its default participant uses only a UDPv4 transport whitelisted to
-  127.0.0.1 plus shared memory, and discovers peers by unicast to 127.0.0.1.
-* ``ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT`` -- leaves discovery to the profile.
-  ``LOCALHOST`` is *not* used: with it rmw_fastrtps (Jazzy) appends its own UDPv4
-  transport without the whitelist, which binds sockets on every interface.
-* ``FASTDDS_BUILTIN_TRANSPORTS=SHM`` -- a fail-safe only: it takes effect solely when the
-  profile did not load (Fast DDS then falls back to its builtin transports), and limits
-  them to shared memory, so a broken profile degrades to "same host only" rather than to
-  multicast on every interface.
-* ``ROS_DOMAIN_ID`` -- the one given, else the one already in the environment, else one
-  derived from the process id in [``DOMAIN_ID_MIN``, ``DOMAIN_ID_MAX``], so concurrent runs
-  on one host rarely share a domain. The range avoids 0 (everybody's default) and stays at
-  or below 101, the largest domain whose ports lie below Linux's ephemeral port range.
-* ``ROS_LOCALHOST_ONLY``, ``ROS_STATIC_PEERS`` and ``ROS_DISCOVERY_SERVER`` are removed:
-  each would override or widen the discovery set up above.
-
-Multi-host opt-in (e.g. simulator on one machine, agent on another): do not use this
-module or ``scripts/ros_env.sh``; instead, on every host, export
-``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` (or leave it unset), point
-``FASTRTPS_DEFAULT_PROFILES_FILE`` at a profile without the interface whitelist and
-initial-peer list (or unset it to get Fast DDS's defaults), unset
-``FASTDDS_BUILTIN_TRANSPORTS``, and export the same ``ROS_DOMAIN_ID`` on all hosts.
+It imports no ROS module (it only computes environment variables), so it serves before
+``rclpy`` is imported and for child processes. What it sets and why, and how to opt in to
+several hosts: README, "DDS stays on this machine by default".
 """
 
 from __future__ import annotations
@@ -56,6 +27,8 @@ FALLBACK_BUILTIN_TRANSPORTS = "SHM"
 
 # Fast DDS accepts domains 0..232 (port = 7400 + 250 * domain + offsets must fit in 16 bits).
 DOMAIN_ID_LIMIT = 232
+# Derived domains avoid 0 (everybody's default) and stay at or below 101, the largest domain
+# whose ports lie below Linux's ephemeral port range.
 DOMAIN_ID_MIN = 10
 DOMAIN_ID_MAX = 101
 

@@ -1,36 +1,10 @@
 """The ``sim`` node: R2R-style episodes of a graph_sim world, served over ROS 2 topics.
 
-For each selected episode the node publishes the instruction on ``/instruction``, then,
-for every step, the two halves of the observation (``/navigable`` and ``/observation``,
-sharing the key ``"<instr_id>/<step>"``), and waits for the agent's ``/chosen_viewpoint``
-(a navigable viewpoint id or ``STOP``). When the agent stops, reaches ``max_steps``, or
-stays silent for ``step_timeout`` seconds, the episode's trajectory, metrics and status go
-to ``/episode_result`` and the next episode starts. Refused choices and every other event
-are reported on ``/sim_status``; nothing an agent sends can crash the node.
-
-Keys: every episode is announced on ``/episode_instruction`` (key = its instr_id, value =
-the instruction) before its first step, and the node applies only a ``/chosen_viewpoint``
-whose key is the step it awaits; any other answer is refused on ``/sim_status`` and changes
-nothing. A person's ``/instruction`` (``ros2 topic pub --once /instruction ...``) starts a
-*free* episode (id ``free_<n>``) from wherever the agent stands, with no reference path and
-therefore no metrics; a dataset episode it interrupts is restarted from its start
-afterwards and publishes no result for the interrupted attempt. The node never publishes
-on ``/instruction``, so another sim's episodes are never taken for a person's; every sim
-announces itself on ``/sim_identity`` and a second one on the domain is named on
-``/sim_status`` and in the log.
-
-One episode's data never stops the node: reference paths are checked at start, and any
-error met while running or scoring an episode ends that episode with status ``error``.
-
-View features (``feature_source``, :mod:`graph_sim.features`): empty or ``tsv`` reads a
-features TSV (``features_file``, else the dataset's ``features.tsv``); ``synthetic`` the
-embedded world's file; ``geometry`` (D = 18) and ``orientation`` (D = 0) are computed at
-start from the connectivity graphs of the selected episodes' scans, so any R2R dataset
-runs without image features. Every source is checked at start: ``feature_dim`` against
-the reader's D, and every viewpoint of the selected scans must have a panorama.
-
-Parameters are read once at start (``--ros-args --params-file config/sim.yaml``); see
-:data:`PARAMETERS` and ``msg_docs/`` for the topics.
+Each episode is announced on ``/episode_instruction``; each step publishes ``/navigable``
+and ``/observation`` under the key ``<instr_id>/<step>``, and only a ``/chosen_viewpoint``
+with that key moves the agent. A person's ``/instruction`` starts a free episode where the
+agent stands. Nothing an agent sends, and no episode's data, stops the node: refusals and
+errors go to ``/sim_status``. Topics: msg_docs/; parameters: :data:`PARAMETERS`.
 """
 
 from __future__ import annotations
@@ -62,27 +36,9 @@ from graph_sim.features import COMPUTED_SOURCES, FEATURE_SOURCES, ComputedFeatur
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import messages
-from selfmon_ros.messages import (
-    EVENT_CLASH,
-    EVENT_ERROR,
-    EVENT_FINISHED,
-    EVENT_INTERRUPTED,
-    EVENT_REJECTED,
-    EVENT_STARTED,
-    EVENT_SUMMARY,
-    EVENT_TIMEOUT,
-    EVENT_WAITING,
-    STATUS_ERROR,
-    STATUS_MAX_STEPS,
-    STATUS_STOPPED,
-    STATUS_TIMEOUT,
-    STOP_NAME,
-    Limits,
-    MessageError,
-    quote,
-)
-from selfmon_ros.node_main import EXIT_CONFIG_ERROR, ParameterSpec, declare_parameters, run_node  # noqa: F401
-from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, navigable_msg, qos_profile, string_msg
+from selfmon_ros.messages import STOP_NAME, Limits, MessageError, check_minimums, quote
+from selfmon_ros.node_main import ParameterSpec, declare_parameters, publisher, run_node, subscriber
+from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, navigable_msg, string_msg
 
 NODE_NAME = "sim"
 FREE_EPISODE_PREFIX = "free_"
@@ -139,9 +95,8 @@ PARAMETERS: dict[str, ParameterSpec] = {
     ),
     "feature_check_limit": ParameterSpec(
         20000,
-        "the feature lines of the selected scans are decoded and checked "
-        "at start when there are at most this many panoramas; past it (a "
-        "multi-GB TSV) a bad line fails only the episode that meets it",
+        "the feature lines of the selected scans are decoded and checked at start when there are at most this many "
+        "panoramas; past it (a multi-GB TSV) a bad line fails only the episode that meets it",
     ),
 }
 
@@ -168,17 +123,8 @@ class SimConfig:
     feature_check_limit: int
 
     def __post_init__(self) -> None:
-        minimums = {
-            "max_episodes": 0,
-            "max_steps": 1,
-            "start_delay": 0.0,
-            "feature_dim": 0,
-            "max_instruction_characters": 1,
-            "feature_check_limit": 0,
-        }
-        for name, minimum in minimums.items():
-            if getattr(self, name) < minimum:
-                raise ValueError(f"parameter '{name}' must be >= {minimum}, got {getattr(self, name)}")
+        check_minimums(self, max_episodes=0, max_steps=1, start_delay=0.0)
+        check_minimums(self, feature_dim=0, max_instruction_characters=1, feature_check_limit=0)
         if not self.step_timeout > 0.0:
             raise ValueError(f"parameter 'step_timeout' must be > 0 seconds, got {self.step_timeout}")
         if self.feature_source and self.feature_source not in FEATURE_SOURCES:
@@ -261,31 +207,19 @@ def _check_selection(
     connectivity_dir: Path,
 ) -> None:
     if config.feature_dim and store.dim != config.feature_dim:
-        raise FormatError(
-            store.path,
-            None,
-            "features",
-            f"D = {store.dim} values per view, but parameter 'feature_dim' is {config.feature_dim}",
-        )
+        problem = f"D = {store.dim} values per view, but parameter 'feature_dim' is {config.feature_dim}"
+        raise FormatError(store.path, None, "features", problem)
     dataset.check_reference_paths(world, episodes, files)  # start, every hop, goal, reachability
     panoramas: list[tuple[str, str]] = []
     for name in sorted({e.scan for e in episodes}):
         scan = world[name]
         if STOP_NAME in scan:
-            raise FormatError(
-                formats.connectivity_path(connectivity_dir, name),
-                STOP_NAME,
-                "image_id",
-                f"a viewpoint named {STOP_NAME!r} clashes with the STOP action",
-            )
+            problem = f"a viewpoint named {STOP_NAME!r} clashes with the STOP action"
+            raise FormatError(formats.connectivity_path(connectivity_dir, name), STOP_NAME, "image_id", problem)
         missing = [vp for vp in scan.viewpoints if (name, vp) not in store]
         if missing:
-            raise FormatError(
-                store.path,
-                None,
-                "viewpointId",
-                f"no features for {len(missing)} viewpoints of scan {name!r}, e.g. {missing[:3]}",
-            )
+            problem = f"no features for {len(missing)} viewpoints of scan {name!r}, e.g. {missing[:3]}"
+            raise FormatError(store.path, None, "viewpointId", problem)
         panoramas += [(name, vp) for vp in scan.viewpoints]
     if len(panoramas) <= config.feature_check_limit:
         store.check_lines(panoramas)
@@ -326,35 +260,18 @@ class SimNode(Node):
             raise
         self.env = BatchEnv(self.data.world, self.data.features.get, max_steps=self.config.max_steps)
         self.done: Future = Future()  # completed only with exit_when_done, after the last episode
-        self.identity = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        host, pid = socket.gethostname(), os.getpid()
+        self.identity = f"{host}:{pid}:{uuid.uuid4().hex[:8]}"
 
-        def publisher(kind: type, topic: str) -> Any:
-            return self.create_publisher(kind, topic, qos_profile(topic))
-
-        self._announce_pub = publisher(KeyValue, messages.TOPIC_EPISODE_INSTRUCTION)
-        self._navigable_pub = publisher(JointState, messages.TOPIC_NAVIGABLE)
-        self._observation_pub = publisher(Float32MultiArray, messages.TOPIC_OBSERVATION)
-        self._result_pub = publisher(String, messages.TOPIC_EPISODE_RESULT)
-        self._status_pub = publisher(String, messages.TOPIC_SIM_STATUS)
-        self._identity_pub = publisher(String, messages.TOPIC_SIM_IDENTITY)
-        self._choice_sub = self.create_subscription(
-            KeyValue,
-            messages.TOPIC_CHOSEN_VIEWPOINT,
-            self._guarded(self._on_choice),
-            qos_profile(messages.TOPIC_CHOSEN_VIEWPOINT),
-        )
-        self.create_subscription(
-            String,
-            messages.TOPIC_INSTRUCTION,
-            self._guarded(self._on_instruction),
-            qos_profile(messages.TOPIC_INSTRUCTION),
-        )
-        self.create_subscription(
-            String,
-            messages.TOPIC_SIM_IDENTITY,
-            self._guarded(self._on_identity),
-            qos_profile(messages.TOPIC_SIM_IDENTITY),
-        )
+        self._announce_pub = publisher(self, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION)
+        self._navigable_pub = publisher(self, JointState, messages.TOPIC_NAVIGABLE)
+        self._observation_pub = publisher(self, Float32MultiArray, messages.TOPIC_OBSERVATION)
+        self._result_pub = publisher(self, String, messages.TOPIC_EPISODE_RESULT)
+        self._status_pub = publisher(self, String, messages.TOPIC_SIM_STATUS)
+        self._identity_pub = publisher(self, String, messages.TOPIC_SIM_IDENTITY)
+        self._choice_sub = subscriber(self, KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, self._guarded(self._on_choice))
+        subscriber(self, String, messages.TOPIC_INSTRUCTION, self._guarded(self._on_instruction))
+        subscriber(self, String, messages.TOPIC_SIM_IDENTITY, self._guarded(self._on_identity))
 
         self._queue: deque[InstructionEpisode] = deque(self.data.episodes)
         self._dataset_ids = {e.instr_id for e in self.data.episodes}
@@ -369,20 +286,14 @@ class SimNode(Node):
         self._waiting_reported = False
         self._start_after = time.monotonic() + self.config.start_delay
         self._tick_timer = self.create_timer(TICK_PERIOD_S, self._guarded(self._tick))
-        self._identity_text = messages.identity_json(
-            self.identity, socket.gethostname(), os.getpid(), self.data.episode_files
-        )
+        data = self.data
+        self._identity_text = messages.identity_json(self.identity, host, pid, data.episode_files)
         self._identity_timer = self.create_timer(IDENTITY_PERIOD_S, self._guarded(self._announce_identity))
         self._announce_identity()
-        origin = (
-            "computed from the graphs"
-            if self.data.feature_source in COMPUTED_SOURCES
-            else f"from {self.data.features.path}"
-        )
+        origin = "computed from the graphs" if data.feature_source in COMPUTED_SOURCES else f"from {data.features.path}"
         self.get_logger().info(
-            f"sim {self.identity} serving {len(self.data.episodes)} episodes of {self.data.episode_files} "
-            f"({len(self.data.world)} scans, {self.data.feature_source} features D = {self.data.features.dim} "
-            f"{origin}); "
+            f"sim {self.identity} serving {len(data.episodes)} episodes of {data.episode_files} ({len(data.world)} "
+            f"scans, {data.feature_source} features D = {data.features.dim} {origin}); "
             f"max_steps {self.config.max_steps}, step_timeout {self.config.step_timeout:g} s"
         )
 
@@ -403,7 +314,7 @@ class SimNode(Node):
                 if self._current is not None:
                     self._fail(reason)
                 else:
-                    self._status(EVENT_ERROR, "-", reason, warn=True)
+                    self._status(messages.EVENT_ERROR, "-", reason, warn=True)
 
         return guarded
 
@@ -418,19 +329,17 @@ class SimNode(Node):
         now = time.monotonic()
         if self._current is not None:
             if now >= self._current.deadline:
-                key = self._current.key
-                reason = (
-                    f"no valid {messages.TOPIC_CHOSEN_VIEWPOINT} within step_timeout = {self.config.step_timeout:g} s"
-                )
-                self._status(EVENT_TIMEOUT, key, reason, warn=True)
-                self._finish(STATUS_TIMEOUT)
+                timeout = self.config.step_timeout
+                reason = f"no valid {messages.TOPIC_CHOSEN_VIEWPOINT} within step_timeout = {timeout:g} s"
+                self._status(messages.EVENT_TIMEOUT, self._current.key, reason, warn=True)
+                self._finish(messages.STATUS_TIMEOUT)
             return
         if (self._pending_human is None and not self._queue) or now < self._start_after:
             return
         if self.config.wait_for_agent and not self._agent_connected():
             if not self._waiting_reported:
                 self._status(
-                    EVENT_WAITING,
+                    messages.EVENT_WAITING,
                     "agent",
                     f"no agent connected (needs a subscriber of {messages.TOPIC_NAVIGABLE} "
                     f"and {messages.TOPIC_OBSERVATION} and a publisher of {messages.TOPIC_CHOSEN_VIEWPOINT})",
@@ -477,11 +386,8 @@ class SimNode(Node):
         self._announce_pub.wait_for_all_acked(Duration(seconds=INSTRUCTION_ACK_TIMEOUT_S))
         observation = self.env.reset([episode])[0]
         kind = "free episode" if free else "episode"
-        self._status(
-            EVENT_STARTED,
-            episode.instr_id,
-            f"{kind} in scan {episode.scan} at {episode.path[0]}: {quote(episode.instruction)}",
-        )
+        reason = f"{kind} in scan {episode.scan} at {episode.path[0]}: {quote(episode.instruction)}"
+        self._status(messages.EVENT_STARTED, episode.instr_id, reason)
         self._publish_step(observation)
 
     def _publish_step(self, observation: Observation) -> None:
@@ -520,11 +426,11 @@ class SimNode(Node):
             return
         if choice.viewpoint == STOP_NAME:
             self.env.stop(0)
-            self._finish(STATUS_STOPPED)
+            self._finish(messages.STATUS_STOPPED)
         elif choice.viewpoint in running.names:
             observation = self.env.move_to(0, choice.viewpoint)
             if observation.done:
-                self._finish(STATUS_MAX_STEPS)
+                self._finish(messages.STATUS_MAX_STEPS)
             else:
                 self._publish_step(observation)
         else:
@@ -553,8 +459,8 @@ class SimNode(Node):
         return f"{subject} is unknown: not a viewpoint of scan {scan.name!r} ({navigable})"
 
     def _fail(self, reason: str) -> None:
-        self._status(EVENT_ERROR, self._current.episode.instr_id if self._current else "-", reason, warn=True)
-        self._finish(STATUS_ERROR)
+        self._status(messages.EVENT_ERROR, self._current.episode.instr_id if self._current else "-", reason, warn=True)
+        self._finish(messages.STATUS_ERROR)
 
     def _finish(self, status: str) -> None:
         """Publish the result of the running episode and free the slot for the next one.
@@ -571,37 +477,23 @@ class SimNode(Node):
         scores: metrics.EpisodeMetrics | None = None
         if not running.free:
             try:
-                scores = self._score(episode, trajectory, status)
+                distance = self.data.world.distance_fn(episode.scan)
+                scores = messages.score_episode([step[0] for step in trajectory], episode.path, distance, status)
             except Exception as error:  # noqa: BLE001  (recorded as an error without metrics)
-                self._status(
-                    EVENT_ERROR,
-                    episode.instr_id,
-                    f"not scored: {type(error).__name__}: {quote(str(error), 400)}",
-                    warn=True,
-                )
-                status = STATUS_ERROR
-        self._result_pub.publish(
-            string_msg(
-                messages.episode_result_json(
-                    episode.instr_id, episode.scan, trajectory, status, None if scores is None else scores.as_dict()
-                )
-            )
-        )
+                reason = f"not scored: {type(error).__name__}: {quote(str(error), 400)}"
+                self._status(messages.EVENT_ERROR, episode.instr_id, reason, warn=True)
+                status = messages.STATUS_ERROR
+        values = None if scores is None else scores.as_dict()
+        result = messages.episode_result_json(episode.instr_id, episode.scan, trajectory, status, values)
+        self._result_pub.publish(string_msg(result))
         summary = (
             "" if scores is None else f", SR {scores.success:d}, NE {scores.nav_error:.2f} m, SPL {scores.spl:.3f}"
         )
-        self._status(EVENT_FINISHED, episode.instr_id, f"{status} after {len(trajectory) - 1} moves{summary}")
+        self._status(messages.EVENT_FINISHED, episode.instr_id, f"{status} after {len(trajectory) - 1} moves{summary}")
         if not running.free:
             self._results.append((status, scores))
             if not self._queue:
                 self._summarise()
-
-    def _score(
-        self, episode: InstructionEpisode, trajectory: Sequence[tuple[str, float, float]], status: str
-    ) -> metrics.EpisodeMetrics:
-        """graph_sim's metrics of the trajectory; an episode the agent did not end is a failure."""
-        distance = self.data.world.distance_fn(episode.scan)
-        return messages.score_episode([step[0] for step in trajectory], episode.path, distance, status)
 
     def _summarise(self) -> None:
         if self._summarised:
@@ -616,7 +508,7 @@ class SimNode(Node):
             figures = ", ".join(f"{name} {aggregate[name]:.3f}" for name in ("success", "spl", "nav_error", "ndtw"))
         else:
             figures = "none scored"
-        self._status(EVENT_SUMMARY, "all", f"{len(self._results)} episodes ({dict(statuses)}): {figures}")
+        self._status(messages.EVENT_SUMMARY, "all", f"{len(self._results)} episodes ({dict(statuses)}): {figures}")
         if self.config.exit_when_done:
             self._result_pub.wait_for_all_acked(Duration(seconds=RESULT_ACK_TIMEOUT_S))
             self.done.set_result(True)
@@ -634,16 +526,14 @@ class SimNode(Node):
             trajectory = self.env.trajectories()[running.episode.instr_id]
             self._pose = _Pose(running.episode.scan, trajectory[-1][0], float(trajectory[-1][1]))
             then = "it restarts after the free episode" if not running.free else "it publishes no result"
-            self._status(
-                EVENT_INTERRUPTED,
-                running.episode.instr_id,
-                f"a person's {messages.TOPIC_INSTRUCTION} replaces it ({then})",
-            )
+            reason = f"a person's {messages.TOPIC_INSTRUCTION} replaces it ({then})"
+            self._status(messages.EVENT_INTERRUPTED, running.episode.instr_id, reason)
             if not running.free:
                 self._queue.appendleft(running.episode)
             self._current = None
         elif self._pending_human is not None:
-            self._status(EVENT_INTERRUPTED, "instruction", f"{quote(self._pending_human)} replaced before it started")
+            reason = f"{quote(self._pending_human)} replaced before it started"
+            self._status(messages.EVENT_INTERRUPTED, "instruction", reason)
         self._pending_human = text
 
     def _on_identity(self, message: String) -> None:
@@ -657,7 +547,7 @@ class SimNode(Node):
             return
         self._others.add(other)
         self._status(
-            EVENT_CLASH,
+            messages.EVENT_CLASH,
             quote(other),
             f"another sim on ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID', '0')} "
             f"(host {quote(identity.get('host', '?'))}, pid {identity.get('pid', '?')}, serving "
@@ -669,7 +559,7 @@ class SimNode(Node):
     # -- reporting ------------------------------------------------------------------------
 
     def _reject(self, subject: str, reason: str) -> None:
-        self._status(EVENT_REJECTED, subject, reason, warn=True)
+        self._status(messages.EVENT_REJECTED, subject, reason, warn=True)
 
     def _status(self, event: str, subject: str, reason: str, warn: bool = False) -> None:
         line = messages.status_line(event, subject, reason)

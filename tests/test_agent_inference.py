@@ -21,6 +21,7 @@ from graph_sim.metrics import episode_metrics
 from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
+from selfmon_ros.agent import folded
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.inference import (
     EVENT_BACKTRACK,
@@ -94,16 +95,19 @@ def moves(trajectory) -> int:
 
 
 def patch_progress(model: SelfMonitoringAgent, monkeypatch: pytest.MonkeyPatch, slope: float) -> None:
-    """Make every decoder step report progress ``slope`` per step above the previous one."""
-    original = model.step
+    """Make every decoder step (g(v) or table) report progress ``slope`` per step above the previous one."""
     calls = {"n": 0}
 
-    def step(*args, **kwargs):
-        out = original(*args, **kwargs)
-        calls["n"] += 1
-        return out._replace(progress=torch.full_like(out.progress, slope * calls["n"]))
+    def rising(original):
+        def step(*args, **kwargs):
+            out = original(*args, **kwargs)
+            calls["n"] += 1
+            return out._replace(progress=torch.full_like(out.progress, slope * calls["n"]))
 
-    monkeypatch.setattr(model, "step", step)
+        return step
+
+    monkeypatch.setattr(model, "step", rising(model.step))
+    monkeypatch.setattr(folded, "step", rising(folded.step))
 
 
 def assert_walks_graph_edges(result: InferenceResult, world: World) -> None:

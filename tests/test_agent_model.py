@@ -1,4 +1,4 @@
-"""The agent model: shapes, masking, the progress monitor's formula, ablations, fast path."""
+"""The agent model: shapes, masking, the progress monitor's formula, losses, ablations (table steps: test_folded)."""
 
 from __future__ import annotations
 
@@ -16,13 +16,12 @@ from graph_sim.features import FeatureStore
 from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
+from selfmon_ros.agent import folded
 from selfmon_ros.agent.batching import collate_candidates, collate_feature_arrays, encode_instructions, pad_rows
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.model import (
-    CandidateTable,
     DecoderState,
     Encoded,
-    ProjectionCache,
     SelfMonitoringAgent,
     StepOutput,
     combine_losses,
@@ -63,18 +62,24 @@ def run_steps(
     use_table: bool,
     fold_instructions: bool = False,
 ):
-    """Decode ``steps`` steps on fixed candidates, always taking the last real candidate."""
+    """Decode ``steps`` steps on fixed candidates, always taking the last real candidate.
+
+    ``use_table``: step from a candidate table (``folded.step``), else from g(v) (``model.step``).
+    """
     encoded = model.encode(tokens, lengths)
     if fold_instructions:
-        encoded = model.fold_instructions(encoded)
+        encoded = folded.fold_instructions(model, encoded)
     state = model.initial_state(encoded)
     projected = model.project(features, mask)
     if use_table:
-        projected = model.candidate_table(projected)
+        projected = folded.candidate_table(model, projected)
     chosen = mask.sum(1) - 1
     outputs = []
     for _ in range(steps):
-        out = model.step(encoded, state, projected, mask)
+        if use_table:
+            out = folded.step(model, encoded, state, projected, mask)
+        else:
+            out = model.step(encoded, state, projected, mask)
         outputs.append(out)
         state = model.advance(out, projected, chosen)
     return outputs
@@ -282,8 +287,8 @@ def test_progress_monitor_matches_hand_computation() -> None:
     p_pm = math.tanh(sum(w * v for w, v in zip(w_pm, alpha + h_pm, strict=False)) + 0.1)
 
     with torch.no_grad():
-        for projected_input in (projected, model.candidate_table(projected)):
-            out = model.step(encoded, state, projected_input, mask)
+        table = folded.candidate_table(model, projected)
+        for out in (model.step(encoded, state, projected, mask), folded.step(model, encoded, state, table, mask)):
             assert out.progress.item() == pytest.approx(p_pm, abs=1e-6)
             assert out.text_attention[0].tolist() == pytest.approx(alpha, abs=1e-6)
             assert out.visual_attention[0].tolist() == pytest.approx([0.0] + beta, abs=1e-6)
@@ -399,32 +404,7 @@ def test_batch_norm_statistics_ignore_padding() -> None:
     assert torch.allclose(model.project_features[0].running_mean, reference.project_features[0].running_mean)
 
 
-# ---------------------------------------------------------------------------- folded inference path
-
-
-@pytest.mark.parametrize(("arch", "monitor"), [("selfmon", True), ("selfmon", False), ("follower", True)])
-def test_candidate_table_steps_equal_tensor_steps(arch: str, monitor: bool) -> None:
-    torch.manual_seed(9)
-    model = SelfMonitoringAgent(tiny(arch=arch, progress_monitor=monitor), VOCAB).eval()
-    tokens, lengths, features, mask = make_batch(model.cfg, counts=[5, 2, 1], lengths=[6, 3, 1])
-    with torch.no_grad():
-        plain = run_steps(model, tokens, lengths, features, mask, steps=4, use_table=False)
-        folded = run_steps(model, tokens, lengths, features, mask, steps=4, use_table=True)
-        both = run_steps(model, tokens, lengths, features, mask, steps=4, use_table=True, fold_instructions=True)
-    for a, b in [*zip(plain, folded, strict=False), *zip(plain, both, strict=False)]:
-        assert torch.equal(torch.isneginf(a.logits), torch.isneginf(b.logits))
-        assert torch.allclose(a.logits[mask], b.logits[mask], atol=1e-5)
-        assert torch.allclose(a.state.h, b.state.h, atol=1e-6) and torch.allclose(a.state.c, b.state.c, atol=1e-6)
-        assert torch.allclose(a.visual_attention, b.visual_attention, atol=1e-6)
-        assert (a.progress is None) == (b.progress is None)
-        if a.progress is not None:
-            assert torch.allclose(a.progress, b.progress, atol=1e-6)
-        assert torch.allclose(a.text_attention, b.text_attention, atol=1e-6)
-    model.train()
-    with pytest.raises(RuntimeError, match="eval"):
-        model.candidate_table(model.project(features, mask))
-    with pytest.raises(RuntimeError, match="eval"):
-        model.fold_instructions(model.encode(tokens, lengths))
+# ---------------------------------------------------------------------------- g(v) in training, beam rows
 
 
 def test_folded_batch_norm_training_equals_the_module_chain() -> None:
@@ -451,66 +431,6 @@ def test_folded_batch_norm_training_equals_the_module_chain() -> None:
             assert torch.allclose(buffer.float(), other.float(), atol=1e-6), name
     with pytest.raises(ValueError, match="more than one candidate row"):
         model.project(features[:1, :1], mask[:1, :1])
-
-
-def test_projection_cache_reuses_tables_and_notices_weight_changes() -> None:
-    torch.manual_seed(10)
-    model = SelfMonitoringAgent(tiny(), VOCAB).eval()
-    tokens, lengths, features, mask = make_batch(model.cfg, counts=[4, 2], lengths=[3, 3])
-    cache = ProjectionCache(model)  # tables from the second visit on
-    first = cache.lookup(["vp_a", "vp_b"], features, mask)
-    assert isinstance(first, torch.Tensor) and torch.equal(first, model.project(features, mask))
-    assert (cache.misses, cache.hits, len(cache), cache.tables_built) == (2, 0, 2, 0)
-    again = cache.lookup(["vp_b", "vp_a"], features[[1, 0]], mask[[1, 0]])
-    assert isinstance(again, CandidateTable) and (cache.misses, cache.hits, cache.tables_built) == (2, 2, 2)
-    direct = model.candidate_table(model.project(features, mask))
-    for field in range(len(CandidateTable._fields)):
-        assert torch.allclose(again[field][[1, 0]], direct[field], atol=1e-6)
-    assert (again.projected[0, 2:] == 0).all()  # vp_b has 2 actions; padded to the batch's 4
-    single = cache.lookup(["vp_b"], features[1:, :2], mask[1:, :2])
-    assert isinstance(single, CandidateTable) and single.projected.shape == (1, 2, 10)
-    # a key new to the batch sends the whole batch down the tensor path
-    mixed = cache.lookup(["vp_a", "vp_c"], features, mask)
-    assert isinstance(mixed, torch.Tensor) and cache.misses == 3
-    with torch.no_grad():
-        model.action_query.weight.mul_(2.0)
-    cache.lookup(["vp_a"], features[:1], mask[:1])
-    assert len(cache) == 1 and cache.misses == 4
-    model.train()
-    model.project(features, mask)  # a training forward moves the batch-norm statistics
-    model.eval()
-    cache.lookup(["vp_a"], features[:1], mask[:1])
-    assert cache.misses == 5
-    eager = ProjectionCache(model, table_after=1, max_entries=2)
-    assert isinstance(eager.lookup(["vp_a"], features[:1], mask[:1]), CandidateTable)
-    eager.lookup(["vp_b", "vp_a"], features, mask)
-    eager.lookup(["vp_c"], features[:1], mask[:1])  # evicts the least recently used, vp_b
-    assert len(eager) == 2 and eager.misses == 3
-    eager.lookup(["vp_a"], features[:1], mask[:1])
-    eager.lookup(["vp_b"], features[1:], mask[1:])
-    assert eager.misses == 4
-    model.train()
-    with pytest.raises(RuntimeError, match="eval mode"):
-        cache.lookup(["vp_a"], features[:1], mask[:1])
-
-
-def test_cached_decoding_equals_plain_decoding() -> None:
-    """Greedy decoding through the cache (tensor steps, then table steps) = plain steps."""
-    torch.manual_seed(13)
-    model = SelfMonitoringAgent(tiny(), VOCAB).eval()
-    tokens, lengths, features, mask = make_batch(model.cfg, counts=[5, 3], lengths=[6, 2])
-    cache = ProjectionCache(model)
-    with torch.no_grad():
-        plain = run_steps(model, tokens, lengths, features, mask, steps=3, use_table=False)
-        encoded = model.fold_instructions(model.encode(tokens, lengths))
-        state = model.initial_state(encoded)
-        for reference in plain:
-            projected = cache.lookup(["a", "b"], features, mask)
-            out = model.step(encoded, state, projected, mask)
-            assert torch.allclose(out.logits[mask], reference.logits[mask], atol=1e-5)
-            assert torch.allclose(out.progress, reference.progress, atol=1e-6)
-            state = model.advance(out, projected, mask.sum(1) - 1)
-    assert cache.tables_built == 2 and cache.hits == 4
 
 
 def test_encoded_and_state_select_rows_for_beams() -> None:

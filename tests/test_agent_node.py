@@ -30,10 +30,10 @@ from std_msgs.msg import Float32, Float32MultiArray, MultiArrayDimension, String
 
 from agent_processes import START_TIMEOUT_S, TinyAgent, agent_command, assert_clean_exit, node_process, sim_command
 from graph_sim.env import BatchEnv, Observation
-from selfmon_ros import agent_node, messages
+from selfmon_ros import messages, node_main
 from selfmon_ros.agent import checkpoint
 from selfmon_ros.agent.inference import PROGRESS
-from selfmon_ros.agent.stepper import ActionSet, EpisodeStepper, report_warnings
+from selfmon_ros.agent.stepper import EpisodeStepper, report_warnings
 from selfmon_ros.agent_node import AgentNodeConfig, progress_to_unit
 from selfmon_ros.messages import STOP_NAME
 from selfmon_ros.ros_messages import (
@@ -219,7 +219,7 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
             lambda: sim.chosen and sim.progress and sim.attention and sim.progress_keyed,
             "the answer to the held step 0",
         )
-        decision = stepper.step(ActionSet.from_observation(first))
+        decision = stepper.step(first.actions)
         assert sim.chosen == [(f"{instr_id}/0", decision.viewpoint or STOP_NAME)]
         assert sim.progress == [np.float32(progress_to_unit(decision.progress))]
         assert sim.progress_keyed == [(f"{instr_id}/0", sim.progress[0])]
@@ -277,7 +277,7 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
         assert len(sim.chosen) == 1
         sim.send_pair(None, step_messages(sim.node, step1, after)[1])
         sim.spin_until(lambda: len(sim.chosen) == 2, "the answer to the well-formed step 1")
-        assert sim.chosen[1] == (step1, stepper.step(ActionSet.from_observation(after)).viewpoint or STOP_NAME)
+        assert sim.chosen[1] == (step1, stepper.step(after.actions).viewpoint or STOP_NAME)
 
         # A new episode; features of the wrong width; then the same step, well formed.
         second = env.reset([other])[0]
@@ -291,10 +291,7 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
         sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second))
         sim.spin_until(lambda: len(sim.chosen) == 3, "the answer to the well-formed step")
         stepper.start(other.instruction)
-        assert sim.chosen[2] == (
-            f"{other.instr_id}/0",
-            stepper.step(ActionSet.from_observation(second)).viewpoint or STOP_NAME,
-        )
+        assert sim.chosen[2] == (f"{other.instr_id}/0", stepper.step(second.actions).viewpoint or STOP_NAME)
 
         # Stale keys: a step answered already, a step not yet due, a step of another episode.
         sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second))
@@ -373,6 +370,6 @@ def test_bad_parameters_stop_the_node_with_a_reason(
 
     with node_process("agent", agent_command(tmp_path / "nothing.pt", PROGRESS), node_env, tmp_path) as agent:
         code = agent.process.wait(timeout=START_TIMEOUT_S)
-    assert code == agent_node.EXIT_CONFIG_ERROR
+    assert code == node_main.EXIT_CONFIG_ERROR
     assert f"agent: error: parameter 'checkpoint': no such file: {tmp_path / 'nothing.pt'}" in agent.log()
     assert "Traceback" not in agent.log()

@@ -18,13 +18,13 @@ import torch
 from agent_data import VIEW_DIM, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
 from graph_sim import formats
 from graph_sim.env import BatchEnv
-from graph_sim.panorama import ORIENTATION_DIM
+from graph_sim.panorama import ORIENTATION_DIM, ActionSet
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.inference import EVENT_BACKTRACK, EVENT_MAX_STEPS, GREEDY, PROGRESS, run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
-from selfmon_ros.agent.stepper import ActionSet, Decision, EpisodeStepper, StepperError, report_warnings
+from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings
 from selfmon_ros.agent.vocab import Vocabulary
 
 MAX_STEPS = 5
@@ -64,13 +64,13 @@ def walk(stepper: EpisodeStepper, world: World, store, episode) -> tuple[list, l
     report = stepper.start(episode.instruction)
     decisions = []
     while not observation.done:
-        decision = stepper.step(ActionSet.from_observation(observation))
+        decision = stepper.step(observation.actions)
         decisions.append(decision)
         if decision.viewpoint is None:
             assert decision.action == 0
             env.stop(0)
             break
-        assert ActionSet.from_observation(observation).names[decision.action] == decision.viewpoint
+        assert observation.actions.names[decision.action] == decision.viewpoint
         if decision.text_attention is not None:
             assert decision.text_attention.shape == (report.attention_length,)
             assert decision.text_attention.sum() == pytest.approx(1.0, abs=1e-4)
@@ -114,17 +114,17 @@ def test_greedy_stops_at_max_steps_without_another_decoder_step(model, vocab, cf
     for episode in episodes:
         observation = env.reset([episode])[0]
         stepper.start(episode.instruction)
-        first = stepper.step(ActionSet.from_observation(observation))
+        first = stepper.step(observation.actions)
         if first.viewpoint is not None:
             break
     else:
         pytest.fail("no episode whose first greedy decision is a move")
     hits_before = stepper.cache.hits + stepper.cache.misses
-    decision = stepper.step(ActionSet.from_observation(env.move_to(0, first.viewpoint)))
+    decision = stepper.step(env.move_to(0, first.viewpoint).actions)
     assert decision == Decision(0, None, EVENT_MAX_STEPS, None, None)
     assert stepper.cache.hits + stepper.cache.misses == hits_before  # no decoder step
     with pytest.raises(StepperError, match="already ended"):
-        stepper.step(ActionSet.from_observation(observation))
+        stepper.step(observation.actions)
 
 
 def test_instruction_report_names_unknown_words_and_truncation(model, vocab, cfg):
@@ -147,7 +147,7 @@ def test_instruction_report_names_unknown_words_and_truncation(model, vocab, cfg
 def test_bad_observations_and_modes_are_refused(model, vocab, cfg, world, store, episodes):
     stepper = EpisodeStepper(model, vocab, cfg, PROGRESS)
     env = BatchEnv(world, store.get)
-    observed = ActionSet.from_observation(env.reset([episodes[0]])[0])
+    observed = env.reset([episodes[0]])[0].actions
     with pytest.raises(StepperError, match="no instruction yet"):
         stepper.step(observed)
     stepper.start(episodes[0].instruction)
@@ -156,7 +156,7 @@ def test_bad_observations_and_modes_are_refused(model, vocab, cfg, world, store,
     )
     with pytest.raises(StepperError, match=f"expects feature_dim = {cfg.feature_dim}"):
         stepper.step(narrow)
-    with pytest.raises(StepperError, match="distances has shape"):
+    with pytest.raises(ValueError, match="distances has shape"):
         ActionSet(observed.names, observed.rel_headings, observed.rel_elevations, np.zeros(1), observed.features)
     stepper.step(observed)  # the refusals left the episode intact
 

@@ -21,11 +21,11 @@ from selfmon_ros.messages import (
     ArrayDimension,
     MessageError,
     check_navigable,
-    check_pair,
     episode_result_json,
     flatten_features,
     make_key,
     navigable_fields,
+    pair,
     parse_choice,
     parse_episode_result,
     parse_key,
@@ -87,15 +87,15 @@ def test_navigable_fields_follow_the_candidates_with_stop_first(world, star_obse
     fields = navigable_fields(KEY, candidates)
     assert fields.names == (STOP_NAME, *(c.viewpoint for c in candidates))
     assert fields.viewpoints == tuple(c.viewpoint for c in candidates)
-    np.testing.assert_array_equal(fields.headings, [0.0] + [c.rel_heading for c in candidates])
-    np.testing.assert_array_equal(fields.elevations, [0.0] + [c.rel_elevation for c in candidates])
-    np.testing.assert_array_equal(fields.distances, [0.0] + [c.distance for c in candidates])
+    np.testing.assert_array_equal(fields.actions.rel_headings, [0.0] + [c.rel_heading for c in candidates])
+    np.testing.assert_array_equal(fields.actions.rel_elevations, [0.0] + [c.rel_elevation for c in candidates])
+    np.testing.assert_array_equal(fields.actions.distances, [0.0] + [c.distance for c in candidates])
     assert len(fields.names) == star_observation.action_count
 
 
 def test_navigable_without_candidates_is_stop_alone() -> None:
     fields = navigable_fields(KEY, [])
-    assert fields.names == (STOP_NAME,) and fields.headings.tolist() == [0.0]
+    assert fields.names == (STOP_NAME,) and fields.actions.rel_headings.tolist() == [0.0]
 
 
 @pytest.mark.parametrize(
@@ -196,11 +196,11 @@ def test_unflatten_checks_every_layout_field(star_observation) -> None:
 
 def test_the_two_halves_must_agree(world, star_observation) -> None:
     fields = navigable_fields(KEY, star_observation.candidates)
-    check_pair(fields, KEY, star_observation.features)
+    pair(fields, KEY, star_observation.features)
     with pytest.raises(MessageError, match="key differs from /navigable's '7_2/3'"):
-        check_pair(fields, "7_2/4", star_observation.features)
+        pair(fields, "7_2/4", star_observation.features)
     with pytest.raises(MessageError, match=r"field 'layout.dim\[0\].size': .* rows, but /navigable names"):
-        check_pair(fields, KEY, star_observation.features[:-1])
+        pair(fields, KEY, star_observation.features[:-1])
 
 
 def test_corridor_features_reach_the_matrix_unchanged(world) -> None:

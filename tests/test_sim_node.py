@@ -309,7 +309,7 @@ def test_oracle_agent_succeeds_everywhere_and_results_match_graph_sim(
             key = messages.make_key(episode.instr_id, step)
             assert client.navigable[key].viewpoints == tuple(c.viewpoint for c in observation.candidates)
             np.testing.assert_array_equal(
-                client.navigable[key].headings[1:], [c.rel_heading for c in observation.candidates]
+                client.navigable[key].actions.rel_headings[1:], [c.rel_heading for c in observation.candidates]
             )
             np.testing.assert_array_equal(client.features[key], observation.features)
             if step + 1 < len(viewpoints):
@@ -615,8 +615,8 @@ def test_messages_carry_the_fields_exactly(tiny: TinyDataset) -> None:
     assert joint_state.header.frame_id == key and joint_state.header.stamp.sec == 5
     back = navigable_from_msg(joint_state)
     assert back.names == fields.names
-    np.testing.assert_array_equal(back.headings, fields.headings)
-    np.testing.assert_array_equal(back.distances, fields.distances)
+    np.testing.assert_array_equal(back.actions.rel_headings, fields.actions.rel_headings)
+    np.testing.assert_array_equal(back.actions.distances, fields.actions.distances)
 
     multi_array = array_msg(messages.flatten_features(key, observation.features))
     assert [(d.label, d.size, d.stride) for d in multi_array.layout.dim] == [

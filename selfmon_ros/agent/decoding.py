@@ -27,16 +27,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from graph_sim.panorama import STOP
+from selfmon_ros.agent import folded
 from selfmon_ros.agent.batching import collate_feature_arrays
 from selfmon_ros.agent.config import AgentConfig
-from selfmon_ros.agent.model import (
-    CandidateTable,
-    DecoderState,
-    Encoded,
-    ProjectionCache,
-    SelfMonitoringAgent,
-    StepOutput,
-)
+from selfmon_ros.agent.folded import ProjectionCache
+from selfmon_ros.agent.model import CandidateTable, DecoderState, Encoded, SelfMonitoringAgent, StepOutput
 
 GREEDY, PROGRESS, BEAM = "greedy", "progress", "beam"
 MODES = (GREEDY, PROGRESS, BEAM)
@@ -108,7 +103,10 @@ def evaluate(
     candidates, mask = collate_feature_arrays([v.features for v in views], cfg.feature_dim, cfg.use_vision)
     mask = mask.to(device)
     table = cache.lookup([v.key for v in views], candidates.to(device), mask)
-    out = model.step(encoded, state, table, mask)
+    if isinstance(table, CandidateTable):
+        out = folded.step(model, encoded, state, table, mask)
+    else:
+        out = model.step(encoded, state, table, mask)
     log_probs = torch.log_softmax(out.logits.double(), dim=1).cpu().numpy()
     progress = None if out.progress is None else out.progress.double().cpu().numpy()
     return StepRows(out, table, log_probs, progress, out.text_attention.cpu().numpy())

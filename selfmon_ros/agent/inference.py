@@ -61,7 +61,8 @@ from selfmon_ros.agent.decoding import (
     View,
     evaluate,
 )
-from selfmon_ros.agent.model import CandidateTable, Encoded, ProjectionCache, SelfMonitoringAgent, StepOutput
+from selfmon_ros.agent.folded import ProjectionCache
+from selfmon_ros.agent.model import CandidateTable, Encoded, SelfMonitoringAgent, StepOutput
 from selfmon_ros.agent.vocab import Vocabulary
 
 __all__ = [
@@ -296,7 +297,7 @@ class _Decoder:
     def encode(self, chunk: Sequence[InstructionEpisode]) -> tuple[Encoded, list[int]]:
         """Encoded instructions and each one's token count (for trimming attention)."""
         tokens, lengths, _ = encode_instructions(self.vocab, [e.instruction for e in chunk], self.cfg.max_words)
-        # Not model.fold_instructions: its (B, L, 4H) word gates make the per-step row selection
+        # Not folded.fold_instructions: its (B, L, 4H) word gates make the per-step row selection
         # of beam search cost more than the gate products they save.
         encoded = self.model.encode(tokens.to(self.device), lengths.to(self.device))
         return encoded, encoded.mask.sum(dim=1).tolist()

@@ -33,18 +33,8 @@ words from h_t without positional encoding (z_l = (W_x h_t)^T x_l), h~_t =
 tanh(W_c [x^_t, h_t]) and logit_k = (W_a h~_t)^T g(v_k) (W_c: 2H x H, W_a: H x P). It
 has no progress monitor.
 
-Two ways to run a step, same equations:
-
-* pass ``projected`` = g(v) as a tensor (training; any batch), or
-* pass a :class:`CandidateTable` from :meth:`SelfMonitoringAgent.candidate_table`
-  (inference). Every product of a candidate's g(v) with a weight matrix -- the visual
-  keys, the LSTM gates of v^ and of a_{t-1}, the action keys and the progress gate -- is
-  linear in g(v), so it is computed once per viewpoint and a step only contracts it with
-  the attention weights or with h. Likewise :meth:`SelfMonitoringAgent.fold_instructions`
-  moves W_x and the x^ part of the LSTM input onto the words, once per instruction. A
-  table step then reads only W_hh and W_h's h part per step instead of every matrix.
-  :class:`ProjectionCache` keeps g(v) and tables per viewpoint, so the steps, beams and
-  episodes that reach the same viewpoint share them.
+Inference can run the same step from per-viewpoint tables of g(v)'s products with the
+decoder's weights instead of a g(v) tensor: see :mod:`selfmon_ros.agent.folded`.
 
 In training, g's first batch norm is folded into its Linear (see ``_project_rows``), so
 the backward pass skips the gradient with respect to the Linear's input.
@@ -53,14 +43,13 @@ the backward pass skips the gradient with respect to the Linear's input.
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
-from collections.abc import Hashable, Sequence
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence, pad_sequence
+from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.vocab import EOS_ID, PAD_ID
@@ -106,7 +95,11 @@ class StepOutput(NamedTuple):
 
 
 class CandidateTable(NamedTuple):
-    """g(v) of a batch of viewpoints with its products with the decoder's weights."""
+    """g(v) of a batch of viewpoints with its products with the decoder's weights.
+
+    Built and stepped by :mod:`selfmon_ros.agent.folded` (inference only); here because
+    :meth:`SelfMonitoringAgent.advance` takes one as it takes a g(v) tensor.
+    """
 
     projected: Tensor  # (B, K+1, P) g(v)
     visual_keys: Tensor  # (B, K+1, H) W_v^T g(v_k): visual-attention score = h_{t-1} . key
@@ -117,17 +110,6 @@ class CandidateTable(NamedTuple):
     @property
     def candidate_count(self) -> int:
         return self.projected.shape[1]
-
-
-class FoldedWeights(NamedTuple):
-    """Decoder weights regrouped for :class:`CandidateTable` steps (see ``_folded_weights``)."""
-
-    state_side: Tensor  # (H, 4H [+ H])
-    candidate_side: Tensor  # (P, sum(candidate_widths))
-    candidate_widths: tuple[int, ...]  # visual keys, visual values, action gates, action keys
-    action_input: Tensor  # (P, 4H) W_ih's a_{t-1} part, for states that lack prev_action_gates
-    text_input: Tensor | None  # (H, 4H) W_ih's x^ part (selfmon)
-    lstm_bias: Tensor  # (4H,) b_ih + b_hh
 
 
 class LossTerms(NamedTuple):
@@ -202,7 +184,7 @@ class SelfMonitoringAgent(nn.Module):
             self.action_query = nn.Linear(H, P, bias=False)  # W_a on h~_t
             self.progress_gate = None
             self.progress_head = None
-        self._folded: tuple[tuple, FoldedWeights] | None = None  # inference weights, see _folded_weights
+        self._folded: tuple | None = None  # (weights_signature, FoldedWeights), kept by folded._folded_weights
         self._state_tensors: list[Tensor] | None = None  # parameters + buffers, see weights_signature
 
     # -- instruction encoder -----------------------------------------------------------
@@ -230,8 +212,7 @@ class SelfMonitoringAgent(nn.Module):
             context, _ = pad_packed_sequence(outputs, batch_first=True, total_length=tokens.shape[1])
             h_enc, c_enc = h_n[-1], c_n[-1]
         h0 = torch.tanh(self.init_state(h_enc))
-        keys = context + self.position_codes[: tokens.shape[1]] if self.selfmon else context
-        return Encoded(context, mask, h0, c_enc, keys)
+        return self.with_keys(Encoded(context, mask, h0, c_enc))
 
     def _encode_masked_loop(self, embedded: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """The encoder LSTM as a masked loop: same result as the packed ``nn.LSTM`` call.
@@ -258,26 +239,12 @@ class SelfMonitoringAgent(nn.Module):
             outputs.append(h_new)
         return torch.stack(outputs, dim=1) * mask.unsqueeze(2), h, c
 
-    def fold_instructions(self, encoded: Encoded) -> Encoded:
-        """Precompute an episode's instruction-side products for :class:`CandidateTable` steps.
-
-        Text attention scores are (W_x h)^T k_l = h^T (W_x^T k_l), and the LSTM gates of x^
-        are sum_l alpha_l (W_ih x_l): both are linear in the words, so one product per word
-        per episode replaces a weight-matrix product per step (and per beam). Inference only.
-        """
-        if self.training:
-            raise RuntimeError("folded instructions are for inference: call model.eval() first")
-        with torch.no_grad():
-            keys = encoded.keys
-            if keys is None:
-                keys = (
-                    encoded.context + self.position_codes[: encoded.context.shape[1]]
-                    if self.selfmon
-                    else encoded.context
-                )
-            folded_keys = keys @ self.text_query.weight
-            gates = encoded.context @ self._folded_weights().text_input if self.selfmon else None
-        return encoded._replace(keys=keys, folded_keys=folded_keys, folded_text_gates=gates)
+    def with_keys(self, encoded: Encoded) -> Encoded:
+        """``encoded`` with its textual-attention keys filled in: x_l + PE(l) for selfmon, x_l for follower."""
+        if encoded.keys is not None:
+            return encoded
+        context = encoded.context
+        return encoded._replace(keys=context + self.position_codes[: context.shape[1]] if self.selfmon else context)
 
     def initial_state(self, encoded: Encoded) -> DecoderState:
         batch = encoded.h.shape[0]
@@ -336,43 +303,32 @@ class SelfMonitoringAgent(nn.Module):
         self._folded = None
         return super()._apply(fn, recurse)
 
-    def candidate_table(self, projected: Tensor) -> CandidateTable:
-        """Fold the decoder's candidate-side weights into g(v) for fast inference steps.
-
-        The folded weights are detached, so tables are for inference (eval mode) only.
-        """
-        if self.training:
-            raise RuntimeError("candidate tables are for inference: call model.eval() first")
-        folded = self._folded_weights()
-        products = projected @ folded.candidate_side  # (B, K+1, sum of widths)
-        keys, vals, gates, action = (p.contiguous() for p in products.split(folded.candidate_widths, dim=-1))
-        return CandidateTable(projected, keys, vals, gates, action)
-
     # -- decoder -----------------------------------------------------------------------
-    def step(
-        self, encoded: Encoded, state: DecoderState, projected: Tensor | CandidateTable, action_mask: Tensor
-    ) -> StepOutput:
-        """One decoder step over STOP + candidates; ``action_mask`` (B, K+1) True = real action.
+    def prepare_step(
+        self, encoded: Encoded, state: DecoderState, count: int, action_mask: Tensor
+    ) -> tuple[Encoded, Tensor, Tensor]:
+        """What every decoder step starts from: ``encoded`` with its keys, the action and visual masks.
 
-        STOP (column 0) is always selectable whatever the mask says.
+        ``action_mask`` (B, ``count``) True = real action; STOP (column 0) is always
+        selectable whatever the mask says, and visual attention sees neither STOP nor padding.
         """
-        count = projected.candidate_count if isinstance(projected, CandidateTable) else projected.shape[1]
         if action_mask.shape != (state.h.shape[0], count):
             raise ValueError(f"action_mask must be {(state.h.shape[0], count)}, got {tuple(action_mask.shape)}")
         stop_column = torch.zeros_like(action_mask)
         stop_column[:, STOP_INDEX] = True
         action_mask = action_mask | stop_column
         visual_mask = action_mask & ~stop_column
-        if encoded.keys is None:
-            keys = (
-                encoded.context + self.position_codes[: encoded.context.shape[1]] if self.selfmon else encoded.context
-            )
-            encoded = encoded._replace(keys=keys)
+        return self.with_keys(encoded), action_mask, visual_mask
+
+    def step(self, encoded: Encoded, state: DecoderState, projected: Tensor, action_mask: Tensor) -> StepOutput:
+        """One decoder step over STOP + candidates from g(v) ``projected`` (B, K+1, P).
+
+        ``action_mask`` (B, K+1) True = real action; STOP (column 0) is always selectable
+        whatever the mask says. A :class:`CandidateTable` steps through ``folded.step``.
+        """
         if isinstance(projected, CandidateTable):
-            folded = self._folded_weights()
-            if self.selfmon:
-                return self._selfmon_step_folded(folded, encoded, state, projected, action_mask, visual_mask)
-            return self._follower_step_folded(folded, encoded, state, projected, action_mask, visual_mask)
+            raise TypeError("model.step takes a g(v) tensor; step a CandidateTable with folded.step")
+        encoded, action_mask, visual_mask = self.prepare_step(encoded, state, projected.shape[1], action_mask)
         if self.selfmon:
             return self._selfmon_step(encoded, state, projected, action_mask, visual_mask)
         return self._follower_step(encoded, state, projected, action_mask, visual_mask)
@@ -424,111 +380,6 @@ class SelfMonitoringAgent(nn.Module):
         logits = logits.masked_fill(~action_mask, -math.inf)
         return StepOutput(logits, None, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
 
-    # -- folded (inference) steps: same equations, candidate products from the table ---------
-    def _folded_weights(self) -> FoldedWeights:
-        """The decoder's weights regrouped by what they multiply; rebuilt when any weight changes.
-
-        State side (H, *), every map applied to h_{t-1}: [W_hh | W_h's h part]. Candidate
-        side (P, *), every map applied to a g(v): [W_v | W_ih's v^ part (| W_h's v^ part) |
-        W_ih's a_{t-1} part | W_a]. Detached copies: for inference only.
-        """
-        signature = self.weights_signature()
-        if self._folded is not None and self._folded[0] == signature:
-            return self._folded[1]
-        with torch.no_grad():
-            H, P = self.cfg.hidden, self.cfg.projected
-            w_ih = self.decoder_cell.weight_ih
-            text_in = H if self.selfmon else 0  # width of the x^ part of the LSTM input
-            w_visual_in, w_action_in = w_ih[:, text_in : text_in + P], w_ih[:, text_in + P :]
-            state_side = [self.decoder_cell.weight_hh.t()]
-            visual_values = [w_visual_in.t()]
-            if self.has_progress_monitor:
-                state_side.append(self.progress_gate.weight[:, :H].t())
-                visual_values.append(self.progress_gate.weight[:, H:].t())
-            blocks = [self.visual_query.weight, *visual_values, w_action_in.t(), self.action_query.weight]
-            folded = FoldedWeights(
-                state_side=torch.cat(state_side, dim=1).contiguous(),
-                candidate_side=torch.cat(blocks, dim=1).contiguous(),
-                candidate_widths=(H, sum(v.shape[1] for v in visual_values), 4 * H, self.action_query.weight.shape[1]),
-                action_input=w_action_in.t().contiguous(),
-                text_input=w_ih[:, :H].t().contiguous() if self.selfmon else None,
-                lstm_bias=self.decoder_cell.bias_ih + self.decoder_cell.bias_hh,
-            )
-        self._folded = (signature, folded)
-        return folded
-
-    def _folded_recurrence(
-        self,
-        folded: FoldedWeights,
-        state: DecoderState,
-        table: CandidateTable,
-        visual_mask: Tensor,
-        input_gates: Tensor,
-    ) -> tuple[Tensor, ...]:
-        """Visual attention and the LSTM update from table products.
-
-        ``input_gates`` = W_hh h_{t-1} plus the gates of any non-candidate LSTM input.
-        Returns beta, the attended visual values (gates [+ progress-gate term]), h_t, c_t.
-        """
-        H = self.cfg.hidden
-        beta = masked_softmax(torch.bmm(table.visual_keys, state.h.unsqueeze(2)).squeeze(2), visual_mask)
-        visual_values = torch.bmm(beta.unsqueeze(1), table.visual_values).squeeze(1)
-        prev_gates = state.prev_action_gates
-        if prev_gates is None:  # state not produced by a table step (t = 0, or after a tensor step)
-            prev_gates = state.prev_action @ folded.action_input
-        gates = input_gates + visual_values[:, : 4 * H] + prev_gates + folded.lstm_bias
-        i, f, g, o = gates.chunk(4, dim=1)
-        c = torch.sigmoid(f) * state.c + torch.sigmoid(i) * torch.tanh(g)
-        h = torch.sigmoid(o) * torch.tanh(c)
-        return beta, visual_values, h, c
-
-    def _folded_text_attention(self, encoded: Encoded, h: Tensor) -> tuple[Tensor, Tensor]:
-        if encoded.folded_keys is None:
-            return self._text_attention(encoded, self.text_query(h))
-        alpha = masked_softmax(torch.bmm(encoded.folded_keys, h.unsqueeze(2)).squeeze(2), encoded.mask)
-        return alpha, torch.bmm(alpha.unsqueeze(1), encoded.context).squeeze(1)
-
-    def _selfmon_step_folded(
-        self,
-        folded: FoldedWeights,
-        encoded: Encoded,
-        state: DecoderState,
-        table: CandidateTable,
-        action_mask: Tensor,
-        visual_mask: Tensor,
-    ) -> StepOutput:
-        H = self.cfg.hidden
-        state_products = state.h @ folded.state_side  # [W_hh h | W_h's h part]
-        alpha, text = self._folded_text_attention(encoded, state.h)
-        if encoded.folded_text_gates is not None:
-            text_gates = torch.bmm(alpha.unsqueeze(1), encoded.folded_text_gates).squeeze(1)
-        else:
-            text_gates = text @ folded.text_input
-        input_gates = state_products[:, : 4 * H] + text_gates
-        beta, visual_values, h, c = self._folded_recurrence(folded, state, table, visual_mask, input_gates)
-        query = torch.cat([h, text], dim=1)
-        logits = torch.bmm(table.action_keys, query.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
-        progress = None
-        if self.has_progress_monitor:
-            gate = state_products[:, 4 * H :] + visual_values[:, 4 * H :] + self.progress_gate.bias
-            progress = self._progress(alpha, gate, c)
-        return StepOutput(logits, progress, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
-
-    def _follower_step_folded(
-        self,
-        folded: FoldedWeights,
-        encoded: Encoded,
-        state: DecoderState,
-        table: CandidateTable,
-        action_mask: Tensor,
-        visual_mask: Tensor,
-    ) -> StepOutput:
-        beta, _, h, c = self._folded_recurrence(folded, state, table, visual_mask, state.h @ folded.state_side)
-        alpha, text = self._folded_text_attention(encoded, h)
-        h_tilde = torch.tanh(self.attention_out(torch.cat([text, h], dim=1)))
-        logits = torch.bmm(table.action_keys, h_tilde.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
-        return StepOutput(logits, None, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
-
     # -- losses ------------------------------------------------------------------------
     def loss_terms(
         self, output: StepOutput, target_action: Tensor, target_progress: Tensor, active: Tensor
@@ -560,128 +411,3 @@ def combine_losses(terms: Sequence[LossTerms], loss_lambda: float) -> Tensor:
     ce = torch.stack([t.cross_entropy for t in terms]).sum() / count
     mse = torch.stack([t.progress_mse for t in terms]).sum() / count
     return loss_lambda * ce + (1.0 - loss_lambda) * mse
-
-
-class _CacheEntry:
-    __slots__ = ("projected", "table", "visits", "nbytes")
-
-    def __init__(self, projected: Tensor) -> None:
-        self.projected = projected  # (1, n, P) g(v) of the viewpoint's n actions
-        self.table: CandidateTable | None = None
-        self.visits = 0
-        self.nbytes = projected.nelement() * projected.element_size()
-
-
-class ProjectionCache:
-    """Per-viewpoint g(v) and :class:`CandidateTable` for inference (eval mode only).
-
-    g(v) is deterministic in eval mode (running batch-norm statistics, no dropout), so it
-    depends only on a viewpoint's candidate features; a key that identifies them (e.g.
-    ``(scan, viewpoint, heading)`` -- the orientation code is relative to the heading)
-    lets every step, beam and episode that sees the viewpoint reuse it.
-
-    A table costs about one decoder step's worth of weight reads to build and makes
-    every later step at that viewpoint several times cheaper, so it only pays once the
-    viewpoint is seen again: a key gets its table on its ``table_after``-th lookup (1 =
-    at once). Until every key of a batch has one, the batch gets plain g(v) tensors.
-    The cache empties itself when the model's weights or statistics change, and keeps
-    at most ``max_entries`` viewpoints and, if given, ``max_bytes`` of tensors, dropping
-    the least recently used (at the paper preset an entry with its table is ~30 KB per
-    action; a long-running node bounds its memory with ``max_bytes``).
-    """
-
-    def __init__(
-        self, model: SelfMonitoringAgent, table_after: int = 2, max_entries: int = 4096, max_bytes: int | None = None
-    ) -> None:
-        if table_after < 1 or max_entries < 1:
-            raise ValueError(f"table_after and max_entries must be >= 1, got {table_after} and {max_entries}")
-        if max_bytes is not None and max_bytes < 1:
-            raise ValueError(f"max_bytes must be >= 1 or None, got {max_bytes}")
-        self.model = model
-        self.table_after = table_after
-        self.max_entries = max_entries
-        self.max_bytes = max_bytes
-        self.nbytes = 0  # tensors held, g(v) and tables
-        self._entries: OrderedDict[Hashable, _CacheEntry] = OrderedDict()
-        self._signature: tuple | None = None
-        self.hits = 0  # lookups of a viewpoint whose g(v) was cached
-        self.misses = 0  # lookups that had to compute g(v)
-        self.tables_built = 0
-
-    def __len__(self) -> int:
-        return len(self._entries)
-
-    def clear(self) -> None:
-        self._entries.clear()
-        self.nbytes = 0
-
-    def _evict(self, keep: int) -> None:
-        """Drop the least recently used entries past the limits, never the ``keep`` most recent."""
-        while len(self._entries) > keep and (
-            len(self._entries) > self.max_entries or (self.max_bytes is not None and self.nbytes > self.max_bytes)
-        ):
-            _, entry = self._entries.popitem(last=False)
-            self.nbytes -= entry.nbytes
-
-    def lookup(self, keys: Sequence[Hashable], candidates: Tensor, mask: Tensor) -> Tensor | CandidateTable:
-        """g(v) (B, K+1, P) or tables for a batch: ``keys`` (B,), ``candidates`` (B, K+1, F), ``mask``."""
-        if self.model.training:
-            raise RuntimeError("ProjectionCache needs the model in eval mode (g(v) is random in training)")
-        if len(keys) != candidates.shape[0] or mask.shape != candidates.shape[:2]:
-            raise ValueError(
-                f"got {len(keys)} keys for candidates {tuple(candidates.shape)} and mask {tuple(mask.shape)}"
-            )
-        signature = self.model.weights_signature()
-        if signature != self._signature:
-            self.clear()
-            self._signature = signature
-        first_row: dict[Hashable, int] = {}
-        for b, key in enumerate(keys):
-            if key not in self._entries:
-                first_row.setdefault(key, b)
-        missing = list(first_row.items())  # (key, a batch row holding its features)
-        self.misses += len(missing)
-        self.hits += len(keys) - len(missing)
-        with torch.no_grad():
-            if missing:
-                index = torch.tensor([b for _, b in missing], device=candidates.device)
-                projected = self.model.project(candidates[index], mask[index])
-                for row, ((key, _), n) in enumerate(zip(missing, mask[index].sum(dim=1).tolist(), strict=False)):
-                    self._entries[key] = _CacheEntry(projected[row : row + 1, :n])
-                    self.nbytes += self._entries[key].nbytes
-            entries = [self._entries[key] for key in keys]
-            for key in dict.fromkeys(keys):
-                self._entries[key].visits += 1
-                self._entries.move_to_end(key)
-            used = len(dict.fromkeys(keys))
-            self._evict(keep=used)
-            if any(entry.visits < self.table_after for entry in entries):
-                return _stack_rows([entry.projected for entry in entries], candidates.shape[1])
-            pending = list({id(e): e for e in entries if e.table is None}.values())
-            if pending:
-                width = max(e.projected.shape[1] for e in pending)
-                tables = self.model.candidate_table(_stack_rows([e.projected for e in pending], width))
-                for row, entry in enumerate(pending):
-                    n = entry.projected.shape[1]
-                    entry.table = CandidateTable(*(t[row : row + 1, :n] for t in tables))
-                    table_bytes = sum(t.nelement() * t.element_size() for t in entry.table)
-                    entry.nbytes += table_bytes
-                    self.nbytes += table_bytes
-                self.tables_built += len(pending)
-                self._evict(keep=used)
-        if len(entries) == 1 and entries[0].projected.shape[1] == candidates.shape[1]:
-            return entries[0].table
-        return CandidateTable(
-            *(
-                _stack_rows([e.table[field] for e in entries], candidates.shape[1])
-                for field in range(len(CandidateTable._fields))
-            )
-        )
-
-
-def _stack_rows(rows: Sequence[Tensor], width: int) -> Tensor:
-    """(1, n_i, D) tensors -> (len(rows), width, D), zero-padded."""
-    if len(rows) == 1 and rows[0].shape[1] == width:
-        return rows[0]
-    stacked = pad_sequence([r[0] for r in rows], batch_first=True)
-    return F.pad(stacked, (0, 0, 0, width - stacked.shape[1]))

@@ -26,19 +26,18 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from graph_sim.env import Observation
-from graph_sim.panorama import STOP, action_columns
+from graph_sim.panorama import STOP, ActionSet
 from graph_sim.tokens import tokenize
 from graph_sim.world import wrap_angle
 from selfmon_ros.agent import decoding
 from selfmon_ros.agent.batching import encode_instructions
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.decoding import EVENT_BACKTRACK, View
-from selfmon_ros.agent.model import ProjectionCache, SelfMonitoringAgent
+from selfmon_ros.agent.folded import ProjectionCache
+from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
 
 STEPPER_MODES = decoding.WALK_MODES
-STOP_LABEL = "STOP"  # names[0] of an action set built here (any text stands for STOP there)
 POSE_DIGEST_BYTES = 16
 # How far the start viewpoint, seen from its neighbour, may lie from "straight behind at the
 # distance just moved": the geometry is exact up to float rounding (atan2 of negated
@@ -49,37 +48,6 @@ BACK_DISTANCE_TOLERANCE_M = 1e-6
 
 class StepperError(ValueError):
     """An observation the stepper cannot act on (the message says why)."""
-
-
-@dataclass(frozen=True)
-class ActionSet:
-    """One observation: STOP and the navigable candidates with their features.
-
-    ``names[k]`` is the target of action k (``names[0]`` stands for STOP, whatever its
-    text); the arrays have one entry per action, 0 for STOP.
-    """
-
-    names: tuple[str, ...]
-    rel_headings: np.ndarray  # rad, (-pi, pi], + = right
-    rel_elevations: np.ndarray  # rad, + = up
-    distances: np.ndarray  # m
-    features: np.ndarray  # (K + 1, F) float32, row 0 = STOP = zeros
-
-    def __post_init__(self) -> None:
-        count = len(self.names)
-        if count < 1:
-            raise StepperError("an action set needs at least STOP")
-        for name in ("rel_headings", "rel_elevations", "distances"):
-            if np.shape(getattr(self, name)) != (count,):
-                raise StepperError(f"{name} has shape {np.shape(getattr(self, name))}, expected ({count},)")
-        if self.features.ndim != 2 or self.features.shape[0] != count:
-            raise StepperError(f"features have shape {self.features.shape}, expected ({count}, F)")
-
-    @classmethod
-    def from_observation(cls, observation: Observation, stop_name: str = STOP_LABEL) -> ActionSet:
-        """The action set of a :class:`graph_sim.env.Observation` (what the sim publishes)."""
-        cands = observation.candidates
-        return cls((stop_name, *(c.viewpoint for c in cands)), *action_columns(cands), observation.features)
 
 
 @dataclass(frozen=True)
@@ -175,6 +143,8 @@ class EpisodeStepper:
             raise StepperError("no instruction yet")
         if not self.active:
             raise StepperError("the episode already ended (the last decision was STOP)")
+        if observed.features is None:
+            raise StepperError("the action set has no features (only the /navigable half)")
         if observed.features.shape[1] != self.cfg.feature_dim:
             raise StepperError(
                 f"candidate features have {observed.features.shape[1]} columns, "

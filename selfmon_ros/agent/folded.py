@@ -1,0 +1,325 @@
+"""The inference-only fast path of :class:`SelfMonitoringAgent`'s decoder step.
+
+:func:`step` computes what ``model.step`` computes, from a :class:`CandidateTable`
+instead of a g(v) tensor. Every product of a candidate's g(v) with a weight matrix --
+the visual keys, the LSTM gates of v^ and of a_{t-1}, the action keys and the progress
+gate -- is linear in g(v), so :func:`candidate_table` computes it once per viewpoint and
+a step only contracts it with the attention weights or with h. Likewise
+:func:`fold_instructions` moves W_x and the x^ part of the LSTM input onto the words,
+once per instruction. A table step then reads only W_hh and W_h's h part per step
+instead of every matrix. :class:`ProjectionCache` keeps g(v) and tables per viewpoint,
+so the steps, beams and episodes that reach the same viewpoint share them.
+
+It lives apart from the model because none of it is needed to train or to define the
+agent: the weights it folds are detached copies (eval mode only), rebuilt whenever a
+weight changes, and a table step must equal a tensor step, which tests check.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Hashable, Sequence
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torch.nn.utils.rnn import pad_sequence
+
+from selfmon_ros.agent.model import (
+    CandidateTable,
+    DecoderState,
+    Encoded,
+    SelfMonitoringAgent,
+    StepOutput,
+    masked_softmax,
+)
+
+
+class FoldedWeights(NamedTuple):
+    """Decoder weights regrouped for :class:`CandidateTable` steps (see ``_folded_weights``)."""
+
+    state_side: Tensor  # (H, 4H [+ H])
+    candidate_side: Tensor  # (P, sum(candidate_widths))
+    candidate_widths: tuple[int, ...]  # visual keys, visual values, action gates, action keys
+    action_input: Tensor  # (P, 4H) W_ih's a_{t-1} part, for states that lack prev_action_gates
+    text_input: Tensor | None  # (H, 4H) W_ih's x^ part (selfmon)
+    lstm_bias: Tensor  # (4H,) b_ih + b_hh
+
+
+def fold_instructions(model: SelfMonitoringAgent, encoded: Encoded) -> Encoded:
+    """Precompute an episode's instruction-side products for :class:`CandidateTable` steps.
+
+    Text attention scores are (W_x h)^T k_l = h^T (W_x^T k_l), and the LSTM gates of x^
+    are sum_l alpha_l (W_ih x_l): both are linear in the words, so one product per word
+    per episode replaces a weight-matrix product per step (and per beam). Inference only.
+    """
+    if model.training:
+        raise RuntimeError("folded instructions are for inference: call model.eval() first")
+    with torch.no_grad():
+        encoded = model.with_keys(encoded)
+        folded_keys = encoded.keys @ model.text_query.weight
+        gates = encoded.context @ _folded_weights(model).text_input if model.selfmon else None
+    return encoded._replace(folded_keys=folded_keys, folded_text_gates=gates)
+
+
+def candidate_table(model: SelfMonitoringAgent, projected: Tensor) -> CandidateTable:
+    """Fold the decoder's candidate-side weights into g(v) for fast inference steps.
+
+    The folded weights are detached, so tables are for inference (eval mode) only.
+    """
+    if model.training:
+        raise RuntimeError("candidate tables are for inference: call model.eval() first")
+    folded = _folded_weights(model)
+    products = projected @ folded.candidate_side  # (B, K+1, sum of widths)
+    keys, vals, gates, action = (p.contiguous() for p in products.split(folded.candidate_widths, dim=-1))
+    return CandidateTable(projected, keys, vals, gates, action)
+
+
+def step(
+    model: SelfMonitoringAgent, encoded: Encoded, state: DecoderState, table: CandidateTable, action_mask: Tensor
+) -> StepOutput:
+    """``model.step`` from a table: one decoder step over STOP + candidates, same masks and result."""
+    encoded, action_mask, visual_mask = model.prepare_step(encoded, state, table.candidate_count, action_mask)
+    folded = _folded_weights(model)
+    if model.selfmon:
+        return _selfmon_step_folded(model, folded, encoded, state, table, action_mask, visual_mask)
+    return _follower_step_folded(model, folded, encoded, state, table, action_mask, visual_mask)
+
+
+# -- folded steps: same equations as the model's, candidate products from the table --------
+def _folded_weights(model: SelfMonitoringAgent) -> FoldedWeights:
+    """The decoder's weights regrouped by what they multiply; rebuilt when any weight changes.
+
+    State side (H, *), every map applied to h_{t-1}: [W_hh | W_h's h part]. Candidate
+    side (P, *), every map applied to a g(v): [W_v | W_ih's v^ part (| W_h's v^ part) |
+    W_ih's a_{t-1} part | W_a]. Detached copies: for inference only. Kept on the model
+    (``model._folded``, dropped when ``to()`` replaces its tensors).
+    """
+    signature = model.weights_signature()
+    if model._folded is not None and model._folded[0] == signature:
+        return model._folded[1]
+    with torch.no_grad():
+        H, P = model.cfg.hidden, model.cfg.projected
+        w_ih = model.decoder_cell.weight_ih
+        text_in = H if model.selfmon else 0  # width of the x^ part of the LSTM input
+        w_visual_in, w_action_in = w_ih[:, text_in : text_in + P], w_ih[:, text_in + P :]
+        state_side = [model.decoder_cell.weight_hh.t()]
+        visual_values = [w_visual_in.t()]
+        if model.has_progress_monitor:
+            state_side.append(model.progress_gate.weight[:, :H].t())
+            visual_values.append(model.progress_gate.weight[:, H:].t())
+        blocks = [model.visual_query.weight, *visual_values, w_action_in.t(), model.action_query.weight]
+        folded = FoldedWeights(
+            state_side=torch.cat(state_side, dim=1).contiguous(),
+            candidate_side=torch.cat(blocks, dim=1).contiguous(),
+            candidate_widths=(H, sum(v.shape[1] for v in visual_values), 4 * H, model.action_query.weight.shape[1]),
+            action_input=w_action_in.t().contiguous(),
+            text_input=w_ih[:, :H].t().contiguous() if model.selfmon else None,
+            lstm_bias=model.decoder_cell.bias_ih + model.decoder_cell.bias_hh,
+        )
+    model._folded = (signature, folded)
+    return folded
+
+
+def _folded_recurrence(
+    model: SelfMonitoringAgent,
+    folded: FoldedWeights,
+    state: DecoderState,
+    table: CandidateTable,
+    visual_mask: Tensor,
+    input_gates: Tensor,
+) -> tuple[Tensor, ...]:
+    """Visual attention and the LSTM update from table products.
+
+    ``input_gates`` = W_hh h_{t-1} plus the gates of any non-candidate LSTM input.
+    Returns beta, the attended visual values (gates [+ progress-gate term]), h_t, c_t.
+    """
+    H = model.cfg.hidden
+    beta = masked_softmax(torch.bmm(table.visual_keys, state.h.unsqueeze(2)).squeeze(2), visual_mask)
+    visual_values = torch.bmm(beta.unsqueeze(1), table.visual_values).squeeze(1)
+    prev_gates = state.prev_action_gates
+    if prev_gates is None:  # state not produced by a table step (t = 0, or after a tensor step)
+        prev_gates = state.prev_action @ folded.action_input
+    gates = input_gates + visual_values[:, : 4 * H] + prev_gates + folded.lstm_bias
+    i, f, g, o = gates.chunk(4, dim=1)
+    c = torch.sigmoid(f) * state.c + torch.sigmoid(i) * torch.tanh(g)
+    h = torch.sigmoid(o) * torch.tanh(c)
+    return beta, visual_values, h, c
+
+
+def _folded_text_attention(model: SelfMonitoringAgent, encoded: Encoded, h: Tensor) -> tuple[Tensor, Tensor]:
+    if encoded.folded_keys is None:
+        return model._text_attention(encoded, model.text_query(h))
+    alpha = masked_softmax(torch.bmm(encoded.folded_keys, h.unsqueeze(2)).squeeze(2), encoded.mask)
+    return alpha, torch.bmm(alpha.unsqueeze(1), encoded.context).squeeze(1)
+
+
+def _selfmon_step_folded(
+    model: SelfMonitoringAgent,
+    folded: FoldedWeights,
+    encoded: Encoded,
+    state: DecoderState,
+    table: CandidateTable,
+    action_mask: Tensor,
+    visual_mask: Tensor,
+) -> StepOutput:
+    H = model.cfg.hidden
+    state_products = state.h @ folded.state_side  # [W_hh h | W_h's h part]
+    alpha, text = _folded_text_attention(model, encoded, state.h)
+    if encoded.folded_text_gates is not None:
+        text_gates = torch.bmm(alpha.unsqueeze(1), encoded.folded_text_gates).squeeze(1)
+    else:
+        text_gates = text @ folded.text_input
+    input_gates = state_products[:, : 4 * H] + text_gates
+    beta, visual_values, h, c = _folded_recurrence(model, folded, state, table, visual_mask, input_gates)
+    query = torch.cat([h, text], dim=1)
+    logits = torch.bmm(table.action_keys, query.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
+    progress = None
+    if model.has_progress_monitor:
+        gate = state_products[:, 4 * H :] + visual_values[:, 4 * H :] + model.progress_gate.bias
+        progress = model._progress(alpha, gate, c)
+    return StepOutput(logits, progress, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
+
+
+def _follower_step_folded(
+    model: SelfMonitoringAgent,
+    folded: FoldedWeights,
+    encoded: Encoded,
+    state: DecoderState,
+    table: CandidateTable,
+    action_mask: Tensor,
+    visual_mask: Tensor,
+) -> StepOutput:
+    beta, _, h, c = _folded_recurrence(model, folded, state, table, visual_mask, state.h @ folded.state_side)
+    alpha, text = _folded_text_attention(model, encoded, h)
+    h_tilde = torch.tanh(model.attention_out(torch.cat([text, h], dim=1)))
+    logits = torch.bmm(table.action_keys, h_tilde.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
+    return StepOutput(logits, None, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
+
+
+# -- per-viewpoint cache of g(v) and tables ---------------------------------------------------
+class _CacheEntry:
+    __slots__ = ("projected", "table", "visits", "nbytes")
+
+    def __init__(self, projected: Tensor) -> None:
+        self.projected = projected  # (1, n, P) g(v) of the viewpoint's n actions
+        self.table: CandidateTable | None = None
+        self.visits = 0
+        self.nbytes = projected.nelement() * projected.element_size()
+
+
+class ProjectionCache:
+    """Per-viewpoint g(v) and :class:`CandidateTable` for inference (eval mode only).
+
+    g(v) is deterministic in eval mode (running batch-norm statistics, no dropout), so it
+    depends only on a viewpoint's candidate features; a key that identifies them (e.g.
+    ``(scan, viewpoint, heading)`` -- the orientation code is relative to the heading)
+    lets every step, beam and episode that sees the viewpoint reuse it.
+
+    A table costs about one decoder step's worth of weight reads to build and makes
+    every later step at that viewpoint several times cheaper, so it only pays once the
+    viewpoint is seen again: a key gets its table on its ``table_after``-th lookup (1 =
+    at once). Until every key of a batch has one, the batch gets plain g(v) tensors.
+    The cache empties itself when the model's weights or statistics change, and keeps
+    at most ``max_entries`` viewpoints and, if given, ``max_bytes`` of tensors, dropping
+    the least recently used (at the paper preset an entry with its table is ~30 KB per
+    action; a long-running node bounds its memory with ``max_bytes``).
+    """
+
+    def __init__(
+        self, model: SelfMonitoringAgent, table_after: int = 2, max_entries: int = 4096, max_bytes: int | None = None
+    ) -> None:
+        if table_after < 1 or max_entries < 1:
+            raise ValueError(f"table_after and max_entries must be >= 1, got {table_after} and {max_entries}")
+        if max_bytes is not None and max_bytes < 1:
+            raise ValueError(f"max_bytes must be >= 1 or None, got {max_bytes}")
+        self.model = model
+        self.table_after = table_after
+        self.max_entries = max_entries
+        self.max_bytes = max_bytes
+        self.nbytes = 0  # tensors held, g(v) and tables
+        self._entries: OrderedDict[Hashable, _CacheEntry] = OrderedDict()
+        self._signature: tuple | None = None
+        self.hits = 0  # lookups of a viewpoint whose g(v) was cached
+        self.misses = 0  # lookups that had to compute g(v)
+        self.tables_built = 0
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def clear(self) -> None:
+        self._entries.clear()
+        self.nbytes = 0
+
+    def _evict(self, keep: int) -> None:
+        """Drop the least recently used entries past the limits, never the ``keep`` most recent."""
+        while len(self._entries) > keep and (
+            len(self._entries) > self.max_entries or (self.max_bytes is not None and self.nbytes > self.max_bytes)
+        ):
+            _, entry = self._entries.popitem(last=False)
+            self.nbytes -= entry.nbytes
+
+    def lookup(self, keys: Sequence[Hashable], candidates: Tensor, mask: Tensor) -> Tensor | CandidateTable:
+        """g(v) (B, K+1, P) or tables for a batch: ``keys`` (B,), ``candidates`` (B, K+1, F), ``mask``."""
+        if self.model.training:
+            raise RuntimeError("ProjectionCache needs the model in eval mode (g(v) is random in training)")
+        if len(keys) != candidates.shape[0] or mask.shape != candidates.shape[:2]:
+            raise ValueError(
+                f"got {len(keys)} keys for candidates {tuple(candidates.shape)} and mask {tuple(mask.shape)}"
+            )
+        signature = self.model.weights_signature()
+        if signature != self._signature:
+            self.clear()
+            self._signature = signature
+        first_row: dict[Hashable, int] = {}
+        for b, key in enumerate(keys):
+            if key not in self._entries:
+                first_row.setdefault(key, b)
+        missing = list(first_row.items())  # (key, a batch row holding its features)
+        self.misses += len(missing)
+        self.hits += len(keys) - len(missing)
+        with torch.no_grad():
+            if missing:
+                index = torch.tensor([b for _, b in missing], device=candidates.device)
+                projected = self.model.project(candidates[index], mask[index])
+                for row, ((key, _), n) in enumerate(zip(missing, mask[index].sum(dim=1).tolist(), strict=False)):
+                    self._entries[key] = _CacheEntry(projected[row : row + 1, :n])
+                    self.nbytes += self._entries[key].nbytes
+            entries = [self._entries[key] for key in keys]
+            for key in dict.fromkeys(keys):
+                self._entries[key].visits += 1
+                self._entries.move_to_end(key)
+            used = len(dict.fromkeys(keys))
+            self._evict(keep=used)
+            if any(entry.visits < self.table_after for entry in entries):
+                return _stack_rows([entry.projected for entry in entries], candidates.shape[1])
+            pending = list({id(e): e for e in entries if e.table is None}.values())
+            if pending:
+                width = max(e.projected.shape[1] for e in pending)
+                tables = candidate_table(self.model, _stack_rows([e.projected for e in pending], width))
+                for row, entry in enumerate(pending):
+                    n = entry.projected.shape[1]
+                    entry.table = CandidateTable(*(t[row : row + 1, :n] for t in tables))
+                    table_bytes = sum(t.nelement() * t.element_size() for t in entry.table)
+                    entry.nbytes += table_bytes
+                    self.nbytes += table_bytes
+                self.tables_built += len(pending)
+                self._evict(keep=used)
+        if len(entries) == 1 and entries[0].projected.shape[1] == candidates.shape[1]:
+            return entries[0].table
+        return CandidateTable(
+            *(
+                _stack_rows([e.table[field] for e in entries], candidates.shape[1])
+                for field in range(len(CandidateTable._fields))
+            )
+        )
+
+
+def _stack_rows(rows: Sequence[Tensor], width: int) -> Tensor:
+    """(1, n_i, D) tensors -> (len(rows), width, D), zero-padded."""
+    if len(rows) == 1 and rows[0].shape[1] == width:
+        return rows[0]
+    stacked = pad_sequence([r[0] for r in rows], batch_first=True)
+    return F.pad(stacked, (0, 0, 0, width - stacked.shape[1]))
