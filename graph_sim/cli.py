@@ -24,6 +24,7 @@ from graph_sim import formats, metrics
 from graph_sim.baselines import oracle_submission, random_submission
 from graph_sim.command import run_command
 from graph_sim.dataset import DatasetPaths, add_dataset_arguments, dataset_from_args, default_dataset_dir
+from graph_sim.world import World
 
 
 def _generate(args: argparse.Namespace) -> int:
@@ -45,7 +46,6 @@ def _generate(args: argparse.Namespace) -> int:
 
 def _stats(args: argparse.Namespace) -> int:
     from graph_sim.stats import check_episodes, check_features, format_features_report, format_report, per_scan_table
-    from graph_sim.world import World
 
     paths = dataset_from_args(args)
     if not args.episodes and not args.split:
@@ -64,7 +64,7 @@ def _stats(args: argparse.Namespace) -> int:
     print(format_report(world, sum(len(r) for r in records.values()), files, show=args.show))
     if args.per_scan:
         print(per_scan_table(records, world, [e for episodes in loaded.values() for e in episodes]))
-    bad = any(f.distance_mismatches or f.broken_paths or f.excluded_viewpoints or f.unknown for f in files)
+    bad = any(f.problems for f in files)
     if args.features is not None:
         # A finding like the episode checks (exit 1), reported after them so the report is whole.
         features = check_features(args.features, world, progress=not args.quiet)
@@ -75,15 +75,15 @@ def _stats(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-def _load(args: argparse.Namespace):
+def _load(args: argparse.Namespace) -> tuple[list[formats.Episode], World]:
     paths = dataset_from_args(args)
     paths.check()
     episodes = paths.load_episodes()
-    return paths, episodes, paths.load_world(episodes)
+    return episodes, paths.load_world(episodes)
 
 
 def _baseline(args: argparse.Namespace) -> int:
-    _, episodes, world = _load(args)
+    episodes, world = _load(args)
     items = formats.expand_instructions(episodes)
     if args.command == "random":
         trajectories = random_submission(world, items, seed=args.seed)
@@ -95,20 +95,21 @@ def _baseline(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    _, episodes, world = _load(args)
-    submission = formats.load_submission(args.submission)
-    results = metrics.score_walks(
-        submission, formats.expand_instructions(episodes), world, allow_missing=args.allow_missing
-    )
-    name = args.name or Path(args.submission).stem
-    print(
-        metrics.format_table(
-            {name: metrics.aggregate(list(results.values()))}, columns=metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
-        )
-    )
+    episodes, world = _load(args)
+    submission, items = formats.load_submission(args.submission), formats.expand_instructions(episodes)
+    results = metrics.score_walks(submission, items, world, allow_missing=args.allow_missing)
+    table = {args.name or Path(args.submission).stem: metrics.aggregate(list(results.values()))}
+    print(metrics.format_table(table, columns=metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)))
     if args.per_episode:
         Path(args.per_episode).write_text(json.dumps({k: m.as_dict() for k, m in results.items()}, indent=1))
     return 0
+
+
+def _check_holdout_size(option: str, size: int, available: int, unit: str, episodes: Path) -> None:
+    if not 0 < size < available:
+        raise ValueError(
+            f"{option} must be between 1 and {available - 1} for {episodes} ({available} {unit}), got {size}"
+        )
 
 
 def _holdout(args: argparse.Namespace) -> int:
@@ -119,19 +120,11 @@ def _holdout(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     if args.scans is not None:
         scans = sorted({e.scan for e in episodes})
-        if not 0 < args.scans < len(scans):
-            raise ValueError(
-                f"--scans must be between 1 and {len(scans) - 1} for {args.episodes} "
-                f"({len(scans)} scans), got {args.scans}"
-            )
+        _check_holdout_size("--scans", args.scans, len(scans), "scans", args.episodes)
         held_scans = set(rng.choice(scans, size=args.scans, replace=False).tolist())
         held = {i for i, e in enumerate(episodes) if e.scan in held_scans}
     else:
-        if not 0 < args.paths < len(episodes):
-            raise ValueError(
-                f"--paths must be between 1 and {len(episodes) - 1} for {args.episodes} "
-                f"({len(episodes)} paths), got {args.paths}"
-            )
+        _check_holdout_size("--paths", args.paths, len(episodes), "paths", args.episodes)
         held = set(rng.choice(len(episodes), size=args.paths, replace=False).tolist())
     stem = Path(args.episodes).stem
     args.out_dir.mkdir(parents=True, exist_ok=True)
@@ -155,21 +148,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     gen = sub.add_parser("generate", help="generate the synthetic benchmark")
     gen.add_argument(
-        "--out",
-        type=Path,
-        default=None,
-        help="output directory (default: $SELFMON_DATA_DIR or ~/.cache/selfmon_ros/synthetic)",
+        "--out", type=Path, help="output directory (default: $SELFMON_DATA_DIR or ~/.cache/selfmon_ros/synthetic)"
     )
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--scale", type=float, default=1.0, help="multiply the number of houses")
     gen.add_argument("--dim", type=int, default=128, help="view feature dimension D")
-    gen.add_argument(
-        "--splits",
-        nargs="+",
-        default=None,
-        metavar="SPLIT",
-        help="write only these splits (identical to the same splits of the full benchmark)",
-    )
+    splits_help = "write only these splits (identical to the same splits of the full benchmark)"
+    gen.add_argument("--splits", nargs="+", metavar="SPLIT", help=splits_help)
     gen.add_argument("--if-absent", action="store_true", help="do nothing if the same benchmark is already there")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=_generate)

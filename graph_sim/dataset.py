@@ -1,22 +1,16 @@
 """Where a dataset lives: connectivity graphs, episode split files, view features.
 
 Every command takes a dataset by path, so a real R2R download, the embedded synthetic
-benchmark and any other split file in the same formats are used the same way:
+benchmark (the default, :func:`default_dataset_dir`) and any other split file in the same
+formats are used the same way:
 
 * ``--dataset DIR --split NAME`` reads ``DIR/connectivity/``, ``DIR/R2R_NAME.json`` and,
   if present, ``DIR/features.tsv``;
 * ``--connectivity DIR --episodes FILE [FILE ...] [--features TSV]`` names each part.
 
-``--feature-source`` picks where view features come from (:mod:`graph_sim.features`):
-``tsv`` (a features file, the default when one is given or found), ``synthetic`` (the
-embedded world's file), or ``geometry`` / ``orientation``, computed from the connectivity
-graphs alone, so a dataset without image features still runs.
-
-The default dataset is the embedded synthetic benchmark in :func:`default_dataset_dir`.
-
-:func:`check_reference_paths` validates the episodes' reference paths against the graphs
-(:func:`path_problems` is the one place a path is checked; ``graph_sim stats`` uses it too),
-so a bad record fails at start-up naming its file and record, not as a KeyError mid-scoring.
+``--feature-source`` picks where view features come from (:mod:`graph_sim.features`); the
+computed ones need no features file. :func:`path_problems` is the one place a reference path
+is checked against the graphs (at start-up by :func:`check_reference_paths`, and by ``graph_sim stats``).
 """
 
 from __future__ import annotations
@@ -111,30 +105,21 @@ class DatasetPaths:
     ) -> FeatureStore | ComputedFeatures:
         """A reader of the view features of the episodes' scans (all scans when none are given)."""
         spec = self.feature_spec(default_source)
-        if spec.path is None:
-            scans = (
-                {e.scan for e in episodes}
-                if episodes is not None
-                else {formats.scan_name_from_path(p) for p in self.connectivity.glob(f"*{formats.CONNECTIVITY_SUFFIX}")}
-            )
-            return spec.open(self.connectivity, scans)
-        return spec.open(self.connectivity, ())
+        if spec.path is not None:
+            return spec.open(self.connectivity, ())
+        if episodes is not None:
+            return spec.open(self.connectivity, {e.scan for e in episodes})
+        graphs = self.connectivity.glob(f"*{formats.CONNECTIVITY_SUFFIX}")
+        return spec.open(self.connectivity, {formats.scan_name_from_path(p) for p in graphs})
 
 
 def add_dataset_arguments(parser: argparse.ArgumentParser, default_split: str | None = "val_unseen") -> None:
     group = parser.add_argument_group("dataset (by directory and split, or by files)")
     group.add_argument(
-        "--dataset",
-        type=Path,
-        default=None,
-        help="dataset directory (default: the synthetic benchmark, $SELFMON_DATA_DIR)",
+        "--dataset", type=Path, help="dataset directory (default: the synthetic benchmark, $SELFMON_DATA_DIR)"
     )
-    group.add_argument(
-        "--split",
-        action="append",
-        default=None,
-        help=f"split name: reads DATASET/R2R_<split>.json; repeatable (default: {default_split})",
-    )
+    split_help = f"split name: reads DATASET/R2R_<split>.json; repeatable (default: {default_split})"
+    group.add_argument("--split", action="append", help=split_help)
     group.add_argument("--connectivity", type=Path, default=None, help="connectivity directory (overrides --dataset)")
     group.add_argument("--episodes", type=Path, nargs="+", default=None, help="R2R episode file(s) (override --split)")
     group.add_argument("--features", type=Path, default=None, help="view features TSV (default: DATASET/features.tsv)")
@@ -215,11 +200,7 @@ def select_episodes(
     return list(episodes)
 
 
-# --------------------------------------------------------------------------------------
-# Reference paths against the graphs
-# --------------------------------------------------------------------------------------
-
-PATH_FIELD = "path"
+# ---------------------------------------------------------------------------------- Reference paths against the graphs
 
 
 @dataclass(frozen=True)
@@ -250,45 +231,23 @@ def path_problems(world: World, scan: str, path: Sequence[str]) -> list[PathProb
     graph = world[scan]
     problems: list[PathProblem] = []
     for index, viewpoint in enumerate(path):
+        where = f"{viewpoint!r} at index {index}"
         if viewpoint in graph.excluded:
-            problems.append(
-                PathProblem(
-                    "excluded",
-                    index,
-                    viewpoint,
-                    f"viewpoint {viewpoint!r} at index {index} is excluded (not navigable) in scan {scan!r}",
-                )
-            )
+            message = f"viewpoint {where} is excluded (not navigable) in scan {scan!r}"
+            problems.append(PathProblem("excluded", index, viewpoint, message))
         elif not graph.has(viewpoint):
-            problems.append(
-                PathProblem(
-                    "viewpoint", index, viewpoint, f"unknown viewpoint {viewpoint!r} at index {index} in scan {scan!r}"
-                )
-            )
+            problems.append(PathProblem("viewpoint", index, viewpoint, f"unknown viewpoint {where} in scan {scan!r}"))
     if problems:
         return problems
     for index, (a, b) in enumerate(zip(path, path[1:], strict=False)):
         if a != b and not graph.is_neighbor(a, b):  # staying put is a zero-length step, as in the simulator
-            return [
-                PathProblem(
-                    "hop",
-                    index,
-                    a,
-                    f"hop {index} from {a!r} (index {index}) to {b!r} "
-                    f"(index {index + 1}) is not a navigable edge of scan {scan!r}",
-                )
-            ]
+            hop = f"hop {index} from {a!r} (index {index}) to {b!r} (index {index + 1})"
+            return [PathProblem("hop", index, a, f"{hop} is not a navigable edge of scan {scan!r}")]
     # Implied by the hops above; kept so a path is never accepted that the sim cannot score.
     if path and not math.isfinite(graph.distance(path[0], path[-1])):
         last = len(path) - 1
-        return [
-            PathProblem(
-                "unreachable",
-                last,
-                path[-1],
-                f"goal {path[-1]!r} (index {last}) is unreachable from start {path[0]!r} (index 0) in scan {scan!r}",
-            )
-        ]
+        message = f"goal {path[-1]!r} (index {last}) is unreachable from start {path[0]!r} (index 0) in scan {scan!r}"
+        return [PathProblem("unreachable", last, path[-1], message)]
     return []
 
 
@@ -306,5 +265,5 @@ def check_reference_paths(world: World, episodes: Iterable[formats.InstructionEp
             continue
         problems = path_problems(world, item.scan, item.path)
         if problems:
-            raise formats.FormatError(str(files), item.instr_id, PATH_FIELD, problems[0].message)
+            raise formats.FormatError(str(files), item.instr_id, "path", problems[0].message)
         valid.add(key)

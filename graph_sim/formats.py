@@ -11,9 +11,9 @@ benchmark, so that files produced here are read by the official tools and vice v
 
 Every reader validates what it loads and raises :class:`FormatError` naming the file, the
 record and the field, because a malformed record found later (inside a training loop or an
-evaluation) is far harder to trace back to its source. Every writer validates with the same
-rules before writing, so whatever is written loads again, and writes atomically (a temporary
-file renamed into place), so a failed write never leaves a truncated file behind.
+evaluation) is far harder to trace back to its source. Every writer runs its data through the
+reader's rules and writes the validated copy (plain types), so whatever is written loads again,
+and writes atomically (a temporary file renamed into place), never leaving a truncated file.
 
 Record numbering: JSON records are named by their 0-based position in the top-level list
 (plus their id where one is known); TSV records by their 1-based line number.
@@ -67,9 +67,7 @@ class ViewpointRecord:
         return (self.pose[3], self.pose[7], self.pose[11])
 
 
-# --------------------------------------------------------------------------------------
-# Shared helpers
-# --------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------- Shared helpers
 
 CONNECTIVITY_SUFFIX = "_connectivity.json"
 SCANS_LIST_NAME = "scans.txt"
@@ -81,8 +79,11 @@ POSE_LAST_ROW_TOLERANCE = 1e-6
 
 
 @contextmanager
-def _atomic_output(path: PathLike, mode: str = "w") -> Iterator[IO[Any]]:
-    """Open a temporary file beside ``path`` and rename it over ``path`` only on success."""
+def _atomic_output(path: PathLike, mode: str = "w", permissions: int | None = None) -> Iterator[IO[Any]]:
+    """Open a temporary file beside ``path`` and rename it over ``path`` only on success.
+
+    mkstemp creates 0600; the file gets ``permissions``, by default those of any new file (0666 less the umask).
+    """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     descriptor, temporary = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
@@ -91,10 +92,11 @@ def _atomic_output(path: PathLike, mode: str = "w") -> Iterator[IO[Any]]:
         newline = None if "b" in mode else ""
         with os.fdopen(descriptor, mode, encoding=encoding, newline=newline) as stream:
             yield stream
-        # mkstemp creates 0600; published data files are world-readable like any other file.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(temporary, 0o666 & ~umask)
+        if permissions is None:
+            umask = os.umask(0)
+            os.umask(umask)
+            permissions = 0o666 & ~umask
+        os.chmod(temporary, permissions)
         os.replace(temporary, target)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
@@ -102,22 +104,16 @@ def _atomic_output(path: PathLike, mode: str = "w") -> Iterator[IO[Any]]:
 
 
 def read_json(path: PathLike) -> Any:
-    """Parse a JSON file, turning syntax and encoding errors into a :class:`FormatError`.
+    """Parse a JSON file; a syntax or encoding error is a :class:`FormatError` naming the position.
 
-    The error names the file and the position (line, column, character offset) of the
-    problem. ``NaN``/``Infinity`` literals are accepted here (Python writes them) and left
-    to the record validators, which reject them by field.
+    ``NaN``/``Infinity`` literals (which Python writes) are left to the record validators to reject by field.
     """
     try:
         with open(path, encoding="utf-8") as stream:
             return json.load(stream)
     except json.JSONDecodeError as error:
-        raise FormatError(
-            path,
-            None,
-            None,
-            f"invalid JSON at line {error.lineno}, column {error.colno} (character {error.pos}): {error.msg}",
-        ) from error
+        problem = f"invalid JSON at line {error.lineno}, column {error.colno} (character {error.pos}): {error.msg}"
+        raise FormatError(path, None, None, problem) from error
     except UnicodeDecodeError as error:
         raise FormatError(path, None, None, f"not UTF-8 text at byte {error.start}: {error.reason}") from error
 
@@ -141,11 +137,17 @@ def _record_label(index: int, id_name: str, id_value: Any) -> str | int:
     return index
 
 
-def _is_number(value: Any) -> bool:
-    """A real number; bools are excluded although Python counts them as ints.
+def _check_unique(
+    key: Any, index: int, first_index_of: dict[Any, int], file: PathLike, label: str | int, field_name: str
+) -> None:
+    """Note that record ``index`` holds ``key``; a key seen before is a duplicate."""
+    if key in first_index_of:
+        raise FormatError(file, label, field_name, f"duplicate of record {first_index_of[key]}")
+    first_index_of[key] = index
 
-    numpy scalars count too, so writers accept values taken straight out of arrays.
-    """
+
+def _is_number(value: Any) -> bool:
+    """A real number, numpy scalars included (writers take values out of arrays); bools are not numbers."""
     return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
@@ -156,8 +158,7 @@ def _is_flag(value: Any) -> bool:
 def _first_invalid(values: Sequence[Any], plain_types: set[type], is_valid: Any) -> int | None:
     """Position of the first entry failing ``is_valid``, or None.
 
-    The common case (every entry of a plain JSON type) is settled by a C-level type scan,
-    which matters for the per-record flag lists whose length is the number of records.
+    A C-level type scan settles the common case (all plain JSON types) for the long per-record flag lists.
     """
     if set(map(type, values)) <= plain_types:
         return None
@@ -227,9 +228,7 @@ def _require_str_list(value: Any, file: PathLike, record: str | int, field_name:
     return tuple(entries)
 
 
-# --------------------------------------------------------------------------------------
-# Matterport3D connectivity graphs
-# --------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------- Matterport3D connectivity graphs
 
 
 def _flags(value: Any, expected_length: int, file: PathLike, record: str | int, field_name: str) -> tuple[bool, ...]:
@@ -237,14 +236,8 @@ def _flags(value: Any, expected_length: int, file: PathLike, record: str | int, 
     if not isinstance(value, list):
         raise FormatError(file, record, field_name, f"expected a list of booleans, got {type(value).__name__}")
     if len(value) != expected_length:
-        raise FormatError(
-            file,
-            record,
-            field_name,
-            f"has {len(value)} entries, expected one per record of the file ({expected_length})",
-        )
-    if set(map(type, value)) <= {bool}:
-        return tuple(value)  # the usual case: plain JSON booleans, nothing to convert
+        problem = f"has {len(value)} entries, expected one per record of the file ({expected_length})"
+        raise FormatError(file, record, field_name, problem)
     position = _first_invalid(value, {bool}, _is_flag)
     if position is not None:
         raise FormatError(file, record, field_name, f"entry {position} is not true/false: {value[position]!r}")
@@ -263,9 +256,8 @@ def _pose(value: Any, file: PathLike, record: str | int) -> tuple[float, ...]:
         position = next(i for i, entry in enumerate(pose) if not math.isfinite(entry))
         raise FormatError(file, record, "pose", f"entry {position} is not finite: {value[position]!r}")
     if any(abs(a - b) > POSE_LAST_ROW_TOLERANCE for a, b in zip(pose[12:], POSE_LAST_ROW, strict=False)):
-        raise FormatError(
-            file, record, "pose", f"last row is {pose[12:]}, expected {POSE_LAST_ROW} (a row-major rigid transform)"
-        )
+        problem = f"last row is {pose[12:]}, expected {POSE_LAST_ROW} (a row-major rigid transform)"
+        raise FormatError(file, record, "pose", problem)
     return pose
 
 
@@ -278,9 +270,7 @@ def _connectivity_from_json(data: Any, file: PathLike) -> list[ViewpointRecord]:
         obj = _require_object(raw, file, index)
         image_id = _require_str(_require_key(obj, "image_id", file, index), file, index, "image_id")
         label = _record_label(index, "image_id", image_id)
-        if image_id in first_index_of:
-            raise FormatError(file, label, "image_id", f"duplicate of record {first_index_of[image_id]}")
-        first_index_of[image_id] = index
+        _check_unique(image_id, index, first_index_of, file, label, "image_id")
         records.append(
             ViewpointRecord(
                 image_id=image_id,
@@ -316,7 +306,6 @@ def load_connectivity(path: PathLike) -> list[ViewpointRecord]:
 
 def write_connectivity(path: PathLike, records: Sequence[ViewpointRecord]) -> None:
     """Write records as compact standard JSON, the layout of the published files."""
-    # Same rules as the reader, so the file loads again; the validated copy holds plain types.
     validated = _connectivity_from_json(_connectivity_to_json(records), path)
     write_json(path, _connectivity_to_json(validated))
 
@@ -383,9 +372,7 @@ def load_connectivity_dir(directory: PathLike, scans: Iterable[str] | None = Non
     return graphs
 
 
-# --------------------------------------------------------------------------------------
-# R2R episodes
-# --------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------- R2R episodes
 
 EPISODE_KEYS = ("distance", "scan", "path_id", "path", "heading", "instructions")
 
@@ -453,14 +440,8 @@ def _episodes_from_json(data: Any, file: PathLike) -> list[Episode]:
     first_index_of: dict[int, int] = {}
     for index, raw in enumerate(_require_list(data, file, "episodes")):
         episode = _episode_from_json(raw, file, index)
-        if episode.path_id in first_index_of:
-            raise FormatError(
-                file,
-                _record_label(index, "path_id", episode.path_id),
-                "path_id",
-                f"duplicate of record {first_index_of[episode.path_id]}",
-            )
-        first_index_of[episode.path_id] = index
+        label = _record_label(index, "path_id", episode.path_id)
+        _check_unique(episode.path_id, index, first_index_of, file, label, "path_id")
         episodes.append(episode)
     return episodes
 
@@ -478,12 +459,8 @@ def load_episodes_many(paths: Iterable[PathLike]) -> list[Episode]:
         for index, episode in enumerate(load_episodes(path)):
             if episode.path_id in origin_of:
                 first_file, first_index = origin_of[episode.path_id]
-                raise FormatError(
-                    path,
-                    _record_label(index, "path_id", episode.path_id),
-                    "path_id",
-                    f"duplicate of {first_file}, record {first_index}",
-                )
+                label = _record_label(index, "path_id", episode.path_id)
+                raise FormatError(path, label, "path_id", f"duplicate of {first_file}, record {first_index}")
             origin_of[episode.path_id] = (path, index)
             episodes.append(episode)
     return episodes
@@ -491,7 +468,6 @@ def load_episodes_many(paths: Iterable[PathLike]) -> list[Episode]:
 
 def write_episodes(path: PathLike, episodes: Sequence[Episode]) -> None:
     """Write episodes in the R2R layout (indented, as the published files are)."""
-    # Same rules as the reader, so the file loads again; the validated copy holds plain types.
     validated = _episodes_from_json([_episode_to_json(episode) for episode in episodes], path)
     write_json(path, [_episode_to_json(episode) for episode in validated], indent=2)
 
@@ -504,23 +480,13 @@ def instruction_id(path_id: int, instruction_index: int) -> str:
 def expand_instructions(episodes: Iterable[Episode]) -> list[InstructionEpisode]:
     """One :class:`InstructionEpisode` per instruction, in episode then instruction order."""
     return [
-        InstructionEpisode(
-            instr_id=instruction_id(episode.path_id, k),
-            path_id=episode.path_id,
-            scan=episode.scan,
-            path=episode.path,
-            heading=episode.heading,
-            distance=episode.distance,
-            instruction=instruction,
-        )
-        for episode in episodes
-        for k, instruction in enumerate(episode.instructions)
+        InstructionEpisode(instruction_id(e.path_id, k), e.path_id, e.scan, e.path, e.heading, e.distance, instruction)
+        for e in episodes
+        for k, instruction in enumerate(e.instructions)
     ]
 
 
-# --------------------------------------------------------------------------------------
-# R2R leaderboard submissions
-# --------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------- R2R leaderboard submissions
 
 TrajectoryStep = tuple[str, float, float]  # (viewpoint id, heading, elevation), radians
 TRAJECTORY_STEP_SIZE = 3
@@ -533,14 +499,10 @@ def _trajectory_from_json(value: Any, file: PathLike, record: str | int) -> list
         field_name = f"trajectory[{position}]"
         if not isinstance(step, (list, tuple)) or len(step) != TRAJECTORY_STEP_SIZE:
             raise FormatError(file, record, field_name, f"expected [viewpoint, heading, elevation], got {step!r}")
-        viewpoint, heading, elevation = step
-        trajectory.append(
-            (
-                _require_str(viewpoint, file, record, f"{field_name}[0] (viewpoint)"),
-                _require_finite(heading, file, record, f"{field_name}[1] (heading)"),
-                _require_finite(elevation, file, record, f"{field_name}[2] (elevation)"),
-            )
-        )
+        viewpoint = _require_str(step[0], file, record, f"{field_name}[0] (viewpoint)")
+        heading = _require_finite(step[1], file, record, f"{field_name}[1] (heading)")
+        elevation = _require_finite(step[2], file, record, f"{field_name}[2] (elevation)")
+        trajectory.append((viewpoint, heading, elevation))
     return trajectory
 
 
@@ -551,9 +513,7 @@ def _submission_from_json(data: Any, file: PathLike) -> dict[str, list[Trajector
         obj = _require_object(raw, file, index)
         instr_id = _require_str(_require_key(obj, "instr_id", file, index), file, index, "instr_id")
         label = _record_label(index, "instr_id", instr_id)
-        if instr_id in first_index_of:
-            raise FormatError(file, label, "instr_id", f"duplicate of record {first_index_of[instr_id]}")
-        first_index_of[instr_id] = index
+        _check_unique(instr_id, index, first_index_of, file, label, "instr_id")
         trajectories[instr_id] = _trajectory_from_json(_require_key(obj, "trajectory", file, label), file, label)
     return trajectories
 
@@ -575,6 +535,5 @@ def write_submission(path: PathLike, trajectories: Mapping[str, Sequence[Sequenc
         {"instr_id": instr_id, "trajectory": list(steps) if isinstance(steps, (list, tuple)) else steps}
         for instr_id, steps in trajectories.items()
     ]
-    # Same rules as the reader, so the file loads again; the validated copy holds plain types.
     validated = _submission_from_json(data, path)
     write_json(path, _submission_to_json(validated))

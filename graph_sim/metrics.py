@@ -1,30 +1,23 @@
 """Vision-and-language navigation metrics, per episode and in aggregate.
 
-Every metric here is defined on the navigation graph, not in Euclidean space: the
-caller supplies ``distance(a, b)``, the shortest-path (geodesic) distance in metres
-between two viewpoints of one scan, so the module works with any world class (or a
-plain precomputed table) and imports nothing but numpy.
-
-Metrics (``d_th`` is the success radius, 3 m in R2R):
+Every metric is defined on the navigation graph, not in Euclidean space: the caller supplies
+``distance(a, b)``, the geodesic (shortest-path) distance in metres between two viewpoints of
+one scan, so any world class (or a plain precomputed table) works and only numpy is imported.
+``d_th`` is the success radius, 3 m in R2R.
 
 * NE   -- navigation error: geodesic distance from the final viewpoint to the goal.
 * SR   -- success: ``NE < d_th`` (strict, as in the R2R evaluation script).
 * OSR  -- oracle success: some visited viewpoint lies within ``d_th`` of the goal.
-* SPL  -- success weighted by path length (Anderson et al. 2018, "On Evaluation of
-  Embodied Navigation Agents"): ``S * l / max(l, p)``, ``l`` the geodesic start-goal
-  distance, ``p`` the trajectory length.
-* nDTW -- normalised dynamic time warping (Ilharco et al. 2019, "General Evaluation for
-  Instruction Conditioned Navigation using Dynamic Time Warping"):
-  ``exp(-DTW(R, Q) / (|R| * d_th))``; SDTW = S * nDTW.
-* CLS  -- coverage weighted by length score (Jain et al. 2019, "Stay on the Path:
-  Instruction Fidelity in Vision-and-Language Navigation", section 4):
-  ``PC(P, R) = mean_{r in R} exp(-min_{p in P} d(r, p) / d_th)``,
-  ``EPL = PC(P, R) * PL(R)``, ``LS(P, R) = EPL / (EPL + |EPL - PL(P)|)``,
-  ``CLS(P, R) = PC(P, R) * LS(P, R)``.
+* SPL  -- success weighted by path length (Anderson et al. 2018, "On Evaluation of Embodied Navigation
+  Agents"): ``S * l / max(l, p)``, ``l`` the geodesic start-goal distance, ``p`` the trajectory length.
+* nDTW -- normalised dynamic time warping (Ilharco et al. 2019, "General Evaluation for Instruction
+  Conditioned Navigation using Dynamic Time Warping"): ``exp(-DTW(R, Q) / (|R| * d_th))``; SDTW = S * nDTW.
+* CLS  -- coverage weighted by length score (Jain et al. 2019, "Stay on the Path: Instruction Fidelity
+  in Vision-and-Language Navigation", section 4): ``PC(P, R) = mean_{r in R} exp(-min_{p in P} d(r, p) / d_th)``,
+  ``EPL = PC(P, R) * PL(R)``, ``LS(P, R) = EPL / (EPL + |EPL - PL(P)|)``, ``CLS(P, R) = PC(P, R) * LS(P, R)``.
 
-Trajectories are collapsed before anything is computed: consecutive repeats of a
-viewpoint (submission files repeat one whenever the agent only turns) are merged into
-one entry, so turning in place changes neither the step count nor the warping cost.
+Trajectories are collapsed first: consecutive repeats of a viewpoint (submission files repeat one
+whenever the agent only turns) are merged, so turning in place changes neither steps nor warping cost.
 """
 
 from __future__ import annotations
@@ -52,24 +45,19 @@ DEFAULT_TABLE_COLUMNS: tuple[str, ...] = (
     "steps",
 )
 
-_FRACTION_FORMAT = "{:.3f}"  # rates and scores in [0, 1]
-_METRES_FORMAT = "{:.2f}"
-_COUNT_MEAN_FORMAT = "{:.2f}"
-_INTEGER_FORMAT = "{:.0f}"
-
-# column name -> (table header, number format)
+# column name -> (table header, number format): rates and scores to 3 decimals, metres and mean steps to 2
 _COLUMN_SPECS: dict[str, tuple[str, str]] = {
-    "nav_error": ("NE", _METRES_FORMAT),
-    "oracle_nav_error": ("ONE", _METRES_FORMAT),
-    "success": ("SR", _FRACTION_FORMAT),
-    "oracle_success": ("OSR", _FRACTION_FORMAT),
-    "spl": ("SPL", _FRACTION_FORMAT),
-    "ndtw": ("nDTW", _FRACTION_FORMAT),
-    "sdtw": ("SDTW", _FRACTION_FORMAT),
-    "cls": ("CLS", _FRACTION_FORMAT),
-    "length": ("TL", _METRES_FORMAT),
-    "steps": ("Steps", _COUNT_MEAN_FORMAT),
-    "episodes": ("Episodes", _INTEGER_FORMAT),
+    "nav_error": ("NE", "{:.2f}"),
+    "oracle_nav_error": ("ONE", "{:.2f}"),
+    "success": ("SR", "{:.3f}"),
+    "oracle_success": ("OSR", "{:.3f}"),
+    "spl": ("SPL", "{:.3f}"),
+    "ndtw": ("nDTW", "{:.3f}"),
+    "sdtw": ("SDTW", "{:.3f}"),
+    "cls": ("CLS", "{:.3f}"),
+    "length": ("TL", "{:.2f}"),
+    "steps": ("Steps", "{:.2f}"),
+    "episodes": ("Episodes", "{:.0f}"),
 }
 
 _MAX_IDS_IN_MESSAGE = 10
@@ -163,9 +151,7 @@ def dtw_cost(cost: np.ndarray) -> float:
 def _length_score(expected_length: float, trajectory_length: float) -> float:
     """Jain et al.'s LS; two zero-length paths agree perfectly, so LS = 1 there."""
     denominator = expected_length + abs(expected_length - trajectory_length)
-    if denominator == 0.0:
-        return 1.0
-    return expected_length / denominator
+    return 1.0 if denominator == 0.0 else expected_length / denominator
 
 
 def episode_metrics(

@@ -11,6 +11,7 @@ found here rather than in the middle of an evaluation.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +39,11 @@ class EpisodeFileStats:
     broken_paths: list[str] = field(default_factory=list)  # consecutive viewpoints not neighbours
     excluded_viewpoints: list[str] = field(default_factory=list)
     unknown: list[str] = field(default_factory=list)  # unknown scan or viewpoint
+
+    @property
+    def problems(self) -> list[str]:
+        """Every problem found, by kind: distance mismatches, broken paths, excluded, unknown."""
+        return self.distance_mismatches + self.broken_paths + self.excluded_viewpoints + self.unknown
 
     @property
     def checked(self) -> int:
@@ -82,15 +88,13 @@ def per_scan_table(
     records: dict[str, list[formats.ViewpointRecord]], world: World, episodes: Sequence[formats.Episode] = ()
 ) -> str:
     """One line per scan: viewpoints (all / included / excluded), edges, episodes using it."""
-    used: dict[str, int] = {}
-    for ep in episodes:
-        used[ep.scan] = used.get(ep.scan, 0) + 1
+    used = Counter(ep.scan for ep in episodes)
     lines = ["| scan | viewpoints | included | excluded | edges | episodes |", "|---|---:|---:|---:|---:|---:|"]
     for scan in sorted(records):
         total = len(records[scan])
         included = len(world[scan]) if scan in world else 0
         edges = len(world[scan].edges) if scan in world else 0
-        lines.append(f"| {scan} | {total} | {included} | {total - included} | {edges} | {used.get(scan, 0)} |")
+        lines.append(f"| {scan} | {total} | {included} | {total - included} | {edges} | {used[scan]} |")
     return "\n".join(lines)
 
 
@@ -102,22 +106,17 @@ def format_report(world: World, total_records: int, files: Sequence[EpisodeFileS
         f"edges:       {world.edge_count} undirected navigable edges between included viewpoints",
     ]
     for s in files:
-        ok = not (s.distance_mismatches or s.broken_paths or s.excluded_viewpoints or s.unknown)
+        mismatches = len(s.distance_mismatches)
+        agree = f"NO, {mismatches} of {s.checked}" if mismatches else f"yes, all {s.checked}"
         lines += [
             f"{s.path.name}:",
             f"  episodes {s.episodes}, instructions {s.instructions}, scans {s.scans}, "
             f"mean hops {s.mean_hops:.2f}, mean path length {s.mean_distance:.2f} m",
-            "  distance == reference path length: "
-            + (
-                f"yes, all {s.checked} checked"
-                if not s.distance_mismatches
-                else f"NO, {len(s.distance_mismatches)} of {s.checked} checked"
-            ),
+            f"  distance == reference path length: {agree} checked",
             f"  broken paths {len(s.broken_paths)}, excluded viewpoints used {len(s.excluded_viewpoints)}, "
-            f"unknown scans/viewpoints {len(s.unknown)}  -> {'OK' if ok else 'PROBLEMS'}",
+            f"unknown scans/viewpoints {len(s.unknown)}  -> {'PROBLEMS' if s.problems else 'OK'}",
         ]
-        for problem in (s.distance_mismatches + s.broken_paths + s.excluded_viewpoints + s.unknown)[:show]:
-            lines.append(f"    {problem}")
+        lines += [f"    {problem}" for problem in s.problems[:show]]
     return "\n".join(lines)
 
 

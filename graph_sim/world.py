@@ -15,7 +15,6 @@ import itertools
 import logging
 import math
 import os
-import tempfile
 import zipfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from functools import cached_property
@@ -27,7 +26,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 
 from graph_sim import formats
-from graph_sim.formats import FormatError, ViewpointRecord
+from graph_sim.formats import FormatError, ViewpointRecord, _atomic_output
 
 __all__ = [
     "CACHE_DIR_ENV",
@@ -88,11 +87,7 @@ def _scalar_or_array(values: np.ndarray) -> float | np.ndarray:
 
 
 def wrap_angle(angle: float | np.ndarray) -> float | np.ndarray:
-    """Wrap radians to (-pi, pi]; broadcasts over arrays.
-
-    Used for signed heading differences (e.g. how far to turn), where +pi and -pi are the
-    same turn and one canonical value is needed.
-    """
+    """Wrap radians to (-pi, pi], broadcasting: one canonical value for signed heading differences."""
     wrapped = math.pi - np.mod(math.pi - np.asarray(angle, dtype=np.float64), TWO_PI)
     # np.mod can round up to exactly 2*pi for tiny negative inputs, giving -pi.
     wrapped = np.where(wrapped <= -math.pi, wrapped + TWO_PI, wrapped)
@@ -108,10 +103,9 @@ def _displacements(p_from: Sequence[float] | np.ndarray, p_to: Sequence[float] |
 
 
 def heading_between(p_from: Sequence[float] | np.ndarray, p_to: Sequence[float] | np.ndarray) -> float | np.ndarray:
-    """Heading from ``p_from`` towards ``p_to`` in [0, 2*pi): 0 along +y, clockwise positive.
+    """Heading from ``p_from`` towards ``p_to`` in [0, 2*pi): 0 along +y, clockwise; broadcasts over (..., 3).
 
-    ``atan2(dx, dy)`` rather than the mathematical ``atan2(dy, dx)`` because Matterport3D
-    measures heading from +y, turning towards +x. Broadcasts over ``(..., 3)`` arrays.
+    ``atan2(dx, dy)``, not ``atan2(dy, dx)``: Matterport3D measures heading from +y towards +x.
     """
     delta = _displacements(p_from, p_to)
     heading = np.mod(np.arctan2(delta[..., 0], delta[..., 1]), TWO_PI)
@@ -134,29 +128,23 @@ def _records_to_arrays(
 ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Validate records; return ids, included mask, poses (R,16), heights, unobstructed (R,R)."""
     count = len(records)
-    image_ids: list[str] = []
-    seen: dict[str, int] = {}
+    seen: dict[str, int] = {}  # id -> record number, in record order
     for number, record in enumerate(records):
-        if not isinstance(record.image_id, str) or not record.image_id:
-            raise FormatError(source, number, "image_id", f"must be a non-empty string, got {record.image_id!r}")
-        if record.image_id in seen:
+        image_id = record.image_id
+        if not isinstance(image_id, str) or not image_id:
+            raise FormatError(source, number, "image_id", f"must be a non-empty string, got {image_id!r}")
+        if image_id in seen:
             raise FormatError(
-                source,
-                record.image_id,
-                "image_id",
-                f"duplicate viewpoint id (records {seen[record.image_id]} and {number})",
+                source, image_id, "image_id", f"duplicate viewpoint id (records {seen[image_id]} and {number})"
             )
-        seen[record.image_id] = number
-        image_ids.append(record.image_id)
+        seen[image_id] = number
         if len(record.pose) != POSE_SIZE:
-            raise FormatError(source, record.image_id, "pose", f"expected {POSE_SIZE} numbers, got {len(record.pose)}")
-        if len(record.unobstructed) != count:
-            raise FormatError(
-                source,
-                record.image_id,
-                "unobstructed",
-                f"expected one flag per record ({count}), got {len(record.unobstructed)}",
-            )
+            raise FormatError(source, image_id, "pose", f"expected {POSE_SIZE} numbers, got {len(record.pose)}")
+        flag_count = len(record.unobstructed)
+        if flag_count != count:
+            problem = f"expected one flag per record ({count}), got {flag_count}"
+            raise FormatError(source, image_id, "unobstructed", problem)
+    image_ids = list(seen)
     included = np.fromiter((bool(record.included) for record in records), dtype=bool, count=count)
     try:
         poses = np.array([record.pose for record in records], dtype=np.float64).reshape(count, POSE_SIZE)
@@ -174,12 +162,10 @@ def _records_to_arrays(
 
 
 def _edges_from_unobstructed(unobstructed: np.ndarray) -> np.ndarray:
-    """Undirected edges (E,2), i < j, sorted, of an (N,N) unobstructed matrix of included nodes.
+    """Undirected edges (E,2), i < j, sorted: an edge where *either* direction is unobstructed.
 
-    An edge exists when *either* direction is flagged unobstructed. The published
-    Matterport3D connectivity files are symmetric (over the 90 scans both the ``or`` and
-    the ``and`` rule give the stated 21,468 edges), so the rule only matters for
-    hand-edited files, where a one-sided flag is more likely an omission than a wall.
+    The published files are symmetric (both rules give R2R's 21,468 edges over 90 scans); in a
+    hand-edited file a one-sided flag is more likely an omission than a wall.
     """
     navigable = unobstructed | unobstructed.T
     rows, cols = np.nonzero(np.triu(navigable, k=1))
@@ -201,13 +187,10 @@ def _content_digest(viewpoints: Sequence[str], positions: np.ndarray, edges: np.
 def _solve_all_pairs(adjacency: scipy.sparse.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
     """All-pairs distances (float64, inf unreachable) and next hops (int32, -1 unreachable).
 
-    csgraph's ``predecessors[s, t]`` is the node before ``t`` on a shortest path from
-    ``s``. The graph is undirected, so the reverse of a shortest path ``j -> i`` is a
-    shortest path ``i -> j``, and the node before ``i`` on the former is the node right
-    after ``i`` on the latter: ``next_hop[i, j] = predecessors[j, i]``. Row ``j`` of
-    ``predecessors`` is one shortest-path tree rooted at ``j``, so following next hops
-    from any start towards ``j`` walks that tree and always ends at ``j`` with exactly
-    ``distances[i, j]`` travelled (no inconsistent tie-breaking between steps).
+    The graph is undirected, so the node before ``i`` on a shortest path ``j -> i`` is the node
+    after ``i`` on one ``i -> j``: ``next_hop[i, j] = predecessors[j, i]``. Row ``j`` of
+    ``predecessors`` is one shortest-path tree rooted at ``j``, so following next hops towards
+    ``j`` always ends there with exactly ``distances[i, j]`` travelled (no inconsistent ties).
     """
     count = adjacency.shape[0]
     distances, predecessors = scipy.sparse.csgraph.shortest_path(
@@ -217,10 +200,6 @@ def _solve_all_pairs(adjacency: scipy.sparse.csr_matrix) -> tuple[np.ndarray, np
     next_hop[next_hop < 0] = UNREACHABLE  # csgraph marks "no predecessor" with -9999
     next_hop[np.diag_indices(count)] = np.arange(count, dtype=np.int32)
     return np.ascontiguousarray(distances, dtype=np.float64), next_hop
-
-
-def _cache_path(cache_dir: Path, name: str, digest: str) -> Path:
-    return cache_dir / f"{name}-{digest[:CACHE_HASH_HEX_CHARS]}.npz"
 
 
 # Everything np.load / a damaged zip can raise for a bad file; anything else is a bug.
@@ -239,14 +218,8 @@ def _read_cache(path: Path, digest: str, count: int) -> tuple[np.ndarray, np.nda
     except _CACHE_READ_ERRORS as error:
         _log.warning("ignoring unreadable graph cache %s (%s); recomputing", path, error)
         return None
-    valid = (
-        stored_digest == digest
-        and distances.shape == (count, count)
-        and next_hop.shape == (count, count)
-        and distances.dtype == np.float64
-        and next_hop.dtype == np.int32
-    )
-    if not valid:
+    shapes_match = distances.shape == next_hop.shape == (count, count)
+    if stored_digest != digest or not shapes_match or distances.dtype != np.float64 or next_hop.dtype != np.int32:
         _log.warning("ignoring graph cache %s that does not match this graph; recomputing", path)
         return None
     return distances, next_hop
@@ -255,16 +228,8 @@ def _read_cache(path: Path, digest: str, count: int) -> tuple[np.ndarray, np.nda
 def _write_cache(path: Path, digest: str, distances: np.ndarray, next_hop: np.ndarray) -> None:
     """Write atomically (temp file + rename) so readers never see half a file; never raise."""
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
-        try:
-            with os.fdopen(handle, "wb") as stream:
-                np.savez(stream, digest=np.array(digest), distances=distances, next_hop=next_hop)
-            os.chmod(temporary, CACHE_FILE_MODE)  # mkstemp makes 0600; caches may be shared
-            os.replace(temporary, path)
-        except BaseException:
-            Path(temporary).unlink(missing_ok=True)
-            raise
+        with _atomic_output(path, "wb", permissions=CACHE_FILE_MODE) as stream:  # caches may be shared
+            np.savez(stream, digest=np.array(digest), distances=distances, next_hop=next_hop)
     except OSError as error:
         _log.warning("could not write graph cache %s (%s); continuing without it", path, error)
 
@@ -276,11 +241,10 @@ class Scan:
     """Navigation graph of one building with dense shortest-path tables.
 
     Nodes are the *included* viewpoints in record order; index ``i`` of every array is
-    ``viewpoints[i]``. ``distances[i, j]`` is the geodesic (shortest path) length in
-    metres, ``inf`` when unreachable; ``next_hop[i, j]`` is the neighbour of ``i`` on a
-    shortest path to ``j`` (``i`` on the diagonal, -1 when unreachable). Neighbours of
-    ``i`` are ``neighbor_indices[neighbor_indptr[i]:neighbor_indptr[i + 1]]`` in
-    increasing index order (CSR layout, for vectorised use).
+    ``viewpoints[i]``. ``distances[i, j]`` is the geodesic length in metres (``inf`` when
+    unreachable); ``next_hop[i, j]`` the neighbour of ``i`` on a shortest path to ``j`` (``i`` on
+    the diagonal, -1 when unreachable). Neighbours are in CSR layout (``neighbor_indptr``,
+    ``neighbor_indices``), increasing, for vectorised use.
     """
 
     def __init__(
@@ -320,11 +284,10 @@ class Scan:
     ) -> Scan:
         """Build from connectivity records (all of one file, in file order).
 
-        ``cache_dir=None`` (the default here, so building in memory never touches the
-        disk) computes the tables; a directory, or :data:`DEFAULT_CACHE`, reuses
-        ``<dir>/<scan>-<hash16>.npz`` when its content hash matches and writes it
-        otherwise. The cache stores float64 distances, so cached and freshly computed
-        tables are bit-identical. ``source`` names the file in error messages.
+        ``cache_dir=None`` (the default: building in memory never touches the disk) computes the
+        tables; a directory, or :data:`DEFAULT_CACHE`, reuses ``<dir>/<scan>-<hash16>.npz`` when its
+        content hash matches (bit-identical float64 tables) and writes it otherwise. ``source``
+        names the file in error messages.
         """
         source = source or f"{name}_connectivity.json"
         image_ids, included, poses, heights, unobstructed = _records_to_arrays(records, source)
@@ -338,7 +301,7 @@ class Scan:
         cache_file, digest, tables = None, "", None
         if directory is not None:
             digest = _content_digest(viewpoints, positions, edges)
-            cache_file = _cache_path(directory, name, digest)
+            cache_file = directory / f"{name}-{digest[:CACHE_HASH_HEX_CHARS]}.npz"
             tables = _read_cache(cache_file, digest, len(viewpoints))
         if tables is None:
             tables = _solve_all_pairs(_adjacency(edges, positions))
@@ -403,19 +366,21 @@ class Scan:
         """Geodesic distance in metres (``inf`` if ``b`` is unreachable from ``a``)."""
         return float(self.distances[self.idx(a), self.idx(b)])
 
+    def _reachable(self, a: str, goal: str) -> tuple[int, int]:
+        """Indices of ``a`` and ``goal``; ValueError when ``goal`` is unreachable from ``a``."""
+        i, j = self.idx(a), self.idx(goal)
+        if self.next_hop[i, j] == UNREACHABLE:
+            raise ValueError(f"scan {self.name!r}: {goal!r} is unreachable from {a!r}")
+        return i, j
+
     def next_step(self, a: str, goal: str) -> str:
         """Neighbour of ``a`` on a shortest path to ``goal`` (``a`` itself when at the goal)."""
-        i, j = self.idx(a), self.idx(goal)
-        hop = int(self.next_hop[i, j])
-        if hop == UNREACHABLE:
-            raise ValueError(f"scan {self.name!r}: {goal!r} is unreachable from {a!r}")
-        return self.viewpoints[hop]
+        i, j = self._reachable(a, goal)
+        return self.viewpoints[int(self.next_hop[i, j])]
 
     def shortest_path(self, a: str, b: str) -> list[str]:
         """Viewpoints of a shortest path from ``a`` to ``b``, both ends included."""
-        current, goal = self.idx(a), self.idx(b)
-        if self.next_hop[current, goal] == UNREACHABLE:
-            raise ValueError(f"scan {self.name!r}: {b!r} is unreachable from {a!r}")
+        current, goal = self._reachable(a, b)
         path = [current]
         # A simple path visits each node at most once; more steps means broken tables.
         while current != goal:
@@ -426,10 +391,7 @@ class Scan:
         return [self.viewpoints[i] for i in path]
 
     def path_length(self, path: Sequence[str]) -> float:
-        """Sum of Euclidean lengths of consecutive steps; ValueError on a non-edge step.
-
-        Staying put (the same viewpoint twice) is a zero-length step, as in the simulator.
-        """
+        """Sum of Euclidean lengths of consecutive steps (staying put is a zero-length step); ValueError off an edge."""
         indices = np.array([self.idx(viewpoint) for viewpoint in path], dtype=np.int64)
         if len(indices) < 2:
             return 0.0
@@ -438,9 +400,8 @@ class Scan:
         connected = (starts == ends) | np.isin(starts * len(self) + ends, self._edge_keys)
         if not connected.all():
             k = int(np.flatnonzero(~connected)[0])
-            raise ValueError(
-                f"scan {self.name!r}: path step {k} from {path[k]!r} to {path[k + 1]!r} is not a navigable edge"
-            )
+            step = f"path step {k} from {path[k]!r} to {path[k + 1]!r}"
+            raise ValueError(f"scan {self.name!r}: {step} is not a navigable edge")
         return float(np.linalg.norm(self.positions[ends] - self.positions[starts], axis=1).sum())
 
     @cached_property
@@ -472,8 +433,8 @@ def _edge_lengths(edges: np.ndarray, positions: np.ndarray) -> np.ndarray:
 def _adjacency(edges: np.ndarray, positions: np.ndarray) -> scipy.sparse.csr_matrix:
     """Symmetric CSR adjacency weighted by length, sorted rows.
 
-    Built from COO, which keeps explicit zeros: coincident viewpoints stay connected
-    (csgraph treats a stored zero as a zero-length edge, an absent entry as no edge).
+    Built from COO, which keeps explicit zeros, so coincident viewpoints stay connected (csgraph
+    reads a stored zero as a zero-length edge, an absent entry as no edge).
     """
     count = len(positions)
     lengths = _edge_lengths(edges, positions)
@@ -505,15 +466,10 @@ class World(Mapping[str, Scan]):
         cls, directory: Path | str, scans: Sequence[str] | None = None, cache_dir: CacheDir = DEFAULT_CACHE
     ) -> World:
         """Load ``<directory>/<scan>_connectivity.json`` files (all, or only ``scans``)."""
-        records_by_scan = formats.load_connectivity_dir(directory, scans)
-        return cls(
-            {
-                name: Scan.from_records(
-                    name, records, cache_dir, source=str(formats.connectivity_path(directory, name))
-                )
-                for name, records in records_by_scan.items()
-            }
-        )
+        built: dict[str, Scan] = {}
+        for name, records in formats.load_connectivity_dir(directory, scans).items():
+            built[name] = Scan.from_records(name, records, cache_dir, str(formats.connectivity_path(directory, name)))
+        return cls(built)
 
     def __getitem__(self, scan: str) -> Scan:
         try:

@@ -1,33 +1,24 @@
 """rosbag2 bags of the project's topics (MCAP storage), written and read without ROS.
 
-A bag is what Jazzy's ``ros2 bag record -s mcap`` leaves: a directory ``<name>/`` with
-``<name>_0.mcap`` (ROS 2 profile, CDR messages, ``ros2msg`` schemas, each channel's
-offered QoS) and ``metadata.yaml`` (rosbag2 format version 9, ``ros_distro: jazzy``), so
-``ros2 bag info`` / ``ros2 bag play`` and any MCAP or rosbags reader open it. Messages are
-serialised and deserialised with the ``rosbags`` typestore of ROS 2 Jazzy; writing uses
-``rosbags.rosbag2.Writer``.
+A bag is what Jazzy's ``ros2 bag record -s mcap`` leaves (``<name>/<name>_0.mcap`` with CDR
+messages, ``ros2msg`` schemas and each channel's offered QoS, plus a version 9
+``metadata.yaml``), so ``ros2 bag info`` / ``play`` and any MCAP or rosbags reader open it.
 
-Surviving a crash: the writer keeps the messages of the chunk being filled in memory.
-:meth:`BagWriter.flush` writes that chunk to the file and syncs it (the evaluator flushes
-after every episode result), so a process killed mid-run leaves an MCAP file without
-summary or footer -- but with every flushed chunk intact. So that such a bag still says
-what run it holds, :meth:`BagWriter.open` writes ``metadata.yaml`` at once (custom_data,
-topics, counts 0, the file being written) and each flush rewrites it with the counts so
-far; that early metadata carries ``custom_data[BAG_STATE_KEY] == "recording"``, which only
-:meth:`BagWriter.close` turns into ``"closed"``. :func:`read_bag` reads a closed bag
-through ``rosbags``; for a bag whose writer died (state "recording"), without
-``metadata.yaml``, or with the MCAP file cut short it reads the file's records in order
-with the ``mcap`` library's stream reader and returns every message of every complete
-chunk (``complete`` is then False, ``problem`` says what was missing, ``custom_data`` is
-the early metadata's). :func:`repair_bag` (``python -m selfmon_ros.bag repair BAG``) writes
-such a bag's recovered messages to a new, complete, indexed bag.
+Surviving a kill: :meth:`BagWriter.open` writes ``metadata.yaml`` at once, marked
+``custom_data[BAG_STATE_KEY] == "recording"`` (only :meth:`BagWriter.close` says "closed"), and
+:meth:`BagWriter.flush` syncs the chunk being filled and the counts so far. :func:`read_bag`
+reads a closed bag through ``rosbags``; any other (writer died, no ``metadata.yaml``, file cut
+short) with the ``mcap`` stream reader, keeping every message of every complete chunk.
+:func:`repair_bag` (``python -m selfmon_ros.bag repair BAG``) writes those to a new, complete bag.
 """
 
 from __future__ import annotations
 
+import argparse
 import os
 import struct
 import sys
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -90,13 +81,12 @@ def typestore() -> Typestore:
 
 def offered_qos(spec: TopicQoS) -> Qos:
     """A topic's QoS (``messages.TOPIC_QOS``) as rosbag2 stores a publisher's offered profile."""
+    transient = spec.durability == messages.TRANSIENT_LOCAL
     return Qos(
         history=QosHistory.KEEP_LAST,
         depth=spec.depth,
         reliability=QosReliability.RELIABLE if spec.reliability == messages.RELIABLE else QosReliability.BEST_EFFORT,
-        durability=QosDurability.TRANSIENT_LOCAL
-        if spec.durability == messages.TRANSIENT_LOCAL
-        else QosDurability.VOLATILE,
+        durability=QosDurability.TRANSIENT_LOCAL if transient else QosDurability.VOLATILE,
         deadline=INFINITE_DURATION,
         lifespan=INFINITE_DURATION,
         liveliness=QosLiveliness.AUTOMATIC,
@@ -114,12 +104,10 @@ def storage_file(bag: Path) -> Path:
 
 
 class BagWriter:
-    """Writes serialised (CDR) messages of known topics into a new bag directory.
+    """Writes serialised (CDR) messages of known topics into a new bag directory (a context manager, or open/close).
 
-    Use as a context manager, or :meth:`open` and :meth:`close`. ``topics`` maps topic
-    names to ROS type names (default: every topic of the project); ``custom_data`` goes
-    into ``metadata.yaml``'s ``custom_data`` -- from :meth:`open` on, so that a bag whose
-    writer is killed still names its run.
+    ``topics`` maps topic names to ROS type names (default: every topic of the project); ``custom_data`` goes into
+    ``metadata.yaml`` from :meth:`open` on, so that a bag whose writer is killed still names its run.
     """
 
     def __init__(
@@ -134,6 +122,7 @@ class BagWriter:
         if BAG_STATE_KEY in self.custom_data:
             raise BagError(f"{self.path}: custom_data key {BAG_STATE_KEY!r} is the bag writer's own")
         self._writer: Writer | None = None
+        self._written = self.path / f"{self.path.name}{MCAP_SUFFIX}"  # rosbags' file while open, renamed at close
         self._connections: dict[str, Any] = {}
         self.counts: dict[str, int] = dict.fromkeys(self.topics, 0)
 
@@ -150,7 +139,7 @@ class BagWriter:
             qos = [offered_qos(messages.TOPIC_QOS[topic])] if topic in messages.TOPIC_QOS else []
             self._connections[topic] = writer.add_connection(topic, msgtype, typestore=store, offered_qos_profiles=qos)
         self._writer = writer
-        self._write_recording_metadata()
+        self._write_metadata(writer, self._written.name, STATE_RECORDING)
         return self
 
     def write(self, topic: str, timestamp_ns: int, data: bytes | memoryview) -> None:
@@ -174,17 +163,10 @@ class BagWriter:
             storage.close_chunk()
         storage.bio.flush()
         os.fsync(storage.bio.fileno())
-        self._write_recording_metadata()
+        self._write_metadata(self._writer, self._written.name, STATE_RECORDING)
 
-    def _write_recording_metadata(self) -> None:
-        """``metadata.yaml`` of the bag being written, for a reader of the bag if this process dies.
-
-        Its layout is the one :meth:`close` writes, but it names the file rosbags writes
-        while open (``<name>.mcap``, renamed only at close) and says "recording".
-        """
-        writer = self._writer
-        assert writer is not None and writer.storage is not None
-        name = writer.storage.path.name
+    def _write_metadata(self, writer: Writer, file_name: str, state: str) -> None:
+        """Replace ``metadata.yaml`` (rosbag2's layout and key order) atomically and synced: never half a file."""
         count = sum(writer.counts.values())
         start, duration = writer.min_timestamp, max(0, writer.max_timestamp - writer.min_timestamp)
         topics = [
@@ -209,41 +191,38 @@ class BagWriter:
             "topics_with_message_count": topics,
             "compression_format": "",
             "compression_mode": "",
-            "relative_file_paths": [name],
+            "relative_file_paths": [file_name],
             "files": [
                 {
-                    "path": name,
+                    "path": file_name,
                     "starting_time": {"nanoseconds_since_epoch": start},
                     "duration": {"nanoseconds": duration},
                     "message_count": count,
                 }
             ],
-            "custom_data": {**self.custom_data, BAG_STATE_KEY: STATE_RECORDING},
+            "custom_data": {**self.custom_data, BAG_STATE_KEY: state},
             "ros_distro": ROS_DISTRO,
         }
-        _write_metadata(self.path / METADATA_FILE, info, sync=True)
+        path = self.path / METADATA_FILE
+        partial = path.with_name(path.name + ".tmp")
+        with partial.open("w") as stream:
+            stream.write(yaml.safe_dump({METADATA_ROOT: info}, sort_keys=False))
+            stream.flush()
+            os.fsync(stream.fileno())
+        partial.replace(path)
 
     def close(self) -> None:
-        """Finish the MCAP file (summary, footer) and write ``metadata.yaml`` as ros2 bag record does.
+        """Finish the MCAP file (summary, footer), give it rosbag2's name and write the final ``metadata.yaml``.
 
         Its custom_data says "closed": what tells a finished bag from one whose writer died.
         """
         if self._writer is None:
             return
         writer, self._writer = self._writer, None
-        writer.close()
-        written = self.path / f"{self.path.name}{MCAP_SUFFIX}"
+        writer.close()  # rosbags' own metadata.yaml is replaced below
         target = storage_file(self.path)
-        written.replace(target)
-        metadata_path = self.path / METADATA_FILE
-        metadata = yaml.safe_load(metadata_path.read_text())
-        info = metadata[METADATA_ROOT]
-        info["relative_file_paths"] = [target.name]
-        for entry in info.get("files", []):
-            entry["path"] = target.name
-        info["ros_distro"] = ROS_DISTRO
-        info["custom_data"] = {**(info.get("custom_data") or {}), BAG_STATE_KEY: STATE_CLOSED}
-        _write_metadata(metadata_path, info)
+        self._written.replace(target)
+        self._write_metadata(writer, target.name, STATE_CLOSED)
 
     def abort(self) -> None:
         """Close the file as it is (no summary; metadata.yaml as of the last flush): what a crash leaves."""
@@ -256,69 +235,6 @@ class BagWriter:
 
     def __exit__(self, exc_type: Any, exc: Any, traceback: Any) -> None:
         self.close()
-
-
-# Key order of rosbag2's own metadata.yaml (rosbag2_storage's YAML emitter), for readers that diff it.
-_INFO_KEYS = (
-    "version",
-    "storage_identifier",
-    "duration",
-    "starting_time",
-    "message_count",
-    "topics_with_message_count",
-    "compression_format",
-    "compression_mode",
-    "relative_file_paths",
-    "files",
-    "custom_data",
-    "ros_distro",
-)
-_TOPIC_KEYS = ("name", "type", "serialization_format", "offered_qos_profiles", "type_description_hash")
-_QOS_KEYS = (
-    "history",
-    "depth",
-    "reliability",
-    "durability",
-    "deadline",
-    "lifespan",
-    "liveliness",
-    "liveliness_lease_duration",
-    "avoid_ros_namespace_conventions",
-)
-_FILE_KEYS = ("path", "starting_time", "duration", "message_count")
-
-
-def _ordered(mapping: Mapping[str, Any], keys: Sequence[str]) -> dict[str, Any]:
-    """``mapping`` with ``keys`` first, in that order, then any others."""
-    return {**{k: mapping[k] for k in keys if k in mapping}, **{k: v for k, v in mapping.items() if k not in keys}}
-
-
-def _write_metadata(path: Path, info: Mapping[str, Any], sync: bool = False) -> None:
-    """Replace ``metadata.yaml`` atomically: a reader (or a kill) never meets half a file."""
-    partial = path.with_name(path.name + ".tmp")
-    with partial.open("w") as stream:
-        stream.write(yaml.safe_dump({METADATA_ROOT: _in_rosbag2_order(info)}, sort_keys=False))
-        if sync:
-            stream.flush()
-            os.fsync(stream.fileno())
-    partial.replace(path)
-
-
-def _in_rosbag2_order(info: Mapping[str, Any]) -> dict[str, Any]:
-    topics = [
-        {
-            "topic_metadata": {
-                **_ordered(entry["topic_metadata"], _TOPIC_KEYS),
-                "offered_qos_profiles": [
-                    _ordered(q, _QOS_KEYS) for q in entry["topic_metadata"].get("offered_qos_profiles", [])
-                ],
-            },
-            "message_count": entry["message_count"],
-        }
-        for entry in info.get("topics_with_message_count", [])
-    ]
-    files = [_ordered(entry, _FILE_KEYS) for entry in info.get("files", [])]
-    return _ordered({**info, "topics_with_message_count": topics, "files": files}, _INFO_KEYS)
 
 
 def serialize(message: Any, msgtype: str) -> bytes:
@@ -363,34 +279,29 @@ def read_bag(path: str | os.PathLike[str]) -> BagContents:
     if not bag.exists():
         raise FileNotFoundError(f"bag not found: {bag}")
     metadata_path = bag / METADATA_FILE
-    if bag.is_dir() and metadata_path.is_file():
-        try:
-            info = _bag_info(metadata_path)
-        except (OSError, ValueError, yaml.YAMLError) as error:
-            problem = f"{bag}: not readable as a complete bag ({error}); recovered what the MCAP file holds"
-            return _recover(bag, _mcap_file(bag), problem)
-        custom = _custom_data(info)
-        if (info.get("custom_data") or {}).get(BAG_STATE_KEY) == STATE_RECORDING:
-            mcap_file = _recorded_file(bag, info)
-            return _recover(
-                bag,
-                mcap_file,
-                f"{metadata_path}: the writer never closed the bag (killed, or still "
-                f"recording); recovered the complete chunks of {mcap_file.name}",
-                custom,
-            )
-        try:
-            return _read_complete(bag, custom)
-        except (ReaderError, OSError, KeyError, ValueError) as error:
-            problem = f"{bag}: not readable as a complete bag ({error}); recovered what the MCAP file holds"
-            return _recover(bag, _mcap_file(bag), problem, custom)
-    mcap_file = _mcap_file(bag) if bag.is_dir() else bag
-    return _recover(
-        bag,
-        mcap_file,
-        f"{metadata_path if bag.is_dir() else bag}: no metadata.yaml; "
-        f"recovered the complete chunks of {mcap_file.name}",
-    )
+    if not (bag.is_dir() and metadata_path.is_file()):
+        mcap_file, where = (_mcap_file(bag), metadata_path) if bag.is_dir() else (bag, bag)
+        return _recover(bag, mcap_file, f"{where}: no metadata.yaml; recovered the complete chunks of {mcap_file.name}")
+    try:
+        info = _bag_info(metadata_path)
+    except (OSError, ValueError, yaml.YAMLError) as error:
+        return _recover_unreadable(bag, error)
+    custom = _custom_data(info)
+    if (info.get("custom_data") or {}).get(BAG_STATE_KEY) == STATE_RECORDING:
+        mcap_file = _recorded_file(bag, info)
+        never_closed = f"{metadata_path}: the writer never closed the bag (killed, or still recording)"
+        return _recover(bag, mcap_file, f"{never_closed}; recovered the complete chunks of {mcap_file.name}", custom)
+    try:
+        with Reader(bag) as reader:
+            found = [BagMessage(c.topic, c.msgtype, time, bytes(data)) for c, time, data in reader.messages()]
+    except (ReaderError, OSError, KeyError, ValueError) as error:
+        return _recover_unreadable(bag, error, custom)
+    return BagContents(bag, found, complete=True, custom_data=custom)
+
+
+def _recover_unreadable(bag: Path, error: Exception, custom_data: dict[str, str] | None = None) -> BagContents:
+    problem = f"{bag}: not readable as a complete bag ({error}); recovered what the MCAP file holds"
+    return _recover(bag, _mcap_file(bag), problem, custom_data)
 
 
 def _bag_info(metadata_path: Path) -> dict[str, Any]:
@@ -415,12 +326,6 @@ def _recorded_file(bag: Path, info: Mapping[str, Any]) -> Path:
     names = info.get("relative_file_paths") or []
     named = bag / Path(str(names[0])).name if len(names) == 1 else None
     return named if named is not None and named.is_file() else _mcap_file(bag)
-
-
-def _read_complete(bag: Path, custom: dict[str, str]) -> BagContents:
-    with Reader(bag) as reader:
-        found = [BagMessage(c.topic, c.msgtype, timestamp, bytes(data)) for c, timestamp, data in reader.messages()]
-    return BagContents(bag, found, complete=True, custom_data=custom)
 
 
 def _mcap_file(bag: Path) -> Path:
@@ -472,10 +377,8 @@ def _recover(bag: Path, mcap_file: Path, problem: str, custom_data: dict[str, st
     if footer_seen:
         problem += " (the MCAP file itself is complete)"
     elif cut is not None and end < size:
-        problem += (
-            f"; the file is cut inside a record at byte {end} of {size}: messages after the "
-            f"last complete chunk are lost"
-        )
+        lost = "messages after the last complete chunk are lost"
+        problem += f"; the file is cut inside a record at byte {end} of {size}: {lost}"
     else:
         problem += "; the file has no summary or footer"
     return BagContents(bag, found, complete=False, custom_data=dict(custom_data or {}), problem=problem)
@@ -559,16 +462,10 @@ def _repair_main(argv: Sequence[str]) -> int:
 
     The new bag holds every message of the old one's complete chunks and its custom_data; the old bag is left as is.
     """
-    import argparse
-
     parser = argparse.ArgumentParser(prog=f"{PROG} {REPAIR_COMMAND}", description=_repair_main.__doc__)
     parser.add_argument("bag", type=Path, help="the bag directory (or a bare .mcap file) to repair")
-    parser.add_argument(
-        "--out",
-        type=Path,
-        default=None,
-        help=f"the new bag directory (default: BAG{REPAIRED_SUFFIX} beside BAG); must not exist",
-    )
+    out_help = f"the new bag directory (default: BAG{REPAIRED_SUFFIX} beside BAG); must not exist"
+    parser.add_argument("--out", type=Path, default=None, help=out_help)
     args = parser.parse_args(argv)
     target = args.out if args.out is not None else repaired_path(args.bag)
     try:
@@ -579,11 +476,9 @@ def _repair_main(argv: Sequence[str]) -> int:
     except ValueError as error:  # what the recovery meets in a garbled file
         print(f"{ERROR_PREFIX} {args.bag}: not readable as a bag ({error})", file=sys.stderr)
         return 2
-    per_topic = {topic: len(contents.on(topic)) for topic in dict.fromkeys(m.topic for m in contents.messages)}
-    print(
-        f"selfmon_ros.bag: wrote {target}: {len(contents.messages)} messages recovered from {args.bag}"
-        + (f" ({', '.join(f'{t} {n}' for t, n in per_topic.items())})" if per_topic else "")
-    )
+    per_topic = Counter(m.topic for m in contents.messages)  # in order of first appearance
+    listed = f" ({', '.join(f'{t} {n}' for t, n in per_topic.items())})" if per_topic else ""
+    print(f"selfmon_ros.bag: wrote {target}: {len(contents.messages)} messages recovered from {args.bag}{listed}")
     if contents.complete:
         print(f"selfmon_ros.bag: {args.bag} was complete already; nothing was lost")
     else:
@@ -593,8 +488,6 @@ def _repair_main(argv: Sequence[str]) -> int:
 
 def _echo_main(argv: Sequence[str]) -> int:
     """``python -m selfmon_ros.bag BAG --topic /progress``: echo a recorded topic."""
-    import argparse
-
     parser = argparse.ArgumentParser(
         prog=PROG,
         description=_echo_main.__doc__,

@@ -1,49 +1,12 @@
 """``evaluate``: the sim and the agent as ROS 2 processes, every topic recorded, the metrics table.
 
-Live (``ros2 run selfmon_ros evaluate [options]`` or ``python -m selfmon_ros.evaluate``):
-starts the ``sim`` node (``exit_when_done``) and the ``agent`` node as child processes on
-the loopback DDS environment of :mod:`selfmon_ros.ros_env` (a free ``ROS_DOMAIN_ID`` of its
-own, probed for other nodes first, unless ``--domain-id`` names one), subscribes to every
-topic of the project in-process and writes
-each message, as the serialised CDR bytes it arrived as and with its receive time, into a
-rosbag2 bag (:mod:`selfmon_ros.bag`: MCAP + ``metadata.yaml``). A progress bar counts the
-episodes; the bag is flushed after every ``/episode_result``, so a run that is killed
-leaves a bag readable up to its last finished episode. When the sim reports its last
-episode and exits, the agent is stopped and the table of graph_sim metrics (NE, SR, OSR,
-SPL, nDTW, SDTW, CLS, TL, steps) of the sim's ``/episode_result`` figures is printed.
-
-Supervision (the part a launch file plays): the children die with the evaluator (Linux
-``PR_SET_PDEATHSIG``, set in the child before it runs the node, so even a ``kill -9`` of the
-evaluator takes them down); a child that dies is restarted, the sim with the episodes that
-have no result yet; another sim on the domain (its ``clash`` on ``/sim_status``) ends the
-run; and the run has a deadline of episodes x (max_steps + 1) x step_timeout plus start-up,
-past which it exits naming the missing episodes. Exit status: 0 when every episode ended
-``stopped`` or ``max_steps``, 1 when any ended ``timeout`` or ``error`` or the run failed,
-2 for bad options or data (before any node starts), 130 on Ctrl-C.
-
-From a bag (``evaluate --from-bag BAG``): every metric is recomputed from the recording
-alone -- the trajectory of each ``/episode_result`` (what the sim accepted, start pose
-first) scored against the dataset's reference path with the same graph_sim functions the
-sim uses, an episode that timed out or broke counting as failed (see
-``msg_docs/episode_result.md``). The trajectories are used rather than a replay of
-``/chosen_viewpoint`` against ``/navigable`` because they are the sim's own record: a
-refused or stale choice never enters them, and no pairing of unkeyed choices with steps is
-needed. The dataset is the one recorded in the bag's ``metadata.yaml`` unless dataset
-options are given (needed for a bag without ``metadata.yaml``). The figures equal the live
-ones; a recorded ``metrics`` entry that disagrees with the recomputation is reported.
-
-View features: ``--feature-source`` (``tsv``, ``synthetic``, ``geometry``, ``orientation``;
-see :mod:`graph_sim.features`), by default the checkpoint's ``view_features``, so an agent
-trained on geometry features is evaluated on them without extra options. The source is
-settled here and handed to the sim explicitly (``feature_source``, ``features_file``,
-and ``feature_dim`` = the checkpoint's view width, so a mismatch stops the sim at start
-with both widths named); it is recorded in the bag's metadata next to the features file.
-Recomputing the metrics from a bag reads no features.
-
-Episodes follow the sim's selection rules: ``--instr-ids`` in that order, else the
-dataset's order, cut to ``--max-episodes``. The sim's ``max_steps`` is what the agent can
-use: the checkpoint's ``max_steps`` for greedy decoding, plus two moves per allowed
-backtrack for progress inference.
+A live run starts both nodes under :mod:`selfmon_ros.supervisor` (the part a launch file
+plays) on a free loopback domain (:mod:`selfmon_ros.ros_env`), records every topic as
+the CDR bytes it arrived as (:mod:`selfmon_ros.recorder`, :mod:`selfmon_ros.bag`) and
+prints graph_sim's metrics of the sim's ``/episode_result`` figures. ``--from-bag``
+recomputes them from the recording alone, from the trajectories the sim accepted (its own
+record: a refused or stale choice never enters them). Options, deadline and exit statuses:
+README, "Evaluating over ROS"; the failure rule: msg_docs/episode_result.md.
 """
 
 from __future__ import annotations
@@ -54,7 +17,8 @@ import json
 import signal
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections import Counter
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -97,27 +61,12 @@ class Scored:
         return {**extra, "aggregate": self.aggregate, "statuses": self.statuses, "episodes": self.per_episode}
 
 
-def parse_results(texts: Sequence[str], source: str) -> list[dict[str, Any]]:
-    """Decoded ``/episode_result`` JSON texts; a malformed one is an error naming ``source``."""
-    results = []
-    for index, text in enumerate(texts):
-        try:
-            results.append(messages.parse_episode_result(text))
-        except MessageError as error:
-            raise FormatError(source, index, messages.TOPIC_EPISODE_RESULT, str(error)) from None
-    return results
-
-
 def dataset_results(results: Sequence[Mapping[str, Any]], known_ids: set[str]) -> dict[str, Mapping[str, Any]]:
     """The result of every dataset episode, in order of first appearance; a repeated id keeps its last result.
 
     Free episodes (started by a human, no reference path) and ids outside the dataset are left out.
     """
-    chosen: dict[str, Mapping[str, Any]] = {}
-    for result in results:
-        if result["instr_id"] in known_ids:
-            chosen[result["instr_id"]] = result
-    return chosen
+    return {result["instr_id"]: result for result in results if result["instr_id"] in known_ids}
 
 
 def score_recorded(results: Mapping[str, Mapping[str, Any]]) -> Scored:
@@ -136,21 +85,13 @@ def score_trajectories(
 ) -> tuple[Scored, list[str]]:
     """The figures recomputed from the trajectories; also the ids whose recorded metrics differ."""
     per_episode: dict[str, dict[str, float]] = {}
-    distances: dict[str, Callable[[str, str], float]] = {}
     for instr_id, result in results.items():
         episode = episodes[instr_id]
         if result["scan"] != episode.scan:
-            raise FormatError(
-                messages.TOPIC_EPISODE_RESULT,
-                instr_id,
-                "scan",
-                f"{result['scan']!r}, but the dataset's episode is in scan {episode.scan!r}",
-            )
-        if episode.scan not in distances:
-            distances[episode.scan] = world.distance_fn(episode.scan)
-        scores = messages.score_episode(
-            [step[0] for step in result["trajectory"]], episode.path, distances[episode.scan], result["status"]
-        )
+            problem = f"{result['scan']!r}, but the dataset's episode is in scan {episode.scan!r}"
+            raise FormatError(messages.TOPIC_EPISODE_RESULT, instr_id, "scan", problem)
+        trajectory = [step[0] for step in result["trajectory"]]
+        scores = messages.score_episode(trajectory, episode.path, world.distance_fn(episode.scan), result["status"])
         per_episode[instr_id] = scores.as_dict()
     disagreeing = [i for i, r in results.items() if "metrics" in r and r["metrics"] != per_episode[i]]
     return _scored(per_episode, results), disagreeing
@@ -160,15 +101,19 @@ def _scored(per_episode: dict[str, dict[str, float]], results: Mapping[str, Mapp
     if not per_episode:
         raise ValueError("no dataset episode finished: nothing to score")
     aggregate = metrics.aggregate([metrics.EpisodeMetrics(**values) for values in per_episode.values()])
-    statuses: dict[str, int] = {}
-    for result in results.values():
-        statuses[result["status"]] = statuses.get(result["status"], 0) + 1
+    statuses = dict(Counter(result["status"] for result in results.values()))
     return Scored(per_episode, aggregate, statuses)
 
 
 def results_in_bag(contents: BagContents) -> list[dict[str, Any]]:
-    texts = [message.decode().data for message in contents.on(messages.TOPIC_EPISODE_RESULT)]
-    return parse_results(texts, str(contents.path))
+    """The bag's decoded ``/episode_result`` JSON texts; a malformed one is an error naming the bag."""
+    results = []
+    for index, message in enumerate(contents.on(messages.TOPIC_EPISODE_RESULT)):
+        try:
+            results.append(messages.parse_episode_result(message.decode().data))
+        except MessageError as error:
+            raise FormatError(str(contents.path), index, messages.TOPIC_EPISODE_RESULT, str(error)) from None
+    return results
 
 
 def format_table(name: str, scored: Scored) -> str:
@@ -321,11 +266,11 @@ def run_live(args: argparse.Namespace) -> int:
         world = paths.load_world(selection.selected)
         dataset.check_reference_paths(world, selection.selected, ", ".join(str(p) for p in paths.episodes))
     except (FormatError, FileNotFoundError, ValueError) as error:
-        print(f"{PROG}: error: {error}", file=sys.stderr)
+        _say(f"error: {error}")
         return EXIT_CONFIG_ERROR
     bag_path = args.bag or DEFAULT_BAG_DIR / f"{args.mode}_{datetime.now():%Y%m%d_%H%M%S}"
     if bag_path.exists():
-        print(f"{PROG}: error: {bag_path} exists already; name a new bag directory with --bag", file=sys.stderr)
+        _say(f"error: {bag_path} exists already; name a new bag directory with --bag")
         return EXIT_CONFIG_ERROR
     expected = [e.instr_id for e in selection.selected]
     from tqdm import tqdm
@@ -341,15 +286,13 @@ def run_live(args: argparse.Namespace) -> int:
 
     try:
         recording = free_domain_recording(set(expected), on_episode, args.domain_id, stop)
-    except NoFreeDomain as error:
+    except (NoFreeDomain, KeyboardInterrupt) as error:
         progress.close()
         stop.restore()
-        print(f"{PROG}: error: {error}", file=sys.stderr)
+        if isinstance(error, KeyboardInterrupt):
+            return EXIT_INTERRUPTED
+        _say(f"error: {error}")
         return EXIT_CONFIG_ERROR if isinstance(error, DomainInUse) else EXIT_FAILED
-    except KeyboardInterrupt:
-        progress.close()
-        stop.restore()
-        return EXIT_INTERRUPTED
     domain_id = recording.domain_id
     apply_loopback_env(domain_id)
     environment = loopback_env(domain_id=domain_id)
@@ -368,11 +311,10 @@ def run_live(args: argparse.Namespace) -> int:
     }
     # Every step ends within step_timeout, so the sim's own timeouts end every episode before this.
     deadline_s = DEADLINE_GRACE_S + len(expected) * (limits.max_steps + 1) * args.step_timeout
-    print(
-        f"{PROG}: {len(expected)} episodes, mode {args.mode}, sim max_steps {limits.max_steps}, {paths.feature_source} "
+    _say(
+        f"{len(expected)} episodes, mode {args.mode}, sim max_steps {limits.max_steps}, {paths.feature_source} "
         f"features, deadline {deadline_s:.0f} s after start-up; recording to {bag_path} "
-        f"(logs in {log_dir}, ROS_DOMAIN_ID {domain_id})",
-        file=sys.stderr,
+        f"(logs in {log_dir}, ROS_DOMAIN_ID {domain_id})"
     )
     writer = BagWriter(bag_path, custom_data=custom).open()
     recording.writer = writer
@@ -388,17 +330,14 @@ def run_live(args: argparse.Namespace) -> int:
 
     supervisor = Supervisor(commands, log_dir, environment, recording, stop, expected, seen)
     interrupted = False
-    failure: str | None = None
-    config_failure = False
+    failure: RunError | None = None
     try:
         supervisor.start()
         supervisor.run_until_done(time.monotonic() + deadline_s, deadline_s)
     except KeyboardInterrupt:
         interrupted = True
-    except ChildConfigError as error:
-        failure, config_failure = str(error), True
-    except RunError as error:
-        failure = str(error)
+    except RunError as error:  # a ChildConfigError included: exit status 2 below
+        failure = error
     finally:
         codes = supervisor.stop_all()
         progress.close()
@@ -407,45 +346,35 @@ def run_live(args: argparse.Namespace) -> int:
         stop.restore()
     for name, code in codes.items():
         if code not in (0, -signal.SIGINT) and not interrupted and failure is None:
-            print(
-                f"{PROG}: warning: the {name} exited with code {code} (log: {log_dir / (name + '.log')})",
-                file=sys.stderr,
-            )
+            _say(f"warning: the {name} exited with code {code} (log: {log_dir / (name + '.log')})")
     if failure is not None:
-        print(f"{PROG}: error: {failure}", file=sys.stderr)
+        _say(f"error: {failure}")
     results = dataset_results(recording.results, set(expected))
-    print(
-        f"{PROG}: wrote the bag {bag_path}: {sum(writer.counts.values())} messages, {len(results)} of "
-        f"{len(expected)} episodes{' (interrupted)' if interrupted else ''}",
-        file=sys.stderr,
-    )
-    if config_failure:
+    counts = f"{sum(writer.counts.values())} messages, {len(results)} of {len(expected)} episodes"
+    _say(f"wrote the bag {bag_path}: {counts}{' (interrupted)' if interrupted else ''}")
+    if isinstance(failure, ChildConfigError):
         return EXIT_CONFIG_ERROR
     if not results:
         return EXIT_INTERRUPTED if interrupted else EXIT_FAILED
     scored = score_recorded(results)
     print(format_table(f"{args.mode} over ROS", scored), end="")
-    _write_json(
-        args.metrics_json,
-        scored,
-        mode=args.mode,
-        bag=str(bag_path),
-        source="live",
-        feature_source=paths.feature_source or "",
-    )
+    source = paths.feature_source or ""
+    _write_json(args.metrics_json, scored, mode=args.mode, bag=str(bag_path), source="live", feature_source=source)
     if args.metrics_json is not None:
-        print(f"{PROG}: wrote {args.metrics_json}", file=sys.stderr)
+        _say(f"wrote {args.metrics_json}")
     if interrupted:
         return EXIT_INTERRUPTED
     failed = {status: count for status, count in scored.statuses.items() if status in messages.FAILED_STATUSES}
     if failed:
-        print(
-            f"{PROG}: error: {sum(failed.values())} of {len(results)} episodes ended "
-            + " or ".join(f"{status} ({count})" for status, count in sorted(failed.items())),
-            file=sys.stderr,
-        )
+        ended = " or ".join(f"{status} ({count})" for status, count in sorted(failed.items()))
+        _say(f"error: {sum(failed.values())} of {len(results)} episodes ended {ended}")
         return EXIT_FAILED
     return EXIT_FAILED if failure is not None else EXIT_OK
+
+
+def _say(message: str) -> None:
+    """One line of what the command reports, on stderr (stdout holds the table)."""
+    print(f"{PROG}: {message}", file=sys.stderr)
 
 
 def _write_json(path: Path | None, scored: Scored, **extra: Any) -> None:
@@ -471,40 +400,30 @@ def run_from_bag(args: argparse.Namespace) -> int:
         chosen = dataset_results(results, set(episodes))
         world = paths.load_world([episodes[i] for i in chosen]) if chosen else None
     except (BagError, FormatError, FileNotFoundError, ValueError) as error:
-        print(f"{PROG}: error: {error}", file=sys.stderr)
+        _say(f"error: {error}")
         return EXIT_CONFIG_ERROR
     if contents.problem:
-        print(f"{PROG}: warning: {contents.problem}", file=sys.stderr)
+        _say(f"warning: {contents.problem}")
     expected = contents.custom_data.get(CUSTOM_PREFIX + "episodes")
     # The run's feature source, as a label of the figures (an older bag does not record it).
     feature_source = (recorded.feature_source if recorded is not None else None) or args.feature_source or ""
-    print(
-        f"{PROG}: {args.from_bag}: {len(chosen)} episode results"
+    _say(
+        f"{args.from_bag}: {len(chosen)} episode results"
         + (f" of {expected} selected" if expected else "")
         + (f" ({feature_source} features)" if feature_source else "")
-        + f" ({len(results) - len(chosen)} other results: free episodes or ids outside {_files(paths)})",
-        file=sys.stderr,
+        + f" ({len(results) - len(chosen)} other results: free episodes or ids outside {_files(paths)})"
     )
     if world is None:
-        print(f"{PROG}: error: the bag holds no result of a dataset episode", file=sys.stderr)
+        _say("error: the bag holds no result of a dataset episode")
         return EXIT_FAILED
     scored, disagreeing = score_trajectories(chosen, episodes, world)
     if disagreeing:
-        print(
-            f"{PROG}: warning: the recorded metrics of {len(disagreeing)} episodes differ from the recomputed "
-            f"ones, e.g. {disagreeing[:5]}",
-            file=sys.stderr,
-        )
+        differ = f"the recorded metrics of {len(disagreeing)} episodes differ from the recomputed ones"
+        _say(f"warning: {differ}, e.g. {disagreeing[:5]}")
     print(format_table(f"from bag {Path(args.from_bag).name}", scored), end="")
-    _write_json(
-        args.metrics_json,
-        scored,
-        bag=str(args.from_bag),
-        source="bag",
-        feature_source=feature_source,
-        mode=contents.custom_data.get(CUSTOM_PREFIX + "mode", ""),
-        complete=contents.complete,
-    )
+    mode = contents.custom_data.get(CUSTOM_PREFIX + "mode", "")
+    run = {"bag": str(args.from_bag), "source": "bag", "feature_source": feature_source, "mode": mode}
+    _write_json(args.metrics_json, scored, **run, complete=contents.complete)
     return EXIT_OK
 
 
@@ -525,7 +444,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--from-bag",
         type=Path,
-        default=None,
         metavar="BAG",
         help="recompute the metrics from a recorded bag instead of running the nodes",
     )
@@ -554,26 +472,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--step-timeout", type=float, default=5.0, help="seconds the agent has per step (default 5)")
     run.add_argument(
-        "--bag",
-        type=Path,
-        default=None,
-        help=f"bag directory to create (default: {DEFAULT_BAG_DIR}/<mode>_<date>_<time>)",
+        "--bag", type=Path, help=f"bag directory to create (default: {DEFAULT_BAG_DIR}/<mode>_<date>_<time>)"
     )
-    run.add_argument("--log-dir", type=Path, default=None, help="where the nodes' logs go (default: beside the bag)")
+    run.add_argument("--log-dir", type=Path, help="where the nodes' logs go (default: beside the bag)")
     run.add_argument(
         "--domain-id",
         type=int,
-        default=None,
         metavar="N",
         help="ROS_DOMAIN_ID of the run; a domain with other nodes on it is an error "
         "(default: a free one, found by listening; an exported ROS_DOMAIN_ID is not used)",
     )
     parser.add_argument(
-        "--metrics-json",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="also write the per-episode and aggregate figures as JSON",
+        "--metrics-json", type=Path, metavar="FILE", help="also write the per-episode and aggregate figures as JSON"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser

@@ -7,14 +7,16 @@ where nothing else is heard, and the recorder's own node then occupies it for th
 
 from __future__ import annotations
 
+import importlib
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from functools import partial
 from typing import Any
 
 from selfmon_ros import messages
-from selfmon_ros.bag import TOPIC_TYPES, BagWriter
+from selfmon_ros.bag import STRING, TOPIC_TYPES, BagWriter
 from selfmon_ros.messages import MessageError
 from selfmon_ros.ros_env import DOMAIN_ID_MAX, DOMAIN_ID_MIN, derived_domain_id
 
@@ -36,21 +38,11 @@ class Recording:
         self, writer: BagWriter, expected_ids: set[str], on_episode: Callable[[dict[str, Any]], None], domain_id: int
     ):
         import rclpy
-        from diagnostic_msgs.msg import KeyValue
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.serialization import deserialize_message
         from rclpy.signals import SignalHandlerOptions
-        from sensor_msgs.msg import JointState
-        from std_msgs.msg import Float32, Float32MultiArray, String
 
-        classes = {
-            "std_msgs/msg/String": String,
-            "sensor_msgs/msg/JointState": JointState,
-            "std_msgs/msg/Float32MultiArray": Float32MultiArray,
-            "std_msgs/msg/Float32": Float32,
-            "diagnostic_msgs/msg/KeyValue": KeyValue,
-        }
-        self._deserialize = partial(deserialize_message, message_type=String)
+        self._deserialize = partial(deserialize_message, message_type=_message_class(STRING))
         self.writer = writer
         self.expected_ids = expected_ids
         self.on_episode = on_episode
@@ -62,24 +54,16 @@ class Recording:
         self.node = rclpy.create_node("evaluate_recorder", context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self._classes = classes
 
     def record(self) -> None:
         """Subscribe to every topic (after the domain has been found free: nothing foreign is recorded)."""
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from selfmon_ros.ros_messages import qos_profile
 
-        classes = self._classes
         for topic, msgtype in TOPIC_TYPES.items():
-            spec = messages.TOPIC_QOS[topic]
-            qos = QoSProfile(
-                history=HistoryPolicy.KEEP_LAST,
-                depth=max(spec.depth, RECORD_DEPTH),
-                reliability=ReliabilityPolicy.RELIABLE,
-                durability=DurabilityPolicy.TRANSIENT_LOCAL
-                if spec.durability == messages.TRANSIENT_LOCAL
-                else DurabilityPolicy.VOLATILE,
-            )
-            self.node.create_subscription(classes[msgtype], topic, partial(self._on_message, topic), qos, raw=True)
+            spec = messages.TOPIC_QOS[topic]  # the topic's own QoS, reliable, with the recorder's deeper history
+            qos = qos_profile(replace(spec, reliability=messages.RELIABLE, depth=max(spec.depth, RECORD_DEPTH)))
+            on_message = partial(self._on_message, topic)
+            self.node.create_subscription(_message_class(msgtype), topic, on_message, qos, raw=True)
 
     def _on_message(self, topic: str, data: bytes) -> None:
         self.writer.write(topic, self.node.get_clock().now().nanoseconds, data)
@@ -129,6 +113,12 @@ class Recording:
         rclpy.try_shutdown(context=self.context)
 
 
+def _message_class(msgtype: str) -> Any:
+    """The rclpy class of a ROS type name: ``std_msgs/msg/String`` is ``std_msgs.msg.String``."""
+    module, _, name = msgtype.rpartition("/")
+    return getattr(importlib.import_module(module.replace("/", ".")), name)
+
+
 class DomainInUse(NoFreeDomain):
     """The ``--domain-id`` named has nodes of another run on it."""
 
@@ -136,11 +126,7 @@ class DomainInUse(NoFreeDomain):
 def free_domain_recording(
     expected: set[str], on_episode: Callable[[dict[str, Any]], None], domain_id: int | None, stop: Any
 ) -> Recording:
-    """A recorder on ``domain_id``, or on the first domain where no other node is heard.
-
-    Listening first is what keeps two runs from one shell apart: the recorder's own node then
-    occupies the domain for the next run's probe.
-    """
+    """A recorder on ``domain_id``, or on the first domain where no other node is heard (see the module docstring)."""
     if domain_id is not None:
         candidates = [domain_id]
     else:

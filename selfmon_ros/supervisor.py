@@ -24,7 +24,7 @@ import yaml
 
 from graph_sim.command import EXIT_USAGE
 from selfmon_ros import messages
-from selfmon_ros.recorder import Recording
+from selfmon_ros.recorder import PROG, Recording
 
 START_TIMEOUT_S = 60.0  # process start + discovery on a loaded machine
 MAX_RESPAWNS = 5  # restarts of each child per run
@@ -34,7 +34,6 @@ EXIT_TIMEOUT_S = 15.0
 LAST_MESSAGES_GRACE_S = 0.5  # after the last result: the agent's /progress and /text_attention of it
 LOG_TAIL_LINES = 20
 NODE_MODULES = {"sim": "selfmon_ros.sim_node", "agent": "selfmon_ros.agent_node"}
-PROG = "evaluate"  # the command these serve, in what they print
 
 
 class RunError(RuntimeError):
@@ -148,32 +147,23 @@ class Supervisor:
         self.children: dict[str, Child] = {}
         self.restarts = {"agent": 0, "sim": 0}
 
-    def _start(self, name: str) -> Child:
-        command = self.commands(name, self.restarts[name])
-        child = start_child(name, command, self.log_dir, self.environment, self.restarts[name])
-        self.children[name] = child
-        return child
+    def _start(self, name: str) -> None:
+        restarts = self.restarts[name]
+        self.children[name] = start_child(name, self.commands(name, restarts), self.log_dir, self.environment, restarts)
 
     def start(self) -> None:
         # The agent first, and the recorder must see its publishers before the sim starts:
         # episodes begin as soon as the sim sees the agent, and a recorder that discovered
         # the agent later would miss the agent's topics of the first episodes.
-        self._start("agent")
-        self._wait(
-            lambda: self.recording.publishers_of(messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
-            "agent",
-            "the agent's publishers",
-        )
-        self._start("sim")
-        self._wait(
-            lambda: self.recording.publishers_of(messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
-            "sim",
-            "the sim's publishers",
-        )
+        self._start_and_wait("agent", messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION)
+        self._start_and_wait("sim", messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT)
 
-    def _wait(self, condition: Callable[[], bool], name: str, what: str) -> None:
+    def _start_and_wait(self, name: str, *topics: str) -> None:
+        """Start ``name`` and spin until the recorder sees its publishers of ``topics``, restarting it if it dies."""
+        self._start(name)
+        what = f"the {name}'s publishers"
         deadline = time.monotonic() + START_TIMEOUT_S
-        while not condition():
+        while not self.recording.publishers_of(*topics):
             self.stop.check()
             if not self.children[name].alive():
                 self._restart(name, f"before {what} appeared")

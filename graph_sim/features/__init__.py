@@ -2,42 +2,29 @@
 
 Every source gives, for each viewpoint, a (36, D) float32 panorama in the world-frame view
 order of :mod:`graph_sim.panorama` (the orientation code is added later, per candidate):
+``tsv`` (a precomputed features file in the R2R layout, ResNet-152: D = 2048, the paper's
+setting), ``synthetic`` (D = 128, the embedded world's ``features.tsv``), ``geometry`` (D = 18,
+image-free, from the connectivity file: :data:`GEOMETRY_FIELDS`) and ``orientation`` (D = 0,
+the vision-blind floor). The table and the geometry features' rationale are in README.md,
+"Real R2R, without images".
 
-=============  ======  ==============================================================
-source         D       what a view holds
-=============  ======  ==============================================================
-``tsv``        any     a precomputed features file in the R2R layout (ResNet-152:
-                       D = 2048, the paper's setting)
-``synthetic``  128     the embedded synthetic world's rendered features
-                       (``features.tsv`` that ``graph_sim generate`` writes)
-``geometry``   18      image-free features derived from the connectivity file itself
-                       (:data:`GEOMETRY_FIELDS`)
-``orientation`` 0      nothing: candidates carry only the orientation code
-                       (the vision-blind floor)
-=============  ======  ==============================================================
-
-Geometry features. A Matterport3D connectivity record says, for every other viewpoint of
-the building, whether it is ``visible`` from this camera (line of sight) and whether it is
-``unobstructed`` (navigable). Each visible viewpoint lies in one of the 36 views -- the one
-whose centre is nearest to its heading and elevation, exactly the rule that places
-navigable candidates -- so a view can be described by what the graph says lies in that
-direction: how much is visible and how far (open space vs a near wall), whether it is
-above or below (stairs, an upper floor seen over a balustrade), and where one can walk.
-Distances are 3-D camera-to-camera metres; heights are differences of camera height.
-Empty views hold zeros (``has_visible`` tells them apart). The last four fields describe
-the whole panorama and repeat in all 36 views, so a candidate feature carries them too.
+Geometry features: each visible viewpoint lies in the one of the 36 views nearest its heading
+and elevation (the rule that places navigable candidates), so a view is described by what the
+graph says lies that way. Distances are 3-D camera-to-camera metres, heights differences of
+camera height; empty views hold zeros (``has_visible`` tells them apart). The last four fields
+describe the whole panorama and repeat in all 36 views, so a candidate feature carries them too.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from graph_sim import formats
-from graph_sim.features.tsv import FeatureStore, write_features_tsv  # noqa: F401  (the tsv source)
+from graph_sim.features.tsv import FeatureStore, _PanoramaReader, write_features_tsv  # noqa: F401  (the tsv source)
 from graph_sim.formats import FormatError, ViewpointRecord
 from graph_sim.panorama import N_VIEWS, view_index
 from graph_sim.world import elevation_between, heading_between
@@ -90,9 +77,8 @@ def geometry_panoramas(scan: str, records: list[ViewpointRecord], source: str | 
     count = len(records)
     for record in records:
         if len(record.visible) != count:
-            raise FormatError(
-                source, record.image_id, "visible", f"expected one flag per record ({count}), got {len(record.visible)}"
-            )
+            problem = f"expected one flag per record ({count}), got {len(record.visible)}"
+            raise FormatError(source, record.image_id, "visible", problem)
     included = np.array([r.included for r in records], dtype=bool)
     kept = np.flatnonzero(included)
     if kept.size == 0:
@@ -128,15 +114,14 @@ def geometry_panoramas(scan: str, records: list[ViewpointRecord], source: str | 
 
     is_nav = navigable[i, j]
     n_nav = per_cell(where=is_nav)
-    nav_nearest = np.full(cells, np.inf)
-    np.minimum.at(nav_nearest, cell[is_nav], distance[is_nav])
-    # Height change towards the nearest navigable neighbour of each view: sort candidates
-    # by (cell, distance) and take the first of each cell.
-    nav_rise = np.zeros(cells)
+    # The nearest navigable neighbour of each view (zeros where none): sort candidates by
+    # (cell, distance) and take the first of each cell.
     nav_cells, nav_distance, nav_dz = cell[is_nav], distance[is_nav], rise[is_nav]
     order = np.lexsort((nav_distance, nav_cells))
-    first = np.unique(nav_cells[order], return_index=True)[1]
-    nav_rise[nav_cells[order][first]] = nav_dz[order][first]
+    first = order[np.unique(nav_cells[order], return_index=True)[1]]
+    nav_nearest, nav_rise = np.zeros(cells), np.zeros(cells)
+    nav_nearest[nav_cells[first]] = nav_distance[first]
+    nav_rise[nav_cells[first]] = nav_dz[first]
 
     features = np.zeros((cells, GEOMETRY_DIM), dtype=np.float64)
     has = n_visible > 0
@@ -152,7 +137,7 @@ def geometry_panoramas(scan: str, records: list[ViewpointRecord], source: str | 
     features[:, 9] = per_cell(where=rise > LEVEL_CHANGE) / safe
     features[:, 10] = per_cell(where=rise < -LEVEL_CHANGE) / safe
     features[:, 11] = np.log1p(n_nav)
-    features[:, 12] = np.where(n_nav > 0, nav_nearest, 0.0) / DISTANCE_SCALE
+    features[:, 12] = nav_nearest / DISTANCE_SCALE
     features[:, 13] = np.clip(nav_rise / HEIGHT_SCALE, -1.0, 1.0)
     features = features.reshape(n, N_VIEWS, GEOMETRY_DIM)
     panorama_visible = seen.sum(axis=1)
@@ -189,58 +174,32 @@ def tsv_features(path: Path, scans: Iterable[str]) -> Panoramas:
         return {key: store.get(*key) for key in store.keys() if key[0] in wanted}
 
 
-class ComputedFeatures:
-    """Panoramas held in memory, with the reading interface of :class:`FeatureStore`.
-
-    So the sim node, the benchmarks and inference take a computed source (geometry,
-    orientation) exactly as they take a features file.
-    """
+class ComputedFeatures(_PanoramaReader):
+    """Panoramas held in memory, read like a :class:`FeatureStore` (so every consumer takes either)."""
 
     def __init__(self, panoramas: Panoramas, label: str, dim: int) -> None:
-        self._panoramas = panoramas
+        self._entries = panoramas
         self.path = label  # what errors name, as FeatureStore.path does
         self.dim = dim
 
-    def keys(self) -> Iterable[tuple[str, str]]:
-        return self._panoramas.keys()
-
-    def __iter__(self):
-        return iter(self._panoramas)
-
-    def __len__(self) -> int:
-        return len(self._panoramas)
-
-    def __contains__(self, key: object) -> bool:
-        return key in self._panoramas
-
     def get(self, scan: str, viewpoint: str) -> np.ndarray:
         try:
-            return self._panoramas[(scan, viewpoint)]
+            return self._entries[(scan, viewpoint)]
         except KeyError:
             raise KeyError(f"no {self.path} for scan {scan!r}, viewpoint {viewpoint!r}") from None
 
     def check_lines(self, keys: Iterable[tuple[str, str]] | None = None, progress: bool = False) -> int:
-        """:meth:`FeatureStore.check_lines` for computed panoramas: nothing can be corrupt.
+        """:meth:`FeatureStore.check_lines` for computed panoramas, which cannot be corrupt.
 
-        Returns how many panoramas (of ``keys``, else all) there are, so callers check
-        whichever source they hold the same way; a key without a panorama raises the
-        KeyError of :meth:`get`. ``progress`` is accepted for the shared signature only.
+        Returns how many panoramas (of ``keys``, else all) there are; a key without one raises
+        the KeyError of :meth:`get`. ``progress`` is accepted for the shared signature only.
         """
         if keys is None:
-            return len(self._panoramas)
+            return len(self._entries)
         checked = dict.fromkeys((scan, viewpoint) for scan, viewpoint in keys)  # given order, once each
         for scan, viewpoint in checked:
             self.get(scan, viewpoint)
         return len(checked)
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self) -> ComputedFeatures:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 @dataclass(frozen=True)
@@ -259,9 +218,7 @@ class FeatureSpec:
     @property
     def label(self) -> str:
         """How errors and logs name the features: the file, or the source and its origin."""
-        if self.path is not None:
-            return str(self.path)
-        return f"{self.source} features"
+        return str(self.path) if self.path is not None else f"{self.source} features"
 
     def check(self) -> None:
         if self.path is not None and not self.path.is_file():
@@ -270,13 +227,11 @@ class FeatureSpec:
     def load(self, connectivity: Path, scans: Iterable[str]) -> Panoramas:
         """Every panorama of ``scans``, in memory (an environment step is then a look-up)."""
         self.check()
-        loaders: Mapping[str, Callable[..., Panoramas]] = {
-            "geometry": lambda: geometry_features(connectivity, scans),
-            "orientation": lambda: orientation_features(connectivity, scans),
-            "tsv": lambda: tsv_features(self.path, scans),
-            "synthetic": lambda: tsv_features(self.path, scans),
-        }
-        return loaders[self.source]()
+        if self.source == "geometry":
+            return geometry_features(connectivity, scans)
+        if self.source == "orientation":
+            return orientation_features(connectivity, scans)
+        return tsv_features(self.path, scans)  # tsv, synthetic
 
     def open(self, connectivity: Path, scans: Iterable[str]) -> FeatureStore | ComputedFeatures:
         """A reader for ``scans``: a lazily decoding store for a file, computed panoramas otherwise.

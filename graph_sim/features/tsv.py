@@ -17,10 +17,10 @@ import os
 import re
 import sys
 from collections import OrderedDict
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
@@ -39,10 +39,6 @@ _TAB, _NEWLINE, _CARRIAGE_RETURN = b"\t", b"\n", b"\r"
 MAX_VFOV_DEGREES = 180.0
 
 
-def _decoded_length(encoded_length: int, padding: int) -> int:
-    return encoded_length // BASE64_BLOCK * 3 - padding
-
-
 @dataclass(frozen=True)
 class _FeatureLine:
     """Where one panorama's features sit in the file (the features column only)."""
@@ -52,19 +48,44 @@ class _FeatureLine:
     length: int
 
 
-class FeatureStore:
+class _PanoramaReader:
+    """The reading surface every feature source shares, over ``_entries`` keyed by (scan, viewpoint)."""
+
+    _entries: Mapping[tuple[str, str], Any]
+
+    def keys(self) -> Iterable[tuple[str, str]]:
+        """All (scan, viewpoint) keys, in source (file) order."""
+        return self._entries.keys()
+
+    def __iter__(self) -> Iterator[tuple[str, str]]:
+        return iter(self._entries)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._entries
+
+    def close(self) -> None:
+        """Release what the reader holds (nothing, unless a subclass says otherwise)."""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+class FeatureStore(_PanoramaReader):
     """Lazy reader of a panoramic feature TSV: ``store.get(scan, viewpoint) -> (36, D)``.
 
-    Opening memory-maps the file and indexes it once: every line is located (a ``memchr``
-    for its end) and its first five fields are parsed and validated, but no features are
-    decoded. What can be checked without decoding is checked at open: the column count of
-    the header part, non-empty ids, integer ``image_w``/``image_h``, a positive ``vfov``,
-    duplicate keys, and, from its length alone, that the features field is whole base64 of
-    a multiple of 36 float32 values with the same D on every line. The content of the
-    features field (valid base64 characters, finite values, a tab that would make an extra
-    column) is checked when that panorama is fetched, so a corrupt line fails only when it
-    is used. Lines may end in ``\\n`` or ``\\r\\n`` (Python's csv writer, used for the
-    release, writes the latter).
+    Opening memory-maps the file and indexes it once, decoding no features: it checks the
+    header columns, non-empty ids, integer ``image_w``/``image_h``, a positive ``vfov``,
+    duplicate keys and, from its length alone, that the features field is whole base64 of a
+    multiple of 36 float32 values with the same D on every line. The field's content (base64
+    characters, finite values, a tab making an extra column) is checked when the panorama is
+    fetched, so a corrupt line fails only when used. Lines may end in ``\\n`` or ``\\r\\n``
+    (Python's csv writer, used for the release, writes the latter).
 
     Returned arrays are read-only, because the most recently used ones are cached and shared.
     """
@@ -75,7 +96,7 @@ class FeatureStore:
         self.path = Path(path)
         self._cache_size = cache_size
         self._cache: OrderedDict[tuple[str, str], np.ndarray] = OrderedDict()
-        self._index: dict[tuple[str, str], _FeatureLine] = {}
+        self._entries: dict[tuple[str, str], _FeatureLine] = {}  # (scan, viewpoint) -> where its line is
         self._dim: int | None = None
         with open(self.path, "rb") as stream:
             if os.fstat(stream.fileno()).st_size == 0:
@@ -102,7 +123,7 @@ class FeatureStore:
                 end -= 1
             self._index_line(start, end, line_number)
             start = next_start
-        if not self._index:
+        if not self._entries:
             raise FormatError(self.path, None, None, "no feature lines")
 
     def _index_line(self, start: int, end: int, line_number: int) -> None:
@@ -112,14 +133,9 @@ class FeatureStore:
         for _ in range(FEATURES_COLUMN):
             tab = data.find(_TAB, position, end)
             if tab < 0:
-                columns = len(tabs) + 1
-                raise FormatError(
-                    self.path,
-                    line_number,
-                    TSV_FIELDS[columns],
-                    f"missing: wrong number of columns, {columns} instead of {len(TSV_FIELDS)} "
-                    f"({', '.join(TSV_FIELDS)})",
-                )
+                columns, expected = len(tabs) + 1, f"{len(TSV_FIELDS)} ({', '.join(TSV_FIELDS)})"
+                problem = f"missing: wrong number of columns, {columns} instead of {expected}"
+                raise FormatError(self.path, line_number, TSV_FIELDS[columns], problem)
             tabs.append(tab)
             position = tab + 1
         bounds = [start, *(tab + 1 for tab in tabs)]
@@ -132,11 +148,11 @@ class FeatureStore:
                 raise FormatError(self.path, label, name, f"expected a positive integer, got {raw!r}")
         self._check_vfov(header[4], label)
         key = (scan, viewpoint)
-        if key in self._index:
-            raise FormatError(self.path, label, "viewpointId", f"duplicate of line {self._index[key].line_number}")
+        if key in self._entries:
+            raise FormatError(self.path, label, "viewpointId", f"duplicate of line {self._entries[key].line_number}")
         offset = tabs[-1] + 1
         self._check_features_length(offset, end - offset, label)
-        self._index[key] = _FeatureLine(line_number, offset, end - offset)
+        self._entries[key] = _FeatureLine(line_number, offset, end - offset)
 
     def _text_field(self, raw: bytes, line_number: int, name: str) -> str:
         try:
@@ -158,10 +174,8 @@ class FeatureStore:
     def _raise_if_extra_columns(self, encoded: bytes, label: str) -> None:
         """A tab inside the last field means the line has more columns than the format."""
         if _TAB in encoded:
-            columns = len(TSV_FIELDS) + encoded.count(_TAB)
-            raise FormatError(
-                self.path, label, "features", f"wrong number of columns, {columns} instead of {len(TSV_FIELDS)}"
-            )
+            problem = f"wrong number of columns, {len(TSV_FIELDS) + encoded.count(_TAB)} instead of {len(TSV_FIELDS)}"
+            raise FormatError(self.path, label, "features", problem)
 
     def _check_features_length(self, offset: int, length: int, label: str) -> None:
         """Validate the decoded size from the field length and its '=' padding alone.
@@ -178,18 +192,16 @@ class FeatureStore:
             return f"base64 text of {length} characters, expected a non-zero multiple of {BASE64_BLOCK}"
         tail = self._map[offset + length - 2 : offset + length]
         padding = tail.count(BASE64_PAD)
-        byte_count = _decoded_length(length, padding)
+        byte_count = length // BASE64_BLOCK * 3 - padding
         panorama_bytes = VIEWS_PER_PANORAMA * FLOAT32_BYTES
         if byte_count % panorama_bytes:
-            return (
-                f"decodes to {byte_count} bytes, not a multiple of {panorama_bytes} "
-                f"({VIEWS_PER_PANORAMA} float32 views)"
-            )
+            views = f"({VIEWS_PER_PANORAMA} float32 views)"
+            return f"decodes to {byte_count} bytes, not a multiple of {panorama_bytes} {views}"
         dim = byte_count // panorama_bytes
         if self._dim is None:
             self._dim = dim
         elif dim != self._dim:
-            first_line = next(iter(self._index.values())).line_number
+            first_line = next(iter(self._entries.values())).line_number
             return f"D = {dim} values per view, but line {first_line} has {self._dim}"
         return None
 
@@ -201,18 +213,11 @@ class FeatureStore:
         assert self._dim is not None  # the index holds at least one line
         return self._dim
 
-    def keys(self) -> Iterable[tuple[str, str]]:
-        """All (scan, viewpoint) keys, in file order."""
-        return self._index.keys()
-
-    def __iter__(self) -> Iterator[tuple[str, str]]:
-        return iter(self._index)
-
-    def __len__(self) -> int:
-        return len(self._index)
-
-    def __contains__(self, key: object) -> bool:
-        return key in self._index
+    def _location(self, scan: str, viewpoint: str) -> _FeatureLine:
+        location = self._entries.get((scan, viewpoint))
+        if location is None:
+            raise KeyError(f"no features for scan {scan!r}, viewpoint {viewpoint!r} in {self.path}")
+        return location
 
     def get(self, scan: str, viewpoint: str) -> np.ndarray:
         """Decode one panorama: (36, D) float32, row = view index 12 * elevation_level + heading_bin."""
@@ -221,10 +226,7 @@ class FeatureStore:
         if cached is not None:
             self._cache.move_to_end(key)
             return cached
-        location = self._index.get(key)
-        if location is None:
-            raise KeyError(f"no features for scan {scan!r}, viewpoint {viewpoint!r} in {self.path}")
-        features = self._decode(key, location)
+        features = self._decode(key, self._location(scan, viewpoint))
         if self._cache_size:
             self._cache[key] = features
             if len(self._cache) > self._cache_size:
@@ -234,34 +236,20 @@ class FeatureStore:
     def check_lines(self, keys: Iterable[tuple[str, str]] | None = None, progress: bool = False) -> int:
         """Decode every line (or the lines of ``keys``) as :meth:`get` would; return how many were checked.
 
-        The content of the features field is otherwise checked only when a panorama is
-        fetched, so a corrupt line would surface mid-episode; this finds it up front with
-        the same :class:`FormatError` (file, line and ids, field). A key without a line
-        raises the KeyError of :meth:`get`. Lines are visited in file order (sequential
-        reads of a large file) and each decoded array is dropped at once: the cache is
-        left as it was. ``progress`` shows a tqdm bar on stderr.
+        Finds a corrupt features field up front, not mid-episode, with the same :class:`FormatError`;
+        a key without a line raises the KeyError of :meth:`get`. Lines are read in file order
+        (sequential reads) and each decoded array dropped at once, leaving the cache as it was.
+        ``progress`` shows a tqdm bar on stderr.
         """
         if keys is None:
-            locations = list(self._index.items())
+            locations = list(self._entries.items())
         else:
-            wanted: dict[tuple[str, str], _FeatureLine] = {}
-            for scan, viewpoint in keys:
-                location = self._index.get((scan, viewpoint))
-                if location is None:
-                    raise KeyError(f"no features for scan {scan!r}, viewpoint {viewpoint!r} in {self.path}")
-                wanted[(scan, viewpoint)] = location
+            wanted = {(scan, viewpoint): self._location(scan, viewpoint) for scan, viewpoint in keys}
             locations = sorted(wanted.items(), key=lambda item: item[1].offset)
         from tqdm import tqdm  # only here: reading features needs no progress bar
 
-        total_bytes = sum(location.length for _, location in locations)
-        with tqdm(
-            total=total_bytes,
-            desc=f"checking {self.path.name}",
-            unit="B",
-            unit_scale=True,
-            file=sys.stderr,
-            disable=not progress,
-        ) as bar:
+        total, desc = sum(location.length for _, location in locations), f"checking {self.path.name}"
+        with tqdm(total=total, desc=desc, unit="B", unit_scale=True, file=sys.stderr, disable=not progress) as bar:
             for key, location in locations:
                 self._decode(key, location)
                 bar.update(location.length)
@@ -282,9 +270,8 @@ class FeatureStore:
         finite = np.isfinite(features)
         if not finite.all():
             view, value = np.argwhere(~finite)[0]
-            raise FormatError(
-                self.path, label, "features", f"non-finite value {features[view, value]} at view {view}, index {value}"
-            )
+            problem = f"non-finite value {features[view, value]} at view {view}, index {value}"
+            raise FormatError(self.path, label, "features", problem)
         features.flags.writeable = False
         return features
 
@@ -292,12 +279,6 @@ class FeatureStore:
         """Release the memory map; later ``get`` calls of uncached keys fail."""
         self._cache.clear()
         self._map.close()
-
-    def __enter__(self) -> FeatureStore:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
 
 
 def _tsv_id(value: Any, file: PathLike, record: int, name: str) -> str:
@@ -342,9 +323,8 @@ def write_features_tsv(
             except (TypeError, ValueError) as error:
                 raise FormatError(path, index, "features", f"not convertible to float32: {error}") from error
             if values.ndim != 2 or values.shape[0] != VIEWS_PER_PANORAMA or values.shape[1] == 0:
-                raise FormatError(
-                    path, index, "features", f"expected shape ({VIEWS_PER_PANORAMA}, D), got {np.shape(features)}"
-                )
+                problem = f"expected shape ({VIEWS_PER_PANORAMA}, D), got {np.shape(features)}"
+                raise FormatError(path, index, "features", problem)
             if dim is None:
                 dim = values.shape[1]
             elif values.shape[1] != dim:

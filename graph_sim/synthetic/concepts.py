@@ -7,24 +7,10 @@ names are the canonical words; synonyms live with the language generator.
 
 from __future__ import annotations
 
-# Room types. Several houses reuse the same types, and a house often has two rooms of
-# one type (two bedrooms, two bathrooms), which is one source of ambiguity.
-ROOM_TYPES: tuple[str, ...] = (
-    "bedroom",
-    "kitchen",
-    "bathroom",
-    "hallway",
-    "living room",
-    "dining room",
-    "office",
-    "laundry room",
-    "closet",
-    "landing",  # the stair room of each floor
-)
-
 # Objects each room type can hold (the generator samples a few per room). Some objects
 # occur in several room types (table, chair, plant, lamp), so an object alone rarely
-# identifies a room.
+# identifies a room; a house often has two rooms of one type (two bedrooms), another
+# source of ambiguity.
 OBJECTS_BY_ROOM: dict[str, tuple[str, ...]] = {
     "bedroom": ("bed", "dresser", "wardrobe", "lamp", "mirror", "chair", "rug", "plant"),
     "kitchen": ("fridge", "stove", "sink", "counter", "table", "chair", "microwave", "plant"),
@@ -35,8 +21,9 @@ OBJECTS_BY_ROOM: dict[str, tuple[str, ...]] = {
     "office": ("desk", "chair", "bookshelf", "computer", "lamp", "plant"),
     "laundry room": ("washing machine", "dryer", "sink", "shelf"),
     "closet": ("shelf", "coat rack", "mirror"),
-    "landing": ("railing", "plant", "painting", "window"),
+    "landing": ("railing", "plant", "painting", "window"),  # the stair room of each floor
 }
+ROOM_TYPES: tuple[str, ...] = tuple(OBJECTS_BY_ROOM)  # this order fixes the renderer's concept indices
 
 # Approximate object height above the floor (metres) of its visible centre, used to decide
 # which of the three elevation rows of the panorama an object appears in.
@@ -83,9 +70,6 @@ OBJECT_HEIGHT: dict[str, float] = {
 STRUCTURE: tuple[str, ...] = ("door", "stairs up", "stairs down", "wall", "open floor")
 
 ALL_OBJECTS: tuple[str, ...] = tuple(sorted({o for objs in OBJECTS_BY_ROOM.values() for o in objs}))
-
-# Room types that the generator must place on every floor / in every house.
-REQUIRED_ROOMS: tuple[str, ...] = ("hallway", "landing")
 
 CAMERA_HEIGHT = 1.5  # metres above the floor, as in Matterport3D captures
 FLOOR_HEIGHT = 3.0  # metres between floors

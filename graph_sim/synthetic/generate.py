@@ -27,7 +27,7 @@ from tqdm import tqdm
 from graph_sim import formats
 from graph_sim.features import write_features_tsv
 from graph_sim.formats import Episode, ViewpointRecord
-from graph_sim.synthetic.concepts import CAMERA_HEIGHT
+from graph_sim.synthetic.concepts import CAMERA_HEIGHT, FLOOR_HEIGHT
 from graph_sim.synthetic.house import House, generate_house
 from graph_sim.synthetic.language import PathFacts, StepFacts, generate_instructions
 from graph_sim.synthetic.render import Appearance, render_house
@@ -58,10 +58,6 @@ class SyntheticConfig:
     min_distance: float = 5.0
     max_distance: float = 16.0
 
-    @property
-    def max_hops(self) -> int:
-        return self.min_hops + len(self.hop_weights) - 1
-
     def houses(self, split: str) -> int:
         base = {"train": self.train_houses, "val_unseen": self.val_unseen_houses, "test": self.test_houses}[split]
         return max(1, int(math.ceil(base * self.scale)))
@@ -86,16 +82,10 @@ def connectivity_records(house: House) -> list[ViewpointRecord]:
     records = []
     for i, vp in enumerate(house.viewpoints):
         pose = (1.0, 0.0, 0.0, vp.x, 0.0, 1.0, 0.0, vp.y, 0.0, 0.0, 1.0, vp.z, 0.0, 0.0, 0.0, 1.0)
-        floor_z = house.rooms[vp.room_id].floor * 3.0
+        floor_z = house.rooms[vp.room_id].floor * FLOOR_HEIGHT
+        height = CAMERA_HEIGHT if abs(vp.z - floor_z - CAMERA_HEIGHT) < 1e-6 else vp.z - floor_z
         records.append(
-            ViewpointRecord(
-                vp.vid,
-                pose,
-                True,
-                tuple(bool(x) for x in unobstructed[i]),
-                tuple(bool(x) for x in visible[i]),
-                CAMERA_HEIGHT if abs(vp.z - floor_z - CAMERA_HEIGHT) < 1e-6 else vp.z - floor_z,
-            )
+            ViewpointRecord(vp.vid, pose, True, tuple(unobstructed[i].tolist()), tuple(visible[i].tolist()), height)
         )
     return records
 
@@ -122,18 +112,9 @@ def path_facts(house: House, scan: Scan, path: list[str], start_heading: float) 
             through_door = prev.room_id != vp.room_id and abs(climb) < 1e-6
         near = sorted((math.hypot(o.x - vp.x, o.y - vp.y), o.name) for o in room.objects)
         nearby = tuple(dict.fromkeys(name for d, name in near if d <= NEARBY_RADIUS))
+        objects = tuple(dict.fromkeys(o.name for o in room.objects))
         steps.append(
-            StepFacts(
-                vid,
-                room.room_id,
-                room.room_type,
-                room.floor,
-                turn,
-                climb,
-                through_door,
-                nearby,
-                tuple(dict.fromkeys(o.name for o in room.objects)),
-            )
+            StepFacts(vid, room.room_id, room.room_type, room.floor, turn, climb, through_door, nearby, objects)
         )
     return PathFacts(tuple(steps), first_turn)
 
@@ -165,6 +146,26 @@ def sample_paths(
 
 
 PATHS_PER_HOUSE_LIMIT = 1000  # path ids are (stream * 10_000 + house) * 1000 + k
+
+
+def house_episodes(
+    house: House, scan: Scan, rng: np.random.Generator, split: str, index: int, cfg: SyntheticConfig
+) -> Iterator[tuple[str, Episode]]:
+    """(split, episode) for each path sampled in house ``index`` of ``split``; train houses also give val_seen."""
+    taken: set[tuple[str, str]] = set()
+    path_id = (_STREAM[split] * 10_000 + index) * PATHS_PER_HOUSE_LIMIT
+    plan = (
+        [("train", cfg.train_paths_per_house), ("val_seen", cfg.val_seen_paths_per_house)]
+        if split == "train"
+        else [(split, cfg.eval_paths_per_house)]
+    )
+    for target, count in plan:
+        for path in sample_paths(scan, rng, count, cfg, taken):
+            heading = float(rng.uniform(0, 2 * math.pi))
+            facts = path_facts(house, scan, path, heading)
+            texts = tuple(generate_instructions(facts, rng, cfg.instructions_per_path))
+            yield target, Episode(path_id, house.scan, tuple(path), round(heading, 4), scan.path_length(path), texts)
+            path_id += 1
 
 
 def generate(
@@ -201,30 +202,9 @@ def generate(
             scan = Scan.from_records(house.scan, records)
             if not np.isfinite(scan.distances).all():
                 raise RuntimeError(f"generated house {house.scan} ({split} #{i}) is not connected")
-            taken: set[tuple[str, str]] = set()
-            path_id = (_STREAM[split] * 10_000 + i) * PATHS_PER_HOUSE_LIMIT
-            plan = (
-                [("train", cfg.train_paths_per_house), ("val_seen", cfg.val_seen_paths_per_house)]
-                if split == "train"
-                else [(split, cfg.eval_paths_per_house)]
-            )
-            for target, count in plan:
-                for path in sample_paths(scan, rng, count, cfg, taken):
-                    heading = float(rng.uniform(0, 2 * math.pi))
-                    facts = path_facts(house, scan, path, heading)
-                    texts = generate_instructions(facts, rng, cfg.instructions_per_path)
-                    if target in splits:  # the rng is drawn either way, so other splits stay the same
-                        episodes[target].append(
-                            Episode(
-                                path_id,
-                                house.scan,
-                                tuple(path),
-                                round(heading, 4),
-                                scan.path_length(path),
-                                tuple(texts),
-                            )
-                        )
-                    path_id += 1
+            for target, episode in house_episodes(house, scan, rng, split, i, cfg):
+                if target in splits:  # the rng is drawn either way, so other splits stay the same
+                    episodes[target].append(episode)
             for vid, feats in render_house(house, appearance, rng).items():
                 yield house.scan, vid, feats
 

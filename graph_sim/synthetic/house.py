@@ -65,9 +65,6 @@ class Room:
     objects: list[PlacedObject] = field(default_factory=list)
     stairwell: tuple[float, float] | None = None  # landings only
 
-    def contains(self, x: float, y: float) -> bool:
-        return self.x0 <= x <= self.x1 and self.y0 <= y <= self.y1
-
 
 @dataclass
 class Door:
@@ -102,12 +99,13 @@ class House:
     edges: list[tuple[int, int]]  # indices into viewpoints
     floors: int
 
-    def room_of(self, vp_index: int) -> Room:
-        return self.rooms[self.viewpoints[vp_index].room_id]
-
 
 def random_id(rng: np.random.Generator, length: int, alphabet: str) -> str:
     return "".join(alphabet[i] for i in rng.integers(0, len(alphabet), size=length))
+
+
+def _door_open(rng: np.random.Generator) -> bool:
+    return bool(rng.random() < SEE_THROUGH_DOOR_P)
 
 
 def _partition(rng: np.random.Generator, start: float, stop: float, fixed: tuple[float, float] | None):
@@ -154,9 +152,8 @@ def _furnish(rng: np.random.Generator, room: Room) -> None:
             side = rng.integers(4)
             x = (room.x0 + 0.4, room.x1 - 0.4, x, x)[side]
             y = (y, y, room.y0 + 0.4, room.y1 - 0.4)[side]
-        room.objects.append(
-            PlacedObject(str(name), float(x), float(y), OBJECT_HEIGHT[str(name)], float(rng.uniform(0.5, 1.5)))
-        )
+        size = float(rng.uniform(0.5, 1.5))
+        room.objects.append(PlacedObject(str(name), float(x), float(y), OBJECT_HEIGHT[str(name)], size))
 
 
 def _grid_points(rng: np.random.Generator, lo: float, hi: float) -> np.ndarray:
@@ -202,55 +199,36 @@ def generate_house(rng: np.random.Generator) -> House:
                 rooms.append(room)
                 row_rooms.append(room)
                 door_x = rng.uniform(x0 + 0.8, x1 - 0.8) if x1 - x0 > 1.6 else (x0 + x1) / 2
-                doors.append(
-                    Door(
-                        hall.room_id,
-                        room.room_id,
-                        float(door_x),
-                        door_y,
-                        False,
-                        bool(rng.random() < SEE_THROUGH_DOOR_P) or is_landing,
-                    )
-                )
+                see_through = _door_open(rng) or is_landing
+                doors.append(Door(hall.room_id, room.room_id, float(door_x), door_y, False, see_through))
             for left, right in zip(row_rooms, row_rooms[1:], strict=False):
                 if "landing" not in (left.room_type, right.room_type) and rng.random() < SIDE_DOOR_P:
-                    doors.append(
-                        Door(
-                            left.room_id,
-                            right.room_id,
-                            left.x1,
-                            float(rng.uniform(y0 + 0.8, y1 - 0.8)),
-                            True,
-                            bool(rng.random() < SEE_THROUGH_DOOR_P),
-                        )
-                    )
+                    side_y = float(rng.uniform(y0 + 0.8, y1 - 0.8))
+                    doors.append(Door(left.room_id, right.room_id, left.x1, side_y, True, _door_open(rng)))
     for room in rooms:
         _furnish(rng, room)
 
     viewpoints: list[Viewpoint] = []
-    by_room: dict[int, list[int]] = {}
     hex_digits = "0123456789abcdef"
     grid: dict[int, dict[tuple[int, int], int]] = {}  # room -> (column, row) -> viewpoint
     for room in rooms:
         xs = _grid_points(rng, room.x0, room.x1)
         ys = _grid_points(rng, room.y0, room.y1)
+        z = room.floor * FLOOR_HEIGHT + CAMERA_HEIGHT
         for i, x in enumerate(xs):
             for j, y in enumerate(ys):
                 jx, jy = rng.uniform(-0.25, 0.25, size=2)
-                z = room.floor * FLOOR_HEIGHT + CAMERA_HEIGHT
-                by_room.setdefault(room.room_id, []).append(len(viewpoints))
                 grid.setdefault(room.room_id, {})[(i, j)] = len(viewpoints)
-                viewpoints.append(
-                    Viewpoint(
-                        random_id(rng, 32, hex_digits),
-                        room.room_id,
-                        room.floor,
-                        float(np.clip(x + jx, room.x0 + 0.3, room.x1 - 0.3)),
-                        float(np.clip(y + jy, room.y0 + 0.3, room.y1 - 0.3)),
-                        z,
-                    )
-                )
+                px = float(np.clip(x + jx, room.x0 + 0.3, room.x1 - 0.3))
+                py = float(np.clip(y + jy, room.y0 + 0.3, room.y1 - 0.3))
+                viewpoints.append(Viewpoint(random_id(rng, 32, hex_digits), room.room_id, room.floor, px, py, z))
     xy = np.array([[v.x, v.y] for v in viewpoints])
+
+    def nearest(room_id: int, x: float, y: float) -> int:
+        """The grid viewpoint of a room nearest to (x, y)."""
+        idx = np.array(list(grid[room_id].values()))
+        return int(idx[np.argmin(np.linalg.norm(xy[idx] - [x, y], axis=-1))])
+
     edges: set[tuple[int, int]] = set()
     # Inside a room, each capture point sees its grid neighbours, diagonals included.
     for cells in grid.values():
@@ -260,10 +238,7 @@ def generate_house(rng: np.random.Generator) -> House:
                 if b is not None:
                     edges.add((min(a, b), max(a, b)))
     for door in doors:
-        ends = []
-        for room_id in (door.room_a, door.room_b):
-            idx = np.array(by_room[room_id])
-            ends.append(int(idx[np.argmin(np.linalg.norm(xy[idx] - [door.x, door.y], axis=-1))]))
+        ends = [nearest(door.room_a, door.x, door.y), nearest(door.room_b, door.x, door.y)]
         edges.add((min(ends), max(ends)))
     # A straight flight runs along +x through the stairwell: it starts near the west side of
     # the lower landing and arrives near the east side of the upper one, via a mid-flight
@@ -271,19 +246,9 @@ def generate_house(rng: np.random.Generator) -> House:
     landings = [r for r in rooms if r.room_type == "landing"]
     for lower, upper in zip(landings, landings[1:], strict=False):
         sx, sy = lower.stairwell
-        mid = Viewpoint(
-            random_id(rng, 32, hex_digits),
-            lower.room_id,
-            lower.floor,
-            sx,
-            sy,
-            lower.floor * FLOOR_HEIGHT + CAMERA_HEIGHT + FLOOR_HEIGHT / 2,
-        )
+        mid_z = lower.floor * FLOOR_HEIGHT + CAMERA_HEIGHT + FLOOR_HEIGHT / 2
         mid_index = len(viewpoints)
-        viewpoints.append(mid)
-        for room, end_x in ((lower, sx - STAIR_RUN / 2), (upper, sx + STAIR_RUN / 2)):
-            idx = np.array(by_room[room.room_id])
-            near = int(idx[np.argmin(np.linalg.norm(xy[idx] - [end_x, sy], axis=-1))])
-            edges.add((near, mid_index))
-        by_room[lower.room_id].append(mid_index)
+        viewpoints.append(Viewpoint(random_id(rng, 32, hex_digits), lower.room_id, lower.floor, sx, sy, mid_z))
+        edges.add((nearest(lower.room_id, sx - STAIR_RUN / 2, sy), mid_index))
+        edges.add((nearest(upper.room_id, sx + STAIR_RUN / 2, sy), mid_index))
     return House(scan, rooms, doors, viewpoints, sorted(edges), floors)

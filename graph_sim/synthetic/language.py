@@ -1,14 +1,11 @@
 """R2R-like navigation instructions generated from the facts of a reference path.
 
-The house generator describes each viewpoint of a path (its room, floor, nearby objects,
-the turn and climb needed to reach it) as :class:`PathFacts`; this module compresses the
-path into sub-actions (walk through a room, cross into another, take the stairs, stop at
-a landmark) and words them the way human annotators do: with paraphrases, synonyms,
+The path's :class:`PathFacts` (room, floor, nearby objects, turn and climb of each viewpoint)
+are compressed into sub-actions (walk through a room, cross into another, take the stairs,
+stop at a landmark) and worded the way human annotators do: with paraphrases, synonyms,
 optional details and filler, but never a fact the path does not have. Several different
 instructions per path mimic R2R's three annotators, so an agent has to ground language
-rather than memorise one phrasing.
-
-Only numpy is used; all randomness comes from the caller's ``numpy.random.Generator``.
+rather than memorise one phrasing. All randomness comes from the caller's generator.
 """
 
 from __future__ import annotations
@@ -17,12 +14,15 @@ import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
 from graph_sim.formats import FormatError
 from graph_sim.synthetic.concepts import ALL_OBJECTS, ROOM_TYPES, STRUCTURE
 from graph_sim.tokens import word_count
+
+_T = TypeVar("_T")
 
 # --- What counts as a turn, a climb, an acceptable length --------------------------------
 
@@ -41,6 +41,7 @@ FACTS_NAME = "PathFacts"  # what FormatError names as the "file" of in-memory fa
 
 # Structure elements that make no sensible landmark ("stop next to the wall").
 UNNAMEABLE_LANDMARKS: frozenset[str] = frozenset({"wall", "open floor"})
+_KNOWN_LANDMARKS = frozenset(ALL_OBJECTS) | frozenset(STRUCTURE)
 
 # --- Vocabulary --------------------------------------------------------------------------
 
@@ -57,43 +58,26 @@ ROOM_SYNONYMS: dict[str, tuple[str, ...]] = {
     "landing": ("landing", "stair landing"),
 }
 
+# Every furniture object is called by its own name, and some by synonyms too.
 OBJECT_SYNONYMS: dict[str, tuple[str, ...]] = {
+    **{name: (name,) for name in ALL_OBJECTS},
     "armchair": ("armchair", "arm chair"),
     "bathtub": ("bathtub", "tub", "bath"),
-    "bed": ("bed",),
-    "bench": ("bench",),
     "bookshelf": ("bookshelf", "bookcase"),
     "cabinet": ("cabinet", "cupboard"),
-    "chair": ("chair",),
-    "chandelier": ("chandelier",),
     "coat rack": ("coat rack", "coat stand"),
-    "coffee table": ("coffee table",),
-    "computer": ("computer",),
     "counter": ("counter", "countertop"),
-    "desk": ("desk",),
     "dresser": ("dresser", "chest of drawers"),
-    "dryer": ("dryer",),
-    "fireplace": ("fireplace",),
     "fridge": ("fridge", "refrigerator"),
-    "lamp": ("lamp",),
-    "microwave": ("microwave",),
-    "mirror": ("mirror",),
     "painting": ("painting", "picture"),
     "plant": ("plant", "potted plant"),
     "railing": ("railing", "banister"),
     "rug": ("rug", "carpet"),
     "shelf": ("shelf", "shelves"),
-    "shower": ("shower",),
-    "sink": ("sink",),
     "sofa": ("sofa", "couch"),
     "stove": ("stove", "cooker"),
-    "table": ("table",),
     "television": ("television", "tv"),
-    "toilet": ("toilet",),
-    "towel rack": ("towel rack",),
-    "wardrobe": ("wardrobe",),
     "washing machine": ("washing machine", "washer"),
-    "window": ("window",),
     "door": ("door", "doorway"),
     "stairs up": ("stairs", "staircase"),
     "stairs down": ("stairs", "staircase"),
@@ -192,13 +176,7 @@ class PathFacts:
     first_turn: float  # heading change from the start heading to face steps[1] (rad, + right)
 
 
-# --- Tokenizer ---------------------------------------------------------------------------
-
-
 # --- Validation --------------------------------------------------------------------------
-
-
-_KNOWN_LANDMARKS = frozenset(ALL_OBJECTS) | frozenset(STRUCTURE)
 
 
 def _validate(facts: PathFacts) -> None:
@@ -224,13 +202,8 @@ def _validate(facts: PathFacts) -> None:
                 raise FormatError(FACTS_NAME, record, field_name, f"unknown object names {unknown}")
         seen = room_of_id.setdefault(step.room_id, (step.room_type, step.floor))
         if seen != (step.room_type, step.floor):
-            raise FormatError(
-                FACTS_NAME,
-                record,
-                "room_id",
-                f"room {step.room_id} is a {seen[0]} on floor {seen[1]} earlier in the path, "
-                f"here a {step.room_type} on floor {step.floor}",
-            )
+            was = f"room {step.room_id} is a {seen[0]} on floor {seen[1]} earlier in the path"
+            raise FormatError(FACTS_NAME, record, "room_id", f"{was}, here a {step.room_type} on floor {step.floor}")
 
 
 def _check_turn(value: float, record: str | None, field_name: str) -> None:
@@ -243,29 +216,19 @@ def _check_turn(value: float, record: str | None, field_name: str) -> None:
 
 @dataclass(frozen=True)
 class Segment:
-    """One sub-action: consecutive moves an annotator would describe together.
-
-    ``moves`` are indices into ``PathFacts.steps`` of the viewpoints the moves arrive at.
-    """
+    """One sub-action: consecutive moves an annotator would describe together."""
 
     kind: str  # "walk" (inside one room), "enter" (into another room), "stairs"
-    moves: tuple[int, ...]
+    moves: tuple[int, ...]  # indices into PathFacts.steps of the viewpoints the moves arrive at
     turn: float  # the turn made before the first move of the segment
     inner_turns: tuple[float, ...] = ()  # turns before the other moves
     climb_sign: int = 0  # stairs only: +1 up, -1 down
 
 
-def move_turns(facts: PathFacts) -> np.ndarray:
-    """Turn before each move (index i-1 = move into steps[i]); the first uses first_turn."""
-    turns = np.array([step.turn for step in facts.steps[1:]], dtype=float)
-    turns[0] = facts.first_turn
-    return turns
-
-
 def segment_path(facts: PathFacts) -> list[Segment]:
     """Group the moves into walk / enter / stairs sub-actions, splitting walks at big turns."""
     steps = facts.steps
-    turns = move_turns(facts)
+    turns = np.array([facts.first_turn] + [step.turn for step in steps[2:]], dtype=float)  # [i] = before move i
     climbs = np.array([step.climb for step in steps[1:]], dtype=float)
     room_ids = np.array([step.room_id for step in steps], dtype=np.int64)
     on_stairs = np.abs(climbs) >= STAIRS_MIN_CLIMB
@@ -288,15 +251,9 @@ def segment_path(facts: PathFacts) -> list[Segment]:
             while end < n_moves and not (on_stairs[end] or changes_room[end] or big_turn[end]):
                 end += 1
             kind = "walk"
-        segments.append(
-            Segment(
-                kind=kind,
-                moves=tuple(range(move + 1, end + 1)),
-                turn=float(turns[move]),
-                inner_turns=tuple(float(t) for t in turns[move + 1 : end]),
-                climb_sign=int(climb_signs[move]),
-            )
-        )
+        moves = tuple(range(move + 1, end + 1))
+        inner_turns = tuple(float(t) for t in turns[move + 1 : end])
+        segments.append(Segment(kind, moves, float(turns[move]), inner_turns, int(climb_signs[move])))
         move = end
     return segments
 
@@ -306,10 +263,7 @@ def segment_path(facts: PathFacts) -> list[Segment]:
 
 def _landmark(step: StepFacts) -> str | None:
     """The nearest nameable object of a viewpoint, if any."""
-    for name in step.nearby_objects:
-        if name not in UNNAMEABLE_LANDMARKS:
-            return name
-    return None
+    return next((name for name in step.nearby_objects if name not in UNNAMEABLE_LANDMARKS), None)
 
 
 def _side(turn: float) -> str:
@@ -331,7 +285,7 @@ class _Realizer:
         self.words: dict[object, str] = {}  # the synonym chosen for each room / object
 
     # -- small helpers
-    def pick(self, options: Sequence[str]) -> str:
+    def pick(self, options: Sequence[_T]) -> _T:
         return options[int(self.rng.integers(len(options)))]
 
     def chance(self, probabilities: Sequence[float] | float) -> bool:
@@ -420,12 +374,8 @@ class _Realizer:
                 room_known = True
                 plain = False
                 where = self.room_name(room)
-                preposition = (
-                    self.pick(("down", "along", "through"))
-                    if room.room_type == "hallway"
-                    else self.pick(("across", "through"))
-                )
-                parts.append(f"{preposition} {where}")
+                prepositions = ("down", "along", "through") if room.room_type == "hallway" else ("across", "through")
+                parts.append(f"{self.pick(prepositions)} {where}")
             if passed and self.chance(P_LANDMARK):
                 plain = False
                 self.last_object = passed[min(len(passed), MAX_PASSED_LANDMARKS) - 1]
@@ -466,29 +416,22 @@ class _Realizer:
             thing = self.object_name(self.pick(target.room_objects))
             target_name = self.pick((f"{target_name} with {thing}", f"the room with {thing}"))
         target_named = not target_name.startswith("the room")
-
-        # (wording, whether it names the room entered)
-        options: list[tuple[str, bool]] = []
+        options: list[tuple[str, bool]] = []  # (wording, whether it names the room entered)
         if returning:
             options += [(f"go back into {target_name}", True), (f"return to {target_name}", True)]
         else:
-            options += [
-                (f"{verb} {target_name}", True)
-                for verb in ("enter", "walk into", "go into", "step into", "continue into")
-            ]
+            verbs = ("enter", "walk into", "go into", "step into", "continue into")
+            options += [(f"{verb} {target_name}", True) for verb in verbs]
             out = self.pick(("exit", "leave", "walk out of", "go out of")) if leaves_start else "exit"
             options += [(f"{out} {source_name} into {target_name}", True)]
             if leaves_start:
                 options += [(f"{out} {source_name}", False)]
         if target.through_door:
-            options += [
-                (f"go through the door into {target_name}", True),
-                (f"walk through the doorway into {target_name}", True),
-                (f"pass through the door to {target_name}", True),
-            ]
+            ways = ("go through the door into", "walk through the doorway into", "pass through the door to")
+            options += [(f"{way} {target_name}", True) for way in ways]
             if leaves_start:
                 options += [(f"exit {source_name} through the door", False)]
-        action, names_target = options[int(self.rng.integers(len(options)))]
+        action, names_target = self.pick(options)
         if turn is not None and not returning and self.chance(0.3):
             action, names_target = f"{turn} into {target_name}", True
         elif turn is not None:
@@ -531,18 +474,12 @@ class _Realizer:
         return self.with_turn(first.turn, f"{verb} {across} {middle_name}{door} into {target_name}")
 
     def stairs(self, segment: Segment) -> str:
-        steps = self.facts.steps
         direction = "up" if segment.climb_sign > 0 else "down"
         noun = self.pick(STAIRS_NOUNS)
-        action = self.pick(
-            (
-                f"{self.pick(WALK_VERBS)} {direction} the {noun}",
-                f"take the {noun} {direction}",
-                f"head {direction}stairs",
-                "climb the stairs" if direction == "up" else "descend the stairs",
-            )
-        )
-        before, after = steps[segment.moves[0] - 1], steps[segment.moves[-1]]
+        walk = f"{self.pick(WALK_VERBS)} {direction} the {noun}"
+        climb = "climb the stairs" if direction == "up" else "descend the stairs"
+        action = self.pick((walk, f"take the {noun} {direction}", f"head {direction}stairs", climb))
+        before, after = self.facts.steps[segment.moves[0] - 1], self.facts.steps[segment.moves[-1]]
         floors = after.floor - before.floor
         if floors != 0 and self.chance(P_FLOOR_DETAIL):
             if after.floor == 0 and floors < 0:
@@ -553,13 +490,11 @@ class _Realizer:
                 action += f" {FLOOR_COUNT_WORDS[abs(floors)]}"
         elif after.room_id != before.room_id and self.chance(P_ROOM_NAME[self.detail] / 2):
             action += f" to {self.room_name(after)}"
-        self.named_in_last_clause = None
-        self.last_toward = None
+        self.named_in_last_clause = self.last_toward = None
         return self.with_turn(segment.turn, action)
 
     def stop(self) -> str:
-        steps = self.facts.steps
-        final = steps[-1]
+        final = self.facts.steps[-1]
         verb = self.pick(STOP_VERBS)
         landmark = _landmark(final)
         if landmark is not None:
@@ -577,38 +512,31 @@ class _Realizer:
         return self.pick(STOP_IN_ROOM).format(stop=verb, room=self.room_name(final))
 
     # -- whole instruction
+    def merges_into(self, following: Segment | None, probabilities: Sequence[float]) -> bool:
+        """Whether to say ``following``, a gentle entry into the next room, in the current clause."""
+        gentle_entry = following is not None and following.kind == "enter" and abs(following.turn) < FULL_TURN
+        return gentle_entry and self.chance(probabilities)
+
     def clauses(self) -> list[tuple[str, str]]:
         """(kind, text) for each sub-action, then the stop."""
         out: list[tuple[str, str]] = []
         first = self.facts.steps[0]
         if self.segments[0].kind != "enter" and self.chance(P_START_ROOM):
-            start = self.room_name(first)
+            out.append(("start", f"starting in {self.room_name(first)},"))
             self.named_in_last_clause = first.room_id
-            out.append(("start", f"starting in {start},"))
         position = 0
         count = len(self.segments)
         while position < count:
             segment = self.segments[position]
             following = self.segments[position + 1] if position + 1 < count else None
             is_last = following is None
-            if (
-                segment.kind == "enter"
-                and following is not None
-                and following.kind == "enter"
-                and abs(following.turn) < FULL_TURN
-                and self.chance(P_PASS_THROUGH)
-            ):
+            if segment.kind == "enter" and self.merges_into(following, P_PASS_THROUGH):
                 out.append(("enter", self.pass_through(segment, following)))
                 position += 2
                 continue
             if segment.kind == "walk":
                 text, plain = self.walk(segment, is_last)
-                if (
-                    following is not None
-                    and following.kind == "enter"
-                    and abs(following.turn) < FULL_TURN
-                    and self.chance(P_MERGE_WALK_ENTER)
-                ):
+                if self.merges_into(following, P_MERGE_WALK_ENTER):
                     out.append(("enter", text + self.into_room(following)))
                     position += 2
                     continue
@@ -625,38 +553,33 @@ class _Realizer:
         return out
 
     def instruction(self) -> str:
-        clauses = self.clauses()
         sentences: list[list[str]] = []
         current: list[str] = []
         previous_kind = ""
         used_fillers: set[str] = set()
         max_per_sentence = MAX_CLAUSES_PER_SENTENCE[self.detail]
-        for kind, text in clauses:
+        for kind, text in self.clauses():
             if kind == "start":
                 current.append(text)
                 previous_kind = kind
                 continue
             if current and previous_kind != "start":
-                full = len(current) >= max_per_sentence
-                if full or self.chance(0.45):
+                if len(current) >= max_per_sentence or self.chance(0.45):
                     sentences.append(current)
                     current = []
                 else:
                     current.append(self.pick(CLAUSE_JOINERS))
             if not current:
-                options = AFTER_ENTRY_FILLERS if previous_kind == "enter" and "once" not in text else SENTENCE_FILLERS
-                filler = self.pick(options)
+                after_entry = previous_kind == "enter" and "once" not in text
+                filler = self.pick(AFTER_ENTRY_FILLERS if after_entry else SENTENCE_FILLERS)
                 if sentences and filler not in used_fillers and self.chance(P_SENTENCE_FILLER):
                     used_fillers.add(filler)
                     current.append(filler)
             current.append(text)
             previous_kind = kind
         sentences.append(current)
-        rendered = [_render_sentence(parts) for parts in sentences]
-        text = ". ".join(rendered) + "."
-        if self.chance(P_MISSING_FINAL_PERIOD):
-            text = text[:-1]
-        return text
+        text = ". ".join(_render_sentence(parts) for parts in sentences) + "."
+        return text[:-1] if self.chance(P_MISSING_FINAL_PERIOD) else text
 
 
 def _render_sentence(parts: list[str]) -> str:
@@ -699,14 +622,13 @@ def generate_instructions(facts: PathFacts, rng: np.random.Generator, count: int
 def _one_instruction(
     facts: PathFacts, segments: Sequence[Segment], detail: int, rng: np.random.Generator, taken: set[str]
 ) -> str:
-    lowest, highest = DETAIL_LEVELS[0], EXHAUSTIVE
     for _ in range(MAX_ATTEMPTS_PER_INSTRUCTION):
         text = _Realizer(facts, segments, detail, rng).instruction()
         words = word_count(text)
         if words < MIN_WORDS:
-            detail = min(detail + 1, highest)
+            detail = min(detail + 1, EXHAUSTIVE)
         elif words > MAX_WORDS:
-            detail = max(detail - 1, lowest)
+            detail = max(detail - 1, DETAIL_LEVELS[0])
         elif text not in taken:
             return text
     raise ValueError(

@@ -1,15 +1,11 @@
 """Render a viewpoint's 36 view features from what is visible in each direction.
 
-There are no pixels: each view gets a vector of *concept activations* — the current room's
-type, the walls and open floor in front, the doors in the field of view and, through an
-open door, the type and furniture of the room beyond; the furniture of this room that
-falls in the view (weighted by distance and apparent size); stairs going up or down — and
-a fixed random projection maps it to D dimensions, like an image encoder would. Per-house
-appearance variation (each house's kitchens look a little different), a per-house style
-offset and per-view noise keep the features from being a lookup table, so an agent has to
-learn to ground the instruction's words in them.
-
-A closed door hides the room behind it: the room is recognised only on arrival.
+There are no pixels: each view gets a vector of *concept activations* (the room's type,
+walls and open floor, doors, furniture weighted by distance and apparent size, stairs, and
+through an open door only, the room beyond: a closed door hides it until arrival), which a
+fixed random projection maps to D dimensions like an image encoder would. Per-house
+appearance variation, a per-house style offset and per-view noise keep the features from
+being a lookup table, so an agent has to ground the instruction's words in them.
 """
 
 from __future__ import annotations
@@ -58,10 +54,8 @@ def _in_views(bearing, dist, z_low, z_high, half_width, cam_z) -> np.ndarray:
     horizontal = _angle_diff(VIEW_HEADINGS[:, None], bearing[None, :]) <= HALF_VIEW + half_width[None, :]
     lo = np.arctan2(z_low - cam_z, dist)
     hi = np.arctan2(z_high - cam_z, dist)
-    vertical = (VIEW_ELEVATIONS[:, None] + HALF_VIEW >= lo[None, :]) & (
-        VIEW_ELEVATIONS[:, None] - HALF_VIEW <= hi[None, :]
-    )
-    return horizontal & vertical
+    elevation = VIEW_ELEVATIONS[:, None]
+    return horizontal & (elevation + HALF_VIEW >= lo[None, :]) & (elevation - HALF_VIEW <= hi[None, :])
 
 
 def _wall_distance(room: Room, x: float, y: float) -> np.ndarray:
@@ -92,9 +86,8 @@ def _room_items(house: House, room: Room, weight: float) -> _Item:
     items = _Item()
     base = room.floor * FLOOR_HEIGHT
     for obj in room.objects:
-        items.add(
-            obj.name, obj.x, obj.y, base + obj.height - obj.size / 2, base + obj.height + obj.size / 2, obj.size, weight
-        )
+        centre = base + obj.height
+        items.add(obj.name, obj.x, obj.y, centre - obj.size / 2, centre + obj.size / 2, obj.size, weight)
     if room.stairwell is not None:
         sx, sy = room.stairwell
         if room.floor < house.floors - 1:
@@ -114,8 +107,7 @@ def concept_activations(house: House, vp_index: int) -> np.ndarray:
     act[:, CONCEPT_INDEX[room.room_type]] += np.repeat(ROOM_ROW_WEIGHT, 12)
     wall = np.tile(_wall_distance(room, vp.x, vp.y), 3)
     near = np.exp(-wall / 2.5)
-    level = np.repeat([1.0, 1.0, 0.3], 12)
-    act[:, CONCEPT_INDEX["wall"]] += near * level
+    act[:, CONCEPT_INDEX["wall"]] += near * np.repeat([1.0, 1.0, 0.3], 12)
     act[:, CONCEPT_INDEX["open floor"]] += (1 - near) * np.repeat([1.0, 0.5, 0.0], 12)
 
     items = _room_items(house, room, 1.0)

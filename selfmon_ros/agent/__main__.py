@@ -1,25 +1,9 @@
 """``python -m selfmon_ros.agent``: train an agent, evaluate a checkpoint, export it.
 
-    python -m selfmon_ros.agent train --preset compact [--config FILE] [--set KEY=VALUE ...]
-                                      [--dataset DIR | --connectivity DIR --train-episodes FILE...
-                                       --val-episodes [NAME=]FILE...] [--feature-source SOURCE]
-                                      [--features TSV] [--select NAME] --out DIR [--resume] [--device cuda]
-    torchrun --nproc_per_node 2 -m selfmon_ros.agent train ...        (data-parallel)
-    python -m selfmon_ros.agent eval CHECKPOINT [--dataset DIR] [--split NAME ...] --out DIR
-                                     [--mode greedy|progress|beam] [--beam-size N] [--max-backtracks N]
-    python -m selfmon_ros.agent export CHECKPOINT OUT.pt             (inference-only copy)
-
-``train`` writes ``last.pt``, ``best.pt``, ``log.csv`` and ``log.jsonl`` into ``--out``;
-``--resume`` continues from ``OUT/last.pt`` with the checkpoint's config (``--set`` may
-still change settings that leave the model's shape alone, e.g. ``iterations``).
-Feature sources (``--feature-source``, :mod:`graph_sim.features`): ``tsv``, ``synthetic``,
-``geometry``, ``orientation``; ``eval`` uses the checkpoint's ``view_features`` unless told.
-``eval`` decodes with ``--mode`` (greedy, progress inference or beam search, through
-:func:`selfmon_ros.agent.inference.run_inference`) and writes, per split,
-``<split>/<mode>_submission.json`` (R2R leaderboard layout), ``_final.json`` and
-``_records.jsonl`` (one decision per line), then the metrics table and ``metrics.json``.
-Before any decoding it checks the reference paths against the graphs, so a bad record is a
-one-line error naming file, record and field (exit status 2).
+``train`` is :mod:`selfmon_ros.agent.train`'s loop (``torchrun`` for data-parallel);
+``eval`` decodes through :func:`selfmon_ros.agent.inference.run_inference` in the chosen
+``--mode`` and prints where it wrote each file; ``export`` writes an inference-only copy.
+Usage: ``--help`` of each command and README, "The agent".
 """
 
 from __future__ import annotations
@@ -53,7 +37,7 @@ from selfmon_ros.agent.data import (
 from selfmon_ros.agent.distributed import Distributed, resolve_device
 from selfmon_ros.agent.inference import GREEDY, MODES, run_inference, write_outputs
 from selfmon_ros.agent.runlog import LOGGED_METRICS
-from selfmon_ros.agent.train import EVAL_BATCH_SIZE, LAST_CHECKPOINT, score, train
+from selfmon_ros.agent.train import EVAL_BATCH_SIZE, LAST_CHECKPOINT, train
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -81,34 +65,25 @@ def _train(args: argparse.Namespace) -> int:
 
 def training_data(args: argparse.Namespace, cfg: AgentConfig) -> TrainingData:
     """A dataset directory (R2R layout), or graphs + episode files + features named by path."""
-    by_files = args.connectivity is not None or args.train_episodes or args.val_episodes
-    if not by_files:
+    needed = {
+        "--connectivity": args.connectivity,
+        "--train-episodes": args.train_episodes,
+        "--val-episodes": args.val_episodes,
+    }
+    if not any(needed.values()):
         if args.features is not None:
             raise ValueError("--features goes with --connectivity/--train-episodes; a --dataset reads its features.tsv")
         root = args.dataset if args.dataset is not None else default_dataset_dir()
         return TrainingData.from_dataset_dir(root, args.feature_source or cfg.view_features, args.select)
-    missing = [
-        flag
-        for flag, value in (
-            ("--connectivity", args.connectivity),
-            ("--train-episodes", args.train_episodes),
-            ("--val-episodes", args.val_episodes),
-        )
-        if not value
-    ]
+    missing = [flag for flag, value in needed.items() if not value]
     if missing:
         raise ValueError(f"training data by path needs {', '.join(missing)} as well")
     if args.dataset is not None:
         raise ValueError("give either --dataset or --connectivity/--train-episodes/--val-episodes, not both")
     validation = named_episode_files(args.val_episodes)
-    paths = DatasetPaths(args.connectivity, (), args.features, args.feature_source)
-    return TrainingData(
-        args.connectivity,
-        tuple(args.train_episodes),
-        validation,
-        paths.feature_spec(cfg.view_features),
-        args.select or default_selection_split(list(validation)),
-    )
+    features = DatasetPaths(args.connectivity, (), args.features, args.feature_source).feature_spec(cfg.view_features)
+    select = args.select or default_selection_split(list(validation))
+    return TrainingData(args.connectivity, tuple(args.train_episodes), validation, features, select)
 
 
 def check_eval_paths(data: NavigationData, split_files: Mapping[str, Sequence[Path]]) -> None:
@@ -142,12 +117,12 @@ def _eval(args: argparse.Namespace) -> int:
             episodes,
             args.mode,
             cfg,
-            batch_size=args.batch_size,
-            max_backtracks=args.max_backtracks,
+            args.batch_size,
+            args.max_backtracks,
         )
         for path in write_outputs(result, args.out / split).values():
             print(f"wrote {path}", file=sys.stderr)
-        rows[split] = score(data, split, result.final_trajectories())
+        rows[split] = data.score(split, result.final_trajectories())
     search = {
         GREEDY: "",
         "progress": f", max_backtracks {cfg.max_steps if args.max_backtracks is None else args.max_backtracks}",
@@ -182,37 +157,29 @@ def build_parser() -> argparse.ArgumentParser:
     data.add_argument(
         "--dataset",
         type=Path,
-        default=None,
         help="dataset directory in the R2R layout: R2R_train.json for training, R2R_val_seen/"
         "R2R_val_unseen.json for validation (default: the synthetic benchmark, $SELFMON_DATA_DIR)",
     )
-    data.add_argument("--connectivity", type=Path, default=None, help="connectivity directory")
-    data.add_argument(
-        "--train-episodes", nargs="+", type=Path, default=None, metavar="FILE", help="R2R episode file(s) to train on"
-    )
+    data.add_argument("--connectivity", type=Path, help="connectivity directory")
+    data.add_argument("--train-episodes", nargs="+", type=Path, metavar="FILE", help="R2R episode file(s) to train on")
     data.add_argument(
         "--val-episodes",
         nargs="+",
-        default=None,
         metavar="[NAME=]FILE",
         help="validation episode file(s); NAME defaults to the file's split name (R2R_val_seen.json -> val_seen)",
     )
-    data.add_argument("--features", type=Path, default=None, help="view features TSV (tsv / synthetic sources)")
+    data.add_argument("--features", type=Path, help="view features TSV (tsv / synthetic sources)")
     data.add_argument(
         "--feature-source",
         choices=FEATURE_SOURCES,
-        default=None,
         help="where view features come from (default: the config's view_features)",
     )
     data.add_argument(
-        "--select",
-        default=None,
-        metavar="NAME",
-        help="validation split that selects best.pt (default: val_unseen, else val_seen)",
+        "--select", metavar="NAME", help="validation split that selects best.pt (default: val_unseen, else val_seen)"
     )
     tr.add_argument("--out", type=Path, required=True, help="directory for checkpoints and logs")
     tr.add_argument("--resume", action="store_true", help=f"continue from OUT/{LAST_CHECKPOINT}")
-    tr.add_argument("--device", default=None, help="cpu or cuda (same as --set device=...)")
+    tr.add_argument("--device", help="cpu or cuda (same as --set device=...)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 
@@ -226,10 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="directory: OUT/<split>/<mode>_submission.json, _final.json, _records.jsonl and OUT/metrics.json",
     )
     ev.add_argument("--mode", choices=MODES, default=GREEDY, help="greedy | progress (inference) | beam (search)")
-    ev.add_argument("--beam-size", type=int, default=None, help="beam width (default: the checkpoint's beam_size)")
-    ev.add_argument(
-        "--max-backtracks", type=int, default=None, help="progress inference: walk-backs (default: max_steps)"
-    )
+    ev.add_argument("--beam-size", type=int, help="beam width (default: the checkpoint's beam_size)")
+    ev.add_argument("--max-backtracks", type=int, help="progress inference: walk-backs (default: max_steps)")
     ev.add_argument("--device", default="cpu", help="cpu or cuda")
     ev.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE, help="instructions decoded together")
     ev.set_defaults(func=_eval)

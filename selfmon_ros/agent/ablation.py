@@ -1,32 +1,11 @@
 """The paper's Table 2 on our benchmark: train the ablation rows, evaluate, tabulate, plot.
 
-    python -m selfmon_ros.agent.ablation --out reports/ablation --runs DIR [--iterations N] [--jobs 2]
-
-    # any R2R-format dataset by path, e.g. real R2R with image-free geometry features:
-    python -m selfmon_ros.agent.ablation --runs DIR --out reports/r2r_real \
-        --connectivity R2R/connectivity --train-episodes train.json --val-episodes held=holdout.json \
-        --eval-episodes R2R/R2R_val_seen.json --feature-source geometry --select held \
-        --set feature_dim=146 --set min_word_count=5 --skip language-blind --skip "beam w/o PM"
-
-Trained rows (each one training run of the ``compact`` preset, same seed and iterations):
-
-===================  =======================================================================
-vision-blind         follower with ``use_vision=False`` (Thomason et al. 2019's unimodal ablation)
-language-blind       follower with ``use_language=False``
-baseline             Speaker-Follower panoramic follower (``arch=follower``)
-co-grounding         co-grounding decoder, no progress monitor
-+ progress monitor   co-grounding + progress monitor (the full agent; greedy decoding)
-===================  =======================================================================
-
-Inference-only rows reuse those models: ``+ progress inference`` (full agent, progress
-inference), ``beam w/o PM`` (co-grounding model, beam search), ``beam + PM`` (full agent,
-beam search). ``random`` is graph_sim's random agent, ``oracle`` the shortest path (with
-``--oracle``). Training runs go to ``--runs`` (run
-``--jobs`` at a time, one torch thread each); an existing finished run is reused, so the
-command can be re-run to regenerate the table and plots. It writes ``table.md``,
-``results.json``, ``attention.png`` (the paper's Fig. 3: where textual attention sits
-over time) and ``progress.png`` (Fig. 4: progress-monitor output for successful vs
-failed episodes) into ``--out``.
+Trained rows are :data:`TRAINED` (one ``compact`` run per row and seed, ``--jobs`` at a
+time, one torch thread each; a finished run is reused, so re-running regenerates the
+table); inference-only rows (:data:`EVALUATED`) decode those models with progress
+inference or beam search; ``random`` and (``--oracle``) the shortest path frame them. It
+writes ``table.md``, ``results.json``, ``attention.png`` (the paper's Fig. 3) and
+``progress.png`` (Fig. 4). Commands that made the shipped reports: reports/*.md.
 """
 
 from __future__ import annotations
@@ -43,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from graph_sim import metrics
 from graph_sim.baselines import oracle_submission, random_submission
 from graph_sim.command import run_command
 from graph_sim.dataset import FEATURES_FILE, DatasetPaths, default_dataset_dir, named_episode_files, split_file
 from graph_sim.features import FEATURE_SOURCES, FeatureSpec
+from selfmon_ros.agent.config import add_set_argument
 
 SPLITS = ("val_seen", "val_unseen")
 TABLE_COLUMNS = ("nav_error", "success", "oracle_success", "spl", "ndtw")
@@ -100,29 +79,17 @@ class Experiment:
         return tuple(self.evaluation)
 
 
+def _agent_train(*args: str) -> list[str]:
+    """The command line of ``python -m selfmon_ros.agent train ARGS``."""
+    return [sys.executable, "-m", "selfmon_ros.agent", "train", *args]
+
+
 def _train_command(
     row: TrainedRow, experiment: Experiment, out: Path, iterations: int, eval_every: int, seed: int
 ) -> list[str]:
-    sets = [
-        *row.overrides,
-        f"iterations={iterations}",
-        f"eval_every={eval_every}",
-        f"seed={seed}",
-        *experiment.extra_sets,
-    ]
-    return [
-        sys.executable,
-        "-m",
-        "selfmon_ros.agent",
-        "train",
-        "--preset",
-        "compact",
-        *experiment.data_args,
-        "--out",
-        str(out),
-        "--quiet",
-        *[a for s in sets for a in ("--set", s)],
-    ]
+    sets = [*row.overrides, f"iterations={iterations}", f"eval_every={eval_every}", f"seed={seed}"]
+    set_args = [a for s in [*sets, *experiment.extra_sets] for a in ("--set", s)]
+    return _agent_train("--preset", "compact", *experiment.data_args, "--out", str(out), "--quiet", *set_args)
 
 
 def run_name(run: str, seed: int) -> str:
@@ -160,27 +127,15 @@ def train_rows(
             name = run_name(row.run, seed)
             out = runs / name
             if (out / "last.pt").exists():  # an interrupted or shorter run: resume it
-                cmd = [
-                    sys.executable,
-                    "-m",
-                    "selfmon_ros.agent",
-                    "train",
-                    "--out",
-                    str(out),
-                    "--resume",
-                    "--quiet",
-                    *experiment.data_args,
-                    "--set",
-                    f"iterations={iterations}",
-                ]
+                cmd = _agent_train("--out", str(out), "--resume", "--quiet", *experiment.data_args)
+                cmd += ["--set", f"iterations={iterations}"]
             else:
                 cmd = _train_command(row, experiment, out, iterations, eval_every, seed)
             runs.mkdir(parents=True, exist_ok=True)
             log = open(runs / f"{name}.train.log", "a")
             print(f"training {row.name} (seed {seed}): {' '.join(cmd[1:])}", flush=True)
-            running.append(
-                (row.name, name, subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT), time.time())
-            )
+            proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+            running.append((row.name, name, proc, time.time()))
         time.sleep(2.0)
         for item in list(running):
             label, name, proc, start = item
@@ -193,11 +148,6 @@ def train_rows(
                     )
                 print(f"trained {name} in {seconds[name]:.0f} s", flush=True)
     return seconds
-
-
-def _baseline_row(data, split: str, trajectories) -> dict:
-    per = metrics.score_walks(trajectories, data.splits[split], data.world)
-    return {"final": metrics.aggregate(list(per.values()))}
 
 
 def evaluate_rows(
@@ -221,11 +171,10 @@ def evaluate_rows(
     results: dict[str, dict] = {}
     for split in experiment.splits:
         items = data.splits[split]
-        results.setdefault("random", {})[split] = _baseline_row(
-            data, split, random_submission(data.world, items, seed=0)
-        )
+        walks = random_submission(data.world, items, seed=0)
+        results.setdefault("random", {})[split] = {"final": data.score(split, walks)}
         if oracle:
-            results.setdefault("oracle", {})[split] = _baseline_row(data, split, oracle_submission(data.world, items))
+            results.setdefault("oracle", {})[split] = {"final": data.score(split, oracle_submission(data.world, items))}
     per_seed: dict[str, dict[str, list[dict]]] = {}
     for seed in seeds:
         _evaluate_seed(data, experiment.splits, runs, seed, beam_size, evaluated, per_seed, results)
@@ -265,16 +214,12 @@ def _evaluate_seed(
             cfg = checkpoint.config.replace(beam_size=beam_size)
             result = run_inference(model, checkpoint.vocab, data.world, data.feature, data.splits[split], mode, cfg)
             row = evaluate_result(result, data.world, data.splits[split])
-            row["seconds"] = time.perf_counter() - start
-            row["iteration"] = checkpoint.iteration
-            row["seed"] = seed
+            row.update(seconds=time.perf_counter() - start, iteration=checkpoint.iteration, seed=seed)
             per_seed.setdefault(name, {}).setdefault(split, []).append(row)
             write_outputs(result, runs / "outputs" / f"{run}_{mode}_{split}")
             if seed == 0 and base_run == "selfmon" and mode == "greedy" and split == figure_split:
-                success = {
-                    k: m.success
-                    for k, m in metrics_per_episode(result, data.world, data.splits[split])["final"].items()
-                }
+                per_episode = metrics_per_episode(result, data.world, data.splits[split])["final"]
+                success = {k: m.success for k, m in per_episode.items()}
                 results["_records"] = [(e.instr_id, success[e.instr_id], e.records) for e in result.episodes]
                 results["_figure_split"] = split
             print(
@@ -287,21 +232,18 @@ def _evaluate_seed(
 def run_costs(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int]) -> dict[str, dict[str, float]]:
     """Wall time, iterations/s and peak memory of each training run, from its own log."""
     costs = {}
-    for seed in seeds:
-        for row in rows:
-            name = run_name(row.run, seed)
-            log = runs / name / "log.jsonl"
-            if not log.is_file():
-                continue
-            lines = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-            last = lines[-1]
-            costs[name] = {
-                "iterations": last["iteration"],
-                "elapsed_s": last["elapsed_s"],
-                "max_rss_mb": max(r.get("max_rss_mb", 0.0) for r in lines),
-                "iterations_per_s": float(np.mean([r["iterations_per_s"] for r in lines])),
-                "best_iteration": max((r["iteration"] for r in lines if r.get("best")), default=0),
-            }
+    for name in (run_name(row.run, seed) for seed in seeds for row in rows):
+        log = runs / name / "log.jsonl"
+        if not log.is_file():
+            continue
+        lines = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        costs[name] = {
+            "iterations": lines[-1]["iteration"],
+            "elapsed_s": lines[-1]["elapsed_s"],
+            "max_rss_mb": max(r.get("max_rss_mb", 0.0) for r in lines),
+            "iterations_per_s": float(np.mean([r["iterations_per_s"] for r in lines])),
+            "best_iteration": max((r["iteration"] for r in lines if r.get("best")), default=0),
+        }
     return costs
 
 
@@ -376,14 +318,18 @@ def plot_figures(records: Sequence[tuple[str, bool, list[dict]]], out: Path, spl
             heat[:, t] += np.histogram(position, bins=bins, range=(0, 1), weights=attention)[0]
             counts[t] += 1
     heat /= np.maximum(counts, 1)[None, :]
+
+    def save(fig, ax, ylabel: str, title: str, name: str) -> None:
+        ax.set_xlabel("decoding step")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{title} (full agent, {split})")
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=120)
+        plt.close(fig)
+
     fig, ax = plt.subplots(figsize=(5, 4))
     ax.imshow(heat, aspect="auto", origin="lower", extent=(0.5, max_steps + 0.5, 0, 1), cmap="viridis")
-    ax.set_xlabel("decoding step")
-    ax.set_ylabel("position in instruction (0 = first word)")
-    ax.set_title(f"Textual attention over time (full agent, {split})")
-    fig.tight_layout()
-    fig.savefig(out / "attention.png", dpi=120)
-    plt.close(fig)
+    save(fig, ax, "position in instruction (0 = first word)", "Textual attention over time", "attention.png")
 
     fig, ax = plt.subplots(figsize=(5, 4))
     for success, colour in ((True, "tab:green"), (False, "tab:red")):
@@ -398,13 +344,13 @@ def plot_figures(records: Sequence[tuple[str, bool, list[dict]]], out: Path, spl
         steps = np.arange(1, length + 1)
         ax.plot(steps, mean, color=colour, label=f"{'successful' if success else 'failed'} ({len(runs)})")
         ax.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.2)
-    ax.set_xlabel("decoding step")
-    ax.set_ylabel("progress monitor output")
-    ax.set_title(f"Progress estimates (full agent, {split})")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "progress.png", dpi=120)
-    plt.close(fig)
+    save(fig, ax, "progress monitor output", "Progress estimates", "progress.png")
+
+
+def _options(**values: object) -> list[str]:
+    """``--NAME VALUE`` for each value that is set (``feature_source`` -> ``--feature-source``)."""
+    return [a for name, value in values.items() if value for a in (f"--{name.replace('_', '-')}", str(value))]
 
 
 def experiment_from_args(args: argparse.Namespace) -> Experiment:
@@ -413,68 +359,34 @@ def experiment_from_args(args: argparse.Namespace) -> Experiment:
     if args.connectivity is None:
         dataset = args.dataset or default_dataset_dir()
         paths = DatasetPaths(dataset / "connectivity", (), dataset / FEATURES_FILE, args.feature_source)
-        data_args = ["--dataset", str(dataset)]
-        if args.feature_source:
-            data_args += ["--feature-source", args.feature_source]
-        evaluation = (
-            named_episode_files(args.eval_episodes)
-            if args.eval_episodes
-            else {s: (split_file(dataset, s),) for s in SPLITS}
-        )
+        data_args = ["--dataset", str(dataset), *_options(feature_source=args.feature_source)]
+        own_splits = {s: (split_file(dataset, s),) for s in SPLITS}
+        evaluation = named_episode_files(args.eval_episodes) if args.eval_episodes else own_splits
         source = args.feature_source or "synthetic"
         return Experiment(tuple(data_args), paths.connectivity, evaluation, paths.feature_spec(source), extra)
     if not (args.train_episodes and args.val_episodes and args.eval_episodes):
         raise SystemExit("--connectivity needs --train-episodes, --val-episodes and --eval-episodes")
-    data_args = [
-        "--connectivity",
-        str(args.connectivity),
-        "--train-episodes",
-        *map(str, args.train_episodes),
-        "--val-episodes",
-        *args.val_episodes,
-    ]
-    if args.feature_source:
-        data_args += ["--feature-source", args.feature_source]
-    if args.features:
-        data_args += ["--features", str(args.features)]
-    if args.select:
-        data_args += ["--select", args.select]
+    data_args = ["--connectivity", str(args.connectivity), "--train-episodes", *map(str, args.train_episodes)]
+    data_args += ["--val-episodes", *args.val_episodes]
+    data_args += _options(feature_source=args.feature_source, features=args.features, select=args.select)
     paths = DatasetPaths(args.connectivity, (), args.features, args.feature_source)
-    return Experiment(
-        tuple(data_args), args.connectivity, named_episode_files(args.eval_episodes), paths.feature_spec("tsv"), extra
-    )
+    evaluation = named_episode_files(args.eval_episodes)
+    return Experiment(tuple(data_args), args.connectivity, evaluation, paths.feature_spec("tsv"), extra)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset", type=Path, default=None, help="default: the synthetic benchmark")
-    parser.add_argument("--connectivity", type=Path, default=None, help="graphs of a dataset named by path")
-    parser.add_argument("--train-episodes", type=Path, nargs="+", default=None, metavar="FILE")
-    parser.add_argument(
-        "--val-episodes",
-        nargs="+",
-        default=None,
-        metavar="[NAME=]FILE",
-        help="validation split(s) the training runs log and select by",
-    )
-    parser.add_argument(
-        "--eval-episodes",
-        nargs="+",
-        default=None,
-        metavar="[NAME=]FILE",
-        help="split(s) the table reports (default: the dataset's val_seen and val_unseen)",
-    )
-    parser.add_argument("--features", type=Path, default=None)
-    parser.add_argument("--feature-source", choices=FEATURE_SOURCES, default=None)
-    parser.add_argument("--select", default=None, metavar="NAME", help="validation split that selects best.pt")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override shared by every trained row (e.g. feature_dim=146)",
-    )
+    parser.add_argument("--dataset", type=Path, help="default: the synthetic benchmark")
+    parser.add_argument("--connectivity", type=Path, help="graphs of a dataset named by path")
+    parser.add_argument("--train-episodes", type=Path, nargs="+", metavar="FILE")
+    val_help = "validation split(s) the training runs log and select by"
+    parser.add_argument("--val-episodes", nargs="+", metavar="[NAME=]FILE", help=val_help)
+    eval_help = "split(s) the table reports (default: the dataset's val_seen and val_unseen)"
+    parser.add_argument("--eval-episodes", nargs="+", metavar="[NAME=]FILE", help=eval_help)
+    parser.add_argument("--features", type=Path)
+    parser.add_argument("--feature-source", choices=FEATURE_SOURCES)
+    parser.add_argument("--select", metavar="NAME", help="validation split that selects best.pt")
+    add_set_argument(parser, "config override shared by every trained row (e.g. feature_dim=146)")
     parser.add_argument("--skip", action="append", default=[], metavar="ROW", help="leave a row out (repeatable)")
     parser.add_argument("--oracle", action="store_true", help="add the shortest-path oracle row")
     parser.add_argument("--runs", type=Path, required=True, help="where training runs are written / reused")
@@ -504,24 +416,11 @@ def _ablation(args: argparse.Namespace, evaluated: list) -> int:
     table = format_tables(results, args.iterations, args.seeds, args.beam_size, experiment.splits, evaluated)
     (args.out / "table.md").write_text(table)
     costs = run_costs(args.runs, rows, args.seeds)
-    (args.out / "results.json").write_text(
-        json.dumps(
-            {
-                "results": results,
-                "train_seconds": seconds,
-                "runs": costs,
-                "iterations": args.iterations,
-                "seeds": args.seeds,
-            },
-            indent=1,
-        )
-    )
+    summary = dict(results=results, train_seconds=seconds, runs=costs, iterations=args.iterations, seeds=args.seeds)
+    (args.out / "results.json").write_text(json.dumps(summary, indent=1))
     print(table)
-    print(
-        f"selfmon_ros.agent.ablation: wrote {args.out / 'table.md'}, {args.out / 'results.json'} and the "
-        f"figures in {args.out}",
-        file=sys.stderr,
-    )
+    written = f"{args.out / 'table.md'}, {args.out / 'results.json'} and the figures in {args.out}"
+    print(f"selfmon_ros.agent.ablation: wrote {written}", file=sys.stderr)
     for name, cost in costs.items():
         print(
             f"{name}: {cost['iterations']} iterations in {cost['elapsed_s'] / 60:.1f} min "

@@ -12,14 +12,10 @@ reads it and no pickled code is ever executed)::
     best            dict       best validation result so far ({} before the first evaluation)
     train_state     dict       batch-sampler position and RNG states, for an exact resume
 
-Writes are atomic (a temporary file beside the target, renamed over it), so an
-interrupted save never leaves a truncated checkpoint where the last good one was. Every
-way a file can be unusable -- not a checkpoint, truncated, written by another format
-version, missing keys, a config or vocabulary that does not rebuild, a state dict that
-does not fit the model the config describes -- raises :class:`CheckpointError` naming
-the file and what is wrong, before any tensor is copied into a model. A file holding
-other pickled Python objects (a custom class, a function such as ``os.system``) is refused
-unread: the error names the global torch refused and nothing in it is executed.
+Writes are atomic (:func:`atomic_file`). Every way a file can be unusable raises
+:class:`CheckpointError` naming the file and what is wrong, before any tensor is copied
+into a model; a file holding other pickled objects (a class, ``os.system``) is refused
+unread, naming the global torch refused.
 """
 
 from __future__ import annotations
@@ -31,6 +27,7 @@ import tempfile
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import IO, Any
 
@@ -77,11 +74,6 @@ def _names(names: list[str]) -> str:
     shown = ", ".join(names[:_MAX_NAMES_IN_MESSAGE])
     hidden = len(names) - _MAX_NAMES_IN_MESSAGE
     return shown + (f" and {hidden} more" if hidden > 0 else "")
-
-
-# --------------------------------------------------------------------------------------
-# Writing
-# --------------------------------------------------------------------------------------
 
 
 def _umask() -> int:
@@ -146,11 +138,6 @@ def _optimizer_state_to_cpu(state: dict[str, Any]) -> dict[str, Any]:
         for key, values in state["state"].items()
     }
     return {**state, "state": moved}
-
-
-# --------------------------------------------------------------------------------------
-# Reading and validation
-# --------------------------------------------------------------------------------------
 
 
 # torch's weights-only unpickler stops at the first global it refuses, saying so in one of
@@ -229,22 +216,14 @@ def _load_failed(path: Path, kind: str, detail: str) -> CheckpointError:
     )
 
 
-def _config_from_dict(path: Path, raw: Any) -> AgentConfig:
+def _rebuild(path: Path, entry: str, raw: Any, kind: type[AgentConfig] | type[Vocabulary]) -> Any:
+    """``kind.from_dict`` of a saved dictionary; any way it fails is a :class:`CheckpointError`."""
     if not isinstance(raw, dict):
-        raise CheckpointError(path, "config", f"expected a dictionary, got {type(raw).__name__}")
+        raise CheckpointError(path, entry, f"expected a dictionary, got {type(raw).__name__}")
     try:
-        return AgentConfig.from_dict(raw, source=f"{path} (config)")
-    except (FormatError, TypeError, ValueError) as error:
-        raise CheckpointError(path, "config", f"does not make a valid AgentConfig: {error}") from error
-
-
-def _vocab_from_dict(path: Path, raw: Any) -> Vocabulary:
-    if not isinstance(raw, dict):
-        raise CheckpointError(path, "vocab", f"expected a dictionary, got {type(raw).__name__}")
-    try:
-        return Vocabulary.from_dict(raw, source=f"{path} (vocab)")
+        return kind.from_dict(raw, source=f"{path} ({entry})")
     except (FormatError, KeyError, TypeError, ValueError) as error:
-        raise CheckpointError(path, "vocab", f"does not make a valid Vocabulary: {error}") from error
+        raise CheckpointError(path, entry, f"does not make a valid {kind.__name__}: {error}") from error
 
 
 def _state_dict(path: Path, raw: Any) -> dict[str, torch.Tensor]:
@@ -303,8 +282,8 @@ def read_checkpoint(path: PathLike) -> Checkpoint:
         if not isinstance(raw.get(key, {}), Mapping):
             raise CheckpointError(path, key, f"expected a dictionary, got {type(raw[key]).__name__}")
     return Checkpoint(
-        config=_config_from_dict(path, raw["config"]),
-        vocab=_vocab_from_dict(path, raw["vocab"]),
+        config=_rebuild(path, "config", raw["config"], AgentConfig),
+        vocab=_rebuild(path, "vocab", raw["vocab"], Vocabulary),
         model_state=_state_dict(path, raw["model"]),
         iteration=iteration,
         optimizer_state=None if optimizer is None else dict(optimizer),
@@ -370,28 +349,22 @@ def restore_optimizer(checkpoint: Checkpoint, optimizer: torch.optim.Optimizer) 
     ``Optimizer.load_state_dict`` only compares group sizes; per-parameter state tensors
     of the wrong shape would fail much later, in the first ``step``, so they are checked here.
     """
-    path = checkpoint.path or "<checkpoint>"
+    unusable = partial(CheckpointError, checkpoint.path or "<checkpoint>", "optimizer")
     saved = checkpoint.optimizer_state
     if saved is None:
-        raise CheckpointError(
-            path, "optimizer", "no optimizer state saved (an inference-only checkpoint cannot resume)"
-        )
+        raise unusable("no optimizer state saved (an inference-only checkpoint cannot resume)")
     params = [p for group in optimizer.param_groups for p in group["params"]]
     saved_ids = [i for group in saved["param_groups"] for i in group["params"]]
     if len(saved_ids) != len(params):
-        raise CheckpointError(
-            path, "optimizer", f"state is for {len(saved_ids)} parameters, the model has {len(params)}"
-        )
+        raise unusable(f"state is for {len(saved_ids)} parameters, the model has {len(params)}")
     for position, (saved_id, param) in enumerate(zip(saved_ids, params, strict=False)):
         for name, value in saved["state"].get(saved_id, {}).items():
             if isinstance(value, torch.Tensor) and value.dim() > 0 and value.shape != param.shape:
-                raise CheckpointError(
-                    path,
-                    "optimizer",
+                raise unusable(
                     f"state '{name}' of parameter {position} has shape {tuple(value.shape)}, "
-                    f"the parameter has {tuple(param.shape)}",
+                    f"the parameter has {tuple(param.shape)}"
                 )
     try:
         optimizer.load_state_dict(saved)
     except (KeyError, TypeError, ValueError) as error:
-        raise CheckpointError(path, "optimizer", f"does not load into the optimizer: {error}") from error
+        raise unusable(f"does not load into the optimizer: {error}") from error

@@ -4,24 +4,15 @@ Resolution order (later wins): dataclass defaults (= the ``paper`` preset) -> th
 preset -> the YAML file's keys -> ``--set key=value`` pairs. A YAML file may name its
 own ``preset:``; an explicit ``--preset`` on the command line overrides it.
 
-Presets:
+``paper`` has the supplement's dimensions exactly (README, "The agent"). ``compact`` is
+sized for two CPU cores on the synthetic benchmark (candidate features 128 + 128): every
+width shrinks 4-8x, which cuts a training step ~30x with the same architecture. It departs
+from the paper in lr 1e-3 (the smaller network tolerates it and converges in a
+CPU-affordable number of iterations) and dropout 0.25 (less capacity to regularise).
 
-* ``paper`` -- the supplement's dimensions exactly: ResNet-152 candidate features (2048 +
-  128 orientation = 2176), g = BN -> FC(2176->1024) -> BN -> Dropout -> ReLU, word
-  embedding 256, LSTM 512, instructions up to 80 words, Adam 1e-4, batch 64, beam 15.
-* ``compact`` -- sized for training on two CPU cores on the synthetic benchmark, whose
-  candidate features are 128 + 128 = 256 wide. Every width shrinks by 4-8x (embedding 64,
-  hidden 128, g output 128), which cuts a training step ~30x while keeping the same
-  architecture. Deviation from the paper: lr 1e-3 (the smaller network tolerates it and
-  converges in a CPU-affordable number of iterations) and dropout 0.25 (less capacity to
-  regularise).
-
-``view_features`` names the feature source (:mod:`graph_sim.features`) the agent expects;
-evaluation and the sim use it unless told otherwise. For the image-free sources set
-``feature_dim`` to D + 128: ``geometry`` 146, ``orientation`` 128.
-
-``max_steps`` is 10 in both presets: the paper's follower decodes at most 10 panoramic
-steps, and R2R reference paths have 4-6 hops, so 10 leaves room for detours.
+For the image-free feature sources set ``feature_dim`` to D + 128: ``geometry`` 146,
+``orientation`` 128. ``max_steps`` is 10 in both presets: the paper's follower decodes at
+most 10 panoramic steps, and R2R reference paths have 4-6 hops, so 10 leaves room for detours.
 """
 
 from __future__ import annotations
@@ -41,6 +32,9 @@ from graph_sim.panorama import ORIENTATION_DIM
 ARCHS = ("selfmon", "follower")
 FEEDBACKS = ("sample", "teacher", "argmax")
 PRESET_KEY = "preset"  # the YAML key that names a preset; not a config field
+POSITIVE_FIELDS = (
+    "word_embedding hidden max_words projected batch_size iterations max_steps eval_every beam_size min_word_count"
+).split()
 
 
 @dataclass
@@ -144,26 +138,12 @@ class AgentConfig:
     def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
         """``--preset NAME``, ``--config FILE`` and repeated ``--set key=value``."""
         parser.add_argument(
-            "--preset",
-            choices=sorted(PRESETS),
-            default=None,
-            help="start from this preset (default: the config file's, else paper)",
+            "--preset", choices=sorted(PRESETS), help="start from this preset (default: the config file's, else paper)"
         )
         parser.add_argument(
-            "--config",
-            type=Path,
-            default=None,
-            metavar="FILE",
-            help="YAML file with an optional 'preset:' key and config overrides",
+            "--config", type=Path, metavar="FILE", help="YAML file with an optional 'preset:' key and config overrides"
         )
-        parser.add_argument(
-            "--set",
-            dest="overrides",
-            action="append",
-            default=[],
-            metavar="KEY=VALUE",
-            help="override one config field (YAML value syntax); repeatable",
-        )
+        add_set_argument(parser, "override one config field (YAML value syntax); repeatable")
 
     @classmethod
     def from_cli(cls, args: argparse.Namespace) -> AgentConfig:
@@ -195,18 +175,7 @@ class AgentConfig:
             raise ValueError(f"arch must be one of {ARCHS}, got {self.arch!r}")
         if self.feedback not in FEEDBACKS:
             raise ValueError(f"feedback must be one of {FEEDBACKS}, got {self.feedback!r}")
-        for name in (
-            "word_embedding",
-            "hidden",
-            "max_words",
-            "projected",
-            "batch_size",
-            "iterations",
-            "max_steps",
-            "eval_every",
-            "beam_size",
-            "min_word_count",
-        ):
+        for name in POSITIVE_FIELDS:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.feature_dim < ORIENTATION_DIM:
@@ -254,6 +223,11 @@ def field_types() -> dict[str, type]:
     """The runtime type of each field, from its default value (annotations are strings)."""
     defaults = AgentConfig.__dataclass_fields__
     return {name: type(f.default) for name, f in defaults.items()}
+
+
+def add_set_argument(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """Repeated ``--set KEY=VALUE`` into ``args.overrides`` (read with :func:`parse_overrides`)."""
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help_text)
 
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:

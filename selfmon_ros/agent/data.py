@@ -8,7 +8,6 @@ run (any R2R-format set, by path) and what it learned about their language.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,15 +15,16 @@ from typing import Any
 
 import numpy as np
 
-from graph_sim import formats
+from graph_sim import formats, metrics
 from graph_sim.dataset import FEATURES_FILE, DatasetPaths, split_file
 from graph_sim.env import BatchEnv
 from graph_sim.features import FeatureSpec
-from graph_sim.formats import InstructionEpisode
+from graph_sim.formats import InstructionEpisode, TrajectoryStep
 from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.tokens import tokenize
 from graph_sim.world import World
 from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.runlog import Stopwatch
 from selfmon_ros.agent.vocab import Vocabulary
 
 TRAIN_SPLIT = "train"
@@ -71,12 +71,15 @@ class NavigationData:
     def env(self, max_steps: int) -> BatchEnv:
         return BatchEnv(self.world, self.feature, max_steps=max_steps)
 
+    def score(self, split: str, trajectories: Mapping[str, Sequence[TrajectoryStep]]) -> dict[str, float]:
+        """Aggregate graph_sim metrics of a split's trajectories (every instruction must be there)."""
+        return metrics.aggregate(list(metrics.score_walks(trajectories, self.splits[split], self.world).values()))
+
 
 def load_navigation_data(connectivity: Path, split_files: SplitFiles, features: FeatureSpec | Path) -> NavigationData:
     """Load the episode files (by split name) with the graphs and view features of their scans.
 
-    ``features`` is a :class:`graph_sim.features.FeatureSpec` (a path means a TSV). Every
-    panorama is decoded or computed once, here, so an environment step is a look-up.
+    ``features`` is a :class:`graph_sim.features.FeatureSpec` (a path means a TSV).
     """
     spec = features if isinstance(features, FeatureSpec) else FeatureSpec("tsv", Path(features))
     files = {
@@ -87,22 +90,19 @@ def load_navigation_data(connectivity: Path, split_files: SplitFiles, features: 
     for path in (p for group in files.values() for p in group):
         if not path.is_file():
             raise FileNotFoundError(f"episode file not found: {path}")
-    seconds: dict[str, float] = {}
-    start = time.perf_counter()
-    episodes = {split: formats.load_episodes_many(group) for split, group in files.items()}
-    seconds["episodes"] = time.perf_counter() - start
+    watch = Stopwatch(dict.fromkeys(("episodes", "graphs", "features"), 0.0))
+    with watch("episodes"):
+        episodes = {split: formats.load_episodes_many(group) for split, group in files.items()}
     scans = {episode.scan for split in episodes.values() for episode in split}
-    start = time.perf_counter()
-    world = World.from_connectivity_dir(connectivity, sorted(scans))
-    seconds["graphs"] = time.perf_counter() - start
-    start = time.perf_counter()
-    panoramas = spec.load(Path(connectivity), scans)
-    seconds["features"] = time.perf_counter() - start
+    with watch("graphs"):
+        world = World.from_connectivity_dir(connectivity, sorted(scans))
+    with watch("features"):
+        panoramas = spec.load(Path(connectivity), scans)
     missing = sorted({(scan, v) for scan in scans for v in world[scan].viewpoints} - panoramas.keys())
     if missing:  # fail at start-up, not at the first episode that walks there
         raise KeyError(f"{spec.label}: no features for {len(missing)} viewpoints of the graphs, e.g. {missing[0]}")
     return NavigationData(
-        world, panoramas, {s: formats.expand_instructions(e) for s, e in episodes.items()}, spec.label, seconds
+        world, panoramas, {s: formats.expand_instructions(e) for s, e in episodes.items()}, spec.label, watch.seconds
     )
 
 
@@ -149,13 +149,9 @@ class TrainingData:
             s: (split_file(dataset_dir, s),) for s in VALIDATION_SPLITS if split_file(dataset_dir, s).is_file()
         }
         paths = DatasetPaths(dataset_dir / "connectivity", (), dataset_dir / FEATURES_FILE)
-        return cls(
-            paths.connectivity,
-            (split_file(dataset_dir, TRAIN_SPLIT),),
-            validation,
-            paths.feature_spec(feature_source),
-            select or default_selection_split(validation),
-        )
+        train = (split_file(dataset_dir, TRAIN_SPLIT),)
+        select = select or default_selection_split(validation)
+        return cls(paths.connectivity, train, validation, paths.feature_spec(feature_source), select)
 
     def load(self) -> NavigationData:
         return load_navigation_data(self.connectivity, {TRAIN_SPLIT: self.train, **self.validation}, self.features)

@@ -57,18 +57,21 @@ def resolve_device(name: str, ddp: Distributed) -> torch.device:
     return torch.device("cpu")
 
 
+def _all_reduce_flat(tensors: list[torch.Tensor]) -> list[torch.Tensor]:
+    """The sums over ranks of ``tensors``, all-reduced in one flat buffer, shaped like them."""
+    flat = torch.cat([t.reshape(-1) for t in tensors])
+    dist.all_reduce(flat)
+    return [part.view_as(t) for part, t in zip(flat.split([t.numel() for t in tensors]), tensors, strict=True)]
+
+
 def sum_gradients(model: torch.nn.Module, ddp: Distributed) -> None:
-    """All-reduce (sum) every gradient in one flat buffer; missing gradients count as zeros."""
+    """All-reduce (sum) every gradient; missing gradients count as zeros."""
     if not ddp.enabled:
         return
     params = list(model.parameters())
-    flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in params])
-    dist.all_reduce(flat)
-    offset = 0
-    for p in params:
-        count = p.numel()
-        p.grad = flat[offset : offset + count].view_as(p).clone()
-        offset += count
+    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+    for p, total in zip(params, _all_reduce_flat(grads), strict=True):
+        p.grad = total.clone()
 
 
 def average_buffers(model: torch.nn.Module, ddp: Distributed) -> None:
@@ -76,13 +79,8 @@ def average_buffers(model: torch.nn.Module, ddp: Distributed) -> None:
     if not ddp.enabled:
         return
     buffers = [b for b in model.buffers() if b.is_floating_point()]
-    flat = torch.cat([b.reshape(-1) for b in buffers])
-    dist.all_reduce(flat)
-    flat /= ddp.world_size
-    offset = 0
-    for b in buffers:
-        b.copy_(flat[offset : offset + b.numel()].view_as(b))
-        offset += b.numel()
+    for b, total in zip(buffers, _all_reduce_flat(buffers), strict=True):
+        b.copy_(total / ddp.world_size)
 
 
 def broadcast_model(model: torch.nn.Module, ddp: Distributed) -> None:
@@ -101,10 +99,7 @@ def gather_dicts(part: dict, ddp: Distributed) -> dict | None:
     dist.all_gather_object(parts, part)
     if not ddp.is_main:
         return None
-    merged: dict = {}
-    for p in parts:
-        merged.update(p)
-    return merged
+    return {key: value for p in parts for key, value in p.items()}
 
 
 def rng_states(device: torch.device) -> dict[str, torch.Tensor]:

@@ -16,11 +16,15 @@ from graph_sim import metrics
 LOG_CSV = "log.csv"
 LOG_JSONL = "log.jsonl"
 LOGGED_METRICS = metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
+TRAIN_COLUMNS = (  # log.csv's columns before the per-split metrics
+    "iteration elapsed_s iterations_per_s loss cross_entropy progress_mse teacher_accuracy steps_per_episode "
+    "env_s batching_s model_s eval_s max_rss_mb best"
+).split()
 
 
 @dataclass
 class Stopwatch:
-    """Seconds accumulated per phase ('env', 'batching', 'model')."""
+    """Seconds accumulated per phase (a training iteration's: 'env', 'batching', 'model')."""
 
     seconds: dict[str, float] = field(default_factory=lambda: {"env": 0.0, "batching": 0.0, "model": 0.0})
 
@@ -45,23 +49,7 @@ def peak_memory_mb() -> float:
 
 
 def csv_columns(splits: Sequence[str]) -> list[str]:
-    train_columns = [
-        "iteration",
-        "elapsed_s",
-        "iterations_per_s",
-        "loss",
-        "cross_entropy",
-        "progress_mse",
-        "teacher_accuracy",
-        "steps_per_episode",
-        "env_s",
-        "batching_s",
-        "model_s",
-        "eval_s",
-        "max_rss_mb",
-        "best",
-    ]
-    return train_columns + [f"{split}_{name}" for split in splits for name in LOGGED_METRICS]
+    return TRAIN_COLUMNS + [f"{split}_{name}" for split in splits for name in LOGGED_METRICS]
 
 
 def append_logs(out_dir: Path, row: dict[str, Any], splits: Sequence[str]) -> None:

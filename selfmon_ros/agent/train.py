@@ -1,28 +1,18 @@
 """Training the self-monitoring agent: one plain loop, top to bottom.
 
-Each iteration takes a batch of ``batch_size`` training instructions, rolls the agent out
-in :class:`graph_sim.env.BatchEnv` for at most ``max_steps`` moves and takes one Adam step
-on the paper's loss
+Each iteration rolls a batch of training instructions out in :class:`graph_sim.env.BatchEnv`
+(actions from ``feedback``) and takes one Adam step on the paper's loss
+``lambda * CE + (1 - lambda) * MSE(progress)`` (CE alone without a progress monitor), both
+terms averaged over the (episode, step) pairs before each episode ended. Every
+``eval_every`` iterations (and at the end) it decodes the validation splits greedily,
+appends a row to the logs (:mod:`selfmon_ros.agent.runlog`), writes ``last.pt`` and, if the
+selection split's SR (ties: SPL) is the best so far, ``best.pt``.
 
-    loss = lambda * CE(logits, teacher action) + (1 - lambda) * MSE(progress, target),
-
-both terms averaged over every (episode, step) pair before the episode ended (without a
-progress monitor the loss is the cross-entropy alone). The next action comes from
-``feedback``: sampled from the policy (the paper), the teacher's, or the argmax. Every
-``eval_every`` iterations (and at the end) the agent decodes every validation split
-greedily, all graph_sim metrics are computed, a row is appended to ``log.csv`` and
-``log.jsonl``, ``last.pt`` is written and, if the selection split's SR (ties: SPL) is the
-best so far, ``best.pt`` too. The data is any R2R-format set of files
-(:class:`TrainingData`); in a dataset directory val_unseen selects, else val_seen.
-
-The data lives in memory (:mod:`selfmon_ros.agent.data`), the run's logs and phase times
-are :mod:`selfmon_ros.agent.runlog`'s, and ``torchrun --nproc_per_node N`` trains data-parallel
-through :mod:`selfmon_ros.agent.distributed`: the loss is normalised by the *global* number
-of active steps, so an update is exactly the gradient of the global-batch loss. Evaluation
-is sharded the same way and gathered on rank 0, which alone writes files.
-
-Resuming restores the weights, Adam's state, the batch sampler's position and every
-rank's RNG state, so an interrupted run continues exactly as if it had not stopped.
+Under ``torchrun`` (:mod:`selfmon_ros.agent.distributed`) the loss is normalised by the
+*global* number of active steps, so an update is exactly the gradient of the global-batch
+loss; evaluation is sharded and gathered on rank 0, which alone writes files. Resuming
+restores weights, Adam's state, the sampler's position and every rank's RNG state, so a
+run continues exactly as if it had not stopped.
 """
 
 from __future__ import annotations
@@ -43,7 +33,7 @@ from tqdm import tqdm
 
 from graph_sim import metrics
 from graph_sim.env import BatchEnv, Observation
-from graph_sim.formats import InstructionEpisode, TrajectoryStep
+from graph_sim.formats import InstructionEpisode
 from selfmon_ros.agent.batching import collate_candidates, encode_instructions
 from selfmon_ros.agent.checkpoint import Checkpoint, build_agent, restore_optimizer, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig
@@ -69,16 +59,6 @@ LAST_CHECKPOINT = "last.pt"
 BEST_CHECKPOINT = "best.pt"
 DATA_FACTS = "data.json"  # what the run read: files, load times, language statistics
 EVAL_BATCH_SIZE = 256  # no gradients at evaluation, so larger batches only amortise per-step overhead
-
-
-# --------------------------------------------------------------------------------------
-# Data: world, features in memory, instruction episodes
-# --------------------------------------------------------------------------------------
-
-
-# --------------------------------------------------------------------------------------
-# Batches
-# --------------------------------------------------------------------------------------
 
 
 class BatchSampler:
@@ -111,21 +91,6 @@ class BatchSampler:
 
     def load_state_dict(self, state: Mapping[str, int]) -> None:
         self.epoch, self.position = int(state["epoch"]), int(state["position"])
-
-
-# --------------------------------------------------------------------------------------
-# Distributed helpers (no-ops in a single process)
-# --------------------------------------------------------------------------------------
-
-
-# --------------------------------------------------------------------------------------
-# Timing
-# --------------------------------------------------------------------------------------
-
-
-# --------------------------------------------------------------------------------------
-# Rollouts
-# --------------------------------------------------------------------------------------
 
 
 def choose_actions(logits: torch.Tensor, teacher: torch.Tensor, feedback: str) -> torch.Tensor:
@@ -208,11 +173,6 @@ def train_iteration(
     }
 
 
-def score(data: NavigationData, split: str, trajectories: Mapping[str, Sequence[TrajectoryStep]]) -> dict[str, float]:
-    """Aggregate graph_sim metrics of a split's trajectories (every instruction must be there)."""
-    return metrics.aggregate(list(metrics.score_walks(trajectories, data.splits[split], data.world).values()))
-
-
 def evaluate_splits(
     model: SelfMonitoringAgent,
     data: NavigationData,
@@ -228,13 +188,8 @@ def evaluate_splits(
         decoded = run_inference(model, vocab, data.world, data.feature, episodes, GREEDY, cfg, EVAL_BATCH_SIZE)
         trajectories = gather_dicts(decoded.final_trajectories(), ddp)
         if trajectories is not None:
-            results[split] = score(data, split, trajectories)
+            results[split] = data.score(split, trajectories)
     return results if ddp.is_main else None
-
-
-# --------------------------------------------------------------------------------------
-# Best checkpoint, logs
-# --------------------------------------------------------------------------------------
 
 
 def selection_key(result: Mapping[str, float]) -> tuple[float, float]:
@@ -245,11 +200,6 @@ def selection_key(result: Mapping[str, float]) -> tuple[float, float]:
 def is_better(candidate: Mapping[str, float], best: Mapping[str, float] | None) -> bool:
     """Strictly better SR, or equal SR and strictly better SPL; the first of equals is kept."""
     return best is None or not best or selection_key(candidate) > selection_key(best)
-
-
-# --------------------------------------------------------------------------------------
-# The loop
-# --------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -324,6 +274,8 @@ def train(
             torch.manual_seed(cfg.seed + 1 + ddp.rank + iteration)
 
     feature_mb = sum(a.nbytes for a in data.features.values()) / 2**20
+    parameters = sum(p.numel() for p in model.parameters())
+    show = progress and ddp.is_main
     language = language_report(vocab, data.splits)
     if ddp.is_main:
         facts = {
@@ -336,16 +288,16 @@ def train(
             "min_word_count": cfg.min_word_count,
             "max_words": cfg.max_words,
             "language": language,
-            "parameters": sum(p.numel() for p in model.parameters()),
+            "parameters": parameters,
         }
         (out_dir / DATA_FACTS).write_text(json.dumps(facts, indent=1) + "\n")
-    if ddp.is_main and progress:
+    if show:
         phases = ", ".join(f"{k} {v:.1f} s" for k, v in data.load_seconds.items())
         print(
             f"loaded {', '.join(f'{len(v)} {k}' for k, v in data.splits.items())} instructions and "
             f"{len(data.features)} panoramas ({spec.features.source}, D = {data.view_dim}, {feature_mb:.0f} MB "
             f"in memory) in {load_seconds:.1f} s ({phases}); vocabulary {len(vocab)} words "
-            f"(min count {cfg.min_word_count}); {sum(p.numel() for p in model.parameters())} parameters; "
+            f"(min count {cfg.min_word_count}); {parameters} parameters; "
             f"{ddp.world_size} rank(s) on {device}"
         )
         for split, facts_of in language.items():
@@ -361,14 +313,7 @@ def train(
     losses: list[float] = []
     window: list[dict[str, float]] = []
     start_time = window_start = time.perf_counter()
-    bar = tqdm(
-        total=cfg.iterations,
-        initial=iteration,
-        desc="train",
-        unit="it",
-        disable=not (progress and ddp.is_main),
-        dynamic_ncols=True,
-    )
+    bar = tqdm(total=cfg.iterations, initial=iteration, desc="train", unit="it", disable=not show, dynamic_ncols=True)
     while iteration < cfg.iterations:
         batch = [train_items[i] for i in sampler.next_batch()]
         stats = train_iteration(model, optimizer, env, vocab, cfg, shard(batch, ddp.rank, ddp.world_size), ddp, watch)

@@ -1,15 +1,12 @@
 """Instruction vocabulary, built from a training split and saved inside checkpoints.
 
-Tokenisation is R2R's (:func:`graph_sim.tokens.tokenize`): lowercase, split
-on runs of non-word characters (``re.split(r"(\\W+)")``) keeping them, drop whitespace,
-and split punctuation runs into single characters (runs of full stops stay one token).
-So ``"Walk past the sofa, then stop."`` -> ``walk past the sofa , then stop .``.
+Tokenisation is R2R's (:func:`graph_sim.tokens.tokenize`):
+``"Walk past the sofa, then stop."`` -> ``walk past the sofa , then stop .``.
 
 Ids: ``<pad>`` = 0 (so zero-padding a batch pads it), ``<unk>`` = 1, ``<eos>`` = 2, then
 the training words by descending count (ties alphabetical, so a split always builds the
 same vocabulary). An encoded instruction is at most ``max_words`` ids and always ends
-with ``<eos>``; longer instructions are truncated to their first ``max_words - 1``
-tokens.
+with ``<eos>``; longer instructions keep their first ``max_words - 1`` tokens.
 """
 
 from __future__ import annotations
@@ -71,8 +68,7 @@ class Vocabulary:
     def decode(self, ids: Iterable[int]) -> list[str]:
         """Tokens up to (not including) the first ``<eos>`` or ``<pad>``."""
         out = []
-        for i in ids:
-            i = int(i)
+        for i in map(int, ids):
             if i in (EOS_ID, PAD_ID):
                 break
             out.append(self.words[i])

@@ -105,11 +105,10 @@ def attention_lift(
             if cls is not None:
                 attention[cls] += weight
                 tokens[cls] += 1.0
+    if not total_tokens:
+        return {cls: dict.fromkeys(("token_share", "attention_share", "lift"), float("nan")) for cls in WORD_CLASSES}
     out = {}
     for cls in WORD_CLASSES:
-        if not total_tokens:
-            out[cls] = {"token_share": float("nan"), "attention_share": float("nan"), "lift": float("nan")}
-            continue
         token_share = tokens[cls] / total_tokens
         attention_share = attention[cls] / max(total_attention, 1e-12)
         out[cls] = {
@@ -131,11 +130,10 @@ def success_by_content(success: Mapping[str, bool], texts: Mapping[str, str]) ->
     table: dict[str, dict[str, float]] = {}
     for cls, words in WORD_CLASSES.items():
         has = [i for i in ids if not words.isdisjoint(tokens[i])]
-        chosen = set(has)
-        lacks = [i for i in ids if i not in chosen]
+        lacks = [i for i in ids if words.isdisjoint(tokens[i])]
         table[f"with {cls}"] = {"instructions": len(has), "sr": _rate(success, has)}
         table[f"without {cls}"] = {"instructions": len(lacks), "sr": _rate(success, lacks)}
-    counts = np.array([sum(word_class(t) in LANDMARK_CLASSES for t in tokens[i]) for i in ids])
+    counts = np.array([landmark_count(texts[i]) for i in ids])
     edges = np.quantile(counts, [1 / 3, 2 / 3]) if len(ids) else np.zeros(2)
     buckets = (
         ("few landmark words", counts <= edges[0]),
@@ -193,13 +191,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--connectivity", type=Path, required=True)
     parser.add_argument("--episodes", type=Path, nargs="+", required=True, help="the split the results decode")
-    parser.add_argument(
-        "--result",
-        action="append",
-        required=True,
-        metavar="NAME=DIR",
-        help="a written inference result (repeatable; columns in this order)",
-    )
+    result_help = "a written inference result (repeatable; columns in this order)"
+    parser.add_argument("--result", action="append", required=True, metavar="NAME=DIR", help=result_help)
     parser.add_argument("--mode", default="greedy", help="which mode's files in each directory (default greedy)")
     parser.add_argument("--max-words", type=int, default=DEFAULT_MAX_WORDS)
     parser.add_argument("--out", type=Path, default=None, help="write the markdown tables here too")
