@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Hashable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -118,19 +118,27 @@ def ranked_actions(log_probs: np.ndarray) -> list[int]:
     return [int(a) for a in order if np.isfinite(log_probs[a])]
 
 
-def single_row(output: StepOutput, table: Projected, row: int, width: int) -> tuple[StepOutput, Projected]:
-    """Row ``row`` of a step, trimmed to its ``width`` actions and copied out of the batch."""
-    index = torch.tensor([row], device=output.logits.device)
-    single = StepOutput(
-        output.logits[row : row + 1, :width].clone(),
-        None if output.progress is None else output.progress[row : row + 1].clone(),
-        output.text_attention[row : row + 1].clone(),
-        output.visual_attention[row : row + 1, :width].clone(),
+def take_rows(output: StepOutput, table: Projected, index: Tensor) -> tuple[StepOutput, Projected]:
+    """Rows ``index`` of one batched step, copied (beam search forks parents into children)."""
+    selected = StepOutput(
+        output.logits.index_select(0, index),
+        None if output.progress is None else output.progress.index_select(0, index),
+        output.text_attention.index_select(0, index),
+        output.visual_attention.index_select(0, index),
         output.state.select(index),
     )
     if isinstance(table, CandidateTable):
-        return single, CandidateTable(*(t[row : row + 1, :width].clone() for t in table))
-    return single, table[row : row + 1, :width].clone()
+        return selected, CandidateTable(*(t.index_select(0, index) for t in table))
+    return selected, table.index_select(0, index)
+
+
+def single_row(output: StepOutput, table: Projected, row: int, width: int) -> tuple[StepOutput, Projected]:
+    """Row ``row`` of a step, trimmed to its ``width`` actions, to resume from later."""
+    one, table = take_rows(output, table, torch.tensor([row], device=output.logits.device))
+    one = one._replace(logits=one.logits[:, :width], visual_attention=one.visual_attention[:, :width])
+    if isinstance(table, CandidateTable):
+        return one, CandidateTable(*(t[:, :width] for t in table))
+    return one, table[:, :width]
 
 
 def _pad_cat(tensors: Sequence[Tensor], fill: float) -> Tensor:
@@ -165,6 +173,15 @@ def join_rows(rows: Sequence[tuple[StepOutput, Projected]]) -> tuple[StepOutput,
         fields = range(len(CandidateTable._fields))
         return joined, CandidateTable(*(_pad_cat([t[k] for t in tables], 0.0) for k in fields))
     return joined, _pad_cat([t.projected if isinstance(t, CandidateTable) else t for t in tables], 0.0)
+
+
+def _choice(
+    action: int, view: View, depth: int, evaluation: Evaluation, evaluated: bool = True, rank: int | None = None
+) -> Decision:
+    """The decision to take ``action`` at ``view``: STOP, or a move to its target."""
+    if action == STOP:
+        return Decision(EVENT_STOP, STOP, None, depth, view, evaluation, evaluated, rank)
+    return Decision(EVENT_MOVE, action, view.targets[action - 1], depth, view, evaluation, evaluated, rank)
 
 
 @dataclass(eq=False)
@@ -262,15 +279,11 @@ class Decoder:
         self.state = self.model.advance(batch.output, batch.table, chosen)
         self.state_rows = [rows[k] for k in stepped]
         for position, (k, action) in enumerate(zip(stepped, chosen.tolist(), strict=True)):
-            walk, view = self.walks[rows[k]], views[k]
-            evaluation = batch.evaluation(position, self.lengths[rows[k]])
+            walk = self.walks[rows[k]]
+            answers[k].append(_choice(action, views[k], walk.depth, batch.evaluation(position, self.lengths[rows[k]])))
             if action == STOP:
                 walk.finished = True
-                answers[k].append(Decision(EVENT_STOP, STOP, None, walk.depth, view, evaluation, True))
             else:
-                answers[k].append(
-                    Decision(EVENT_MOVE, action, view.targets[action - 1], walk.depth, view, evaluation, True)
-                )
                 walk.depth += 1
 
     def _progress(self, rows, views, stepped, batch: StepRows, answers: list[list[Decision]]) -> None:
@@ -285,18 +298,8 @@ class Decoder:
                 and walk.backtracks < self.max_backtracks
             ):
                 walk.backtracks += 1
-                answers[k].append(
-                    Decision(
-                        EVENT_BACKTRACK,
-                        None,
-                        parent.view.viewpoint,
-                        walk.depth,
-                        view,
-                        evaluation,
-                        True,
-                        previous_progress=parent.evaluation.progress,
-                    )
-                )
+                back = Decision(EVENT_BACKTRACK, None, parent.view.viewpoint, walk.depth, view, evaluation, True)
+                answers[k].append(replace(back, previous_progress=parent.evaluation.progress))
                 deciding.append(k)
                 continue
             width = len(view.targets) + 1
@@ -314,17 +317,10 @@ class Decoder:
             node = walk.current
             rank, action = node.tried, node.ranked[node.tried]
             node.tried += 1
-            evaluated = not answers[k]
+            answers[k].append(_choice(action, node.view, node.depth, node.evaluation, not answers[k], rank))
             if action == STOP:
                 walk.finished = True
-                answers[k].append(
-                    Decision(EVENT_STOP, STOP, None, node.depth, node.view, node.evaluation, evaluated, rank)
-                )
                 continue
-            target = node.view.targets[action - 1]
-            answers[k].append(
-                Decision(EVENT_MOVE, action, target, node.depth, node.view, node.evaluation, evaluated, rank)
-            )
             walk.depth = node.depth + 1
             moves.append((node.step_row, action))
             moving_rows.append(rows[k])

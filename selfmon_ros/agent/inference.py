@@ -36,7 +36,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from graph_sim import formats
 from graph_sim.env import FeatureSource
@@ -55,14 +54,15 @@ from selfmon_ros.agent.decoding import (
     GREEDY,
     MODES,
     PROGRESS,
+    Decision,
     Decoder,
     Evaluation,
-    Projected,
     View,
     evaluate,
+    take_rows,
 )
 from selfmon_ros.agent.folded import ProjectionCache
-from selfmon_ros.agent.model import CandidateTable, Encoded, SelfMonitoringAgent, StepOutput
+from selfmon_ros.agent.model import Encoded, SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
 
 __all__ = [
@@ -232,20 +232,6 @@ def metrics_per_episode(
 # --------------------------------------------------------------------------- internals
 
 
-def _take(output: StepOutput, table: Projected, index: Tensor) -> tuple[StepOutput, Projected]:
-    """Rows ``index`` of one batched step (beam search forks parents into children)."""
-    selected = StepOutput(
-        output.logits.index_select(0, index),
-        None if output.progress is None else output.progress.index_select(0, index),
-        output.text_attention.index_select(0, index),
-        output.visual_attention.index_select(0, index),
-        output.state.select(index),
-    )
-    if isinstance(table, CandidateTable):
-        return selected, CandidateTable(*(t.index_select(0, index) for t in table))
-    return selected, table.index_select(0, index)
-
-
 class _Headings:
     """World headings of graph moves, as the environment sets them after a move (memoised)."""
 
@@ -314,33 +300,26 @@ class _Decoder:
         return seen
 
     @staticmethod
-    def record(
-        instr_id: str,
-        step: int,
-        depth: int,
-        view: View,
-        evaluation: Evaluation,
-        action: int | None,
-        event: str,
-        **extra: Any,
-    ) -> dict[str, Any]:
-        """One JSON-ready decision record."""
-        progress = None if evaluation.progress is None else round(evaluation.progress, RECORD_DECIMALS)
-        probability = None if action is None else round(math.exp(evaluation.log_probs[action]), RECORD_DECIMALS)
+    def record(instr_id: str, step: int, d: Decision, **extra: Any) -> dict[str, Any]:
+        """One JSON-ready decision record (``d`` has an evaluation)."""
+        ev, view, action = d.evaluation, d.at, d.action
+        progress = None if ev.progress is None else round(ev.progress, RECORD_DECIMALS)
+        probability = None if action is None else round(math.exp(ev.log_probs[action]), RECORD_DECIMALS)
         target = None if action is None else view.viewpoint if action == STOP else view.targets[action - 1]
-        attention = np.round(evaluation.text_attention.astype(np.float64), RECORD_DECIMALS).tolist()
+        if d.event == EVENT_BACKTRACK:
+            extra["previous_progress"] = round(d.previous_progress, RECORD_DECIMALS)
         return {
             "instr_id": instr_id,
             "step": step,
-            "depth": depth,
+            "depth": d.depth,
             "viewpoint": view.viewpoint,
             "candidates": len(view.targets),
             "progress": progress,
-            "text_attention": attention,
+            "text_attention": np.round(ev.text_attention.astype(np.float64), RECORD_DECIMALS).tolist(),
             "action": action,
             "action_viewpoint": target,
             "action_probability": probability,
-            "event": event,
+            "event": d.event,
             **extra,
         }
 
@@ -368,23 +347,9 @@ class _Decoder:
                     accepted[i].append(pose)
                 for d in decisions:
                     if d.evaluation is not None:
-                        extra: dict[str, Any] = {}
-                        if d.event == EVENT_BACKTRACK:
-                            extra["previous_progress"] = round(d.previous_progress, RECORD_DECIMALS)
-                        elif mode == PROGRESS and d.action is not None:
-                            extra["action_rank"] = d.rank
-                        records[i].append(
-                            self.record(
-                                chunk[i].instr_id,
-                                len(records[i]),
-                                d.depth,
-                                d.at,
-                                d.evaluation,
-                                d.action,
-                                d.event,
-                                **extra,
-                            )
-                        )
+                        ranked = mode == PROGRESS and d.action is not None
+                        extra = {"action_rank": d.rank} if ranked else {}
+                        records[i].append(self.record(chunk[i].instr_id, len(records[i]), d, **extra))
                     if d.event == EVENT_BACKTRACK:
                         back = self.headings_of(chunk[i].scan)(pose[0], d.target)
                         walked[i].append((d.target, back, 0.0))
@@ -467,7 +432,7 @@ class _Decoder:
                     chosen.append(action)
             if children:
                 index = torch.tensor(parent_rows, dtype=torch.long, device=self.device)
-                parents_out, parents_table = _take(batch.output, batch.table, index)
+                parents_out, parents_table = take_rows(batch.output, batch.table, index)
                 state = self.model.advance(
                     parents_out, parents_table, torch.tensor(chosen, dtype=torch.long, device=self.device)
                 )
@@ -519,18 +484,9 @@ class _BeamSearch:
         records = []
         for position, n in enumerate(chain):
             action = chain[position + 1].action if position + 1 < len(chain) else STOP
-            records.append(
-                record(
-                    self.episode.instr_id,
-                    position,
-                    n.depth,
-                    n.view,
-                    n.evaluation,
-                    action,
-                    EVENT_STOP if action == STOP else EVENT_MOVE,
-                    score=round(score, RECORD_DECIMALS),
-                )
-            )
+            event = EVENT_STOP if action == STOP else EVENT_MOVE
+            decision = Decision(event, action, None, n.depth, n.view, n.evaluation, True)
+            records.append(record(self.episode.instr_id, position, decision, score=round(score, RECORD_DECIMALS)))
         return EpisodeResult(
             self.episode.instr_id,
             self.episode.scan,
