@@ -30,7 +30,7 @@ from graph_sim.formats import FormatError
 from graph_sim.panorama import ActionSet
 from selfmon_ros import messages
 from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, checkpoint_file, load_agent
-from selfmon_ros.agent.inference import GREEDY, PROGRESS
+from selfmon_ros.agent.decoding import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings
 from selfmon_ros.messages import STOP_NAME, Limits, MessageError, NavigableFields, check_minimums, quote
 from selfmon_ros.node_main import ParameterSpec, declare_parameters, publisher, run_node, subscriber

@@ -14,8 +14,10 @@ import torch
 
 from graph_sim import formats
 from graph_sim.features import FeatureStore
+from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
+from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.vocab import Vocabulary
 
 VIEW_DIM = 16
@@ -23,6 +25,22 @@ VIEW_DIM = 16
 TRAINING_DATASET = SyntheticConfig(
     scale=0.05, dim=VIEW_DIM, train_paths_per_house=8, val_seen_paths_per_house=2, eval_paths_per_house=4
 )
+# A compact-preset agent of a few thousand parameters for ``dataset``: a training run takes a second or two.
+TINY_TRAINING = dict(
+    feature_dim=VIEW_DIM + ORIENTATION_DIM,
+    word_embedding=16,
+    hidden=32,
+    projected=32,
+    batch_size=8,
+    max_steps=6,
+    iterations=6,
+    eval_every=3,
+)
+
+
+def tiny_config(**overrides) -> AgentConfig:
+    """The compact preset with :data:`TINY_TRAINING`, then ``overrides``."""
+    return AgentConfig.preset("compact", **{**TINY_TRAINING, **overrides})
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -29,6 +30,10 @@ from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.inference import InferenceResult, run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
+
+if TYPE_CHECKING:
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
 
 TINY_CONFIG = SyntheticConfig(
     scale=0.05, dim=16, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=3
@@ -135,6 +140,25 @@ def node_process(
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait(timeout=EXIT_TIMEOUT_S)
+
+
+@contextmanager
+def ros_node(name: str) -> Iterator[tuple[Node, SingleThreadedExecutor]]:
+    """A node on an rclpy context of its own, spun by a single-threaded executor; all shut down afterwards."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        yield node, executor
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
 
 
 def agent_command(checkpoint: Path, mode: str, *extra: str) -> list[str]:

@@ -35,14 +35,21 @@ def make_record(image_id: str, position: Position, flags: Sequence[bool], includ
 
 
 def make_records(
-    positions: Mapping[str, Position], edges: Iterable[tuple[str, str]], excluded: Iterable[str] = ()
+    positions: Mapping[str, Position],
+    edges: Iterable[tuple[str, str]],
+    excluded: Iterable[str] = (),
+    symmetric: bool = True,
 ) -> list[ViewpointRecord]:
-    """Records in ``positions`` order with symmetric unobstructed flags for ``edges``."""
+    """Records in ``positions`` order with symmetric unobstructed flags for ``edges``.
+
+    With ``symmetric`` False a pair (a, b) sets ``unobstructed[a][b]`` only.
+    """
     names = list(positions)
     flags = {name: [False] * len(names) for name in names}
     for a, b in edges:
         flags[a][names.index(b)] = True
-        flags[b][names.index(a)] = True
+        if symmetric:
+            flags[b][names.index(a)] = True
     excluded = set(excluded)
     return [make_record(name, positions[name], flags[name], name not in excluded) for name in names]
 

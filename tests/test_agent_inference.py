@@ -23,14 +23,8 @@ from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
 from selfmon_ros.agent import folded
 from selfmon_ros.agent.config import AgentConfig
-from selfmon_ros.agent.inference import (
-    EVENT_BACKTRACK,
-    MODES,
-    InferenceResult,
-    evaluate_result,
-    run_inference,
-    write_outputs,
-)
+from selfmon_ros.agent.decoding import EVENT_BACKTRACK, MODES
+from selfmon_ros.agent.inference import InferenceResult, evaluate_result, run_inference, write_outputs
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
 

@@ -28,11 +28,19 @@ from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray, MultiArrayDimension, String
 
-from agent_processes import START_TIMEOUT_S, TinyAgent, agent_command, assert_clean_exit, node_process, sim_command
+from agent_processes import (
+    START_TIMEOUT_S,
+    TinyAgent,
+    agent_command,
+    assert_clean_exit,
+    node_process,
+    ros_node,
+    sim_command,
+)
 from graph_sim.env import BatchEnv, Observation
 from selfmon_ros import messages, node_main
 from selfmon_ros.agent import checkpoint
-from selfmon_ros.agent.inference import PROGRESS
+from selfmon_ros.agent.decoding import PROGRESS
 from selfmon_ros.agent.stepper import EpisodeStepper, report_warnings
 from selfmon_ros.agent_node import AgentNodeConfig, progress_to_unit
 from selfmon_ros.messages import STOP_NAME
@@ -97,11 +105,12 @@ class FakeSim:
 @contextmanager
 def fake_sim(publishing: bool = True) -> Iterator[FakeSim]:
     """The fake sim; with ``publishing`` False only a listener (beside a real sim)."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("agent_test_sim", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    with ros_node("agent_test_sim") as (node, executor):
+        yield make_fake_sim(node, executor, publishing)
+
+
+def make_fake_sim(node: rclpy.node.Node, executor: SingleThreadedExecutor, publishing: bool) -> FakeSim:
+    """The fake sim's publishers (unless not ``publishing``) and recording subscriptions on ``node``."""
 
     def publisher(kind: type, topic: str) -> rclpy.publisher.Publisher | None:
         return node.create_publisher(kind, topic, qos_profile(topic)) if publishing else None
@@ -146,12 +155,7 @@ def fake_sim(publishing: bool = True) -> Iterator[FakeSim]:
         lambda m: sim.results.append(messages.parse_episode_result(m.data)),
         qos_profile(messages.TOPIC_EPISODE_RESULT),
     )
-    try:
-        yield sim
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+    return sim
 
 
 def step_messages(

@@ -22,7 +22,8 @@ from graph_sim.panorama import ORIENTATION_DIM, ActionSet
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
 from selfmon_ros.agent.config import AgentConfig
-from selfmon_ros.agent.inference import EVENT_BACKTRACK, EVENT_MAX_STEPS, GREEDY, PROGRESS, run_inference
+from selfmon_ros.agent.decoding import EVENT_BACKTRACK, EVENT_MAX_STEPS, GREEDY, PROGRESS
+from selfmon_ros.agent.inference import run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings
 from selfmon_ros.agent.vocab import Vocabulary

@@ -15,32 +15,17 @@ import numpy as np
 import pytest
 import torch
 
-from agent_data import VIEW_DIM, dataset, graph_cache  # noqa: F401  (fixtures)
+from agent_data import VIEW_DIM, dataset, graph_cache, tiny_config  # noqa: F401  (fixtures)
 from graph_sim import formats
-from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros.agent.__main__ import main
 from selfmon_ros.agent.checkpoint import read_checkpoint
-from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.data import load_dataset_splits
+from selfmon_ros.agent.decoding import GREEDY
 from selfmon_ros.agent.distributed import shard
-from selfmon_ros.agent.inference import GREEDY, run_inference
+from selfmon_ros.agent.inference import run_inference
 from selfmon_ros.agent.runlog import LOG_CSV, LOG_JSONL, csv_columns
 from selfmon_ros.agent.train import BEST_CHECKPOINT, LAST_CHECKPOINT, BatchSampler, choose_actions, is_better, train
 from selfmon_ros.agent.vocab import Vocabulary
-
-
-def tiny_config(**overrides) -> AgentConfig:
-    values = dict(
-        feature_dim=VIEW_DIM + ORIENTATION_DIM,
-        word_embedding=16,
-        hidden=32,
-        projected=32,
-        batch_size=8,
-        max_steps=6,
-        iterations=6,
-        eval_every=3,
-    )
-    return AgentConfig.preset("compact", **{**values, **overrides})
 
 
 def read_jsonl(path: Path) -> list[dict]:

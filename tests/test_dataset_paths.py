@@ -306,6 +306,21 @@ def train_args(files: Files, out: Path, *extra: str, feature_dim: int = 146) -> 
     ]
 
 
+def eval_args(files: Files, checkpoint: Path, out: Path, *extra: str) -> list[str]:
+    """``eval`` of ``checkpoint`` on the held-out file by path, ``extra`` before ``--out``."""
+    return [
+        "eval",
+        str(checkpoint),
+        "--connectivity",
+        str(files.connectivity),
+        "--episodes",
+        str(files.other),
+        *extra,
+        "--out",
+        str(out),
+    ]
+
+
 def test_train_by_path_on_geometry_features_then_eval_with_the_checkpoints_source(
     files: Files, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -336,21 +351,7 @@ def test_train_by_path_on_geometry_features_then_eval_with_the_checkpoints_sourc
 
     evaluated = tmp_path / "eval"
     capsys.readouterr()
-    assert (
-        agent_main(
-            [
-                "eval",
-                str(out / BEST_CHECKPOINT),
-                "--connectivity",
-                str(files.connectivity),
-                "--episodes",
-                str(files.other),
-                "--out",
-                str(evaluated),
-            ]
-        )
-        == 0
-    )
+    assert agent_main(eval_args(files, out / BEST_CHECKPOINT, evaluated)) == 0
     scores = json.loads((evaluated / "metrics.json").read_text())
     assert set(scores) == {"other"}  # the split is named after the file
     assert scores["other"] == pytest.approx(rows[0]["held"])  # the same greedy decoding as in training
@@ -358,23 +359,8 @@ def test_train_by_path_on_geometry_features_then_eval_with_the_checkpoints_sourc
         e.instr_id for e in formats.expand_instructions(OTHER_WALKS)
     }
     # Naming another source overrides the checkpoint's, and the width check says what is wrong.
-    assert (
-        agent_main(
-            [
-                "eval",
-                str(out / BEST_CHECKPOINT),
-                "--connectivity",
-                str(files.connectivity),
-                "--episodes",
-                str(files.other),
-                "--feature-source",
-                "orientation",
-                "--out",
-                str(tmp_path / "eval2"),
-            ]
-        )
-        == 2
-    )
+    other_source = eval_args(files, out / BEST_CHECKPOINT, tmp_path / "eval2", "--feature-source", "orientation")
+    assert agent_main(other_source) == 2
     assert "(set feature_dim=128)" in capsys.readouterr().err
 
 

@@ -18,8 +18,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from agent_data import VIEW_DIM, dataset, graph_cache  # noqa: F401  (fixtures)
-from graph_sim.panorama import ORIENTATION_DIM
+from agent_data import TINY_TRAINING, dataset, graph_cache, tiny_config  # noqa: F401  (fixtures)
 from selfmon_ros.agent.checkpoint import read_checkpoint
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.model import SelfMonitoringAgent
@@ -38,20 +37,6 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
         probe.bind((LOOPBACK, 0))
         return probe.getsockname()[1]
-
-
-def tiny_config() -> AgentConfig:
-    return AgentConfig.preset(
-        "compact",
-        feature_dim=VIEW_DIM + ORIENTATION_DIM,
-        word_embedding=16,
-        hidden=32,
-        projected=32,
-        batch_size=8,
-        max_steps=6,
-        iterations=4,
-        eval_every=2,
-    )
 
 
 def _worker(rank: int, port: int, config: dict, dataset: Path, out: Path) -> None:
@@ -77,7 +62,7 @@ def _worker(rank: int, port: int, config: dict, dataset: Path, out: Path) -> Non
 
 
 def test_two_cpu_ranks_keep_identical_replicas(dataset: Path, tmp_path: Path) -> None:
-    cfg = tiny_config()
+    cfg = tiny_config(iterations=4, eval_every=2)
     out = tmp_path / "ddp"
     out.mkdir()
     mp.spawn(_worker, args=(free_port(), cfg.to_dict(), dataset, out), nprocs=WORLD_SIZE, join=True)
@@ -104,16 +89,7 @@ def test_two_cpu_ranks_keep_identical_replicas(dataset: Path, tmp_path: Path) ->
 
 def test_torchrun_cli(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "torchrun"
-    overrides = [
-        f"feature_dim={VIEW_DIM + ORIENTATION_DIM}",
-        "word_embedding=16",
-        "hidden=32",
-        "projected=32",
-        "batch_size=8",
-        "max_steps=6",
-        "iterations=2",
-        "eval_every=2",
-    ]
+    overrides = [f"{name}={value}" for name, value in {**TINY_TRAINING, "iterations": 2, "eval_every": 2}.items()]
     command = [
         sys.executable,
         "-m",

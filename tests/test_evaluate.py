@@ -30,14 +30,8 @@ from graph_sim.metrics import aggregate, episode_metrics
 from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros import evaluate, messages
 from selfmon_ros.agent.checkpoint import save_checkpoint
-from selfmon_ros.agent.inference import (
-    EVENT_BACKTRACK,
-    GREEDY,
-    PROGRESS,
-    InferenceResult,
-    metrics_per_episode,
-    run_inference,
-)
+from selfmon_ros.agent.decoding import EVENT_BACKTRACK, GREEDY, PROGRESS
+from selfmon_ros.agent.inference import InferenceResult, metrics_per_episode, run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.bag import TOPIC_TYPES, BagWriter, read_bag
 from selfmon_ros.bag import main as bag_main

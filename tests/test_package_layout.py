@@ -169,23 +169,25 @@ def _installed_environment(install_prefix: Path) -> dict[str, str]:
     return environment
 
 
+def _run_installed(
+    install_prefix: Path, monkeypatch: pytest.MonkeyPatch, cwd: Path, name: str, *args: str
+) -> subprocess.CompletedProcess[str]:
+    """Run the installed executable ``name`` as ``ros2 run`` finds it, seeing only the install."""
+    executable = _ros2_run_executables(install_prefix, monkeypatch)[name]
+    environment = _installed_environment(install_prefix)
+    return subprocess.run(
+        [str(executable), *args], cwd=cwd, env=environment, capture_output=True, text=True, timeout=EXECUTABLE_TIMEOUT_S
+    )
+
+
 @pytest.mark.ros
 def test_installed_loopback_env_runs_and_finds_the_installed_profile(
     colcon_install: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    executable = _ros2_run_executables(colcon_install, monkeypatch)["loopback_env"]
-    environment = _installed_environment(colcon_install)
-
-    help_result = subprocess.run(
-        [str(executable), "--help"], cwd=tmp_path, env=environment, capture_output=True, text=True,
-        timeout=EXECUTABLE_TIMEOUT_S,
-    )  # fmt: skip
+    help_result = _run_installed(colcon_install, monkeypatch, tmp_path, "loopback_env", "--help")
     assert help_result.returncode == 0, help_result.stderr
 
-    result = subprocess.run(
-        [str(executable), "--domain-id", "23"], cwd=tmp_path, env=environment, capture_output=True, text=True,
-        timeout=EXECUTABLE_TIMEOUT_S,
-    )  # fmt: skip
+    result = _run_installed(colcon_install, monkeypatch, tmp_path, "loopback_env", "--domain-id", "23")
     assert result.returncode == 0, result.stderr
     installed_profile = colcon_install / "share" / PACKAGE_NAME / "config" / "fastdds_localhost.xml"
     assert f"export FASTRTPS_DEFAULT_PROFILES_FILE={installed_profile}" in result.stdout.splitlines()
@@ -197,11 +199,7 @@ def test_installed_loopback_env_runs_and_finds_the_installed_profile(
     importlib.util.find_spec("graph_sim.cli") is None, reason="graph_sim.cli (the graph_sim entry point) not present"
 )
 def test_installed_graph_sim_help_runs(colcon_install: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    executable = _ros2_run_executables(colcon_install, monkeypatch)["graph_sim"]
-    result = subprocess.run(
-        [str(executable), "--help"], cwd=tmp_path, env=_installed_environment(colcon_install),
-        capture_output=True, text=True, timeout=EXECUTABLE_TIMEOUT_S,
-    )  # fmt: skip
+    result = _run_installed(colcon_install, monkeypatch, tmp_path, "graph_sim", "--help")
     assert result.returncode == 0, result.stderr
 
 
@@ -209,11 +207,7 @@ def test_installed_graph_sim_help_runs(colcon_install: Path, monkeypatch: pytest
 def test_installed_evaluate_help_runs_and_the_checkpoint_is_installed(
     colcon_install: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    executable = _ros2_run_executables(colcon_install, monkeypatch)["evaluate"]
-    result = subprocess.run(
-        [str(executable), "--help"], cwd=tmp_path, env=_installed_environment(colcon_install),
-        capture_output=True, text=True, timeout=EXECUTABLE_TIMEOUT_S,
-    )  # fmt: skip
+    result = _run_installed(colcon_install, monkeypatch, tmp_path, "evaluate", "--help")
     assert result.returncode == 0, result.stderr
     assert "--from-bag" in result.stdout
     shipped = colcon_install / PYTHON_SITE_PACKAGES / PACKAGE_NAME / "data" / "compact_synthetic.pt"

@@ -42,35 +42,40 @@ def scattered(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     }
 
 
+def train_paper_args(
+    scattered: dict[str, Path], out: Path, val_episodes: str, feature_args: list[str], *settings: str
+) -> list[str]:
+    """``train --preset paper`` on the scattered files for one iteration, then ``--set`` each of ``settings``."""
+    return [
+        "train",
+        "--preset",
+        "paper",
+        "--connectivity",
+        str(scattered["graphs"]),
+        "--train-episodes",
+        str(scattered["train"]),
+        "--val-episodes",
+        val_episodes,
+        *feature_args,
+        "--out",
+        str(out),
+        "--quiet",
+        *[arg for setting in ("iterations=1", *settings) for arg in ("--set", setting)],
+    ]
+
+
 def test_paper_preset_trains_and_evaluates_on_a_2048_d_tsv_by_path(scattered, tmp_path, capsys) -> None:
     out = tmp_path / "paper"
     code = agent_main(
-        [
-            "train",
-            "--preset",
-            "paper",
-            "--connectivity",
-            str(scattered["graphs"]),
-            "--train-episodes",
-            str(scattered["train"]),
-            "--val-episodes",
+        train_paper_args(
+            scattered,
+            out,
             f"unseen={scattered['val']}",
-            "--feature-source",
-            "tsv",
-            "--features",
-            str(scattered["tsv"]),
-            "--out",
-            str(out),
-            "--quiet",
-            "--set",
-            "iterations=1",
-            "--set",
+            ["--feature-source", "tsv", "--features", str(scattered["tsv"])],
             "eval_every=1",
-            "--set",
             "batch_size=4",
-            "--set",
             "max_steps=3",
-        ]
+        )
     )
     assert code == 0
     checkpoint = read_checkpoint(out / "best.pt")
@@ -105,28 +110,6 @@ def test_paper_preset_trains_and_evaluates_on_a_2048_d_tsv_by_path(scattered, tm
 
 def test_paper_checkpoint_refuses_features_of_another_width(scattered, tmp_path, capsys) -> None:
     out = tmp_path / "paper"
-    assert (
-        agent_main(
-            [
-                "train",
-                "--preset",
-                "paper",
-                "--connectivity",
-                str(scattered["graphs"]),
-                "--train-episodes",
-                str(scattered["train"]),
-                "--val-episodes",
-                str(scattered["val"]),
-                "--feature-source",
-                "geometry",
-                "--out",
-                str(out),
-                "--quiet",
-                "--set",
-                "iterations=1",
-            ]
-        )
-        == 2
-    )
+    assert agent_main(train_paper_args(scattered, out, str(scattered["val"]), ["--feature-source", "geometry"])) == 2
     err = capsys.readouterr().err
     assert "geometry features: views have D = 18" in err and "set feature_dim=146" in err

@@ -30,7 +30,7 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
 
 from agent_processes import START_TIMEOUT_S, TinyAgent, agent_command, evaluate_command, node_process, sim_command
 from selfmon_ros import messages
-from selfmon_ros.agent.inference import GREEDY, PROGRESS
+from selfmon_ros.agent.decoding import GREEDY, PROGRESS
 from selfmon_ros.ros_messages import qos_profile
 
 pytestmark = pytest.mark.ros

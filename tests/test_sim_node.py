@@ -29,7 +29,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
 
 import fixtures
-from agent_processes import NodeProcess, node_process
+from agent_processes import NodeProcess, node_process, ros_node
 from graph_sim import formats, metrics
 from graph_sim.baselines import oracle_path
 from graph_sim.dataset import DatasetPaths
@@ -37,6 +37,7 @@ from graph_sim.env import BatchEnv
 from graph_sim.features import GEOMETRY_DIM, FeatureStore, geometry_panoramas
 from graph_sim.panorama import ORIENTATION_DIM, navigable, orientation_features
 from graph_sim.synthetic.generate import SyntheticConfig, generate
+from graph_sim.world import Scan
 from selfmon_ros import messages
 from selfmon_ros.messages import STOP_NAME, NavigableFields
 from selfmon_ros.ros_messages import features_from_msg, navigable_from_msg, qos_profile
@@ -65,6 +66,12 @@ class TinyDataset:
     world: object
     episodes: dict[str, formats.InstructionEpisode]
     store: FeatureStore
+
+    def first_episode(self) -> tuple[str, formats.InstructionEpisode, Scan]:
+        """The id of the sim's first episode, the episode and its scan."""
+        instr_id = next(iter(self.episodes))
+        episode = self.episodes[instr_id]
+        return instr_id, episode, self.world[episode.scan]
 
 
 @pytest.fixture(scope="module")
@@ -177,13 +184,14 @@ class Client:
 
 @contextmanager
 def agent_client(sim: SimProcess) -> Iterator[Client]:
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("sim_test_client", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    with ros_node("sim_test_client") as (node, executor):
+        yield make_client(node, executor, sim)
+
+
+def make_client(node: rclpy.node.Node, executor: SingleThreadedExecutor, sim: SimProcess) -> Client:
+    """The agent side's publishers and recording subscriptions on ``node``."""
     client = Client(
-        context,
+        node.context,
         node,
         executor,
         chosen=node.create_publisher(
@@ -228,12 +236,7 @@ def agent_client(sim: SimProcess) -> Iterator[Client]:
         lambda m: client.instructions.append((m.key, m.value)),
         qos_profile(messages.TOPIC_EPISODE_INSTRUCTION),
     )
-    try:
-        yield client
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+    return client
 
 
 def oracle_reply(tiny: TinyDataset, key: str, here: str) -> str:
@@ -320,9 +323,7 @@ def test_oracle_agent_succeeds_everywhere_and_results_match_graph_sim(
 def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
     tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
 ) -> None:
-    instr_id = next(iter(tiny.episodes))
-    episode = tiny.episodes[instr_id]
-    scan = tiny.world[episode.scan]
+    instr_id, episode, scan = tiny.first_episode()
     start, goal = episode.path[0], episode.path[-1]
     with (
         running_sim(
@@ -409,9 +410,7 @@ def test_silent_agent_times_out_within_step_timeout_and_the_next_episode_starts(
 def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
     tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
 ) -> None:
-    instr_id = next(iter(tiny.episodes))
-    episode = tiny.episodes[instr_id]
-    scan = tiny.world[episode.scan]
+    instr_id, episode, scan = tiny.first_episode()
     hop = scan.next_step(episode.path[0], episode.path[-1])
     with (
         running_sim(
@@ -455,45 +454,6 @@ def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
     assert dataset_result["trajectory"][0][0] == episode.path[0]
 
 
-@pytest.mark.ros
-@pytest.mark.parametrize(
-    ("parameters", "expected"),
-    [
-        ({"feature_dim": TINY_CONFIG.dim + 1}, ["features.tsv", "feature_dim", f"D = {TINY_CONFIG.dim}"]),
-        ({"episodes": ["no_such_episode_0"]}, ["parameter 'episodes'", "no_such_episode_0", "R2R_val_unseen.json"]),
-        ({"step_timeout": 0.0}, ["parameter 'step_timeout' must be > 0"]),
-    ],
-    ids=["feature_dim", "unknown_episode", "bad_timeout"],
-)
-def test_configuration_errors_exit_with_a_clear_message(
-    tiny: TinyDataset,
-    repo_root: Path,
-    sim_env: dict[str, str],
-    tmp_path: Path,
-    parameters: dict[str, object],
-    expected: list[str],
-) -> None:
-    assert_start_fails(repo_root, sim_env, tmp_path, tiny.root, parameters, expected)
-
-
-def assert_start_fails(
-    repo_root: Path,
-    sim_env: dict[str, str],
-    tmp_path: Path,
-    dataset_root: Path,
-    parameters: dict[str, object],
-    expected: list[str],
-) -> None:
-    """The sim exits 2 at start, without a traceback, saying each of ``expected``."""
-    with running_sim(repo_root, sim_env, tmp_path, dataset_root, **parameters) as sim:
-        returncode = sim.process.wait(timeout=START_TIMEOUT_S)
-    stderr = sim.log()
-    assert returncode == 2, stderr
-    assert "Traceback" not in stderr, stderr
-    for text in expected:
-        assert text in stderr, stderr
-
-
 # ------------------------------------------------- feature sources computed from the graphs
 
 # corridor: a0 -> a1 -> a2 -> a3, two moves of which the test walks (a1 has two neighbours).
@@ -518,6 +478,22 @@ def walk_two_steps(client: Client) -> list[tuple[str, float, Step]]:
     return [("a0", HAND_MADE_EPISODE.heading, first), ("a1", heading, second)]
 
 
+def walk_two_steps_with(
+    repo_root: Path, sim_env: dict[str, str], tmp_path: Path, hand_made: Path, feature_source: str
+) -> tuple[SimProcess, list[tuple[str, float, Step]]]:
+    """:func:`walk_two_steps` with a sim on ``feature_source``, then Ctrl-C: it must exit cleanly."""
+    with (
+        running_sim(
+            repo_root, sim_env, tmp_path, hand_made, feature_source=feature_source, step_timeout=LONG_STEP_TIMEOUT_S
+        ) as sim,
+        agent_client(sim) as client,
+    ):
+        steps = walk_two_steps(client)
+        returncode = sim.interrupt()
+    assert_clean_exit(sim, returncode)
+    return sim, steps
+
+
 def expected_orientation(viewpoint: str, heading: float) -> tuple[list[str], list[int], np.ndarray]:
     """The candidates' ids, views and orientation codes, from graph_sim in-process."""
     candidates = navigable(fixtures.make_scan(fixtures.CORRIDOR), viewpoint, heading)
@@ -532,15 +508,7 @@ def test_geometry_features_are_served_as_rows_of_18_plus_128(
     hand_made: Path, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
 ) -> None:
     panoramas = geometry_panoramas(fixtures.CORRIDOR, fixtures.layout_records(fixtures.CORRIDOR))
-    with (
-        running_sim(
-            repo_root, sim_env, tmp_path, hand_made, feature_source="geometry", step_timeout=LONG_STEP_TIMEOUT_S
-        ) as sim,
-        agent_client(sim) as client,
-    ):
-        steps = walk_two_steps(client)
-        returncode = sim.interrupt()
-    assert_clean_exit(sim, returncode)
+    sim, steps = walk_two_steps_with(repo_root, sim_env, tmp_path, hand_made, "geometry")
     assert "geometry features D = 18 computed from the graphs" in sim.log()
     for viewpoint, heading, step in steps:
         ids, views, codes = expected_orientation(viewpoint, heading)
@@ -557,46 +525,77 @@ def test_geometry_features_are_served_as_rows_of_18_plus_128(
 def test_orientation_features_are_served_as_rows_of_128(
     hand_made: Path, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
 ) -> None:
-    with (
-        running_sim(
-            repo_root, sim_env, tmp_path, hand_made, feature_source="orientation", step_timeout=LONG_STEP_TIMEOUT_S
-        ) as sim,
-        agent_client(sim) as client,
-    ):
-        steps = walk_two_steps(client)
-        returncode = sim.interrupt()
-    assert_clean_exit(sim, returncode)
+    _, steps = walk_two_steps_with(repo_root, sim_env, tmp_path, hand_made, "orientation")
     for viewpoint, heading, step in steps:
         ids, _, codes = expected_orientation(viewpoint, heading)
         assert step.features.shape == (1 + len(ids), ORIENTATION_DIM)
         np.testing.assert_array_equal(step.features[1:], codes)
 
 
+# ------------------------------------------------------------------ bad parameters at start
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tiny: TinyDataset) -> Path:
+    return tiny.root
+
+
 @pytest.mark.ros
 @pytest.mark.parametrize(
-    ("parameters", "expected"),
+    ("dataset", "parameters", "expected"),
     [
-        ({"feature_source": "resnet"}, ["parameter 'feature_source'", "'resnet'", "geometry"]),
-        (
+        pytest.param(
+            "tiny_root",
+            {"feature_dim": TINY_CONFIG.dim + 1},
+            ["features.tsv", "feature_dim", f"D = {TINY_CONFIG.dim}"],
+            id="feature_dim",
+        ),
+        pytest.param(
+            "tiny_root",
+            {"episodes": ["no_such_episode_0"]},
+            ["parameter 'episodes'", "no_such_episode_0", "R2R_val_unseen.json"],
+            id="unknown_episode",
+        ),
+        pytest.param("tiny_root", {"step_timeout": 0.0}, ["parameter 'step_timeout' must be > 0"], id="bad_timeout"),
+        # Feature sources computed from the graphs, on the hand-made dataset.
+        pytest.param(
+            "hand_made",
+            {"feature_source": "resnet"},
+            ["parameter 'feature_source'", "'resnet'", "geometry"],
+            id="unknown_source",
+        ),
+        pytest.param(
+            "hand_made",
             {"feature_source": "geometry", "features_file": "/x/features.tsv"},
             ["parameter 'features_file'", "/x/features.tsv", "feature_source geometry"],
+            id="file_with_computed_source",
         ),
-        (
+        pytest.param(
+            "hand_made",
             {"feature_source": "geometry", "feature_dim": fixtures.FEATURE_DIM},
             ["geometry features", f"D = {GEOMETRY_DIM}", f"parameter 'feature_dim' is {fixtures.FEATURE_DIM}"],
+            id="computed_feature_dim",
         ),
     ],
-    ids=["unknown_source", "file_with_computed_source", "feature_dim"],
 )
-def test_bad_feature_source_parameters_exit_2_naming_the_parameter(
-    hand_made: Path,
+def test_bad_parameters_exit_2_at_start_with_a_clear_message(
+    request: pytest.FixtureRequest,
     repo_root: Path,
     sim_env: dict[str, str],
     tmp_path: Path,
+    dataset: str,
     parameters: dict[str, object],
     expected: list[str],
 ) -> None:
-    assert_start_fails(repo_root, sim_env, tmp_path, hand_made, parameters, expected)
+    """The sim exits 2 at start, without a traceback, saying each of ``expected``."""
+    dataset_root: Path = request.getfixturevalue(dataset)
+    with running_sim(repo_root, sim_env, tmp_path, dataset_root, **parameters) as sim:
+        returncode = sim.process.wait(timeout=START_TIMEOUT_S)
+    stderr = sim.log()
+    assert returncode == 2, stderr
+    assert "Traceback" not in stderr, stderr
+    for text in expected:
+        assert text in stderr, stderr
 
 
 # ------------------------------------------------------------- message objects (no DDS)

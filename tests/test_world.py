@@ -9,20 +9,11 @@ import networkx as nx
 import numpy as np
 import pytest
 
+import fixtures
+from fixtures import CAMERA_HEIGHT, make_record
 from graph_sim import formats, world
 from graph_sim.formats import FormatError, ViewpointRecord
 from graph_sim.world import Scan, World, default_cache_dir, elevation_between, heading_between, wrap_angle
-
-CAMERA_HEIGHT = 1.5
-
-
-def make_record(
-    image_id: str, position: tuple[float, float, float], flags: list[bool], included: bool = True
-) -> ViewpointRecord:
-    """A connectivity record with an identity rotation at ``position``."""
-    x, y, z = position
-    pose = (1.0, 0.0, 0.0, x, 0.0, 1.0, 0.0, y, 0.0, 0.0, 1.0, z, 0.0, 0.0, 0.0, 1.0)
-    return ViewpointRecord(image_id, pose, included, tuple(flags), tuple(flags), CAMERA_HEIGHT)
 
 
 def make_records(
@@ -31,11 +22,7 @@ def make_records(
     excluded: frozenset[str] = frozenset(),
 ) -> list[ViewpointRecord]:
     """Records in dict order; ``flagged`` pairs (i, j) set ``unobstructed[i][j]`` only."""
-    names = list(positions)
-    flags = {name: [False] * len(names) for name in names}
-    for a, b in flagged:
-        flags[a][names.index(b)] = True
-    return [make_record(name, positions[name], flags[name], name not in excluded) for name in names]
+    return fixtures.make_records(positions, flagged, excluded, symmetric=False)
 
 
 # An L: a -2- b -2- c -3- d -3- e along +y then +x, plus the chord a-d (length 5).

@@ -34,8 +34,9 @@ from selfmon_ros.agent.data import (
     default_selection_split,
     load_navigation_data,
 )
+from selfmon_ros.agent.decoding import GREEDY, MODES
 from selfmon_ros.agent.distributed import Distributed, resolve_device
-from selfmon_ros.agent.inference import GREEDY, MODES, run_inference, write_outputs
+from selfmon_ros.agent.inference import run_inference, write_outputs
 from selfmon_ros.agent.runlog import LOGGED_METRICS
 from selfmon_ros.agent.train import EVAL_BATCH_SIZE, LAST_CHECKPOINT, train
 

@@ -48,10 +48,8 @@ from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.decoding import (
     BEAM,
     EVENT_BACKTRACK,
-    EVENT_MAX_STEPS,
     EVENT_MOVE,
     EVENT_STOP,
-    GREEDY,
     MODES,
     PROGRESS,
     Decision,
@@ -64,23 +62,6 @@ from selfmon_ros.agent.decoding import (
 from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import Encoded, SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
-
-__all__ = [
-    "BEAM",
-    "EVENT_BACKTRACK",
-    "EVENT_MAX_STEPS",
-    "EVENT_MOVE",
-    "EVENT_STOP",
-    "GREEDY",
-    "MODES",
-    "PROGRESS",
-    "EpisodeResult",
-    "InferenceResult",
-    "evaluate_result",
-    "metrics_per_episode",
-    "run_inference",
-    "write_outputs",
-]
 
 # (p + 1) / 2 is clamped here before the log: tanh can saturate to exactly -1 in float32,
 # and a -inf term would make every path through that viewpoint tie at -inf.

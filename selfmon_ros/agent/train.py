@@ -38,6 +38,7 @@ from selfmon_ros.agent.batching import collate_candidates, encode_instructions
 from selfmon_ros.agent.checkpoint import Checkpoint, build_agent, restore_optimizer, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.data import TRAIN_SPLIT, NavigationData, TrainingData, check_feature_width, language_report
+from selfmon_ros.agent.decoding import GREEDY
 from selfmon_ros.agent.distributed import (
     Distributed,
     all_rng_states,
@@ -50,7 +51,7 @@ from selfmon_ros.agent.distributed import (
     shard,
     sum_gradients,
 )
-from selfmon_ros.agent.inference import GREEDY, run_inference
+from selfmon_ros.agent.inference import run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent, loss_terms
 from selfmon_ros.agent.runlog import LOG_CSV, LOG_JSONL, LOGGED_METRICS, Stopwatch, append_logs, peak_memory_mb
 from selfmon_ros.agent.vocab import Vocabulary
