@@ -12,6 +12,7 @@ from __future__ import annotations
 import ctypes
 import sys
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,15 +21,17 @@ import numpy as np
 import rclpy
 import torch
 from diagnostic_msgs.msg import KeyValue
+from geometry_msgs.msg import PoseStamped
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray
+from visualization_msgs.msg import MarkerArray
 
 from graph_sim.formats import FormatError
 from graph_sim.panorama import ActionSet
-from selfmon_ros import messages
+from selfmon_ros import markers, messages
 from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, checkpoint_file, load_agent
 from selfmon_ros.agent.decoding import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings
@@ -40,6 +43,7 @@ NODE_NAME = "agent"
 NODE_MODES = (GREEDY, PROGRESS)
 # Halves of one key kept while their other half is awaited: a sim sends one of each, so
 # more only come from a foreign publisher, and a few are enough to find the pair that agrees.
+POSES_KEPT = 8  # recent /agent_pose messages, matched to steps by stamp
 MAX_HALVES_PER_KEY = 3
 # Step 0 keys held for an announcement that has not arrived yet, and for how long. The sim
 # waits at most 1 s for the announcement's acknowledgement before publishing step 0, but a
@@ -195,6 +199,10 @@ class AgentNode(Node):
         self._progress_pub = publisher(self, Float32, messages.TOPIC_PROGRESS)
         self._progress_keyed_pub = publisher(self, Float32MultiArray, messages.TOPIC_PROGRESS_KEYED)
         self._attention_pub = publisher(self, Float32MultiArray, messages.TOPIC_TEXT_ATTENTION)
+        self._candidates_pub = publisher(self, MarkerArray, messages.TOPIC_CANDIDATE_MARKERS)
+        self._goal_pub = publisher(self, PoseStamped, messages.TOPIC_GOAL_POSE)
+        subscriber(self, PoseStamped, messages.TOPIC_AGENT_POSE, self._on_pose)
+        self._poses: deque[tuple[tuple[int, int], np.ndarray, float]] = deque(maxlen=POSES_KEPT)
         subscriber(self, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, self._on_announcement)
         self._navigable_sub = subscriber(self, JointState, messages.TOPIC_NAVIGABLE, self._on_navigable)
         self._observation_sub = subscriber(self, Float32MultiArray, messages.TOPIC_OBSERVATION, self._on_observation)
@@ -348,11 +356,11 @@ class AgentNode(Node):
                     self._error(f"not paired: {error}")
                     continue
                 del self._open[key]
-                self._act(key, observed)
+                self._act(key, observed, navigable.stamp)
                 return
 
     # -- acting ---------------------------------------------------------------------------
-    def _act(self, key: str, observed: ActionSet) -> None:
+    def _act(self, key: str, observed: ActionSet, stamp: tuple[int, int]) -> None:
         try:
             decision = self.stepper.step(observed)
         except StepperError as error:
@@ -360,6 +368,41 @@ class AgentNode(Node):
             return
         self._next_step += 1
         self._publish(key, decision)
+        try:
+            self._draw(observed, decision, stamp)
+        except ValueError as error:  # drawing is a view of the decision: never a reason to stop answering
+            self._error(f"{messages.TOPIC_CANDIDATE_MARKERS} not published: {error}")
+
+    # -- drawing --------------------------------------------------------------------------
+    def _on_pose(self, message: PoseStamped) -> None:
+        try:
+            position, heading = markers.pose_from_msg(message)
+        except ValueError as error:
+            self._error(f"dropped {messages.TOPIC_AGENT_POSE}: {error}")
+            return
+        self._poses.append(((message.header.stamp.sec, message.header.stamp.nanosec), position, heading))
+
+    def _pose_at(self, stamp: tuple[int, int]) -> tuple[np.ndarray, float] | None:
+        """The pose stamped like the step (the sim's), else the latest one (a robot's localisation)."""
+        for pose_stamp, position, heading in reversed(self._poses):
+            if pose_stamp == stamp:
+                return position, heading
+        return (self._poses[-1][1], self._poses[-1][2]) if self._poses else None
+
+    def _draw(self, observed: ActionSet, decision: Decision, stamp: tuple[int, int]) -> None:
+        """/candidate_markers and /goal_pose of a decision, from where the agent stands."""
+        pose = self._pose_at(stamp)
+        if pose is None or decision.probabilities is None:
+            return
+        position, heading = pose
+        now = self.get_clock().now().to_msg()
+        drawn, targets = markers.candidate_markers(
+            position, heading, observed, decision.probabilities, decision.action, now
+        )
+        self._candidates_pub.publish(drawn)
+        if decision.viewpoint is not None:
+            goal = targets[decision.action]
+            self._goal_pub.publish(markers.pose_msg(goal, markers.goal_heading(position, goal), now))
 
     def _publish(self, key: str, decision: Decision) -> None:
         choice = STOP_NAME if decision.viewpoint is None else decision.viewpoint

@@ -51,6 +51,8 @@ REPAIRED_SUFFIX = "_repaired"  # `repair BAG` writes BAG_repaired beside BAG unl
 STRING = "std_msgs/msg/String"
 KEY_VALUE = "diagnostic_msgs/msg/KeyValue"
 FLOAT32_ARRAY = "std_msgs/msg/Float32MultiArray"
+MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 TOPIC_TYPES: dict[str, str] = {
     messages.TOPIC_INSTRUCTION: STRING,
     messages.TOPIC_EPISODE_INSTRUCTION: KEY_VALUE,
@@ -63,6 +65,11 @@ TOPIC_TYPES: dict[str, str] = {
     messages.TOPIC_EPISODE_RESULT: STRING,
     messages.TOPIC_SIM_STATUS: STRING,
     messages.TOPIC_SIM_IDENTITY: STRING,
+    messages.TOPIC_HOUSE_MARKERS: MARKER_ARRAY,
+    messages.TOPIC_AGENT_POSE: POSE_STAMPED,
+    messages.TOPIC_AGENT_PATH: "nav_msgs/msg/Path",
+    messages.TOPIC_CANDIDATE_MARKERS: MARKER_ARRAY,
+    messages.TOPIC_GOAL_POSE: POSE_STAMPED,
 }
 
 # rmw's "infinite" duration, as ros2 bag record writes unset deadlines and lifespans.

@@ -36,6 +36,12 @@ TOPIC_PROGRESS_KEYED = "/progress_keyed"
 TOPIC_TEXT_ATTENTION = "/text_attention"
 TOPIC_EPISODE_RESULT = "/episode_result"
 TOPIC_SIM_STATUS = "/sim_status"
+# Drawing a run (frame map, msg_docs/conventions.md): the sim's house and agent, the agent's choice.
+TOPIC_HOUSE_MARKERS = "/house_markers"
+TOPIC_AGENT_POSE = "/agent_pose"
+TOPIC_AGENT_PATH = "/agent_path"
+TOPIC_CANDIDATE_MARKERS = "/candidate_markers"
+TOPIC_GOAL_POSE = "/goal_pose"  # the topic RViz's and Nav2's pose goals use
 
 RELIABLE = "reliable"
 VOLATILE = "volatile"
@@ -66,6 +72,12 @@ TOPIC_QOS: dict[str, TopicQoS] = {
     TOPIC_TEXT_ATTENTION: TopicQoS(RELIABLE, VOLATILE, 10),
     TOPIC_EPISODE_RESULT: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 100),
     TOPIC_SIM_STATUS: TopicQoS(RELIABLE, VOLATILE, 10),
+    # The house, where the agent stands and its walk are state a late viewer needs at once.
+    TOPIC_HOUSE_MARKERS: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
+    TOPIC_AGENT_POSE: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
+    TOPIC_AGENT_PATH: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
+    TOPIC_CANDIDATE_MARKERS: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_GOAL_POSE: TopicQoS(RELIABLE, VOLATILE, 10),
 }
 
 # -- fields ----------------------------------------------------------------------------
@@ -201,6 +213,7 @@ class NavigableFields:
 
     key: str  # header.frame_id
     actions: ActionSet  # name, position (relative headings), velocity (elevations), effort (distances)
+    stamp: tuple[int, int] = (0, 0)  # header.stamp (sec, nanosec): the sim stamps /agent_pose alike
 
     @property
     def names(self) -> tuple[str, ...]:

@@ -9,6 +9,7 @@ does (for logs and the samples in ``msg_docs/``).
 from __future__ import annotations
 
 import array
+import dataclasses
 import sys
 from collections import OrderedDict
 from typing import Any
@@ -83,7 +84,8 @@ def navigable_from_msg(message: JointState, limits: messages.Limits = DEFAULT_LI
     """Validated field values of a received ``/navigable`` message; an oversized one is refused first."""
     key = message.header.frame_id
     limits.check_navigable_size(key, len(message.name))
-    return messages.check_navigable(key, list(message.name), message.position, message.velocity, message.effort)
+    fields = messages.check_navigable(key, list(message.name), message.position, message.velocity, message.effort)
+    return dataclasses.replace(fields, stamp=(message.header.stamp.sec, message.header.stamp.nanosec))
 
 
 def _dims(message: Float32MultiArray) -> list[messages.ArrayDimension]:

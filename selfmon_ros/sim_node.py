@@ -22,6 +22,8 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import KeyValue
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path as PathMsg
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
@@ -29,13 +31,14 @@ from rclpy.parameter import Parameter
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
+from visualization_msgs.msg import MarkerArray
 
 from graph_sim import dataset, formats, metrics
 from graph_sim.env import BatchEnv, Observation
 from graph_sim.features import COMPUTED_SOURCES, FEATURE_SOURCES, ComputedFeatures, FeatureStore
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
-from selfmon_ros import messages
+from selfmon_ros import markers, messages
 from selfmon_ros.messages import STOP_NAME, Limits, MessageError, check_minimums, quote
 from selfmon_ros.node_main import ParameterSpec, declare_parameters, publisher, run_node, subscriber
 from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, navigable_msg, string_msg
@@ -269,6 +272,10 @@ class SimNode(Node):
         self._result_pub = publisher(self, String, messages.TOPIC_EPISODE_RESULT)
         self._status_pub = publisher(self, String, messages.TOPIC_SIM_STATUS)
         self._identity_pub = publisher(self, String, messages.TOPIC_SIM_IDENTITY)
+        self._house_pub = publisher(self, MarkerArray, messages.TOPIC_HOUSE_MARKERS)
+        self._pose_pub = publisher(self, PoseStamped, messages.TOPIC_AGENT_POSE)
+        self._path_pub = publisher(self, PathMsg, messages.TOPIC_AGENT_PATH)
+        self._house_drawn: str | None = None  # the scan /house_markers shows
         self._choice_sub = subscriber(self, KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, self._guarded(self._on_choice))
         subscriber(self, String, messages.TOPIC_INSTRUCTION, self._guarded(self._on_instruction))
         subscriber(self, String, messages.TOPIC_SIM_IDENTITY, self._guarded(self._on_identity))
@@ -400,9 +407,22 @@ class SimNode(Node):
         for viewpoint in navigable.viewpoints:
             running.offered_at[viewpoint] = observation.step
         running.key, running.names = key, navigable.names
-        self._navigable_pub.publish(navigable_msg(navigable, self.get_clock().now().to_msg()))
+        stamp = self.get_clock().now().to_msg()
+        self._draw(observation, stamp)
+        self._navigable_pub.publish(navigable_msg(navigable, stamp))
         self._observation_pub.publish(array_msg(features))
         running.deadline = time.monotonic() + self.config.step_timeout
+
+    def _draw(self, observation: Observation, stamp: Any) -> None:
+        """The house (when it changes), the agent's pose and its walk, stamped like the step's /navigable."""
+        scan = self.data.world[observation.scan]
+        if self._house_drawn != observation.scan:
+            self._house_pub.publish(markers.house_markers(scan, stamp))
+            self._house_drawn = observation.scan
+        position = scan.position(observation.viewpoint)
+        self._pose_pub.publish(markers.pose_msg(position, observation.heading, stamp))
+        walk = self.env.trajectories()[observation.instr_id]
+        self._path_pub.publish(markers.path_msg(scan, walk, stamp))
 
     def _on_choice(self, message: KeyValue) -> None:
         running = self._current

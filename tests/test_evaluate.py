@@ -113,6 +113,19 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
     attention = contents.on(messages.TOPIC_TEXT_ATTENTION)
     assert len(attention) == len(progress)
     assert text_attention_from_msg(attention[0].decode())[0] == f"{tiny.episodes[0].instr_id}/0"
+    # Drawing: every move's /goal_pose, placed by the agent from /agent_pose and /navigable
+    # alone, is the position of the viewpoint it chose; the house is drawn once per scan.
+    assert len(contents.on(messages.TOPIC_AGENT_POSE)) == len(contents.on(messages.TOPIC_NAVIGABLE))
+    choices = [m.decode() for m in contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)]
+    moves = [(c.key.rsplit("/", 1)[0], c.value) for c in choices if c.value != messages.STOP_NAME]
+    goals = [m.decode().pose.position for m in contents.on(messages.TOPIC_GOAL_POSE)]
+    assert len(goals) == len(moves) > 0
+    for goal, (instr_id, viewpoint) in zip(goals, moves, strict=True):
+        expected = tiny.world[tiny.by_id[instr_id].scan].position(viewpoint)
+        assert [goal.x, goal.y, goal.z] == pytest.approx(expected.tolist(), abs=1e-9)
+    houses = contents.on(messages.TOPIC_HOUSE_MARKERS)
+    scan_changes = 1 + sum(a.scan != b.scan for a, b in zip(tiny.episodes, tiny.episodes[1:], strict=False))
+    assert len(houses) == scan_changes and {m.decode().markers[1].header.frame_id for m in houses} == {"map"}
     assert "Traceback" not in (tmp_path / "bag_logs" / "agent.log").read_text()
 
     # The bag alone gives the same figures (the dataset is the one its metadata names).

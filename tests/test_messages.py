@@ -366,6 +366,11 @@ def test_qos_table_matches_the_topic_design() -> None:
         "/text_attention": ("reliable", "volatile", 10),
         "/episode_result": ("reliable", "transient_local", 100),
         "/sim_status": ("reliable", "volatile", 10),
+        "/house_markers": ("reliable", "transient_local", 1),
+        "/agent_pose": ("reliable", "transient_local", 1),
+        "/agent_path": ("reliable", "transient_local", 1),
+        "/candidate_markers": ("reliable", "volatile", 10),
+        "/goal_pose": ("reliable", "volatile", 10),
     }
     assert {t: (q.reliability, q.durability, q.depth) for t, q in messages.TOPIC_QOS.items()} == expected
 
@@ -435,6 +440,11 @@ TOPIC_TYPES = {
     "/text_attention": ("std_msgs/msg/Float32MultiArray", {"layout", "data"}),
     "/episode_result": ("std_msgs/msg/String", {"data"}),
     "/sim_status": ("std_msgs/msg/String", {"data"}),
+    "/house_markers": ("visualization_msgs/msg/MarkerArray", {"markers"}),
+    "/agent_pose": ("geometry_msgs/msg/PoseStamped", {"header", "pose"}),
+    "/agent_path": ("nav_msgs/msg/Path", {"header", "poses"}),
+    "/candidate_markers": ("visualization_msgs/msg/MarkerArray", {"markers"}),
+    "/goal_pose": ("geometry_msgs/msg/PoseStamped", {"header", "pose"}),
 }
 
 

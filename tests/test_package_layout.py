@@ -28,6 +28,8 @@ EXPECTED_EXEC_DEPENDS = {
     "sensor_msgs",
     "geometry_msgs",
     "visualization_msgs",
+    "nav_msgs",
+    "diagnostic_msgs",
     "ament_index_python",
     "python3-numpy",
     "python3-scipy",

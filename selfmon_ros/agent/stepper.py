@@ -70,6 +70,8 @@ class Decision:
     event: str  # move | stop | backtrack (a move back) | max_steps (a STOP forced by the step limit)
     progress: float | None  # the monitor's p in [-1, 1] at this observation; None if the decoder did not run
     text_attention: np.ndarray | None  # (attention_length,) weights; None if the decoder did not run
+    # The policy's probability of each action of this observation (its names' order); None without one.
+    probabilities: np.ndarray | None = None
 
 
 def pose_key(features: np.ndarray) -> bytes:
@@ -165,11 +167,12 @@ class EpisodeStepper:
         evaluation = decision.evaluation if decision.evaluated else None
         progress = None if evaluation is None else evaluation.progress
         attention = None if evaluation is None else evaluation.text_attention.astype(np.float32)
+        shown = self._probabilities(decision, observed)
         if decision.event == EVENT_BACKTRACK:
             back = self._way_back(decision.target, observed)
-            return Decision(back, observed.names[back], EVENT_BACKTRACK, progress, attention)
+            return Decision(back, observed.names[back], EVENT_BACKTRACK, progress, attention, shown)
         if decision.target is None:
-            return Decision(STOP, None, decision.event, progress, attention)
+            return Decision(STOP, None, decision.event, progress, attention, shown)
         if decision.target not in observed.names[1:]:
             raise StepperError(
                 f"viewpoint {decision.target!r}, chosen at depth {decision.depth}, is not navigable here "
@@ -178,7 +181,17 @@ class EpisodeStepper:
         here = observed.names.index(decision.target, 1)
         self._arriving = decision.target
         self._last_move = (float(observed.distances[here]), float(observed.rel_elevations[here]))
-        return Decision(here, decision.target, decision.event, progress, attention)
+        return Decision(here, decision.target, decision.event, progress, attention, shown)
+
+    @staticmethod
+    def _probabilities(decision: decoding.Decision, observed: ActionSet) -> np.ndarray | None:
+        """The policy at the viewpoint decided at, in ``observed``'s order (after a walk back the
+        view is the same viewpoint's, seen from another heading)."""
+        if decision.evaluation is None:
+            return None
+        names = (observed.names[0], *decision.at.targets)
+        by_name = dict(zip(names, np.exp(decision.evaluation.log_probs[: len(names)]), strict=True))
+        return np.array([by_name.get(name, 0.0) for name in observed.names])
 
     def _way_back(self, viewpoint: str | None, observed: ActionSet) -> int:
         """Index in ``observed`` of ``viewpoint``, the one the agent just left (None: the start)."""
