@@ -10,6 +10,7 @@ changes no state. Topics: msg_docs/; parameters: :data:`PARAMETERS`.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import sys
 import time
 from collections import deque
@@ -20,13 +21,16 @@ from pathlib import Path
 import numpy as np
 import rclpy
 import torch
-from diagnostic_msgs.msg import KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, KeyValue
 from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from graph_sim.formats import FormatError
@@ -35,16 +39,17 @@ from selfmon_ros import markers, messages
 from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, checkpoint_file, load_agent
 from selfmon_ros.agent.decoding import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings
+from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, Limits, MessageError, NavigableFields, check_minimums, quote
-from selfmon_ros.node_main import ParameterSpec, declare_parameters, publisher, run_node, subscriber
+from selfmon_ros.node_main import ParameterSpec, declare_parameters, minimums, publisher, run_node, subscriber
 from selfmon_ros.ros_messages import array_msg, features_from_msg, key_value_msg, navigable_from_msg
 
 NODE_NAME = "agent"
 NODE_MODES = (GREEDY, PROGRESS)
 # Halves of one key kept while their other half is awaited: a sim sends one of each, so
 # more only come from a foreign publisher, and a few are enough to find the pair that agrees.
-POSES_KEPT = 8  # recent /agent_pose messages, matched to steps by stamp
 MAX_HALVES_PER_KEY = 3
+POSES_KEPT = 8  # recent /agent_pose messages, matched to steps by stamp
 # Step 0 keys held for an announcement that has not arrived yet, and for how long. The sim
 # waits at most 1 s for the announcement's acknowledgement before publishing step 0, but a
 # reader that stalled gets what it missed only when DDS repairs it (up to Fast DDS's 3 s
@@ -83,27 +88,36 @@ PARAMETERS: dict[str, ParameterSpec] = {
     ),
     "mode": ParameterSpec(
         PROGRESS,
-        "greedy (most probable action) | progress (progress inference: walk back when the monitor's estimate falls)",
+        "greedy (most probable action) | progress (progress inference: walk back when the monitor's estimate "
+        "falls); settable at run time, applies from the next episode",
+        read_only=False,
     ),
     "device": ParameterSpec("cpu", "torch device of the model: cpu, cuda, cuda:<n>"),
     "max_backtracks": ParameterSpec(
-        -1, "progress inference: moves walked back per episode at most; -1 = the checkpoint's max_steps"
+        -1,
+        "progress inference: moves walked back per episode at most; -1 = the checkpoint's max_steps; "
+        "settable at run time, applies from the next episode",
+        minimum=-1,
+        read_only=False,
     ),
-    "threads": ParameterSpec(0, "torch intra-op threads; 0 = torch's default"),
+    "threads": ParameterSpec(0, "torch intra-op threads; 0 = torch's default", minimum=0),
     "cache_mb": ParameterSpec(
         2.0,
         "megabytes of the projection cache (g(v) and tables of viewpoints seen, reused "
         "on revisits); bounds the node's memory; 0 = bounded only by its 4096 "
         "viewpoints, as in-process inference, whose results it then equals bit for bit",
+        minimum=0.0,
     ),
     "max_candidates": ParameterSpec(
-        Limits.max_candidates, "navigable candidates per step; a larger /navigable or /observation is refused unread"
+        Limits.max_candidates,
+        "navigable candidates per step; a larger /navigable or /observation is refused unread",
+        minimum=1,
     ),
     "max_feature_values": ParameterSpec(
-        Limits.max_feature_values, "values per candidate feature row; a wider /observation is refused unread"
+        Limits.max_feature_values, "values per candidate feature row; a wider /observation is refused unread", minimum=1
     ),
     "max_instruction_characters": ParameterSpec(
-        Limits.max_instruction_characters, "a longer /episode_instruction is refused"
+        Limits.max_instruction_characters, "a longer /episode_instruction is refused", minimum=1
     ),
 }
 
@@ -132,7 +146,7 @@ class AgentNodeConfig:
             raise ValueError(f"parameter 'mode' must be one of {NODE_MODES}, got {self.mode!r}")
         if self.max_backtracks < -1:
             raise ValueError(f"parameter 'max_backtracks' must be >= 0, or -1 for max_steps, got {self.max_backtracks}")
-        check_minimums(self, cache_mb=0, threads=0)
+        check_minimums(self, **minimums(PARAMETERS))
 
     def checkpoint_path(self) -> Path:
         """The checkpoint to load; a missing shipped default is an error that names its path."""
@@ -195,6 +209,12 @@ class AgentNode(Node):
             self.destroy_node()
             raise
         self.limits = self.config.limits
+        self.stats = NodeStats("episodes_started", "steps_answered", "messages_rejected", "episodes_cancelled")
+        self._next_stepper: EpisodeStepper | None = None  # a mode or max_backtracks set at run time
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._diagnostics_pub = publisher(self, DiagnosticArray, messages.TOPIC_DIAGNOSTICS)
+        self.create_timer(REPORT_PERIOD_S, self._report)
+        self.create_service(Trigger, "~/cancel", self._on_cancel)
         self._chosen_pub: Publisher | None = None  # created by _advertise_when_heard
         self._progress_pub = publisher(self, Float32, messages.TOPIC_PROGRESS)
         self._progress_keyed_pub = publisher(self, Float32MultiArray, messages.TOPIC_PROGRESS_KEYED)
@@ -247,6 +267,11 @@ class AgentNode(Node):
     def _error(self, text: str) -> None:
         self.get_logger().error(text)
 
+    def _reject(self, text: str) -> None:
+        """A message dropped (logged with the reason, counted on /diagnostics); nothing else changes."""
+        self.stats.counts["messages_rejected"] += 1
+        self._error(text)
+
     def _debug(self, text: str) -> None:
         self.get_logger().debug(text)
 
@@ -255,7 +280,7 @@ class AgentNode(Node):
         try:
             announced = messages.check_announcement(message.key, message.value, self.limits.max_instruction_characters)
         except MessageError as error:
-            self._error(f"dropped: {error} (the current episode goes on)")
+            self._reject(f"dropped: {error} (the current episode goes on)")
             return
         repeated = (announced.instr_id, announced.instruction) == (self._episode_id, self._instruction)
         if repeated and self._next_step == 0:
@@ -264,6 +289,10 @@ class AgentNode(Node):
         active = self._episode_id is not None and self.stepper.active and self._next_step > 0
         interrupted = self._episode_id if active else None
         release_free_memory()  # between episodes: what the last one freed goes back to the system
+        if self._next_stepper is not None:
+            self.stepper, self._next_stepper = self._next_stepper, None
+            self._info(f"from episode {announced.instr_id!r} on: mode {self.stepper.mode}, {self._backtracks()}")
+        self.stats.counts["episodes_started"] += 1
         report = self.stepper.start(announced.instruction)
         self._episode_id, self._instruction, self._next_step = announced.instr_id, announced.instruction, 0
         first_key = messages.make_key(announced.instr_id, 0)
@@ -279,7 +308,7 @@ class AgentNode(Node):
             self._warn(f"{messages.TOPIC_EPISODE_INSTRUCTION}: {line}")
         if first_key in self._open:
             if parked_at is not None and time.monotonic() - parked_at > PARKED_KEY_LIFETIME_S:
-                self._error(
+                self._reject(
                     f"dropped key {first_key!r}: its announcement came more than {PARKED_KEY_LIFETIME_S:g} s after it"
                 )
                 del self._open[first_key]
@@ -291,7 +320,7 @@ class AgentNode(Node):
         try:
             fields = navigable_from_msg(message, self.limits)
         except MessageError as error:
-            self._error(f"dropped: {error}")
+            self._reject(f"dropped: {error}")
             return
         halves = self._halves(fields.key)
         if halves is not None:
@@ -302,7 +331,7 @@ class AgentNode(Node):
         try:
             key, matrix = features_from_msg(message, self.limits)
         except MessageError as error:
-            self._error(f"dropped: {error}")
+            self._reject(f"dropped: {error}")
             return
         halves = self._halves(key)
         if halves is not None:
@@ -318,7 +347,7 @@ class AgentNode(Node):
             if step == self._next_step:
                 self._open[key] = _Halves()
                 return self._open[key]
-            self._error(
+            self._reject(
                 f"dropped key {quote(key)}: not the awaited step {self._next_step} of episode "
                 f"{instr_id!r}" + (" (answered already)" if step < self._next_step else "")
             )
@@ -336,7 +365,7 @@ class AgentNode(Node):
                     f"the last one announced {announced}"
                 )
             return self._open.setdefault(key, _Halves())
-        self._error(
+        self._reject(
             f"dropped key {quote(key)}: of episode {quote(instr_id)}, but the last "
             f"{messages.TOPIC_EPISODE_INSTRUCTION} announced {announced}"
         )
@@ -353,7 +382,7 @@ class AgentNode(Node):
                 try:
                     observed = messages.pair(navigable, key, features)
                 except MessageError as error:
-                    self._error(f"not paired: {error}")
+                    self._reject(f"not paired: {error}")
                     continue
                 del self._open[key]
                 self._act(key, observed, navigable.stamp)
@@ -361,10 +390,13 @@ class AgentNode(Node):
 
     # -- acting ---------------------------------------------------------------------------
     def _act(self, key: str, observed: ActionSet, stamp: tuple[int, int]) -> None:
+        started = time.perf_counter()
         try:
             decision = self.stepper.step(observed)
+            self.stats.step(time.perf_counter() - started)
+            self.stats.counts["steps_answered"] += 1
         except StepperError as error:
-            self._error(f"dropped key {key!r}: {error}")
+            self._reject(f"dropped key {key!r}: {error}")
             return
         self._next_step += 1
         self._publish(key, decision)
@@ -373,12 +405,58 @@ class AgentNode(Node):
         except ValueError as error:  # drawing is a view of the decision: never a reason to stop answering
             self._error(f"{messages.TOPIC_CANDIDATE_MARKERS} not published: {error}")
 
+    # -- run-time control -------------------------------------------------------------------
+    def _backtracks(self) -> str:
+        return f"max_backtracks {self.stepper.max_backtracks}" if self.stepper.mode == PROGRESS else "no backtracks"
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """``ros2 param set /agent mode|max_backtracks``: validated now, applied from the next episode."""
+        values = {"mode": self.config.mode, "max_backtracks": self.config.max_backtracks}
+        values.update({parameter.name: parameter.value for parameter in parameters})
+        mode, backtracks = values["mode"], values["max_backtracks"]
+        if mode not in NODE_MODES:
+            return SetParametersResult(successful=False, reason=f"mode must be one of {NODE_MODES}, got {mode!r}")
+        if not isinstance(backtracks, int) or backtracks < -1:
+            reason = f"max_backtracks must be >= 0, or -1 for max_steps, got {backtracks!r}"
+            return SetParametersResult(successful=False, reason=reason)
+        current = self.stepper
+        cache_bytes = int(self.config.cache_mb * 2**20) if self.config.cache_mb else None
+        limit = None if backtracks < 0 else backtracks
+        try:
+            stepper = EpisodeStepper(current.model, current.vocab, current.cfg, mode, limit, cache_bytes=cache_bytes)
+        except ValueError as error:  # e.g. progress inference without a progress monitor
+            return SetParametersResult(successful=False, reason=str(error))
+        self._next_stepper = stepper
+        self.config = dataclasses.replace(self.config, mode=mode, max_backtracks=backtracks)
+        self._info(f"mode {mode}, max_backtracks {backtracks}: from the next episode on")
+        return SetParametersResult(successful=True)
+
+    def _on_cancel(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """``~/cancel``: drop the running episode; nothing is answered until the next announcement."""
+        if self._episode_id is None or not self.stepper.active:
+            response.success, response.message = False, "no episode is running"
+            return response
+        dropped, self._episode_id, self._instruction = self._episode_id, None, None
+        self._open.clear()
+        self._parked.clear()
+        self.stats.counts["episodes_cancelled"] += 1
+        self._info(f"episode {dropped!r} cancelled by ~/cancel: nothing is answered before the next announcement")
+        response.success, response.message = True, f"dropped episode {dropped} at step {self._next_step}"
+        return response
+
+    def _report(self) -> None:
+        """``/diagnostics``: decoder time per step, counts, the checkpoint and the mode."""
+        summary = f"answering episode {self._episode_id}" if self._episode_id and self.stepper.active else "idle"
+        extra = {"checkpoint": str(self.checkpoint_path), "mode": self.stepper.mode, "backtracks": self._backtracks()}
+        stamp = self.get_clock().now().to_msg()
+        self._diagnostics_pub.publish(diagnostic_msg(NODE_NAME, self.stats, summary, extra, stamp))
+
     # -- drawing --------------------------------------------------------------------------
     def _on_pose(self, message: PoseStamped) -> None:
         try:
             position, heading = markers.pose_from_msg(message)
         except ValueError as error:
-            self._error(f"dropped {messages.TOPIC_AGENT_POSE}: {error}")
+            self._reject(f"dropped {messages.TOPIC_AGENT_POSE}: {error}")
             return
         self._poses.append(((message.header.stamp.sec, message.header.stamp.nanosec), position, heading))
 

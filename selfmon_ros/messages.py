@@ -42,6 +42,7 @@ TOPIC_AGENT_POSE = "/agent_pose"
 TOPIC_AGENT_PATH = "/agent_path"
 TOPIC_CANDIDATE_MARKERS = "/candidate_markers"
 TOPIC_GOAL_POSE = "/goal_pose"  # the topic RViz's and Nav2's pose goals use
+TOPIC_DIAGNOSTICS = "/diagnostics"  # every node, once a second (the standard diagnostics topic)
 
 RELIABLE = "reliable"
 VOLATILE = "volatile"
@@ -78,6 +79,7 @@ TOPIC_QOS: dict[str, TopicQoS] = {
     TOPIC_AGENT_PATH: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
     TOPIC_CANDIDATE_MARKERS: TopicQoS(RELIABLE, VOLATILE, 10),
     TOPIC_GOAL_POSE: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_DIAGNOSTICS: TopicQoS(RELIABLE, VOLATILE, 10),
 }
 
 # -- fields ----------------------------------------------------------------------------
@@ -93,9 +95,10 @@ STATUS_STOPPED = "stopped"
 STATUS_MAX_STEPS = "max_steps"
 STATUS_TIMEOUT = "timeout"
 STATUS_ERROR = "error"
-EPISODE_STATUSES = (STATUS_STOPPED, STATUS_MAX_STEPS, STATUS_TIMEOUT, STATUS_ERROR)
+STATUS_CANCELLED = "cancelled"  # ended by a call of the sim's ~/cancel service
+EPISODE_STATUSES = (STATUS_STOPPED, STATUS_MAX_STEPS, STATUS_TIMEOUT, STATUS_ERROR, STATUS_CANCELLED)
 # The agent did not end these episodes: they count as failed wherever it stood.
-FAILED_STATUSES = (STATUS_TIMEOUT, STATUS_ERROR)
+FAILED_STATUSES = (STATUS_TIMEOUT, STATUS_ERROR, STATUS_CANCELLED)
 
 # First word of every /sim_status line, so a script can filter them.
 EVENT_WAITING = "waiting"  # no agent connected yet
@@ -107,6 +110,7 @@ EVENT_FINISHED = "finished"  # an episode ended; its result is on /episode_resul
 EVENT_ERROR = "error"  # the data of the running episode is broken (e.g. a corrupt feature line)
 EVENT_SUMMARY = "summary"  # every selected dataset episode is done
 EVENT_CLASH = "clash"  # another sim announced itself on this ROS domain
+EVENT_CANCELLED = "cancelled"  # ~/cancel ended the running episode
 STATUS_EVENTS = (
     EVENT_WAITING,
     EVENT_STARTED,
@@ -117,6 +121,7 @@ STATUS_EVENTS = (
     EVENT_ERROR,
     EVENT_SUMMARY,
     EVENT_CLASH,
+    EVENT_CANCELLED,
 )
 
 # Text that came in from outside is quoted in logs and /sim_status up to this many characters.

@@ -7,13 +7,15 @@ process with exit status 2 and a one-line message naming what was wrong, not a t
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -23,6 +25,7 @@ from rclpy.subscription import Subscription
 from graph_sim.command import EXIT_USAGE
 from selfmon_ros.ros_messages import qos_profile
 
+INT64_MAX = 2**63 - 1
 EXIT_CONFIG_ERROR = EXIT_USAGE  # graph_sim.command's: the same statuses everywhere
 
 NodeT = TypeVar("NodeT", bound=Node)
@@ -30,25 +33,48 @@ NodeT = TypeVar("NodeT", bound=Node)
 
 @dataclass(frozen=True)
 class ParameterSpec:
-    """One node parameter: its default (for a list, its type) and what it means.
+    """One node parameter: its default (for a list, its type), what it means, its range.
 
     The description is the one place a parameter is explained: it is what
     ``ros2 param describe`` shows, and the YAML files in config/ and the README point here.
+    Most parameters are read once, at start (read-only); the few a running node applies are
+    declared writable and validated by the node.
     """
 
     default: Any
     description: str
+    minimum: float | None = None  # the descriptor's range starts here (inclusive)
+    read_only: bool = True
+
+
+def minimums(specs: Mapping[str, ParameterSpec]) -> dict[str, float]:
+    """The minimum of every parameter that has one (for ``messages.check_minimums``)."""
+    return {name: spec.minimum for name, spec in specs.items() if spec.minimum is not None}
+
+
+def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
+    descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+    if isinstance(spec.default, bool) or spec.minimum is None:
+        return descriptor
+    if isinstance(spec.default, int):
+        descriptor.integer_range = [IntegerRange(from_value=int(spec.minimum), to_value=INT64_MAX, step=1)]
+    else:
+        descriptor.floating_point_range = [FloatingPointRange(from_value=float(spec.minimum), to_value=math.inf)]
+    return descriptor
 
 
 def declare_parameters(node: Node, specs: Mapping[str, ParameterSpec]) -> dict[str, Any]:
-    """Declare every parameter read-only (they are read once, at start) and return their values.
+    """Declare every parameter with its descriptor and return their values.
 
     An unset list parameter (or ``[]`` in a params file) reads as None: it becomes an empty tuple.
+    A value outside its range is refused in the words ``messages.check_minimums`` uses.
     """
     values: dict[str, Any] = {}
     for name, spec in specs.items():
-        descriptor = ParameterDescriptor(description=spec.description, read_only=True)
-        value = node.declare_parameter(name, spec.default, descriptor).value
+        try:
+            value = node.declare_parameter(name, spec.default, _descriptor(spec)).value
+        except InvalidParameterValueException as error:
+            raise ValueError(f"parameter '{name}' must be >= {spec.minimum} ({error})") from None
         values[name] = tuple(value or ()) if spec.default is Parameter.Type.STRING_ARRAY else value
     return values
 

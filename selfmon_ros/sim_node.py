@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from diagnostic_msgs.msg import KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, KeyValue
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path as PathMsg
 from rclpy.duration import Duration
@@ -31,6 +31,7 @@ from rclpy.parameter import Parameter
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from graph_sim import dataset, formats, metrics
@@ -39,8 +40,9 @@ from graph_sim.features import COMPUTED_SOURCES, FEATURE_SOURCES, ComputedFeatur
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import markers, messages
+from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, Limits, MessageError, check_minimums, quote
-from selfmon_ros.node_main import ParameterSpec, declare_parameters, publisher, run_node, subscriber
+from selfmon_ros.node_main import ParameterSpec, declare_parameters, minimums, publisher, run_node, subscriber
 from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, navigable_msg, string_msg
 
 NODE_NAME = "sim"
@@ -74,19 +76,21 @@ PARAMETERS: dict[str, ParameterSpec] = {
         "by path never pick up the default dataset's features)",
     ),
     "episodes": ParameterSpec(Parameter.Type.STRING_ARRAY, "instr_ids to run, in this order; unset or empty = all"),
-    "max_episodes": ParameterSpec(0, "run at most this many of the selected episodes; 0 = all"),
-    "max_steps": ParameterSpec(20, "moves per episode before it ends with status max_steps"),
+    "max_episodes": ParameterSpec(0, "run at most this many of the selected episodes; 0 = all", minimum=0),
+    "max_steps": ParameterSpec(20, "moves per episode before it ends with status max_steps", minimum=1),
     "step_timeout": ParameterSpec(
-        5.0, "seconds an agent has to answer one step; then the episode ends with status timeout"
+        5.0, "seconds (> 0) an agent has to answer one step; then the episode ends with status timeout", minimum=0.0
     ),
-    "start_delay": ParameterSpec(0.5, "seconds after start before the first episode"),
+    "start_delay": ParameterSpec(0.5, "seconds after start before the first episode", minimum=0.0),
     "feature_source": ParameterSpec(
         "",
         "where view features come from: tsv (features_file, else the dataset's "
         "features.tsv), synthetic (the embedded world's file), geometry (D = 18) or "
         "orientation (D = 0), both computed from the connectivity graphs; empty = tsv",
     ),
-    "feature_dim": ParameterSpec(0, "expected values per view D of the feature source; 0 = whatever it gives"),
+    "feature_dim": ParameterSpec(
+        0, "expected values per view D of the feature source; 0 = whatever it gives", minimum=0
+    ),
     "exit_when_done": ParameterSpec(False, "exit after the last selected episode instead of staying idle"),
     "wait_for_agent": ParameterSpec(
         True,
@@ -94,7 +98,7 @@ PARAMETERS: dict[str, ParameterSpec] = {
         "/navigable and /observation and a publisher of /chosen_viewpoint)",
     ),
     "max_instruction_characters": ParameterSpec(
-        Limits.max_instruction_characters, "a longer /instruction is refused before any work"
+        Limits.max_instruction_characters, "a longer /instruction is refused before any work", minimum=1
     ),
     "feature_check_limit": ParameterSpec(
         20000,
@@ -126,8 +130,7 @@ class SimConfig:
     feature_check_limit: int
 
     def __post_init__(self) -> None:
-        check_minimums(self, max_episodes=0, max_steps=1, start_delay=0.0)
-        check_minimums(self, feature_dim=0, max_instruction_characters=1, feature_check_limit=0)
+        check_minimums(self, **minimums(PARAMETERS))
         if not self.step_timeout > 0.0:
             raise ValueError(f"parameter 'step_timeout' must be > 0 seconds, got {self.step_timeout}")
         if self.feature_source and self.feature_source not in FEATURE_SOURCES:
@@ -241,6 +244,7 @@ class _Running:
     names: tuple[str, ...] = ()
     offered_at: dict[str, int] = field(default_factory=dict)  # viewpoint -> last step it was navigable
     deadline: float = 0.0
+    published_at: float = 0.0  # when the awaited step went out
 
 
 @dataclass(frozen=True)
@@ -276,6 +280,9 @@ class SimNode(Node):
         self._pose_pub = publisher(self, PoseStamped, messages.TOPIC_AGENT_POSE)
         self._path_pub = publisher(self, PathMsg, messages.TOPIC_AGENT_PATH)
         self._house_drawn: str | None = None  # the scan /house_markers shows
+        self._diagnostics_pub = publisher(self, DiagnosticArray, messages.TOPIC_DIAGNOSTICS)
+        self.stats = NodeStats("episodes_done", "steps_answered", "messages_rejected")
+        self.create_service(Trigger, "~/cancel", self._guarded_service(self._on_cancel))
         self._choice_sub = subscriber(self, KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, self._guarded(self._on_choice))
         subscriber(self, String, messages.TOPIC_INSTRUCTION, self._guarded(self._on_instruction))
         subscriber(self, String, messages.TOPIC_SIM_IDENTITY, self._guarded(self._on_identity))
@@ -296,6 +303,7 @@ class SimNode(Node):
         data = self.data
         self._identity_text = messages.identity_json(self.identity, host, pid, data.episode_files)
         self._identity_timer = self.create_timer(IDENTITY_PERIOD_S, self._guarded(self._announce_identity))
+        self._diagnostics_timer = self.create_timer(REPORT_PERIOD_S, self._guarded(self._report))
         self._announce_identity()
         origin = "computed from the graphs" if data.feature_source in COMPUTED_SOURCES else f"from {data.features.path}"
         self.get_logger().info(
@@ -324,6 +332,38 @@ class SimNode(Node):
                     self._status(messages.EVENT_ERROR, "-", reason, warn=True)
 
         return guarded
+
+    def _guarded_service(self, callback: Any) -> Any:
+        """A service callback that answers failure, with the reason, instead of raising."""
+
+        def guarded(request: Any, response: Any) -> Any:
+            try:
+                return callback(request, response)
+            except Exception as error:  # noqa: BLE001  (a service call must never stop the node)
+                response.success, response.message = False, f"{type(error).__name__}: {quote(str(error), 400)}"
+                return response
+
+        return guarded
+
+    def _on_cancel(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """``~/cancel``: end the running episode now, with status ``cancelled`` (it is scored as failed)."""
+        running = self._current
+        if running is None:
+            response.success, response.message = False, "no episode is running"
+            return response
+        self._status(messages.EVENT_CANCELLED, running.episode.instr_id, f"by ~/cancel at step {running.key}")
+        self._finish(messages.STATUS_CANCELLED)
+        response.success, response.message = True, f"cancelled episode {running.episode.instr_id} at {running.key}"
+        return response
+
+    def _report(self) -> None:
+        """``/diagnostics``: latency from a step's publication to its accepted answer, counts, the episode."""
+        running = self._current
+        summary = f"running episode {running.episode.instr_id}" if running else "idle"
+        extra = {"episodes_left": str(len(self._queue)), "episode_files": self.data.episode_files}
+        self._diagnostics_pub.publish(
+            diagnostic_msg(NODE_NAME, self.stats, summary, extra, self.get_clock().now().to_msg())
+        )
 
     # -- scheduling -----------------------------------------------------------------------
 
@@ -411,7 +451,8 @@ class SimNode(Node):
         self._draw(observation, stamp)
         self._navigable_pub.publish(navigable_msg(navigable, stamp))
         self._observation_pub.publish(array_msg(features))
-        running.deadline = time.monotonic() + self.config.step_timeout
+        running.published_at = time.monotonic()
+        running.deadline = running.published_at + self.config.step_timeout
 
     def _draw(self, observation: Observation, stamp: Any) -> None:
         """The house (when it changes), the agent's pose and its walk, stamped like the step's /navigable."""
@@ -444,6 +485,9 @@ class SimNode(Node):
                 f"foreign: the step awaiting a choice is {running.key!r}",
             )
             return
+        if choice.viewpoint == STOP_NAME or choice.viewpoint in running.names:
+            self.stats.step(time.monotonic() - running.published_at)
+            self.stats.counts["steps_answered"] += 1
         if choice.viewpoint == STOP_NAME:
             self.env.stop(0)
             self._finish(messages.STATUS_STOPPED)
@@ -506,6 +550,8 @@ class SimNode(Node):
         values = None if scores is None else scores.as_dict()
         result = messages.episode_result_json(episode.instr_id, episode.scan, trajectory, status, values)
         self._result_pub.publish(string_msg(result))
+        self.stats.counts["episodes_done"] += 1
+        self.stats.counts[f"episodes_{status}"] += 1
         summary = (
             "" if scores is None else f", SR {scores.success:d}, NE {scores.nav_error:.2f} m, SPL {scores.spl:.3f}"
         )
@@ -529,6 +575,7 @@ class SimNode(Node):
         else:
             figures = "none scored"
         self._status(messages.EVENT_SUMMARY, "all", f"{len(self._results)} episodes ({dict(statuses)}): {figures}")
+        self._report()  # the last report before an exit_when_done sim stops
         if self.config.exit_when_done:
             self._result_pub.wait_for_all_acked(Duration(seconds=RESULT_ACK_TIMEOUT_S))
             self.done.set_result(True)
@@ -579,6 +626,7 @@ class SimNode(Node):
     # -- reporting ------------------------------------------------------------------------
 
     def _reject(self, subject: str, reason: str) -> None:
+        self.stats.counts["messages_rejected"] += 1
         self._status(messages.EVENT_REJECTED, subject, reason, warn=True)
 
     def _status(self, event: str, subject: str, reason: str, warn: bool = False) -> None:

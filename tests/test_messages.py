@@ -371,6 +371,7 @@ def test_qos_table_matches_the_topic_design() -> None:
         "/agent_path": ("reliable", "transient_local", 1),
         "/candidate_markers": ("reliable", "volatile", 10),
         "/goal_pose": ("reliable", "volatile", 10),
+        "/diagnostics": ("reliable", "volatile", 10),
     }
     assert {t: (q.reliability, q.durability, q.depth) for t, q in messages.TOPIC_QOS.items()} == expected
 
@@ -445,6 +446,7 @@ TOPIC_TYPES = {
     "/agent_path": ("nav_msgs/msg/Path", {"header", "poses"}),
     "/candidate_markers": ("visualization_msgs/msg/MarkerArray", {"markers"}),
     "/goal_pose": ("geometry_msgs/msg/PoseStamped", {"header", "pose"}),
+    "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", {"header", "status"}),
 }
 
 

@@ -1,0 +1,124 @@
+"""Run-time control over real DDS: ~/cancel on both nodes, parameters set while the agent runs, /diagnostics."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, KeyValue
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import DescribeParameters, SetParameters
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from agent_processes import START_TIMEOUT_S, TinyAgent, agent_command, node_process, ros_node, sim_command
+from selfmon_ros import messages
+from selfmon_ros.agent.decoding import PROGRESS
+from selfmon_ros.ros_messages import qos_profile
+
+pytestmark = pytest.mark.ros
+
+SPIN_PERIOD_S = 0.05
+
+
+def spin_until(executor, condition: Callable[[], bool], timeout: float = START_TIMEOUT_S) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+        if condition():
+            return True
+    return condition()
+
+
+def call(node, executor, kind: type, service: str, request) -> object:
+    client = node.create_client(kind, service)
+    assert spin_until(executor, client.service_is_ready), f"no {service} service"
+    future = client.call_async(request)
+    assert spin_until(executor, future.done), f"{service} did not answer"
+    return future.result()
+
+
+def diagnostics_of(reports: list[DiagnosticArray], name: str) -> list[dict[str, str]]:
+    return [{v.key: v.value for v in s.values} for r in reports for s in r.status if s.name == f"selfmon_ros: {name}"]
+
+
+def test_sim_cancel_ends_the_episode_as_cancelled_and_diagnostics_count_it(
+    tiny: TinyAgent, node_env, tmp_path: Path
+) -> None:
+    command = sim_command(
+        tiny.root, "-p", "wait_for_agent:=false", "-p", "step_timeout:=60.0", "-p", "start_delay:=0.0"
+    )
+    with node_process("sim", command, node_env, tmp_path), ros_node("cancel_test") as (node, executor):
+        results: list[dict] = []
+        reports: list[DiagnosticArray] = []
+        topic = messages.TOPIC_EPISODE_RESULT
+        node.create_subscription(String, topic, lambda m: results.append(json.loads(m.data)), qos_profile(topic))
+        topic = messages.TOPIC_DIAGNOSTICS
+        node.create_subscription(DiagnosticArray, topic, reports.append, qos_profile(topic))
+        announced: list[str] = []
+        topic = messages.TOPIC_EPISODE_INSTRUCTION
+        node.create_subscription(KeyValue, topic, lambda m: announced.append(m.key), qos_profile(topic))
+        assert spin_until(executor, lambda: bool(announced)), "no episode started"
+
+        answer = call(node, executor, Trigger, "/sim/cancel", Trigger.Request())
+        assert answer.success and f"cancelled episode {announced[0]}" in answer.message
+        assert spin_until(executor, lambda: bool(results))
+        assert results[0]["instr_id"] == announced[0] and results[0]["status"] == messages.STATUS_CANCELLED
+        assert results[0]["metrics"]["success"] == 0.0  # scored as failed
+        assert spin_until(
+            executor, lambda: any(d.get("episodes_cancelled") == "1" for d in diagnostics_of(reports, "sim"))
+        )
+        values = diagnostics_of(reports, "sim")[-1]
+        assert values["episodes_done"] == "1" and values["messages_rejected"] == "0"
+
+
+def test_agent_mode_is_set_at_run_time_validated_and_applied_from_the_next_episode(
+    tiny: TinyAgent, node_env, tmp_path: Path
+) -> None:
+    with node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent:
+        with ros_node("param_test") as (node, executor):
+            reports: list[DiagnosticArray] = []
+            topic = messages.TOPIC_DIAGNOSTICS
+            node.create_subscription(DiagnosticArray, topic, reports.append, qos_profile(topic))
+            announce = node.create_publisher(
+                KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, qos_profile(messages.TOPIC_EPISODE_INSTRUCTION)
+            )
+
+            def set_parameter(name: str, value: ParameterValue) -> object:
+                request = SetParameters.Request(parameters=[ParameterMsg(name=name, value=value)])
+                return call(node, executor, SetParameters, "/agent/set_parameters", request).results[0]
+
+            string = ParameterType.PARAMETER_STRING
+            integer = ParameterType.PARAMETER_INTEGER
+            refused = set_parameter("mode", ParameterValue(type=string, string_value="beam"))
+            assert not refused.successful and "mode must be one of" in refused.reason
+            refused = set_parameter("max_backtracks", ParameterValue(type=integer, integer_value=-5))
+            assert not refused.successful
+            refused = set_parameter("checkpoint", ParameterValue(type=string, string_value="/elsewhere.pt"))
+            assert not refused.successful  # read once, at start
+            described = call(
+                node,
+                executor,
+                DescribeParameters,
+                "/agent/describe_parameters",
+                DescribeParameters.Request(names=["threads", "mode"]),
+            ).descriptors
+            assert described[0].read_only and described[0].integer_range[0].from_value == 0
+            assert not described[1].read_only
+
+            assert set_parameter("mode", ParameterValue(type=string, string_value="greedy")).successful
+            assert spin_until(executor, lambda: bool(diagnostics_of(reports, "agent")))
+            assert diagnostics_of(reports, "agent")[-1]["mode"] == PROGRESS  # until the next episode
+
+            nothing = call(node, executor, Trigger, "/agent/cancel", Trigger.Request())
+            assert not nothing.success and nothing.message == "no episode is running"
+            announce.publish(KeyValue(key="7_0", value=tiny.episodes[0].instruction))
+            assert spin_until(executor, lambda: diagnostics_of(reports, "agent")[-1]["mode"] == "greedy")
+            dropped = call(node, executor, Trigger, "/agent/cancel", Trigger.Request())
+            assert dropped.success and "dropped episode 7_0" in dropped.message
+            assert spin_until(executor, lambda: diagnostics_of(reports, "agent")[-1]["episodes_cancelled"] == "1")
+        assert "Traceback" not in agent.log()
