@@ -1,14 +1,25 @@
 #!/usr/bin/env python3
-"""Benchmark the batch environment: reset + step throughput at batch 64.
+"""Benchmark the batch environment against its per-episode predecessor: env steps/s.
 
 Runs teacher-forced and random-action rollouts over a split of the synthetic benchmark
 (the default dataset; generated into a temporary directory at ``--scale`` when absent),
-or any R2R-format dataset by path with any feature source, and prints episodes/s and
-steps/s, with features read from the TSV through the lazy store (cold: every panorama
-decoded on first use) and from its in-memory cache (warm); computed sources (geometry,
-orientation) are computed once before the clock starts, and that set-up time is printed.
+or any R2R-format dataset by path with any feature source, through today's vectorised
+:class:`graph_sim.env.BatchEnv` and :class:`LegacyBatchEnv` (the per-episode
+implementation it replaced, kept here verbatim as the baseline), at each ``--batch`` size,
+``--repeats`` times, alternating the two in every repeat; prints env steps/s (agent moves
+and stops per second of time spent inside ``reset``/``step``; the policy's own time is not
+counted) and the ratio of the two, both as the median over the repeats. Features are read
+from the TSV through the lazy store, cold (a fresh store: every panorama decoded on first
+use) and warm (its in-memory cache filled); computed sources (geometry, orientation) are
+computed once before the clock starts, and that set-up time is printed. The policy
+``random+cands`` also reads every observation's ``candidates`` (built lazily by the
+vectorised env) and counts that as env time.
 
-    .venv/bin/python bench/bench_env.py [--dataset DIR] [--split train] [--batch 64] [--batches 20]
+Then, unless ``--train-iterations 0``, it trains the compact preset for that many
+iterations with each environment and prints the env share of a training iteration (the
+runlog's ``train.env_s`` over the time per iteration).
+
+    .venv/bin/python bench/bench_env.py [--dataset DIR] [--split train] [--batch 64 1] [--batches 20]
     .venv/bin/python bench/bench_env.py --connectivity R2R/connectivity --episodes R2R/R2R_train.json \
         --feature-source geometry
 """
@@ -16,9 +27,15 @@ orientation) are computed once before the clock starts, and that set-up time is 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import gc
+import io
+import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,14 +46,162 @@ if str(REPO_ROOT) not in sys.path:
 
 from graph_sim import formats  # noqa: E402
 from graph_sim.dataset import add_dataset_arguments, dataset_from_args, default_dataset_dir, split_file  # noqa: E402
-from graph_sim.env import BatchEnv  # noqa: E402
-from graph_sim.features import FeatureStore
+from graph_sim.env import BatchEnv, Observation, progress_target  # noqa: E402
+from graph_sim.features import FeatureStore  # noqa: E402
+from graph_sim.formats import InstructionEpisode  # noqa: E402
+from graph_sim.panorama import STOP, Candidate, candidate_features, navigable  # noqa: E402
 from graph_sim.synthetic.generate import SyntheticConfig, generate  # noqa: E402
+from graph_sim.world import World  # noqa: E402
+
+POLICIES = ("teacher", "random", "random+cands")
 
 
-def rollout(env: BatchEnv, batch, policy: str, rng: np.random.Generator) -> int:
-    """Run one batch to the end; returns the number of env steps taken (agent-moves + stops)."""
+# --------------------------------------------------------------------------- the baseline
+
+
+@dataclass
+class _LegacyState:
+    episode: InstructionEpisode
+    viewpoint: str
+    heading: float
+    elevation: float = 0.0
+    steps: int = 0
+    done: bool = False
+    trajectory: list[tuple[str, float, float]] = field(default_factory=list)
+    candidates: list[Candidate] | None = None  # of the current pose; None until observed
+
+    def navigable(self, world: World) -> list[Candidate]:
+        if self.candidates is None:
+            self.candidates = navigable(world[self.episode.scan], self.viewpoint, self.heading, self.elevation)
+        return self.candidates
+
+
+class LegacyBatchEnv:
+    """graph_sim.env.BatchEnv before it was vectorised: every observation built episode by episode."""
+
+    def __init__(self, world: World, features: Callable[[str, str], np.ndarray], max_steps: int = 20) -> None:
+        self.world = world
+        self.features = features
+        self.max_steps = max_steps
+        self._states: list[_LegacyState] = []
+
+    def reset(self, episodes: Sequence[InstructionEpisode]) -> list[Observation]:
+        states = []
+        for ep in episodes:
+            scan = self.world[ep.scan]
+            for vp in (ep.path[0], ep.path[-1]):
+                if not scan.has(vp):
+                    raise KeyError(f"episode {ep.instr_id}: viewpoint {vp} is not in scan {ep.scan}")
+            if not np.isfinite(scan.distance(ep.path[0], ep.path[-1])):
+                raise ValueError(f"episode {ep.instr_id}: goal {ep.path[-1]} is unreachable from {ep.path[0]}")
+            state = _LegacyState(ep, ep.path[0], float(ep.heading))
+            state.trajectory.append((state.viewpoint, state.heading, state.elevation))
+            states.append(state)
+        self._states = states
+        return self.observe()
+
+    def step(self, actions: Sequence[int]) -> list[Observation]:
+        if len(actions) != len(self._states):
+            raise ValueError(f"got {len(actions)} actions for a batch of {len(self._states)} episodes")
+        actions = [int(a) for a in actions]
+        live = [(s, a) for s, a in zip(self._states, actions, strict=False) if not s.done]
+        for state, action in live:  # validate the whole batch first: a bad action moves nobody
+            self._check(state, action)
+        for state, action in live:
+            self._apply(state, action)
+        return self.observe()
+
+    def move_to(self, index: int, viewpoint: str) -> Observation:
+        state = self._states[index]
+        cands = state.navigable(self.world)
+        action = next((k for k, c in enumerate(cands, start=1) if c.viewpoint == viewpoint), None)
+        if action is None:
+            raise ValueError(
+                f"episode {state.episode.instr_id}: viewpoint {viewpoint} is not navigable from {state.viewpoint}"
+            )
+        if not state.done:
+            self._apply(state, action)
+        return self._observe(state)
+
+    def stop(self, index: int) -> Observation:
+        state = self._states[index]
+        state.done = True
+        return self._observe(state)
+
+    def _check(self, state: _LegacyState, action: int) -> None:
+        count = len(state.navigable(self.world))
+        if not 0 <= action <= count:
+            raise ValueError(
+                f"episode {state.episode.instr_id}: action {action} out of range 0..{count} "
+                f"at viewpoint {state.viewpoint}"
+            )
+
+    def _apply(self, state: _LegacyState, action: int) -> None:
+        self._check(state, action)
+        cands = state.navigable(self.world)
+        if action == STOP:
+            state.done = True
+            return
+        chosen = cands[action - 1]
+        state.viewpoint, state.heading, state.elevation = chosen.viewpoint, chosen.heading, 0.0
+        state.candidates = None
+        state.steps += 1
+        state.trajectory.append((state.viewpoint, state.heading, state.elevation))
+        if state.steps >= self.max_steps:
+            state.done = True
+
+    def observe(self) -> list[Observation]:
+        return [self._observe(s) for s in self._states]
+
+    def _observe(self, state: _LegacyState) -> Observation:
+        ep = state.episode
+        scan = self.world[ep.scan]
+        goal = ep.path[-1]
+        cands = state.navigable(self.world)
+        feats = candidate_features(np.asarray(self.features(ep.scan, state.viewpoint)), cands)
+        if state.viewpoint == goal:
+            teacher = STOP
+        else:
+            hop = scan.next_step(state.viewpoint, goal)
+            teacher = next(k for k, c in enumerate(cands, start=1) if c.viewpoint == hop)
+        dist = scan.distance(state.viewpoint, goal)
+        return Observation(
+            instr_id=ep.instr_id,
+            instruction=ep.instruction,
+            scan=ep.scan,
+            viewpoint=state.viewpoint,
+            heading=state.heading,
+            elevation=state.elevation,
+            step=state.steps,
+            candidates=cands,
+            features=feats,
+            teacher_action=teacher,
+            progress=progress_target(dist, scan.distance(ep.path[0], goal)),
+            distance_to_goal=dist,
+            done=state.done,
+        )
+
+    @property
+    def done(self) -> bool:
+        return all(s.done for s in self._states)
+
+    def trajectories(self) -> dict[str, list[tuple[str, float, float]]]:
+        return {s.episode.instr_id: list(s.trajectory) for s in self._states}
+
+
+ENVIRONMENTS: dict[str, type] = {"legacy": LegacyBatchEnv, "vectorised": BatchEnv}
+
+
+# --------------------------------------------------------------------------- rollouts
+
+
+def rollout(env, batch, policy: str, rng: np.random.Generator) -> tuple[int, float]:
+    """Run one batch to the end; returns env steps taken (agent moves + stops) and seconds inside the env."""
+    start = time.perf_counter()
     obs = env.reset(batch)
+    if policy == "random+cands":
+        [o.candidates for o in obs]
+    env_seconds = time.perf_counter() - start
     steps = 0
     while not env.done:
         if policy == "teacher":
@@ -44,16 +209,57 @@ def rollout(env: BatchEnv, batch, policy: str, rng: np.random.Generator) -> int:
         else:  # random moves, never STOP: exercises max_steps
             actions = [int(rng.integers(1, o.action_count)) if o.action_count > 1 else 0 for o in obs]
         steps += sum(not o.done for o in obs)
+        start = time.perf_counter()
         obs = env.step(actions)
-    return steps
+        if policy == "random+cands":
+            [o.candidates for o in obs]
+        env_seconds += time.perf_counter() - start
+    return steps, env_seconds
+
+
+def steps_per_second(env, batches, policy: str, seed: int) -> float:
+    rng = np.random.default_rng(seed)  # the same actions for every environment
+    steps = seconds = 0.0
+    for batch in batches:
+        n, s = rollout(env, batch, policy, rng)
+        steps, seconds = steps + n, seconds + s
+    return steps / seconds
+
+
+def training_env_share(dataset: Path, iterations: int, env_class: type, seed: int) -> tuple[float, float, float]:
+    """Train the compact preset with ``env_class``: (env s per iteration, s per iteration, env share)."""
+    import torch
+
+    from selfmon_ros.agent import data as agent_data
+    from selfmon_ros.agent.config import AgentConfig
+    from selfmon_ros.agent.train import train
+
+    torch.set_num_threads(1)
+    cfg = AgentConfig.preset("compact", iterations=iterations, eval_every=iterations, seed=seed, device="cpu")
+    saved = agent_data.BatchEnv
+    agent_data.BatchEnv = env_class  # what NavigationData.env builds
+    gc.collect()
+    gc.freeze()  # the rollouts' leftovers: no collector pauses over them inside the timed phases
+    try:
+        with tempfile.TemporaryDirectory() as out, contextlib.redirect_stdout(io.StringIO()):  # its per-window log
+            result = train(cfg, dataset, Path(out), progress=False)
+    finally:
+        agent_data.BatchEnv = saved
+        gc.unfreeze()
+    row = result.history[-1]
+    per_iteration = 1.0 / row["iterations_per_s"]
+    env_s = row["train"]["env_s"]
+    return env_s, per_iteration, env_s / per_iteration
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_dataset_arguments(parser, default_split="train")
-    parser.add_argument("--batch", type=int, default=64)
-    parser.add_argument("--batches", type=int, default=20)
+    parser.add_argument("--batch", type=int, nargs="+", default=[64, 1], help="batch sizes (default 64 1)")
+    parser.add_argument("--batches", type=int, default=20, help="batches of the first --batch size (same episodes)")
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--scale", type=float, default=0.25, help="scale to generate at when no dataset exists")
+    parser.add_argument("--train-iterations", type=int, default=20, help="compact-preset iterations; 0 to skip")
     args = parser.parse_args()
 
     tmp = None
@@ -77,33 +283,64 @@ def main() -> int:
     start = time.perf_counter()
     store = paths.open_features(episodes)
     feature_seconds = time.perf_counter() - start
-    rng = np.random.default_rng(0)
-    order = rng.permutation(len(items))
-    batches = [[items[i] for i in order[k * args.batch : (k + 1) * args.batch]] for k in range(args.batches)]
-    batches = [b for b in batches if b]
+    order = np.random.default_rng(0).permutation(len(items))
+    chosen = [items[i] for i in order[: args.batch[0] * args.batches]]
+
+    def fresh_store():
+        if isinstance(store, FeatureStore):  # cold: nothing decoded yet; kept: every decoded panorama
+            return FeatureStore(store.path, cache_size=len(world) * 1000)
+        return store
 
     rows = []
-    if isinstance(store, FeatureStore):  # keep every decoded panorama for the warm pass
-        store.close()
-        store = FeatureStore(store.path, cache_size=len(world) * 1000)
-    with store:
+    for batch_size in args.batch:
+        batches = [chosen[k : k + batch_size] for k in range(0, len(chosen), batch_size)]
         for label in ("cold", "warm"):
-            for policy in ("teacher", "random"):
-                env = BatchEnv(world, store.get, max_steps=20)
-                start = time.perf_counter()
-                steps = sum(rollout(env, b, policy, rng) for b in batches)
-                elapsed = time.perf_counter() - start
-                episodes = sum(len(b) for b in batches)
-                rows.append((label, policy, episodes / elapsed, steps / elapsed, 1e3 * elapsed / steps * args.batch))
+            for policy in POLICIES:
+                rates: dict[str, list[float]] = {name: [] for name in ENVIRONMENTS}
+                for repeat in range(args.repeats):
+                    names = list(ENVIRONMENTS) if repeat % 2 == 0 else list(reversed(ENVIRONMENTS))
+                    for name in names:
+                        features = fresh_store()
+                        if label == "warm":
+                            steps_per_second(ENVIRONMENTS[name](world, features.get, 20), batches, policy, repeat)
+                        env = ENVIRONMENTS[name](world, features.get, max_steps=20)
+                        rates[name].append(steps_per_second(env, batches, policy, repeat))
+                        if features is not store:
+                            features.close()
+                ratios = [v / legacy for v, legacy in zip(rates["vectorised"], rates["legacy"], strict=True)]
+                rows.append((label, policy, batch_size, rates, ratios))
+
     print(
-        f"episodes {', '.join(map(str, paths.episodes))}  batch {args.batch}  batches {len(batches)}  "
-        f"features {store.path} (D = {store.dim})"
+        f"episodes {', '.join(map(str, paths.episodes))}  batches of {'/'.join(map(str, args.batch))} over "
+        f"{len(chosen)} instructions  repeats {args.repeats}  features {store.path} (D = {store.dim})"
     )
     print(f"set-up: graphs + shortest paths {graph_seconds:.2f} s, features opened/computed {feature_seconds:.2f} s")
-    print("| features | policy | episodes/s | env steps/s | ms per batch step |")
-    print("|---|---|---:|---:|---:|")
-    for label, policy, eps, sps, ms in rows:
-        print(f"| {label} | {policy} | {eps:,.0f} | {sps:,.0f} | {ms:.2f} |")
+    print("env steps/s: agent moves + stops per second inside reset/step; median over the repeats [min-max]")
+    print("| features | policy | batch | legacy env steps/s | vectorised env steps/s | ratio [min-max] |")
+    print("|---|---|---:|---:|---:|---:|")
+    for label, policy, batch_size, rates, ratios in rows:
+        legacy, vectorised = rates["legacy"], rates["vectorised"]
+        print(
+            f"| {label} | {policy} | {batch_size} | {statistics.median(legacy):,.0f} | "
+            f"{statistics.median(vectorised):,.0f} | {statistics.median(ratios):.2f}x "
+            f"[{min(ratios):.2f}-{max(ratios):.2f}] |"
+        )
+    store.close()
+
+    if args.train_iterations > 0:
+        dataset = args.dataset if args.dataset is not None else default_dataset_dir()
+        if not split_file(dataset, "train").is_file():
+            print(f"no training split in {dataset}: skipping the training iteration share")
+        else:
+            print(
+                f"\ntraining iteration, compact preset, {args.train_iterations} iterations on {dataset} "
+                "(runlog train.env_s over 1 / iterations_per_s)"
+            )
+            print("| env | env s / iteration | s / iteration | env share |")
+            print("|---|---:|---:|---:|")
+            for name, env_class in ENVIRONMENTS.items():
+                env_s, per_iteration, share = training_env_share(dataset, args.train_iterations, env_class, seed=5)
+                print(f"| {name} | {env_s:.4f} | {per_iteration:.4f} | {100 * share:.1f}% |")
     if tmp is not None:
         tmp.cleanup()
     return 0

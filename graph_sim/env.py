@@ -6,22 +6,39 @@ episode's candidate list; 0 = STOP) and returns fresh observations. It knows the
 reference path, so it also provides the supervision the paper trains with: the teacher
 action (next hop on the shortest path to the goal from wherever the agent is, or STOP
 at the goal) and the progress-monitor target.
+
+The batch is stepped with numpy, not one episode at a time: each scan's navigable
+neighbours are tabulated once (CSR over the scan's viewpoints, in the order
+:func:`graph_sim.panorama.navigable` lists them: neighbour ids, world headings and
+elevations, distances, view indices), each episode keeps its goal's column of the scan's
+shortest-path tables, and an observation of the whole batch is a handful of gathers over
+those tables: relative angles, the orientation code, the feature matrices (one buffer,
+one view of it per episode), teacher actions, progress targets. What it hands out is
+value for value what :func:`~graph_sim.panorama.navigable` and
+:func:`~graph_sim.panorama.candidate_features` give pose by pose (``tests/test_env.py``
+keeps that per-episode implementation as the reference); an observation's
+``candidates`` list is only built when read (training reads the features and targets).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
 from graph_sim.formats import InstructionEpisode
-from graph_sim.panorama import STOP, ActionSet, Candidate, candidate_features, navigable
-from graph_sim.world import World
+from graph_sim.panorama import N_VIEWS, ORIENTATION_DIM, ORIENTATION_REPEAT, STOP, ActionSet, Candidate, view_index
+from graph_sim.world import UNREACHABLE, Scan, World, elevation_between, heading_between, wrap_angle
 
 SUCCESS_RADIUS = 3.0  # metres; the R2R success threshold, also where progress saturates
 
 FeatureSource = Callable[[str, str], np.ndarray]  # (scan, viewpoint) -> (36, D) float32
+
+_INT64_LIMIT = 2**62  # actions beyond it are out of range for any candidate count; clipped for numpy
 
 
 def progress_target(dist_to_goal: float, start_to_goal: float, radius: float = SUCCESS_RADIUS) -> float:
@@ -55,6 +72,9 @@ class Observation:
 
     @property
     def action_count(self) -> int:
+        pending = self.__dict__.get("_candidates")
+        if isinstance(pending, _PendingCandidates):
+            return 1 + pending.count
         return 1 + len(self.candidates)
 
     @property
@@ -63,21 +83,184 @@ class Observation:
         return ActionSet.from_candidates(self.candidates, self.features)
 
 
-@dataclass
-class _EpisodeState:
-    episode: InstructionEpisode
-    viewpoint: str
-    heading: float
-    elevation: float = 0.0
-    steps: int = 0
-    done: bool = False
-    trajectory: list[tuple[str, float, float]] = field(default_factory=list)
-    candidates: list[Candidate] | None = None  # of the current pose; None until observed
+def _get_candidates(self: Observation) -> list[Candidate]:
+    value = self.__dict__["_candidates"]
+    if isinstance(value, _PendingCandidates):
+        value = self.__dict__["_candidates"] = value.build()
+    return value
 
-    def navigable(self, world: World) -> list[Candidate]:
-        if self.candidates is None:
-            self.candidates = navigable(world[self.episode.scan], self.viewpoint, self.heading, self.elevation)
-        return self.candidates
+
+def _set_candidates(self: Observation, value: Any) -> None:
+    self.__dict__["_candidates"] = value
+
+
+# ``candidates`` stays a dataclass field (constructor, repr, eq, replace, fields all see it);
+# BatchEnv passes a _PendingCandidates, which becomes the list of Candidate on first read.
+Observation.candidates = property(  # type: ignore[assignment]
+    _get_candidates, _set_candidates, doc="Navigable candidates (candidate k + 1 <-> action k + 1)."
+)
+
+
+# --------------------------------------------------------------------------- tables
+
+
+@dataclass(frozen=True)
+class _ScanTable:
+    """One scan's navigable neighbours, node by node in CSR layout, in ``navigable`` order."""
+
+    counts: np.ndarray  # (N,) candidates per viewpoint
+    neighbours: np.ndarray  # (C,) scan-local index of each candidate
+    headings: np.ndarray  # (C,) world heading towards it
+    elevations: np.ndarray  # (C,) world elevation towards it
+    distances: np.ndarray  # (C,) metres
+    views: np.ndarray  # (C,) view index 0..35
+    names: tuple[str, ...]  # (C,) candidate viewpoint ids
+
+
+@lru_cache(maxsize=1024)
+def _scan_table(scan: Scan) -> _ScanTable:
+    """The values :func:`graph_sim.panorama._geometry` gives viewpoint by viewpoint, for all at once.
+
+    The same elementwise numpy operations on every edge of the scan (``tests/test_env.py``
+    checks the table against ``_geometry`` value for value); the stable sort by (viewpoint,
+    view, distance) keeps ``_geometry``'s tie order.
+    """
+    counts = np.diff(scan.neighbor_indptr).astype(np.int64)
+    rows = np.repeat(np.arange(len(scan), dtype=np.int64), counts)
+    columns = np.asarray(scan.neighbor_indices, dtype=np.int64)
+    here, there = scan.positions[rows], scan.positions[columns]
+    headings = np.asarray(heading_between(here, there), dtype=np.float64).reshape(-1)
+    elevations = np.asarray(elevation_between(here, there), dtype=np.float64).reshape(-1)
+    distances = np.linalg.norm(there - here, axis=-1).reshape(-1)
+    views = np.asarray(view_index(headings, elevations)).reshape(-1).astype(np.int64)
+    order = np.lexsort((distances, views, rows))
+    neighbours = columns[order]
+    return _ScanTable(
+        counts=counts,
+        neighbours=neighbours,
+        headings=headings[order],
+        elevations=elevations[order],
+        distances=distances[order],
+        views=views[order],
+        names=tuple(scan.viewpoints[i] for i in neighbours.tolist()),
+    )
+
+
+@dataclass(frozen=True)
+class _Tables:
+    """Every registered scan's table, concatenated: global node ids, global candidate rows.
+
+    Registering a scan builds a new instance (append-only, ids never change), so an
+    observation that still holds an old one stays valid.
+    """
+
+    node_names: tuple[str, ...]  # (N,) viewpoint id of each global node
+    indptr: np.ndarray  # (N + 1,) candidates of node g are rows indptr[g]:indptr[g + 1]
+    neighbours: np.ndarray  # (C,) global node id of each candidate
+    headings: np.ndarray
+    elevations: np.ndarray
+    distances: np.ndarray
+    views: np.ndarray
+    names: tuple[str, ...]  # (C,) candidate viewpoint ids
+
+    @classmethod
+    def empty(cls) -> _Tables:
+        floats, ints = np.zeros(0, dtype=np.float64), np.zeros(0, dtype=np.int64)
+        return cls((), np.zeros(1, dtype=np.int64), ints, floats, floats, floats, ints, ())
+
+    def extended(self, scans: Sequence[Scan]) -> _Tables:
+        tables = [_scan_table(scan) for scan in scans]
+        offsets = np.cumsum([len(self.node_names), *(len(scan) for scan in scans)])[:-1]
+        counts = np.concatenate([t.counts for t in tables])
+        indptr = np.concatenate([self.indptr, self.indptr[-1] + np.cumsum(counts)])
+        return _Tables(
+            node_names=self.node_names + tuple(name for scan in scans for name in scan.viewpoints),
+            indptr=indptr,
+            neighbours=np.concatenate(
+                [self.neighbours, *(t.neighbours + o for t, o in zip(tables, offsets, strict=True))]
+            ),
+            headings=np.concatenate([self.headings, *(t.headings for t in tables)]),
+            elevations=np.concatenate([self.elevations, *(t.elevations for t in tables)]),
+            distances=np.concatenate([self.distances, *(t.distances for t in tables)]),
+            views=np.concatenate([self.views, *(t.views for t in tables)]),
+            names=self.names + tuple(name for t in tables for name in t.names),
+        )
+
+
+class _StepView:
+    """The candidate rows of one observed batch, kept for building candidate lists on demand."""
+
+    __slots__ = ("ends", "flat", "rel_elevation", "rel_heading", "starts", "tables")
+
+    def __init__(self, tables: _Tables, flat, rel_heading, rel_elevation, starts: list, ends: list) -> None:
+        self.tables = tables
+        self.flat = flat  # (T,) global candidate row of each observed candidate
+        self.rel_heading = rel_heading
+        self.rel_elevation = rel_elevation
+        self.starts = starts  # observation b's candidates are flat[starts[b]:ends[b]]
+        self.ends = ends
+
+
+class _PendingCandidates:
+    """An observation's candidate list, not built yet."""
+
+    __slots__ = ("row", "view")
+
+    def __init__(self, view: _StepView, row: int) -> None:
+        self.view = view
+        self.row = row
+
+    @property
+    def count(self) -> int:
+        return self.view.ends[self.row] - self.view.starts[self.row]
+
+    def __reduce__(self) -> tuple[type, tuple[list[Candidate]]]:
+        return (list, (self.build(),))  # pickled (and deep-copied) as the list it stands for, not the batch
+
+    def build(self) -> list[Candidate]:
+        view, t = self.view, self.view.tables
+        lo, hi = view.starts[self.row], view.ends[self.row]
+        rows = view.flat[lo:hi]
+        names = [t.names[r] for r in rows.tolist()]
+        return [
+            Candidate(*values)
+            for values in zip(
+                names,
+                t.views[rows].tolist(),
+                t.headings[rows].tolist(),
+                t.elevations[rows].tolist(),
+                view.rel_heading[lo:hi].tolist(),
+                view.rel_elevation[lo:hi].tolist(),
+                t.distances[rows].tolist(),
+                strict=True,
+            )
+        ]
+
+
+def _orientation_code(rel_heading: np.ndarray, rel_elevation: np.ndarray) -> np.ndarray:
+    """:func:`graph_sim.panorama.orientation_features`, value for value: (T, 128) float32."""
+    count = len(rel_heading)
+    code = np.empty((count, 1, 4), dtype=np.float32)
+    code[:, 0, 0] = np.sin(rel_heading)
+    code[:, 0, 1] = np.cos(rel_heading)
+    code[:, 0, 2] = np.sin(rel_elevation)
+    code[:, 0, 3] = np.cos(rel_elevation)
+    tiled = np.empty((count, ORIENTATION_REPEAT, 4), dtype=np.float32)
+    tiled[...] = code  # np.tile(code, 32), without its Python overhead
+    return tiled.reshape(count, ORIENTATION_DIM)
+
+
+def _feature_matrix(panorama: np.ndarray, views: np.ndarray, orientation: np.ndarray) -> np.ndarray:
+    """One observation's (1 + K, D + 128) matrix: STOP (zeros), then view feature + orientation code."""
+    dim = panorama.shape[1]
+    matrix = np.zeros((1 + len(views), dim + ORIENTATION_DIM), dtype=np.float32)
+    if len(views):
+        matrix[1:, :dim] = panorama[views]
+        matrix[1:, dim:] = orientation
+    return matrix
+
+
+# --------------------------------------------------------------------------- the environment
 
 
 class BatchEnv:
@@ -87,23 +270,87 @@ class BatchEnv:
         self.world = world
         self.features = features
         self.max_steps = max_steps
-        self._states: list[_EpisodeState] = []
+        self._tables = _Tables.empty()
+        self._registered: dict[int, tuple[Scan, int]] = {}  # id(scan) -> (scan, first global node id)
+        self._set_batch([], np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), [], [], [])
+
+    def _set_batch(
+        self,
+        episodes: list[InstructionEpisode],
+        nodes: np.ndarray,
+        headings: np.ndarray,
+        start_distances: np.ndarray,
+        next_hops: list[np.ndarray],
+        goal_distances: list[np.ndarray],
+        offsets: list[int],
+    ) -> None:
+        count = len(episodes)
+        self._episodes = episodes
+        self._ids = [ep.instr_id for ep in episodes]
+        self._instructions = [ep.instruction for ep in episodes]
+        self._scans = [ep.scan for ep in episodes]
+        self._node = nodes  # global node id of each agent
+        self._heading = headings
+        self._elevation = np.zeros(count, dtype=np.float64)
+        self._steps = np.zeros(count, dtype=np.int64)
+        self._done = np.zeros(count, dtype=bool)
+        self._start_distance = start_distances
+        # Each episode's goal column of its scan's tables, concatenated: row column_base[b] + node.
+        lengths = np.fromiter((len(c) for c in next_hops), dtype=np.int64, count=count)
+        offsets_array = np.asarray(offsets, dtype=np.int64)
+        self._column_base = np.cumsum(lengths) - lengths - offsets_array
+        hops = np.concatenate(next_hops).astype(np.int64) if next_hops else np.zeros(0, dtype=np.int64)
+        # next_hop as global node ids (UNREACHABLE stays itself), and distances to the goal
+        self._next_hop = np.where(hops == UNREACHABLE, UNREACHABLE, hops + np.repeat(offsets_array, lengths))
+        self._goal_distance = np.concatenate(goal_distances) if goal_distances else np.zeros(0)
+        self._trajectories: list[list[tuple[str, float, float]]] = [
+            [(self._tables.node_names[n], h, 0.0)] for n, h in zip(nodes.tolist(), headings.tolist(), strict=True)
+        ]
+        self._moves: list[tuple[list[int], list[int], list[float]]] = []  # not yet in _trajectories
+
+    def _offset(self, scan: Scan, pending: list[Scan]) -> int:
+        """First global node id of ``scan``, queueing it for registration if new."""
+        known = self._registered.get(id(scan))
+        if known is None:
+            known = (scan, len(self._tables.node_names) + sum(len(s) for s in pending))
+            self._registered[id(scan)] = known
+            pending.append(scan)
+        return known[1]
 
     # -- episode control -------------------------------------------------------------
     def reset(self, episodes: Sequence[InstructionEpisode]) -> list[Observation]:
         """Place one agent at the start of each episode, facing the episode's heading."""
-        states = []
-        for ep in episodes:
-            scan = self.world[ep.scan]
-            for vp in (ep.path[0], ep.path[-1]):
-                if not scan.has(vp):
-                    raise KeyError(f"episode {ep.instr_id}: viewpoint {vp} is not in scan {ep.scan}")
-            if not np.isfinite(scan.distance(ep.path[0], ep.path[-1])):
-                raise ValueError(f"episode {ep.instr_id}: goal {ep.path[-1]} is unreachable from {ep.path[0]}")
-            state = _EpisodeState(ep, ep.path[0], float(ep.heading))
-            state.trajectory.append((state.viewpoint, state.heading, state.elevation))
-            states.append(state)
-        self._states = states
+        pending: list[Scan] = []
+        nodes, headings, starts, next_hops, goal_distances, offsets = [], [], [], [], [], []
+        try:
+            for ep in episodes:
+                scan = self.world[ep.scan]
+                for vp in (ep.path[0], ep.path[-1]):
+                    if not scan.has(vp):
+                        raise KeyError(f"episode {ep.instr_id}: viewpoint {vp} is not in scan {ep.scan}")
+                start_distance = scan.distance(ep.path[0], ep.path[-1])
+                if not math.isfinite(start_distance):
+                    raise ValueError(f"episode {ep.instr_id}: goal {ep.path[-1]} is unreachable from {ep.path[0]}")
+                offset = self._offset(scan, pending)
+                goal = scan.index[ep.path[-1]]
+                next_hops.append(scan.next_hop[:, goal])
+                goal_distances.append(scan.distances[:, goal])
+                offsets.append(offset)
+                nodes.append(offset + scan.index[ep.path[0]])
+                headings.append(float(ep.heading))
+                starts.append(start_distance)
+        finally:  # scans queued by a rejected batch are registered all the same
+            if pending:
+                self._tables = self._tables.extended(pending)
+        self._set_batch(
+            list(episodes),
+            np.array(nodes, dtype=np.int64),
+            np.array(headings, dtype=np.float64),
+            np.array(starts, dtype=np.float64),
+            next_hops,
+            goal_distances,
+            offsets,
+        )
         return self.observe()
 
     def step(self, actions: Sequence[int]) -> list[Observation]:
@@ -112,93 +359,245 @@ class BatchEnv:
         Action 0 stops; action k >= 1 moves to candidate k - 1 and turns to face it.
         Reaching ``max_steps`` moves ends an episode as if it had stopped.
         """
-        if len(actions) != len(self._states):
-            raise ValueError(f"got {len(actions)} actions for a batch of {len(self._states)} episodes")
-        actions = [int(a) for a in actions]
-        live = [(s, a) for s, a in zip(self._states, actions, strict=False) if not s.done]
-        for state, action in live:  # validate the whole batch first: a bad action moves nobody
-            self._check(state, action)
-        for state, action in live:
-            self._apply(state, action)
+        if len(actions) != len(self._episodes):
+            raise ValueError(f"got {len(actions)} actions for a batch of {len(self._episodes)} episodes")
+        given = [int(a) for a in actions]
+        if len(given) == 1:  # a batch of one: plain Python
+            return [self._step_one(0, given[0])]
+        try:
+            chosen = np.array(given, dtype=np.int64)
+        except OverflowError:
+            chosen = np.array([min(max(a, -1), _INT64_LIMIT) for a in given], dtype=np.int64)
+        live = ~self._done
+        first = self._tables.indptr[self._node]
+        counts = self._tables.indptr[self._node + 1] - first
+        bad = live & ((chosen < 0) | (chosen > counts))
+        if bad.any():  # validate the whole batch first: a bad action moves nobody
+            b = int(np.argmax(bad))
+            raise ValueError(
+                f"episode {self._ids[b]}: action {given[b]} out of range 0..{int(counts[b])} "
+                f"at viewpoint {self._tables.node_names[self._node[b]]}"
+            )
+        self._done |= live & (chosen == STOP)
+        moving = np.flatnonzero(live & (chosen > STOP))
+        self._move(moving, first[moving] + chosen[moving] - 1)
         return self.observe()
+
+    def _step_one(self, b: int, action: int) -> Observation:
+        if not self._done[b]:
+            node = int(self._node[b])
+            first, last = self._tables.indptr[node : node + 2].tolist()
+            if not 0 <= action <= last - first:
+                raise ValueError(
+                    f"episode {self._ids[b]}: action {action} out of range 0..{last - first} "
+                    f"at viewpoint {self._tables.node_names[node]}"
+                )
+            if action == STOP:
+                self._done[b] = True
+            else:
+                self._move_one(b, first + action - 1)
+        return self._observe_one(b)
 
     def move_to(self, index: int, viewpoint: str) -> Observation:
         """Move episode ``index`` to a navigable ``viewpoint`` by id (what a ROS user sends)."""
-        state = self._states[index]
-        cands = state.navigable(self.world)
-        action = next((k for k, c in enumerate(cands, start=1) if c.viewpoint == viewpoint), None)
-        if action is None:
+        b = self._row(index)
+        episode = self._episodes[b]
+        node = int(self._node[b])
+        first, last = self._tables.indptr[node : node + 2].tolist()
+        names = self._tables.names[first:last]
+        if viewpoint not in names:
             raise ValueError(
-                f"episode {state.episode.instr_id}: viewpoint {viewpoint} is not navigable from {state.viewpoint}"
+                f"episode {episode.instr_id}: viewpoint {viewpoint} is not navigable from "
+                f"{self._tables.node_names[node]}"
             )
-        if not state.done:
-            self._apply(state, action)
-        return self._observe(state)
+        if not self._done[b]:
+            self._move_one(b, first + names.index(viewpoint))
+        return self._observe_one(b)
 
     def stop(self, index: int) -> Observation:
         """End episode ``index`` where it stands."""
-        state = self._states[index]
-        state.done = True
-        return self._observe(state)
+        b = self._row(index)
+        self._done[b] = True
+        return self._observe_one(b)
 
-    def _check(self, state: _EpisodeState, action: int) -> None:
-        count = len(state.navigable(self.world))
-        if not 0 <= action <= count:
-            raise ValueError(
-                f"episode {state.episode.instr_id}: action {action} out of range 0..{count} "
-                f"at viewpoint {state.viewpoint}"
-            )
+    def _row(self, index: int) -> int:
+        """Batch row of episode ``index`` (negative counts from the end; IndexError as for a list)."""
+        try:
+            return range(len(self._episodes))[index]
+        except IndexError:
+            raise IndexError("list index out of range") from None
 
-    def _apply(self, state: _EpisodeState, action: int) -> None:
-        self._check(state, action)
-        cands = state.navigable(self.world)
-        if action == STOP:
-            state.done = True
+    def _move(self, rows: np.ndarray, candidate_rows: np.ndarray) -> None:
+        """Agents ``rows`` walk to global candidates ``candidate_rows`` and face the way they went."""
+        if not len(rows):
             return
-        chosen = cands[action - 1]
-        state.viewpoint, state.heading, state.elevation = chosen.viewpoint, chosen.heading, 0.0
-        state.candidates = None
-        state.steps += 1
-        state.trajectory.append((state.viewpoint, state.heading, state.elevation))
-        if state.steps >= self.max_steps:
-            state.done = True
+        t = self._tables
+        self._node[rows] = t.neighbours[candidate_rows]
+        self._heading[rows] = t.headings[candidate_rows]
+        self._elevation[rows] = 0.0
+        self._steps[rows] += 1
+        self._done[rows] |= self._steps[rows] >= self.max_steps
+        self._moves.append((rows.tolist(), self._node[rows].tolist(), self._heading[rows].tolist()))
+
+    def _move_one(self, b: int, candidate_row: int) -> None:
+        """:meth:`_move` for one agent."""
+        t = self._tables
+        node, heading = int(t.neighbours[candidate_row]), float(t.headings[candidate_row])
+        self._node[b], self._heading[b], self._elevation[b] = node, heading, 0.0
+        steps = int(self._steps[b]) + 1
+        self._steps[b] = steps
+        if steps >= self.max_steps:
+            self._done[b] = True
+        self._moves.append(([b], [node], [heading]))
 
     # -- views of the state ----------------------------------------------------------
     def observe(self) -> list[Observation]:
-        return [self._observe(s) for s in self._states]
+        """Every agent's observation, computed together."""
+        count = len(self._episodes)
+        if count == 1:  # a batch of one: no batch bookkeeping
+            return [self._observe_one(0)]
+        if not count:
+            return []
+        t = self._tables
+        nodes, heading, elevation = self._node, self._heading, self._elevation
 
-    def _observe(self, state: _EpisodeState) -> Observation:
-        ep = state.episode
-        scan = self.world[ep.scan]
-        goal = ep.path[-1]
-        cands = state.navigable(self.world)
-        feats = candidate_features(np.asarray(self.features(ep.scan, state.viewpoint)), cands)
-        if state.viewpoint == goal:
-            teacher = STOP
-        else:
-            hop = scan.next_step(state.viewpoint, goal)
-            teacher = next(k for k, c in enumerate(cands, start=1) if c.viewpoint == hop)
-        dist = scan.distance(state.viewpoint, goal)
+        # Candidate rows of the batch: observation b's are flat[starts[b]:ends[b]].
+        first = t.indptr[nodes]
+        counts = t.indptr[nodes + 1] - first
+        ends = np.cumsum(counts)
+        starts = ends - counts
+        total = int(ends[-1])
+        owner = np.repeat(np.arange(count), counts)
+        flat = np.arange(total) + (first - starts)[owner]
+        rel_heading = np.asarray(wrap_angle(t.headings[flat] - heading[owner]))
+        rel_elevation = t.elevations[flat] - elevation[owner]
+
+        # Teacher: the candidate that is the next hop towards the goal (none at the goal: STOP).
+        hops = self._next_hop[self._column_base + nodes]
+        if (hops == UNREACHABLE).any():
+            b = int(np.argmax(hops == UNREACHABLE))
+            episode = self._episodes[b]
+            raise ValueError(
+                f"scan {episode.scan!r}: {episode.path[-1]!r} is unreachable from {t.node_names[nodes[b]]!r}"
+            )
+        hits = np.flatnonzero(t.neighbours[flat] == hops[owner])
+        teacher = np.zeros(count, dtype=np.int64)
+        teacher[owner[hits]] = hits - starts[owner[hits]] + 1
+
+        distance = self._goal_distance[self._column_base + nodes]
+        arrived = (distance < SUCCESS_RADIUS) | (self._start_distance <= 0.0)
+        progress = 1.0 - distance / np.where(arrived, 1.0, self._start_distance)
+        progress[arrived] = 1.0
+
+        viewpoints = [t.node_names[n] for n in nodes.tolist()]
+        starts_list, ends_list = starts.tolist(), ends.tolist()
+        orientation = _orientation_code(rel_heading, rel_elevation)
+        rows_of = np.arange(total) + owner + 1  # candidate rows of the feature buffer
+        features = self._features(self._scans, viewpoints, t.views[flat], orientation, rows_of, starts_list, ends_list)
+        view = _StepView(t, flat, rel_heading, rel_elevation, starts_list, ends_list)
+        return [
+            Observation(iid, text, scan, vp, h, e, n, _PendingCandidates(view, b), f, a, p, d, end)
+            for b, iid, text, scan, vp, h, e, n, f, a, p, d, end in zip(
+                range(count),
+                self._ids,
+                self._instructions,
+                self._scans,
+                viewpoints,
+                heading.tolist(),
+                elevation.tolist(),
+                self._steps.tolist(),
+                features,
+                teacher.tolist(),
+                progress.tolist(),
+                distance.tolist(),
+                self._done.tolist(),
+                strict=True,
+            )
+        ]
+
+    def _observe_one(self, b: int) -> Observation:
+        """The observation of agent ``b`` alone: what :meth:`observe` computes for a batch, value for value."""
+        t = self._tables
+        node = int(self._node[b])
+        first, last = t.indptr[node : node + 2].tolist()
+        heading, elevation = float(self._heading[b]), float(self._elevation[b])
+        rel_heading = np.asarray(wrap_angle(t.headings[first:last] - heading))
+        rel_elevation = t.elevations[first:last] - elevation
+        column = int(self._column_base[b]) + node
+        hop = int(self._next_hop[column])
+        if hop == UNREACHABLE:
+            episode = self._episodes[b]
+            raise ValueError(f"scan {episode.scan!r}: {episode.path[-1]!r} is unreachable from {t.node_names[node]!r}")
+        neighbours = t.neighbours[first:last].tolist()
+        distance = float(self._goal_distance[column])
+        scan, viewpoint = self._scans[b], t.node_names[node]
+        panorama = np.asarray(self.features(scan, viewpoint))
+        if panorama.ndim != 2 or panorama.shape[0] != N_VIEWS:
+            raise ValueError(f"view features must have shape (36, D), got {panorama.shape}")
+        features = _feature_matrix(panorama, t.views[first:last], _orientation_code(rel_heading, rel_elevation))
+        view = _StepView(t, np.arange(first, last), rel_heading, rel_elevation, [0], [last - first])
         return Observation(
-            instr_id=ep.instr_id,
-            instruction=ep.instruction,
-            scan=ep.scan,
-            viewpoint=state.viewpoint,
-            heading=state.heading,
-            elevation=state.elevation,
-            step=state.steps,
-            candidates=cands,
-            features=feats,
-            teacher_action=teacher,
-            progress=progress_target(dist, scan.distance(ep.path[0], goal)),
-            distance_to_goal=dist,
-            done=state.done,
+            self._ids[b],
+            self._instructions[b],
+            scan,
+            viewpoint,
+            heading,
+            elevation,
+            int(self._steps[b]),
+            _PendingCandidates(view, 0),
+            features,
+            neighbours.index(hop) + 1 if hop in neighbours else STOP,
+            progress_target(distance, float(self._start_distance[b])),
+            distance,
+            bool(self._done[b]),
         )
+
+    def _features(
+        self,
+        scans: list[str],
+        viewpoints: list[str],
+        views: np.ndarray,
+        orientation: np.ndarray,
+        rows: np.ndarray,
+        starts: list[int],
+        ends: list[int],
+    ) -> list[np.ndarray]:
+        """Each observation's (1 + K, D + 128) matrix, as ``candidate_features`` builds it.
+
+        One buffer for the batch: observation b owns its rows ``starts[b] + b`` (STOP) to
+        ``ends[b] + b``; ``rows`` are the candidate rows, ``orientation`` their codes.
+        """
+        panoramas, buffer, dim, mixed = [], None, 0, False
+        for b, (scan, viewpoint, lo, hi) in enumerate(zip(scans, viewpoints, starts, ends, strict=True)):
+            panorama = np.asarray(self.features(scan, viewpoint))
+            if panorama.ndim != 2 or panorama.shape[0] != N_VIEWS:
+                raise ValueError(f"view features must have shape (36, D), got {panorama.shape}")
+            panoramas.append(panorama)
+            if buffer is None:
+                dim = panorama.shape[1]
+                buffer = np.zeros((ends[-1] + len(scans), dim + ORIENTATION_DIM), dtype=np.float32)
+            elif panorama.shape[1] != dim:
+                mixed = True
+            if hi > lo and not mixed:
+                buffer[lo + b + 1 : hi + b + 1, :dim] = panorama[views[lo:hi]]
+        if mixed:  # panoramas of different widths: one matrix each
+            return [
+                _feature_matrix(panorama, views[lo:hi], orientation[lo:hi])
+                for panorama, lo, hi in zip(panoramas, starts, ends, strict=True)
+            ]
+        assert buffer is not None
+        buffer[rows, dim:] = orientation
+        return [buffer[lo + b : hi + b + 1] for b, (lo, hi) in enumerate(zip(starts, ends, strict=True))]
 
     @property
     def done(self) -> bool:
-        return all(s.done for s in self._states)
+        return bool(self._done.all())
 
     def trajectories(self) -> dict[str, list[tuple[str, float, float]]]:
         """Leaderboard-style trajectories so far, keyed by instruction id."""
-        return {s.episode.instr_id: list(s.trajectory) for s in self._states}
+        names = self._tables.node_names
+        for rows, nodes, headings in self._moves:
+            for b, node, heading in zip(rows, nodes, headings, strict=True):
+                self._trajectories[b].append((names[node], heading, 0.0))
+        self._moves.clear()
+        return {instr_id: list(steps) for instr_id, steps in zip(self._ids, self._trajectories, strict=True)}

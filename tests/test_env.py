@@ -4,14 +4,19 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 
 import numpy as np
 import pytest
 
 from fixtures import CORRIDOR, DEADEND, FEATURE_DIM, STAR, feature_source, instruction, make_world, panorama
-from graph_sim import metrics
-from graph_sim.env import SUCCESS_RADIUS, BatchEnv, Observation, progress_target
-from graph_sim.panorama import STOP
+from graph_sim import formats, metrics
+from graph_sim.env import SUCCESS_RADIUS, BatchEnv, Observation, _scan_table, progress_target
+from graph_sim.features import FeatureStore
+from graph_sim.formats import InstructionEpisode
+from graph_sim.panorama import STOP, Candidate, _geometry, candidate_features, navigable
+from graph_sim.synthetic.generate import SyntheticConfig, generate
+from graph_sim.world import World
 
 HALF_PI = math.pi / 2
 
@@ -316,3 +321,360 @@ def test_reset_replaces_the_previous_batch(env) -> None:
     observations = env.reset([instruction(STAR, ("c", "e"), instr_id="9_0")])
     assert [o.instr_id for o in observations] == ["9_0"]
     assert env.trajectories() == {"9_0": [("c", 0.0, 0.0)]}
+
+
+# ---------------------------------------------------------------------------- the vectorised batch
+#
+# BatchEnv observes the whole batch at once from per-scan tables. ReferenceEnv is the
+# per-episode implementation it replaced (navigable() per pose -> Candidate objects,
+# candidate_features, the teacher from scan.next_step), kept verbatim as the reference:
+# every observation must agree with it value for value and dtype for dtype.
+
+
+@dataclasses.dataclass
+class _ReferenceState:
+    episode: InstructionEpisode
+    viewpoint: str
+    heading: float
+    elevation: float = 0.0
+    steps: int = 0
+    done: bool = False
+    trajectory: list[tuple[str, float, float]] = dataclasses.field(default_factory=list)
+    candidates: list[Candidate] | None = None
+
+    def navigable(self, world: World) -> list[Candidate]:
+        if self.candidates is None:
+            self.candidates = navigable(world[self.episode.scan], self.viewpoint, self.heading, self.elevation)
+        return self.candidates
+
+
+class ReferenceEnv:
+    """graph_sim.env.BatchEnv as it was before it was vectorised: one episode at a time."""
+
+    def __init__(self, world: World, features, max_steps: int = 20) -> None:
+        self.world = world
+        self.features = features
+        self.max_steps = max_steps
+        self._states: list[_ReferenceState] = []
+
+    def reset(self, episodes):
+        states = []
+        for ep in episodes:
+            scan = self.world[ep.scan]
+            for vp in (ep.path[0], ep.path[-1]):
+                if not scan.has(vp):
+                    raise KeyError(f"episode {ep.instr_id}: viewpoint {vp} is not in scan {ep.scan}")
+            if not np.isfinite(scan.distance(ep.path[0], ep.path[-1])):
+                raise ValueError(f"episode {ep.instr_id}: goal {ep.path[-1]} is unreachable from {ep.path[0]}")
+            state = _ReferenceState(ep, ep.path[0], float(ep.heading))
+            state.trajectory.append((state.viewpoint, state.heading, state.elevation))
+            states.append(state)
+        self._states = states
+        return self.observe()
+
+    def step(self, actions):
+        if len(actions) != len(self._states):
+            raise ValueError(f"got {len(actions)} actions for a batch of {len(self._states)} episodes")
+        actions = [int(a) for a in actions]
+        live = [(s, a) for s, a in zip(self._states, actions, strict=False) if not s.done]
+        for state, action in live:
+            self._check(state, action)
+        for state, action in live:
+            self._apply(state, action)
+        return self.observe()
+
+    def move_to(self, index, viewpoint):
+        state = self._states[index]
+        cands = state.navigable(self.world)
+        action = next((k for k, c in enumerate(cands, start=1) if c.viewpoint == viewpoint), None)
+        if action is None:
+            raise ValueError(
+                f"episode {state.episode.instr_id}: viewpoint {viewpoint} is not navigable from {state.viewpoint}"
+            )
+        if not state.done:
+            self._apply(state, action)
+        return self._observe(state)
+
+    def stop(self, index):
+        state = self._states[index]
+        state.done = True
+        return self._observe(state)
+
+    def _check(self, state, action):
+        count = len(state.navigable(self.world))
+        if not 0 <= action <= count:
+            raise ValueError(
+                f"episode {state.episode.instr_id}: action {action} out of range 0..{count} "
+                f"at viewpoint {state.viewpoint}"
+            )
+
+    def _apply(self, state, action):
+        self._check(state, action)
+        cands = state.navigable(self.world)
+        if action == STOP:
+            state.done = True
+            return
+        chosen = cands[action - 1]
+        state.viewpoint, state.heading, state.elevation = chosen.viewpoint, chosen.heading, 0.0
+        state.candidates = None
+        state.steps += 1
+        state.trajectory.append((state.viewpoint, state.heading, state.elevation))
+        if state.steps >= self.max_steps:
+            state.done = True
+
+    def observe(self):
+        return [self._observe(s) for s in self._states]
+
+    def _observe(self, state):
+        ep = state.episode
+        scan = self.world[ep.scan]
+        goal = ep.path[-1]
+        cands = state.navigable(self.world)
+        feats = candidate_features(np.asarray(self.features(ep.scan, state.viewpoint)), cands)
+        if state.viewpoint == goal:
+            teacher = STOP
+        else:
+            hop = scan.next_step(state.viewpoint, goal)
+            teacher = next(k for k, c in enumerate(cands, start=1) if c.viewpoint == hop)
+        dist = scan.distance(state.viewpoint, goal)
+        return Observation(
+            instr_id=ep.instr_id,
+            instruction=ep.instruction,
+            scan=ep.scan,
+            viewpoint=state.viewpoint,
+            heading=state.heading,
+            elevation=state.elevation,
+            step=state.steps,
+            candidates=cands,
+            features=feats,
+            teacher_action=teacher,
+            progress=progress_target(dist, scan.distance(ep.path[0], goal)),
+            distance_to_goal=dist,
+            done=state.done,
+        )
+
+    @property
+    def done(self):
+        return all(s.done for s in self._states)
+
+    def trajectories(self):
+        return {s.episode.instr_id: list(s.trajectory) for s in self._states}
+
+
+def assert_same_value(got, expected, what: str) -> None:
+    """Equal and of the same type; arrays of the same dtype, shape, layout and values."""
+    if isinstance(expected, np.ndarray):
+        assert isinstance(got, np.ndarray), what
+        assert got.dtype == expected.dtype and got.shape == expected.shape, what
+        assert got.flags.c_contiguous == expected.flags.c_contiguous, what
+        assert np.array_equal(got, expected), what
+    else:
+        assert type(got) is type(expected), f"{what}: {type(got)} is not {type(expected)}"
+        assert got == expected, f"{what}: {got!r} != {expected!r}"
+
+
+def assert_same_observation(got: Observation, expected: Observation) -> None:
+    where = f"{expected.instr_id} at {expected.viewpoint} step {expected.step}"
+    assert type(got) is Observation
+    assert got.action_count == expected.action_count, where  # before the candidates are built
+    for f in dataclasses.fields(Observation):
+        if f.name != "candidates":
+            assert_same_value(getattr(got, f.name), getattr(expected, f.name), f"{where}: {f.name}")
+    assert type(got.candidates) is list and len(got.candidates) == len(expected.candidates), where
+    for k, (mine, theirs) in enumerate(zip(got.candidates, expected.candidates, strict=True)):
+        assert type(mine) is Candidate, where
+        for f in dataclasses.fields(Candidate):
+            assert_same_value(getattr(mine, f.name), getattr(theirs, f.name), f"{where}: candidate {k} {f.name}")
+    assert got.candidates is got.candidates  # built once
+    mine, theirs = got.actions, expected.actions
+    assert mine.names == theirs.names
+    for name in ("rel_headings", "rel_elevations", "distances", "features"):
+        assert_same_value(getattr(mine, name), getattr(theirs, name), f"{where}: actions.{name}")
+
+
+def assert_same_observations(got: list[Observation], expected: list[Observation]) -> None:
+    assert type(got) is list and len(got) == len(expected)
+    for mine, theirs in zip(got, expected, strict=True):
+        assert_same_observation(mine, theirs)
+
+
+def same_outcome(env: BatchEnv, reference: ReferenceEnv, call: str, *args):
+    """Call ``call`` on both; the same observations, or the same exception and message."""
+    outcomes = []
+    for target in (env, reference):
+        try:
+            outcomes.append(("ok", getattr(target, call)(*args)))
+        except (ValueError, KeyError, IndexError) as error:
+            outcomes.append(("error", (type(error), str(error))))
+    (kind, got), (expected_kind, expected) = outcomes
+    assert kind == expected_kind, (call, args, got, expected)
+    if kind == "error":
+        assert got == expected
+        return None
+    if isinstance(expected, list):
+        assert_same_observations(got, expected)
+    else:
+        assert_same_observation(got, expected)
+    return got
+
+
+def random_rollouts(world, features, episodes, rng: np.random.Generator, rounds: int) -> int:
+    """Step BatchEnv and ReferenceEnv side by side through random batches and actions; returns steps."""
+    checked = 0
+    for _ in range(rounds):
+        max_steps = int(rng.integers(1, 9))
+        env, reference = BatchEnv(world, features, max_steps), ReferenceEnv(world, features, max_steps)
+        size = int(rng.integers(1, 13))
+        batch = [episodes[i] for i in rng.integers(0, len(episodes), size=size)]
+        batch = [dataclasses.replace(ep, heading=float(rng.uniform(-8.0, 8.0))) for ep in batch]
+        observations = same_outcome(env, reference, "reset", batch)
+        while not reference.done:
+            assert env.done is reference.done is False
+            roll = rng.random()
+            if roll < 0.08:  # a ROS user's move by viewpoint id, navigable or not
+                index = int(rng.integers(-size, size))
+                obs = observations[index]
+                names = [c.viewpoint for c in obs.candidates] + [obs.viewpoint, "nowhere"]
+                same_outcome(env, reference, "move_to", index, names[int(rng.integers(0, len(names)))])
+            elif roll < 0.12:
+                same_outcome(env, reference, "stop", int(rng.integers(-size, size)))
+            elif roll < 0.15:  # a bad action somewhere: nobody moves
+                actions = [o.teacher_action for o in observations]
+                actions[int(rng.integers(0, size))] = int(rng.choice([-1, 99, 2**70]))
+                same_outcome(env, reference, "step", actions)
+            else:
+                actions = []
+                for o in observations:
+                    kind = rng.random()
+                    if kind < 0.1:
+                        actions.append(STOP)
+                    elif kind < 0.55:
+                        actions.append(o.teacher_action)
+                    else:
+                        actions.append(np.int64(rng.integers(0, o.action_count)))
+                same_outcome(env, reference, "step", actions)
+                checked += size
+            observations = same_outcome(env, reference, "observe")
+            if rng.random() < 0.2:
+                assert env.trajectories() == reference.trajectories()
+        assert env.done is True
+        assert same_outcome(env, reference, "step", [1] * size)  # finished: actions ignored
+        assert env.trajectories() == reference.trajectories()
+        for steps, expected in zip(env.trajectories().values(), reference.trajectories().values(), strict=True):
+            for mine, theirs in zip(steps, expected, strict=True):
+                assert [type(x) for x in mine] == [type(x) for x in theirs]
+    return checked
+
+
+def fixture_episodes(world) -> list[InstructionEpisode]:
+    """Every start/goal pair of the hand-made scans with a path between them (b2 has no neighbours)."""
+    out = []
+    for name in world:
+        scan = world[name]
+        for a in scan.viewpoints:
+            for b in scan.viewpoints:
+                if np.isfinite(scan.distance(a, b)):
+                    out.append(InstructionEpisode(f"{len(out)}_0", len(out), name, (a, b), 0.0, 1.0, "go"))
+    return out
+
+
+def test_batch_env_matches_the_per_episode_reference_on_hand_made_scans(world) -> None:
+    episodes = fixture_episodes(world)
+    assert any(ep.path == ("b2", "b2") for ep in episodes)  # a viewpoint with no candidate at all
+    assert random_rollouts(world, feature_source, episodes, np.random.default_rng(0), rounds=60) > 300
+
+
+def test_batch_env_matches_the_reference_with_float64_and_mixed_width_features(world) -> None:
+    def wide(scan: str, viewpoint: str) -> np.ndarray:  # float64, width depending on the viewpoint
+        return panorama(scan, viewpoint, dim=2 + len(viewpoint)).astype(np.float64)
+
+    episodes = fixture_episodes(world)
+    random_rollouts(world, wide, episodes, np.random.default_rng(1), rounds=20)
+    random_rollouts(world, lambda s, v: panorama(s, v).astype(np.float64), episodes, np.random.default_rng(2), 10)
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory: pytest.TempPathFactory):
+    """A generated synthetic dataset: its world, every split's instructions, and its feature store."""
+    root = tmp_path_factory.mktemp("generated")
+    generate(root, SyntheticConfig(scale=0.05, dim=8, train_paths_per_house=8, eval_paths_per_house=4), progress=False)
+    world = World.from_connectivity_dir(root / "connectivity", cache_dir=None)
+    episodes = []
+    for split in ("train", "val_seen", "val_unseen"):
+        episodes += formats.expand_instructions(formats.load_episodes(root / f"R2R_{split}.json"))
+    with FeatureStore(root / "features.tsv") as store:
+        yield world, episodes, store
+
+
+def test_batch_env_matches_the_per_episode_reference_on_a_generated_world(generated) -> None:
+    world, episodes, store = generated
+    assert len(world) >= 3 and len(episodes) > 30
+    assert random_rollouts(world, store.get, episodes, np.random.default_rng(3), rounds=40) > 300
+
+
+def assert_tables_match_geometry(world) -> None:
+    """Each scan's candidate table is, viewpoint by viewpoint, what navigable() reads (panorama._geometry)."""
+    for name in world:
+        scan = world[name]
+        table = _scan_table(scan)
+        assert table.counts.dtype == np.int64 and table.neighbours.dtype == np.int64
+        indptr = np.concatenate([[0], np.cumsum(table.counts)])
+        for i, viewpoint in enumerate(scan.viewpoints):
+            expected, rows = _geometry(scan, viewpoint), slice(indptr[i], indptr[i + 1])
+            assert table.names[rows] == expected.viewpoints
+            assert [scan.viewpoints[j] for j in table.neighbours[rows]] == list(expected.viewpoints)
+            for column in ("headings", "elevations", "distances", "views"):
+                assert_same_value(getattr(table, column)[rows], getattr(expected, column), f"{name} {viewpoint}")
+
+
+def test_scan_tables_match_the_per_viewpoint_geometry(world, generated) -> None:
+    assert_tables_match_geometry(world)  # star: two neighbours in one view, above and below the horizon
+    assert_tables_match_geometry(generated[0])
+
+
+def test_batch_env_reuses_one_table_per_scan(generated) -> None:
+    world, episodes, store = generated
+    env = BatchEnv(world, store.get)
+    env.reset(episodes[:5])
+    tables = env._tables
+    env.reset(episodes[:5])
+    assert env._tables is tables  # nothing new to register
+    env.reset(episodes)
+    assert len(env._tables.node_names) == sum(len(world[name]) for name in {ep.scan for ep in episodes})
+
+
+def test_rejected_reset_keeps_the_batch(world) -> None:
+    env = BatchEnv(world, feature_source)
+    env.reset([instruction(CORRIDOR, FORWARD_PATH, instr_id="1_0")])
+    env.step([1])
+    bad = dataclasses.replace(instruction(STAR, ("c", "e"), instr_id="2_0"), path=("c", "nowhere"))
+    with pytest.raises(KeyError, match="2_0"):
+        env.reset([instruction(STAR, ("c", "e"), instr_id="3_0"), bad])
+    assert [o.viewpoint for o in env.observe()] == ["a1"]
+    assert env.trajectories() == {"1_0": [("a0", 0.0, 0.0), ("a1", 0.0, 0.0)]}
+    (obs,) = env.reset([instruction(STAR, ("c", "e"), instr_id="3_0")])  # the star registered above still works
+    assert obs.viewpoint == "c" and obs.candidates[obs.teacher_action - 1].viewpoint == "e"
+
+
+def test_empty_batch() -> None:
+    env = BatchEnv(make_world(), feature_source)
+    assert env.reset([]) == [] and env.step([]) == [] and env.done and env.trajectories() == {}
+
+
+def test_candidates_read_late_are_those_of_their_step(world) -> None:
+    env, reference = BatchEnv(world, feature_source), ReferenceEnv(world, feature_source)
+    batch = [instruction(STAR, ("c", "e"), heading=0.4, instr_id="1_0"), instruction(CORRIDOR, BACKWARD_PATH)]
+    first, expected = env.reset(batch), reference.reset(batch)
+    later = env.step([1, 2])
+    reference.step([1, 2])
+    env.reset([instruction(DEADEND, ("b0", "b1"))])  # a new batch: the old observations keep their values
+    for got, want in zip(first, expected, strict=True):
+        assert_same_observation(got, want)
+    assert_same_observations(later, reference.observe())
+
+
+def test_observations_pickle_as_values(world) -> None:
+    observations = BatchEnv(world, feature_source).reset([instruction(STAR, ("c", "e"), heading=1.0)])
+    copied = pickle.loads(pickle.dumps(observations))
+    assert_same_observations(copied, observations)
+    assert type(copied[0].__dict__["_candidates"]) is list  # not the batch it was cut from
