@@ -20,3 +20,7 @@ sim:
     wait_for_agent: true
     max_instruction_characters: 5000
     feature_check_limit: 20000
+    motion: jump
+    linear_speed: 0.5
+    angular_speed: 1.0
+    arrival_tolerance: 0.05

@@ -71,6 +71,7 @@ TOPIC_TYPES: dict[str, str] = {
     messages.TOPIC_CANDIDATE_MARKERS: MARKER_ARRAY,
     messages.TOPIC_GOAL_POSE: POSE_STAMPED,
     messages.TOPIC_DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
+    messages.TOPIC_ODOM: "nav_msgs/msg/Odometry",
 }
 
 # rmw's "infinite" duration, as ros2 bag record writes unset deadlines and lifespans.

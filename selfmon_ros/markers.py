@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, Vector3
-from nav_msgs.msg import Path
+from nav_msgs.msg import Odometry, Path
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -37,6 +37,7 @@ EDGE_WIDTH_M = 0.04
 CANDIDATE_DIAMETER_M = (0.15, 0.5)  # at probability 0 and 1
 LABEL_HEIGHT_M = 0.2
 LABEL_RISE_M = 0.35
+BASE_FRAME = "base_link"
 
 
 def _header(stamp: Time) -> Header:
@@ -67,6 +68,15 @@ def pose_from_msg(message: PoseStamped) -> tuple[np.ndarray, float]:
         raise ValueError(f"pose in frame {message.header.frame_id!r}, expected {FRAME_MAP!r}")
     p, q = message.pose.position, message.pose.orientation
     return np.array([p.x, p.y, p.z]), heading_of_yaw(yaw_of_quaternion(q.x, q.y, q.z, q.w))
+
+
+def odometry_msg(position: Sequence[float], heading: float, speed: float, yaw_rate: float, stamp: Time) -> Odometry:
+    """``/odom`` of the simulated base: its pose in ``map`` (odometry without drift: ``odom`` is ``map``)
+    and its twist in ``base_link`` (forward speed, counter-clockwise yaw rate)."""
+    odometry = Odometry(header=_header(stamp), child_frame_id=BASE_FRAME)
+    odometry.pose.pose = _pose(position, heading)
+    odometry.twist.twist.linear.x, odometry.twist.twist.angular.z = float(speed), float(yaw_rate)
+    return odometry
 
 
 def path_msg(scan: Scan, trajectory: Sequence[tuple[str, float, float]], stamp: Time) -> Path:

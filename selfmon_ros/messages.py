@@ -42,6 +42,7 @@ TOPIC_AGENT_POSE = "/agent_pose"
 TOPIC_AGENT_PATH = "/agent_path"
 TOPIC_CANDIDATE_MARKERS = "/candidate_markers"
 TOPIC_GOAL_POSE = "/goal_pose"  # the topic RViz's and Nav2's pose goals use
+TOPIC_ODOM = "/odom"  # the sim's simulated base in drive mode, 20 Hz
 TOPIC_DIAGNOSTICS = "/diagnostics"  # every node, once a second (the standard diagnostics topic)
 
 RELIABLE = "reliable"
@@ -80,6 +81,7 @@ TOPIC_QOS: dict[str, TopicQoS] = {
     TOPIC_CANDIDATE_MARKERS: TopicQoS(RELIABLE, VOLATILE, 10),
     TOPIC_GOAL_POSE: TopicQoS(RELIABLE, VOLATILE, 10),
     TOPIC_DIAGNOSTICS: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_ODOM: TopicQoS(RELIABLE, VOLATILE, 10),
 }
 
 # -- fields ----------------------------------------------------------------------------

@@ -9,6 +9,7 @@ errors go to ``/sim_status``. Topics: msg_docs/; parameters: :data:`PARAMETERS`.
 
 from __future__ import annotations
 
+import math
 import os
 import socket
 import sys
@@ -20,9 +21,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, KeyValue
 from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
@@ -38,7 +41,7 @@ from graph_sim import dataset, formats, metrics
 from graph_sim.env import BatchEnv, Observation
 from graph_sim.features import COMPUTED_SOURCES, FEATURE_SOURCES, ComputedFeatures, FeatureStore
 from graph_sim.formats import FormatError, InstructionEpisode
-from graph_sim.world import World
+from graph_sim.world import World, heading_between, wrap_angle
 from selfmon_ros import markers, messages
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, Limits, MessageError, check_minimums, quote
@@ -54,6 +57,10 @@ IDENTITY_PERIOD_S = 2.0  # how often a sim repeats its /sim_identity
 INSTRUCTION_ACK_TIMEOUT_S = 1.0
 RESULT_ACK_TIMEOUT_S = 5.0
 MAX_NAMES_IN_STATUS = 12  # navigable ids listed in a rejection before "and N more"
+JUMP, DRIVE = "jump", "drive"
+MOTIONS = (JUMP, DRIVE)
+ODOM_RATE_HZ = 20.0
+HEADING_TOLERANCE_RAD = 1e-9  # turned far enough to drive: the base aims exactly, then moves
 
 CONFIG_ERRORS = (FormatError, FileNotFoundError, ValueError, KeyError, ParameterException)
 
@@ -104,7 +111,16 @@ PARAMETERS: dict[str, ParameterSpec] = {
         20000,
         "the feature lines of the selected scans are decoded and checked at start when there are at most this many "
         "panoramas; past it (a multi-GB TSV) a bad line fails only the episode that meets it",
+        minimum=0,
     ),
+    "motion": ParameterSpec(
+        JUMP,
+        "jump (a chosen viewpoint is reached at once) | drive (a simulated base turns, then drives to it at "
+        "angular_speed and linear_speed, publishing /odom at 20 Hz; the next step follows on arrival)",
+    ),
+    "linear_speed": ParameterSpec(0.5, "drive: metres per second of the simulated base", minimum=0.001),
+    "angular_speed": ParameterSpec(1.0, "drive: radians per second the simulated base turns in place", minimum=0.001),
+    "arrival_tolerance": ParameterSpec(0.05, "drive: metres from the goal that count as arrived", minimum=0.0),
 }
 
 
@@ -128,9 +144,15 @@ class SimConfig:
     wait_for_agent: bool
     max_instruction_characters: int
     feature_check_limit: int
+    motion: str = JUMP
+    linear_speed: float = 0.5
+    angular_speed: float = 1.0
+    arrival_tolerance: float = 0.05
 
     def __post_init__(self) -> None:
         check_minimums(self, **minimums(PARAMETERS))
+        if self.motion not in MOTIONS:
+            raise ValueError(f"parameter 'motion' must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
         if not self.step_timeout > 0.0:
             raise ValueError(f"parameter 'step_timeout' must be > 0 seconds, got {self.step_timeout}")
         if self.feature_source and self.feature_source not in FEATURE_SOURCES:
@@ -247,6 +269,17 @@ class _Running:
     published_at: float = 0.0  # when the awaited step went out
 
 
+@dataclass
+class _Motion:
+    """The simulated base driving to a chosen viewpoint (drive mode)."""
+
+    viewpoint: str
+    position: np.ndarray
+    heading: float
+    goal: np.ndarray
+    goal_heading: float
+
+
 @dataclass(frozen=True)
 class _Pose:
     scan: str
@@ -280,6 +313,10 @@ class SimNode(Node):
         self._pose_pub = publisher(self, PoseStamped, messages.TOPIC_AGENT_POSE)
         self._path_pub = publisher(self, PathMsg, messages.TOPIC_AGENT_PATH)
         self._house_drawn: str | None = None  # the scan /house_markers shows
+        self._motion: _Motion | None = None  # drive mode: the base on its way to the chosen viewpoint
+        self._odom_pub = publisher(self, Odometry, messages.TOPIC_ODOM)
+        if self.config.motion == DRIVE:
+            self.create_timer(1.0 / ODOM_RATE_HZ, self._guarded(self._drive))
         self._diagnostics_pub = publisher(self, DiagnosticArray, messages.TOPIC_DIAGNOSTICS)
         self.stats = NodeStats("episodes_done", "steps_answered", "messages_rejected")
         self.create_service(Trigger, "~/cancel", self._guarded_service(self._on_cancel))
@@ -492,13 +529,56 @@ class SimNode(Node):
             self.env.stop(0)
             self._finish(messages.STATUS_STOPPED)
         elif choice.viewpoint in running.names:
-            observation = self.env.move_to(0, choice.viewpoint)
-            if observation.done:
-                self._finish(messages.STATUS_MAX_STEPS)
+            if self.config.motion == DRIVE:
+                self._drive_to(running, choice.viewpoint)
             else:
-                self._publish_step(observation)
+                self._arrive(choice.viewpoint)
         else:
             self._reject(running.key, self._refusal(running, choice.viewpoint))
+
+    def _arrive(self, viewpoint: str) -> None:
+        """The agent stands at ``viewpoint``: the next step, or the end at the step limit."""
+        observation = self.env.move_to(0, viewpoint)
+        if observation.done:
+            self._finish(messages.STATUS_MAX_STEPS)
+        else:
+            self._publish_step(observation)
+
+    # -- drive mode: a simulated base closes the loop a real one under Nav2 would -----------
+
+    def _drive_to(self, running: _Running, viewpoint: str) -> None:
+        """Start driving to ``viewpoint``; until arrival no step awaits a choice and no step clock runs."""
+        scan = self.data.world[running.episode.scan]
+        here, heading, _ = self.env.trajectories()[running.episode.instr_id][-1]
+        start, goal = scan.position(here), scan.position(viewpoint)
+        self._motion = _Motion(viewpoint, start.copy(), float(heading), goal, float(heading_between(start, goal)))
+        running.key, running.deadline = "", math.inf
+
+    def _drive(self) -> None:
+        """One 20 Hz tick of the base: turn towards the goal, then drive straight to it; /odom either way."""
+        motion = self._motion
+        if motion is None:
+            return
+        dt, turn, speed = 1.0 / ODOM_RATE_HZ, 0.0, 0.0
+        left = float(wrap_angle(motion.goal_heading - motion.heading))
+        remaining = motion.goal - motion.position
+        distance = float(np.linalg.norm(remaining))
+        if abs(left) > HEADING_TOLERANCE_RAD:
+            turn = math.copysign(min(abs(left), self.config.angular_speed * dt), left)
+            motion.heading += turn
+        elif distance > self.config.arrival_tolerance:
+            speed = min(distance, self.config.linear_speed * dt)
+            motion.position = motion.position + remaining / distance * speed
+        else:
+            self._motion = None
+            self._odom_pub.publish(markers.odometry_msg(motion.goal, motion.goal_heading, 0.0, 0.0, self._now()))
+            self._arrive(motion.viewpoint)
+            return
+        odometry = markers.odometry_msg(motion.position, motion.heading, speed / dt, -turn / dt, self._now())
+        self._odom_pub.publish(odometry)
+
+    def _now(self) -> Any:
+        return self.get_clock().now().to_msg()
 
     def _refusal(self, running: _Running, choice: str) -> str:
         """Why ``choice`` (well formed, neither STOP nor navigable now) is refused."""
@@ -533,7 +613,7 @@ class SimNode(Node):
         """
         running = self._current
         assert running is not None
-        self._current = None
+        self._current, self._motion = None, None
         episode = running.episode
         start = [(episode.path[0], float(episode.heading), 0.0)]  # if the reset itself failed
         trajectory = self.env.trajectories().get(episode.instr_id, start)
@@ -597,7 +677,7 @@ class SimNode(Node):
             self._status(messages.EVENT_INTERRUPTED, running.episode.instr_id, reason)
             if not running.free:
                 self._queue.appendleft(running.episode)
-            self._current = None
+            self._current, self._motion = None, None
         elif self._pending_human is not None:
             reason = f"{quote(self._pending_human)} replaced before it started"
             self._status(messages.EVENT_INTERRUPTED, "instruction", reason)

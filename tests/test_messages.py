@@ -372,6 +372,7 @@ def test_qos_table_matches_the_topic_design() -> None:
         "/candidate_markers": ("reliable", "volatile", 10),
         "/goal_pose": ("reliable", "volatile", 10),
         "/diagnostics": ("reliable", "volatile", 10),
+        "/odom": ("reliable", "volatile", 10),
     }
     assert {t: (q.reliability, q.durability, q.depth) for t, q in messages.TOPIC_QOS.items()} == expected
 
@@ -447,6 +448,7 @@ TOPIC_TYPES = {
     "/candidate_markers": ("visualization_msgs/msg/MarkerArray", {"markers"}),
     "/goal_pose": ("geometry_msgs/msg/PoseStamped", {"header", "pose"}),
     "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", {"header", "status"}),
+    "/odom": ("nav_msgs/msg/Odometry", {"header", "child_frame_id", "pose", "twist"}),
 }
 
 
