@@ -1,0 +1,74 @@
+"""Cost per episode of the three decoding modes on one checkpoint, rounds interleaved.
+
+    python bench/bench_decode.py [--checkpoint PT] [--split val_unseen] [--episodes 270] [--repeats 5]
+
+Prints, per mode, the median milliseconds per episode over the repeats with their min-max,
+and each mode's ratio to greedy taken within the same round (median and min-max of those
+ratios), so machine noise that hits a whole round cancels. One torch thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np
+import torch
+
+from graph_sim import dataset, formats
+from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, load_agent
+from selfmon_ros.agent.decoding import BEAM, GREEDY, PROGRESS
+from selfmon_ros.agent.inference import evaluate_result, run_inference
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    parser.add_argument("--split", default="val_unseen")
+    parser.add_argument("--episodes", type=int, default=270, help="instructions decoded per round")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--beam-size", type=int, default=15)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    model, checkpoint = load_agent(args.checkpoint)
+    cfg = checkpoint.config.replace(beam_size=args.beam_size)
+    paths = dataset.resolve_dataset(splits=(args.split,))
+    instructions = formats.expand_instructions(paths.load_episodes())
+    episodes = dataset.select_episodes(instructions, (), args.episodes, str(paths.episodes[0]))
+    world = paths.load_world(episodes)
+    features = paths.open_features(episodes)
+    modes = (GREEDY, PROGRESS, BEAM)
+    seconds: dict[str, list[float]] = {m: [] for m in modes}
+    success: dict[str, float] = {}
+    for round_index in range(args.repeats + 1):  # round 0 warms the feature reader's cache
+        for mode in modes if round_index % 2 else modes[::-1]:
+            start = time.perf_counter()
+            result = run_inference(model, checkpoint.vocab, world, features.get, episodes, mode, cfg)
+            elapsed = time.perf_counter() - start
+            if round_index:
+                seconds[mode].append(elapsed)
+            success[mode] = evaluate_result(result, world, episodes)["final"]["success"]
+    setting = f"{len(episodes)} episodes, beam {args.beam_size}, {args.repeats} rounds"
+    print(f"{args.checkpoint.name} on {args.split}: {setting}")
+    print("| mode | ms / episode, median [min-max] | x greedy, same round: median [min-max] | SR |")
+    print("|---|---:|---:|---:|")
+    greedy = np.array(seconds[GREEDY])
+    for mode in modes:
+        per_episode = np.array(seconds[mode]) / len(episodes) * 1e3
+        ratio = np.array(seconds[mode]) / greedy
+        print(
+            f"| {mode} | {np.median(per_episode):.2f} [{per_episode.min():.2f}-{per_episode.max():.2f}] | "
+            f"{np.median(ratio):.2f}x [{ratio.min():.2f}-{ratio.max():.2f}] | {success[mode]:.3f} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
