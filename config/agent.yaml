@@ -8,6 +8,7 @@ agent:
     checkpoint: ''
     mode: progress
     max_backtracks: -1
+    progress_margin: 0.0
     device: cpu
     threads: 0
     cache_mb: 2.0

@@ -100,6 +100,11 @@ PARAMETERS: dict[str, ParameterSpec] = {
         minimum=-1,
         read_only=False,
     ),
+    "progress_margin": ParameterSpec(
+        0.0,
+        "progress inference: walk back only when the monitor's estimate falls by more than this (0 = any fall)",
+        minimum=0.0,
+    ),
     "threads": ParameterSpec(0, "torch intra-op threads; 0 = torch's default", minimum=0),
     "cache_mb": ParameterSpec(
         2.0,
@@ -131,6 +136,7 @@ class AgentNodeConfig:
     device: str
     max_backtracks: int
     threads: int
+    progress_margin: float = 0.0
     cache_mb: float = 2.0
     max_candidates: int = Limits.max_candidates
     max_feature_values: int = Limits.max_feature_values
@@ -176,6 +182,7 @@ def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
         config.mode,
         None if config.max_backtracks < 0 else config.max_backtracks,
         cache_bytes=int(config.cache_mb * 2**20) if config.cache_mb else None,
+        progress_margin=config.progress_margin,
     )
     summary = (
         f"checkpoint {path} (arch {cfg.arch}, iteration {checkpoint.iteration}, {len(checkpoint.vocab)} words, "
@@ -423,7 +430,10 @@ class AgentNode(Node):
         cache_bytes = int(self.config.cache_mb * 2**20) if self.config.cache_mb else None
         limit = None if backtracks < 0 else backtracks
         try:
-            stepper = EpisodeStepper(current.model, current.vocab, current.cfg, mode, limit, cache_bytes=cache_bytes)
+            margin = self.config.progress_margin
+            stepper = EpisodeStepper(
+                current.model, current.vocab, current.cfg, mode, limit, cache_bytes=cache_bytes, progress_margin=margin
+            )
         except ValueError as error:  # e.g. progress inference without a progress monitor
             return SetParametersResult(successful=False, reason=str(error))
         self._next_stepper = stepper

@@ -228,6 +228,7 @@ def agent_parameters(args: argparse.Namespace, checkpoint: Path) -> dict[str, An
         "mode": args.mode,
         "device": args.device,
         "max_backtracks": args.max_backtracks,
+        "progress_margin": float(args.progress_margin),
         "threads": args.agent_threads,
         "cache_mb": float(args.agent_cache_mb),
     }
@@ -456,6 +457,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=-1,
         help="progress inference: walk-backs per episode; -1 = the checkpoint's max_steps",
+    )
+    run.add_argument(
+        "--progress-margin",
+        type=float,
+        default=0.0,
+        help="progress inference: walk back only when the estimate falls by more than this (default 0: any fall)",
     )
     run.add_argument("--agent-threads", type=int, default=0, help="torch threads of the agent; 0 = torch's default")
     run.add_argument(

@@ -178,6 +178,22 @@ def test_progress_inference_reduces_to_greedy(infer, model, monkeypatch, setting
     assert all(e.backtracks == 0 for e in result.episodes)
 
 
+def test_a_progress_margin_above_any_fall_is_greedy_and_zero_is_the_text_rule(infer):
+    greedy, every_fall = infer("greedy"), infer("progress")
+    never = infer("progress", progress_margin=2.0)  # estimates lie in [-1, 1]: no fall exceeds 2
+    assert never.leaderboard_trajectories() == greedy.leaderboard_trajectories()
+    assert all(e.backtracks == 0 for e in never.episodes)
+    assert infer("progress", progress_margin=0.0).leaderboard_trajectories() == every_fall.leaderboard_trajectories()
+    some = infer("progress", progress_margin=1e-3)
+    assert 0 < sum(e.backtracks for e in some.episodes) <= sum(e.backtracks for e in every_fall.episodes)
+    for episode in some.episodes:
+        for record in episode.records:
+            if record["event"] == EVENT_BACKTRACK:
+                assert record["progress"] < record["previous_progress"] - 1e-3 + 1e-6
+    with pytest.raises(ValueError, match="progress_margin must be >= 0"):
+        infer("progress", progress_margin=-0.1)
+
+
 def test_beam_of_one_is_greedy(infer, cfg):
     greedy = infer("greedy")
     beam = infer("beam", cfg.replace(beam_size=1))

@@ -120,13 +120,15 @@ def _eval(args: argparse.Namespace) -> int:
             cfg,
             args.batch_size,
             args.max_backtracks,
+            progress_margin=args.progress_margin,
         )
         for path in write_outputs(result, args.out / split).values():
             print(f"wrote {path}", file=sys.stderr)
         rows[split] = data.score(split, result.final_trajectories())
     search = {
         GREEDY: "",
-        "progress": f", max_backtracks {cfg.max_steps if args.max_backtracks is None else args.max_backtracks}",
+        "progress": f", max_backtracks {cfg.max_steps if args.max_backtracks is None else args.max_backtracks}"
+        f", progress margin {args.progress_margin:g}",
         "beam": f", beam size {cfg.beam_size}",
     }[args.mode]
     print(f"checkpoint {args.checkpoint} (iteration {checkpoint.iteration}, arch {cfg.arch}); {args.mode}{search}")
@@ -196,6 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--mode", choices=MODES, default=GREEDY, help="greedy | progress (inference) | beam (search)")
     ev.add_argument("--beam-size", type=int, help="beam width (default: the checkpoint's beam_size)")
     ev.add_argument("--max-backtracks", type=int, help="progress inference: walk-backs (default: max_steps)")
+    margin_help = "progress inference: walk back only when the estimate falls by more than this (default 0: any fall)"
+    ev.add_argument("--progress-margin", type=float, default=0.0, help=margin_help)
     ev.add_argument("--device", default="cpu", help="cpu or cuda")
     ev.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE, help="instructions decoded together")
     ev.set_defaults(func=_eval)

@@ -8,7 +8,8 @@ one) and moves. Both therefore take the same decisions from the same observation
 * ``greedy``: the most probable action; after ``max_steps`` moves the answer is STOP
   without another decoder step.
 * ``progress`` (Ma et al. 2019, section 3.3): greedy, but when the monitor's estimate at a
-  new viewpoint is below the one at the viewpoint before (and backtracks remain), walk
+  new viewpoint is below the one at the viewpoint before by more than ``progress_margin``
+  (0: any fall; the text's rule) and backtracks remain, walk
   back there, restore its decoder state and take its next most probable untried action
   (STOP included). A move is accepted when progress did not fall or the budget is spent;
   at most ``max_steps`` accepted moves, then STOP (``max_steps``, after a decoder step).
@@ -217,6 +218,7 @@ class Decoder:
         mode: str,
         cache: ProjectionCache,
         max_backtracks: int | None = None,
+        progress_margin: float = 0.0,
     ) -> None:
         if mode not in WALK_MODES:
             raise ValueError(f"unknown stepping mode {mode!r}; choose one of {WALK_MODES}")
@@ -225,6 +227,9 @@ class Decoder:
         self.max_backtracks = cfg.max_steps if max_backtracks is None else max_backtracks
         if self.max_backtracks < 0:
             raise ValueError(f"max_backtracks must be >= 0, got {self.max_backtracks}")
+        if not progress_margin >= 0.0:
+            raise ValueError(f"progress_margin must be >= 0, got {progress_margin}")
+        self.progress_margin = progress_margin
         self.model, self.cfg, self.mode, self.cache = model, cfg, mode, cache
         self.walks: list[Walk] = []
 
@@ -294,7 +299,7 @@ class Decoder:
             parent = walk.current
             if (
                 parent is not None
-                and evaluation.progress < parent.evaluation.progress
+                and evaluation.progress < parent.evaluation.progress - self.progress_margin
                 and walk.backtracks < self.max_backtracks
             ):
                 walk.backtracks += 1

@@ -129,6 +129,7 @@ def run_inference(
     batch_size: int | None = None,
     max_backtracks: int | None = None,
     cache_poses: int = DEFAULT_CACHE_POSES,
+    progress_margin: float = 0.0,
 ) -> InferenceResult:
     """Decode every episode with ``mode`` (``greedy`` | ``progress`` | ``beam``).
 
@@ -136,7 +137,8 @@ def run_inference(
     ``cfg`` supplies ``max_steps``, ``beam_size``, ``feature_dim`` and ``use_vision``;
     ``batch_size`` defaults to ``cfg.batch_size`` instructions per batch (beam search
     evaluates up to ``batch_size * beam_size`` rows per step); ``max_backtracks`` (progress
-    inference only) defaults to ``cfg.max_steps``. The model is put in eval mode for the
+    inference only) defaults to ``cfg.max_steps``; a fall of the progress estimate smaller than
+    ``progress_margin`` is not walked back (0: every fall is). The model is put in eval mode for the
     run and returned to its previous mode afterwards.
     """
     if mode not in MODES:
@@ -163,7 +165,7 @@ def run_inference(
                 if mode == BEAM:
                     chunk_results = decoder.beam(chunk, cfg.beam_size)
                 else:
-                    chunk_results = decoder.walk(chunk, mode, max_backtracks)
+                    chunk_results = decoder.walk(chunk, mode, max_backtracks, progress_margin)
                 for i, result in zip(chunk_index, chunk_results, strict=False):
                     results[i] = result
                 if len(decoder.cache) > cache_poses:
@@ -305,10 +307,12 @@ class _Decoder:
         }
 
     # -- greedy and progress inference ---------------------------------------------------
-    def walk(self, chunk: Sequence[InstructionEpisode], mode: str, max_backtracks: int) -> list[EpisodeResult]:
+    def walk(
+        self, chunk: Sequence[InstructionEpisode], mode: str, max_backtracks: int, progress_margin: float
+    ) -> list[EpisodeResult]:
         """Drive the decoding core over the world: observe where each decision leads."""
         encoded, _ = self.encode(chunk)
-        decoder = Decoder(self.model, self.cfg, mode, self.cache, max_backtracks)
+        decoder = Decoder(self.model, self.cfg, mode, self.cache, max_backtracks, progress_margin)
         decoder.begin(encoded)
         starts = [(e.path[0], float(e.heading), 0.0) for e in chunk]
         walked = [[pose] for pose in starts]  # what the agent physically traversed

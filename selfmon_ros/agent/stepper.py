@@ -99,6 +99,7 @@ class EpisodeStepper:
         max_backtracks: int | None = None,
         cache_poses: int = 4096,
         cache_bytes: int | None = None,
+        progress_margin: float = 0.0,
     ) -> None:
         self.model = model.eval()
         self.vocab = vocab
@@ -106,7 +107,7 @@ class EpisodeStepper:
         self.mode = mode
         self.device = next(model.parameters()).device
         self.cache = ProjectionCache(model, max_entries=cache_poses, max_bytes=cache_bytes)
-        self.decoder = decoding.Decoder(model, cfg, mode, self.cache, max_backtracks)
+        self.decoder = decoding.Decoder(model, cfg, mode, self.cache, max_backtracks, progress_margin)
         self._started = False
         self._held: decoding.Decision | None = None  # chosen on a walk back, answered on arrival
         self._arriving: str | None = None  # the viewpoint the last decision moved to (None: the start)
