@@ -363,6 +363,15 @@ def run_live(args: argparse.Namespace) -> int:
     _write_json(args.metrics_json, scored, mode=args.mode, bag=str(bag_path), source="live", feature_source=source)
     if args.metrics_json is not None:
         _say(f"wrote {args.metrics_json}")
+    if args.report is not None:
+        try:
+            contents = read_bag(bag_path)
+        except (BagError, FileNotFoundError) as error:
+            _say(f"error: the report: {error}")
+            return EXIT_FAILED
+        episodes = {e.instr_id: e for e in selection.selected}
+        if _write_report(args, contents, results, episodes, world, scored, source) is not None:
+            return EXIT_FAILED
     if interrupted:
         return EXIT_INTERRUPTED
     failed = {status: count for status, count in scored.statuses.items() if status in messages.FAILED_STATUSES}
@@ -425,7 +434,33 @@ def run_from_bag(args: argparse.Namespace) -> int:
     mode = contents.custom_data.get(CUSTOM_PREFIX + "mode", "")
     run = {"bag": str(args.from_bag), "source": "bag", "feature_source": feature_source, "mode": mode}
     _write_json(args.metrics_json, scored, **run, complete=contents.complete)
+    if args.report is not None:
+        return _write_report(args, contents, chosen, episodes, world, scored, feature_source) or EXIT_OK
     return EXIT_OK
+
+
+def _write_report(
+    args: argparse.Namespace,
+    contents: BagContents,
+    results: Mapping[str, Mapping[str, Any]],
+    episodes: Mapping[str, InstructionEpisode],
+    world: World,
+    scored: Scored,
+    feature_source: str,
+) -> int | None:
+    """``--report DIR`` (:mod:`selfmon_ros.report`): None when written, else the exit status."""
+    from selfmon_ros import report
+
+    try:
+        traces = report.collect_traces(contents, results, episodes, scored.per_episode)
+        info = report.run_info(contents, CUSTOM_PREFIX, feature_source)
+        bag = str(contents.path)
+        index = report.write_report(args.report, traces, world, scored.aggregate, info, bag, progress=not args.quiet)
+    except (FormatError, ValueError, OSError) as error:
+        _say(f"error: the report: {error}")
+        return EXIT_CONFIG_ERROR
+    _say(f"wrote the report {index} ({len(traces)} episode pictures beside it, in {index.parent})")
+    return None
 
 
 def _files(paths: dataset.DatasetPaths) -> str:
@@ -492,12 +527,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--metrics-json", type=Path, metavar="FILE", help="also write the per-episode and aggregate figures as JSON"
     )
+    parser.add_argument(
+        "--report",
+        type=Path,
+        metavar="DIR",
+        help="also draw the run from its bag: one PNG per episode (map, progress, text attention) and a "
+        "self-contained DIR/index.html with the metrics table (created if missing; its files are replaced)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.report is not None and args.report.exists() and not args.report.is_dir():
+        _say(f"error: --report {args.report}: exists and is not a directory")
+        return EXIT_CONFIG_ERROR
     return run_command(PROG, lambda: run_from_bag(args) if args.from_bag is not None else run_live(_checked(args)))
 
 

@@ -104,8 +104,8 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
         assert sum(e.backtracks for e in reference.episodes) > 0
     # Every topic was recorded: one choice per decision record (a walk back and a STOP at the
     # step limit included), one estimate and one attention vector per decoder step.
-    # (/instruction is a person's input: nobody typed one.)
-    assert {m.topic for m in contents.messages} == set(TOPIC_TYPES) - {messages.TOPIC_INSTRUCTION}
+    # (/instruction is a person's input: nobody typed one; /odom is the drive mode's.)
+    assert {m.topic for m in contents.messages} == set(TOPIC_TYPES) - {messages.TOPIC_INSTRUCTION, messages.TOPIC_ODOM}
     decisions = sum(len(e.records) for e in reference.episodes)
     assert len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)) == decisions
     progress = [m.decode().data for m in contents.on(messages.TOPIC_PROGRESS)]
@@ -113,9 +113,14 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
     attention = contents.on(messages.TOPIC_TEXT_ATTENTION)
     assert len(attention) == len(progress)
     assert text_attention_from_msg(attention[0].decode())[0] == f"{tiny.episodes[0].instr_id}/0"
+
     # Drawing: every move's /goal_pose, placed by the agent from /agent_pose and /navigable
     # alone, is the position of the viewpoint it chose; the house is drawn once per scan.
-    assert len(contents.on(messages.TOPIC_AGENT_POSE)) == len(contents.on(messages.TOPIC_NAVIGABLE))
+    # Every step has its pose, stamped like its /navigable (a transient-local pose may come twice).
+    def stamps(topic: str) -> set[tuple[int, int]]:
+        return {(m.decode().header.stamp.sec, m.decode().header.stamp.nanosec) for m in contents.on(topic)}
+
+    assert stamps(messages.TOPIC_NAVIGABLE) <= stamps(messages.TOPIC_AGENT_POSE)
     choices = [m.decode() for m in contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)]
     moves = [(c.key.rsplit("/", 1)[0], c.value) for c in choices if c.value != messages.STOP_NAME]
     goals = [m.decode().pose.position for m in contents.on(messages.TOPIC_GOAL_POSE)]
