@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import pickle
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,9 +16,12 @@ from graph_sim import formats, metrics
 from graph_sim.env import SUCCESS_RADIUS, BatchEnv, Observation, _scan_table, progress_target
 from graph_sim.features import FeatureStore
 from graph_sim.formats import InstructionEpisode
-from graph_sim.panorama import STOP, Candidate, _geometry, candidate_features, navigable
+from graph_sim.panorama import STOP, Candidate, _geometry
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
+from legacy_env import LegacyBatchEnv  # noqa: E402  (bench/: the reference implementation)
 
 HALF_PI = math.pi / 2
 
@@ -331,134 +336,7 @@ def test_reset_replaces_the_previous_batch(env) -> None:
 # every observation must agree with it value for value and dtype for dtype.
 
 
-@dataclasses.dataclass
-class _ReferenceState:
-    episode: InstructionEpisode
-    viewpoint: str
-    heading: float
-    elevation: float = 0.0
-    steps: int = 0
-    done: bool = False
-    trajectory: list[tuple[str, float, float]] = dataclasses.field(default_factory=list)
-    candidates: list[Candidate] | None = None
-
-    def navigable(self, world: World) -> list[Candidate]:
-        if self.candidates is None:
-            self.candidates = navigable(world[self.episode.scan], self.viewpoint, self.heading, self.elevation)
-        return self.candidates
-
-
-class ReferenceEnv:
-    """graph_sim.env.BatchEnv as it was before it was vectorised: one episode at a time."""
-
-    def __init__(self, world: World, features, max_steps: int = 20) -> None:
-        self.world = world
-        self.features = features
-        self.max_steps = max_steps
-        self._states: list[_ReferenceState] = []
-
-    def reset(self, episodes):
-        states = []
-        for ep in episodes:
-            scan = self.world[ep.scan]
-            for vp in (ep.path[0], ep.path[-1]):
-                if not scan.has(vp):
-                    raise KeyError(f"episode {ep.instr_id}: viewpoint {vp} is not in scan {ep.scan}")
-            if not np.isfinite(scan.distance(ep.path[0], ep.path[-1])):
-                raise ValueError(f"episode {ep.instr_id}: goal {ep.path[-1]} is unreachable from {ep.path[0]}")
-            state = _ReferenceState(ep, ep.path[0], float(ep.heading))
-            state.trajectory.append((state.viewpoint, state.heading, state.elevation))
-            states.append(state)
-        self._states = states
-        return self.observe()
-
-    def step(self, actions):
-        if len(actions) != len(self._states):
-            raise ValueError(f"got {len(actions)} actions for a batch of {len(self._states)} episodes")
-        actions = [int(a) for a in actions]
-        live = [(s, a) for s, a in zip(self._states, actions, strict=False) if not s.done]
-        for state, action in live:
-            self._check(state, action)
-        for state, action in live:
-            self._apply(state, action)
-        return self.observe()
-
-    def move_to(self, index, viewpoint):
-        state = self._states[index]
-        cands = state.navigable(self.world)
-        action = next((k for k, c in enumerate(cands, start=1) if c.viewpoint == viewpoint), None)
-        if action is None:
-            raise ValueError(
-                f"episode {state.episode.instr_id}: viewpoint {viewpoint} is not navigable from {state.viewpoint}"
-            )
-        if not state.done:
-            self._apply(state, action)
-        return self._observe(state)
-
-    def stop(self, index):
-        state = self._states[index]
-        state.done = True
-        return self._observe(state)
-
-    def _check(self, state, action):
-        count = len(state.navigable(self.world))
-        if not 0 <= action <= count:
-            raise ValueError(
-                f"episode {state.episode.instr_id}: action {action} out of range 0..{count} "
-                f"at viewpoint {state.viewpoint}"
-            )
-
-    def _apply(self, state, action):
-        self._check(state, action)
-        cands = state.navigable(self.world)
-        if action == STOP:
-            state.done = True
-            return
-        chosen = cands[action - 1]
-        state.viewpoint, state.heading, state.elevation = chosen.viewpoint, chosen.heading, 0.0
-        state.candidates = None
-        state.steps += 1
-        state.trajectory.append((state.viewpoint, state.heading, state.elevation))
-        if state.steps >= self.max_steps:
-            state.done = True
-
-    def observe(self):
-        return [self._observe(s) for s in self._states]
-
-    def _observe(self, state):
-        ep = state.episode
-        scan = self.world[ep.scan]
-        goal = ep.path[-1]
-        cands = state.navigable(self.world)
-        feats = candidate_features(np.asarray(self.features(ep.scan, state.viewpoint)), cands)
-        if state.viewpoint == goal:
-            teacher = STOP
-        else:
-            hop = scan.next_step(state.viewpoint, goal)
-            teacher = next(k for k, c in enumerate(cands, start=1) if c.viewpoint == hop)
-        dist = scan.distance(state.viewpoint, goal)
-        return Observation(
-            instr_id=ep.instr_id,
-            instruction=ep.instruction,
-            scan=ep.scan,
-            viewpoint=state.viewpoint,
-            heading=state.heading,
-            elevation=state.elevation,
-            step=state.steps,
-            candidates=cands,
-            features=feats,
-            teacher_action=teacher,
-            progress=progress_target(dist, scan.distance(ep.path[0], goal)),
-            distance_to_goal=dist,
-            done=state.done,
-        )
-
-    @property
-    def done(self):
-        return all(s.done for s in self._states)
-
-    def trajectories(self):
-        return {s.episode.instr_id: list(s.trajectory) for s in self._states}
+ReferenceEnv = LegacyBatchEnv
 
 
 def assert_same_value(got, expected, what: str) -> None:
