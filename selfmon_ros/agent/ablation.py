@@ -26,6 +26,7 @@ from graph_sim.baselines import oracle_submission, random_submission
 from graph_sim.command import run_command
 from graph_sim.dataset import FEATURES_FILE, DatasetPaths, default_dataset_dir, named_episode_files, split_file
 from graph_sim.features import FEATURE_SOURCES, FeatureSpec
+from selfmon_ros.agent import significance
 from selfmon_ros.agent.config import add_set_argument
 
 SPLITS = ("val_seen", "val_unseen")
@@ -45,6 +46,13 @@ TRAINED = (  # in training order: the rows the others are compared with first
     TrainedRow("baseline (follower)", "follower", ("arch=follower",)),
     TrainedRow("vision-blind", "vision_blind", ("arch=follower", "use_vision=false")),
     TrainedRow("language-blind", "language_blind", ("arch=follower", "use_language=false")),
+)
+# The orderings the paper reports, each (the row it improves on, the row): tested pairwise.
+CLAIMS = (
+    ("baseline (follower)", "co-grounding"),
+    ("co-grounding", "+ progress monitor"),
+    ("+ progress monitor", "+ progress inference"),
+    ("beam w/o PM", "beam + PM"),
 )
 # (row name, run, inference mode)
 EVALUATED = (
@@ -215,6 +223,8 @@ def _evaluate_seed(
             result = run_inference(model, checkpoint.vocab, data.world, data.feature, data.splits[split], mode, cfg)
             row = evaluate_result(result, data.world, data.splits[split])
             row.update(seconds=time.perf_counter() - start, iteration=checkpoint.iteration, seed=seed)
+            scores = metrics_per_episode(result, data.world, data.splits[split])["final"]
+            row["per_episode"] = {k: [m.success, m.spl] for k, m in scores.items()}  # for the paired tests
             per_seed.setdefault(name, {}).setdefault(split, []).append(row)
             write_outputs(result, runs / "outputs" / f"{run}_{mode}_{split}")
             if seed == 0 and base_run == "selfmon" and mode == "greedy" and split == figure_split:
@@ -293,7 +303,44 @@ def format_tables(
                 f"| {name} | {split} | {lb['nav_error']:.2f} | {lb['success']:.3f} | {lb['oracle_success']:.3f} "
                 f"| {lb['spl']:.3f} | {lb['length']:.1f} |"
             )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + significance_tables(results, names, splits)) + "\n"
+
+
+def significance_tables(results: Mapping[str, Mapping], names: Sequence[str], splits: Sequence[str]) -> list[str]:
+    """SR and SPL with 95% intervals over seeds, and the paper's row-to-row claims under a paired bootstrap."""
+    seeded = [n for n in names if all("per_seed" in results[n][s] for s in splits)]
+    lines = ["", "SR and SPL (final paths), mean over seeds [95% t interval over seeds; - with one seed]:", ""]
+    lines += ["| row | " + " | ".join(f"{s} {c}" for s in splits for c in ("SR", "SPL")) + " |"]
+    lines += ["|---|" + "---:|" * (2 * len(splits))]
+    for name in seeded:
+        cells = []
+        for split in splits:
+            for key in ("success", "spl"):
+                values = [r["final"][key] for r in results[name][split]["per_seed"]]
+                interval = significance.seed_interval(values)
+                spread = "" if interval is None else f" [{interval.low:.3f}, {interval.high:.3f}]"
+                cells.append(f"{np.mean(values):.3f}{spread}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    pairs = [(a, b) for a, b in CLAIMS if a in seeded and b in seeded]
+    if not pairs:
+        return lines
+    lines += [
+        "",
+        f"The paper's claims, row against row: mean difference over episodes pooled over seeds, 95% paired "
+        f"bootstrap interval ({significance.BOOTSTRAP_RESAMPLES} resamples); real = the interval excludes 0:",
+        "",
+        "| claim | split | ΔSR | real | ΔSPL | real |",
+        "|---|---|---:|---|---:|---|",
+    ]
+    for before, after in pairs:
+        for split in splits:
+            cells = []
+            for column in (0, 1):
+                rows = [[r["per_episode"] for r in results[n][split]["per_seed"]] for n in (before, after)]
+                delta = significance.paired_bootstrap(*significance.paired_values(*rows, column))
+                cells += [delta.text(signed=True), "yes" if delta.excludes_zero else "no"]
+            lines.append(f"| {after} > {before} | {split} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def plot_figures(records: Sequence[tuple[str, bool, list[dict]]], out: Path, split: str = "val_unseen") -> None:

@@ -1,0 +1,87 @@
+"""Which differences between ablation rows are real: intervals over seeds, paired bootstrap over episodes.
+
+Two rows of a table are decoded on the same episodes, so their difference is judged on
+pairs: resample the (seed, episode) pairs with replacement and take the spread of the mean
+difference (Efron & Tibshirani's percentile interval). Seed-to-seed spread of a row's own
+mean is a Student t interval over the seeds' means.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+CONFIDENCE = 0.95
+BOOTSTRAP_RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+
+
+@dataclass(frozen=True)
+class Interval:
+    estimate: float
+    low: float
+    high: float
+
+    @property
+    def excludes_zero(self) -> bool:
+        return self.low > 0.0 or self.high < 0.0
+
+    def text(self, digits: int = 3, signed: bool = False) -> str:
+        sign = "+" if signed else ""
+        return f"{self.estimate:{sign}.{digits}f} [{self.low:{sign}.{digits}f}, {self.high:{sign}.{digits}f}]"
+
+
+def seed_interval(values: Sequence[float], confidence: float = CONFIDENCE) -> Interval | None:
+    """Mean over seeds with its t interval; None with fewer than two seeds (no spread to measure)."""
+    data = np.asarray(values, dtype=np.float64)
+    if data.size < 2:
+        return None
+    mean, half = float(data.mean()), 0.0
+    spread = float(data.std(ddof=1))
+    if spread > 0.0:
+        half = float(stats.t.ppf(0.5 + confidence / 2, data.size - 1) * spread / np.sqrt(data.size))
+    return Interval(mean, mean - half, mean + half)
+
+
+def paired_bootstrap(
+    before: Sequence[float],
+    after: Sequence[float],
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    confidence: float = CONFIDENCE,
+    seed: int = BOOTSTRAP_SEED,
+) -> Interval:
+    """``mean(after - before)`` with its percentile interval over ``resamples`` resamplings of the pairs."""
+    a, b = np.asarray(before, dtype=np.float64), np.asarray(after, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1 or not a.size:
+        raise ValueError(f"paired samples must be two equal, non-empty vectors, got {a.shape} and {b.shape}")
+    delta = b - a
+    rng = np.random.default_rng(seed)
+    means = np.empty(resamples)
+    for start in range(0, resamples, 1000):  # in blocks: memory stays at 1000 x pairs
+        count = min(1000, resamples - start)
+        means[start : start + count] = delta[rng.integers(0, delta.size, size=(count, delta.size))].mean(axis=1)
+    tail = 100 * (1 - confidence) / 2
+    low, high = np.percentile(means, [tail, 100 - tail])
+    return Interval(float(delta.mean()), float(low), float(high))
+
+
+def paired_values(
+    before: Sequence[Mapping[str, Sequence[float]]], after: Sequence[Mapping[str, Sequence[float]]], column: int
+) -> tuple[list[float], list[float]]:
+    """Per-episode values of two rows, pooled over seeds, paired by (seed, instr_id).
+
+    Each row holds one ``{instr_id: [success, spl]}`` mapping per seed, seeds in the same order.
+    """
+    if len(before) != len(after):
+        raise ValueError(f"rows evaluated on {len(before)} and {len(after)} seeds")
+    a, b = [], []
+    for seed_before, seed_after in zip(before, after, strict=True):
+        if seed_before.keys() != seed_after.keys():
+            raise ValueError("rows evaluated on different episodes")
+        for instr_id in sorted(seed_before):
+            a.append(float(seed_before[instr_id][column]))
+            b.append(float(seed_after[instr_id][column]))
+    return a, b

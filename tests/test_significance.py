@@ -1,0 +1,61 @@
+"""The statistics of the ablation tables: t intervals over seeds, the paired bootstrap over episodes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from selfmon_ros.agent import significance
+from selfmon_ros.agent.ablation import significance_tables
+
+
+def test_seed_interval_is_the_t_interval_and_needs_two_seeds() -> None:
+    assert significance.seed_interval([0.7]) is None
+    interval = significance.seed_interval([0.70, 0.72, 0.74])
+    # mean 0.72, sample std 0.02, t(0.975, 2) = 4.303: half-width 4.303 * 0.02 / sqrt(3) = 0.0497
+    assert interval.estimate == pytest.approx(0.72)
+    assert interval.high - interval.estimate == pytest.approx(4.3027 * 0.02 / np.sqrt(3), rel=1e-3)
+    assert significance.seed_interval([0.5, 0.5]) == significance.Interval(0.5, 0.5, 0.5)
+
+
+def test_paired_bootstrap_finds_a_real_gain_and_not_noise() -> None:
+    rng = np.random.default_rng(3)
+    before = rng.integers(0, 2, size=600).astype(float)
+    better = np.where(rng.random(600) < 0.15, 1.0, before)  # 15% of the failures fixed, nothing broken
+    gain = significance.paired_bootstrap(before, better)
+    assert gain.estimate == pytest.approx(np.mean(better - before)) and gain.excludes_zero and gain.low > 0
+    shuffled = significance.paired_bootstrap(before, rng.permutation(before))  # the same rate, other episodes
+    assert not shuffled.excludes_zero and shuffled.low < 0 < shuffled.high
+    assert significance.paired_bootstrap(before, better) == gain  # seeded: the same table every time
+    with pytest.raises(ValueError, match="equal, non-empty"):
+        significance.paired_bootstrap([1.0], [1.0, 0.0])
+
+
+def test_pairs_are_matched_by_seed_and_episode_whatever_the_order() -> None:
+    before = [{"b": [1, 0.5], "a": [0, 0.0]}, {"a": [1, 1.0], "b": [1, 0.2]}]
+    after = [{"a": [1, 0.9], "b": [1, 0.6]}, {"b": [0, 0.0], "a": [1, 1.0]}]
+    assert significance.paired_values(before, after, 0) == ([0, 1, 1, 1], [1, 1, 1, 0])
+    with pytest.raises(ValueError, match="different episodes"):
+        significance.paired_values(before, [{"a": [1, 1.0]}, {"a": [1, 1.0]}], 0)
+
+
+def test_ablation_tables_mark_which_claims_hold() -> None:
+    rng = np.random.default_rng(0)
+    episodes = [f"{i}_0" for i in range(300)]
+
+    def row(rate: float) -> dict:
+        per_seed = []
+        for _ in range(3):
+            success = (rng.random(len(episodes)) < rate).astype(float)
+            scores = {"success": float(success.mean()), "spl": float(success.mean() * 0.9)}
+            per_seed.append(
+                {"final": scores, "per_episode": {e: [s, s * 0.9] for e, s in zip(episodes, success, strict=True)}}
+            )
+        return {"val_unseen": {"per_seed": per_seed}}
+
+    results = {"baseline (follower)": row(0.3), "co-grounding": row(0.8), "+ progress monitor": row(0.8)}
+    lines = significance_tables(results, list(results), ["val_unseen"])
+    claims = {line.split(" | ")[0]: line for line in lines if " > " in line}
+    assert claims["| co-grounding > baseline (follower)"].split(" | ")[3] == "yes"  # 0.3 -> 0.8: real
+    assert "[" in claims["| + progress monitor > co-grounding"]
+    assert any(line.startswith("| co-grounding | 0.") and "[" in line for line in lines)  # seed intervals
