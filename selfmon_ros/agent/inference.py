@@ -221,6 +221,7 @@ class _Headings:
     def __init__(self, scan: Scan) -> None:
         self.scan = scan
         self._from: dict[str, dict[str, float]] = {}
+        self._walks: dict[tuple[str, str], tuple[TrajectoryStep, ...]] = {}
 
     def __call__(self, here: str, there: str) -> float:
         table = self._from.get(here)
@@ -230,10 +231,14 @@ class _Headings:
             raise ValueError(f"scan {self.scan.name!r}: {there!r} is not navigable from {here!r}")
         return table[there]
 
-    def walk(self, here: str, there: str) -> list[TrajectoryStep]:
-        """Poses after each move of a shortest path ``here -> there`` (empty if already there)."""
-        path = self.scan.shortest_path(here, there)
-        return [(b, self(a, b), 0.0) for a, b in zip(path, path[1:], strict=False)]
+    def walk(self, here: str, there: str) -> tuple[TrajectoryStep, ...]:
+        """Poses after each move of a shortest path ``here -> there`` (empty if already there); beams of
+        one house ask for the same walks again and again."""
+        walk = self._walks.get((here, there))
+        if walk is None:
+            path = self.scan.shortest_path(here, there)
+            walk = self._walks[here, there] = tuple((b, self(a, b), 0.0) for a, b in zip(path, path[1:], strict=False))
+        return walk
 
 
 class _Decoder:
