@@ -12,6 +12,7 @@ import math
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -285,3 +286,28 @@ def test_beam_search_without_progress_monitor_ranks_by_action_probability(infer,
     one_beam = infer("beam", config.replace(beam_size=1), agent=agent)
     assert one_beam.final_trajectories() == greedy.final_trajectories()
     assert all(r["progress"] is None for r in result.records())
+
+
+def test_monitor_quality_pairs_estimates_with_targets_and_explains_failures(infer, world, episodes):
+    from selfmon_ros.agent import monitor
+
+    for mode in ("greedy", "progress"):
+        result = infer(mode)
+        quality = monitor.monitor_quality(result, world, episodes)
+        walks = monitor.evaluated_steps(result, world, episodes)
+        records = [e.records for e in result.episodes]
+        evaluated = sum(1 for r in records for k in range(len(r)) if k == 0 or r[k - 1]["event"] != EVENT_BACKTRACK)
+        assert quality["steps"] == sum(len(w) for w in walks) == evaluated
+        assert -1.0 <= quality["pearson"] <= 1.0 and quality["mean_absolute_error"] >= 0.0
+        assert sum(b["steps"] for b in quality["calibration"]) == quality["steps"]
+        failed = sum(1 for e, s in zip(result.episodes, episodes, strict=True) if monitor.failure(e, s, world))
+        assert sum(quality["failures"].values()) == failed
+
+
+def test_auroc_is_the_rank_probability() -> None:
+    from selfmon_ros.agent.monitor import auroc
+
+    assert auroc(np.array([0.9, 0.8, 0.1, 0.2]), np.array([True, True, False, False])) == 1.0
+    assert auroc(np.array([0.1, 0.2, 0.9, 0.8]), np.array([True, True, False, False])) == 0.0
+    assert auroc(np.array([0.5, 0.5]), np.array([True, False])) == 0.5  # a tie counts half
+    assert auroc(np.array([0.5, 0.6]), np.array([True, True])) is None

@@ -25,6 +25,7 @@ from graph_sim.dataset import (
     named_episode_files,
 )
 from graph_sim.features import FEATURE_SOURCES
+from selfmon_ros.agent import monitor
 from selfmon_ros.agent.checkpoint import load_agent, read_checkpoint, save_checkpoint
 from selfmon_ros.agent.config import AgentConfig, parse_overrides
 from selfmon_ros.agent.data import (
@@ -108,7 +109,9 @@ def _eval(args: argparse.Namespace) -> int:
     check_feature_width(cfg, data)
     if args.beam_size is not None:
         cfg = cfg.replace(beam_size=args.beam_size)
-    rows = {}
+    if args.monitor and not model.has_progress_monitor:
+        raise ValueError(f"--monitor: checkpoint {args.checkpoint} has no progress monitor (arch {cfg.arch})")
+    rows, quality = {}, {}
     for split, episodes in data.splits.items():
         result = run_inference(
             model,
@@ -125,6 +128,8 @@ def _eval(args: argparse.Namespace) -> int:
         for path in write_outputs(result, args.out / split).values():
             print(f"wrote {path}", file=sys.stderr)
         rows[split] = data.score(split, result.final_trajectories())
+        if args.monitor:
+            quality[split] = monitor.monitor_quality(result, data.world, episodes)
     search = {
         GREEDY: "",
         "progress": f", max_backtracks {cfg.max_steps if args.max_backtracks is None else args.max_backtracks}"
@@ -136,7 +141,26 @@ def _eval(args: argparse.Namespace) -> int:
     metrics_path = args.out / "metrics.json"
     metrics_path.write_text(json.dumps(rows, indent=1) + "\n")
     print(f"wrote {metrics_path} (metrics of the final paths)", file=sys.stderr)
+    if args.monitor:
+        _report_monitor(quality, args.out)
     return 0
+
+
+def _report_monitor(quality: dict[str, dict], out: Path) -> None:
+    """``eval --monitor``: the monitor's figures per split, printed and written beside the metrics."""
+    print("| split | steps | Pearson r | Spearman rho | mean abs error | fall -> moved away, AUROC | failures |")
+    print("|---|---:|---:|---:|---:|---:|---|")
+    for split, q in quality.items():
+        auroc = "-" if q["fall_predicts_away_auroc"] is None else f"{q['fall_predicts_away_auroc']:.3f}"
+        failures = ", ".join(f"{kind} {count}" for kind, count in q["failures"].items())
+        print(
+            f"| {split} | {q['steps']} | {q['pearson']:.3f} | {q['spearman']:.3f} | {q['mean_absolute_error']:.3f} "
+            f"| {auroc} ({q['moves_away']} of {q['moves']} moves away) | {failures} |"
+        )
+    path = out / "monitor.json"
+    path.write_text(json.dumps(quality, indent=1) + "\n")
+    monitor.plot_calibration(quality, out / "calibration.png")
+    print(f"wrote {path} and {out / 'calibration.png'} (the progress monitor's quality)", file=sys.stderr)
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -202,6 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--progress-margin", type=float, default=0.0, help=margin_help)
     ev.add_argument("--device", default="cpu", help="cpu or cuda")
     ev.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE, help="instructions decoded together")
+    monitor_help = "also measure the progress monitor (selfmon_ros/agent/monitor.py): OUT/monitor.json, calibration.png"
+    ev.add_argument("--monitor", action="store_true", help=monitor_help)
     ev.set_defaults(func=_eval)
 
     ex = sub.add_parser("export", help="an inference-only copy of a checkpoint (no optimizer state)")
