@@ -35,10 +35,14 @@ from visualization_msgs.msg import MarkerArray
 
 from graph_sim.formats import FormatError
 from graph_sim.panorama import ActionSet
+from graph_sim.world import heading_between
 from selfmon_ros import markers, messages
 from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, checkpoint_file, load_agent
+from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.decoding import GREEDY, PROGRESS
+from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings
+from selfmon_ros.agent.vocab import Vocabulary
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, Limits, MessageError, NavigableFields, check_minimums, quote
 from selfmon_ros.node_main import ParameterSpec, declare_parameters, minimums, publisher, run_node, subscriber
@@ -168,6 +172,21 @@ class AgentNodeConfig:
         return device
 
 
+def make_stepper(
+    model: SelfMonitoringAgent, vocab: Vocabulary, cfg: AgentConfig, config: AgentNodeConfig
+) -> EpisodeStepper:
+    """The stepper the node's parameters describe (at start, and again when mode or max_backtracks are set)."""
+    return EpisodeStepper(
+        model,
+        vocab,
+        cfg,
+        config.mode,
+        None if config.max_backtracks < 0 else config.max_backtracks,
+        cache_bytes=int(config.cache_mb * 2**20) if config.cache_mb else None,
+        progress_margin=config.progress_margin,
+    )
+
+
 def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
     """The stepper of the configured checkpoint, and a line describing it for the log."""
     if config.threads:
@@ -175,15 +194,7 @@ def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
     path = config.checkpoint_path()
     model, checkpoint = load_agent(path, config.torch_device())
     cfg = checkpoint.config
-    stepper = EpisodeStepper(
-        model,
-        checkpoint.vocab,
-        cfg,
-        config.mode,
-        None if config.max_backtracks < 0 else config.max_backtracks,
-        cache_bytes=int(config.cache_mb * 2**20) if config.cache_mb else None,
-        progress_margin=config.progress_margin,
-    )
+    stepper = make_stepper(model, checkpoint.vocab, cfg, config)
     summary = (
         f"checkpoint {path} (arch {cfg.arch}, iteration {checkpoint.iteration}, {len(checkpoint.vocab)} words, "
         f"feature_dim {cfg.feature_dim}, max_steps {cfg.max_steps}); mode {config.mode}"
@@ -426,18 +437,13 @@ class AgentNode(Node):
         if not isinstance(backtracks, int) or backtracks < -1:
             reason = f"max_backtracks must be >= 0, or -1 for max_steps, got {backtracks!r}"
             return SetParametersResult(successful=False, reason=reason)
+        config = dataclasses.replace(self.config, mode=mode, max_backtracks=backtracks)
         current = self.stepper
-        cache_bytes = int(self.config.cache_mb * 2**20) if self.config.cache_mb else None
-        limit = None if backtracks < 0 else backtracks
         try:
-            margin = self.config.progress_margin
-            stepper = EpisodeStepper(
-                current.model, current.vocab, current.cfg, mode, limit, cache_bytes=cache_bytes, progress_margin=margin
-            )
+            self._next_stepper = make_stepper(current.model, current.vocab, current.cfg, config)
         except ValueError as error:  # e.g. progress inference without a progress monitor
             return SetParametersResult(successful=False, reason=str(error))
-        self._next_stepper = stepper
-        self.config = dataclasses.replace(self.config, mode=mode, max_backtracks=backtracks)
+        self.config = config
         self._info(f"mode {mode}, max_backtracks {backtracks}: from the next episode on")
         return SetParametersResult(successful=True)
 
@@ -490,7 +496,7 @@ class AgentNode(Node):
         self._candidates_pub.publish(drawn)
         if decision.viewpoint is not None:
             goal = targets[decision.action]
-            self._goal_pub.publish(markers.pose_msg(goal, markers.goal_heading(position, goal), now))
+            self._goal_pub.publish(markers.pose_msg(goal, float(heading_between(position, goal)), now))
 
     def _publish(self, key: str, decision: Decision) -> None:
         choice = STOP_NAME if decision.viewpoint is None else decision.viewpoint

@@ -250,12 +250,12 @@ class CheckpointLimits:
 def _checkpoint_limits(args: argparse.Namespace) -> CheckpointLimits:
     """The checkpoint to give the agent, the sim's max_steps that lets it finish every episode, its features."""
     from selfmon_ros.agent.checkpoint import checkpoint_file, read_checkpoint
+    from selfmon_ros.agent.decoding import max_moves
 
     path = checkpoint_file(args.checkpoint or "")
     cfg = read_checkpoint(path).config
-    backtracks = cfg.max_steps if args.max_backtracks < 0 else args.max_backtracks
-    max_steps = cfg.max_steps + (2 * backtracks if args.mode == "progress" else 0)
-    return CheckpointLimits(path, args.max_steps or max_steps, cfg.view_features, cfg.view_dim)
+    moves = max_moves(cfg.max_steps, args.mode, None if args.max_backtracks < 0 else args.max_backtracks)
+    return CheckpointLimits(path, args.max_steps or moves, cfg.view_features, cfg.view_dim)
 
 
 def run_live(args: argparse.Namespace) -> int:

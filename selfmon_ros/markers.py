@@ -27,7 +27,7 @@ from graph_sim.map_frame import (
     yaw_of_quaternion,
 )
 from graph_sim.panorama import STOP, ActionSet
-from graph_sim.world import Scan, heading_between
+from graph_sim.world import Scan
 
 # Matplotlib's tab10, one colour per floor (lowest first), repeating past six floors.
 FLOOR_COLOURS = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16), (0.58, 0.4, 0.74))
@@ -154,8 +154,3 @@ def candidate_markers(
         choice = _marker("chosen", 0, Marker.ARROW, stamp, scale=shaft, color=_colour((0.9, 0.1, 0.1)), points=points)
     markers.append(choice)
     return MarkerArray(markers=markers), targets
-
-
-def goal_heading(position: np.ndarray, target: np.ndarray) -> float:
-    """The heading an agent faces after moving from ``position`` to ``target`` (the sim turns to face the move)."""
-    return float(heading_between(position, target))

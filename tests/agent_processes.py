@@ -161,6 +161,18 @@ def ros_node(name: str) -> Iterator[tuple[Node, SingleThreadedExecutor]]:
         rclpy.try_shutdown(context=context)
 
 
+def spin_until(
+    executor: SingleThreadedExecutor, condition: Callable[[], bool], timeout: float = START_TIMEOUT_S
+) -> bool:
+    """Spin ``executor`` until ``condition()`` holds or ``timeout`` seconds pass; the condition's last value."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=POLL_PERIOD_S)
+        if condition():
+            return True
+    return condition()
+
+
 def agent_command(checkpoint: Path, mode: str, *extra: str) -> list[str]:
     return [
         sys.executable,

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import pytest
@@ -20,11 +19,12 @@ from agent_processes import (
     node_process,
     ros_node,
     sim_command,
+    spin_until,
 )
 from selfmon_ros import messages
 from selfmon_ros.agent.decoding import GREEDY
 from selfmon_ros.agent.inference import metrics_per_episode
-from selfmon_ros.ros_messages import qos_profile
+from selfmon_ros.node_main import subscriber
 
 pytestmark = pytest.mark.ros
 
@@ -50,16 +50,14 @@ def test_drive_mode_walks_the_jump_trajectories_and_publishes_odometry(tiny: Tin
         results: list[dict] = []
         odometry: list[Odometry] = []
         topic = messages.TOPIC_EPISODE_RESULT
-        node.create_subscription(String, topic, lambda m: results.append(json.loads(m.data)), qos_profile(topic))
+        subscriber(node, String, topic, lambda m: results.append(json.loads(m.data)))
         topic = messages.TOPIC_ODOM
-        node.create_subscription(Odometry, topic, odometry.append, qos_profile(topic))
+        subscriber(node, Odometry, topic, odometry.append)
         with (
             node_process("agent", agent_command(tiny.checkpoint, GREEDY), node_env, tmp_path) as agent,
             node_process("sim", sim, node_env, tmp_path) as sim_process,
         ):
-            deadline = time.monotonic() + START_TIMEOUT_S + 60.0
-            while len(results) < len(episodes) and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=0.05)
+            spin_until(executor, lambda: len(results) == len(episodes), START_TIMEOUT_S + 60.0)
             code = sim_process.process.wait(timeout=START_TIMEOUT_S)
         assert_clean_exit(sim_process, code)
         assert "Traceback" not in agent.log()
@@ -73,9 +71,8 @@ def test_drive_mode_walks_the_jump_trajectories_and_publishes_odometry(tiny: Tin
     assert {o.header.frame_id for o in odometry} == {"map"} and {o.child_frame_id for o in odometry} == {"base_link"}
     stops = [o for o in odometry if o.twist.twist.linear.x == 0.0 and o.twist.twist.angular.z == 0.0]
     assert len(stops) == moves  # one standstill report on each arrival
-    tick = 1.0 / 20.0
     fastest = max(abs(o.twist.twist.linear.x) for o in odometry)
-    assert fastest == pytest.approx(LINEAR_SPEED) and fastest * tick <= LINEAR_SPEED * tick + 1e-9
+    assert fastest == pytest.approx(LINEAR_SPEED) and fastest <= LINEAR_SPEED + 2e-8
     assert max(abs(o.twist.twist.angular.z) for o in odometry) <= ANGULAR_SPEED + 1e-9
     for o in odometry:
         q = o.pose.pose.orientation

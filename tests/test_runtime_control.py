@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -15,23 +13,12 @@ from rcl_interfaces.srv import DescribeParameters, SetParameters
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from agent_processes import START_TIMEOUT_S, TinyAgent, agent_command, node_process, ros_node, sim_command
+from agent_processes import TinyAgent, agent_command, node_process, ros_node, sim_command, spin_until
 from selfmon_ros import messages
 from selfmon_ros.agent.decoding import PROGRESS
-from selfmon_ros.ros_messages import qos_profile
+from selfmon_ros.node_main import publisher, subscriber
 
 pytestmark = pytest.mark.ros
-
-SPIN_PERIOD_S = 0.05
-
-
-def spin_until(executor, condition: Callable[[], bool], timeout: float = START_TIMEOUT_S) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=SPIN_PERIOD_S)
-        if condition():
-            return True
-    return condition()
 
 
 def call(node, executor, kind: type, service: str, request) -> object:
@@ -56,12 +43,12 @@ def test_sim_cancel_ends_the_episode_as_cancelled_and_diagnostics_count_it(
         results: list[dict] = []
         reports: list[DiagnosticArray] = []
         topic = messages.TOPIC_EPISODE_RESULT
-        node.create_subscription(String, topic, lambda m: results.append(json.loads(m.data)), qos_profile(topic))
+        subscriber(node, String, topic, lambda m: results.append(json.loads(m.data)))
         topic = messages.TOPIC_DIAGNOSTICS
-        node.create_subscription(DiagnosticArray, topic, reports.append, qos_profile(topic))
+        subscriber(node, DiagnosticArray, topic, reports.append)
         announced: list[str] = []
         topic = messages.TOPIC_EPISODE_INSTRUCTION
-        node.create_subscription(KeyValue, topic, lambda m: announced.append(m.key), qos_profile(topic))
+        subscriber(node, KeyValue, topic, lambda m: announced.append(m.key))
         assert spin_until(executor, lambda: bool(announced)), "no episode started"
 
         answer = call(node, executor, Trigger, "/sim/cancel", Trigger.Request())
@@ -83,10 +70,8 @@ def test_agent_mode_is_set_at_run_time_validated_and_applied_from_the_next_episo
         with ros_node("param_test") as (node, executor):
             reports: list[DiagnosticArray] = []
             topic = messages.TOPIC_DIAGNOSTICS
-            node.create_subscription(DiagnosticArray, topic, reports.append, qos_profile(topic))
-            announce = node.create_publisher(
-                KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, qos_profile(messages.TOPIC_EPISODE_INSTRUCTION)
-            )
+            subscriber(node, DiagnosticArray, topic, reports.append)
+            announce = publisher(node, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION)
 
             def set_parameter(name: str, value: ParameterValue) -> object:
                 request = SetParameters.Request(parameters=[ParameterMsg(name=name, value=value)])

@@ -91,6 +91,13 @@ class StepRows:
         return Evaluation(self.log_probs[row], progress, self.text_attention[row, :length])
 
 
+def max_moves(max_steps: int, mode: str, max_backtracks: int | None = None) -> int:
+    """The most moves a walk of ``mode`` makes: ``max_steps``, plus a move there and back per
+    backtrack of progress inference (``max_backtracks`` None: ``max_steps`` of them)."""
+    backtracks = max_steps if max_backtracks is None else max_backtracks
+    return max_steps + (2 * backtracks if mode == PROGRESS else 0)
+
+
 def evaluate(
     model: SelfMonitoringAgent,
     cfg: AgentConfig,
@@ -134,12 +141,18 @@ def take_rows(output: StepOutput, table: Projected, index: Tensor) -> tuple[Step
 
 
 def single_row(output: StepOutput, table: Projected, row: int, width: int) -> tuple[StepOutput, Projected]:
-    """Row ``row`` of a step, trimmed to its ``width`` actions, to resume from later."""
-    one, table = take_rows(output, table, torch.tensor([row], device=output.logits.device))
-    one = one._replace(logits=one.logits[:, :width], visual_attention=one.visual_attention[:, :width])
+    """Row ``row`` of a step, trimmed to its ``width`` actions and copied out of the batch (which is then freed)."""
+    rows = slice(row, row + 1)
+    single = StepOutput(
+        output.logits[rows, :width].clone(),
+        None if output.progress is None else output.progress[rows].clone(),
+        output.text_attention[rows].clone(),
+        output.visual_attention[rows, :width].clone(),
+        DecoderState(*(None if t is None else t[rows].clone() for t in output.state)),
+    )
     if isinstance(table, CandidateTable):
-        return one, CandidateTable(*(t[:, :width] for t in table))
-    return one, table[:, :width]
+        return single, CandidateTable(*(t[rows, :width].clone() for t in table))
+    return single, table[rows, :width].clone()
 
 
 def _pad_cat(tensors: Sequence[Tensor], fill: float) -> Tensor:
@@ -236,7 +249,7 @@ class Decoder:
     @property
     def max_moves(self) -> int:
         """The most moves one walk can make (progress inference walks back and forth)."""
-        return self.cfg.max_steps + (2 * self.max_backtracks if self.mode == PROGRESS else 0)
+        return max_moves(self.cfg.max_steps, self.mode, self.max_backtracks)
 
     def begin(self, encoded: Encoded) -> None:
         """Start one walk per row of ``encoded`` (forgetting the previous batch)."""

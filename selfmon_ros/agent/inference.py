@@ -170,6 +170,8 @@ def run_inference(
                     results[i] = result
                 if len(decoder.cache) > cache_poses:
                     decoder.clear()
+                elif len(decoder.observed) > cache_poses:  # the cache evicts by itself; the pose memo does not
+                    decoder.observed.clear()
     finally:
         model.train(was_training)
     return InferenceResult(mode, [r for r in results if r is not None], decoder.cache.hits, decoder.cache.misses)
@@ -254,7 +256,7 @@ class _Decoder:
         self.cfg = cfg
         self.device = next(model.parameters()).device
         self.cache = ProjectionCache(model)
-        # Candidates and view per pose key, kept as long as the projection cache keeps the pose.
+        # Candidates and view per pose key: a memo of the world's observations, bounded like the cache.
         self.observed: dict[tuple[str, str, float, float], tuple[list[Candidate], View]] = {}
         self.headings: dict[str, _Headings] = {}
 
