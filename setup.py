@@ -34,8 +34,9 @@ CONSOLE_SCRIPTS = [
     "loopback_env = selfmon_ros.ros_env:main",
     "sim = selfmon_ros.sim_node:main",
     "agent = selfmon_ros.agent_node:main",
+    "features = selfmon_ros.features_node:main",
     "evaluate = selfmon_ros.evaluate:main",
-    # ROS 2 node executables (sim, agent, evaluate) are registered here as they land.
+    # ROS 2 node executables (sim, agent, features, evaluate) are registered here as they land.
 ]
 
 setup(

@@ -1,4 +1,4 @@
-"""Cost per episode of the three decoding modes on one checkpoint, rounds interleaved.
+"""Cost per episode of every decoding mode on one checkpoint, rounds interleaved.
 
     python bench/bench_decode.py [--checkpoint PT] [--split val_unseen] [--episodes 270] [--repeats 5]
 
@@ -23,7 +23,7 @@ import torch
 
 from graph_sim import dataset, formats
 from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, load_agent
-from selfmon_ros.agent.decoding import BEAM, GREEDY, PROGRESS
+from selfmon_ros.agent.decoding import BEAM, GREEDY, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
 from selfmon_ros.agent.inference import evaluate_result, run_inference
 
 
@@ -44,7 +44,7 @@ def main() -> int:
     episodes = dataset.select_episodes(instructions, (), args.episodes, str(paths.episodes[0]))
     world = paths.load_world(episodes)
     features = paths.open_features(episodes)
-    modes = (GREEDY, PROGRESS, BEAM)
+    modes = (GREEDY, PROGRESS, ROLLBACK, BEAM)
     seconds: dict[str, list[float]] = {m: [] for m in modes}
     success: dict[str, float] = {}
     for round_index in range(args.repeats + 1):  # round 0 warms the feature reader's cache
@@ -55,7 +55,7 @@ def main() -> int:
             if round_index:
                 seconds[mode].append(elapsed)
             success[mode] = evaluate_result(result, world, episodes)["final"]["success"]
-    setting = f"{len(episodes)} episodes, beam {args.beam_size}, {args.repeats} rounds"
+    setting = f"{len(episodes)} episodes, beam {args.beam_size}, rollback width {ROLLBACK_WIDTH}, {args.repeats} rounds"
     print(f"{args.checkpoint.name} on {args.split}: {setting}")
     print("| mode | ms / episode, median [min-max] | x greedy, same round: median [min-max] | SR |")
     print("|---|---:|---:|---:|")

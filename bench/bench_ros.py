@@ -58,6 +58,7 @@ from selfmon_ros import messages  # noqa: E402
 from selfmon_ros.agent.checkpoint import checkpoint_file, load_agent  # noqa: E402
 from selfmon_ros.agent.inference import run_inference  # noqa: E402
 from selfmon_ros.agent.stepper import EpisodeStepper  # noqa: E402
+from selfmon_ros.agent.train import EVAL_BATCH_SIZE  # noqa: E402
 from selfmon_ros.bag import BagContents, read_bag  # noqa: E402
 from selfmon_ros.evaluate import CUSTOM_PREFIX, recorded_paths, select_episodes  # noqa: E402
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env  # noqa: E402
@@ -70,6 +71,7 @@ ECHO_WARMUP = 10  # messages sent and answered before timing: the first ones pay
 ECHO_MATCH_TIMEOUT_S = 20.0  # for the echo process to start and discover this one
 ECHO_REPLY_TIMEOUT_S = 2.0  # per message; a lost reply fails the bench rather than hanging it
 ECHO_LIFETIME_S = 120.0  # the echo process exits by itself after this, whatever happens here
+INPROCESS_BATCH = EVAL_BATCH_SIZE  # agent eval's default batch
 TARGET_FLOOR_FACTOR = 3.0  # target: round trip p50 <= this x transport floor p50 + one decoder step p50
 
 # The echo process: republishes every message of argv[1] on argv[2], unchanged, until
@@ -96,9 +98,12 @@ rclpy.shutdown()
 
 
 def round_trips(contents: BagContents) -> list[float]:
-    """Seconds from each step's complete observation to the choice that answers it, at the recorder."""
+    """Seconds from each step's complete observation to the choice that answers it, at the recorder.
+
+    Steps are matched by key, so this holds with concurrent episodes too.
+    """
     arrived: dict[str, dict[str, int]] = {}
-    waiting: tuple[str, int] | None = None  # the complete, unanswered step: (key, receive time)
+    waiting: dict[str, int] = {}  # complete, unanswered steps: key -> receive time of the later half
     trips = []
     for message in contents.messages:
         if message.topic in (messages.TOPIC_NAVIGABLE, messages.TOPIC_OBSERVATION):
@@ -107,14 +112,11 @@ def round_trips(contents: BagContents) -> list[float]:
             halves = arrived.setdefault(key, {})
             halves[message.topic] = message.timestamp
             if len(halves) == 2:
-                waiting = (key, max(halves.values()))
-        elif (
-            message.topic == messages.TOPIC_CHOSEN_VIEWPOINT
-            and waiting is not None
-            and message.decode().key == waiting[0]
-        ):
-            trips.append((message.timestamp - waiting[1]) / 1e9)
-            waiting = None
+                waiting[key] = max(arrived.pop(key).values())
+        elif message.topic == messages.TOPIC_CHOSEN_VIEWPOINT:
+            complete = waiting.pop(message.decode().key, None)
+            if complete is not None:
+                trips.append((message.timestamp - complete) / 1e9)
     return trips  # a choice that reached the recorder before the later half of its step is not measured
 
 
@@ -250,7 +252,11 @@ def observation_shape(contents: BagContents) -> tuple[int, int]:
 
 
 def in_process(
-    args: argparse.Namespace, checkpoint: Path, contents: BagContents, ros_paths: dict[str, list[str]]
+    args: argparse.Namespace,
+    checkpoint: Path,
+    contents: BagContents,
+    ros_paths: dict[str, list[str]],
+    batch_size: int = 1,
 ) -> tuple[float, int, int]:
     """Episodes per second of ``run_inference`` on the run's episodes, and how many walked the same / another path.
 
@@ -270,7 +276,7 @@ def in_process(
     try:
         started = time.perf_counter()
         result = run_inference(
-            model, loaded.vocab, world, store.get, selection.selected, args.mode, loaded.config, batch_size=1
+            model, loaded.vocab, world, store.get, selection.selected, args.mode, loaded.config, batch_size=batch_size
         )
         seconds = time.perf_counter() - started
     finally:
@@ -278,6 +284,13 @@ def in_process(
     walked = {e.instr_id: [step[0] for step in e.leaderboard] for e in result.episodes}
     same = sum(walked.get(instr_id) == path for instr_id, path in ros_paths.items())
     return len(result.episodes) / seconds, same, len(ros_paths) - same
+
+
+def run_rate(contents: BagContents) -> float:
+    """Episodes per second of a run, from its first announcement to its last result (at the recorder)."""
+    first = contents.on(messages.TOPIC_EPISODE_INSTRUCTION)[0].timestamp
+    last = contents.on(messages.TOPIC_EPISODE_RESULT)[-1].timestamp
+    return len(contents.on(messages.TOPIC_EPISODE_RESULT)) / ((last - first) / 1e9)
 
 
 def summary(values: list[float]) -> str:
@@ -303,45 +316,55 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the agent and of the replay")
     parser.add_argument("--echo-messages", type=int, default=200, help="timed messages per transport-floor size")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    parser.add_argument(
+        "--concurrent-episodes",
+        type=int,
+        nargs="+",
+        default=[1],
+        help="also run evaluate with the sim serving this many episodes at once (a throughput table; 1 always runs)",
+    )
     args = parser.parse_args()
 
     checkpoint = checkpoint_file(args.checkpoint)
+    counts = sorted(set(args.concurrent_episodes) | {1})  # 1 first: the baseline, and the one replayed below
+    sweep: dict[int, tuple[BagContents, float, int]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        bag = Path(tmp) / "bag"
-        command = [
-            sys.executable,
-            "-m",
-            "selfmon_ros.evaluate",
-            "--checkpoint",
-            str(checkpoint),
-            "--mode",
-            args.mode,
-            "--agent-threads",
-            str(args.threads),
-            "--max-episodes",
-            str(args.episodes),
-            "--split",
-            args.split,
-            "--bag",
-            str(bag),
-            "--quiet",
-        ]
-        if args.dataset is not None:
-            command += ["--dataset", str(args.dataset)]
-        if args.feature_source is not None:
-            command += ["--feature-source", args.feature_source]
-        started = time.perf_counter()
-        run = subprocess.run(command, env=loopback_env(), capture_output=True, text=True)
-        wall = time.perf_counter() - started
-        if run.returncode != 0:
-            print(run.stderr, file=sys.stderr)
-            return run.returncode
-        contents = read_bag(bag)
-        size = sum(p.stat().st_size for p in bag.iterdir())
+        for count in counts:
+            bag = Path(tmp) / f"bag_{count}"
+            command = [
+                sys.executable,
+                "-m",
+                "selfmon_ros.evaluate",
+                "--checkpoint",
+                str(checkpoint),
+                "--mode",
+                args.mode,
+                "--agent-threads",
+                str(args.threads),
+                "--max-episodes",
+                str(args.episodes),
+                "--split",
+                args.split,
+                "--bag",
+                str(bag),
+                "--concurrent-episodes",
+                str(count),
+                "--quiet",
+            ]
+            if args.dataset is not None:
+                command += ["--dataset", str(args.dataset)]
+            if args.feature_source is not None:
+                command += ["--feature-source", args.feature_source]
+            started = time.perf_counter()
+            run = subprocess.run(command, env=loopback_env(), capture_output=True, text=True)
+            wall = time.perf_counter() - started
+            if run.returncode != 0:
+                print(run.stderr, file=sys.stderr)
+                return run.returncode
+            sweep[count] = (read_bag(bag), wall, sum(p.stat().st_size for p in bag.iterdir()))
+    contents, wall, size = sweep[1]
     trips = round_trips(contents)
     episodes = len(contents.on(messages.TOPIC_EPISODE_RESULT))
-    first = contents.on(messages.TOPIC_EPISODE_INSTRUCTION)[0].timestamp
-    last = contents.on(messages.TOPIC_EPISODE_RESULT)[-1].timestamp
     torch.set_num_threads(args.threads)
     model, loaded = load_agent(checkpoint)
     stepper = EpisodeStepper(model, loaded.vocab, loaded.config, args.mode)
@@ -357,7 +380,7 @@ def main() -> int:
         "feature_source": contents.custom_data.get(CUSTOM_PREFIX + "feature_source", ""),
         "round_trip_ms_p50_p90_max": [float(x) for x in np.percentile(np.asarray(trips) * MS, PERCENTILES)],
         "decoder_ms_p50_p90_max": [float(x) for x in np.percentile(np.asarray(decoding) * MS, PERCENTILES)],
-        "episodes_per_s": episodes / ((last - first) / 1e9),
+        "episodes_per_s": run_rate(contents),
         "evaluate_wall_s": wall,
         "bag_bytes_per_step": size / max(1, len(trips)),
         "replayed_choices_equal": same,
@@ -422,8 +445,39 @@ def main() -> int:
         f"| episodes/s: ROS {figures['episodes_per_s']:.1f} vs in-process {local_rate:.1f} | ratio ROS/in-process "
         f"{ratio:.2f} | |"
     )
+    batched_rate = in_process(args, checkpoint, contents, ros_paths, batch_size=INPROCESS_BATCH)[0]
+    print(
+        f"\nconcurrent episodes: the same {episodes} episodes; in-process run_inference batch 1: {local_rate:.1f} "
+        f"episodes/s, batch {INPROCESS_BATCH}: {batched_rate:.1f} episodes/s (decoding call only)\n"
+    )
+    print(
+        "| concurrent episodes | evaluate wall s (process start included) | episodes/s (first instruction to last "
+        "result) | x N = 1 | / in-process batch 1 | / in-process batched | round trip p50 ms | paths equal N = 1 |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|---:|---|")
+    concurrency = {}
+    for count, (run_contents, run_wall, _) in sweep.items():
+        rate = run_rate(run_contents)
+        paths = {
+            r["instr_id"]: [step[0] for step in r["trajectory"]]
+            for r in (
+                messages.parse_episode_result(m.decode().data) for m in run_contents.on(messages.TOPIC_EPISODE_RESULT)
+            )
+        }
+        equal = paths == ros_paths
+        trip_p50 = float(np.percentile(np.asarray(round_trips(run_contents)) * MS, 50))
+        concurrency[count] = {
+            "wall_s": run_wall,
+            "episodes_per_s": rate,
+            "round_trip_p50_ms": trip_p50,
+            "paths_equal": equal,
+        }
+        ratios = " | ".join(f"{rate / base:.2f}" for base in (figures["episodes_per_s"], local_rate, batched_rate))
+        print(f"| {count} | {run_wall:.1f} | {rate:.1f} | {ratios} | {trip_p50:.2f} | {'yes' if equal else 'NO'} |")
     figures.update(
         {
+            "concurrent_episodes": concurrency,
+            "in_process_batched_episodes_per_s": batched_rate,
             "observation_shape": list(run_shape),
             "transport_floor_ms_p50_p90": {f"{r}x{c}": list(p50_p90(v)) for (r, c), v in floors.items()},
             "target_checks": checks,

@@ -9,9 +9,11 @@ agent:
     mode: progress
     max_backtracks: -1
     progress_margin: 0.0
+    rollback_width: 5
     device: cpu
     threads: 0
     cache_mb: 2.0
     max_candidates: 64
     max_feature_values: 4096
     max_instruction_characters: 5000
+    concurrent_episodes: 1

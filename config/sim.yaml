@@ -24,3 +24,4 @@ sim:
     linear_speed: 0.5
     angular_speed: 1.0
     arrival_tolerance: 0.05
+    concurrent_episodes: 1

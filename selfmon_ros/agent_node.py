@@ -39,7 +39,8 @@ from graph_sim.world import heading_between
 from selfmon_ros import markers, messages
 from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, checkpoint_file, load_agent
 from selfmon_ros.agent.config import AgentConfig
-from selfmon_ros.agent.decoding import GREEDY, PROGRESS
+from selfmon_ros.agent.decoding import GREEDY, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
+from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings
 from selfmon_ros.agent.vocab import Vocabulary
@@ -49,7 +50,7 @@ from selfmon_ros.node_main import ParameterSpec, declare_parameters, minimums, p
 from selfmon_ros.ros_messages import array_msg, features_from_msg, key_value_msg, navigable_from_msg
 
 NODE_NAME = "agent"
-NODE_MODES = (GREEDY, PROGRESS)
+NODE_MODES = (GREEDY, PROGRESS, ROLLBACK)
 # Halves of one key kept while their other half is awaited: a sim sends one of each, so
 # more only come from a foreign publisher, and a few are enough to find the pair that agrees.
 MAX_HALVES_PER_KEY = 3
@@ -93,7 +94,8 @@ PARAMETERS: dict[str, ParameterSpec] = {
     "mode": ParameterSpec(
         PROGRESS,
         "greedy (most probable action) | progress (progress inference: walk back when the monitor's estimate "
-        "falls); settable at run time, applies from the next episode",
+        "falls) | rollback (the released code's progress inference: try the candidates, take the first that "
+        "raises the estimate, else the best); settable at run time, applies from the next episode",
         read_only=False,
     ),
     "device": ParameterSpec("cpu", "torch device of the model: cpu, cuda, cuda:<n>"),
@@ -108,6 +110,11 @@ PARAMETERS: dict[str, ParameterSpec] = {
         0.0,
         "progress inference: walk back only when the monitor's estimate falls by more than this (0 = any fall)",
         minimum=0.0,
+    ),
+    "rollback_width": ParameterSpec(
+        ROLLBACK_WIDTH,
+        f"rollback: candidates weighed per viewpoint (default {ROLLBACK_WIDTH}, the released code's beam size)",
+        minimum=1,
     ),
     "threads": ParameterSpec(0, "torch intra-op threads; 0 = torch's default", minimum=0),
     "cache_mb": ParameterSpec(
@@ -128,6 +135,13 @@ PARAMETERS: dict[str, ParameterSpec] = {
     "max_instruction_characters": ParameterSpec(
         Limits.max_instruction_characters, "a longer /episode_instruction is refused", minimum=1
     ),
+    "concurrent_episodes": ParameterSpec(
+        1,
+        f"announced episodes answered at once (1..{messages.MAX_CONCURRENT_EPISODES}; the sim's "
+        "concurrent_episodes); past it an ended episode is forgotten first, else the one least recently announced "
+        "or answered: with 1, a new announcement ends the previous episode",
+        minimum=1,
+    ),
 }
 
 
@@ -141,10 +155,12 @@ class AgentNodeConfig:
     max_backtracks: int
     threads: int
     progress_margin: float = 0.0
+    rollback_width: int = ROLLBACK_WIDTH
     cache_mb: float = 2.0
     max_candidates: int = Limits.max_candidates
     max_feature_values: int = Limits.max_feature_values
     max_instruction_characters: int = Limits.max_instruction_characters
+    concurrent_episodes: int = 1
 
     @property
     def limits(self) -> Limits:
@@ -152,6 +168,11 @@ class AgentNodeConfig:
 
     def __post_init__(self) -> None:
         self.limits  # noqa: B018  (validates the limits)
+        if self.concurrent_episodes > messages.MAX_CONCURRENT_EPISODES:
+            raise ValueError(
+                f"parameter 'concurrent_episodes' must be at most {messages.MAX_CONCURRENT_EPISODES} (the depth of the "
+                f"step topics' history), got {self.concurrent_episodes}"
+            )
         if self.mode not in NODE_MODES:
             raise ValueError(f"parameter 'mode' must be one of {NODE_MODES}, got {self.mode!r}")
         if self.max_backtracks < -1:
@@ -173,9 +194,13 @@ class AgentNodeConfig:
 
 
 def make_stepper(
-    model: SelfMonitoringAgent, vocab: Vocabulary, cfg: AgentConfig, config: AgentNodeConfig
+    model: SelfMonitoringAgent,
+    vocab: Vocabulary,
+    cfg: AgentConfig,
+    config: AgentNodeConfig,
+    cache: ProjectionCache | None = None,
 ) -> EpisodeStepper:
-    """The stepper the node's parameters describe (at start, and again when mode or max_backtracks are set)."""
+    """A stepper of the node's parameters (one per running episode; they share ``cache`` when given)."""
     return EpisodeStepper(
         model,
         vocab,
@@ -184,6 +209,8 @@ def make_stepper(
         None if config.max_backtracks < 0 else config.max_backtracks,
         cache_bytes=int(config.cache_mb * 2**20) if config.cache_mb else None,
         progress_margin=config.progress_margin,
+        cache=cache,
+        rollback_width=config.rollback_width,
     )
 
 
@@ -199,12 +226,18 @@ def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
         f"checkpoint {path} (arch {cfg.arch}, iteration {checkpoint.iteration}, {len(checkpoint.vocab)} words, "
         f"feature_dim {cfg.feature_dim}, max_steps {cfg.max_steps}); mode {config.mode}"
         + (f", max_backtracks {stepper.max_backtracks}" if config.mode == PROGRESS else "")
+        + (f", rollback width {config.rollback_width}" if config.mode == ROLLBACK else "")
         + f", device {config.device}; at most {stepper.max_moves} moves per episode"
     )
     return stepper, path, summary
 
 
 # -- the node ----------------------------------------------------------------------------
+
+
+def _episode_of(key: str) -> str:
+    """The instr_id of a step key ``<instr_id>/<step>``."""
+    return key.rpartition(messages.KEY_SEPARATOR)[0]
 
 
 @dataclass
@@ -215,8 +248,22 @@ class _Halves:
     features: list[np.ndarray] = field(default_factory=list)
 
 
+@dataclass(eq=False)
+class _Episode:
+    """An announced episode: its stepper and the only step answered next."""
+
+    instruction: str
+    stepper: EpisodeStepper
+    next_step: int = 0
+
+    @property
+    def running(self) -> bool:
+        """Answered a step and not ended (what a new announcement of its id interrupts)."""
+        return self.stepper.active and self.next_step > 0
+
+
 class AgentNode(Node):
-    """One agent: answers, in order, the steps of the episode last announced."""
+    """One agent: answers, in order, the steps of every episode announced (up to ``concurrent_episodes`` at once)."""
 
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
@@ -228,7 +275,8 @@ class AgentNode(Node):
             raise
         self.limits = self.config.limits
         self.stats = NodeStats("episodes_started", "steps_answered", "messages_rejected", "episodes_cancelled")
-        self._next_stepper: EpisodeStepper | None = None  # a mode or max_backtracks set at run time
+        self._spare: list[EpisodeStepper] = [self.stepper]  # steppers of ended episodes, of the current settings
+        self._in_use = self.stepper  # the stepper of the episode announced last: what /diagnostics reports
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._diagnostics_pub = publisher(self, DiagnosticArray, messages.TOPIC_DIAGNOSTICS)
         self.create_timer(REPORT_PERIOD_S, self._report)
@@ -246,12 +294,11 @@ class AgentNode(Node):
         self._observation_sub = subscriber(self, Float32MultiArray, messages.TOPIC_OBSERVATION, self._on_observation)
         self._hearing_timer = self.create_timer(HEARING_CHECK_PERIOD_S, self._advertise_when_heard)
 
-        self._episode_id: str | None = None  # instr_id of the last announcement
-        self._instruction: str | None = None
-        self._next_step = 0  # the only step of the episode that is answered next
-        self._open: dict[str, _Halves] = {}  # halves of the awaited key (and of parked step-0 keys)
+        self._episodes: dict[str, _Episode] = {}  # by instr_id, least recently announced or answered first
+        self._last_announced: str | None = None
+        self._open: dict[str, _Halves] = {}  # halves of awaited keys (and of parked step-0 keys)
         self._parked: dict[str, float] = {}  # step-0 key -> when its first half came, awaiting its announcement
-        self._info(f"ready: {summary}")
+        self._info(f"ready: {summary}; at most {self.config.concurrent_episodes} episodes at once")
         if not self.stepper.model.has_progress_monitor:
             self._warn(f"the model has no progress monitor: nothing is published on {messages.TOPIC_PROGRESS}")
 
@@ -293,36 +340,36 @@ class AgentNode(Node):
     def _debug(self, text: str) -> None:
         self.get_logger().debug(text)
 
-    # -- the episode -----------------------------------------------------------------------
+    # -- episodes --------------------------------------------------------------------------
     def _on_announcement(self, message: KeyValue) -> None:
         try:
             announced = messages.check_announcement(message.key, message.value, self.limits.max_instruction_characters)
         except MessageError as error:
             self._reject(f"dropped: {error} (the current episode goes on)")
             return
-        repeated = (announced.instr_id, announced.instruction) == (self._episode_id, self._instruction)
-        if repeated and self._next_step == 0:
-            self._debug(f"{messages.TOPIC_EPISODE_INSTRUCTION} {announced.instr_id!r} repeated before its first step")
+        instr_id = announced.instr_id
+        earlier = self._episodes.get(instr_id)
+        if earlier is not None and earlier.instruction == announced.instruction and earlier.next_step == 0:
+            self._debug(f"{messages.TOPIC_EPISODE_INSTRUCTION} {instr_id!r} repeated before its first step")
             return
-        active = self._episode_id is not None and self.stepper.active and self._next_step > 0
-        interrupted = self._episode_id if active else None
-        release_free_memory()  # between episodes: what the last one freed goes back to the system
-        if self._next_stepper is not None:
-            self.stepper, self._next_stepper = self._next_stepper, None
-            self._info(f"from episode {announced.instr_id!r} on: mode {self.stepper.mode}, {self._backtracks()}")
+        stepper, interrupted = self._stepper_for(instr_id)
+        if not any(episode.running for episode in self._episodes.values()):
+            release_free_memory()  # between episodes: what the last ones freed goes back to the system
         self.stats.counts["episodes_started"] += 1
-        report = self.stepper.start(announced.instruction)
-        self._episode_id, self._instruction, self._next_step = announced.instr_id, announced.instruction, 0
-        first_key = messages.make_key(announced.instr_id, 0)
-        # Halves of earlier episodes are dropped; a parked step 0 of this one is kept.
-        self._open = {first_key: self._open[first_key]} if first_key in self._open else {}
+        report = stepper.start(announced.instruction)
+        self._episodes[instr_id] = _Episode(announced.instruction, stepper)
+        self._in_use = stepper
+        self._last_announced = instr_id
+        first_key = messages.make_key(instr_id, 0)
+        # Halves of an earlier run of this episode are dropped; a parked step 0 is kept.
+        for key in [k for k in self._open if k != first_key and _episode_of(k) == instr_id]:
+            del self._open[key]
         parked_at = self._parked.pop(first_key, None)
-        self._parked.clear()
-        reset = f" (episode {interrupted} interrupted)" if interrupted is not None else ""
-        self._info(
-            f"new episode {announced.instr_id!r}{reset}: {report.token_count} tokens: {quote(announced.instruction)}"
-        )
-        for line in report_warnings(report, self.stepper.cfg.max_words):
+        if earlier is not None and earlier.running:
+            interrupted.insert(0, instr_id)
+        reset = "".join(f" (episode {i} interrupted)" for i in interrupted)
+        self._info(f"new episode {instr_id!r}{reset}: {report.token_count} tokens: {quote(announced.instruction)}")
+        for line in report_warnings(report, stepper.cfg.max_words):
             self._warn(f"{messages.TOPIC_EPISODE_INSTRUCTION}: {line}")
         if first_key in self._open:
             if parked_at is not None and time.monotonic() - parked_at > PARKED_KEY_LIFETIME_S:
@@ -332,6 +379,40 @@ class AgentNode(Node):
                 del self._open[first_key]
             else:
                 self._try_pair(first_key)
+
+    def _stepper_for(self, instr_id: str) -> tuple[EpisodeStepper, list[str]]:
+        """A stepper for a new run of ``instr_id`` (a spare one, or a new one of the current settings),
+        and the running episodes it displaced.
+
+        Past ``concurrent_episodes`` (1 by default: a new announcement ends the previous episode), an
+        ended episode is forgotten first, else the one least recently announced or answered.
+        """
+        earlier = self._episodes.pop(instr_id, None)
+        if earlier is not None:
+            self._retire(earlier.stepper)
+        interrupted = []
+        while len(self._episodes) >= self.config.concurrent_episodes:
+            victim = next((i for i, e in self._episodes.items() if not e.stepper.active), next(iter(self._episodes)))
+            evicted = self._episodes.pop(victim)
+            if evicted.running:
+                interrupted.append(victim)
+            self._forget_keys(victim)
+            self._retire(evicted.stepper)
+        if self._spare:
+            return self._spare.pop(), interrupted
+        template = self.stepper
+        return make_stepper(template.model, template.vocab, template.cfg, self.config, template.cache), interrupted
+
+    def _retire(self, stepper: EpisodeStepper) -> None:
+        """Keep an ended episode's stepper for the next one, if it is of the current settings."""
+        if stepper.mode == self.stepper.mode and stepper.max_backtracks == self.stepper.max_backtracks:
+            if len(self._spare) < self.config.concurrent_episodes:
+                self._spare.append(stepper)
+
+    def _forget_keys(self, instr_id: str) -> None:
+        for key in [k for k in self._open if _episode_of(k) == instr_id]:
+            del self._open[key]
+            self._parked.pop(key, None)
 
     # -- observation halves ---------------------------------------------------------------
     def _on_navigable(self, message: JointState) -> None:
@@ -361,16 +442,17 @@ class AgentNode(Node):
         instr_id, step = messages.parse_key(key, messages.TOPIC_NAVIGABLE, "key")
         if key in self._open:
             return self._open[key]
-        if instr_id == self._episode_id:
-            if step == self._next_step:
+        episode = self._episodes.get(instr_id)
+        if episode is not None:
+            if step == episode.next_step:
                 self._open[key] = _Halves()
                 return self._open[key]
             self._reject(
-                f"dropped key {quote(key)}: not the awaited step {self._next_step} of episode "
-                f"{instr_id!r}" + (" (answered already)" if step < self._next_step else "")
+                f"dropped key {quote(key)}: not the awaited step {episode.next_step} of episode "
+                f"{instr_id!r}" + (" (answered already)" if step < episode.next_step else "")
             )
             return None
-        announced = "no episode" if self._episode_id is None else repr(self._episode_id)
+        announced = "no episode" if self._last_announced is None else repr(self._last_announced)
         if step == 0:  # an episode whose announcement may still be on its way
             if key not in self._parked:
                 while len(self._parked) >= MAX_PARKED_KEYS:
@@ -390,10 +472,11 @@ class AgentNode(Node):
         return None
 
     def _try_pair(self, key: str) -> None:
-        """Act on the newest pair of halves of ``key`` that agree, if the key is the awaited step."""
+        """Act on the newest pair of halves of ``key`` that agree, if the key is an awaited step."""
         halves = self._open[key]
-        awaited = None if self._episode_id is None else messages.make_key(self._episode_id, self._next_step)
-        if key != awaited:
+        instr_id, step = messages.parse_key(key, messages.TOPIC_NAVIGABLE, "key")
+        episode = self._episodes.get(instr_id)
+        if episode is None or step != episode.next_step:
             return  # parked until its announcement
         for navigable in reversed(halves.navigables):
             for features in reversed(halves.features):
@@ -403,20 +486,21 @@ class AgentNode(Node):
                     self._reject(f"not paired: {error}")
                     continue
                 del self._open[key]
-                self._act(key, observed, navigable.stamp)
+                self._act(instr_id, episode, key, observed, navigable.stamp)
                 return
 
     # -- acting ---------------------------------------------------------------------------
-    def _act(self, key: str, observed: ActionSet, stamp: tuple[int, int]) -> None:
+    def _act(self, instr_id: str, episode: _Episode, key: str, observed: ActionSet, stamp: tuple[int, int]) -> None:
         started = time.perf_counter()
         try:
-            decision = self.stepper.step(observed)
+            decision = episode.stepper.step(observed)
             self.stats.step(time.perf_counter() - started)
             self.stats.counts["steps_answered"] += 1
         except StepperError as error:
             self._reject(f"dropped key {key!r}: {error}")
             return
-        self._next_step += 1
+        episode.next_step += 1
+        self._episodes[instr_id] = self._episodes.pop(instr_id)  # most recently answered last
         self._publish(key, decision)
         try:
             self._draw(observed, decision, stamp)
@@ -425,7 +509,11 @@ class AgentNode(Node):
 
     # -- run-time control -------------------------------------------------------------------
     def _backtracks(self) -> str:
-        return f"max_backtracks {self.stepper.max_backtracks}" if self.stepper.mode == PROGRESS else "no backtracks"
+        """How the stepper of the episode announced last walks back (a setting applies from the next episode)."""
+        stepper = self._in_use
+        if stepper.mode == ROLLBACK:
+            return f"walks back from the candidates it tries (rollback width {self.config.rollback_width})"
+        return f"max_backtracks {stepper.max_backtracks}" if stepper.mode == PROGRESS else "no backtracks"
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         """``ros2 param set /agent mode|max_backtracks``: validated now, applied from the next episode."""
@@ -440,30 +528,40 @@ class AgentNode(Node):
         config = dataclasses.replace(self.config, mode=mode, max_backtracks=backtracks)
         current = self.stepper
         try:
-            self._next_stepper = make_stepper(current.model, current.vocab, current.cfg, config)
+            stepper = make_stepper(current.model, current.vocab, current.cfg, config, current.cache)
         except ValueError as error:  # e.g. progress inference without a progress monitor
             return SetParametersResult(successful=False, reason=str(error))
-        self.config = config
+        # Running episodes keep their steppers; episodes announced from now on get new ones.
+        self.config, self.stepper, self._spare = config, stepper, [stepper]
         self._info(f"mode {mode}, max_backtracks {backtracks}: from the next episode on")
         return SetParametersResult(successful=True)
 
     def _on_cancel(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        """``~/cancel``: drop the running episode; nothing is answered until the next announcement."""
-        if self._episode_id is None or not self.stepper.active:
+        """``~/cancel``: drop the running episodes; nothing is answered until the next announcement."""
+        running = [instr_id for instr_id, episode in self._episodes.items() if episode.stepper.active]
+        if not running:
             response.success, response.message = False, "no episode is running"
             return response
-        dropped, self._episode_id, self._instruction = self._episode_id, None, None
+        steps = {instr_id: self._episodes[instr_id].next_step for instr_id in running}
+        for episode in self._episodes.values():
+            self._retire(episode.stepper)
+        self._episodes.clear()
         self._open.clear()
         self._parked.clear()
-        self.stats.counts["episodes_cancelled"] += 1
-        self._info(f"episode {dropped!r} cancelled by ~/cancel: nothing is answered before the next announcement")
-        response.success, response.message = True, f"dropped episode {dropped} at step {self._next_step}"
+        self.stats.counts["episodes_cancelled"] += len(running)
+        for instr_id in running:
+            self._info(f"episode {instr_id!r} cancelled by ~/cancel: nothing is answered before the next announcement")
+        response.success = True
+        response.message = "; ".join(f"dropped episode {i} at step {steps[i]}" for i in running)
         return response
 
     def _report(self) -> None:
         """``/diagnostics``: decoder time per step, counts, the checkpoint and the mode."""
-        summary = f"answering episode {self._episode_id}" if self._episode_id and self.stepper.active else "idle"
-        extra = {"checkpoint": str(self.checkpoint_path), "mode": self.stepper.mode, "backtracks": self._backtracks()}
+        running = [instr_id for instr_id, episode in self._episodes.items() if episode.stepper.active]
+        summary = f"answering episode {running[-1]}" if len(running) == 1 else "idle"
+        if len(running) > 1:
+            summary = f"answering {len(running)} episodes"
+        extra = {"checkpoint": str(self.checkpoint_path), "mode": self._in_use.mode, "backtracks": self._backtracks()}
         stamp = self.get_clock().now().to_msg()
         self._diagnostics_pub.publish(diagnostic_msg(NODE_NAME, self.stats, summary, extra, stamp))
 

@@ -38,9 +38,11 @@ from selfmon_ros.ros_env import apply_loopback_env, loopback_env
 from selfmon_ros.supervisor import DEADLINE_GRACE_S, ChildConfigError, RunError, StopRequest, Supervisor, node_command
 
 PROG = "evaluate"
-MODES = ("greedy", "progress")
+MODES = ("greedy", "progress", "rollback")  # the agent node's (beam search needs the whole world)
+ROLLBACK_WIDTH = 5  # selfmon_ros.agent.decoding's, not imported here (it loads torch)
 TABLE_COLUMNS = metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
 DEFAULT_BAG_DIR = Path("evaluation_bags")
+DEFAULT_CONCURRENT_EPISODES = 1  # measured in bench/bench_ros.py --concurrent-episodes
 CUSTOM_PREFIX = "selfmon_ros."  # metadata.yaml custom_data keys written by this module
 
 EXIT_CONFIG_ERROR = EXIT_USAGE
@@ -61,12 +63,15 @@ class Scored:
         return {**extra, "aggregate": self.aggregate, "statuses": self.statuses, "episodes": self.per_episode}
 
 
-def dataset_results(results: Sequence[Mapping[str, Any]], known_ids: set[str]) -> dict[str, Mapping[str, Any]]:
-    """The result of every dataset episode, in order of first appearance; a repeated id keeps its last result.
+def dataset_results(results: Sequence[Mapping[str, Any]], dataset_ids: Sequence[str]) -> dict[str, Mapping[str, Any]]:
+    """The result of every dataset episode, in the order of ``dataset_ids``; a repeated id keeps its last result.
 
-    Free episodes (started by a human, no reference path) and ids outside the dataset are left out.
+    Not in the order they finished: with concurrent episodes that varies, and aggregates
+    summed in another order differ in their last bits. Free episodes (started by a human,
+    no reference path) and ids outside the dataset are left out.
     """
-    return {result["instr_id"]: result for result in results if result["instr_id"] in known_ids}
+    latest = {result["instr_id"]: result for result in results}
+    return {instr_id: latest[instr_id] for instr_id in dataset_ids if instr_id in latest}
 
 
 def score_recorded(results: Mapping[str, Mapping[str, Any]]) -> Scored:
@@ -209,6 +214,7 @@ def sim_parameters(
         "max_steps": max_steps,
         "step_timeout": float(args.step_timeout),
         "exit_when_done": True,
+        "concurrent_episodes": args.concurrent_episodes,
     }
     if paths.features is not None:
         parameters["features_file"] = str(paths.features)
@@ -229,8 +235,10 @@ def agent_parameters(args: argparse.Namespace, checkpoint: Path) -> dict[str, An
         "device": args.device,
         "max_backtracks": args.max_backtracks,
         "progress_margin": float(args.progress_margin),
+        "rollback_width": args.rollback_width,
         "threads": args.agent_threads,
         "cache_mb": float(args.agent_cache_mb),
+        "concurrent_episodes": args.concurrent_episodes,
     }
 
 
@@ -254,7 +262,8 @@ def _checkpoint_limits(args: argparse.Namespace) -> CheckpointLimits:
 
     path = checkpoint_file(args.checkpoint or "")
     cfg = read_checkpoint(path).config
-    moves = max_moves(cfg.max_steps, args.mode, None if args.max_backtracks < 0 else args.max_backtracks)
+    backtracks = None if args.max_backtracks < 0 else args.max_backtracks
+    moves = max_moves(cfg.max_steps, args.mode, backtracks, args.rollback_width)
     return CheckpointLimits(path, args.max_steps or moves, cfg.view_features, cfg.view_dim)
 
 
@@ -350,7 +359,7 @@ def run_live(args: argparse.Namespace) -> int:
             _say(f"warning: the {name} exited with code {code} (log: {log_dir / (name + '.log')})")
     if failure is not None:
         _say(f"error: {failure}")
-    results = dataset_results(recording.results, set(expected))
+    results = dataset_results(recording.results, expected)
     counts = f"{sum(writer.counts.values())} messages, {len(results)} of {len(expected)} episodes"
     _say(f"wrote the bag {bag_path}: {counts}{' (interrupted)' if interrupted else ''}")
     if isinstance(failure, ChildConfigError):
@@ -407,7 +416,10 @@ def run_from_bag(args: argparse.Namespace) -> int:
         # Scoring trajectories reads graphs and episodes only: the run's features need not exist any more.
         dataclasses.replace(paths, features=None).check()
         episodes = {e.instr_id: e for e in formats.expand_instructions(paths.load_episodes())}
-        chosen = dataset_results(results, set(episodes))
+        # The live run's order: the sim announces episodes in the order it serves them.
+        announced = dict.fromkeys(m.decode().key for m in contents.on(messages.TOPIC_EPISODE_INSTRUCTION))
+        order = [*(i for i in announced if i in episodes), *(i for i in episodes if i not in announced)]
+        chosen = dataset_results(results, order)
         world = paths.load_world([episodes[i] for i in chosen]) if chosen else None
     except (BagError, FormatError, FileNotFoundError, ValueError) as error:
         _say(f"error: {error}")
@@ -499,6 +511,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="progress inference: walk back only when the estimate falls by more than this (default 0: any fall)",
     )
+    run.add_argument(
+        "--rollback-width",
+        type=int,
+        default=ROLLBACK_WIDTH,
+        help=f"rollback: candidates weighed per viewpoint (default {ROLLBACK_WIDTH}, the released code's beam size)",
+    )
     run.add_argument("--agent-threads", type=int, default=0, help="torch threads of the agent; 0 = torch's default")
     run.add_argument(
         "--agent-cache-mb",
@@ -513,6 +531,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-steps", type=int, default=0, help="the sim's moves per episode; 0 = what the checkpoint and mode can use"
     )
     run.add_argument("--step-timeout", type=float, default=5.0, help="seconds the agent has per step (default 5)")
+    run.add_argument(
+        "--concurrent-episodes",
+        type=int,
+        default=DEFAULT_CONCURRENT_EPISODES,
+        help=f"episodes the sim serves at once, each under its own keys (1..{messages.MAX_CONCURRENT_EPISODES}; "
+        f"default {DEFAULT_CONCURRENT_EPISODES}, see bench/bench_ros.py); results do not depend on it",
+    )
     run.add_argument(
         "--bag", type=Path, help=f"bag directory to create (default: {DEFAULT_BAG_DIR}/<mode>_<date>_<time>)"
     )
@@ -549,8 +574,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _checked(args: argparse.Namespace) -> argparse.Namespace:
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
         raise ValueError(f"--domain-id must be in 0..232, got {args.domain_id}")
+    if not 1 <= args.concurrent_episodes <= messages.MAX_CONCURRENT_EPISODES:
+        raise ValueError(
+            f"--concurrent-episodes must be in 1..{messages.MAX_CONCURRENT_EPISODES}, got {args.concurrent_episodes}"
+        )
     if args.max_episodes < 0 or args.max_steps < 0 or args.step_timeout <= 0 or args.max_backtracks < -1:
         raise ValueError("--max-episodes and --max-steps must be >= 0, --step-timeout > 0, --max-backtracks >= -1")
+    if args.rollback_width < 1:
+        raise ValueError(f"--rollback-width must be >= 1, got {args.rollback_width}")
     return args
 
 

@@ -44,6 +44,7 @@ TOPIC_CANDIDATE_MARKERS = "/candidate_markers"
 TOPIC_GOAL_POSE = "/goal_pose"  # the topic RViz's and Nav2's pose goals use
 TOPIC_ODOM = "/odom"  # the sim's simulated base in drive mode, 20 Hz
 TOPIC_DIAGNOSTICS = "/diagnostics"  # every node, once a second (the standard diagnostics topic)
+TOPIC_PANORAMA_VIEWS = "/panorama_views"  # a camera's 36 views of a step, for the features node
 
 RELIABLE = "reliable"
 VOLATILE = "volatile"
@@ -62,26 +63,34 @@ class TopicQoS:
 # A late agent must still get the current episode, a late sim the identity of another, and a
 # late recorder every result, hence transient-local there; per-step traffic is volatile (a
 # stale step is worthless). /instruction is a person's input: volatile, like `ros2 topic pub`.
+# A sim serves at most this many episodes at once; the per-step topics' history holds two
+# steps of each (a burst of answers and the steps they trigger are never overwritten), and
+# the agent's reader of /episode_instruction holds every running episode's announcement.
+MAX_CONCURRENT_EPISODES = 16
+STEP_DEPTH = 2 * MAX_CONCURRENT_EPISODES
 TOPIC_QOS: dict[str, TopicQoS] = {
     TOPIC_INSTRUCTION: TopicQoS(RELIABLE, VOLATILE, 10),
-    TOPIC_EPISODE_INSTRUCTION: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
+    # The sim's writer keeps its concurrent_episodes announcements (1 by default).
+    TOPIC_EPISODE_INSTRUCTION: TopicQoS(RELIABLE, TRANSIENT_LOCAL, MAX_CONCURRENT_EPISODES),
     TOPIC_SIM_IDENTITY: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
-    TOPIC_NAVIGABLE: TopicQoS(RELIABLE, VOLATILE, 10),
-    TOPIC_OBSERVATION: TopicQoS(RELIABLE, VOLATILE, 10),
-    TOPIC_CHOSEN_VIEWPOINT: TopicQoS(RELIABLE, VOLATILE, 10),
-    TOPIC_PROGRESS: TopicQoS(RELIABLE, VOLATILE, 10),
-    TOPIC_PROGRESS_KEYED: TopicQoS(RELIABLE, VOLATILE, 10),
-    TOPIC_TEXT_ATTENTION: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_NAVIGABLE: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
+    TOPIC_OBSERVATION: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
+    TOPIC_CHOSEN_VIEWPOINT: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
+    TOPIC_PROGRESS: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
+    TOPIC_PROGRESS_KEYED: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
+    TOPIC_TEXT_ATTENTION: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
     TOPIC_EPISODE_RESULT: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 100),
     TOPIC_SIM_STATUS: TopicQoS(RELIABLE, VOLATILE, 10),
     # The house, where the agent stands and its walk are state a late viewer needs at once.
     TOPIC_HOUSE_MARKERS: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
     TOPIC_AGENT_POSE: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
     TOPIC_AGENT_PATH: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
-    TOPIC_CANDIDATE_MARKERS: TopicQoS(RELIABLE, VOLATILE, 10),
-    TOPIC_GOAL_POSE: TopicQoS(RELIABLE, VOLATILE, 10),
+    TOPIC_CANDIDATE_MARKERS: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
+    TOPIC_GOAL_POSE: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
     TOPIC_DIAGNOSTICS: TopicQoS(RELIABLE, VOLATILE, 10),
     TOPIC_ODOM: TopicQoS(RELIABLE, VOLATILE, 10),
+    # A step's 36 views come in one burst: the history holds two panoramas.
+    TOPIC_PANORAMA_VIEWS: TopicQoS(RELIABLE, VOLATILE, 72),
 }
 
 # -- fields ----------------------------------------------------------------------------

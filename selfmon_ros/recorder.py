@@ -8,7 +8,9 @@ where nothing else is heard, and the recorder's own node then occupies it for th
 from __future__ import annotations
 
 import importlib
+import queue
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -31,6 +33,63 @@ class NoFreeDomain(RuntimeError):
     """No domain without other nodes was found."""
 
 
+class BagWriterThread:
+    """Writes and syncs the bag in a thread of its own, so the recorder acknowledges every message at once.
+
+    A sim waits for its readers' acknowledgement of each announcement; a recorder that
+    synced the bag in its callbacks (tens of ms per finished episode) held every episode
+    up by that much. Messages are written in arrival order; the bag is synced after each
+    batch that holds an ``/episode_result``, so a finished episode survives a kill within
+    milliseconds. A write error stops writing and is raised at the next :meth:`put` and
+    at :meth:`close`.
+    """
+
+    def __init__(self, writer: BagWriter) -> None:
+        self.writer = writer
+        self.error: BaseException | None = None
+        self._queue: queue.SimpleQueue[tuple[str, int, bytes, bool] | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="bag-writer", daemon=True)
+        self._thread.start()
+
+    def put(self, topic: str, timestamp_ns: int, data: bytes, sync: bool = False) -> None:
+        if self.error is not None:
+            raise self.error
+        self._queue.put((topic, timestamp_ns, data, sync))
+
+    def close(self) -> None:
+        """Write what is queued, then stop the thread (the bag itself stays open)."""
+        self._queue.put(None)
+        self._thread.join()
+        if self.error is not None:
+            raise self.error
+
+    def _run(self) -> None:
+        while True:
+            batch = [self._queue.get()]
+            while not self._queue.empty():
+                batch.append(self._queue.get_nowait())
+            sync = False
+            for item in batch:
+                if item is None:
+                    self._write_out(sync)
+                    return
+                if self.error is None:
+                    topic, timestamp_ns, data, sync_after = item
+                    try:
+                        self.writer.write(topic, timestamp_ns, data)
+                    except BaseException as error:  # noqa: BLE001  (raised in the recorder's thread)
+                        self.error = error
+                    sync = sync or sync_after
+            self._write_out(sync)
+
+    def _write_out(self, sync: bool) -> None:
+        if sync and self.error is None:
+            try:
+                self.writer.flush()
+            except BaseException as error:  # noqa: BLE001  (raised in the recorder's thread)
+                self.error = error
+
+
 class Recording:
     """The in-process recorder: one raw subscription per topic, written to the bag as it arrives."""
 
@@ -44,6 +103,7 @@ class Recording:
 
         self._deserialize = partial(deserialize_message, message_type=_message_class(STRING))
         self.writer = writer
+        self._writing: BagWriterThread | None = None  # started by record()
         self.expected_ids = expected_ids
         self.on_episode = on_episode
         self.results: list[dict[str, Any]] = []
@@ -59,6 +119,7 @@ class Recording:
         """Subscribe to every topic (after the domain has been found free: nothing foreign is recorded)."""
         from selfmon_ros.ros_messages import qos_profile
 
+        self._writing = BagWriterThread(self.writer)
         for topic, msgtype in TOPIC_TYPES.items():
             spec = messages.TOPIC_QOS[topic]  # the topic's own QoS, reliable, with the recorder's deeper history
             qos = qos_profile(replace(spec, reliability=messages.RELIABLE, depth=max(spec.depth, RECORD_DEPTH)))
@@ -66,15 +127,15 @@ class Recording:
             self.node.create_subscription(_message_class(msgtype), topic, on_message, qos, raw=True)
 
     def _on_message(self, topic: str, data: bytes) -> None:
-        self.writer.write(topic, self.node.get_clock().now().nanoseconds, data)
+        finished = topic == messages.TOPIC_EPISODE_RESULT  # synced once written: it survives a kill
+        self._writing.put(topic, self.node.get_clock().now().nanoseconds, data, sync=finished)
         if topic == messages.TOPIC_SIM_STATUS:
             line = self._deserialize(data).data
             if line.startswith(messages.EVENT_CLASH + " "):
                 self.clashes.append(line)
             return
-        if topic != messages.TOPIC_EPISODE_RESULT:
+        if not finished:
             return
-        self.writer.flush()  # a finished episode survives a kill from now on
         text = self._deserialize(data).data
         try:
             result = messages.parse_episode_result(text)
@@ -106,11 +167,15 @@ class Recording:
             self.spin()
 
     def close(self) -> None:
+        """Stop listening, then write out what is queued (the caller closes the bag)."""
         import rclpy
 
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
+        if self._writing is not None:
+            writing, self._writing = self._writing, None
+            writing.close()
 
 
 def _message_class(msgtype: str) -> Any:

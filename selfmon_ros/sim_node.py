@@ -9,6 +9,7 @@ errors go to ``/sim_status``. Topics: msg_docs/; parameters: :data:`PARAMETERS`.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import socket
@@ -17,7 +18,7 @@ import time
 import uuid
 from collections import Counter, deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,11 +47,11 @@ from selfmon_ros import markers, messages
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, Limits, MessageError, check_minimums, quote
 from selfmon_ros.node_main import ParameterSpec, declare_parameters, minimums, publisher, run_node, subscriber
-from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, navigable_msg, string_msg
+from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, navigable_msg, qos_profile, string_msg
 
 NODE_NAME = "sim"
 FREE_EPISODE_PREFIX = "free_"
-TICK_PERIOD_S = 0.05  # how often step deadlines and the start of the next episode are checked
+TICK_PERIOD_S = 0.05  # how often step deadlines are checked (and a start that waits for an agent)
 IDENTITY_PERIOD_S = 2.0  # how often a sim repeats its /sim_identity
 # Bounded waits for reliable delivery: the announcement reaches the agent before its first
 # observation, and the results reach their readers before the node exits.
@@ -121,6 +122,12 @@ PARAMETERS: dict[str, ParameterSpec] = {
     "linear_speed": ParameterSpec(0.5, "drive: metres per second of the simulated base", minimum=0.001),
     "angular_speed": ParameterSpec(1.0, "drive: radians per second the simulated base turns in place", minimum=0.001),
     "arrival_tolerance": ParameterSpec(0.05, "drive: metres from the goal that count as arrived", minimum=0.0),
+    "concurrent_episodes": ParameterSpec(
+        1,
+        f"dataset episodes served at once (1..{messages.MAX_CONCURRENT_EPISODES}), each under its own keys, for an "
+        "agent that answers several (the agent node does); motion drive and a person's /instruction run one",
+        minimum=1,
+    ),
 }
 
 
@@ -148,9 +155,20 @@ class SimConfig:
     linear_speed: float = 0.5
     angular_speed: float = 1.0
     arrival_tolerance: float = 0.05
+    concurrent_episodes: int = 1
 
     def __post_init__(self) -> None:
         check_minimums(self, **minimums(PARAMETERS))
+        if self.concurrent_episodes > messages.MAX_CONCURRENT_EPISODES:
+            raise ValueError(
+                f"parameter 'concurrent_episodes' must be at most {messages.MAX_CONCURRENT_EPISODES} (the depth of "
+                f"the step topics' history), got {self.concurrent_episodes}"
+            )
+        if self.motion == DRIVE and self.concurrent_episodes != 1:
+            raise ValueError(
+                f"parameter 'concurrent_episodes' must be 1 with motion {DRIVE} (one base drives one episode), "
+                f"got {self.concurrent_episodes}"
+            )
         if self.motion not in MOTIONS:
             raise ValueError(f"parameter 'motion' must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
         if not self.step_timeout > 0.0:
@@ -258,21 +276,27 @@ def _check_selection(
 
 @dataclass
 class _Running:
-    """The episode in progress and the step that awaits the agent's choice."""
+    """An episode in progress (it has an environment of its own) and the step that awaits a choice."""
 
     episode: InstructionEpisode
     free: bool
+    env: BatchEnv
     key: str = ""
     names: tuple[str, ...] = ()
     offered_at: dict[str, int] = field(default_factory=dict)  # viewpoint -> last step it was navigable
-    deadline: float = 0.0
+    deadline: float = math.inf  # no step clock until its first step is out
     published_at: float = 0.0  # when the awaited step went out
+
+    @property
+    def instr_id(self) -> str:
+        return self.episode.instr_id
 
 
 @dataclass
 class _Motion:
     """The simulated base driving to a chosen viewpoint (drive mode)."""
 
+    running: _Running
     viewpoint: str
     position: np.ndarray
     heading: float
@@ -287,8 +311,12 @@ class _Pose:
     heading: float
 
 
+def _error_reason(error: BaseException) -> str:
+    return f"{type(error).__name__}: {quote(str(error), 400)}"
+
+
 class SimNode(Node):
-    """Serves episodes to one agent at a time over the topics of :mod:`selfmon_ros.messages`."""
+    """Serves episodes, ``concurrent_episodes`` at a time, over the topics of :mod:`selfmon_ros.messages`."""
 
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
@@ -298,12 +326,18 @@ class SimNode(Node):
         except BaseException:
             self.destroy_node()
             raise
-        self.env = BatchEnv(self.data.world, self.data.features.get, max_steps=self.config.max_steps)
+        self._spare_envs: list[BatchEnv] = []  # environments of finished episodes, reused
         self.done: Future = Future()  # completed only with exit_when_done, after the last episode
         host, pid = socket.gethostname(), os.getpid()
         self.identity = f"{host}:{pid}:{uuid.uuid4().hex[:8]}"
 
-        self._announce_pub = publisher(self, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION)
+        # Its history holds every running episode's announcement: a late agent gets them all.
+        announce_qos = replace(
+            messages.TOPIC_QOS[messages.TOPIC_EPISODE_INSTRUCTION], depth=self.config.concurrent_episodes
+        )
+        self._announce_pub = self.create_publisher(
+            KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, qos_profile(announce_qos)
+        )
         self._navigable_pub = publisher(self, JointState, messages.TOPIC_NAVIGABLE)
         self._observation_pub = publisher(self, Float32MultiArray, messages.TOPIC_OBSERVATION)
         self._result_pub = publisher(self, String, messages.TOPIC_EPISODE_RESULT)
@@ -326,7 +360,8 @@ class SimNode(Node):
 
         self._queue: deque[InstructionEpisode] = deque(self.data.episodes)
         self._dataset_ids = {e.instr_id for e in self.data.episodes}
-        self._current: _Running | None = None
+        self._running: dict[str, _Running] = {}  # by instr_id, in the order they started
+        self._handling: _Running | None = None  # the episode a callback works on: an error there ends it
         self._pending_human: str | None = None
         self._free_count = 0
         self._others: set[str] = set()  # identities of other sims heard on this domain
@@ -337,6 +372,9 @@ class SimNode(Node):
         self._waiting_reported = False
         self._start_after = time.monotonic() + self.config.start_delay
         self._tick_timer = self.create_timer(TICK_PERIOD_S, self._guarded(self._tick))
+        # Triggered when an episode ends or a person's instruction comes in: the next episode starts
+        # on the next spin instead of at the next tick (which cost a run half a tick per episode).
+        self._start_soon = self.create_guard_condition(self._guarded(self._tick))
         data = self.data
         self._identity_text = messages.identity_json(self.identity, host, pid, data.episode_files)
         self._identity_timer = self.create_timer(IDENTITY_PERIOD_S, self._guarded(self._announce_identity))
@@ -346,7 +384,8 @@ class SimNode(Node):
         self.get_logger().info(
             f"sim {self.identity} serving {len(data.episodes)} episodes of {data.episode_files} ({len(data.world)} "
             f"scans, {data.feature_source} features D = {data.features.dim} {origin}); "
-            f"max_steps {self.config.max_steps}, step_timeout {self.config.step_timeout:g} s"
+            f"max_steps {self.config.max_steps}, step_timeout {self.config.step_timeout:g} s, "
+            f"{self.config.concurrent_episodes} episode(s) at a time"
         )
 
     def destroy_node(self) -> None:
@@ -356,17 +395,20 @@ class SimNode(Node):
         super().destroy_node()
 
     def _guarded(self, callback: Any) -> Any:
-        """``callback`` that turns any exception into an ``error`` of the running episode: the node goes on."""
+        """``callback`` that turns any exception into an ``error`` of the episode it handled: the node goes on."""
 
         def guarded(*args: Any) -> None:
+            self._handling = None
             try:
                 callback(*args)
             except Exception as error:  # noqa: BLE001  (one episode's data must never stop the node)
-                reason = f"{type(error).__name__}: {quote(str(error), 400)}"
-                if self._current is not None:
-                    self._fail(reason)
+                running = self._handling
+                if running is not None and self._running.get(running.instr_id) is running:
+                    self._fail(running, _error_reason(error))
                 else:
-                    self._status(messages.EVENT_ERROR, "-", reason, warn=True)
+                    self._status(messages.EVENT_ERROR, "-", _error_reason(error), warn=True)
+            finally:
+                self._handling = None
 
         return guarded
 
@@ -377,27 +419,33 @@ class SimNode(Node):
             try:
                 return callback(request, response)
             except Exception as error:  # noqa: BLE001  (a service call must never stop the node)
-                response.success, response.message = False, f"{type(error).__name__}: {quote(str(error), 400)}"
+                response.success, response.message = False, _error_reason(error)
                 return response
 
         return guarded
 
     def _on_cancel(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        """``~/cancel``: end the running episode now, with status ``cancelled`` (it is scored as failed)."""
-        running = self._current
-        if running is None:
+        """``~/cancel``: end the running episodes now, with status ``cancelled`` (scored as failed)."""
+        if not self._running:
             response.success, response.message = False, "no episode is running"
             return response
-        self._status(messages.EVENT_CANCELLED, running.episode.instr_id, f"by ~/cancel at step {running.key}")
-        self._finish(messages.STATUS_CANCELLED)
-        response.success, response.message = True, f"cancelled episode {running.episode.instr_id} at {running.key}"
+        done = []
+        for running in list(self._running.values()):
+            self._status(messages.EVENT_CANCELLED, running.instr_id, f"by ~/cancel at step {running.key}")
+            done.append(f"cancelled episode {running.instr_id} at {running.key}")
+            self._finish(running, messages.STATUS_CANCELLED)
+        response.success, response.message = True, "; ".join(done)
         return response
 
     def _report(self) -> None:
-        """``/diagnostics``: latency from a step's publication to its accepted answer, counts, the episode."""
-        running = self._current
-        summary = f"running episode {running.episode.instr_id}" if running else "idle"
+        """``/diagnostics``: latency from a step's publication to its accepted answer, counts, the episodes."""
+        ids = list(self._running)
+        summary = (
+            "idle" if not ids else f"running episode {ids[0]}" if len(ids) == 1 else f"running {len(ids)} episodes"
+        )
         extra = {"episodes_left": str(len(self._queue)), "episode_files": self.data.episode_files}
+        if len(ids) > 1:
+            extra["running"] = ", ".join(ids)
         self._diagnostics_pub.publish(
             diagnostic_msg(NODE_NAME, self.stats, summary, extra, self.get_clock().now().to_msg())
         )
@@ -409,16 +457,32 @@ class SimNode(Node):
         self._identity_pub.publish(string_msg(self._identity_text))
 
     def _tick(self) -> None:
-        """Time out a silent agent, or start the next episode when one is due."""
+        """Time out silent steps, then start as many due episodes as there are free slots."""
         now = time.monotonic()
-        if self._current is not None:
-            if now >= self._current.deadline:
+        for running in list(self._running.values()):
+            if now >= running.deadline:
+                self._handling = running
                 timeout = self.config.step_timeout
                 reason = f"no valid {messages.TOPIC_CHOSEN_VIEWPOINT} within step_timeout = {timeout:g} s"
-                self._status(messages.EVENT_TIMEOUT, self._current.key, reason, warn=True)
-                self._finish(messages.STATUS_TIMEOUT)
+                self._status(messages.EVENT_TIMEOUT, running.key, reason, warn=True)
+                self._finish(running, messages.STATUS_TIMEOUT)
+        self._handling = None
+        if any(running.free for running in self._running.values()):
+            return  # a person's episode runs alone
+        slots = self.config.concurrent_episodes - len(self._running)
+        queued: list[InstructionEpisode] = []
+        if self._pending_human is None:
+            busy = set(self._running)
+            for episode in itertools.islice(self._queue, max(slots, 0)):
+                if episode.instr_id in busy:
+                    break  # an episode queued twice waits for its first run to end
+                busy.add(episode.instr_id)
+                queued.append(episode)
+            if not queued:
+                return
+        elif self._running:
             return
-        if (self._pending_human is None and not self._queue) or now < self._start_after:
+        if now < self._start_after:
             return
         if self.config.wait_for_agent and not self._agent_connected():
             if not self._waiting_reported:
@@ -433,9 +497,9 @@ class SimNode(Node):
         self._waiting_reported = False
         if self._pending_human is not None:
             text, self._pending_human = self._pending_human, None
-            self._begin(self._free_episode(text), free=True)
+            self._begin([self._free_episode(text)], free=True)
         else:
-            self._begin(self._queue.popleft(), free=False)
+            self._begin([self._queue.popleft() for _ in queued], free=False)
 
     def _agent_connected(self) -> bool:
         return (
@@ -462,22 +526,34 @@ class SimNode(Node):
 
     # -- episodes -------------------------------------------------------------------------
 
-    def _begin(self, episode: InstructionEpisode, free: bool) -> None:
-        self._current = _Running(episode, free)
-        # The announcement is acknowledged (or 1 s passes) before step 0 goes out, so an
-        # agent knows the episode of its first key; a late agent gets it transient-local.
-        self._announce_pub.publish(key_value_msg(episode.instr_id, episode.instruction))
+    def _begin(self, episodes: Sequence[InstructionEpisode], free: bool) -> None:
+        """Announce ``episodes``, then publish the first step of each."""
+        started = []
+        for episode in episodes:
+            env = self._spare_envs.pop() if self._spare_envs else self._new_env()
+            running = _Running(episode, free, env)
+            self._running[episode.instr_id] = running
+            started.append(running)
+            self._announce_pub.publish(key_value_msg(episode.instr_id, episode.instruction))
+        # The announcements are acknowledged (or 1 s passes) before a step 0 goes out, so an
+        # agent knows the episode of its first key; a late agent gets them transient-local.
         self._announce_pub.wait_for_all_acked(Duration(seconds=INSTRUCTION_ACK_TIMEOUT_S))
-        observation = self.env.reset([episode])[0]
         kind = "free episode" if free else "episode"
-        reason = f"{kind} in scan {episode.scan} at {episode.path[0]}: {quote(episode.instruction)}"
-        self._status(messages.EVENT_STARTED, episode.instr_id, reason)
-        self._publish_step(observation)
+        for running in started:
+            episode = running.episode
+            try:
+                observation = running.env.reset([episode])[0]
+                reason = f"{kind} in scan {episode.scan} at {episode.path[0]}: {quote(episode.instruction)}"
+                self._status(messages.EVENT_STARTED, episode.instr_id, reason)
+                self._publish_step(running, observation)
+            except Exception as error:  # noqa: BLE001  (the others start all the same)
+                self._fail(running, _error_reason(error))
 
-    def _publish_step(self, observation: Observation) -> None:
+    def _new_env(self) -> BatchEnv:
+        return BatchEnv(self.data.world, self.data.features.get, max_steps=self.config.max_steps)
+
+    def _publish_step(self, running: _Running, observation: Observation) -> None:
         """Both halves of one step's observation, then start the step's clock."""
-        running = self._current
-        assert running is not None
         key = messages.make_key(observation.instr_id, observation.step)
         navigable = messages.navigable_fields(key, observation.candidates)
         features = messages.flatten_features(key, observation.features)
@@ -485,13 +561,13 @@ class SimNode(Node):
             running.offered_at[viewpoint] = observation.step
         running.key, running.names = key, navigable.names
         stamp = self.get_clock().now().to_msg()
-        self._draw(observation, stamp)
+        self._draw(running, observation, stamp)
         self._navigable_pub.publish(navigable_msg(navigable, stamp))
         self._observation_pub.publish(array_msg(features))
         running.published_at = time.monotonic()
         running.deadline = running.published_at + self.config.step_timeout
 
-    def _draw(self, observation: Observation, stamp: Any) -> None:
+    def _draw(self, running: _Running, observation: Observation, stamp: Any) -> None:
         """The house (when it changes), the agent's pose and its walk, stamped like the step's /navigable."""
         scan = self.data.world[observation.scan]
         if self._house_drawn != observation.scan:
@@ -499,59 +575,71 @@ class SimNode(Node):
             self._house_drawn = observation.scan
         position = scan.position(observation.viewpoint)
         self._pose_pub.publish(markers.pose_msg(position, observation.heading, stamp))
-        walk = self.env.trajectories()[observation.instr_id]
+        walk = running.env.trajectories()[observation.instr_id]
         self._path_pub.publish(markers.path_msg(scan, walk, stamp))
 
+    def _awaited(self) -> list[str]:
+        return [running.key for running in self._running.values() if running.key]
+
     def _on_choice(self, message: KeyValue) -> None:
-        running = self._current
+        awaited = self._awaited()
         try:
             choice = choice_from_msg(message)
         except MessageError as error:
-            self._reject(running.key if running is not None and running.key else "idle", str(error))
+            self._reject(awaited[0] if len(awaited) == 1 else "idle" if not awaited else "-", str(error))
             return
-        if running is None or not running.key:
+        if not awaited:
             self._reject(
                 "idle",
                 f"{messages.TOPIC_CHOSEN_VIEWPOINT} for key {quote(choice.key)} is stale: no step awaits a choice",
             )
             return
-        if choice.key != running.key:
+        running = self._running.get(choice.key.rpartition(messages.KEY_SEPARATOR)[0])
+        if running is None or choice.key != running.key:
+            subject = running.key if running is not None and running.key else awaited[0] if len(awaited) == 1 else "-"
+            if len(awaited) == 1:
+                waiting = f"the step awaiting a choice is {awaited[0]!r}"
+            else:
+                shown = ", ".join(repr(key) for key in awaited[:MAX_NAMES_IN_STATUS])
+                more = len(awaited) - MAX_NAMES_IN_STATUS
+                waiting = f"the steps awaiting a choice are {shown}" + (f" and {more} more" if more > 0 else "")
             self._reject(
-                running.key,
-                f"{messages.TOPIC_CHOSEN_VIEWPOINT} for key {quote(choice.key)} is stale or "
-                f"foreign: the step awaiting a choice is {running.key!r}",
+                subject, f"{messages.TOPIC_CHOSEN_VIEWPOINT} for key {quote(choice.key)} is stale or foreign: {waiting}"
             )
             return
+        self._handling = running
         if choice.viewpoint == STOP_NAME or choice.viewpoint in running.names:
             self.stats.step(time.monotonic() - running.published_at)
             self.stats.counts["steps_answered"] += 1
         if choice.viewpoint == STOP_NAME:
-            self.env.stop(0)
-            self._finish(messages.STATUS_STOPPED)
+            running.env.stop(0)
+            self._finish(running, messages.STATUS_STOPPED)
         elif choice.viewpoint in running.names:
             if self.config.motion == DRIVE:
                 self._drive_to(running, choice.viewpoint)
             else:
-                self._arrive(choice.viewpoint)
+                self._arrive(running, choice.viewpoint)
         else:
             self._reject(running.key, self._refusal(running, choice.viewpoint))
 
-    def _arrive(self, viewpoint: str) -> None:
+    def _arrive(self, running: _Running, viewpoint: str) -> None:
         """The agent stands at ``viewpoint``: the next step, or the end at the step limit."""
-        observation = self.env.move_to(0, viewpoint)
+        observation = running.env.move_to(0, viewpoint)
         if observation.done:
-            self._finish(messages.STATUS_MAX_STEPS)
+            self._finish(running, messages.STATUS_MAX_STEPS)
         else:
-            self._publish_step(observation)
+            self._publish_step(running, observation)
 
     # -- drive mode: a simulated base closes the loop a real one under Nav2 would -----------
 
     def _drive_to(self, running: _Running, viewpoint: str) -> None:
         """Start driving to ``viewpoint``; until arrival no step awaits a choice and no step clock runs."""
         scan = self.data.world[running.episode.scan]
-        here, heading, _ = self.env.trajectories()[running.episode.instr_id][-1]
+        here, heading, _ = running.env.trajectories()[running.instr_id][-1]
         start, goal = scan.position(here), scan.position(viewpoint)
-        self._motion = _Motion(viewpoint, start.copy(), float(heading), goal, float(heading_between(start, goal)))
+        self._motion = _Motion(
+            running, viewpoint, start.copy(), float(heading), goal, float(heading_between(start, goal))
+        )
         running.key, running.deadline = "", math.inf
 
     def _drive(self) -> None:
@@ -559,6 +647,7 @@ class SimNode(Node):
         motion = self._motion
         if motion is None:
             return
+        self._handling = motion.running
         dt, turn, speed = 1.0 / ODOM_RATE_HZ, 0.0, 0.0
         left = float(wrap_angle(motion.goal_heading - motion.heading))
         remaining = motion.goal - motion.position
@@ -572,7 +661,7 @@ class SimNode(Node):
         else:
             self._motion = None
             self._odom_pub.publish(markers.odometry_msg(motion.goal, motion.goal_heading, 0.0, 0.0, self._now()))
-            self._arrive(motion.viewpoint)
+            self._arrive(motion.running, motion.viewpoint)
             return
         odometry = markers.odometry_msg(motion.position, motion.heading, speed / dt, -turn / dt, self._now())
         self._odom_pub.publish(odometry)
@@ -582,7 +671,7 @@ class SimNode(Node):
 
     def _refusal(self, running: _Running, choice: str) -> str:
         """Why ``choice`` (well formed, neither STOP nor navigable now) is refused."""
-        here = self.env.trajectories()[running.episode.instr_id][-1][0]
+        here = running.env.trajectories()[running.instr_id][-1][0]
         scan = self.data.world[running.episode.scan]
         shown = ", ".join(running.names[:MAX_NAMES_IN_STATUS])
         hidden = len(running.names) - MAX_NAMES_IN_STATUS
@@ -602,30 +691,38 @@ class SimNode(Node):
             return f"{subject} is an excluded (not navigable) viewpoint of scan {scan.name!r} ({navigable})"
         return f"{subject} is unknown: not a viewpoint of scan {scan.name!r} ({navigable})"
 
-    def _fail(self, reason: str) -> None:
-        self._status(messages.EVENT_ERROR, self._current.episode.instr_id if self._current else "-", reason, warn=True)
-        self._finish(messages.STATUS_ERROR)
+    def _fail(self, running: _Running, reason: str) -> None:
+        self._status(messages.EVENT_ERROR, running.instr_id, reason, warn=True)
+        self._finish(running, messages.STATUS_ERROR)
 
-    def _finish(self, status: str) -> None:
-        """Publish the result of the running episode and free the slot for the next one.
+    def _release(self, running: _Running) -> list[tuple[str, float, float]]:
+        """Take ``running`` out of the running episodes; its walk (the start alone if it never reset)."""
+        del self._running[running.instr_id]
+        if self._motion is not None and self._motion.running is running:
+            self._motion = None
+        episode = running.episode
+        start = [(episode.path[0], float(episode.heading), 0.0)]  # if the reset itself failed
+        trajectory = running.env.trajectories().get(episode.instr_id, start)
+        self._spare_envs.append(running.env)
+        self._pose = _Pose(episode.scan, trajectory[-1][0], float(trajectory[-1][1]))
+        return trajectory
+
+    def _finish(self, running: _Running, status: str) -> None:
+        """Publish the result of ``running`` and free its slot for the next episode.
 
         The slot is freed first, so nothing that fails below can leave an episode running.
         """
-        running = self._current
-        assert running is not None
-        self._current, self._motion = None, None
+        if self._running.get(running.instr_id) is not running:
+            return  # ended already
+        trajectory = self._release(running)
         episode = running.episode
-        start = [(episode.path[0], float(episode.heading), 0.0)]  # if the reset itself failed
-        trajectory = self.env.trajectories().get(episode.instr_id, start)
-        self._pose = _Pose(episode.scan, trajectory[-1][0], float(trajectory[-1][1]))
         scores: metrics.EpisodeMetrics | None = None
         if not running.free:
             try:
                 distance = self.data.world.distance_fn(episode.scan)
                 scores = messages.score_episode([step[0] for step in trajectory], episode.path, distance, status)
             except Exception as error:  # noqa: BLE001  (recorded as an error without metrics)
-                reason = f"not scored: {type(error).__name__}: {quote(str(error), 400)}"
-                self._status(messages.EVENT_ERROR, episode.instr_id, reason, warn=True)
+                self._status(messages.EVENT_ERROR, episode.instr_id, f"not scored: {_error_reason(error)}", warn=True)
                 status = messages.STATUS_ERROR
         values = None if scores is None else scores.as_dict()
         result = messages.episode_result_json(episode.instr_id, episode.scan, trajectory, status, values)
@@ -638,8 +735,9 @@ class SimNode(Node):
         self._status(messages.EVENT_FINISHED, episode.instr_id, f"{status} after {len(trajectory) - 1} moves{summary}")
         if not running.free:
             self._results.append((status, scores))
-            if not self._queue:
+            if not self._queue and not any(not other.free for other in self._running.values()):
                 self._summarise()
+        self._start_soon.trigger()
 
     def _summarise(self) -> None:
         if self._summarised:
@@ -663,25 +761,27 @@ class SimNode(Node):
     # -- a person's instructions, other sims ----------------------------------------------
 
     def _on_instruction(self, message: String) -> None:
+        """A person's instruction interrupts the running episodes (dataset ones restart after it)."""
         try:
             text = messages.check_instruction(message.data, self.config.max_instruction_characters)
         except MessageError as error:
             self._reject("instruction", f"{error} (ignored)")
             return
-        running = self._current
-        if running is not None:
-            trajectory = self.env.trajectories()[running.episode.instr_id]
-            self._pose = _Pose(running.episode.scan, trajectory[-1][0], float(trajectory[-1][1]))
+        interrupted = list(self._running.values())
+        for running in interrupted:
             then = "it restarts after the free episode" if not running.free else "it publishes no result"
             reason = f"a person's {messages.TOPIC_INSTRUCTION} replaces it ({then})"
-            self._status(messages.EVENT_INTERRUPTED, running.episode.instr_id, reason)
+            self._status(messages.EVENT_INTERRUPTED, running.instr_id, reason)
+        # The free episode starts where the first of them stands; the others keep their order.
+        for running in reversed(interrupted):
+            self._release(running)
             if not running.free:
                 self._queue.appendleft(running.episode)
-            self._current, self._motion = None, None
-        elif self._pending_human is not None:
+        if not interrupted and self._pending_human is not None:
             reason = f"{quote(self._pending_human)} replaced before it started"
             self._status(messages.EVENT_INTERRUPTED, "instruction", reason)
         self._pending_human = text
+        self._start_soon.trigger()
 
     def _on_identity(self, message: String) -> None:
         try:

@@ -22,7 +22,14 @@ def test_table_has_every_row_with_mean_and_spread():
     for name in names:
         assert f"| {name} |" in table
     assert "0.300 ± 0.010" in table  # SR of the 4th row (index 3), with its spread
-    assert table.count("| beam + PM | val_") == 2  # leaderboard-style rows per split
+    for row in ("+ progress inference (text rule)", "+ progress inference (rollback)", "beam + PM"):
+        assert table.count(f"| {row} | val_") == 2  # leaderboard-style rows per split
+    # both kinds of progress inference decode the "+ progress monitor" model
+    assert {(run, mode) for name, run, mode in EVALUATED if name.startswith("+ progress inference")} == {
+        ("selfmon", "progress"),
+        ("selfmon", "rollback"),
+    }
+    assert "rollback with 5 candidates" in table
     single = format_tables(results, iterations=10, seeds=[0])
     assert "±" not in single
 

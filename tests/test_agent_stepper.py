@@ -2,7 +2,7 @@
 
 The stepper is fed graph_sim observations exactly as the sim node would publish them
 (its decisions go back by viewpoint id, as over ROS); the trajectories it walks must be
-run_inference's, bit for bit, in greedy and progress mode. The model is untrained and
+run_inference's, bit for bit, in every walking mode. The model is untrained and
 seeded: the equality does not depend on the agent being any good, and this seed makes
 episodes that stop at once, walk, hit the step limit and backtrack (also to the start).
 """
@@ -22,7 +22,7 @@ from graph_sim.panorama import ORIENTATION_DIM, ActionSet
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
 from selfmon_ros.agent.config import AgentConfig
-from selfmon_ros.agent.decoding import EVENT_BACKTRACK, EVENT_MAX_STEPS, GREEDY, PROGRESS
+from selfmon_ros.agent.decoding import EVENT_BACKTRACK, EVENT_MAX_STEPS, GREEDY, PROGRESS, ROLLBACK
 from selfmon_ros.agent.inference import run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings
@@ -79,7 +79,7 @@ def walk(stepper: EpisodeStepper, world: World, store, episode) -> tuple[list, l
     return env.trajectories()[episode.instr_id], decisions
 
 
-@pytest.mark.parametrize("mode", [GREEDY, PROGRESS])
+@pytest.mark.parametrize("mode", [GREEDY, PROGRESS, ROLLBACK])
 def test_stepper_walks_run_inference_trajectories(model, vocab, cfg, world, store, episodes, mode):
     reference = run_inference(model, vocab, world, store.get, episodes, mode, cfg, batch_size=1)
     batched = run_inference(model, vocab, world, store.get, episodes, mode, cfg)
@@ -97,15 +97,18 @@ def test_stepper_walks_run_inference_trajectories(model, vocab, cfg, world, stor
         records = expected.records
         evaluations = [r for k, r in enumerate(records) if k == 0 or records[k - 1]["event"] != EVENT_BACKTRACK]
         evaluated = [d.progress for d in decisions if d.progress is not None]
-        if mode == PROGRESS:
+        if mode != GREEDY:
             assert evaluated == pytest.approx([r["progress"] for r in evaluations], abs=1e-6)
         assert len(evaluated) == len(evaluations)
         backtracks_to_start += sum(r["event"] == EVENT_BACKTRACK and r["depth"] == 1 for r in expected.records)
     moves = [len(e.leaderboard) - 1 for e in reference.episodes]
     assert 0 in moves and any(m > 0 for m in moves)  # the seed gives both kinds of episode
-    if mode == PROGRESS:
+    if mode != GREEDY:
         assert sum(e.backtracks for e in reference.episodes) > 0
+    if mode == PROGRESS:
         assert backtracks_to_start > 0  # the start's id was found from geometry
+    if mode == ROLLBACK:  # (its first move is never walked back)
+        assert sum(e.rollbacks for e in reference.episodes) > 0
 
 
 def test_greedy_stops_at_max_steps_without_another_decoder_step(model, vocab, cfg, world, store, episodes):

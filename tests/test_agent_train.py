@@ -240,7 +240,7 @@ def test_cli_train_resume_and_eval(dataset: Path, tmp_path: Path, capsys: pytest
     assert moves == [step[0] for step in submission[first][1:]]
 
 
-@pytest.mark.parametrize("mode", ["greedy", "progress", "beam"])
+@pytest.mark.parametrize("mode", ["greedy", "progress", "beam", "rollback"])
 def test_cli_eval_equals_run_inference_in_every_mode(
     dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], mode: str
 ) -> None:
@@ -255,8 +255,9 @@ def test_cli_eval_equals_run_inference_in_every_mode(
     checkpoint = save_checkpoint(tmp_path / "agent.pt", cfg, vocab, SelfMonitoringAgent(cfg, len(vocab)), iteration=0)
     out = tmp_path / "eval"
     argv = ["eval", str(checkpoint), "--dataset", str(dataset), "--split", "val_unseen", "--out", str(out)]
-    assert main([*argv, "--mode", mode, "--beam-size", "2", "--max-backtracks", "2"]) == 0
-    assert f"; {mode}" in capsys.readouterr().out
+    assert main([*argv, "--mode", mode, "--beam-size", "2", "--max-backtracks", "2", "--rollback-width", "3"]) == 0
+    printed = capsys.readouterr().out
+    assert f"; {mode}" in printed
 
     model, loaded = load_agent(checkpoint)
     paths = DatasetPaths(dataset / "connectivity", (dataset / "R2R_val_unseen.json",), dataset / "features.tsv")
@@ -272,7 +273,12 @@ def test_cli_eval_equals_run_inference_in_every_mode(
         loaded.config.replace(beam_size=2),
         batch_size=256,
         max_backtracks=2,
+        rollback_width=3,
     )
+    if mode in ("progress", "rollback"):  # the search's own figures are printed
+        rolled_back = f", {sum(e.rollbacks for e in expected.episodes)} rollbacks" if mode == "rollback" else ""
+        walked_back = sum(e.backtracks for e in expected.episodes)
+        assert f"val_unseen: {walked_back} walk-backs{rolled_back} in {len(episodes)} episodes" in printed
     assert formats.load_submission(out / "val_unseen" / f"{mode}_submission.json") == {
         i: [tuple(s) for s in t] for i, t in expected.leaderboard_trajectories().items()
     }

@@ -3,7 +3,7 @@
 Each live run is the evaluator as a child process (which starts the sim and the agent as
 its own children) on a tiny generated dataset with a tiny untrained checkpoint. What the
 sim reports over ROS must be exactly what ``run_inference`` computes in-process on the
-same episodes (trajectories and every metric, greedy and progress inference), and
+same episodes (trajectories and every metric, greedy and both kinds of progress inference), and
 ``evaluate --from-bag`` must recompute the same figures from the bag alone. A run killed
 with SIGKILL leaves a bag readable up to its last finished episode; one stopped with
 Ctrl-C closes its bag and its children cleanly. A checkpoint trained on geometry features
@@ -30,7 +30,7 @@ from graph_sim.metrics import aggregate, episode_metrics
 from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros import evaluate, messages
 from selfmon_ros.agent.checkpoint import save_checkpoint
-from selfmon_ros.agent.decoding import EVENT_BACKTRACK, GREEDY, PROGRESS
+from selfmon_ros.agent.decoding import EVENT_BACKTRACK, GREEDY, PROGRESS, ROLLBACK
 from selfmon_ros.agent.inference import InferenceResult, metrics_per_episode, run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.bag import TOPIC_TYPES, BagWriter, read_bag
@@ -73,7 +73,7 @@ def evaluations(result: InferenceResult) -> int:
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize("mode", [GREEDY, PROGRESS])
+@pytest.mark.parametrize("mode", [GREEDY, PROGRESS, ROLLBACK])
 def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
     tiny: TinyAgent, node_env, tmp_path: Path, mode: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -100,7 +100,7 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
     assert [r["instr_id"] for r in results] == [e.instr_id for e in tiny.episodes]
     for result, episode in zip(results, reference.episodes, strict=False):
         assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard, result["instr_id"]
-    if mode == PROGRESS:
+    if mode != GREEDY:
         assert sum(e.backtracks for e in reference.episodes) > 0
     # Every topic was recorded: one choice per decision record (a walk back and a STOP at the
     # step limit included), one estimate and one attention vector per decoder step.
@@ -143,6 +143,51 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
     assert from_bag["statuses"] == live["statuses"]
     live_table = log[log.index(f"| {mode} over ROS |") :].splitlines()[0]
     assert table.splitlines()[2].replace("from bag bag", f"{mode} over ROS") == live_table
+
+
+@pytest.mark.ros
+def test_concurrent_episodes_walk_and_score_bit_for_bit_as_one_at_a_time(
+    tiny: TinyAgent, node_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The sim serving 4 episodes at once: the same trajectories and figures as run_inference.
+
+    Episodes finish in another order than they started; the means are still summed in the
+    dataset's order, live and from the bag, so they are equal to the last bit.
+    """
+    bag, live_json = tmp_path / "bag", tmp_path / "live.json"
+    command = evaluate_command(tiny, PROGRESS, bag, "--metrics-json", str(live_json), "--concurrent-episodes", "4")
+    with node_process("evaluate", command, node_env, tmp_path) as run:
+        code = run.process.wait(timeout=RUN_TIMEOUT_S)
+    log = run.log()
+    assert code == 0, log
+    assert "Traceback" not in log and "warning" not in log, log
+    reference = tiny.reference(PROGRESS)
+    expected_episodes, expected_aggregate = reference_figures(tiny, reference)
+    live = json.loads(live_json.read_text())
+    assert live["episodes"] == expected_episodes
+    assert live["aggregate"] == expected_aggregate
+
+    contents = read_bag(bag)
+    results = {
+        r["instr_id"]: r
+        for r in (messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT))
+    }
+    assert sorted(results) == sorted(e.instr_id for e in tiny.episodes)
+    for episode in reference.episodes:
+        assert [tuple(step) for step in results[episode.instr_id]["trajectory"]] == episode.leaderboard
+    running, most = set(), 0  # the episodes really overlapped
+    for message in contents.messages:
+        if message.topic == messages.TOPIC_NAVIGABLE:
+            running.add(message.decode().header.frame_id.rsplit("/", 1)[0])
+        elif message.topic == messages.TOPIC_EPISODE_RESULT:
+            running.discard(messages.parse_episode_result(message.decode().data)["instr_id"])
+        most = max(most, len(running))
+    assert most == 4
+
+    capsys.readouterr()
+    bag_json = tmp_path / "bag.json"
+    assert evaluate.main(["--from-bag", str(bag), "--metrics-json", str(bag_json)]) == 0
+    assert json.loads(bag_json.read_text())["aggregate"] == expected_aggregate
 
 
 @pytest.mark.ros

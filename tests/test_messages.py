@@ -356,23 +356,24 @@ def test_status_line_starts_with_its_event() -> None:
 def test_qos_table_matches_the_topic_design() -> None:
     expected = {
         "/instruction": ("reliable", "volatile", 10),
-        "/episode_instruction": ("reliable", "transient_local", 1),
+        "/episode_instruction": ("reliable", "transient_local", 16),  # the sim's writer: concurrent_episodes
         "/sim_identity": ("reliable", "transient_local", 1),
-        "/navigable": ("reliable", "volatile", 10),
-        "/observation": ("reliable", "volatile", 10),
-        "/chosen_viewpoint": ("reliable", "volatile", 10),
-        "/progress": ("reliable", "volatile", 10),
-        "/progress_keyed": ("reliable", "volatile", 10),
-        "/text_attention": ("reliable", "volatile", 10),
+        "/navigable": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
+        "/observation": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
+        "/chosen_viewpoint": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
+        "/progress": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
+        "/progress_keyed": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
+        "/text_attention": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
         "/episode_result": ("reliable", "transient_local", 100),
         "/sim_status": ("reliable", "volatile", 10),
         "/house_markers": ("reliable", "transient_local", 1),
         "/agent_pose": ("reliable", "transient_local", 1),
         "/agent_path": ("reliable", "transient_local", 1),
-        "/candidate_markers": ("reliable", "volatile", 10),
-        "/goal_pose": ("reliable", "volatile", 10),
+        "/candidate_markers": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
+        "/goal_pose": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
         "/diagnostics": ("reliable", "volatile", 10),
         "/odom": ("reliable", "volatile", 10),
+        "/panorama_views": ("reliable", "volatile", 72),
     }
     assert {t: (q.reliability, q.durability, q.depth) for t, q in messages.TOPIC_QOS.items()} == expected
 
@@ -449,6 +450,10 @@ TOPIC_TYPES = {
     "/goal_pose": ("geometry_msgs/msg/PoseStamped", {"header", "pose"}),
     "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", {"header", "status"}),
     "/odom": ("nav_msgs/msg/Odometry", {"header", "child_frame_id", "pose", "twist"}),
+    "/panorama_views": (
+        "sensor_msgs/msg/Image",
+        {"header", "height", "width", "encoding", "is_bigendian", "step", "data"},
+    ),
 }
 
 

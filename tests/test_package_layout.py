@@ -44,7 +44,7 @@ EXPECTED_EXEC_DEPENDS = {
     "python3-rosbags",
 }
 EXPECTED_TEST_DEPENDS = {"python3-pytest"}
-EXPECTED_EXECUTABLES = {"graph_sim", "loopback_env", "sim", "agent", "evaluate"}
+EXPECTED_EXECUTABLES = {"graph_sim", "loopback_env", "sim", "agent", "features", "evaluate"}
 PYTHON_SITE_PACKAGES = Path("lib") / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
 BUILD_ARTEFACT_NAMES = {"build", "install", "log"}
 COLCON_TIMEOUT_S = 300

@@ -415,11 +415,11 @@ def test_a_run_that_stops_moving_ends_at_its_deadline_naming_what_is_missing(
 
 @pytest.mark.slow
 def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path: Path, node_env) -> None:
-    """60 episodes under evaluate while agent and sim are killed at random and a person types."""
+    """120 episodes, 4 at a time, under evaluate while agent and sim are killed at random and a person types."""
     from graph_sim.synthetic.generate import SyntheticConfig, generate
 
     config = SyntheticConfig(
-        scale=0.1, dim=16, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=20
+        scale=0.1, dim=16, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=40
     )
     root = tmp_path / "dataset"
     generate(root, config, progress=False)
@@ -439,8 +439,8 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
     checkpoint = save_checkpoint(
         tmp_path / "agent.pt", cfg, vocab, SelfMonitoringAgent(cfg, len(vocab)).eval(), iteration=0
     )
-    episodes = formats.expand_instructions(formats.load_episodes(root / "R2R_val_unseen.json"))[:60]
-    assert len(episodes) == 60
+    episodes = formats.expand_instructions(formats.load_episodes(root / "R2R_val_unseen.json"))[:120]
+    assert len(episodes) == 120
     ids = [e.instr_id for e in episodes]
     bag = tmp_path / "bag"
     command = evaluate_command(
@@ -453,6 +453,8 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
         "1",
         "--step-timeout",
         "1.5",
+        "--concurrent-episodes",
+        "4",
         "--instr-ids",
         *ids,
     )
@@ -468,7 +470,7 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
                 someone.executor.spin_once(timeout_sec=0.05)
                 if time.monotonic() < next_event:
                     continue
-                next_event = time.monotonic() + rng.uniform(1.0, 3.0)
+                next_event = time.monotonic() + rng.uniform(0.75, 2.0)
                 action = rng.choice(["kill agent", "kill sim", "type", "type"])
                 if action == "type":
                     someone.type(f"walk past the {rng.choice(['sofa', 'bed', 'table'])} and stop")
@@ -483,7 +485,7 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
     log = run.log()
     assert code in (0, 1), log  # 1: episodes of a killed agent time out, and say so
     if code == 1:
-        assert re.search(r"error: \d+ of 60 episodes ended timeout \(\d+\)", log), log
+        assert re.search(r"error: \d+ of 120 episodes ended timeout \(\d+\)", log), log
     assert "Traceback" not in log
     from selfmon_ros.bag import read_bag
 

@@ -35,7 +35,7 @@ from selfmon_ros.agent.data import (
     default_selection_split,
     load_navigation_data,
 )
-from selfmon_ros.agent.decoding import GREEDY, MODES
+from selfmon_ros.agent.decoding import GREEDY, MODES, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
 from selfmon_ros.agent.distributed import Distributed, resolve_device
 from selfmon_ros.agent.inference import run_inference, write_outputs
 from selfmon_ros.agent.runlog import LOGGED_METRICS
@@ -111,7 +111,7 @@ def _eval(args: argparse.Namespace) -> int:
         cfg = cfg.replace(beam_size=args.beam_size)
     if args.monitor and not model.has_progress_monitor:
         raise ValueError(f"--monitor: checkpoint {args.checkpoint} has no progress monitor (arch {cfg.arch})")
-    rows, quality = {}, {}
+    rows, quality, searches = {}, {}, {}
     for split, episodes in data.splits.items():
         result = run_inference(
             model,
@@ -124,10 +124,15 @@ def _eval(args: argparse.Namespace) -> int:
             args.batch_size,
             args.max_backtracks,
             progress_margin=args.progress_margin,
+            rollback_width=args.rollback_width,
         )
         for path in write_outputs(result, args.out / split).values():
             print(f"wrote {path}", file=sys.stderr)
         rows[split] = data.score(split, result.final_trajectories())
+        if args.mode in (PROGRESS, ROLLBACK):
+            walked_back = sum(e.backtracks for e in result.episodes)
+            rolled_back = f", {sum(e.rollbacks for e in result.episodes)} rollbacks" if args.mode == ROLLBACK else ""
+            searches[split] = f"{split}: {walked_back} walk-backs{rolled_back} in {len(result.episodes)} episodes"
         if args.monitor:
             quality[split] = monitor.monitor_quality(result, data.world, episodes)
     search = {
@@ -135,9 +140,12 @@ def _eval(args: argparse.Namespace) -> int:
         "progress": f", max_backtracks {cfg.max_steps if args.max_backtracks is None else args.max_backtracks}"
         f", progress margin {args.progress_margin:g}",
         "beam": f", beam size {cfg.beam_size}",
+        ROLLBACK: f", width {args.rollback_width}",
     }[args.mode]
     print(f"checkpoint {args.checkpoint} (iteration {checkpoint.iteration}, arch {cfg.arch}); {args.mode}{search}")
     print(metrics.format_table(rows, LOGGED_METRICS))
+    for line in searches.values():
+        print(line)
     metrics_path = args.out / "metrics.json"
     metrics_path.write_text(json.dumps(rows, indent=1) + "\n")
     print(f"wrote {metrics_path} (metrics of the final paths)", file=sys.stderr)
@@ -219,11 +227,16 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         help="directory: OUT/<split>/<mode>_submission.json, _final.json, _records.jsonl and OUT/metrics.json",
     )
-    ev.add_argument("--mode", choices=MODES, default=GREEDY, help="greedy | progress (inference) | beam (search)")
+    mode_help = (
+        "greedy | progress (inference, the text's rule) | beam (search) | rollback (the released code's inference)"
+    )
+    ev.add_argument("--mode", choices=MODES, default=GREEDY, help=mode_help)
     ev.add_argument("--beam-size", type=int, help="beam width (default: the checkpoint's beam_size)")
     ev.add_argument("--max-backtracks", type=int, help="progress inference: walk-backs (default: max_steps)")
     margin_help = "progress inference: walk back only when the estimate falls by more than this (default 0: any fall)"
     ev.add_argument("--progress-margin", type=float, default=0.0, help=margin_help)
+    width_help = f"rollback: candidates per viewpoint (default {ROLLBACK_WIDTH}, the released code's beam size)"
+    ev.add_argument("--rollback-width", type=int, default=ROLLBACK_WIDTH, help=width_help)
     ev.add_argument("--device", default="cpu", help="cpu or cuda")
     ev.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE, help="instructions decoded together")
     monitor_help = "also measure the progress monitor (selfmon_ros/agent/monitor.py): OUT/monitor.json, calibration.png"

@@ -3,7 +3,8 @@
 Trained rows are :data:`TRAINED` (one ``compact`` run per row and seed, ``--jobs`` at a
 time, one torch thread each; a finished run is reused, so re-running regenerates the
 table); inference-only rows (:data:`EVALUATED`) decode those models with progress
-inference or beam search; ``random`` and (``--oracle``) the shortest path frame them. It
+inference (the text's rule, and the released code's rollback) or beam search; ``random``
+and (``--oracle``) the shortest path frame them. It
 writes ``table.md``, ``results.json``, ``attention.png`` (the paper's Fig. 3) and
 ``progress.png`` (Fig. 4). Commands that made the shipped reports: reports/*.md.
 """
@@ -51,7 +52,8 @@ TRAINED = (  # in training order: the rows the others are compared with first
 CLAIMS = (
     ("baseline (follower)", "co-grounding"),
     ("co-grounding", "+ progress monitor"),
-    ("+ progress monitor", "+ progress inference"),
+    ("+ progress monitor", "+ progress inference (text rule)"),
+    ("+ progress monitor", "+ progress inference (rollback)"),
     ("beam w/o PM", "beam + PM"),
 )
 # (row name, run, inference mode)
@@ -61,7 +63,8 @@ EVALUATED = (
     ("baseline (follower)", "follower", "greedy"),
     ("co-grounding", "cogrounding", "greedy"),
     ("+ progress monitor", "selfmon", "greedy"),
-    ("+ progress inference", "selfmon", "progress"),
+    ("+ progress inference (text rule)", "selfmon", "progress"),  # walk back when the estimate falls
+    ("+ progress inference (rollback)", "selfmon", "rollback"),  # the released code's beam of 5 (agent/rollback.py)
     ("beam w/o PM", "cogrounding", "beam"),
     ("beam + PM", "selfmon", "beam"),
 )
@@ -265,13 +268,16 @@ def format_tables(
     splits: Sequence[str] = SPLITS,
     evaluated: Sequence[tuple[str, str, str]] = EVALUATED,
 ) -> str:
+    from selfmon_ros.agent.decoding import ROLLBACK_WIDTH  # (torch only where it is needed)
+
     names = [n for n in ("random", "oracle") if n in results] + [n for n, _, _ in evaluated]
     spread = len(seeds) > 1
     lines = [
         f"Compact preset, {iterations} training iterations (batch 64), {len(seeds)} seed(s) "
         f"({', '.join(map(str, seeds))}); greedy decoding unless the row says otherwise; "
         + ("mean ± standard deviation over seeds; " if spread else "")
-        + f"beam rows with {beam_size} beams; random is one run of graph_sim's random agent"
+        + f"beam rows with {beam_size} beams, rollback with {ROLLBACK_WIDTH} candidates; "
+        + "random is one run of graph_sim's random agent"
         + ("; oracle follows the shortest path." if "oracle" in results else "."),
         "",
     ]
@@ -296,7 +302,8 @@ def format_tables(
         "| row | split | NE | SR | OSR | SPL | TL |",
         "|---|---|---:|---:|---:|---:|---:|",
     ]
-    for name in [n for n in ("+ progress inference", "beam w/o PM", "beam + PM") if n in names]:
+    searches = ("+ progress inference (text rule)", "+ progress inference (rollback)", "beam w/o PM", "beam + PM")
+    for name in [n for n in searches if n in names]:
         for split in splits:
             lb = results[name][split]["leaderboard"]
             lines.append(

@@ -14,6 +14,9 @@ one) and moves. Both therefore take the same decisions from the same observation
   (STOP included). A move is accepted when progress did not fall or the budget is spent;
   at most ``max_steps`` accepted moves, then STOP (``max_steps``, after a decoder step).
   A backtrack's answer holds two decisions: the walk back and the one taken on arrival.
+* ``rollback``: progress inference as the paper's released code runs it, a beam of
+  ``rollback_width`` candidates constrained to one viewpoint that rolls back
+  (:mod:`selfmon_ros.agent.rollback`); the agent walks to each candidate it evaluates.
 """
 
 from __future__ import annotations
@@ -34,9 +37,10 @@ from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import CandidateTable, DecoderState, Encoded, SelfMonitoringAgent, StepOutput
 
-GREEDY, PROGRESS, BEAM = "greedy", "progress", "beam"
-MODES = (GREEDY, PROGRESS, BEAM)
-WALK_MODES = (GREEDY, PROGRESS)
+GREEDY, PROGRESS, BEAM, ROLLBACK = "greedy", "progress", "beam", "rollback"
+MODES = (GREEDY, PROGRESS, BEAM, ROLLBACK)
+WALK_MODES = (GREEDY, PROGRESS, ROLLBACK)
+ROLLBACK_WIDTH = 5  # the released code's beam size for progress inference
 EVENT_MOVE, EVENT_STOP, EVENT_BACKTRACK, EVENT_MAX_STEPS = "move", "stop", "backtrack", "max_steps"
 
 Projected = Tensor | CandidateTable  # what ProjectionCache.lookup gives: g(v), or g(v) with its weight products
@@ -72,8 +76,8 @@ class Decision:
     at: View  # the view decided at (after a walk back: that of the viewpoint walked back to)
     evaluation: Evaluation | None  # of the step it was decided from; None: the step limit, no step
     evaluated: bool  # a decoder step ran for this decision (not for the one after a walk back)
-    rank: int | None = None  # progress: the action's rank by probability at ``at``
-    previous_progress: float | None = None  # backtrack: the estimate it fell below
+    rank: int | None = None  # progress, rollback: the action's rank by probability at ``at``
+    previous_progress: float | None = None  # backtrack: the estimate it fell below (rollback: did not rise above)
 
 
 @dataclass
@@ -91,9 +95,15 @@ class StepRows:
         return Evaluation(self.log_probs[row], progress, self.text_attention[row, :length])
 
 
-def max_moves(max_steps: int, mode: str, max_backtracks: int | None = None) -> int:
+def max_moves(max_steps: int, mode: str, max_backtracks: int | None = None, width: int = ROLLBACK_WIDTH) -> int:
     """The most moves a walk of ``mode`` makes: ``max_steps``, plus a move there and back per
-    backtrack of progress inference (``max_backtracks`` None: ``max_steps`` of them)."""
+    backtrack of progress inference (``max_backtracks`` None: ``max_steps`` of them).
+
+    ``rollback`` (``width`` candidates): its first move is never walked back; after that, one
+    viewpoint may cost a move there and back per candidate and one more after a rollback.
+    """
+    if mode == ROLLBACK:
+        return max_steps + (2 * width if width > 1 else 0) * max(max_steps - 1, 0)
     backtracks = max_steps if max_backtracks is None else max_backtracks
     return max_steps + (2 * backtracks if mode == PROGRESS else 0)
 
@@ -219,6 +229,7 @@ class Walk:
     finished: bool = False
     backtracks: int = 0
     current: _Node | None = None  # progress: the last accepted viewpoint
+    rollbacks: int = 0  # rollback: viewpoints where no candidate raised the estimate
 
 
 class Decoder:
@@ -232,10 +243,11 @@ class Decoder:
         cache: ProjectionCache,
         max_backtracks: int | None = None,
         progress_margin: float = 0.0,
+        rollback_width: int = ROLLBACK_WIDTH,
     ) -> None:
         if mode not in WALK_MODES:
             raise ValueError(f"unknown stepping mode {mode!r}; choose one of {WALK_MODES}")
-        if mode == PROGRESS and not model.has_progress_monitor:
+        if mode in (PROGRESS, ROLLBACK) and not model.has_progress_monitor:
             raise ValueError("progress inference needs a progress monitor (arch 'selfmon' with progress_monitor=True)")
         self.max_backtracks = cfg.max_steps if max_backtracks is None else max_backtracks
         if self.max_backtracks < 0:
@@ -245,11 +257,17 @@ class Decoder:
         self.progress_margin = progress_margin
         self.model, self.cfg, self.mode, self.cache = model, cfg, mode, cache
         self.walks: list[Walk] = []
+        self.rollback_width = rollback_width
+        self._rollback = None
+        if mode == ROLLBACK:
+            from selfmon_ros.agent.rollback import RollbackSearch  # it builds on this module
+
+            self._rollback = RollbackSearch(self, rollback_width)
 
     @property
     def max_moves(self) -> int:
         """The most moves one walk can make (progress inference walks back and forth)."""
-        return max_moves(self.cfg.max_steps, self.mode, self.max_backtracks)
+        return max_moves(self.cfg.max_steps, self.mode, self.max_backtracks, self.rollback_width)
 
     def begin(self, encoded: Encoded) -> None:
         """Start one walk per row of ``encoded`` (forgetting the previous batch)."""
@@ -258,6 +276,8 @@ class Decoder:
         self.walks = [Walk() for _ in self.lengths]
         self.state = self.model.initial_state(encoded)
         self.state_rows = list(range(len(self.walks)))  # the walk of each row of ``state``
+        if self._rollback is not None:
+            self._rollback.begin()
 
     def step(self, rows: Sequence[int], views: Sequence[View]) -> list[list[Decision]]:
         """The decisions of walks ``rows``, each observing its view (the pose its last decision led to)."""
@@ -265,6 +285,8 @@ class Decoder:
         for row in rows:
             if self.walks[row].finished:
                 raise ValueError(f"walk {row} already ended")
+        if self._rollback is not None:
+            return self._rollback.step(rows, views)
         answers: list[list[Decision]] = [[] for _ in rows]
         stepped = []
         for k, row in enumerate(rows):

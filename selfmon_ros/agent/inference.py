@@ -1,9 +1,11 @@
 """Decoding a trained agent over a world: greedy, progress inference and beam search.
 
-All three modes (Ma et al. 2019, section 3.3) run a batch of instructions at once, in
+Every mode (Ma et al. 2019, section 3.3) runs a batch of instructions at once, in
 eval mode, without randomness, so the same model and episodes give the same result.
-Greedy decoding and progress inference are :class:`selfmon_ros.agent.decoding.Decoder`'s
-(the ROS stepper drives the same core); here the world observes for it.
+Greedy decoding and both kinds of progress inference (``progress``: the text's rule;
+``rollback``: the released code's, :mod:`selfmon_ros.agent.rollback`) are
+:class:`selfmon_ros.agent.decoding.Decoder`'s (the ROS stepper drives the same core); here
+the world observes for it.
 
 ``beam`` is state-factored beam search with ``beam_size`` beams per instruction. A path's
 score sums, over every viewpoint u it decides at (the STOP one included),
@@ -52,6 +54,8 @@ from selfmon_ros.agent.decoding import (
     EVENT_STOP,
     MODES,
     PROGRESS,
+    ROLLBACK,
+    ROLLBACK_WIDTH,
     Decision,
     Decoder,
     Evaluation,
@@ -87,6 +91,7 @@ class EpisodeResult:
     records: list[dict[str, Any]]  # one per decision, JSON-ready
     expanded: list[tuple[int, str]]  # (moves so far, viewpoint) of every decoder step, in order
     backtracks: int = 0  # progress inference: moves rejected and walked back
+    rollbacks: int = 0  # rollback: viewpoints where no candidate raised the estimate
     score: float | None = None  # beam search: accumulated log score of the final path
 
     @property
@@ -130,15 +135,17 @@ def run_inference(
     max_backtracks: int | None = None,
     cache_poses: int = DEFAULT_CACHE_POSES,
     progress_margin: float = 0.0,
+    rollback_width: int = ROLLBACK_WIDTH,
 ) -> InferenceResult:
-    """Decode every episode with ``mode`` (``greedy`` | ``progress`` | ``beam``).
+    """Decode every episode with ``mode`` (``greedy`` | ``progress`` | ``beam`` | ``rollback``).
 
     ``features(scan, viewpoint)`` gives a (36, D) panorama (e.g. ``FeatureStore.get``).
     ``cfg`` supplies ``max_steps``, ``beam_size``, ``feature_dim`` and ``use_vision``;
     ``batch_size`` defaults to ``cfg.batch_size`` instructions per batch (beam search
     evaluates up to ``batch_size * beam_size`` rows per step); ``max_backtracks`` (progress
     inference only) defaults to ``cfg.max_steps``; a fall of the progress estimate smaller than
-    ``progress_margin`` is not walked back (0: every fall is). The model is put in eval mode for the
+    ``progress_margin`` is not walked back (0: every fall is); ``rollback`` weighs
+    ``rollback_width`` candidates per viewpoint. The model is put in eval mode for the
     run and returned to its previous mode afterwards.
     """
     if mode not in MODES:
@@ -149,8 +156,10 @@ def run_inference(
     max_backtracks = cfg.max_steps if max_backtracks is None else max_backtracks
     if max_backtracks < 0:
         raise ValueError(f"max_backtracks must be >= 0, got {max_backtracks}")
-    if mode == PROGRESS and not model.has_progress_monitor:
+    if mode in (PROGRESS, ROLLBACK) and not model.has_progress_monitor:
         raise ValueError("progress inference needs a progress monitor (arch 'selfmon' with progress_monitor=True)")
+    if rollback_width < 1:
+        raise ValueError(f"rollback_width must be >= 1, got {rollback_width}")
 
     was_training = model.training
     model.eval()
@@ -165,7 +174,7 @@ def run_inference(
                 if mode == BEAM:
                     chunk_results = decoder.beam(chunk, cfg.beam_size)
                 else:
-                    chunk_results = decoder.walk(chunk, mode, max_backtracks, progress_margin)
+                    chunk_results = decoder.walk(chunk, mode, max_backtracks, progress_margin, rollback_width)
                 for i, result in zip(chunk_index, chunk_results, strict=False):
                     results[i] = result
                 if len(decoder.cache) > cache_poses:
@@ -244,7 +253,7 @@ class _Headings:
 
 
 class _Decoder:
-    """The model, the world and the per-run projection cache shared by the three modes."""
+    """The model, the world and the per-run projection cache shared by every mode."""
 
     def __init__(
         self, model: SelfMonitoringAgent, vocab: Vocabulary, world: World, features: FeatureSource, cfg: AgentConfig
@@ -313,13 +322,18 @@ class _Decoder:
             **extra,
         }
 
-    # -- greedy and progress inference ---------------------------------------------------
+    # -- greedy and progress inference (both kinds) --------------------------------------
     def walk(
-        self, chunk: Sequence[InstructionEpisode], mode: str, max_backtracks: int, progress_margin: float
+        self,
+        chunk: Sequence[InstructionEpisode],
+        mode: str,
+        max_backtracks: int,
+        progress_margin: float,
+        rollback_width: int = ROLLBACK_WIDTH,
     ) -> list[EpisodeResult]:
         """Drive the decoding core over the world: observe where each decision leads."""
         encoded, _ = self.encode(chunk)
-        decoder = Decoder(self.model, self.cfg, mode, self.cache, max_backtracks, progress_margin)
+        decoder = Decoder(self.model, self.cfg, mode, self.cache, max_backtracks, progress_margin, rollback_width)
         decoder.begin(encoded)
         starts = [(e.path[0], float(e.heading), 0.0) for e in chunk]
         walked = [[pose] for pose in starts]  # what the agent physically traversed
@@ -339,7 +353,7 @@ class _Decoder:
                     accepted[i].append(pose)
                 for d in decisions:
                     if d.evaluation is not None:
-                        ranked = mode == PROGRESS and d.action is not None
+                        ranked = mode in (PROGRESS, ROLLBACK) and d.action is not None
                         extra = {"action_rank": d.rank} if ranked else {}
                         records[i].append(self.record(chunk[i].instr_id, len(records[i]), d, **extra))
                     if d.event == EVENT_BACKTRACK:
@@ -358,6 +372,7 @@ class _Decoder:
                 records[i],
                 expanded=expanded[i],
                 backtracks=decoder.walks[i].backtracks,
+                rollbacks=decoder.walks[i].rollbacks,
             )
             for i, e in enumerate(chunk)
         ]

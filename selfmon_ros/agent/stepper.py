@@ -5,9 +5,9 @@ one: the ROS agent node feeds it each observation as it arrives and sends back t
 decision by viewpoint id. Fed the observations ``run_inference`` makes, it walks the same
 trajectories, bit for bit. What it adds is what a caller without the world needs:
 
-* After a walk back the core has already chosen the next action at the viewpoint walked
-  back to; the stepper holds it until that viewpoint's observation arrives and checks
-  that its target is navigable there.
+* After a walk back (``progress``, ``rollback``) the core has already chosen the next
+  action at the viewpoint walked back to; the stepper holds it until that viewpoint's
+  observation arrives and checks that its target is navigable there.
 * Walking back needs the previous viewpoint's id. Every viewpoint but the start was
   reached by choosing its id; the start is recognised at its neighbour as the candidate
   straight behind (relative heading pi, negated elevation) at exactly the distance just
@@ -32,7 +32,7 @@ from graph_sim.world import wrap_angle
 from selfmon_ros.agent import decoding
 from selfmon_ros.agent.batching import encode_instructions
 from selfmon_ros.agent.config import AgentConfig
-from selfmon_ros.agent.decoding import EVENT_BACKTRACK, View
+from selfmon_ros.agent.decoding import EVENT_BACKTRACK, ROLLBACK_WIDTH, View
 from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
@@ -100,14 +100,19 @@ class EpisodeStepper:
         cache_poses: int = 4096,
         cache_bytes: int | None = None,
         progress_margin: float = 0.0,
+        cache: ProjectionCache | None = None,
+        rollback_width: int = ROLLBACK_WIDTH,
     ) -> None:
         self.model = model.eval()
         self.vocab = vocab
         self.cfg = cfg
         self.mode = mode
         self.device = next(model.parameters()).device
-        self.cache = ProjectionCache(model, max_entries=cache_poses, max_bytes=cache_bytes)
-        self.decoder = decoding.Decoder(model, cfg, mode, self.cache, max_backtracks, progress_margin)
+        # Shared by the steppers of a node's concurrent episodes: its keys are pure functions of the view.
+        self.cache = (
+            cache if cache is not None else ProjectionCache(model, max_entries=cache_poses, max_bytes=cache_bytes)
+        )
+        self.decoder = decoding.Decoder(model, cfg, mode, self.cache, max_backtracks, progress_margin, rollback_width)
         self._started = False
         self._held: decoding.Decision | None = None  # chosen on a walk back, answered on arrival
         self._arriving: str | None = None  # the viewpoint the last decision moved to (None: the start)
