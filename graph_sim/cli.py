@@ -1,6 +1,6 @@
 """``python -m graph_sim`` / ``graph_sim``: generate, inspect and score navigation datasets.
 
-    graph_sim generate [--out DIR] [--seed N] [--scale X] [--dim D] [--if-absent]
+    graph_sim generate [--out DIR] [--seed N] [--scale X] [--dim D] [--difficulty default|hard] [--if-absent]
     graph_sim stats    [--dataset DIR | --connectivity DIR --episodes FILE ...] [--features TSV] [--per-scan]
     graph_sim random   [dataset options] --out SUBMISSION.json [--seed N]
     graph_sim oracle   [dataset options] --out SUBMISSION.json
@@ -24,6 +24,7 @@ from graph_sim import formats, metrics
 from graph_sim.baselines import oracle_submission, random_submission
 from graph_sim.command import run_command
 from graph_sim.dataset import DatasetPaths, add_dataset_arguments, dataset_from_args, default_dataset_dir
+from graph_sim.synthetic.difficulty import DIFFICULTIES
 from graph_sim.world import World
 
 
@@ -31,14 +32,15 @@ def _generate(args: argparse.Namespace) -> int:
     from graph_sim.synthetic.generate import SPLITS, SyntheticConfig, generate, is_generated
 
     out = args.out if args.out is not None else default_dataset_dir()
-    cfg = SyntheticConfig(seed=args.seed, scale=args.scale, dim=args.dim)
+    cfg = SyntheticConfig(seed=args.seed, scale=args.scale, dim=args.dim, difficulty=args.difficulty)
     splits = tuple(args.splits) if args.splits else SPLITS
     if args.if_absent and splits == SPLITS and is_generated(out, cfg):
         print(f"synthetic benchmark already present in {out}")
         return 0
     start = time.perf_counter()
     manifest = generate(out, cfg, progress=not args.quiet, splits=splits)
-    print(f"wrote {manifest['scans']} houses to {out} in {time.perf_counter() - start:.1f} s")
+    world = "" if cfg.difficulty == "default" else f" ({cfg.difficulty} world)"
+    print(f"wrote {manifest['scans']} houses{world} to {out} in {time.perf_counter() - start:.1f} s")
     for split, count in manifest["episodes"].items():
         print(f"  {split:<11} {count:5d} paths, {manifest['instructions'][split]:6d} instructions")
     return 0
@@ -153,6 +155,13 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--scale", type=float, default=1.0, help="multiply the number of houses")
     gen.add_argument("--dim", type=int, default=128, help="view feature dimension D")
+    gen.add_argument(
+        "--difficulty",
+        choices=sorted(DIFFICULTIES),
+        default="default",
+        help="default: the embedded benchmark; hard: noisier instructions, views that decide "
+        "(graph_sim.synthetic.difficulty; recorded in dataset.json)",
+    )
     splits_help = "write only these splits (identical to the same splits of the full benchmark)"
     gen.add_argument("--splits", nargs="+", metavar="SPLIT", help=splits_help)
     gen.add_argument("--if-absent", action="store_true", help="do nothing if the same benchmark is already there")

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import math
 import re
+from collections import Counter
 
 import numpy as np
 import pytest
 
 from graph_sim.formats import FormatError
 from graph_sim.synthetic.concepts import OBJECTS_BY_ROOM, ROOM_TYPES
+from graph_sim.synthetic.difficulty import DEFAULT, HARD
 from graph_sim.synthetic.language import (
     FULL_TURN,
+    LANDMARK_ONLY_WALK,
     MAX_WORDS,
     MIN_WORDS,
     OBJECT_SYNONYMS,
@@ -363,3 +366,68 @@ def test_bad_path_shape_raises_format_error() -> None:
         generate_instructions(PathFacts(facts.steps[:1], 0.0), np.random.default_rng(0))
     with pytest.raises(FormatError, match="'first_turn'"):
         generate_instructions(PathFacts(facts.steps, 7.0), np.random.default_rng(0))
+
+
+# --- The hard world's noise (graph_sim.synthetic.difficulty) ------------------------------
+
+HARD_SEEDS = range(300)
+
+
+def hard_texts(facts: PathFacts) -> tuple[list[str], Counter[str]]:
+    tally: Counter[str] = Counter()
+    texts = [
+        t for seed in HARD_SEEDS for t in generate_instructions(facts, np.random.default_rng(seed), 3, HARD, tally)
+    ]
+    return texts, tally
+
+
+def within_binomial(count: int, chances: int, p: float) -> bool:
+    return chances > 0 and abs(count / chances - p) <= 4 * math.sqrt(p * (1 - p) / chances) + 0.01
+
+
+def test_default_knobs_add_nothing_and_draw_nothing() -> None:
+    tally: Counter[str] = Counter()
+    for seed in SEEDS:
+        plain = generate_instructions(stairs_path(), np.random.default_rng(seed))
+        assert generate_instructions(stairs_path(), np.random.default_rng(seed), 3, DEFAULT, tally) == plain
+    assert not tally
+
+
+def test_hard_side_slips_are_said_and_tallied_at_their_rate() -> None:
+    texts, tally = hard_texts(no_object_path())  # its only side turn is 75 degrees right
+    said = [w for t in texts for w in side_words(t)]
+    assert said.count("left") == tally["side_slip"] and len(said) == tally["side_slip_opportunities"]
+    assert within_binomial(said.count("left"), len(said), HARD.p_side_slip) and said.count("left") > 0
+    assert within_binomial(tally["merged_moves"], tally["merged_moves_opportunities"], HARD.p_merge_moves)
+    assert within_binomial(tally["skipped_move"], tally["skipped_move_opportunities"], HARD.p_skip_move)
+
+
+def test_hard_step_counts_are_one_off_at_their_rate() -> None:
+    texts, tally = hard_texts(straight_path())  # one straight walk of four moves
+    counts = [m.group(1) for t in texts for m in re.finditer(r"\b(\w+) steps?\b", t.lower())]
+    assert set(counts) <= {"three", "four", "five"} and len(counts) == tally["step_count"]
+    off = sum(c != "four" for c in counts)
+    assert off == tally["count_off"] and within_binomial(off, len(counts), HARD.p_count_off) and off > 0
+    assert within_binomial(tally["step_count"], tally["step_count_opportunities"], HARD.p_step_count)
+    said_by_landmark = "|".join(re.escape(w.split(" {obj}")[0]) for w in LANDMARK_ONLY_WALK)
+    landmark_only = [t for t in texts if re.search(rf"\b({said_by_landmark}) the (tv|television)\b", t.lower())]
+    assert landmark_only and all(not side_words(t) for t in landmark_only)
+    assert len(landmark_only) == tally["landmark_only"]  # (its rate is checked on a generated world)
+
+
+def test_hard_rooms_of_a_shared_type_are_named_by_their_furniture() -> None:
+    steps = (
+        step(0, 1, "hallway", nearby=("bench",)),
+        step(1, 1, "hallway", turn_deg=5),
+        step(2, 2, "bedroom", turn_deg=80, door=True),
+        step(3, 2, "bedroom", turn_deg=10, nearby=("bed",)),
+    )
+    distinct = StepFacts(**{**steps[2].__dict__, "distinctive_objects": ("mirror",)})
+    facts = PathFacts(
+        (*steps[:2], distinct, StepFacts(**{**steps[3].__dict__, "distinctive_objects": ("mirror",)})), 0.0
+    )
+    texts, tally = hard_texts(facts)
+    assert within_binomial(tally["distinguished_room"], tally["distinguished_room_opportunities"], 0.9)
+    assert np.mean(["mirror" in t.lower() for t in texts]) > 0.5
+    plain = [t for seed in SEEDS for t in generate_instructions(facts, np.random.default_rng(seed))]
+    assert not any("mirror" in t.lower() for t in plain)  # the default world never says it

@@ -12,11 +12,13 @@ function of its seed.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from graph_sim.synthetic.concepts import CAMERA_HEIGHT, FLOOR_HEIGHT, OBJECT_HEIGHT, OBJECTS_BY_ROOM
+from graph_sim.synthetic.difficulty import DEFAULT, Difficulty
 
 VIEWPOINT_SPACING = 2.0  # metres between capture points, about R2R's average edge length
 WALL_INSET = 0.7  # capture points keep this far from walls
@@ -25,7 +27,6 @@ ROOM_WIDTH = (3.2, 6.0)
 ROOM_DEPTH = (3.6, 6.0)
 DOOR_WIDTH = 1.0
 STAIR_RUN = 2.4  # horizontal length of a flight of stairs, metres
-SEE_THROUGH_DOOR_P = 0.6  # chance that a door is open enough to see the room beyond
 SIDE_DOOR_P = 0.35  # chance of an extra door between two neighbouring rooms
 FLOOR_COUNT_P = (0.3, 0.5, 0.2)  # houses with 1, 2 or 3 floors
 
@@ -104,8 +105,8 @@ def random_id(rng: np.random.Generator, length: int, alphabet: str) -> str:
     return "".join(alphabet[i] for i in rng.integers(0, len(alphabet), size=length))
 
 
-def _door_open(rng: np.random.Generator) -> bool:
-    return bool(rng.random() < SEE_THROUGH_DOOR_P)
+def _door_open(rng: np.random.Generator, knobs: Difficulty) -> bool:
+    return bool(rng.random() < knobs.see_through_door_p)
 
 
 def _partition(rng: np.random.Generator, start: float, stop: float, fixed: tuple[float, float] | None):
@@ -128,15 +129,15 @@ def _partition(rng: np.random.Generator, start: float, stop: float, fixed: tuple
     return sorted(pieces)
 
 
-def _pick_types(rng: np.random.Generator, weights: dict[str, float], count: int) -> list[str]:
-    """Sample room types; each pick makes the same type less likely again on this floor."""
+def _pick_types(rng: np.random.Generator, weights: dict[str, float], count: int, repeat: float) -> list[str]:
+    """Sample room types; each pick scales the same type's weight on this floor by ``repeat``."""
     names = list(weights)
     w = np.array([weights[n] for n in names], dtype=float)
     picked = []
     for _ in range(count):
         i = int(rng.choice(len(names), p=w / w.sum()))
         picked.append(names[i])
-        w[i] *= 0.3
+        w[i] *= repeat
     return picked
 
 
@@ -145,15 +146,19 @@ def _furnish(rng: np.random.Generator, room: Room) -> None:
     area = (room.x1 - room.x0) * (room.y1 - room.y0)
     count = int(np.clip(round(area / 7.0 + rng.integers(-1, 2)), 1, min(5, len(choices))))
     for name in rng.choice(choices, size=count, replace=False):
-        # Furniture stands mostly along the walls; some in the open.
-        x = rng.uniform(room.x0 + 0.4, room.x1 - 0.4)
-        y = rng.uniform(room.y0 + 0.4, room.y1 - 0.4)
-        if rng.random() < 0.7:
-            side = rng.integers(4)
-            x = (room.x0 + 0.4, room.x1 - 0.4, x, x)[side]
-            y = (y, y, room.y0 + 0.4, room.y1 - 0.4)[side]
-        size = float(rng.uniform(0.5, 1.5))
-        room.objects.append(PlacedObject(str(name), float(x), float(y), OBJECT_HEIGHT[str(name)], size))
+        _place(rng, room, str(name))
+
+
+def _place(rng: np.random.Generator, room: Room, name: str) -> None:
+    # Furniture stands mostly along the walls; some in the open.
+    x = rng.uniform(room.x0 + 0.4, room.x1 - 0.4)
+    y = rng.uniform(room.y0 + 0.4, room.y1 - 0.4)
+    if rng.random() < 0.7:
+        side = rng.integers(4)
+        x = (room.x0 + 0.4, room.x1 - 0.4, x, x)[side]
+        y = (y, y, room.y0 + 0.4, room.y1 - 0.4)[side]
+    size = float(rng.uniform(0.5, 1.5))
+    room.objects.append(PlacedObject(name, float(x), float(y), OBJECT_HEIGHT[name], size))
 
 
 def _grid_points(rng: np.random.Generator, lo: float, hi: float) -> np.ndarray:
@@ -164,7 +169,28 @@ def _grid_points(rng: np.random.Generator, lo: float, hi: float) -> np.ndarray:
     return np.linspace(lo + WALL_INSET, hi - WALL_INSET, count)
 
 
-def generate_house(rng: np.random.Generator) -> House:
+def _add_signature_objects(rng: np.random.Generator, rooms: Sequence[Room]) -> None:
+    """Give each room of a repeated type an object no other room of its type has, when one is left.
+
+    Rooms of one type then differ only by their furniture, which is what names them apart.
+    """
+    by_type: dict[str, list[Room]] = {}
+    for room in rooms:
+        by_type.setdefault(room.room_type, []).append(room)
+    for same in by_type.values():
+        if len(same) < 2:
+            continue
+        for room in same:
+            others = {o.name for r in same if r is not room for o in r.objects}
+            if any(o.name not in others for o in room.objects):
+                continue
+            own = {o.name for o in room.objects}
+            free = [n for n in OBJECTS_BY_ROOM[room.room_type] if n not in others and n not in own]
+            if free:
+                _place(rng, room, str(free[int(rng.integers(len(free)))]))
+
+
+def generate_house(rng: np.random.Generator, knobs: Difficulty = DEFAULT) -> House:
     """Draw one house: rooms, doors, furniture, viewpoints and the navigation graph."""
     scan = random_id(rng, 11, "0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz")
     floors = int(rng.choice(len(FLOOR_COUNT_P), p=FLOOR_COUNT_P)) + 1
@@ -189,7 +215,7 @@ def generate_house(rng: np.random.Generator) -> House:
         ]
         weights = GROUND_ROOMS if floor == 0 else UPPER_ROOMS
         for pieces, y0, y1, door_y in rows:
-            types = _pick_types(rng, weights, len(pieces))
+            types = _pick_types(rng, weights, len(pieces), knobs.repeat_room_type)
             row_rooms: list[Room] = []
             for (x0, x1), room_type in zip(pieces, types, strict=False):
                 is_landing = landing_span is not None and (x0, x1) == landing_span and y0 == hall_y1
@@ -199,14 +225,16 @@ def generate_house(rng: np.random.Generator) -> House:
                 rooms.append(room)
                 row_rooms.append(room)
                 door_x = rng.uniform(x0 + 0.8, x1 - 0.8) if x1 - x0 > 1.6 else (x0 + x1) / 2
-                see_through = _door_open(rng) or is_landing
+                see_through = _door_open(rng, knobs) or is_landing
                 doors.append(Door(hall.room_id, room.room_id, float(door_x), door_y, False, see_through))
             for left, right in zip(row_rooms, row_rooms[1:], strict=False):
                 if "landing" not in (left.room_type, right.room_type) and rng.random() < SIDE_DOOR_P:
                     side_y = float(rng.uniform(y0 + 0.8, y1 - 0.8))
-                    doors.append(Door(left.room_id, right.room_id, left.x1, side_y, True, _door_open(rng)))
+                    doors.append(Door(left.room_id, right.room_id, left.x1, side_y, True, _door_open(rng, knobs)))
     for room in rooms:
         _furnish(rng, room)
+    if knobs.signature_objects:
+        _add_signature_objects(rng, rooms)
 
     viewpoints: list[Viewpoint] = []
     hex_digits = "0123456789abcdef"

@@ -6,12 +6,17 @@ stop at a landmark) and worded the way human annotators do: with paraphrases, sy
 optional details and filler, but never a fact the path does not have. Several different
 instructions per path mimic R2R's three annotators, so an agent has to ground language
 rather than memorise one phrasing. All randomness comes from the caller's generator.
+
+The hard world (:mod:`graph_sim.synthetic.difficulty`) adds what people get wrong or
+leave out: moves unsaid or run together, landmark-only clauses, step counts one off, a left
+said for a right, and rooms named by their furniture.
 """
 
 from __future__ import annotations
 
 import math
 import re
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TypeVar
@@ -20,6 +25,7 @@ import numpy as np
 
 from graph_sim.formats import FormatError
 from graph_sim.synthetic.concepts import ALL_OBJECTS, ROOM_TYPES, STRUCTURE
+from graph_sim.synthetic.difficulty import DEFAULT, Difficulty
 from graph_sim.tokens import word_count
 
 _T = TypeVar("_T")
@@ -149,6 +155,43 @@ MAX_CLAUSES_PER_SENTENCE = (3, 3, 2, 2)
 P_SWITCH_SYNONYM = 0.1  # chance of calling an already named thing by another word
 P_MISSING_FINAL_PERIOD = 0.08  # annotators often end without punctuation
 
+# --- The hard world's wording (graph_sim.synthetic.difficulty) ----------------------------
+
+# Added to the phrasings above when Difficulty.rich_paraphrase is set.
+RICH_WALK_VERBS: tuple[str, ...] = ("make your way", "continue", "keep walking")
+RICH_TURN_SIDE_TEMPLATES: tuple[str, ...] = ("swing {side}", "turn to the {side}", "head {side}", "make a {side} turn")
+RICH_SLIGHT_TURN_TEMPLATES: tuple[str, ...] = ("angle {side}", "drift slightly {side}")
+RICH_STRAIGHT_WORDS: tuple[str, ...] = ("straight on", "ahead")
+RICH_STOP_AT_OBJECT: tuple[str, ...] = (
+    "{stop} just by {obj}",
+    "come to a stop at {obj}",
+    "stop when {obj} is beside you",
+    "your goal is {obj}",
+    "finish next to {obj}",
+    "{stop} close to {obj}",
+)
+RICH_SENTENCE_FILLERS: tuple[str, ...] = ("now", "from there,", "after this,")
+# A walk said by its landmark alone (Difficulty.p_landmark_only): no turn, no direction.
+LANDMARK_ONLY_WALK: tuple[str, ...] = (
+    "head for {obj}",
+    "make your way to {obj}",
+    "walk over to {obj}",
+    "go towards {obj}",
+    "continue to {obj}",
+    "walk up to {obj}",
+    "go to {obj}",
+    "approach {obj}",
+)
+# A room that shares its type, named by furniture no other room of its type has.
+DISTINGUISHED_ROOM: tuple[str, ...] = (
+    "{room} with {thing}",
+    "{room} that has {thing}",
+    "{room} with {thing} in it",
+    "the room with {thing}",
+)
+NUMBER_WORDS: tuple[str, ...] = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine")
+STEP_COUNT_TEMPLATES: tuple[str, ...] = ("{n} {steps}", "for {n} {steps}", "about {n} {steps}")
+
 
 # --- Input -------------------------------------------------------------------------------
 
@@ -166,6 +209,7 @@ class StepFacts:
     through_door: bool  # the move into this viewpoint passes through a door
     nearby_objects: tuple[str, ...]  # objects within ~2 m, nearest first
     room_objects: tuple[str, ...]  # distinct objects of this room
+    distinctive_objects: tuple[str, ...] = ()  # objects no other room of this type in the house has (if one exists)
 
 
 @dataclass(frozen=True)
@@ -196,7 +240,7 @@ def _validate(facts: PathFacts) -> None:
         _check_turn(step.turn, record, "turn")
         if not math.isfinite(step.climb):
             raise FormatError(FACTS_NAME, record, "climb", f"climb must be finite, got {step.climb!r}")
-        for field_name in ("nearby_objects", "room_objects"):
+        for field_name in ("nearby_objects", "room_objects", "distinctive_objects"):
             unknown = [o for o in getattr(step, field_name) if o not in _KNOWN_LANDMARKS]
             if unknown:
                 raise FormatError(FACTS_NAME, record, field_name, f"unknown object names {unknown}")
@@ -273,8 +317,24 @@ def _side(turn: float) -> str:
 class _Realizer:
     """Words one instruction for a segmented path at one level of detail."""
 
-    def __init__(self, facts: PathFacts, segments: Sequence[Segment], detail: int, rng: np.random.Generator):
-        self.facts, self.segments, self.detail, self.rng = facts, segments, detail, rng
+    def __init__(
+        self,
+        facts: PathFacts,
+        segments: Sequence[Segment],
+        detail: int,
+        rng: np.random.Generator,
+        knobs: Difficulty = DEFAULT,
+    ):
+        self.facts, self.detail, self.rng, self.knobs = facts, detail, rng, knobs
+        self.tally: Counter[str] = Counter()  # hard-world phenomena: "<event>" and "<event>_opportunities"
+        rich = knobs.rich_paraphrase
+        self.walk_verbs = WALK_VERBS + RICH_WALK_VERBS if rich else WALK_VERBS
+        self.turn_side = TURN_SIDE_TEMPLATES + RICH_TURN_SIDE_TEMPLATES if rich else TURN_SIDE_TEMPLATES
+        self.slight_turn = SLIGHT_TURN_TEMPLATES + RICH_SLIGHT_TURN_TEMPLATES if rich else SLIGHT_TURN_TEMPLATES
+        self.straight_words = STRAIGHT_WORDS + RICH_STRAIGHT_WORDS if rich else STRAIGHT_WORDS
+        self.stop_at_object = STOP_AT_OBJECT + RICH_STOP_AT_OBJECT if rich else STOP_AT_OBJECT
+        self.sentence_fillers = SENTENCE_FILLERS + RICH_SENTENCE_FILLERS if rich else SENTENCE_FILLERS
+        self.segments = self.merged(segments)
         self.mentioned_room_ids: set[int] = set()
         self.mentioned_types: dict[str, set[int]] = {}
         self.last_turn_phrase: tuple[str, str] | None = None  # (class, side) of the last turn said
@@ -291,6 +351,59 @@ class _Realizer:
     def chance(self, probabilities: Sequence[float] | float) -> bool:
         p = probabilities if isinstance(probabilities, float) else probabilities[self.detail]
         return bool(self.rng.random() < p)
+
+    def maybe(self, probability: float, event: str) -> bool:
+        """A hard-world phenomenon at ``probability``, tallied; draws nothing when it is 0 (the default world)."""
+        if probability <= 0.0:
+            return False
+        hit = bool(self.rng.random() < probability)
+        self.tally[f"{event}_opportunities"] += 1
+        self.tally[event] += hit
+        return hit
+
+    def merged(self, segments: Sequence[Segment]) -> list[Segment]:
+        """Run a walk into the walk or room entry before it (``p_merge_moves``): one clause, the turn unsaid.
+
+        "Go into the kitchen" then also covers the walk to the fridge inside it.
+        """
+        out = list(segments[:1])
+        for segment in segments[1:]:
+            before = out[-1]
+            mergeable = segment.kind == "walk" and before.kind in ("walk", "enter")
+            if mergeable and self.maybe(self.knobs.p_merge_moves, "merged_moves"):
+                inner = (*before.inner_turns, segment.turn, *segment.inner_turns)
+                out[-1] = Segment(before.kind, before.moves + segment.moves, before.turn, inner)
+            else:
+                out.append(segment)
+        return out
+
+    def side(self, turn: float) -> str:
+        """The side of a turn, said as the other one at ``p_side_slip``."""
+        side = _side(turn)
+        if self.maybe(self.knobs.p_side_slip, "side_slip"):
+            return "left" if side == "right" else "right"
+        return side
+
+    def turn_or_landmark(self, turn: float) -> str | None:
+        """The turn phrase, or None where the clause is said by its landmark only (``p_landmark_only``)."""
+        if abs(turn) >= SLIGHT_TURN and self.maybe(self.knobs.p_landmark_only, "landmark_only"):
+            return None
+        return self.turn_phrase(turn)
+
+    def step_count(self, moves: int) -> str:
+        """'three steps' for a walk of ``moves`` moves, one off at ``p_count_off``."""
+        if self.maybe(self.knobs.p_count_off, "count_off"):
+            moves = moves + 1 if moves == 1 or self.chance(0.5) else moves - 1
+        steps = "step" if moves == 1 else "steps"
+        return self.pick(STEP_COUNT_TEMPLATES).format(n=NUMBER_WORDS[min(moves, len(NUMBER_WORDS) - 1)], steps=steps)
+
+    def entered_room_name(self, step: StepFacts, mention: bool = True) -> tuple[str, bool]:
+        """The name of a room walked into, and whether it is told apart by its furniture (``p_distinguish_room``)."""
+        name = self.room_name(step, mention=mention)
+        if step.distinctive_objects and self.maybe(self.knobs.p_distinguish_room, "distinguished_room"):
+            thing = self.object_name(self.pick(step.distinctive_objects))
+            return self.pick(DISTINGUISHED_ROOM).format(room=name, thing=thing), True
+        return name, False
 
     def consistent_word(self, key: object, options: Sequence[str]) -> str:
         """One instruction mostly keeps calling a thing by the word it first used."""
@@ -327,11 +440,13 @@ class _Realizer:
         if size >= TURN_AROUND:
             key, phrase = ("around", ""), self.pick(TURN_AROUND_TEMPLATES)
         elif size >= FULL_TURN:
-            key, phrase = ("full", _side(turn)), self.pick(TURN_SIDE_TEMPLATES).format(side=_side(turn))
+            side = self.side(turn)
+            key, phrase = ("full", side), self.pick(self.turn_side).format(side=side)
         else:
             if not self.chance(P_SLIGHT_TURN):
                 return None
-            key, phrase = ("slight", _side(turn)), self.pick(SLIGHT_TURN_TEMPLATES).format(side=_side(turn))
+            side = self.side(turn)
+            key, phrase = ("slight", side), self.pick(self.slight_turn).format(side=side)
         if key == self.last_turn_phrase and key[0] != "around" and self.chance(0.6):
             phrase += " again"
         self.last_turn_phrase = key
@@ -355,7 +470,12 @@ class _Realizer:
             name = _landmark(steps[index])
             if name is not None and name not in passed and name not in (toward, self.last_object):
                 passed.append(name)
-        verb = self.pick(WALK_VERBS)
+        if toward is not None and self.maybe(self.knobs.p_landmark_only, "landmark_only"):
+            self.bare_turn = False
+            self.named_in_last_clause = None
+            self.last_toward = self.last_object = toward
+            return self.pick(LANDMARK_ONLY_WALK).format(obj=self.object_name(toward)), False
+        verb = self.pick(self.walk_verbs)
         room_known = self.named_in_last_clause == room.room_id
         plain = True
         self.bare_turn = False
@@ -364,12 +484,14 @@ class _Realizer:
             # Annotators often narrate the moves of a long straight run one by one.
             repeats = min(len(segment.moves) - 1, len(REPEAT_STRAIGHT)) if self.detail == EXHAUSTIVE else 1
             order = self.rng.permutation(len(REPEAT_STRAIGHT))[:repeats]
-            again = [REPEAT_STRAIGHT[int(i)].format(v=self.pick(WALK_VERBS)) for i in order]
-            core = f"{verb} {self.pick(STRAIGHT_WORDS)}, " + ", ".join(again)
+            again = [REPEAT_STRAIGHT[int(i)].format(v=self.pick(self.walk_verbs)) for i in order]
+            core = f"{verb} {self.pick(self.straight_words)}, " + ", ".join(again)
         else:
             parts = [verb]
             if straight:
-                parts.append(self.pick(STRAIGHT_WORDS))
+                parts.append(self.pick(self.straight_words))
+            if self.maybe(self.knobs.p_step_count, "step_count"):
+                parts.append(self.step_count(len(segment.moves)))
             if not room_known and self.chance(P_ROOM_NAME):
                 room_known = True
                 plain = False
@@ -405,14 +527,15 @@ class _Realizer:
         source = steps[segment.moves[0] - 1]
         leaves_start = segment.moves[0] == 1
         returning = target.room_id in self.mentioned_room_ids
-        turn = self.turn_phrase(segment.turn)
+        turn = self.turn_or_landmark(segment.turn)
         source_known = self.named_in_last_clause == source.room_id
         if source_known or (leaves_start and self.chance(P_SOURCE_AS_ROOM)):
             source_name = "the room"
         else:
             source_name = self.room_name(source, mention=False, occupied=True)
-        target_name = self.room_name(target, mention=False)
-        if target.room_objects and not returning and source_name != "the room" and self.chance(P_ROOM_OBJECT):
+        target_name, distinguished = self.entered_room_name(target, mention=False)
+        plain_target = not distinguished and target.room_objects and not returning
+        if plain_target and source_name != "the room" and self.chance(P_ROOM_OBJECT):
             thing = self.object_name(self.pick(target.room_objects))
             target_name = self.pick((f"{target_name} with {thing}", f"the room with {thing}"))
         target_named = not target_name.startswith("the room")
@@ -447,7 +570,7 @@ class _Realizer:
     def into_room(self, segment: Segment) -> str:
         """The tail that continues a walk into the next room: ' and through the door into C'."""
         target = self.facts.steps[segment.moves[0]]
-        target_name = self.room_name(target)
+        target_name, _ = self.entered_room_name(target)
         if target.through_door and self.chance(0.5):
             tail = self.pick((" and through the door into ", " through the doorway into ", " and out the door into "))
         elif self.bare_turn:
@@ -465,18 +588,20 @@ class _Realizer:
         steps = self.facts.steps
         middle, target = steps[first.moves[0]], steps[second.moves[0]]
         middle_name = self.room_name(middle)
-        target_name = self.room_name(target)
+        target_name, _ = self.entered_room_name(target)
         verb = self.pick(WALK_VERBS[:4])
         door = " and through the door" if target.through_door and self.chance(0.5) else ""
         across = self.pick(("through", "across")) if middle.room_type != "hallway" else self.pick(("down", "along"))
         self.named_in_last_clause = target.room_id
         self.last_toward = None
-        return self.with_turn(first.turn, f"{verb} {across} {middle_name}{door} into {target_name}")
+        action = f"{verb} {across} {middle_name}{door} into {target_name}"
+        turn = self.turn_or_landmark(first.turn)
+        return action if turn is None else f"{turn} and {action}"
 
     def stairs(self, segment: Segment) -> str:
         direction = "up" if segment.climb_sign > 0 else "down"
         noun = self.pick(STAIRS_NOUNS)
-        walk = f"{self.pick(WALK_VERBS)} {direction} the {noun}"
+        walk = f"{self.pick(self.walk_verbs)} {direction} the {noun}"
         climb = "climb the stairs" if direction == "up" else "descend the stairs"
         action = self.pick((walk, f"take the {noun} {direction}", f"head {direction}stairs", climb))
         before, after = self.facts.steps[segment.moves[0] - 1], self.facts.steps[segment.moves[-1]]
@@ -500,7 +625,7 @@ class _Realizer:
         if landmark is not None:
             if self.last_toward == landmark and self.chance(0.6):
                 return self.pick(STOP_AT_IT).format(stop=verb)
-            return self.pick(STOP_AT_OBJECT).format(stop=verb, obj=self.object_name(landmark))
+            return self.pick(self.stop_at_object).format(stop=verb, obj=self.object_name(landmark))
         last = self.segments[-1]
         if last.kind == "stairs":
             end = STAIRS_END[last.climb_sign]
@@ -530,6 +655,10 @@ class _Realizer:
             segment = self.segments[position]
             following = self.segments[position + 1] if position + 1 < count else None
             is_last = following is None
+            if not is_last and segment.kind in ("walk", "enter") and self.maybe(self.knobs.p_skip_move, "skipped_move"):
+                self.named_in_last_clause = self.last_toward = None  # what comes next no longer follows on
+                position += 1
+                continue
             if segment.kind == "enter" and self.merges_into(following, P_PASS_THROUGH):
                 out.append(("enter", self.pass_through(segment, following)))
                 position += 2
@@ -571,7 +700,7 @@ class _Realizer:
                     current.append(self.pick(CLAUSE_JOINERS))
             if not current:
                 after_entry = previous_kind == "enter" and "once" not in text
-                filler = self.pick(AFTER_ENTRY_FILLERS if after_entry else SENTENCE_FILLERS)
+                filler = self.pick(AFTER_ENTRY_FILLERS if after_entry else self.sentence_fillers)
                 if sentences and filler not in used_fillers and self.chance(P_SENTENCE_FILLER):
                     used_fillers.add(filler)
                     current.append(filler)
@@ -599,12 +728,21 @@ def _render_sentence(parts: list[str]) -> str:
 # --- Public entry point ------------------------------------------------------------------
 
 
-def generate_instructions(facts: PathFacts, rng: np.random.Generator, count: int = 3) -> list[str]:
-    """``count`` different, faithful R2R-style instructions for one reference path.
+def generate_instructions(
+    facts: PathFacts,
+    rng: np.random.Generator,
+    count: int = 3,
+    knobs: Difficulty = DEFAULT,
+    tally: Counter[str] | None = None,
+) -> list[str]:
+    """``count`` different R2R-style instructions for one reference path.
 
     Detail levels are spread over the instructions (one terse, one normal, one detailed
     for the usual three), each one worded independently; an instruction outside
     [MIN_WORDS, MAX_WORDS] words is re-worded at a level that moves it towards the range.
+    With the default ``knobs`` every instruction is faithful; the hard world's knobs add the
+    noise of human annotators (:mod:`graph_sim.synthetic.difficulty`), which the instructions
+    kept add to ``tally``.
     """
     _validate(facts)
     if count < 1:
@@ -615,22 +753,31 @@ def generate_instructions(facts: PathFacts, rng: np.random.Generator, count: int
         levels.append(int(rng.integers(len(DETAIL_LEVELS))))
     instructions: list[str] = []
     for target in levels[:count]:
-        instructions.append(_one_instruction(facts, segments, target, rng, set(instructions)))
+        text, phenomena = _one_instruction(facts, segments, target, rng, set(instructions), knobs)
+        instructions.append(text)
+        if tally is not None:
+            tally.update(phenomena)
     return instructions
 
 
 def _one_instruction(
-    facts: PathFacts, segments: Sequence[Segment], detail: int, rng: np.random.Generator, taken: set[str]
-) -> str:
+    facts: PathFacts,
+    segments: Sequence[Segment],
+    detail: int,
+    rng: np.random.Generator,
+    taken: set[str],
+    knobs: Difficulty = DEFAULT,
+) -> tuple[str, Counter[str]]:
     for _ in range(MAX_ATTEMPTS_PER_INSTRUCTION):
-        text = _Realizer(facts, segments, detail, rng).instruction()
+        realizer = _Realizer(facts, segments, detail, rng, knobs)
+        text = realizer.instruction()
         words = word_count(text)
         if words < MIN_WORDS:
             detail = min(detail + 1, EXHAUSTIVE)
         elif words > MAX_WORDS:
             detail = max(detail - 1, DETAIL_LEVELS[0])
         elif text not in taken:
-            return text
+            return text, realizer.tally
     raise ValueError(
         f"could not word a new instruction of {MIN_WORDS}-{MAX_WORDS} words for the path "
         f"{[s.viewpoint for s in facts.steps]} after {MAX_ATTEMPTS_PER_INSTRUCTION} attempts"

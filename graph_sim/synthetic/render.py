@@ -15,8 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from graph_sim.panorama import N_VIEWS, VIEW_ELEVATIONS, VIEW_HEADINGS
-from graph_sim.synthetic.concepts import ALL_OBJECTS, FLOOR_HEIGHT, ROOM_TYPES, STRUCTURE
-from graph_sim.synthetic.house import DOOR_WIDTH, House, Room
+from graph_sim.synthetic.concepts import ALL_OBJECTS, CAMERA_HEIGHT, FLOOR_HEIGHT, ROOM_TYPES, STRUCTURE
+from graph_sim.synthetic.difficulty import DEFAULT, Difficulty
+from graph_sim.synthetic.house import DOOR_WIDTH, Door, House, Room
 
 CONCEPTS: tuple[str, ...] = ROOM_TYPES + ALL_OBJECTS + STRUCTURE
 CONCEPT_INDEX = {c: i for i, c in enumerate(CONCEPTS)}
@@ -97,8 +98,27 @@ def _room_items(house: House, room: Room, weight: float) -> _Item:
     return items
 
 
-def concept_activations(house: House, vp_index: int) -> np.ndarray:
-    """(36, concepts) activations of one viewpoint's views; the noiseless 'scene'."""
+def _add_glimpse(items: _Item, house: House, other: Room, door: Door, base: float) -> None:
+    """The room beyond an open door, all of it, seen where the doorway leads: its viewpoint nearest the door.
+
+    That is the direction of the move through the door, so the candidate view of that move
+    shows which room (and which of several rooms of one type) lies beyond.
+    """
+    floor_z = other.floor * FLOOR_HEIGHT + CAMERA_HEIGHT
+    inside = [v for v in house.viewpoints if v.room_id == other.room_id and abs(v.z - floor_z) < 1e-6]
+    at = min(inside, key=lambda v: np.hypot(v.x - door.x, v.y - door.y))
+    items.add(other.room_type, at.x, at.y, base, base + DOOR_HEIGHT, DOOR_WIDTH, THROUGH_DOOR_WEIGHT)
+    for row in _room_items(house, other, THROUGH_DOOR_WEIGHT).rows:
+        items.rows.append((row[0], at.x, at.y, row[3], row[4], DOOR_WIDTH, row[6]))
+
+
+def concept_activations(house: House, vp_index: int, knobs: Difficulty = DEFAULT) -> np.ndarray:
+    """(36, concepts) activations of one viewpoint's views; the noiseless 'scene'.
+
+    ``knobs.glimpse_beyond`` shows the whole room beyond an open door in the direction of the
+    move through it (so rooms of one type are told apart from outside); ``knobs.near_object_gain``
+    makes what stands within ``near_radius`` stronger (so "stop by the X" is seen).
+    """
     vp = house.viewpoints[vp_index]
     room = house.rooms[vp.room_id]
     # Stair landings: the landing one floor up shares the stairwell, so a viewpoint on the
@@ -119,6 +139,9 @@ def concept_activations(house: House, vp_index: int) -> np.ndarray:
         if not door.see_through:
             continue
         other = house.rooms[door.room_b if door.room_a == room.room_id else door.room_a]
+        if knobs.glimpse_beyond:
+            _add_glimpse(items, house, other, door, base)
+            continue
         aperture = np.arctan2(DOOR_WIDTH / 2, max(np.hypot(door.x - vp.x, door.y - vp.y), 0.3))
         door_bearing = np.arctan2(door.x - vp.x, door.y - vp.y)
         # The room beyond shows as its type in the doorway, plus what furniture lines up with it.
@@ -135,18 +158,22 @@ def concept_activations(house: House, vp_index: int) -> np.ndarray:
         half_width = np.arctan2(size / 2, np.maximum(dist, 0.3))
         seen = _in_views(bearing, dist, z_low, z_high, half_width, vp.z)
         strength = weight * np.exp(-dist / 4.0)
+        if knobs.near_object_gain:
+            strength = strength * (1.0 + knobs.near_object_gain * np.clip(1.0 - dist / knobs.near_radius, 0.0, 1.0))
         np.add.at(act.T, concept, (seen * strength[None, :]).T)
     return act
 
 
-def render_house(house: House, appearance: Appearance, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def render_house(
+    house: House, appearance: Appearance, rng: np.random.Generator, knobs: Difficulty = DEFAULT
+) -> dict[str, np.ndarray]:
     """Features (36, D) float32 for every viewpoint of a house."""
     dim = appearance.dim
     projection = appearance.projection + appearance.house_variation * rng.standard_normal(appearance.projection.shape)
     style = appearance.style_scale * rng.standard_normal(dim)
     out = {}
     for i, vp in enumerate(house.viewpoints):
-        scene = concept_activations(house, i)
+        scene = concept_activations(house, i, knobs)
         noise = appearance.view_noise * rng.standard_normal((N_VIEWS, dim))
         out[vp.vid] = (scene @ projection + style + noise).astype(np.float32)
     return out
