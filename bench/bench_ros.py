@@ -71,6 +71,12 @@ ECHO_WARMUP = 10  # messages sent and answered before timing: the first ones pay
 ECHO_MATCH_TIMEOUT_S = 20.0  # for the echo process to start and discover this one
 ECHO_REPLY_TIMEOUT_S = 2.0  # per message; a lost reply fails the bench rather than hanging it
 ECHO_LIFETIME_S = 120.0  # the echo process exits by itself after this, whatever happens here
+REPLAYED_TOPICS = (
+    messages.TOPIC_EPISODE_INSTRUCTION,
+    messages.TOPIC_CHOSEN_VIEWPOINT,
+    messages.TOPIC_NAVIGABLE,
+    messages.TOPIC_OBSERVATION,
+)
 INPROCESS_BATCH = EVAL_BATCH_SIZE  # agent eval's default batch
 TARGET_FLOOR_FACTOR = 3.0  # target: round trip p50 <= this x transport floor p50 + one decoder step p50
 
@@ -120,42 +126,46 @@ def round_trips(contents: BagContents) -> list[float]:
     return trips  # a choice that reached the recorder before the later half of its step is not measured
 
 
-def replay(contents: BagContents, stepper: EpisodeStepper, chosen: list[str]) -> tuple[list[float], int, int]:
-    """Decoder seconds per recorded step, and how many replayed choices equal / differ from ``chosen``."""
-    halves: dict[str, dict[str, object]] = {}
-    seconds: list[float] = []
-    answers: list[str] = []
+def replay(contents: BagContents, stepper: EpisodeStepper) -> tuple[list[float], int, int]:
+    """Decoder seconds per recorded step, and how many replayed choices equal / differ from the recorded ones.
+
+    Grouped by key, not taken in bag order: the recorder's readers deliver the topics of one
+    moment in any order (a step 0 may be recorded before its announcement).
+    """
+    instructions: dict[str, str] = {}  # in order of announcement
+    halves: dict[str, dict[int, dict[str, object]]] = {}
+    chosen: dict[str, str] = {}
     for message in contents.messages:
+        decoded = message.decode() if message.topic in REPLAYED_TOPICS else None
         if message.topic == messages.TOPIC_EPISODE_INSTRUCTION:
-            stepper.start(message.decode().value)
-            continue
-        if message.topic not in (messages.TOPIC_NAVIGABLE, messages.TOPIC_OBSERVATION):
-            continue
-        decoded = message.decode()
-        if message.topic == messages.TOPIC_NAVIGABLE:
-            key = decoded.header.frame_id
-            halves.setdefault(key, {})["navigable"] = decoded
-        else:
-            key = decoded.layout.dim[0].label
+            instructions.setdefault(decoded.key, decoded.value)
+        elif message.topic == messages.TOPIC_CHOSEN_VIEWPOINT:
+            chosen[decoded.key] = decoded.value
+        elif message.topic == messages.TOPIC_NAVIGABLE:
+            instr_id, step = messages.parse_key(decoded.header.frame_id, message.topic, "header.frame_id")
+            halves.setdefault(instr_id, {}).setdefault(step, {})["navigable"] = decoded
+        elif message.topic == messages.TOPIC_OBSERVATION:
+            instr_id, step = messages.parse_key(decoded.layout.dim[0].label, message.topic, "layout.dim[0].label")
             rows, columns = decoded.layout.dim[0].size, decoded.layout.dim[1].size
-            halves.setdefault(key, {})["features"] = np.asarray(decoded.data, dtype=np.float32).reshape(rows, columns)
-        if len(halves[key]) < 2:
-            continue
-        step = halves.pop(key)
-        nav = step["navigable"]
-        observed = ActionSet(
-            tuple(nav.name),
-            np.asarray(nav.position),
-            np.asarray(nav.velocity),
-            np.asarray(nav.effort),
-            step["features"],
-        )
-        start = time.perf_counter()
-        decision = stepper.step(observed)
-        seconds.append(time.perf_counter() - start)
-        answers.append(decision.viewpoint or messages.STOP_NAME)
-    same = sum(a == b for a, b in zip(answers, chosen, strict=False))
-    return seconds, same, max(len(answers), len(chosen)) - same
+            matrix = np.asarray(decoded.data, dtype=np.float32).reshape(rows, columns)
+            halves.setdefault(instr_id, {}).setdefault(step, {})["features"] = matrix
+    seconds: list[float] = []
+    same = different = 0
+    for instr_id, instruction in instructions.items():
+        stepper.start(instruction)
+        for step, pair in sorted(halves.get(instr_id, {}).items()):
+            nav = pair["navigable"]
+            angles = (np.asarray(nav.position), np.asarray(nav.velocity), np.asarray(nav.effort))
+            observed = ActionSet(tuple(nav.name), *angles, pair["features"])
+            start = time.perf_counter()
+            decision = stepper.step(observed)
+            seconds.append(time.perf_counter() - start)
+            answer = decision.viewpoint or messages.STOP_NAME
+            if chosen.get(messages.make_key(instr_id, step)) == answer:
+                same += 1
+            else:
+                different += 1
+    return seconds, same, different
 
 
 def echo_round_trips(shapes: list[tuple[int, int]], count: int) -> dict[tuple[int, int], list[float]]:
@@ -368,9 +378,7 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     model, loaded = load_agent(checkpoint)
     stepper = EpisodeStepper(model, loaded.vocab, loaded.config, args.mode)
-    decoding, same, different = replay(
-        contents, stepper, [m.decode().value for m in contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)]
-    )
+    decoding, same, different = replay(contents, stepper)
     figures = {
         "episodes": episodes,
         "steps": len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)),

@@ -29,7 +29,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float32, Float32MultiArray
+from std_msgs.msg import Float32, Float32MultiArray, String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
@@ -59,7 +59,7 @@ POSES_KEPT = 8  # recent /agent_pose messages, matched to steps by stamp
 # waits at most 1 s for the announcement's acknowledgement before publishing step 0, but a
 # reader that stalled gets what it missed only when DDS repairs it (up to Fast DDS's 3 s
 # heartbeat period), so the hold outlasts both.
-MAX_PARKED_KEYS = 4
+MAX_PARKED_KEYS = 2 * messages.MAX_CONCURRENT_EPISODES
 PARKED_KEY_LIFETIME_S = 10.0
 HEARING_CHECK_PERIOD_S = 0.05  # how often, until a sim is heard, the observation readers' matches are checked
 CONFIG_ERRORS = (FormatError, FileNotFoundError, ValueError, ParameterException, RuntimeError)
@@ -289,6 +289,8 @@ class AgentNode(Node):
         self._goal_pub = publisher(self, PoseStamped, messages.TOPIC_GOAL_POSE)
         subscriber(self, PoseStamped, messages.TOPIC_AGENT_POSE, self._on_pose)
         self._poses: deque[tuple[tuple[int, int], np.ndarray, float]] = deque(maxlen=POSES_KEPT)
+        # Before the announcements: a result and the next announcement that come together are taken in this order.
+        subscriber(self, String, messages.TOPIC_EPISODE_RESULT, self._on_result)
         subscriber(self, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, self._on_announcement)
         self._navigable_sub = subscriber(self, JointState, messages.TOPIC_NAVIGABLE, self._on_navigable)
         self._observation_sub = subscriber(self, Float32MultiArray, messages.TOPIC_OBSERVATION, self._on_observation)
@@ -380,18 +382,48 @@ class AgentNode(Node):
             else:
                 self._try_pair(first_key)
 
+    @property
+    def _capacity(self) -> int:
+        """Episodes kept: with several at once, room for ended ones whose result comes after the next
+        announcement (DDS orders messages per topic, not across topics), so a running one is never the one
+        forgotten; with one, a new announcement ends the previous episode."""
+        count = self.config.concurrent_episodes
+        return count if count == 1 else 2 * count
+
+    def _on_result(self, message: String) -> None:
+        """An ``/episode_result`` ends that episode here too: a sim ends one at its step limit without a STOP.
+
+        Only a result that can be this run's counts: its moves are the moves answered (or one
+        fewer, the last answer being STOP), so a transient-local result of an earlier run of
+        the same id changes nothing.
+        """
+        try:
+            result = messages.parse_episode_result(message.data)
+        except MessageError as error:
+            self._reject(f"dropped: {error}")
+            return
+        instr_id = result["instr_id"]
+        episode = self._episodes.get(instr_id)
+        moves = len(result["trajectory"]) - 1
+        if episode is None or not episode.stepper.active or moves not in (episode.next_step, episode.next_step - 1):
+            return
+        del self._episodes[instr_id]
+        self._forget_keys(instr_id)
+        self._retire(episode.stepper)
+        self._debug(f"episode {instr_id!r} ended at the sim: {result['status']} after {moves} moves")
+
     def _stepper_for(self, instr_id: str) -> tuple[EpisodeStepper, list[str]]:
         """A stepper for a new run of ``instr_id`` (a spare one, or a new one of the current settings),
         and the running episodes it displaced.
 
-        Past ``concurrent_episodes`` (1 by default: a new announcement ends the previous episode), an
-        ended episode is forgotten first, else the one least recently announced or answered.
+        Past :attr:`_capacity`, an ended episode is forgotten first, else the one least recently
+        announced or answered.
         """
         earlier = self._episodes.pop(instr_id, None)
         if earlier is not None:
             self._retire(earlier.stepper)
         interrupted = []
-        while len(self._episodes) >= self.config.concurrent_episodes:
+        while len(self._episodes) >= self._capacity:
             victim = next((i for i, e in self._episodes.items() if not e.stepper.active), next(iter(self._episodes)))
             evicted = self._episodes.pop(victim)
             if evicted.running:

@@ -316,6 +316,64 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
 
 
 @pytest.mark.ros
+def test_concurrent_episodes_each_answered_and_a_result_frees_its_slot(
+    tiny: TinyAgent, node_env, tmp_path: Path
+) -> None:
+    """Episodes two at a time; a sim ends three at their step limit (a result, no STOP) while one runs on.
+
+    The agent keeps twice concurrent_episodes episodes; the results free the ended ones'
+    places, so announcing a fifth does not forget the running one, answered least recently.
+    """
+    walks = {e.instr_id: len(e.leaderboard) - 1 for e in tiny.reference(PROGRESS).episodes}  # moves
+    running = next(e for e in tiny.episodes if walks[e.instr_id] >= 2)
+    ended = [e for e in tiny.episodes if e is not running and walks[e.instr_id] >= 1][:3]
+    assert len(ended) == 3, "the seed gives too few episodes that move"
+    last = next(e for e in tiny.episodes if e is not running and e not in ended)
+    chosen = [running, *ended, last]
+    env = {e.instr_id: BatchEnv(tiny.world, tiny.store.get) for e in chosen}
+    start = {e.instr_id: env[e.instr_id].reset([e])[0] for e in chosen}
+    extra = ("-p", "concurrent_episodes:=2")
+    with (
+        node_process("agent", agent_command(tiny.checkpoint, PROGRESS, *extra), node_env, tmp_path) as agent,
+        fake_sim() as sim,
+    ):
+        agent.wait_log("at most 2 episodes at once")
+        agent.wait_log("/chosen_viewpoint advertised", spin=sim.spin)
+        result_pub = sim.node.create_publisher(
+            String, messages.TOPIC_EPISODE_RESULT, qos_profile(messages.TOPIC_EPISODE_RESULT)
+        )
+        sim.spin_until(lambda: sim.node.count_publishers(messages.TOPIC_CHOSEN_VIEWPOINT) > 0, "agent discovery")
+
+        def start_episode(episode) -> None:
+            sim.announce(episode.instr_id, episode.instruction)
+            agent.wait_log(f"new episode '{episode.instr_id}'", spin=sim.spin)
+
+        def answer(episode, step: int, observation: Observation) -> str:
+            key = f"{episode.instr_id}/{step}"
+            sim.send_pair(*step_messages(sim.node, key, observation))
+            sim.spin_until(lambda: any(k == key for k, _ in sim.chosen), f"the answer to {key}")
+            return next(v for k, v in sim.chosen if k == key)
+
+        start_episode(running)
+        first_move = answer(running, 0, start[running.instr_id])
+        for episode in ended:
+            start_episode(episode)
+            env[episode.instr_id].move_to(0, answer(episode, 0, start[episode.instr_id]))
+            trajectory = env[episode.instr_id].trajectories()[episode.instr_id]
+            status = messages.STATUS_MAX_STEPS
+            result_pub.publish(
+                String(data=messages.episode_result_json(episode.instr_id, episode.scan, trajectory, status, None))
+            )
+            sim.spin_for(QUIET_PERIOD_S)
+        start_episode(last)
+        answer(running, 1, env[running.instr_id].move_to(0, first_move))
+        answer(last, 0, start[last.instr_id])
+        returncode = agent.interrupt()
+    assert_clean_exit(agent, returncode)
+    assert "interrupted" not in agent.log() and "dropped key" not in agent.log()
+
+
+@pytest.mark.ros
 def test_agent_resets_when_the_sim_is_restarted_mid_episode(tiny: TinyAgent, node_env, tmp_path: Path) -> None:
     walked = [e for e in tiny.reference(PROGRESS).episodes if len(e.leaderboard) >= 4]
     assert walked, "the seed gives no episode with three moves"
