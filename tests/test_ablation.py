@@ -43,3 +43,18 @@ def test_figures_are_written(tmp_path):
     plot_figures([("1_0", True, steps), ("2_0", False, steps[:2])], tmp_path)
     assert (tmp_path / "attention.png").stat().st_size > 1000
     assert (tmp_path / "progress.png").stat().st_size > 1000
+
+
+def test_training_curves_read_each_runs_log_and_are_drawn_only_when_there_is_one(tmp_path):
+    import json
+
+    from selfmon_ros.agent.ablation import TRAINED, plot_training_curves
+
+    assert plot_training_curves(tmp_path, TRAINED, [0, 1], tmp_path) is None  # no run trained yet
+    for seed in (0, 1):
+        run = tmp_path / run_name(TRAINED[0].run, seed)
+        run.mkdir()
+        lines = [{"iteration": i, "train": {"loss": 1.0}, "held": {"success": i / 1e3 + seed / 10}} for i in (250, 500)]
+        (run / "log.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    path = plot_training_curves(tmp_path, TRAINED, [0, 1], tmp_path)
+    assert path == tmp_path / "training.png" and path.stat().st_size > 1000

@@ -6,7 +6,8 @@ table); inference-only rows (:data:`EVALUATED`) decode those models with progres
 inference (the text's rule, and the released code's rollback) or beam search; ``random``
 and (``--oracle``) the shortest path frame them. It
 writes ``table.md``, ``results.json``, ``attention.png`` (the paper's Fig. 3) and
-``progress.png`` (Fig. 4). Commands that made the shipped reports: reports/*.md.
+``progress.png`` (Fig. 4) and ``training.png`` (success on the selecting split against
+iterations, per row and seed). Commands that made the shipped reports: reports/*.md.
 """
 
 from __future__ import annotations
@@ -260,6 +261,52 @@ def run_costs(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int]) -> d
     return costs
 
 
+def plot_training_curves(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int], out: Path) -> Path | None:
+    """``training.png``: each trained row's success rate on the selecting split against iterations.
+
+    One thin line per seed and their mean: where a row plateaus, and whether more iterations would help.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    drawn = split = None
+    for index, row in enumerate(rows):
+        colour = f"C{index}"
+        curves: dict[int, list[float]] = {}
+        for seed in seeds:
+            log = runs / run_name(row.run, seed) / "log.jsonl"
+            if not log.is_file():
+                continue
+            records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+            names = [k for k, v in records[-1].items() if k != "train" and isinstance(v, dict) and "success" in v]
+            if not names:
+                continue
+            split = names[0]  # the first validation split logged: the one that selects (train --select)
+            points = [(r["iteration"], r[split]["success"]) for r in records if split in r]
+            ax.plot(*zip(*points, strict=True), color=colour, alpha=0.3, linewidth=0.8)
+            for iteration, success in points:
+                curves.setdefault(iteration, []).append(success)
+        if curves:
+            iterations = sorted(curves)
+            ax.plot(iterations, [np.mean(curves[i]) for i in iterations], color=colour, label=row.name, linewidth=2)
+            drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set_xlabel("training iteration")
+    ax.set_ylabel(f"{split} success rate (selects the checkpoint)")
+    ax.set_title(f"Training curves ({len(seeds)} seed(s): thin lines; mean: thick)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "training.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def format_tables(
     results: Mapping[str, Mapping],
     iterations: int,
@@ -467,6 +514,7 @@ def _ablation(args: argparse.Namespace, evaluated: list) -> int:
     seconds = train_rows(rows, experiment, args.runs, args.iterations, args.eval_every, args.seeds, args.jobs)
     results = evaluate_rows(experiment, args.runs, args.seeds, args.beam_size, evaluated, args.oracle)
     plot_figures(results.pop("_records"), args.out, results.pop("_figure_split"))
+    plot_training_curves(args.runs, rows, args.seeds, args.out)
     table = format_tables(results, args.iterations, args.seeds, args.beam_size, experiment.splits, evaluated)
     (args.out / "table.md").write_text(table)
     costs = run_costs(args.runs, rows, args.seeds)
