@@ -17,6 +17,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import rclpy
@@ -42,7 +43,7 @@ from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.decoding import GREEDY, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
 from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import SelfMonitoringAgent
-from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings
+from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings, step_episodes
 from selfmon_ros.agent.vocab import Vocabulary
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, Limits, MessageError, NavigableFields, check_minimums, quote
@@ -262,6 +263,16 @@ class _Episode:
         return self.stepper.active and self.next_step > 0
 
 
+class _Ready(NamedTuple):
+    """A step whose halves paired, awaiting its decision."""
+
+    instr_id: str
+    episode: _Episode
+    key: str
+    observed: ActionSet
+    stamp: tuple[int, int]
+
+
 class AgentNode(Node):
     """One agent: answers, in order, the steps of every episode announced (up to ``concurrent_episodes`` at once)."""
 
@@ -300,6 +311,8 @@ class AgentNode(Node):
         self._last_announced: str | None = None
         self._open: dict[str, _Halves] = {}  # halves of awaited keys (and of parked step-0 keys)
         self._parked: dict[str, float] = {}  # step-0 key -> when its first half came, awaiting its announcement
+        self._ready: list[_Ready] = []  # steps taken, not yet decided
+        self._decide_soon = self.create_guard_condition(self._decide)
         self._info(f"ready: {summary}; at most {self.config.concurrent_episodes} episodes at once")
         if not self.stepper.model.has_progress_monitor:
             self._warn(f"the model has no progress monitor: nothing is published on {messages.TOPIC_PROGRESS}")
@@ -518,26 +531,37 @@ class AgentNode(Node):
                     self._reject(f"not paired: {error}")
                     continue
                 del self._open[key]
-                self._act(instr_id, episode, key, observed, navigable.stamp)
+                episode.next_step += 1  # taken: a late duplicate half of it is answered already
+                self._ready.append(_Ready(instr_id, episode, key, observed, navigable.stamp))
+                if self.config.concurrent_episodes == 1:
+                    self._decide()
+                else:  # decided on the next spin, with the steps of other episodes that come meanwhile
+                    self._decide_soon.trigger()
                 return
 
     # -- acting ---------------------------------------------------------------------------
-    def _act(self, instr_id: str, episode: _Episode, key: str, observed: ActionSet, stamp: tuple[int, int]) -> None:
-        started = time.perf_counter()
-        try:
-            decision = episode.stepper.step(observed)
-            self.stats.step(time.perf_counter() - started)
-            self.stats.counts["steps_answered"] += 1
-        except StepperError as error:
-            self._reject(f"dropped key {key!r}: {error}")
+    def _decide(self) -> None:
+        """Decide every step taken since the last call, their decoder steps as one batch, and answer each."""
+        ready = [r for r in self._ready if self._episodes.get(r.instr_id) is r.episode]  # not forgotten meanwhile
+        self._ready = []
+        if not ready:
             return
-        episode.next_step += 1
-        self._episodes[instr_id] = self._episodes.pop(instr_id)  # most recently answered last
-        self._publish(key, decision)
-        try:
-            self._draw(observed, decision, stamp)
-        except ValueError as error:  # drawing is a view of the decision: never a reason to stop answering
-            self._error(f"{messages.TOPIC_CANDIDATE_MARKERS} not published: {error}")
+        started = time.perf_counter()
+        decisions = step_episodes([r.episode.stepper for r in ready], [r.observed for r in ready])
+        seconds = time.perf_counter() - started
+        for item, decision in zip(ready, decisions, strict=True):
+            if isinstance(decision, StepperError):
+                item.episode.next_step -= 1  # not answered: the step is still awaited
+                self._reject(f"dropped key {item.key!r}: {decision}")
+                continue
+            self.stats.step(seconds)
+            self.stats.counts["steps_answered"] += 1
+            self._episodes[item.instr_id] = self._episodes.pop(item.instr_id)  # most recently answered last
+            self._publish(item.key, decision)
+            try:
+                self._draw(item.observed, decision, item.stamp)
+            except ValueError as error:  # drawing is a view of the decision: never a reason to stop answering
+                self._error(f"{messages.TOPIC_CANDIDATE_MARKERS} not published: {error}")
 
     # -- run-time control -------------------------------------------------------------------
     def _backtracks(self) -> str:
@@ -580,6 +604,7 @@ class AgentNode(Node):
         self._episodes.clear()
         self._open.clear()
         self._parked.clear()
+        self._ready.clear()
         self.stats.counts["episodes_cancelled"] += len(running)
         for instr_id in running:
             self._info(f"episode {instr_id!r} cancelled by ~/cancel: nothing is answered before the next announcement")

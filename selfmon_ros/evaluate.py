@@ -317,6 +317,7 @@ def run_live(args: argparse.Namespace) -> int:
         CUSTOM_PREFIX + "features": "" if paths.features is None else str(paths.features.resolve()),
         CUSTOM_PREFIX + "feature_source": paths.feature_source or "",
         CUSTOM_PREFIX + "episodes": str(len(expected)),
+        CUSTOM_PREFIX + "instr_ids": json.dumps(expected),  # the order figures are summed in, from the bag too
         CUSTOM_PREFIX + "domain_id": str(domain_id),
     }
     # Every step ends within step_timeout, so the sim's own timeouts end every episode before this.
@@ -416,8 +417,12 @@ def run_from_bag(args: argparse.Namespace) -> int:
         # Scoring trajectories reads graphs and episodes only: the run's features need not exist any more.
         dataclasses.replace(paths, features=None).check()
         episodes = {e.instr_id: e for e in formats.expand_instructions(paths.load_episodes())}
-        # The live run's order: the sim announces episodes in the order it serves them.
-        announced = dict.fromkeys(m.decode().key for m in contents.on(messages.TOPIC_EPISODE_INSTRUCTION))
+        # The live run's order (an older bag: the order the sim announced its episodes in).
+        recorded_order = contents.custom_data.get(CUSTOM_PREFIX + "instr_ids")
+        if recorded_order is not None:
+            announced = dict.fromkeys(json.loads(recorded_order))
+        else:
+            announced = dict.fromkeys(m.decode().key for m in contents.on(messages.TOPIC_EPISODE_INSTRUCTION))
         order = [*(i for i in announced if i in episodes), *(i for i in episodes if i not in announced)]
         chosen = dataset_results(results, order)
         world = paths.load_world([episodes[i] for i in chosen]) if chosen else None

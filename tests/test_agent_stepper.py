@@ -25,7 +25,7 @@ from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.decoding import EVENT_BACKTRACK, EVENT_MAX_STEPS, GREEDY, PROGRESS, ROLLBACK
 from selfmon_ros.agent.inference import run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
-from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings
+from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings, step_episodes
 from selfmon_ros.agent.vocab import Vocabulary
 
 MAX_STEPS = 5
@@ -109,6 +109,36 @@ def test_stepper_walks_run_inference_trajectories(model, vocab, cfg, world, stor
         assert backtracks_to_start > 0  # the start's id was found from geometry
     if mode == ROLLBACK:  # (its first move is never walked back)
         assert sum(e.rollbacks for e in reference.episodes) > 0
+
+
+@pytest.mark.parametrize("mode", [GREEDY, PROGRESS, ROLLBACK])
+def test_episodes_stepped_together_walk_as_one_at_a_time(model, vocab, cfg, world, store, episodes, mode):
+    """Several episodes at once, each at its own step (a node's concurrent episodes), their
+    decoder steps batched by step_episodes: the trajectories of one stepper walking them one by one."""
+    reference = run_inference(model, vocab, world, store.get, episodes, mode, cfg, batch_size=1)
+    first = EpisodeStepper(model, vocab, cfg, mode)
+    steppers = [first] + [EpisodeStepper(model, vocab, cfg, mode, cache=first.cache) for _ in episodes[1:]]
+    envs = [BatchEnv(world, store.get, max_steps=first.max_moves) for _ in episodes]
+    observations = {i: envs[i].reset([episode])[0] for i, episode in enumerate(episodes)}
+    for stepper, episode in zip(steppers, episodes, strict=True):
+        stepper.start(episode.instruction)
+    rounds = 0
+    while observations:
+        # A different subset each round: the episodes are at different steps, the batch changes.
+        ready = [i for i in observations if (i + rounds) % 3 != 0] or list(observations)
+        decisions = step_episodes([steppers[i] for i in ready], [observations[i].actions for i in ready])
+        for i, decision in zip(ready, decisions, strict=True):
+            assert isinstance(decision, Decision), decision
+            if decision.viewpoint is None:
+                envs[i].stop(0)
+                del observations[i]
+                continue
+            observations[i] = envs[i].move_to(0, decision.viewpoint)
+            if observations[i].done:
+                del observations[i]
+        rounds += 1
+    for i, episode in enumerate(episodes):
+        assert envs[i].trajectories()[episode.instr_id] == reference.episodes[i].leaderboard, episode.instr_id
 
 
 def test_greedy_stops_at_max_steps_without_another_decoder_step(model, vocab, cfg, world, store, episodes):

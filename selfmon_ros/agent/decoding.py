@@ -94,6 +94,26 @@ class StepRows:
         progress = None if self.progress is None else float(self.progress[row])
         return Evaluation(self.log_probs[row], progress, self.text_attention[row, :length])
 
+    def row(self, row: int) -> StepRows:
+        """Row ``row`` alone (views into this batch, not copies)."""
+        rows = slice(row, row + 1)
+        out = self.output
+        output = StepOutput(
+            out.logits[rows],
+            None if out.progress is None else out.progress[rows],
+            out.text_attention[rows],
+            out.visual_attention[rows],
+            DecoderState(*(None if t is None else t[rows] for t in out.state)),
+        )
+        table = CandidateTable(*(t[rows] for t in self.table)) if isinstance(self.table, CandidateTable) else None
+        return StepRows(
+            output,
+            self.table[rows] if table is None else table,
+            self.log_probs[rows],
+            None if self.progress is None else self.progress[rows],
+            self.text_attention[rows],
+        )
+
 
 def max_moves(max_steps: int, mode: str, max_backtracks: int | None = None, width: int = ROLLBACK_WIDTH) -> int:
     """The most moves a walk of ``mode`` makes: ``max_steps``, plus a move there and back per
@@ -221,6 +241,20 @@ class _Node:
     tried: int = 0  # how many of ``ranked`` were taken from here so far
 
 
+@dataclass
+class _Plan:
+    """One :meth:`Decoder.step` before the model runs: the answers so far and the walks to step."""
+
+    rows: list[int]
+    views: list[View]
+    answers: list[list[Decision]]
+    stepped: list[int]  # positions in ``rows`` that need a decoder step
+
+    @property
+    def stepped_views(self) -> list[View]:
+        return [self.views[k] for k in self.stepped]
+
+
 @dataclass(eq=False)
 class Walk:
     """Where one instruction's decoding stands."""
@@ -281,38 +315,49 @@ class Decoder:
 
     def step(self, rows: Sequence[int], views: Sequence[View]) -> list[list[Decision]]:
         """The decisions of walks ``rows``, each observing its view (the pose its last decision led to)."""
-        rows = list(rows)
+        if self._rollback is not None:
+            self._check(rows)
+            return self._rollback.step(list(rows), views)
+        plan = self._plan(rows, views)
+        if plan.stepped:
+            encoded, state = self._inputs(plan)
+            self._finish(plan, evaluate(self.model, self.cfg, self.cache, encoded, state, plan.stepped_views))
+        return plan.answers
+
+    def _check(self, rows: Sequence[int]) -> None:
         for row in rows:
             if self.walks[row].finished:
                 raise ValueError(f"walk {row} already ended")
-        if self._rollback is not None:
-            return self._rollback.step(rows, views)
-        answers: list[list[Decision]] = [[] for _ in rows]
-        stepped = []
-        for k, row in enumerate(rows):
+
+    def _plan(self, rows: Sequence[int], views: Sequence[View]) -> _Plan:
+        """What a step decides without the model (the step limit) and which walks need a decoder step."""
+        self._check(rows)
+        plan = _Plan(list(rows), list(views), [[] for _ in rows], [])
+        for k, row in enumerate(plan.rows):
             walk = self.walks[row]
             if self.mode == GREEDY and walk.depth >= self.cfg.max_steps:
                 walk.finished = True
-                answers[k].append(Decision(EVENT_MAX_STEPS, None, None, walk.depth, views[k], None, False))
+                plan.answers[k].append(Decision(EVENT_MAX_STEPS, None, None, walk.depth, views[k], None, False))
             else:
-                stepped.append(k)
-        if not stepped:
-            return answers
-        stepped_rows = [rows[k] for k in stepped]
+                plan.stepped.append(k)
+        return plan
+
+    def _inputs(self, plan: _Plan) -> tuple[Encoded, DecoderState]:
+        """The encoded instructions and decoder states of the walks ``plan`` steps."""
+        stepped_rows = [plan.rows[k] for k in plan.stepped]
         device = self.state.h.device
         state = self.state
         if stepped_rows != self.state_rows:
             position = {row: p for p, row in enumerate(self.state_rows)}
             state = state.select(torch.tensor([position[r] for r in stepped_rows], dtype=torch.long, device=device))
-        index = torch.tensor(stepped_rows, dtype=torch.long, device=device)
-        batch = evaluate(
-            self.model, self.cfg, self.cache, self.encoded.select(index), state, [views[k] for k in stepped]
-        )
+        return self.encoded.select(torch.tensor(stepped_rows, dtype=torch.long, device=device)), state
+
+    def _finish(self, plan: _Plan, batch: StepRows) -> None:
+        """Decide from the decoder step of ``plan``'s stepped walks (its rows, in their order)."""
         if self.mode == GREEDY:
-            self._greedy(rows, views, stepped, batch, answers)
+            self._greedy(plan.rows, plan.views, plan.stepped, batch, plan.answers)
         else:
-            self._progress(rows, views, stepped, batch, answers)
-        return answers
+            self._progress(plan.rows, plan.views, plan.stepped, batch, plan.answers)
 
     def _greedy(self, rows, views, stepped, batch: StepRows, answers: list[list[Decision]]) -> None:
         chosen = batch.output.logits.argmax(dim=1)
@@ -369,3 +414,66 @@ class Decoder:
             chosen = torch.tensor([m[1] for m in moves], dtype=torch.long, device=self.state.h.device)
             self.state = self.model.advance(joined, table, chosen)
             self.state_rows = moving_rows
+
+
+def _join_encoded(parts: Sequence[Encoded]) -> Encoded:
+    """Instructions encoded apart, as one batch: padded to the longest (zeros, mask False), as a batch encodes them."""
+    length = max(part.mask.shape[1] for part in parts)
+
+    def pad(t: Tensor, value: float | bool = 0.0) -> Tensor:
+        return F.pad(t, [0, 0] * (t.dim() - 2) + [0, length - t.shape[1]], value=value) if t.dim() > 1 else t
+
+    fields = []
+    for name in Encoded._fields:
+        tensors = [getattr(part, name) for part in parts]
+        if any(t is None for t in tensors):
+            fields.append(None)
+        elif name in ("h", "c"):
+            fields.append(torch.cat(tensors))
+        else:
+            fields.append(torch.cat([pad(t, False if t.dtype == torch.bool else 0.0) for t in tensors]))
+    return Encoded(*fields)
+
+
+def step_decoders(decoders: Sequence[Decoder], views: Sequence[View]) -> list[list[Decision]]:
+    """The decisions of walk 0 of each decoder at its view, their decoder steps run as one batch.
+
+    For a caller with one decoder per episode (the ROS agent's concurrent episodes): the
+    same decisions as each decoder's own :meth:`Decoder.step`, up to the last bits that
+    batching changes (as between batch sizes of ``run_inference``). Decoders must share
+    the model and the cache; ``rollback`` decoders step on their own.
+    """
+    answers: list[list[Decision] | None] = [None] * len(decoders)
+    batched: list[tuple[int, Decoder, _Plan]] = []
+    for i, (decoder, view) in enumerate(zip(decoders, views, strict=True)):
+        if (
+            decoder._rollback is not None
+            or decoder.model is not decoders[0].model
+            or decoder.cache is not decoders[0].cache
+        ):
+            answers[i] = decoder.step([0], [view])[0]
+            continue
+        plan = decoder._plan([0], [view])
+        answers[i] = plan.answers[0]  # filled in by _finish below
+        if plan.stepped:
+            batched.append((i, decoder, plan))
+    if len(batched) == 1:
+        _, decoder, plan = batched[0]
+        encoded, state = decoder._inputs(plan)
+        decoder._finish(plan, evaluate(decoder.model, decoder.cfg, decoder.cache, encoded, state, plan.stepped_views))
+    elif batched:
+        inputs = [decoder._inputs(plan) for _, decoder, plan in batched]
+        states = [state for _, state in inputs]
+        gates = [s.prev_action_gates for s in states]
+        state = DecoderState(
+            torch.cat([s.h for s in states]),
+            torch.cat([s.c for s in states]),
+            torch.cat([s.prev_action for s in states]),
+            None if any(g is None for g in gates) else torch.cat(gates),
+        )
+        first = batched[0][1]
+        step_views = [plan.stepped_views[0] for _, _, plan in batched]
+        batch = evaluate(first.model, first.cfg, first.cache, _join_encoded([e for e, _ in inputs]), state, step_views)
+        for position, (_, decoder, plan) in enumerate(batched):
+            decoder._finish(plan, batch.row(position))
+    return answers  # type: ignore[return-value]

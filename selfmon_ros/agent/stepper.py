@@ -147,6 +147,15 @@ class EpisodeStepper:
 
     def step(self, observed: ActionSet) -> Decision:
         """The decision for the observation of the pose the previous decision led to."""
+        held = self._prepare(observed)
+        if held is not None:
+            return self._answer(held, observed)
+        with torch.no_grad():
+            decisions = self.decoder.step([0], [self._view(observed)])[0]
+        return self._conclude(decisions, observed)
+
+    def _prepare(self, observed: ActionSet) -> decoding.Decision | None:
+        """Check ``observed``; the decision held since a walk back, if the core decided already."""
         if not self._started:
             raise StepperError("no instruction yet")
         if not self.active:
@@ -158,12 +167,13 @@ class EpisodeStepper:
                 f"candidate features have {observed.features.shape[1]} columns, "
                 f"the checkpoint's model expects feature_dim = {self.cfg.feature_dim}"
             )
-        if self._held is not None:  # back where a walk back led: the core decided already
-            held, self._held = self._held, None
-            return self._answer(held, observed)
-        view = View(pose_key(observed.features), self._arriving, observed.names[1:], observed.features)
-        with torch.no_grad():
-            decisions = self.decoder.step([0], [view])[0]
+        held, self._held = self._held, None  # back where a walk back led: the core decided already
+        return held
+
+    def _view(self, observed: ActionSet) -> View:
+        return View(pose_key(observed.features), self._arriving, observed.names[1:], observed.features)
+
+    def _conclude(self, decisions: list[decoding.Decision], observed: ActionSet) -> Decision:
         if decisions[0].event == EVENT_BACKTRACK:
             self._held = decisions[1]
         return self._answer(decisions[0], observed)
@@ -218,6 +228,38 @@ class EpisodeStepper:
                 f"at {distance:.6f} m (expected exactly one)"
             )
         return int(matches[0]) + 1
+
+
+def step_episodes(
+    steppers: Sequence[EpisodeStepper], observations: Sequence[ActionSet]
+) -> list[Decision | StepperError]:
+    """Each stepper's decision for its observation, their decoder steps run as one batch.
+
+    For a node with several episodes at once (a stepper each, one model and cache): the
+    same decisions as :meth:`EpisodeStepper.step` one by one (see
+    :func:`selfmon_ros.agent.decoding.step_decoders`). An observation a stepper cannot act
+    on gets its :class:`StepperError` in its place; the others are decided all the same.
+    """
+    results: list[Decision | StepperError | None] = [None] * len(steppers)
+    pending: list[tuple[int, EpisodeStepper, ActionSet]] = []
+    for i, (stepper, observed) in enumerate(zip(steppers, observations, strict=True)):
+        try:
+            held = stepper._prepare(observed)
+            if held is None:
+                pending.append((i, stepper, observed))
+            else:
+                results[i] = stepper._answer(held, observed)
+        except StepperError as error:
+            results[i] = error
+    with torch.no_grad():
+        views = [stepper._view(observed) for _, stepper, observed in pending]
+        decided = decoding.step_decoders([stepper.decoder for _, stepper, _ in pending], views)
+    for (i, stepper, observed), decisions in zip(pending, decided, strict=True):
+        try:
+            results[i] = stepper._conclude(decisions, observed)
+        except StepperError as error:
+            results[i] = error
+    return results  # type: ignore[return-value]
 
 
 def report_warnings(report: InstructionReport, max_words: int) -> Sequence[str]:
