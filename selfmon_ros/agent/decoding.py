@@ -191,6 +191,17 @@ def _pad_cat(tensors: Sequence[Tensor], fill: float) -> Tensor:
     return torch.cat([F.pad(t, [0, 0] * (t.dim() - 2) + [0, width - t.shape[1]], value=fill) for t in tensors])
 
 
+def _join_states(states: Sequence[DecoderState]) -> DecoderState:
+    """Decoder states of separate rows as one batch (the gates only when every row has them)."""
+    gates = [s.prev_action_gates for s in states]
+    return DecoderState(
+        torch.cat([s.h for s in states]),
+        torch.cat([s.c for s in states]),
+        torch.cat([s.prev_action for s in states]),
+        None if any(g is None for g in gates) else torch.cat(gates),
+    )
+
+
 def join_rows(rows: Sequence[tuple[StepOutput, Projected]]) -> tuple[StepOutput, Projected]:
     """Stack stored single-row step outputs and their g(v) into one batch for ``model.advance``.
 
@@ -198,19 +209,12 @@ def join_rows(rows: Sequence[tuple[StepOutput, Projected]]) -> tuple[StepOutput,
     builds tables only for revisited viewpoints); a mixed batch is joined as g(v) tensors.
     """
     outputs = [r[0] for r in rows]
-    states = [o.state for o in outputs]
-    gate_rows = [s.prev_action_gates for s in states]
     joined = StepOutput(
         _pad_cat([o.logits for o in outputs], -math.inf),
         None if outputs[0].progress is None else torch.cat([o.progress for o in outputs]),
         torch.cat([o.text_attention for o in outputs]),
         _pad_cat([o.visual_attention for o in outputs], 0.0),
-        DecoderState(
-            torch.cat([s.h for s in states]),
-            torch.cat([s.c for s in states]),
-            torch.cat([s.prev_action for s in states]),
-            None if any(g is None for g in gate_rows) else torch.cat(gate_rows),
-        ),
+        _join_states([o.state for o in outputs]),
     )
     tables = [r[1] for r in rows]
     if all(isinstance(t, CandidateTable) for t in tables):
@@ -418,11 +422,6 @@ class Decoder:
 
 def _join_encoded(parts: Sequence[Encoded]) -> Encoded:
     """Instructions encoded apart, as one batch: padded to the longest (zeros, mask False), as a batch encodes them."""
-    length = max(part.mask.shape[1] for part in parts)
-
-    def pad(t: Tensor, value: float | bool = 0.0) -> Tensor:
-        return F.pad(t, [0, 0] * (t.dim() - 2) + [0, length - t.shape[1]], value=value) if t.dim() > 1 else t
-
     fields = []
     for name in Encoded._fields:
         tensors = [getattr(part, name) for part in parts]
@@ -431,7 +430,7 @@ def _join_encoded(parts: Sequence[Encoded]) -> Encoded:
         elif name in ("h", "c"):
             fields.append(torch.cat(tensors))
         else:
-            fields.append(torch.cat([pad(t, False if t.dtype == torch.bool else 0.0) for t in tensors]))
+            fields.append(_pad_cat(tensors, False if tensors[0].dtype == torch.bool else 0.0))
     return Encoded(*fields)
 
 
@@ -463,14 +462,7 @@ def step_decoders(decoders: Sequence[Decoder], views: Sequence[View]) -> list[li
         decoder._finish(plan, evaluate(decoder.model, decoder.cfg, decoder.cache, encoded, state, plan.stepped_views))
     elif batched:
         inputs = [decoder._inputs(plan) for _, decoder, plan in batched]
-        states = [state for _, state in inputs]
-        gates = [s.prev_action_gates for s in states]
-        state = DecoderState(
-            torch.cat([s.h for s in states]),
-            torch.cat([s.c for s in states]),
-            torch.cat([s.prev_action for s in states]),
-            None if any(g is None for g in gates) else torch.cat(gates),
-        )
+        state = _join_states([state for _, state in inputs])
         first = batched[0][1]
         step_views = [plan.stepped_views[0] for _, _, plan in batched]
         batch = evaluate(first.model, first.cfg, first.cache, _join_encoded([e for e, _ in inputs]), state, step_views)
