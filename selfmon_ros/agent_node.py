@@ -55,7 +55,11 @@ NODE_MODES = (GREEDY, PROGRESS, ROLLBACK)
 # Halves of one key kept while their other half is awaited: a sim sends one of each, so
 # more only come from a foreign publisher, and a few are enough to find the pair that agrees.
 MAX_HALVES_PER_KEY = 3
-POSES_KEPT = 8  # recent /agent_pose messages, matched to steps by stamp
+POSES_KEPT = messages.STEP_DEPTH  # recent /agent_pose messages, matched to steps by stamp
+# A decision whose stamped /agent_pose has not arrived yet (another writer, another queue) is
+# drawn when it comes, or from the latest pose after this wait. A pose source that has never
+# stamped a pose like a step (a robot's localisation) is not waited for.
+POSE_WAIT_S = 0.5
 # Step 0 keys held for an announcement that has not arrived yet, and for how long. The sim
 # waits at most 1 s for the announcement's acknowledgement before publishing step 0, but a
 # reader that stalled gets what it missed only when DDS repairs it (up to Fast DDS's 3 s
@@ -273,6 +277,16 @@ class _Ready(NamedTuple):
     stamp: tuple[int, int]
 
 
+class _Undrawn(NamedTuple):
+    """A decision awaiting the /agent_pose stamped like its step."""
+
+    key: str
+    observed: ActionSet
+    decision: Decision
+    stamp: tuple[int, int]
+    decided: float  # time.monotonic()
+
+
 class AgentNode(Node):
     """One agent: answers, in order, the steps of every episode announced (up to ``concurrent_episodes`` at once)."""
 
@@ -300,6 +314,9 @@ class AgentNode(Node):
         self._goal_pub = publisher(self, PoseStamped, messages.TOPIC_GOAL_POSE)
         subscriber(self, PoseStamped, messages.TOPIC_AGENT_POSE, self._on_pose)
         self._poses: deque[tuple[tuple[int, int], np.ndarray, float]] = deque(maxlen=POSES_KEPT)
+        self._poses_stamped_like_steps = False  # set by the first pose that matches a step's stamp
+        self._undrawn: deque[_Undrawn] = deque()  # decisions awaiting their stamped pose
+        self.create_timer(POSE_WAIT_S / 2, self._draw_overdue)
         # Before the announcements: a result and the next announcement that come together are taken in this order.
         subscriber(self, String, messages.TOPIC_EPISODE_RESULT, self._on_result)
         subscriber(self, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, self._on_announcement)
@@ -558,10 +575,7 @@ class AgentNode(Node):
             self.stats.counts["steps_answered"] += 1
             self._episodes[item.instr_id] = self._episodes.pop(item.instr_id)  # most recently answered last
             self._publish(item.key, decision)
-            try:
-                self._draw(item.observed, decision, item.stamp)
-            except ValueError as error:  # drawing is a view of the decision: never a reason to stop answering
-                self._error(f"{messages.TOPIC_CANDIDATE_MARKERS} not published: {error}")
+            self._draw(item.key, item.observed, decision, item.stamp)
 
     # -- run-time control -------------------------------------------------------------------
     def _backtracks(self) -> str:
@@ -629,28 +643,56 @@ class AgentNode(Node):
         except ValueError as error:
             self._reject(f"dropped {messages.TOPIC_AGENT_POSE}: {error}")
             return
-        self._poses.append(((message.header.stamp.sec, message.header.stamp.nanosec), position, heading))
+        stamp = (message.header.stamp.sec, message.header.stamp.nanosec)
+        self._poses.append((stamp, position, heading))
+        waiting = [item for item in self._undrawn if item.stamp == stamp]
+        for item in waiting:
+            self._undrawn.remove(item)
+            self._draw_now(item, position, heading)
 
-    def _pose_at(self, stamp: tuple[int, int]) -> tuple[np.ndarray, float] | None:
-        """The pose stamped like the step (the sim's), else the latest one (a robot's localisation)."""
+    def _draw(self, key: str, observed: ActionSet, decision: Decision, stamp: tuple[int, int]) -> None:
+        """/candidate_markers and /goal_pose of a decision, from the pose stamped like its step.
+
+        The sim stamps a step's /agent_pose like its /navigable, but the pose comes on its own
+        topic and may arrive after the decision; drawing from an older pose would misplace the goal.
+        """
+        if decision.probabilities is None:
+            return
+        item = _Undrawn(key, observed, decision, stamp, time.monotonic())
         for pose_stamp, position, heading in reversed(self._poses):
             if pose_stamp == stamp:
-                return position, heading
-        return (self._poses[-1][1], self._poses[-1][2]) if self._poses else None
+                self._poses_stamped_like_steps = True
+                self._draw_now(item, position, heading)
+                return
+        if self._poses_stamped_like_steps:
+            self._undrawn.append(item)
+            if len(self._undrawn) > POSES_KEPT:
+                self._draw_late(self._undrawn.popleft())
+        elif self._poses:
+            self._draw_now(item, self._poses[-1][1], self._poses[-1][2])
 
-    def _draw(self, observed: ActionSet, decision: Decision, stamp: tuple[int, int]) -> None:
-        """/candidate_markers and /goal_pose of a decision, from where the agent stands."""
-        pose = self._pose_at(stamp)
-        if pose is None or decision.probabilities is None:
+    def _draw_overdue(self) -> None:
+        """Decisions whose stamped pose did not come within POSE_WAIT_S: drawn from the latest pose."""
+        now = time.monotonic()
+        while self._undrawn and now - self._undrawn[0].decided >= POSE_WAIT_S:
+            self._draw_late(self._undrawn.popleft())
+
+    def _draw_late(self, item: _Undrawn) -> None:
+        self._warn(f"no {messages.TOPIC_AGENT_POSE} stamped like step {item.key!r}: drawn from the latest pose")
+        self._draw_now(item, self._poses[-1][1], self._poses[-1][2])
+
+    def _draw_now(self, item: _Undrawn, position: np.ndarray, heading: float) -> None:
+        try:
+            now = self.get_clock().now().to_msg()
+            drawn, targets = markers.candidate_markers(
+                position, heading, item.observed, item.decision.probabilities, item.decision.action, now
+            )
+        except ValueError as error:  # drawing is a view of the decision: never a reason to stop answering
+            self._error(f"{messages.TOPIC_CANDIDATE_MARKERS} not published: {error}")
             return
-        position, heading = pose
-        now = self.get_clock().now().to_msg()
-        drawn, targets = markers.candidate_markers(
-            position, heading, observed, decision.probabilities, decision.action, now
-        )
         self._candidates_pub.publish(drawn)
-        if decision.viewpoint is not None:
-            goal = targets[decision.action]
+        if item.decision.viewpoint is not None:
+            goal = targets[item.decision.action]
             self._goal_pub.publish(markers.pose_msg(goal, float(heading_between(position, goal)), now))
 
     def _publish(self, key: str, decision: Decision) -> None:

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import KeyValue
+from geometry_msgs.msg import PoseStamped
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray, MultiArrayDimension, String
@@ -38,9 +39,9 @@ from agent_processes import (
     sim_command,
 )
 from graph_sim.env import BatchEnv, Observation
-from selfmon_ros import messages, node_main
+from selfmon_ros import markers, messages, node_main
 from selfmon_ros.agent import checkpoint
-from selfmon_ros.agent.decoding import PROGRESS
+from selfmon_ros.agent.decoding import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import EpisodeStepper, report_warnings
 from selfmon_ros.agent_node import AgentNodeConfig, progress_to_unit
 from selfmon_ros.messages import STOP_NAME
@@ -371,6 +372,65 @@ def test_concurrent_episodes_each_answered_and_a_result_frees_its_slot(
         returncode = agent.interrupt()
     assert_clean_exit(agent, returncode)
     assert "interrupted" not in agent.log() and "dropped key" not in agent.log()
+
+
+@pytest.mark.ros
+def test_goal_pose_waits_for_the_pose_stamped_like_its_step(tiny: TinyAgent, node_env, tmp_path: Path) -> None:
+    """/agent_pose comes on its own topic and may arrive after the decision it places.
+
+    Step 0's pose comes first (so the agent learns that poses are stamped like steps); step 1's
+    comes only after its answer, while the latest pose the agent holds is a decoy (another
+    stamp, another place): step 1's goal must wait for its own pose.
+    """
+    episode = next(e for e in tiny.reference(GREEDY).episodes if len(e.leaderboard) > 2)
+    task = tiny.by_id[episode.instr_id]
+    house = tiny.world[task.scan]
+    env = BatchEnv(tiny.world, tiny.store.get)
+    observations = [env.reset([task])[0]]
+    goals: list[np.ndarray] = []
+    topic = messages.TOPIC_AGENT_POSE
+    with node_process("agent", agent_command(tiny.checkpoint, GREEDY), node_env, tmp_path) as agent, fake_sim() as sim:
+        pose_pub = sim.node.create_publisher(PoseStamped, topic, qos_profile(topic))
+        sim.node.create_subscription(
+            PoseStamped,
+            messages.TOPIC_GOAL_POSE,
+            lambda m: goals.append(np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z])),
+            qos_profile(messages.TOPIC_GOAL_POSE),
+        )
+        agent.wait_log("/chosen_viewpoint advertised", spin=sim.spin)
+        sim.spin_until(lambda: sim.node.count_subscribers(topic) > 0, "agent discovery")
+        sim.announce(task.instr_id, task.instruction)
+        agent.wait_log(f"new episode '{task.instr_id}'", spin=sim.spin)
+
+        def step(number: int, pose_first: bool) -> str:
+            key, observation = f"{task.instr_id}/{number}", observations[number]
+            stamp = sim.node.get_clock().now().to_msg()
+            pose = markers.pose_msg(house.position(observation.viewpoint), observation.heading, stamp)
+            navigable, features = step_messages(sim.node, key, observation)
+            navigable.header.stamp = stamp
+            if pose_first:
+                pose_pub.publish(pose)
+                sim.spin_for(QUIET_PERIOD_S)
+            sim.send_pair(navigable, features)
+            sim.spin_until(lambda: any(k == key for k, _ in sim.chosen), f"the answer to {key}")
+            if not pose_first:
+                sim.spin_for(QUIET_PERIOD_S)
+                assert len(goals) == number, f"step {number}'s goal drawn before its pose arrived"
+                pose_pub.publish(pose)
+            sim.spin_until(lambda: len(goals) > number, f"/goal_pose of step {number}")
+            return next(v for k, v in sim.chosen if k == key)
+
+        chosen = [step(0, pose_first=True)]
+        observations.append(env.move_to(0, chosen[0]))
+        decoy = markers.pose_msg(house.position(chosen[0]) + 25.0, 1.0, sim.node.get_clock().now().to_msg())
+        decoy.header.stamp.sec += 100
+        pose_pub.publish(decoy)
+        chosen.append(step(1, pose_first=False))
+        returncode = agent.interrupt()
+    assert_clean_exit(agent, returncode)
+    assert chosen == [viewpoint for viewpoint, *_ in episode.leaderboard[1:3]]
+    for goal, viewpoint in zip(goals, chosen, strict=True):
+        assert goal == pytest.approx(house.position(viewpoint), abs=1e-6)
 
 
 @pytest.mark.ros
