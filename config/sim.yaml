@@ -1,7 +1,7 @@
 # Parameters of the sim node, read once at start:
 #   ros2 run selfmon_ros sim --ros-args --params-file config/sim.yaml
 # Any entry can be overridden after the file, e.g. `-p name:=value`. What each one means (and
-# its default) is its description in PARAMETERS of selfmon_ros/sim_node.py: `ros2 param describe /sim <name>`
+# its default) is its description in PARAMETERS of selfmon_ros/sim_config.py: `ros2 param describe /sim <name>`
 # prints it for a running node.
 sim:
   ros__parameters:
