@@ -438,10 +438,20 @@ def test_encoded_and_state_select_rows_for_beams() -> None:
     tokens, lengths, *_ = make_batch(model.cfg, counts=[2, 2], lengths=[4, 2])
     encoded = model.encode(tokens, lengths)
     index = torch.tensor([1, 1, 0])
-    beams = encoded.select(index)
-    assert beams.context.shape[0] == 3 and torch.equal(beams.mask[2], encoded.mask[0])
+    beams = encoded.select(index)  # beams read their instruction's words in place
+    assert beams.context is encoded.context and beams.rows.rows.tolist() == [1, 1, 0]
+    copied = beams.materialized()
+    assert copied.context.shape[0] == 3 and torch.equal(copied.mask[2], encoded.mask[0])
+    assert encoded.select(torch.arange(2)) is encoded
+    assert beams.select(torch.tensor([2, 0])).rows.rows.tolist() == [0, 1]
     state = model.initial_state(encoded).select(index)
     assert state.h.shape[0] == 3 and state.prev_action_gates is None
+    # Attention over words in place equals attention over copied words.
+    query = torch.randn(3, model.cfg.hidden)
+    alpha, text = model._text_attention(beams, query)
+    copied_alpha, copied_text = model._text_attention(copied, query)
+    assert torch.allclose(alpha, copied_alpha, atol=1e-6) and torch.allclose(text, copied_text, atol=1e-6)
+    assert (alpha[:2, 2:] == 0).all() and (alpha[2, :4] > 0).all()  # instruction 1 has 2 words, 0 has 4
 
 
 # ---------------------------------------------------------------------------- batching

@@ -31,11 +31,12 @@ def pad_rows(rows: Sequence[np.ndarray], fill: float = 0.0) -> tuple[np.ndarray,
 
 
 def collate_feature_arrays(
-    features: Sequence[np.ndarray], feature_dim: int, use_vision: bool = True
+    features: Sequence[np.ndarray], feature_dim: int, use_vision: bool = True, width: int | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Candidate feature arrays (1+K_b, F) -> padded (B, Kmax+1, F) float tensor and mask.
 
-    ``use_vision=False`` zeroes the view part (everything but the trailing orientation code).
+    ``use_vision=False`` zeroes the view part (everything but the trailing orientation code);
+    ``width`` pads to that many columns instead of Kmax+1 (rows of a wider batch).
     """
     for b, array in enumerate(features):
         if array.ndim != 2 or array.shape[1] != feature_dim or array.shape[0] < 1:
@@ -44,6 +45,8 @@ def collate_feature_arrays(
                 f"expected (1 + K, {feature_dim}) with the STOP row first"
             )
     padded, counts = pad_rows([np.asarray(a, dtype=np.float32) for a in features])
+    if width is not None and width > padded.shape[1]:
+        padded = np.pad(padded, ((0, 0), (0, width - padded.shape[1]), (0, 0)))
     if not use_vision:
         padded[..., : feature_dim - ORIENTATION_DIM] = 0.0
     mask = np.arange(padded.shape[1])[None, :] < counts[:, None]

@@ -138,9 +138,14 @@ def evaluate(
 ) -> StepRows:
     """One decoder step of ``encoded``'s rows at ``views`` (g(v) through the cache)."""
     device = state.h.device
-    candidates, mask = collate_feature_arrays([v.features for v in views], cfg.feature_dim, cfg.use_vision)
-    mask = mask.to(device)
-    table = cache.lookup([v.key for v in views], candidates.to(device), mask)
+    counts = np.fromiter((len(v.features) for v in views), dtype=np.int64, count=len(views))
+    mask = torch.from_numpy(np.arange(counts.max())[None, :] < counts[:, None]).to(device)
+
+    def features_of(rows: Sequence[int]) -> Tensor:  # collated only for the views the cache lacks
+        arrays = [views[r].features for r in rows]
+        return collate_feature_arrays(arrays, cfg.feature_dim, cfg.use_vision, width=mask.shape[1])[0].to(device)
+
+    table = cache.lookup([v.key for v in views], features_of, mask)
     if isinstance(table, CandidateTable):
         out = folded.step(model, encoded, state, table, mask)
     else:
@@ -422,6 +427,7 @@ class Decoder:
 
 def _join_encoded(parts: Sequence[Encoded]) -> Encoded:
     """Instructions encoded apart, as one batch: padded to the longest (zeros, mask False), as a batch encodes them."""
+    parts = [part.materialized() for part in parts]
     fields = []
     for name in Encoded._fields:
         tensors = [getattr(part, name) for part in parts]

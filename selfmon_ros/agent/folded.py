@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from collections.abc import Hashable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from typing import NamedTuple
 
 import torch
@@ -33,7 +33,9 @@ from selfmon_ros.agent.model import (
     Encoded,
     SelfMonitoringAgent,
     StepOutput,
+    attend_words,
     masked_softmax,
+    read_words,
 )
 
 
@@ -152,8 +154,8 @@ def _folded_recurrence(
 def _folded_text_attention(model: SelfMonitoringAgent, encoded: Encoded, h: Tensor) -> tuple[Tensor, Tensor]:
     if encoded.folded_keys is None:
         return model._text_attention(encoded, model.text_query(h))
-    alpha = masked_softmax(torch.bmm(encoded.folded_keys, h.unsqueeze(2)).squeeze(2), encoded.mask)
-    return alpha, torch.bmm(alpha.unsqueeze(1), encoded.context).squeeze(1)
+    alpha = attend_words(encoded, encoded.folded_keys, h)
+    return alpha, read_words(encoded, alpha, encoded.context)
 
 
 def _selfmon_step_folded(
@@ -169,7 +171,7 @@ def _selfmon_step_folded(
     state_products = state.h @ folded.state_side  # [W_hh h | W_h's h part]
     alpha, text = _folded_text_attention(model, encoded, state.h)
     if encoded.folded_text_gates is not None:
-        text_gates = torch.bmm(alpha.unsqueeze(1), encoded.folded_text_gates).squeeze(1)
+        text_gates = read_words(encoded, alpha, encoded.folded_text_gates)
     else:
         text_gates = text @ folded.text_input
     input_gates = state_products[:, : 4 * H] + text_gates
@@ -261,14 +263,19 @@ class ProjectionCache:
             _, entry = self._entries.popitem(last=False)
             self.nbytes -= entry.nbytes
 
-    def lookup(self, keys: Sequence[Hashable], candidates: Tensor, mask: Tensor) -> Tensor | CandidateTable:
-        """g(v) (B, K+1, P) or tables for a batch: ``keys`` (B,), ``candidates`` (B, K+1, F), ``mask``."""
+    def lookup(
+        self, keys: Sequence[Hashable], candidates: Tensor | Callable[[list[int]], Tensor], mask: Tensor
+    ) -> Tensor | CandidateTable:
+        """g(v) (B, K+1, P) or tables for a batch: ``keys`` (B,), ``candidates`` (B, K+1, F), ``mask`` (B, K+1).
+
+        ``candidates`` may be a function of batch rows returning their (rows, K+1, F) features,
+        so that a batch whose viewpoints are mostly cached (beams) collates only the others.
+        """
         if self.model.training:
             raise RuntimeError("ProjectionCache needs the model in eval mode (g(v) is random in training)")
-        if len(keys) != candidates.shape[0] or mask.shape != candidates.shape[:2]:
-            raise ValueError(
-                f"got {len(keys)} keys for candidates {tuple(candidates.shape)} and mask {tuple(mask.shape)}"
-            )
+        if len(keys) != mask.shape[0] or (isinstance(candidates, Tensor) and mask.shape != candidates.shape[:2]):
+            shape = tuple(candidates.shape) if isinstance(candidates, Tensor) else "(computed)"
+            raise ValueError(f"got {len(keys)} keys for candidates {shape} and mask {tuple(mask.shape)}")
         signature = self.model.weights_signature()
         if signature != self._signature:
             self.clear()
@@ -282,8 +289,10 @@ class ProjectionCache:
         self.hits += len(keys) - len(missing)
         with torch.no_grad():
             if missing:
-                index = torch.tensor([b for _, b in missing], device=candidates.device)
-                projected = self.model.project(candidates[index], mask[index])
+                rows = [b for _, b in missing]
+                index = torch.tensor(rows, device=mask.device)
+                features = candidates[index] if isinstance(candidates, Tensor) else candidates(rows)
+                projected = self.model.project(features, mask[index])
                 for row, ((key, _), n) in enumerate(zip(missing, mask[index].sum(dim=1).tolist(), strict=False)):
                     self._entries[key] = _CacheEntry(projected[row : row + 1, :n])
                     self.nbytes += self._entries[key].nbytes
@@ -294,7 +303,7 @@ class ProjectionCache:
             used = len(dict.fromkeys(keys))
             self._evict(keep=used)
             if any(entry.visits < self.table_after for entry in entries):
-                return _stack_rows([entry.projected for entry in entries], candidates.shape[1])
+                return _stack_rows([entry.projected for entry in entries], mask.shape[1])
             pending = list({id(e): e for e in entries if e.table is None}.values())
             if pending:
                 width = max(e.projected.shape[1] for e in pending)
@@ -307,11 +316,11 @@ class ProjectionCache:
                     self.nbytes += table_bytes
                 self.tables_built += len(pending)
                 self._evict(keep=used)
-        if len(entries) == 1 and entries[0].projected.shape[1] == candidates.shape[1]:
+        if len(entries) == 1 and entries[0].projected.shape[1] == mask.shape[1]:
             return entries[0].table
         return CandidateTable(
             *(
-                _stack_rows([e.table[field] for e in entries], candidates.shape[1])
+                _stack_rows([e.table[field] for e in entries], mask.shape[1])
                 for field in range(len(CandidateTable._fields))
             )
         )

@@ -57,6 +57,30 @@ from selfmon_ros.agent.vocab import EOS_ID, PAD_ID
 STOP_INDEX = 0  # column of STOP in every candidate tensor
 
 
+class RowSlots(NamedTuple):
+    """Where each decoder row sits in an (instructions, rows per instruction) grid."""
+
+    rows: Tensor  # (R,) instruction of each row
+    slots: Tensor  # (R,) its place among that instruction's rows
+    width: int  # most rows of one instruction
+
+
+def row_slots(rows: Tensor, instructions: int) -> RowSlots:
+    counts = torch.bincount(rows, minlength=instructions)
+    order = torch.argsort(rows, stable=True)
+    first = torch.cumsum(counts, 0) - counts
+    slots = torch.empty_like(rows)
+    slots[order] = torch.arange(rows.shape[0], device=rows.device) - first[rows[order]]
+    return RowSlots(rows, slots, int(counts.max()) if rows.numel() else 0)
+
+
+def _gridded(values: Tensor, slots: RowSlots, instructions: int) -> Tensor:
+    """(R, *) row values laid out as (instructions, width, *), zeros where an instruction has fewer rows."""
+    grid = values.new_zeros(instructions, slots.width, *values.shape[1:])
+    grid[slots.rows, slots.slots] = values
+    return grid
+
+
 class Encoded(NamedTuple):
     """The encoded instructions of a batch (``keys`` = what textual attention scores)."""
 
@@ -67,10 +91,31 @@ class Encoded(NamedTuple):
     keys: Tensor | None = None  # (B, L, H) PE(x_l) for selfmon, x_l for follower
     folded_keys: Tensor | None = None  # (B, L, H) keys @ W_x: score_l = h . folded_key_l (inference)
     folded_text_gates: Tensor | None = None  # (B, L, 4H) LSTM input gates of each x_l (selfmon inference)
+    rows: RowSlots | None = None  # the instruction each decoder row attends over; None: row i -> i
 
     def select(self, index: Tensor) -> Encoded:
-        """Rows ``index`` of the batch (e.g. to expand instructions over beams)."""
-        return Encoded(*(None if t is None else t.index_select(0, index) for t in self))
+        """Decoder rows ``index`` (beams of one instruction, the unfinished rows of a batch).
+
+        Only h and c are copied: the (B, L, *) word tensors stay as they are and ``rows`` says
+        which instruction each row reads, so beams never copy their instruction's words.
+        """
+        instructions = self.context.shape[0]
+        if (
+            self.rows is None
+            and index.numel() == instructions
+            and torch.equal(index, torch.arange(instructions, device=index.device))
+        ):
+            return self
+        rows = row_slots(index if self.rows is None else self.rows.rows.index_select(0, index), instructions)
+        return self._replace(h=self.h.index_select(0, index), c=self.c.index_select(0, index), rows=rows)
+
+    def materialized(self) -> Encoded:
+        """The same rows with their words copied out (``rows`` None), e.g. to join with other batches."""
+        if self.rows is None:
+            return self
+        words = {name: getattr(self, name) for name in ("context", "mask", "keys", "folded_keys", "folded_text_gates")}
+        copied = {name: None if t is None else t.index_select(0, self.rows.rows) for name, t in words.items()}
+        return self._replace(**copied, rows=None)
 
 
 class DecoderState(NamedTuple):
@@ -128,6 +173,23 @@ def positional_encoding(length: int, dim: int) -> Tensor:
     table[:, 0::2] = torch.sin(position * rate)
     table[:, 1::2] = torch.cos(position * rate)[:, : dim // 2]
     return table
+
+
+def attend_words(encoded: Encoded, keys: Tensor, query: Tensor) -> Tensor:
+    """Textual attention weights (R, L) of each row's ``query`` (R, H) over its instruction's ``keys`` (B, L, H)."""
+    slots = encoded.rows
+    if slots is None:
+        return masked_softmax(torch.bmm(keys, query.unsqueeze(2)).squeeze(2), encoded.mask)
+    scores = torch.bmm(_gridded(query, slots, keys.shape[0]), keys.transpose(1, 2))[slots.rows, slots.slots]
+    return masked_softmax(scores, encoded.mask[slots.rows])
+
+
+def read_words(encoded: Encoded, alpha: Tensor, values: Tensor) -> Tensor:
+    """sum_l alpha_l values_l (R, *) of each row over its instruction's per-word ``values`` (B, L, *)."""
+    slots = encoded.rows
+    if slots is None:
+        return torch.bmm(alpha.unsqueeze(1), values).squeeze(1)
+    return torch.bmm(_gridded(alpha, slots, values.shape[0]), values)[slots.rows, slots.slots]
 
 
 def masked_softmax(scores: Tensor, mask: Tensor) -> Tensor:
@@ -343,9 +405,8 @@ class SelfMonitoringAgent(nn.Module):
         return step.state._replace(prev_action=projected[rows, chosen], prev_action_gates=None)
 
     def _text_attention(self, encoded: Encoded, query: Tensor) -> tuple[Tensor, Tensor]:
-        scores = torch.bmm(encoded.keys, query.unsqueeze(2)).squeeze(2)
-        alpha = masked_softmax(scores, encoded.mask)
-        return alpha, torch.bmm(alpha.unsqueeze(1), encoded.context).squeeze(1)
+        alpha = attend_words(encoded, encoded.keys, query)
+        return alpha, read_words(encoded, alpha, encoded.context)
 
     def _progress(self, alpha: Tensor, gate_preactivation: Tensor, c: Tensor) -> Tensor:
         h_pm = torch.sigmoid(gate_preactivation) * torch.tanh(c)
