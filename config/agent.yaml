@@ -1,7 +1,7 @@
 # Parameters of the agent node, read once at start:
 #   ros2 run selfmon_ros agent --ros-args --params-file config/agent.yaml
 # Any entry can be overridden after the file, e.g. `-p name:=value`. What each one means (and
-# its default) is its description in PARAMETERS of selfmon_ros/agent_node.py: `ros2 param describe /agent <name>`
+# its default) is its description in PARAMETERS of selfmon_ros/agent_node_config.py: `ros2 param describe /agent <name>`
 # prints it for a running node.
 agent:
   ros__parameters:

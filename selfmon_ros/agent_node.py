@@ -4,28 +4,25 @@ A thin adapter around :class:`selfmon_ros.agent.stepper.EpisodeStepper`: it pair
 two halves of each step by key, answers only the announced episode's next step, and
 publishes ``/chosen_viewpoint``, ``/progress``, ``/progress_keyed`` and
 ``/text_attention``. Whatever is stale, foreign or malformed is logged with its reason and
-changes no state. Topics: msg_docs/; parameters: :data:`PARAMETERS`.
+changes no state. Topics: msg_docs/; parameters: :data:`PARAMETERS` (in
+:mod:`selfmon_ros.agent_node_config`); the ROS-free bookkeeping of halves and poses:
+:mod:`selfmon_ros.agent_pairing`, :mod:`selfmon_ros.agent_poses`.
 """
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import sys
 import time
-from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 import rclpy
-import torch
 from diagnostic_msgs.msg import DiagnosticArray, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
@@ -34,223 +31,33 @@ from std_msgs.msg import Float32, Float32MultiArray, String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from graph_sim.formats import FormatError
 from graph_sim.panorama import ActionSet
 from graph_sim.world import heading_between
 from selfmon_ros import markers, messages
-from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, checkpoint_file, load_agent
-from selfmon_ros.agent.config import AgentConfig
-from selfmon_ros.agent.decoding import GREEDY, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
-from selfmon_ros.agent.folded import ProjectionCache
-from selfmon_ros.agent.model import SelfMonitoringAgent
+from selfmon_ros.agent.decoding import PROGRESS, ROLLBACK
 from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings, step_episodes
-from selfmon_ros.agent.vocab import Vocabulary
+from selfmon_ros.agent_node_config import (
+    CONFIG_ERRORS,
+    NODE_MODES,
+    PARAMETERS,
+    AgentNodeConfig,
+    load_stepper,
+    make_stepper,
+    progress_to_unit,
+    release_free_memory,
+)
+from selfmon_ros.agent_pairing import PARKED_KEY_LIFETIME_S, Halves, HalvesByKey
+from selfmon_ros.agent_poses import POSE_WAIT_S, Placed, PoseMatcher, Stamp, Undrawn
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
-from selfmon_ros.messages import STOP_NAME, Limits, MessageError, NavigableFields, check_minimums, quote
-from selfmon_ros.node_main import ParameterSpec, declare_parameters, minimums, publisher, run_node, subscriber
+from selfmon_ros.messages import STOP_NAME, MessageError, quote
+from selfmon_ros.node_main import declare_parameters, publisher, run_node, subscriber
 from selfmon_ros.ros_messages import array_msg, features_from_msg, key_value_msg, navigable_from_msg
 
 NODE_NAME = "agent"
-NODE_MODES = (GREEDY, PROGRESS, ROLLBACK)
-# Halves of one key kept while their other half is awaited: a sim sends one of each, so
-# more only come from a foreign publisher, and a few are enough to find the pair that agrees.
-MAX_HALVES_PER_KEY = 3
-POSES_KEPT = messages.STEP_DEPTH  # recent /agent_pose messages, matched to steps by stamp
-# A decision whose stamped /agent_pose has not arrived yet (another writer, another queue) is
-# drawn when it comes, or from the latest pose after this wait. A pose source that has never
-# stamped a pose like a step (a robot's localisation) is not waited for.
-POSE_WAIT_S = 0.5
-# Step 0 keys held for an announcement that has not arrived yet, and for how long. The sim
-# waits at most 1 s for the announcement's acknowledgement before publishing step 0, but a
-# reader that stalled gets what it missed only when DDS repairs it (up to Fast DDS's 3 s
-# heartbeat period), so the hold outlasts both.
-MAX_PARKED_KEYS = 2 * messages.MAX_CONCURRENT_EPISODES
-PARKED_KEY_LIFETIME_S = 10.0
 HEARING_CHECK_PERIOD_S = 0.05  # how often, until a sim is heard, the observation readers' matches are checked
-CONFIG_ERRORS = (FormatError, FileNotFoundError, ValueError, ParameterException, RuntimeError)
-
-
-def release_free_memory() -> None:
-    """glibc's ``malloc_trim``: hand freed heap pages back, so a long-running node's RSS stays flat."""
-    if _LIBC is not None:
-        _LIBC.malloc_trim(0)
-
-
-try:
-    _LIBC: ctypes.CDLL | None = ctypes.CDLL("libc.so.6") if sys.platform == "linux" else None
-except OSError:
-    _LIBC = None
-
-
-def progress_to_unit(progress: float) -> float:
-    """The monitor's tanh output p in [-1, 1] as a completeness fraction (p + 1) / 2 in [0, 1]."""
-    return min(1.0, max(0.0, (float(progress) + 1.0) / 2.0))
-
-
-# -- parameters --------------------------------------------------------------------------
-
-
-PARAMETERS: dict[str, ParameterSpec] = {
-    "checkpoint": ParameterSpec(
-        "",
-        "agent checkpoint (a .pt written by `python -m selfmon_ros.agent train`); "
-        f"empty = the shipped {DEFAULT_CHECKPOINT.parent.name}/{DEFAULT_CHECKPOINT.name}",
-    ),
-    "mode": ParameterSpec(
-        PROGRESS,
-        "greedy (most probable action) | progress (progress inference: walk back when the monitor's estimate "
-        "falls) | rollback (the released code's progress inference: try the candidates, take the first that "
-        "raises the estimate, else the best); settable at run time, applies from the next episode",
-        read_only=False,
-    ),
-    "device": ParameterSpec("cpu", "torch device of the model: cpu, cuda, cuda:<n>"),
-    "max_backtracks": ParameterSpec(
-        -1,
-        "progress inference: moves walked back per episode at most; -1 = the checkpoint's max_steps; "
-        "settable at run time, applies from the next episode",
-        minimum=-1,
-        read_only=False,
-    ),
-    "progress_margin": ParameterSpec(
-        0.0,
-        "progress inference: walk back only when the monitor's estimate falls by more than this (0 = any fall)",
-        minimum=0.0,
-    ),
-    "rollback_width": ParameterSpec(
-        ROLLBACK_WIDTH,
-        f"rollback: candidates weighed per viewpoint (default {ROLLBACK_WIDTH}, the released code's beam size)",
-        minimum=1,
-    ),
-    "threads": ParameterSpec(0, "torch intra-op threads; 0 = torch's default", minimum=0),
-    "cache_mb": ParameterSpec(
-        2.0,
-        "megabytes of the projection cache (g(v) and tables of viewpoints seen, reused "
-        "on revisits); bounds the node's memory; 0 = bounded only by its 4096 "
-        "viewpoints, as in-process inference, whose results it then equals bit for bit",
-        minimum=0.0,
-    ),
-    "max_candidates": ParameterSpec(
-        Limits.max_candidates,
-        "navigable candidates per step; a larger /navigable or /observation is refused unread",
-        minimum=1,
-    ),
-    "max_feature_values": ParameterSpec(
-        Limits.max_feature_values, "values per candidate feature row; a wider /observation is refused unread", minimum=1
-    ),
-    "max_instruction_characters": ParameterSpec(
-        Limits.max_instruction_characters, "a longer /episode_instruction is refused", minimum=1
-    ),
-    "concurrent_episodes": ParameterSpec(
-        1,
-        f"announced episodes answered at once (1..{messages.MAX_CONCURRENT_EPISODES}; the sim's "
-        "concurrent_episodes); past it an ended episode is forgotten first, else the one least recently announced "
-        "or answered: with 1, a new announcement ends the previous episode",
-        minimum=1,
-    ),
-}
-
-
-@dataclass(frozen=True)
-class AgentNodeConfig:
-    """The node's parameters, validated."""
-
-    checkpoint: str
-    mode: str
-    device: str
-    max_backtracks: int
-    threads: int
-    progress_margin: float = 0.0
-    rollback_width: int = ROLLBACK_WIDTH
-    cache_mb: float = 2.0
-    max_candidates: int = Limits.max_candidates
-    max_feature_values: int = Limits.max_feature_values
-    max_instruction_characters: int = Limits.max_instruction_characters
-    concurrent_episodes: int = 1
-
-    @property
-    def limits(self) -> Limits:
-        return Limits(self.max_candidates, self.max_feature_values, self.max_instruction_characters)
-
-    def __post_init__(self) -> None:
-        self.limits  # noqa: B018  (validates the limits)
-        if self.concurrent_episodes > messages.MAX_CONCURRENT_EPISODES:
-            raise ValueError(
-                f"parameter 'concurrent_episodes' must be at most {messages.MAX_CONCURRENT_EPISODES} (the depth of the "
-                f"step topics' history), got {self.concurrent_episodes}"
-            )
-        if self.mode not in NODE_MODES:
-            raise ValueError(f"parameter 'mode' must be one of {NODE_MODES}, got {self.mode!r}")
-        if self.max_backtracks < -1:
-            raise ValueError(f"parameter 'max_backtracks' must be >= 0, or -1 for max_steps, got {self.max_backtracks}")
-        check_minimums(self, **minimums(PARAMETERS))
-
-    def checkpoint_path(self) -> Path:
-        """The checkpoint to load; a missing shipped default is an error that names its path."""
-        return checkpoint_file(self.checkpoint)
-
-    def torch_device(self) -> torch.device:
-        try:
-            device = torch.device(self.device)
-        except RuntimeError as error:
-            raise ValueError(f"parameter 'device': {error}") from None
-        if device.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"parameter 'device' is {self.device!r}, but torch sees no CUDA device")
-        return device
-
-
-def make_stepper(
-    model: SelfMonitoringAgent,
-    vocab: Vocabulary,
-    cfg: AgentConfig,
-    config: AgentNodeConfig,
-    cache: ProjectionCache | None = None,
-) -> EpisodeStepper:
-    """A stepper of the node's parameters (one per running episode; they share ``cache`` when given)."""
-    return EpisodeStepper(
-        model,
-        vocab,
-        cfg,
-        config.mode,
-        None if config.max_backtracks < 0 else config.max_backtracks,
-        cache_bytes=int(config.cache_mb * 2**20) if config.cache_mb else None,
-        progress_margin=config.progress_margin,
-        cache=cache,
-        rollback_width=config.rollback_width,
-    )
-
-
-def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
-    """The stepper of the configured checkpoint, and a line describing it for the log."""
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    path = config.checkpoint_path()
-    model, checkpoint = load_agent(path, config.torch_device())
-    cfg = checkpoint.config
-    stepper = make_stepper(model, checkpoint.vocab, cfg, config)
-    summary = (
-        f"checkpoint {path} (arch {cfg.arch}, iteration {checkpoint.iteration}, {len(checkpoint.vocab)} words, "
-        f"feature_dim {cfg.feature_dim}, max_steps {cfg.max_steps}); mode {config.mode}"
-        + (f", max_backtracks {stepper.max_backtracks}" if config.mode == PROGRESS else "")
-        + (f", rollback width {config.rollback_width}" if config.mode == ROLLBACK else "")
-        + f", device {config.device}; at most {stepper.max_moves} moves per episode"
-    )
-    return stepper, path, summary
 
 
 # -- the node ----------------------------------------------------------------------------
-
-
-def _episode_of(key: str) -> str:
-    """The instr_id of a step key ``<instr_id>/<step>``."""
-    return key.rpartition(messages.KEY_SEPARATOR)[0]
-
-
-@dataclass
-class _Halves:
-    """The halves received for one key (more than one of a kind only from a foreign publisher)."""
-
-    navigables: list[NavigableFields] = field(default_factory=list)
-    features: list[np.ndarray] = field(default_factory=list)
 
 
 @dataclass(eq=False)
@@ -274,17 +81,7 @@ class _Ready(NamedTuple):
     episode: _Episode
     key: str
     observed: ActionSet
-    stamp: tuple[int, int]
-
-
-class _Undrawn(NamedTuple):
-    """A decision awaiting the /agent_pose stamped like its step."""
-
-    key: str
-    observed: ActionSet
-    decision: Decision
-    stamp: tuple[int, int]
-    decided: float  # time.monotonic()
+    stamp: Stamp
 
 
 class AgentNode(Node):
@@ -313,9 +110,7 @@ class AgentNode(Node):
         self._candidates_pub = publisher(self, MarkerArray, messages.TOPIC_CANDIDATE_MARKERS)
         self._goal_pub = publisher(self, PoseStamped, messages.TOPIC_GOAL_POSE)
         subscriber(self, PoseStamped, messages.TOPIC_AGENT_POSE, self._on_pose)
-        self._poses: deque[tuple[tuple[int, int], np.ndarray, float]] = deque(maxlen=POSES_KEPT)
-        self._poses_stamped_like_steps = False  # set by the first pose that matches a step's stamp
-        self._undrawn: deque[_Undrawn] = deque()  # decisions awaiting their stamped pose
+        self._poses = PoseMatcher()
         self.create_timer(POSE_WAIT_S / 2, self._draw_overdue)
         # Before the announcements: a result and the next announcement that come together are taken in this order.
         subscriber(self, String, messages.TOPIC_EPISODE_RESULT, self._on_result)
@@ -326,8 +121,7 @@ class AgentNode(Node):
 
         self._episodes: dict[str, _Episode] = {}  # by instr_id, least recently announced or answered first
         self._last_announced: str | None = None
-        self._open: dict[str, _Halves] = {}  # halves of awaited keys (and of parked step-0 keys)
-        self._parked: dict[str, float] = {}  # step-0 key -> when its first half came, awaiting its announcement
+        self._halves_by_key = HalvesByKey()  # halves of awaited keys, and of step 0 keys awaiting their announcement
         self._ready: list[_Ready] = []  # steps taken, not yet decided
         self._decide_soon = self.create_guard_condition(self._decide)
         self._info(f"ready: {summary}; at most {self.config.concurrent_episodes} episodes at once")
@@ -374,10 +168,8 @@ class AgentNode(Node):
 
     # -- episodes --------------------------------------------------------------------------
     def _on_announcement(self, message: KeyValue) -> None:
-        try:
-            announced = messages.check_announcement(message.key, message.value, self.limits.max_instruction_characters)
-        except MessageError as error:
-            self._reject(f"dropped: {error} (the current episode goes on)")
+        announced = messages.announcement_or_reject(message.key, message.value, self.limits, self._reject)
+        if announced is None:
             return
         instr_id = announced.instr_id
         earlier = self._episodes.get(instr_id)
@@ -393,22 +185,20 @@ class AgentNode(Node):
         self._in_use = stepper
         self._last_announced = instr_id
         first_key = messages.make_key(instr_id, 0)
-        # Halves of an earlier run of this episode are dropped; a parked step 0 is kept.
-        for key in [k for k in self._open if k != first_key and _episode_of(k) == instr_id]:
-            del self._open[key]
-        parked_at = self._parked.pop(first_key, None)
+        self._halves_by_key.drop_earlier_run(instr_id, first_key)
+        parked_at = self._halves_by_key.unpark(first_key)
         if earlier is not None and earlier.running:
             interrupted.insert(0, instr_id)
         reset = "".join(f" (episode {i} interrupted)" for i in interrupted)
         self._info(f"new episode {instr_id!r}{reset}: {report.token_count} tokens: {quote(announced.instruction)}")
         for line in report_warnings(report, stepper.cfg.max_words):
             self._warn(f"{messages.TOPIC_EPISODE_INSTRUCTION}: {line}")
-        if first_key in self._open:
+        if first_key in self._halves_by_key:
             if parked_at is not None and time.monotonic() - parked_at > PARKED_KEY_LIFETIME_S:
                 self._reject(
                     f"dropped key {first_key!r}: its announcement came more than {PARKED_KEY_LIFETIME_S:g} s after it"
                 )
-                del self._open[first_key]
+                self._halves_by_key.drop(first_key)
             else:
                 self._try_pair(first_key)
 
@@ -438,7 +228,7 @@ class AgentNode(Node):
         if episode is None or not episode.stepper.active or moves not in (episode.next_step, episode.next_step - 1):
             return
         del self._episodes[instr_id]
-        self._forget_keys(instr_id)
+        self._halves_by_key.forget(instr_id)
         self._retire(episode.stepper)
         self._debug(f"episode {instr_id!r} ended at the sim: {result['status']} after {moves} moves")
 
@@ -458,7 +248,7 @@ class AgentNode(Node):
             evicted = self._episodes.pop(victim)
             if evicted.running:
                 interrupted.append(victim)
-            self._forget_keys(victim)
+            self._halves_by_key.forget(victim)
             self._retire(evicted.stepper)
         if self._spare:
             return self._spare.pop(), interrupted
@@ -471,11 +261,6 @@ class AgentNode(Node):
             if len(self._spare) < self.config.concurrent_episodes:
                 self._spare.append(stepper)
 
-    def _forget_keys(self, instr_id: str) -> None:
-        for key in [k for k in self._open if _episode_of(k) == instr_id]:
-            del self._open[key]
-            self._parked.pop(key, None)
-
     # -- observation halves ---------------------------------------------------------------
     def _on_navigable(self, message: JointState) -> None:
         try:
@@ -485,7 +270,7 @@ class AgentNode(Node):
             return
         halves = self._halves(fields.key)
         if halves is not None:
-            halves.navigables = [*halves.navigables, fields][-MAX_HALVES_PER_KEY:]
+            halves.add_navigable(fields)
             self._try_pair(fields.key)
 
     def _on_observation(self, message: Float32MultiArray) -> None:
@@ -496,19 +281,19 @@ class AgentNode(Node):
             return
         halves = self._halves(key)
         if halves is not None:
-            halves.features = [*halves.features, matrix][-MAX_HALVES_PER_KEY:]
+            halves.add_features(matrix)
             self._try_pair(key)
 
-    def _halves(self, key: str) -> _Halves | None:
+    def _halves(self, key: str) -> Halves | None:
         """Where a half of ``key`` is kept, or None (logged) if the key is not awaited."""
         instr_id, step = messages.parse_key(key, messages.TOPIC_NAVIGABLE, "key")
-        if key in self._open:
-            return self._open[key]
+        halves = self._halves_by_key.get(key)
+        if halves is not None:
+            return halves
         episode = self._episodes.get(instr_id)
         if episode is not None:
             if step == episode.next_step:
-                self._open[key] = _Halves()
-                return self._open[key]
+                return self._halves_by_key.open(key)
             self._reject(
                 f"dropped key {quote(key)}: not the awaited step {episode.next_step} of episode "
                 f"{instr_id!r}" + (" (answered already)" if step < episode.next_step else "")
@@ -516,17 +301,13 @@ class AgentNode(Node):
             return None
         announced = "no episode" if self._last_announced is None else repr(self._last_announced)
         if step == 0:  # an episode whose announcement may still be on its way
-            if key not in self._parked:
-                while len(self._parked) >= MAX_PARKED_KEYS:
-                    oldest = min(self._parked, key=self._parked.__getitem__)
-                    del self._parked[oldest]
-                    self._open.pop(oldest, None)
-                self._parked[key] = time.monotonic()
+            halves, parked = self._halves_by_key.park(key, time.monotonic())
+            if parked:
                 self._warn(
                     f"key {quote(key)} held until its {messages.TOPIC_EPISODE_INSTRUCTION}: "
                     f"the last one announced {announced}"
                 )
-            return self._open.setdefault(key, _Halves())
+            return halves
         self._reject(
             f"dropped key {quote(key)}: of episode {quote(instr_id)}, but the last "
             f"{messages.TOPIC_EPISODE_INSTRUCTION} announced {announced}"
@@ -535,26 +316,25 @@ class AgentNode(Node):
 
     def _try_pair(self, key: str) -> None:
         """Act on the newest pair of halves of ``key`` that agree, if the key is an awaited step."""
-        halves = self._open[key]
+        halves = self._halves_by_key[key]
         instr_id, step = messages.parse_key(key, messages.TOPIC_NAVIGABLE, "key")
         episode = self._episodes.get(instr_id)
         if episode is None or step != episode.next_step:
             return  # parked until its announcement
-        for navigable in reversed(halves.navigables):
-            for features in reversed(halves.features):
-                try:
-                    observed = messages.pair(navigable, key, features)
-                except MessageError as error:
-                    self._reject(f"not paired: {error}")
-                    continue
-                del self._open[key]
-                episode.next_step += 1  # taken: a late duplicate half of it is answered already
-                self._ready.append(_Ready(instr_id, episode, key, observed, navigable.stamp))
-                if self.config.concurrent_episodes == 1:
-                    self._decide()
-                else:  # decided on the next spin, with the steps of other episodes that come meanwhile
-                    self._decide_soon.trigger()
-                return
+        for navigable, features in halves.newest_first():
+            try:
+                observed = messages.pair(navigable, key, features)
+            except MessageError as error:
+                self._reject(f"not paired: {error}")
+                continue
+            self._halves_by_key.drop(key)
+            episode.next_step += 1  # taken: a late duplicate half of it is answered already
+            self._ready.append(_Ready(instr_id, episode, key, observed, navigable.stamp))
+            if self.config.concurrent_episodes == 1:
+                self._decide()
+            else:  # decided on the next spin, with the steps of other episodes that come meanwhile
+                self._decide_soon.trigger()
+            return
 
     # -- acting ---------------------------------------------------------------------------
     def _decide(self) -> None:
@@ -616,8 +396,7 @@ class AgentNode(Node):
         for episode in self._episodes.values():
             self._retire(episode.stepper)
         self._episodes.clear()
-        self._open.clear()
-        self._parked.clear()
+        self._halves_by_key.clear()
         self._ready.clear()
         self.stats.counts["episodes_cancelled"] += len(running)
         for instr_id in running:
@@ -644,44 +423,24 @@ class AgentNode(Node):
             self._reject(f"dropped {messages.TOPIC_AGENT_POSE}: {error}")
             return
         stamp = (message.header.stamp.sec, message.header.stamp.nanosec)
-        self._poses.append((stamp, position, heading))
-        waiting = [item for item in self._undrawn if item.stamp == stamp]
-        for item in waiting:
-            self._undrawn.remove(item)
-            self._draw_now(item, position, heading)
+        self._draw_placed(self._poses.add_pose(stamp, position, heading))
 
-    def _draw(self, key: str, observed: ActionSet, decision: Decision, stamp: tuple[int, int]) -> None:
-        """/candidate_markers and /goal_pose of a decision, from the pose stamped like its step.
-
-        The sim stamps a step's /agent_pose like its /navigable, but the pose comes on its own
-        topic and may arrive after the decision; drawing from an older pose would misplace the goal.
-        """
+    def _draw(self, key: str, observed: ActionSet, decision: Decision, stamp: Stamp) -> None:
+        """/candidate_markers and /goal_pose of a decision, from the pose stamped like its step (agent_poses)."""
         if decision.probabilities is None:
             return
-        item = _Undrawn(key, observed, decision, stamp, time.monotonic())
-        for pose_stamp, position, heading in reversed(self._poses):
-            if pose_stamp == stamp:
-                self._poses_stamped_like_steps = True
-                self._draw_now(item, position, heading)
-                return
-        if self._poses_stamped_like_steps:
-            self._undrawn.append(item)
-            if len(self._undrawn) > POSES_KEPT:
-                self._draw_late(self._undrawn.popleft())
-        elif self._poses:
-            self._draw_now(item, self._poses[-1][1], self._poses[-1][2])
+        self._draw_placed(self._poses.place(Undrawn(key, observed, decision, stamp, time.monotonic())))
 
     def _draw_overdue(self) -> None:
-        """Decisions whose stamped pose did not come within POSE_WAIT_S: drawn from the latest pose."""
-        now = time.monotonic()
-        while self._undrawn and now - self._undrawn[0].decided >= POSE_WAIT_S:
-            self._draw_late(self._undrawn.popleft())
+        self._draw_placed(self._poses.overdue(time.monotonic()))
 
-    def _draw_late(self, item: _Undrawn) -> None:
-        self._warn(f"no {messages.TOPIC_AGENT_POSE} stamped like step {item.key!r}: drawn from the latest pose")
-        self._draw_now(item, self._poses[-1][1], self._poses[-1][2])
+    def _draw_placed(self, placed: list[Placed]) -> None:
+        for item, position, heading, late in placed:
+            if late:
+                self._warn(f"no {messages.TOPIC_AGENT_POSE} stamped like step {item.key!r}: drawn from the latest pose")
+            self._draw_now(item, position, heading)
 
-    def _draw_now(self, item: _Undrawn, position: np.ndarray, heading: float) -> None:
+    def _draw_now(self, item: Undrawn, position: np.ndarray, heading: float) -> None:
         try:
             now = self.get_clock().now().to_msg()
             drawn, targets = markers.candidate_markers(

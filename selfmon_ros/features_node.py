@@ -205,10 +205,8 @@ class FeaturesNode(Node):
 
     # -- inputs ---------------------------------------------------------------------------
     def _on_announcement(self, message: KeyValue) -> None:
-        try:
-            announced = messages.check_announcement(message.key, message.value, self.limits.max_instruction_characters)
-        except MessageError as error:
-            self._reject(f"dropped: {error} (the current episode goes on)")
+        announced = messages.announcement_or_reject(message.key, message.value, self.limits, self._reject)
+        if announced is None:
             return
         first = messages.make_key(announced.instr_id, 0)
         self._episode, self._published_upto = announced.instr_id, -1

@@ -14,7 +14,7 @@ import dataclasses
 import json
 import math
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -401,6 +401,18 @@ def check_announcement(
         raise MessageError(topic, "key", f"expected {expected}, got {quote(key)}")
     check_instruction(value, max_characters, topic, "value")
     return EpisodeAnnouncement(key, value)
+
+
+def announcement_or_reject(
+    key: Any, value: Any, limits: Limits, reject: Callable[[str], object]
+) -> EpisodeAnnouncement | None:
+    """A node's reading of an announcement: a malformed one is handed to ``reject`` with why, and None
+    returned, so the episode under way goes on."""
+    try:
+        return check_announcement(key, value, limits.max_instruction_characters)
+    except MessageError as error:
+        reject(f"dropped: {error} (the current episode goes on)")
+        return None
 
 
 def check_instruction(text: Any, max_characters: int, topic: str = TOPIC_INSTRUCTION, field: str = "data") -> str:

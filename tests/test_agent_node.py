@@ -43,7 +43,7 @@ from selfmon_ros import markers, messages, node_main
 from selfmon_ros.agent import checkpoint
 from selfmon_ros.agent.decoding import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import EpisodeStepper, report_warnings
-from selfmon_ros.agent_node import AgentNodeConfig, progress_to_unit
+from selfmon_ros.agent_node_config import AgentNodeConfig, progress_to_unit
 from selfmon_ros.messages import STOP_NAME
 from selfmon_ros.ros_messages import (
     array_msg,
