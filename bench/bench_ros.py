@@ -60,8 +60,8 @@ from selfmon_ros.agent.inference import run_inference  # noqa: E402
 from selfmon_ros.agent.stepper import EpisodeStepper  # noqa: E402
 from selfmon_ros.agent.train import EVAL_BATCH_SIZE  # noqa: E402
 from selfmon_ros.bag import BagContents, read_bag  # noqa: E402
-from selfmon_ros.evaluate import CUSTOM_PREFIX, recorded_paths, select_episodes  # noqa: E402
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env  # noqa: E402
+from selfmon_ros.run_setup import CUSTOM_PREFIX, recorded_paths, select_episodes  # noqa: E402
 
 PERCENTILES = (50, 90, 100)
 MS = 1e3

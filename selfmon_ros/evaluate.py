@@ -1,38 +1,33 @@
 """``evaluate``: the sim and the agent as ROS 2 processes, every topic recorded, the metrics table.
 
 A live run starts both nodes under :mod:`selfmon_ros.supervisor` (the part a launch file
-plays) on a free loopback domain (:mod:`selfmon_ros.ros_env`), records every topic as
-the CDR bytes it arrived as (:mod:`selfmon_ros.recorder`, :mod:`selfmon_ros.bag`) and
-prints graph_sim's metrics of the sim's ``/episode_result`` figures. ``--from-bag``
-recomputes them from the recording alone, from the trajectories the sim accepted (its own
-record: a refused or stale choice never enters them). Options, deadline and exit statuses:
-README, "Evaluating over ROS"; the failure rule: msg_docs/episode_result.md.
+plays) with the parameters of :mod:`selfmon_ros.run_setup` on a free loopback domain
+(:mod:`selfmon_ros.ros_env`), records every topic as the CDR bytes it arrived as
+(:mod:`selfmon_ros.recorder`, :mod:`selfmon_ros.bag`) and prints graph_sim's metrics of the
+sim's ``/episode_result`` figures (:mod:`selfmon_ros.scoring`). ``--from-bag`` recomputes
+them from the recording alone, from the trajectories the sim accepted (its own record: a
+refused or stale choice never enters them). Options, deadline and exit statuses: README,
+"Evaluating over ROS"; the failure rule: msg_docs/episode_result.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import signal
 import sys
 import time
-from collections import Counter
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from graph_sim import dataset, formats, metrics
+from graph_sim import dataset, formats
 from graph_sim.command import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, run_command
-from graph_sim.features import COMPUTED_SOURCES, SOURCE_DIMS
 from graph_sim.formats import FormatError, InstructionEpisode
-from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.world import World
-from selfmon_ros import messages
+from selfmon_ros import messages, run_setup, scoring
 from selfmon_ros.bag import BagContents, BagError, BagWriter, read_bag
-from selfmon_ros.messages import STATUS_ERROR, MessageError
 from selfmon_ros.recorder import DomainInUse, NoFreeDomain, free_domain_recording
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env
 from selfmon_ros.supervisor import DEADLINE_GRACE_S, ChildConfigError, RunError, StopRequest, Supervisor, node_command
@@ -40,239 +35,21 @@ from selfmon_ros.supervisor import DEADLINE_GRACE_S, ChildConfigError, RunError,
 PROG = "evaluate"
 MODES = ("greedy", "progress", "rollback")  # the agent node's (beam search needs the whole world)
 ROLLBACK_WIDTH = 5  # selfmon_ros.agent.decoding's, not imported here (it loads torch)
-TABLE_COLUMNS = metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
 DEFAULT_BAG_DIR = Path("evaluation_bags")
 DEFAULT_CONCURRENT_EPISODES = 1  # measured in bench/bench_ros.py --concurrent-episodes
-CUSTOM_PREFIX = "selfmon_ros."  # metadata.yaml custom_data keys written by this module
 
 EXIT_CONFIG_ERROR = EXIT_USAGE
-
-
-# -- results and metrics (no ROS) -----------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Scored:
-    """The figures of one run: per-episode metrics (in episode order) and their means."""
-
-    per_episode: dict[str, dict[str, float]]
-    aggregate: dict[str, float]
-    statuses: dict[str, int]
-
-    def to_json(self, **extra: Any) -> dict[str, Any]:
-        return {**extra, "aggregate": self.aggregate, "statuses": self.statuses, "episodes": self.per_episode}
-
-
-def dataset_results(results: Sequence[Mapping[str, Any]], dataset_ids: Sequence[str]) -> dict[str, Mapping[str, Any]]:
-    """The result of every dataset episode, in the order of ``dataset_ids``; a repeated id keeps its last result.
-
-    Not in the order they finished: with concurrent episodes that varies, and aggregates
-    summed in another order differ in their last bits. Free episodes (started by a human,
-    no reference path) and ids outside the dataset are left out.
-    """
-    latest = {result["instr_id"]: result for result in results}
-    return {instr_id: latest[instr_id] for instr_id in dataset_ids if instr_id in latest}
-
-
-def score_recorded(results: Mapping[str, Mapping[str, Any]]) -> Scored:
-    """The figures the sim published (the live evaluation).
-
-    A result without metrics (an ``error`` the sim could not score) counts in the statuses only.
-    """
-    missing = [i for i, r in results.items() if "metrics" not in r and r["status"] != STATUS_ERROR]
-    if missing:
-        raise ValueError(f"{messages.TOPIC_EPISODE_RESULT} without metrics for dataset episodes {missing[:5]}")
-    return _scored({i: dict(r["metrics"]) for i, r in results.items() if "metrics" in r}, results)
-
-
-def score_trajectories(
-    results: Mapping[str, Mapping[str, Any]], episodes: Mapping[str, InstructionEpisode], world: World
-) -> tuple[Scored, list[str]]:
-    """The figures recomputed from the trajectories; also the ids whose recorded metrics differ."""
-    per_episode: dict[str, dict[str, float]] = {}
-    for instr_id, result in results.items():
-        episode = episodes[instr_id]
-        if result["scan"] != episode.scan:
-            problem = f"{result['scan']!r}, but the dataset's episode is in scan {episode.scan!r}"
-            raise FormatError(messages.TOPIC_EPISODE_RESULT, instr_id, "scan", problem)
-        trajectory = [step[0] for step in result["trajectory"]]
-        scores = messages.score_episode(trajectory, episode.path, world.distance_fn(episode.scan), result["status"])
-        per_episode[instr_id] = scores.as_dict()
-    disagreeing = [i for i, r in results.items() if "metrics" in r and r["metrics"] != per_episode[i]]
-    return _scored(per_episode, results), disagreeing
-
-
-def _scored(per_episode: dict[str, dict[str, float]], results: Mapping[str, Mapping[str, Any]]) -> Scored:
-    if not per_episode:
-        raise ValueError("no dataset episode finished: nothing to score")
-    aggregate = metrics.aggregate([metrics.EpisodeMetrics(**values) for values in per_episode.values()])
-    statuses = dict(Counter(result["status"] for result in results.values()))
-    return Scored(per_episode, aggregate, statuses)
-
-
-def results_in_bag(contents: BagContents) -> list[dict[str, Any]]:
-    """The bag's decoded ``/episode_result`` JSON texts; a malformed one is an error naming the bag."""
-    results = []
-    for index, message in enumerate(contents.on(messages.TOPIC_EPISODE_RESULT)):
-        try:
-            results.append(messages.parse_episode_result(message.decode().data))
-        except MessageError as error:
-            raise FormatError(str(contents.path), index, messages.TOPIC_EPISODE_RESULT, str(error)) from None
-    return results
-
-
-def format_table(name: str, scored: Scored) -> str:
-    return metrics.format_table({name: scored.aggregate}, columns=TABLE_COLUMNS)
-
-
-# -- dataset ----------------------------------------------------------------------------
-
-
-@dataclass
-class Selection:
-    """The dataset files and the episodes to run, as the sim will select them."""
-
-    paths: dataset.DatasetPaths
-    selected: list[InstructionEpisode]
-
-
-def select_episodes(paths: dataset.DatasetPaths, instr_ids: Sequence[str] | None, max_episodes: int) -> Selection:
-    """The episodes the sim will run, by its rules (:func:`graph_sim.dataset.select_episodes`)."""
-    paths.check()
-    episodes = formats.expand_instructions(paths.load_episodes())
-    files = ", ".join(str(p) for p in paths.episodes)
-    return Selection(paths, dataset.select_episodes(episodes, instr_ids or (), max_episodes, files))
-
-
-def resolve_features(
-    paths: dataset.DatasetPaths, view_features: str, features_option: Path | None = None
-) -> dataset.DatasetPaths:
-    """``paths`` with the feature source settled: the one named, else the checkpoint's ``view_features``.
-
-    The result names its source and file explicitly, so the sim reads exactly what the bag
-    records. ``features_option`` is an explicit ``--features``: with no ``--feature-source``
-    and a checkpoint trained on a computed source it would be silently unread, so it is refused.
-    """
-    if paths.feature_source is None and view_features in COMPUTED_SOURCES and features_option is not None:
-        raise ValueError(
-            f"--features {features_option} is not read: the checkpoint's view_features is "
-            f"{view_features!r} (computed from the graphs); add --feature-source tsv to use the file"
-        )
-    spec = paths.feature_spec(view_features)
-    spec.check()
-    return dataclasses.replace(paths, features=spec.path, feature_source=spec.source)
-
-
-def check_view_width(paths: dataset.DatasetPaths, view_dim: int, view_features: str) -> None:
-    """A computed source's D against the checkpoint's, before any process starts (a file's D the sim checks)."""
-    source = paths.feature_source
-    if source in COMPUTED_SOURCES and SOURCE_DIMS[source] != view_dim:
-        raise ValueError(
-            f"--feature-source {source} gives D = {SOURCE_DIMS[source]} values per view, but the "
-            f"checkpoint expects D = {view_dim} (feature_dim {view_dim + ORIENTATION_DIM}, "
-            f"view_features {view_features!r})"
-        )
-
-
-def _dataset_given(args: argparse.Namespace) -> bool:
-    return any(getattr(args, name) is not None for name in ("dataset", "split", "connectivity", "episodes", "features"))
-
-
-def recorded_paths(custom: Mapping[str, str]) -> dataset.DatasetPaths | None:
-    """The dataset a bag's run used (its metadata's custom data), or None if it is not recorded."""
-    try:
-        features = custom.get(CUSTOM_PREFIX + "features") or None
-        return dataset.DatasetPaths(
-            Path(custom[CUSTOM_PREFIX + "connectivity"]),
-            tuple(Path(p) for p in json.loads(custom[CUSTOM_PREFIX + "episode_files"])),
-            Path(features) if features else None,
-            custom.get(CUSTOM_PREFIX + "feature_source") or None,
-        )
-    except (KeyError, ValueError, TypeError):
-        return None
-
-
-# -- child processes ----------------------------------------------------------------------
-
-
-def sim_parameters(
-    selection: Selection,
-    args: argparse.Namespace,
-    max_steps: int,
-    view_dim: int = 0,
-    instr_ids: Sequence[str] | None = None,
-) -> dict[str, Any]:
-    """The sim's parameters; ``view_dim`` > 0 makes it check the features' D (0 = no check).
-
-    ``instr_ids`` (a restarted sim: the episodes without a result yet) replaces the selection options.
-    """
-    paths = selection.paths
-    parameters: dict[str, Any] = {
-        "connectivity_dir": str(paths.connectivity),
-        "episodes_files": [str(p) for p in paths.episodes],
-        "max_episodes": 0 if instr_ids is not None else args.max_episodes,
-        "max_steps": max_steps,
-        "step_timeout": float(args.step_timeout),
-        "exit_when_done": True,
-        "concurrent_episodes": args.concurrent_episodes,
-    }
-    if paths.features is not None:
-        parameters["features_file"] = str(paths.features)
-    if paths.feature_source is not None:
-        parameters["feature_source"] = paths.feature_source
-    if view_dim > 0:
-        parameters["feature_dim"] = view_dim
-    episodes = instr_ids if instr_ids is not None else args.instr_ids
-    if episodes:
-        parameters["episodes"] = list(episodes)
-    return parameters
-
-
-def agent_parameters(args: argparse.Namespace, checkpoint: Path) -> dict[str, Any]:
-    return {
-        "checkpoint": str(checkpoint),
-        "mode": args.mode,
-        "device": args.device,
-        "max_backtracks": args.max_backtracks,
-        "progress_margin": float(args.progress_margin),
-        "rollback_width": args.rollback_width,
-        "threads": args.agent_threads,
-        "cache_mb": float(args.agent_cache_mb),
-        "concurrent_episodes": args.concurrent_episodes,
-    }
 
 
 # -- live run -----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class CheckpointLimits:
-    """What the run takes from the agent's checkpoint."""
-
-    path: Path
-    max_steps: int  # the sim's: enough for the agent to finish every episode
-    view_features: str  # the feature source it was trained on
-    view_dim: int  # D, the view part of its candidate features
-
-
-def _checkpoint_limits(args: argparse.Namespace) -> CheckpointLimits:
-    """The checkpoint to give the agent, the sim's max_steps that lets it finish every episode, its features."""
-    from selfmon_ros.agent.checkpoint import checkpoint_file, read_checkpoint
-    from selfmon_ros.agent.decoding import max_moves
-
-    path = checkpoint_file(args.checkpoint or "")
-    cfg = read_checkpoint(path).config
-    backtracks = None if args.max_backtracks < 0 else args.max_backtracks
-    moves = max_moves(cfg.max_steps, args.mode, backtracks, args.rollback_width)
-    return CheckpointLimits(path, args.max_steps or moves, cfg.view_features, cfg.view_dim)
-
-
 def run_live(args: argparse.Namespace) -> int:
     try:
-        limits = _checkpoint_limits(args)
-        paths = resolve_features(dataset.dataset_from_args(args), limits.view_features, args.features)
-        check_view_width(paths, limits.view_dim, limits.view_features)
-        selection = select_episodes(paths, args.instr_ids, args.max_episodes)
+        limits = run_setup.checkpoint_limits(args)
+        paths = run_setup.resolve_features(dataset.dataset_from_args(args), limits.view_features, args.features)
+        run_setup.check_view_width(paths, limits.view_dim, limits.view_features)
+        selection = run_setup.select_episodes(paths, args.instr_ids, args.max_episodes)
         world = paths.load_world(selection.selected)
         dataset.check_reference_paths(world, selection.selected, ", ".join(str(p) for p in paths.episodes))
     except (FormatError, FileNotFoundError, ValueError) as error:
@@ -309,17 +86,7 @@ def run_live(args: argparse.Namespace) -> int:
     bag_path.parent.mkdir(parents=True, exist_ok=True)
     log_dir = args.log_dir or bag_path.parent / f"{bag_path.name}_logs"
     log_dir.mkdir(parents=True, exist_ok=True)
-    custom = {
-        CUSTOM_PREFIX + "mode": args.mode,
-        CUSTOM_PREFIX + "checkpoint": str(limits.path.resolve()),
-        CUSTOM_PREFIX + "connectivity": str(paths.connectivity.resolve()),
-        CUSTOM_PREFIX + "episode_files": json.dumps([str(p.resolve()) for p in paths.episodes]),
-        CUSTOM_PREFIX + "features": "" if paths.features is None else str(paths.features.resolve()),
-        CUSTOM_PREFIX + "feature_source": paths.feature_source or "",
-        CUSTOM_PREFIX + "episodes": str(len(expected)),
-        CUSTOM_PREFIX + "instr_ids": json.dumps(expected),  # the order figures are summed in, from the bag too
-        CUSTOM_PREFIX + "domain_id": str(domain_id),
-    }
+    custom = run_setup.bag_metadata(args.mode, limits.path, paths, expected, domain_id)
     # Every step ends within step_timeout, so the sim's own timeouts end every episode before this.
     deadline_s = DEADLINE_GRACE_S + len(expected) * (limits.max_steps + 1) * args.step_timeout
     _say(
@@ -333,10 +100,10 @@ def run_live(args: argparse.Namespace) -> int:
 
     def commands(name: str, restarts: int) -> list[str]:
         if name == "agent":
-            parameters = agent_parameters(args, limits.path)
+            parameters = run_setup.agent_parameters(args, limits.path)
         else:  # a restarted sim runs the episodes without a result yet
             remaining = [i for i in expected if i not in seen] if restarts else None
-            parameters = sim_parameters(selection, args, limits.max_steps, limits.view_dim, remaining)
+            parameters = run_setup.sim_parameters(selection, args, limits.max_steps, limits.view_dim, remaining)
         return node_command(name, parameters, log_dir / f"{name}{f'.{restarts}' if restarts else ''}.params.yaml")
 
     supervisor = Supervisor(commands, log_dir, environment, recording, stop, expected, seen)
@@ -360,17 +127,19 @@ def run_live(args: argparse.Namespace) -> int:
             _say(f"warning: the {name} exited with code {code} (log: {log_dir / (name + '.log')})")
     if failure is not None:
         _say(f"error: {failure}")
-    results = dataset_results(recording.results, expected)
+    results = scoring.dataset_results(recording.results, expected)
     counts = f"{sum(writer.counts.values())} messages, {len(results)} of {len(expected)} episodes"
     _say(f"wrote the bag {bag_path}: {counts}{' (interrupted)' if interrupted else ''}")
     if isinstance(failure, ChildConfigError):
         return EXIT_CONFIG_ERROR
     if not results:
         return EXIT_INTERRUPTED if interrupted else EXIT_FAILED
-    scored = score_recorded(results)
-    print(format_table(f"{args.mode} over ROS", scored), end="")
+    scored = scoring.score_recorded(results)
+    print(scoring.format_table(f"{args.mode} over ROS", scored), end="")
     source = paths.feature_source or ""
-    _write_json(args.metrics_json, scored, mode=args.mode, bag=str(bag_path), source="live", feature_source=source)
+    scoring.write_json(
+        args.metrics_json, scored, mode=args.mode, bag=str(bag_path), source="live", feature_source=source
+    )
     if args.metrics_json is not None:
         _say(f"wrote {args.metrics_json}")
     if args.report is not None:
@@ -397,41 +166,26 @@ def _say(message: str) -> None:
     print(f"{PROG}: {message}", file=sys.stderr)
 
 
-def _write_json(path: Path | None, scored: Scored, **extra: Any) -> None:
-    if path is None:
-        return
-    partial_path = path.with_name(path.name + ".partial")
-    partial_path.write_text(json.dumps(scored.to_json(**extra), indent=1) + "\n")
-    partial_path.replace(path)
-
-
 # -- from a bag ---------------------------------------------------------------------------
 
 
 def run_from_bag(args: argparse.Namespace) -> int:
     try:
         contents = read_bag(args.from_bag)
-        results = results_in_bag(contents)
-        recorded = recorded_paths(contents.custom_data)
-        paths = dataset.dataset_from_args(args) if _dataset_given(args) or recorded is None else recorded
+        results = scoring.results_in_bag(contents)
+        recorded = run_setup.recorded_paths(contents.custom_data)
+        paths = dataset.dataset_from_args(args) if run_setup.dataset_given(args) or recorded is None else recorded
         # Scoring trajectories reads graphs and episodes only: the run's features need not exist any more.
         dataclasses.replace(paths, features=None).check()
         episodes = {e.instr_id: e for e in formats.expand_instructions(paths.load_episodes())}
-        # The live run's order (an older bag: the order the sim announced its episodes in).
-        recorded_order = contents.custom_data.get(CUSTOM_PREFIX + "instr_ids")
-        if recorded_order is not None:
-            announced = dict.fromkeys(json.loads(recorded_order))
-        else:
-            announced = dict.fromkeys(m.decode().key for m in contents.on(messages.TOPIC_EPISODE_INSTRUCTION))
-        order = [*(i for i in announced if i in episodes), *(i for i in episodes if i not in announced)]
-        chosen = dataset_results(results, order)
+        chosen = scoring.dataset_results(results, run_setup.recorded_order(contents, episodes))
         world = paths.load_world([episodes[i] for i in chosen]) if chosen else None
     except (BagError, FormatError, FileNotFoundError, ValueError) as error:
         _say(f"error: {error}")
         return EXIT_CONFIG_ERROR
     if contents.problem:
         _say(f"warning: {contents.problem}")
-    expected = contents.custom_data.get(CUSTOM_PREFIX + "episodes")
+    expected = contents.custom_data.get(run_setup.CUSTOM_PREFIX + "episodes")
     # The run's feature source, as a label of the figures (an older bag does not record it).
     feature_source = (recorded.feature_source if recorded is not None else None) or args.feature_source or ""
     _say(
@@ -443,14 +197,14 @@ def run_from_bag(args: argparse.Namespace) -> int:
     if world is None:
         _say("error: the bag holds no result of a dataset episode")
         return EXIT_FAILED
-    scored, disagreeing = score_trajectories(chosen, episodes, world)
+    scored, disagreeing = scoring.score_trajectories(chosen, episodes, world)
     if disagreeing:
         differ = f"the recorded metrics of {len(disagreeing)} episodes differ from the recomputed ones"
         _say(f"warning: {differ}, e.g. {disagreeing[:5]}")
-    print(format_table(f"from bag {Path(args.from_bag).name}", scored), end="")
-    mode = contents.custom_data.get(CUSTOM_PREFIX + "mode", "")
+    print(scoring.format_table(f"from bag {Path(args.from_bag).name}", scored), end="")
+    mode = contents.custom_data.get(run_setup.CUSTOM_PREFIX + "mode", "")
     run = {"bag": str(args.from_bag), "source": "bag", "feature_source": feature_source, "mode": mode}
-    _write_json(args.metrics_json, scored, **run, complete=contents.complete)
+    scoring.write_json(args.metrics_json, scored, **run, complete=contents.complete)
     if args.report is not None:
         return _write_report(args, contents, chosen, episodes, world, scored, feature_source) or EXIT_OK
     return EXIT_OK
@@ -462,7 +216,7 @@ def _write_report(
     results: Mapping[str, Mapping[str, Any]],
     episodes: Mapping[str, InstructionEpisode],
     world: World,
-    scored: Scored,
+    scored: scoring.Scored,
     feature_source: str,
 ) -> int | None:
     """``--report DIR`` (:mod:`selfmon_ros.report`): None when written, else the exit status."""
@@ -470,7 +224,7 @@ def _write_report(
 
     try:
         traces = report.collect_traces(contents, results, episodes, scored.per_episode)
-        info = report.run_info(contents, CUSTOM_PREFIX, feature_source)
+        info = report.run_info(contents, run_setup.CUSTOM_PREFIX, feature_source)
         bag = str(contents.path)
         index = report.write_report(args.report, traces, world, scored.aggregate, info, bag, progress=not args.quiet)
     except (FormatError, ValueError, OSError) as error:

@@ -28,7 +28,7 @@ from graph_sim import dataset
 from graph_sim.features import GEOMETRY_DIM
 from graph_sim.metrics import aggregate, episode_metrics
 from graph_sim.panorama import ORIENTATION_DIM
-from selfmon_ros import evaluate, messages
+from selfmon_ros import evaluate, messages, run_setup
 from selfmon_ros.agent.checkpoint import save_checkpoint
 from selfmon_ros.agent.decoding import EVENT_BACKTRACK, GREEDY, PROGRESS, ROLLBACK
 from selfmon_ros.agent.inference import InferenceResult, metrics_per_episode, run_inference
@@ -368,9 +368,9 @@ def test_the_feature_source_option_overrides_the_checkpoint_and_reaches_the_sim(
 
     def sim_parameters(*argv: str, view_features: str = "synthetic") -> dict[str, object]:
         args = parser.parse_args(["--dataset", str(tiny.root), *argv])
-        paths = evaluate.resolve_features(dataset.dataset_from_args(args), view_features, args.features)
-        selection = evaluate.select_episodes(paths, None, 1)
-        return evaluate.sim_parameters(selection, args, max_steps=5, view_dim=16)
+        paths = run_setup.resolve_features(dataset.dataset_from_args(args), view_features, args.features)
+        selection = run_setup.select_episodes(paths, None, 1)
+        return run_setup.sim_parameters(selection, args, max_steps=5, view_dim=16)
 
     default = sim_parameters()
     assert default["feature_source"] == "synthetic" and default["feature_dim"] == 16

@@ -21,7 +21,7 @@ from graph_sim import formats
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.tokens import tokenize
 from graph_sim.world import World
-from selfmon_ros import bag, evaluate, messages, report
+from selfmon_ros import bag, evaluate, messages, report, scoring
 from selfmon_ros.bag import BagWriter, read_bag
 
 TYPES = bag.typestore().types
@@ -176,7 +176,7 @@ def test_the_trace_of_an_episode_is_its_last_attempt_with_a_result(world_data, t
     recording.close()
 
     contents = read_bag(tmp_path / "bag")
-    results = evaluate.dataset_results(evaluate.results_in_bag(contents), [episode.instr_id])
+    results = scoring.dataset_results(scoring.results_in_bag(contents), [episode.instr_id])
     (trace,) = report.collect_traces(contents, results, {episode.instr_id: episode}, {})
     assert trace.viewpoints == walk and trace.reference == episode.path and trace.instruction_recorded
     assert trace.backtracks == [3]  # entry 3 walks back to entry 1 (the move of step 2)
