@@ -7,14 +7,10 @@ reference path, so it also provides the supervision the paper trains with: the t
 action (next hop on the shortest path to the goal from wherever the agent is, or STOP
 at the goal) and the progress-monitor target.
 
-The batch is stepped with numpy, not one episode at a time: each scan's navigable
-neighbours are tabulated once (CSR over the scan's viewpoints, in the order
-:func:`graph_sim.panorama.navigable` lists them: neighbour ids, world headings and
-elevations, distances, view indices), each episode keeps its goal's column of the scan's
-shortest-path tables, and an observation of the whole batch is a handful of gathers over
-those tables: relative angles, the orientation code, the feature matrices (one buffer,
-one view of it per episode), teacher actions, progress targets. What it hands out is
-value for value what :func:`~graph_sim.panorama.navigable` and
+The batch is stepped with numpy, not one episode at a time, over the scans' candidate
+tables (:mod:`graph_sim.candidate_tables`): each episode keeps its goal's column of the
+scan's shortest-path tables, and an observation of the whole batch is a handful of gathers.
+What it hands out is value for value what :func:`~graph_sim.panorama.navigable` and
 :func:`~graph_sim.panorama.candidate_features` give pose by pose (``tests/test_env.py``
 keeps that per-episode implementation as the reference); an observation's
 ``candidates`` list is only built when read (training reads the features and targets).
@@ -25,14 +21,21 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
+from graph_sim.candidate_tables import (
+    PendingCandidates,
+    StepView,
+    Tables,
+    batch_features,
+    feature_matrix,
+    orientation_code,
+)
 from graph_sim.formats import InstructionEpisode
-from graph_sim.panorama import N_VIEWS, ORIENTATION_DIM, ORIENTATION_REPEAT, STOP, ActionSet, Candidate, view_index
-from graph_sim.world import UNREACHABLE, Scan, World, elevation_between, heading_between, wrap_angle
+from graph_sim.panorama import N_VIEWS, STOP, ActionSet, Candidate
+from graph_sim.world import UNREACHABLE, Scan, World, wrap_angle
 
 SUCCESS_RADIUS = 3.0  # metres; the R2R success threshold, also where progress saturates
 
@@ -73,7 +76,7 @@ class Observation:
     @property
     def action_count(self) -> int:
         pending = self.__dict__.get("_candidates")
-        if isinstance(pending, _PendingCandidates):
+        if isinstance(pending, PendingCandidates):
             return 1 + pending.count
         return 1 + len(self.candidates)
 
@@ -85,7 +88,7 @@ class Observation:
 
 def _get_candidates(self: Observation) -> list[Candidate]:
     value = self.__dict__["_candidates"]
-    if isinstance(value, _PendingCandidates):
+    if isinstance(value, PendingCandidates):
         value = self.__dict__["_candidates"] = value.build()
     return value
 
@@ -95,169 +98,10 @@ def _set_candidates(self: Observation, value: Any) -> None:
 
 
 # ``candidates`` stays a dataclass field (constructor, repr, eq, replace, fields all see it);
-# BatchEnv passes a _PendingCandidates, which becomes the list of Candidate on first read.
+# BatchEnv passes a PendingCandidates, which becomes the list of Candidate on first read.
 Observation.candidates = property(  # type: ignore[assignment]
     _get_candidates, _set_candidates, doc="Navigable candidates (candidate k + 1 <-> action k + 1)."
 )
-
-
-# --------------------------------------------------------------------------- tables
-
-
-@dataclass(frozen=True)
-class _ScanTable:
-    """One scan's navigable neighbours, node by node in CSR layout, in ``navigable`` order."""
-
-    counts: np.ndarray  # (N,) candidates per viewpoint
-    neighbours: np.ndarray  # (C,) scan-local index of each candidate
-    headings: np.ndarray  # (C,) world heading towards it
-    elevations: np.ndarray  # (C,) world elevation towards it
-    distances: np.ndarray  # (C,) metres
-    views: np.ndarray  # (C,) view index 0..35
-    names: tuple[str, ...]  # (C,) candidate viewpoint ids
-
-
-@lru_cache(maxsize=1024)
-def _scan_table(scan: Scan) -> _ScanTable:
-    """The values :func:`graph_sim.panorama._geometry` gives viewpoint by viewpoint, for all at once.
-
-    The same elementwise numpy operations on every edge of the scan (``tests/test_env.py``
-    checks the table against ``_geometry`` value for value); the stable sort by (viewpoint,
-    view, distance) keeps ``_geometry``'s tie order.
-    """
-    counts = np.diff(scan.neighbor_indptr).astype(np.int64)
-    rows = np.repeat(np.arange(len(scan), dtype=np.int64), counts)
-    columns = np.asarray(scan.neighbor_indices, dtype=np.int64)
-    here, there = scan.positions[rows], scan.positions[columns]
-    headings = np.asarray(heading_between(here, there), dtype=np.float64).reshape(-1)
-    elevations = np.asarray(elevation_between(here, there), dtype=np.float64).reshape(-1)
-    distances = np.linalg.norm(there - here, axis=-1).reshape(-1)
-    views = np.asarray(view_index(headings, elevations)).reshape(-1).astype(np.int64)
-    order = np.lexsort((distances, views, rows))
-    neighbours = columns[order]
-    return _ScanTable(
-        counts=counts,
-        neighbours=neighbours,
-        headings=headings[order],
-        elevations=elevations[order],
-        distances=distances[order],
-        views=views[order],
-        names=tuple(scan.viewpoints[i] for i in neighbours.tolist()),
-    )
-
-
-@dataclass(frozen=True)
-class _Tables:
-    """Every registered scan's table, concatenated: global node ids, global candidate rows.
-
-    Registering a scan builds a new instance (append-only, ids never change), so an
-    observation that still holds an old one stays valid.
-    """
-
-    node_names: tuple[str, ...]  # (N,) viewpoint id of each global node
-    indptr: np.ndarray  # (N + 1,) candidates of node g are rows indptr[g]:indptr[g + 1]
-    neighbours: np.ndarray  # (C,) global node id of each candidate
-    headings: np.ndarray
-    elevations: np.ndarray
-    distances: np.ndarray
-    views: np.ndarray
-    names: tuple[str, ...]  # (C,) candidate viewpoint ids
-
-    @classmethod
-    def empty(cls) -> _Tables:
-        floats, ints = np.zeros(0, dtype=np.float64), np.zeros(0, dtype=np.int64)
-        return cls((), np.zeros(1, dtype=np.int64), ints, floats, floats, floats, ints, ())
-
-    def extended(self, scans: Sequence[Scan]) -> _Tables:
-        tables = [_scan_table(scan) for scan in scans]
-        offsets = np.cumsum([len(self.node_names), *(len(scan) for scan in scans)])[:-1]
-        counts = np.concatenate([t.counts for t in tables])
-        indptr = np.concatenate([self.indptr, self.indptr[-1] + np.cumsum(counts)])
-        return _Tables(
-            node_names=self.node_names + tuple(name for scan in scans for name in scan.viewpoints),
-            indptr=indptr,
-            neighbours=np.concatenate(
-                [self.neighbours, *(t.neighbours + o for t, o in zip(tables, offsets, strict=True))]
-            ),
-            headings=np.concatenate([self.headings, *(t.headings for t in tables)]),
-            elevations=np.concatenate([self.elevations, *(t.elevations for t in tables)]),
-            distances=np.concatenate([self.distances, *(t.distances for t in tables)]),
-            views=np.concatenate([self.views, *(t.views for t in tables)]),
-            names=self.names + tuple(name for t in tables for name in t.names),
-        )
-
-
-class _StepView:
-    """The candidate rows of one observed batch, kept for building candidate lists on demand."""
-
-    __slots__ = ("ends", "flat", "rel_elevation", "rel_heading", "starts", "tables")
-
-    def __init__(self, tables: _Tables, flat, rel_heading, rel_elevation, starts: list, ends: list) -> None:
-        self.tables = tables
-        self.flat = flat  # (T,) global candidate row of each observed candidate
-        self.rel_heading = rel_heading
-        self.rel_elevation = rel_elevation
-        self.starts = starts  # observation b's candidates are flat[starts[b]:ends[b]]
-        self.ends = ends
-
-
-class _PendingCandidates:
-    """An observation's candidate list, not built yet."""
-
-    __slots__ = ("row", "view")
-
-    def __init__(self, view: _StepView, row: int) -> None:
-        self.view = view
-        self.row = row
-
-    @property
-    def count(self) -> int:
-        return self.view.ends[self.row] - self.view.starts[self.row]
-
-    def __reduce__(self) -> tuple[type, tuple[list[Candidate]]]:
-        return (list, (self.build(),))  # pickled (and deep-copied) as the list it stands for, not the batch
-
-    def build(self) -> list[Candidate]:
-        view, t = self.view, self.view.tables
-        lo, hi = view.starts[self.row], view.ends[self.row]
-        rows = view.flat[lo:hi]
-        names = [t.names[r] for r in rows.tolist()]
-        return [
-            Candidate(*values)
-            for values in zip(
-                names,
-                t.views[rows].tolist(),
-                t.headings[rows].tolist(),
-                t.elevations[rows].tolist(),
-                view.rel_heading[lo:hi].tolist(),
-                view.rel_elevation[lo:hi].tolist(),
-                t.distances[rows].tolist(),
-                strict=True,
-            )
-        ]
-
-
-def _orientation_code(rel_heading: np.ndarray, rel_elevation: np.ndarray) -> np.ndarray:
-    """:func:`graph_sim.panorama.orientation_features`, value for value: (T, 128) float32."""
-    count = len(rel_heading)
-    code = np.empty((count, 1, 4), dtype=np.float32)
-    code[:, 0, 0] = np.sin(rel_heading)
-    code[:, 0, 1] = np.cos(rel_heading)
-    code[:, 0, 2] = np.sin(rel_elevation)
-    code[:, 0, 3] = np.cos(rel_elevation)
-    tiled = np.empty((count, ORIENTATION_REPEAT, 4), dtype=np.float32)
-    tiled[...] = code  # np.tile(code, 32), without its Python overhead
-    return tiled.reshape(count, ORIENTATION_DIM)
-
-
-def _feature_matrix(panorama: np.ndarray, views: np.ndarray, orientation: np.ndarray) -> np.ndarray:
-    """One observation's (1 + K, D + 128) matrix: STOP (zeros), then view feature + orientation code."""
-    dim = panorama.shape[1]
-    matrix = np.zeros((1 + len(views), dim + ORIENTATION_DIM), dtype=np.float32)
-    if len(views):
-        matrix[1:, :dim] = panorama[views]
-        matrix[1:, dim:] = orientation
-    return matrix
 
 
 # --------------------------------------------------------------------------- the environment
@@ -270,7 +114,7 @@ class BatchEnv:
         self.world = world
         self.features = features
         self.max_steps = max_steps
-        self._tables = _Tables.empty()
+        self._tables = Tables.empty()
         self._registered: dict[int, tuple[Scan, int]] = {}  # id(scan) -> (scan, first global node id)
         self._set_batch([], np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), [], [], [])
 
@@ -491,12 +335,13 @@ class BatchEnv:
 
         viewpoints = [t.node_names[n] for n in nodes.tolist()]
         starts_list, ends_list = starts.tolist(), ends.tolist()
-        orientation = _orientation_code(rel_heading, rel_elevation)
+        orientation = orientation_code(rel_heading, rel_elevation)
         rows_of = np.arange(total) + owner + 1  # candidate rows of the feature buffer
-        features = self._features(self._scans, viewpoints, t.views[flat], orientation, rows_of, starts_list, ends_list)
-        view = _StepView(t, flat, rel_heading, rel_elevation, starts_list, ends_list)
+        panoramas = [self._panorama(scan, viewpoint) for scan, viewpoint in zip(self._scans, viewpoints, strict=True)]
+        features = batch_features(panoramas, t.views[flat], orientation, rows_of, starts_list, ends_list)
+        view = StepView(t, flat, rel_heading, rel_elevation, starts_list, ends_list)
         return [
-            Observation(iid, text, scan, vp, h, e, n, _PendingCandidates(view, b), f, a, p, d, end)
+            Observation(iid, text, scan, vp, h, e, n, PendingCandidates(view, b), f, a, p, d, end)
             for b, iid, text, scan, vp, h, e, n, f, a, p, d, end in zip(
                 range(count),
                 self._ids,
@@ -531,11 +376,10 @@ class BatchEnv:
         neighbours = t.neighbours[first:last].tolist()
         distance = float(self._goal_distance[column])
         scan, viewpoint = self._scans[b], t.node_names[node]
-        panorama = np.asarray(self.features(scan, viewpoint))
-        if panorama.ndim != 2 or panorama.shape[0] != N_VIEWS:
-            raise ValueError(f"view features must have shape (36, D), got {panorama.shape}")
-        features = _feature_matrix(panorama, t.views[first:last], _orientation_code(rel_heading, rel_elevation))
-        view = _StepView(t, np.arange(first, last), rel_heading, rel_elevation, [0], [last - first])
+        features = feature_matrix(
+            self._panorama(scan, viewpoint), t.views[first:last], orientation_code(rel_heading, rel_elevation)
+        )
+        view = StepView(t, np.arange(first, last), rel_heading, rel_elevation, [0], [last - first])
         return Observation(
             self._ids[b],
             self._instructions[b],
@@ -544,7 +388,7 @@ class BatchEnv:
             heading,
             elevation,
             int(self._steps[b]),
-            _PendingCandidates(view, 0),
+            PendingCandidates(view, 0),
             features,
             neighbours.index(hop) + 1 if hop in neighbours else STOP,
             progress_target(distance, float(self._start_distance[b])),
@@ -552,42 +396,12 @@ class BatchEnv:
             bool(self._done[b]),
         )
 
-    def _features(
-        self,
-        scans: list[str],
-        viewpoints: list[str],
-        views: np.ndarray,
-        orientation: np.ndarray,
-        rows: np.ndarray,
-        starts: list[int],
-        ends: list[int],
-    ) -> list[np.ndarray]:
-        """Each observation's (1 + K, D + 128) matrix, as ``candidate_features`` builds it.
-
-        One buffer for the batch: observation b owns its rows ``starts[b] + b`` (STOP) to
-        ``ends[b] + b``; ``rows`` are the candidate rows, ``orientation`` their codes.
-        """
-        panoramas, buffer, dim, mixed = [], None, 0, False
-        for b, (scan, viewpoint, lo, hi) in enumerate(zip(scans, viewpoints, starts, ends, strict=True)):
-            panorama = np.asarray(self.features(scan, viewpoint))
-            if panorama.ndim != 2 or panorama.shape[0] != N_VIEWS:
-                raise ValueError(f"view features must have shape (36, D), got {panorama.shape}")
-            panoramas.append(panorama)
-            if buffer is None:
-                dim = panorama.shape[1]
-                buffer = np.zeros((ends[-1] + len(scans), dim + ORIENTATION_DIM), dtype=np.float32)
-            elif panorama.shape[1] != dim:
-                mixed = True
-            if hi > lo and not mixed:
-                buffer[lo + b + 1 : hi + b + 1, :dim] = panorama[views[lo:hi]]
-        if mixed:  # panoramas of different widths: one matrix each
-            return [
-                _feature_matrix(panorama, views[lo:hi], orientation[lo:hi])
-                for panorama, lo, hi in zip(panoramas, starts, ends, strict=True)
-            ]
-        assert buffer is not None
-        buffer[rows, dim:] = orientation
-        return [buffer[lo + b : hi + b + 1] for b, (lo, hi) in enumerate(zip(starts, ends, strict=True))]
+    def _panorama(self, scan: str, viewpoint: str) -> np.ndarray:
+        """The (36, D) view features of a viewpoint, checked."""
+        panorama = np.asarray(self.features(scan, viewpoint))
+        if panorama.ndim != 2 or panorama.shape[0] != N_VIEWS:
+            raise ValueError(f"view features must have shape (36, D), got {panorama.shape}")
+        return panorama
 
     @property
     def done(self) -> bool:

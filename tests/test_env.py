@@ -13,7 +13,8 @@ import pytest
 
 from fixtures import CORRIDOR, DEADEND, FEATURE_DIM, STAR, feature_source, instruction, make_world, panorama
 from graph_sim import formats, metrics
-from graph_sim.env import SUCCESS_RADIUS, BatchEnv, Observation, _scan_table, progress_target
+from graph_sim.candidate_tables import scan_table as _scan_table
+from graph_sim.env import SUCCESS_RADIUS, BatchEnv, Observation, progress_target
 from graph_sim.features import FeatureStore
 from graph_sim.formats import InstructionEpisode
 from graph_sim.panorama import STOP, Candidate, _geometry

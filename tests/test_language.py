@@ -12,19 +12,9 @@ import pytest
 from graph_sim.formats import FormatError
 from graph_sim.synthetic.concepts import OBJECTS_BY_ROOM, ROOM_TYPES
 from graph_sim.synthetic.difficulty import DEFAULT, HARD
-from graph_sim.synthetic.language import (
-    FULL_TURN,
-    LANDMARK_ONLY_WALK,
-    MAX_WORDS,
-    MIN_WORDS,
-    OBJECT_SYNONYMS,
-    ROOM_SYNONYMS,
-    SLIGHT_TURN,
-    PathFacts,
-    StepFacts,
-    generate_instructions,
-    segment_path,
-)
+from graph_sim.synthetic.language import MAX_WORDS, MIN_WORDS, generate_instructions
+from graph_sim.synthetic.segments import FULL_TURN, SLIGHT_TURN, PathFacts, StepFacts, segment_path
+from graph_sim.synthetic.wording import LANDMARK_ONLY_WALK, OBJECT_SYNONYMS, ROOM_SYNONYMS
 from graph_sim.tokens import tokenize, word_count
 
 SEEDS = range(25)

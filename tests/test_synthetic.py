@@ -27,8 +27,8 @@ from graph_sim.synthetic.generate import (
     landmark_goals,
 )
 from graph_sim.synthetic.house import generate_house
-from graph_sim.synthetic.language import OBJECT_SYNONYMS
 from graph_sim.synthetic.render import CONCEPT_INDEX, concept_activations
+from graph_sim.synthetic.wording import OBJECT_SYNONYMS
 from graph_sim.world import World, heading_between
 
 # Small enough to generate in about a second, large enough for calibration figures.

@@ -35,8 +35,9 @@ from graph_sim.formats import Episode, ViewpointRecord
 from graph_sim.synthetic.concepts import CAMERA_HEIGHT, FLOOR_HEIGHT
 from graph_sim.synthetic.difficulty import DEFAULT, Difficulty, difficulty
 from graph_sim.synthetic.house import House, generate_house
-from graph_sim.synthetic.language import PathFacts, StepFacts, generate_instructions
+from graph_sim.synthetic.language import generate_instructions
 from graph_sim.synthetic.render import Appearance, render_house
+from graph_sim.synthetic.segments import PathFacts, StepFacts
 from graph_sim.world import Scan, heading_between, wrap_angle
 
 GENERATOR_VERSION = 2

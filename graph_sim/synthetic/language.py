@@ -1,11 +1,12 @@
 """R2R-like navigation instructions generated from the facts of a reference path.
 
 The path's :class:`PathFacts` (room, floor, nearby objects, turn and climb of each viewpoint)
-are compressed into sub-actions (walk through a room, cross into another, take the stairs,
-stop at a landmark) and worded the way human annotators do: with paraphrases, synonyms,
-optional details and filler, but never a fact the path does not have. Several different
-instructions per path mimic R2R's three annotators, so an agent has to ground language
-rather than memorise one phrasing. All randomness comes from the caller's generator.
+are compressed into sub-actions (:mod:`graph_sim.synthetic.segments`: walk through a room,
+cross into another, take the stairs, stop at a landmark) and worded the way human annotators
+do (:mod:`graph_sim.synthetic.wording`): with paraphrases, synonyms, optional details and
+filler, but never a fact the path does not have. Several different instructions per path
+mimic R2R's three annotators, so an agent has to ground language rather than memorise one
+phrasing. All randomness comes from the caller's generator.
 
 The hard world (:mod:`graph_sim.synthetic.difficulty`) adds what people get wrong or
 leave out: moves unsaid or run together, landmark-only clauses, step counts one off, a left
@@ -14,292 +15,35 @@ said for a right, and rooms named by their furniture.
 
 from __future__ import annotations
 
-import math
 import re
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
 
-from graph_sim.formats import FormatError
-from graph_sim.synthetic.concepts import ALL_OBJECTS, ROOM_TYPES, STRUCTURE
+from graph_sim.synthetic import wording
 from graph_sim.synthetic.difficulty import DEFAULT, Difficulty
+from graph_sim.synthetic.segments import (
+    FULL_TURN,
+    SLIGHT_TURN,
+    TURN_AROUND,
+    PathFacts,
+    Segment,
+    StepFacts,
+    segment_path,
+    validate_facts,
+)
 from graph_sim.tokens import word_count
 
 _T = TypeVar("_T")
 
-# --- What counts as a turn, a climb, an acceptable length --------------------------------
-
-SLIGHT_TURN = math.radians(30.0)  # below this a move counts as "straight"
-FULL_TURN = math.radians(60.0)  # from here a turn is always described, and splits a walk
-TURN_AROUND = math.radians(135.0)  # from here the turn is "turn around"
-STAIRS_MIN_CLIMB = 0.5  # metres of z change on one move that only stairs explain
-TURN_TOLERANCE = 1e-6  # slack on the (-pi, pi] range check of turn angles
+# --- An acceptable instruction -----------------------------------------------------------
 
 MIN_WORDS = 15
 MAX_WORDS = 60
 DETAIL_LEVELS = (0, 1, 2)  # terse, normal, detailed
 MAX_ATTEMPTS_PER_INSTRUCTION = 40
-
-FACTS_NAME = "PathFacts"  # what FormatError names as the "file" of in-memory facts
-
-# Structure elements that make no sensible landmark ("stop next to the wall").
-UNNAMEABLE_LANDMARKS: frozenset[str] = frozenset({"wall", "open floor"})
-_KNOWN_LANDMARKS = frozenset(ALL_OBJECTS) | frozenset(STRUCTURE)
-
-# --- Vocabulary --------------------------------------------------------------------------
-
-ROOM_SYNONYMS: dict[str, tuple[str, ...]] = {
-    "bedroom": ("bedroom", "bed room"),
-    "kitchen": ("kitchen",),
-    "bathroom": ("bathroom", "restroom", "washroom"),
-    "hallway": ("hallway", "hall", "corridor"),
-    "living room": ("living room", "lounge", "family room"),
-    "dining room": ("dining room", "dining area"),
-    "office": ("office", "study"),
-    "laundry room": ("laundry room", "laundry", "utility room"),
-    "closet": ("closet", "walk-in closet"),
-    "landing": ("landing", "stair landing"),
-}
-
-# Every furniture object is called by its own name, and some by synonyms too.
-OBJECT_SYNONYMS: dict[str, tuple[str, ...]] = {
-    **{name: (name,) for name in ALL_OBJECTS},
-    "armchair": ("armchair", "arm chair"),
-    "bathtub": ("bathtub", "tub", "bath"),
-    "bookshelf": ("bookshelf", "bookcase"),
-    "cabinet": ("cabinet", "cupboard"),
-    "coat rack": ("coat rack", "coat stand"),
-    "counter": ("counter", "countertop"),
-    "dresser": ("dresser", "chest of drawers"),
-    "fridge": ("fridge", "refrigerator"),
-    "painting": ("painting", "picture"),
-    "plant": ("plant", "potted plant"),
-    "railing": ("railing", "banister"),
-    "rug": ("rug", "carpet"),
-    "shelf": ("shelf", "shelves"),
-    "sofa": ("sofa", "couch"),
-    "stove": ("stove", "cooker"),
-    "television": ("television", "tv"),
-    "washing machine": ("washing machine", "washer"),
-    "door": ("door", "doorway"),
-    "stairs up": ("stairs", "staircase"),
-    "stairs down": ("stairs", "staircase"),
-}
-
-WALK_VERBS: tuple[str, ...] = ("walk", "go", "head", "move", "proceed")
-TURN_SIDE_TEMPLATES: tuple[str, ...] = (
-    "turn {side}",
-    "make a {side}",
-    "go {side}",
-    "hang a {side}",
-    "take a {side}",
-    "turn to your {side}",
-)
-SLIGHT_TURN_TEMPLATES: tuple[str, ...] = (
-    "turn slightly {side}",
-    "make a slight {side}",
-    "bear {side}",
-    "veer {side}",
-    "go slightly {side}",
-)
-TURN_AROUND_TEMPLATES: tuple[str, ...] = ("turn around", "turn all the way around", "make a u-turn")
-STRAIGHT_WORDS: tuple[str, ...] = ("straight", "straight ahead", "forward")
-STAIRS_NOUNS: tuple[str, ...] = ("stairs", "staircase", "steps")
-REPEAT_STRAIGHT: tuple[str, ...] = ("then {v} straight again", "then keep going straight", "and continue straight")
-STOP_VERBS: tuple[str, ...] = ("stop", "wait")
-STOP_AT_OBJECT: tuple[str, ...] = (
-    "{stop} next to {obj}",
-    "{stop} by {obj}",
-    "{stop} in front of {obj}",
-    "{stop} near {obj}",
-    "{stop} beside {obj}",
-    "stop when you reach {obj}",
-    "stop once you get to {obj}",
-    "stand next to {obj}",
-)
-STOP_AT_IT: tuple[str, ...] = ("{stop} next to it", "{stop} there", "{stop} in front of it")
-STOP_IN_ROOM: tuple[str, ...] = ("{stop} in {room}", "{stop} once you are in {room}", "{stop} inside {room}")
-STOP_AFTER_DOOR: tuple[str, ...] = (
-    "{stop} just inside the door of {room}",
-    "{stop} in the doorway of {room}",
-    "{stop} just inside {room}",
-)
-STAIRS_END = {1: "top", -1: "bottom"}
-SENTENCE_FILLERS: tuple[str, ...] = ("then", "next,", "after that,")
-AFTER_ENTRY_FILLERS: tuple[str, ...] = ("once inside,", "once you're there,", "once there,")
-CLAUSE_JOINERS: tuple[str, ...] = (" and ", ", then ", " and then ", ", and ", ", ")
-FLOOR_COUNT_WORDS: dict[int, str] = {2: "two floors", 3: "three floors"}  # one floor is "the next floor"
-
-# Probability of each optional detail, indexed by detail level: terse, normal, detailed,
-# and exhaustive (every fact said, each straight move narrated), which is only used when
-# the detailed wording of a featureless path is still too short.
-EXHAUSTIVE = 3
-P_LANDMARK = (0.25, 0.5, 0.8, 1.0)
-MAX_PASSED_LANDMARKS = 2
-P_SLIGHT_TURN = (0.1, 0.4, 0.8, 1.0)
-P_ROOM_NAME = (0.3, 0.6, 0.85, 1.0)
-P_ROOM_OBJECT = (0.0, 0.1, 0.25, 0.5)
-P_FLOOR_DETAIL = (0.1, 0.4, 0.7, 1.0)
-P_REPEAT_MOVES = (0.0, 0.1, 0.25, 1.0)
-P_SENTENCE_FILLER = (0.05, 0.2, 0.35, 0.5)
-P_START_ROOM = (0.0, 0.1, 0.3, 1.0)
-P_SKIP_PLAIN_WALK = (0.6, 0.3, 0.05, 0.0)
-P_BARE_TURN = (0.7, 0.4, 0.15, 0.0)
-P_PASS_THROUGH = (0.6, 0.3, 0.1, 0.0)
-P_MERGE_WALK_ENTER = (0.6, 0.35, 0.15, 0.0)
-P_SOURCE_AS_ROOM = (0.5, 0.3, 0.1, 0.0)  # "exit the room" for the unnamed start room
-MAX_CLAUSES_PER_SENTENCE = (3, 3, 2, 2)
-P_SWITCH_SYNONYM = 0.1  # chance of calling an already named thing by another word
-P_MISSING_FINAL_PERIOD = 0.08  # annotators often end without punctuation
-
-# --- The hard world's wording (graph_sim.synthetic.difficulty) ----------------------------
-
-# Added to the phrasings above when Difficulty.rich_paraphrase is set.
-RICH_WALK_VERBS: tuple[str, ...] = ("make your way", "continue", "keep walking")
-RICH_TURN_SIDE_TEMPLATES: tuple[str, ...] = ("swing {side}", "turn to the {side}", "head {side}", "make a {side} turn")
-RICH_SLIGHT_TURN_TEMPLATES: tuple[str, ...] = ("angle {side}", "drift slightly {side}")
-RICH_STRAIGHT_WORDS: tuple[str, ...] = ("straight on", "ahead")
-RICH_STOP_AT_OBJECT: tuple[str, ...] = (
-    "{stop} just by {obj}",
-    "come to a stop at {obj}",
-    "stop when {obj} is beside you",
-    "your goal is {obj}",
-    "finish next to {obj}",
-    "{stop} close to {obj}",
-)
-RICH_SENTENCE_FILLERS: tuple[str, ...] = ("now", "from there,", "after this,")
-# A walk said by its landmark alone (Difficulty.p_landmark_only): no turn, no direction.
-LANDMARK_ONLY_WALK: tuple[str, ...] = (
-    "head for {obj}",
-    "make your way to {obj}",
-    "walk over to {obj}",
-    "go towards {obj}",
-    "continue to {obj}",
-    "walk up to {obj}",
-    "go to {obj}",
-    "approach {obj}",
-)
-# A room that shares its type, named by furniture no other room of its type has.
-DISTINGUISHED_ROOM: tuple[str, ...] = (
-    "{room} with {thing}",
-    "{room} that has {thing}",
-    "{room} with {thing} in it",
-    "the room with {thing}",
-)
-NUMBER_WORDS: tuple[str, ...] = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine")
-STEP_COUNT_TEMPLATES: tuple[str, ...] = ("{n} {steps}", "for {n} {steps}", "about {n} {steps}")
-
-
-# --- Input -------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class StepFacts:
-    """What an annotator could know about one viewpoint of the reference path."""
-
-    viewpoint: str
-    room_id: int  # unique within a house; a change along the path is a room transition
-    room_type: str  # one of ROOM_TYPES
-    floor: int  # 0 = ground floor
-    turn: float  # heading change at the previous viewpoint to face this one (rad, + = right)
-    climb: float  # z change in metres on the move into this viewpoint (+ up)
-    through_door: bool  # the move into this viewpoint passes through a door
-    nearby_objects: tuple[str, ...]  # objects within ~2 m, nearest first
-    room_objects: tuple[str, ...]  # distinct objects of this room
-    distinctive_objects: tuple[str, ...] = ()  # objects no other room of this type in the house has (if one exists)
-
-
-@dataclass(frozen=True)
-class PathFacts:
-    """The facts of a whole reference path, in path order."""
-
-    steps: tuple[StepFacts, ...]
-    first_turn: float  # heading change from the start heading to face steps[1] (rad, + right)
-
-
-# --- Validation --------------------------------------------------------------------------
-
-
-def _validate(facts: PathFacts) -> None:
-    """Reject facts the generator could not describe truthfully, naming the bad field."""
-    if not isinstance(facts, PathFacts):
-        raise FormatError(FACTS_NAME, None, None, f"expected PathFacts, got {type(facts).__name__}")
-    if len(facts.steps) < 2:
-        raise FormatError(FACTS_NAME, None, "steps", f"a path needs at least 2 viewpoints, got {len(facts.steps)}")
-    _check_turn(facts.first_turn, None, "first_turn")
-    room_of_id: dict[int, tuple[str, int]] = {}
-    for index, step in enumerate(facts.steps):
-        if not isinstance(step, StepFacts):
-            raise FormatError(FACTS_NAME, f"steps[{index}]", None, f"expected StepFacts, got {type(step).__name__}")
-        record = f"steps[{index}] ({step.viewpoint})"
-        if step.room_type not in ROOM_TYPES:
-            raise FormatError(FACTS_NAME, record, "room_type", f"unknown room type {step.room_type!r}")
-        _check_turn(step.turn, record, "turn")
-        if not math.isfinite(step.climb):
-            raise FormatError(FACTS_NAME, record, "climb", f"climb must be finite, got {step.climb!r}")
-        for field_name in ("nearby_objects", "room_objects", "distinctive_objects"):
-            unknown = [o for o in getattr(step, field_name) if o not in _KNOWN_LANDMARKS]
-            if unknown:
-                raise FormatError(FACTS_NAME, record, field_name, f"unknown object names {unknown}")
-        seen = room_of_id.setdefault(step.room_id, (step.room_type, step.floor))
-        if seen != (step.room_type, step.floor):
-            was = f"room {step.room_id} is a {seen[0]} on floor {seen[1]} earlier in the path"
-            raise FormatError(FACTS_NAME, record, "room_id", f"{was}, here a {step.room_type} on floor {step.floor}")
-
-
-def _check_turn(value: float, record: str | None, field_name: str) -> None:
-    if not (math.isfinite(value) and -math.pi - TURN_TOLERANCE < value <= math.pi + TURN_TOLERANCE):
-        raise FormatError(FACTS_NAME, record, field_name, f"turn must be a finite angle in (-pi, pi], got {value!r}")
-
-
-# --- Path compression into segments ------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Segment:
-    """One sub-action: consecutive moves an annotator would describe together."""
-
-    kind: str  # "walk" (inside one room), "enter" (into another room), "stairs"
-    moves: tuple[int, ...]  # indices into PathFacts.steps of the viewpoints the moves arrive at
-    turn: float  # the turn made before the first move of the segment
-    inner_turns: tuple[float, ...] = ()  # turns before the other moves
-    climb_sign: int = 0  # stairs only: +1 up, -1 down
-
-
-def segment_path(facts: PathFacts) -> list[Segment]:
-    """Group the moves into walk / enter / stairs sub-actions, splitting walks at big turns."""
-    steps = facts.steps
-    turns = np.array([facts.first_turn] + [step.turn for step in steps[2:]], dtype=float)  # [i] = before move i
-    climbs = np.array([step.climb for step in steps[1:]], dtype=float)
-    room_ids = np.array([step.room_id for step in steps], dtype=np.int64)
-    on_stairs = np.abs(climbs) >= STAIRS_MIN_CLIMB
-    climb_signs = np.sign(climbs).astype(int) * on_stairs
-    changes_room = room_ids[1:] != room_ids[:-1]
-    big_turn = np.abs(turns) >= FULL_TURN
-
-    segments: list[Segment] = []
-    move = 0
-    n_moves = len(turns)
-    while move < n_moves:
-        end = move + 1
-        if on_stairs[move]:
-            while end < n_moves and climb_signs[end] == climb_signs[move] and not big_turn[end]:
-                end += 1
-            kind = "stairs"
-        elif changes_room[move]:
-            kind = "enter"
-        else:
-            while end < n_moves and not (on_stairs[end] or changes_room[end] or big_turn[end]):
-                end += 1
-            kind = "walk"
-        moves = tuple(range(move + 1, end + 1))
-        inner_turns = tuple(float(t) for t in turns[move + 1 : end])
-        segments.append(Segment(kind, moves, float(turns[move]), inner_turns, int(climb_signs[move])))
-        move = end
-    return segments
 
 
 # --- Wording -----------------------------------------------------------------------------
@@ -307,7 +51,7 @@ def segment_path(facts: PathFacts) -> list[Segment]:
 
 def _landmark(step: StepFacts) -> str | None:
     """The nearest nameable object of a viewpoint, if any."""
-    return next((name for name in step.nearby_objects if name not in UNNAMEABLE_LANDMARKS), None)
+    return next((name for name in step.nearby_objects if name not in wording.UNNAMEABLE_LANDMARKS), None)
 
 
 def _side(turn: float) -> str:
@@ -327,13 +71,7 @@ class _Realizer:
     ):
         self.facts, self.detail, self.rng, self.knobs = facts, detail, rng, knobs
         self.tally: Counter[str] = Counter()  # hard-world phenomena: "<event>" and "<event>_opportunities"
-        rich = knobs.rich_paraphrase
-        self.walk_verbs = WALK_VERBS + RICH_WALK_VERBS if rich else WALK_VERBS
-        self.turn_side = TURN_SIDE_TEMPLATES + RICH_TURN_SIDE_TEMPLATES if rich else TURN_SIDE_TEMPLATES
-        self.slight_turn = SLIGHT_TURN_TEMPLATES + RICH_SLIGHT_TURN_TEMPLATES if rich else SLIGHT_TURN_TEMPLATES
-        self.straight_words = STRAIGHT_WORDS + RICH_STRAIGHT_WORDS if rich else STRAIGHT_WORDS
-        self.stop_at_object = STOP_AT_OBJECT + RICH_STOP_AT_OBJECT if rich else STOP_AT_OBJECT
-        self.sentence_fillers = SENTENCE_FILLERS + RICH_SENTENCE_FILLERS if rich else SENTENCE_FILLERS
+        self.say = wording.RICH_PHRASINGS if knobs.rich_paraphrase else wording.PLAIN_PHRASINGS
         self.segments = self.merged(segments)
         self.mentioned_room_ids: set[int] = set()
         self.mentioned_types: dict[str, set[int]] = {}
@@ -395,24 +133,26 @@ class _Realizer:
         if self.maybe(self.knobs.p_count_off, "count_off"):
             moves = moves + 1 if moves == 1 or self.chance(0.5) else moves - 1
         steps = "step" if moves == 1 else "steps"
-        return self.pick(STEP_COUNT_TEMPLATES).format(n=NUMBER_WORDS[min(moves, len(NUMBER_WORDS) - 1)], steps=steps)
+        return self.pick(wording.STEP_COUNT_TEMPLATES).format(
+            n=wording.NUMBER_WORDS[min(moves, len(wording.NUMBER_WORDS) - 1)], steps=steps
+        )
 
     def entered_room_name(self, step: StepFacts, mention: bool = True) -> tuple[str, bool]:
         """The name of a room walked into, and whether it is told apart by its furniture (``p_distinguish_room``)."""
         name = self.room_name(step, mention=mention)
         if step.distinctive_objects and self.maybe(self.knobs.p_distinguish_room, "distinguished_room"):
             thing = self.object_name(self.pick(step.distinctive_objects))
-            return self.pick(DISTINGUISHED_ROOM).format(room=name, thing=thing), True
+            return self.pick(wording.DISTINGUISHED_ROOM).format(room=name, thing=thing), True
         return name, False
 
     def consistent_word(self, key: object, options: Sequence[str]) -> str:
         """One instruction mostly keeps calling a thing by the word it first used."""
-        if key not in self.words or self.chance(P_SWITCH_SYNONYM):
+        if key not in self.words or self.chance(wording.P_SWITCH_SYNONYM):
             self.words[key] = self.pick(options)
         return self.words[key]
 
     def object_name(self, name: str) -> str:
-        return "the " + self.consistent_word(("object", name), OBJECT_SYNONYMS[name])
+        return "the " + self.consistent_word(("object", name), wording.OBJECT_SYNONYMS[name])
 
     def room_name(self, step: StepFacts, mention: bool = True, occupied: bool = False) -> str:
         """'the kitchen', or 'another bedroom' for a second room of a type already named.
@@ -420,7 +160,7 @@ class _Realizer:
         ``mention=False`` only proposes the name; call :meth:`mention` once it is used.
         ``occupied`` is the room the agent stands in, which is always 'the' room.
         """
-        word = self.consistent_word(("room", step.room_id), ROOM_SYNONYMS[step.room_type])
+        word = self.consistent_word(("room", step.room_id), wording.ROOM_SYNONYMS[step.room_type])
         others = self.mentioned_types.get(step.room_type, set()) - {step.room_id}
         fresh = others and step.room_id not in self.mentioned_room_ids and not occupied
         article = "another" if fresh else "the"
@@ -438,15 +178,15 @@ class _Realizer:
         if size < SLIGHT_TURN:
             return None
         if size >= TURN_AROUND:
-            key, phrase = ("around", ""), self.pick(TURN_AROUND_TEMPLATES)
+            key, phrase = ("around", ""), self.pick(wording.TURN_AROUND_TEMPLATES)
         elif size >= FULL_TURN:
             side = self.side(turn)
-            key, phrase = ("full", side), self.pick(self.turn_side).format(side=side)
+            key, phrase = ("full", side), self.pick(self.say.turn_side).format(side=side)
         else:
-            if not self.chance(P_SLIGHT_TURN):
+            if not self.chance(wording.P_SLIGHT_TURN):
                 return None
             side = self.side(turn)
-            key, phrase = ("slight", side), self.pick(self.slight_turn).format(side=side)
+            key, phrase = ("slight", side), self.pick(self.say.slight_turn).format(side=side)
         if key == self.last_turn_phrase and key[0] != "around" and self.chance(0.6):
             phrase += " again"
         self.last_turn_phrase = key
@@ -474,39 +214,41 @@ class _Realizer:
             self.bare_turn = False
             self.named_in_last_clause = None
             self.last_toward = self.last_object = toward
-            return self.pick(LANDMARK_ONLY_WALK).format(obj=self.object_name(toward)), False
-        verb = self.pick(self.walk_verbs)
+            return self.pick(wording.LANDMARK_ONLY_WALK).format(obj=self.object_name(toward)), False
+        verb = self.pick(self.say.walk_verbs)
         room_known = self.named_in_last_clause == room.room_id
         plain = True
         self.bare_turn = False
 
-        if straight and len(segment.moves) > 1 and self.chance(P_REPEAT_MOVES):
+        if straight and len(segment.moves) > 1 and self.chance(wording.P_REPEAT_MOVES):
             # Annotators often narrate the moves of a long straight run one by one.
-            repeats = min(len(segment.moves) - 1, len(REPEAT_STRAIGHT)) if self.detail == EXHAUSTIVE else 1
-            order = self.rng.permutation(len(REPEAT_STRAIGHT))[:repeats]
-            again = [REPEAT_STRAIGHT[int(i)].format(v=self.pick(self.walk_verbs)) for i in order]
-            core = f"{verb} {self.pick(self.straight_words)}, " + ", ".join(again)
+            repeats = (
+                min(len(segment.moves) - 1, len(wording.REPEAT_STRAIGHT)) if self.detail == wording.EXHAUSTIVE else 1
+            )
+            order = self.rng.permutation(len(wording.REPEAT_STRAIGHT))[:repeats]
+            again = [wording.REPEAT_STRAIGHT[int(i)].format(v=self.pick(self.say.walk_verbs)) for i in order]
+            core = f"{verb} {self.pick(self.say.straight_words)}, " + ", ".join(again)
         else:
             parts = [verb]
             if straight:
-                parts.append(self.pick(self.straight_words))
+                parts.append(self.pick(self.say.straight_words))
             if self.maybe(self.knobs.p_step_count, "step_count"):
                 parts.append(self.step_count(len(segment.moves)))
-            if not room_known and self.chance(P_ROOM_NAME):
+            if not room_known and self.chance(wording.P_ROOM_NAME):
                 room_known = True
                 plain = False
                 where = self.room_name(room)
                 prepositions = ("down", "along", "through") if room.room_type == "hallway" else ("across", "through")
                 parts.append(f"{self.pick(prepositions)} {where}")
-            if passed and self.chance(P_LANDMARK):
+            if passed and self.chance(wording.P_LANDMARK):
                 plain = False
-                self.last_object = passed[min(len(passed), MAX_PASSED_LANDMARKS) - 1]
-                names = [self.object_name(n) for n in passed[:MAX_PASSED_LANDMARKS]]
+                self.last_object = passed[min(len(passed), wording.MAX_PASSED_LANDMARKS) - 1]
+                names = [self.object_name(n) for n in passed[: wording.MAX_PASSED_LANDMARKS]]
                 parts.append("past " + " and ".join(names))
             core = " ".join(parts)
         self.last_toward = None
         final_object = _landmark(steps[-1]) if is_last else None
-        if toward is not None and (toward == final_object and self.chance(0.5) or self.chance(P_LANDMARK)):
+        if toward is not None and (toward == final_object and self.chance(0.5) or self.chance(wording.P_LANDMARK)):
             core += f" {self.pick(('towards', 'toward', 'to'))} {self.object_name(toward)}"
             self.last_toward = self.last_object = toward
             plain = False
@@ -516,7 +258,7 @@ class _Realizer:
         turn = self.turn_phrase(segment.turn)
         if turn is None:
             return core, plain
-        if plain and self.chance(P_BARE_TURN):
+        if plain and self.chance(wording.P_BARE_TURN):
             self.bare_turn = True
             return turn, False
         return f"{turn} and {core}", False
@@ -529,13 +271,13 @@ class _Realizer:
         returning = target.room_id in self.mentioned_room_ids
         turn = self.turn_or_landmark(segment.turn)
         source_known = self.named_in_last_clause == source.room_id
-        if source_known or (leaves_start and self.chance(P_SOURCE_AS_ROOM)):
+        if source_known or (leaves_start and self.chance(wording.P_SOURCE_AS_ROOM)):
             source_name = "the room"
         else:
             source_name = self.room_name(source, mention=False, occupied=True)
         target_name, distinguished = self.entered_room_name(target, mention=False)
         plain_target = not distinguished and target.room_objects and not returning
-        if plain_target and source_name != "the room" and self.chance(P_ROOM_OBJECT):
+        if plain_target and source_name != "the room" and self.chance(wording.P_ROOM_OBJECT):
             thing = self.object_name(self.pick(target.room_objects))
             target_name = self.pick((f"{target_name} with {thing}", f"the room with {thing}"))
         target_named = not target_name.startswith("the room")
@@ -589,7 +331,7 @@ class _Realizer:
         middle, target = steps[first.moves[0]], steps[second.moves[0]]
         middle_name = self.room_name(middle)
         target_name, _ = self.entered_room_name(target)
-        verb = self.pick(WALK_VERBS[:4])
+        verb = self.pick(wording.WALK_VERBS[:4])
         door = " and through the door" if target.through_door and self.chance(0.5) else ""
         across = self.pick(("through", "across")) if middle.room_type != "hallway" else self.pick(("down", "along"))
         self.named_in_last_clause = target.room_id
@@ -600,41 +342,41 @@ class _Realizer:
 
     def stairs(self, segment: Segment) -> str:
         direction = "up" if segment.climb_sign > 0 else "down"
-        noun = self.pick(STAIRS_NOUNS)
-        walk = f"{self.pick(self.walk_verbs)} {direction} the {noun}"
+        noun = self.pick(wording.STAIRS_NOUNS)
+        walk = f"{self.pick(self.say.walk_verbs)} {direction} the {noun}"
         climb = "climb the stairs" if direction == "up" else "descend the stairs"
         action = self.pick((walk, f"take the {noun} {direction}", f"head {direction}stairs", climb))
         before, after = self.facts.steps[segment.moves[0] - 1], self.facts.steps[segment.moves[-1]]
         floors = after.floor - before.floor
-        if floors != 0 and self.chance(P_FLOOR_DETAIL):
+        if floors != 0 and self.chance(wording.P_FLOOR_DETAIL):
             if after.floor == 0 and floors < 0:
                 action += " to the ground floor"
             elif abs(floors) == 1:
                 action += " to the " + self.pick(("next floor", "upper floor" if floors > 0 else "lower floor"))
-            elif abs(floors) in FLOOR_COUNT_WORDS:
-                action += f" {FLOOR_COUNT_WORDS[abs(floors)]}"
-        elif after.room_id != before.room_id and self.chance(P_ROOM_NAME[self.detail] / 2):
+            elif abs(floors) in wording.FLOOR_COUNT_WORDS:
+                action += f" {wording.FLOOR_COUNT_WORDS[abs(floors)]}"
+        elif after.room_id != before.room_id and self.chance(wording.P_ROOM_NAME[self.detail] / 2):
             action += f" to {self.room_name(after)}"
         self.named_in_last_clause = self.last_toward = None
         return self.with_turn(segment.turn, action)
 
     def stop(self) -> str:
         final = self.facts.steps[-1]
-        verb = self.pick(STOP_VERBS)
+        verb = self.pick(wording.STOP_VERBS)
         landmark = _landmark(final)
         if landmark is not None:
             if self.last_toward == landmark and self.chance(0.6):
-                return self.pick(STOP_AT_IT).format(stop=verb)
-            return self.pick(self.stop_at_object).format(stop=verb, obj=self.object_name(landmark))
+                return self.pick(wording.STOP_AT_IT).format(stop=verb)
+            return self.pick(self.say.stop_at_object).format(stop=verb, obj=self.object_name(landmark))
         last = self.segments[-1]
         if last.kind == "stairs":
-            end = STAIRS_END[last.climb_sign]
+            end = wording.STAIRS_END[last.climb_sign]
             room = self.room_name(final)
             where = f"on {room}" if final.room_type == "landing" else f"in {room}"
-            return f"{verb} at the {end} of the {self.pick(STAIRS_NOUNS)}, {where}"
+            return f"{verb} at the {end} of the {self.pick(wording.STAIRS_NOUNS)}, {where}"
         if final.through_door and self.chance(0.6):
-            return self.pick(STOP_AFTER_DOOR).format(stop=verb, room=self.room_name(final))
-        return self.pick(STOP_IN_ROOM).format(stop=verb, room=self.room_name(final))
+            return self.pick(wording.STOP_AFTER_DOOR).format(stop=verb, room=self.room_name(final))
+        return self.pick(wording.STOP_IN_ROOM).format(stop=verb, room=self.room_name(final))
 
     # -- whole instruction
     def merges_into(self, following: Segment | None, probabilities: Sequence[float]) -> bool:
@@ -646,7 +388,7 @@ class _Realizer:
         """(kind, text) for each sub-action, then the stop."""
         out: list[tuple[str, str]] = []
         first = self.facts.steps[0]
-        if self.segments[0].kind != "enter" and self.chance(P_START_ROOM):
+        if self.segments[0].kind != "enter" and self.chance(wording.P_START_ROOM):
             out.append(("start", f"starting in {self.room_name(first)},"))
             self.named_in_last_clause = first.room_id
         position = 0
@@ -659,17 +401,17 @@ class _Realizer:
                 self.named_in_last_clause = self.last_toward = None  # what comes next no longer follows on
                 position += 1
                 continue
-            if segment.kind == "enter" and self.merges_into(following, P_PASS_THROUGH):
+            if segment.kind == "enter" and self.merges_into(following, wording.P_PASS_THROUGH):
                 out.append(("enter", self.pass_through(segment, following)))
                 position += 2
                 continue
             if segment.kind == "walk":
                 text, plain = self.walk(segment, is_last)
-                if self.merges_into(following, P_MERGE_WALK_ENTER):
+                if self.merges_into(following, wording.P_MERGE_WALK_ENTER):
                     out.append(("enter", text + self.into_room(following)))
                     position += 2
                     continue
-                if plain and not is_last and self.chance(P_SKIP_PLAIN_WALK):
+                if plain and not is_last and self.chance(wording.P_SKIP_PLAIN_WALK):
                     position += 1  # annotators often leave a featureless straight walk unsaid
                     continue
             elif segment.kind == "enter":
@@ -686,7 +428,7 @@ class _Realizer:
         current: list[str] = []
         previous_kind = ""
         used_fillers: set[str] = set()
-        max_per_sentence = MAX_CLAUSES_PER_SENTENCE[self.detail]
+        max_per_sentence = wording.MAX_CLAUSES_PER_SENTENCE[self.detail]
         for kind, text in self.clauses():
             if kind == "start":
                 current.append(text)
@@ -697,18 +439,18 @@ class _Realizer:
                     sentences.append(current)
                     current = []
                 else:
-                    current.append(self.pick(CLAUSE_JOINERS))
+                    current.append(self.pick(wording.CLAUSE_JOINERS))
             if not current:
                 after_entry = previous_kind == "enter" and "once" not in text
-                filler = self.pick(AFTER_ENTRY_FILLERS if after_entry else self.sentence_fillers)
-                if sentences and filler not in used_fillers and self.chance(P_SENTENCE_FILLER):
+                filler = self.pick(wording.AFTER_ENTRY_FILLERS if after_entry else self.say.sentence_fillers)
+                if sentences and filler not in used_fillers and self.chance(wording.P_SENTENCE_FILLER):
                     used_fillers.add(filler)
                     current.append(filler)
             current.append(text)
             previous_kind = kind
         sentences.append(current)
         text = ". ".join(_render_sentence(parts) for parts in sentences) + "."
-        return text[:-1] if self.chance(P_MISSING_FINAL_PERIOD) else text
+        return text[:-1] if self.chance(wording.P_MISSING_FINAL_PERIOD) else text
 
 
 def _render_sentence(parts: list[str]) -> str:
@@ -744,7 +486,7 @@ def generate_instructions(
     noise of human annotators (:mod:`graph_sim.synthetic.difficulty`), which the instructions
     kept add to ``tally``.
     """
-    _validate(facts)
+    validate_facts(facts)
     if count < 1:
         raise ValueError(f"count must be at least 1, got {count}")
     segments = segment_path(facts)
@@ -773,7 +515,7 @@ def _one_instruction(
         text = realizer.instruction()
         words = word_count(text)
         if words < MIN_WORDS:
-            detail = min(detail + 1, EXHAUSTIVE)
+            detail = min(detail + 1, wording.EXHAUSTIVE)
         elif words > MAX_WORDS:
             detail = max(detail - 1, DETAIL_LEVELS[0])
         elif text not in taken:
