@@ -54,7 +54,7 @@ import torch  # noqa: E402
 
 from graph_sim.features import FEATURE_SOURCES  # noqa: E402
 from graph_sim.panorama import ActionSet  # noqa: E402
-from selfmon_ros import messages  # noqa: E402
+from selfmon_ros import episode_messages, messages  # noqa: E402
 from selfmon_ros.agent.checkpoint import checkpoint_file, load_agent  # noqa: E402
 from selfmon_ros.agent.inference import run_inference  # noqa: E402
 from selfmon_ros.agent.stepper import EpisodeStepper  # noqa: E402
@@ -415,7 +415,9 @@ def main() -> int:
     floors = echo_round_trips([REFERENCE_SHAPE, run_shape], args.echo_messages)
     ros_paths = {
         r["instr_id"]: [step[0] for step in r["trajectory"]]
-        for r in (messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT))
+        for r in (
+            episode_messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)
+        )
     }
     local_rate, same_paths, other_paths = in_process(args, checkpoint, contents, ros_paths)
 
@@ -469,7 +471,8 @@ def main() -> int:
         paths = {
             r["instr_id"]: [step[0] for step in r["trajectory"]]
             for r in (
-                messages.parse_episode_result(m.decode().data) for m in run_contents.on(messages.TOPIC_EPISODE_RESULT)
+                episode_messages.parse_episode_result(m.decode().data)
+                for m in run_contents.on(messages.TOPIC_EPISODE_RESULT)
             )
         }
         equal = paths == ros_paths

@@ -26,7 +26,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from selfmon_ros import messages  # noqa: E402
+from selfmon_ros import episode_messages, messages  # noqa: E402
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env  # noqa: E402
 
 MB = 1024.0
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     statuses: dict[str, int] = {}
 
     def on_result(message: String) -> None:
-        status = messages.parse_episode_result(message.data)["status"]
+        status = episode_messages.parse_episode_result(message.data)["status"]
         statuses[status] = statuses.get(status, 0) + 1
 
     node.create_subscription(

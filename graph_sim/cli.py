@@ -101,7 +101,7 @@ def _eval(args: argparse.Namespace) -> int:
     submission, items = formats.load_submission(args.submission), formats.expand_instructions(episodes)
     results = metrics.score_walks(submission, items, world, allow_missing=args.allow_missing)
     table = {args.name or Path(args.submission).stem: metrics.aggregate(list(results.values()))}
-    print(metrics.format_table(table, columns=metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)))
+    print(metrics.format_table(table, columns=metrics.AGGREGATE_TABLE_COLUMNS))
     if args.per_episode:
         Path(args.per_episode).write_text(json.dumps({k: m.as_dict() for k, m in results.items()}, indent=1))
     return 0

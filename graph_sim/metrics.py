@@ -44,6 +44,9 @@ DEFAULT_TABLE_COLUMNS: tuple[str, ...] = (
     "length",
     "steps",
 )
+# A table of aggregate() rows (per split, per run, per model): the default columns and how many
+# episodes each row is the mean of. Also the per-split columns of a training run's log.csv.
+AGGREGATE_TABLE_COLUMNS: tuple[str, ...] = DEFAULT_TABLE_COLUMNS + ("episodes",)
 
 # column name -> (table header, number format): rates and scores to 3 decimals, metres and mean steps to 2
 _COLUMN_SPECS: dict[str, tuple[str, str]] = {

@@ -33,7 +33,7 @@ from visualization_msgs.msg import MarkerArray
 
 from graph_sim.panorama import ActionSet
 from graph_sim.world import heading_between
-from selfmon_ros import markers, messages
+from selfmon_ros import episode_messages, markers, messages, monitor_messages
 from selfmon_ros.agent.decoding import PROGRESS, ROLLBACK
 from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings, step_episodes
 from selfmon_ros.agent_node_config import (
@@ -168,7 +168,7 @@ class AgentNode(Node):
 
     # -- episodes --------------------------------------------------------------------------
     def _on_announcement(self, message: KeyValue) -> None:
-        announced = messages.announcement_or_reject(message.key, message.value, self.limits, self._reject)
+        announced = episode_messages.announcement_or_reject(message.key, message.value, self.limits, self._reject)
         if announced is None:
             return
         instr_id = announced.instr_id
@@ -218,7 +218,7 @@ class AgentNode(Node):
         the same id changes nothing.
         """
         try:
-            result = messages.parse_episode_result(message.data)
+            result = episode_messages.parse_episode_result(message.data)
         except MessageError as error:
             self._reject(f"dropped: {error}")
             return
@@ -460,10 +460,12 @@ class AgentNode(Node):
         if decision.progress is not None:
             unit = progress_to_unit(decision.progress)
             self._progress_pub.publish(Float32(data=unit))
-            self._progress_keyed_pub.publish(array_msg(messages.progress_keyed_fields(key, unit)))
+            self._progress_keyed_pub.publish(array_msg(monitor_messages.progress_keyed_fields(key, unit)))
         if decision.text_attention is not None:
             try:
-                self._attention_pub.publish(array_msg(messages.text_attention_fields(key, decision.text_attention)))
+                self._attention_pub.publish(
+                    array_msg(monitor_messages.text_attention_fields(key, decision.text_attention))
+                )
             except MessageError as error:  # a model whose weights are not a distribution: say so, act anyway
                 self._error(f"{messages.TOPIC_TEXT_ATTENTION} not published: {error}")
         progress = "" if decision.progress is None else f", progress {progress_to_unit(decision.progress):.3f}"

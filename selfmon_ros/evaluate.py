@@ -26,7 +26,7 @@ from graph_sim import dataset, formats
 from graph_sim.command import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, run_command
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
-from selfmon_ros import messages, run_setup, scoring
+from selfmon_ros import episode_messages, messages, run_setup, scoring
 from selfmon_ros.bag import BagContents, BagError, BagWriter, read_bag
 from selfmon_ros.recorder import DomainInUse, NoFreeDomain, free_domain_recording
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env
@@ -153,7 +153,7 @@ def run_live(args: argparse.Namespace) -> int:
             return EXIT_FAILED
     if interrupted:
         return EXIT_INTERRUPTED
-    failed = {status: count for status, count in scored.statuses.items() if status in messages.FAILED_STATUSES}
+    failed = {status: count for status, count in scored.statuses.items() if status in episode_messages.FAILED_STATUSES}
     if failed:
         ended = " or ".join(f"{status} ({count})" for status, count in sorted(failed.items()))
         _say(f"error: {sum(failed.values())} of {len(results)} episodes ended {ended}")

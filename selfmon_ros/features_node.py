@@ -30,7 +30,7 @@ from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float32MultiArray, Header
 
 from graph_sim.panorama import N_VIEWS
-from selfmon_ros import camera, markers, messages
+from selfmon_ros import camera, episode_messages, markers, messages
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import Limits, MessageError, NavigableFields, check_minimums, quote
 from selfmon_ros.node_main import ParameterSpec, declare_parameters, minimums, publisher, run_node, subscriber
@@ -205,7 +205,7 @@ class FeaturesNode(Node):
 
     # -- inputs ---------------------------------------------------------------------------
     def _on_announcement(self, message: KeyValue) -> None:
-        announced = messages.announcement_or_reject(message.key, message.value, self.limits, self._reject)
+        announced = episode_messages.announcement_or_reject(message.key, message.value, self.limits, self._reject)
         if announced is None:
             return
         first = messages.make_key(announced.instr_id, 0)

@@ -1,26 +1,22 @@
-"""The topic contract between the sim and an agent, as plain Python values (no ROS).
+"""The per-step topic contract between the sim and an agent, as plain Python values (no ROS).
 
-Everything the nodes put into or read out of a message goes through here, so the contract
-(topic names, QoS, the key ``"<instr_id>/<step>"`` every message of a step carries, the
-feature-matrix layout, the ``/episode_result`` JSON, the ``/sim_status`` vocabulary) lives in
-one place, tested without ROS; :mod:`selfmon_ros.ros_messages` turns the values into ROS
-messages and back. Every check raises :class:`MessageError`, naming topic, field and key, so
-a malformed message is traced to its sender at once. Topics: msg_docs/topics.md.
+Topic names and QoS, the step key ``"<instr_id>/<step>"``, size limits, and the fields of ``/navigable``,
+``/observation`` and ``/chosen_viewpoint``. Episode-level topics: :mod:`selfmon_ros.episode_messages`; the
+agent's attention and progress: :mod:`selfmon_ros.monitor_messages`; ROS messages: :mod:`selfmon_ros.ros_messages`.
+Every check raises :class:`MessageError`, naming topic, field and key, so a malformed message is traced to its
+sender at once. Topics: msg_docs/topics.md.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from graph_sim import metrics
 from graph_sim.panorama import STOP_NAME, ActionSet, Candidate
 
 # -- topics --------------------------------------------------------------------------
@@ -102,44 +98,8 @@ OBSERVATION_DIMS = 2
 MAX_VIEWPOINT_ID_LENGTH = 256
 MAX_KEY_LENGTH = MAX_VIEWPOINT_ID_LENGTH + 1 + 20  # "<instr_id>/<step>", a step of up to 20 digits
 
-STATUS_STOPPED = "stopped"
-STATUS_MAX_STEPS = "max_steps"
-STATUS_TIMEOUT = "timeout"
-STATUS_ERROR = "error"
-STATUS_CANCELLED = "cancelled"  # ended by a call of the sim's ~/cancel service
-EPISODE_STATUSES = (STATUS_STOPPED, STATUS_MAX_STEPS, STATUS_TIMEOUT, STATUS_ERROR, STATUS_CANCELLED)
-# The agent did not end these episodes: they count as failed wherever it stood.
-FAILED_STATUSES = (STATUS_TIMEOUT, STATUS_ERROR, STATUS_CANCELLED)
-
-# First word of every /sim_status line, so a script can filter them.
-EVENT_WAITING = "waiting"  # no agent connected yet
-EVENT_STARTED = "started"  # an episode was reset and its first step published
-EVENT_REJECTED = "rejected"  # a /chosen_viewpoint or /instruction message was refused
-EVENT_TIMEOUT = "timeout"  # a step got no valid choice within step_timeout
-EVENT_INTERRUPTED = "interrupted"  # a human instruction replaced the running episode
-EVENT_FINISHED = "finished"  # an episode ended; its result is on /episode_result
-EVENT_ERROR = "error"  # the data of the running episode is broken (e.g. a corrupt feature line)
-EVENT_SUMMARY = "summary"  # every selected dataset episode is done
-EVENT_CLASH = "clash"  # another sim announced itself on this ROS domain
-EVENT_CANCELLED = "cancelled"  # ~/cancel ended the running episode
-STATUS_EVENTS = (
-    EVENT_WAITING,
-    EVENT_STARTED,
-    EVENT_REJECTED,
-    EVENT_TIMEOUT,
-    EVENT_INTERRUPTED,
-    EVENT_FINISHED,
-    EVENT_ERROR,
-    EVENT_SUMMARY,
-    EVENT_CLASH,
-    EVENT_CANCELLED,
-)
-
 # Text that came in from outside is quoted in logs and /sim_status up to this many characters.
 MAX_QUOTED_CHARACTERS = 200
-
-RESULT_KEYS = ("instr_id", "scan", "trajectory", "status")  # plus "metrics" for dataset episodes
-TRAJECTORY_STEP_SIZE = 3  # [viewpoint, heading, elevation]
 
 
 class MessageError(ValueError):
@@ -381,50 +341,7 @@ def pair(navigable: NavigableFields, key: str, features: np.ndarray) -> ActionSe
     return navigable.actions.with_features(features)
 
 
-# -- /episode_instruction, /chosen_viewpoint ----------------------------------------------
-
-
-@dataclass(frozen=True)
-class EpisodeAnnouncement:
-    """``/episode_instruction`` (``diagnostic_msgs/KeyValue``): the episode whose steps follow."""
-
-    instr_id: str  # key: the instr_id of every step key of the episode
-    instruction: str  # value: the text the agent follows
-
-
-def check_announcement(
-    key: Any, value: Any, max_characters: int, topic: str = TOPIC_EPISODE_INSTRUCTION
-) -> EpisodeAnnouncement:
-    """A received announcement: an id that makes valid keys and a non-empty instruction of bounded size."""
-    if not isinstance(key, str) or not key or key != key.strip() or len(key) > MAX_VIEWPOINT_ID_LENGTH:
-        expected = f"an instr_id (non-empty, no surrounding blanks, at most {MAX_VIEWPOINT_ID_LENGTH} characters)"
-        raise MessageError(topic, "key", f"expected {expected}, got {quote(key)}")
-    check_instruction(value, max_characters, topic, "value")
-    return EpisodeAnnouncement(key, value)
-
-
-def announcement_or_reject(
-    key: Any, value: Any, limits: Limits, reject: Callable[[str], object]
-) -> EpisodeAnnouncement | None:
-    """A node's reading of an announcement: a malformed one is handed to ``reject`` with why, and None
-    returned, so the episode under way goes on."""
-    try:
-        return check_announcement(key, value, limits.max_instruction_characters)
-    except MessageError as error:
-        reject(f"dropped: {error} (the current episode goes on)")
-        return None
-
-
-def check_instruction(text: Any, max_characters: int, topic: str = TOPIC_INSTRUCTION, field: str = "data") -> str:
-    """An instruction text: a non-empty string of at most ``max_characters``."""
-    if not isinstance(text, str):
-        raise MessageError(topic, field, f"expected a string, got {type(text).__name__}")
-    if not text.strip():
-        raise MessageError(topic, field, "empty instruction")
-    if len(text) > max_characters:
-        problem = f"{len(text)} characters, more than the limit of {max_characters}: {quote(text)}"
-        raise MessageError(topic, field, problem)
-    return text
+# -- /chosen_viewpoint ------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -456,193 +373,3 @@ def parse_choice(key: Any, value: Any, topic: str = TOPIC_CHOSEN_VIEWPOINT) -> C
     if not choice.isprintable() or any(character.isspace() for character in choice):
         raise MessageError(topic, "value", f"expected one viewpoint id or {STOP_NAME!r}, got {quote(choice)}", key)
     return Choice(key, choice)
-
-
-# -- /sim_identity -------------------------------------------------------------------------
-
-
-def identity_json(identity: str, host: str, pid: int, episodes: str) -> str:
-    """What a sim announces on ``/sim_identity``, so that a second sim on the domain is named."""
-    return json.dumps({"id": identity, "host": host, "pid": pid, "episodes": episodes}, ensure_ascii=False)
-
-
-def parse_identity(text: str, topic: str = TOPIC_SIM_IDENTITY) -> dict[str, Any]:
-    try:
-        identity = json.loads(text)
-    except (json.JSONDecodeError, TypeError) as error:
-        raise MessageError(topic, "data", f"invalid JSON: {error}") from None
-    if not isinstance(identity, dict) or not isinstance(identity.get("id"), str) or not identity["id"]:
-        raise MessageError(topic, "data", f"expected an object with a non-empty 'id', got {quote(text)}")
-    return identity
-
-
-# -- /progress, /text_attention -----------------------------------------------------------
-
-ATTENTION_SUM_TOLERANCE = 1e-3  # float32 softmax weights sum to 1 within this
-
-
-def text_attention_fields(key: str, weights: Any, topic: str = TOPIC_TEXT_ATTENTION) -> ArrayFields:
-    """``/text_attention`` values: the agent's attention over the L instruction tokens at step ``key``.
-
-    One dimension ``(key, L, L)``; ``data`` = the L weights (non-negative, summing to 1).
-    """
-    parse_key(key, topic, "layout.dim[0].label")
-    vector = np.ascontiguousarray(weights, dtype=np.float32).reshape(-1)
-    _check_attention(vector, topic, key)
-    return ArrayFields((ArrayDimension(key, vector.size, vector.size),), vector)
-
-
-def check_text_attention(
-    dims: Sequence[ArrayDimension], data: Any, topic: str = TOPIC_TEXT_ATTENTION
-) -> tuple[str, np.ndarray]:
-    """``(key, weights)`` of a received ``/text_attention`` message, validated."""
-    if len(dims) != 1:
-        raise MessageError(topic, "layout.dim", f"expected 1 dimension (key), got {len(dims)}")
-    key = dims[0].label
-    parse_key(key, topic, "layout.dim[0].label")
-    vector = np.asarray(data, dtype=np.float32).reshape(-1)
-    if dims[0].size != vector.size or dims[0].stride != vector.size:
-        problem = f"size/stride {dims[0].size}/{dims[0].stride} but {vector.size} values"
-        raise MessageError(topic, "layout.dim[0]", problem, key)
-    _check_attention(vector, topic, key)
-    return key, vector
-
-
-def _check_attention(vector: np.ndarray, topic: str, key: str) -> None:
-    if vector.size == 0:
-        raise MessageError(topic, "data", "empty: expected one weight per instruction token", key)
-    bad = np.flatnonzero(~np.isfinite(vector) | (vector < 0.0))
-    if bad.size:
-        raise MessageError(topic, "data", f"entry {bad[0]} is not a finite non-negative weight: {vector[bad[0]]}", key)
-    total = float(vector.sum(dtype=np.float64))
-    if abs(total - 1.0) > ATTENTION_SUM_TOLERANCE:
-        raise MessageError(topic, "data", f"weights sum to {total:.6f}, expected 1", key)
-
-
-def progress_keyed_fields(key: str, progress_unit: float, topic: str = TOPIC_PROGRESS_KEYED) -> ArrayFields:
-    """``/progress_keyed``: the value of ``/progress`` (in [0, 1]) with the key of the step it belongs to.
-
-    One dimension ``(key, 1, 1)``, like ``/text_attention``'s.
-    """
-    parse_key(key, topic, "layout.dim[0].label")
-    value = float(progress_unit)
-    if not math.isfinite(value) or not 0.0 <= value <= 1.0:
-        raise MessageError(topic, "data", f"expected a finite value in [0, 1], got {value}", key)
-    return ArrayFields((ArrayDimension(key, 1, 1),), np.asarray([value], dtype=np.float32))
-
-
-def check_progress_keyed(
-    dims: Sequence[ArrayDimension], data: Any, topic: str = TOPIC_PROGRESS_KEYED
-) -> tuple[str, float]:
-    """``(key, progress in [0, 1])`` of a received ``/progress_keyed`` message."""
-    if len(dims) != 1 or dims[0].size != 1 or dims[0].stride != 1:
-        raise MessageError(topic, "layout.dim", "expected one dimension (key, 1, 1)")
-    key = dims[0].label
-    parse_key(key, topic, "layout.dim[0].label")
-    vector = np.asarray(data, dtype=np.float32).reshape(-1)
-    if vector.size != 1 or not math.isfinite(float(vector[0])) or not 0.0 <= float(vector[0]) <= 1.0:
-        raise MessageError(topic, "data", f"expected one finite value in [0, 1], got {vector[:4].tolist()}", key)
-    return key, float(vector[0])
-
-
-def check_progress(value: Any, topic: str = TOPIC_PROGRESS) -> float:
-    """The progress monitor's estimate: finite, in [-1, 1] (a tanh output; the target is 1 at the goal)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
-        raise MessageError(topic, "data", f"expected a number, got {type(value).__name__}")
-    number = float(value)
-    if not math.isfinite(number) or not -1.0 <= number <= 1.0:
-        raise MessageError(topic, "data", f"expected a finite value in [-1, 1], got {number}")
-    return number
-
-
-# -- /episode_result ----------------------------------------------------------------------
-
-
-def episode_result_json(
-    instr_id: str,
-    scan: str,
-    trajectory: Sequence[Sequence[Any]],
-    status: str,
-    metrics: Mapping[str, float] | None = None,
-) -> str:
-    """The ``/episode_result`` JSON text; ``metrics`` is left out for episodes without a reference path."""
-    result: dict[str, Any] = {
-        "instr_id": instr_id,
-        "scan": scan,
-        "trajectory": [[str(vp), float(heading), float(elevation)] for vp, heading, elevation in trajectory],
-        "status": status,
-    }
-    if metrics is not None:
-        result["metrics"] = {name: float(value) for name, value in metrics.items()}
-    check_episode_result(result)
-    try:
-        return json.dumps(result, allow_nan=False, ensure_ascii=False)
-    except ValueError as error:
-        raise MessageError(TOPIC_EPISODE_RESULT, "metrics", f"not standard JSON: {error}") from error
-
-
-def parse_episode_result(text: str) -> dict[str, Any]:
-    """Decode and validate an ``/episode_result`` JSON text."""
-    try:
-        result = json.loads(text)
-    except json.JSONDecodeError as error:
-        problem = f"invalid JSON at character {error.pos}: {error.msg}"
-        raise MessageError(TOPIC_EPISODE_RESULT, "data", problem) from error
-    check_episode_result(result)
-    return result
-
-
-def check_episode_result(result: Any) -> None:
-    topic = TOPIC_EPISODE_RESULT
-    if not isinstance(result, dict):
-        raise MessageError(topic, "data", f"expected a JSON object, got {type(result).__name__}")
-    for name in RESULT_KEYS:
-        if name not in result:
-            raise MessageError(topic, name, "missing")
-    for name in ("instr_id", "scan"):
-        if not isinstance(result[name], str) or not result[name]:
-            raise MessageError(topic, name, f"expected a non-empty string, got {result[name]!r}")
-    if result["status"] not in EPISODE_STATUSES:
-        raise MessageError(topic, "status", f"expected one of {EPISODE_STATUSES}, got {result['status']!r}")
-    trajectory = result["trajectory"]
-    if not isinstance(trajectory, list) or not trajectory:
-        raise MessageError(topic, "trajectory", "expected a non-empty list of [viewpoint, heading, elevation]")
-    for index, step in enumerate(trajectory):
-        valid = (
-            isinstance(step, (list, tuple))
-            and len(step) == TRAJECTORY_STEP_SIZE
-            and isinstance(step[0], str)
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in step[1:])
-        )
-        if not valid:
-            raise MessageError(topic, "trajectory", f"entry {index} is not [viewpoint, heading, elevation]: {step!r}")
-    metrics = result.get("metrics")
-    if metrics is not None:
-        if not isinstance(metrics, dict):
-            raise MessageError(topic, "metrics", f"expected an object of numbers, got {type(metrics).__name__}")
-        for name, value in metrics.items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise MessageError(topic, f"metrics.{name}", f"expected a finite number, got {value!r}")
-
-
-def score_episode(
-    viewpoints: Sequence[str], reference: Sequence[str], distance: Any, status: str
-) -> metrics.EpisodeMetrics:
-    """graph_sim's metrics of a walk; an episode of a failed status (``FAILED_STATUSES``) fails.
-
-    The one rule by which the sim scores an ``/episode_result`` and ``evaluate`` rescores a bag.
-    """
-    scores = metrics.episode_metrics(list(viewpoints), list(reference), distance)
-    if status in FAILED_STATUSES:
-        scores = dataclasses.replace(scores, success=False, spl=0.0, sdtw=0.0)
-    return scores
-
-
-# -- /sim_status ---------------------------------------------------------------------------
-
-
-def status_line(event: str, subject: str, reason: str) -> str:
-    """``"<event> <subject>: <reason>"``, e.g. ``"rejected 17_0/2: viewpoint 'x' is not navigable ..."``."""
-    if event not in STATUS_EVENTS:
-        raise ValueError(f"unknown status event {event!r}; known: {STATUS_EVENTS}")
-    return f"{event} {subject}: {reason}"

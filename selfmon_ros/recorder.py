@@ -17,7 +17,7 @@ from dataclasses import replace
 from functools import partial
 from typing import Any
 
-from selfmon_ros import messages
+from selfmon_ros import episode_messages, messages
 from selfmon_ros.bag import STRING, TOPIC_TYPES, BagWriter
 from selfmon_ros.messages import MessageError
 from selfmon_ros.ros_env import DOMAIN_ID_MAX, DOMAIN_ID_MIN, derived_domain_id
@@ -131,14 +131,14 @@ class Recording:
         self._writing.put(topic, self.node.get_clock().now().nanoseconds, data, sync=finished)
         if topic == messages.TOPIC_SIM_STATUS:
             line = self._deserialize(data).data
-            if line.startswith(messages.EVENT_CLASH + " "):
+            if line.startswith(episode_messages.EVENT_CLASH + " "):
                 self.clashes.append(line)
             return
         if not finished:
             return
         text = self._deserialize(data).data
         try:
-            result = messages.parse_episode_result(text)
+            result = episode_messages.parse_episode_result(text)
         except MessageError as error:
             print(f"{PROG}: warning: ignored a malformed {messages.TOPIC_EPISODE_RESULT}: {error}", file=sys.stderr)
             return

@@ -22,7 +22,7 @@ import numpy as np
 
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import Scan, World
-from selfmon_ros import messages
+from selfmon_ros import episode_messages, messages, monitor_messages
 from selfmon_ros.bag import BagContents
 from selfmon_ros.messages import ArrayDimension, MessageError
 from selfmon_ros.report_figures import PNG_SIZE, render_episode, token_labels
@@ -142,22 +142,22 @@ def collect_traces(
             raise FormatError(bag, index, topic, f"cannot decode a {message.msgtype}: {error}") from None
         try:
             if topic == messages.TOPIC_EPISODE_INSTRUCTION:
-                announced = messages.check_announcement(decoded.key, decoded.value, sys.maxsize)
+                announced = episode_messages.check_announcement(decoded.key, decoded.value, sys.maxsize)
                 attempts.setdefault(announced.instr_id, []).append(_Attempt(announced.instruction))
             elif topic == messages.TOPIC_PROGRESS_KEYED:
                 dims, data, _ = _array_fields(decoded)
-                key, value = messages.check_progress_keyed(dims, data)
+                key, value = monitor_messages.check_progress_keyed(dims, data)
                 instr_id, step = messages.parse_key(key, topic, "layout.dim[0].label")
                 newest(instr_id).progress[step] = value
             elif topic == messages.TOPIC_TEXT_ATTENTION:
                 dims, data, offset = _array_fields(decoded)
                 if offset != 0:
                     raise MessageError(topic, "layout.data_offset", f"expected 0, got {offset}")
-                key, weights = messages.check_text_attention(dims, data)
+                key, weights = monitor_messages.check_text_attention(dims, data)
                 instr_id, step = messages.parse_key(key, topic, "layout.dim[0].label")
                 newest(instr_id).attention[step] = weights
             else:
-                result = messages.parse_episode_result(decoded.data)
+                result = episode_messages.parse_episode_result(decoded.data)
                 newest(result["instr_id"]).result = result
         except MessageError as error:
             raise FormatError(bag, index, topic, str(error)) from None

@@ -22,7 +22,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, Header, MultiArrayDimension, MultiArrayLayout, String
 
-from selfmon_ros import messages
+from selfmon_ros import messages, monitor_messages
 
 DEFAULT_LIMITS = messages.Limits()
 
@@ -111,7 +111,7 @@ def features_from_msg(message: Float32MultiArray, limits: messages.Limits = DEFA
 
 def progress_keyed_from_msg(message: Float32MultiArray) -> tuple[str, float]:
     """``(key, progress in [0, 1])`` of a received ``/progress_keyed`` message, validated."""
-    return messages.check_progress_keyed(_dims(message), list(message.data))
+    return monitor_messages.check_progress_keyed(_dims(message), list(message.data))
 
 
 def text_attention_from_msg(message: Float32MultiArray) -> tuple[str, np.ndarray]:
@@ -119,7 +119,7 @@ def text_attention_from_msg(message: Float32MultiArray) -> tuple[str, np.ndarray
     dims, data, offset = _dims(message), _data(message), message.layout.data_offset
     if offset != 0:
         raise messages.MessageError(messages.TOPIC_TEXT_ATTENTION, "layout.data_offset", f"expected 0, got {offset}")
-    return messages.check_text_attention(dims, data)
+    return monitor_messages.check_text_attention(dims, data)
 
 
 # -- ros2 topic echo ------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 Live, the sim's own metrics are summed (:func:`score_recorded`); from a bag they are
 recomputed from the trajectories the sim accepted (:func:`score_trajectories`), by the one
-rule both use, :func:`selfmon_ros.messages.score_episode`. The failure rule:
+rule both use, :func:`selfmon_ros.episode_messages.score_episode`. The failure rule:
 msg_docs/episode_result.md.
 """
 
@@ -18,11 +18,10 @@ from typing import Any
 from graph_sim import metrics
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
-from selfmon_ros import messages
+from selfmon_ros import episode_messages, messages
 from selfmon_ros.bag import BagContents
-from selfmon_ros.messages import STATUS_ERROR, MessageError
-
-TABLE_COLUMNS = metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
+from selfmon_ros.episode_messages import STATUS_ERROR
+from selfmon_ros.messages import MessageError
 
 
 @dataclass(frozen=True)
@@ -70,7 +69,9 @@ def score_trajectories(
             problem = f"{result['scan']!r}, but the dataset's episode is in scan {episode.scan!r}"
             raise FormatError(messages.TOPIC_EPISODE_RESULT, instr_id, "scan", problem)
         trajectory = [step[0] for step in result["trajectory"]]
-        scores = messages.score_episode(trajectory, episode.path, world.distance_fn(episode.scan), result["status"])
+        scores = episode_messages.score_episode(
+            trajectory, episode.path, world.distance_fn(episode.scan), result["status"]
+        )
         per_episode[instr_id] = scores.as_dict()
     disagreeing = [i for i, r in results.items() if "metrics" in r and r["metrics"] != per_episode[i]]
     return _scored(per_episode, results), disagreeing
@@ -89,14 +90,14 @@ def results_in_bag(contents: BagContents) -> list[dict[str, Any]]:
     results = []
     for index, message in enumerate(contents.on(messages.TOPIC_EPISODE_RESULT)):
         try:
-            results.append(messages.parse_episode_result(message.decode().data))
+            results.append(episode_messages.parse_episode_result(message.decode().data))
         except MessageError as error:
             raise FormatError(str(contents.path), index, messages.TOPIC_EPISODE_RESULT, str(error)) from None
     return results
 
 
 def format_table(name: str, scored: Scored) -> str:
-    return metrics.format_table({name: scored.aggregate}, columns=TABLE_COLUMNS)
+    return metrics.format_table({name: scored.aggregate}, columns=metrics.AGGREGATE_TABLE_COLUMNS)
 
 
 def write_json(path: Path | None, scored: Scored, **extra: Any) -> None:

@@ -138,7 +138,7 @@ def summary(results: Sequence[tuple[str, metrics.EpisodeMetrics | None]], label:
     if not scored:
         return f"{len(results)} episodes ({statuses}): none scored", None
     aggregate = metrics.aggregate(scored)
-    table = metrics.format_table({label: aggregate}, columns=metrics.DEFAULT_TABLE_COLUMNS + ("episodes",))
+    table = metrics.format_table({label: aggregate}, columns=metrics.AGGREGATE_TABLE_COLUMNS)
     figures = ", ".join(f"{name} {aggregate[name]:.3f}" for name in ("success", "spl", "nav_error", "ndtw"))
     return (
         f"{len(results)} episodes ({statuses}): {figures}",

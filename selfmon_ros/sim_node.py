@@ -37,7 +37,7 @@ from graph_sim import metrics
 from graph_sim.env import BatchEnv, Observation
 from graph_sim.features import COMPUTED_SOURCES
 from graph_sim.formats import InstructionEpisode
-from selfmon_ros import markers, messages, sim_episode
+from selfmon_ros import episode_messages, markers, messages, sim_episode
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
 from selfmon_ros.node_main import declare_parameters, publisher, run_node, subscriber
@@ -119,7 +119,7 @@ class SimNode(Node):
         # on the next spin instead of at the next tick (which cost a run half a tick per episode).
         self._start_soon = self.create_guard_condition(self._guarded(self._tick))
         data = self.data
-        self._identity_text = messages.identity_json(self.identity, host, pid, data.episode_files)
+        self._identity_text = episode_messages.identity_json(self.identity, host, pid, data.episode_files)
         self._identity_timer = self.create_timer(IDENTITY_PERIOD_S, self._guarded(self._announce_identity))
         self._diagnostics_timer = self.create_timer(REPORT_PERIOD_S, self._guarded(self._report))
         self._announce_identity()
@@ -149,7 +149,7 @@ class SimNode(Node):
                 if running is not None and self._running.get(running.instr_id) is running:
                     self._fail(running, _error_reason(error))
                 else:
-                    self._status(messages.EVENT_ERROR, "-", _error_reason(error), warn=True)
+                    self._status(episode_messages.EVENT_ERROR, "-", _error_reason(error), warn=True)
             finally:
                 self._handling = None
 
@@ -174,9 +174,9 @@ class SimNode(Node):
             return response
         done = []
         for running in list(self._running.values()):
-            self._status(messages.EVENT_CANCELLED, running.instr_id, f"by ~/cancel at step {running.key}")
+            self._status(episode_messages.EVENT_CANCELLED, running.instr_id, f"by ~/cancel at step {running.key}")
             done.append(f"cancelled episode {running.instr_id} at {running.key}")
-            self._finish(running, messages.STATUS_CANCELLED)
+            self._finish(running, episode_messages.STATUS_CANCELLED)
         response.success, response.message = True, "; ".join(done)
         return response
 
@@ -205,8 +205,8 @@ class SimNode(Node):
                 self._handling = running
                 timeout = self.config.step_timeout
                 reason = f"no valid {messages.TOPIC_CHOSEN_VIEWPOINT} within step_timeout = {timeout:g} s"
-                self._status(messages.EVENT_TIMEOUT, running.key, reason, warn=True)
-                self._finish(running, messages.STATUS_TIMEOUT)
+                self._status(episode_messages.EVENT_TIMEOUT, running.key, reason, warn=True)
+                self._finish(running, episode_messages.STATUS_TIMEOUT)
         self._handling = None
         if any(running.free for running in self._running.values()):
             return  # a person's episode runs alone
@@ -223,7 +223,7 @@ class SimNode(Node):
         if self.config.wait_for_agent and not self._agent_connected():
             if not self._waiting_reported:
                 self._status(
-                    messages.EVENT_WAITING,
+                    episode_messages.EVENT_WAITING,
                     "agent",
                     f"no agent connected (needs a subscriber of {messages.TOPIC_NAVIGABLE} "
                     f"and {messages.TOPIC_OBSERVATION} and a publisher of {messages.TOPIC_CHOSEN_VIEWPOINT})",
@@ -264,7 +264,7 @@ class SimNode(Node):
             try:
                 observation = running.env.reset([episode])[0]
                 reason = f"{kind} in scan {episode.scan} at {episode.path[0]}: {quote(episode.instruction)}"
-                self._status(messages.EVENT_STARTED, episode.instr_id, reason)
+                self._status(episode_messages.EVENT_STARTED, episode.instr_id, reason)
                 self._publish_step(running, observation)
             except Exception as error:  # noqa: BLE001  (the others start all the same)
                 self._fail(running, _error_reason(error))
@@ -323,7 +323,7 @@ class SimNode(Node):
             self.stats.counts["steps_answered"] += 1
         if choice.viewpoint == STOP_NAME:
             running.env.stop(0)
-            self._finish(running, messages.STATUS_STOPPED)
+            self._finish(running, episode_messages.STATUS_STOPPED)
         elif choice.viewpoint in running.names:
             if self.config.motion == DRIVE:
                 self._drive_to(running, choice.viewpoint)
@@ -338,7 +338,7 @@ class SimNode(Node):
         """The agent stands at ``viewpoint``: the next step, or the end at the step limit."""
         observation = running.env.move_to(0, viewpoint)
         if observation.done:
-            self._finish(running, messages.STATUS_MAX_STEPS)
+            self._finish(running, episode_messages.STATUS_MAX_STEPS)
         else:
             self._publish_step(running, observation)
 
@@ -371,8 +371,8 @@ class SimNode(Node):
         return self.get_clock().now().to_msg()
 
     def _fail(self, running: Running, reason: str) -> None:
-        self._status(messages.EVENT_ERROR, running.instr_id, reason, warn=True)
-        self._finish(running, messages.STATUS_ERROR)
+        self._status(episode_messages.EVENT_ERROR, running.instr_id, reason, warn=True)
+        self._finish(running, episode_messages.STATUS_ERROR)
 
     def _release(self, running: Running) -> list[tuple[str, float, float]]:
         """Take ``running`` out of the running episodes; its walk (the start alone if it never reset)."""
@@ -397,17 +397,23 @@ class SimNode(Node):
         if not running.free:
             try:
                 distance = self.data.world.distance_fn(episode.scan)
-                scores = messages.score_episode([step[0] for step in trajectory], episode.path, distance, status)
+                scores = episode_messages.score_episode(
+                    [step[0] for step in trajectory], episode.path, distance, status
+                )
             except Exception as error:  # noqa: BLE001  (recorded as an error without metrics)
-                self._status(messages.EVENT_ERROR, episode.instr_id, f"not scored: {_error_reason(error)}", warn=True)
-                status = messages.STATUS_ERROR
+                self._status(
+                    episode_messages.EVENT_ERROR, episode.instr_id, f"not scored: {_error_reason(error)}", warn=True
+                )
+                status = episode_messages.STATUS_ERROR
         values = None if scores is None else scores.as_dict()
-        result = messages.episode_result_json(episode.instr_id, episode.scan, trajectory, status, values)
+        result = episode_messages.episode_result_json(episode.instr_id, episode.scan, trajectory, status, values)
         self._result_pub.publish(string_msg(result))
         self.stats.counts["episodes_done"] += 1
         self.stats.counts[f"episodes_{status}"] += 1
         self._status(
-            messages.EVENT_FINISHED, episode.instr_id, sim_episode.finished_reason(status, len(trajectory) - 1, scores)
+            episode_messages.EVENT_FINISHED,
+            episode.instr_id,
+            sim_episode.finished_reason(status, len(trajectory) - 1, scores),
         )
         if not running.free:
             self._results.append((status, scores))
@@ -422,7 +428,7 @@ class SimNode(Node):
         reason, table = sim_episode.summary(self._results, NODE_NAME)
         if table is not None:
             self.get_logger().info(table)
-        self._status(messages.EVENT_SUMMARY, "all", reason)
+        self._status(episode_messages.EVENT_SUMMARY, "all", reason)
         self._report()  # the last report before an exit_when_done sim stops
         if self.config.exit_when_done:
             self._result_pub.wait_for_all_acked(Duration(seconds=RESULT_ACK_TIMEOUT_S))
@@ -433,7 +439,7 @@ class SimNode(Node):
     def _on_instruction(self, message: String) -> None:
         """A person's instruction interrupts the running episodes (dataset ones restart after it)."""
         try:
-            text = messages.check_instruction(message.data, self.config.max_instruction_characters)
+            text = episode_messages.check_instruction(message.data, self.config.max_instruction_characters)
         except MessageError as error:
             self._reject("instruction", f"{error} (ignored)")
             return
@@ -441,7 +447,7 @@ class SimNode(Node):
         for running in interrupted:
             then = "it restarts after the free episode" if not running.free else "it publishes no result"
             reason = f"a person's {messages.TOPIC_INSTRUCTION} replaces it ({then})"
-            self._status(messages.EVENT_INTERRUPTED, running.instr_id, reason)
+            self._status(episode_messages.EVENT_INTERRUPTED, running.instr_id, reason)
         # The free episode starts where the first of them stands; the others keep their order.
         for running in reversed(interrupted):
             self._release(running)
@@ -449,13 +455,13 @@ class SimNode(Node):
                 self._queue.appendleft(running.episode)
         if not interrupted and self._pending_human is not None:
             reason = f"{quote(self._pending_human)} replaced before it started"
-            self._status(messages.EVENT_INTERRUPTED, "instruction", reason)
+            self._status(episode_messages.EVENT_INTERRUPTED, "instruction", reason)
         self._pending_human = text
         self._start_soon.trigger()
 
     def _on_identity(self, message: String) -> None:
         try:
-            identity = messages.parse_identity(message.data)
+            identity = episode_messages.parse_identity(message.data)
         except MessageError as error:
             self._reject("identity", str(error))
             return
@@ -464,7 +470,7 @@ class SimNode(Node):
             return
         self._others.add(other)
         self._status(
-            messages.EVENT_CLASH,
+            episode_messages.EVENT_CLASH,
             quote(other),
             f"another sim on ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID', '0')} "
             f"(host {quote(identity.get('host', '?'))}, pid {identity.get('pid', '?')}, serving "
@@ -477,10 +483,10 @@ class SimNode(Node):
 
     def _reject(self, subject: str, reason: str) -> None:
         self.stats.counts["messages_rejected"] += 1
-        self._status(messages.EVENT_REJECTED, subject, reason, warn=True)
+        self._status(episode_messages.EVENT_REJECTED, subject, reason, warn=True)
 
     def _status(self, event: str, subject: str, reason: str, warn: bool = False) -> None:
-        line = messages.status_line(event, subject, reason)
+        line = episode_messages.status_line(event, subject, reason)
         # rclpy fixes a logging call site's severity at its first call, hence two call sites.
         if warn:
             self.get_logger().warning(line)

@@ -39,7 +39,7 @@ from agent_processes import (
     sim_command,
 )
 from graph_sim.env import BatchEnv, Observation
-from selfmon_ros import markers, messages, node_main
+from selfmon_ros import episode_messages, markers, messages, node_main
 from selfmon_ros.agent import checkpoint
 from selfmon_ros.agent.decoding import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import EpisodeStepper, report_warnings
@@ -153,7 +153,7 @@ def make_fake_sim(node: rclpy.node.Node, executor: SingleThreadedExecutor, publi
     node.create_subscription(
         String,
         messages.TOPIC_EPISODE_RESULT,
-        lambda m: sim.results.append(messages.parse_episode_result(m.data)),
+        lambda m: sim.results.append(episode_messages.parse_episode_result(m.data)),
         qos_profile(messages.TOPIC_EPISODE_RESULT),
     )
     return sim
@@ -361,9 +361,11 @@ def test_concurrent_episodes_each_answered_and_a_result_frees_its_slot(
             start_episode(episode)
             env[episode.instr_id].move_to(0, answer(episode, 0, start[episode.instr_id]))
             trajectory = env[episode.instr_id].trajectories()[episode.instr_id]
-            status = messages.STATUS_MAX_STEPS
+            status = episode_messages.STATUS_MAX_STEPS
             result_pub.publish(
-                String(data=messages.episode_result_json(episode.instr_id, episode.scan, trajectory, status, None))
+                String(
+                    data=episode_messages.episode_result_json(episode.instr_id, episode.scan, trajectory, status, None)
+                )
             )
             sim.spin_for(QUIET_PERIOD_S)
         start_episode(last)

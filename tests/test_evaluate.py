@@ -28,7 +28,7 @@ from graph_sim import dataset
 from graph_sim.features import GEOMETRY_DIM
 from graph_sim.metrics import aggregate, episode_metrics
 from graph_sim.panorama import ORIENTATION_DIM
-from selfmon_ros import evaluate, messages, run_setup
+from selfmon_ros import episode_messages, evaluate, messages, run_setup
 from selfmon_ros.agent.checkpoint import save_checkpoint
 from selfmon_ros.agent.decoding import EVENT_BACKTRACK, GREEDY, PROGRESS, ROLLBACK
 from selfmon_ros.agent.inference import InferenceResult, metrics_per_episode, run_inference
@@ -96,7 +96,9 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
 
     contents = read_bag(bag)
     assert contents.complete and contents.custom_data["selfmon_ros.mode"] == mode
-    results = [messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)]
+    results = [
+        episode_messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)
+    ]
     assert [r["instr_id"] for r in results] == [e.instr_id for e in tiny.episodes]
     for result, episode in zip(results, reference.episodes, strict=False):
         assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard, result["instr_id"]
@@ -170,7 +172,9 @@ def test_concurrent_episodes_walk_and_score_bit_for_bit_as_one_at_a_time(
     contents = read_bag(bag)
     results = {
         r["instr_id"]: r
-        for r in (messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT))
+        for r in (
+            episode_messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)
+        )
     }
     assert sorted(results) == sorted(e.instr_id for e in tiny.episodes)
     for episode in reference.episodes:
@@ -180,7 +184,7 @@ def test_concurrent_episodes_walk_and_score_bit_for_bit_as_one_at_a_time(
         if message.topic == messages.TOPIC_NAVIGABLE:
             running.add(message.decode().header.frame_id.rsplit("/", 1)[0])
         elif message.topic == messages.TOPIC_EPISODE_RESULT:
-            running.discard(messages.parse_episode_result(message.decode().data)["instr_id"])
+            running.discard(episode_messages.parse_episode_result(message.decode().data)["instr_id"])
         most = max(most, len(running))
     assert most == 4
 
@@ -214,7 +218,9 @@ def test_kill_9_of_the_evaluator_takes_its_nodes_down_and_leaves_a_bag_that_scor
     contents = read_bag(bag)
     assert not contents.complete and "the writer never closed the bag" in contents.problem
     assert contents.custom_data["selfmon_ros.mode"] == PROGRESS
-    results = [messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)]
+    results = [
+        episode_messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)
+    ]
     reference = tiny.reference(PROGRESS)
     assert 1 <= len(results) < len(tiny.episodes)
     for result, episode in zip(results, reference.episodes, strict=False):  # a prefix of the run, each episode whole
@@ -351,7 +357,9 @@ def test_a_geometry_checkpoint_is_evaluated_on_geometry_features_by_default(
     assert widths == {GEOMETRY_DIM + ORIENTATION_DIM}
     store = dataset.DatasetPaths(tiny.root / "connectivity", (), None, "geometry").open_features(episodes)
     reference = run_inference(model, tiny.vocab, tiny.world, store.get, episodes, GREEDY, cfg, batch_size=1)
-    results = [messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)]
+    results = [
+        episode_messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)
+    ]
     assert [r["instr_id"] for r in results] == [e.instr_id for e in episodes]
     for result, episode in zip(results, reference.episodes, strict=False):
         assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard, result["instr_id"]
@@ -426,7 +434,9 @@ def test_from_bag_reads_no_features(tiny: TinyAgent, tmp_path: Path, capsys: pyt
         "selfmon_ros.feature_source": "tsv",
     }
     with BagWriter(tmp_path / "bag", custom_data=custom) as writer:
-        text = messages.episode_result_json(episode.instr_id, episode.scan, trajectory, messages.STATUS_STOPPED)
+        text = episode_messages.episode_result_json(
+            episode.instr_id, episode.scan, trajectory, episode_messages.STATUS_STOPPED
+        )
         writer.write(messages.TOPIC_EPISODE_RESULT, 1, serialize_message(String(data=text)))
     figures = tmp_path / "figures.json"
     assert evaluate.main(["--from-bag", str(tmp_path / "bag"), "--metrics-json", str(figures)]) == 0, (

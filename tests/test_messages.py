@@ -11,7 +11,8 @@ import pytest
 from fixtures import CORRIDOR, STAR, feature_source, instruction, make_world
 from graph_sim.env import BatchEnv
 from graph_sim.panorama import ORIENTATION_DIM, navigable
-from selfmon_ros import messages
+from selfmon_ros import episode_messages, messages, monitor_messages
+from selfmon_ros.episode_messages import episode_result_json, parse_episode_result, status_line
 from selfmon_ros.messages import (
     STOP_NAME,
     TOPIC_CHOSEN_VIEWPOINT,
@@ -21,15 +22,12 @@ from selfmon_ros.messages import (
     ArrayDimension,
     MessageError,
     check_navigable,
-    episode_result_json,
     flatten_features,
     make_key,
     navigable_fields,
     pair,
     parse_choice,
-    parse_episode_result,
     parse_key,
-    status_line,
     unflatten_features,
 )
 
@@ -253,8 +251,8 @@ def test_outside_text_is_quoted_to_200_characters_with_its_length() -> None:
 
 
 def test_announcements_and_instructions_are_bounded() -> None:
-    announced = messages.check_announcement("7_2", "walk to the kitchen", 100)
-    assert announced == messages.EpisodeAnnouncement("7_2", "walk to the kitchen")
+    announced = episode_messages.check_announcement("7_2", "walk to the kitchen", 100)
+    assert announced == episode_messages.EpisodeAnnouncement("7_2", "walk to the kitchen")
     for key, value, problem in [
         ("", "go", "field 'key'"),
         (" 7_2", "go", "field 'key'"),
@@ -262,9 +260,9 @@ def test_announcements_and_instructions_are_bounded() -> None:
         ("7_2", "x" * 101, "101 characters"),
     ]:
         with pytest.raises(MessageError, match=problem):
-            messages.check_announcement(key, value, 100)
+            episode_messages.check_announcement(key, value, 100)
     with pytest.raises(MessageError, match="topic /instruction, field 'data': 2000 characters, more than the limit"):
-        messages.check_instruction("w" * 2000, 1000)
+        episode_messages.check_instruction("w" * 2000, 1000)
 
 
 def test_limits_refuse_oversized_steps_before_reading_them() -> None:
@@ -283,14 +281,14 @@ def test_limits_refuse_oversized_steps_before_reading_them() -> None:
 
 
 def test_keyed_progress_and_sim_identity_round_trip() -> None:
-    fields = messages.progress_keyed_fields(KEY, 0.25)
-    assert messages.check_progress_keyed(fields.dims, fields.data) == (KEY, 0.25)
+    fields = monitor_messages.progress_keyed_fields(KEY, 0.25)
+    assert monitor_messages.check_progress_keyed(fields.dims, fields.data) == (KEY, 0.25)
     with pytest.raises(MessageError, match="expected a finite value in \\[0, 1\\]"):
-        messages.progress_keyed_fields(KEY, 1.5)
-    text = messages.identity_json("host:1:ab", "host", 1, "R2R_x.json")
-    assert messages.parse_identity(text)["id"] == "host:1:ab"
+        monitor_messages.progress_keyed_fields(KEY, 1.5)
+    text = episode_messages.identity_json("host:1:ab", "host", 1, "R2R_x.json")
+    assert episode_messages.parse_identity(text)["id"] == "host:1:ab"
     with pytest.raises(MessageError, match="topic /sim_identity"):
-        messages.parse_identity("{}")
+        episode_messages.parse_identity("{}")
 
 
 # -------------------------------------------------------------------------- /episode_result
@@ -300,7 +298,9 @@ TRAJECTORY = [("a0", 0.0, 0.0), ("a1", 0.0, 0.0), ("a2", 0.0, 0.0)]
 
 
 def test_episode_result_round_trips_and_omits_metrics_without_a_reference() -> None:
-    text = episode_result_json("7_2", CORRIDOR, TRAJECTORY, messages.STATUS_STOPPED, {"success": True, "spl": 0.5})
+    text = episode_result_json(
+        "7_2", CORRIDOR, TRAJECTORY, episode_messages.STATUS_STOPPED, {"success": True, "spl": 0.5}
+    )
     result = parse_episode_result(text)
     assert result == {
         "instr_id": "7_2",
@@ -309,7 +309,9 @@ def test_episode_result_round_trips_and_omits_metrics_without_a_reference() -> N
         "status": "stopped",
         "metrics": {"success": 1.0, "spl": 0.5},
     }
-    free = parse_episode_result(episode_result_json("free_1", CORRIDOR, TRAJECTORY[:1], messages.STATUS_TIMEOUT))
+    free = parse_episode_result(
+        episode_result_json("free_1", CORRIDOR, TRAJECTORY[:1], episode_messages.STATUS_TIMEOUT)
+    )
     assert "metrics" not in free
 
 
@@ -336,7 +338,7 @@ def test_bad_episode_results_are_refused(change: dict, problem: str) -> None:
 
 def test_episode_result_json_refuses_non_finite_metrics_and_bad_text() -> None:
     with pytest.raises(MessageError, match=r"field 'metrics.nav_error': expected a finite number, got nan"):
-        episode_result_json("7_2", CORRIDOR, TRAJECTORY, messages.STATUS_STOPPED, {"nav_error": math.nan})
+        episode_result_json("7_2", CORRIDOR, TRAJECTORY, episode_messages.STATUS_STOPPED, {"nav_error": math.nan})
     with pytest.raises(MessageError, match="field 'data': invalid JSON at character 0"):
         parse_episode_result("not json")
     with pytest.raises(MessageError, match="field 'instr_id': missing"):
@@ -347,7 +349,7 @@ def test_episode_result_json_refuses_non_finite_metrics_and_bad_text() -> None:
 
 
 def test_status_line_starts_with_its_event() -> None:
-    line = status_line(messages.EVENT_REJECTED, KEY, "viewpoint 'x' is not navigable")
+    line = status_line(episode_messages.EVENT_REJECTED, KEY, "viewpoint 'x' is not navigable")
     assert line == "rejected 7_2/3: viewpoint 'x' is not navigable"
     with pytest.raises(ValueError, match="unknown status event"):
         status_line("exploded", KEY, "no")
@@ -383,9 +385,9 @@ def test_qos_table_matches_the_topic_design() -> None:
 
 def test_text_attention_is_one_weight_per_token_under_the_step_key() -> None:
     weights = np.array([0.1, 0.6, 0.3], dtype=np.float32)
-    fields = messages.text_attention_fields(KEY, weights)
+    fields = monitor_messages.text_attention_fields(KEY, weights)
     assert fields.key == KEY and fields.dims == (ArrayDimension(KEY, 3, 3),)
-    key, back = messages.check_text_attention(fields.dims, fields.data)
+    key, back = monitor_messages.check_text_attention(fields.dims, fields.data)
     assert key == KEY
     np.testing.assert_array_equal(back, weights)
 
@@ -401,11 +403,11 @@ def test_text_attention_is_one_weight_per_token_under_the_step_key() -> None:
 )
 def test_bad_text_attention_is_refused(weights: list[float], problem: str) -> None:
     with pytest.raises(MessageError) as raised:
-        messages.text_attention_fields(KEY, weights)
+        monitor_messages.text_attention_fields(KEY, weights)
     assert str(raised.value).startswith("topic /text_attention, key '7_2/3', field 'data': ")
     assert problem in str(raised.value)
     with pytest.raises(MessageError, match=r"field 'layout.dim\[0\]': size/stride 3/3 but 2 values"):
-        messages.check_text_attention([ArrayDimension(KEY, 3, 3)], [0.5, 0.5])
+        monitor_messages.check_text_attention([ArrayDimension(KEY, 3, 3)], [0.5, 0.5])
 
 
 @pytest.mark.parametrize(
@@ -423,10 +425,10 @@ def test_bad_text_attention_is_refused(weights: list[float], problem: str) -> No
 )
 def test_progress_is_a_finite_value_in_minus_one_to_one(value: object, ok: bool) -> None:
     if ok:
-        assert messages.check_progress(value) == value
+        assert monitor_messages.check_progress(value) == value
     else:
         with pytest.raises(MessageError, match="topic /progress, field 'data': expected"):
-            messages.check_progress(value)
+            monitor_messages.check_progress(value)
 
 
 # ---------------------------------------------------------------------- msg_docs pages

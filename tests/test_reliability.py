@@ -29,7 +29,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
 
 from agent_processes import START_TIMEOUT_S, TinyAgent, agent_command, evaluate_command, node_process, sim_command
-from selfmon_ros import messages
+from selfmon_ros import episode_messages, messages
 from selfmon_ros.agent.decoding import GREEDY, PROGRESS
 from selfmon_ros.ros_messages import qos_profile
 
@@ -39,7 +39,7 @@ SPIN_PERIOD_S = 0.01
 RUN_TIMEOUT_S = 120.0
 TYPED_INSTRUCTIONS = 20
 PERSON_QOS = 10  # rclpy's default profile (reliable, volatile, depth 10): what `ros2 topic pub` offers
-ENDED_BY_THE_AGENT = (messages.STATUS_STOPPED, messages.STATUS_MAX_STEPS)
+ENDED_BY_THE_AGENT = (episode_messages.STATUS_STOPPED, episode_messages.STATUS_MAX_STEPS)
 STALL_START_DELAY_S = 10.0
 STALL_DISCOVERY_S = 2.0
 
@@ -227,7 +227,7 @@ def test_a_late_answer_after_a_timeout_never_moves_the_next_episode(tiny: TinyAg
             agent.process.send_signal(signal.SIGCONT)  # it now reads the stalled step, then the new one
         someone.spin_until(lambda: {r["instr_id"] for r in someone.results} >= set(order), "every result")
         results = {r["instr_id"]: r for r in someone.results}
-    assert results[stalled.instr_id]["status"] == messages.STATUS_TIMEOUT
+    assert results[stalled.instr_id]["status"] == episode_messages.STATUS_TIMEOUT
     for instr_id in order[1:]:  # every later episode walks exactly the reference
         assert results[instr_id]["status"] in ENDED_BY_THE_AGENT, (instr_id, results[instr_id])
         assert [tuple(s) for s in results[instr_id]["trajectory"]] == reference[instr_id].leaderboard, instr_id
@@ -313,7 +313,7 @@ def test_bad_features_stop_evaluate_at_start_or_fail_one_episode_and_the_sim_goe
         alive = sim.process.poll() is None
     results = {r["instr_id"]: r for r in someone.results}
     assert alive, sim.log()
-    assert results[victim.instr_id]["status"] == messages.STATUS_ERROR
+    assert results[victim.instr_id]["status"] == episode_messages.STATUS_ERROR
     assert all(results[i]["status"] in ENDED_BY_THE_AGENT for i in order[1:]), results
     error = next(s for s in someone.statuses if s.startswith(f"error {victim.instr_id}:"))
     assert "features.tsv" in error and f"record {line} (" in error, error
@@ -492,8 +492,8 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
     results = [json.loads(m.decode().data) for m in read_bag(bag).on(messages.TOPIC_EPISODE_RESULT)]
     recorded = [r["instr_id"] for r in results if r["instr_id"] in ids]
     assert sorted(recorded) == sorted(ids), "every dataset episode recorded exactly once"
-    assert all(r["status"] in messages.EPISODE_STATUSES for r in results)
-    statuses = {status: sum(r["status"] == status for r in results) for status in messages.EPISODE_STATUSES}
+    assert all(r["status"] in episode_messages.EPISODE_STATUSES for r in results)
+    statuses = {status: sum(r["status"] == status for r in results) for status in episode_messages.EPISODE_STATUSES}
     print(f"chaos: exit {code}, kills {kills}, typed {typed}, statuses of all results {statuses}")
     assert sum(kills.values()) >= 3 and typed >= 3, (kills, typed)
     leftovers = [pid for pid in _all_pids() if _runs_node(pid, str(checkpoint)) or _runs_node(pid, str(root))]

@@ -21,7 +21,7 @@ from graph_sim import formats
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.tokens import tokenize
 from graph_sim.world import World
-from selfmon_ros import bag, evaluate, messages, report, scoring
+from selfmon_ros import bag, episode_messages, evaluate, messages, report, scoring
 from selfmon_ros.bag import BagWriter, read_bag
 
 TYPES = bag.typestore().types
@@ -83,9 +83,11 @@ class Recording:
         self.write(messages.TOPIC_TEXT_ATTENTION, float_array(key, attention))
 
     def result(self, episode: formats.InstructionEpisode, walk: list[str], world: World, status: str) -> None:
-        scores = messages.score_episode(walk, episode.path, world.distance_fn(episode.scan), status)
+        scores = episode_messages.score_episode(walk, episode.path, world.distance_fn(episode.scan), status)
         trajectory = [(vp, 0.0, 0.0) for vp in walk]
-        text = messages.episode_result_json(episode.instr_id, episode.scan, trajectory, status, scores.as_dict())
+        text = episode_messages.episode_result_json(
+            episode.instr_id, episode.scan, trajectory, status, scores.as_dict()
+        )
         self.write(messages.TOPIC_EPISODE_RESULT, TYPES[bag.STRING](data=text))
 
     def close(self) -> None:
@@ -113,7 +115,7 @@ def record_episode(
     for step in range(len(walk)):  # the last step is the STOP
         if step not in backs:  # arriving from a walk back, the agent resumes without decoding
             recording.step(episode.instr_id, step, min(1.0, 0.2 + 0.15 * step), attention_of(length, step))
-    recording.result(episode, walk, world, messages.STATUS_STOPPED)
+    recording.result(episode, walk, world, episode_messages.STATUS_STOPPED)
 
 
 def png_size(path_or_bytes: Path | bytes) -> tuple[int, int]:
@@ -202,7 +204,7 @@ def test_bad_input_is_refused_naming_the_file_and_field(
     recording = Recording(tmp_path / "bag", root)
     recording.announce(episode)
     recording.step(episode.instr_id, 0, 0.5, np.full(4, 0.1))  # sums to 0.4
-    recording.result(episode, [episode.path[0]], world, messages.STATUS_STOPPED)
+    recording.result(episode, [episode.path[0]], world, episode_messages.STATUS_STOPPED)
     recording.close()
 
     assert evaluate.main(["--from-bag", str(tmp_path / "bag"), "--report", str(tmp_path / "out"), "--quiet"]) == 2

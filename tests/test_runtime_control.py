@@ -14,7 +14,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from agent_processes import TinyAgent, agent_command, node_process, ros_node, sim_command, spin_until
-from selfmon_ros import messages
+from selfmon_ros import episode_messages, messages
 from selfmon_ros.agent.decoding import PROGRESS
 from selfmon_ros.node_main import publisher, subscriber
 
@@ -54,7 +54,7 @@ def test_sim_cancel_ends_the_episode_as_cancelled_and_diagnostics_count_it(
         answer = call(node, executor, Trigger, "/sim/cancel", Trigger.Request())
         assert answer.success and f"cancelled episode {announced[0]}" in answer.message
         assert spin_until(executor, lambda: bool(results))
-        assert results[0]["instr_id"] == announced[0] and results[0]["status"] == messages.STATUS_CANCELLED
+        assert results[0]["instr_id"] == announced[0] and results[0]["status"] == episode_messages.STATUS_CANCELLED
         assert results[0]["metrics"]["success"] == 0.0  # scored as failed
         assert spin_until(
             executor, lambda: any(d.get("episodes_cancelled") == "1" for d in diagnostics_of(reports, "sim"))

@@ -38,7 +38,7 @@ from graph_sim.features import GEOMETRY_DIM, FeatureStore, geometry_panoramas
 from graph_sim.panorama import ORIENTATION_DIM, navigable, orientation_features
 from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import Scan
-from selfmon_ros import messages
+from selfmon_ros import episode_messages, messages
 from selfmon_ros.messages import STOP_NAME, NavigableFields
 from selfmon_ros.ros_messages import features_from_msg, navigable_from_msg, qos_profile
 
@@ -214,7 +214,7 @@ def make_client(node: rclpy.node.Node, executor: SingleThreadedExecutor, sim: Si
         client.arrival[key + "#f"] = time.monotonic()
 
     def on_result(message: String) -> None:
-        client.results.append(messages.parse_episode_result(message.data))
+        client.results.append(episode_messages.parse_episode_result(message.data))
         client.result_times.append(time.monotonic())
 
     node.create_subscription(JointState, messages.TOPIC_NAVIGABLE, on_navigable, qos_profile(messages.TOPIC_NAVIGABLE))
@@ -299,7 +299,7 @@ def test_oracle_agent_succeeds_everywhere_and_results_match_graph_sim(
     env = BatchEnv(tiny.world, tiny.store.get, max_steps=20)
     for result in client.results:
         episode = tiny.episodes[result["instr_id"]]
-        assert result["status"] == messages.STATUS_STOPPED
+        assert result["status"] == episode_messages.STATUS_STOPPED
         assert result["scan"] == episode.scan
         assert [tuple(step) for step in result["trajectory"]] == oracle_path(tiny.world, episode)
         viewpoints = [step[0] for step in result["trajectory"]]
@@ -341,7 +341,7 @@ def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
         }
         for choice, reason in rejections.items():
             client.choose(choice)
-            line = client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/0:")
+            line = client.wait_status(f"{episode_messages.EVENT_REJECTED} {instr_id}/0:")
             assert reason in line, line
             assert sim.process.poll() is None, sim.log()
 
@@ -352,30 +352,30 @@ def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
         onward = scan.next_step(hop, goal) if hop != goal else STOP_NAME
         for key in (f"{instr_id}/0", "other_episode/1", f"{instr_id}/2"):
             client.choose(onward, key)
-            line = client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/1:")
+            line = client.wait_status(f"{episode_messages.EVENT_REJECTED} {instr_id}/1:")
             assert f"for key '{key}' is stale or foreign: the step awaiting a choice is '{instr_id}/1'" in line
         client.choose(onward, "")
         assert "field 'key': expected '<instr_id>/<step>'" in client.wait_status(
-            f"{messages.EVENT_REJECTED} {instr_id}/1:"
+            f"{episode_messages.EVENT_REJECTED} {instr_id}/1:"
         )
         assert f"{instr_id}/2" not in client.navigable and not client.results
         client.choose(hop)  # offered at step 0, but that is where the agent now stands
-        assert "is where the agent stands" in client.wait_status(f"{messages.EVENT_REJECTED} {instr_id}/1:")
+        assert "is where the agent stands" in client.wait_status(f"{episode_messages.EVENT_REJECTED} {instr_id}/1:")
         stale = next((v for v in first.navigable.viewpoints if v not in second.navigable.names and v != hop), None)
         if stale is not None:
             client.choose(stale)
             assert "is stale: it was navigable at step 0" in client.wait_status(
-                f"{messages.EVENT_REJECTED} {instr_id}/1:"
+                f"{episode_messages.EVENT_REJECTED} {instr_id}/1:"
             )
 
         keys = play_oracle(client, tiny, instr_id, hop, first_step=1)
         client.spin_until(lambda: len(client.results) == 1, RUN_TIMEOUT_S, "the result")
         client.choose(hop, keys[-1])  # nothing awaits a choice any more
-        assert "is stale: no step awaits a choice" in client.wait_status(f"{messages.EVENT_REJECTED} idle:")
+        assert "is stale: no step awaits a choice" in client.wait_status(f"{episode_messages.EVENT_REJECTED} idle:")
         assert sim.process.poll() is None, sim.log()
         returncode = sim.interrupt()
     assert_clean_exit(sim, returncode)
-    assert client.results[0]["status"] == messages.STATUS_STOPPED
+    assert client.results[0]["status"] == episode_messages.STATUS_STOPPED
     assert client.results[0]["metrics"]["success"] == 1.0
     assert len(client.results[0]["trajectory"]) == len(keys) + 1  # start, the first hop, one move per later step
 
@@ -394,12 +394,12 @@ def test_silent_agent_times_out_within_step_timeout_and_the_next_episode_starts(
         step = client.wait_step(f"{silent_id}/0")
         client.spin_until(lambda: bool(client.results), SHORT_STEP_TIMEOUT_S + TIMEOUT_SLACK_S, "the timeout result")
         waited = client.result_times[0] - step.received_at
-        assert client.wait_status(f"{messages.EVENT_TIMEOUT} {silent_id}/0:")
+        assert client.wait_status(f"{episode_messages.EVENT_TIMEOUT} {silent_id}/0:")
         client.wait_step(f"{next_id}/0")
         returncode = sim.interrupt()  # Ctrl-C while a step awaits the agent
     assert_clean_exit(sim, returncode)
     result = client.results[0]
-    assert result["status"] == messages.STATUS_TIMEOUT
+    assert result["status"] == episode_messages.STATUS_TIMEOUT
     assert SHORT_STEP_TIMEOUT_S - TIMEOUT_SLACK_S < waited < SHORT_STEP_TIMEOUT_S + TIMEOUT_SLACK_S
     assert result["trajectory"] == [[tiny.episodes[silent_id].path[0], tiny.episodes[silent_id].heading, 0.0]]
     assert result["metrics"]["success"] == 0.0 and result["metrics"]["spl"] == 0.0  # recorded as failed
@@ -424,11 +424,13 @@ def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
         assert not any(key.startswith("free_") for key in client.navigable)  # its own instruction is no human's
 
         client.instruction.publish(String(data="walk " * 200_000))  # 1 MB: refused, quoted, nothing changes
-        refused = client.wait_status(f"{messages.EVENT_REJECTED} instruction:")
+        refused = client.wait_status(f"{episode_messages.EVENT_REJECTED} instruction:")
         assert "1000000 characters, more than the limit of 5000" in refused and len(refused) < 500, refused[:600]
         assert not any(key.startswith("free_") for key in client.navigable)
         client.instruction.publish(String(data=HUMAN_INSTRUCTION))
-        assert "restarts after the free episode" in client.wait_status(f"{messages.EVENT_INTERRUPTED} {instr_id}:")
+        assert "restarts after the free episode" in client.wait_status(
+            f"{episode_messages.EVENT_INTERRUPTED} {instr_id}:"
+        )
         free = client.wait_step("free_1/0")
         assert client.instructions[-1] == ("free_1", HUMAN_INSTRUCTION)  # announced under the free episode's id
         heading = next(c.heading for c in navigable(scan, episode.path[0], episode.heading) if c.viewpoint == hop)
@@ -440,7 +442,7 @@ def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
         # The interrupted episode again, from its start and with the same keys.
         play_oracle(client, tiny, instr_id, episode.path[0], since=stopped_free_at)
         client.spin_until(lambda: len(client.results) == 2, RUN_TIMEOUT_S, "the restarted episode's result")
-        assert client.wait_status(f"{messages.EVENT_SUMMARY} all: 1 episodes")
+        assert client.wait_status(f"{episode_messages.EVENT_SUMMARY} all: 1 episodes")
         returncode = sim.interrupt()
     assert_clean_exit(sim, returncode)
     free_result, dataset_result = client.results
@@ -448,7 +450,7 @@ def test_human_instruction_starts_a_free_episode_where_the_agent_stands(
         "instr_id": "free_1",
         "scan": episode.scan,
         "trajectory": [[hop, heading, 0.0]],
-        "status": messages.STATUS_STOPPED,
+        "status": episode_messages.STATUS_STOPPED,
     }  # no reference path: no metrics
     assert dataset_result["instr_id"] == instr_id and dataset_result["metrics"]["success"] == 1.0
     assert dataset_result["trajectory"][0][0] == episode.path[0]

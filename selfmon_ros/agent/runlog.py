@@ -15,7 +15,7 @@ from graph_sim import metrics
 
 LOG_CSV = "log.csv"
 LOG_JSONL = "log.jsonl"
-LOGGED_METRICS = metrics.DEFAULT_TABLE_COLUMNS + ("episodes",)
+LOGGED_METRICS = metrics.AGGREGATE_TABLE_COLUMNS  # log.csv: these per split, after TRAIN_COLUMNS
 TRAIN_COLUMNS = (  # log.csv's columns before the per-split metrics
     "iteration elapsed_s iterations_per_s loss cross_entropy progress_mse teacher_accuracy steps_per_episode "
     "env_s batching_s model_s eval_s max_rss_mb best"
