@@ -1,10 +1,13 @@
 """Cost per episode of every decoding mode on one checkpoint, rounds interleaved.
 
     python bench/bench_decode.py [--checkpoint PT] [--split val_unseen] [--episodes 270] [--repeats 5]
+                                 [--batch-size 64 1] [--clock wall|cpu]
 
-Prints, per mode, the median milliseconds per episode over the repeats with their min-max,
-and each mode's ratio to greedy taken within the same round (median and min-max of those
-ratios), so machine noise that hits a whole round cancels. One torch thread.
+Prints, per batch size and mode, the median milliseconds per episode over the repeats with
+their min-max, and each mode's ratio to greedy taken within the same round (median and
+min-max of those ratios), so machine noise that hits a whole round cancels. One torch
+thread. ``--clock cpu`` counts the process's CPU time, which other work on a busy machine
+disturbs less than the wall clock.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=270, help="instructions decoded per round")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--beam-size", type=int, default=15)
+    parser.add_argument("--batch-size", type=int, nargs="+", help="instructions per batch (default: the checkpoint's)")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -45,28 +50,34 @@ def main() -> int:
     world = paths.load_world(episodes)
     features = paths.open_features(episodes)
     modes = (GREEDY, PROGRESS, ROLLBACK, BEAM)
-    seconds: dict[str, list[float]] = {m: [] for m in modes}
-    success: dict[str, float] = {}
-    for round_index in range(args.repeats + 1):  # round 0 warms the feature reader's cache
-        for mode in modes if round_index % 2 else modes[::-1]:
-            start = time.perf_counter()
-            result = run_inference(model, checkpoint.vocab, world, features.get, episodes, mode, cfg)
-            elapsed = time.perf_counter() - start
-            if round_index:
-                seconds[mode].append(elapsed)
-            success[mode] = evaluate_result(result, world, episodes)["final"]["success"]
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     setting = f"{len(episodes)} episodes, beam {args.beam_size}, rollback width {ROLLBACK_WIDTH}, {args.repeats} rounds"
-    print(f"{args.checkpoint.name} on {args.split}: {setting}")
-    print("| mode | ms / episode, median [min-max] | x greedy, same round: median [min-max] | SR |")
-    print("|---|---:|---:|---:|")
-    greedy = np.array(seconds[GREEDY])
-    for mode in modes:
-        per_episode = np.array(seconds[mode]) / len(episodes) * 1e3
-        ratio = np.array(seconds[mode]) / greedy
-        print(
-            f"| {mode} | {np.median(per_episode):.2f} [{per_episode.min():.2f}-{per_episode.max():.2f}] | "
-            f"{np.median(ratio):.2f}x [{ratio.min():.2f}-{ratio.max():.2f}] | {success[mode]:.3f} |"
-        )
+    print(f"{args.checkpoint.name} on {args.split}: {setting}, {args.clock} clock")
+    print("| batch | mode | ms / episode, median [min-max] | x greedy, same round: median [min-max] | SR |")
+    print("|---:|---|---:|---:|---:|")
+    for batch_size in args.batch_size or [cfg.batch_size]:
+        seconds: dict[str, list[float]] = {m: [] for m in modes}
+        success: dict[str, float] = {}
+        for round_index in range(args.repeats + 1):  # round 0 warms the feature reader's cache
+            for mode in modes if round_index % 2 else modes[::-1]:
+                start = clock()
+                result = run_inference(
+                    model, checkpoint.vocab, world, features.get, episodes, mode, cfg, batch_size=batch_size
+                )
+                elapsed = clock() - start
+                if round_index:
+                    seconds[mode].append(elapsed)
+                success[mode] = evaluate_result(result, world, episodes)["final"]["success"]
+        greedy = np.array(seconds[GREEDY])
+        for mode in modes:
+            per_episode = np.array(seconds[mode]) / len(episodes) * 1e3
+            ratio = np.array(seconds[mode]) / greedy
+            print(
+                f"| {batch_size} | {mode} | {np.median(per_episode):.2f} "
+                f"[{per_episode.min():.2f}-{per_episode.max():.2f}] | "
+                f"{np.median(ratio):.2f}x [{ratio.min():.2f}-{ratio.max():.2f}] | {success[mode]:.3f} |",
+                flush=True,
+            )
     return 0
 
 

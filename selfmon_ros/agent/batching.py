@@ -17,13 +17,14 @@ from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros.agent.vocab import PAD_ID, Vocabulary
 
 
-def pad_rows(rows: Sequence[np.ndarray], fill: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Stack arrays of shape (n_i, *tail) into (len(rows), max n_i, *tail); also returns n_i."""
+def pad_rows(rows: Sequence[np.ndarray], fill: float = 0.0, width: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Stack arrays of shape (n_i, *tail) into (len(rows), max n_i or ``width``, *tail); also returns n_i."""
     if not rows:
         raise ValueError("cannot pad an empty batch")
     counts = np.fromiter((len(r) for r in rows), dtype=np.int64, count=len(rows))
     flat = np.concatenate(rows, axis=0)
-    out = np.full((len(rows), int(counts.max()), *flat.shape[1:]), fill, dtype=flat.dtype)
+    width = int(counts.max()) if width is None else max(width, int(counts.max()))
+    out = np.full((len(rows), width, *flat.shape[1:]), fill, dtype=flat.dtype)
     row_of = np.repeat(np.arange(len(rows)), counts)
     column_of = np.arange(len(flat)) - np.repeat(np.cumsum(counts) - counts, counts)
     out[row_of, column_of] = flat
@@ -44,9 +45,7 @@ def collate_feature_arrays(
                 f"candidate features of batch row {b} have shape {array.shape}; "
                 f"expected (1 + K, {feature_dim}) with the STOP row first"
             )
-    padded, counts = pad_rows([np.asarray(a, dtype=np.float32) for a in features])
-    if width is not None and width > padded.shape[1]:
-        padded = np.pad(padded, ((0, 0), (0, width - padded.shape[1]), (0, 0)))
+    padded, counts = pad_rows([np.asarray(a, dtype=np.float32) for a in features], width=width)
     if not use_vision:
         padded[..., : feature_dim - ORIENTATION_DIM] = 0.0
     mask = np.arange(padded.shape[1])[None, :] < counts[:, None]

@@ -23,7 +23,6 @@ from collections.abc import Callable, Hashable, Sequence
 from typing import NamedTuple
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 from torch.nn.utils.rnn import pad_sequence
 
@@ -203,13 +202,21 @@ def _follower_step_folded(
 
 # -- per-viewpoint cache of g(v) and tables ---------------------------------------------------
 class _CacheEntry:
-    __slots__ = ("projected", "table", "visits", "nbytes")
+    __slots__ = ("projected", "table", "packed", "visits", "nbytes")
 
     def __init__(self, projected: Tensor) -> None:
-        self.projected = projected  # (1, n, P) g(v) of the viewpoint's n actions
-        self.table: CandidateTable | None = None
+        self.projected = projected  # (n, P) g(v) of the viewpoint's n actions
+        self.table: CandidateTable | None = None  # (1, n, *) views into ``packed``
+        self.packed: Tensor | None = None  # (n, sum of widths): the table's fields side by side
         self.visits = 0
         self.nbytes = projected.nelement() * projected.element_size()
+
+    def pack(self, fields: Sequence[Tensor]) -> None:
+        """Keep the table's (n, *) fields as one tensor, so a batch of tables stacks in one copy."""
+        self.packed = torch.cat(list(fields), dim=1)
+        self.table = CandidateTable(*self.packed.unsqueeze(0).split([f.shape[1] for f in fields], dim=-1))
+        self.projected = self.table.projected[0]
+        self.nbytes = self.packed.nelement() * self.packed.element_size()
 
 
 class ProjectionCache:
@@ -294,7 +301,7 @@ class ProjectionCache:
                 features = candidates[index] if isinstance(candidates, Tensor) else candidates(rows)
                 projected = self.model.project(features, mask[index])
                 for row, ((key, _), n) in enumerate(zip(missing, mask[index].sum(dim=1).tolist(), strict=False)):
-                    self._entries[key] = _CacheEntry(projected[row : row + 1, :n])
+                    self._entries[key] = _CacheEntry(projected[row, :n])
                     self.nbytes += self._entries[key].nbytes
             entries = [self._entries[key] for key in keys]
             for key in dict.fromkeys(keys):
@@ -306,29 +313,23 @@ class ProjectionCache:
                 return _stack_rows([entry.projected for entry in entries], mask.shape[1])
             pending = list({id(e): e for e in entries if e.table is None}.values())
             if pending:
-                width = max(e.projected.shape[1] for e in pending)
+                width = max(e.projected.shape[0] for e in pending)
                 tables = candidate_table(self.model, _stack_rows([e.projected for e in pending], width))
                 for row, entry in enumerate(pending):
-                    n = entry.projected.shape[1]
-                    entry.table = CandidateTable(*(t[row : row + 1, :n] for t in tables))
-                    table_bytes = sum(t.nelement() * t.element_size() for t in entry.table)
-                    entry.nbytes += table_bytes
-                    self.nbytes += table_bytes
+                    self.nbytes -= entry.nbytes
+                    entry.pack([t[row, : entry.projected.shape[0]] for t in tables])
+                    self.nbytes += entry.nbytes
                 self.tables_built += len(pending)
                 self._evict(keep=used)
-        if len(entries) == 1 and entries[0].projected.shape[1] == mask.shape[1]:
+        if len(entries) == 1 and entries[0].projected.shape[0] == mask.shape[1]:
             return entries[0].table
-        return CandidateTable(
-            *(
-                _stack_rows([e.table[field] for e in entries], mask.shape[1])
-                for field in range(len(CandidateTable._fields))
-            )
-        )
+        widths = [t.shape[-1] for t in entries[0].table]
+        return CandidateTable(*_stack_rows([e.packed for e in entries], mask.shape[1]).split(widths, dim=-1))
 
 
 def _stack_rows(rows: Sequence[Tensor], width: int) -> Tensor:
-    """(1, n_i, D) tensors -> (len(rows), width, D), zero-padded."""
-    if len(rows) == 1 and rows[0].shape[1] == width:
-        return rows[0]
-    stacked = pad_sequence([r[0] for r in rows], batch_first=True)
-    return F.pad(stacked, (0, 0, 0, width - stacked.shape[1]))
+    """(n_i, D) tensors -> (len(rows), width, D), zero-padded, in one copy."""
+    if len(rows) == 1 and rows[0].shape[0] == width:
+        return rows[0].unsqueeze(0)
+    widest = rows[0].new_zeros(width, rows[0].shape[1])  # makes pad_sequence pad to ``width``
+    return pad_sequence([*rows, widest], batch_first=True)[:-1]

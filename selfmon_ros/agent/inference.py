@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Hashable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,7 +45,7 @@ from graph_sim.formats import InstructionEpisode, TrajectoryStep
 from graph_sim.metrics import EpisodeMetrics, aggregate, score_walks
 from graph_sim.panorama import STOP, Candidate, candidate_features, navigable
 from graph_sim.world import Scan, World
-from selfmon_ros.agent.batching import encode_instructions
+from selfmon_ros.agent.batching import encode_instructions, pad_rows
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.decoding import (
     BEAM,
@@ -381,6 +381,7 @@ class _Decoder:
     def beam(self, chunk: Sequence[InstructionEpisode], beam_size: int) -> list[EpisodeResult]:
         encoded, lengths = self.encode(chunk)
         searches = [_BeamSearch(e) for e in chunk]
+        ids = _TargetIds()
         live = [_BeamNode((e.path[0], float(e.heading), 0.0), 0, 0.0, i) for i, e in enumerate(chunk)]
         state = self.model.initial_state(encoded)
         for depth in range(self.cfg.max_steps + 1):  # every live beam has made ``depth`` moves
@@ -406,37 +407,21 @@ class _Decoder:
             parent_rows: list[int] = []
             chosen: list[int] = []
             width = proposals.shape[1]
-            for rows_of_episode in _episode_runs(rows):
-                episode = rows[rows_of_episode[0]]
-                flat = proposals[rows_of_episode].ravel()
-                # best first; ties go to the better-ranked beam, then the lower action index
-                order = np.argsort(-flat, kind="stable")
-                taken: set[tuple[str, bool]] = set()
-                for f in order:
-                    if len(taken) == beam_size or not np.isfinite(flat[f]):
-                        break
-                    row, action = rows_of_episode[f // width], int(f % width)
-                    parent = live[row]
-                    target = parent.pose[0] if action == STOP else seen[row][1].targets[action - 1]
-                    if (target, action == STOP) in taken:
-                        continue  # state factoring: a better proposal already claims this viewpoint
-                    taken.add((target, action == STOP))
-                    if action == STOP:
-                        searches[episode].finished.append((float(flat[f]), parent))
-                        continue
-                    cand = seen[row][0][action - 1]
-                    children.append(
-                        _BeamNode(
-                            (cand.viewpoint, cand.heading, 0.0),
-                            parent.depth + 1,
-                            float(flat[f]),
-                            episode,
-                            parent=parent,
-                            action=action,
-                        )
+            for f in _surviving_proposals(proposals, rows, [ids.of(v) for _, v in seen], beam_size):
+                row, action = divmod(int(f), width)
+                parent = live[row]
+                if action == STOP:
+                    searches[parent.episode].finished.append((float(proposals[row, action]), parent))
+                    continue
+                cand = seen[row][0][action - 1]
+                score = float(proposals[row, action])
+                children.append(
+                    _BeamNode(
+                        (cand.viewpoint, cand.heading, 0.0), parent.depth + 1, score, parent.episode, parent, action
                     )
-                    parent_rows.append(row)
-                    chosen.append(action)
+                )
+                parent_rows.append(row)
+                chosen.append(action)
             if children:
                 index = torch.tensor(parent_rows, dtype=torch.long, device=self.device)
                 parents_out, parents_table = take_rows(batch.output, batch.table, index)
@@ -447,15 +432,46 @@ class _Decoder:
         return [s.result(self.headings_of(chunk[i].scan), self.record) for i, s in enumerate(searches)]
 
 
-def _episode_runs(rows: Sequence[int]) -> list[list[int]]:
-    """Positions of consecutive equal entries: the beams of each episode (kept contiguous)."""
-    runs: list[list[int]] = []
-    for position, episode in enumerate(rows):
-        if runs and rows[runs[-1][0]] == episode:
-            runs[-1].append(position)
-        else:
-            runs.append([position])
-    return runs
+class _TargetIds:
+    """Integer ids of viewpoints, and per view the ids of [its own viewpoint (STOP), its targets]."""
+
+    def __init__(self) -> None:
+        self._ids: dict[str | None, int] = {}
+        self._of_view: dict[Hashable, np.ndarray] = {}
+
+    def of(self, view: View) -> np.ndarray:
+        known = self._of_view.get(view.key)
+        if known is None:
+            names = (view.viewpoint, *view.targets)
+            known = self._of_view[view.key] = np.array([self._ids.setdefault(n, len(self._ids)) for n in names])
+        return known
+
+
+def _surviving_proposals(
+    proposals: np.ndarray, episodes: Sequence[int], target_ids: Sequence[np.ndarray], beam_size: int
+) -> np.ndarray:
+    """Flat indices (row * width + action) of the proposals that survive a beam-search step.
+
+    Per episode (its rows contiguous in ``episodes``), best first, ties to the better-ranked
+    row and then the lower action: at most ``beam_size`` finite proposals, one per target
+    viewpoint and one STOP per viewpoint (state factoring: a better proposal claims it first).
+    """
+    rows, width = proposals.shape
+    flat = proposals.ravel()
+    finite = np.flatnonzero(np.isfinite(flat))
+    row_of = finite // width
+    episodes = np.asarray(episodes)
+    run = np.cumsum(np.concatenate(([0], episodes[1:] != episodes[:-1])))[row_of]  # the episode's run of rows
+    ranked = np.lexsort((finite, -flat[finite], run))
+    order, sorted_run = finite[ranked], run[ranked]
+    targets = pad_rows(list(target_ids), fill=-1, width=width)[0].ravel()
+    stop = (order % width == STOP).astype(np.int64)
+    claim = (sorted_run * (targets.max() + 2) + targets[order] + 1) * 2 + stop
+    _, first = np.unique(claim, return_index=True)
+    kept = np.sort(first)  # first claims, in ranked order
+    kept_run = sorted_run[kept]
+    rank = np.arange(len(kept)) - np.searchsorted(kept_run, kept_run)
+    return order[kept[rank < beam_size]]
 
 
 @dataclass(eq=False)

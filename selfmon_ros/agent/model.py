@@ -46,6 +46,7 @@ import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -66,12 +67,13 @@ class RowSlots(NamedTuple):
 
 
 def row_slots(rows: Tensor, instructions: int) -> RowSlots:
-    counts = torch.bincount(rows, minlength=instructions)
-    order = torch.argsort(rows, stable=True)
-    first = torch.cumsum(counts, 0) - counts
-    slots = torch.empty_like(rows)
-    slots[order] = torch.arange(rows.shape[0], device=rows.device) - first[rows[order]]
-    return RowSlots(rows, slots, int(counts.max()) if rows.numel() else 0)
+    """The slots of ``rows`` (R,) among ``instructions``; bookkept in numpy, as rows are few."""
+    host = rows.cpu().numpy()
+    counts = np.bincount(host, minlength=instructions)
+    order = np.argsort(host, kind="stable")
+    slots = np.empty_like(host)
+    slots[order] = np.arange(len(host)) - (np.cumsum(counts) - counts)[host[order]]
+    return RowSlots(rows, torch.from_numpy(slots).to(rows.device), int(counts.max()) if len(host) else 0)
 
 
 def _gridded(values: Tensor, slots: RowSlots, instructions: int) -> Tensor:
