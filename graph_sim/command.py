@@ -19,17 +19,14 @@ EXIT_INTERRUPTED = 130
 USAGE_ERRORS: tuple[type[BaseException], ...] = (FormatError, FileNotFoundError, KeyError, ValueError)
 
 
-def run_command(prog: str, body: Callable[[], int | None], usage_errors: tuple[type[BaseException], ...] = ()) -> int:
-    """``body()``'s exit status; a usage error is one line naming what was wrong, exit 2.
-
-    ``usage_errors`` adds exception types of the command that also mean bad input.
-    """
+def run_command(prog: str, body: Callable[[], int | None]) -> int:
+    """``body()``'s exit status; a usage error is one line naming what was wrong, exit 2."""
     try:
         status = body()
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except USAGE_ERRORS + usage_errors as error:
+    except USAGE_ERRORS as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         print(f"{prog}: error: {message}", file=sys.stderr)
         return EXIT_USAGE

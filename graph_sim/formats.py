@@ -79,8 +79,10 @@ POSE_LAST_ROW_TOLERANCE = 1e-6
 
 
 @contextmanager
-def _atomic_output(path: PathLike, mode: str = "w", permissions: int | None = None) -> Iterator[IO[Any]]:
-    """Open a temporary file beside ``path`` and rename it over ``path`` only on success.
+def atomic_output(
+    path: PathLike, mode: str = "w", permissions: int | None = None, fsync: bool = False
+) -> Iterator[IO[Any]]:
+    """Open a temporary file beside ``path`` and rename it over ``path`` only on success (``fsync``: synced first).
 
     mkstemp creates 0600; the file gets ``permissions``, by default those of any new file (0666 less the umask).
     """
@@ -92,6 +94,9 @@ def _atomic_output(path: PathLike, mode: str = "w", permissions: int | None = No
         newline = None if "b" in mode else ""
         with os.fdopen(descriptor, mode, encoding=encoding, newline=newline) as stream:
             yield stream
+            if fsync:
+                stream.flush()
+                os.fsync(stream.fileno())
         if permissions is None:
             umask = os.umask(0)
             os.umask(umask)
@@ -125,7 +130,7 @@ def write_json(path: PathLike, data: Any, indent: int | None = None) -> None:
         text = json.dumps(data, indent=indent, separators=separators, allow_nan=False, ensure_ascii=False)
     except (TypeError, ValueError) as error:
         raise FormatError(path, None, None, f"cannot be written as standard JSON: {error}") from error
-    with _atomic_output(path) as stream:
+    with atomic_output(path) as stream:
         stream.write(text)
         stream.write("\n")
 

@@ -22,6 +22,7 @@ whenever the agent only turns) are merged, so turning in place changes neither s
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
@@ -88,11 +89,7 @@ class EpisodeMetrics:
 
 def collapse_repeats(trajectory: Sequence[str]) -> list[str]:
     """Merge consecutive repeats of a viewpoint: turning in place is not a move."""
-    collapsed: list[str] = []
-    for viewpoint in trajectory:
-        if not collapsed or collapsed[-1] != viewpoint:
-            collapsed.append(viewpoint)
-    return collapsed
+    return [viewpoint for viewpoint, _ in itertools.groupby(trajectory)]
 
 
 def _checked_distance(distance: DistanceFn, a: str, b: str, what: str) -> float:
@@ -264,14 +261,12 @@ def evaluate_trajectories(
     references: Mapping[str, Sequence[str]],
     distance_for: Callable[[str], DistanceFn],
     scan_of: Mapping[str, str],
-    success_radius: float = DEFAULT_SUCCESS_RADIUS_M,
     allow_missing: bool = False,
-    edge_length_for: Callable[[str], DistanceFn] | None = None,
 ) -> dict[str, EpisodeMetrics]:
     """Metrics of every episode of a submission, keyed by instruction id.
 
-    ``distance_for(scan)`` (and ``edge_length_for(scan)`` if given) is called once per
-    scan and reused, since building a scan's distance table is the expensive part.
+    ``distance_for(scan)`` is called once per scan and reused, since building a scan's
+    distance table is the expensive part.
     A trajectory whose id has no reference is an error; references without a
     trajectory are an error too unless ``allow_missing``, because silently averaging
     over a subset inflates the reported numbers.
@@ -290,21 +285,13 @@ def evaluate_trajectories(
         raise ValueError(f"no scan known for instruction ids: {_id_list(no_scan)}")
 
     distances: dict[str, DistanceFn] = {}
-    edge_lengths: dict[str, DistanceFn | None] = {}
     results: dict[str, EpisodeMetrics] = {}
     for instr_id, trajectory in trajectories.items():
         scan = scan_of[instr_id]
         if scan not in distances:
             distances[scan] = distance_for(scan)
-            edge_lengths[scan] = None if edge_length_for is None else edge_length_for(scan)
         try:
-            results[instr_id] = episode_metrics(
-                trajectory,
-                references[instr_id],
-                distances[scan],
-                success_radius=success_radius,
-                edge_length=edge_lengths[scan],
-            )
+            results[instr_id] = episode_metrics(trajectory, references[instr_id], distances[scan])
         except ValueError as error:
             raise ValueError(f"instruction {instr_id!r} (scan {scan!r}): {error}") from error
     return results

@@ -1,16 +1,9 @@
 """The panoramic action space: 36 discretised views and the navigable candidates in them.
 
-A viewpoint's panorama is 12 headings x 3 elevations, 30 degrees apart, in **world-frame**
-order as in the R2R precomputed features: view ``k`` looks at heading ``(k % 12) * 30``
-degrees and elevation ``(k // 12 - 1) * 30`` degrees. A navigable neighbour falls in the
-view nearest to its world heading and elevation; its orientation features, however, are
-taken *relative to the agent's current heading*, so that "left" and "right" mean the
-same thing wherever the agent faces (Fried et al. 2018; Ma et al. 2019).
-
-Candidate feature = view feature (D) concatenated with the orientation encoding
-``[sin phi, cos phi, sin theta, cos theta]`` tiled 32 times (128), i.e. D + 128 values:
-2048 + 128 = 2176 for ResNet features. The STOP action is candidate 0 and has an all-zero
-feature; navigable neighbours follow in increasing view index, then distance.
+Views in world-frame order, candidate features (view feature + orientation code) and STOP
+as msg_docs/conventions.md ("The 36 views") defines them. The orientation code is relative
+to the agent's heading, so "left" and "right" mean the same wherever it faces (Fried et al.
+2018; Ma et al. 2019).
 """
 
 from __future__ import annotations
@@ -91,14 +84,12 @@ class ActionSet:
             raise ValueError(f"features have shape {self.features.shape}, expected ({count}, F)")
 
     @classmethod
-    def from_candidates(
-        cls, candidates: Sequence[Candidate], features: np.ndarray | None = None, stop_name: str = STOP_NAME
-    ) -> ActionSet:
+    def from_candidates(cls, candidates: Sequence[Candidate], features: np.ndarray | None = None) -> ActionSet:
         """The action set of a pose's navigable candidates (``graph_sim.env.Observation``)."""
         columns = np.zeros((3, len(candidates) + 1), dtype=np.float64)
         for k, c in enumerate(candidates, start=1):
             columns[:, k] = (c.rel_heading, c.rel_elevation, c.distance)
-        return cls((stop_name, *(c.viewpoint for c in candidates)), *columns, features)
+        return cls((STOP_NAME, *(c.viewpoint for c in candidates)), *columns, features)
 
     @property
     def viewpoints(self) -> tuple[str, ...]:

@@ -3,9 +3,8 @@
 Agents, oracles and metrics all ask the same questions many times per episode ("how far
 is the goal?", "which neighbour leads towards it?"), so each :class:`Scan` answers them
 from dense tables computed once, vectorised, and cached on disk keyed by the graph's
-content. The Matterport3D simulator conventions are used throughout (see the package
-docstring): heading 0 along +y and positive clockwise seen from above, elevation
-positive up.
+content. The Matterport3D simulator conventions are used throughout (msg_docs/conventions.md):
+heading 0 along +y and positive clockwise seen from above, elevation positive up.
 """
 
 from __future__ import annotations
@@ -26,7 +25,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 
 from graph_sim import formats
-from graph_sim.formats import FormatError, ViewpointRecord, _atomic_output
+from graph_sim.formats import FormatError, ViewpointRecord, atomic_output
 
 __all__ = [
     "CACHE_DIR_ENV",
@@ -228,7 +227,7 @@ def _read_cache(path: Path, digest: str, count: int) -> tuple[np.ndarray, np.nda
 def _write_cache(path: Path, digest: str, distances: np.ndarray, next_hop: np.ndarray) -> None:
     """Write atomically (temp file + rename) so readers never see half a file; never raise."""
     try:
-        with _atomic_output(path, "wb", permissions=CACHE_FILE_MODE) as stream:  # caches may be shared
+        with atomic_output(path, "wb", permissions=CACHE_FILE_MODE) as stream:  # caches may be shared
             np.savez(stream, digest=np.array(digest), distances=distances, next_hop=next_hop)
     except OSError as error:
         _log.warning("could not write graph cache %s (%s); continuing without it", path, error)

@@ -33,6 +33,7 @@ from rosbags.rosbag2.metadata import dump_qos_v9
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
+from graph_sim.formats import atomic_output
 from selfmon_ros import messages
 from selfmon_ros.messages import TopicQoS
 
@@ -212,13 +213,8 @@ class BagWriter:
             "custom_data": {**self.custom_data, BAG_STATE_KEY: state},
             "ros_distro": ROS_DISTRO,
         }
-        path = self.path / METADATA_FILE
-        partial = path.with_name(path.name + ".tmp")
-        with partial.open("w") as stream:
+        with atomic_output(self.path / METADATA_FILE, fsync=True) as stream:
             stream.write(yaml.safe_dump({METADATA_ROOT: info}, sort_keys=False))
-            stream.flush()
-            os.fsync(stream.fileno())
-        partial.replace(path)
 
     def close(self) -> None:
         """Finish the MCAP file (summary, footer), give it rosbag2's name and write the final ``metadata.yaml``.

@@ -10,7 +10,7 @@ are ignored. Nothing is ever downloaded.
 A panorama is the 36 views of msg_docs/conventions.md; :func:`observation_rows` turns its
 (36, 2048) features into the ``/observation`` rows of one step, the rows the sim builds from
 a features TSV. The view images' topic contract (tags, encodings) is here too, as plain
-values; the node (:mod:`selfmon_ros.features_node`) is the ROS half. msg_docs/camera.md.
+values; the node (:mod:`selfmon_ros.features_node`) is the ROS half. msg_docs/panorama_views.md.
 """
 
 from __future__ import annotations
@@ -277,7 +277,7 @@ def observation_rows(panorama: np.ndarray, actions: ActionSet, heading: float) -
     return candidate_features(np.asarray(panorama, dtype=np.float32), candidates)
 
 
-# -- the view images' contract (msg_docs/camera.md) ----------------------------------------------
+# -- the view images' contract (msg_docs/panorama_views.md) ----------------------------------------------
 
 VIEW_SEPARATOR = "#"  # header.frame_id = "<instr_id>/<step>#<view>"
 # encoding -> (bytes per pixel, the RGB channels' positions)

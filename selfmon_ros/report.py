@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from graph_sim.formats import FormatError, InstructionEpisode
+from graph_sim.formats import FormatError, InstructionEpisode, atomic_output
 from graph_sim.world import Scan, World
 from selfmon_ros import episode_messages, messages, monitor_messages
 from selfmon_ros.bag import BagContents
@@ -239,11 +239,9 @@ def write_report(
         render_episode(trace, world[trace.scan], out_dir / name)
         pictures.append((name, thumbnail_uri(out_dir / name)))
     page = render_page(traces, pictures, aggregate, {**run_info, "written": f"{datetime.now():%Y-%m-%d %H:%M}"})
-    index = out_dir / INDEX_FILE
-    partial = out_dir / (INDEX_FILE + ".partial")
-    partial.write_text(page, encoding="utf-8")
-    partial.replace(index)
-    return index
+    with atomic_output(out_dir / INDEX_FILE) as stream:
+        stream.write(page)
+    return out_dir / INDEX_FILE
 
 
 def run_info(contents: BagContents, custom_prefix: str, feature_source: str) -> dict[str, str]:

@@ -111,17 +111,13 @@ def loopback_settings(domain_id: int | None = None, base: Mapping[str, str] | No
         chosen = _validated_domain_id(environment["ROS_DOMAIN_ID"].strip(), "environment")
     else:
         chosen = derived_domain_id()
-    profile = str(profile_path())
-    settings = {name: profile for name in PROFILE_ENV_VARS}
-    settings.update(
-        {
-            "ROS_AUTOMATIC_DISCOVERY_RANGE": DISCOVERY_RANGE,
-            "FASTDDS_BUILTIN_TRANSPORTS": FALLBACK_BUILTIN_TRANSPORTS,
-            "RMW_IMPLEMENTATION": RMW_IMPLEMENTATION,
-            "ROS_DOMAIN_ID": str(chosen),
-        }
-    )
-    return settings
+    return {
+        **dict.fromkeys(PROFILE_ENV_VARS, str(profile_path())),
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": DISCOVERY_RANGE,
+        "FASTDDS_BUILTIN_TRANSPORTS": FALLBACK_BUILTIN_TRANSPORTS,
+        "RMW_IMPLEMENTATION": RMW_IMPLEMENTATION,
+        "ROS_DOMAIN_ID": str(chosen),
+    }
 
 
 def loopback_env(domain_id: int | None = None, base: Mapping[str, str] | None = None) -> dict[str, str]:

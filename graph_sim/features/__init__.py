@@ -5,14 +5,8 @@ order of :mod:`graph_sim.panorama` (the orientation code is added later, per can
 ``tsv`` (a precomputed features file in the R2R layout, ResNet-152: D = 2048, the paper's
 setting), ``synthetic`` (D = 128, the embedded world's ``features.tsv``), ``geometry`` (D = 18,
 image-free, from the connectivity file: :data:`GEOMETRY_FIELDS`) and ``orientation`` (D = 0,
-the vision-blind floor). The table and the geometry features' rationale are in README.md,
-"Real R2R, without images".
-
-Geometry features: each visible viewpoint lies in the one of the 36 views nearest its heading
-and elevation (the rule that places navigable candidates), so a view is described by what the
-graph says lies that way. Distances are 3-D camera-to-camera metres, heights differences of
-camera height; empty views hold zeros (``has_visible`` tells them apart). The last four fields
-describe the whole panorama and repeat in all 36 views, so a candidate feature carries them too.
+the vision-blind floor). The table and the geometry features, field by field, are in
+README.md, "Real R2R, without images".
 """
 
 from __future__ import annotations

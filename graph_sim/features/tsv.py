@@ -24,7 +24,7 @@ from typing import Any, Self
 
 import numpy as np
 
-from graph_sim.formats import FormatError, PathLike, _atomic_output, _is_flag, _is_number
+from graph_sim.formats import FormatError, PathLike, _is_flag, _is_number, atomic_output
 
 VIEWS_PER_PANORAMA = 36
 FLOAT32_BYTES = 4
@@ -308,7 +308,7 @@ def write_features_tsv(
     dim: int | None = None
     seen: set[tuple[str, str]] = set()
     count = 0
-    with _atomic_output(path, "wb") as stream:
+    with atomic_output(path, "wb") as stream:
         for index, item in enumerate(items):
             if not isinstance(item, Sequence) or len(item) != 3:
                 raise FormatError(path, index, None, f"expected (scan, viewpoint, features), got {type(item).__name__}")

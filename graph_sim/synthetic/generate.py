@@ -147,7 +147,7 @@ def landmark_goals(house: House) -> set[str]:
     return goals
 
 
-def path_facts(house: House, scan: Scan, path: list[str], start_heading: float) -> PathFacts:
+def path_facts(house: House, path: list[str], start_heading: float) -> PathFacts:
     """What an annotator walking ``path`` could say about it."""
     index = {v.vid: i for i, v in enumerate(house.viewpoints)}
     distinctive = distinctive_objects(house)
@@ -171,19 +171,9 @@ def path_facts(house: House, scan: Scan, path: list[str], start_heading: float) 
         near = sorted((math.hypot(o.x - vp.x, o.y - vp.y), o.name) for o in room.objects)
         nearby = tuple(dict.fromkeys(name for d, name in near if d <= NEARBY_RADIUS))
         objects = tuple(dict.fromkeys(o.name for o in room.objects))
+        unique = distinctive[room.room_id]
         steps.append(
-            StepFacts(
-                vid,
-                room.room_id,
-                room.room_type,
-                room.floor,
-                turn,
-                climb,
-                through_door,
-                nearby,
-                objects,
-                distinctive[room.room_id],
-            )
+            StepFacts(vid, room.room_id, room.room_type, room.floor, turn, climb, through_door, nearby, objects, unique)
         )
     return PathFacts(tuple(steps), first_turn)
 
@@ -255,7 +245,7 @@ def house_episodes(
         counter = tally.setdefault(target, Counter()) if tally is not None else None
         for path in sample_paths(scan, rng, count, cfg, taken, goal_mask):
             heading = float(rng.uniform(0, 2 * math.pi))
-            facts = path_facts(house, scan, path, heading)
+            facts = path_facts(house, path, heading)
             texts = tuple(generate_instructions(facts, rng, cfg.instructions_per_path, knobs, counter))
             yield target, Episode(path_id, house.scan, tuple(path), round(heading, 4), scan.path_length(path), texts)
             path_id += 1
@@ -285,7 +275,6 @@ def generate(
         h for h in ("train", "val_unseen", "test") if h in splits or (h == "train" and "val_seen" in splits)
     ]  # val_seen lives in train houses
     jobs = [(split, i) for split in house_splits for i in range(cfg.houses(split))]
-    features_tmp = out / "features.tsv.partial"
 
     def feature_items() -> Iterator[tuple[str, str, np.ndarray]]:
         for split, i in tqdm(jobs, desc="generating houses", unit="house", disable=not progress):
@@ -303,8 +292,7 @@ def generate(
             for vid, feats in render_house(house, appearance, rng, knobs).items():
                 yield house.scan, vid, feats
 
-    write_features_tsv(features_tmp, feature_items())
-    features_tmp.replace(out / "features.tsv")
+    write_features_tsv(out / "features.tsv", feature_items())  # atomic: there only once every house is written
     (out / "connectivity" / "scans.txt").write_text("".join(f"{s}\n" for s in scans))
     for split in splits:
         formats.write_episodes(out / f"R2R_{split}.json", episodes[split])

@@ -161,7 +161,7 @@ def _place(rng: np.random.Generator, room: Room, name: str) -> None:
     room.objects.append(PlacedObject(name, float(x), float(y), OBJECT_HEIGHT[name], size))
 
 
-def _grid_points(rng: np.random.Generator, lo: float, hi: float) -> np.ndarray:
+def _grid_points(lo: float, hi: float) -> np.ndarray:
     usable = max(hi - lo - 2 * WALL_INSET, 0.0)
     count = max(1, int(round(usable / VIEWPOINT_SPACING)) + 1)
     if count == 1:
@@ -240,8 +240,8 @@ def generate_house(rng: np.random.Generator, knobs: Difficulty = DEFAULT) -> Hou
     hex_digits = "0123456789abcdef"
     grid: dict[int, dict[tuple[int, int], int]] = {}  # room -> (column, row) -> viewpoint
     for room in rooms:
-        xs = _grid_points(rng, room.x0, room.x1)
-        ys = _grid_points(rng, room.y0, room.y1)
+        xs = _grid_points(room.x0, room.x1)
+        ys = _grid_points(room.y0, room.y1)
         z = room.floor * FLOOR_HEIGHT + CAMERA_HEIGHT
         for i, x in enumerate(xs):
             for j, y in enumerate(ys):

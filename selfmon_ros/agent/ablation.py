@@ -232,9 +232,7 @@ def _evaluate_seed(
             per_seed.setdefault(name, {}).setdefault(split, []).append(row)
             write_outputs(result, runs / "outputs" / f"{run}_{mode}_{split}")
             if seed == 0 and base_run == "selfmon" and mode == "greedy" and split == figure_split:
-                per_episode = metrics_per_episode(result, data.world, data.splits[split])["final"]
-                success = {k: m.success for k, m in per_episode.items()}
-                results["_records"] = [(e.instr_id, success[e.instr_id], e.records) for e in result.episodes]
+                results["_records"] = [(e.instr_id, scores[e.instr_id].success, e.records) for e in result.episodes]
                 results["_figure_split"] = split
             print(
                 f"evaluated {name} [{mode}] seed {seed} on {split}: SR {row['final']['success']:.3f} "

@@ -12,28 +12,25 @@ reads it and no pickled code is ever executed)::
     best            dict       best validation result so far ({} before the first evaluation)
     train_state     dict       batch-sampler position and RNG states, for an exact resume
 
-Writes are atomic (:func:`atomic_file`). Every way a file can be unusable raises
-:class:`CheckpointError` naming the file and what is wrong, before any tensor is copied
-into a model; a file holding other pickled objects (a class, ``os.system``) is refused
-unread, naming the global torch refused.
+Writes are atomic and synced (:func:`graph_sim.formats.atomic_output`). Every way a file
+can be unusable raises :class:`CheckpointError` naming the file and what is wrong, before
+any tensor is copied into a model; a file holding other pickled objects (a class,
+``os.system``) is refused unread, naming the global torch refused.
 """
 
 from __future__ import annotations
 
-import os
 import pickle
 import re
-import tempfile
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import torch
 
-from graph_sim.formats import FormatError
+from graph_sim.formats import FormatError, PathLike, atomic_output
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
@@ -44,9 +41,6 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "compact_
 REQUIRED_KEYS = ("format_version", "config", "vocab", "model", "iteration")
 OPTIONAL_KEYS = ("optimizer", "best", "train_state")
 _MAX_NAMES_IN_MESSAGE = 8
-NEW_FILE_MODE = 0o666  # before the umask, as open() creates files
-
-PathLike = str | os.PathLike[str]
 
 
 class CheckpointError(FormatError):
@@ -76,34 +70,6 @@ def _names(names: list[str]) -> str:
     return shown + (f" and {hidden} more" if hidden > 0 else "")
 
 
-def _umask() -> int:
-    current = os.umask(0)
-    os.umask(current)
-    return current
-
-
-@contextmanager
-def atomic_file(path: PathLike, mode: str = "wb") -> Iterator[IO[Any]]:
-    """Write into a temporary file beside ``path``, fsync it, and rename it over ``path``.
-
-    Readers see the old file or the complete new one, never a partial write. The file
-    gets the permissions the umask gives a new file (``mkstemp`` alone would leave 0600).
-    """
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temporary = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        os.fchmod(descriptor, NEW_FILE_MODE & ~_umask())
-        with os.fdopen(descriptor, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as stream:
-            yield stream
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, target)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
 def save_checkpoint(
     path: PathLike,
     config: AgentConfig,
@@ -127,7 +93,7 @@ def save_checkpoint(
         "train_state": dict(train_state or {}),
     }
     target = Path(path)
-    with atomic_file(target) as stream:
+    with atomic_output(target, "wb", fsync=True) as stream:
         torch.save(content, stream)
     return target
 
@@ -235,7 +201,7 @@ def _state_dict(path: Path, raw: Any) -> dict[str, torch.Tensor]:
     return dict(raw)
 
 
-def checkpoint_file(name: str | os.PathLike[str], option: str = "parameter 'checkpoint'") -> Path:
+def checkpoint_file(name: PathLike, option: str = "parameter 'checkpoint'") -> Path:
     """The checkpoint a node or command loads: ``name``, or the shipped default when it is empty.
 
     A missing file is an error naming ``option`` and the path.

@@ -106,12 +106,12 @@ def load_navigation_data(connectivity: Path, split_files: SplitFiles, features: 
     )
 
 
-def load_dataset_splits(dataset_dir: Path, splits: Sequence[str], feature_source: str | None = None) -> NavigationData:
+def load_dataset_splits(dataset_dir: Path, splits: Sequence[str]) -> NavigationData:
     """The named splits of a dataset directory in the R2R layout (see :mod:`graph_sim.dataset`)."""
     dataset_dir = Path(dataset_dir)
     paths = DatasetPaths(dataset_dir / "connectivity", (), dataset_dir / FEATURES_FILE)
     return load_navigation_data(
-        paths.connectivity, {s: split_file(dataset_dir, s) for s in splits}, paths.feature_spec(feature_source)
+        paths.connectivity, {s: split_file(dataset_dir, s) for s in splits}, paths.feature_spec()
     )
 
 

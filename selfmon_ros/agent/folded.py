@@ -81,12 +81,34 @@ def candidate_table(model: SelfMonitoringAgent, projected: Tensor) -> CandidateT
 def step(
     model: SelfMonitoringAgent, encoded: Encoded, state: DecoderState, table: CandidateTable, action_mask: Tensor
 ) -> StepOutput:
-    """``model.step`` from a table: one decoder step over STOP + candidates, same masks and result."""
+    """``model.step`` from a table: one decoder step over STOP + candidates, same masks and result.
+
+    The two architectures order text attention and the LSTM update differently (as the
+    model's ``_selfmon_step`` and ``_follower_step`` do); both end with the action logits.
+    """
     encoded, action_mask, visual_mask = model.prepare_step(encoded, state, table.candidate_count, action_mask)
     folded = _folded_weights(model)
-    if model.selfmon:
-        return _selfmon_step_folded(model, folded, encoded, state, table, action_mask, visual_mask)
-    return _follower_step_folded(model, folded, encoded, state, table, action_mask, visual_mask)
+    H = model.cfg.hidden
+    progress = None
+    if model.selfmon:  # text attention from h_{t-1}, then the LSTM over [x^, v^, a_{t-1}]
+        state_products = state.h @ folded.state_side  # [W_hh h | W_h's h part]
+        alpha, text = _folded_text_attention(model, encoded, state.h)
+        if encoded.folded_text_gates is not None:
+            text_gates = read_words(encoded, alpha, encoded.folded_text_gates)
+        else:
+            text_gates = text @ folded.text_input
+        input_gates = state_products[:, : 4 * H] + text_gates
+        beta, visual_values, h, c = _folded_recurrence(model, folded, state, table, visual_mask, input_gates)
+        query = torch.cat([h, text], dim=1)
+        if model.has_progress_monitor:
+            gate = state_products[:, 4 * H :] + visual_values[:, 4 * H :] + model.progress_gate.bias
+            progress = model._progress(alpha, gate, c)
+    else:  # the LSTM over [v^, a_{t-1}], then text attention from h_t
+        beta, _, h, c = _folded_recurrence(model, folded, state, table, visual_mask, state.h @ folded.state_side)
+        alpha, text = _folded_text_attention(model, encoded, h)
+        query = torch.tanh(model.attention_out(torch.cat([text, h], dim=1)))
+    logits = torch.bmm(table.action_keys, query.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
+    return StepOutput(logits, progress, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
 
 
 # -- folded steps: same equations as the model's, candidate products from the table --------
@@ -155,49 +177,6 @@ def _folded_text_attention(model: SelfMonitoringAgent, encoded: Encoded, h: Tens
         return model._text_attention(encoded, model.text_query(h))
     alpha = attend_words(encoded, encoded.folded_keys, h)
     return alpha, read_words(encoded, alpha, encoded.context)
-
-
-def _selfmon_step_folded(
-    model: SelfMonitoringAgent,
-    folded: FoldedWeights,
-    encoded: Encoded,
-    state: DecoderState,
-    table: CandidateTable,
-    action_mask: Tensor,
-    visual_mask: Tensor,
-) -> StepOutput:
-    H = model.cfg.hidden
-    state_products = state.h @ folded.state_side  # [W_hh h | W_h's h part]
-    alpha, text = _folded_text_attention(model, encoded, state.h)
-    if encoded.folded_text_gates is not None:
-        text_gates = read_words(encoded, alpha, encoded.folded_text_gates)
-    else:
-        text_gates = text @ folded.text_input
-    input_gates = state_products[:, : 4 * H] + text_gates
-    beta, visual_values, h, c = _folded_recurrence(model, folded, state, table, visual_mask, input_gates)
-    query = torch.cat([h, text], dim=1)
-    logits = torch.bmm(table.action_keys, query.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
-    progress = None
-    if model.has_progress_monitor:
-        gate = state_products[:, 4 * H :] + visual_values[:, 4 * H :] + model.progress_gate.bias
-        progress = model._progress(alpha, gate, c)
-    return StepOutput(logits, progress, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
-
-
-def _follower_step_folded(
-    model: SelfMonitoringAgent,
-    folded: FoldedWeights,
-    encoded: Encoded,
-    state: DecoderState,
-    table: CandidateTable,
-    action_mask: Tensor,
-    visual_mask: Tensor,
-) -> StepOutput:
-    beta, _, h, c = _folded_recurrence(model, folded, state, table, visual_mask, state.h @ folded.state_side)
-    alpha, text = _folded_text_attention(model, encoded, h)
-    h_tilde = torch.tanh(model.attention_out(torch.cat([text, h], dim=1)))
-    logits = torch.bmm(table.action_keys, h_tilde.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
-    return StepOutput(logits, None, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
 
 
 # -- per-viewpoint cache of g(v) and tables ---------------------------------------------------

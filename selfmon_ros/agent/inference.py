@@ -199,11 +199,9 @@ def write_outputs(result: InferenceResult, out_dir: str | Path) -> dict[str, Pat
     }
     formats.write_submission(paths["submission"], result.leaderboard_trajectories())
     formats.write_submission(paths["final"], result.final_trajectories())
-    partial = paths["records"].with_name(paths["records"].name + ".partial")
-    with open(partial, "w") as stream:
+    with formats.atomic_output(paths["records"]) as stream:
         for record in result.records():
             stream.write(json.dumps(record) + "\n")
-    partial.replace(paths["records"])
     return paths
 
 

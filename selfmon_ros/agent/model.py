@@ -443,13 +443,6 @@ class SelfMonitoringAgent(nn.Module):
         logits = logits.masked_fill(~action_mask, -math.inf)
         return StepOutput(logits, None, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
 
-    # -- losses ------------------------------------------------------------------------
-    def loss_terms(
-        self, output: StepOutput, target_action: Tensor, target_progress: Tensor, active: Tensor
-    ) -> LossTerms:
-        """Cross-entropy of the teacher action and squared progress error over ``active`` rows."""
-        return loss_terms(output, target_action, target_progress, active)
-
 
 def loss_terms(output: StepOutput, target_action: Tensor, target_progress: Tensor, active: Tensor) -> LossTerms:
     """Per-step loss sums over ``active`` (B,) rows; raises if a target action is masked."""

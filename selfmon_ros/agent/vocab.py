@@ -11,6 +11,7 @@ with ``<eos>``; longer instructions keep their first ``max_words - 1`` tokens.
 
 from __future__ import annotations
 
+import itertools
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from typing import Any
@@ -67,12 +68,7 @@ class Vocabulary:
 
     def decode(self, ids: Iterable[int]) -> list[str]:
         """Tokens up to (not including) the first ``<eos>`` or ``<pad>``."""
-        out = []
-        for i in map(int, ids):
-            if i in (EOS_ID, PAD_ID):
-                break
-            out.append(self.words[i])
-        return out
+        return [self.words[i] for i in itertools.takewhile(lambda i: i not in (EOS_ID, PAD_ID), map(int, ids))]
 
     def to_dict(self) -> dict[str, Any]:
         return {"words": list(self.words), "max_words": self.max_words}

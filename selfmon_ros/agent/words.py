@@ -71,10 +71,7 @@ LANDMARK_CLASSES = ("room", "object", "colour / material")  # what only pixels s
 
 
 def word_class(token: str) -> str | None:
-    for name, words in WORD_CLASSES.items():
-        if token in words:
-            return name
-    return None
+    return next((name for name, words in WORD_CLASSES.items() if token in words), None)
 
 
 def attended_tokens(text: str, max_words: int = DEFAULT_MAX_WORDS) -> list[str]:
