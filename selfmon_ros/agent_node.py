@@ -51,7 +51,7 @@ from selfmon_ros.agent_poses import POSE_WAIT_S, Placed, PoseMatcher, Stamp, Und
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
 from selfmon_ros.node_main import declare_parameters, publisher, run_node, subscriber
-from selfmon_ros.ros_messages import array_msg, features_from_msg, key_value_msg, navigable_from_msg
+from selfmon_ros.ros_messages import array_msg, features_from_msg, key_value_msg, navigable_from_msg, read_or_reject
 
 NODE_NAME = "agent"
 HEARING_CHECK_PERIOD_S = 0.05  # how often, until a sim is heard, the observation readers' matches are checked
@@ -263,10 +263,8 @@ class AgentNode(Node):
 
     # -- observation halves ---------------------------------------------------------------
     def _on_navigable(self, message: JointState) -> None:
-        try:
-            fields = navigable_from_msg(message, self.limits)
-        except MessageError as error:
-            self._reject(f"dropped: {error}")
+        fields = read_or_reject(navigable_from_msg, message, self.limits, self._reject)
+        if fields is None:
             return
         halves = self._halves(fields.key)
         if halves is not None:
@@ -274,11 +272,10 @@ class AgentNode(Node):
             self._try_pair(fields.key)
 
     def _on_observation(self, message: Float32MultiArray) -> None:
-        try:
-            key, matrix = features_from_msg(message, self.limits)
-        except MessageError as error:
-            self._reject(f"dropped: {error}")
+        read = read_or_reject(features_from_msg, message, self.limits, self._reject)
+        if read is None:
             return
+        key, matrix = read
         halves = self._halves(key)
         if halves is not None:
             halves.add_features(matrix)
@@ -417,11 +414,10 @@ class AgentNode(Node):
 
     # -- drawing --------------------------------------------------------------------------
     def _on_pose(self, message: PoseStamped) -> None:
-        try:
-            position, heading = markers.pose_from_msg(message)
-        except ValueError as error:
-            self._reject(f"dropped {messages.TOPIC_AGENT_POSE}: {error}")
+        pose = markers.pose_or_reject(message, self._reject)
+        if pose is None:
             return
+        position, heading = pose
         stamp = (message.header.stamp.sec, message.header.stamp.nanosec)
         self._draw_placed(self._poses.add_pose(stamp, position, heading))
 
@@ -441,17 +437,25 @@ class AgentNode(Node):
             self._draw_now(item, position, heading)
 
     def _draw_now(self, item: Undrawn, position: np.ndarray, heading: float) -> None:
+        """Build the drawings only for topics someone reads: a MarkerArray costs more to publish than a decision."""
+        watched = self._candidates_pub.get_subscription_count() > 0
+        goal_wanted = item.decision.viewpoint is not None and self._goal_pub.get_subscription_count() > 0
+        if not (watched or goal_wanted):
+            return
+        decision, now = item.decision, self.get_clock().now().to_msg()
         try:
-            now = self.get_clock().now().to_msg()
-            drawn, targets = markers.candidate_markers(
-                position, heading, item.observed, item.decision.probabilities, item.decision.action, now
-            )
+            if watched:
+                drawn, targets = markers.candidate_markers(
+                    position, heading, item.observed, decision.probabilities, decision.action, now
+                )
+                self._candidates_pub.publish(drawn)
+            else:
+                targets = markers.candidate_targets(position, heading, item.observed)
         except ValueError as error:  # drawing is a view of the decision: never a reason to stop answering
             self._error(f"{messages.TOPIC_CANDIDATE_MARKERS} not published: {error}")
             return
-        self._candidates_pub.publish(drawn)
-        if item.decision.viewpoint is not None:
-            goal = targets[item.decision.action]
+        if goal_wanted:
+            goal = targets[decision.action]
             self._goal_pub.publish(markers.pose_msg(goal, float(heading_between(position, goal)), now))
 
     def _publish(self, key: str, decision: Decision) -> None:

@@ -34,7 +34,7 @@ from selfmon_ros import camera, episode_messages, markers, messages
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import Limits, MessageError, NavigableFields, check_minimums, quote
 from selfmon_ros.node_main import ParameterSpec, declare_parameters, minimums, publisher, run_node, subscriber
-from selfmon_ros.ros_messages import array_msg, navigable_from_msg
+from selfmon_ros.ros_messages import array_msg, navigable_from_msg, read_or_reject
 
 NODE_NAME = "features"
 TOPIC_VIEWS = messages.TOPIC_PANORAMA_VIEWS
@@ -219,20 +219,17 @@ class FeaturesNode(Node):
             self._try_publish(self._steps[first])
 
     def _on_pose(self, message: PoseStamped) -> None:
-        try:
-            _, heading = markers.pose_from_msg(message)
-        except ValueError as error:
-            self._reject(f"dropped {messages.TOPIC_AGENT_POSE}: {error}")
+        pose = markers.pose_or_reject(message, self._reject)
+        if pose is None:
             return
+        _, heading = pose
         self._poses.append(((message.header.stamp.sec, message.header.stamp.nanosec), heading))
         for step in list(self._steps.values()):
             self._try_publish(step)
 
     def _on_navigable(self, message: JointState) -> None:
-        try:
-            fields = navigable_from_msg(message, self.limits)
-        except MessageError as error:
-            self._reject(f"dropped: {error}")
+        fields = read_or_reject(navigable_from_msg, message, self.limits, self._reject)
+        if fields is None:
             return
         step = self._gather(fields.key, messages.TOPIC_NAVIGABLE)
         if step is None:

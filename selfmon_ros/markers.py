@@ -8,7 +8,7 @@ candidate_markers.md, goal_pose.md.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -28,6 +28,7 @@ from graph_sim.map_frame import (
 )
 from graph_sim.panorama import STOP, ActionSet
 from graph_sim.world import Scan
+from selfmon_ros.messages import TOPIC_AGENT_POSE
 
 # Matplotlib's tab10, one colour per floor (lowest first), repeating past six floors.
 FLOOR_COLOURS = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16), (0.58, 0.4, 0.74))
@@ -68,6 +69,15 @@ def pose_from_msg(message: PoseStamped) -> tuple[np.ndarray, float]:
         raise ValueError(f"pose in frame {message.header.frame_id!r}, expected {FRAME_MAP!r}")
     p, q = message.pose.position, message.pose.orientation
     return np.array([p.x, p.y, p.z]), heading_of_yaw(yaw_of_quaternion(q.x, q.y, q.z, q.w))
+
+
+def pose_or_reject(message: PoseStamped, reject: Callable[[str], object]) -> tuple[np.ndarray, float] | None:
+    """:func:`pose_from_msg` of a received ``/agent_pose``, or None with why handed to ``reject``."""
+    try:
+        return pose_from_msg(message)
+    except ValueError as error:
+        reject(f"dropped {TOPIC_AGENT_POSE}: {error}")
+        return None
 
 
 def odometry_msg(position: Sequence[float], heading: float, speed: float, yaw_rate: float, stamp: Time) -> Odometry:
@@ -125,14 +135,20 @@ def _probability_colour(p: float) -> ColorRGBA:
     return _colour((p, 0.3 + 0.6 * p, 1.0 - p))
 
 
+def candidate_targets(position: np.ndarray, heading: float, actions: ActionSet) -> np.ndarray:
+    """Map positions of every action's target (STOP: where the agent stands), from the pose alone."""
+    targets = candidate_positions(position, heading, actions.rel_headings, actions.rel_elevations, actions.distances)
+    targets[STOP] = position  # STOP's columns are zeros: it stays where the agent stands
+    return targets
+
+
 def candidate_markers(
     position: np.ndarray, heading: float, actions: ActionSet, probabilities: np.ndarray, chosen: int, stamp: Time
 ) -> tuple[MarkerArray, np.ndarray]:
     """``/candidate_markers`` and the candidates' map positions: a sphere per action (STOP at the
     agent) sized and coloured by its probability, its probability as a label, and an arrow
     to the chosen target (a ring around the agent for STOP)."""
-    targets = candidate_positions(position, heading, actions.rel_headings, actions.rel_elevations, actions.distances)
-    targets[STOP] = position  # STOP's columns are zeros: it stays where the agent stands
+    targets = candidate_targets(position, heading, actions)
     markers = [_clear(stamp)]
     small, large = CANDIDATE_DIAMETER_M
     for action, (target, p) in enumerate(zip(targets, probabilities, strict=True)):

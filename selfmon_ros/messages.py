@@ -79,7 +79,7 @@ TOPIC_QOS: dict[str, TopicQoS] = {
     TOPIC_SIM_STATUS: TopicQoS(RELIABLE, VOLATILE, 10),
     # The house, where the agent stands and its walk are state a late viewer needs at once.
     TOPIC_HOUSE_MARKERS: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
-    TOPIC_AGENT_POSE: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
+    TOPIC_AGENT_POSE: TopicQoS(RELIABLE, TRANSIENT_LOCAL, STEP_DEPTH),  # every step of every concurrent episode
     TOPIC_AGENT_PATH: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
     TOPIC_CANDIDATE_MARKERS: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
     TOPIC_GOAL_POSE: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),

@@ -12,7 +12,8 @@ import array
 import dataclasses
 import sys
 from collections import OrderedDict
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import numpy as np
 import yaml
@@ -107,6 +108,23 @@ def features_from_msg(message: Float32MultiArray, limits: messages.Limits = DEFA
     if len(dims) == 2:  # any other layout is refused below before its values are read
         limits.check_observation_size(dims[0].label, int(dims[0].size), int(dims[1].size), len(message.data))
     return messages.unflatten_features(dims, _data(message), message.layout.data_offset)
+
+
+_Read = TypeVar("_Read")
+
+
+def read_or_reject(
+    read: Callable[[Any, messages.Limits], _Read],
+    message: Any,
+    limits: messages.Limits,
+    reject: Callable[[str], object],
+) -> _Read | None:
+    """``read(message, limits)``, or None with why handed to ``reject``: a node drops a malformed message."""
+    try:
+        return read(message, limits)
+    except messages.MessageError as error:
+        reject(f"dropped: {error}")
+        return None
 
 
 def progress_keyed_from_msg(message: Float32MultiArray) -> tuple[str, float]:

@@ -295,8 +295,9 @@ class SimNode(Node):
             self._house_drawn = observation.scan
         position = scan.position(observation.viewpoint)
         self._pose_pub.publish(markers.pose_msg(position, observation.heading, stamp))
-        walk = running.env.trajectories()[observation.instr_id]
-        self._path_pub.publish(markers.path_msg(scan, walk, stamp))
+        if self._path_pub.get_subscription_count() > 0:  # only viewers read the walk: not built for nobody
+            walk = running.env.trajectories()[observation.instr_id]
+            self._path_pub.publish(markers.path_msg(scan, walk, stamp))
 
     def _awaited(self) -> list[str]:
         return [running.key for running in self._running.values() if running.key]

@@ -2,7 +2,7 @@
 
 A module imports the fixtures it needs by name (pytest collects fixtures from a test
 module's namespace); those reading ``dataset`` either import the one here or define
-their own with a dataset of the shape they need.
+their own with a dataset of the shape they need (:func:`generated`).
 """
 
 from __future__ import annotations
@@ -24,6 +24,10 @@ VIEW_DIM = 16
 # One training house (8 + 2 paths) and one held-out house per evaluation split (4 paths).
 TRAINING_DATASET = SyntheticConfig(
     scale=0.05, dim=VIEW_DIM, train_paths_per_house=8, val_seen_paths_per_house=2, eval_paths_per_house=4
+)
+# The same houses with half the training paths: enough for a vocabulary, for the decoding tests.
+DECODING_DATASET = SyntheticConfig(
+    scale=0.05, dim=VIEW_DIM, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=4
 )
 # A compact-preset agent of a few thousand parameters for ``dataset``: a training run takes a second or two.
 TINY_TRAINING = dict(
@@ -52,11 +56,22 @@ def one_torch_thread():
     torch.set_num_threads(previous)
 
 
+def generated(tmp_path_factory: pytest.TempPathFactory, config: SyntheticConfig) -> Path:
+    """A fresh directory holding the benchmark ``config`` generates, for a module's ``dataset``."""
+    root = tmp_path_factory.mktemp("synthetic")
+    generate(root, config, progress=False)
+    return root
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("synthetic")
-    generate(root, TRAINING_DATASET, progress=False)
-    return root
+    return generated(tmp_path_factory, TRAINING_DATASET)
+
+
+@pytest.fixture(scope="module", name="dataset")
+def decoding_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """:data:`DECODING_DATASET`, the ``dataset`` of a module that imports this one instead."""
+    return generated(tmp_path_factory, DECODING_DATASET)
 
 
 @pytest.fixture(autouse=True)
@@ -73,6 +88,13 @@ def world(dataset: Path) -> World:
 def store(dataset: Path):
     with FeatureStore(dataset / "features.tsv") as features:
         yield features
+
+
+@pytest.fixture(scope="module")
+def episodes(dataset: Path) -> list[formats.InstructionEpisode]:
+    """Every instruction of the requesting module's ``dataset`` evaluation splits (seen, then unseen)."""
+    splits = [dataset / "R2R_val_seen.json", dataset / "R2R_val_unseen.json"]
+    return formats.expand_instructions(formats.load_episodes_many(splits))
 
 
 @pytest.fixture(scope="module")

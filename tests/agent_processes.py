@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -30,6 +30,7 @@ from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.inference import InferenceResult, run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
+from selfmon_ros.supervisor import Child
 
 if TYPE_CHECKING:
     from rclpy.executors import SingleThreadedExecutor
@@ -85,13 +86,11 @@ def make_tiny_agent(root: Path) -> TinyAgent:
     return TinyAgent(dataset, checkpoint, world, FeatureStore(dataset / "features.tsv"), episodes, vocab, cfg, model)
 
 
-@dataclass
-class NodeProcess:
-    """A node (or the evaluator) as a child process, its stdout and stderr in one log file."""
+class NodeProcess(Child):
+    """A node (or the evaluator) as a child process, its stdout and stderr in one log file.
 
-    name: str
-    process: subprocess.Popen[bytes]
-    log_path: Path
+    The evaluator's own :class:`~selfmon_ros.supervisor.Child`, with what the tests read and wait for.
+    """
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
@@ -130,16 +129,11 @@ def node_process(
         process = subprocess.Popen(
             command, env=dict(environment), stdout=log, stderr=subprocess.STDOUT, start_new_session=new_session, cwd=cwd
         )
+    node = NodeProcess(name, process, log_path)
     try:
-        yield NodeProcess(name, process, log_path)
+        yield node
     finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-            try:
-                process.wait(timeout=EXIT_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(timeout=EXIT_TIMEOUT_S)
+        node.stop()
 
 
 @contextmanager
@@ -159,6 +153,15 @@ def ros_node(name: str) -> Iterator[tuple[Node, SingleThreadedExecutor]]:
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def received(node: Node, kind: type, topic: str, read: Callable[[Any], Any] | None = None) -> list[Any]:
+    """What ``node`` receives on ``topic`` from now on, in order (each message passed through ``read``)."""
+    from selfmon_ros.node_main import subscriber
+
+    kept: list[Any] = []
+    subscriber(node, kind, topic, kept.append if read is None else lambda message: kept.append(read(message)))
+    return kept
 
 
 def spin_until(

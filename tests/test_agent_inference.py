@@ -10,17 +10,15 @@ from __future__ import annotations
 import json
 import math
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from agent_data import VIEW_DIM, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
+from agent_data import VIEW_DIM, decoding_dataset, episodes, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
 from graph_sim import formats
 from graph_sim.metrics import episode_metrics
 from graph_sim.panorama import ORIENTATION_DIM
-from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import World
 from selfmon_ros.agent import folded
 from selfmon_ros.agent.config import AgentConfig
@@ -33,25 +31,6 @@ MAX_STEPS = 6
 BEAM_SIZE = 4
 BATCH_SIZE = 5  # not a divisor of the episode count, so the last batch is partial
 SEED = 0
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("synthetic")
-    generate(
-        out,
-        SyntheticConfig(
-            scale=0.05, dim=VIEW_DIM, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=4
-        ),
-        progress=False,
-    )
-    return out
-
-
-@pytest.fixture(scope="module")
-def episodes(dataset: Path) -> list[formats.InstructionEpisode]:
-    splits = [dataset / "R2R_val_seen.json", dataset / "R2R_val_unseen.json"]
-    return formats.expand_instructions(formats.load_episodes_many(splits))
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ from agent_processes import (
     agent_command,
     assert_clean_exit,
     node_process,
+    received,
     ros_node,
     sim_command,
     spin_until,
@@ -24,7 +25,6 @@ from agent_processes import (
 from selfmon_ros import messages
 from selfmon_ros.agent.decoding import GREEDY
 from selfmon_ros.agent.inference import metrics_per_episode
-from selfmon_ros.node_main import subscriber
 
 pytestmark = pytest.mark.ros
 
@@ -47,12 +47,8 @@ def test_drive_mode_walks_the_jump_trajectories_and_publishes_odometry(tiny: Tin
         *("-p", "exit_when_done:=true"),
     )
     with ros_node("drive_test") as (node, executor):
-        results: list[dict] = []
-        odometry: list[Odometry] = []
-        topic = messages.TOPIC_EPISODE_RESULT
-        subscriber(node, String, topic, lambda m: results.append(json.loads(m.data)))
-        topic = messages.TOPIC_ODOM
-        subscriber(node, Odometry, topic, odometry.append)
+        results: list[dict] = received(node, String, messages.TOPIC_EPISODE_RESULT, lambda m: json.loads(m.data))
+        odometry: list[Odometry] = received(node, Odometry, messages.TOPIC_ODOM)
         with (
             node_process("agent", agent_command(tiny.checkpoint, GREEDY), node_env, tmp_path) as agent,
             node_process("sim", sim, node_env, tmp_path) as sim_process,

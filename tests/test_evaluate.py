@@ -33,7 +33,7 @@ from selfmon_ros.agent.checkpoint import save_checkpoint
 from selfmon_ros.agent.decoding import EVENT_BACKTRACK, GREEDY, PROGRESS, ROLLBACK
 from selfmon_ros.agent.inference import InferenceResult, metrics_per_episode, run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
-from selfmon_ros.bag import TOPIC_TYPES, BagWriter, read_bag
+from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagWriter, read_bag
 from selfmon_ros.bag import main as bag_main
 from selfmon_ros.ros_messages import text_attention_from_msg
 
@@ -64,6 +64,39 @@ def reference_figures(tiny: TinyAgent, result: InferenceResult) -> tuple[dict, d
     return {e.instr_id: m.as_dict() for e, m in zip(tiny.episodes, ordered, strict=False)}, aggregate(ordered)
 
 
+def run_to_end(command: list[str], node_env: dict[str, str], tmp_path: Path) -> tuple[int, str]:
+    """The evaluator run to its end: its exit code and its log."""
+    with node_process("evaluate", command, node_env, tmp_path) as run:
+        code = run.process.wait(timeout=RUN_TIMEOUT_S)
+    return code, run.log()
+
+
+def live_run(
+    tiny: TinyAgent, node_env: dict[str, str], tmp_path: Path, mode: str, *extra: str
+) -> tuple[str, dict, InferenceResult]:
+    """A live run into ``tmp_path / "bag"``, checked to end cleanly with ``run_inference``'s figures.
+
+    Returns its log, its ``--metrics-json`` figures and the in-process reference.
+    """
+    live_json = tmp_path / "live.json"
+    code, log = run_to_end(
+        evaluate_command(tiny, mode, tmp_path / "bag", "--metrics-json", str(live_json), *extra), node_env, tmp_path
+    )
+    assert code == 0, log
+    assert "Traceback" not in log and "warning" not in log, log
+    reference = tiny.reference(mode)
+    expected_episodes, expected_aggregate = reference_figures(tiny, reference)
+    live = json.loads(live_json.read_text())
+    assert live["episodes"] == expected_episodes
+    assert live["aggregate"] == expected_aggregate
+    return log, live, reference
+
+
+def bag_results(contents: BagContents) -> list[dict]:
+    """The bag's ``/episode_result`` messages, parsed, in the order recorded."""
+    return [episode_messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)]
+
+
 def evaluations(result: InferenceResult) -> int:
     """Decoder steps of a run: every record but the decision right after a walk back."""
     return sum(
@@ -78,27 +111,12 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
     tiny: TinyAgent, node_env, tmp_path: Path, mode: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     bag = tmp_path / "bag"
-    live_json = tmp_path / "live.json"
-    with node_process(
-        "evaluate", evaluate_command(tiny, mode, bag, "--metrics-json", str(live_json)), node_env, tmp_path
-    ) as run:
-        code = run.process.wait(timeout=RUN_TIMEOUT_S)
-    log = run.log()
-    assert code == 0, log
-    assert "Traceback" not in log and "warning" not in log, log
+    log, live, reference = live_run(tiny, node_env, tmp_path, mode)
     assert f"| {mode} over ROS |" in log
-
-    reference = tiny.reference(mode)
-    expected_episodes, expected_aggregate = reference_figures(tiny, reference)
-    live = json.loads(live_json.read_text())
-    assert live["episodes"] == expected_episodes
-    assert live["aggregate"] == expected_aggregate
 
     contents = read_bag(bag)
     assert contents.complete and contents.custom_data["selfmon_ros.mode"] == mode
-    results = [
-        episode_messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)
-    ]
+    results = bag_results(contents)
     assert [r["instr_id"] for r in results] == [e.instr_id for e in tiny.episodes]
     for result, episode in zip(results, reference.episodes, strict=False):
         assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard, result["instr_id"]
@@ -156,26 +174,12 @@ def test_concurrent_episodes_walk_and_score_bit_for_bit_as_one_at_a_time(
     Episodes finish in another order than they started; the means are still summed in the
     dataset's order, live and from the bag, so they are equal to the last bit.
     """
-    bag, live_json = tmp_path / "bag", tmp_path / "live.json"
-    command = evaluate_command(tiny, PROGRESS, bag, "--metrics-json", str(live_json), "--concurrent-episodes", "4")
-    with node_process("evaluate", command, node_env, tmp_path) as run:
-        code = run.process.wait(timeout=RUN_TIMEOUT_S)
-    log = run.log()
-    assert code == 0, log
-    assert "Traceback" not in log and "warning" not in log, log
-    reference = tiny.reference(PROGRESS)
-    expected_episodes, expected_aggregate = reference_figures(tiny, reference)
-    live = json.loads(live_json.read_text())
-    assert live["episodes"] == expected_episodes
-    assert live["aggregate"] == expected_aggregate
+    bag = tmp_path / "bag"
+    _, _, reference = live_run(tiny, node_env, tmp_path, PROGRESS, "--concurrent-episodes", "4")
+    _, expected_aggregate = reference_figures(tiny, reference)
 
     contents = read_bag(bag)
-    results = {
-        r["instr_id"]: r
-        for r in (
-            episode_messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)
-        )
-    }
+    results = {r["instr_id"]: r for r in bag_results(contents)}
     assert sorted(results) == sorted(e.instr_id for e in tiny.episodes)
     for episode in reference.episodes:
         assert [tuple(step) for step in results[episode.instr_id]["trajectory"]] == episode.leaderboard
@@ -218,9 +222,7 @@ def test_kill_9_of_the_evaluator_takes_its_nodes_down_and_leaves_a_bag_that_scor
     contents = read_bag(bag)
     assert not contents.complete and "the writer never closed the bag" in contents.problem
     assert contents.custom_data["selfmon_ros.mode"] == PROGRESS
-    results = [
-        episode_messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)
-    ]
+    results = bag_results(contents)
     reference = tiny.reference(PROGRESS)
     assert 1 <= len(results) < len(tiny.episodes)
     for result, episode in zip(results, reference.episodes, strict=False):  # a prefix of the run, each episode whole
@@ -344,9 +346,7 @@ def test_a_geometry_checkpoint_is_evaluated_on_geometry_features_by_default(
     episodes = tiny.episodes[:3]
     command = evaluate_command(tiny, GREEDY, tmp_path / "bag", "--max-episodes", str(len(episodes)))
     command[command.index("--checkpoint") + 1] = str(checkpoint)
-    with node_process("evaluate", command, node_env, tmp_path) as run:
-        code = run.process.wait(timeout=RUN_TIMEOUT_S)
-    log = run.log()
+    code, log = run_to_end(command, node_env, tmp_path)
     assert code == 0, log
     assert "geometry features D = 18 computed from the graphs" in (tmp_path / "bag_logs" / "sim.log").read_text()
 
@@ -357,9 +357,7 @@ def test_a_geometry_checkpoint_is_evaluated_on_geometry_features_by_default(
     assert widths == {GEOMETRY_DIM + ORIENTATION_DIM}
     store = dataset.DatasetPaths(tiny.root / "connectivity", (), None, "geometry").open_features(episodes)
     reference = run_inference(model, tiny.vocab, tiny.world, store.get, episodes, GREEDY, cfg, batch_size=1)
-    results = [
-        episode_messages.parse_episode_result(m.decode().data) for m in contents.on(messages.TOPIC_EPISODE_RESULT)
-    ]
+    results = bag_results(contents)
     assert [r["instr_id"] for r in results] == [e.instr_id for e in episodes]
     for result, episode in zip(results, reference.episodes, strict=False):
         assert [tuple(step) for step in result["trajectory"]] == episode.leaderboard, result["instr_id"]

@@ -369,7 +369,7 @@ def test_qos_table_matches_the_topic_design() -> None:
         "/episode_result": ("reliable", "transient_local", 100),
         "/sim_status": ("reliable", "volatile", 10),
         "/house_markers": ("reliable", "transient_local", 1),
-        "/agent_pose": ("reliable", "transient_local", 1),
+        "/agent_pose": ("reliable", "transient_local", 32),  # one stamped pose per step: none overwritten unread
         "/agent_path": ("reliable", "transient_local", 1),
         "/candidate_markers": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
         "/goal_pose": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes

@@ -9,10 +9,12 @@ must be an executable file.
 from __future__ import annotations
 
 import configparser
+import functools
 import importlib.util
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -185,14 +187,23 @@ def _run_installed(
     )
 
 
+RunInstalled = Callable[..., subprocess.CompletedProcess[str]]
+
+
+@pytest.fixture
+def run_installed(colcon_install: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> RunInstalled:
+    """``run_installed(name, *args)``: :func:`_run_installed` on the colcon install, in ``tmp_path``."""
+    return functools.partial(_run_installed, colcon_install, monkeypatch, tmp_path)
+
+
 @pytest.mark.ros
 def test_installed_loopback_env_runs_and_finds_the_installed_profile(
-    colcon_install: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+    run_installed: RunInstalled, colcon_install: Path
 ) -> None:
-    help_result = _run_installed(colcon_install, monkeypatch, tmp_path, "loopback_env", "--help")
+    help_result = run_installed("loopback_env", "--help")
     assert help_result.returncode == 0, help_result.stderr
 
-    result = _run_installed(colcon_install, monkeypatch, tmp_path, "loopback_env", "--domain-id", "23")
+    result = run_installed("loopback_env", "--domain-id", "23")
     assert result.returncode == 0, result.stderr
     installed_profile = colcon_install / "share" / PACKAGE_NAME / "config" / "fastdds_localhost.xml"
     assert f"export FASTRTPS_DEFAULT_PROFILES_FILE={installed_profile}" in result.stdout.splitlines()
@@ -203,16 +214,16 @@ def test_installed_loopback_env_runs_and_finds_the_installed_profile(
 @pytest.mark.skipif(
     importlib.util.find_spec("graph_sim.cli") is None, reason="graph_sim.cli (the graph_sim entry point) not present"
 )
-def test_installed_graph_sim_help_runs(colcon_install: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    result = _run_installed(colcon_install, monkeypatch, tmp_path, "graph_sim", "--help")
+def test_installed_graph_sim_help_runs(run_installed: RunInstalled) -> None:
+    result = run_installed("graph_sim", "--help")
     assert result.returncode == 0, result.stderr
 
 
 @pytest.mark.ros
 def test_installed_evaluate_help_runs_and_the_checkpoint_is_installed(
-    colcon_install: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+    run_installed: RunInstalled, colcon_install: Path
 ) -> None:
-    result = _run_installed(colcon_install, monkeypatch, tmp_path, "evaluate", "--help")
+    result = run_installed("evaluate", "--help")
     assert result.returncode == 0, result.stderr
     assert "--from-bag" in result.stdout
     shipped = colcon_install / PYTHON_SITE_PACKAGES / PACKAGE_NAME / "data" / "compact_synthetic.pt"

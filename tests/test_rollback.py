@@ -10,16 +10,13 @@ of a viewpoint at once; the walking implementation must take the same decisions.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from agent_data import VIEW_DIM, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
-from graph_sim import formats
+from agent_data import VIEW_DIM, decoding_dataset, episodes, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
 from graph_sim.panorama import ORIENTATION_DIM, STOP, candidate_features, navigable
-from graph_sim.synthetic.generate import SyntheticConfig, generate
 from selfmon_ros.agent import folded
 from selfmon_ros.agent.batching import encode_instructions
 from selfmon_ros.agent.config import AgentConfig
@@ -43,22 +40,6 @@ from selfmon_ros.agent.rollback import RollbackSearch
 MAX_STEPS = 6
 BATCH_SIZE = 5
 SEED = 0
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("synthetic")
-    config = SyntheticConfig(
-        scale=0.05, dim=VIEW_DIM, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=4
-    )
-    generate(out, config, progress=False)
-    return out
-
-
-@pytest.fixture(scope="module")
-def episodes(dataset: Path) -> list[formats.InstructionEpisode]:
-    splits = [dataset / "R2R_val_seen.json", dataset / "R2R_val_unseen.json"]
-    return formats.expand_instructions(formats.load_episodes_many(splits))
 
 
 @pytest.fixture(scope="module")

@@ -13,10 +13,10 @@ from rcl_interfaces.srv import DescribeParameters, SetParameters
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from agent_processes import TinyAgent, agent_command, node_process, ros_node, sim_command, spin_until
+from agent_processes import TinyAgent, agent_command, node_process, received, ros_node, sim_command, spin_until
 from selfmon_ros import episode_messages, messages
 from selfmon_ros.agent.decoding import PROGRESS
-from selfmon_ros.node_main import publisher, subscriber
+from selfmon_ros.node_main import publisher
 
 pytestmark = pytest.mark.ros
 
@@ -40,15 +40,9 @@ def test_sim_cancel_ends_the_episode_as_cancelled_and_diagnostics_count_it(
         tiny.root, "-p", "wait_for_agent:=false", "-p", "step_timeout:=60.0", "-p", "start_delay:=0.0"
     )
     with node_process("sim", command, node_env, tmp_path), ros_node("cancel_test") as (node, executor):
-        results: list[dict] = []
-        reports: list[DiagnosticArray] = []
-        topic = messages.TOPIC_EPISODE_RESULT
-        subscriber(node, String, topic, lambda m: results.append(json.loads(m.data)))
-        topic = messages.TOPIC_DIAGNOSTICS
-        subscriber(node, DiagnosticArray, topic, reports.append)
-        announced: list[str] = []
-        topic = messages.TOPIC_EPISODE_INSTRUCTION
-        subscriber(node, KeyValue, topic, lambda m: announced.append(m.key))
+        results: list[dict] = received(node, String, messages.TOPIC_EPISODE_RESULT, lambda m: json.loads(m.data))
+        reports: list[DiagnosticArray] = received(node, DiagnosticArray, messages.TOPIC_DIAGNOSTICS)
+        announced: list[str] = received(node, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, lambda m: m.key)
         assert spin_until(executor, lambda: bool(announced)), "no episode started"
 
         answer = call(node, executor, Trigger, "/sim/cancel", Trigger.Request())
@@ -68,9 +62,7 @@ def test_agent_mode_is_set_at_run_time_validated_and_applied_from_the_next_episo
 ) -> None:
     with node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent:
         with ros_node("param_test") as (node, executor):
-            reports: list[DiagnosticArray] = []
-            topic = messages.TOPIC_DIAGNOSTICS
-            subscriber(node, DiagnosticArray, topic, reports.append)
+            reports: list[DiagnosticArray] = received(node, DiagnosticArray, messages.TOPIC_DIAGNOSTICS)
             announce = publisher(node, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION)
 
             def set_parameter(name: str, value: ParameterValue) -> object:
