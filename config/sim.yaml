@@ -25,3 +25,4 @@ sim:
     angular_speed: 1.0
     arrival_tolerance: 0.05
     concurrent_episodes: 1
+    recorders: 0

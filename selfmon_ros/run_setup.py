@@ -173,6 +173,7 @@ def sim_parameters(
         "step_timeout": float(args.step_timeout),
         "exit_when_done": True,
         "concurrent_episodes": args.concurrent_episodes,
+        "recorders": 1,  # evaluate's own: the sim waits until it reads every topic
     }
     if paths.features is not None:
         parameters["features_file"] = str(paths.features)

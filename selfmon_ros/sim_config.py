@@ -90,6 +90,13 @@ PARAMETERS: dict[str, ParameterSpec] = {
         "agent that answers several (the agent node does); motion drive and a person's /instruction run one",
         minimum=1,
     ),
+    "recorders": ParameterSpec(
+        0,
+        "readers of every topic (a bag recorder, as evaluate runs one) to wait for before the first episode: each "
+        "topic must have matched that many subscribers besides the agent's, so no message of the first episodes "
+        "goes out before a recorder's reader is matched (volatile topics are not repeated for a late reader)",
+        minimum=0,
+    ),
 }
 
 
@@ -118,6 +125,7 @@ class SimConfig:
     angular_speed: float = 1.0
     arrival_tolerance: float = 0.05
     concurrent_episodes: int = 1
+    recorders: int = 0
 
     def __post_init__(self) -> None:
         check_minimums(self, **minimums(PARAMETERS))

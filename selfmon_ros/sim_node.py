@@ -112,7 +112,8 @@ class SimNode(Node):
         self._pose = Pose(first.scan, first.path[0], float(first.heading))
         self._results: list[tuple[str, metrics.EpisodeMetrics | None]] = []  # (status, metrics) of dataset episodes
         self._summarised = False
-        self._waiting_reported = False
+        self._waiting_for: str | None = None  # what the sim last said it waits for
+        self._recorders_ready = False
         self._start_after = time.monotonic() + self.config.start_delay
         self._tick_timer = self.create_timer(TICK_PERIOD_S, self._guarded(self._tick))
         # Triggered when an episode ends or a person's instruction comes in: the next episode starts
@@ -221,21 +222,39 @@ class SimNode(Node):
         if now < self._start_after:
             return
         if self.config.wait_for_agent and not self._agent_connected():
-            if not self._waiting_reported:
-                self._status(
-                    episode_messages.EVENT_WAITING,
-                    "agent",
-                    f"no agent connected (needs a subscriber of {messages.TOPIC_NAVIGABLE} "
-                    f"and {messages.TOPIC_OBSERVATION} and a publisher of {messages.TOPIC_CHOSEN_VIEWPOINT})",
-                )
-                self._waiting_reported = True
+            self._report_waiting(
+                "agent",
+                f"no agent connected (needs a subscriber of {messages.TOPIC_NAVIGABLE} "
+                f"and {messages.TOPIC_OBSERVATION} and a publisher of {messages.TOPIC_CHOSEN_VIEWPOINT})",
+            )
             return
-        self._waiting_reported = False
+        if not self._recorders_matched():
+            self._report_waiting("recorder", f"until {self.config.recorders} recorder(s) read every topic")
+            return
+        self._waiting_for = None
         if self._pending_human is not None:
             text, self._pending_human = self._pending_human, None
             self._begin([sim_episode.free_episode(next(self._free_ids), self._pose, text)], free=True)
         else:
             self._begin([self._queue.popleft() for _ in queued], free=False)
+
+    def _report_waiting(self, what: str, reason: str) -> None:
+        """``waiting <what>`` on /sim_status, once until the sim waits for something else or starts."""
+        if self._waiting_for != what:
+            self._status(episode_messages.EVENT_WAITING, what, reason)
+            self._waiting_for = what
+
+    def _recorders_matched(self) -> bool:
+        """Every topic matched ``recorders`` readers besides the agent's (checked until true once)."""
+        if self._recorders_ready or self.config.recorders == 0:
+            return True
+        agent = 1 if self.config.wait_for_agent else 0
+        read_by_the_agent = (self._announce_pub, self._navigable_pub, self._observation_pub, self._result_pub)
+        read_by_recorders = (self._status_pub, self._house_pub, self._pose_pub, self._path_pub)
+        self._recorders_ready = all(
+            p.get_subscription_count() >= self.config.recorders + agent for p in read_by_the_agent
+        ) and all(p.get_subscription_count() >= self.config.recorders for p in read_by_recorders)
+        return self._recorders_ready
 
     def _agent_connected(self) -> bool:
         return (

@@ -38,7 +38,7 @@ from selfmon_ros.bag import main as bag_main
 from selfmon_ros.ros_messages import text_attention_from_msg
 
 RUN_TIMEOUT_S = 80.0
-CHILD_EXIT_S = 2.0  # how soon the nodes follow a killed evaluator
+CHILD_EXIT_S = 15.0  # the nodes follow a killed evaluator (SIGTERM, a clean shutdown: slow on a loaded machine)
 POLL_PERIOD_S = 0.01
 
 

@@ -24,9 +24,12 @@ import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import KeyValue
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path as PathMsg
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
+from visualization_msgs.msg import MarkerArray
 
 import fixtures
 from agent_processes import NodeProcess, node_process, ros_node
@@ -404,6 +407,43 @@ def test_silent_agent_times_out_within_step_timeout_and_the_next_episode_starts(
     assert result["trajectory"] == [[tiny.episodes[silent_id].path[0], tiny.episodes[silent_id].heading, 0.0]]
     assert result["metrics"]["success"] == 0.0 and result["metrics"]["spl"] == 0.0  # recorded as failed
     assert len(client.results) == 1  # the interrupted second episode has no result
+
+
+@pytest.mark.ros
+def test_a_sim_told_of_a_recorder_starts_only_once_the_recorder_reads_every_topic(
+    tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
+) -> None:
+    """evaluate's sim waits for its recorder: volatile messages sent before a reader matches are lost to it."""
+    first = next(iter(tiny.episodes))
+    with (
+        running_sim(repo_root, sim_env, tmp_path, tiny.root, episodes=[first], recorders=1) as sim,
+        agent_client(sim) as client,
+    ):
+        waiting = f"{episode_messages.EVENT_WAITING} recorder:"  # logged; on /sim_status before any reader matched
+        sim.wait_log(waiting, spin=lambda: client.executor.spin_once(timeout_sec=SPIN_PERIOD_S))
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            client.executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+        assert not client.navigable, "a step went out before the recorder read every topic"
+        recorded: list[str] = []
+        sim_topics = (  # what a recorder reads of the sim
+            (JointState, messages.TOPIC_NAVIGABLE),
+            (Float32MultiArray, messages.TOPIC_OBSERVATION),
+            (KeyValue, messages.TOPIC_EPISODE_INSTRUCTION),
+            (String, messages.TOPIC_EPISODE_RESULT),
+            (String, messages.TOPIC_SIM_STATUS),
+            (MarkerArray, messages.TOPIC_HOUSE_MARKERS),
+            (PoseStamped, messages.TOPIC_AGENT_POSE),
+            (PathMsg, messages.TOPIC_AGENT_PATH),
+        )
+        for kind, topic in sim_topics:
+            client.node.create_subscription(kind, topic, lambda _m, t=topic: recorded.append(t), qos_profile(topic))
+        client.wait_step(f"{first}/0")
+        # Matched on the sim's side first: the recorder's readers get step 0 when they match too.
+        wanted = {messages.TOPIC_NAVIGABLE, messages.TOPIC_OBSERVATION, messages.TOPIC_AGENT_PATH}
+        client.spin_until(lambda: wanted <= set(recorded), START_TIMEOUT_S, f"step 0 on {sorted(wanted)}")
+        returncode = sim.interrupt()
+    assert_clean_exit(sim, returncode)
 
 
 @pytest.mark.ros
