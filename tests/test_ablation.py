@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from selfmon_ros.agent.ablation import EVALUATED, SPLITS, format_tables, plot_figures, run_name
+from selfmon_ros.agent.ablation import EVALUATED, SPLITS, format_tables, plot_figures, run_name, write_figures
 
 METRIC_KEYS = ("nav_error", "success", "oracle_success", "spl", "ndtw", "length")
 
@@ -43,6 +43,16 @@ def test_figures_are_written(tmp_path):
     plot_figures([("1_0", True, steps), ("2_0", False, steps[:2])], tmp_path)
     assert (tmp_path / "attention.png").stat().st_size > 1000
     assert (tmp_path / "progress.png").stat().st_size > 1000
+
+
+def test_figures_are_skipped_when_the_full_agent_row_is(tmp_path):
+    """`--skip "+ progress monitor"` leaves no records to draw: the run still writes its table."""
+    results = {"vision-blind": {}}
+    assert write_figures(results, tmp_path) is False and not list(tmp_path.iterdir())
+    steps = [{"progress": 0.5, "text_attention": [1.0, 0.0]}]
+    results.update(_records=[("1_0", True, steps)], _figure_split="val_seen")
+    assert write_figures(results, tmp_path) is True and results == {"vision-blind": {}}
+    assert (tmp_path / "attention.png").is_file()
 
 
 def test_training_curves_read_each_runs_log_and_are_drawn_only_when_there_is_one(tmp_path):

@@ -504,6 +504,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     return run_command("selfmon_ros.agent.ablation", lambda: _ablation(args, evaluated))
 
 
+def write_figures(results: dict, out: Path) -> bool:
+    """Fig. 3 and 4 of the full agent's greedy seed-0 run, taken out of ``results``; False if it was not run."""
+    records, split = results.pop("_records", None), results.pop("_figure_split", None)
+    if records is None:
+        return False
+    plot_figures(records, out, split)
+    return True
+
+
 def _ablation(args: argparse.Namespace, evaluated: list) -> int:
     needed = {run for _, run, _ in evaluated}
     rows = [r for r in TRAINED if r.run in needed]
@@ -511,7 +520,8 @@ def _ablation(args: argparse.Namespace, evaluated: list) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     seconds = train_rows(rows, experiment, args.runs, args.iterations, args.eval_every, args.seeds, args.jobs)
     results = evaluate_rows(experiment, args.runs, args.seeds, args.beam_size, evaluated, args.oracle)
-    plot_figures(results.pop("_records"), args.out, results.pop("_figure_split"))
+    if not write_figures(results, args.out):
+        print("no attention and progress figures: they draw the '+ progress monitor' row, which was skipped")
     plot_training_curves(args.runs, rows, args.seeds, args.out)
     table = format_tables(results, args.iterations, args.seeds, args.beam_size, experiment.splits, evaluated)
     (args.out / "table.md").write_text(table)
