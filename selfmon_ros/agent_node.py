@@ -425,6 +425,8 @@ class AgentNode(Node):
         """/candidate_markers and /goal_pose of a decision, from the pose stamped like its step (agent_poses)."""
         if decision.probabilities is None:
             return
+        if self._candidates_pub.get_subscription_count() == 0 and self._goal_pub.get_subscription_count() == 0:
+            return  # nobody draws: no pose to wait for either
         self._draw_placed(self._poses.place(Undrawn(key, observed, decision, stamp, time.monotonic())))
 
     def _draw_overdue(self) -> None:
