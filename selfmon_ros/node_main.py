@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -89,6 +90,22 @@ def subscriber(node: Node, kind: type, topic: str, callback: Callable[[Any], Non
     return node.create_subscription(kind, topic, callback, qos_profile(topic))
 
 
+SHUTDOWN_GRACE_S = 2.0  # how long a RuntimeError may precede the Ctrl-C shutdown it comes from
+
+
+def _context_goes_down(grace_s: float) -> bool:
+    """Whether the default context is shut down now or within ``grace_s`` (a Ctrl-C on its way)."""
+    deadline = time.monotonic() + grace_s
+    try:
+        while rclpy.ok():
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.02)
+    except KeyboardInterrupt:  # the Ctrl-C itself reached Python meanwhile
+        return True
+    return True
+
+
 def run_node(
     name: str,
     build: Callable[[], NodeT],
@@ -110,8 +127,10 @@ def run_node(
         pass
     except RuntimeError:
         # Ctrl-C shuts the context down under a message the executor is taking, and rclpy
-        # reports that as a RuntimeError: a clean stop. Anything else is a real error.
-        if rclpy.ok():
+        # reports that as a RuntimeError: a clean stop. The error can come a moment before the
+        # signal handler has finished shutting the context down, so give it that moment.
+        # Anything else is a real error.
+        if not _context_goes_down(SHUTDOWN_GRACE_S):
             raise
     finally:
         if node is not None:

@@ -183,14 +183,20 @@ def test_concurrent_episodes_walk_and_score_bit_for_bit_as_one_at_a_time(
     assert sorted(results) == sorted(e.instr_id for e in tiny.episodes)
     for episode in reference.episodes:
         assert [tuple(step) for step in results[episode.instr_id]["trajectory"]] == episode.leaderboard
-    running, most = set(), 0  # the episodes really overlapped
+    # The episodes really overlapped, never more than 4. Counted from the sim's own /sim_status
+    # lines: one topic from one writer keeps the sim's order, whereas a bag interleaves topics in
+    # the order they reached the recorder (a result may land after the next episode's first step).
+    running, most, started = set(), 0, 0
     for message in contents.messages:
-        if message.topic == messages.TOPIC_NAVIGABLE:
-            running.add(message.decode().header.frame_id.rsplit("/", 1)[0])
-        elif message.topic == messages.TOPIC_EPISODE_RESULT:
-            running.discard(episode_messages.parse_episode_result(message.decode().data)["instr_id"])
-        most = max(most, len(running))
-    assert most == 4
+        if message.topic == messages.TOPIC_SIM_STATUS:
+            event, subject = message.decode().data.split(":", 1)[0].split(" ", 1)
+            if event == episode_messages.EVENT_STARTED:
+                running.add(subject)
+                started += 1
+            elif event == episode_messages.EVENT_FINISHED:
+                running.discard(subject)
+            most = max(most, len(running))
+    assert started == len(tiny.episodes) and most == 4
 
     capsys.readouterr()
     bag_json = tmp_path / "bag.json"
