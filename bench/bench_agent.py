@@ -283,7 +283,9 @@ def check_agreement(model: SelfMonitoringAgent, train_w: Workload, infer_w: Work
     model.load_state_dict(state)
     (loss_a, fc_a, hh_a), (loss_b, fc_b, hh_b) = grads
     assert abs(loss_a - loss_b) < 1e-4 * max(1.0, abs(loss_a)), (loss_a, loss_b)
-    assert torch.allclose(fc_a, fc_b, rtol=1e-3, atol=1e-6) and torch.allclose(hh_a, hh_b, rtol=1e-3, atol=1e-6)
+    for ours, theirs in ((fc_a, fc_b), (hh_a, hh_b)):
+        # float32 sums in another order differ by up to ~3e-4 of the largest gradient on entries near 0
+        torch.testing.assert_close(ours, theirs, rtol=1e-3, atol=1e-3 * float(theirs.abs().max()))
     return f"outputs agree (eval logits/progress; train loss {loss_a:.5f} vs {loss_b:.5f}, gradients)"
 
 
