@@ -40,6 +40,10 @@ from selfmon_ros.messages import TopicQoS
 ROS_DISTRO = "jazzy"
 BAG_FORMAT_VERSION = 9  # rosbag2's metadata version in Jazzy
 METADATA_FILE = "metadata.yaml"
+# libyaml's safe dumper and loader where PyYAML has them: the same text as the pure-Python
+# ones, about 6x faster (a bag's metadata took ~60 ms to dump, once per finished episode).
+_YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 METADATA_ROOT = "rosbag2_bagfile_information"
 MCAP_SUFFIX = ".mcap"
 FIRST_FILE_INDEX = 0  # ros2 bag record names the first storage file <name>_0.mcap
@@ -161,10 +165,13 @@ class BagWriter:
         self._writer.write(self._connections[topic], int(timestamp_ns), data)
         self.counts[topic] += 1
 
-    def flush(self) -> None:
+    def flush(self, metadata: bool = True) -> None:
         """Write the chunk being filled to the file and sync it: it survives a kill from now on.
 
-        ``metadata.yaml`` is rewritten too, with the counts so far (still marked "recording").
+        ``metadata.yaml`` is rewritten too, with the counts so far (still marked "recording"),
+        unless ``metadata`` is False: a recovered bag is read from its chunks, so the counts of
+        a bag still recording only inform, and a recorder that syncs many times a second
+        rewrites them less often.
         """
         if self._writer is None or self._writer.storage is None:
             raise BagError(f"{self.path}: the bag is not open")
@@ -173,7 +180,8 @@ class BagWriter:
             storage.close_chunk()
         storage.bio.flush()
         os.fsync(storage.bio.fileno())
-        self._write_metadata(self._writer, self._written.name, STATE_RECORDING)
+        if metadata:
+            self._write_metadata(self._writer, self._written.name, STATE_RECORDING)
 
     def _write_metadata(self, writer: Writer, file_name: str, state: str) -> None:
         """Replace ``metadata.yaml`` (rosbag2's layout and key order) atomically and synced: never half a file."""
@@ -214,7 +222,7 @@ class BagWriter:
             "ros_distro": ROS_DISTRO,
         }
         with atomic_output(self.path / METADATA_FILE, fsync=True) as stream:
-            stream.write(yaml.safe_dump({METADATA_ROOT: info}, sort_keys=False))
+            stream.write(yaml.dump({METADATA_ROOT: info}, Dumper=_YAML_DUMPER, sort_keys=False))
 
     def close(self) -> None:
         """Finish the MCAP file (summary, footer), give it rosbag2's name and write the final ``metadata.yaml``.
@@ -311,7 +319,7 @@ def _recover_unreadable(bag: Path, error: Exception, custom_data: dict[str, str]
 
 def _bag_info(metadata_path: Path) -> dict[str, Any]:
     """``metadata.yaml``'s ``rosbag2_bagfile_information``."""
-    metadata = yaml.safe_load(metadata_path.read_text()) or {}
+    metadata = yaml.load(metadata_path.read_text(), Loader=_YAML_LOADER) or {}
     info = metadata.get(METADATA_ROOT) if isinstance(metadata, dict) else None
     if not isinstance(info, dict):
         raise BagError(f"{metadata_path}: no {METADATA_ROOT} mapping")

@@ -276,7 +276,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=ROLLBACK_WIDTH,
         help=f"rollback: candidates weighed per viewpoint (default {ROLLBACK_WIDTH}, the released code's beam size)",
     )
-    run.add_argument("--agent-threads", type=int, default=0, help="torch threads of the agent; 0 = torch's default")
+    threads_help = (
+        "torch threads of the agent (default 1: it shares the machine with the sim and the recorder, "
+        "and torch's threads wait for each other's cores); 0 = torch's default"
+    )
+    run.add_argument("--agent-threads", type=int, default=1, help=threads_help)
     run.add_argument(
         "--agent-cache-mb",
         type=float,

@@ -8,6 +8,7 @@ where nothing else is heard, and the recorder's own node then occupies it for th
 from __future__ import annotations
 
 import importlib
+import math
 import queue
 import sys
 import threading
@@ -40,12 +41,15 @@ class BagWriterThread:
     synced the bag in its callbacks (tens of ms per finished episode) held every episode
     up by that much. Messages are written in arrival order; the bag is synced after each
     batch that holds an ``/episode_result``, so a finished episode survives a kill within
-    milliseconds. A write error stops writing and is raised at the next :meth:`put` and
-    at :meth:`close`.
+    milliseconds. Its ``metadata.yaml`` counts are rewritten at most every ``metadata_every_s``
+    (a recovered bag is read from its chunks; the counts of a running one only inform). A
+    write error stops writing and is raised at the next :meth:`put` and at :meth:`close`.
     """
 
-    def __init__(self, writer: BagWriter) -> None:
+    def __init__(self, writer: BagWriter, metadata_every_s: float = 1.0) -> None:
         self.writer = writer
+        self.metadata_every_s = metadata_every_s  # how often a sync also rewrites metadata.yaml's counts
+        self._metadata_at = -math.inf
         self.error: BaseException | None = None
         self._queue: queue.SimpleQueue[tuple[str, int, bytes, bool] | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="bag-writer", daemon=True)
@@ -84,8 +88,12 @@ class BagWriterThread:
 
     def _write_out(self, sync: bool) -> None:
         if sync and self.error is None:
+            now = time.monotonic()
+            metadata = now - self._metadata_at >= self.metadata_every_s
+            if metadata:
+                self._metadata_at = now
             try:
-                self.writer.flush()
+                self.writer.flush(metadata=metadata)
             except BaseException as error:  # noqa: BLE001  (raised in the recorder's thread)
                 self.error = error
 

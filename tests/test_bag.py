@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -369,3 +370,26 @@ def test_repair_and_echo_on_the_command_line(tmp_path: Path, capsys: pytest.Capt
     for echoed in (path, killed):
         assert bag.main([str(echoed), "--topic", messages.TOPIC_PROGRESS, "--count", "2"]) == 0
         assert capsys.readouterr().out == "data: 0.0\n---\ndata: 0.25\n---\n"
+
+
+def test_the_writer_thread_syncs_every_episode_and_rewrites_the_counts_at_most_every_interval(tmp_path: Path) -> None:
+    """A sync makes an episode survive a kill at once; metadata.yaml's counts may lag by the interval."""
+    from selfmon_ros.recorder import BagWriterThread
+
+    path = tmp_path / "run"
+    writer = BagWriter(path).open()
+    thread = BagWriterThread(writer, metadata_every_s=3600.0)
+    data = bag.serialize(TYPES[bag.STRING](data="walk"), bag.STRING)
+    for episode in range(3):
+        thread.put(messages.TOPIC_INSTRUCTION, 1_000 + episode, data)
+        thread.put(messages.TOPIC_EPISODE_RESULT, 2_000 + episode, data, sync=True)
+        deadline = time.monotonic() + 10.0
+        # what a kill would leave; the first sync also rewrites the counts, the others do not
+        while len(read_bag(path).messages) < 2 * (episode + 1) or _info(path)["message_count"] < 2:
+            assert time.monotonic() < deadline, f"episode {episode} was not synced"
+            time.sleep(0.01)
+        time.sleep(0.2)  # time enough for a rewrite that should not happen
+        assert _info(path)["message_count"] == 2
+    thread.close()
+    writer.close()
+    assert _info(path)["message_count"] == 6 and read_bag(path).complete
