@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -59,3 +61,29 @@ def test_ablation_tables_mark_which_claims_hold() -> None:
     assert claims["| co-grounding > baseline (follower)"].split(" | ")[3] == "yes"  # 0.3 -> 0.8: real
     assert "[" in claims["| + progress monitor > co-grounding"]
     assert any(line.startswith("| co-grounding | 0.") and "[" in line for line in lines)  # seed intervals
+
+
+def test_two_ablation_runs_are_compared_row_by_row(tmp_path, capsys) -> None:
+    rng = np.random.default_rng(1)
+    episodes = [f"{i}_0" for i in range(400)]
+
+    def results(rate: float) -> dict:
+        per_seed = []
+        for _ in range(3):
+            success = rng.random(len(episodes)) < rate
+            per_episode = {e: [bool(s), 0.8 * float(s)] for e, s in zip(episodes, success, strict=True)}
+            per_seed.append({"final": {"success": float(success.mean())}, "per_episode": per_episode})
+        return {"results": {"+ progress monitor": {"val_unseen": {"per_seed": per_seed}}, "random": {}}}
+
+    before, after = tmp_path / "before.json", tmp_path / "after.json"
+    before.write_text(json.dumps(results(0.4)))
+    after.write_text(json.dumps(results(0.6)))
+    assert significance.main([str(before), str(after)]) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| + progress monitor")]
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells[1] == "val_unseen" and cells[5] == "yes" and cells[7] == "yes"  # +0.2 SR over 1,200 pairs
+    assert float(cells[4].split()[0]) == pytest.approx(float(cells[3]) - float(cells[2]), abs=2e-3)  # rounding
+
+    (tmp_path / "bad.json").write_text("[]")
+    assert significance.main([str(before), str(tmp_path / "bad.json")]) == 2
+    assert "bad.json: no 'results' mapping" in capsys.readouterr().err

@@ -4,15 +4,24 @@ Two rows of a table are decoded on the same episodes, so their difference is jud
 pairs: resample the (seed, episode) pairs with replacement and take the spread of the mean
 difference (Efron & Tibshirani's percentile interval). Seed-to-seed spread of a row's own
 mean is a Student t interval over the seeds' means.
+
+``python -m selfmon_ros.agent.significance BEFORE.json AFTER.json`` compares the same rows of
+two ablation runs (e.g. one setting against another) under the same bootstrap.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy import stats
+
+from graph_sim.command import run_command
 
 CONFIDENCE = 0.95
 BOOTSTRAP_RESAMPLES = 10_000
@@ -85,3 +94,54 @@ def paired_values(
             a.append(float(seed_before[instr_id][column]))
             b.append(float(seed_after[instr_id][column]))
     return a, b
+
+
+def compare_results(before: Mapping, after: Mapping, rows: Sequence[str] | None = None) -> list[str]:
+    """A table of ΔSR and ΔSPL (after − before) for every row and split both ablation results hold per seed."""
+    shared = [n for n in after["results"] if n in before["results"] and (rows is None or n in rows)]
+    lines = ["| row | split | before SR | after SR | ΔSR | real | ΔSPL | real |"]
+    lines.append("|---|---|---:|---:|---:|---|---:|---|")
+    for name in shared:
+        for split, evaluated in after["results"][name].items():
+            earlier = before["results"][name].get(split, {})
+            if "per_seed" not in evaluated or "per_seed" not in earlier:
+                continue
+            pair = [[r["per_episode"] for r in e["per_seed"]] for e in (earlier, evaluated)]
+            rates = [np.mean([r["final"]["success"] for r in e["per_seed"]]) for e in (earlier, evaluated)]
+            cells = []
+            for column in (0, 1):
+                delta = paired_bootstrap(*paired_values(*pair, column))
+                cells += [delta.text(signed=True), "yes" if delta.excludes_zero else "no"]
+            lines.append(f"| {name} | {split} | {rates[0]:.3f} | {rates[1]:.3f} | " + " | ".join(cells) + " |")
+    if len(lines) == 2:
+        raise ValueError("the two results share no row evaluated per seed on the same split")
+    return lines
+
+
+def _read_results(path: Path) -> dict:
+    try:
+        results = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not JSON ({error})") from None
+    if not isinstance(results, dict) or not isinstance(results.get("results"), dict):
+        raise ValueError(f"{path}: no 'results' mapping (not an ablation results.json)")
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Compare the same rows of two ablation results.json files.")
+    parser.add_argument("before", type=Path, help="results.json of the reference run")
+    parser.add_argument("after", type=Path, help="results.json of the changed run")
+    parser.add_argument("--rows", nargs="+", help="only these rows (default: every row both hold)")
+    args = parser.parse_args(argv)
+
+    def body() -> None:
+        before, after = _read_results(args.before), _read_results(args.after)
+        print(f"after = {args.after}, before = {args.before}; 95% paired bootstrap over episodes pooled over seeds")
+        print("\n".join(compare_results(before, after, args.rows)))
+
+    return run_command("selfmon_ros.agent.significance", body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
