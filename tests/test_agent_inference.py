@@ -290,3 +290,16 @@ def test_auroc_is_the_rank_probability() -> None:
     assert auroc(np.array([0.1, 0.2, 0.9, 0.8]), np.array([True, True, False, False])) == 0.0
     assert auroc(np.array([0.5, 0.5]), np.array([True, False])) == 0.5  # a tie counts half
     assert auroc(np.array([0.5, 0.6]), np.array([True, True])) is None
+
+
+def test_a_relative_attention_monitor_decodes_in_every_mode(infer, cfg, vocab):
+    """The monitor reading attention by relative position goes through beams' shared word rows too."""
+    relative = cfg.replace(monitor_attention="relative")
+    torch.manual_seed(SEED)
+    agent = SelfMonitoringAgent(relative, len(vocab)).eval()
+    greedy = infer("greedy", relative, agent)
+    assert infer("beam", relative.replace(beam_size=1), agent).final_trajectories() == greedy.final_trajectories()
+    for mode in ("progress", "rollback", "beam"):
+        result = infer(mode, relative, agent)
+        assert len(result.episodes) == len(greedy.episodes)
+        assert all(r["progress"] is not None for e in result.episodes for r in e.records if r["event"] != "backtrack")

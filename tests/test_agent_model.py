@@ -525,3 +525,30 @@ def test_episode_on_the_synthetic_world_trains(tiny_dataset: Path) -> None:
     loss = combine_losses(terms, cfg.loss_lambda)
     loss.backward()
     assert torch.isfinite(loss) and model.project_features[1].weight.grad.abs().sum() > 0
+
+
+def test_relative_attention_puts_the_end_of_any_instruction_in_the_last_bins() -> None:
+    from selfmon_ros.agent.model import relative_attention
+
+    mask = torch.tensor([[True] * 4 + [False] * 4, [True] * 8])
+    alpha = torch.zeros(2, 8)
+    alpha[0, 3], alpha[1, 7] = 1.0, 1.0  # each on its instruction's last word
+    binned = relative_attention(alpha, mask, bins=10)
+    assert binned.shape == (2, 10) and torch.allclose(binned.sum(dim=1), torch.ones(2))
+    assert binned[0].argmax() == 7 and binned[1].argmax() == 8  # floor(3 * 10 / 4), floor(7 * 10 / 8)
+    spread = torch.softmax(torch.randn(2, 8), dim=1) * mask
+    spread = spread / spread.sum(dim=1, keepdim=True)
+    assert torch.allclose(relative_attention(spread, mask, bins=80).sum(dim=1), torch.ones(2))  # mass kept
+
+
+def test_the_relative_monitor_reads_lengths_and_passes_its_gradient_to_the_attention() -> None:
+    torch.manual_seed(4)
+    cfg = tiny(monitor_attention="relative")
+    model = SelfMonitoringAgent(cfg, VOCAB).train()
+    tokens, lengths, features, mask = make_batch(cfg, counts=[5, 2, 1], lengths=[6, 3, 1])
+    outputs = run_steps(model, tokens, lengths, features, mask, steps=3, use_table=False)
+    assert all(o.progress is not None and o.progress.shape == (3,) for o in outputs)
+    sum(o.progress.sum() for o in outputs).backward()
+    assert model.text_query.weight.grad.abs().sum() > 0  # through alpha's bins
+    with pytest.raises(ValueError, match="monitor_attention must be one of"):
+        tiny(monitor_attention="middle")

@@ -10,10 +10,19 @@ from selfmon_ros.agent import folded
 from selfmon_ros.agent.model import CandidateTable, SelfMonitoringAgent
 
 
-@pytest.mark.parametrize(("arch", "monitor"), [("selfmon", True), ("selfmon", False), ("follower", True)])
-def test_candidate_table_steps_equal_tensor_steps(arch: str, monitor: bool) -> None:
+@pytest.mark.parametrize(
+    ("arch", "monitor", "attention"),
+    [
+        ("selfmon", True, "absolute"),
+        ("selfmon", True, "relative"),
+        ("selfmon", False, "absolute"),
+        ("follower", True, "absolute"),
+    ],
+)
+def test_candidate_table_steps_equal_tensor_steps(arch: str, monitor: bool, attention: str) -> None:
     torch.manual_seed(9)
-    model = SelfMonitoringAgent(tiny(arch=arch, progress_monitor=monitor), VOCAB).eval()
+    cfg = tiny(arch=arch, progress_monitor=monitor, monitor_attention=attention)
+    model = SelfMonitoringAgent(cfg, VOCAB).eval()
     tokens, lengths, features, mask = make_batch(model.cfg, counts=[5, 2, 1], lengths=[6, 3, 1])
     with torch.no_grad():
         plain = run_steps(model, tokens, lengths, features, mask, steps=4, use_table=False)

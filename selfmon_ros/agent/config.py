@@ -31,6 +31,7 @@ from graph_sim.panorama import ORIENTATION_DIM
 
 ARCHS = ("selfmon", "follower")
 FEEDBACKS = ("sample", "teacher", "argmax")
+MONITOR_ATTENTIONS = ("absolute", "relative")
 PRESET_KEY = "preset"  # the YAML key that names a preset; not a config field
 POSITIVE_FIELDS = (
     "word_embedding hidden max_words projected batch_size iterations max_steps eval_every beam_size min_word_count"
@@ -44,6 +45,10 @@ class AgentConfig:
     # model
     arch: str = "selfmon"  # "selfmon" (co-grounding decoder) | "follower" (Speaker-Follower baseline)
     progress_monitor: bool = True  # ablation switch (selfmon only)
+    # How the monitor reads the text attention: "absolute" (the paper: alpha by word index, padded
+    # to max_words) or "relative" (alpha summed into max_words bins of word index / instruction
+    # length, so "near the end" is the same input for a short and a long instruction).
+    monitor_attention: str = "absolute"
     use_vision: bool = True  # False: zero the view part of candidate features (orientation kept)
     use_language: bool = True  # False: every instruction becomes a single <eos> (language-blind)
     word_embedding: int = 256
@@ -175,6 +180,8 @@ class AgentConfig:
             raise ValueError(f"arch must be one of {ARCHS}, got {self.arch!r}")
         if self.feedback not in FEEDBACKS:
             raise ValueError(f"feedback must be one of {FEEDBACKS}, got {self.feedback!r}")
+        if self.monitor_attention not in MONITOR_ATTENTIONS:
+            raise ValueError(f"monitor_attention must be one of {MONITOR_ATTENTIONS}, got {self.monitor_attention!r}")
         for name in POSITIVE_FIELDS:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -102,7 +102,7 @@ def step(
         query = torch.cat([h, text], dim=1)
         if model.has_progress_monitor:
             gate = state_products[:, 4 * H :] + visual_values[:, 4 * H :] + model.progress_gate.bias
-            progress = model._progress(alpha, gate, c)
+            progress = model._progress(encoded, alpha, gate, c)
     else:  # the LSTM over [v^, a_{t-1}], then text attention from h_t
         beta, _, h, c = _folded_recurrence(model, folded, state, table, visual_mask, state.h @ folded.state_side)
         alpha, text = _folded_text_attention(model, encoded, h)

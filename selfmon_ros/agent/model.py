@@ -194,6 +194,19 @@ def read_words(encoded: Encoded, alpha: Tensor, values: Tensor) -> Tensor:
     return torch.bmm(_gridded(alpha, slots, values.shape[0]), values)[slots.rows, slots.slots]
 
 
+def row_mask(encoded: Encoded) -> Tensor:
+    """(R, L) the words of each decoder row's instruction."""
+    return encoded.mask if encoded.rows is None else encoded.mask[encoded.rows.rows]
+
+
+def relative_attention(alpha: Tensor, mask: Tensor, bins: int) -> Tensor:
+    """Attention (R, L) summed into ``bins`` bins of relative position: word l of L goes to bin floor(l * bins / L)."""
+    lengths = mask.sum(dim=1, keepdim=True).clamp(min=1)
+    position = torch.arange(alpha.shape[1], device=alpha.device).unsqueeze(0)
+    index = torch.div(position * bins, lengths, rounding_mode="floor").clamp(max=bins - 1)
+    return alpha.new_zeros(alpha.shape[0], bins).scatter_add(1, index, alpha * mask)
+
+
 def masked_softmax(scores: Tensor, mask: Tensor) -> Tensor:
     """Softmax over ``mask``-True entries; exactly 0 elsewhere, all-zero rows if none is True.
 
@@ -410,10 +423,13 @@ class SelfMonitoringAgent(nn.Module):
         alpha = attend_words(encoded, encoded.keys, query)
         return alpha, read_words(encoded, alpha, encoded.context)
 
-    def _progress(self, alpha: Tensor, gate_preactivation: Tensor, c: Tensor) -> Tensor:
+    def _progress(self, encoded: Encoded, alpha: Tensor, gate_preactivation: Tensor, c: Tensor) -> Tensor:
         h_pm = torch.sigmoid(gate_preactivation) * torch.tanh(c)
-        padded_alpha = F.pad(alpha, (0, self.cfg.max_words - alpha.shape[1]))
-        return torch.tanh(self.progress_head(torch.cat([padded_alpha, h_pm], dim=1))).squeeze(1)
+        if self.cfg.monitor_attention == "relative":
+            read = relative_attention(alpha, row_mask(encoded), self.cfg.max_words)
+        else:
+            read = F.pad(alpha, (0, self.cfg.max_words - alpha.shape[1]))
+        return torch.tanh(self.progress_head(torch.cat([read, h_pm], dim=1))).squeeze(1)
 
     def _selfmon_step(
         self, encoded: Encoded, state: DecoderState, projected: Tensor, action_mask: Tensor, visual_mask: Tensor
@@ -427,7 +443,7 @@ class SelfMonitoringAgent(nn.Module):
         logits = torch.bmm(projected, action_query.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
         progress = None
         if self.has_progress_monitor:
-            progress = self._progress(alpha, self.progress_gate(torch.cat([state.h, visual], dim=1)), c)
+            progress = self._progress(encoded, alpha, self.progress_gate(torch.cat([state.h, visual], dim=1)), c)
         return StepOutput(logits, progress, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
 
     def _follower_step(
