@@ -384,8 +384,9 @@ def test_the_writer_thread_syncs_every_episode_and_rewrites_the_counts_at_most_e
         thread.put(messages.TOPIC_INSTRUCTION, 1_000 + episode, data)
         thread.put(messages.TOPIC_EPISODE_RESULT, 2_000 + episode, data, sync=True)
         deadline = time.monotonic() + 10.0
-        # what a kill would leave; the first sync also rewrites the counts, the others do not
-        while len(read_bag(path).messages) < 2 * (episode + 1) or _info(path)["message_count"] < 2:
+        # what a kill would leave; the first sync also rewrites the counts (after the chunk: until
+        # then the file may hold no complete record at all), the others do not
+        while _info(path)["message_count"] < 2 or len(read_bag(path).messages) < 2 * (episode + 1):
             assert time.monotonic() < deadline, f"episode {episode} was not synced"
             time.sleep(0.01)
         time.sleep(0.2)  # time enough for a rewrite that should not happen
