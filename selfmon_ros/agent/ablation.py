@@ -386,11 +386,7 @@ def significance_tables(results: Mapping[str, Mapping], names: Sequence[str], sp
     ]
     for before, after in pairs:
         for split in splits:
-            cells = []
-            for column in (0, 1):
-                rows = [[r["per_episode"] for r in results[n][split]["per_seed"]] for n in (before, after)]
-                delta = significance.paired_bootstrap(*significance.paired_values(*rows, column))
-                cells += [delta.text(signed=True), "yes" if delta.excludes_zero else "no"]
+            cells = significance.delta_cells(results[before][split]["per_seed"], results[after][split]["per_seed"])
             lines.append(f"| {after} > {before} | {split} | " + " | ".join(cells) + " |")
     return lines
 

@@ -200,11 +200,14 @@ def row_mask(encoded: Encoded) -> Tensor:
 
 
 def relative_attention(alpha: Tensor, mask: Tensor, bins: int) -> Tensor:
-    """Attention (R, L) summed into ``bins`` bins of relative position: word l of L goes to bin floor(l * bins / L)."""
+    """Attention (R, L) summed into ``bins`` bins of relative position: word l of L goes to bin floor(l * bins / L).
+
+    Padding positions land in the last bin, but masked_softmax made their weight exactly 0.
+    """
     lengths = mask.sum(dim=1, keepdim=True).clamp(min=1)
     position = torch.arange(alpha.shape[1], device=alpha.device).unsqueeze(0)
     index = torch.div(position * bins, lengths, rounding_mode="floor").clamp(max=bins - 1)
-    return alpha.new_zeros(alpha.shape[0], bins).scatter_add(1, index, alpha * mask)
+    return alpha.new_zeros(alpha.shape[0], bins).scatter_add(1, index, alpha)
 
 
 def masked_softmax(scores: Tensor, mask: Tensor) -> Tensor:

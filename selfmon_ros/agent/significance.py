@@ -96,6 +96,16 @@ def paired_values(
     return a, b
 
 
+def delta_cells(before: Sequence[Mapping], after: Sequence[Mapping]) -> list[str]:
+    """``[ΔSR, real, ΔSPL, real]`` table cells of two rows' per-seed results (``per_episode`` each)."""
+    rows = [[r["per_episode"] for r in seeds] for seeds in (before, after)]
+    cells = []
+    for column in (0, 1):
+        delta = paired_bootstrap(*paired_values(*rows, column))
+        cells += [delta.text(signed=True), "yes" if delta.excludes_zero else "no"]
+    return cells
+
+
 def compare_results(before: Mapping, after: Mapping, rows: Sequence[str] | None = None) -> list[str]:
     """A table of ΔSR and ΔSPL (after − before) for every row and split both ablation results hold per seed."""
     shared = [n for n in after["results"] if n in before["results"] and (rows is None or n in rows)]
@@ -106,12 +116,8 @@ def compare_results(before: Mapping, after: Mapping, rows: Sequence[str] | None 
             earlier = before["results"][name].get(split, {})
             if "per_seed" not in evaluated or "per_seed" not in earlier:
                 continue
-            pair = [[r["per_episode"] for r in e["per_seed"]] for e in (earlier, evaluated)]
             rates = [np.mean([r["final"]["success"] for r in e["per_seed"]]) for e in (earlier, evaluated)]
-            cells = []
-            for column in (0, 1):
-                delta = paired_bootstrap(*paired_values(*pair, column))
-                cells += [delta.text(signed=True), "yes" if delta.excludes_zero else "no"]
+            cells = delta_cells(earlier["per_seed"], evaluated["per_seed"])
             lines.append(f"| {name} | {split} | {rates[0]:.3f} | {rates[1]:.3f} | " + " | ".join(cells) + " |")
     if len(lines) == 2:
         raise ValueError("the two results share no row evaluated per seed on the same split")
