@@ -82,6 +82,7 @@ class _Ready(NamedTuple):
     key: str
     observed: ActionSet
     stamp: Stamp
+    others: Halves  # the key's other halves, put back if the step cannot be decided
 
 
 class AgentNode(Node):
@@ -321,12 +322,17 @@ class AgentNode(Node):
         for navigable, features in halves.newest_first():
             try:
                 observed = messages.pair(navigable, key, features)
+                episode.stepper.check_features(observed)
             except MessageError as error:
                 self._reject(f"not paired: {error}")
                 continue
+            except StepperError as error:
+                self._reject(f"not paired: key {quote(key)}: {error}")
+                continue
             self._halves_by_key.drop(key)
             episode.next_step += 1  # taken: a late duplicate half of it is answered already
-            self._ready.append(_Ready(instr_id, episode, key, observed, navigable.stamp))
+            others = halves.without(navigable, features)
+            self._ready.append(_Ready(instr_id, episode, key, observed, navigable.stamp, others))
             if self.config.concurrent_episodes == 1:
                 self._decide()
             else:  # decided on the next spin, with the steps of other episodes that come meanwhile
@@ -347,6 +353,9 @@ class AgentNode(Node):
             if isinstance(decision, StepperError):
                 item.episode.next_step -= 1  # not answered: the step is still awaited
                 self._reject(f"dropped key {item.key!r}: {decision}")
+                if item.others:  # the other halves (the sim's, if the pair taken was a foreign one's) stay
+                    self._halves_by_key.restore(item.key, item.others)
+                    self._try_pair(item.key)
                 continue
             self.stats.step(seconds)
             self.stats.counts["steps_answered"] += 1

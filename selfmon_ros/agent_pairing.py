@@ -44,6 +44,15 @@ class Halves:
     def add_features(self, features: np.ndarray) -> None:
         self.features = [*self.features, features][-MAX_HALVES_PER_KEY:]
 
+    def without(self, navigable: NavigableFields, features: np.ndarray) -> Halves:
+        """The other halves, once the pair of ``navigable`` and ``features`` has been taken."""
+        return Halves(
+            [n for n in self.navigables if n is not navigable], [f for f in self.features if f is not features]
+        )
+
+    def __bool__(self) -> bool:
+        return bool(self.navigables or self.features)
+
     def newest_first(self) -> Iterator[tuple[NavigableFields, np.ndarray]]:
         """Every pair of a /navigable and an /observation received, the newest first."""
         for navigable in reversed(self.navigables):
@@ -89,6 +98,10 @@ class HalvesByKey:
     def unpark(self, key: str) -> float | None:
         """When ``key`` was parked (no longer, its announcement came), or None if it was not."""
         return self._parked.pop(key, None)
+
+    def restore(self, key: str, halves: Halves) -> None:
+        """Put back the halves of an awaited key left over when the pair taken could not be decided."""
+        self._open[key] = halves
 
     def drop(self, key: str) -> None:
         """The halves of a key taken, or given up."""

@@ -12,6 +12,7 @@ scratch and walk exactly the trajectory of a fresh in-process decoder.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import signal
 import time
@@ -284,16 +285,26 @@ def test_bad_input_is_logged_and_the_agent_keeps_answering(tiny: TinyAgent, node
         sim.spin_until(lambda: len(sim.chosen) == 2, "the answer to the well-formed step 1")
         assert sim.chosen[1] == (step1, stepper.step(after.actions).viewpoint or STOP_NAME)
 
-        # A new episode; features of the wrong width; then the same step, well formed.
+        # A new episode. The sim's /navigable of step 0 comes first; then a foreign publisher's pair of
+        # the same key, whose halves agree but whose features are of another width; then the sim's
+        # /observation. The foreign pair is never taken, so the sim's /navigable still pairs.
         second = env.reset([other])[0]
+        first_key = f"{other.instr_id}/0"
         sim.announce(other.instr_id, other.instruction)
         expect(f"new episode '{other.instr_id}' (episode {instr_id} interrupted)")
-        sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second, second.features[:, :-1]))
+        sim_navigable, sim_observation = step_messages(sim.node, first_key, second)
+        sim.send_pair(sim_navigable, None)
+        ghosts = [dataclasses.replace(c, viewpoint=f"ghost_{i}") for i, c in enumerate(second.candidates * 2)]
+        sim.send_pair(
+            navigable_msg(messages.navigable_fields(first_key, ghosts), sim.node.get_clock().now().to_msg()),
+            array_msg(messages.flatten_features(first_key, np.eye(len(ghosts) + 1, 4, k=-1, dtype=np.float32))),
+        )
         expect(
-            f"dropped key '{other.instr_id}/0': candidate features have {tiny.cfg.feature_dim - 1} columns, "
+            f"not paired: key '{first_key}': candidate features have 4 columns, "
             f"the checkpoint's model expects feature_dim = {tiny.cfg.feature_dim}"
         )
-        sim.send_pair(*step_messages(sim.node, f"{other.instr_id}/0", second))
+        assert len(sim.chosen) == 2
+        sim.send_pair(None, sim_observation)
         sim.spin_until(lambda: len(sim.chosen) == 3, "the answer to the well-formed step")
         stepper.start(other.instruction)
         assert sim.chosen[2] == (f"{other.instr_id}/0", stepper.step(second.actions).viewpoint or STOP_NAME)

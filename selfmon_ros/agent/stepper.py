@@ -160,6 +160,16 @@ class EpisodeStepper:
             raise StepperError("no instruction yet")
         if not self.active:
             raise StepperError("the episode already ended (the last decision was STOP)")
+        self.check_features(observed)
+        held, self._held = self._held, None  # back where a walk back led: the core decided already
+        return held
+
+    def check_features(self, observed: ActionSet) -> None:
+        """Raise :class:`StepperError` unless ``observed`` has features of the checkpoint's width.
+
+        A node checks this before it takes a pair of halves, so that a foreign publisher's
+        features of another width never stand in for the sim's.
+        """
         if observed.features is None:
             raise StepperError("the action set has no features (only the /navigable half)")
         if observed.features.shape[1] != self.cfg.feature_dim:
@@ -167,8 +177,6 @@ class EpisodeStepper:
                 f"candidate features have {observed.features.shape[1]} columns, "
                 f"the checkpoint's model expects feature_dim = {self.cfg.feature_dim}"
             )
-        held, self._held = self._held, None  # back where a walk back led: the core decided already
-        return held
 
     def _view(self, observed: ActionSet) -> View:
         return View(pose_key(observed.features), self._arriving, observed.names[1:], observed.features)

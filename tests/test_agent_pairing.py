@@ -1,0 +1,48 @@
+"""The agent's halves by key (ROS-free): what a foreign half can and cannot spoil."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from selfmon_ros import messages
+from selfmon_ros.agent_pairing import MAX_HALVES_PER_KEY, MAX_PARKED_KEYS, Halves, HalvesByKey
+
+
+def navigable(key: str, names: tuple[str, ...]) -> messages.NavigableFields:
+    count = len(names) + 1
+    zeros = [0.0] * count
+    return messages.check_navigable(key, (messages.STOP_NAME, *names), zeros, zeros, [0.0] + [1.0] * len(names))
+
+
+def test_the_pair_taken_leaves_the_other_halves_and_they_can_be_put_back() -> None:
+    key = "e1/0"
+    halves = HalvesByKey()
+    kept = halves.open(key)
+    sim_navigable, foreign_navigable = navigable(key, ("a",)), navigable(key, ("ghost_a", "ghost_b"))
+    foreign_features = np.zeros((3, 4), dtype=np.float32)
+    kept.add_navigable(sim_navigable)
+    kept.add_navigable(foreign_navigable)
+    kept.add_features(foreign_features)
+    assert [n for n, _ in kept.newest_first()] == [foreign_navigable, sim_navigable]
+    others = kept.without(foreign_navigable, foreign_features)
+    assert others.navigables == [sim_navigable] and others.features == [] and others
+    assert not others.without(sim_navigable, foreign_features)
+    halves.drop(key)
+    assert key not in halves
+    halves.restore(key, others)
+    assert halves[key].navigables == [sim_navigable]
+
+
+def test_a_key_keeps_only_its_newest_halves_and_parks_only_so_many_step_zero_keys() -> None:
+    halves = Halves()
+    features = [np.full((1, 2), i, dtype=np.float32) for i in range(MAX_HALVES_PER_KEY + 2)]
+    for matrix in features:
+        halves.add_features(matrix)
+    assert [int(f[0, 0]) for f in halves.features] == list(range(2, MAX_HALVES_PER_KEY + 2))
+    by_key = HalvesByKey()
+    for i in range(MAX_PARKED_KEYS + 1):
+        _, parked = by_key.park(f"e{i}/0", now=float(i))
+        assert parked
+    assert "e0/0" not in by_key and f"e{MAX_PARKED_KEYS}/0" in by_key  # the first parked went first
+    assert by_key.park("e1/0", now=99.0) == (by_key["e1/0"], False)
+    assert by_key.unpark("e1/0") == 1.0 and by_key.unpark("e1/0") is None
