@@ -47,8 +47,9 @@ _INT64_LIMIT = 2**62  # actions beyond it are out of range for any candidate cou
 def progress_target(dist_to_goal: float, start_to_goal: float, radius: float = SUCCESS_RADIUS) -> float:
     """The paper's progress-monitor target: normalised distance progress towards the goal.
 
-    ``1 - d_t / d_0``; exactly 1 within ``radius`` of the goal; negative when the agent is
-    farther from the goal than where it started (the monitor must learn to say so).
+    ``1 - d_t / d_0``; exactly 1 within ``radius`` of the goal (the paper's 3 m, where an
+    episode counts as a success; 0 makes it rise all the way to the goal); negative when the
+    agent is farther from the goal than where it started (the monitor must learn to say so).
     """
     if dist_to_goal < radius or start_to_goal <= 0.0:
         return 1.0
@@ -110,10 +111,13 @@ Observation.candidates = property(  # type: ignore[assignment]
 class BatchEnv:
     """Steps a batch of episodes through a :class:`World` with panoramic actions."""
 
-    def __init__(self, world: World, features: FeatureSource, max_steps: int = 20) -> None:
+    def __init__(
+        self, world: World, features: FeatureSource, max_steps: int = 20, progress_radius: float = SUCCESS_RADIUS
+    ) -> None:
         self.world = world
         self.features = features
         self.max_steps = max_steps
+        self.progress_radius = progress_radius  # the progress target is 1 within it (see progress_target)
         self._tables = Tables.empty()
         self._registered: dict[int, tuple[Scan, int]] = {}  # id(scan) -> (scan, first global node id)
         self._set_batch([], np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), [], [], [])
@@ -329,7 +333,7 @@ class BatchEnv:
         teacher[owner[hits]] = hits - starts[owner[hits]] + 1
 
         distance = self._goal_distance[self._column_base + nodes]
-        arrived = (distance < SUCCESS_RADIUS) | (self._start_distance <= 0.0)
+        arrived = (distance < self.progress_radius) | (self._start_distance <= 0.0)
         progress = 1.0 - distance / np.where(arrived, 1.0, self._start_distance)
         progress[arrived] = 1.0
 
@@ -391,7 +395,7 @@ class BatchEnv:
             PendingCandidates(view, 0),
             features,
             neighbours.index(hop) + 1 if hop in neighbours else STOP,
-            progress_target(distance, float(self._start_distance[b])),
+            progress_target(distance, float(self._start_distance[b]), self.progress_radius),
             distance,
             bool(self._done[b]),
         )

@@ -552,3 +552,30 @@ def test_the_relative_monitor_reads_lengths_and_passes_its_gradient_to_the_atten
     assert model.text_query.weight.grad.abs().sum() > 0  # through alpha's bins
     with pytest.raises(ValueError, match="monitor_attention must be one of"):
         tiny(monitor_attention="middle")
+
+
+def test_with_monitor_gradient_monitor_the_progress_loss_trains_only_the_monitor() -> None:
+    torch.manual_seed(5)
+    grads = {}
+    for gradient in ("shared", "monitor"):
+        cfg = tiny(monitor_gradient=gradient)
+        torch.manual_seed(5)
+        model = SelfMonitoringAgent(cfg, VOCAB).train()
+        tokens, lengths, features, mask = make_batch(cfg, counts=[5, 2, 1], lengths=[6, 3, 1])
+        torch.manual_seed(6)
+        outputs = run_steps(model, tokens, lengths, features, mask, steps=3, use_table=False)
+        sum(o.progress.sum() for o in outputs).backward()
+        grads[gradient] = {n: p.grad for n, p in model.named_parameters()}
+    monitor_layers = ("progress_gate", "progress_head")
+    shared, detached = grads["shared"], grads["monitor"]
+    assert shared["text_query.weight"].abs().sum() > 0 and shared["decoder_cell.weight_ih"].abs().sum() > 0
+    for name, grad in detached.items():
+        if name.startswith(monitor_layers):
+            assert grad is not None and grad.abs().sum() > 0, name
+            torch.testing.assert_close(grad, shared[name])  # the same forward pass, the same monitor gradient
+        else:
+            assert grad is None or not grad.abs().any(), name
+    with pytest.raises(ValueError, match="monitor_gradient must be one of"):
+        tiny(monitor_gradient="half")
+    with pytest.raises(ValueError, match="progress_radius must be >= 0"):
+        tiny(progress_radius=-1.0)

@@ -180,6 +180,20 @@ def test_teacher_returns_after_a_wrong_move_and_progress_goes_negative(env) -> N
     assert obs.viewpoint == "a5" and obs.teacher_action == STOP and obs.step == 5  # moves, the wrong one too
 
 
+def test_with_a_progress_radius_of_zero_the_target_rises_all_the_way_to_the_goal() -> None:
+    env = BatchEnv(make_world([CORRIDOR]), feature_source, progress_radius=0.0)
+    (obs,) = env.reset([instruction(CORRIDOR, FAR_GOAL_PATH, heading=0.0)])
+    start_distance = obs.distance_to_goal
+    targets = {obs.viewpoint: obs.progress}
+    while not env.done:
+        (obs,) = env.step([obs.teacher_action])
+        targets[obs.viewpoint] = obs.progress
+        # the batch's vectorised target and the one-episode function agree
+        assert obs.progress == pytest.approx(progress_target(obs.distance_to_goal, start_distance, radius=0.0))
+    assert targets["a4"] == pytest.approx(1 - 2.5 / start_distance)  # 2.5 m short: no longer 1
+    assert targets["a5"] == 1.0 and obs.distance_to_goal == 0.0
+
+
 def test_move_faces_the_direction_of_travel(env) -> None:
     env.reset([instruction(CORRIDOR, FAR_GOAL_PATH, heading=1.0)])
     (obs,) = env.step([1])  # a2 -> a3 is due east

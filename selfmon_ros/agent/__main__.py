@@ -134,7 +134,7 @@ def _eval(args: argparse.Namespace) -> int:
             rolled_back = f", {sum(e.rollbacks for e in result.episodes)} rollbacks" if args.mode == ROLLBACK else ""
             searches[split] = f"{split}: {walked_back} walk-backs{rolled_back} in {len(result.episodes)} episodes"
         if args.monitor:
-            quality[split] = monitor.monitor_quality(result, data.world, episodes)
+            quality[split] = monitor.monitor_quality(result, data.world, episodes, cfg.progress_radius)
     search = {
         GREEDY: "",
         "progress": f", max_backtracks {cfg.max_steps if args.max_backtracks is None else args.max_backtracks}"

@@ -32,6 +32,7 @@ from graph_sim.panorama import ORIENTATION_DIM
 ARCHS = ("selfmon", "follower")
 FEEDBACKS = ("sample", "teacher", "argmax")
 MONITOR_ATTENTIONS = ("absolute", "relative")
+MONITOR_GRADIENTS = ("shared", "monitor")
 PRESET_KEY = "preset"  # the YAML key that names a preset; not a config field
 POSITIVE_FIELDS = (
     "word_embedding hidden max_words projected batch_size iterations max_steps eval_every beam_size min_word_count"
@@ -49,6 +50,12 @@ class AgentConfig:
     # to max_words) or "relative" (alpha summed into max_words bins of word index / instruction
     # length, so "near the end" is the same input for a short and a long instruction).
     monitor_attention: str = "absolute"
+    # What the monitor's MSE trains: "shared" (the paper: every weight its inputs come from) or
+    # "monitor" (its own two layers only; the grounding learns from the action loss alone).
+    monitor_gradient: str = "shared"
+    # The progress target is 1 within this many metres of the goal (the paper: 3, the success
+    # radius; 0: it rises all the way to the goal). See graph_sim.env.progress_target.
+    progress_radius: float = 3.0
     use_vision: bool = True  # False: zero the view part of candidate features (orientation kept)
     use_language: bool = True  # False: every instruction becomes a single <eos> (language-blind)
     word_embedding: int = 256
@@ -182,6 +189,10 @@ class AgentConfig:
             raise ValueError(f"feedback must be one of {FEEDBACKS}, got {self.feedback!r}")
         if self.monitor_attention not in MONITOR_ATTENTIONS:
             raise ValueError(f"monitor_attention must be one of {MONITOR_ATTENTIONS}, got {self.monitor_attention!r}")
+        if self.monitor_gradient not in MONITOR_GRADIENTS:
+            raise ValueError(f"monitor_gradient must be one of {MONITOR_GRADIENTS}, got {self.monitor_gradient!r}")
+        if not self.progress_radius >= 0.0:
+            raise ValueError(f"progress_radius must be >= 0 metres, got {self.progress_radius}")
         for name in POSITIVE_FIELDS:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -17,7 +17,7 @@ import numpy as np
 
 from graph_sim import formats, metrics
 from graph_sim.dataset import FEATURES_FILE, DatasetPaths, split_file
-from graph_sim.env import BatchEnv
+from graph_sim.env import SUCCESS_RADIUS, BatchEnv
 from graph_sim.features import FeatureSpec
 from graph_sim.formats import InstructionEpisode, TrajectoryStep
 from graph_sim.panorama import ORIENTATION_DIM
@@ -68,8 +68,8 @@ class NavigationData:
         except KeyError:
             raise KeyError(f"{self.feature_label}: no features for scan {scan!r}, viewpoint {viewpoint!r}") from None
 
-    def env(self, max_steps: int) -> BatchEnv:
-        return BatchEnv(self.world, self.feature, max_steps=max_steps)
+    def env(self, max_steps: int, progress_radius: float = SUCCESS_RADIUS) -> BatchEnv:
+        return BatchEnv(self.world, self.feature, max_steps=max_steps, progress_radius=progress_radius)
 
     def score(self, split: str, trajectories: Mapping[str, Sequence[TrajectoryStep]]) -> dict[str, float]:
         """Aggregate graph_sim metrics of a split's trajectories (every instruction must be there)."""

@@ -446,7 +446,13 @@ class SelfMonitoringAgent(nn.Module):
         logits = torch.bmm(projected, action_query.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
         progress = None
         if self.has_progress_monitor:
-            progress = self._progress(encoded, alpha, self.progress_gate(torch.cat([state.h, visual], dim=1)), c)
+            previous_h, monitor_visual, monitor_alpha, monitor_c = state.h, visual, alpha, c
+            if self.cfg.monitor_gradient == "monitor":  # the MSE stops at the monitor's inputs
+                previous_h, monitor_visual, monitor_alpha, monitor_c = (
+                    t.detach() for t in (state.h, visual, alpha, c)
+                )
+            gate = self.progress_gate(torch.cat([previous_h, monitor_visual], dim=1))
+            progress = self._progress(encoded, monitor_alpha, gate, monitor_c)
         return StepOutput(logits, progress, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
 
     def _follower_step(

@@ -1,7 +1,7 @@
 """How good the progress monitor is: its estimate against the true progress, and what a fall in it predicts.
 
-The monitor is trained towards ``graph_sim.env.progress_target`` (1 - d/d0, 1 within 3 m of
-the goal). Over every decoder step of a run this measures how its estimate p in [-1, 1]
+The monitor is trained towards ``graph_sim.env.progress_target`` (1 - d/d0, 1 within the
+checkpoint's ``progress_radius`` of the goal, 3 m by default), and is measured against it. Over every decoder step of a run this measures how its estimate p in [-1, 1]
 follows that target (Pearson and Spearman correlation, mean absolute error, a calibration
 table by estimate), how well a fall of the estimate between two consecutive viewpoints
 predicts that the move took the agent farther from the goal (AUROC: 0.5 is chance), and why
@@ -28,7 +28,9 @@ CALIBRATION_BINS = np.linspace(-1.0, 1.0, 11)
 PASSED, STOPPED_SHORT, NEVER_NEAR = "passed the goal without stopping", "stopped short", "never near the goal"
 
 
-def evaluated_steps(result: InferenceResult, world: World, episodes: Sequence[InstructionEpisode]) -> list[list[dict]]:
+def evaluated_steps(
+    result: InferenceResult, world: World, episodes: Sequence[InstructionEpisode], radius: float = SUCCESS_RADIUS
+) -> list[list[dict]]:
     """Per episode, its decoder steps in order: estimate, target and distance to the goal there.
 
     A record right after a walk back re-uses the estimate of the viewpoint walked back to: not a new step.
@@ -43,7 +45,7 @@ def evaluated_steps(result: InferenceResult, world: World, episodes: Sequence[In
         for record in decoded.records:
             if not resumed and record["progress"] is not None:
                 distance = scan.distance(record["viewpoint"], goal)
-                target = progress_target(distance, start_distance)
+                target = progress_target(distance, start_distance, radius)
                 steps.append({"estimate": record["progress"], "target": target, "distance": distance})
             resumed = record["event"] == EVENT_BACKTRACK
         walks.append(steps)
@@ -73,9 +75,11 @@ def failure(decoded: Any, episode: InstructionEpisode, world: World) -> str | No
     return STOPPED_SHORT if ended == EVENT_STOP else NEVER_NEAR
 
 
-def monitor_quality(result: InferenceResult, world: World, episodes: Sequence[InstructionEpisode]) -> dict[str, Any]:
-    """The figures of the module docstring for one decoded split."""
-    walks = evaluated_steps(result, world, episodes)
+def monitor_quality(
+    result: InferenceResult, world: World, episodes: Sequence[InstructionEpisode], radius: float = SUCCESS_RADIUS
+) -> dict[str, Any]:
+    """The figures of the module docstring for one decoded split (``radius``: the target's, as trained)."""
+    walks = evaluated_steps(result, world, episodes, radius)
     estimate = np.array([s["estimate"] for walk in walks for s in walk])
     target = np.array([s["target"] for walk in walks for s in walk])
     falls = np.array([a["estimate"] - b["estimate"] for walk in walks for a, b in zip(walk, walk[1:], strict=False)])

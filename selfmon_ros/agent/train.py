@@ -308,7 +308,7 @@ def train(
                 f"({100 * facts_of['truncated_fraction']:.1f}%), {100 * facts_of['unknown_token_fraction']:.2f}% "
                 f"tokens <unk>"
             )
-    env = data.env(cfg.max_steps)
+    env = data.env(cfg.max_steps, cfg.progress_radius)
     watch = Stopwatch()
     history: list[dict[str, Any]] = []
     losses: list[float] = []
