@@ -1,11 +1,11 @@
 """How good the progress monitor is: its estimate against the true progress, and what a fall in it predicts.
 
 The monitor is trained towards ``graph_sim.env.progress_target`` (1 - d/d0, 1 within the
-checkpoint's ``progress_radius`` of the goal, 3 m by default), and is measured against it. Over every decoder step of a run this measures how its estimate p in [-1, 1]
-follows that target (Pearson and Spearman correlation, mean absolute error, a calibration
-table by estimate), how well a fall of the estimate between two consecutive viewpoints
-predicts that the move took the agent farther from the goal (AUROC: 0.5 is chance), and why
-the failed episodes failed.
+checkpoint's ``progress_radius`` of the goal, 3 m by default), and is measured against it.
+Over every decoder step of a run this measures how its estimate p in [-1, 1] follows that
+target (Pearson and Spearman correlation, mean absolute error, a calibration table by
+estimate), how well a fall of the estimate between two consecutive viewpoints predicts that
+the move took the agent farther from the goal (AUROC: 0.5 is chance), and why the failed episodes failed.
 """
 
 from __future__ import annotations
