@@ -448,9 +448,7 @@ class SelfMonitoringAgent(nn.Module):
         if self.has_progress_monitor:
             previous_h, monitor_visual, monitor_alpha, monitor_c = state.h, visual, alpha, c
             if self.cfg.monitor_gradient == "monitor":  # the MSE stops at the monitor's inputs
-                previous_h, monitor_visual, monitor_alpha, monitor_c = (
-                    t.detach() for t in (state.h, visual, alpha, c)
-                )
+                previous_h, monitor_visual, monitor_alpha, monitor_c = (t.detach() for t in (state.h, visual, alpha, c))
             gate = self.progress_gate(torch.cat([previous_h, monitor_visual], dim=1))
             progress = self._progress(encoded, monitor_alpha, gate, monitor_c)
         return StepOutput(logits, progress, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
