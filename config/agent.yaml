@@ -17,3 +17,4 @@ agent:
     max_feature_values: 4096
     max_instruction_characters: 5000
     concurrent_episodes: 1
+    recorders: 0

@@ -130,13 +130,24 @@ class AgentNode(Node):
             self._warn(f"the model has no progress monitor: nothing is published on {messages.TOPIC_PROGRESS}")
 
     def _advertise_when_heard(self) -> None:
-        """Create the /chosen_viewpoint publisher once both observation readers hear a publisher.
+        """Create the /chosen_viewpoint publisher once both observation readers hear a publisher
+        and every topic the node publishes has matched ``recorders`` readers.
 
         A sim counts an agent as connected when it hears /chosen_viewpoint, and DDS drops
         volatile messages from writers a reader has not matched yet: advertising earlier
-        could let the sim publish a first step this node never receives.
+        could let the sim publish a first step this node never receives, or let the node
+        answer it before a recorder reads its /progress.
         """
-        if self._navigable_sub.get_publisher_count() and self._observation_sub.get_publisher_count():
+        recorded = (
+            self._progress_pub,
+            self._progress_keyed_pub,
+            self._attention_pub,
+            self._candidates_pub,
+            self._goal_pub,
+            self._diagnostics_pub,
+        )
+        heard = self._navigable_sub.get_publisher_count() and self._observation_sub.get_publisher_count()
+        if heard and all(p.get_subscription_count() >= self.config.recorders for p in recorded):
             self._advertise()
 
     def _advertise(self) -> Publisher:

@@ -109,6 +109,13 @@ PARAMETERS: dict[str, ParameterSpec] = {
         "or answered: with 1, a new announcement ends the previous episode",
         minimum=1,
     ),
+    "recorders": ParameterSpec(
+        0,
+        "readers of every topic the agent publishes (a bag recorder, as evaluate runs one) to wait for before it "
+        "advertises /chosen_viewpoint, which a sim waits for before its first episode: so no answer of the first "
+        "episodes goes out before a recorder's reader is matched; the sim's parameter of the same name",
+        minimum=0,
+    ),
 }
 
 
@@ -128,6 +135,7 @@ class AgentNodeConfig:
     max_feature_values: int = Limits.max_feature_values
     max_instruction_characters: int = Limits.max_instruction_characters
     concurrent_episodes: int = 1
+    recorders: int = 0
 
     @property
     def limits(self) -> Limits:

@@ -198,4 +198,5 @@ def agent_parameters(args: argparse.Namespace, checkpoint: Path) -> dict[str, An
         "threads": args.agent_threads,
         "cache_mb": float(args.agent_cache_mb),
         "concurrent_episodes": args.concurrent_episodes,
+        "recorders": 1,  # evaluate's own: the agent advertises its answers once it reads every topic
     }

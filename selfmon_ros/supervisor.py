@@ -70,6 +70,7 @@ class Child:
     name: str
     process: subprocess.Popen[bytes]
     log_path: Path
+    interrupted: bool = False
 
     def alive(self) -> bool:
         return self.process.poll() is None
@@ -81,10 +82,15 @@ class Child:
             return ""
         return "\n".join(lines[-LOG_TAIL_LINES:])
 
-    def stop(self) -> int:
-        """SIGINT (what Ctrl-C sends), then SIGKILL if it does not exit in time; the exit code."""
-        if self.alive():
+    def interrupt(self) -> None:
+        """SIGINT, what Ctrl-C sends (once: a second one would cut a node's clean stop short)."""
+        if self.alive() and not self.interrupted:
             self.process.send_signal(signal.SIGINT)
+            self.interrupted = True
+
+    def stop(self) -> int:
+        """SIGINT (unless sent already), then SIGKILL if it does not exit in time; the exit code."""
+        self.interrupt()
         try:
             return self.process.wait(timeout=EXIT_TIMEOUT_S)
         except subprocess.TimeoutExpired:
@@ -152,24 +158,30 @@ class Supervisor:
         self.children[name] = start_child(name, self.commands(name, restarts), self.log_dir, self.environment, restarts)
 
     def start(self) -> None:
-        # The agent first, and the recorder must see its publishers before the sim starts:
-        # episodes begin as soon as the sim sees the agent, and a recorder that discovered
-        # the agent later would miss the agent's topics of the first episodes.
-        self._start_and_wait("agent", messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION)
-        self._start_and_wait("sim", messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT)
+        """Start both nodes at once and spin until the recorder sees the publishers of each.
 
-    def _start_and_wait(self, name: str, *topics: str) -> None:
-        """Start ``name`` and spin until the recorder sees its publishers of ``topics``, restarting it if it dies."""
-        self._start(name)
-        what = f"the {name}'s publishers"
+        No episode starts before the recorder reads every topic: each node is told of one
+        recorder (its ``recorders`` parameter), the sim waits for it before its first episode
+        and the agent before it advertises the answers the sim waits for.
+        """
+        publishers = {
+            "agent": (messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
+            "sim": (messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
+        }
+        for name in publishers:
+            self._start(name)
         deadline = time.monotonic() + START_TIMEOUT_S
-        while not self.recording.publishers_of(*topics):
+        waiting = dict(publishers)
+        while waiting:
             self.stop.check()
-            if not self.children[name].alive():
-                self._restart(name, f"before {what} appeared")
-                deadline = time.monotonic() + START_TIMEOUT_S
-            if time.monotonic() > deadline:
-                raise RunError(f"no {what} within {START_TIMEOUT_S:g} s")
+            for name, topics in list(waiting.items()):
+                if self.recording.publishers_of(*topics):
+                    del waiting[name]
+                elif not self.children[name].alive():
+                    self._restart(name, f"before the {name}'s publishers appeared")
+                    deadline = time.monotonic() + START_TIMEOUT_S
+            if waiting and time.monotonic() > deadline:
+                raise RunError(f"no publishers of the {' or the '.join(waiting)} within {START_TIMEOUT_S:g} s")
             self.recording.spin()
 
     def _restart(self, name: str, when: str) -> None:
@@ -215,4 +227,7 @@ class Supervisor:
         self.recording.spin_for(LAST_MESSAGES_GRACE_S)
 
     def stop_all(self) -> dict[str, int]:
-        return {name: child.stop() for name, child in reversed(list(self.children.items()))}
+        """Stop every child, all at once (each takes a second or so to leave the domain); their exit codes."""
+        for child in self.children.values():
+            child.interrupt()
+        return {name: child.stop() for name, child in self.children.items()}

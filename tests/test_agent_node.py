@@ -58,6 +58,7 @@ SPIN_PERIOD_S = 0.02
 LONG_STEP_TIMEOUT_S = 30.0
 QUIET_PERIOD_S = 0.3  # no further answer may arrive meanwhile
 KILLED_SIM_DRAIN_S = 1.0
+RECORDER_ABSENT_S = 2.0  # discovery on loopback takes well under this; the agent must still hold back
 
 
 # ----------------------------------------------------------------------------- the fake sim
@@ -444,6 +445,36 @@ def test_goal_pose_waits_for_the_pose_stamped_like_its_step(tiny: TinyAgent, nod
     assert chosen == [viewpoint for viewpoint, *_ in episode.leaderboard[1:3]]
     for goal, viewpoint in zip(goals, chosen, strict=True):
         assert goal == pytest.approx(house.position(viewpoint), abs=1e-6)
+
+
+@pytest.mark.ros
+def test_with_a_recorder_expected_the_agent_advertises_its_answers_only_once_it_reads_every_topic(
+    tiny: TinyAgent, node_env, tmp_path: Path
+) -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
+    from visualization_msgs.msg import MarkerArray
+
+    with (
+        node_process(
+            "agent", agent_command(tiny.checkpoint, GREEDY, "-p", "recorders:=1"), node_env, tmp_path
+        ) as agent,
+        fake_sim() as sim,  # publishes the step topics and reads /progress, /progress_keyed and /text_attention
+    ):
+        agent.wait_log("ready: checkpoint")
+        sim.spin_until(lambda: sim.node.count_subscribers(messages.TOPIC_NAVIGABLE) > 0, "the agent's readers")
+        sim.spin_for(RECORDER_ABSENT_S)  # the agent hears the sim, but nobody reads its markers or diagnostics
+        assert sim.node.count_publishers(messages.TOPIC_CHOSEN_VIEWPOINT) == 0
+        assert "/chosen_viewpoint advertised" not in agent.log()
+        for kind, topic in (
+            (MarkerArray, messages.TOPIC_CANDIDATE_MARKERS),
+            (PoseStamped, messages.TOPIC_GOAL_POSE),
+            (DiagnosticArray, messages.TOPIC_DIAGNOSTICS),
+        ):
+            sim.node.create_subscription(kind, topic, lambda m: None, qos_profile(topic))
+        agent.wait_log("/chosen_viewpoint advertised", spin=sim.spin)
+        sim.spin_until(lambda: sim.node.count_publishers(messages.TOPIC_CHOSEN_VIEWPOINT) > 0, "the answers' publisher")
+        returncode = agent.interrupt()
+    assert_clean_exit(agent, returncode)
 
 
 @pytest.mark.ros
