@@ -18,6 +18,7 @@ import signal
 import sys
 import time
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,7 @@ from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import episode_messages, messages, run_setup, scoring
 from selfmon_ros.bag import BagContents, BagError, BagWriter, read_bag
-from selfmon_ros.recorder import DomainInUse, NoFreeDomain, free_domain_recording
+from selfmon_ros.recorder import DomainInUse, NoFreeDomain, Recording, free_domain_recording
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env
 from selfmon_ros.supervisor import DEADLINE_GRACE_S, ChildConfigError, RunError, StopRequest, Supervisor, node_command
 
@@ -44,25 +45,74 @@ EXIT_CONFIG_ERROR = EXIT_USAGE
 # -- live run -----------------------------------------------------------------------------
 
 
+@dataclasses.dataclass(frozen=True)
+class _RunInputs:
+    """What a live run checks before any node starts."""
+
+    limits: run_setup.CheckpointLimits
+    paths: dataset.DatasetPaths
+    selection: run_setup.Selection
+    world: World
+
+
+def _run_inputs(args: argparse.Namespace) -> _RunInputs:
+    limits = run_setup.checkpoint_limits(args)
+    paths = run_setup.resolve_features(dataset.dataset_from_args(args), limits.view_features, args.features)
+    run_setup.check_view_width(paths, limits.view_dim, limits.view_features)
+    selection = run_setup.select_episodes(paths, args.instr_ids, args.max_episodes)
+    world = paths.load_world(selection.selected)
+    dataset.check_reference_paths(world, selection.selected, ", ".join(str(p) for p in paths.episodes))
+    return _RunInputs(limits, paths, selection, world)
+
+
+def _inputs_and_domain(args: argparse.Namespace, stop: StopRequest) -> tuple[_RunInputs, Recording] | int:
+    """The run's inputs and a recorder on a free domain, or the exit status that ends the run.
+
+    The inputs are read (the checkpoint imports torch: seconds) while the recorder listens
+    for a free domain; an error in the inputs is reported before one in finding a domain.
+    """
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="run-inputs") as pool:
+        reading = pool.submit(_run_inputs, args)
+        try:
+            recording: Recording | BaseException = free_domain_recording(set(), _no_episode, args.domain_id, stop)
+        except (NoFreeDomain, KeyboardInterrupt) as error:
+            recording = error
+        try:
+            inputs = reading.result()
+        except (FormatError, FileNotFoundError, ValueError) as error:
+            _say(f"error: {error}")
+            inputs = None
+    if inputs is None or isinstance(recording, BaseException) or stop.requested:
+        if isinstance(recording, Recording):
+            recording.close()
+        if inputs is None:
+            return EXIT_CONFIG_ERROR
+        if stop.requested or isinstance(recording, KeyboardInterrupt):
+            return EXIT_INTERRUPTED
+        _say(f"error: {recording}")
+        return EXIT_CONFIG_ERROR if isinstance(recording, DomainInUse) else EXIT_FAILED
+    return inputs, recording
+
+
+def _no_episode(result: dict[str, Any]) -> None:
+    """The recorder's episode callback until the run's own is set."""
+
+
 def run_live(args: argparse.Namespace) -> int:
-    try:
-        limits = run_setup.checkpoint_limits(args)
-        paths = run_setup.resolve_features(dataset.dataset_from_args(args), limits.view_features, args.features)
-        run_setup.check_view_width(paths, limits.view_dim, limits.view_features)
-        selection = run_setup.select_episodes(paths, args.instr_ids, args.max_episodes)
-        world = paths.load_world(selection.selected)
-        dataset.check_reference_paths(world, selection.selected, ", ".join(str(p) for p in paths.episodes))
-    except (FormatError, FileNotFoundError, ValueError) as error:
-        _say(f"error: {error}")
-        return EXIT_CONFIG_ERROR
     bag_path = args.bag or DEFAULT_BAG_DIR / f"{args.mode}_{datetime.now():%Y%m%d_%H%M%S}"
     if bag_path.exists():
         _say(f"error: {bag_path} exists already; name a new bag directory with --bag")
         return EXIT_CONFIG_ERROR
+    stop = StopRequest()
+    ready = _inputs_and_domain(args, stop)
+    if isinstance(ready, int):
+        stop.restore()
+        return ready
+    inputs, recording = ready
+    limits, paths, selection, world = inputs.limits, inputs.paths, inputs.selection, inputs.world
     expected = [e.instr_id for e in selection.selected]
     from tqdm import tqdm
 
-    stop = StopRequest()
     progress = tqdm(total=len(expected), unit="episode", desc=args.mode, file=sys.stderr, disable=args.quiet)
     seen: set[str] = set()
 
@@ -71,15 +121,7 @@ def run_live(args: argparse.Namespace) -> int:
             seen.add(result["instr_id"])
             progress.update(1)
 
-    try:
-        recording = free_domain_recording(set(expected), on_episode, args.domain_id, stop)
-    except (NoFreeDomain, KeyboardInterrupt) as error:
-        progress.close()
-        stop.restore()
-        if isinstance(error, KeyboardInterrupt):
-            return EXIT_INTERRUPTED
-        _say(f"error: {error}")
-        return EXIT_CONFIG_ERROR if isinstance(error, DomainInUse) else EXIT_FAILED
+    recording.expected_ids, recording.on_episode = set(expected), on_episode
     domain_id = recording.domain_id
     apply_loopback_env(domain_id)
     environment = loopback_env(domain_id=domain_id)
