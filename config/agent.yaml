@@ -18,3 +18,4 @@ agent:
     max_instruction_characters: 5000
     concurrent_episodes: 1
     recorders: 0
+    unrecorded_topics: []

@@ -26,3 +26,4 @@ sim:
     arrival_tolerance: 0.05
     concurrent_episodes: 1
     recorders: 0
+    unrecorded_topics: []

@@ -147,7 +147,12 @@ class AgentNode(Node):
             self._diagnostics_pub,
         )
         heard = self._navigable_sub.get_publisher_count() and self._observation_sub.get_publisher_count()
-        if heard and all(p.get_subscription_count() >= self.config.recorders for p in recorded):
+        recorders = self.config.recorders
+        if heard and all(
+            p.get_subscription_count() >= recorders
+            for p in recorded
+            if p.topic_name not in self.config.unrecorded_topics
+        ):
             self._advertise()
 
     def _advertise(self) -> Publisher:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 from rclpy.exceptions import ParameterException
+from rclpy.parameter import Parameter
 
 from graph_sim.formats import FormatError
 from selfmon_ros import messages
@@ -116,6 +117,11 @@ PARAMETERS: dict[str, ParameterSpec] = {
         "episodes goes out before a recorder's reader is matched; the sim's parameter of the same name",
         minimum=0,
     ),
+    "unrecorded_topics": ParameterSpec(
+        Parameter.Type.STRING_ARRAY,
+        "topics the recorders counted in 'recorders' leave out (evaluate --exclude-topics): not waited for; "
+        f"only {', '.join(messages.UNSCORED_TOPICS)}",
+    ),
 }
 
 
@@ -136,6 +142,7 @@ class AgentNodeConfig:
     max_instruction_characters: int = Limits.max_instruction_characters
     concurrent_episodes: int = 1
     recorders: int = 0
+    unrecorded_topics: tuple[str, ...] = ()
 
     @property
     def limits(self) -> Limits:
@@ -143,6 +150,7 @@ class AgentNodeConfig:
 
     def __post_init__(self) -> None:
         self.limits  # noqa: B018  (validates the limits)
+        messages.check_unrecorded(self.unrecorded_topics, "parameter 'unrecorded_topics'")
         if self.concurrent_episodes > messages.MAX_CONCURRENT_EPISODES:
             raise ValueError(
                 f"parameter 'concurrent_episodes' must be at most {messages.MAX_CONCURRENT_EPISODES} (the depth of the "

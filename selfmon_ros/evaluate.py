@@ -28,7 +28,7 @@ from graph_sim.command import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import episode_messages, messages, run_setup, scoring
-from selfmon_ros.bag import BagContents, BagError, BagWriter, read_bag
+from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagError, BagWriter, read_bag
 from selfmon_ros.recorder import DomainInUse, NoFreeDomain, Recording, free_domain_recording
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env
 from selfmon_ros.supervisor import DEADLINE_GRACE_S, ChildConfigError, RunError, StopRequest, Supervisor, node_command
@@ -136,7 +136,8 @@ def run_live(args: argparse.Namespace) -> int:
         f"features, deadline {deadline_s:.0f} s after start-up; recording to {bag_path} "
         f"(logs in {log_dir}, ROS_DOMAIN_ID {domain_id})"
     )
-    writer = BagWriter(bag_path, custom_data=custom).open()
+    recorded = {topic: kind for topic, kind in TOPIC_TYPES.items() if topic not in args.exclude_topics}
+    writer = BagWriter(bag_path, recorded, custom_data=custom).open()
     recording.writer = writer
     recording.record()
 
@@ -345,6 +346,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--bag", type=Path, help=f"bag directory to create (default: {DEFAULT_BAG_DIR}/<mode>_<date>_<time>)"
+    )
+    run.add_argument(
+        "--exclude-topics",
+        nargs="+",
+        default=(),
+        choices=messages.UNSCORED_TOPICS,
+        metavar="TOPIC",
+        help="record without these topics (as ros2 bag record --exclude-topics), only viewers' and monitoring "
+        f"ones: {', '.join(messages.UNSCORED_TOPICS)}; a node builds no markers or path nobody reads, so a run "
+        "without them is faster; scores, --from-bag and --report are unchanged",
     )
     run.add_argument("--log-dir", type=Path, help="where the nodes' logs go (default: beside the bag)")
     run.add_argument(

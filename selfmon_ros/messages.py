@@ -89,6 +89,30 @@ TOPIC_QOS: dict[str, TopicQoS] = {
     TOPIC_PANORAMA_VIEWS: TopicQoS(RELIABLE, VOLATILE, 72),
 }
 
+# Topics for viewers and monitoring only (RViz, Foxglove, a Nav2 base, rqt): no score,
+# --from-bag figure or report is made from them, so a recording may leave them out.
+UNSCORED_TOPICS = (
+    TOPIC_HOUSE_MARKERS,
+    TOPIC_AGENT_POSE,
+    TOPIC_AGENT_PATH,
+    TOPIC_CANDIDATE_MARKERS,
+    TOPIC_GOAL_POSE,
+    TOPIC_ODOM,
+    TOPIC_DIAGNOSTICS,
+)
+
+
+def check_unrecorded(topics: Sequence[str], what: str) -> tuple[str, ...]:
+    """``topics`` a recorder leaves out, checked: each must be one of :data:`UNSCORED_TOPICS`."""
+    for topic in topics:
+        if topic not in UNSCORED_TOPICS:
+            raise ValueError(
+                f"{what}: {topic!r} cannot be left out of a recording; only topics nothing is scored "
+                f"from can: {', '.join(UNSCORED_TOPICS)}"
+            )
+    return tuple(topics)
+
+
 # -- fields ----------------------------------------------------------------------------
 
 KEY_SEPARATOR = "/"

@@ -19,7 +19,7 @@ from functools import partial
 from typing import Any
 
 from selfmon_ros import episode_messages, messages
-from selfmon_ros.bag import STRING, TOPIC_TYPES, BagWriter
+from selfmon_ros.bag import STRING, BagWriter
 from selfmon_ros.messages import MessageError
 from selfmon_ros.ros_env import DOMAIN_ID_MAX, DOMAIN_ID_MIN, derived_domain_id
 
@@ -124,11 +124,11 @@ class Recording:
         self.executor.add_node(self.node)
 
     def record(self) -> None:
-        """Subscribe to every topic (after the domain has been found free: nothing foreign is recorded)."""
+        """Subscribe to every topic of the bag (after the domain has been found free: nothing foreign is recorded)."""
         from selfmon_ros.ros_messages import qos_profile
 
         self._writing = BagWriterThread(self.writer)
-        for topic, msgtype in TOPIC_TYPES.items():
+        for topic, msgtype in self.writer.topics.items():
             spec = messages.TOPIC_QOS[topic]  # the topic's own QoS, reliable, with the recorder's deeper history
             qos = qos_profile(replace(spec, reliability=messages.RELIABLE, depth=max(spec.depth, RECORD_DEPTH)))
             on_message = partial(self._on_message, topic)

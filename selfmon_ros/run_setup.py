@@ -174,6 +174,7 @@ def sim_parameters(
         "exit_when_done": True,
         "concurrent_episodes": args.concurrent_episodes,
         "recorders": 1,  # evaluate's own: the sim waits until it reads every topic
+        **_unrecorded(args),
     }
     if paths.features is not None:
         parameters["features_file"] = str(paths.features)
@@ -199,4 +200,11 @@ def agent_parameters(args: argparse.Namespace, checkpoint: Path) -> dict[str, An
         "cache_mb": float(args.agent_cache_mb),
         "concurrent_episodes": args.concurrent_episodes,
         "recorders": 1,  # evaluate's own: the agent advertises its answers once it reads every topic
+        **_unrecorded(args),
     }
+
+
+def _unrecorded(args: argparse.Namespace) -> dict[str, Any]:
+    """The topics evaluate's recorder leaves out, as a node parameter (absent when none: an empty
+    list in a params file has no type)."""
+    return {"unrecorded_topics": list(args.exclude_topics)} if args.exclude_topics else {}

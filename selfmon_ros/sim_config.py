@@ -97,6 +97,11 @@ PARAMETERS: dict[str, ParameterSpec] = {
         "goes out before a recorder's reader is matched (volatile topics are not repeated for a late reader)",
         minimum=0,
     ),
+    "unrecorded_topics": ParameterSpec(
+        Parameter.Type.STRING_ARRAY,
+        "topics the recorders counted in 'recorders' leave out (evaluate --exclude-topics): not waited for; "
+        f"only {', '.join(messages.UNSCORED_TOPICS)}",
+    ),
 }
 
 
@@ -126,9 +131,11 @@ class SimConfig:
     arrival_tolerance: float = 0.05
     concurrent_episodes: int = 1
     recorders: int = 0
+    unrecorded_topics: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         check_minimums(self, **minimums(PARAMETERS))
+        messages.check_unrecorded(self.unrecorded_topics, "parameter 'unrecorded_topics'")
         if self.concurrent_episodes > messages.MAX_CONCURRENT_EPISODES:
             raise ValueError(
                 f"parameter 'concurrent_episodes' must be at most {messages.MAX_CONCURRENT_EPISODES} (the depth of "

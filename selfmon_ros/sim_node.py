@@ -250,7 +250,11 @@ class SimNode(Node):
             return True
         agent = 1 if self.config.wait_for_agent else 0
         read_by_the_agent = (self._announce_pub, self._navigable_pub, self._observation_pub, self._result_pub)
-        read_by_recorders = (self._status_pub, self._house_pub, self._pose_pub, self._path_pub)
+        read_by_recorders = [
+            p
+            for p in (self._status_pub, self._house_pub, self._pose_pub, self._path_pub)
+            if p.topic_name not in self.config.unrecorded_topics
+        ]
         self._recorders_ready = all(
             p.get_subscription_count() >= self.config.recorders + agent for p in read_by_the_agent
         ) and all(p.get_subscription_count() >= self.config.recorders for p in read_by_recorders)

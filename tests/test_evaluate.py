@@ -205,6 +205,25 @@ def test_concurrent_episodes_walk_and_score_bit_for_bit_as_one_at_a_time(
 
 
 @pytest.mark.ros
+def test_a_run_without_the_viewer_topics_walks_and_scores_the_same_and_its_bag_still_reports(
+    tiny: TinyAgent, node_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = tmp_path / "bag"
+    _, live, reference = live_run(tiny, node_env, tmp_path, GREEDY, "--exclude-topics", *messages.UNSCORED_TOPICS)
+    contents = read_bag(bag)
+    recorded = {m.topic for m in contents.messages}
+    assert recorded == set(TOPIC_TYPES) - set(messages.UNSCORED_TOPICS) - {messages.TOPIC_INSTRUCTION}
+    decisions = sum(len(e.records) for e in reference.episodes)
+    assert len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)) == decisions  # nothing of the first episodes missed
+
+    capsys.readouterr()
+    bag_json, report = tmp_path / "bag.json", tmp_path / "report"
+    assert evaluate.main(["--from-bag", str(bag), "--metrics-json", str(bag_json), "--report", str(report)]) == 0
+    assert json.loads(bag_json.read_text())["aggregate"] == live["aggregate"]
+    assert sorted(p.stem for p in report.glob("*.png")) == sorted(e.instr_id for e in tiny.episodes)
+
+
+@pytest.mark.ros
 def test_kill_9_of_the_evaluator_takes_its_nodes_down_and_leaves_a_bag_that_scores_and_repairs(
     tiny: TinyAgent, node_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -487,3 +487,10 @@ def test_every_topic_has_a_page_with_type_qos_conventions_and_an_echo_sample(rep
         check_navigable(
             sample["header"]["frame_id"], sample["name"], sample["position"], sample["velocity"], sample["effort"]
         )
+
+
+def test_only_unscored_topics_may_be_left_out_of_a_recording() -> None:
+    assert messages.check_unrecorded(list(messages.UNSCORED_TOPICS), "x") == messages.UNSCORED_TOPICS
+    for scored in (messages.TOPIC_EPISODE_RESULT, messages.TOPIC_PROGRESS_KEYED, "/no_such_topic"):
+        with pytest.raises(ValueError, match=f"parameter 'unrecorded_topics': '{scored}' cannot be left out"):
+            messages.check_unrecorded([scored], "parameter 'unrecorded_topics'")
