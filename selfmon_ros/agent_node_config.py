@@ -14,7 +14,6 @@ from pathlib import Path
 
 import torch
 from rclpy.exceptions import ParameterException
-from rclpy.parameter import Parameter
 
 from graph_sim.formats import FormatError
 from selfmon_ros import messages
@@ -26,7 +25,7 @@ from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.stepper import EpisodeStepper
 from selfmon_ros.agent.vocab import Vocabulary
 from selfmon_ros.messages import Limits, check_minimums
-from selfmon_ros.node_main import ParameterSpec, minimums
+from selfmon_ros.node_main import RECORDERS, UNRECORDED_TOPICS, ParameterSpec, minimums
 
 NODE_MODES = (GREEDY, PROGRESS, ROLLBACK)
 # What a bad parameter or checkpoint raises at start: the node exits 2 with the message, no traceback.
@@ -110,18 +109,8 @@ PARAMETERS: dict[str, ParameterSpec] = {
         "or answered: with 1, a new announcement ends the previous episode",
         minimum=1,
     ),
-    "recorders": ParameterSpec(
-        0,
-        "readers of every topic the agent publishes (a bag recorder, as evaluate runs one) to wait for before it "
-        "advertises /chosen_viewpoint, which a sim waits for before its first episode: so no answer of the first "
-        "episodes goes out before a recorder's reader is matched; the sim's parameter of the same name",
-        minimum=0,
-    ),
-    "unrecorded_topics": ParameterSpec(
-        Parameter.Type.STRING_ARRAY,
-        "topics the recorders counted in 'recorders' leave out (evaluate --exclude-topics): not waited for; "
-        f"only {', '.join(messages.UNSCORED_TOPICS)}",
-    ),
+    "recorders": RECORDERS,
+    "unrecorded_topics": UNRECORDED_TOPICS,
 }
 
 

@@ -24,6 +24,7 @@ from rclpy.publisher import Publisher
 from rclpy.subscription import Subscription
 
 from graph_sim.command import EXIT_USAGE
+from selfmon_ros.messages import UNSCORED_TOPICS
 from selfmon_ros.ros_messages import qos_profile
 
 INT64_MAX = 2**63 - 1
@@ -46,6 +47,22 @@ class ParameterSpec:
     description: str
     minimum: float | None = None  # the descriptor's range starts here (inclusive)
     read_only: bool = True
+
+
+# Parameters of the sim and the agent alike: each waits for a recorder's readers of its topics.
+RECORDERS = ParameterSpec(
+    0,
+    "readers of every topic the node publishes (a bag recorder, as evaluate runs one) to wait for, besides the "
+    "agent's, before the first message of an episode goes out: the sim holds its first episode, the agent its "
+    "/chosen_viewpoint (which a sim waits for), until each topic has matched that many subscribers, because "
+    "volatile topics are not repeated for a late reader",
+    minimum=0,
+)
+UNRECORDED_TOPICS = ParameterSpec(
+    Parameter.Type.STRING_ARRAY,
+    "topics the recorders counted in 'recorders' leave out (evaluate --exclude-topics): not waited for; "
+    f"only {', '.join(UNSCORED_TOPICS)}",
+)
 
 
 def minimums(specs: Mapping[str, ParameterSpec]) -> dict[str, float]:

@@ -19,7 +19,7 @@ from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import messages
 from selfmon_ros.messages import STOP_NAME, Limits, check_minimums
-from selfmon_ros.node_main import ParameterSpec, minimums
+from selfmon_ros.node_main import RECORDERS, UNRECORDED_TOPICS, ParameterSpec, minimums
 
 JUMP, DRIVE = "jump", "drive"
 MOTIONS = (JUMP, DRIVE)
@@ -90,18 +90,8 @@ PARAMETERS: dict[str, ParameterSpec] = {
         "agent that answers several (the agent node does); motion drive and a person's /instruction run one",
         minimum=1,
     ),
-    "recorders": ParameterSpec(
-        0,
-        "readers of every topic (a bag recorder, as evaluate runs one) to wait for before the first episode: each "
-        "topic must have matched that many subscribers besides the agent's, so no message of the first episodes "
-        "goes out before a recorder's reader is matched (volatile topics are not repeated for a late reader)",
-        minimum=0,
-    ),
-    "unrecorded_topics": ParameterSpec(
-        Parameter.Type.STRING_ARRAY,
-        "topics the recorders counted in 'recorders' leave out (evaluate --exclude-topics): not waited for; "
-        f"only {', '.join(messages.UNSCORED_TOPICS)}",
-    ),
+    "recorders": RECORDERS,
+    "unrecorded_topics": UNRECORDED_TOPICS,
 }
 
 
