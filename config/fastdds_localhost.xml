@@ -66,5 +66,17 @@
         </builtin>
       </rtps>
     </participant>
+
+    <!-- Reliable writers ask for acknowledgements every 0.1 s (default 3 s): a node that waits
+         for its last messages to be acknowledged before it exits (the sim's results, at the
+         end of an evaluate run) otherwise waits for the next heartbeat, seconds. -->
+    <data_writer profile_name="selfmon_ros_writer" is_default_profile="true">
+      <times>
+        <heartbeatPeriod>
+          <sec>0</sec>
+          <nanosec>100000000</nanosec>
+        </heartbeatPeriod>
+      </times>
+    </data_writer>
   </profiles>
 </dds>

@@ -7,6 +7,8 @@ configuration error (bad options, a missing or malformed file: the message names
 
 from __future__ import annotations
 
+import atexit
+import gc
 import sys
 from collections.abc import Callable
 
@@ -19,8 +21,26 @@ EXIT_INTERRUPTED = 130
 USAGE_ERRORS: tuple[type[BaseException], ...] = (FormatError, FileNotFoundError, KeyError, ValueError)
 
 
+_collection_skipped_at_exit = False
+
+
+def skip_collection_at_exit() -> None:
+    """Freeze every object the garbage collector tracks once the interpreter starts to exit.
+
+    Its final collection then does not walk them: with torch loaded that walk took 0.7-0.9 s
+    of every command's and node's exit on a 2-core machine, time a user (and evaluate,
+    waiting for its nodes) spends waiting. Bags, files and ROS contexts are closed
+    explicitly before; only cyclic garbage left at exit goes uncollected, for the OS to free.
+    """
+    global _collection_skipped_at_exit
+    if not _collection_skipped_at_exit:
+        atexit.register(gc.freeze)
+        _collection_skipped_at_exit = True
+
+
 def run_command(prog: str, body: Callable[[], int | None]) -> int:
     """``body()``'s exit status; a usage error is one line naming what was wrong, exit 2."""
+    skip_collection_at_exit()
     try:
         status = body()
     except KeyboardInterrupt:

@@ -23,7 +23,7 @@ from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
 from rclpy.subscription import Subscription
 
-from graph_sim.command import EXIT_USAGE
+from graph_sim.command import EXIT_USAGE, skip_collection_at_exit
 from selfmon_ros.messages import UNSCORED_TOPICS
 from selfmon_ros.ros_messages import qos_profile
 
@@ -131,6 +131,7 @@ def run_node(
     args: Sequence[str] | None = None,
 ) -> int:
     """Run one node until ``spin`` returns or Ctrl-C; 0 on a clean stop, 2 on a config error."""
+    skip_collection_at_exit()
     rclpy.init(args=args)
     node: NodeT | None = None
     try:
