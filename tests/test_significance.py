@@ -84,6 +84,16 @@ def test_two_ablation_runs_are_compared_row_by_row(tmp_path, capsys) -> None:
     assert cells[1] == "val_unseen" and cells[5] == "yes" and cells[7] == "yes"  # +0.2 SR over 1,200 pairs
     assert float(cells[4].split()[0]) == pytest.approx(float(cells[3]) - float(cells[2]), abs=2e-3)  # rounding
 
+    # Against another row of the reference: the changed full agent against the reference's co-grounding.
+    reference = results(0.6)
+    reference["results"]["co-grounding"] = reference["results"].pop("+ progress monitor")
+    before.write_text(json.dumps(reference))
+    assert significance.main([str(before), str(after), "--against", "co-grounding"]) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| + progress monitor")]
+    assert row.startswith("| + progress monitor vs co-grounding | val_unseen |") and row.split(" | ")[5] == "no"
+    assert significance.main([str(before), str(after), "--against", "follower"]) == 2
+    assert "--against 'follower': no such row in the reference" in capsys.readouterr().err
+
     (tmp_path / "bad.json").write_text("[]")
     assert significance.main([str(before), str(tmp_path / "bad.json")]) == 2
     assert "bad.json: no 'results' mapping" in capsys.readouterr().err

@@ -106,19 +106,30 @@ def delta_cells(before: Sequence[Mapping], after: Sequence[Mapping]) -> list[str
     return cells
 
 
-def compare_results(before: Mapping, after: Mapping, rows: Sequence[str] | None = None) -> list[str]:
-    """A table of ΔSR and ΔSPL (after − before) for every row and split both ablation results hold per seed."""
-    shared = [n for n in after["results"] if n in before["results"] and (rows is None or n in rows)]
+def compare_results(
+    before: Mapping, after: Mapping, rows: Sequence[str] | None = None, against: str | None = None
+) -> list[str]:
+    """A table of ΔSR and ΔSPL (after − before) for every row and split both ablation results hold per seed.
+
+    With ``against``, every row of ``after`` is compared with that one row of ``before`` (a
+    changed full agent against the reference's co-grounding row, say).
+    """
+    if against is not None and against not in before["results"]:
+        raise ValueError(f"--against {against!r}: no such row in the reference (rows: {', '.join(before['results'])})")
+    shared = [
+        n for n in after["results"] if (against is not None or n in before["results"]) and (rows is None or n in rows)
+    ]
     lines = ["| row | split | before SR | after SR | ΔSR | real | ΔSPL | real |"]
     lines.append("|---|---|---:|---:|---:|---|---:|---|")
     for name in shared:
+        label = name if against is None else f"{name} vs {against}"
         for split, evaluated in after["results"][name].items():
-            earlier = before["results"][name].get(split, {})
+            earlier = before["results"][against or name].get(split, {})
             if "per_seed" not in evaluated or "per_seed" not in earlier:
                 continue
             rates = [np.mean([r["final"]["success"] for r in e["per_seed"]]) for e in (earlier, evaluated)]
             cells = delta_cells(earlier["per_seed"], evaluated["per_seed"])
-            lines.append(f"| {name} | {split} | {rates[0]:.3f} | {rates[1]:.3f} | " + " | ".join(cells) + " |")
+            lines.append(f"| {label} | {split} | {rates[0]:.3f} | {rates[1]:.3f} | " + " | ".join(cells) + " |")
     if len(lines) == 2:
         raise ValueError("the two results share no row evaluated per seed on the same split")
     return lines
@@ -139,12 +150,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("before", type=Path, help="results.json of the reference run")
     parser.add_argument("after", type=Path, help="results.json of the changed run")
     parser.add_argument("--rows", nargs="+", help="only these rows (default: every row both hold)")
+    parser.add_argument(
+        "--against", metavar="ROW", help="compare every row of AFTER with this row of BEFORE (default: the same row)"
+    )
     args = parser.parse_args(argv)
 
     def body() -> None:
         before, after = _read_results(args.before), _read_results(args.after)
         print(f"after = {args.after}, before = {args.before}; 95% paired bootstrap over episodes pooled over seeds")
-        print("\n".join(compare_results(before, after, args.rows)))
+        print("\n".join(compare_results(before, after, args.rows, args.against)))
 
     return run_command("selfmon_ros.agent.significance", body)
 
