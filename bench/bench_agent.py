@@ -386,6 +386,16 @@ def main() -> int:
             fill_g = timed(lambda: model.project(infer_w.features[0], masks[0]), args.repeats, inner=20)
             fill_table = timed(lambda: folded.candidate_table(model, projected[0]), args.repeats, inner=20)
             fold_text = timed(lambda: folded.fold_instructions(model, encoded), args.repeats, inner=20)
+            # The read bound of a step: one matrix-vector product over as many bytes as the
+            # decoder's weights (all but the encoder's), which a batch-1 step reads once each.
+            step_bytes = sum(
+                p.numel() * p.element_size()
+                for name, p in model.named_parameters()
+                if not name.startswith(("encoder.", "embedding.", "init_state."))
+            )
+            weights = torch.randn(step_bytes // (4 * 1024), 1024)
+            vector = torch.randn(1, weights.shape[0])
+            read_bound = timed(lambda: vector @ weights, args.repeats, inner=20)
         model.train()
 
         def train_model() -> None:
@@ -440,6 +450,10 @@ def main() -> int:
         print(
             f"| {threads} | once per instruction ({int(infer_w.lengths[0])} words): fold_instructions, ms | "
             f"{cell(fold_text)} | - | - |"
+        )
+        print(
+            f"| {threads} | read bound: one matrix-vector product over the decoder's {step_bytes / 1e6:.1f} MB "
+            f"of weights, ms | {cell(read_bound)} | - | - |"
         )
     return 0
 
