@@ -8,6 +8,7 @@ configuration error (bad options, a missing or malformed file: the message names
 from __future__ import annotations
 
 import atexit
+import functools
 import gc
 import sys
 from collections.abc import Callable
@@ -21,9 +22,7 @@ EXIT_INTERRUPTED = 130
 USAGE_ERRORS: tuple[type[BaseException], ...] = (FormatError, FileNotFoundError, KeyError, ValueError)
 
 
-_collection_skipped_at_exit = False
-
-
+@functools.cache  # registered once per process
 def skip_collection_at_exit() -> None:
     """Freeze every object the garbage collector tracks once the interpreter starts to exit.
 
@@ -32,10 +31,7 @@ def skip_collection_at_exit() -> None:
     waiting for its nodes) spends waiting. Bags, files and ROS contexts are closed
     explicitly before; only cyclic garbage left at exit goes uncollected, for the OS to free.
     """
-    global _collection_skipped_at_exit
-    if not _collection_skipped_at_exit:
-        atexit.register(gc.freeze)
-        _collection_skipped_at_exit = True
+    atexit.register(gc.freeze)
 
 
 def run_command(prog: str, body: Callable[[], int | None]) -> int:

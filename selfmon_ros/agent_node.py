@@ -50,7 +50,7 @@ from selfmon_ros.agent_pairing import PARKED_KEY_LIFETIME_S, Halves, HalvesByKey
 from selfmon_ros.agent_poses import POSE_WAIT_S, Placed, PoseMatcher, Stamp, Undrawn
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
-from selfmon_ros.node_main import declare_parameters, publisher, run_node, subscriber
+from selfmon_ros.node_main import declare_parameters, publisher, readers_matched, run_node, subscriber
 from selfmon_ros.ros_messages import array_msg, features_from_msg, key_value_msg, navigable_from_msg, read_or_reject
 
 NODE_NAME = "agent"
@@ -147,12 +147,7 @@ class AgentNode(Node):
             self._diagnostics_pub,
         )
         heard = self._navigable_sub.get_publisher_count() and self._observation_sub.get_publisher_count()
-        recorders = self.config.recorders
-        if heard and all(
-            p.get_subscription_count() >= recorders
-            for p in recorded
-            if p.topic_name not in self.config.unrecorded_topics
-        ):
+        if heard and readers_matched(recorded, self.config.recorders, self.config.unrecorded_topics):
             self._advertise()
 
     def _advertise(self) -> Publisher:

@@ -71,31 +71,28 @@ def _inputs_and_domain(args: argparse.Namespace, stop: StopRequest) -> tuple[_Ru
     The inputs are read (the checkpoint imports torch: seconds) while the recorder listens
     for a free domain; an error in the inputs is reported before one in finding a domain.
     """
+    recording: Recording | None = None
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="run-inputs") as pool:
         reading = pool.submit(_run_inputs, args)
         try:
-            recording: Recording | BaseException = free_domain_recording(set(), _no_episode, args.domain_id, stop)
+            recording = free_domain_recording(args.domain_id, stop)
         except (NoFreeDomain, KeyboardInterrupt) as error:
-            recording = error
+            no_domain = error
         try:
             inputs = reading.result()
         except (FormatError, FileNotFoundError, ValueError) as error:
             _say(f"error: {error}")
             inputs = None
-    if inputs is None or isinstance(recording, BaseException) or stop.requested:
-        if isinstance(recording, Recording):
-            recording.close()
-        if inputs is None:
-            return EXIT_CONFIG_ERROR
-        if stop.requested or isinstance(recording, KeyboardInterrupt):
-            return EXIT_INTERRUPTED
-        _say(f"error: {recording}")
-        return EXIT_CONFIG_ERROR if isinstance(recording, DomainInUse) else EXIT_FAILED
+    if recording is not None and (inputs is None or stop.requested):
+        recording.close()
+    if inputs is None:
+        return EXIT_CONFIG_ERROR
+    if stop.requested or (recording is None and isinstance(no_domain, KeyboardInterrupt)):
+        return EXIT_INTERRUPTED
+    if recording is None:
+        _say(f"error: {no_domain}")
+        return EXIT_CONFIG_ERROR if isinstance(no_domain, DomainInUse) else EXIT_FAILED
     return inputs, recording
-
-
-def _no_episode(result: dict[str, Any]) -> None:
-    """The recorder's episode callback until the run's own is set."""
 
 
 def run_live(args: argparse.Namespace) -> int:
@@ -121,7 +118,6 @@ def run_live(args: argparse.Namespace) -> int:
             seen.add(result["instr_id"])
             progress.update(1)
 
-    recording.expected_ids, recording.on_episode = set(expected), on_episode
     domain_id = recording.domain_id
     apply_loopback_env(domain_id)
     environment = loopback_env(domain_id=domain_id)
@@ -138,8 +134,7 @@ def run_live(args: argparse.Namespace) -> int:
     )
     recorded = {topic: kind for topic, kind in TOPIC_TYPES.items() if topic not in args.exclude_topics}
     writer = BagWriter(bag_path, recorded, custom_data=custom).open()
-    recording.writer = writer
-    recording.record()
+    recording.record(writer, set(expected), on_episode)
 
     def commands(name: str, restarts: int) -> list[str]:
         if name == "agent":

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -63,6 +63,11 @@ UNRECORDED_TOPICS = ParameterSpec(
     "topics the recorders counted in 'recorders' leave out (evaluate --exclude-topics): not waited for; "
     f"only {', '.join(UNSCORED_TOPICS)}",
 )
+
+
+def readers_matched(publishers: Iterable[Publisher], readers: int, unrecorded: Collection[str] = ()) -> bool:
+    """Whether every publisher (but those of ``unrecorded`` topics) has matched ``readers`` subscriptions."""
+    return all(p.get_subscription_count() >= readers for p in publishers if p.topic_name not in unrecorded)
 
 
 def minimums(specs: Mapping[str, ParameterSpec]) -> dict[str, float]:

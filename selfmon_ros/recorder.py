@@ -101,19 +101,17 @@ class BagWriterThread:
 class Recording:
     """The in-process recorder: one raw subscription per topic, written to the bag as it arrives."""
 
-    def __init__(
-        self, writer: BagWriter, expected_ids: set[str], on_episode: Callable[[dict[str, Any]], None], domain_id: int
-    ):
+    def __init__(self, domain_id: int):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.serialization import deserialize_message
         from rclpy.signals import SignalHandlerOptions
 
         self._deserialize = partial(deserialize_message, message_type=_message_class(STRING))
-        self.writer = writer
-        self._writing: BagWriterThread | None = None  # started by record()
-        self.expected_ids = expected_ids
-        self.on_episode = on_episode
+        self.writer: BagWriter | None = None  # these three are given to record()
+        self.expected_ids: set[str] = set()
+        self.on_episode: Callable[[dict[str, Any]], None] | None = None
+        self._writing: BagWriterThread | None = None
         self.results: list[dict[str, Any]] = []
         self.clashes: list[str] = []  # /sim_status lines of a sim that heard another on the domain
         self.domain_id = domain_id
@@ -123,12 +121,14 @@ class Recording:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
 
-    def record(self) -> None:
-        """Subscribe to every topic of the bag (after the domain has been found free: nothing foreign is recorded)."""
+    def record(self, writer: BagWriter, expected_ids: set[str], on_episode: Callable[[dict[str, Any]], None]) -> None:
+        """Subscribe to every topic of ``writer``'s bag (after the domain has been found free: nothing
+        foreign is recorded); ``on_episode`` gets each result of an ``expected_ids`` episode."""
         from selfmon_ros.ros_messages import qos_profile
 
-        self._writing = BagWriterThread(self.writer)
-        for topic, msgtype in self.writer.topics.items():
+        self.writer, self.expected_ids, self.on_episode = writer, expected_ids, on_episode
+        self._writing = BagWriterThread(writer)
+        for topic, msgtype in writer.topics.items():
             spec = messages.TOPIC_QOS[topic]  # the topic's own QoS, reliable, with the recorder's deeper history
             qos = qos_profile(replace(spec, reliability=messages.RELIABLE, depth=max(spec.depth, RECORD_DEPTH)))
             on_message = partial(self._on_message, topic)
@@ -196,9 +196,7 @@ class DomainInUse(NoFreeDomain):
     """The ``--domain-id`` named has nodes of another run on it."""
 
 
-def free_domain_recording(
-    expected: set[str], on_episode: Callable[[dict[str, Any]], None], domain_id: int | None, stop: Any
-) -> Recording:
+def free_domain_recording(domain_id: int | None, stop: Any) -> Recording:
     """A recorder on ``domain_id``, or on the first domain where no other node is heard (see the module docstring)."""
     if domain_id is not None:
         candidates = [domain_id]
@@ -208,7 +206,7 @@ def free_domain_recording(
         candidates = [DOMAIN_ID_MIN + (first + 37 * i) % span for i in range(DOMAIN_PROBE_CANDIDATES)]
     busy: list[str] = []
     for candidate in candidates:
-        recording = Recording(None, expected, on_episode, candidate)
+        recording = Recording(candidate)
         deadline = time.monotonic() + DOMAIN_PROBE_S
         while time.monotonic() < deadline and not recording.other_nodes():
             stop.check()

@@ -40,7 +40,7 @@ from graph_sim.formats import InstructionEpisode
 from selfmon_ros import episode_messages, markers, messages, sim_episode
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
-from selfmon_ros.node_main import declare_parameters, publisher, run_node, subscriber
+from selfmon_ros.node_main import declare_parameters, publisher, readers_matched, run_node, subscriber
 from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, navigable_msg, qos_profile, string_msg
 from selfmon_ros.sim_config import CONFIG_ERRORS, DRIVE, PARAMETERS, SimConfig, load_sim_data
 from selfmon_ros.sim_episode import Pose, Running
@@ -250,14 +250,11 @@ class SimNode(Node):
             return True
         agent = 1 if self.config.wait_for_agent else 0
         read_by_the_agent = (self._announce_pub, self._navigable_pub, self._observation_pub, self._result_pub)
-        read_by_recorders = [
-            p
-            for p in (self._status_pub, self._house_pub, self._pose_pub, self._path_pub)
-            if p.topic_name not in self.config.unrecorded_topics
-        ]
-        self._recorders_ready = all(
-            p.get_subscription_count() >= self.config.recorders + agent for p in read_by_the_agent
-        ) and all(p.get_subscription_count() >= self.config.recorders for p in read_by_recorders)
+        read_by_recorders = (self._status_pub, self._house_pub, self._pose_pub, self._path_pub)
+        recorders, unrecorded = self.config.recorders, self.config.unrecorded_topics
+        self._recorders_ready = readers_matched(read_by_the_agent, recorders + agent) and readers_matched(
+            read_by_recorders, recorders, unrecorded
+        )
         return self._recorders_ready
 
     def _agent_connected(self) -> bool:

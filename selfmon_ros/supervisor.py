@@ -164,14 +164,13 @@ class Supervisor:
         recorder (its ``recorders`` parameter), the sim waits for it before its first episode
         and the agent before it advertises the answers the sim waits for.
         """
-        publishers = {
+        waiting = {
             "agent": (messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
             "sim": (messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
         }
-        for name in publishers:
+        for name in waiting:
             self._start(name)
         deadline = time.monotonic() + START_TIMEOUT_S
-        waiting = dict(publishers)
         while waiting:
             self.stop.check()
             for name, topics in list(waiting.items()):

@@ -5,7 +5,8 @@ checkpoint's ``progress_radius`` of the goal, 3 m by default), and is measured a
 Over every decoder step of a run this measures how its estimate p in [-1, 1] follows that
 target (Pearson and Spearman correlation, mean absolute error, a calibration table by
 estimate), how well a fall of the estimate between two consecutive viewpoints predicts that
-the move took the agent farther from the goal (AUROC: 0.5 is chance), and why the failed episodes failed.
+the move took the agent farther from the goal (AUROC: 0.5 is chance), and why the failed
+episodes failed.
 """
 
 from __future__ import annotations
