@@ -53,7 +53,7 @@ from graph_sim.synthetic.generate import SyntheticConfig, generate  # noqa: E402
 from graph_sim.world import World  # noqa: E402
 from selfmon_ros.agent import folded  # noqa: E402
 from selfmon_ros.agent.config import AgentConfig  # noqa: E402
-from selfmon_ros.agent.folded import ProjectionCache  # noqa: E402
+from selfmon_ros.agent.folded import FLOAT32, PRECISIONS, ProjectionCache  # noqa: E402
 from selfmon_ros.agent.model import (  # noqa: E402
     CandidateTable,
     DecoderState,
@@ -204,7 +204,7 @@ def model_episode(
 ) -> list:
     """Encode + decode: with ``cache`` (eval) the inference path -- per-viewpoint g(v) and
     tables (+ folded instructions when ``fold``); without, g(v) at every step (training)."""
-    encoded = model.encode(w.tokens, w.lengths)
+    encoded = model.encode(w.tokens, w.lengths) if cache is None else cache.encode(w.tokens, w.lengths)
     if cache is not None:
         source = lambda t, feats, mask: cache.lookup(keys[t], feats, mask)  # noqa: E731
         if fold:
@@ -289,6 +289,24 @@ def check_agreement(model: SelfMonitoringAgent, train_w: Workload, infer_w: Work
     return f"outputs agree (eval logits/progress; train loss {loss_a:.5f} vs {loss_b:.5f}, gradients)"
 
 
+def precision_agreement(model: SelfMonitoringAgent, w: Workload) -> str:
+    """How far each low precision's logits and progress are from float32's on the walk, and its argmax."""
+    model.eval()
+    keys = [[("walk", t)] for t in range(len(w.features))]
+    with torch.no_grad():
+        runs = {p: model_episode(model, w, ProjectionCache(model, precision=p), keys, fold=False) for p in PRECISIONS}
+    parts = []
+    for precision in PRECISIONS[1:]:
+        pairs = list(zip(runs[FLOAT32], runs[precision], strict=True))
+        real = [torch.isfinite(a.logits) for a, _ in pairs]
+        logit = max(float((a.logits[r] - b.logits[r]).abs().max()) for (a, b), r in zip(pairs, real, strict=True))
+        progress = max(float((a.progress - b.progress).abs().max()) for a, b in pairs)
+        same = sum(int(torch.equal(a.logits.argmax(1), b.logits.argmax(1))) for a, b in pairs)
+        diffs = f"max |logit diff| {logit:.2g}, |progress diff| {progress:.2g}"
+        parts.append(f"{precision}: {diffs}, argmax {same}/{len(pairs)}")
+    return "; ".join(parts)
+
+
 def timed(fn: Callable[[], object], repeats: int, inner: int) -> list[float]:
     """Seconds per call of ``fn`` for each of ``repeats`` rounds of ``inner`` calls."""
     out = []
@@ -341,11 +359,12 @@ def main() -> int:
         model_episode(model, train_w)
     naive = NaiveAgent(model)
     agreement = check_agreement(model, train_w, infer_w)
+    rounding = precision_agreement(model, infer_w)
 
     real = train_counts.sum() / train_counts.size
     print(
         f"paper preset ({sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters), torch "
-        f"{torch.__version__}, {os.cpu_count()} CPUs; {agreement}"
+        f"{torch.__version__}, {os.cpu_count()} CPUs; {agreement}; {rounding}"
     )
     print(
         f"training batch: {args.batch} x {args.steps} steps, actions per row mean {real:.2f}, padded width per "
@@ -370,15 +389,24 @@ def main() -> int:
             assert warm.tables_built == steps
             masks = [torch.ones(1, int(n), dtype=torch.bool) for n in walk_counts[:, 0]]
             projected = [model.project(f, m) for f, m in zip(infer_w.features, masks, strict=False)]
+
+            def cold_steps(precision: str) -> list:  # every viewpoint new: g(v) (and a table) at every step
+                cache = ProjectionCache(model, precision=precision)
+                return model_decode(model, infer_w, encoded, lambda t, f, m: cache.lookup(keys[t], f, m))
+
             fns = {
                 "step_cached": lambda: model_decode(
                     model, infer_w, folded_encoded, lambda t, f, m: warm.lookup(keys[t], f, m)
                 ),
                 "step_plain": lambda: model_decode(model, infer_w, encoded, lambda t, f, m: projected[t]),
                 "naive_step": lambda: naive_decode(naive, infer_w, naive_encoded),
-                "episode_cold": lambda: model_episode(model, infer_w, ProjectionCache(model), keys, fold=False),
                 "naive_episode": lambda: naive_episode(naive, infer_w),
             }
+            for precision in PRECISIONS:
+                fns[f"cold_step_{precision}"] = lambda p=precision: cold_steps(p)
+                fns[f"episode_cold_{precision}"] = lambda p=precision: model_episode(
+                    model, infer_w, ProjectionCache(model, precision=p), keys, fold=False
+                )
             for fn in fns.values():  # warm-up
                 fn()
             inference = interleaved(fns, args.repeats, inner=20)
@@ -428,11 +456,23 @@ def main() -> int:
                 inference["naive_step"],
                 steps,
             ),
-            (
-                f"inference ms/episode, batch 1, encode + {steps} steps, all viewpoints new (cold cache)",
-                inference["episode_cold"],
-                inference["naive_episode"],
-                1,
+            *(
+                (
+                    f"inference ms/step, batch 1, every viewpoint new (g(v) + step), {precision} weights",
+                    inference[f"cold_step_{precision}"],
+                    inference["naive_step"],
+                    steps,
+                )
+                for precision in PRECISIONS
+            ),
+            *(
+                (
+                    f"inference ms/episode, batch 1, encode + {steps} steps, all viewpoints new, {precision} weights",
+                    inference[f"episode_cold_{precision}"],
+                    inference["naive_episode"],
+                    1,
+                )
+                for precision in PRECISIONS
             ),
             (
                 f"training ms/episode, batch {args.batch}, {steps} steps, fwd+bwd",

@@ -13,6 +13,7 @@ agent:
     device: cpu
     threads: 0
     cache_mb: 2.0
+    weight_precision: ''
     max_candidates: 64
     max_feature_values: 4096
     max_instruction_characters: 5000

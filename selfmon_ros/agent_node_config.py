@@ -18,7 +18,7 @@ from rclpy.exceptions import ParameterException
 from graph_sim.formats import FormatError
 from selfmon_ros import messages
 from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, checkpoint_file, load_agent
-from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.config import WEIGHT_PRECISIONS, AgentConfig
 from selfmon_ros.agent.decoding import GREEDY, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
 from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import SelfMonitoringAgent
@@ -84,6 +84,11 @@ PARAMETERS: dict[str, ParameterSpec] = {
         minimum=1,
     ),
     "threads": ParameterSpec(0, "torch intra-op threads; 0 = torch's default", minimum=0),
+    "weight_precision": ParameterSpec(
+        "",
+        "how the decoder stores its weights: float32, or float16 / int8 (CPU only: fewer bytes read per step, "
+        "a faster step at a new viewpoint, at some rounding); empty = the checkpoint's weight_precision",
+    ),
     "cache_mb": ParameterSpec(
         2.0,
         "megabytes of the projection cache (g(v) and tables of viewpoints seen, reused "
@@ -126,6 +131,7 @@ class AgentNodeConfig:
     progress_margin: float = 0.0
     rollback_width: int = ROLLBACK_WIDTH
     cache_mb: float = 2.0
+    weight_precision: str = ""
     max_candidates: int = Limits.max_candidates
     max_feature_values: int = Limits.max_feature_values
     max_instruction_characters: int = Limits.max_instruction_characters
@@ -147,6 +153,11 @@ class AgentNodeConfig:
             )
         if self.mode not in NODE_MODES:
             raise ValueError(f"parameter 'mode' must be one of {NODE_MODES}, got {self.mode!r}")
+        precision = self.weight_precision
+        if precision not in ("", *WEIGHT_PRECISIONS):
+            raise ValueError(f"parameter 'weight_precision' must be '' or one of {WEIGHT_PRECISIONS}: {precision!r}")
+        if precision not in ("", "float32") and not self.device.startswith("cpu"):
+            raise ValueError(f"parameter 'weight_precision' {precision} needs device cpu, got {self.device!r}")
         if self.max_backtracks < -1:
             raise ValueError(f"parameter 'max_backtracks' must be >= 0, or -1 for max_steps, got {self.max_backtracks}")
         check_minimums(self, **minimums(PARAMETERS))
@@ -193,12 +204,14 @@ def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
     path = config.checkpoint_path()
     model, checkpoint = load_agent(path, config.torch_device())
     cfg = checkpoint.config
+    if config.weight_precision:
+        cfg = cfg.replace(weight_precision=config.weight_precision)
     stepper = make_stepper(model, checkpoint.vocab, cfg, config)
     summary = (
         f"checkpoint {path} (arch {cfg.arch}, iteration {checkpoint.iteration}, {len(checkpoint.vocab)} words, "
         f"feature_dim {cfg.feature_dim}, max_steps {cfg.max_steps}); mode {config.mode}"
         + (f", max_backtracks {stepper.max_backtracks}" if config.mode == PROGRESS else "")
         + (f", rollback width {config.rollback_width}" if config.mode == ROLLBACK else "")
-        + f", device {config.device}; at most {stepper.max_moves} moves per episode"
+        + f", device {config.device}, {cfg.weight_precision} weights; at most {stepper.max_moves} moves per episode"
     )
     return stepper, path, summary

@@ -28,6 +28,7 @@ from graph_sim.command import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import episode_messages, messages, run_setup, scoring
+from selfmon_ros.agent.config import WEIGHT_PRECISIONS
 from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagError, BagWriter, read_bag
 from selfmon_ros.recorder import DomainInUse, NoFreeDomain, Recording, free_domain_recording
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env
@@ -325,6 +326,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="the agent's projection cache in MB; 0 (default) = as in-process inference, so the "
         "figures equal `agent eval` bit for bit",
+    )
+    run.add_argument(
+        "--weight-precision",
+        choices=("", *WEIGHT_PRECISIONS),
+        default="",
+        help="how the agent stores its weights: float32, or float16 / int8 (CPU; faster, rounded); "
+        "default: the checkpoint's",
     )
     run.add_argument("--instr-ids", nargs="+", default=None, metavar="ID", help="episodes to run, in this order")
     run.add_argument("--max-episodes", type=int, default=0, help="run at most this many episodes; 0 = all")

@@ -198,6 +198,7 @@ def agent_parameters(args: argparse.Namespace, checkpoint: Path) -> dict[str, An
         "rollback_width": args.rollback_width,
         "threads": args.agent_threads,
         "cache_mb": float(args.agent_cache_mb),
+        "weight_precision": args.weight_precision,
         "concurrent_episodes": args.concurrent_episodes,
         "recorders": 1,  # evaluate's own: the agent advertises its answers once it reads every topic
         **_unrecorded(args),

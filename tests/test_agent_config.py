@@ -43,6 +43,7 @@ def test_compact_preset_fits_the_synthetic_features_and_takes_overrides() -> Non
         ("hidden", 0, "hidden must be >= 1"),
         ("feature_dim", 127, "feature_dim must hold the 128-d orientation code"),
         ("view_features", "resnet", "view_features must be one of"),
+        ("weight_precision", "bfloat16", "weight_precision must be one of"),
         ("encoder_dropout", 1.0, r"encoder_dropout must be in \[0, 1\)"),
         ("loss_lambda", 1.5, "loss_lambda"),
         ("lr", 0.0, "lr must be > 0"),

@@ -535,6 +535,10 @@ def test_bad_parameters_stop_the_node_with_a_reason(
         AgentNodeConfig("", PROGRESS, "cpu", -1, 0, max_candidates=0)
     with pytest.raises(ValueError, match="parameter 'rollback_width' must be >= 1"):
         AgentNodeConfig("", "rollback", "cpu", -1, 0, rollback_width=0)
+    with pytest.raises(ValueError, match="parameter 'weight_precision' must be '' or one of"):
+        AgentNodeConfig("", PROGRESS, "cpu", -1, 0, weight_precision="bfloat16")
+    with pytest.raises(ValueError, match="parameter 'weight_precision' int8 needs device cpu, got 'cuda'"):
+        AgentNodeConfig("", PROGRESS, "cuda", -1, 0, weight_precision="int8")
 
     with node_process("agent", agent_command(tmp_path / "nothing.pt", PROGRESS), node_env, tmp_path) as agent:
         code = agent.process.wait(timeout=START_TIMEOUT_S)

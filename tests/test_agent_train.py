@@ -240,9 +240,12 @@ def test_cli_train_resume_and_eval(dataset: Path, tmp_path: Path, capsys: pytest
     assert moves == [step[0] for step in submission[first][1:]]
 
 
-@pytest.mark.parametrize("mode", ["greedy", "progress", "beam", "rollback"])
+@pytest.mark.parametrize(
+    ("mode", "precision"),
+    [("greedy", "float32"), ("progress", "float32"), ("beam", "float32"), ("rollback", "float32"), ("greedy", "int8")],
+)
 def test_cli_eval_equals_run_inference_in_every_mode(
-    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], mode: str
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], mode: str, precision: str
 ) -> None:
     from graph_sim.dataset import DatasetPaths
     from selfmon_ros.agent.checkpoint import load_agent, save_checkpoint
@@ -255,9 +258,10 @@ def test_cli_eval_equals_run_inference_in_every_mode(
     checkpoint = save_checkpoint(tmp_path / "agent.pt", cfg, vocab, SelfMonitoringAgent(cfg, len(vocab)), iteration=0)
     out = tmp_path / "eval"
     argv = ["eval", str(checkpoint), "--dataset", str(dataset), "--split", "val_unseen", "--out", str(out)]
-    assert main([*argv, "--mode", mode, "--beam-size", "2", "--max-backtracks", "2", "--rollback-width", "3"]) == 0
+    search = ["--beam-size", "2", "--max-backtracks", "2", "--rollback-width", "3"]
+    assert main([*argv, "--mode", mode, *search, "--weight-precision", precision]) == 0
     printed = capsys.readouterr().out
-    assert f"; {mode}" in printed
+    assert f"; {mode}" in printed and f", {precision} weights" in printed
 
     model, loaded = load_agent(checkpoint)
     paths = DatasetPaths(dataset / "connectivity", (dataset / "R2R_val_unseen.json",), dataset / "features.tsv")
@@ -270,7 +274,7 @@ def test_cli_eval_equals_run_inference_in_every_mode(
         store.get,
         episodes,
         mode,
-        loaded.config.replace(beam_size=2),
+        loaded.config.replace(beam_size=2, weight_precision=precision),
         batch_size=256,
         max_backtracks=2,
         rollback_width=3,

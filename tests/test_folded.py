@@ -117,3 +117,63 @@ def test_model_step_refuses_a_table() -> None:
             model.step(encoded, model.initial_state(encoded), table, mask)
         with pytest.raises(ValueError, match="action_mask must be"):
             folded.step(model, encoded, model.initial_state(encoded), table, mask[:, :2])
+
+
+def _cached_walk(model: SelfMonitoringAgent, tokens, lengths, features, mask, precision: str, steps: int = 4) -> list:
+    """Steps through a ProjectionCache of ``precision`` on fixed candidates, always taking the last real one."""
+    cache = folded.ProjectionCache(model, precision=precision)
+    encoded = cache.encode(tokens, lengths)
+    state = model.initial_state(encoded)
+    outputs = []
+    for _ in range(steps):
+        projected = cache.lookup(["a", "b", "c"], features, mask)
+        if isinstance(projected, CandidateTable):
+            out = folded.step(model, encoded, state, projected, mask, precision)
+        else:
+            out = model.step(encoded, state, projected, mask)
+        outputs.append((out, projected))
+        state = model.advance(out, projected, mask.sum(1) - 1)
+    return outputs
+
+
+@pytest.mark.parametrize(("precision", "tolerance"), [("float16", 2e-3), ("int8", 6e-2)])
+@pytest.mark.parametrize(
+    ("arch", "monitor", "vision"), [("selfmon", True, True), ("selfmon", True, False), ("follower", False, True)]
+)
+def test_low_precision_weights_stay_close_to_float32(
+    precision: str, tolerance: float, arch: str, monitor: bool, vision: bool
+) -> None:
+    """Rounded weights (g's batch norms folded in, the encoder packed) give float32's outputs to within rounding."""
+    torch.manual_seed(21)
+    cfg = tiny(arch=arch, progress_monitor=monitor, use_vision=vision, hidden=32, projected=24)
+    model = SelfMonitoringAgent(cfg, VOCAB)
+    tokens, lengths, features, mask = make_batch(model.cfg, counts=[5, 3, 2], lengths=[7, 4, 2])
+    with torch.no_grad():
+        model.train()
+        for _ in range(3):  # batch-norm statistics away from their initial 0 / 1
+            model.project(features * 3 + 1, mask)
+        model.eval()
+        reference = _cached_walk(model, tokens, lengths, features, mask, "float32")
+        rounded = _cached_walk(model, tokens, lengths, features, mask, precision)
+        direct = folded.project(model, features, mask, precision)
+    assert all(isinstance(projected, CandidateTable) for _, projected in rounded)  # a table at first sight
+    g = reference[0][1]
+    assert (direct[~mask] == 0).all()
+    assert (direct - g).abs().max() <= tolerance * g.abs().max()
+    for (a, _), (b, _) in zip(reference, rounded, strict=True):
+        scale = a.logits[mask].abs().max()
+        assert torch.equal(torch.isneginf(a.logits), torch.isneginf(b.logits))
+        assert (a.logits[mask] - b.logits[mask]).abs().max() <= tolerance * scale
+        assert (a.state.h - b.state.h).abs().max() <= tolerance
+        if a.progress is not None:
+            assert (a.progress - b.progress).abs().max() <= tolerance
+
+
+def test_weight_precision_is_checked() -> None:
+    model = SelfMonitoringAgent(tiny(), VOCAB).eval()
+    with pytest.raises(ValueError, match="weight precision must be one of"):
+        folded.ProjectionCache(model, precision="bfloat16")
+    with pytest.raises(ValueError, match="weight precision must be one of"):
+        folded.WeightProduct(torch.zeros(3, 2), "int4")
+    x, w = torch.randn(4, 3), torch.randn(3, 2)
+    assert torch.equal(folded.WeightProduct(w)(x), x @ w)  # float32 is the plain product, bit for bit

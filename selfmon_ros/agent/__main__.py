@@ -27,7 +27,7 @@ from graph_sim.dataset import (
 from graph_sim.features import FEATURE_SOURCES
 from selfmon_ros.agent import monitor
 from selfmon_ros.agent.checkpoint import load_agent, read_checkpoint, save_checkpoint
-from selfmon_ros.agent.config import AgentConfig, parse_overrides
+from selfmon_ros.agent.config import WEIGHT_PRECISIONS, AgentConfig, parse_overrides
 from selfmon_ros.agent.data import (
     NavigationData,
     TrainingData,
@@ -109,6 +109,8 @@ def _eval(args: argparse.Namespace) -> int:
     check_feature_width(cfg, data)
     if args.beam_size is not None:
         cfg = cfg.replace(beam_size=args.beam_size)
+    if args.weight_precision is not None:
+        cfg = cfg.replace(weight_precision=args.weight_precision)
     if args.monitor and not model.has_progress_monitor:
         raise ValueError(f"--monitor: checkpoint {args.checkpoint} has no progress monitor (arch {cfg.arch})")
     rows, quality, searches = {}, {}, {}
@@ -142,7 +144,8 @@ def _eval(args: argparse.Namespace) -> int:
         "beam": f", beam size {cfg.beam_size}",
         ROLLBACK: f", width {args.rollback_width}",
     }[args.mode]
-    print(f"checkpoint {args.checkpoint} (iteration {checkpoint.iteration}, arch {cfg.arch}); {args.mode}{search}")
+    described = f"{args.mode}{search}, {cfg.weight_precision} weights"
+    print(f"checkpoint {args.checkpoint} (iteration {checkpoint.iteration}, arch {cfg.arch}); {described}")
     print(metrics.format_table(rows, LOGGED_METRICS))
     for line in searches.values():
         print(line)
@@ -237,6 +240,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--progress-margin", type=float, default=0.0, help=margin_help)
     width_help = f"rollback: candidates per viewpoint (default {ROLLBACK_WIDTH}, the released code's beam size)"
     ev.add_argument("--rollback-width", type=int, default=ROLLBACK_WIDTH, help=width_help)
+    precision_help = "how inference stores weights: float32, or float16 / int8 (CPU; faster, rounded)"
+    ev.add_argument(
+        "--weight-precision", choices=WEIGHT_PRECISIONS, help=f"{precision_help}; default: the checkpoint's"
+    )
     ev.add_argument("--device", default="cpu", help="cpu or cuda")
     ev.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE, help="instructions decoded together")
     monitor_help = "also measure the progress monitor (selfmon_ros/agent/monitor.py): OUT/monitor.json, calibration.png"

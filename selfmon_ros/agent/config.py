@@ -33,6 +33,7 @@ ARCHS = ("selfmon", "follower")
 FEEDBACKS = ("sample", "teacher", "argmax")
 MONITOR_ATTENTIONS = ("absolute", "relative")
 MONITOR_GRADIENTS = ("shared", "monitor")
+WEIGHT_PRECISIONS = ("float32", "float16", "int8")  # see selfmon_ros.agent.folded
 PRESET_KEY = "preset"  # the YAML key that names a preset; not a config field
 POSITIVE_FIELDS = (
     "word_embedding hidden max_words projected batch_size iterations max_steps eval_every beam_size min_word_count"
@@ -80,6 +81,9 @@ class AgentConfig:
     device: str = "cpu"
     # inference
     beam_size: int = 15
+    # How inference stores the decoder's weights (CPU): float32, or float16 / int8 for fewer
+    # bytes read per step at some rounding (selfmon_ros.agent.folded). Training is float32.
+    weight_precision: str = "float32"
 
     def __post_init__(self) -> None:
         self.validate()
@@ -191,6 +195,8 @@ class AgentConfig:
             raise ValueError(f"monitor_attention must be one of {MONITOR_ATTENTIONS}, got {self.monitor_attention!r}")
         if self.monitor_gradient not in MONITOR_GRADIENTS:
             raise ValueError(f"monitor_gradient must be one of {MONITOR_GRADIENTS}, got {self.monitor_gradient!r}")
+        if self.weight_precision not in WEIGHT_PRECISIONS:
+            raise ValueError(f"weight_precision must be one of {WEIGHT_PRECISIONS}, got {self.weight_precision!r}")
         if not self.progress_radius >= 0.0:
             raise ValueError(f"progress_radius must be >= 0 metres, got {self.progress_radius}")
         for name in POSITIVE_FIELDS:

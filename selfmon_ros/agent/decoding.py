@@ -147,7 +147,7 @@ def evaluate(
 
     table = cache.lookup([v.key for v in views], features_of, mask)
     if isinstance(table, CandidateTable):
-        out = folded.step(model, encoded, state, table, mask)
+        out = folded.step(model, encoded, state, table, mask, cache.precision)
     else:
         out = model.step(encoded, state, table, mask)
     log_probs = torch.log_softmax(out.logits.double(), dim=1).cpu().numpy()

@@ -13,19 +13,29 @@ so the steps, beams and episodes that reach the same viewpoint share them.
 It lives apart from the model because none of it is needed to train or to define the
 agent: the weights it folds are detached copies (eval mode only), rebuilt whenever a
 weight changes, and a table step must equal a tensor step, which tests check.
+
+The folded weights (and g's layers, batch norms folded in) can also be stored in float16
+or int8 (``PRECISIONS``; fbgemm's packed products, CPU only). At paper dims a step at a
+new viewpoint reads ~45 MB of float32 weights, more than this class of CPU keeps in its
+last-level cache, so its cost is the read: half or a quarter of the bytes make it
+faster, at the price of rounding (int8: ~1-2% relative error per product; what that does
+to decisions is measured in the README).
 """
 
 from __future__ import annotations
 
+import copy
 import math
+import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Sequence
 from typing import NamedTuple
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from torch.nn.utils.rnn import pad_sequence
 
+from selfmon_ros.agent.config import WEIGHT_PRECISIONS
 from selfmon_ros.agent.model import (
     CandidateTable,
     DecoderState,
@@ -37,16 +47,63 @@ from selfmon_ros.agent.model import (
     read_words,
 )
 
+FLOAT32 = "float32"
+PRECISIONS = WEIGHT_PRECISIONS  # how the fast path stores its weights
+
+
+class WeightProduct:
+    """``x @ weight`` for an (in, out) weight kept in float32, or packed in float16 or int8.
+
+    int8 weights are quantized per output column (symmetric) and inputs per call
+    (fbgemm's dynamic quantization, with the reduced range its AVX2 kernels need);
+    float16 weights are multiplied with float32 accumulation. Results are float32.
+    """
+
+    def __init__(self, weight: Tensor, precision: str = FLOAT32) -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"weight precision must be one of {PRECISIONS}, got {precision!r}")
+        if precision != FLOAT32 and weight.device.type != "cpu":
+            raise ValueError(f"weight precision {precision} is for CPU inference; the model is on {weight.device}")
+        self.precision = precision
+        self.out_features = weight.shape[1]
+        self.weight = weight.contiguous() if precision == FLOAT32 else None
+        self.packed = None if precision == FLOAT32 else _pack(weight.t().contiguous(), precision)
+
+    def __call__(self, x: Tensor) -> Tensor:
+        if self.packed is None:
+            return x @ self.weight
+        flat = x.reshape(-1, x.shape[-1])
+        if self.precision == "int8":
+            out = torch.ops.quantized.linear_dynamic(flat, self.packed, True)
+        else:
+            out = torch.ops.quantized.linear_dynamic_fp16(flat, self.packed)
+        return out.view(*x.shape[:-1], self.out_features)
+
+
+def _pack(weight: Tensor, precision: str) -> object:
+    """fbgemm's packed form of an (out, in) weight."""
+    with warnings.catch_warnings():  # torch marks its quantized tensor constructors as deprecated
+        warnings.simplefilter("ignore")
+        if precision == "float16":
+            return torch.ops.quantized.linear_prepack_fp16(weight, None)
+        scales = weight.abs().amax(dim=1).clamp_min(1e-12).double() / 127
+        zero_points = torch.zeros(weight.shape[0], dtype=torch.long)
+        quantized = torch.quantize_per_channel(weight, scales, zero_points, 0, torch.qint8)
+        return torch.ops.quantized.linear_prepack(quantized, None)
+
 
 class FoldedWeights(NamedTuple):
     """Decoder weights regrouped for :class:`CandidateTable` steps (see ``_folded_weights``)."""
 
-    state_side: Tensor  # (H, 4H [+ H])
-    candidate_side: Tensor  # (P, sum(candidate_widths))
+    state_side: WeightProduct  # (H, 4H [+ H])
+    candidate_side: WeightProduct  # (P, sum(candidate_widths))
     candidate_widths: tuple[int, ...]  # visual keys, visual values, action gates, action keys
-    action_input: Tensor  # (P, 4H) W_ih's a_{t-1} part, for states that lack prev_action_gates
-    text_input: Tensor | None  # (H, 4H) W_ih's x^ part (selfmon)
+    action_input: WeightProduct  # (P, 4H) W_ih's a_{t-1} part, for states that lack prev_action_gates
+    text_input: WeightProduct | None  # (H, 4H) W_ih's x^ part (selfmon)
     lstm_bias: Tensor  # (4H,) b_ih + b_hh
+    projection: WeightProduct | None  # (F, P) g's Linear, batch norms folded in (low precisions only)
+    projection_bias: Tensor | None  # (P,)
+    encoder: nn.Module | None  # the encoder LSTM with packed weights (low precisions only)
 
 
 def fold_instructions(model: SelfMonitoringAgent, encoded: Encoded) -> Encoded:
@@ -61,25 +118,47 @@ def fold_instructions(model: SelfMonitoringAgent, encoded: Encoded) -> Encoded:
     with torch.no_grad():
         encoded = model.with_keys(encoded)
         folded_keys = encoded.keys @ model.text_query.weight
-        gates = encoded.context @ _folded_weights(model).text_input if model.selfmon else None
+        gates = _folded_weights(model).text_input(encoded.context) if model.selfmon else None
     return encoded._replace(folded_keys=folded_keys, folded_text_gates=gates)
 
 
-def candidate_table(model: SelfMonitoringAgent, projected: Tensor) -> CandidateTable:
+def candidate_table(model: SelfMonitoringAgent, projected: Tensor, precision: str = FLOAT32) -> CandidateTable:
     """Fold the decoder's candidate-side weights into g(v) for fast inference steps.
 
     The folded weights are detached, so tables are for inference (eval mode) only.
     """
     if model.training:
         raise RuntimeError("candidate tables are for inference: call model.eval() first")
-    folded = _folded_weights(model)
-    products = projected @ folded.candidate_side  # (B, K+1, sum of widths)
+    folded = _folded_weights(model, precision)
+    products = folded.candidate_side(projected)  # (B, K+1, sum of widths)
     keys, vals, gates, action = (p.contiguous() for p in products.split(folded.candidate_widths, dim=-1))
     return CandidateTable(projected, keys, vals, gates, action)
 
 
+def encode(model: SelfMonitoringAgent, tokens: Tensor, lengths: Tensor, precision: str = FLOAT32) -> Encoded:
+    """``model.encode`` (eval mode) with the encoder LSTM's weights stored in ``precision``."""
+    if precision == FLOAT32:
+        return model.encode(tokens, lengths)
+    return model.encode(tokens, lengths, lstm=_folded_weights(model, precision).encoder)
+
+
+def project(model: SelfMonitoringAgent, candidates: Tensor, mask: Tensor, precision: str = FLOAT32) -> Tensor:
+    """``model.project`` (eval mode, masked) with g's weights stored in ``precision``."""
+    if precision == FLOAT32:
+        return model.project(candidates, mask)
+    folded = _folded_weights(model, precision)
+    out = candidates.new_zeros(*candidates.shape[:2], model.cfg.projected)
+    out[mask] = torch.relu(folded.projection(candidates[mask]) + folded.projection_bias)
+    return out
+
+
 def step(
-    model: SelfMonitoringAgent, encoded: Encoded, state: DecoderState, table: CandidateTable, action_mask: Tensor
+    model: SelfMonitoringAgent,
+    encoded: Encoded,
+    state: DecoderState,
+    table: CandidateTable,
+    action_mask: Tensor,
+    precision: str = FLOAT32,
 ) -> StepOutput:
     """``model.step`` from a table: one decoder step over STOP + candidates, same masks and result.
 
@@ -87,16 +166,16 @@ def step(
     model's ``_selfmon_step`` and ``_follower_step`` do); both end with the action logits.
     """
     encoded, action_mask, visual_mask = model.prepare_step(encoded, state, table.candidate_count, action_mask)
-    folded = _folded_weights(model)
+    folded = _folded_weights(model, precision)
     H = model.cfg.hidden
     progress = None
     if model.selfmon:  # text attention from h_{t-1}, then the LSTM over [x^, v^, a_{t-1}]
-        state_products = state.h @ folded.state_side  # [W_hh h | W_h's h part]
+        state_products = folded.state_side(state.h)  # [W_hh h | W_h's h part]
         alpha, text = _folded_text_attention(model, encoded, state.h)
         if encoded.folded_text_gates is not None:
             text_gates = read_words(encoded, alpha, encoded.folded_text_gates)
         else:
-            text_gates = text @ folded.text_input
+            text_gates = folded.text_input(text)
         input_gates = state_products[:, : 4 * H] + text_gates
         beta, visual_values, h, c = _folded_recurrence(model, folded, state, table, visual_mask, input_gates)
         query = torch.cat([h, text], dim=1)
@@ -104,7 +183,7 @@ def step(
             gate = state_products[:, 4 * H :] + visual_values[:, 4 * H :] + model.progress_gate.bias
             progress = model._progress(encoded, alpha, gate, c)
     else:  # the LSTM over [v^, a_{t-1}], then text attention from h_t
-        beta, _, h, c = _folded_recurrence(model, folded, state, table, visual_mask, state.h @ folded.state_side)
+        beta, _, h, c = _folded_recurrence(model, folded, state, table, visual_mask, folded.state_side(state.h))
         alpha, text = _folded_text_attention(model, encoded, h)
         query = torch.tanh(model.attention_out(torch.cat([text, h], dim=1)))
     logits = torch.bmm(table.action_keys, query.unsqueeze(2)).squeeze(2).masked_fill(~action_mask, -math.inf)
@@ -112,17 +191,20 @@ def step(
 
 
 # -- folded steps: same equations as the model's, candidate products from the table --------
-def _folded_weights(model: SelfMonitoringAgent) -> FoldedWeights:
+def _folded_weights(model: SelfMonitoringAgent, precision: str = FLOAT32) -> FoldedWeights:
     """The decoder's weights regrouped by what they multiply; rebuilt when any weight changes.
 
     State side (H, *), every map applied to h_{t-1}: [W_hh | W_h's h part]. Candidate
     side (P, *), every map applied to a g(v): [W_v | W_ih's v^ part (| W_h's v^ part) |
-    W_ih's a_{t-1} part | W_a]. Detached copies: for inference only. Kept on the model
-    (``model._folded``, dropped when ``to()`` replaces its tensors).
+    W_ih's a_{t-1} part | W_a]. Detached copies: for inference only. Kept on the model per
+    precision (``model._folded``, dropped when ``to()`` replaces its tensors).
     """
     signature = model.weights_signature()
-    if model._folded is not None and model._folded[0] == signature:
-        return model._folded[1]
+    if model._folded is None or model._folded[0] != signature:
+        model._folded = (signature, {})
+    built = model._folded[1]
+    if precision in built:
+        return built[precision]
     with torch.no_grad():
         H, P = model.cfg.hidden, model.cfg.projected
         w_ih = model.decoder_cell.weight_ih
@@ -134,16 +216,41 @@ def _folded_weights(model: SelfMonitoringAgent) -> FoldedWeights:
             state_side.append(model.progress_gate.weight[:, :H].t())
             visual_values.append(model.progress_gate.weight[:, H:].t())
         blocks = [model.visual_query.weight, *visual_values, w_action_in.t(), model.action_query.weight]
-        folded = FoldedWeights(
-            state_side=torch.cat(state_side, dim=1).contiguous(),
-            candidate_side=torch.cat(blocks, dim=1).contiguous(),
+        projection, projection_bias = _folded_projection(model) if precision != FLOAT32 else (None, None)
+        built[precision] = FoldedWeights(
+            state_side=WeightProduct(torch.cat(state_side, dim=1), precision),
+            candidate_side=WeightProduct(torch.cat(blocks, dim=1), precision),
             candidate_widths=(H, sum(v.shape[1] for v in visual_values), 4 * H, model.action_query.weight.shape[1]),
-            action_input=w_action_in.t().contiguous(),
-            text_input=w_ih[:, :H].t().contiguous() if model.selfmon else None,
+            action_input=WeightProduct(w_action_in.t(), precision),
+            text_input=WeightProduct(w_ih[:, :H].t(), precision) if model.selfmon else None,
             lstm_bias=model.decoder_cell.bias_ih + model.decoder_cell.bias_hh,
+            projection=None if projection is None else WeightProduct(projection, precision),
+            projection_bias=projection_bias,
+            encoder=None if precision == FLOAT32 else _packed_lstm(model.encoder, precision),
         )
-    model._folded = (signature, folded)
-    return folded
+    return built[precision]
+
+
+def _packed_lstm(lstm: nn.LSTM, precision: str) -> nn.Module:
+    """A copy of ``lstm`` with fbgemm-packed weights (torch's dynamic quantization; same call signature)."""
+    dtype = torch.qint8 if precision == "int8" else torch.float16
+    with warnings.catch_warnings():  # torch.ao.quantization is marked deprecated in favour of torchao
+        warnings.simplefilter("ignore")
+        return torch.ao.quantization.quantize_dynamic(nn.Sequential(copy.deepcopy(lstm)), {nn.LSTM}, dtype=dtype)[0]
+
+
+def _folded_projection(model: SelfMonitoringAgent) -> tuple[Tensor, Tensor]:
+    """g's BN -> Linear -> BN in eval mode as one (F, P) weight and bias (the vision-blind zeros included).
+
+    Each batch norm is x * a + b with a = gamma / sqrt(var + eps), b = beta - mean * a.
+    """
+    bn_in, fc, bn_out = model.project_features[:3]
+    a_in = bn_in.weight / torch.sqrt(bn_in.running_var + bn_in.eps) * model.view_keep
+    b_in = bn_in.bias - bn_in.running_mean * bn_in.weight / torch.sqrt(bn_in.running_var + bn_in.eps)
+    a_out = bn_out.weight / torch.sqrt(bn_out.running_var + bn_out.eps)
+    b_out = bn_out.bias - bn_out.running_mean * a_out
+    weight = (fc.weight * a_in[None, :] * a_out[:, None]).t()
+    return weight, (fc.weight @ b_in + fc.bias) * a_out + b_out
 
 
 def _folded_recurrence(
@@ -164,7 +271,7 @@ def _folded_recurrence(
     visual_values = torch.bmm(beta.unsqueeze(1), table.visual_values).squeeze(1)
     prev_gates = state.prev_action_gates
     if prev_gates is None:  # state not produced by a table step (t = 0, or after a tensor step)
-        prev_gates = state.prev_action @ folded.action_input
+        prev_gates = folded.action_input(state.prev_action)
     gates = input_gates + visual_values[:, : 4 * H] + prev_gates + folded.lstm_bias
     i, f, g, o = gates.chunk(4, dim=1)
     c = torch.sigmoid(f) * state.c + torch.sigmoid(i) * torch.tanh(g)
@@ -214,17 +321,29 @@ class ProjectionCache:
     at most ``max_entries`` viewpoints and, if given, ``max_bytes`` of tensors, dropping
     the least recently used (at the paper preset an entry with its table is ~30 KB per
     action; a long-running node bounds its memory with ``max_bytes``).
+
+    With a ``precision`` other than float32, g(v) and tables are computed from weights in
+    that precision, and every viewpoint gets its table at once: the tensor step is the
+    model's own float32 step, and a low-precision table costs a fraction of a step.
     """
 
     def __init__(
-        self, model: SelfMonitoringAgent, table_after: int = 2, max_entries: int = 4096, max_bytes: int | None = None
+        self,
+        model: SelfMonitoringAgent,
+        table_after: int = 2,
+        max_entries: int = 4096,
+        max_bytes: int | None = None,
+        precision: str = FLOAT32,
     ) -> None:
         if table_after < 1 or max_entries < 1:
             raise ValueError(f"table_after and max_entries must be >= 1, got {table_after} and {max_entries}")
         if max_bytes is not None and max_bytes < 1:
             raise ValueError(f"max_bytes must be >= 1 or None, got {max_bytes}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"weight precision must be one of {PRECISIONS}, got {precision!r}")
         self.model = model
-        self.table_after = table_after
+        self.precision = precision
+        self.table_after = table_after if precision == FLOAT32 else 1
         self.max_entries = max_entries
         self.max_bytes = max_bytes
         self.nbytes = 0  # tensors held, g(v) and tables
@@ -236,6 +355,10 @@ class ProjectionCache:
 
     def __len__(self) -> int:
         return len(self._entries)
+
+    def encode(self, tokens: Tensor, lengths: Tensor) -> Encoded:
+        """The instructions encoded with the encoder's weights in the cache's precision."""
+        return encode(self.model, tokens, lengths, self.precision)
 
     def clear(self) -> None:
         self._entries.clear()
@@ -278,7 +401,7 @@ class ProjectionCache:
                 rows = [b for _, b in missing]
                 index = torch.tensor(rows, device=mask.device)
                 features = candidates[index] if isinstance(candidates, Tensor) else candidates(rows)
-                projected = self.model.project(features, mask[index])
+                projected = project(self.model, features, mask[index], self.precision)
                 for row, ((key, _), n) in enumerate(zip(missing, mask[index].sum(dim=1).tolist(), strict=False)):
                     self._entries[key] = _CacheEntry(projected[row, :n])
                     self.nbytes += self._entries[key].nbytes
@@ -293,7 +416,7 @@ class ProjectionCache:
             pending = list({id(e): e for e in entries if e.table is None}.values())
             if pending:
                 width = max(e.projected.shape[0] for e in pending)
-                tables = candidate_table(self.model, _stack_rows([e.projected for e in pending], width))
+                tables = candidate_table(self.model, _stack_rows([e.projected for e in pending], width), self.precision)
                 for row, entry in enumerate(pending):
                     self.nbytes -= entry.nbytes
                     entry.pack([t[row, : entry.projected.shape[0]] for t in tables])

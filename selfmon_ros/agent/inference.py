@@ -262,7 +262,7 @@ class _Decoder:
         self.features = features
         self.cfg = cfg
         self.device = next(model.parameters()).device
-        self.cache = ProjectionCache(model)
+        self.cache = ProjectionCache(model, precision=cfg.weight_precision)
         # Candidates and view per pose key: a memo of the world's observations, bounded like the cache.
         self.observed: dict[tuple[str, str, float, float], tuple[list[Candidate], View]] = {}
         self.headings: dict[str, _Headings] = {}
@@ -282,7 +282,7 @@ class _Decoder:
         tokens, lengths, _ = encode_instructions(self.vocab, [e.instruction for e in chunk], self.cfg.max_words)
         # Not folded.fold_instructions: its (B, L, 4H) word gates make the per-step row selection
         # of beam search cost more than the gate products they save.
-        encoded = self.model.encode(tokens.to(self.device), lengths.to(self.device))
+        encoded = self.cache.encode(tokens.to(self.device), lengths.to(self.device))
         return encoded, encoded.mask.sum(dim=1).tolist()
 
     def view(self, scan: str, pose: TrajectoryStep) -> tuple[list[Candidate], View]:

@@ -264,12 +264,15 @@ class SelfMonitoringAgent(nn.Module):
             self.action_query = nn.Linear(H, P, bias=False)  # W_a on h~_t
             self.progress_gate = None
             self.progress_head = None
-        self._folded: tuple | None = None  # (weights_signature, FoldedWeights), kept by folded._folded_weights
+        self._folded: tuple | None = None  # (weights_signature, {precision: FoldedWeights}), see folded._folded_weights
         self._state_tensors: list[Tensor] | None = None  # parameters + buffers, see weights_signature
 
     # -- instruction encoder -----------------------------------------------------------
-    def encode(self, tokens: Tensor, lengths: Tensor) -> Encoded:
-        """Encode padded token ids (B, L) with true ``lengths`` (B,) (each >= 1)."""
+    def encode(self, tokens: Tensor, lengths: Tensor, lstm: nn.Module | None = None) -> Encoded:
+        """Encode padded token ids (B, L) with true ``lengths`` (B,) (each >= 1).
+
+        ``lstm`` replaces the encoder LSTM at inference (a reduced-precision copy, see ``folded.encode``).
+        """
         if tokens.dim() != 2 or lengths.shape != tokens.shape[:1]:
             raise ValueError(
                 f"tokens must be (B, L) and lengths (B,), got {tuple(tokens.shape)} and {tuple(lengths.shape)}"
@@ -288,7 +291,7 @@ class SelfMonitoringAgent(nn.Module):
             context, h_enc, c_enc = self._encode_masked_loop(embedded, mask)
         else:
             packed = pack_padded_sequence(embedded, lengths_cpu, batch_first=True, enforce_sorted=False)
-            outputs, (h_n, c_n) = self.encoder(packed)
+            outputs, (h_n, c_n) = (self.encoder if lstm is None else lstm)(packed)
             context, _ = pad_packed_sequence(outputs, batch_first=True, total_length=tokens.shape[1])
             h_enc, c_enc = h_n[-1], c_n[-1]
         h0 = torch.tanh(self.init_state(h_enc))

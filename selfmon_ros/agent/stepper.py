@@ -110,7 +110,9 @@ class EpisodeStepper:
         self.device = next(model.parameters()).device
         # Shared by the steppers of a node's concurrent episodes: its keys are pure functions of the view.
         self.cache = (
-            cache if cache is not None else ProjectionCache(model, max_entries=cache_poses, max_bytes=cache_bytes)
+            cache
+            if cache is not None
+            else ProjectionCache(model, max_entries=cache_poses, max_bytes=cache_bytes, precision=cfg.weight_precision)
         )
         self.decoder = decoding.Decoder(model, cfg, mode, self.cache, max_backtracks, progress_margin, rollback_width)
         self._started = False
@@ -140,7 +142,7 @@ class EpisodeStepper:
         unknown = tuple(dict.fromkeys(t for t in tokens if t not in self.vocab))
         with torch.no_grad():
             ids, lengths, truncated = encode_instructions(self.vocab, [instruction], self.cfg.max_words)
-            self.decoder.begin(self.model.encode(ids.to(self.device), lengths.to(self.device)))
+            self.decoder.begin(self.cache.encode(ids.to(self.device), lengths.to(self.device)))
         self._started, self._held, self._arriving = True, None, None
         attention_length = self.decoder.lengths[0]
         return InstructionReport(len(tokens), int(lengths[0]) - 1, unknown, bool(truncated), attention_length)
