@@ -5,6 +5,11 @@ into ``os.environ``, so this process and every child it starts keep ROS 2 traffi
 127.0.0.1 with one ROS_DOMAIN_ID per test run. The graph cache goes to a temporary
 directory of the run unless ``SELFMON_CACHE_DIR`` is set, so tests never write into the
 user's ``~/.cache``.
+
+torch gets one intra-op thread, in this process and in every node it starts (unless
+``OMP_NUM_THREADS`` is set): the suite runs several processes at once, and where another
+process holds a core, a second thread makes torch's parallel regions wait for it (a tiny
+training step's backward took 3-4 s at two threads beside two trainings, 0.03 s at one).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ if str(REPO_ROOT) not in sys.path:
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env  # noqa: E402  (needs REPO_ROOT on sys.path)
 
 LOOPBACK_SETTINGS = apply_loopback_env()
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # before any test module imports torch
 
 if "SELFMON_CACHE_DIR" not in os.environ:
     _graph_cache = tempfile.mkdtemp(prefix="selfmon-test-graphs-")
