@@ -52,8 +52,8 @@ from graph_sim.panorama import N_VIEWS  # noqa: E402
 from graph_sim.synthetic.generate import SyntheticConfig, generate  # noqa: E402
 from graph_sim.world import World  # noqa: E402
 from selfmon_ros.agent import folded  # noqa: E402
-from selfmon_ros.agent.config import AgentConfig  # noqa: E402
-from selfmon_ros.agent.folded import FLOAT32, PRECISIONS, ProjectionCache  # noqa: E402
+from selfmon_ros.agent.config import FLOAT32, WEIGHT_PRECISIONS, AgentConfig  # noqa: E402
+from selfmon_ros.agent.folded import ProjectionCache  # noqa: E402
 from selfmon_ros.agent.model import (  # noqa: E402
     CandidateTable,
     DecoderState,
@@ -179,15 +179,15 @@ class Workload:
         self.progress_targets = torch.rand(steps, batch, generator=gen)
 
 
-def model_decode(model: SelfMonitoringAgent, w: Workload, encoded, source: Callable) -> list:
-    """The model's decoder loop; ``source(t, features, mask)`` gives step t's candidates."""
+def model_decode(model: SelfMonitoringAgent, w: Workload, encoded, source: Callable, precision: str = FLOAT32) -> list:
+    """The model's decoder loop; ``source(t, features, mask)`` gives step t's candidates (tables in ``precision``)."""
     state = model.initial_state(encoded)
     outputs = []
     for t, feats in enumerate(w.features):
         mask = torch.arange(feats.shape[1])[None] < torch.from_numpy(w.counts[t])[:, None]
         projected = source(t, feats, mask)
         if isinstance(projected, CandidateTable):
-            out = folded.step(model, encoded, state, projected, mask)
+            out = folded.step(model, encoded, state, projected, mask, precision)
         else:
             out = model.step(encoded, state, projected, mask)
         outputs.append(out)
@@ -211,7 +211,7 @@ def model_episode(
             encoded = folded.fold_instructions(model, encoded)
     else:
         source = lambda t, feats, mask: model.project(feats, mask)  # noqa: E731
-    return model_decode(model, w, encoded, source)
+    return model_decode(model, w, encoded, source, FLOAT32 if cache is None else cache.precision)
 
 
 def naive_decode(naive: NaiveAgent, w: Workload, encoded) -> list:
@@ -294,9 +294,11 @@ def precision_agreement(model: SelfMonitoringAgent, w: Workload) -> str:
     model.eval()
     keys = [[("walk", t)] for t in range(len(w.features))]
     with torch.no_grad():
-        runs = {p: model_episode(model, w, ProjectionCache(model, precision=p), keys, fold=False) for p in PRECISIONS}
+        runs = {
+            p: model_episode(model, w, ProjectionCache(model, precision=p), keys, fold=False) for p in WEIGHT_PRECISIONS
+        }
     parts = []
-    for precision in PRECISIONS[1:]:
+    for precision in WEIGHT_PRECISIONS[1:]:
         pairs = list(zip(runs[FLOAT32], runs[precision], strict=True))
         real = [torch.isfinite(a.logits) for a, _ in pairs]
         logit = max(float((a.logits[r] - b.logits[r]).abs().max()) for (a, b), r in zip(pairs, real, strict=True))
@@ -392,7 +394,7 @@ def main() -> int:
 
             def cold_steps(precision: str) -> list:  # every viewpoint new: g(v) (and a table) at every step
                 cache = ProjectionCache(model, precision=precision)
-                return model_decode(model, infer_w, encoded, lambda t, f, m: cache.lookup(keys[t], f, m))
+                return model_decode(model, infer_w, encoded, lambda t, f, m: cache.lookup(keys[t], f, m), precision)
 
             fns = {
                 "step_cached": lambda: model_decode(
@@ -402,7 +404,7 @@ def main() -> int:
                 "naive_step": lambda: naive_decode(naive, infer_w, naive_encoded),
                 "naive_episode": lambda: naive_episode(naive, infer_w),
             }
-            for precision in PRECISIONS:
+            for precision in WEIGHT_PRECISIONS:
                 fns[f"cold_step_{precision}"] = lambda p=precision: cold_steps(p)
                 fns[f"episode_cold_{precision}"] = lambda p=precision: model_episode(
                     model, infer_w, ProjectionCache(model, precision=p), keys, fold=False
@@ -463,7 +465,7 @@ def main() -> int:
                     inference["naive_step"],
                     steps,
                 )
-                for precision in PRECISIONS
+                for precision in WEIGHT_PRECISIONS
             ),
             *(
                 (
@@ -472,7 +474,7 @@ def main() -> int:
                     inference["naive_episode"],
                     1,
                 )
-                for precision in PRECISIONS
+                for precision in WEIGHT_PRECISIONS
             ),
             (
                 f"training ms/episode, batch {args.batch}, {steps} steps, fwd+bwd",

@@ -20,7 +20,7 @@ from selfmon_ros import messages
 from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, checkpoint_file, load_agent
 from selfmon_ros.agent.config import WEIGHT_PRECISIONS, AgentConfig
 from selfmon_ros.agent.decoding import GREEDY, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
-from selfmon_ros.agent.folded import ProjectionCache
+from selfmon_ros.agent.folded import ProjectionCache, check_precision
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.stepper import EpisodeStepper
 from selfmon_ros.agent.vocab import Vocabulary
@@ -156,8 +156,6 @@ class AgentNodeConfig:
         precision = self.weight_precision
         if precision not in ("", *WEIGHT_PRECISIONS):
             raise ValueError(f"parameter 'weight_precision' must be '' or one of {WEIGHT_PRECISIONS}: {precision!r}")
-        if precision not in ("", "float32") and not self.device.startswith("cpu"):
-            raise ValueError(f"parameter 'weight_precision' {precision} needs device cpu, got {self.device!r}")
         if self.max_backtracks < -1:
             raise ValueError(f"parameter 'max_backtracks' must be >= 0, or -1 for max_steps, got {self.max_backtracks}")
         check_minimums(self, **minimums(PARAMETERS))
@@ -206,6 +204,10 @@ def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
     cfg = checkpoint.config
     if config.weight_precision:
         cfg = cfg.replace(weight_precision=config.weight_precision)
+    try:  # the checkpoint's own precision too, on the configured device
+        check_precision(config.torch_device(), cfg.weight_precision)
+    except ValueError as error:
+        raise ValueError(f"parameter 'weight_precision': {error}") from None
     stepper = make_stepper(model, checkpoint.vocab, cfg, config)
     summary = (
         f"checkpoint {path} (arch {cfg.arch}, iteration {checkpoint.iteration}, {len(checkpoint.vocab)} words, "

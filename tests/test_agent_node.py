@@ -44,7 +44,7 @@ from selfmon_ros import episode_messages, markers, messages, node_main
 from selfmon_ros.agent import checkpoint
 from selfmon_ros.agent.decoding import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import EpisodeStepper, report_warnings
-from selfmon_ros.agent_node_config import AgentNodeConfig, progress_to_unit
+from selfmon_ros.agent_node_config import AgentNodeConfig, load_stepper, progress_to_unit
 from selfmon_ros.messages import STOP_NAME
 from selfmon_ros.ros_messages import (
     array_msg,
@@ -537,8 +537,10 @@ def test_bad_parameters_stop_the_node_with_a_reason(
         AgentNodeConfig("", "rollback", "cpu", -1, 0, rollback_width=0)
     with pytest.raises(ValueError, match="parameter 'weight_precision' must be '' or one of"):
         AgentNodeConfig("", PROGRESS, "cpu", -1, 0, weight_precision="bfloat16")
-    with pytest.raises(ValueError, match="parameter 'weight_precision' int8 needs device cpu, got 'cuda'"):
-        AgentNodeConfig("", PROGRESS, "cuda", -1, 0, weight_precision="int8")
+    stepper, _, summary = load_stepper(
+        AgentNodeConfig(str(tiny.checkpoint), PROGRESS, "cpu", -1, 0, weight_precision="int8")
+    )
+    assert stepper.cache.precision == "int8" and "int8 weights" in summary
 
     with node_process("agent", agent_command(tmp_path / "nothing.pt", PROGRESS), node_env, tmp_path) as agent:
         code = agent.process.wait(timeout=START_TIMEOUT_S)

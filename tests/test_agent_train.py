@@ -279,6 +279,8 @@ def test_cli_eval_equals_run_inference_in_every_mode(
         max_backtracks=2,
         rollback_width=3,
     )
+    if precision != "float32":
+        assert precision in model._folded[1]  # run_inference used the weights in that precision
     if mode in ("progress", "rollback"):  # the search's own figures are printed
         rolled_back = f", {sum(e.rollbacks for e in expected.episodes)} rollbacks" if mode == "rollback" else ""
         walked_back = sum(e.backtracks for e in expected.episodes)

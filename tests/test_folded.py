@@ -152,6 +152,9 @@ def test_low_precision_weights_stay_close_to_float32(
         model.train()
         for _ in range(3):  # batch-norm statistics away from their initial 0 / 1
             model.project(features * 3 + 1, mask)
+        for norm in (model.project_features[0], model.project_features[2]):  # and affine parts away from 1 / 0
+            norm.weight.uniform_(0.5, 1.5)
+            norm.bias.uniform_(-0.5, 0.5)
         model.eval()
         reference = _cached_walk(model, tokens, lengths, features, mask, "float32")
         rounded = _cached_walk(model, tokens, lengths, features, mask, precision)
@@ -160,6 +163,8 @@ def test_low_precision_weights_stay_close_to_float32(
     g = reference[0][1]
     assert (direct[~mask] == 0).all()
     assert (direct - g).abs().max() <= tolerance * g.abs().max()
+    assert not torch.equal(reference[0][0].logits, rounded[0][0].logits)  # the rounded weights were used
+    assert precision in model._folded[1]
     for (a, _), (b, _) in zip(reference, rounded, strict=True):
         scale = a.logits[mask].abs().max()
         assert torch.equal(torch.isneginf(a.logits), torch.isneginf(b.logits))
@@ -175,5 +180,9 @@ def test_weight_precision_is_checked() -> None:
         folded.ProjectionCache(model, precision="bfloat16")
     with pytest.raises(ValueError, match="weight precision must be one of"):
         folded.WeightProduct(torch.zeros(3, 2), "int4")
+    elsewhere = SelfMonitoringAgent(tiny(), VOCAB).to("meta")
+    with pytest.raises(ValueError, match="weight precision int8 is for CPU inference; the model is on meta"):
+        folded.ProjectionCache(elsewhere, precision="int8")
+    folded.ProjectionCache(elsewhere)  # float32 runs anywhere
     x, w = torch.randn(4, 3), torch.randn(3, 2)
     assert torch.equal(folded.WeightProduct(w)(x), x @ w)  # float32 is the plain product, bit for bit

@@ -37,6 +37,7 @@ from selfmon_ros.agent.data import (
 )
 from selfmon_ros.agent.decoding import GREEDY, MODES, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
 from selfmon_ros.agent.distributed import Distributed, resolve_device
+from selfmon_ros.agent.folded import check_precision
 from selfmon_ros.agent.inference import run_inference, write_outputs
 from selfmon_ros.agent.runlog import LOGGED_METRICS
 from selfmon_ros.agent.train import EVAL_BATCH_SIZE, LAST_CHECKPOINT, train
@@ -103,14 +104,18 @@ def _eval(args: argparse.Namespace) -> int:
     device = resolve_device(args.device, Distributed())
     model, checkpoint = load_agent(args.checkpoint, device)
     cfg = checkpoint.config
+    if args.weight_precision is not None:
+        cfg = cfg.replace(weight_precision=args.weight_precision)
+    try:
+        check_precision(device, cfg.weight_precision)
+    except ValueError as error:
+        raise ValueError(f"--weight-precision: {error}") from None
     split_files = named_episode_files([str(p) for p in paths.episodes])
     data = load_navigation_data(paths.connectivity, split_files, paths.feature_spec(cfg.view_features))
     check_eval_paths(data, split_files)
     check_feature_width(cfg, data)
     if args.beam_size is not None:
         cfg = cfg.replace(beam_size=args.beam_size)
-    if args.weight_precision is not None:
-        cfg = cfg.replace(weight_precision=args.weight_precision)
     if args.monitor and not model.has_progress_monitor:
         raise ValueError(f"--monitor: checkpoint {args.checkpoint} has no progress monitor (arch {cfg.arch})")
     rows, quality, searches = {}, {}, {}

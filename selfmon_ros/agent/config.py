@@ -33,7 +33,8 @@ ARCHS = ("selfmon", "follower")
 FEEDBACKS = ("sample", "teacher", "argmax")
 MONITOR_ATTENTIONS = ("absolute", "relative")
 MONITOR_GRADIENTS = ("shared", "monitor")
-WEIGHT_PRECISIONS = ("float32", "float16", "int8")  # see selfmon_ros.agent.folded
+FLOAT32 = "float32"
+WEIGHT_PRECISIONS = (FLOAT32, "float16", "int8")  # how inference stores weights: selfmon_ros.agent.folded
 PRESET_KEY = "preset"  # the YAML key that names a preset; not a config field
 POSITIVE_FIELDS = (
     "word_embedding hidden max_words projected batch_size iterations max_steps eval_every beam_size min_word_count"

@@ -15,7 +15,7 @@ agent: the weights it folds are detached copies (eval mode only), rebuilt whenev
 weight changes, and a table step must equal a tensor step, which tests check.
 
 The folded weights (and g's layers, batch norms folded in) can also be stored in float16
-or int8 (``PRECISIONS``; fbgemm's packed products, CPU only). At paper dims a step at a
+or int8 (``WEIGHT_PRECISIONS``; fbgemm's packed products, CPU only). At paper dims a step at a
 new viewpoint reads ~45 MB of float32 weights, more than this class of CPU keeps in its
 last-level cache, so its cost is the read: half or a quarter of the bytes make it
 faster, at the price of rounding (int8: ~1-2% relative error per product; what that does
@@ -35,7 +35,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn.utils.rnn import pad_sequence
 
-from selfmon_ros.agent.config import WEIGHT_PRECISIONS
+from selfmon_ros.agent.config import FLOAT32, WEIGHT_PRECISIONS
 from selfmon_ros.agent.model import (
     CandidateTable,
     DecoderState,
@@ -47,9 +47,6 @@ from selfmon_ros.agent.model import (
     read_words,
 )
 
-FLOAT32 = "float32"
-PRECISIONS = WEIGHT_PRECISIONS  # how the fast path stores its weights
-
 
 class WeightProduct:
     """``x @ weight`` for an (in, out) weight kept in float32, or packed in float16 or int8.
@@ -60,10 +57,7 @@ class WeightProduct:
     """
 
     def __init__(self, weight: Tensor, precision: str = FLOAT32) -> None:
-        if precision not in PRECISIONS:
-            raise ValueError(f"weight precision must be one of {PRECISIONS}, got {precision!r}")
-        if precision != FLOAT32 and weight.device.type != "cpu":
-            raise ValueError(f"weight precision {precision} is for CPU inference; the model is on {weight.device}")
+        check_precision(weight.device, precision)
         self.precision = precision
         self.out_features = weight.shape[1]
         self.weight = weight.contiguous() if precision == FLOAT32 else None
@@ -78,6 +72,19 @@ class WeightProduct:
         else:
             out = torch.ops.quantized.linear_dynamic_fp16(flat, self.packed)
         return out.view(*x.shape[:-1], self.out_features)
+
+
+def check_precision(device: torch.device, precision: str) -> None:
+    """Raise ValueError unless weights on ``device`` can be kept in ``precision`` (low ones: fbgemm, CPU)."""
+    if precision not in WEIGHT_PRECISIONS:
+        raise ValueError(f"weight precision must be one of {WEIGHT_PRECISIONS}, got {precision!r}")
+    if precision == FLOAT32:
+        return
+    if device.type != "cpu":
+        raise ValueError(f"weight precision {precision} is for CPU inference; the model is on {device}")
+    if "fbgemm" not in torch.backends.quantized.supported_engines:
+        engines = torch.backends.quantized.supported_engines
+        raise ValueError(f"weight precision {precision} needs torch's fbgemm kernels (x86); this torch has {engines}")
 
 
 def _pack(weight: Tensor, precision: str) -> object:
@@ -339,8 +346,7 @@ class ProjectionCache:
             raise ValueError(f"table_after and max_entries must be >= 1, got {table_after} and {max_entries}")
         if max_bytes is not None and max_bytes < 1:
             raise ValueError(f"max_bytes must be >= 1 or None, got {max_bytes}")
-        if precision not in PRECISIONS:
-            raise ValueError(f"weight precision must be one of {PRECISIONS}, got {precision!r}")
+        check_precision(next(model.parameters()).device, precision)
         self.model = model
         self.precision = precision
         self.table_after = table_after if precision == FLOAT32 else 1

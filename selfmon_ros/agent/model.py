@@ -287,7 +287,7 @@ class SelfMonitoringAgent(nn.Module):
             raise ValueError(f"lengths must be in 1..{tokens.shape[1]}, got {lengths_cpu.tolist()}")
         embedded = self.encoder_dropout(self.embedding(tokens))
         mask = torch.arange(tokens.shape[1], device=tokens.device)[None, :] < lengths_cpu.to(tokens.device)[:, None]
-        if torch.is_grad_enabled() and embedded.requires_grad and tokens.device.type == "cpu":
+        if lstm is None and torch.is_grad_enabled() and embedded.requires_grad and tokens.device.type == "cpu":
             context, h_enc, c_enc = self._encode_masked_loop(embedded, mask)
         else:
             packed = pack_padded_sequence(embedded, lengths_cpu, batch_first=True, enforce_sorted=False)

@@ -36,7 +36,7 @@ from graph_sim.env import BatchEnv, Observation
 from graph_sim.formats import InstructionEpisode
 from selfmon_ros.agent.batching import collate_candidates, encode_instructions
 from selfmon_ros.agent.checkpoint import Checkpoint, build_agent, restore_optimizer, save_checkpoint
-from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.config import FLOAT32, AgentConfig
 from selfmon_ros.agent.data import TRAIN_SPLIT, NavigationData, TrainingData, check_feature_width, language_report
 from selfmon_ros.agent.decoding import GREEDY
 from selfmon_ros.agent.distributed import (
@@ -186,7 +186,8 @@ def evaluate_splits(
     results: dict[str, dict[str, float]] = {}
     for split in splits:
         episodes = shard(data.splits[split], ddp.rank, ddp.world_size)
-        decoded = run_inference(model, vocab, data.world, data.feature, episodes, GREEDY, cfg, EVAL_BATCH_SIZE)
+        exact = cfg.replace(weight_precision=FLOAT32)  # checkpoints are selected on the weights they store
+        decoded = run_inference(model, vocab, data.world, data.feature, episodes, GREEDY, exact, EVAL_BATCH_SIZE)
         trajectories = gather_dicts(decoded.final_trajectories(), ddp)
         if trajectories is not None:
             results[split] = data.score(split, trajectories)
