@@ -200,12 +200,13 @@ def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
     if config.threads:
         torch.set_num_threads(config.threads)
     path = config.checkpoint_path()
-    model, checkpoint = load_agent(path, config.torch_device())
+    device = config.torch_device()
+    model, checkpoint = load_agent(path, device)
     cfg = checkpoint.config
     if config.weight_precision:
         cfg = cfg.replace(weight_precision=config.weight_precision)
     try:  # the checkpoint's own precision too, on the configured device
-        check_precision(config.torch_device(), cfg.weight_precision)
+        check_precision(device, cfg.weight_precision)
     except ValueError as error:
         raise ValueError(f"parameter 'weight_precision': {error}") from None
     stepper = make_stepper(model, checkpoint.vocab, cfg, config)

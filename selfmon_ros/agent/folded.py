@@ -142,13 +142,6 @@ def candidate_table(model: SelfMonitoringAgent, projected: Tensor, precision: st
     return CandidateTable(projected, keys, vals, gates, action)
 
 
-def encode(model: SelfMonitoringAgent, tokens: Tensor, lengths: Tensor, precision: str = FLOAT32) -> Encoded:
-    """``model.encode`` (eval mode) with the encoder LSTM's weights stored in ``precision``."""
-    if precision == FLOAT32:
-        return model.encode(tokens, lengths)
-    return model.encode(tokens, lengths, lstm=_folded_weights(model, precision).encoder)
-
-
 def project(model: SelfMonitoringAgent, candidates: Tensor, mask: Tensor, precision: str = FLOAT32) -> Tensor:
     """``model.project`` (eval mode, masked) with g's weights stored in ``precision``."""
     if precision == FLOAT32:
@@ -363,8 +356,10 @@ class ProjectionCache:
         return len(self._entries)
 
     def encode(self, tokens: Tensor, lengths: Tensor) -> Encoded:
-        """The instructions encoded with the encoder's weights in the cache's precision."""
-        return encode(self.model, tokens, lengths, self.precision)
+        """``model.encode`` with the encoder LSTM's weights in the cache's precision."""
+        if self.precision == FLOAT32:
+            return self.model.encode(tokens, lengths)
+        return self.model.encode(tokens, lengths, lstm=_folded_weights(self.model, self.precision).encoder)
 
     def clear(self) -> None:
         self._entries.clear()

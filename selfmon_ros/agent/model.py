@@ -271,7 +271,7 @@ class SelfMonitoringAgent(nn.Module):
     def encode(self, tokens: Tensor, lengths: Tensor, lstm: nn.Module | None = None) -> Encoded:
         """Encode padded token ids (B, L) with true ``lengths`` (B,) (each >= 1).
 
-        ``lstm`` replaces the encoder LSTM at inference (a reduced-precision copy, see ``folded.encode``).
+        ``lstm`` replaces the encoder LSTM at inference (a reduced-precision copy: ``ProjectionCache.encode``).
         """
         if tokens.dim() != 2 or lengths.shape != tokens.shape[:1]:
             raise ValueError(

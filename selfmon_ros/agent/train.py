@@ -184,9 +184,9 @@ def evaluate_splits(
 ) -> dict[str, dict[str, float]] | None:
     """Greedy metrics per split; sharded across ranks, aggregated on rank 0 (None elsewhere)."""
     results: dict[str, dict[str, float]] = {}
+    exact = cfg.replace(weight_precision=FLOAT32)  # checkpoints are selected on the weights they store
     for split in splits:
         episodes = shard(data.splits[split], ddp.rank, ddp.world_size)
-        exact = cfg.replace(weight_precision=FLOAT32)  # checkpoints are selected on the weights they store
         decoded = run_inference(model, vocab, data.world, data.feature, episodes, GREEDY, exact, EVAL_BATCH_SIZE)
         trajectories = gather_dicts(decoded.final_trajectories(), ddp)
         if trajectories is not None:
