@@ -82,7 +82,6 @@ class _Ready(NamedTuple):
     key: str
     observed: ActionSet
     stamp: Stamp
-    others: Halves  # the key's other halves, put back if the step cannot be decided
 
 
 class AgentNode(Node):
@@ -297,6 +296,8 @@ class AgentNode(Node):
         """Where a half of ``key`` is kept, or None (logged) if the key is not awaited."""
         instr_id, step = messages.parse_key(key, messages.TOPIC_NAVIGABLE, "key")
         halves = self._halves_by_key.get(key)
+        if halves is None:
+            halves = self._halves_by_key.taken(key)  # kept: the pair taken may not be decided
         if halves is not None:
             return halves
         episode = self._episodes.get(instr_id)
@@ -325,11 +326,11 @@ class AgentNode(Node):
 
     def _try_pair(self, key: str) -> None:
         """Act on the newest pair of halves of ``key`` that agree, if the key is an awaited step."""
-        halves = self._halves_by_key[key]
         instr_id, step = messages.parse_key(key, messages.TOPIC_NAVIGABLE, "key")
         episode = self._episodes.get(instr_id)
         if episode is None or step != episode.next_step:
-            return  # parked until its announcement
+            return  # parked until its announcement, or taken and awaiting its decision
+        halves = self._halves_by_key[key]
         for navigable, features in halves.newest_first():
             try:
                 observed = messages.pair(navigable, key, features)
@@ -340,10 +341,9 @@ class AgentNode(Node):
             except StepperError as error:
                 self._reject(f"not paired: key {quote(key)}: {error}")
                 continue
-            self._halves_by_key.drop(key)
-            episode.next_step += 1  # taken: a late duplicate half of it is answered already
-            others = halves.without(navigable, features)
-            self._ready.append(_Ready(instr_id, episode, key, observed, navigable.stamp, others))
+            self._halves_by_key.take(key, halves.without(navigable, features))
+            episode.next_step += 1  # taken: once decided, a late duplicate half of it is answered already
+            self._ready.append(_Ready(instr_id, episode, key, observed, navigable.stamp))
             if self.config.concurrent_episodes == 1:
                 self._decide()
             else:  # decided on the next spin, with the steps of other episodes that come meanwhile
@@ -361,11 +361,12 @@ class AgentNode(Node):
         decisions = step_episodes([r.episode.stepper for r in ready], [r.observed for r in ready])
         seconds = time.perf_counter() - started
         for item, decision in zip(ready, decisions, strict=True):
-            if isinstance(decision, StepperError):
+            answered = not isinstance(decision, StepperError)
+            left = self._halves_by_key.settle(item.key, answered)
+            if not answered:
                 item.episode.next_step -= 1  # not answered: the step is still awaited
                 self._reject(f"dropped key {item.key!r}: {decision}")
-                if item.others:  # the other halves (the sim's, if the pair taken was a foreign one's) stay
-                    self._halves_by_key.restore(item.key, item.others)
+                if left:  # the other halves (the sim's, if the pair taken was a foreign one's) pair next
                     self._try_pair(item.key)
                 continue
             self.stats.step(seconds)

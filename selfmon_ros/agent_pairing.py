@@ -66,6 +66,7 @@ class HalvesByKey:
     def __init__(self) -> None:
         self._open: dict[str, Halves] = {}  # halves of awaited keys (and of parked step 0 keys)
         self._parked: dict[str, float] = {}  # step 0 key -> when its first half came
+        self._taken: dict[str, Halves] = {}  # keys paired and not yet decided -> their other halves, and later ones
 
     def __contains__(self, key: str) -> bool:
         return key in self._open
@@ -99,25 +100,50 @@ class HalvesByKey:
         """When ``key`` was parked (no longer, its announcement came), or None if it was not."""
         return self._parked.pop(key, None)
 
-    def restore(self, key: str, halves: Halves) -> None:
-        """Put back the halves of an awaited key left over when the pair taken could not be decided."""
+    def take(self, key: str, others: Halves) -> None:
+        """The pair of an awaited key was taken: until it is decided, ``others`` and any later halves are kept.
+
+        With several episodes at once a step is decided on a later spin, and the sim's own
+        half may come meanwhile (a foreign pair taken first); if the decision fails, that
+        half is what pairs next.
+        """
+        del self._open[key]
+        self._taken[key] = others
+
+    def taken(self, key: str) -> Halves | None:
+        """Where later halves of a key taken and not yet decided are kept, or None."""
+        return self._taken.get(key)
+
+    def settle(self, key: str, answered: bool) -> Halves | None:
+        """A taken key was decided: answered, its halves go; not, they are awaited again (returned, if any)."""
+        halves = self._taken.pop(key, None)
+        if answered or not halves:
+            return None
         self._open[key] = halves
+        return halves
 
     def drop(self, key: str) -> None:
-        """The halves of a key taken, or given up."""
+        """The halves of a key given up."""
         del self._open[key]
 
     def drop_earlier_run(self, instr_id: str, first_key: str) -> None:
         """The halves of an earlier run of a newly announced episode; its ``first_key`` (parked step 0) is kept."""
         for key in [k for k in self._open if k != first_key and episode_of(k) == instr_id]:
             del self._open[key]
+        self._forget_taken(instr_id)
 
     def forget(self, instr_id: str) -> None:
         """Every key of an episode no longer answered."""
         for key in [k for k in self._open if episode_of(k) == instr_id]:
             del self._open[key]
             self._parked.pop(key, None)
+        self._forget_taken(instr_id)
+
+    def _forget_taken(self, instr_id: str) -> None:
+        for key in [k for k in self._taken if episode_of(k) == instr_id]:
+            del self._taken[key]
 
     def clear(self) -> None:
         self._open.clear()
         self._parked.clear()
+        self._taken.clear()

@@ -27,10 +27,42 @@ def test_the_pair_taken_leaves_the_other_halves_and_they_can_be_put_back() -> No
     others = kept.without(foreign_navigable, foreign_features)
     assert others.navigables == [sim_navigable] and others.features == [] and others
     assert not others.without(sim_navigable, foreign_features)
-    halves.drop(key)
-    assert key not in halves
-    halves.restore(key, others)
-    assert halves[key].navigables == [sim_navigable]
+    halves.take(key, others)
+    assert key not in halves and halves.taken(key) is others
+    halves.settle(key, answered=True)
+    assert key not in halves and halves.taken(key) is None  # answered: a later half of it is a duplicate
+
+
+def test_halves_that_come_while_a_taken_pair_awaits_its_decision_pair_next_if_it_fails() -> None:
+    key = "e1/0"
+    halves = HalvesByKey()
+    kept = halves.open(key)
+    foreign_navigable, foreign_features = navigable(key, ("ghost",)), np.zeros((2, 4), dtype=np.float32)
+    kept.add_navigable(foreign_navigable)
+    kept.add_features(foreign_features)
+    halves.take(key, kept.without(foreign_navigable, foreign_features))
+    sim_navigable, sim_features = navigable(key, ("a",)), np.ones((2, 4), dtype=np.float32)
+    halves.taken(key).add_navigable(sim_navigable)  # the sim's halves, after the foreign pair was taken
+    halves.taken(key).add_features(sim_features)
+    left = halves.settle(key, answered=False)
+    assert left is halves[key] and list(left.newest_first()) == [(sim_navigable, sim_features)]
+    assert halves.taken(key) is None
+    assert halves.settle(key, answered=False) is None  # settled once
+
+
+def test_a_forgotten_or_rerun_episode_leaves_no_taken_key() -> None:
+    halves = HalvesByKey()
+    for key in ("e1/0", "e1/1", "e2/0"):
+        halves.open(key)
+        halves.take(key, Halves())
+    halves.forget("e2")
+    assert halves.taken("e2/0") is None and halves.taken("e1/0") is not None
+    halves.drop_earlier_run("e1", "e1/0")  # a new run of e1: its step keys are new steps
+    assert halves.taken("e1/0") is None and halves.taken("e1/1") is None
+    halves.open("e3/0")
+    halves.take("e3/0", Halves())
+    halves.clear()
+    assert halves.taken("e3/0") is None
 
 
 def test_a_key_keeps_only_its_newest_halves_and_parks_only_so_many_step_zero_keys() -> None:
