@@ -80,9 +80,23 @@ def test_projection_cache_reuses_tables_and_notices_weight_changes() -> None:
     eager.lookup(["vp_a"], features[:1], mask[:1])
     eager.lookup(["vp_b"], features[1:], mask[1:])
     assert eager.misses == 4
+    never = folded.ProjectionCache(model, table_after=None)  # beam search: g(v) only, exactly the model's
+    for _ in range(3):
+        plain = never.lookup(["vp_b", "vp_a"], features[[1, 0]], mask[[1, 0]])
+        assert isinstance(plain, torch.Tensor) and torch.equal(plain, model.project(features[[1, 0]], mask[[1, 0]]))
+    assert never.tables_built == 0 and never.hits == 4
     model.train()
     with pytest.raises(RuntimeError, match="eval mode"):
         cache.lookup(["vp_a"], features[:1], mask[:1])
+
+
+def test_rows_of_several_lengths_stack_zero_padded() -> None:
+    rows = [torch.randn(n, 3) for n in (2, 4, 1)]
+    stacked = folded._stack_rows(rows, width=5)
+    assert stacked.shape == (3, 5, 3)
+    for row, tensor in zip(stacked, rows, strict=True):
+        assert torch.equal(row[: len(tensor)], tensor) and (row[len(tensor) :] == 0).all()
+    assert folded._stack_rows(rows[1:2], width=4).data_ptr() == rows[1].data_ptr()  # one full row: no copy
 
 
 def test_cached_decoding_equals_plain_decoding() -> None:

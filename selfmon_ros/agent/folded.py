@@ -31,9 +31,9 @@ from collections import OrderedDict
 from collections.abc import Callable, Hashable, Sequence
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.nn.utils.rnn import pad_sequence
 
 from selfmon_ros.agent.config import FLOAT32, WEIGHT_PRECISIONS
 from selfmon_ros.agent.model import (
@@ -316,7 +316,8 @@ class ProjectionCache:
     A table costs about one decoder step's worth of weight reads to build and makes
     every later step at that viewpoint several times cheaper, so it only pays once the
     viewpoint is seen again: a key gets its table on its ``table_after``-th lookup (1 =
-    at once). Until every key of a batch has one, the batch gets plain g(v) tensors.
+    at once; None = never, for beam search, whose beams rarely stand at one viewpoint twice).
+    Until every key of a batch has one, the batch gets plain g(v) tensors.
     The cache empties itself when the model's weights or statistics change, and keeps
     at most ``max_entries`` viewpoints and, if given, ``max_bytes`` of tensors, dropping
     the least recently used (at the paper preset an entry with its table is ~30 KB per
@@ -330,19 +331,19 @@ class ProjectionCache:
     def __init__(
         self,
         model: SelfMonitoringAgent,
-        table_after: int = 2,
+        table_after: int | None = 2,
         max_entries: int = 4096,
         max_bytes: int | None = None,
         precision: str = FLOAT32,
     ) -> None:
-        if table_after < 1 or max_entries < 1:
+        if (table_after is not None and table_after < 1) or max_entries < 1:
             raise ValueError(f"table_after and max_entries must be >= 1, got {table_after} and {max_entries}")
         if max_bytes is not None and max_bytes < 1:
             raise ValueError(f"max_bytes must be >= 1 or None, got {max_bytes}")
         check_precision(next(model.parameters()).device, precision)
         self.model = model
         self.precision = precision
-        self.table_after = table_after if precision == FLOAT32 else 1
+        self.table_after = (math.inf if table_after is None else table_after) if precision == FLOAT32 else 1
         self.max_entries = max_entries
         self.max_bytes = max_bytes
         self.nbytes = 0  # tensors held, g(v) and tables
@@ -434,5 +435,11 @@ def _stack_rows(rows: Sequence[Tensor], width: int) -> Tensor:
     """(n_i, D) tensors -> (len(rows), width, D), zero-padded, in one copy."""
     if len(rows) == 1 and rows[0].shape[0] == width:
         return rows[0].unsqueeze(0)
-    widest = rows[0].new_zeros(width, rows[0].shape[1])  # makes pad_sequence pad to ``width``
-    return pad_sequence([*rows, widest], batch_first=True)[:-1]
+    # One concatenation and one gather: a per-row copy (pad_sequence) costs ~4x more for beams' hundreds of rows.
+    lengths = np.fromiter((r.shape[0] for r in rows), dtype=np.int64, count=len(rows))
+    flat = torch.cat([*rows, rows[0].new_zeros(1, rows[0].shape[1])])  # the last row pads
+    starts = np.cumsum(lengths) - lengths
+    columns = np.arange(width)
+    index = np.where(columns < lengths[:, None], starts[:, None] + columns, len(flat) - 1)
+    gathered = flat.index_select(0, torch.from_numpy(index.ravel()).to(flat.device))
+    return gathered.view(len(rows), width, flat.shape[1])

@@ -165,7 +165,7 @@ def run_inference(
     model.eval()
     try:
         with torch.no_grad():
-            decoder = _Decoder(model, vocab, world, features, cfg)
+            decoder = _Decoder(model, vocab, world, features, cfg, tables=mode != BEAM)
             results: list[EpisodeResult | None] = [None] * len(episodes)
             order = sorted(range(len(episodes)), key=lambda i: episodes[i].scan)  # stable: input order per scan
             for start in range(0, len(order), batch_size):
@@ -254,7 +254,13 @@ class _Decoder:
     """The model, the world and the per-run projection cache shared by every mode."""
 
     def __init__(
-        self, model: SelfMonitoringAgent, vocab: Vocabulary, world: World, features: FeatureSource, cfg: AgentConfig
+        self,
+        model: SelfMonitoringAgent,
+        vocab: Vocabulary,
+        world: World,
+        features: FeatureSource,
+        cfg: AgentConfig,
+        tables: bool = True,
     ) -> None:
         self.model = model
         self.vocab = vocab
@@ -262,7 +268,9 @@ class _Decoder:
         self.features = features
         self.cfg = cfg
         self.device = next(model.parameters()).device
-        self.cache = ProjectionCache(model, precision=cfg.weight_precision)
+        # ``tables`` False (beam search): a table pays only at a viewpoint seen again, and beams rarely are
+        # (float32 beams ran 0.9x the time without them, batch 64; low precision always steps from tables).
+        self.cache = ProjectionCache(model, table_after=2 if tables else None, precision=cfg.weight_precision)
         # Candidates and view per pose key: a memo of the world's observations, bounded like the cache.
         self.observed: dict[tuple[str, str, float, float], tuple[list[Candidate], View]] = {}
         self.headings: dict[str, _Headings] = {}
