@@ -58,7 +58,7 @@ from selfmon_ros.agent.decoding import (
     ROLLBACK_WIDTH,
     Decision,
     Decoder,
-    Evaluation,
+    StepRows,
     View,
     evaluate,
     take_rows,
@@ -386,7 +386,7 @@ class _Decoder:
     # -- beam search ---------------------------------------------------------------------
     def beam(self, chunk: Sequence[InstructionEpisode], beam_size: int) -> list[EpisodeResult]:
         encoded, lengths = self.encode(chunk)
-        searches = [_BeamSearch(e) for e in chunk]
+        searches = [_BeamSearch(e, length) for e, length in zip(chunk, lengths, strict=True)]
         ids = _TargetIds()
         live = [_BeamNode((e.path[0], float(e.heading), 0.0), 0, 0.0, i) for i, e in enumerate(chunk)]
         state = self.model.initial_state(encoded)
@@ -406,21 +406,23 @@ class _Decoder:
             if depth == self.cfg.max_steps:
                 proposals[:, 1:] = -np.inf  # out of moves: the only choice left is STOP
             for row, node in enumerate(live):
-                node.view, node.evaluation = seen[row][1], batch.evaluation(row, lengths[node.episode])
+                node.view, node.step, node.row = seen[row][1], batch, row  # evaluated: read if on the final path
                 searches[node.episode].expanded.append((node.depth, node.pose[0]))
 
             children: list[_BeamNode] = []
             parent_rows: list[int] = []
             chosen: list[int] = []
             width = proposals.shape[1]
-            for f in _surviving_proposals(proposals, rows, [ids.of(v) for _, v in seen], beam_size):
-                row, action = divmod(int(f), width)
+            surviving = _surviving_proposals(proposals, rows, [ids.of(v) for _, v in seen], beam_size)
+            kept_rows, kept_actions = np.divmod(surviving, width)
+            for row, action, score in zip(
+                kept_rows.tolist(), kept_actions.tolist(), proposals.ravel()[surviving].tolist(), strict=True
+            ):
                 parent = live[row]
                 if action == STOP:
-                    searches[parent.episode].finished.append((float(proposals[row, action]), parent))
+                    searches[parent.episode].finished.append((score, parent))
                     continue
                 cand = seen[row][0][action - 1]
-                score = float(proposals[row, action])
                 children.append(
                     _BeamNode(
                         (cand.viewpoint, cand.heading, 0.0), parent.depth + 1, score, parent.episode, parent, action
@@ -480,7 +482,7 @@ def _surviving_proposals(
     return order[kept[rank < beam_size]]
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, slots=True)
 class _BeamNode:
     """A beam: the viewpoint it stands at, its score so far and how it got there."""
 
@@ -491,12 +493,14 @@ class _BeamNode:
     parent: _BeamNode | None = None
     action: int = STOP  # the action the parent took to get here
     view: View | None = None  # where it was expanded, for records
-    evaluation: Evaluation | None = None
+    step: StepRows | None = None  # the batched step it was expanded in, and its row there
+    row: int = 0
 
 
 @dataclass(eq=False)
 class _BeamSearch:
     episode: InstructionEpisode
+    length: int  # the instruction's tokens, the text attention's width in records
     expanded: list[tuple[int, str]] = field(default_factory=list)  # (depth, viewpoint) in evaluation order
     finished: list[tuple[float, _BeamNode]] = field(default_factory=list)  # (score, node that stopped)
 
@@ -514,7 +518,8 @@ class _BeamSearch:
         for position, n in enumerate(chain):
             action = chain[position + 1].action if position + 1 < len(chain) else STOP
             event = EVENT_STOP if action == STOP else EVENT_MOVE
-            decision = Decision(event, action, None, n.depth, n.view, n.evaluation, True)
+            evaluation = n.step.evaluation(n.row, self.length)  # a node on a final path was expanded
+            decision = Decision(event, action, None, n.depth, n.view, evaluation, True)
             records.append(record(self.episode.instr_id, position, decision, score=round(score, RECORD_DECIMALS)))
         return EpisodeResult(
             self.episode.instr_id,
