@@ -49,7 +49,14 @@ def main() -> int:
     episodes = dataset.select_episodes(instructions, (), args.episodes, str(paths.episodes[0]))
     world = paths.load_world(episodes)
     features = paths.open_features(episodes)
-    modes = (GREEDY, PROGRESS, ROLLBACK, BEAM)
+    # (row label, decoding mode, settings): beam twice, the paper's exhaustive search and early stop
+    modes = {
+        GREEDY: (GREEDY, cfg),
+        PROGRESS: (PROGRESS, cfg),
+        ROLLBACK: (ROLLBACK, cfg),
+        BEAM: (BEAM, cfg),
+        "beam, early stop": (BEAM, cfg.replace(beam_early_stop=True)),
+    }
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
     setting = f"{len(episodes)} episodes, beam {args.beam_size}, rollback width {ROLLBACK_WIDTH}, {args.repeats} rounds"
     print(f"{args.checkpoint.name} on {args.split}: {setting}, {args.clock} clock")
@@ -59,15 +66,16 @@ def main() -> int:
         seconds: dict[str, list[float]] = {m: [] for m in modes}
         success: dict[str, float] = {}
         for round_index in range(args.repeats + 1):  # round 0 warms the feature reader's cache
-            for mode in modes if round_index % 2 else modes[::-1]:
+            for row in list(modes) if round_index % 2 else list(modes)[::-1]:
+                mode, settings = modes[row]
                 start = clock()
                 result = run_inference(
-                    model, checkpoint.vocab, world, features.get, episodes, mode, cfg, batch_size=batch_size
+                    model, checkpoint.vocab, world, features.get, episodes, mode, settings, batch_size=batch_size
                 )
                 elapsed = clock() - start
                 if round_index:
-                    seconds[mode].append(elapsed)
-                success[mode] = evaluate_result(result, world, episodes)["final"]["success"]
+                    seconds[row].append(elapsed)
+                success[row] = evaluate_result(result, world, episodes)["final"]["success"]
         greedy = np.array(seconds[GREEDY])
         for mode in modes:
             per_episode = np.array(seconds[mode]) / len(episodes) * 1e3

@@ -31,6 +31,7 @@ MAX_STEPS = 6
 BEAM_SIZE = 4
 BATCH_SIZE = 5  # not a divisor of the episode count, so the last batch is partial
 SEED = 0
+PEAKED = 30.0
 
 
 @pytest.fixture(scope="module")
@@ -265,6 +266,25 @@ def test_beam_search_without_progress_monitor_ranks_by_action_probability(infer,
     one_beam = infer("beam", config.replace(beam_size=1), agent=agent)
     assert one_beam.final_trajectories() == greedy.final_trajectories()
     assert all(r["progress"] is None for r in result.records())
+
+
+@pytest.mark.parametrize("monitor", [True, False])
+def test_beam_early_stop_finds_the_same_paths_expanding_fewer_viewpoints(infer, world, cfg, vocab, monitor):
+    config = cfg.replace(progress_monitor=monitor, beam_size=8)  # wide: many beams fall behind a finished one
+    torch.manual_seed(SEED)
+    agent = SelfMonitoringAgent(config, len(vocab)).eval()
+    with torch.no_grad():  # peaked policies: a beam behind a finished one loses little per step, so a
+        agent.action_query.weight.mul_(PEAKED)  # rule that prunes too much shows in the paths found
+    full = infer("beam", config, agent=agent)
+    early = infer("beam", config.replace(beam_early_stop=True), agent=agent)
+    assert early.final_trajectories() == full.final_trajectories()
+    assert_walks_graph_edges(early, world)
+    for e, f in zip(early.episodes, full.episodes, strict=True):
+        assert e.score == pytest.approx(f.score, abs=1e-5)
+        assert [r["action"] for r in e.records] == [r["action"] for r in f.records]
+        assert set(e.expanded) <= set(f.expanded)
+        assert viewpoints(e.leaderboard)[-len(e.final) :] == viewpoints(e.final)
+    assert sum(len(e.expanded) for e in early.episodes) < sum(len(f.expanded) for f in full.episodes)
 
 
 def test_monitor_quality_pairs_estimates_with_targets_and_explains_failures(infer, world, episodes):

@@ -241,11 +241,18 @@ def test_cli_train_resume_and_eval(dataset: Path, tmp_path: Path, capsys: pytest
 
 
 @pytest.mark.parametrize(
-    ("mode", "precision"),
-    [("greedy", "float32"), ("progress", "float32"), ("beam", "float32"), ("rollback", "float32"), ("greedy", "int8")],
+    ("mode", "precision", "early_stop"),
+    [
+        ("greedy", "float32", False),
+        ("progress", "float32", False),
+        ("beam", "float32", False),
+        ("beam", "float32", True),
+        ("rollback", "float32", False),
+        ("greedy", "int8", False),
+    ],
 )
 def test_cli_eval_equals_run_inference_in_every_mode(
-    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], mode: str, precision: str
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], mode: str, precision: str, early_stop: bool
 ) -> None:
     from graph_sim.dataset import DatasetPaths
     from selfmon_ros.agent.checkpoint import load_agent, save_checkpoint
@@ -259,9 +266,11 @@ def test_cli_eval_equals_run_inference_in_every_mode(
     out = tmp_path / "eval"
     argv = ["eval", str(checkpoint), "--dataset", str(dataset), "--split", "val_unseen", "--out", str(out)]
     search = ["--beam-size", "2", "--max-backtracks", "2", "--rollback-width", "3"]
-    assert main([*argv, "--mode", mode, *search, "--weight-precision", precision]) == 0
+    early = ["--beam-early-stop"] if early_stop else []
+    assert main([*argv, "--mode", mode, *search, *early, "--weight-precision", precision]) == 0
     printed = capsys.readouterr().out
     assert f"; {mode}" in printed and f", {precision} weights" in printed
+    assert (", early stop" in printed) == early_stop
 
     model, loaded = load_agent(checkpoint)
     paths = DatasetPaths(dataset / "connectivity", (dataset / "R2R_val_unseen.json",), dataset / "features.tsv")
@@ -274,7 +283,7 @@ def test_cli_eval_equals_run_inference_in_every_mode(
         store.get,
         episodes,
         mode,
-        loaded.config.replace(beam_size=2, weight_precision=precision),
+        loaded.config.replace(beam_size=2, weight_precision=precision, beam_early_stop=early_stop),
         batch_size=256,
         max_backtracks=2,
         rollback_width=3,

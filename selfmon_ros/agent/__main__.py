@@ -116,6 +116,8 @@ def _eval(args: argparse.Namespace) -> int:
     check_feature_width(cfg, data)
     if args.beam_size is not None:
         cfg = cfg.replace(beam_size=args.beam_size)
+    if args.beam_early_stop:
+        cfg = cfg.replace(beam_early_stop=True)
     if args.monitor and not model.has_progress_monitor:
         raise ValueError(f"--monitor: checkpoint {args.checkpoint} has no progress monitor (arch {cfg.arch})")
     rows, quality, searches = {}, {}, {}
@@ -146,7 +148,7 @@ def _eval(args: argparse.Namespace) -> int:
         GREEDY: "",
         "progress": f", max_backtracks {cfg.max_steps if args.max_backtracks is None else args.max_backtracks}"
         f", progress margin {args.progress_margin:g}",
-        "beam": f", beam size {cfg.beam_size}",
+        "beam": f", beam size {cfg.beam_size}" + (", early stop" if cfg.beam_early_stop else ""),
         ROLLBACK: f", width {args.rollback_width}",
     }[args.mode]
     described = f"{args.mode}{search}, {cfg.weight_precision} weights"
@@ -240,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--mode", choices=MODES, default=GREEDY, help=mode_help)
     ev.add_argument("--beam-size", type=int, help="beam width (default: the checkpoint's beam_size)")
+    early_help = "beam: stop expanding beams that can no longer beat a finished one (same final paths, fewer expanded)"
+    ev.add_argument("--beam-early-stop", action="store_true", help=early_help)
     ev.add_argument("--max-backtracks", type=int, help="progress inference: walk-backs (default: max_steps)")
     margin_help = "progress inference: walk back only when the estimate falls by more than this (default 0: any fall)"
     ev.add_argument("--progress-margin", type=float, default=0.0, help=margin_help)

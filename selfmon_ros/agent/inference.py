@@ -390,6 +390,7 @@ class _Decoder:
         ids = _TargetIds()
         live = [_BeamNode((e.path[0], float(e.heading), 0.0), 0, 0.0, i) for i, e in enumerate(chunk)]
         state = self.model.initial_state(encoded)
+        best_finished = [-math.inf] * len(chunk)  # per episode, for beam_early_stop
         for depth in range(self.cfg.max_steps + 1):  # every live beam has made ``depth`` moves
             if not live:
                 break
@@ -421,7 +422,10 @@ class _Decoder:
                 parent = live[row]
                 if action == STOP:
                     searches[parent.episode].finished.append((score, parent))
+                    best_finished[parent.episode] = max(best_finished[parent.episode], score)
                     continue
+                if self.cfg.beam_early_stop and score <= best_finished[parent.episode]:
+                    continue  # can only fall further, and a tie comes later than the finished path it ties with
                 cand = seen[row][0][action - 1]
                 children.append(
                     _BeamNode(
