@@ -7,18 +7,8 @@ Greedy decoding and both kinds of progress inference (``progress``: the text's r
 :class:`selfmon_ros.agent.decoding.Decoder`'s (the ROS stepper drives the same core); here
 the world observes for it.
 
-``beam`` is state-factored beam search with ``beam_size`` beams per instruction. A path's
-score sums, over every viewpoint u it decides at (the STOP one included),
-``log pi(a_u | u) + log((p_u + 1) / 2)``: the paper's "action probability x normalised
-progress" as a product over the path (without a monitor only the action term: Fried et
-al.'s follower search). Every step evaluates all live beams of all instructions as one
-batch; per instruction the ``beam_size`` best proposals survive, at most one per target
-viewpoint (and one STOP per viewpoint). A STOP proposal finishes its path; a beam at
-``max_steps`` moves may only stop; the best finished path is the result. With one beam
-this is greedy decoding. The R2R leaderboard charges beam search for every viewpoint it
-observed (paper Table 1): its leaderboard trajectory walks, along shortest paths, to each
-expanded viewpoint in order, then back to the start and along the final path (unless the
-walk already ends with it): same NE and SR as the final path, larger OSR and length.
+``beam`` is state-factored beam search (:mod:`selfmon_ros.agent.beam`), with its
+leaderboard trajectory walking every viewpoint it expanded.
 
 Every mode returns, per instruction, the final path and the leaderboard trajectory as
 ``[(viewpoint, heading, elevation), ...]`` and one JSON-ready record per decision. The
@@ -31,8 +21,8 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Hashable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,31 +35,25 @@ from graph_sim.formats import InstructionEpisode, TrajectoryStep
 from graph_sim.metrics import EpisodeMetrics, aggregate, score_walks
 from graph_sim.panorama import STOP, Candidate, candidate_features, navigable
 from graph_sim.world import Scan, World
-from selfmon_ros.agent.batching import encode_instructions, pad_rows
+from selfmon_ros.agent.batching import encode_instructions
+from selfmon_ros.agent.beam import beam_search
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.decoding import (
     BEAM,
     EVENT_BACKTRACK,
     EVENT_MOVE,
-    EVENT_STOP,
     MODES,
     PROGRESS,
     ROLLBACK,
     ROLLBACK_WIDTH,
     Decision,
     Decoder,
-    StepRows,
     View,
-    evaluate,
-    take_rows,
 )
 from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import Encoded, SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
 
-# (p + 1) / 2 is clamped here before the log: tanh can saturate to exactly -1 in float32,
-# and a -inf term would make every path through that viewpoint tie at -inf.
-PROGRESS_FLOOR = 1e-6
 # Poses kept between batches; the cache is emptied when a batch ends above this. A pose
 # holds its candidate features, g(v) and, once revisited, g(v)'s products with the
 # decoder's weights: (K + 1) x (F + P + 12H) floats at most.
@@ -165,7 +149,7 @@ def run_inference(
     model.eval()
     try:
         with torch.no_grad():
-            decoder = _Decoder(model, vocab, world, features, cfg, tables=mode != BEAM)
+            decoder = WorldDecoder(model, vocab, world, features, cfg, tables=mode != BEAM)
             results: list[EpisodeResult | None] = [None] * len(episodes)
             order = sorted(range(len(episodes)), key=lambda i: episodes[i].scan)  # stable: input order per scan
             for start in range(0, len(order), batch_size):
@@ -224,7 +208,7 @@ def metrics_per_episode(
 # --------------------------------------------------------------------------- internals
 
 
-class _Headings:
+class Headings:
     """World headings of graph moves, as the environment sets them after a move (memoised)."""
 
     def __init__(self, scan: Scan) -> None:
@@ -250,7 +234,7 @@ class _Headings:
         return walk
 
 
-class _Decoder:
+class WorldDecoder:
     """The model, the world and the per-run projection cache shared by every mode."""
 
     def __init__(
@@ -273,16 +257,16 @@ class _Decoder:
         self.cache = ProjectionCache(model, table_after=2 if tables else None, precision=cfg.weight_precision)
         # Candidates and view per pose key: a memo of the world's observations, bounded like the cache.
         self.observed: dict[tuple[str, str, float, float], tuple[list[Candidate], View]] = {}
-        self.headings: dict[str, _Headings] = {}
+        self.headings: dict[str, Headings] = {}
 
     def clear(self) -> None:
         """Forget cached poses (between batches, to bound memory)."""
         self.cache.clear()
         self.observed.clear()
 
-    def headings_of(self, scan: str) -> _Headings:
+    def headings_of(self, scan: str) -> Headings:
         if scan not in self.headings:
-            self.headings[scan] = _Headings(self.world[scan])
+            self.headings[scan] = Headings(self.world[scan])
         return self.headings[scan]
 
     def encode(self, chunk: Sequence[InstructionEpisode]) -> tuple[Encoded, list[int]]:
@@ -383,171 +367,21 @@ class _Decoder:
             for i, e in enumerate(chunk)
         ]
 
-    # -- beam search ---------------------------------------------------------------------
+    # -- beam search (selfmon_ros.agent.beam) ---------------------------------------------
     def beam(self, chunk: Sequence[InstructionEpisode], beam_size: int) -> list[EpisodeResult]:
-        encoded, lengths = self.encode(chunk)
-        searches = [_BeamSearch(e, length) for e, length in zip(chunk, lengths, strict=True)]
-        ids = _TargetIds()
-        live = [_BeamNode((e.path[0], float(e.heading), 0.0), 0, 0.0, i) for i, e in enumerate(chunk)]
-        state = self.model.initial_state(encoded)
-        best_finished = [-math.inf] * len(chunk)  # per episode, for beam_early_stop
-        for depth in range(self.cfg.max_steps + 1):  # every live beam has made ``depth`` moves
-            if not live:
-                break
-            rows = [n.episode for n in live]
-            seen = [self.view(chunk[n.episode].scan, n.pose) for n in live]
-            index = torch.tensor(rows, dtype=torch.long, device=self.device)
-            batch = evaluate(self.model, self.cfg, self.cache, encoded.select(index), state, [v for _, v in seen])
-            progress_term = (
-                np.zeros(len(live))
-                if batch.progress is None
-                else np.log(np.maximum((batch.progress + 1.0) / 2.0, PROGRESS_FLOOR))
+        results = []
+        for episode, found in zip(chunk, beam_search(self, chunk, beam_size), strict=True):
+            score = round(found.score, RECORD_DECIMALS)
+            records = [self.record(episode.instr_id, i, d, score=score) for i, d in enumerate(found.decisions)]
+            results.append(
+                EpisodeResult(
+                    episode.instr_id,
+                    episode.scan,
+                    found.final,
+                    found.walked,
+                    records,
+                    expanded=found.expanded,
+                    score=found.score,
+                )
             )
-            proposals = np.array([n.score for n in live])[:, None] + progress_term[:, None] + batch.log_probs
-            if depth == self.cfg.max_steps:
-                proposals[:, 1:] = -np.inf  # out of moves: the only choice left is STOP
-            for row, node in enumerate(live):
-                node.view, node.step, node.row = seen[row][1], batch, row  # evaluated: read if on the final path
-                searches[node.episode].expanded.append((node.depth, node.pose[0]))
-
-            children: list[_BeamNode] = []
-            parent_rows: list[int] = []
-            chosen: list[int] = []
-            width = proposals.shape[1]
-            surviving = _surviving_proposals(proposals, rows, [ids.of(v) for _, v in seen], beam_size)
-            kept_rows, kept_actions = np.divmod(surviving, width)
-            for row, action, score in zip(
-                kept_rows.tolist(), kept_actions.tolist(), proposals.ravel()[surviving].tolist(), strict=True
-            ):
-                parent = live[row]
-                if action == STOP:
-                    searches[parent.episode].finished.append((score, parent))
-                    best_finished[parent.episode] = max(best_finished[parent.episode], score)
-                    continue
-                if self.cfg.beam_early_stop and score <= best_finished[parent.episode]:
-                    continue  # can only fall further, and a tie comes later than the finished path it ties with
-                cand = seen[row][0][action - 1]
-                children.append(
-                    _BeamNode(
-                        (cand.viewpoint, cand.heading, 0.0), parent.depth + 1, score, parent.episode, parent, action
-                    )
-                )
-                parent_rows.append(row)
-                chosen.append(action)
-            if children:
-                index = torch.tensor(parent_rows, dtype=torch.long, device=self.device)
-                parents_out, parents_table = take_rows(batch.output, batch.table, index)
-                state = self.model.advance(
-                    parents_out, parents_table, torch.tensor(chosen, dtype=torch.long, device=self.device)
-                )
-            live = children
-        return [s.result(self.headings_of(chunk[i].scan), self.record) for i, s in enumerate(searches)]
-
-
-class _TargetIds:
-    """Integer ids of viewpoints, and per view the ids of [its own viewpoint (STOP), its targets]."""
-
-    def __init__(self) -> None:
-        self._ids: dict[str | None, int] = {}
-        self._of_view: dict[Hashable, np.ndarray] = {}
-
-    def of(self, view: View) -> np.ndarray:
-        known = self._of_view.get(view.key)
-        if known is None:
-            names = (view.viewpoint, *view.targets)
-            known = self._of_view[view.key] = np.array([self._ids.setdefault(n, len(self._ids)) for n in names])
-        return known
-
-
-def _surviving_proposals(
-    proposals: np.ndarray, episodes: Sequence[int], target_ids: Sequence[np.ndarray], beam_size: int
-) -> np.ndarray:
-    """Flat indices (row * width + action) of the proposals that survive a beam-search step.
-
-    Per episode (its rows contiguous in ``episodes``), best first, ties to the better-ranked
-    row and then the lower action: at most ``beam_size`` finite proposals, one per target
-    viewpoint and one STOP per viewpoint (state factoring: a better proposal claims it first).
-    """
-    rows, width = proposals.shape
-    flat = proposals.ravel()
-    finite = np.flatnonzero(np.isfinite(flat))
-    row_of = finite // width
-    episodes = np.asarray(episodes)
-    run = np.cumsum(np.concatenate(([0], episodes[1:] != episodes[:-1])))[row_of]  # the episode's run of rows
-    ranked = np.lexsort((finite, -flat[finite], run))
-    order, sorted_run = finite[ranked], run[ranked]
-    targets = pad_rows(list(target_ids), fill=-1, width=width)[0].ravel()
-    stop = (order % width == STOP).astype(np.int64)
-    claim = (sorted_run * (targets.max() + 2) + targets[order] + 1) * 2 + stop
-    _, first = np.unique(claim, return_index=True)
-    kept = np.sort(first)  # first claims, in ranked order
-    kept_run = sorted_run[kept]
-    rank = np.arange(len(kept)) - np.searchsorted(kept_run, kept_run)
-    return order[kept[rank < beam_size]]
-
-
-@dataclass(eq=False, slots=True)
-class _BeamNode:
-    """A beam: the viewpoint it stands at, its score so far and how it got there."""
-
-    pose: TrajectoryStep
-    depth: int
-    score: float  # accumulated log score of the decisions that led here
-    episode: int
-    parent: _BeamNode | None = None
-    action: int = STOP  # the action the parent took to get here
-    view: View | None = None  # where it was expanded, for records
-    step: StepRows | None = None  # the batched step it was expanded in, and its row there
-    row: int = 0
-
-
-@dataclass(eq=False)
-class _BeamSearch:
-    episode: InstructionEpisode
-    length: int  # the instruction's tokens, the text attention's width in records
-    expanded: list[tuple[int, str]] = field(default_factory=list)  # (depth, viewpoint) in evaluation order
-    finished: list[tuple[float, _BeamNode]] = field(default_factory=list)  # (score, node that stopped)
-
-    def result(self, headings: _Headings, record: Callable[..., dict[str, Any]]) -> EpisodeResult:
-        # max() keeps the first of equal scores: the earliest, best-ranked finished path
-        score, last = max(self.finished, key=lambda item: item[0])
-        chain: list[_BeamNode] = []
-        node: _BeamNode | None = last
-        while node is not None:
-            chain.append(node)
-            node = node.parent
-        chain.reverse()
-        final = [n.pose for n in chain]
-        records = []
-        for position, n in enumerate(chain):
-            action = chain[position + 1].action if position + 1 < len(chain) else STOP
-            event = EVENT_STOP if action == STOP else EVENT_MOVE
-            evaluation = n.step.evaluation(n.row, self.length)  # a node on a final path was expanded
-            decision = Decision(event, action, None, n.depth, n.view, evaluation, True)
-            records.append(record(self.episode.instr_id, position, decision, score=round(score, RECORD_DECIMALS)))
-        return EpisodeResult(
-            self.episode.instr_id,
-            self.episode.scan,
-            final,
-            self.walk(headings, final),
-            records,
-            expanded=self.expanded,
-            score=score,
-        )
-
-    def walk(self, headings: _Headings, final: list[TrajectoryStep]) -> list[TrajectoryStep]:
-        """Visit the expanded viewpoints in order, then end with the final path.
-
-        Unless the walk already ends with it (as with one beam), the agent returns to the
-        start along a shortest path and follows the final path once more.
-        """
-        start = self.episode.path[0]
-        walked: list[TrajectoryStep] = [(start, float(self.episode.heading), 0.0)]
-        here = start
-        for _, viewpoint in self.expanded[1:]:
-            walked.extend(headings.walk(here, viewpoint))
-            here = viewpoint
-        if [p[0] for p in walked[-len(final) :]] != [p[0] for p in final]:
-            walked.extend(headings.walk(here, start))
-            walked.extend(final[1:])
-        return walked
+        return results
