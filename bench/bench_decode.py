@@ -65,6 +65,7 @@ def main() -> int:
     for batch_size in args.batch_size or [cfg.batch_size]:
         seconds: dict[str, list[float]] = {m: [] for m in modes}
         success: dict[str, float] = {}
+        finals: dict[str, dict] = {}
         for round_index in range(args.repeats + 1):  # round 0 warms the feature reader's cache
             for row in list(modes) if round_index % 2 else list(modes)[::-1]:
                 mode, settings = modes[row]
@@ -76,6 +77,7 @@ def main() -> int:
                 if round_index:
                     seconds[row].append(elapsed)
                 success[row] = evaluate_result(result, world, episodes)["final"]["success"]
+                finals[row] = result.final_trajectories()
         greedy = np.array(seconds[GREEDY])
         for mode in modes:
             per_episode = np.array(seconds[mode]) / len(episodes) * 1e3
@@ -86,6 +88,8 @@ def main() -> int:
                 f"{np.median(ratio):.2f}x [{ratio.min():.2f}-{ratio.max():.2f}] | {success[mode]:.3f} |",
                 flush=True,
             )
+        same = finals["beam, early stop"] == finals[BEAM]
+        print(f"batch {batch_size}: beam with early stop found {'the same' if same else 'OTHER'} final paths")
     return 0
 
 

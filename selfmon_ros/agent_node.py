@@ -363,6 +363,9 @@ class AgentNode(Node):
         for item, decision in zip(ready, decisions, strict=True):
             answered = not isinstance(decision, StepperError)
             left = self._halves_by_key.settle(item.key, answered)
+            if answered and left:  # more halves of a step answered: duplicates, or a foreign publisher's
+                count = len(left.navigables) + len(left.features)
+                self._reject(f"dropped {count} more half/halves of key {item.key!r}: answered already")
             if not answered:
                 item.episode.next_step -= 1  # not answered: the step is still awaited
                 self._reject(f"dropped key {item.key!r}: {decision}")

@@ -114,12 +114,11 @@ class HalvesByKey:
         """Where later halves of a key taken and not yet decided are kept, or None."""
         return self._taken.get(key)
 
-    def settle(self, key: str, answered: bool) -> Halves | None:
-        """A taken key was decided: answered, its halves go; not, they are awaited again (returned, if any)."""
-        halves = self._taken.pop(key, None)
-        if answered or not halves:
-            return None
-        self._open[key] = halves
+    def settle(self, key: str, answered: bool) -> Halves:
+        """A taken key was decided: its other halves, which go if it was answered and are awaited again if not."""
+        halves = self._taken.pop(key, None) or Halves()
+        if not answered and halves:
+            self._open[key] = halves
         return halves
 
     def drop(self, key: str) -> None:

@@ -29,8 +29,8 @@ def test_the_pair_taken_leaves_the_other_halves_and_they_can_be_put_back() -> No
     assert not others.without(sim_navigable, foreign_features)
     halves.take(key, others)
     assert key not in halves and halves.taken(key) is others
-    halves.settle(key, answered=True)
-    assert key not in halves and halves.taken(key) is None  # answered: a later half of it is a duplicate
+    assert halves.settle(key, answered=True).navigables == [sim_navigable]  # answered: the node rejects these
+    assert key not in halves and halves.taken(key) is None
 
 
 def test_halves_that_come_while_a_taken_pair_awaits_its_decision_pair_next_if_it_fails() -> None:
@@ -47,7 +47,7 @@ def test_halves_that_come_while_a_taken_pair_awaits_its_decision_pair_next_if_it
     left = halves.settle(key, answered=False)
     assert left is halves[key] and list(left.newest_first()) == [(sim_navigable, sim_features)]
     assert halves.taken(key) is None
-    assert halves.settle(key, answered=False) is None  # settled once
+    assert not halves.settle(key, answered=False)  # settled once
 
 
 def test_a_forgotten_or_rerun_episode_leaves_no_taken_key() -> None:

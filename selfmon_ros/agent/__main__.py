@@ -116,8 +116,8 @@ def _eval(args: argparse.Namespace) -> int:
     check_feature_width(cfg, data)
     if args.beam_size is not None:
         cfg = cfg.replace(beam_size=args.beam_size)
-    if args.beam_early_stop:
-        cfg = cfg.replace(beam_early_stop=True)
+    if args.beam_early_stop is not None:
+        cfg = cfg.replace(beam_early_stop=args.beam_early_stop)
     if args.monitor and not model.has_progress_monitor:
         raise ValueError(f"--monitor: checkpoint {args.checkpoint} has no progress monitor (arch {cfg.arch})")
     rows, quality, searches = {}, {}, {}
@@ -242,8 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--mode", choices=MODES, default=GREEDY, help=mode_help)
     ev.add_argument("--beam-size", type=int, help="beam width (default: the checkpoint's beam_size)")
-    early_help = "beam: stop expanding beams that can no longer beat a finished one (same final paths, fewer expanded)"
-    ev.add_argument("--beam-early-stop", action="store_true", help=early_help)
+    early_help = "beam: stop expanding beams that can no longer beat a finished one (default: the checkpoint's)"
+    ev.add_argument("--beam-early-stop", action=argparse.BooleanOptionalAction, help=early_help)
     ev.add_argument("--max-backtracks", type=int, help="progress inference: walk-backs (default: max_steps)")
     margin_help = "progress inference: walk back only when the estimate falls by more than this (default 0: any fall)"
     ev.add_argument("--progress-margin", type=float, default=0.0, help=margin_help)

@@ -29,7 +29,7 @@ import torch
 from graph_sim.formats import InstructionEpisode, TrajectoryStep
 from graph_sim.panorama import STOP
 from selfmon_ros.agent.batching import pad_rows
-from selfmon_ros.agent.decoding import EVENT_MOVE, EVENT_STOP, Decision, StepRows, View, evaluate, take_rows
+from selfmon_ros.agent.decoding import EVENT_MOVE, EVENT_STOP, Decision, Readings, View, evaluate, take_rows
 
 if TYPE_CHECKING:
     from selfmon_ros.agent.inference import Headings, WorldDecoder
@@ -73,8 +73,9 @@ def beam_search(decoder: WorldDecoder, chunk: Sequence[InstructionEpisode], beam
         proposals = np.array([n.score for n in live])[:, None] + progress_term[:, None] + batch.log_probs
         if depth == cfg.max_steps:
             proposals[:, 1:] = -np.inf  # out of moves: the only choice left is STOP
+        readings = batch.readings()  # kept by the nodes for the final path; the step's tensors are not
         for row, node in enumerate(live):
-            node.view, node.step, node.row = seen[row][1], batch, row  # evaluated: read if on the final path
+            node.view, node.readings, node.row = seen[row][1], readings, row
             searches[node.episode].expanded.append((node.depth, node.pose[0]))
 
         children: list[_BeamNode] = []
@@ -162,7 +163,7 @@ class _BeamNode:
     parent: _BeamNode | None = None
     action: int = STOP  # the action the parent took to get here
     view: View | None = None  # where it was expanded, for records
-    step: StepRows | None = None  # the batched step it was expanded in, and its row there
+    readings: Readings | None = None  # the batched step it was expanded in, and its row there
     row: int = 0
 
 
@@ -187,7 +188,7 @@ class _BeamSearch:
         for position, n in enumerate(chain):
             action = chain[position + 1].action if position + 1 < len(chain) else STOP
             event = EVENT_STOP if action == STOP else EVENT_MOVE
-            evaluation = n.step.evaluation(n.row, self.length)  # a node on a final path was expanded
+            evaluation = n.readings.evaluation(n.row, self.length)  # a node on a final path was expanded
             decisions.append(Decision(event, action, None, n.depth, n.view, evaluation, True))
         return BeamResult(final, self.walk(headings, final), decisions, self.expanded, score)
 

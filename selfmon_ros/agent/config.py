@@ -84,8 +84,9 @@ class AgentConfig:
     beam_size: int = 15
     # Beam search stops expanding a beam that can no longer win: scores only fall with each
     # step, so a beam at or below its episode's best finished score never overtakes it. The
-    # final path is the same; the leaderboard trajectory (every viewpoint expanded) is shorter.
-    # False (the paper's search): every beam runs to its STOP or the step limit.
+    # final path is the same in exact arithmetic (a different batching can move float32
+    # results in their last bits); the leaderboard trajectory, every viewpoint expanded, is
+    # shorter. False (the paper's search): every beam runs to its STOP or the step limit.
     beam_early_stop: bool = False
     # How inference stores the decoder's weights (CPU): float32, or float16 / int8 for fewer
     # bytes read per step at some rounding (selfmon_ros.agent.folded). Training is float32.

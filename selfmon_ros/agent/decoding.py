@@ -81,11 +81,9 @@ class Decision:
 
 
 @dataclass
-class StepRows:
-    """A batched decoder step with its CPU copies."""
+class Readings:
+    """A batched decoder step's CPU copies: what decisions and records read (no tensors)."""
 
-    output: StepOutput
-    table: Projected
     log_probs: np.ndarray  # (N, W) float64
     progress: np.ndarray | None  # (N,) float64
     text_attention: np.ndarray  # (N, L)
@@ -93,6 +91,18 @@ class StepRows:
     def evaluation(self, row: int, length: int) -> Evaluation:
         progress = None if self.progress is None else float(self.progress[row])
         return Evaluation(self.log_probs[row], progress, self.text_attention[row, :length])
+
+
+@dataclass
+class StepRows(Readings):
+    """A batched decoder step: its readings, and the output and table the next step starts from."""
+
+    output: StepOutput
+    table: Projected
+
+    def readings(self) -> Readings:
+        """The CPU copies alone (beam search keeps them for the final path, not the step's tensors)."""
+        return Readings(self.log_probs, self.progress, self.text_attention)
 
     def row(self, row: int) -> StepRows:
         """Row ``row`` alone (views into this batch, not copies)."""
@@ -107,11 +117,11 @@ class StepRows:
         )
         table = CandidateTable(*(t[rows] for t in self.table)) if isinstance(self.table, CandidateTable) else None
         return StepRows(
-            output,
-            self.table[rows] if table is None else table,
-            self.log_probs[rows],
-            None if self.progress is None else self.progress[rows],
-            self.text_attention[rows],
+            log_probs=self.log_probs[rows],
+            progress=None if self.progress is None else self.progress[rows],
+            text_attention=self.text_attention[rows],
+            output=output,
+            table=self.table[rows] if table is None else table,
         )
 
 
@@ -152,7 +162,9 @@ def evaluate(
         out = model.step(encoded, state, table, mask)
     log_probs = torch.log_softmax(out.logits.double(), dim=1).cpu().numpy()
     progress = None if out.progress is None else out.progress.double().cpu().numpy()
-    return StepRows(out, table, log_probs, progress, out.text_attention.cpu().numpy())
+    return StepRows(
+        log_probs=log_probs, progress=progress, text_attention=out.text_attention.cpu().numpy(), output=out, table=table
+    )
 
 
 def ranked_actions(log_probs: np.ndarray) -> list[int]:

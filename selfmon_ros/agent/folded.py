@@ -316,7 +316,8 @@ class ProjectionCache:
     A table costs about one decoder step's worth of weight reads to build and makes
     every later step at that viewpoint several times cheaper, so it only pays once the
     viewpoint is seen again: a key gets its table on its ``table_after``-th lookup (1 =
-    at once; None = never, for beam search, whose beams rarely stand at one viewpoint twice).
+    at once; None = never in float32, for beam search, whose beams rarely stand at one viewpoint
+    twice).
     Until every key of a batch has one, the batch gets plain g(v) tensors.
     The cache empties itself when the model's weights or statistics change, and keeps
     at most ``max_entries`` viewpoints and, if given, ``max_bytes`` of tensors, dropping
@@ -337,13 +338,13 @@ class ProjectionCache:
         precision: str = FLOAT32,
     ) -> None:
         if (table_after is not None and table_after < 1) or max_entries < 1:
-            raise ValueError(f"table_after and max_entries must be >= 1, got {table_after} and {max_entries}")
+            raise ValueError(f"table_after (or None) and max_entries must be >= 1, got {table_after} and {max_entries}")
         if max_bytes is not None and max_bytes < 1:
             raise ValueError(f"max_bytes must be >= 1 or None, got {max_bytes}")
         check_precision(next(model.parameters()).device, precision)
         self.model = model
         self.precision = precision
-        self.table_after = (math.inf if table_after is None else table_after) if precision == FLOAT32 else 1
+        self.table_after: float = (math.inf if table_after is None else table_after) if precision == FLOAT32 else 1
         self.max_entries = max_entries
         self.max_bytes = max_bytes
         self.nbytes = 0  # tensors held, g(v) and tables
