@@ -361,17 +361,16 @@ class AgentNode(Node):
         decisions = step_episodes([r.episode.stepper for r in ready], [r.observed for r in ready])
         seconds = time.perf_counter() - started
         for item, decision in zip(ready, decisions, strict=True):
-            answered = not isinstance(decision, StepperError)
-            left = self._halves_by_key.settle(item.key, answered)
-            if answered and left:  # more halves of a step answered: duplicates, or a foreign publisher's
-                count = len(left.navigables) + len(left.features)
-                self._reject(f"dropped {count} more half/halves of key {item.key!r}: answered already")
-            if not answered:
+            left = self._halves_by_key.settle(item.key, answered=not isinstance(decision, StepperError))
+            if isinstance(decision, StepperError):
                 item.episode.next_step -= 1  # not answered: the step is still awaited
                 self._reject(f"dropped key {item.key!r}: {decision}")
                 if left:  # the other halves (the sim's, if the pair taken was a foreign one's) pair next
                     self._try_pair(item.key)
                 continue
+            if left:  # more halves of a step answered: duplicates, or a foreign publisher's
+                count = len(left.navigables) + len(left.features)
+                self._reject(f"dropped {count} more half/halves of key {item.key!r}: answered already")
             self.stats.step(seconds)
             self.stats.counts["steps_answered"] += 1
             self._episodes[item.instr_id] = self._episodes.pop(item.instr_id)  # most recently answered last

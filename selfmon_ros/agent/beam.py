@@ -57,7 +57,6 @@ def beam_search(decoder: WorldDecoder, chunk: Sequence[InstructionEpisode], beam
     ids = _TargetIds()
     live = [_BeamNode((e.path[0], float(e.heading), 0.0), 0, 0.0, i) for i, e in enumerate(chunk)]
     state = decoder.model.initial_state(encoded)
-    best_finished = [-math.inf] * len(chunk)  # per episode, for beam_early_stop
     for depth in range(cfg.max_steps + 1):  # every live beam has made ``depth`` moves
         if not live:
             break
@@ -89,10 +88,9 @@ def beam_search(decoder: WorldDecoder, chunk: Sequence[InstructionEpisode], beam
         ):
             parent = live[row]
             if action == STOP:
-                searches[parent.episode].finished.append((score, parent))
-                best_finished[parent.episode] = max(best_finished[parent.episode], score)
+                searches[parent.episode].finish(score, parent)
                 continue
-            if cfg.beam_early_stop and score <= best_finished[parent.episode]:
+            if cfg.beam_early_stop and score <= searches[parent.episode].best:
                 continue  # can only fall further, and a tie comes later than the finished path it ties with
             cand = seen[row][0][action - 1]
             children.append(
@@ -173,6 +171,11 @@ class _BeamSearch:
     length: int  # the instruction's tokens, the text attention's width in records
     expanded: list[tuple[int, str]] = field(default_factory=list)  # (depth, viewpoint) in evaluation order
     finished: list[tuple[float, _BeamNode]] = field(default_factory=list)  # (score, node that stopped)
+    best: float = -math.inf  # the best finished score so far (beam_early_stop)
+
+    def finish(self, score: float, node: _BeamNode) -> None:
+        self.finished.append((score, node))
+        self.best = max(self.best, score)
 
     def result(self, headings: Headings) -> BeamResult:
         # max() keeps the first of equal scores: the earliest, best-ranked finished path

@@ -344,7 +344,9 @@ class ProjectionCache:
         check_precision(next(model.parameters()).device, precision)
         self.model = model
         self.precision = precision
-        self.table_after: float = (math.inf if table_after is None else table_after) if precision == FLOAT32 else 1
+        if precision != FLOAT32:
+            table_after = 1  # a low-precision table costs a fraction of a (float32) tensor step
+        self.table_after: float = math.inf if table_after is None else table_after
         self.max_entries = max_entries
         self.max_bytes = max_bytes
         self.nbytes = 0  # tensors held, g(v) and tables
@@ -433,7 +435,7 @@ class ProjectionCache:
 
 
 def _stack_rows(rows: Sequence[Tensor], width: int) -> Tensor:
-    """(n_i, D) tensors -> (len(rows), width, D), zero-padded, in one copy."""
+    """(n_i, D) tensors -> (len(rows), width, D), zero-padded (no copy for one full-width row)."""
     if len(rows) == 1 and rows[0].shape[0] == width:
         return rows[0].unsqueeze(0)
     # One concatenation and one gather: a per-row copy (pad_sequence) costs ~4x more for beams' hundreds of rows.
