@@ -191,18 +191,17 @@ def test_text_attention_ignores_padded_words() -> None:
         assert torch.allclose(out.progress[1], other.progress[row], atol=1e-6)
 
 
-def test_masked_loop_encoder_equals_packed_lstm() -> None:
+def test_loop_encoder_equals_packed_lstm() -> None:
     """The CPU-training encoder loop gives the packed nn.LSTM's outputs, states and gradients."""
     torch.manual_seed(14)
     model = SelfMonitoringAgent(tiny(encoder_dropout=0.0), VOCAB).train()
-    tokens, lengths, *_ = make_batch(model.cfg, counts=[1, 1, 1], lengths=[7, 2, 5])
+    tokens, lengths, *_ = make_batch(model.cfg, counts=[1, 1, 1, 1], lengths=[2, 7, 5, 2])  # unsorted, a tie
     results = []
     for use_loop in (True, False):
         model.zero_grad()
         embedded = model.embedding(tokens)
-        mask = torch.arange(tokens.shape[1])[None] < lengths[:, None]
         if use_loop:
-            context, h, c = model._encode_masked_loop(embedded, mask)
+            context, h, c = model._encode_loop(embedded, lengths)
         else:
             packed = pack_padded_sequence(embedded, lengths, batch_first=True, enforce_sorted=False)
             out, (h_n, c_n) = model.encoder(packed)
@@ -214,7 +213,7 @@ def test_masked_loop_encoder_equals_packed_lstm() -> None:
         (context.sum() + (h * 2).sum() + (c * 3).sum()).backward()
         results.append((context, h, c, [p.grad.clone() for p in model.encoder.parameters()]))
     (ctx_a, h_a, c_a, g_a), (ctx_b, h_b, c_b, g_b) = results
-    assert torch.allclose(ctx_a, ctx_b, atol=1e-6) and (ctx_a[1, 2:] == 0).all()
+    assert torch.allclose(ctx_a, ctx_b, atol=1e-6) and (ctx_a[0, 2:] == 0).all() and (ctx_a[2, 5:] == 0).all()
     assert torch.allclose(h_a, h_b, atol=1e-6) and torch.allclose(c_a, c_b, atol=1e-6)
     assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(g_a, g_b, strict=False))
     # encode() picks the loop under autograd on CPU and the packed call otherwise; same numbers

@@ -288,7 +288,7 @@ class SelfMonitoringAgent(nn.Module):
         embedded = self.encoder_dropout(self.embedding(tokens))
         mask = torch.arange(tokens.shape[1], device=tokens.device)[None, :] < lengths_cpu.to(tokens.device)[:, None]
         if lstm is None and torch.is_grad_enabled() and embedded.requires_grad and tokens.device.type == "cpu":
-            context, h_enc, c_enc = self._encode_masked_loop(embedded, mask)
+            context, h_enc, c_enc = self._encode_loop(embedded, lengths_cpu)
         else:
             packed = pack_padded_sequence(embedded, lengths_cpu, batch_first=True, enforce_sorted=False)
             outputs, (h_n, c_n) = (self.encoder if lstm is None else lstm)(packed)
@@ -297,30 +297,40 @@ class SelfMonitoringAgent(nn.Module):
         h0 = torch.tanh(self.init_state(h_enc))
         return self.with_keys(Encoded(context, mask, h0, c_enc))
 
-    def _encode_masked_loop(self, embedded: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """The encoder LSTM as a masked loop: same result as the packed ``nn.LSTM`` call.
+    def _encode_loop(self, embedded: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The encoder LSTM as a plain loop over time: same result as the packed ``nn.LSTM`` call.
 
         For CPU training only: torch's CPU backward through a packed sequence re-zeroes and
         re-adds the whole packed gate buffer at every time step, which costs more than the
-        LSTM's own arithmetic; here the input gates of all words are one product, steps
-        past an instruction's end leave its state unchanged, and the backward stays
-        proportional to the work.
+        LSTM's own arithmetic. Here the instructions are taken longest first (the packed
+        layout), the input gates of all words are one product, and step t runs only the
+        instructions still longer than t, so forward and backward are proportional to the
+        words, not to batch x longest instruction.
         """
         lstm = self.encoder
-        input_gates = F.linear(embedded, lstm.weight_ih_l0, lstm.bias_ih_l0 + lstm.bias_hh_l0)
+        packed = pack_padded_sequence(embedded, lengths, batch_first=True, enforce_sorted=False)
+        input_gates = F.linear(packed.data, lstm.weight_ih_l0, lstm.bias_ih_l0 + lstm.bias_hh_l0)
         batch, H = embedded.shape[0], self.cfg.hidden
-        h = embedded.new_zeros(batch, H)
+        h = embedded.new_zeros(batch, H)  # the running instructions' states, in packed (longest first) order
         c = embedded.new_zeros(batch, H)
+        ended: list[tuple[Tensor, Tensor]] = []  # final states of the instructions that ended, shortest first
         recurrent = lstm.weight_hh_l0.t()
-        running = mask.unsqueeze(2).unbind(1)
         outputs = []
-        for gates_in, alive in zip(input_gates.unbind(1), running, strict=False):
+        running_per_step = packed.batch_sizes.tolist()  # instructions still running at each time step
+        for gates_in, running in zip(input_gates.split(running_per_step), running_per_step, strict=True):
+            if running < h.shape[0]:  # the shortest instructions have ended: their states stay as they are
+                ended.append((h[running:], c[running:]))
+                h, c = h[:running], c[:running]
             i, f, g, o = torch.addmm(gates_in, h, recurrent).chunk(4, dim=1)
-            c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-            h_new = torch.sigmoid(o) * torch.tanh(c_new)
-            h, c = torch.where(alive, h_new, h), torch.where(alive, c_new, c)
-            outputs.append(h_new)
-        return torch.stack(outputs, dim=1) * mask.unsqueeze(2), h, c
+            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+            h = torch.sigmoid(o) * torch.tanh(c)
+            outputs.append(h)
+        h = torch.cat([h, *(state for state, _ in reversed(ended))])
+        c = torch.cat([c, *(state for _, state in reversed(ended))])
+        context, _ = pad_packed_sequence(
+            packed._replace(data=torch.cat(outputs)), batch_first=True, total_length=embedded.shape[1]
+        )
+        return context, h[packed.unsorted_indices], c[packed.unsorted_indices]
 
     def with_keys(self, encoded: Encoded) -> Encoded:
         """``encoded`` with its textual-attention keys filled in: x_l + PE(l) for selfmon, x_l for follower."""
