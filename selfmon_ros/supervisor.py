@@ -33,6 +33,7 @@ PR_SET_PDEATHSIG = 1  # linux/prctl.h
 EXIT_TIMEOUT_S = 15.0
 LAST_MESSAGES_GRACE_S = 0.5  # after the last result: the agent's /progress and /text_attention of it
 LOG_TAIL_LINES = 20
+CHILD_CHECK_PERIOD_S = 0.1  # how often the run loop asks whether a child has exited (a waitpid each)
 NODE_MODULES = {"sim": "selfmon_ros.sim_node", "agent": "selfmon_ros.agent_node"}
 
 
@@ -199,6 +200,7 @@ class Supervisor:
         self._start(name)
 
     def run_until_done(self, deadline: float, deadline_s: float) -> None:
+        checked_at = -CHILD_CHECK_PERIOD_S
         while len(self.seen) < len(self.expected):
             self.stop.check()
             self.recording.spin()
@@ -207,7 +209,8 @@ class Supervisor:
                     f"another sim shares ROS_DOMAIN_ID {self.recording.domain_id}: "
                     f"{messages.quote(self.recording.clashes[0], 400)}"
                 )
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now > deadline:
                 missing = [i for i in self.expected if i not in self.seen]
                 raise RunError(
                     f"the run's deadline ({deadline_s:.0f} s = episodes x (max_steps + 1) x "
@@ -215,6 +218,9 @@ class Supervisor:
                     f"{len(missing)} of {len(self.expected)} episodes without a result: "
                     f"{missing[:10]}{' ...' if len(missing) > 10 else ''}"
                 )
+            if now - checked_at < CHILD_CHECK_PERIOD_S:  # the loop turns once per message: not a waitpid each
+                continue
+            checked_at = now
             for name, child in list(self.children.items()):
                 if child.alive():
                     continue
