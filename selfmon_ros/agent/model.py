@@ -180,8 +180,8 @@ def positional_encoding(length: int, dim: int) -> Tensor:
 def attend_words(encoded: Encoded, keys: Tensor, query: Tensor) -> Tensor:
     """Textual attention weights (R, L) of each row's ``query`` (R, H) over its instruction's ``keys`` (B, L, H)."""
     slots = encoded.rows
-    if slots is None:
-        return masked_softmax(torch.bmm(keys, query.unsqueeze(2)).squeeze(2), encoded.mask)
+    if slots is None:  # query x keys^T, not keys x query: its backward to the query is a plain (not transposed) read
+        return masked_softmax(torch.bmm(query.unsqueeze(1), keys.transpose(1, 2)).squeeze(1), encoded.mask)
     scores = torch.bmm(_gridded(query, slots, keys.shape[0]), keys.transpose(1, 2))[slots.rows, slots.slots]
     return masked_softmax(scores, encoded.mask[slots.rows])
 
@@ -295,7 +295,8 @@ class SelfMonitoringAgent(nn.Module):
             context, _ = pad_packed_sequence(outputs, batch_first=True, total_length=tokens.shape[1])
             h_enc, c_enc = h_n[-1], c_n[-1]
         h0 = torch.tanh(self.init_state(h_enc))
-        return self.with_keys(Encoded(context, mask, h0, c_enc))
+        # pad_packed_sequence's batch-first result is a transposed view: every step's read of it would copy it
+        return self.with_keys(Encoded(context.contiguous(), mask, h0, c_enc))
 
     def _encode_loop(self, embedded: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """The encoder LSTM as a plain loop over time: same result as the packed ``nn.LSTM`` call.
