@@ -304,7 +304,7 @@ class SelfMonitoringAgent(nn.Module):
         For CPU training only: torch's CPU backward through a packed sequence re-zeroes and
         re-adds the whole packed gate buffer at every time step, which costs more than the
         LSTM's own arithmetic. Here the instructions are taken longest first (the packed
-        layout), the input gates of all words are one product, and step t runs only the
+        layout), the input gates of every real word are one product, and step t runs only the
         instructions still longer than t, so forward and backward are proportional to the
         words, not to batch x longest instruction.
         """
