@@ -4,12 +4,12 @@
 The sim and the agent publish about ten messages per step; this says how much of a
 publish is the message's conversion and serialisation (which publishing pre-serialised
 bytes would save) and how much is delivery to each reader. For the step's three kinds of
-message (a ``PoseStamped`` like ``/agent_pose``, a ``JointState`` of 7 actions like
-``/navigable``, a 7 x ``--feature-dim`` ``Float32MultiArray`` like ``/observation``) it
-times ``--messages`` publishes of the message object and of its serialised bytes, with 0,
-1 and 2 reader processes subscribed (reliable, depth 10, the project's loopback
-profile), and ``serialize_message`` alone. Prints µs per call, best of ``--repeats``
-interleaved rounds.
+message (a ``PoseStamped`` on ``/agent_pose``, a ``JointState`` of 7 actions on
+``/navigable``, a 7 x ``--feature-dim`` ``Float32MultiArray`` on ``/observation``, each
+built by the nodes' own message code and published with its topic's QoS, on the
+project's loopback profile) it times ``--messages`` publishes of the message object and
+of its serialised bytes, with 0, 1 and 2 reader processes subscribed, and
+``serialize_message`` alone. Prints µs per call, best of ``--repeats`` interleaved rounds.
 
     .venv/bin/python bench/bench_publish.py [--messages 2000] [--repeats 3] [--feature-dim 132]
 """
@@ -17,7 +17,6 @@ interleaved rounds.
 from __future__ import annotations
 
 import argparse
-import array
 import os
 import subprocess
 import sys
@@ -34,26 +33,21 @@ from selfmon_ros.ros_env import apply_loopback_env  # noqa: E402
 READER_MATCH_TIMEOUT_S = 20.0  # for the reader processes to start and be discovered
 READER_LIFETIME_S = 300.0  # a reader exits by itself after this, whatever happens here
 SPIN_EVERY = 10  # publishes between two non-blocking spins of the publisher's node
-KINDS = ("PoseStamped", "JointState", "Float32MultiArray")
 
 
-def _qos():
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=10,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
-
-
-def _types():
+def _topics() -> dict:
+    """kind -> (the topic whose QoS it is published with, its message type)."""
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float32MultiArray
 
-    return dict(zip(KINDS, (PoseStamped, JointState, Float32MultiArray), strict=True))
+    from selfmon_ros import messages
+
+    return {
+        "PoseStamped": (messages.TOPIC_AGENT_POSE, PoseStamped),
+        "JointState": (messages.TOPIC_NAVIGABLE, JointState),
+        "Float32MultiArray": (messages.TOPIC_OBSERVATION, Float32MultiArray),
+    }
 
 
 def read(prefix: str) -> int:
@@ -62,10 +56,12 @@ def read(prefix: str) -> int:
 
     import rclpy
 
+    from selfmon_ros.ros_messages import qos_profile
+
     rclpy.init()
     node = rclpy.create_node("bench_publish_reader")
-    for kind, msg_type in _types().items():
-        node.create_subscription(msg_type, f"/{prefix}_{kind}", lambda _message: None, _qos())
+    for kind, (topic, msg_type) in _topics().items():
+        node.create_subscription(msg_type, f"/{prefix}_{kind}", lambda _message: None, qos_profile(topic))
     watch = selectors.DefaultSelector()
     watch.register(sys.stdin, selectors.EVENT_READ)
     deadline = time.monotonic() + READER_LIFETIME_S
@@ -80,24 +76,20 @@ def sample_messages(feature_dim: int) -> dict:
     """One message of each kind, shaped like a step of the synthetic benchmark."""
     import numpy as np
     from builtin_interfaces.msg import Time
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Header
 
     from selfmon_ros import markers, messages
-    from selfmon_ros.ros_messages import array_msg
+    from selfmon_ros.ros_messages import array_msg, navigable_msg
 
     stamp = Time(sec=1, nanosec=2)
     key = messages.make_key("20000000_0", 3)
-    names = ["STOP"] + [uuid.UUID(int=i).hex for i in range(1, 7)]
-    values = array.array("d", [0.5] * len(names))
-    navigable = JointState(
-        header=Header(stamp=stamp, frame_id=key), name=names, position=values, velocity=values, effort=values
-    )
+    names = [messages.STOP_NAME] + [uuid.UUID(int=i).hex for i in range(1, 7)]
+    values = np.full(len(names), 0.5)
+    values[0] = 0.0  # STOP's columns
     features = np.full((len(names), feature_dim), 0.25, dtype=np.float32)
     features[0] = 0.0  # STOP's row
     return {
         "PoseStamped": markers.pose_msg(np.array([1.0, 2.0, 0.5]), 0.7, stamp),
-        "JointState": navigable,
+        "JointState": navigable_msg(messages.check_navigable(key, names, values, values, values), stamp),
         "Float32MultiArray": array_msg(messages.flatten_features(key, features)),
     }
 
@@ -127,6 +119,8 @@ def main() -> int:
     import rclpy
     from rclpy.serialization import serialize_message
 
+    from selfmon_ros.ros_messages import qos_profile
+
     samples = sample_messages(args.feature_dim)
     raw = {kind: serialize_message(message) for kind, message in samples.items()}
     rclpy.init()
@@ -135,7 +129,10 @@ def main() -> int:
     try:
         for readers in (0, 1, 2):
             prefix = f"bench_publish_{os.getpid()}_{readers}"
-            publishers = {kind: node.create_publisher(t, f"/{prefix}_{kind}", _qos()) for kind, t in _types().items()}
+            publishers = {
+                kind: node.create_publisher(msg_type, f"/{prefix}_{kind}", qos_profile(topic))
+                for kind, (topic, msg_type) in _topics().items()
+            }
             command = [sys.executable, str(Path(__file__).resolve()), "--read", prefix]
             children = [subprocess.Popen(command, stdin=subprocess.PIPE) for _ in range(readers)]
             try:
@@ -147,7 +144,7 @@ def main() -> int:
                         )
                     rclpy.spin_once(node, timeout_sec=0.05)
                 for _ in range(args.repeats):
-                    for kind in KINDS:
+                    for kind in samples:
                         for form, payload in (("message", samples[kind]), ("bytes", raw[kind])):
                             seconds = time_publishes(publishers[kind], payload, args.messages, node)
                             cell = (readers, kind, form)
@@ -174,7 +171,7 @@ def main() -> int:
         rclpy.shutdown()
 
     print(
-        f"µs per publish, best of {args.repeats} rounds of {args.messages}; reliable, depth 10, loopback profile; "
+        f"µs per publish, best of {args.repeats} rounds of {args.messages}; each topic's QoS, loopback profile; "
         f"observation-like array 7 x {args.feature_dim}\n"
     )
     print(
@@ -183,7 +180,7 @@ def main() -> int:
         + " |"
     )
     print("|---|---:|---:|" + "---:|" * 3)
-    for kind in KINDS:
+    for kind in samples:
         cells = " | ".join(
             f"{results[(r, kind, 'message')] * 1e6:.1f} / {results[(r, kind, 'bytes')] * 1e6:.1f}" for r in (0, 1, 2)
         )
