@@ -18,14 +18,16 @@ import zipfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import networkx as nx
 import numpy as np
-import scipy.sparse
-import scipy.sparse.csgraph
 
 from graph_sim import formats
 from graph_sim.formats import FormatError, ViewpointRecord, atomic_output
+
+if TYPE_CHECKING:  # scipy and networkx are imported where they are used: a tenth of a second each at start-up
+    import networkx as nx
+    import scipy.sparse
 
 __all__ = [
     "CACHE_DIR_ENV",
@@ -191,6 +193,8 @@ def _solve_all_pairs(adjacency: scipy.sparse.csr_matrix) -> tuple[np.ndarray, np
     ``predecessors`` is one shortest-path tree rooted at ``j``, so following next hops towards
     ``j`` always ends there with exactly ``distances[i, j]`` travelled (no inconsistent ties).
     """
+    import scipy.sparse.csgraph
+
     count = adjacency.shape[0]
     distances, predecessors = scipy.sparse.csgraph.shortest_path(
         adjacency, method="D", directed=False, return_predecessors=True
@@ -271,9 +275,7 @@ class Scan:
         self.distances = distances
         self.next_hop = next_hop
         self.excluded = frozenset(excluded)
-        self.adjacency = _adjacency(self.edges, self.positions)
-        self.neighbor_indptr: np.ndarray = self.adjacency.indptr
-        self.neighbor_indices: np.ndarray = self.adjacency.indices
+        self.neighbor_indptr, self.neighbor_indices = _neighbours(self.edges, count)
 
     # ---- construction
 
@@ -410,8 +412,15 @@ class Scan:
         return rows * len(self) + self.neighbor_indices
 
     @cached_property
+    def adjacency(self) -> scipy.sparse.csr_matrix:
+        """Symmetric CSR adjacency weighted by length (what the all-pairs tables are solved on)."""
+        return _adjacency(self.edges, self.positions)
+
+    @cached_property
     def graph(self) -> nx.Graph:
         """The same graph as networkx (node attr ``position``, edge attr ``weight``)."""
+        import networkx as nx
+
         graph = nx.Graph(name=self.name)
         graph.add_nodes_from(
             (viewpoint, {"position": tuple(position)})
@@ -429,12 +438,25 @@ def _edge_lengths(edges: np.ndarray, positions: np.ndarray) -> np.ndarray:
     return np.linalg.norm(positions[edges[:, 1]] - positions[edges[:, 0]], axis=1)
 
 
+def _neighbours(edges: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR row pointers and sorted column indices (int32) of the symmetric adjacency: each
+    viewpoint's neighbours in index order, as :func:`_adjacency`'s ``indptr`` and ``indices``."""
+    rows = np.concatenate([edges[:, 0], edges[:, 1]])
+    cols = np.concatenate([edges[:, 1], edges[:, 0]])
+    order = np.lexsort((cols, rows))
+    indptr = np.zeros(count + 1, dtype=np.int32)
+    np.cumsum(np.bincount(rows, minlength=count), out=indptr[1:])
+    return indptr, cols[order].astype(np.int32)
+
+
 def _adjacency(edges: np.ndarray, positions: np.ndarray) -> scipy.sparse.csr_matrix:
     """Symmetric CSR adjacency weighted by length, sorted rows.
 
     Built from COO, which keeps explicit zeros, so coincident viewpoints stay connected (csgraph
     reads a stored zero as a zero-length edge, an absent entry as no edge).
     """
+    import scipy.sparse
+
     count = len(positions)
     lengths = _edge_lengths(edges, positions)
     rows = np.concatenate([edges[:, 0], edges[:, 1]])

@@ -34,7 +34,7 @@ from visualization_msgs.msg import MarkerArray
 from graph_sim.panorama import ActionSet
 from graph_sim.world import heading_between
 from selfmon_ros import episode_messages, markers, messages, monitor_messages
-from selfmon_ros.agent.decoding import PROGRESS, ROLLBACK
+from selfmon_ros.agent.modes import PROGRESS, ROLLBACK
 from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings, step_episodes
 from selfmon_ros.agent_node_config import (
     CONFIG_ERRORS,

@@ -17,11 +17,12 @@ from rclpy.exceptions import ParameterException
 
 from graph_sim.formats import FormatError
 from selfmon_ros import messages
-from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, checkpoint_file, load_agent
+from selfmon_ros.agent.checkpoint import load_agent
+from selfmon_ros.agent.checkpoint_header import DEFAULT_CHECKPOINT, checkpoint_file
 from selfmon_ros.agent.config import WEIGHT_PRECISIONS, AgentConfig
-from selfmon_ros.agent.decoding import GREEDY, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
 from selfmon_ros.agent.folded import ProjectionCache, check_precision
 from selfmon_ros.agent.model import SelfMonitoringAgent
+from selfmon_ros.agent.modes import GREEDY, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
 from selfmon_ros.agent.stepper import EpisodeStepper
 from selfmon_ros.agent.vocab import Vocabulary
 from selfmon_ros.messages import Limits, check_minimums

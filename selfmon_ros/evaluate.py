@@ -29,14 +29,14 @@ from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import episode_messages, messages, run_setup, scoring
 from selfmon_ros.agent.config import WEIGHT_PRECISIONS
+from selfmon_ros.agent.modes import ROLLBACK_WIDTH, WALK_MODES
 from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagError, BagWriter, read_bag
 from selfmon_ros.recorder import DomainInUse, NoFreeDomain, Recording, free_domain_recording
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env
 from selfmon_ros.supervisor import DEADLINE_GRACE_S, ChildConfigError, RunError, StopRequest, Supervisor, node_command
 
 PROG = "evaluate"
-MODES = ("greedy", "progress", "rollback")  # the agent node's (beam search needs the whole world)
-ROLLBACK_WIDTH = 5  # selfmon_ros.agent.decoding's, not imported here (it loads torch)
+MODES = WALK_MODES  # the agent node's (beam search needs the whole world)
 DEFAULT_BAG_DIR = Path("evaluation_bags")
 DEFAULT_CONCURRENT_EPISODES = 1  # measured in bench/bench_ros.py --concurrent-episodes
 

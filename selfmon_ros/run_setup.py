@@ -20,6 +20,8 @@ from graph_sim.features import COMPUTED_SOURCES, SOURCE_DIMS
 from graph_sim.formats import InstructionEpisode
 from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros import messages
+from selfmon_ros.agent.checkpoint_header import checkpoint_file, read_config
+from selfmon_ros.agent.modes import max_moves
 
 if TYPE_CHECKING:
     from selfmon_ros.bag import BagContents
@@ -143,11 +145,8 @@ class CheckpointLimits:
 
 def checkpoint_limits(args: argparse.Namespace) -> CheckpointLimits:
     """The checkpoint to give the agent, the sim's max_steps that lets it finish every episode, its features."""
-    from selfmon_ros.agent.checkpoint import checkpoint_file, read_checkpoint
-    from selfmon_ros.agent.decoding import max_moves
-
     path = checkpoint_file(args.checkpoint or "")
-    cfg = read_checkpoint(path).config
+    cfg = read_config(path)
     backtracks = None if args.max_backtracks < 0 else args.max_backtracks
     moves = max_moves(cfg.max_steps, args.mode, backtracks, args.rollback_width)
     return CheckpointLimits(path, args.max_steps or moves, cfg.view_features, cfg.view_dim)

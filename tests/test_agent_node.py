@@ -41,8 +41,8 @@ from agent_processes import (
 )
 from graph_sim.env import BatchEnv, Observation
 from selfmon_ros import episode_messages, markers, messages, node_main
-from selfmon_ros.agent import checkpoint
-from selfmon_ros.agent.decoding import GREEDY, PROGRESS
+from selfmon_ros.agent import checkpoint_header
+from selfmon_ros.agent.modes import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import EpisodeStepper, report_warnings
 from selfmon_ros.agent_node_config import AgentNodeConfig, load_stepper, progress_to_unit
 from selfmon_ros.messages import STOP_NAME
@@ -526,7 +526,7 @@ def test_bad_parameters_stop_the_node_with_a_reason(
     tiny: TinyAgent, node_env, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     missing = tmp_path / "data" / "compact_synthetic.pt"
-    monkeypatch.setattr(checkpoint, "DEFAULT_CHECKPOINT", missing)
+    monkeypatch.setattr(checkpoint_header, "DEFAULT_CHECKPOINT", missing)
     with pytest.raises(FileNotFoundError, match=f"shipped default checkpoint is missing: {missing}"):
         AgentNodeConfig("", PROGRESS, "cpu", -1, 0).checkpoint_path()
     with pytest.raises(ValueError, match="parameter 'mode' must be one of"):

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import pickle
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -16,7 +18,6 @@ import torch
 from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros.agent import checkpoint as ckpt
 from selfmon_ros.agent.checkpoint import (
-    CHECKPOINT_FORMAT_VERSION,
     CheckpointError,
     build_agent,
     load_agent,
@@ -24,6 +25,7 @@ from selfmon_ros.agent.checkpoint import (
     restore_optimizer,
     save_checkpoint,
 )
+from selfmon_ros.agent.checkpoint_header import CHECKPOINT_FORMAT_VERSION, checkpoint_file, read_config
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
@@ -287,3 +289,62 @@ def test_inference_only_checkpoint_cannot_resume(tmp_path: Path) -> None:
     build_agent(loaded)  # fine for inference
     with pytest.raises(CheckpointError, match="no optimizer state saved"):
         restore_optimizer(loaded, torch.optim.Adam(model.parameters()))
+
+
+# -- the configuration read without torch (evaluate's start-up) ---------------------------
+
+
+def test_config_is_read_without_torch_as_read_checkpoint_reads_it(saved, monkeypatch: pytest.MonkeyPatch) -> None:
+    expected = {path: read_checkpoint(path).config for path in (saved[0], checkpoint_file(""))}
+    monkeypatch.setattr(ckpt, "_torch_load", lambda _path: pytest.fail("read through torch"))
+    for path, config in expected.items():  # a training checkpoint (optimizer, train state) and the shipped one
+        assert read_config(path) == config
+
+
+def _not_a_tensor(raw) -> None:
+    raw["model"]["init_state.weight"] = 3
+
+
+def _pickled_shell(raw) -> None:
+    raw["best"] = {"payload": ShellPayload("echo never")}
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda raw: raw.update(format_version=CHECKPOINT_FORMAT_VERSION + 1),
+        lambda raw: raw.pop("format_version"),
+        lambda raw: raw.pop("vocab"),
+        lambda raw: raw.update(extra=1),
+        lambda raw: raw["config"].update(hiden=3),
+        _not_a_tensor,
+        _pickled_shell,
+        "truncate",
+    ],
+    ids=["version", "no-version", "missing-entry", "unknown-entry", "config-key", "not-a-tensor", "shell", "truncated"],
+)
+def test_a_bad_checkpoint_fails_the_config_read_as_read_checkpoint_fails(saved, edit) -> None:
+    path = saved[0]
+    if edit == "truncate":
+        path.write_bytes(path.read_bytes()[:4000])
+    elif edit is _pickled_shell:
+        raw = torch.load(path, weights_only=True)
+        edit(raw)
+        torch.save(raw, path)
+    else:
+        rewrite(path, edit)
+    with pytest.raises(Exception) as expected:
+        read_checkpoint(path)
+    with pytest.raises(type(expected.value)) as error:
+        read_config(path)
+    assert str(error.value) == str(expected.value)
+
+
+def test_evaluate_reads_its_checkpoint_limits_without_importing_torch() -> None:
+    code = (
+        "import argparse, sys; from selfmon_ros import evaluate, run_setup; "
+        "args = argparse.Namespace(checkpoint='', max_backtracks=-1, mode='progress', rollback_width=5, max_steps=0); "
+        "limits = run_setup.checkpoint_limits(args); print(limits.max_steps, 'torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out[1] == "False" and int(out[0]) > 0

@@ -190,6 +190,10 @@ def test_distances_agree_with_networkx_on_random_graph() -> None:
     for i, j in zip(*np.nonzero(np.isfinite(expected)), strict=False):
         path = scan.shortest_path(names[i], names[j])
         assert scan.path_length(path) == pytest.approx(expected[i, j], abs=1e-9)
+    # The neighbour lists, built without scipy, are the sparse adjacency's rows exactly.
+    for mine, csr in ((scan.neighbor_indptr, scan.adjacency.indptr), (scan.neighbor_indices, scan.adjacency.indices)):
+        assert mine.dtype == csr.dtype
+        np.testing.assert_array_equal(mine, csr)
 
 
 # --------------------------------------------------------------------------- errors

@@ -31,15 +31,16 @@ from typing import Any
 import torch
 
 from graph_sim.formats import FormatError, PathLike, atomic_output
+
+# Finding the file and its format constants live torch-free in checkpoint_header.
+from selfmon_ros.agent.checkpoint_header import CHECKPOINT_FORMAT_VERSION as CHECKPOINT_FORMAT_VERSION
+from selfmon_ros.agent.checkpoint_header import DEFAULT_CHECKPOINT as DEFAULT_CHECKPOINT
+from selfmon_ros.agent.checkpoint_header import OPTIONAL_KEYS, REQUIRED_KEYS
+from selfmon_ros.agent.checkpoint_header import checkpoint_file as checkpoint_file
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
 
-CHECKPOINT_FORMAT_VERSION = 1
-# The compact agent trained on the synthetic benchmark, shipped so the nodes run after install.
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "compact_synthetic.pt"
-REQUIRED_KEYS = ("format_version", "config", "vocab", "model", "iteration")
-OPTIONAL_KEYS = ("optimizer", "best", "train_state")
 _MAX_NAMES_IN_MESSAGE = 8
 
 
@@ -199,24 +200,6 @@ def _state_dict(path: Path, raw: Any) -> dict[str, torch.Tensor]:
     if not_tensors:
         raise CheckpointError(path, "model", f"entries that are not named tensors: {_names(not_tensors)}")
     return dict(raw)
-
-
-def checkpoint_file(name: PathLike, option: str = "parameter 'checkpoint'") -> Path:
-    """The checkpoint a node or command loads: ``name``, or the shipped default when it is empty.
-
-    A missing file is an error naming ``option`` and the path.
-    """
-    if str(name):
-        path = Path(name).expanduser()
-        if not path.is_file():
-            raise FileNotFoundError(f"{option}: no such file: {path}")
-        return path
-    if not DEFAULT_CHECKPOINT.is_file():
-        raise FileNotFoundError(
-            f"{option} is not set and the shipped default checkpoint is missing: {DEFAULT_CHECKPOINT} "
-            f"(set -p checkpoint:=<file.pt>)"
-        )
-    return DEFAULT_CHECKPOINT
 
 
 def read_checkpoint(path: PathLike) -> Checkpoint:

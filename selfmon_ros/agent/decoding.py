@@ -37,10 +37,16 @@ from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import CandidateTable, DecoderState, Encoded, SelfMonitoringAgent, StepOutput
 
-GREEDY, PROGRESS, BEAM, ROLLBACK = "greedy", "progress", "beam", "rollback"
-MODES = (GREEDY, PROGRESS, BEAM, ROLLBACK)
-WALK_MODES = (GREEDY, PROGRESS, ROLLBACK)
-ROLLBACK_WIDTH = 5  # the released code's beam size for progress inference
+# The modes live torch-free in agent.modes; they are part of this module's interface too.
+from selfmon_ros.agent.modes import BEAM as BEAM
+from selfmon_ros.agent.modes import GREEDY as GREEDY
+from selfmon_ros.agent.modes import MODES as MODES
+from selfmon_ros.agent.modes import PROGRESS as PROGRESS
+from selfmon_ros.agent.modes import ROLLBACK as ROLLBACK
+from selfmon_ros.agent.modes import ROLLBACK_WIDTH as ROLLBACK_WIDTH
+from selfmon_ros.agent.modes import WALK_MODES as WALK_MODES
+from selfmon_ros.agent.modes import max_moves as max_moves
+
 EVENT_MOVE, EVENT_STOP, EVENT_BACKTRACK, EVENT_MAX_STEPS = "move", "stop", "backtrack", "max_steps"
 
 Projected = Tensor | CandidateTable  # what ProjectionCache.lookup gives: g(v), or g(v) with its weight products
@@ -123,19 +129,6 @@ class StepRows(Readings):
             output=output,
             table=self.table[rows] if table is None else table,
         )
-
-
-def max_moves(max_steps: int, mode: str, max_backtracks: int | None = None, width: int = ROLLBACK_WIDTH) -> int:
-    """The most moves a walk of ``mode`` makes: ``max_steps``, plus a move there and back per
-    backtrack of progress inference (``max_backtracks`` None: ``max_steps`` of them).
-
-    ``rollback`` (``width`` candidates): its first move is never walked back; after that, one
-    viewpoint may cost a move there and back per candidate and one more after a rollback.
-    """
-    if mode == ROLLBACK:
-        return max_steps + (2 * width if width > 1 else 0) * max(max_steps - 1, 0)
-    backtracks = max_steps if max_backtracks is None else max_backtracks
-    return max_steps + (2 * backtracks if mode == PROGRESS else 0)
 
 
 def evaluate(
