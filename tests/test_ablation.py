@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from selfmon_ros.agent.ablation import EVALUATED, SPLITS, format_tables, plot_figures, run_name, write_figures
+from selfmon_ros.agent.ablation import EVALUATED, SPLITS, Decoding, format_tables, plot_figures, run_name, write_figures
 
 METRIC_KEYS = ("nav_error", "success", "oracle_success", "spl", "ndtw", "length")
 
@@ -32,6 +32,8 @@ def test_table_has_every_row_with_mean_and_spread():
     assert "rollback with 5 candidates" in table
     single = format_tables(results, iterations=10, seeds=[0])
     assert "±" not in single
+    options = format_tables(results, iterations=10, seeds=[0], decoding=Decoding(7, 0.05, 3))
+    assert "beam rows with 7 beams, rollback with 3 candidates, the text rule with margin 0.05" in options
 
 
 def test_seed_zero_keeps_the_plain_run_name():

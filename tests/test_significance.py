@@ -63,6 +63,34 @@ def test_ablation_tables_mark_which_claims_hold() -> None:
     assert any(line.startswith("| co-grounding | 0.") and "[" in line for line in lines)  # seed intervals
 
 
+def test_every_adjacent_pair_of_rows_is_tested_not_only_the_claims() -> None:
+    rng = np.random.default_rng(1)
+    episodes = [f"{i}_0" for i in range(200)]
+
+    def row(rate: float) -> dict:
+        success = (rng.random(len(episodes)) < rate).astype(float)
+        per_episode = {e: [s, s * 0.9] for e, s in zip(episodes, success, strict=True)}
+        return {
+            "val_unseen": {
+                "per_seed": [
+                    {"final": {"success": success.mean(), "spl": 0.9 * success.mean()}, "per_episode": per_episode}
+                ]
+            }
+        }
+
+    names = ["vision-blind", "language-blind", "baseline (follower)", "co-grounding", "beam w/o PM", "beam + PM"]
+    results = {name: row(0.2 + 0.1 * i) for i, name in enumerate(names)}
+    lines = significance_tables(results, names, ["val_unseen"])
+    tested = {line.split(" | ")[0] for line in lines if " > " in line or " vs " in line}
+    assert tested == {
+        "| language-blind vs vision-blind",
+        "| baseline (follower) vs language-blind",
+        "| co-grounding > baseline (follower)",  # a claim: tested once, as the claim
+        "| beam w/o PM vs co-grounding",
+        "| beam + PM > beam w/o PM",
+    }
+
+
 def test_two_ablation_runs_are_compared_row_by_row(tmp_path, capsys) -> None:
     rng = np.random.default_rng(1)
     episodes = [f"{i}_0" for i in range(400)]

@@ -30,6 +30,7 @@ from graph_sim.dataset import FEATURES_FILE, DatasetPaths, default_dataset_dir, 
 from graph_sim.features import FEATURE_SOURCES, FeatureSpec
 from selfmon_ros.agent import significance
 from selfmon_ros.agent.config import add_set_argument
+from selfmon_ros.agent.modes import ROLLBACK_WIDTH
 
 SPLITS = ("val_seen", "val_unseen")
 TABLE_COLUMNS = ("nav_error", "success", "oracle_success", "spl", "ndtw")
@@ -69,6 +70,21 @@ EVALUATED = (
     ("beam w/o PM", "cogrounding", "beam"),
     ("beam + PM", "selfmon", "beam"),
 )
+
+
+@dataclass(frozen=True)
+class Decoding:
+    """How the inference-only rows decode (the command's --beam-size, --progress-margin, --rollback-width)."""
+
+    beam_size: int = 15  # the paper's
+    progress_margin: float = 0.0  # the text's rule: walk back at any fall of the estimate
+    rollback_width: int = ROLLBACK_WIDTH  # the released code's beam of 5
+
+    def describe(self) -> str:
+        return (
+            f"beam rows with {self.beam_size} beams, rollback with {self.rollback_width} candidates, "
+            f"the text rule with margin {self.progress_margin:g}"
+        )
 
 
 @dataclass(frozen=True)
@@ -166,7 +182,7 @@ def evaluate_rows(
     experiment: Experiment,
     runs: Path,
     seeds: Sequence[int],
-    beam_size: int,
+    decoding: Decoding,
     evaluated: Sequence[tuple[str, str, str]] = EVALUATED,
     oracle: bool = False,
 ) -> dict[str, dict]:
@@ -189,7 +205,7 @@ def evaluate_rows(
             results.setdefault("oracle", {})[split] = {"final": data.score(split, oracle_submission(data.world, items))}
     per_seed: dict[str, dict[str, list[dict]]] = {}
     for seed in seeds:
-        _evaluate_seed(data, experiment.splits, runs, seed, beam_size, evaluated, per_seed, results)
+        _evaluate_seed(data, experiment.splits, runs, seed, decoding, evaluated, per_seed, results)
     for name, splits in per_seed.items():
         for split, rows in splits.items():
             merged = results.setdefault(name, {}).setdefault(split, {})
@@ -206,7 +222,7 @@ def _evaluate_seed(
     splits: Sequence[str],
     runs: Path,
     seed: int,
-    beam_size: int,
+    decoding: Decoding,
     evaluated: Sequence[tuple[str, str, str]],
     per_seed: dict,
     results: dict,
@@ -223,8 +239,18 @@ def _evaluate_seed(
         model, checkpoint = models[run]
         for split in splits:
             start = time.perf_counter()
-            cfg = checkpoint.config.replace(beam_size=beam_size)
-            result = run_inference(model, checkpoint.vocab, data.world, data.feature, data.splits[split], mode, cfg)
+            cfg = checkpoint.config.replace(beam_size=decoding.beam_size)
+            result = run_inference(
+                model,
+                checkpoint.vocab,
+                data.world,
+                data.feature,
+                data.splits[split],
+                mode,
+                cfg,
+                progress_margin=decoding.progress_margin,
+                rollback_width=decoding.rollback_width,
+            )
             row = evaluate_result(result, data.world, data.splits[split])
             row.update(seconds=time.perf_counter() - start, iteration=checkpoint.iteration, seed=seed)
             scores = metrics_per_episode(result, data.world, data.splits[split])["final"]
@@ -309,11 +335,10 @@ def format_tables(
     results: Mapping[str, Mapping],
     iterations: int,
     seeds: Sequence[int],
-    beam_size: int = 15,
+    decoding: Decoding = Decoding(),
     splits: Sequence[str] = SPLITS,
     evaluated: Sequence[tuple[str, str, str]] = EVALUATED,
 ) -> str:
-    from selfmon_ros.agent.decoding import ROLLBACK_WIDTH  # (torch only where it is needed)
 
     names = [n for n in ("random", "oracle") if n in results] + [n for n, _, _ in evaluated]
     spread = len(seeds) > 1
@@ -321,7 +346,7 @@ def format_tables(
         f"Compact preset, {iterations} training iterations (batch 64), {len(seeds)} seed(s) "
         f"({', '.join(map(str, seeds))}); greedy decoding unless the row says otherwise; "
         + ("mean ± standard deviation over seeds; " if spread else "")
-        + f"beam rows with {beam_size} beams, rollback with {ROLLBACK_WIDTH} candidates; "
+        + f"{decoding.describe()}; "
         + "random is one run of graph_sim's random agent"
         + ("; oracle follows the shortest path." if "oracle" in results else "."),
         "",
@@ -385,9 +410,22 @@ def significance_tables(results: Mapping[str, Mapping], names: Sequence[str], sp
         "|---|---|---:|---|---:|---|",
     ]
     for before, after in pairs:
-        for split in splits:
-            cells = significance.delta_cells(results[before][split]["per_seed"], results[after][split]["per_seed"])
-            lines.append(f"| {after} > {before} | {split} | " + " | ".join(cells) + " |")
+        lines += _delta_rows(results, before, after, ">", splits)
+    adjacent = [(a, b) for a, b in zip(seeded, seeded[1:], strict=False) if (a, b) not in CLAIMS]
+    if adjacent:
+        lines += ["", "Every other pair of adjacent rows, the same test (no ordering claimed):", ""]
+        lines += ["| pair | split | ΔSR | real | ΔSPL | real |", "|---|---|---:|---|---:|---|"]
+        for before, after in adjacent:
+            lines += _delta_rows(results, before, after, "vs", splits)
+    return lines
+
+
+def _delta_rows(results: Mapping[str, Mapping], before: str, after: str, relation: str, splits: Sequence[str]):
+    """One table line per split: ``after`` minus ``before``, paired over episodes pooled over seeds."""
+    lines = []
+    for split in splits:
+        cells = significance.delta_cells(results[before][split]["per_seed"], results[after][split]["per_seed"])
+        lines.append(f"| {after} {relation} {before} | {split} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -491,6 +529,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (one run per row and seed)")
     parser.add_argument("--jobs", type=int, default=2, help="trainings at a time")
     parser.add_argument("--beam-size", type=int, default=15, help="beam width of the beam rows (the paper's 15)")
+    margin_help = "text-rule row: walk back only when the estimate falls by more than this (default 0: any fall)"
+    parser.add_argument("--progress-margin", type=float, default=0.0, help=margin_help)
+    width_help = f"rollback row: candidates per viewpoint (default {ROLLBACK_WIDTH}, the released code's beam size)"
+    parser.add_argument("--rollback-width", type=int, default=ROLLBACK_WIDTH, help=width_help)
     args = parser.parse_args(argv)
     known = {n for n, _, _ in EVALUATED}
     unknown = sorted(set(args.skip) - known)
@@ -515,11 +557,12 @@ def _ablation(args: argparse.Namespace, evaluated: list) -> int:
     experiment = experiment_from_args(args)
     args.out.mkdir(parents=True, exist_ok=True)
     seconds = train_rows(rows, experiment, args.runs, args.iterations, args.eval_every, args.seeds, args.jobs)
-    results = evaluate_rows(experiment, args.runs, args.seeds, args.beam_size, evaluated, args.oracle)
+    decoding = Decoding(args.beam_size, args.progress_margin, args.rollback_width)
+    results = evaluate_rows(experiment, args.runs, args.seeds, decoding, evaluated, args.oracle)
     if not write_figures(results, args.out):
         print("no attention and progress figures: they draw the '+ progress monitor' row, which was skipped")
     plot_training_curves(args.runs, rows, args.seeds, args.out)
-    table = format_tables(results, args.iterations, args.seeds, args.beam_size, experiment.splits, evaluated)
+    table = format_tables(results, args.iterations, args.seeds, decoding, experiment.splits, evaluated)
     (args.out / "table.md").write_text(table)
     costs = run_costs(args.runs, rows, args.seeds)
     summary = dict(results=results, train_seconds=seconds, runs=costs, iterations=args.iterations, seeds=args.seeds)
