@@ -16,11 +16,13 @@ from typing import Any, TypeVar
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
+from rclpy.qos import QoSProfile
 from rclpy.subscription import Subscription
 
 from graph_sim.command import EXIT_USAGE, skip_collection_at_exit
@@ -102,9 +104,16 @@ def declare_parameters(node: Node, specs: Mapping[str, ParameterSpec]) -> dict[s
     return values
 
 
-def publisher(node: Node, kind: type, topic: str) -> Publisher:
-    """A publisher of ``topic`` with the QoS of the topic contract."""
-    return node.create_publisher(kind, topic, qos_profile(topic))
+# A publisher without rclpy's default event handlers (a warning when a reader of an
+# incompatible QoS or type appears): such a reader's own handlers warn on its side, while
+# the publisher's two are walked, in Python, on every turn of the executor. Without them a
+# 540-episode evaluate took 2.1-2.2 s (8-10% of its CPU) less. Subscriptions keep theirs.
+QUIET_PUBLISHER_EVENTS = PublisherEventCallbacks(use_default_callbacks=False)
+
+
+def publisher(node: Node, kind: type, topic: str, qos: QoSProfile | None = None) -> Publisher:
+    """A publisher of ``topic`` with the QoS of the topic contract (or ``qos``)."""
+    return node.create_publisher(kind, topic, qos or qos_profile(topic), event_callbacks=QUIET_PUBLISHER_EVENTS)
 
 
 def subscriber(node: Node, kind: type, topic: str, callback: Callable[[Any], None]) -> Subscription:

@@ -103,7 +103,6 @@ class Recording:
 
     def __init__(self, domain_id: int):
         import rclpy
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.serialization import deserialize_message
         from rclpy.signals import SignalHandlerOptions
 
@@ -117,9 +116,10 @@ class Recording:
         self.domain_id = domain_id
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("evaluate_recorder", context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        # Subscriptions only: no parameter services to answer, so no executor is needed (see spin()).
+        self.node = rclpy.create_node("evaluate_recorder", context=self.context, start_parameter_services=False)
+        self._taking: list[tuple[Any, type, Callable[[bytes], None]]] = []  # (handle, class, callback)
+        self._wait_set: Any = None
 
     def record(self, writer: BagWriter, expected_ids: set[str], on_episode: Callable[[dict[str, Any]], None]) -> None:
         """Subscribe to every topic of ``writer``'s bag (after the domain has been found free: nothing
@@ -131,8 +131,13 @@ class Recording:
         for topic, msgtype in writer.topics.items():
             spec = messages.TOPIC_QOS[topic]  # the topic's own QoS, reliable, with the recorder's deeper history
             qos = qos_profile(replace(spec, reliability=messages.RELIABLE, depth=max(spec.depth, RECORD_DEPTH)))
+            kind = _message_class(msgtype)
             on_message = partial(self._on_message, topic)
-            self.node.create_subscription(_message_class(msgtype), topic, on_message, qos, raw=True)
+            subscription = self.node.create_subscription(kind, topic, on_message, qos, raw=True)
+            self._taking.append((subscription.handle, kind, on_message))
+        from rclpy.impl.implementation_singleton import rclpy_implementation
+
+        self._wait_set = rclpy_implementation.WaitSet(len(self._taking), 0, 0, 0, 0, 0, self.context.handle)
 
     def _on_message(self, topic: str, data: bytes) -> None:
         finished = topic == messages.TOPIC_EPISODE_RESULT  # synced once written: it survives a kill
@@ -167,7 +172,29 @@ class Recording:
         )
 
     def spin(self, seconds: float = SPIN_PERIOD_S) -> None:
-        self.executor.spin_once(timeout_sec=seconds)
+        """Wait up to ``seconds`` for messages, then take every message waiting on every topic.
+
+        An executor's spin takes one message and rebuilds its wait set, in Python, from every
+        entity of the node for each: most of the recorder's time when it went through one. Here
+        one wait set of the subscriptions is reused and every ready subscription is drained,
+        each message handed on as the bytes it arrived as. Before :meth:`record` there is
+        nothing to take (the probe of a free domain reads the graph, which DDS keeps current).
+        """
+        if self._wait_set is None:
+            time.sleep(seconds)
+            return
+        wait_set = self._wait_set
+        wait_set.clear_entities()
+        for handle, _, _ in self._taking:
+            wait_set.add_subscription(handle)
+        wait_set.wait(int(seconds * 1e9))
+        ready = wait_set.get_ready_entities("subscription")
+        for handle, kind, on_message in self._taking:
+            if handle.pointer not in ready:
+                continue
+            with handle:
+                while (taken := handle.take_message(kind, True)) is not None:
+                    on_message(taken[0])
 
     def spin_for(self, seconds: float) -> None:
         deadline = time.monotonic() + seconds
@@ -178,7 +205,7 @@ class Recording:
         """Stop listening, then write out what is queued (the caller closes the bag)."""
         import rclpy
 
-        self.executor.shutdown()
+        self._wait_set, self._taking = None, []
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
         if self._writing is not None:

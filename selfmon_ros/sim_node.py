@@ -79,9 +79,7 @@ class SimNode(Node):
         announce_qos = replace(
             messages.TOPIC_QOS[messages.TOPIC_EPISODE_INSTRUCTION], depth=self.config.concurrent_episodes
         )
-        self._announce_pub = self.create_publisher(
-            KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, qos_profile(announce_qos)
-        )
+        self._announce_pub = publisher(self, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, qos_profile(announce_qos))
         self._navigable_pub = publisher(self, JointState, messages.TOPIC_NAVIGABLE)
         self._observation_pub = publisher(self, Float32MultiArray, messages.TOPIC_OBSERVATION)
         self._result_pub = publisher(self, String, messages.TOPIC_EPISODE_RESULT)
