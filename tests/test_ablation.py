@@ -70,3 +70,20 @@ def test_training_curves_read_each_runs_log_and_are_drawn_only_when_there_is_one
         (run / "log.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
     path = plot_training_curves(tmp_path, TRAINED, [0, 1], tmp_path)
     assert path == tmp_path / "training.png" and path.stat().st_size > 1000
+
+
+def test_failure_table_sums_each_rows_failures_over_seeds():
+    from selfmon_ros.agent.ablation import failure_table
+    from selfmon_ros.agent.monitor import NEVER_NEAR, PASSED, STOPPED_SHORT
+
+    def seed(passed: int, short: int, never: int) -> dict:
+        return {"failures": {PASSED: passed, STOPPED_SHORT: short, NEVER_NEAR: never}}
+
+    results = {
+        "co-grounding": {"val_unseen": {"per_seed": [seed(1, 2, 1), seed(3, 0, 1)]}},
+        "random": {"val_unseen": {"final": {}}},  # no per-seed runs: no line
+    }
+    lines = failure_table(results, ["random", "co-grounding"], ["val_unseen"])
+    assert "| co-grounding | val_unseen | 8 | 4 (50%) | 2 (25%) | 2 (25%) |" in lines
+    assert not any(line.startswith("| random") for line in lines)
+    assert failure_table({"random": {"val_unseen": {}}}, ["random"], ["val_unseen"]) == []

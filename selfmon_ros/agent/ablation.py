@@ -18,6 +18,7 @@ import os
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -229,6 +230,7 @@ def _evaluate_seed(
 ) -> None:
     from selfmon_ros.agent.checkpoint import load_agent
     from selfmon_ros.agent.inference import evaluate_result, metrics_per_episode, run_inference, write_outputs
+    from selfmon_ros.agent.monitor import FAILURE_KINDS, failure
 
     models = {}
     figure_split = splits[-1]
@@ -255,6 +257,9 @@ def _evaluate_seed(
             row.update(seconds=time.perf_counter() - start, iteration=checkpoint.iteration, seed=seed)
             scores = metrics_per_episode(result, data.world, data.splits[split])["final"]
             row["per_episode"] = {k: [m.success, m.spl] for k, m in scores.items()}  # for the paired tests
+            by_id = {e.instr_id: e for e in data.splits[split]}
+            ended = Counter(failure(d, by_id[d.instr_id], data.world) for d in result.episodes)
+            row["failures"] = {kind: ended.get(kind, 0) for kind in FAILURE_KINDS}
             per_seed.setdefault(name, {}).setdefault(split, []).append(row)
             write_outputs(result, runs / "outputs" / f"{run}_{mode}_{split}")
             if seed == 0 and base_run == "selfmon" and mode == "greedy" and split == figure_split:
@@ -380,7 +385,29 @@ def format_tables(
                 f"| {name} | {split} | {lb['nav_error']:.2f} | {lb['success']:.3f} | {lb['oracle_success']:.3f} "
                 f"| {lb['spl']:.3f} | {lb['length']:.1f} |"
             )
-    return "\n".join(lines + significance_tables(results, names, splits)) + "\n"
+    return "\n".join(lines + significance_tables(results, names, splits) + failure_table(results, names, splits)) + "\n"
+
+
+def failure_table(results: Mapping[str, Mapping], names: Sequence[str], splits: Sequence[str]) -> list[str]:
+    """How each row's failed episodes ended (final paths), summed over seeds: what a monitor should change."""
+    from selfmon_ros.agent.monitor import FAILURE_KINDS  # (torch: only once there are results)
+
+    rows = [n for n in names if all("failures" in r for s in splits for r in results[n][s].get("per_seed", ()))]
+    rows = [n for n in rows if all(results[n][s].get("per_seed") for s in splits)]
+    if not rows:
+        return []
+    lines = ["", "How the failed episodes end (final paths, summed over seeds; selfmon_ros.agent.monitor.failure):", ""]
+    lines += [
+        "| row | split | failed | " + " | ".join(FAILURE_KINDS) + " |",
+        "|---|---|---:|" + "---:|" * len(FAILURE_KINDS),
+    ]
+    for name in rows:
+        for split in splits:
+            counts = [sum(r["failures"][kind] for r in results[name][split]["per_seed"]) for kind in FAILURE_KINDS]
+            total = sum(counts)
+            cells = [f"{c} ({c / total:.0%})" if total else "0" for c in counts]
+            lines.append(f"| {name} | {split} | {total} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def significance_tables(results: Mapping[str, Mapping], names: Sequence[str], splits: Sequence[str]) -> list[str]:

@@ -27,6 +27,7 @@ from selfmon_ros.agent.inference import InferenceResult
 
 CALIBRATION_BINS = np.linspace(-1.0, 1.0, 11)
 PASSED, STOPPED_SHORT, NEVER_NEAR = "passed the goal without stopping", "stopped short", "never near the goal"
+FAILURE_KINDS = (PASSED, STOPPED_SHORT, NEVER_NEAR)
 
 
 def evaluated_steps(
@@ -110,7 +111,7 @@ def monitor_quality(
         "fall_predicts_away_auroc": auroc(falls, away),
         "calibration": calibration,
         "episodes": len(result.episodes),
-        "failures": {kind: failures.get(kind, 0) for kind in (PASSED, STOPPED_SHORT, NEVER_NEAR)},
+        "failures": {kind: failures.get(kind, 0) for kind in FAILURE_KINDS},
     }
 
 
