@@ -440,7 +440,9 @@ def _edge_lengths(edges: np.ndarray, positions: np.ndarray) -> np.ndarray:
 
 def _neighbours(edges: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
     """CSR row pointers and sorted column indices (int32) of the symmetric adjacency: each
-    viewpoint's neighbours in index order, as :func:`_adjacency`'s ``indptr`` and ``indices``."""
+    viewpoint's neighbours in index order, as :func:`_adjacency`'s ``indptr`` and ``indices``
+    for edges that are unique and not loops (what :meth:`Scan.from_records` builds; scipy
+    would merge a repeated edge, this keeps it twice)."""
     rows = np.concatenate([edges[:, 0], edges[:, 1]])
     cols = np.concatenate([edges[:, 1], edges[:, 0]])
     order = np.lexsort((cols, rows))

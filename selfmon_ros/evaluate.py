@@ -69,8 +69,9 @@ def _run_inputs(args: argparse.Namespace) -> _RunInputs:
 def _inputs_and_domain(args: argparse.Namespace, stop: StopRequest) -> tuple[_RunInputs, Recording] | int:
     """The run's inputs and a recorder on a free domain, or the exit status that ends the run.
 
-    The inputs are read (the checkpoint imports torch: seconds) while the recorder listens
-    for a free domain; an error in the inputs is reported before one in finding a domain.
+    The inputs (dataset, episodes, the checkpoint's configuration) are read while the
+    recorder listens for a free domain; an error in the inputs is reported before one in
+    finding a domain.
     """
     recording: Recording | None = None
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="run-inputs") as pool:

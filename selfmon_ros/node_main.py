@@ -105,7 +105,8 @@ def declare_parameters(node: Node, specs: Mapping[str, ParameterSpec]) -> dict[s
 
 
 # A publisher without rclpy's default event handlers (a warning when a reader of an
-# incompatible QoS or type appears): such a reader's own handlers warn on its side, while
+# incompatible QoS or type appears): a reader with rclpy's defaults warns on its own side
+# (ros2 topic echo, RViz; evaluate's recorder has no executor and warns of nothing), while
 # the publisher's two are walked, in Python, on every turn of the executor. Without them a
 # 540-episode evaluate took 2.1-2.2 s (8-10% of its CPU) less. Subscriptions keep theirs.
 QUIET_PUBLISHER_EVENTS = PublisherEventCallbacks(use_default_callbacks=False)

@@ -179,6 +179,9 @@ class Recording:
         one wait set of the subscriptions is reused and every ready subscription is drained,
         each message handed on as the bytes it arrived as. Before :meth:`record` there is
         nothing to take (the probe of a free domain reads the graph, which DDS keeps current).
+        The subscriptions' QoS event handlers are not waited on, so an incompatible publisher
+        is not reported here; on the run's own domain only the run's nodes publish, with the
+        QoS of the topic contract the recorder subscribes with.
         """
         if self._wait_set is None:
             time.sleep(seconds)

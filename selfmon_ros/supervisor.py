@@ -218,7 +218,7 @@ class Supervisor:
                     f"{len(missing)} of {len(self.expected)} episodes without a result: "
                     f"{missing[:10]}{' ...' if len(missing) > 10 else ''}"
                 )
-            if now - checked_at < CHILD_CHECK_PERIOD_S:  # the loop turns once per message: not a waitpid each
+            if now - checked_at < CHILD_CHECK_PERIOD_S:  # the loop turns once per batch of messages: not a waitpid each
                 continue
             checked_at = now
             for name, child in list(self.children.items()):

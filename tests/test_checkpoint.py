@@ -305,8 +305,8 @@ def _not_a_tensor(raw) -> None:
     raw["model"]["init_state.weight"] = 3
 
 
-def _pickled_shell(raw) -> None:
-    raw["best"] = {"payload": ShellPayload("echo never")}
+def _none_for_a_tensor(raw) -> None:
+    raw["model"]["init_state.weight"] = None
 
 
 @pytest.mark.parametrize(
@@ -317,20 +317,33 @@ def _pickled_shell(raw) -> None:
         lambda raw: raw.pop("vocab"),
         lambda raw: raw.update(extra=1),
         lambda raw: raw["config"].update(hiden=3),
+        lambda raw: raw.update(iteration=-1),
+        lambda raw: raw.update(vocab={"words": 3}),
+        lambda raw: raw.update(best=[1]),
+        lambda raw: raw.update(optimizer={"x": 1}),
         _not_a_tensor,
-        _pickled_shell,
+        _none_for_a_tensor,
         "truncate",
     ],
-    ids=["version", "no-version", "missing-entry", "unknown-entry", "config-key", "not-a-tensor", "shell", "truncated"],
+    ids=[
+        "version",
+        "no-version",
+        "missing-entry",
+        "unknown-entry",
+        "config-key",
+        "iteration",
+        "vocab",
+        "best",
+        "optimizer",
+        "not-a-tensor",
+        "none-for-a-tensor",
+        "truncated",
+    ],
 )
 def test_a_bad_checkpoint_fails_the_config_read_as_read_checkpoint_fails(saved, edit) -> None:
     path = saved[0]
     if edit == "truncate":
         path.write_bytes(path.read_bytes()[:4000])
-    elif edit is _pickled_shell:
-        raw = torch.load(path, weights_only=True)
-        edit(raw)
-        torch.save(raw, path)
     else:
         rewrite(path, edit)
     with pytest.raises(Exception) as expected:
@@ -338,6 +351,14 @@ def test_a_bad_checkpoint_fails_the_config_read_as_read_checkpoint_fails(saved, 
     with pytest.raises(type(expected.value)) as error:
         read_config(path)
     assert str(error.value) == str(expected.value)
+
+
+def test_the_config_read_runs_no_pickled_code(saved, tmp_path: Path) -> None:
+    path, marker = saved[0], tmp_path / "ran"
+    rewrite(path, lambda raw: raw.update(best={"payload": ShellPayload(f"touch {marker}")}))
+    with pytest.raises(CheckpointError, match="holds pickled Python objects"):
+        read_config(path)
+    assert not marker.exists()
 
 
 def test_evaluate_reads_its_checkpoint_limits_without_importing_torch() -> None:

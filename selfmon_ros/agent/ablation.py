@@ -440,14 +440,16 @@ def significance_tables(results: Mapping[str, Mapping], names: Sequence[str], sp
         lines += _delta_rows(results, before, after, ">", splits)
     adjacent = [(a, b) for a, b in zip(seeded, seeded[1:], strict=False) if (a, b) not in CLAIMS]
     if adjacent:
-        lines += ["", "Every other pair of adjacent rows, the same test (no ordering claimed):", ""]
+        lines += ["", "The remaining adjacent pairs of rows, the same test (no ordering claimed):", ""]
         lines += ["| pair | split | ΔSR | real | ΔSPL | real |", "|---|---|---:|---|---:|---|"]
         for before, after in adjacent:
             lines += _delta_rows(results, before, after, "vs", splits)
     return lines
 
 
-def _delta_rows(results: Mapping[str, Mapping], before: str, after: str, relation: str, splits: Sequence[str]):
+def _delta_rows(
+    results: Mapping[str, Mapping], before: str, after: str, relation: str, splits: Sequence[str]
+) -> list[str]:
     """One table line per split: ``after`` minus ``before``, paired over episodes pooled over seeds."""
     lines = []
     for split in splits:

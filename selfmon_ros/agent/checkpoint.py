@@ -30,25 +30,17 @@ from typing import Any
 
 import torch
 
-from graph_sim.formats import FormatError, PathLike, atomic_output
+from graph_sim.formats import PathLike, atomic_output
 
-# Finding the file and its format constants live torch-free in checkpoint_header.
+# Finding the file, the format and the checks that need no tensor live torch-free in checkpoint_header.
 from selfmon_ros.agent.checkpoint_header import CHECKPOINT_FORMAT_VERSION as CHECKPOINT_FORMAT_VERSION
 from selfmon_ros.agent.checkpoint_header import DEFAULT_CHECKPOINT as DEFAULT_CHECKPOINT
-from selfmon_ros.agent.checkpoint_header import OPTIONAL_KEYS, REQUIRED_KEYS
+from selfmon_ros.agent.checkpoint_header import MAX_NAMES_IN_MESSAGE, check_entries, listed_names, rebuild_entry
+from selfmon_ros.agent.checkpoint_header import CheckpointError as CheckpointError
 from selfmon_ros.agent.checkpoint_header import checkpoint_file as checkpoint_file
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
-
-_MAX_NAMES_IN_MESSAGE = 8
-
-
-class CheckpointError(FormatError):
-    """A checkpoint file cannot be used; the message names the file, the entry and the problem."""
-
-    def __init__(self, file: PathLike, entry: str | None, problem: str):
-        super().__init__(str(file), None, entry, problem)
 
 
 @dataclass
@@ -63,12 +55,6 @@ class Checkpoint:
     best: dict[str, Any] = field(default_factory=dict)
     train_state: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None
-
-
-def _names(names: list[str]) -> str:
-    shown = ", ".join(names[:_MAX_NAMES_IN_MESSAGE])
-    hidden = len(names) - _MAX_NAMES_IN_MESSAGE
-    return shown + (f" and {hidden} more" if hidden > 0 else "")
 
 
 def save_checkpoint(
@@ -183,22 +169,12 @@ def _load_failed(path: Path, kind: str, detail: str) -> CheckpointError:
     )
 
 
-def _rebuild(path: Path, entry: str, raw: Any, kind: type[AgentConfig] | type[Vocabulary]) -> Any:
-    """``kind.from_dict`` of a saved dictionary; any way it fails is a :class:`CheckpointError`."""
-    if not isinstance(raw, dict):
-        raise CheckpointError(path, entry, f"expected a dictionary, got {type(raw).__name__}")
-    try:
-        return kind.from_dict(raw, source=f"{path} ({entry})")
-    except (FormatError, KeyError, TypeError, ValueError) as error:
-        raise CheckpointError(path, entry, f"does not make a valid {kind.__name__}: {error}") from error
-
-
 def _state_dict(path: Path, raw: Any) -> dict[str, torch.Tensor]:
     if not isinstance(raw, Mapping):
         raise CheckpointError(path, "model", f"expected a state dict, got {type(raw).__name__}")
     not_tensors = sorted(str(k) for k, v in raw.items() if not isinstance(k, str) or not isinstance(v, torch.Tensor))
     if not_tensors:
-        raise CheckpointError(path, "model", f"entries that are not named tensors: {_names(not_tensors)}")
+        raise CheckpointError(path, "model", f"entries that are not named tensors: {listed_names(not_tensors)}")
     return dict(raw)
 
 
@@ -206,33 +182,11 @@ def read_checkpoint(path: PathLike) -> Checkpoint:
     """Load and validate a checkpoint's content without building a model."""
     path = Path(path)
     raw = _torch_load(path)
-    if not isinstance(raw, Mapping):
-        raise CheckpointError(path, None, f"expected a dictionary of checkpoint entries, got {type(raw).__name__}")
-    if "format_version" not in raw:
-        raise CheckpointError(path, "format_version", "missing: not a selfmon_ros agent checkpoint")
-    version = raw["format_version"]
-    if version != CHECKPOINT_FORMAT_VERSION:
-        raise CheckpointError(
-            path, "format_version", f"is {version!r}, but this code reads format {CHECKPOINT_FORMAT_VERSION}"
-        )
-    missing = [key for key in REQUIRED_KEYS if key not in raw]
-    if missing:
-        raise CheckpointError(path, None, f"missing entries: {', '.join(missing)}")
-    unknown = sorted(str(key) for key in raw if key not in REQUIRED_KEYS + OPTIONAL_KEYS)
-    if unknown:
-        raise CheckpointError(path, None, f"unknown entries: {_names(unknown)}")
-    iteration = raw["iteration"]
-    if not isinstance(iteration, int) or isinstance(iteration, bool) or iteration < 0:
-        raise CheckpointError(path, "iteration", f"expected a non-negative integer, got {iteration!r}")
-    optimizer = raw.get("optimizer")
-    if optimizer is not None and not (isinstance(optimizer, Mapping) and {"state", "param_groups"} <= set(optimizer)):
-        raise CheckpointError(path, "optimizer", "expected an optimizer state_dict with 'state' and 'param_groups'")
-    for key in ("best", "train_state"):
-        if not isinstance(raw.get(key, {}), Mapping):
-            raise CheckpointError(path, key, f"expected a dictionary, got {type(raw[key]).__name__}")
+    check_entries(path, raw)
+    iteration, optimizer = raw["iteration"], raw.get("optimizer")
     return Checkpoint(
-        config=_rebuild(path, "config", raw["config"], AgentConfig),
-        vocab=_rebuild(path, "vocab", raw["vocab"], Vocabulary),
+        config=rebuild_entry(path, "config", raw["config"], AgentConfig),
+        vocab=rebuild_entry(path, "vocab", raw["vocab"], Vocabulary),
         model_state=_state_dict(path, raw["model"]),
         iteration=iteration,
         optimizer_state=None if optimizer is None else dict(optimizer),
@@ -256,21 +210,21 @@ def check_state_fits(
     unexpected = [name for name in state if name not in expected]
     problems = []
     if missing:
-        problems.append(f"missing tensors {_names(missing)}")
+        problems.append(f"missing tensors {listed_names(missing)}")
     if unexpected:
-        problems.append(f"unexpected tensors {_names(unexpected)}")
+        problems.append(f"unexpected tensors {listed_names(unexpected)}")
     mismatched = [
         (name, tuple(state[name].shape), tuple(tensor.shape))
         for name, tensor in expected.items()
         if name in state and state[name].shape != tensor.shape
     ]
-    for name, saved, wanted in mismatched[:_MAX_NAMES_IN_MESSAGE]:
+    for name, saved, wanted in mismatched[:MAX_NAMES_IN_MESSAGE]:
         note = ""
         if wanted and wanted[0] == vocab_size and saved and saved[0] != vocab_size:
             note = f" (the vocabulary has {vocab_size} words, these weights were trained with {saved[0]})"
         problems.append(f"{name} has shape {saved}, the model built from the config expects {wanted}{note}")
-    if len(mismatched) > _MAX_NAMES_IN_MESSAGE:
-        problems.append(f"and {len(mismatched) - _MAX_NAMES_IN_MESSAGE} more shape mismatches")
+    if len(mismatched) > MAX_NAMES_IN_MESSAGE:
+        problems.append(f"and {len(mismatched) - MAX_NAMES_IN_MESSAGE} more shape mismatches")
     if problems:
         problem = "state dict does not fit the config and vocabulary: " + "; ".join(problems)
         raise CheckpointError(path, "model", problem)
