@@ -233,6 +233,7 @@ def _evaluate_seed(
     from selfmon_ros.agent.monitor import FAILURE_KINDS, failure
 
     models = {}
+    by_id = {split: {e.instr_id: e for e in data.splits[split]} for split in splits}
     figure_split = splits[-1]
     for name, base_run, mode in evaluated:
         run = run_name(base_run, seed)
@@ -257,8 +258,7 @@ def _evaluate_seed(
             row.update(seconds=time.perf_counter() - start, iteration=checkpoint.iteration, seed=seed)
             scores = metrics_per_episode(result, data.world, data.splits[split])["final"]
             row["per_episode"] = {k: [m.success, m.spl] for k, m in scores.items()}  # for the paired tests
-            by_id = {e.instr_id: e for e in data.splits[split]}
-            ended = Counter(failure(d, by_id[d.instr_id], data.world) for d in result.episodes)
+            ended = Counter(failure(d, by_id[split][d.instr_id], data.world) for d in result.episodes)
             row["failures"] = {kind: ended.get(kind, 0) for kind in FAILURE_KINDS}
             per_seed.setdefault(name, {}).setdefault(split, []).append(row)
             write_outputs(result, runs / "outputs" / f"{run}_{mode}_{split}")
@@ -392,8 +392,11 @@ def failure_table(results: Mapping[str, Mapping], names: Sequence[str], splits: 
     """How each row's failed episodes ended (final paths), summed over seeds: what a monitor should change."""
     from selfmon_ros.agent.monitor import FAILURE_KINDS  # (torch: only once there are results)
 
-    rows = [n for n in names if all("failures" in r for s in splits for r in results[n][s].get("per_seed", ()))]
-    rows = [n for n in rows if all(results[n][s].get("per_seed") for s in splits)]
+    def counted(name: str) -> bool:  # per-seed runs, each with its failures (not random, oracle, older results)
+        seeds = [results[name][s].get("per_seed") or [{}] for s in splits]
+        return all("failures" in r for rows in seeds for r in rows)
+
+    rows = [n for n in names if counted(n)]
     if not rows:
         return []
     lines = ["", "How the failed episodes end (final paths, summed over seeds; selfmon_ros.agent.monitor.failure):", ""]
