@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from selfmon_ros.agent.ablation import EVALUATED, SPLITS, Decoding, format_tables, plot_figures, run_name, write_figures
 
 METRIC_KEYS = ("nav_error", "success", "oracle_success", "spl", "ndtw", "length")
@@ -87,3 +89,55 @@ def test_failure_table_sums_each_rows_failures_over_seeds():
     assert "| co-grounding | val_unseen | 8 | 4 (50%) | 2 (25%) | 2 (25%) |" in lines
     assert not any(line.startswith("| random") for line in lines)
     assert failure_table({"random": {"val_unseen": {}}}, ["random"], ["val_unseen"]) == []
+
+
+def test_tables_are_written_again_from_a_saved_results_file(tmp_path, capsys):
+    """`--tables-from`: an older report's results.json gets today's tables; nothing is trained or evaluated."""
+    import json
+
+    import numpy as np
+
+    from selfmon_ros.agent.ablation import main
+
+    rng = np.random.default_rng(2)
+    episodes = [f"{i}_0" for i in range(200)]
+
+    def entry(rate: float) -> dict:
+        per_seed = []
+        for _ in range(3):
+            success = (rng.random(len(episodes)) < rate).astype(float)
+            final = _row(float(success.mean()))
+            per_episode = {e: [s, 0.9 * s] for e, s in zip(episodes, success, strict=True)}
+            per_seed.append({"final": final, "per_episode": per_episode})
+        return {"per_seed": per_seed, "final": _row(rate), "final_std": _row(0.01), "leaderboard": _row(rate)}
+
+    rows = {"vision-blind": 0.2, "language-blind": 0.1, "baseline (follower)": 0.5, "co-grounding": 0.7}
+    saved = {"results": {name: {"val_unseen": entry(rate)} for name, rate in rows.items()}, "iterations": 3000}
+    saved["seeds"] = [0, 1, 2]
+    results_file = tmp_path / "results.json"
+    results_file.write_text(json.dumps(saved))
+    out = tmp_path / "report"
+    assert main(["--tables-from", str(results_file), "--out", str(out), "--beam-size", "9"]) == 0
+    table = (out / "table.md").read_text()
+    assert "3000 training iterations" in table and "3 seed(s) (0, 1, 2)" in table
+    assert "beam rows with 9 beams" in table  # an older file records no decoding: the command's options
+    assert "| co-grounding > baseline (follower) | val_unseen |" in table  # the paper's claim
+    (pair,) = [line for line in table.splitlines() if line.startswith("| language-blind vs vision-blind")]
+    assert pair.split(" | ")[3] == "yes"  # 0.1 against 0.2 over 600 pairs: real
+    assert f"wrote {out / 'table.md'}" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["table.md"]
+
+    saved["decoding"] = {"beam_size": 15, "progress_margin": 0.05, "rollback_width": 3}
+    results_file.write_text(json.dumps(saved))
+    assert main(["--tables-from", str(results_file), "--out", str(out), "--beam-size", "9"]) == 0
+    assert (
+        "beam rows with 15 beams, rollback with 3 candidates, the text rule with margin 0.05"
+        in (out / "table.md").read_text()
+    )
+
+    (tmp_path / "bad.json").write_text('{"results": {}}')
+    assert main(["--tables-from", str(tmp_path / "bad.json"), "--out", str(out)]) == 2
+    assert "bad.json: not an ablation's results.json" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as usage:  # rows to run need somewhere to keep their runs
+        main(["--out", str(out)])
+    assert usage.value.code == 2 and "--runs is required" in capsys.readouterr().err

@@ -20,7 +20,7 @@ import sys
 import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -554,7 +554,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_set_argument(parser, "config override shared by every trained row (e.g. feature_dim=146)")
     parser.add_argument("--skip", action="append", default=[], metavar="ROW", help="leave a row out (repeatable)")
     parser.add_argument("--oracle", action="store_true", help="add the shortest-path oracle row")
-    parser.add_argument("--runs", type=Path, required=True, help="where training runs are written / reused")
+    parser.add_argument("--runs", type=Path, help="where training runs are written / reused (required to run rows)")
     parser.add_argument("--out", type=Path, required=True, help="report directory (table.md, plots)")
     parser.add_argument("--iterations", type=int, default=1000)
     parser.add_argument("--eval-every", type=int, default=200)
@@ -565,7 +565,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--progress-margin", type=float, default=0.0, help=margin_help)
     width_help = f"rollback row: candidates per viewpoint (default {ROLLBACK_WIDTH}, the released code's beam size)"
     parser.add_argument("--rollback-width", type=int, default=ROLLBACK_WIDTH, help=width_help)
+    tables_help = (
+        "only write OUT/table.md again from an ablation's results.json (nothing trained or evaluated): "
+        "an older report gets the tables added since"
+    )
+    parser.add_argument("--tables-from", type=Path, metavar="RESULTS_JSON", help=tables_help)
     args = parser.parse_args(argv)
+    if args.tables_from is not None:
+        return run_command("selfmon_ros.agent.ablation", lambda: _tables_from(args))
+    if args.runs is None:
+        parser.error("--runs is required (unless --tables-from)")
     known = {n for n, _, _ in EVALUATED}
     unknown = sorted(set(args.skip) - known)
     if unknown:
@@ -597,7 +606,14 @@ def _ablation(args: argparse.Namespace, evaluated: list) -> int:
     table = format_tables(results, args.iterations, args.seeds, decoding, experiment.splits, evaluated)
     (args.out / "table.md").write_text(table)
     costs = run_costs(args.runs, rows, args.seeds)
-    summary = dict(results=results, train_seconds=seconds, runs=costs, iterations=args.iterations, seeds=args.seeds)
+    summary = dict(
+        results=results,
+        train_seconds=seconds,
+        runs=costs,
+        iterations=args.iterations,
+        seeds=args.seeds,
+        decoding=asdict(decoding),
+    )
     (args.out / "results.json").write_text(json.dumps(summary, indent=1))
     print(table)
     written = f"{args.out / 'table.md'}, {args.out / 'results.json'} and the figures in {args.out}"
@@ -608,6 +624,31 @@ def _ablation(args: argparse.Namespace, evaluated: list) -> int:
             f"({cost['iterations_per_s']:.2f} it/s), peak memory {cost['max_rss_mb']:.0f} MB, "
             f"best at iteration {cost['best_iteration']}"
         )
+    return 0
+
+
+def _tables_from(args: argparse.Namespace) -> int:
+    """table.md of a saved results.json: its rows, splits, iterations, seeds and decoding.
+
+    A results.json written before the decoding was recorded takes the command's options.
+    """
+    try:
+        saved = json.loads(args.tables_from.read_text())
+        results, iterations, seeds = saved["results"], saved["iterations"], saved["seeds"]
+        names = [n for n, _, _ in EVALUATED if n in results]
+        splits = tuple(results[names[0]]) if names else ()
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"{args.tables_from}: not an ablation's results.json ({error!r})") from None
+    if not names:
+        raise ValueError(f"{args.tables_from}: no ablation row in 'results' (rows are {[n for n, _, _ in EVALUATED]})")
+    given = Decoding(args.beam_size, args.progress_margin, args.rollback_width)
+    decoding = Decoding(**saved["decoding"]) if "decoding" in saved else given
+    evaluated = [e for e in EVALUATED if e[0] in names]
+    args.out.mkdir(parents=True, exist_ok=True)
+    table = format_tables(results, iterations, seeds, decoding, splits, evaluated)
+    (args.out / "table.md").write_text(table)
+    print(table)
+    print(f"selfmon_ros.agent.ablation: wrote {args.out / 'table.md'} (from {args.tables_from})", file=sys.stderr)
     return 0
 
 
