@@ -179,3 +179,15 @@ def write_dataset(
         items = [(scan, viewpoint, panorama(scan, viewpoint)) for scan in scans for viewpoint in LAYOUTS[scan][0]]
         write_features_tsv(root / "features.tsv", items)
     return root
+
+
+def per_seed_results(rng: np.random.Generator, episodes: Sequence[str], rate: float, seeds: int = 3) -> list[dict]:
+    """An ablation row's ``per_seed`` results: each episode succeeds with probability ``rate``, SPL 0.9 x success."""
+    per_seed = []
+    for _ in range(seeds):
+        success = (rng.random(len(episodes)) < rate).astype(float)
+        scores = {"success": float(success.mean()), "spl": float(success.mean() * 0.9)}
+        per_seed.append(
+            {"final": scores, "per_episode": {e: [s, s * 0.9] for e, s in zip(episodes, success, strict=True)}}
+        )
+    return per_seed

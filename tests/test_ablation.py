@@ -97,18 +97,14 @@ def test_tables_are_written_again_from_a_saved_results_file(tmp_path, capsys):
 
     import numpy as np
 
+    from fixtures import per_seed_results
     from selfmon_ros.agent.ablation import main
 
     rng = np.random.default_rng(2)
     episodes = [f"{i}_0" for i in range(200)]
 
     def entry(rate: float) -> dict:
-        per_seed = []
-        for _ in range(3):
-            success = (rng.random(len(episodes)) < rate).astype(float)
-            final = _row(float(success.mean()))
-            per_episode = {e: [s, 0.9 * s] for e, s in zip(episodes, success, strict=True)}
-            per_seed.append({"final": final, "per_episode": per_episode})
+        per_seed = per_seed_results(rng, episodes, rate)
         return {"per_seed": per_seed, "final": _row(rate), "final_std": _row(0.01), "leaderboard": _row(rate)}
 
     rows = {"vision-blind": 0.2, "language-blind": 0.1, "baseline (follower)": 0.5, "co-grounding": 0.7}

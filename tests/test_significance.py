@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from fixtures import per_seed_results
 from selfmon_ros.agent import significance
 from selfmon_ros.agent.ablation import significance_tables
 
@@ -46,14 +47,7 @@ def test_ablation_tables_mark_which_claims_hold() -> None:
     episodes = [f"{i}_0" for i in range(300)]
 
     def row(rate: float) -> dict:
-        per_seed = []
-        for _ in range(3):
-            success = (rng.random(len(episodes)) < rate).astype(float)
-            scores = {"success": float(success.mean()), "spl": float(success.mean() * 0.9)}
-            per_seed.append(
-                {"final": scores, "per_episode": {e: [s, s * 0.9] for e, s in zip(episodes, success, strict=True)}}
-            )
-        return {"val_unseen": {"per_seed": per_seed}}
+        return {"val_unseen": {"per_seed": per_seed_results(rng, episodes, rate)}}
 
     results = {"baseline (follower)": row(0.3), "co-grounding": row(0.8), "+ progress monitor": row(0.8)}
     lines = significance_tables(results, list(results), ["val_unseen"])
