@@ -603,8 +603,7 @@ def _ablation(args: argparse.Namespace, evaluated: list) -> int:
     if not write_figures(results, args.out):
         print("no attention and progress figures: they draw the '+ progress monitor' row, which was skipped")
     plot_training_curves(args.runs, rows, args.seeds, args.out)
-    table = format_tables(results, args.iterations, args.seeds, decoding, experiment.splits, evaluated)
-    (args.out / "table.md").write_text(table)
+    _write_table(args.out, format_tables(results, args.iterations, args.seeds, decoding, experiment.splits, evaluated))
     costs = run_costs(args.runs, rows, args.seeds)
     summary = dict(
         results=results,
@@ -615,7 +614,6 @@ def _ablation(args: argparse.Namespace, evaluated: list) -> int:
         decoding=asdict(decoding),
     )
     (args.out / "results.json").write_text(json.dumps(summary, indent=1))
-    print(table)
     written = f"{args.out / 'table.md'}, {args.out / 'results.json'} and the figures in {args.out}"
     print(f"selfmon_ros.agent.ablation: wrote {written}", file=sys.stderr)
     for name, cost in costs.items():
@@ -645,11 +643,15 @@ def _tables_from(args: argparse.Namespace) -> int:
     decoding = Decoding(**saved["decoding"]) if "decoding" in saved else given
     evaluated = [e for e in EVALUATED if e[0] in names]
     args.out.mkdir(parents=True, exist_ok=True)
-    table = format_tables(results, iterations, seeds, decoding, splits, evaluated)
-    (args.out / "table.md").write_text(table)
-    print(table)
+    _write_table(args.out, format_tables(results, iterations, seeds, decoding, splits, evaluated))
     print(f"selfmon_ros.agent.ablation: wrote {args.out / 'table.md'} (from {args.tables_from})", file=sys.stderr)
     return 0
+
+
+def _write_table(out: Path, table: str) -> None:
+    """OUT/table.md, and the table on standard output."""
+    (out / "table.md").write_text(table)
+    print(table)
 
 
 if __name__ == "__main__":
