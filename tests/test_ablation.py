@@ -131,6 +131,13 @@ def test_tables_are_written_again_from_a_saved_results_file(tmp_path, capsys):
         in (out / "table.md").read_text()
     )
 
+    saved["decoding"] = {"beams": 15}
+    results_file.write_text(json.dumps(saved))
+    assert main(["--tables-from", str(results_file), "--out", str(out)]) == 2
+    assert (
+        "results.json: 'decoding' is not ['beam_size', 'progress_margin', 'rollback_width']" in capsys.readouterr().err
+    )
+
     (tmp_path / "bad.json").write_text('{"results": {}}')
     assert main(["--tables-from", str(tmp_path / "bad.json"), "--out", str(out)]) == 2
     assert "bad.json: not an ablation's results.json" in capsys.readouterr().err

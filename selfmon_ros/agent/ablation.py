@@ -639,8 +639,12 @@ def _tables_from(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.tables_from}: not an ablation's results.json ({error!r})") from None
     if not names:
         raise ValueError(f"{args.tables_from}: no ablation row in 'results' (rows are {[n for n, _, _ in EVALUATED]})")
-    given = Decoding(args.beam_size, args.progress_margin, args.rollback_width)
-    decoding = Decoding(**saved["decoding"]) if "decoding" in saved else given
+    decoding = Decoding(args.beam_size, args.progress_margin, args.rollback_width)
+    if "decoding" in saved:
+        try:
+            decoding = Decoding(**saved["decoding"])
+        except TypeError as error:  # not a mapping, or other keys than Decoding's
+            raise ValueError(f"{args.tables_from}: 'decoding' is not {list(asdict(decoding))} ({error})") from None
     evaluated = [e for e in EVALUATED if e[0] in names]
     args.out.mkdir(parents=True, exist_ok=True)
     _write_table(args.out, format_tables(results, iterations, seeds, decoding, splits, evaluated))
