@@ -138,6 +138,19 @@ def test_tables_are_written_again_from_a_saved_results_file(tmp_path, capsys):
         "results.json: 'decoding' is not ['beam_size', 'progress_margin', 'rollback_width']" in capsys.readouterr().err
     )
 
+    runs = tmp_path / "runs"  # with --runs, the curves come from the runs' logs
+    del saved["decoding"]
+    results_file.write_text(json.dumps(saved))
+    assert main(["--tables-from", str(results_file), "--out", str(out), "--runs", str(runs)]) == 2
+    assert f"--runs {runs}: no training log" in capsys.readouterr().err
+    for seed in (0, 2):
+        (runs / run_name("cogrounding", seed)).mkdir(parents=True)
+        lines = [{"iteration": i, "held": {"success": 0.1 * i / 250}} for i in (250, 500)]
+        (runs / run_name("cogrounding", seed) / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    assert main(["--tables-from", str(results_file), "--out", str(out), "--runs", str(runs)]) == 0
+    assert f"wrote {out / 'table.md'} and {out / 'training.png'}" in capsys.readouterr().err
+    assert (out / "training.png").stat().st_size > 0
+
     (tmp_path / "bad.json").write_text('{"results": {}}')
     assert main(["--tables-from", str(tmp_path / "bad.json"), "--out", str(out)]) == 2
     assert "bad.json: not an ablation's results.json" in capsys.readouterr().err

@@ -567,7 +567,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--rollback-width", type=int, default=ROLLBACK_WIDTH, help=width_help)
     tables_help = (
         "only write OUT/table.md again from an ablation's results.json (nothing trained or evaluated): "
-        "an older report gets the tables added since"
+        "an older report gets the tables added since; with --runs, OUT/training.png too, from the runs' logs"
     )
     parser.add_argument("--tables-from", type=Path, metavar="RESULTS_JSON", help=tables_help)
     args = parser.parse_args(argv)
@@ -648,7 +648,17 @@ def _tables_from(args: argparse.Namespace) -> int:
     evaluated = [e for e in EVALUATED if e[0] in names]
     args.out.mkdir(parents=True, exist_ok=True)
     _write_table(args.out, format_tables(results, iterations, seeds, decoding, splits, evaluated))
-    print(f"selfmon_ros.agent.ablation: wrote {args.out / 'table.md'} (from {args.tables_from})", file=sys.stderr)
+    written = [args.out / "table.md"]
+    if args.runs is not None:  # the runs' own logs give the curves; nothing is evaluated
+        needed = {run for _, run, _ in evaluated}
+        curves = plot_training_curves(args.runs, [r for r in TRAINED if r.run in needed], seeds, args.out)
+        if curves is None:
+            raise ValueError(f"--runs {args.runs}: no training log (log.jsonl) of these rows and seeds")
+        written.append(curves)
+    print(
+        f"selfmon_ros.agent.ablation: wrote {' and '.join(map(str, written))} (from {args.tables_from})",
+        file=sys.stderr,
+    )
     return 0
 
 
