@@ -2,6 +2,7 @@
 
     python bench/bench_decode.py [--checkpoint PT] [--split val_unseen] [--episodes 270] [--repeats 5]
                                  [--batch-size 64 1] [--clock wall|cpu]
+                                 [--progress-margin 0] [--rollback-width 5]
 
 Prints, per batch size and mode, the median milliseconds per episode over the repeats with
 their min-max, and each mode's ratio to greedy taken within the same round (median and
@@ -37,6 +38,8 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=270, help="instructions decoded per round")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--beam-size", type=int, default=15)
+    parser.add_argument("--progress-margin", type=float, default=0.0, help="the text rule's margin (progress)")
+    parser.add_argument("--rollback-width", type=int, default=ROLLBACK_WIDTH, help="candidates (rollback)")
     parser.add_argument("--batch-size", type=int, nargs="+", help="instructions per batch (default: the checkpoint's)")
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     args = parser.parse_args()
@@ -58,7 +61,10 @@ def main() -> int:
         "beam, early stop": (BEAM, cfg.replace(beam_early_stop=True)),
     }
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
-    setting = f"{len(episodes)} episodes, beam {args.beam_size}, rollback width {ROLLBACK_WIDTH}, {args.repeats} rounds"
+    setting = (
+        f"{len(episodes)} episodes, beam {args.beam_size}, rollback width {args.rollback_width}, "
+        f"progress margin {args.progress_margin:g}, {args.repeats} rounds"
+    )
     print(f"{args.checkpoint.name} on {args.split}: {setting}, {args.clock} clock")
     print("| batch | mode | ms / episode, median [min-max] | x greedy, same round: median [min-max] | SR |")
     print("|---:|---|---:|---:|---:|")
@@ -71,7 +77,16 @@ def main() -> int:
                 mode, settings = modes[row]
                 start = clock()
                 result = run_inference(
-                    model, checkpoint.vocab, world, features.get, episodes, mode, settings, batch_size=batch_size
+                    model,
+                    checkpoint.vocab,
+                    world,
+                    features.get,
+                    episodes,
+                    mode,
+                    settings,
+                    batch_size=batch_size,
+                    progress_margin=args.progress_margin,
+                    rollback_width=args.rollback_width,
                 )
                 elapsed = clock() - start
                 if round_index:

@@ -57,6 +57,7 @@ from graph_sim.panorama import ActionSet  # noqa: E402
 from selfmon_ros import episode_messages, messages  # noqa: E402
 from selfmon_ros.agent.checkpoint import checkpoint_file, load_agent  # noqa: E402
 from selfmon_ros.agent.inference import run_inference  # noqa: E402
+from selfmon_ros.agent.modes import WALK_MODES  # noqa: E402
 from selfmon_ros.agent.stepper import EpisodeStepper  # noqa: E402
 from selfmon_ros.agent.train import EVAL_BATCH_SIZE  # noqa: E402
 from selfmon_ros.bag import BagContents, read_bag  # noqa: E402
@@ -322,7 +323,7 @@ def main() -> int:
         help="view features (graph_sim.features; default: the checkpoint's view_features)",
     )
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--mode", choices=("greedy", "progress"), default="progress")
+    parser.add_argument("--mode", choices=WALK_MODES, default="progress")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the agent and of the replay")
     parser.add_argument("--echo-messages", type=int, default=200, help="timed messages per transport-floor size")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")

@@ -27,6 +27,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 from selfmon_ros import episode_messages, messages  # noqa: E402
+from selfmon_ros.agent.modes import WALK_MODES, max_moves  # noqa: E402
 from selfmon_ros.ros_env import apply_loopback_env, loopback_env  # noqa: E402
 
 MB = 1024.0
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", default="train")
     parser.add_argument("--dataset", default="", help="dataset directory (default: the synthetic benchmark)")
     parser.add_argument("--checkpoint", default="")
-    parser.add_argument("--mode", default="progress", choices=("greedy", "progress"))
+    parser.add_argument("--mode", default="progress", choices=WALK_MODES)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--cache-mb", type=float, default=2.0, help="the agent's cache_mb parameter")
     parser.add_argument("--out", type=Path, default=None, help="also write the readings as JSON")
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         "-p",
         f"threads:={args.threads}",
     ] + (["-p", f"checkpoint:={args.checkpoint}"] if args.checkpoint else [])
-    max_steps = 30 if args.mode == "progress" else 10
+    max_steps = max_moves(10, args.mode)  # the agent's moves back and excursions count as steps of the sim
     sim_cmd = [
         sys.executable,
         "-m",
