@@ -592,9 +592,14 @@ def write_figures(results: dict, out: Path) -> bool:
     return True
 
 
-def _ablation(args: argparse.Namespace, evaluated: list) -> int:
+def _trained_rows(evaluated: Sequence[tuple[str, str, str]]) -> list[TrainedRow]:
+    """The trained rows whose runs the evaluated rows decode."""
     needed = {run for _, run, _ in evaluated}
-    rows = [r for r in TRAINED if r.run in needed]
+    return [r for r in TRAINED if r.run in needed]
+
+
+def _ablation(args: argparse.Namespace, evaluated: list) -> int:
+    rows = _trained_rows(evaluated)
     experiment = experiment_from_args(args)
     args.out.mkdir(parents=True, exist_ok=True)
     seconds = train_rows(rows, experiment, args.runs, args.iterations, args.eval_every, args.seeds, args.jobs)
@@ -646,15 +651,15 @@ def _tables_from(args: argparse.Namespace) -> int:
         except TypeError as error:  # not a mapping, or other keys than Decoding's
             raise ValueError(f"{args.tables_from}: 'decoding' is not {list(asdict(decoding))} ({error})") from None
     evaluated = [e for e in EVALUATED if e[0] in names]
+    table = format_tables(results, iterations, seeds, decoding, splits, evaluated)
     args.out.mkdir(parents=True, exist_ok=True)
-    _write_table(args.out, format_tables(results, iterations, seeds, decoding, splits, evaluated))
     written = [args.out / "table.md"]
     if args.runs is not None:  # the runs' own logs give the curves; nothing is evaluated
-        needed = {run for _, run, _ in evaluated}
-        curves = plot_training_curves(args.runs, [r for r in TRAINED if r.run in needed], seeds, args.out)
-        if curves is None:
+        curves = plot_training_curves(args.runs, _trained_rows(evaluated), seeds, args.out)
+        if curves is None:  # refused before table.md is touched
             raise ValueError(f"--runs {args.runs}: no training log (log.jsonl) of these rows and seeds")
         written.append(curves)
+    _write_table(args.out, table)
     print(
         f"selfmon_ros.agent.ablation: wrote {' and '.join(map(str, written))} (from {args.tables_from})",
         file=sys.stderr,
