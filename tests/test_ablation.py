@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from selfmon_ros.agent.ablation import EVALUATED, SPLITS, Decoding, format_tables, plot_figures, run_name, write_figures
+from selfmon_ros.agent.ablation_report import format_tables, plot_figures, write_figures
+from selfmon_ros.agent.ablation_rows import EVALUATED, SPLITS, Decoding, run_name
 
 METRIC_KEYS = ("nav_error", "success", "oracle_success", "spl", "ndtw", "length")
 
@@ -62,7 +63,8 @@ def test_figures_are_skipped_when_the_full_agent_row_is(tmp_path):
 def test_training_curves_read_each_runs_log_and_are_drawn_only_when_there_is_one(tmp_path):
     import json
 
-    from selfmon_ros.agent.ablation import TRAINED, plot_training_curves
+    from selfmon_ros.agent.ablation_report import plot_training_curves
+    from selfmon_ros.agent.ablation_rows import TRAINED
 
     assert plot_training_curves(tmp_path, TRAINED, [0, 1], tmp_path) is None  # no run trained yet
     for seed in (0, 1):
@@ -75,7 +77,7 @@ def test_training_curves_read_each_runs_log_and_are_drawn_only_when_there_is_one
 
 
 def test_failure_table_sums_each_rows_failures_over_seeds():
-    from selfmon_ros.agent.ablation import failure_table
+    from selfmon_ros.agent.ablation_report import failure_table
     from selfmon_ros.agent.monitor import NEVER_NEAR, PASSED, STOPPED_SHORT
 
     def seed(passed: int, short: int, never: int) -> dict:

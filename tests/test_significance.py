@@ -9,7 +9,7 @@ import pytest
 
 from fixtures import per_seed_results
 from selfmon_ros.agent import significance
-from selfmon_ros.agent.ablation import significance_tables
+from selfmon_ros.agent.ablation_report import significance_tables
 
 
 def test_seed_interval_is_the_t_interval_and_needs_two_seeds() -> None:
