@@ -159,3 +159,58 @@ def test_tables_are_written_again_from_a_saved_results_file(tmp_path, capsys):
     with pytest.raises(SystemExit) as usage:  # rows to run need somewhere to keep their runs
         main(["--out", str(out)])
     assert usage.value.code == 2 and "--runs is required" in capsys.readouterr().err
+
+
+def test_several_runs_of_one_protocol_are_pooled(tmp_path, capsys):
+    """`--tables-from A B`: the claims over every training at once, rows trained differently left out by name."""
+    import json
+
+    import numpy as np
+
+    from fixtures import per_seed_results
+    from selfmon_ros.agent.ablation import main
+    from selfmon_ros.agent.ablation_rows import TRAINED
+
+    rng = np.random.default_rng(5)
+    episodes = [f"{i}_0" for i in range(150)]
+    rates = {"vision-blind": 0.2, "baseline (follower)": 0.5, "co-grounding": 0.6}
+    files = []
+    for index, blind_iterations in enumerate((3000, 8000)):
+        results = {n: {"val_unseen": {"per_seed": per_seed_results(rng, episodes, r)}} for n, r in rates.items()}
+        runs = {
+            run_name(row.run, seed): {"iterations": blind_iterations if row.run == "vision_blind" else 3000}
+            for row in TRAINED
+            for seed in (0, 1, 2)
+        }
+        saved = {"results": results, "iterations": 3000, "seeds": [0, 1, 2], "runs": runs}
+        files.append(tmp_path / f"run{index}.json")
+        files[-1].write_text(json.dumps(saved))
+    out = tmp_path / "pooled"
+    assert main(["--tables-from", *map(str, files), "--out", str(out)]) == 0
+    table = (out / "table.md").read_text()
+    assert "2 runs of one protocol pooled, 6 trainings per row" in table
+    assert "vision-blind: not trained alike (iterations per seed:" in table and "(8000, 8000, 8000)" in table
+    assert "| vision-blind |" not in table  # not in the SR table either
+    (claim,) = [line for line in table.splitlines() if line.startswith("| co-grounding > baseline (follower) |")]
+    pooled = [json.loads(f.read_text())["results"] for f in files]
+    deltas = [
+        after["per_episode"][e][0] - before["per_episode"][e][0]
+        for results in pooled
+        for before, after in zip(
+            results["baseline (follower)"]["val_unseen"]["per_seed"],
+            results["co-grounding"]["val_unseen"]["per_seed"],
+            strict=True,
+        )
+        for e in episodes
+    ]
+    assert claim.split(" | ")[2].startswith(f"{np.mean(deltas):+.3f} [")  # every (training, episode) pair
+    assert f"wrote {out / 'table.md'}" in capsys.readouterr().err
+
+    assert main(["--tables-from", *map(str, files), "--out", str(out), "--runs", str(tmp_path)]) == 2
+    assert "--runs draws one run's training curves" in capsys.readouterr().err
+    saved = json.loads(files[1].read_text())
+    saved["decoding"] = {"beam_size": 5, "progress_margin": 0.0, "rollback_width": 5}
+    files[1].write_text(json.dumps(saved))
+    assert main(["--tables-from", *map(str, files), "--out", str(out)]) == 2
+    assert f"the runs decoded differently: {files[0]}: beam rows with 15 beams" in capsys.readouterr().err
+    assert (out / "table.md").read_text() == table  # a refused pooling leaves the table it found

@@ -29,7 +29,13 @@ from graph_sim.baselines import oracle_submission, random_submission
 from graph_sim.command import run_command
 from graph_sim.dataset import FEATURES_FILE, DatasetPaths, default_dataset_dir, named_episode_files, split_file
 from graph_sim.features import FEATURE_SOURCES, FeatureSpec
-from selfmon_ros.agent.ablation_report import format_tables, plot_training_curves, write_figures
+from selfmon_ros.agent.ablation_report import (
+    format_pooled,
+    format_tables,
+    plot_training_curves,
+    read_saved_results,
+    write_figures,
+)
 from selfmon_ros.agent.ablation_rows import EVALUATED, SPLITS, TRAINED, Decoding, TrainedRow, run_name
 from selfmon_ros.agent.config import add_set_argument
 from selfmon_ros.agent.modes import ROLLBACK_WIDTH
@@ -286,9 +292,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--rollback-width", type=int, default=ROLLBACK_WIDTH, help=width_help)
     tables_help = (
         "only write OUT/table.md again from an ablation's results.json (nothing trained or evaluated): "
-        "an older report gets the tables added since; with --runs, OUT/training.png too, from the runs' logs"
+        "an older report gets the tables added since; with --runs, OUT/training.png too, from the runs' logs; "
+        "several files of independent runs of one protocol: the rows trained alike in all, their claims pooled"
     )
-    parser.add_argument("--tables-from", type=Path, metavar="RESULTS_JSON", help=tables_help)
+    parser.add_argument("--tables-from", type=Path, nargs="+", metavar="RESULTS_JSON", help=tables_help)
     args = parser.parse_args(argv)
     if args.tables_from is not None:
         return run_command("selfmon_ros.agent.ablation", lambda: _tables_from(args))
@@ -341,39 +348,32 @@ def _ablation(args: argparse.Namespace, evaluated: list) -> int:
 
 
 def _tables_from(args: argparse.Namespace) -> int:
-    """table.md of a saved results.json: its rows, splits, iterations, seeds and decoding.
+    """table.md of saved results: one results.json's own tables, or several runs' claims pooled.
 
     A results.json written before the decoding was recorded takes the command's options.
     """
-    try:
-        saved = json.loads(args.tables_from.read_text())
-        results, iterations, seeds = saved["results"], saved["iterations"], saved["seeds"]
-        names = [n for n, _, _ in EVALUATED if n in results]
-        splits = tuple(results[names[0]]) if names else ()
-    except (OSError, ValueError, KeyError, TypeError) as error:
-        raise ValueError(f"{args.tables_from}: not an ablation's results.json ({error!r})") from None
-    if not names:
-        raise ValueError(f"{args.tables_from}: no ablation row in 'results' (rows are {[n for n, _, _ in EVALUATED]})")
-    decoding = Decoding(args.beam_size, args.progress_margin, args.rollback_width)
-    if "decoding" in saved:
-        try:
-            decoding = Decoding(**saved["decoding"])
-        except TypeError as error:  # not a mapping, or other keys than Decoding's
-            raise ValueError(f"{args.tables_from}: 'decoding' is not {list(asdict(decoding))} ({error})") from None
-    evaluated = [e for e in EVALUATED if e[0] in names]
-    table = format_tables(results, iterations, seeds, decoding, splits, evaluated)
+    options = Decoding(args.beam_size, args.progress_margin, args.rollback_width)
+    saved = [read_saved_results(path, options) for path in args.tables_from]
+    if len(saved) > 1:
+        if args.runs is not None:
+            raise ValueError("--runs draws one run's training curves: give it with a single --tables-from file")
+        table = format_pooled(saved)
+        written = [args.out / "table.md"]
+    else:
+        (one,) = saved
+        evaluated = [e for e in EVALUATED if e[0] in one.names]
+        table = format_tables(one.results, one.iterations, one.seeds, one.decoding, one.splits, evaluated)
+        written = [args.out / "table.md"]
+        if args.runs is not None:  # the runs' own logs give the curves; nothing is evaluated
+            args.out.mkdir(parents=True, exist_ok=True)
+            curves = plot_training_curves(args.runs, _trained_rows(evaluated), one.seeds, args.out)
+            if curves is None:  # refused before table.md is touched
+                raise ValueError(f"--runs {args.runs}: no training log (log.jsonl) of these rows and seeds")
+            written.append(curves)
     args.out.mkdir(parents=True, exist_ok=True)
-    written = [args.out / "table.md"]
-    if args.runs is not None:  # the runs' own logs give the curves; nothing is evaluated
-        curves = plot_training_curves(args.runs, _trained_rows(evaluated), seeds, args.out)
-        if curves is None:  # refused before table.md is touched
-            raise ValueError(f"--runs {args.runs}: no training log (log.jsonl) of these rows and seeds")
-        written.append(curves)
     _write_table(args.out, table)
-    print(
-        f"selfmon_ros.agent.ablation: wrote {' and '.join(map(str, written))} (from {args.tables_from})",
-        file=sys.stderr,
-    )
+    sources = ", ".join(map(str, args.tables_from))
+    print(f"selfmon_ros.agent.ablation: wrote {' and '.join(map(str, written))} (from {sources})", file=sys.stderr)
     return 0
 
 

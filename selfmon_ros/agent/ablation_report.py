@@ -1,13 +1,15 @@
 """The ablation's tables and figures, from its results: the paper's Table 2 with intervals, claims, failures.
 
-Written by :mod:`selfmon_ros.agent.ablation` after a run, or again from a saved
-``results.json`` (``--tables-from``).
+Written by :mod:`selfmon_ros.agent.ablation` after a run, or again from saved ``results.json``
+files (``--tables-from``); several files of independent runs of one protocol are pooled
+(:func:`pool_results`), so a claim is judged over every training at once.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -248,3 +250,101 @@ def write_figures(results: dict, out: Path) -> bool:
         return False
     plot_figures(records, out, split)
     return True
+
+
+@dataclass(frozen=True)
+class SavedResults:
+    """An ablation's ``results.json`` as read back: what its tables need."""
+
+    path: Path
+    results: dict
+    iterations: int
+    seeds: list[int]
+    decoding: Decoding
+    runs: dict  # run name -> its cost, "iterations" included (absent from very early files)
+
+    @property
+    def names(self) -> list[str]:
+        return [n for n, _, _ in EVALUATED if n in self.results]
+
+    @property
+    def splits(self) -> tuple[str, ...]:
+        return tuple(self.results[self.names[0]])
+
+
+def read_saved_results(path: Path, decoding: Decoding = DEFAULT_DECODING) -> SavedResults:
+    """A results.json checked for what the tables read; ``decoding`` stands in where none was recorded."""
+    try:
+        saved = json.loads(path.read_text())
+        results, iterations, seeds = saved["results"], saved["iterations"], saved["seeds"]
+        names = [n for n, _, _ in EVALUATED if n in results]
+        splits = tuple(results[names[0]]) if names else ()
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"{path}: not an ablation's results.json ({error!r})") from None
+    if not names or not splits:
+        raise ValueError(f"{path}: no ablation row in 'results' (rows are {[n for n, _, _ in EVALUATED]})")
+    if "decoding" in saved:
+        try:
+            decoding = Decoding(**saved["decoding"])
+        except TypeError as error:  # not a mapping, or other keys than Decoding's
+            raise ValueError(f"{path}: 'decoding' is not {list(asdict(decoding))} ({error})") from None
+    return SavedResults(path, results, iterations, list(seeds), decoding, dict(saved.get("runs") or {}))
+
+
+def _trained_iterations(saved: SavedResults, run: str) -> tuple[int, ...] | None:
+    """Iterations of each seed's run of ``run`` (None where the file does not record them)."""
+    counts = [saved.runs.get(run_name(run, seed), {}).get("iterations") for seed in saved.seeds]
+    return None if None in counts else tuple(counts)
+
+
+def pool_results(saved: Sequence[SavedResults]) -> tuple[dict, list[str], list[str]]:
+    """Rows trained alike in every run, their per-seed results joined in file order.
+
+    Joined lists pair up across rows (file by file, seed by seed), so
+    :func:`significance_tables` judges each claim over every training at once. A row is
+    pooled only where every file holds it per seed on every shared split and trained its
+    runs for the same iterations; the others are named with the reason. Returns the
+    pooled results, the splits and those notes.
+    """
+    decodings = {s.decoding for s in saved}
+    if len(decodings) > 1:
+        raise ValueError(
+            "the runs decoded differently: " + "; ".join(f"{s.path}: {s.decoding.describe()}" for s in saved)
+        )
+    splits = [split for split in saved[0].splits if all(split in s.splits for s in saved)]
+    if not splits:
+        raise ValueError("the results files share no evaluation split: " + ", ".join(str(s.path) for s in saved))
+    pooled: dict[str, dict] = {}
+    notes = []
+    for name, run, _ in EVALUATED:
+        if not all(name in s.results and all("per_seed" in s.results[name][x] for x in splits) for s in saved):
+            if any(name in s.results for s in saved):
+                notes.append(f"{name}: not evaluated per seed on {', '.join(splits)} in every file")
+            continue
+        trained = [_trained_iterations(s, run) for s in saved]
+        if None in trained or len({i for t in trained for i in t}) > 1:  # every seed of every run alike
+            shown = ", ".join(
+                f"{s.path}: {'not recorded' if t is None else t}" for s, t in zip(saved, trained, strict=True)
+            )
+            notes.append(f"{name}: not trained alike (iterations per seed: {shown})")
+            continue
+        pooled[name] = {x: {"per_seed": [r for s in saved for r in s.results[name][x]["per_seed"]]} for x in splits}
+    return pooled, splits, notes
+
+
+def format_pooled(saved: Sequence[SavedResults]) -> str:
+    """The claims and failure tables over several runs of one protocol, pooled (:func:`pool_results`)."""
+    pooled, splits, notes = pool_results(saved)
+    if not pooled:
+        raise ValueError("no row is trained alike and evaluated per seed in every file: " + "; ".join(notes))
+    sources = "; ".join(f"{s.path} (seeds {', '.join(map(str, s.seeds))})" for s in saved)
+    trainings = len(next(iter(pooled.values()))[splits[0]]["per_seed"])
+    lines = [
+        f"{len(saved)} runs of one protocol pooled, {trainings} trainings per row: {sources}; "
+        f"{saved[0].decoding.describe()}. Each training counts as one seed below; pairs are (training, episode)."
+    ]
+    names = list(pooled)
+    lines += significance_tables(pooled, names, splits) + failure_table(pooled, names, splits)
+    if notes:
+        lines += ["", "Not pooled:", ""] + [f"- {note}" for note in notes]
+    return "\n".join(lines) + "\n"
