@@ -152,6 +152,9 @@ def test_tables_are_written_again_from_a_saved_results_file(tmp_path, capsys):
     assert main(["--tables-from", str(results_file), "--out", str(out), "--runs", str(runs)]) == 0
     assert f"wrote {out / 'table.md'} and {out / 'training.png'}" in capsys.readouterr().err
     assert (out / "training.png").stat().st_size > 0
+    curves = (out / "table.md").read_text().split("Training curves in numbers: mean held SR")[1]
+    assert "| row | 250 | 500 | last 250 | best at (per seed) |" in curves  # a short run: every logged iteration
+    assert "| co-grounding | 0.100 | 0.200 | +0.100 | -, - |" in curves  # two seeds, no checkpoint logged as best
 
     (tmp_path / "bad.json").write_text('{"results": {}}')
     assert main(["--tables-from", str(tmp_path / "bad.json"), "--out", str(out)]) == 2

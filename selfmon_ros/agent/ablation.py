@@ -30,6 +30,7 @@ from graph_sim.command import run_command
 from graph_sim.dataset import FEATURES_FILE, DatasetPaths, default_dataset_dir, named_episode_files, split_file
 from graph_sim.features import FEATURE_SOURCES, FeatureSpec
 from selfmon_ros.agent.ablation_report import (
+    curve_table,
     format_pooled,
     format_tables,
     plot_training_curves,
@@ -325,7 +326,8 @@ def _ablation(args: argparse.Namespace, evaluated: list) -> int:
     if not write_figures(results, args.out):
         print("no attention and progress figures: they draw the '+ progress monitor' row, which was skipped")
     plot_training_curves(args.runs, rows, args.seeds, args.out)
-    _write_table(args.out, format_tables(results, args.iterations, args.seeds, decoding, experiment.splits, evaluated))
+    table = format_tables(results, args.iterations, args.seeds, decoding, experiment.splits, evaluated)
+    _write_table(args.out, table + _with_newline(curve_table(args.runs, rows, args.seeds)))
     costs = run_costs(args.runs, rows, args.seeds)
     summary = dict(
         results=results,
@@ -370,11 +372,16 @@ def _tables_from(args: argparse.Namespace) -> int:
             if curves is None:  # refused before table.md is touched
                 raise ValueError(f"--runs {args.runs}: no training log (log.jsonl) of these rows and seeds")
             written.append(curves)
+            table += _with_newline(curve_table(args.runs, _trained_rows(evaluated), one.seeds))
     args.out.mkdir(parents=True, exist_ok=True)
     _write_table(args.out, table)
     sources = ", ".join(map(str, args.tables_from))
     print(f"selfmon_ros.agent.ablation: wrote {' and '.join(map(str, written))} (from {sources})", file=sys.stderr)
     return 0
+
+
+def _with_newline(lines: list[str]) -> str:
+    return "\n".join(lines) + "\n" if lines else ""
 
 
 def _write_table(out: Path, table: str) -> None:

@@ -20,6 +20,43 @@ from selfmon_ros.agent.ablation_rows import CLAIMS, DEFAULT_DECODING, EVALUATED,
 TABLE_COLUMNS = ("nav_error", "success", "oracle_success", "spl", "ndtw")
 
 
+@dataclass(frozen=True)
+class TrainingCurve:
+    """One run's success on its selecting split, as its log recorded it."""
+
+    seed: int
+    split: str  # the first validation split logged: the one that selects (train --select)
+    points: list[tuple[int, float]]  # (iteration, success)
+    best: tuple[int, float] | None  # the checkpoint kept as best.pt: (iteration, success)
+
+
+def training_curves(runs: Path, row: TrainedRow, seeds: Sequence[int]) -> list[TrainingCurve]:
+    """The curves of one row's runs under ``runs`` (seeds without a log, or a log without validation, skipped)."""
+    curves = []
+    for seed in seeds:
+        log = runs / run_name(row.run, seed) / "log.jsonl"
+        if not log.is_file():
+            continue
+        records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        names = [k for k, v in records[-1].items() if k != "train" and isinstance(v, dict) and "success" in v]
+        if not names:
+            continue
+        split = names[0]
+        points = [(r["iteration"], r[split]["success"]) for r in records if split in r]
+        best = [(r["iteration"], r[split]["success"]) for r in records if r.get("best") and split in r]
+        curves.append(TrainingCurve(seed, split, points, best[-1] if best else None))
+    return curves
+
+
+def _mean_by_iteration(curves: Sequence[TrainingCurve]) -> dict[int, float]:
+    """Mean success over the seeds that logged each iteration."""
+    by_iteration: dict[int, list[float]] = {}
+    for curve in curves:
+        for iteration, success in curve.points:
+            by_iteration.setdefault(iteration, []).append(success)
+    return {i: float(np.mean(v)) for i, v in sorted(by_iteration.items())}
+
+
 def plot_training_curves(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int], out: Path) -> Path | None:
     """``training.png``: each trained row's success rate on the selecting split against iterations.
 
@@ -34,23 +71,13 @@ def plot_training_curves(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence
     drawn = split = None
     for index, row in enumerate(rows):
         colour = f"C{index}"
-        curves: dict[int, list[float]] = {}
-        for seed in seeds:
-            log = runs / run_name(row.run, seed) / "log.jsonl"
-            if not log.is_file():
-                continue
-            records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-            names = [k for k, v in records[-1].items() if k != "train" and isinstance(v, dict) and "success" in v]
-            if not names:
-                continue
-            split = names[0]  # the first validation split logged: the one that selects (train --select)
-            points = [(r["iteration"], r[split]["success"]) for r in records if split in r]
-            ax.plot(*zip(*points, strict=True), color=colour, alpha=0.3, linewidth=0.8)
-            for iteration, success in points:
-                curves.setdefault(iteration, []).append(success)
+        curves = training_curves(runs, row, seeds)
+        for curve in curves:
+            split = curve.split
+            ax.plot(*zip(*curve.points, strict=True), color=colour, alpha=0.3, linewidth=0.8)
         if curves:
-            iterations = sorted(curves)
-            ax.plot(iterations, [np.mean(curves[i]) for i in iterations], color=colour, label=row.name, linewidth=2)
+            mean = _mean_by_iteration(curves)
+            ax.plot(list(mean), list(mean.values()), color=colour, label=row.name, linewidth=2)
             drawn = True
     if not drawn:
         plt.close(fig)
@@ -64,6 +91,40 @@ def plot_training_curves(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def curve_table(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int], every: int = 1000) -> list[str]:
+    """training.png in numbers: each row's mean selecting-split SR every ``every`` iterations, and its best checkpoints.
+
+    The last column is the gain over the last ``every`` iterations: near zero, the row is at its plateau.
+    """
+    table = {row.name: training_curves(runs, row, seeds) for row in rows}
+    table = {name: curves for name, curves in table.items() if curves}
+    if not table:
+        return []
+    means = {name: _mean_by_iteration(curves) for name, curves in table.items()}
+    last = max(max(m) for m in means.values())
+    marks = list(range(every, last + 1, every))
+    if len(marks) < 2:  # a short run: every logged iteration, and the gain over its last evaluation interval
+        marks = sorted({i for m in means.values() for i in m})
+        every = marks[-1] - marks[-2] if len(marks) > 1 else every
+    split = next(iter(table.values()))[0].split
+    lines = [
+        "",
+        f"Training curves in numbers: mean {split} SR over the seeds (what selects best.pt), every {every} "
+        f"iterations; the last column is the gain over the last {every} logged:",
+        "",
+    ]
+    lines += ["| row | " + " | ".join(map(str, marks)) + f" | last {every} | best at (per seed) |"]
+    lines += ["|---|" + "---:|" * (len(marks) + 1) + "---|"]
+    for name, curves in table.items():
+        mean = means[name]
+        cells = [f"{mean[m]:.3f}" if m in mean else "" for m in marks]
+        end = max(mean)
+        gain = f"{mean[end] - mean[end - every]:+.3f}" if end - every in mean else ""
+        best = ", ".join(f"{c.best[0]} ({c.best[1]:.3f})" if c.best else "-" for c in curves)
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {gain} | {best} |")
+    return lines
 
 
 def format_tables(
