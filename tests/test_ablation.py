@@ -153,8 +153,8 @@ def test_tables_are_written_again_from_a_saved_results_file(tmp_path, capsys):
     assert f"wrote {out / 'table.md'} and {out / 'training.png'}" in capsys.readouterr().err
     assert (out / "training.png").stat().st_size > 0
     curves = (out / "table.md").read_text().split("Training curves in numbers: mean held SR")[1]
-    assert "| row | 250 | 500 | last 250 | best at (per seed) |" in curves  # a short run: every logged iteration
-    assert "| co-grounding | 0.100 | 0.200 | +0.100 | -, - |" in curves  # two seeds, no checkpoint logged as best
+    assert "| row | 250 | 500 | late slope | best at (per seed) |" in curves  # a short run: every logged iteration
+    assert "| co-grounding | 0.100 | 0.200 |  | -, - |" in curves  # too few points to fit; no best logged
 
     (tmp_path / "bad.json").write_text('{"results": {}}')
     assert main(["--tables-from", str(tmp_path / "bad.json"), "--out", str(out)]) == 2
@@ -217,3 +217,16 @@ def test_several_runs_of_one_protocol_are_pooled(tmp_path, capsys):
     assert main(["--tables-from", *map(str, files), "--out", str(out)]) == 2
     assert f"the runs decoded differently: {files[0]}: beam rows with 15 beams" in capsys.readouterr().err
     assert (out / "table.md").read_text() == table  # a refused pooling leaves the table it found
+
+
+def test_the_late_slope_is_fitted_over_the_last_quarter_of_training():
+    """A row still rising shows it; a row that swings around a plateau fits near zero, whatever its last point."""
+    from selfmon_ros.agent.ablation_report import _late_slope
+
+    rising = {i: 0.1 + 0.05 * i / 1000 for i in range(500, 8001, 500)}
+    assert _late_slope(rising) == pytest.approx(0.05)
+    early_then_flat = {**{i: 0.1 * i / 1000 for i in range(500, 6000, 500)}, **{i: 0.6 for i in range(6000, 8001, 250)}}
+    swinging = {i: v + (0.02 if i == 8000 else 0.0) for i, v in early_then_flat.items()}
+    last_gain_per_1000 = (swinging[8000] - swinging[7750]) * 4  # 0.08: what the last two evaluations would say
+    assert abs(_late_slope(swinging)) < 0.01 < last_gain_per_1000
+    assert _late_slope({1000: 0.1, 2000: 0.2}) is None  # too few evaluations to fit

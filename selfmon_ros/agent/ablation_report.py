@@ -93,10 +93,27 @@ def plot_training_curves(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence
     return path
 
 
+LATE_FRACTION = 0.25  # the late slope is fitted over this last share of a run's iterations
+
+
+def _late_slope(mean: Mapping[int, float]) -> float | None:
+    """Least-squares slope of a mean curve over the last quarter of its iterations, per 1000 iterations.
+
+    A fit over many evaluations, not the last two: one evaluation on a few hundred
+    instructions swings by ±0.01-0.02, about what a row still gains late in training.
+    """
+    end = max(mean)
+    late = [(i, v) for i, v in mean.items() if i >= end * (1 - LATE_FRACTION)]
+    if len(late) < 3:
+        return None
+    iterations, values = np.array(late, dtype=np.float64).T
+    return float(np.polyfit(iterations, values, 1)[0] * 1000)
+
+
 def curve_table(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int], every: int = 1000) -> list[str]:
     """training.png in numbers: each row's mean selecting-split SR every ``every`` iterations, and its best checkpoints.
 
-    The last column is the gain over the last ``every`` iterations: near zero, the row is at its plateau.
+    With the late slope (:func:`_late_slope`): near zero, the row is at its plateau.
     """
     table = {row.name: training_curves(runs, row, seeds) for row in rows}
     table = {name: curves for name, curves in table.items() if curves}
@@ -105,25 +122,25 @@ def curve_table(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int], ev
     means = {name: _mean_by_iteration(curves) for name, curves in table.items()}
     last = max(max(m) for m in means.values())
     marks = list(range(every, last + 1, every))
-    if len(marks) < 2:  # a short run: every logged iteration, and the gain over its last evaluation interval
+    if len(marks) < 2:  # a short run: every logged iteration
         marks = sorted({i for m in means.values() for i in m})
-        every = marks[-1] - marks[-2] if len(marks) > 1 else every
+        every = 0
     split = next(iter(table.values()))[0].split
+    spacing = f"every {every} iterations" if every else "at every logged iteration"
     lines = [
         "",
-        f"Training curves in numbers: mean {split} SR over the seeds (what selects best.pt), every {every} "
-        f"iterations; the last column is the gain over the last {every} logged:",
+        f"Training curves in numbers: mean {split} SR over the seeds (what selects best.pt), {spacing}; "
+        "late slope = least-squares slope of the mean over the last quarter of the iterations, per 1000:",
         "",
     ]
-    lines += ["| row | " + " | ".join(map(str, marks)) + f" | last {every} | best at (per seed) |"]
+    lines += ["| row | " + " | ".join(map(str, marks)) + " | late slope | best at (per seed) |"]
     lines += ["|---|" + "---:|" * (len(marks) + 1) + "---|"]
     for name, curves in table.items():
         mean = means[name]
         cells = [f"{mean[m]:.3f}" if m in mean else "" for m in marks]
-        end = max(mean)
-        gain = f"{mean[end] - mean[end - every]:+.3f}" if end - every in mean else ""
+        slope = _late_slope(mean)
         best = ", ".join(f"{c.best[0]} ({c.best[1]:.3f})" if c.best else "-" for c in curves)
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {gain} | {best} |")
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {'' if slope is None else f'{slope:+.4f}'} | {best} |")
     return lines
 
 
