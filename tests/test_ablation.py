@@ -230,3 +230,13 @@ def test_the_late_slope_is_fitted_over_the_last_quarter_of_training():
     last_gain_per_1000 = (swinging[8000] - swinging[7750]) * 4  # 0.08: what the last two evaluations would say
     assert abs(_late_slope(swinging)) < 0.01 < last_gain_per_1000
     assert _late_slope({1000: 0.1, 2000: 0.2}) is None  # too few evaluations to fit
+
+
+def test_a_resumed_run_costs_the_time_of_all_its_sessions():
+    """elapsed_s starts again at each --resume: 8000 iterations resumed at 4000 took both sessions' time."""
+    from selfmon_ros.agent.ablation import training_seconds
+
+    first = [{"iteration": i, "elapsed_s": 0.25 * i} for i in range(500, 4001, 500)]  # 1000 s
+    second = [{"iteration": 4000 + i, "elapsed_s": 0.3 * i} for i in range(500, 4001, 500)]  # 1200 s
+    assert training_seconds(first) == 1000.0
+    assert training_seconds(first + second) == 2200.0

@@ -19,7 +19,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -221,6 +221,21 @@ def _evaluate_seed(
             )
 
 
+def training_seconds(records: Sequence[Mapping]) -> float:
+    """Wall seconds of a run over all its sessions.
+
+    A log's ``elapsed_s`` counts from the start of the process that wrote it, so it starts
+    again at each ``--resume``: a fall marks a new session, whose time is added to the
+    sessions before it.
+    """
+    total = previous = 0.0
+    for record in records:
+        if record["elapsed_s"] < previous:
+            total += previous
+        previous = record["elapsed_s"]
+    return total + previous
+
+
 def run_costs(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int]) -> dict[str, dict[str, float]]:
     """Wall time, iterations/s and peak memory of each training run, from its own log."""
     costs = {}
@@ -231,7 +246,7 @@ def run_costs(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int]) -> d
         lines = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
         costs[name] = {
             "iterations": lines[-1]["iteration"],
-            "elapsed_s": lines[-1]["elapsed_s"],
+            "elapsed_s": training_seconds(lines),
             "max_rss_mb": max(r.get("max_rss_mb", 0.0) for r in lines),
             "iterations_per_s": float(np.mean([r["iterations_per_s"] for r in lines])),
             "best_iteration": max((r["iteration"] for r in lines if r.get("best")), default=0),
