@@ -194,6 +194,16 @@ def test_several_runs_of_one_protocol_are_pooled(tmp_path, capsys):
     assert "2 runs of one protocol pooled, 6 trainings per row" in table
     assert "vision-blind: not trained alike (iterations per seed:" in table and "(8000, 8000, 8000)" in table
     assert "| vision-blind |" not in table  # not in the SR table either
+    saved = json.loads(files[0].read_text())
+    saved["results"]["co-grounding"]["val_seen"] = saved["results"]["co-grounding"].pop("val_unseen")
+    files[0].write_text(json.dumps(saved))  # a row evaluated on another split in one file: named, not pooled
+    assert main(["--tables-from", *map(str, files), "--out", str(tmp_path / "other")]) == 0
+    assert (
+        "- co-grounding: not evaluated per seed on val_unseen in every file"
+        in (tmp_path / "other/table.md").read_text()
+    )
+    saved["results"]["co-grounding"]["val_unseen"] = saved["results"]["co-grounding"].pop("val_seen")
+    files[0].write_text(json.dumps(saved))
     (claim,) = [line for line in table.splitlines() if line.startswith("| co-grounding > baseline (follower) |")]
     pooled = [json.loads(f.read_text())["results"] for f in files]
     deltas = [

@@ -371,16 +371,15 @@ def _tables_from(args: argparse.Namespace) -> int:
     """
     options = Decoding(args.beam_size, args.progress_margin, args.rollback_width)
     saved = [read_saved_results(path, options) for path in args.tables_from]
+    written = [args.out / "table.md"]
     if len(saved) > 1:
         if args.runs is not None:
             raise ValueError("--runs draws one run's training curves: give it with a single --tables-from file")
         table = format_pooled(saved)
-        written = [args.out / "table.md"]
     else:
         (one,) = saved
         evaluated = [e for e in EVALUATED if e[0] in one.names]
         table = format_tables(one.results, one.iterations, one.seeds, one.decoding, one.splits, evaluated)
-        written = [args.out / "table.md"]
         if args.runs is not None:  # the runs' own logs give the curves; nothing is evaluated
             args.out.mkdir(parents=True, exist_ok=True)
             curves = plot_training_curves(args.runs, _trained_rows(evaluated), one.seeds, args.out)

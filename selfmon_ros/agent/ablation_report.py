@@ -395,7 +395,7 @@ def pool_results(saved: Sequence[SavedResults]) -> tuple[dict, list[str], list[s
     pooled: dict[str, dict] = {}
     notes = []
     for name, run, _ in EVALUATED:
-        if not all(name in s.results and all("per_seed" in s.results[name][x] for x in splits) for s in saved):
+        if not all(all("per_seed" in s.results.get(name, {}).get(x, {}) for x in splits) for s in saved):
             if any(name in s.results for s in saved):
                 notes.append(f"{name}: not evaluated per seed on {', '.join(splits)} in every file")
             continue
