@@ -244,7 +244,7 @@ def test_the_late_slope_is_fitted_over_the_last_quarter_of_training():
 
 def test_a_resumed_run_costs_the_time_of_all_its_sessions():
     """elapsed_s starts again at each --resume: 8000 iterations resumed at 4000 took both sessions' time."""
-    from selfmon_ros.agent.ablation import training_seconds
+    from selfmon_ros.agent.runlog import training_seconds
 
     first = [{"iteration": i, "elapsed_s": 0.25 * i} for i in range(500, 4001, 500)]  # 1000 s
     second = [{"iteration": 4000 + i, "elapsed_s": 0.3 * i} for i in range(500, 4001, 500)]  # 1200 s

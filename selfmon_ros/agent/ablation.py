@@ -19,7 +19,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -40,6 +40,7 @@ from selfmon_ros.agent.ablation_report import (
 from selfmon_ros.agent.ablation_rows import EVALUATED, SPLITS, TRAINED, Decoding, TrainedRow, run_name
 from selfmon_ros.agent.config import add_set_argument
 from selfmon_ros.agent.modes import ROLLBACK_WIDTH
+from selfmon_ros.agent.runlog import read_log, training_seconds
 
 
 @dataclass(frozen=True)
@@ -76,11 +77,10 @@ def _train_command(
 
 
 def _finished(run_dir: Path, iterations: int) -> bool:
-    log = run_dir / "log.jsonl"
-    if not (run_dir / "best.pt").is_file() or not log.is_file():
+    if not (run_dir / "best.pt").is_file():
         return False
-    lines = log.read_text().strip().splitlines()
-    return bool(lines) and json.loads(lines[-1]).get("iteration", 0) >= iterations
+    records = read_log(run_dir)
+    return bool(records) and records[-1].get("iteration", 0) >= iterations
 
 
 def train_rows(
@@ -221,29 +221,13 @@ def _evaluate_seed(
             )
 
 
-def training_seconds(records: Sequence[Mapping]) -> float:
-    """Wall seconds of a run over all its sessions.
-
-    A log's ``elapsed_s`` counts from the start of the process that wrote it, so it starts
-    again at each ``--resume``: a fall marks a new session, whose time is added to the
-    sessions before it.
-    """
-    total = previous = 0.0
-    for record in records:
-        if record["elapsed_s"] < previous:
-            total += previous
-        previous = record["elapsed_s"]
-    return total + previous
-
-
 def run_costs(runs: Path, rows: Sequence[TrainedRow], seeds: Sequence[int]) -> dict[str, dict[str, float]]:
     """Wall time, iterations/s and peak memory of each training run, from its own log."""
     costs = {}
     for name in (run_name(row.run, seed) for seed in seeds for row in rows):
-        log = runs / name / "log.jsonl"
-        if not log.is_file():
+        lines = read_log(runs / name)
+        if not lines:
             continue
-        lines = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
         costs[name] = {
             "iterations": lines[-1]["iteration"],
             "elapsed_s": training_seconds(lines),
@@ -381,12 +365,13 @@ def _tables_from(args: argparse.Namespace) -> int:
         evaluated = [e for e in EVALUATED if e[0] in one.names]
         table = format_tables(one.results, one.iterations, one.seeds, one.decoding, one.splits, evaluated)
         if args.runs is not None:  # the runs' own logs give the curves; nothing is evaluated
+            rows = _trained_rows(evaluated)
             args.out.mkdir(parents=True, exist_ok=True)
-            curves = plot_training_curves(args.runs, _trained_rows(evaluated), one.seeds, args.out)
+            curves = plot_training_curves(args.runs, rows, one.seeds, args.out)
             if curves is None:  # refused before table.md is touched
                 raise ValueError(f"--runs {args.runs}: no training log (log.jsonl) of these rows and seeds")
             written.append(curves)
-            table += _with_newline(curve_table(args.runs, _trained_rows(evaluated), one.seeds))
+            table += _with_newline(curve_table(args.runs, rows, one.seeds))
     args.out.mkdir(parents=True, exist_ok=True)
     _write_table(args.out, table)
     sources = ", ".join(map(str, args.tables_from))

@@ -16,6 +16,7 @@ import numpy as np
 
 from selfmon_ros.agent import significance
 from selfmon_ros.agent.ablation_rows import CLAIMS, DEFAULT_DECODING, EVALUATED, SPLITS, Decoding, TrainedRow, run_name
+from selfmon_ros.agent.runlog import read_log
 
 TABLE_COLUMNS = ("nav_error", "success", "oracle_success", "spl", "ndtw")
 
@@ -34,10 +35,9 @@ def training_curves(runs: Path, row: TrainedRow, seeds: Sequence[int]) -> list[T
     """The curves of one row's runs under ``runs`` (seeds without a log, or a log without validation, skipped)."""
     curves = []
     for seed in seeds:
-        log = runs / run_name(row.run, seed) / "log.jsonl"
-        if not log.is_file():
+        records = read_log(runs / run_name(row.run, seed))
+        if not records:
             continue
-        records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
         names = [k for k, v in records[-1].items() if k != "train" and isinstance(v, dict) and "success" in v]
         if not names:
             continue

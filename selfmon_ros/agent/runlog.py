@@ -1,4 +1,4 @@
-"""What a training run writes as it goes: phase times, peak memory, log.csv and log.jsonl."""
+"""What a training run writes as it goes (phase times, peak memory, log.csv and log.jsonl), and reading it back."""
 
 from __future__ import annotations
 
@@ -67,3 +67,26 @@ def append_logs(out_dir: Path, row: dict[str, Any], splits: Sequence[str]) -> No
         if new:
             writer.writeheader()
         writer.writerow(flat)
+
+
+def read_log(run_dir: Path) -> list[dict[str, Any]]:
+    """A run's log.jsonl, one record per evaluation (empty when the run has none yet)."""
+    path = run_dir / LOG_JSONL
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+
+
+def training_seconds(records: Sequence[dict[str, Any]]) -> float:
+    """Wall seconds of a run over all its sessions.
+
+    A log's ``elapsed_s`` counts from the start of the process that wrote it, so it starts
+    again at each ``--resume``: a fall marks a new session, whose time is added to the
+    sessions before it.
+    """
+    total = previous = 0.0
+    for record in records:
+        if record["elapsed_s"] < previous:
+            total += previous
+        previous = record["elapsed_s"]
+    return total + previous
