@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -13,7 +14,16 @@ from rcl_interfaces.srv import DescribeParameters, SetParameters
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from agent_processes import TinyAgent, agent_command, node_process, received, ros_node, sim_command, spin_until
+from agent_processes import (
+    START_TIMEOUT_S,
+    TinyAgent,
+    agent_command,
+    node_process,
+    received,
+    ros_node,
+    sim_command,
+    spin_until,
+)
 from selfmon_ros import episode_messages, messages
 from selfmon_ros.agent.decoding import PROGRESS
 from selfmon_ros.node_main import publisher
@@ -21,12 +31,27 @@ from selfmon_ros.node_main import publisher
 pytestmark = pytest.mark.ros
 
 
-def call(node, executor, kind: type, service: str, request) -> object:
+ANSWER_TRY_S = 5.0  # per try of an idempotent request; the tries together stop at START_TIMEOUT_S
+
+
+def call(node, executor, kind: type, service: str, request, idempotent: bool = False) -> object:
+    """One service call and its answer.
+
+    Fast DDS can report a service ready before the server has matched this client's reply reader, and
+    then the first request of a fresh client goes unanswered. An idempotent request (parameters set or
+    described, a cancel with nothing to cancel) is therefore sent again every ``ANSWER_TRY_S`` until it is
+    answered; any other request is sent once.
+    """
     client = node.create_client(kind, service)
     assert spin_until(executor, client.service_is_ready), f"no {service} service"
-    future = client.call_async(request)
-    assert spin_until(executor, future.done), f"{service} did not answer"
-    return future.result()
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while True:
+        future = client.call_async(request)
+        try_s = min(ANSWER_TRY_S, deadline - time.monotonic()) if idempotent else START_TIMEOUT_S
+        if spin_until(executor, future.done, timeout=max(try_s, 0.0)):
+            return future.result()
+        client.remove_pending_request(future)
+        assert idempotent and time.monotonic() < deadline, f"{service} did not answer"
 
 
 def diagnostics_of(reports: list[DiagnosticArray], name: str) -> list[dict[str, str]]:
@@ -61,13 +86,14 @@ def test_agent_mode_is_set_at_run_time_validated_and_applied_from_the_next_episo
     tiny: TinyAgent, node_env, tmp_path: Path
 ) -> None:
     with node_process("agent", agent_command(tiny.checkpoint, PROGRESS), node_env, tmp_path) as agent:
+        agent.wait_log("ready: checkpoint")  # its parameter services answer once it spins
         with ros_node("param_test") as (node, executor):
             reports: list[DiagnosticArray] = received(node, DiagnosticArray, messages.TOPIC_DIAGNOSTICS)
             announce = publisher(node, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION)
 
             def set_parameter(name: str, value: ParameterValue) -> object:
                 request = SetParameters.Request(parameters=[ParameterMsg(name=name, value=value)])
-                return call(node, executor, SetParameters, "/agent/set_parameters", request).results[0]
+                return call(node, executor, SetParameters, "/agent/set_parameters", request, idempotent=True).results[0]
 
             string = ParameterType.PARAMETER_STRING
             integer = ParameterType.PARAMETER_INTEGER
@@ -83,6 +109,7 @@ def test_agent_mode_is_set_at_run_time_validated_and_applied_from_the_next_episo
                 DescribeParameters,
                 "/agent/describe_parameters",
                 DescribeParameters.Request(names=["threads", "mode"]),
+                idempotent=True,
             ).descriptors
             assert described[0].read_only and described[0].integer_range[0].from_value == 0
             assert not described[1].read_only
@@ -91,7 +118,7 @@ def test_agent_mode_is_set_at_run_time_validated_and_applied_from_the_next_episo
             assert spin_until(executor, lambda: bool(diagnostics_of(reports, "agent")))
             assert diagnostics_of(reports, "agent")[-1]["mode"] == PROGRESS  # until the next episode
 
-            nothing = call(node, executor, Trigger, "/agent/cancel", Trigger.Request())
+            nothing = call(node, executor, Trigger, "/agent/cancel", Trigger.Request(), idempotent=True)
             assert not nothing.success and nothing.message == "no episode is running"
             announce.publish(KeyValue(key="7_0", value=tiny.episodes[0].instruction))
             assert spin_until(executor, lambda: diagnostics_of(reports, "agent")[-1]["mode"] == "greedy")
