@@ -33,6 +33,7 @@ from rosbags.rosbag2.metadata import dump_qos_v9
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
+from graph_sim.command import EXIT_FAILED, EXIT_OK, run_command
 from graph_sim.formats import atomic_output
 from selfmon_ros import messages
 from selfmon_ros.messages import TopicQoS
@@ -458,7 +459,6 @@ def _yaml_lines(value: Any, indent: str = "") -> list[str]:
 
 
 PROG = "python -m selfmon_ros.bag"
-ERROR_PREFIX = "selfmon_ros.bag: error:"
 REPAIR_COMMAND = "repair"
 
 
@@ -466,8 +466,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m selfmon_ros.bag BAG --topic T`` echoes a topic; ``... repair BAG [--out NEW]`` repairs a bag."""
     args = list(sys.argv[1:] if argv is None else argv)
     if args[:1] == [REPAIR_COMMAND]:  # a bag directory named "repair" is echoed as ./repair
-        return _repair_main(args[1:])
-    return _echo_main(args)
+        return run_command("selfmon_ros.bag", lambda: _repair_main(args[1:]))
+    return run_command("selfmon_ros.bag", lambda: _echo_main(args))
 
 
 def _repair_main(argv: Sequence[str]) -> int:
@@ -483,12 +483,12 @@ def _repair_main(argv: Sequence[str]) -> int:
     target = args.out if args.out is not None else repaired_path(args.bag)
     try:
         contents = repair_bag(args.bag, target)
-    except (BagError, OSError, WriterError) as error:  # their messages name the path
-        print(f"{ERROR_PREFIX} {error}", file=sys.stderr)
-        return 2
+    except BagError:
+        raise
+    except (OSError, WriterError) as error:  # their messages name the path
+        raise BagError(str(error)) from error
     except ValueError as error:  # what the recovery meets in a garbled file
-        print(f"{ERROR_PREFIX} {args.bag}: not readable as a bag ({error})", file=sys.stderr)
-        return 2
+        raise BagError(f"{args.bag}: not readable as a bag ({error})") from error
     per_topic = Counter(m.topic for m in contents.messages)  # in order of first appearance
     listed = f" ({', '.join(f'{t} {n}' for t, n in per_topic.items())})" if per_topic else ""
     print(f"selfmon_ros.bag: wrote {target}: {len(contents.messages)} messages recovered from {args.bag}{listed}")
@@ -496,7 +496,7 @@ def _repair_main(argv: Sequence[str]) -> int:
         print(f"selfmon_ros.bag: {args.bag} was complete already; nothing was lost")
     else:
         print(f"selfmon_ros.bag: {args.bag} was incomplete: {contents.problem}")
-    return 0
+    return EXIT_OK
 
 
 def _echo_main(argv: Sequence[str]) -> int:
@@ -511,19 +511,14 @@ def _echo_main(argv: Sequence[str]) -> int:
     parser.add_argument("--topic", required=True)
     parser.add_argument("--count", type=int, default=0, help="at most this many messages (0 = all)")
     args = parser.parse_args(argv)
-    try:
-        contents = read_bag(args.bag)
-    except (FileNotFoundError, BagError) as error:
-        print(f"{ERROR_PREFIX} {error}", file=sys.stderr)
-        return 2
-    messages = contents.on(args.topic)
+    messages = read_bag(args.bag).on(args.topic)
     for message in messages[: args.count or None]:
         print("\n".join(_yaml_lines(message.decode())))
         print("---")
     if not messages:
         print(f"selfmon_ros.bag: no messages on {args.topic} in {args.bag}", file=sys.stderr)
-        return 1
-    return 0
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 if __name__ == "__main__":

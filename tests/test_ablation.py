@@ -162,6 +162,9 @@ def test_tables_are_written_again_from_a_saved_results_file(tmp_path, capsys):
     with pytest.raises(SystemExit) as usage:  # rows to run need somewhere to keep their runs
         main(["--out", str(out)])
     assert usage.value.code == 2 and "--runs is required" in capsys.readouterr().err
+    by_path = ["--connectivity", str(tmp_path), "--runs", str(runs), "--out", str(out)]
+    assert main(by_path) == 2  # a dataset by path needs its episode files: a usage error, like the others
+    assert "--connectivity needs --train-episodes, --val-episodes and --eval-episodes" in capsys.readouterr().err
 
 
 def test_several_runs_of_one_protocol_are_pooled(tmp_path, capsys):

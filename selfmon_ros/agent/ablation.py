@@ -255,7 +255,7 @@ def experiment_from_args(args: argparse.Namespace) -> Experiment:
         source = args.feature_source or "synthetic"
         return Experiment(tuple(data_args), paths.connectivity, evaluation, paths.feature_spec(source), extra)
     if not (args.train_episodes and args.val_episodes and args.eval_episodes):
-        raise SystemExit("--connectivity needs --train-episodes, --val-episodes and --eval-episodes")
+        raise ValueError("--connectivity needs --train-episodes, --val-episodes and --eval-episodes")
     data_args = ["--connectivity", str(args.connectivity), "--train-episodes", *map(str, args.train_episodes)]
     data_args += ["--val-episodes", *args.val_episodes]
     data_args += _options(feature_source=args.feature_source, features=args.features, select=args.select)
