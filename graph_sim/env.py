@@ -34,10 +34,11 @@ from graph_sim.candidate_tables import (
     orientation_code,
 )
 from graph_sim.formats import InstructionEpisode
+from graph_sim.metrics import DEFAULT_SUCCESS_RADIUS_M
 from graph_sim.panorama import N_VIEWS, STOP, ActionSet, Candidate
 from graph_sim.world import UNREACHABLE, Scan, World, wrap_angle
 
-SUCCESS_RADIUS = 3.0  # metres; the R2R success threshold, also where progress saturates
+SUCCESS_RADIUS = DEFAULT_SUCCESS_RADIUS_M  # metres; also where the progress target saturates
 
 FeatureSource = Callable[[str, str], np.ndarray]  # (scan, viewpoint) -> (36, D) float32
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from graph_sim import metrics
+from graph_sim.formats import TRAJECTORY_STEP_SIZE
 from selfmon_ros.messages import (
     MAX_VIEWPOINT_ID_LENGTH,
     TOPIC_EPISODE_INSTRUCTION,
@@ -63,7 +64,6 @@ STATUS_EVENTS = (
 )
 
 RESULT_KEYS = ("instr_id", "scan", "trajectory", "status")  # plus "metrics" for dataset episodes
-TRAJECTORY_STEP_SIZE = 3  # [viewpoint, heading, elevation]
 
 
 # -- /instruction, /episode_instruction -------------------------------------------------

@@ -22,7 +22,7 @@ one) and moves. Both therefore take the same decisions from the same observation
 from __future__ import annotations
 
 import math
-from collections.abc import Hashable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -45,6 +45,7 @@ from selfmon_ros.agent.modes import PROGRESS as PROGRESS
 from selfmon_ros.agent.modes import ROLLBACK as ROLLBACK
 from selfmon_ros.agent.modes import ROLLBACK_WIDTH as ROLLBACK_WIDTH
 from selfmon_ros.agent.modes import WALK_MODES as WALK_MODES
+from selfmon_ros.agent.modes import check_decoding
 from selfmon_ros.agent.modes import max_moves as max_moves
 
 EVENT_MOVE, EVENT_STOP, EVENT_BACKTRACK, EVENT_MAX_STEPS = "move", "stop", "backtrack", "max_steps"
@@ -113,21 +114,13 @@ class StepRows(Readings):
     def row(self, row: int) -> StepRows:
         """Row ``row`` alone (views into this batch, not copies)."""
         rows = slice(row, row + 1)
-        out = self.output
-        output = StepOutput(
-            out.logits[rows],
-            None if out.progress is None else out.progress[rows],
-            out.text_attention[rows],
-            out.visual_attention[rows],
-            DecoderState(*(None if t is None else t[rows] for t in out.state)),
-        )
-        table = CandidateTable(*(t[rows] for t in self.table)) if isinstance(self.table, CandidateTable) else None
+        output, table = rows_of(self.output, self.table, lambda t: t[rows], lambda t: t[rows])
         return StepRows(
             log_probs=self.log_probs[rows],
             progress=None if self.progress is None else self.progress[rows],
             text_attention=self.text_attention[rows],
             output=output,
-            table=self.table[rows] if table is None else table,
+            table=table,
         )
 
 
@@ -166,33 +159,31 @@ def ranked_actions(log_probs: np.ndarray) -> list[int]:
     return [int(a) for a in order if np.isfinite(log_probs[a])]
 
 
-def take_rows(output: StepOutput, table: Projected, index: Tensor) -> tuple[StepOutput, Projected]:
-    """Rows ``index`` of one batched step, copied (beam search forks parents into children)."""
-    selected = StepOutput(
-        output.logits.index_select(0, index),
-        None if output.progress is None else output.progress.index_select(0, index),
-        output.text_attention.index_select(0, index),
-        output.visual_attention.index_select(0, index),
-        output.state.select(index),
+def rows_of(
+    output: StepOutput, table: Projected, pick: Callable[[Tensor], Tensor], pick_actions: Callable[[Tensor], Tensor]
+) -> tuple[StepOutput, Projected]:
+    """The same rows of every tensor of one step: ``pick`` on per-row tensors, ``pick_actions`` on per-action ones."""
+    picked = StepOutput(
+        pick_actions(output.logits),
+        None if output.progress is None else pick(output.progress),
+        pick(output.text_attention),
+        pick_actions(output.visual_attention),
+        DecoderState(*(None if t is None else pick(t) for t in output.state)),
     )
     if isinstance(table, CandidateTable):
-        return selected, CandidateTable(*(t.index_select(0, index) for t in table))
-    return selected, table.index_select(0, index)
+        return picked, CandidateTable(*(pick_actions(t) for t in table))
+    return picked, pick_actions(table)
+
+
+def take_rows(output: StepOutput, table: Projected, index: Tensor) -> tuple[StepOutput, Projected]:
+    """Rows ``index`` of one batched step, copied (beam search forks parents into children)."""
+    return rows_of(output, table, lambda t: t.index_select(0, index), lambda t: t.index_select(0, index))
 
 
 def single_row(output: StepOutput, table: Projected, row: int, width: int) -> tuple[StepOutput, Projected]:
     """Row ``row`` of a step, trimmed to its ``width`` actions and copied out of the batch (which is then freed)."""
     rows = slice(row, row + 1)
-    single = StepOutput(
-        output.logits[rows, :width].clone(),
-        None if output.progress is None else output.progress[rows].clone(),
-        output.text_attention[rows].clone(),
-        output.visual_attention[rows, :width].clone(),
-        DecoderState(*(None if t is None else t[rows].clone() for t in output.state)),
-    )
-    if isinstance(table, CandidateTable):
-        return single, CandidateTable(*(t[rows, :width].clone() for t in table))
-    return single, table[rows, :width].clone()
+    return rows_of(output, table, lambda t: t[rows].clone(), lambda t: t[rows, :width].clone())
 
 
 def _pad_cat(tensors: Sequence[Tensor], fill: float) -> Tensor:
@@ -293,15 +284,9 @@ class Decoder:
         progress_margin: float = 0.0,
         rollback_width: int = ROLLBACK_WIDTH,
     ) -> None:
-        if mode not in WALK_MODES:
-            raise ValueError(f"unknown stepping mode {mode!r}; choose one of {WALK_MODES}")
-        if mode in (PROGRESS, ROLLBACK) and not model.has_progress_monitor:
-            raise ValueError("progress inference needs a progress monitor (arch 'selfmon' with progress_monitor=True)")
         self.max_backtracks = cfg.max_steps if max_backtracks is None else max_backtracks
-        if self.max_backtracks < 0:
-            raise ValueError(f"max_backtracks must be >= 0, got {self.max_backtracks}")
-        if not progress_margin >= 0.0:
-            raise ValueError(f"progress_margin must be >= 0, got {progress_margin}")
+        monitored = model.has_progress_monitor
+        check_decoding(mode, monitored, self.max_backtracks, progress_margin, rollback_width, WALK_MODES, "stepping")
         self.progress_margin = progress_margin
         self.model, self.cfg, self.mode, self.cache = model, cfg, mode, cache
         self.walks: list[Walk] = []

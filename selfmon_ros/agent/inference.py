@@ -42,7 +42,6 @@ from selfmon_ros.agent.decoding import (
     BEAM,
     EVENT_BACKTRACK,
     EVENT_MOVE,
-    MODES,
     PROGRESS,
     ROLLBACK,
     ROLLBACK_WIDTH,
@@ -52,6 +51,7 @@ from selfmon_ros.agent.decoding import (
 )
 from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import Encoded, SelfMonitoringAgent
+from selfmon_ros.agent.modes import check_decoding
 from selfmon_ros.agent.vocab import Vocabulary
 
 # Poses kept between batches; the cache is emptied when a batch ends above this. A pose
@@ -132,18 +132,11 @@ def run_inference(
     ``rollback_width`` candidates per viewpoint. The model is put in eval mode for the
     run and returned to its previous mode afterwards.
     """
-    if mode not in MODES:
-        raise ValueError(f"unknown inference mode {mode!r}; choose one of {MODES}")
     batch_size = cfg.batch_size if batch_size is None else batch_size
+    max_backtracks = cfg.max_steps if max_backtracks is None else max_backtracks
+    check_decoding(mode, model.has_progress_monitor, max_backtracks, progress_margin, rollback_width)
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    max_backtracks = cfg.max_steps if max_backtracks is None else max_backtracks
-    if max_backtracks < 0:
-        raise ValueError(f"max_backtracks must be >= 0, got {max_backtracks}")
-    if mode in (PROGRESS, ROLLBACK) and not model.has_progress_monitor:
-        raise ValueError("progress inference needs a progress monitor (arch 'selfmon' with progress_monitor=True)")
-    if rollback_width < 1:
-        raise ValueError(f"rollback_width must be >= 1, got {rollback_width}")
 
     was_training = model.training
     model.eval()

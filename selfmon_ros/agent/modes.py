@@ -24,3 +24,25 @@ def max_moves(max_steps: int, mode: str, max_backtracks: int | None = None, widt
         return max_steps + (2 * width if width > 1 else 0) * max(max_steps - 1, 0)
     backtracks = max_steps if max_backtracks is None else max_backtracks
     return max_steps + (2 * backtracks if mode == PROGRESS else 0)
+
+
+def check_decoding(
+    mode: str,
+    has_progress_monitor: bool,
+    max_backtracks: int,
+    progress_margin: float,
+    rollback_width: int,
+    modes: tuple[str, ...] = MODES,
+    what: str = "inference",
+) -> None:
+    """The decoding options, checked in one place for every caller that decodes; ``what`` names its modes."""
+    if mode not in modes:
+        raise ValueError(f"unknown {what} mode {mode!r}; choose one of {modes}")
+    if mode in (PROGRESS, ROLLBACK) and not has_progress_monitor:
+        raise ValueError("progress inference needs a progress monitor (arch 'selfmon' with progress_monitor=True)")
+    if max_backtracks < 0:
+        raise ValueError(f"max_backtracks must be >= 0, got {max_backtracks}")
+    if not progress_margin >= 0.0:
+        raise ValueError(f"progress_margin must be >= 0, got {progress_margin}")
+    if rollback_width < 1:
+        raise ValueError(f"rollback_width must be >= 1, got {rollback_width}")

@@ -88,8 +88,6 @@ class RollbackSearch:
     """
 
     def __init__(self, decoder: Decoder, width: int) -> None:
-        if width < 1:
-            raise ValueError(f"rollback_width must be >= 1, got {width}")
         self.decoder, self.width = decoder, width
         self.searches: list[_Search] = []
 
