@@ -407,7 +407,7 @@ def test_batch_norm_statistics_ignore_padding() -> None:
 
 
 def test_folded_batch_norm_training_equals_the_module_chain() -> None:
-    """g's training path (first BN folded into the Linear) matches BN -> Linear -> ... exactly."""
+    """g's training path (first BN folded into the Linear) matches BN -> Linear -> ... to float32 rounding."""
     torch.manual_seed(12)
     model = SelfMonitoringAgent(tiny(feature_dropout=0.0), VOCAB).train()
     reference = SelfMonitoringAgent(tiny(feature_dropout=0.0), VOCAB).train()

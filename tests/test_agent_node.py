@@ -345,7 +345,7 @@ def test_concurrent_episodes_each_answered_and_a_result_frees_its_slot(
     chosen = [running, *ended, last]
     env = {e.instr_id: BatchEnv(tiny.world, tiny.store.get) for e in chosen}
     start = {e.instr_id: env[e.instr_id].reset([e])[0] for e in chosen}
-    extra = ("-p", "concurrent_episodes:=2")
+    extra = ("-p", "concurrent_episodes:=2", "--log-level", "agent:=debug")  # it says when it has read a result
     with (
         node_process("agent", agent_command(tiny.checkpoint, PROGRESS, *extra), node_env, tmp_path) as agent,
         fake_sim() as sim,
@@ -379,7 +379,7 @@ def test_concurrent_episodes_each_answered_and_a_result_frees_its_slot(
                     data=episode_messages.episode_result_json(episode.instr_id, episode.scan, trajectory, status, None)
                 )
             )
-            sim.spin_for(QUIET_PERIOD_S)
+            agent.wait_log(f"episode {episode.instr_id!r} ended at the sim", spin=sim.spin)
         start_episode(last)
         answer(running, 1, env[running.instr_id].move_to(0, first_move))
         answer(last, 0, start[last.instr_id])

@@ -209,23 +209,27 @@ def test_a_late_answer_after_a_timeout_never_moves_the_next_episode(tiny: TinyAg
     )
     with (
         node_process("agent", agent_command(tiny.checkpoint, GREEDY), node_env, tmp_path) as agent,
-        node_process("sim", sim_command(tiny.root, *parameters), node_env, tmp_path) as sim,
         person() as someone,
     ):
-        sim.wait_log("serving")
-        agent.wait_log("/chosen_viewpoint advertised")  # the agent has found the sim...
-        time.sleep(STALL_DISCOVERY_S)  # ...and the sim the agent (participants announce every 0.5 s)
-        agent.process.send_signal(signal.SIGSTOP)  # stalled before the first episode begins
-        try:
-            someone.spin_until(
-                lambda: any(r["instr_id"] == stalled.instr_id for r in someone.results),
-                "the stalled episode's timeout",
-                timeout_s=30.0,
-            )
-            someone.spin_until(lambda: f"{order[1]}/0" in someone.keys, "the next episode's first step")
-        finally:
-            agent.process.send_signal(signal.SIGCONT)  # it now reads the stalled step, then the new one
-        someone.spin_until(lambda: {r["instr_id"] for r in someone.results} >= set(order), "every result")
+        agent.wait_log("ready: checkpoint")  # the sim's start delay counts from here, not from torch's import
+        with node_process("sim", sim_command(tiny.root, *parameters), node_env, tmp_path) as sim:
+            sim.wait_log("serving")
+            agent.wait_log("/chosen_viewpoint advertised")  # the agent has found the sim...
+            found_by_the_sim = time.monotonic() + STALL_DISCOVERY_S  # ...and the sim the agent (0.5 s announcements)
+            while time.monotonic() < found_by_the_sim:
+                someone.executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+            assert not someone.keys, f"the sim began before the agent could be stopped: {someone.keys}"
+            agent.process.send_signal(signal.SIGSTOP)  # stalled before the first episode begins
+            try:
+                someone.spin_until(
+                    lambda: any(r["instr_id"] == stalled.instr_id for r in someone.results),
+                    "the stalled episode's timeout",
+                    timeout_s=30.0,
+                )
+                someone.spin_until(lambda: f"{order[1]}/0" in someone.keys, "the next episode's first step")
+            finally:
+                agent.process.send_signal(signal.SIGCONT)  # it now reads the stalled step, then the new one
+            someone.spin_until(lambda: {r["instr_id"] for r in someone.results} >= set(order), "every result")
         results = {r["instr_id"]: r for r in someone.results}
     assert results[stalled.instr_id]["status"] == episode_messages.STATUS_TIMEOUT
     for instr_id in order[1:]:  # every later episode walks exactly the reference
@@ -362,13 +366,13 @@ def test_a_second_sim_on_the_domain_is_named_and_a_run_on_a_busy_domain_fails_at
         command = evaluate_command(
             str(tiny.root), str(tiny.checkpoint), str(tmp_path / "bag"), "--domain-id", str(domain)
         )
-        started = time.monotonic()
         with node_process("evaluate", command, node_env, tmp_path) as run:
-            code = run.process.wait(timeout=30.0)
-        waited = time.monotonic() - started
+            code = run.process.wait(timeout=RUN_TIMEOUT_S)
     assert "another sim on ROS_DOMAIN_ID" in one.log() and "another sim on ROS_DOMAIN_ID" in two.log()
-    assert code != 0 and waited < 30.0, run.log()
+    assert code == 2, run.log()  # a configuration error, found before anything is started
     assert f"ROS_DOMAIN_ID {domain}" in run.log() and "/sim" in run.log(), run.log()
+    assert "recording to" not in run.log() and not (tmp_path / "bag").exists()  # no bag begun, no node started
+    assert not (tmp_path / "bag_logs").exists()
 
 
 @pytest.mark.slow

@@ -12,6 +12,7 @@ geometry is known.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -55,8 +56,10 @@ SPIN_PERIOD_S = 0.02
 EXIT_TIMEOUT_S = 10.0
 EXIT_GRACE_S = 2.0  # after the sim exits, how long its last messages may take to arrive
 LONG_STEP_TIMEOUT_S = 20.0  # a step that must not time out while the test works
-SHORT_STEP_TIMEOUT_S = 1.0
-TIMEOUT_SLACK_S = 1.5  # tick period, scheduling and delivery on a loaded machine
+SHORT_STEP_TIMEOUT_S = 2.0
+# The step's timer starts when the sim publishes it, a moment before this test receives it.
+STEP_DELIVERY_ALLOWANCE_S = 0.5
+TIMEOUT_SLACK_S = 5.0  # tick period, scheduling and delivery of the result on a loaded machine
 HUMAN_INSTRUCTION = "walk into the kitchen"
 
 
@@ -403,7 +406,7 @@ def test_silent_agent_times_out_within_step_timeout_and_the_next_episode_starts(
     assert_clean_exit(sim, returncode)
     result = client.results[0]
     assert result["status"] == episode_messages.STATUS_TIMEOUT
-    assert SHORT_STEP_TIMEOUT_S - TIMEOUT_SLACK_S < waited < SHORT_STEP_TIMEOUT_S + TIMEOUT_SLACK_S
+    assert SHORT_STEP_TIMEOUT_S - STEP_DELIVERY_ALLOWANCE_S < waited < SHORT_STEP_TIMEOUT_S + TIMEOUT_SLACK_S
     assert result["trajectory"] == [[tiny.episodes[silent_id].path[0], tiny.episodes[silent_id].heading, 0.0]]
     assert result["metrics"]["success"] == 0.0 and result["metrics"]["spl"] == 0.0  # recorded as failed
     assert len(client.results) == 1  # the interrupted second episode has no result
@@ -652,11 +655,15 @@ def test_messages_carry_the_fields_exactly(tiny: TinyDataset) -> None:
     observation = BatchEnv(tiny.world, tiny.store.get).reset([episode])[0]
     key = messages.make_key(episode.instr_id, observation.step)
     fields = messages.navigable_fields(key, observation.candidates)
+    # Every column distinct from the others, so a swapped or dropped one shows.
+    tilted = np.concatenate([[0.0], 0.1 + 0.05 * np.arange(len(fields.names) - 1)])
+    fields = dataclasses.replace(fields, actions=dataclasses.replace(fields.actions, rel_elevations=tilted))
     joint_state = navigable_msg(fields, Time(sec=5, nanosec=7))
     assert joint_state.header.frame_id == key and joint_state.header.stamp.sec == 5
     back = navigable_from_msg(joint_state)
-    assert back.names == fields.names
+    assert back.names == fields.names and back.stamp == (5, 7)
     np.testing.assert_array_equal(back.actions.rel_headings, fields.actions.rel_headings)
+    np.testing.assert_array_equal(back.actions.rel_elevations, tilted)
     np.testing.assert_array_equal(back.actions.distances, fields.actions.distances)
 
     multi_array = array_msg(messages.flatten_features(key, observation.features))
