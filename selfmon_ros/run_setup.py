@@ -145,7 +145,7 @@ class CheckpointLimits:
 
 def checkpoint_limits(args: argparse.Namespace) -> CheckpointLimits:
     """The checkpoint to give the agent, the sim's max_steps that lets it finish every episode, its features."""
-    path = checkpoint_file(args.checkpoint or "")
+    path = checkpoint_file(args.checkpoint or "", "--checkpoint")
     cfg = read_config(path)
     backtracks = None if args.max_backtracks < 0 else args.max_backtracks
     moves = max_moves(cfg.max_steps, args.mode, backtracks, args.rollback_width)

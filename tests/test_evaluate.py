@@ -344,13 +344,14 @@ def test_bad_options_and_bags_are_refused_with_a_reason(
         evaluate.main(["--dataset", str(tiny.root), "--checkpoint", str(tmp_path / "x.pt")])
         == evaluate.EXIT_CONFIG_ERROR
     )
-    assert f"parameter 'checkpoint': no such file: {tmp_path / 'x.pt'}" in capsys.readouterr().err
+    assert f"--checkpoint: no such file: {tmp_path / 'x.pt'}" in capsys.readouterr().err
     assert (
         evaluate.main(["--dataset", str(tiny.root), "--checkpoint", str(tiny.checkpoint), "--instr-ids", "no_such_id"])
         == evaluate.EXIT_CONFIG_ERROR
     )
     assert "--instr-ids: not in" in capsys.readouterr().err
     assert evaluate.main(["--max-episodes", "-1"]) == evaluate.EXIT_CONFIG_ERROR
+    assert "--max-episodes and --max-steps must be >= 0" in capsys.readouterr().err
 
 
 def _read(path: Path) -> str:

@@ -43,9 +43,9 @@ def checkpoint_file(name: PathLike, option: str = "parameter 'checkpoint'") -> P
             raise FileNotFoundError(f"{option}: no such file: {path}")
         return path
     if not DEFAULT_CHECKPOINT.is_file():
+        how = f"give {option} FILE" if option.startswith("--") else "set -p checkpoint:=<file.pt>"
         raise FileNotFoundError(
-            f"{option} is not set and the shipped default checkpoint is missing: {DEFAULT_CHECKPOINT} "
-            f"(set -p checkpoint:=<file.pt>)"
+            f"{option} is not set and the shipped default checkpoint is missing: {DEFAULT_CHECKPOINT} ({how})"
         )
     return DEFAULT_CHECKPOINT
 
