@@ -37,7 +37,6 @@ from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import SelfMonitoringAgent
 from selfmon_ros.agent.vocab import Vocabulary
 
-STEPPER_MODES = decoding.WALK_MODES
 POSE_DIGEST_BYTES = 16
 # How far the start viewpoint, seen from its neighbour, may lie from "straight behind at the
 # distance just moved": the geometry is exact up to float rounding (atan2 of negated
