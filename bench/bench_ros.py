@@ -501,6 +501,7 @@ def main() -> int:
     )
     if args.json is not None:
         args.json.write_text(json.dumps(figures, indent=1) + "\n")
+        print(f"wrote {args.json}")
     return 0 if different == 0 else 1
 
 

@@ -104,6 +104,7 @@ def _eval(args: argparse.Namespace) -> int:
     print(metrics.format_table(table, columns=metrics.AGGREGATE_TABLE_COLUMNS))
     if args.per_episode:
         Path(args.per_episode).write_text(json.dumps({k: m.as_dict() for k, m in results.items()}, indent=1))
+        print(f"wrote {args.per_episode} (metrics of {len(results)} episodes)", file=sys.stderr)
     return 0
 
 

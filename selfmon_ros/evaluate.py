@@ -177,11 +177,7 @@ def run_live(args: argparse.Namespace) -> int:
     scored = scoring.score_recorded(results)
     print(scoring.format_table(f"{args.mode} over ROS", scored), end="")
     source = paths.feature_source or ""
-    scoring.write_json(
-        args.metrics_json, scored, mode=args.mode, bag=str(bag_path), source="live", feature_source=source
-    )
-    if args.metrics_json is not None:
-        _say(f"wrote {args.metrics_json}")
+    _write_metrics(args, scored, mode=args.mode, bag=str(bag_path), source="live", feature_source=source)
     if args.report is not None:
         try:
             contents = read_bag(bag_path)
@@ -199,6 +195,13 @@ def run_live(args: argparse.Namespace) -> int:
         _say(f"error: {sum(failed.values())} of {len(results)} episodes ended {ended}")
         return EXIT_FAILED
     return EXIT_FAILED if failure is not None else EXIT_OK
+
+
+def _write_metrics(args: argparse.Namespace, scored: scoring.Scored, **run: Any) -> None:
+    """``--metrics-json``, if asked for, and where it went."""
+    if args.metrics_json is not None:
+        scoring.write_json(args.metrics_json, scored, **run)
+        _say(f"wrote {args.metrics_json}")
 
 
 def _say(message: str) -> None:
@@ -244,7 +247,7 @@ def run_from_bag(args: argparse.Namespace) -> int:
     print(scoring.format_table(f"from bag {Path(args.from_bag).name}", scored), end="")
     mode = contents.custom_data.get(run_setup.CUSTOM_PREFIX + "mode", "")
     run = {"bag": str(args.from_bag), "source": "bag", "feature_source": feature_source, "mode": mode}
-    scoring.write_json(args.metrics_json, scored, **run, complete=contents.complete)
+    _write_metrics(args, scored, **run, complete=contents.complete)
     if args.report is not None:
         return _write_report(args, contents, chosen, episodes, world, scored, feature_source) or EXIT_OK
     return EXIT_OK

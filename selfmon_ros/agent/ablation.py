@@ -210,13 +210,14 @@ def _evaluate_seed(
             ended = Counter(failure(d, by_id[split][d.instr_id], data.world) for d in result.episodes)
             row["failures"] = {kind: ended.get(kind, 0) for kind in FAILURE_KINDS}
             per_seed.setdefault(name, {}).setdefault(split, []).append(row)
-            write_outputs(result, runs / "outputs" / f"{run}_{mode}_{split}")
+            outputs = runs / "outputs" / f"{run}_{mode}_{split}"
+            write_outputs(result, outputs)
             if seed == 0 and base_run == "selfmon" and mode == "greedy" and split == figure_split:
                 results["_records"] = [(e.instr_id, scores[e.instr_id].success, e.records) for e in result.episodes]
                 results["_figure_split"] = split
             print(
                 f"evaluated {name} [{mode}] seed {seed} on {split}: SR {row['final']['success']:.3f} "
-                f"in {row['seconds']:.1f} s",
+                f"in {row['seconds']:.1f} s; wrote {outputs}",
                 flush=True,
             )
 
