@@ -2,7 +2,9 @@
 
 0 done; 1 the run failed (problems found in the data, episodes that failed); 2 a usage or
 configuration error (bad options, a missing or malformed file: the message names it);
-130 interrupted (Ctrl-C). Nodes and every ``main`` use these, so scripts can rely on them.
+130 interrupted (Ctrl-C). Every command's ``main`` uses these, so scripts can rely on them.
+Nodes use 0 and 2 alike, but Ctrl-C is a node's normal stop and exits 0, as ros2/examples'
+nodes do (a launch file, or ``evaluate``, reads any other code as a crash).
 """
 
 from __future__ import annotations
