@@ -14,16 +14,8 @@ from rcl_interfaces.srv import DescribeParameters, SetParameters
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from agent_processes import (
-    START_TIMEOUT_S,
-    TinyAgent,
-    agent_command,
-    node_process,
-    received,
-    ros_node,
-    sim_command,
-    spin_until,
-)
+import agent_processes
+from agent_processes import TinyAgent, agent_command, node_process, received, ros_node, sim_command, spin_until
 from selfmon_ros import episode_messages, messages
 from selfmon_ros.agent.decoding import PROGRESS
 from selfmon_ros.node_main import publisher
@@ -32,7 +24,7 @@ pytestmark = pytest.mark.ros
 
 
 CALM_START_S = 8.0  # the sim's start delay in the cancel test
-ANSWER_TRY_S = 5.0  # per try of an idempotent request; the tries together stop at START_TIMEOUT_S
+ANSWER_TRY_S = 5.0  # per try of an idempotent request; the tries together stop at the start timeout
 
 
 class Services:
@@ -54,10 +46,10 @@ class Services:
         client = self.clients[service]
         assert spin_until(self.executor, client.service_is_ready), f"no {service} service"
         assert idempotent or service in self.answered, f"{service}: call it idempotently first (its reply path)"
-        deadline = time.monotonic() + START_TIMEOUT_S
+        deadline = time.monotonic() + agent_processes.START_TIMEOUT_S
         while True:
             future = client.call_async(request)
-            try_s = min(ANSWER_TRY_S, deadline - time.monotonic()) if idempotent else START_TIMEOUT_S
+            try_s = min(ANSWER_TRY_S, deadline - time.monotonic()) if idempotent else agent_processes.START_TIMEOUT_S
             if spin_until(self.executor, future.done, timeout=max(try_s, 0.0)):
                 self.answered.add(service)
                 return future.result()
