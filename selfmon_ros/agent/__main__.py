@@ -17,12 +17,12 @@ from pathlib import Path
 from graph_sim import metrics
 from graph_sim.command import run_command
 from graph_sim.dataset import (
-    DatasetPaths,
     add_dataset_arguments,
     check_reference_paths,
     dataset_from_args,
     default_dataset_dir,
     named_episode_files,
+    resolve_dataset,
 )
 from graph_sim.features import FEATURE_SOURCES
 from selfmon_ros.agent import monitor
@@ -84,7 +84,10 @@ def training_data(args: argparse.Namespace, cfg: AgentConfig) -> TrainingData:
     if args.dataset is not None:
         raise ValueError("give either --dataset or --connectivity/--train-episodes/--val-episodes, not both")
     validation = named_episode_files(args.val_episodes)
-    features = DatasetPaths(args.connectivity, (), args.features, args.feature_source).feature_spec(cfg.view_features)
+    by_path = resolve_dataset(
+        connectivity=args.connectivity, features=args.features, feature_source=args.feature_source
+    )
+    features = by_path.feature_spec(cfg.view_features)
     select = args.select or default_selection_split(list(validation))
     return TrainingData(args.connectivity, tuple(args.train_episodes), validation, features, select)
 

@@ -27,7 +27,14 @@ import numpy as np
 
 from graph_sim.baselines import oracle_submission, random_submission
 from graph_sim.command import run_command
-from graph_sim.dataset import FEATURES_FILE, DatasetPaths, default_dataset_dir, named_episode_files, split_file
+from graph_sim.dataset import (
+    FEATURES_FILE,
+    DatasetPaths,
+    default_dataset_dir,
+    named_episode_files,
+    resolve_dataset,
+    split_file,
+)
 from graph_sim.features import FEATURE_SOURCES, FeatureSpec
 from selfmon_ros.agent.ablation_report import (
     curve_table,
@@ -260,7 +267,7 @@ def experiment_from_args(args: argparse.Namespace) -> Experiment:
     data_args = ["--connectivity", str(args.connectivity), "--train-episodes", *map(str, args.train_episodes)]
     data_args += ["--val-episodes", *args.val_episodes]
     data_args += _options(feature_source=args.feature_source, features=args.features, select=args.select)
-    paths = DatasetPaths(args.connectivity, (), args.features, args.feature_source)
+    paths = resolve_dataset(connectivity=args.connectivity, features=args.features, feature_source=args.feature_source)
     evaluation = named_episode_files(args.eval_episodes)
     return Experiment(tuple(data_args), args.connectivity, evaluation, paths.feature_spec("tsv"), extra)
 
