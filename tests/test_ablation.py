@@ -253,3 +253,15 @@ def test_a_resumed_run_costs_the_time_of_all_its_sessions():
     second = [{"iteration": 4000 + i, "elapsed_s": 0.3 * i} for i in range(500, 4001, 500)]  # 1200 s
     assert training_seconds(first) == 1000.0
     assert training_seconds(first + second) == 2200.0
+
+
+def test_results_name_the_torch_build_and_cpu_kernels_the_rows_ran_on():
+    """Trainings on two machines differ in their float arithmetic: results.json says which this was."""
+    import torch
+
+    from selfmon_ros.agent.ablation import _environment
+
+    environment = _environment()
+    assert environment["torch"] == torch.__version__
+    assert environment["cpu_capability"] == torch.backends.cpu.get_cpu_capability() != ""
+    assert set(environment) == {"torch", "cpu_capability", "machine", "python"}

@@ -323,6 +323,20 @@ def _trained_rows(evaluated: Sequence[tuple[str, str, str]]) -> list[TrainedRow]
     return [r for r in TRAINED if r.run in needed]
 
 
+def _environment() -> dict[str, str]:
+    """Where the rows ran: a training's float arithmetic, so its walks, differ across torch builds and CPU kernels."""
+    import platform
+
+    import torch
+
+    return {
+        "torch": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "machine": platform.machine(),
+        "python": platform.python_version(),
+    }
+
+
 def _ablation(args: argparse.Namespace, evaluated: list) -> int:
     rows = _trained_rows(evaluated)
     experiment = experiment_from_args(args)
@@ -343,6 +357,7 @@ def _ablation(args: argparse.Namespace, evaluated: list) -> int:
         iterations=args.iterations,
         seeds=args.seeds,
         decoding=asdict(decoding),
+        environment=_environment(),
     )
     (args.out / "results.json").write_text(json.dumps(summary, indent=1))
     written = f"{args.out / 'table.md'}, {args.out / 'results.json'} and the figures in {args.out}"
