@@ -469,12 +469,16 @@ def test_chaos_kills_restarts_and_typing_under_evaluate_lose_no_episode(tmp_path
         kills: dict[str, int] = {"selfmon_ros.agent_node": 0, "selfmon_ros.sim_node": 0}
         typed = 0
         with person(domain) as someone:
-            next_event = time.monotonic() + 3.0
+            next_event = None  # the chaos begins once the agent runs: idle, the 120 episodes take seconds
             while run.process.poll() is None:
                 someone.executor.spin_once(timeout_sec=0.05)
+                if next_event is None:
+                    if _child(run.process.pid, "selfmon_ros.agent_node") is None:
+                        continue
+                    next_event = time.monotonic()
                 if time.monotonic() < next_event:
                     continue
-                next_event = time.monotonic() + rng.uniform(0.75, 2.0)
+                next_event = time.monotonic() + rng.uniform(0.4, 1.0)
                 action = rng.choice(["kill agent", "kill sim", "type", "type"])
                 if action == "type":
                     someone.type(f"walk past the {rng.choice(['sofa', 'bed', 'table'])} and stop")
