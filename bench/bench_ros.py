@@ -124,6 +124,17 @@ def round_trips(contents: BagContents) -> list[float]:
             complete = waiting.pop(message.decode().key, None)
             if complete is not None:
                 trips.append((message.timestamp - complete) / 1e9)
+    if not trips:  # a run with step batches: a batch's round trip is each of its steps'
+        sent = {}
+        for message in contents.messages:
+            if message.topic in (messages.TOPIC_NAVIGABLE_BATCH, messages.TOPIC_OBSERVATION_BATCH):
+                decoded = message.decode()
+                key = decoded.name if message.topic == messages.TOPIC_NAVIGABLE_BATCH else decoded.header.frame_id
+                sent[key] = max(sent.get(key, 0), message.timestamp)
+            elif message.topic == messages.TOPIC_CHOSEN_BATCH:
+                decoded = message.decode()
+                if decoded.name in sent:
+                    trips += [(message.timestamp - sent.pop(decoded.name)) / 1e9] * len(decoded.values)
     return trips  # a choice that reached the recorder before the later half of its step is not measured
 
 
@@ -334,14 +345,20 @@ def main() -> int:
         default=[1],
         help="also run evaluate with the sim serving this many episodes at once (a throughput table; 1 always runs)",
     )
+    parser.add_argument(
+        "--step-batches",
+        action="store_true",
+        help="also run each --concurrent-episodes count above 1 with evaluate --step-batches",
+    )
     args = parser.parse_args()
 
     checkpoint = checkpoint_file(args.checkpoint)
     counts = sorted(set(args.concurrent_episodes) | {1})  # 1 first: the baseline, and the one replayed below
-    sweep: dict[int, tuple[BagContents, float, int]] = {}
+    runs = [(count, False) for count in counts] + [(count, True) for count in counts if args.step_batches and count > 1]
+    sweep: dict[tuple[int, bool], tuple[BagContents, float, int]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for count in counts:
-            bag = Path(tmp) / f"bag_{count}"
+        for count, batches in runs:
+            bag = Path(tmp) / f"bag_{count}{'_batches' if batches else ''}"
             command = [
                 sys.executable,
                 "-m",
@@ -361,6 +378,7 @@ def main() -> int:
                 "--concurrent-episodes",
                 str(count),
                 "--quiet",
+                *(["--step-batches"] if batches else []),
             ]
             if args.dataset is not None:
                 command += ["--dataset", str(args.dataset)]
@@ -372,8 +390,8 @@ def main() -> int:
             if run.returncode != 0:
                 print(run.stderr, file=sys.stderr)
                 return run.returncode
-            sweep[count] = (read_bag(bag), wall, sum(p.stat().st_size for p in bag.iterdir()))
-    contents, wall, size = sweep[1]
+            sweep[count, batches] = (read_bag(bag), wall, sum(p.stat().st_size for p in bag.iterdir()))
+    contents, wall, size = sweep[1, False]
     trips = round_trips(contents)
     episodes = len(contents.on(messages.TOPIC_EPISODE_RESULT))
     torch.set_num_threads(args.threads)
@@ -467,7 +485,7 @@ def main() -> int:
     )
     print("|---:|---:|---:|---:|---:|---:|---:|---|")
     concurrency = {}
-    for count, (run_contents, run_wall, _) in sweep.items():
+    for (count, batches), (run_contents, run_wall, _) in sweep.items():
         rate = run_rate(run_contents)
         paths = {
             r["instr_id"]: [step[0] for step in r["trajectory"]]
@@ -478,14 +496,15 @@ def main() -> int:
         }
         equal = paths == ros_paths
         trip_p50 = float(np.percentile(np.asarray(round_trips(run_contents)) * MS, 50))
-        concurrency[count] = {
+        concurrency[f"{count}{' batches' if batches else ''}"] = {
             "wall_s": run_wall,
             "episodes_per_s": rate,
             "round_trip_p50_ms": trip_p50,
             "paths_equal": equal,
         }
         ratios = " | ".join(f"{rate / base:.2f}" for base in (figures["episodes_per_s"], local_rate, batched_rate))
-        print(f"| {count} | {run_wall:.1f} | {rate:.1f} | {ratios} | {trip_p50:.2f} | {'yes' if equal else 'NO'} |")
+        label = f"{count}, step batches" if batches else str(count)
+        print(f"| {label} | {run_wall:.1f} | {rate:.1f} | {ratios} | {trip_p50:.2f} | {'yes' if equal else 'NO'} |")
     figures.update(
         {
             "concurrent_episodes": concurrency,

@@ -25,5 +25,6 @@ sim:
     angular_speed: 1.0
     arrival_tolerance: 0.05
     concurrent_episodes: 1
+    step_batches: false
     recorders: 0
     unrecorded_topics: []

@@ -14,19 +14,20 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float32, Float32MultiArray, String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -51,10 +52,20 @@ from selfmon_ros.agent_poses import POSE_WAIT_S, Placed, PoseMatcher, Stamp, Und
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
 from selfmon_ros.node_main import declare_parameters, publisher, readers_matched, run_node, subscriber
-from selfmon_ros.ros_messages import array_msg, features_from_msg, key_value_msg, navigable_from_msg, read_or_reject
+from selfmon_ros.ros_messages import (
+    answers_msg,
+    array_msg,
+    batch_from_msgs,
+    features_from_msg,
+    key_value_msg,
+    navigable_from_msg,
+    progress_batch_msg,
+    read_or_reject,
+)
 
 NODE_NAME = "agent"
 HEARING_CHECK_PERIOD_S = 0.05  # how often, until a sim is heard, the observation readers' matches are checked
+UNPAIRED_BATCHES = 8  # step batches of which one half has come, kept until the other does
 
 
 # -- the node ----------------------------------------------------------------------------
@@ -78,10 +89,11 @@ class _Ready(NamedTuple):
     """A step whose halves paired, awaiting its decision."""
 
     instr_id: str
-    episode: _Episode
+    episode: _Episode | None  # None only while parked until its announcement
     key: str
     observed: ActionSet
     stamp: Stamp
+    batch: str | None = None  # the step batch it came in (answered on /chosen_batch), or None
 
 
 class AgentNode(Node):
@@ -117,6 +129,17 @@ class AgentNode(Node):
         subscriber(self, KeyValue, messages.TOPIC_EPISODE_INSTRUCTION, self._on_announcement)
         self._navigable_sub = subscriber(self, JointState, messages.TOPIC_NAVIGABLE, self._on_navigable)
         self._observation_sub = subscriber(self, Float32MultiArray, messages.TOPIC_OBSERVATION, self._on_observation)
+        # Step batches (msg_docs/step_batches.md): both halves by batch key, then each step as above.
+        self._batch_halves: OrderedDict[str, dict[str, object]] = OrderedDict()
+        # Batched first steps that came before their episode's announcement (other topics are not ordered
+        # with it): taken when it comes, as a parked /navigable + /observation pair is.
+        self._parked_steps: OrderedDict[str, tuple[_Ready, float]] = OrderedDict()
+        self._chosen_batch_pub: Publisher | None = None
+        self._progress_batch_pub = publisher(self, JointState, messages.TOPIC_PROGRESS_BATCH)
+        self._batch_subs = (
+            subscriber(self, DiagnosticStatus, messages.TOPIC_NAVIGABLE_BATCH, self._on_navigable_batch),
+            subscriber(self, PointCloud2, messages.TOPIC_OBSERVATION_BATCH, self._on_observation_batch),
+        )
         self._hearing_timer = self.create_timer(HEARING_CHECK_PERIOD_S, self._advertise_when_heard)
 
         self._episodes: dict[str, _Episode] = {}  # by instr_id, least recently announced or answered first
@@ -144,18 +167,22 @@ class AgentNode(Node):
             self._candidates_pub,
             self._goal_pub,
             self._diagnostics_pub,
+            self._progress_batch_pub,
         )
-        heard = self._navigable_sub.get_publisher_count() and self._observation_sub.get_publisher_count()
+        heard = (self._navigable_sub.get_publisher_count() and self._observation_sub.get_publisher_count()) or all(
+            sub.get_publisher_count() for sub in self._batch_subs
+        )
         if heard and readers_matched(recorded, self.config.recorders, self.config.unrecorded_topics):
             self._advertise()
 
     def _advertise(self) -> Publisher:
         if self._chosen_pub is None:
             self._chosen_pub = publisher(self, KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT)
+            self._chosen_batch_pub = publisher(self, DiagnosticStatus, messages.TOPIC_CHOSEN_BATCH)
             self._hearing_timer.cancel()
             self._info(
-                f"hearing {messages.TOPIC_NAVIGABLE} and {messages.TOPIC_OBSERVATION}: "
-                f"{messages.TOPIC_CHOSEN_VIEWPOINT} advertised"
+                f"hearing {messages.TOPIC_NAVIGABLE} and {messages.TOPIC_OBSERVATION} (or their batches): "
+                f"{messages.TOPIC_CHOSEN_BATCH} and {messages.TOPIC_CHOSEN_VIEWPOINT} advertised"
             )
         return self._chosen_pub
 
@@ -197,6 +224,7 @@ class AgentNode(Node):
         self._last_announced = instr_id
         first_key = messages.make_key(instr_id, 0)
         self._halves_by_key.drop_earlier_run(instr_id, first_key)
+        self._unpark_step(instr_id, first_key)
         parked_at = self._halves_by_key.unpark(first_key)
         if earlier is not None and earlier.running:
             interrupted.insert(0, instr_id)
@@ -324,6 +352,73 @@ class AgentNode(Node):
         )
         return None
 
+    def _on_navigable_batch(self, message: DiagnosticStatus) -> None:
+        self._batch_half(message.name, "names", message)
+
+    def _on_observation_batch(self, message: PointCloud2) -> None:
+        self._batch_half(message.header.frame_id, "cloud", message)
+
+    def _batch_half(self, batch_key: str, half: str, message: object) -> None:
+        """Keep one half of a step batch; once both are here, take each step the way a paired step is taken."""
+        halves = self._batch_halves.setdefault(batch_key, {})
+        halves[half] = message
+        if len(halves) < 2:
+            while len(self._batch_halves) > UNPAIRED_BATCHES:
+                dropped, _ = self._batch_halves.popitem(last=False)
+                self._reject(f"dropped half of step batch {quote(dropped)}: its other half never came")
+            return
+        del self._batch_halves[batch_key]
+        try:
+            steps = batch_from_msgs(halves["names"], halves["cloud"], self.limits)
+        except MessageError as error:
+            self._reject(f"dropped step batch: {error}")
+            return
+        for key, observed in steps:
+            if isinstance(observed, MessageError):
+                self._reject(f"dropped: {observed}")
+                continue
+            instr_id, step = messages.parse_key(key, messages.TOPIC_NAVIGABLE_BATCH, "key")
+            episode = self._episodes.get(instr_id)
+            stamp = (halves["cloud"].header.stamp.sec, halves["cloud"].header.stamp.nanosec)
+            if episode is None and step == 0:
+                self._park_step(_Ready(instr_id, None, key, observed, stamp, batch_key))
+                continue
+            if episode is None or step != episode.next_step:
+                awaited = "no announced episode" if episode is None else f"awaits step {episode.next_step}"
+                self._reject(f"dropped key {quote(key)} of step batch {quote(batch_key)}: {awaited}")
+                continue
+            self._take_batched(_Ready(instr_id, episode, key, observed, stamp, batch_key))
+        self._decide_soon.trigger()
+
+    def _take_batched(self, item: _Ready) -> None:
+        try:
+            item.episode.stepper.check_features(item.observed)
+        except StepperError as error:
+            self._reject(f"dropped key {quote(item.key)}: {error}")
+            return
+        item.episode.next_step += 1
+        self._ready.append(item)
+
+    def _park_step(self, item: _Ready) -> None:
+        self._parked_steps[item.key] = (item, time.monotonic())
+        self._debug(f"key {quote(item.key)} held until its {messages.TOPIC_EPISODE_INSTRUCTION}")
+        while len(self._parked_steps) > self._capacity:
+            dropped, _ = self._parked_steps.popitem(last=False)
+            self._reject(f"dropped key {quote(dropped)}: no {messages.TOPIC_EPISODE_INSTRUCTION} came for it")
+
+    def _unpark_step(self, instr_id: str, first_key: str) -> None:
+        """The batched first step of an episode just announced, if it came before the announcement."""
+        parked = self._parked_steps.pop(first_key, None)
+        if parked is None:
+            return
+        item, parked_at = parked
+        if time.monotonic() - parked_at > PARKED_KEY_LIFETIME_S:
+            late = f"its announcement came more than {PARKED_KEY_LIFETIME_S:g} s after it"
+            self._reject(f"dropped key {first_key!r}: {late}")
+            return
+        self._take_batched(item._replace(episode=self._episodes[instr_id]))
+        self._decide_soon.trigger()
+
     def _try_pair(self, key: str) -> None:
         """Act on the newest pair of halves of ``key`` that agree, if the key is an awaited step."""
         instr_id, step = messages.parse_key(key, messages.TOPIC_NAVIGABLE, "key")
@@ -360,7 +455,18 @@ class AgentNode(Node):
         started = time.perf_counter()
         decisions = step_episodes([r.episode.stepper for r in ready], [r.observed for r in ready])
         seconds = time.perf_counter() - started
+        batches: dict[str, list[tuple[str, Decision]]] = {}
         for item, decision in zip(ready, decisions, strict=True):
+            if item.batch is not None:
+                if isinstance(decision, StepperError):
+                    item.episode.next_step -= 1
+                    self._reject(f"dropped key {item.key!r}: {decision}")
+                    continue
+                self.stats.step(seconds)
+                self.stats.counts["steps_answered"] += 1
+                self._episodes[item.instr_id] = self._episodes.pop(item.instr_id)
+                batches.setdefault(item.batch, []).append((item.key, decision))
+                continue
             left = self._halves_by_key.settle(item.key, answered=not isinstance(decision, StepperError))
             if isinstance(decision, StepperError):
                 item.episode.next_step -= 1  # not answered: the step is still awaited
@@ -376,6 +482,8 @@ class AgentNode(Node):
             self._episodes[item.instr_id] = self._episodes.pop(item.instr_id)  # most recently answered last
             self._publish(item.key, decision)
             self._draw(item.key, item.observed, decision, item.stamp)
+        for batch_key, decided in batches.items():
+            self._publish_batch(batch_key, decided)
 
     # -- run-time control -------------------------------------------------------------------
     def _backtracks(self) -> str:
@@ -482,6 +590,17 @@ class AgentNode(Node):
         if goal_wanted:
             goal = targets[decision.action]
             self._goal_pub.publish(markers.pose_msg(goal, float(heading_between(position, goal)), now))
+
+    def _publish_batch(self, batch_key: str, decided: list[tuple[str, Decision]]) -> None:
+        """One batch's answers on /chosen_batch, then their progress on /progress_batch (no per-step topics)."""
+        self._advertise()
+        choices = [(key, STOP_NAME if d.viewpoint is None else d.viewpoint) for key, d in decided]
+        self._chosen_batch_pub.publish(answers_msg(batch_key, choices))
+        progress = [(key, progress_to_unit(d.progress)) for key, d in decided if d.progress is not None]
+        if progress:
+            self._progress_batch_pub.publish(progress_batch_msg(batch_key, progress, self.get_clock().now().to_msg()))
+        for (key, decision), (_, choice) in zip(decided, choices, strict=True):
+            self._debug(f"{key}: {decision.event} -> {choice} (step batch {batch_key})")
 
     def _publish(self, key: str, decision: Decision) -> None:
         choice = STOP_NAME if decision.viewpoint is None else decision.viewpoint

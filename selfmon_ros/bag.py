@@ -59,6 +59,7 @@ KEY_VALUE = "diagnostic_msgs/msg/KeyValue"
 FLOAT32_ARRAY = "std_msgs/msg/Float32MultiArray"
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+DIAGNOSTIC_STATUS = "diagnostic_msgs/msg/DiagnosticStatus"
 TOPIC_TYPES: dict[str, str] = {
     messages.TOPIC_INSTRUCTION: STRING,
     messages.TOPIC_EPISODE_INSTRUCTION: KEY_VALUE,
@@ -78,6 +79,10 @@ TOPIC_TYPES: dict[str, str] = {
     messages.TOPIC_GOAL_POSE: POSE_STAMPED,
     messages.TOPIC_DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
     messages.TOPIC_ODOM: "nav_msgs/msg/Odometry",
+    messages.TOPIC_NAVIGABLE_BATCH: DIAGNOSTIC_STATUS,
+    messages.TOPIC_OBSERVATION_BATCH: "sensor_msgs/msg/PointCloud2",
+    messages.TOPIC_CHOSEN_BATCH: DIAGNOSTIC_STATUS,
+    messages.TOPIC_PROGRESS_BATCH: "sensor_msgs/msg/JointState",
 }
 
 # rmw's "infinite" duration, as ros2 bag record writes unset deadlines and lifespans.

@@ -352,6 +352,13 @@ def build_parser() -> argparse.ArgumentParser:
         f"default {DEFAULT_CONCURRENT_EPISODES}, see bench/bench_ros.py); results do not depend on it",
     )
     run.add_argument(
+        "--step-batches",
+        action="store_true",
+        help="the sim sends the steps due at once as one batch and the agent answers them at once "
+        "(msg_docs/step_batches.md): fewer messages per step, no /agent_pose, /agent_path or per-step agent "
+        "topics; results do not depend on it",
+    )
+    run.add_argument(
         "--bag", type=Path, help=f"bag directory to create (default: {DEFAULT_BAG_DIR}/<mode>_<date>_<time>)"
     )
     run.add_argument(

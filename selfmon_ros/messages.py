@@ -41,6 +41,12 @@ TOPIC_GOAL_POSE = "/goal_pose"  # the topic RViz's and Nav2's pose goals use
 TOPIC_ODOM = "/odom"  # the sim's simulated base in drive mode, 20 Hz
 TOPIC_DIAGNOSTICS = "/diagnostics"  # every node, once a second (the standard diagnostics topic)
 TOPIC_PANORAMA_VIEWS = "/panorama_views"  # a camera's 36 views of a step, for the features node
+# Step batches (the sim's step_batches): every step due at once in one keyed pair, answered at once.
+TOPIC_NAVIGABLE_BATCH = "/navigable_batch"
+TOPIC_OBSERVATION_BATCH = "/observation_batch"
+TOPIC_CHOSEN_BATCH = "/chosen_batch"
+TOPIC_PROGRESS_BATCH = "/progress_batch"
+BATCH_TOPICS = (TOPIC_NAVIGABLE_BATCH, TOPIC_OBSERVATION_BATCH, TOPIC_CHOSEN_BATCH, TOPIC_PROGRESS_BATCH)
 
 RELIABLE = "reliable"
 VOLATILE = "volatile"
@@ -64,6 +70,7 @@ class TopicQoS:
 # the agent's reader of /episode_instruction holds every running episode's announcement.
 MAX_CONCURRENT_EPISODES = 16
 STEP_DEPTH = 2 * MAX_CONCURRENT_EPISODES
+BATCH_DEPTH = 4
 TOPIC_QOS: dict[str, TopicQoS] = {
     TOPIC_INSTRUCTION: TopicQoS(RELIABLE, VOLATILE, 10),
     # The sim's writer keeps its concurrent_episodes announcements (1 by default).
@@ -87,6 +94,11 @@ TOPIC_QOS: dict[str, TopicQoS] = {
     TOPIC_ODOM: TopicQoS(RELIABLE, VOLATILE, 10),
     # A step's 36 views come in one burst: the history holds two panoramas.
     TOPIC_PANORAMA_VIEWS: TopicQoS(RELIABLE, VOLATILE, 72),
+    # One batch is in flight at a time; the history holds a few, as for a late duplicate.
+    TOPIC_NAVIGABLE_BATCH: TopicQoS(RELIABLE, VOLATILE, BATCH_DEPTH),
+    TOPIC_OBSERVATION_BATCH: TopicQoS(RELIABLE, VOLATILE, BATCH_DEPTH),
+    TOPIC_CHOSEN_BATCH: TopicQoS(RELIABLE, VOLATILE, BATCH_DEPTH),
+    TOPIC_PROGRESS_BATCH: TopicQoS(RELIABLE, VOLATILE, BATCH_DEPTH),
 }
 
 # Topics for viewers and monitoring only (RViz, Foxglove, a Nav2 base, rqt): no score,
@@ -306,13 +318,13 @@ def flatten_features(key: str, features: np.ndarray, topic: str = TOPIC_OBSERVAT
     if matrix.ndim != OBSERVATION_DIMS or matrix.shape[0] < 1 or matrix.shape[1] < 1:
         raise MessageError(topic, "data", f"expected a non-empty (K + 1) x F matrix, got shape {matrix.shape}", key)
     matrix = np.ascontiguousarray(matrix, dtype=np.float32)
-    _check_feature_matrix(matrix, topic, key)
+    check_feature_matrix(matrix, topic, key)
     rows, columns = matrix.shape
     dims = (ArrayDimension(key, rows, rows * columns), ArrayDimension(FEATURE_DIM_LABEL, columns, columns))
     return ArrayFields(dims, matrix.reshape(-1))
 
 
-def _check_feature_matrix(matrix: np.ndarray, topic: str, key: str) -> None:
+def check_feature_matrix(matrix: np.ndarray, topic: str, key: str) -> None:
     bad = np.argwhere(~np.isfinite(matrix))
     if bad.size:
         row, column = bad[0]
@@ -350,7 +362,7 @@ def unflatten_features(
         problem = f"has {flat.size} values, layout says {rows} x {columns} = {rows * columns}"
         raise MessageError(topic, "data", problem, key)
     matrix = flat.reshape(rows, columns)
-    _check_feature_matrix(matrix, topic, key)
+    check_feature_matrix(matrix, topic, key)
     return key, matrix
 
 

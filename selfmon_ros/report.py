@@ -22,7 +22,7 @@ import numpy as np
 
 from graph_sim.formats import FormatError, InstructionEpisode, atomic_output
 from graph_sim.world import Scan, World
-from selfmon_ros import episode_messages, messages, monitor_messages
+from selfmon_ros import batch_messages, episode_messages, messages, monitor_messages
 from selfmon_ros.bag import BagContents
 from selfmon_ros.messages import ArrayDimension, MessageError
 from selfmon_ros.report_figures import PNG_SIZE, render_episode, token_labels
@@ -127,6 +127,7 @@ def collect_traces(
     topics = (
         messages.TOPIC_EPISODE_INSTRUCTION,
         messages.TOPIC_PROGRESS_KEYED,
+        messages.TOPIC_PROGRESS_BATCH,
         messages.TOPIC_TEXT_ATTENTION,
         messages.TOPIC_EPISODE_RESULT,
     )
@@ -149,6 +150,12 @@ def collect_traces(
                 key, value = monitor_messages.check_progress_keyed(dims, data)
                 instr_id, step = messages.parse_key(key, topic, "layout.dim[0].label")
                 newest(instr_id).progress[step] = value
+            elif topic == messages.TOPIC_PROGRESS_BATCH:
+                for key, value in batch_messages.check_progress_batch(
+                    decoded.header.frame_id, decoded.name, decoded.position
+                ):
+                    instr_id, step = messages.parse_key(key, topic, "name[]")
+                    newest(instr_id).progress[step] = value
             elif topic == messages.TOPIC_TEXT_ATTENTION:
                 dims, data, offset = _array_fields(decoded)
                 if offset != 0:

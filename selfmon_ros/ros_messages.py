@@ -18,12 +18,12 @@ from typing import Any, TypeVar
 import numpy as np
 import yaml
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import KeyValue
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import JointState, PointCloud2, PointField
 from std_msgs.msg import Float32MultiArray, Header, MultiArrayDimension, MultiArrayLayout, String
 
-from selfmon_ros import messages, monitor_messages
+from selfmon_ros import batch_messages, messages, monitor_messages
 
 DEFAULT_LIMITS = messages.Limits()
 
@@ -189,3 +189,69 @@ def message_to_yaml(message: Any, truncate_length: int | None = ECHO_TRUNCATE_LE
     else:
         body = ros_message_to_yaml(message, truncate_length=truncate_length)
     return body + ECHO_SEPARATOR
+
+
+# -- step batches (selfmon_ros.batch_messages) -------------------------------------------
+
+
+def batch_msgs(batch: batch_messages.StepBatch, stamp: Time) -> tuple[DiagnosticStatus, PointCloud2]:
+    """``/navigable_batch`` and ``/observation_batch`` of one batch."""
+    labels, table = batch.rows()
+    names = DiagnosticStatus(name=batch.key, values=[KeyValue(key=key, value=name) for key, name in labels])
+    feature_dim = table.dtype[batch_messages.FEATURES_FIELD].shape[0]
+    fields = [
+        PointField(name=name, offset=table.dtype.fields[name][1], datatype=PointField.FLOAT64, count=1)
+        for name in batch_messages.GEOMETRY_FIELDS
+    ]
+    offset = table.dtype.fields[batch_messages.FEATURES_FIELD][1]
+    fields.append(
+        PointField(name=batch_messages.FEATURES_FIELD, offset=offset, datatype=PointField.FLOAT32, count=feature_dim)
+    )
+    cloud = PointCloud2(
+        header=Header(stamp=stamp, frame_id=batch.key),
+        height=1,
+        width=len(table),
+        fields=fields,
+        is_bigendian=False,
+        point_step=table.dtype.itemsize,
+        row_step=table.dtype.itemsize * len(table),
+        data=table.tobytes(),
+        is_dense=True,
+    )
+    return names, cloud
+
+
+def batch_from_msgs(
+    names: DiagnosticStatus, cloud: PointCloud2, limits: messages.Limits = DEFAULT_LIMITS
+) -> list[tuple[str, Any]]:
+    """The steps of a received batch pair (``batch_messages.split_batch``); the layout is checked first."""
+    key = batch_messages.check_batch_key(names.name, messages.TOPIC_NAVIGABLE_BATCH, "name")
+    if cloud.header.frame_id != key:
+        problem = f"batch key differs from {messages.TOPIC_NAVIGABLE_BATCH}'s {messages.quote(key)}"
+        raise messages.MessageError(messages.TOPIC_OBSERVATION_BATCH, "header.frame_id", problem, cloud.header.frame_id)
+    if cloud.height != 1 or cloud.is_bigendian:
+        problem = f"expected height 1, little-endian, got height {cloud.height}, big-endian {cloud.is_bigendian}"
+        raise messages.MessageError(messages.TOPIC_OBSERVATION_BATCH, "height", problem, key)
+    layout = [(f.name, f.offset, f.datatype, f.count) for f in cloud.fields]
+    feature_dim = batch_messages.check_cloud_layout(key, layout, cloud.point_step, cloud.width, len(cloud.data), limits)
+    table = np.frombuffer(cloud.data, dtype=batch_messages.row_dtype(feature_dim))
+    labels = [(value.key, value.value) for value in names.values]
+    return batch_messages.split_batch(key, labels, table, limits)
+
+
+def answers_msg(batch_key: str, choices: list[tuple[str, str]]) -> DiagnosticStatus:
+    """``/chosen_batch``: the answer to every step of batch ``batch_key`` that was decided."""
+    return DiagnosticStatus(name=batch_key, values=[KeyValue(key=key, value=value) for key, value in choices])
+
+
+def answers_from_msg(message: DiagnosticStatus) -> tuple[str, list[Any]]:
+    return batch_messages.parse_answers(message.name, [(value.key, value.value) for value in message.values])
+
+
+def progress_batch_msg(batch_key: str, progress: list[tuple[str, float]], stamp: Time) -> JointState:
+    """``/progress_batch``: each answered step's ``/progress`` value, under its step key."""
+    return JointState(
+        header=Header(stamp=stamp, frame_id=batch_key),
+        name=[key for key, _ in progress],
+        position=_packed("d", [value for _, value in progress]),
+    )

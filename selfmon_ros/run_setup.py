@@ -172,6 +172,7 @@ def sim_parameters(
         "step_timeout": float(args.step_timeout),
         "exit_when_done": True,
         "concurrent_episodes": args.concurrent_episodes,
+        "step_batches": args.step_batches,
         "recorders": 1,  # evaluate's own: the sim waits until it reads every topic
         **_unrecorded(args),
     }

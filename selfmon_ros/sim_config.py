@@ -90,6 +90,12 @@ PARAMETERS: dict[str, ParameterSpec] = {
         "agent that answers several (the agent node does); motion drive and a person's /instruction run one",
         minimum=1,
     ),
+    "step_batches": ParameterSpec(
+        False,
+        "publish the steps due at once as one batch (/navigable_batch + /observation_batch, answered on "
+        "/chosen_batch) instead of a /navigable + /observation pair each, and no /agent_pose or /agent_path: "
+        "for evaluations with concurrent_episodes > 1 (msg_docs/step_batches.md); not with motion drive",
+    ),
     "recorders": RECORDERS,
     "unrecorded_topics": UNRECORDED_TOPICS,
 }
@@ -120,6 +126,7 @@ class SimConfig:
     angular_speed: float = 1.0
     arrival_tolerance: float = 0.05
     concurrent_episodes: int = 1
+    step_batches: bool = False
     recorders: int = 0
     unrecorded_topics: tuple[str, ...] = ()
 
@@ -136,6 +143,8 @@ class SimConfig:
                 f"parameter 'concurrent_episodes' must be 1 with motion {DRIVE} (one base drives one episode), "
                 f"got {self.concurrent_episodes}"
             )
+        if self.motion == DRIVE and self.step_batches:
+            raise ValueError(f"parameter 'step_batches' must be false with motion {DRIVE} (one base drives one step)")
         if self.motion not in MOTIONS:
             raise ValueError(f"parameter 'motion' must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
         if not self.step_timeout > 0.0:

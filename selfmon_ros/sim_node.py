@@ -21,14 +21,14 @@ from dataclasses import replace
 from typing import Any
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.task import Future
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float32MultiArray, String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -37,11 +37,21 @@ from graph_sim import metrics
 from graph_sim.env import BatchEnv, Observation
 from graph_sim.features import COMPUTED_SOURCES
 from graph_sim.formats import InstructionEpisode
-from selfmon_ros import episode_messages, markers, messages, sim_episode
+from graph_sim.panorama import ActionSet
+from selfmon_ros import batch_messages, episode_messages, markers, messages, sim_episode
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
 from selfmon_ros.node_main import declare_parameters, publisher, readers_matched, run_node, subscriber
-from selfmon_ros.ros_messages import array_msg, choice_from_msg, key_value_msg, navigable_msg, qos_profile, string_msg
+from selfmon_ros.ros_messages import (
+    answers_from_msg,
+    array_msg,
+    batch_msgs,
+    choice_from_msg,
+    key_value_msg,
+    navigable_msg,
+    qos_profile,
+    string_msg,
+)
 from selfmon_ros.sim_config import CONFIG_ERRORS, DRIVE, PARAMETERS, SimConfig, load_sim_data
 from selfmon_ros.sim_episode import Pose, Running
 from selfmon_ros.sim_motion import ODOM_RATE_HZ, Motion
@@ -53,6 +63,7 @@ IDENTITY_PERIOD_S = 2.0  # how often a sim repeats its /sim_identity
 # observation, and the results reach their readers before the node exits.
 INSTRUCTION_ACK_TIMEOUT_S = 1.0
 RESULT_ACK_TIMEOUT_S = 5.0
+OPEN_BATCHES = 8  # step batches whose answers are still taken (one is in flight at a time)
 
 
 def _error_reason(error: BaseException) -> str:
@@ -97,6 +108,16 @@ class SimNode(Node):
         self.stats = NodeStats("episodes_done", "steps_answered", "messages_rejected")
         self.create_service(Trigger, "~/cancel", self._guarded_service(self._on_cancel))
         self._choice_sub = subscriber(self, KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, self._guarded(self._on_choice))
+        # Step batches: the steps published during one callback, sent as one pair when it returns.
+        self._batched: list[tuple[str, Observation]] = []
+        self._open_batches: dict[str, set[str]] = {}  # batch key -> its step keys not yet answered
+        self._batch_count = 0
+        if self.config.step_batches:
+            self._navigable_batch_pub = publisher(self, DiagnosticStatus, messages.TOPIC_NAVIGABLE_BATCH)
+            self._observation_batch_pub = publisher(self, PointCloud2, messages.TOPIC_OBSERVATION_BATCH)
+            self._choice_sub = subscriber(
+                self, DiagnosticStatus, messages.TOPIC_CHOSEN_BATCH, self._guarded(self._on_choice_batch)
+            )
         subscriber(self, String, messages.TOPIC_INSTRUCTION, self._guarded(self._on_instruction))
         subscriber(self, String, messages.TOPIC_SIM_IDENTITY, self._guarded(self._on_identity))
 
@@ -151,6 +172,15 @@ class SimNode(Node):
                     self._status(episode_messages.EVENT_ERROR, "-", _error_reason(error), warn=True)
             finally:
                 self._handling = None
+            if self._batched:
+                try:
+                    self._publish_batch()
+                except Exception as error:  # noqa: BLE001  (the batch's episodes fail; the node goes on)
+                    for key, _ in self._batched:
+                        running = self._running.get(messages.parse_key(key, messages.TOPIC_NAVIGABLE_BATCH, "key")[0])
+                        if running is not None:
+                            self._fail(running, _error_reason(error))
+                    self._batched = []
 
         return guarded
 
@@ -247,7 +277,7 @@ class SimNode(Node):
         if self._recorders_ready or self.config.recorders == 0:
             return True
         agent = 1 if self.config.wait_for_agent else 0
-        read_by_the_agent = (self._announce_pub, self._navigable_pub, self._observation_pub, self._result_pub)
+        read_by_the_agent = (self._announce_pub, *self._step_pubs(), self._result_pub)
         read_by_recorders = (self._status_pub, self._house_pub, self._pose_pub, self._path_pub)
         recorders, unrecorded = self.config.recorders, self.config.unrecorded_topics
         self._recorders_ready = readers_matched(read_by_the_agent, recorders + agent) and readers_matched(
@@ -255,11 +285,14 @@ class SimNode(Node):
         )
         return self._recorders_ready
 
+    def _step_pubs(self) -> tuple[Any, Any]:
+        if self.config.step_batches:
+            return self._navigable_batch_pub, self._observation_batch_pub
+        return self._navigable_pub, self._observation_pub
+
     def _agent_connected(self) -> bool:
-        return (
-            self._navigable_pub.get_subscription_count() > 0
-            and self._observation_pub.get_subscription_count() > 0
-            and self._choice_sub.get_publisher_count() > 0
+        return all(pub.get_subscription_count() > 0 for pub in self._step_pubs()) and (
+            self._choice_sub.get_publisher_count() > 0
         )
 
     # -- episodes -------------------------------------------------------------------------
@@ -298,12 +331,33 @@ class SimNode(Node):
         for viewpoint in navigable.viewpoints:
             running.offered_at[viewpoint] = observation.step
         running.key, running.names = key, navigable.names
-        stamp = self._now()
-        self._draw(running, observation, stamp)
-        self._navigable_pub.publish(navigable_msg(navigable, stamp))
-        self._observation_pub.publish(array_msg(features))
+        if self.config.step_batches:
+            self._batched.append((key, observation))  # published as one batch when the callback returns
+        else:
+            stamp = self._now()
+            self._draw(running, observation, stamp)
+            self._navigable_pub.publish(navigable_msg(navigable, stamp))
+            self._observation_pub.publish(array_msg(features))
         running.published_at = time.monotonic()
         running.deadline = running.published_at + self.config.step_timeout
+
+    def _publish_batch(self) -> None:
+        """The steps published during the callback that just returned, as one keyed batch."""
+        batched, self._batched = self._batched, []
+        self._batch_count += 1
+        batch_key = f"{self._batch_count}@{self.identity}"
+        steps = tuple((key, ActionSet.from_candidates(o.candidates, o.features)) for key, o in batched)
+        stamp = self._now()
+        navigable, observation = batch_msgs(batch_messages.StepBatch(batch_key, steps), stamp)
+        self._open_batches[batch_key] = {key for key, _ in batched}
+        while len(self._open_batches) > OPEN_BATCHES:
+            del self._open_batches[next(iter(self._open_batches))]
+        for _, o in batched:
+            if self._house_drawn != o.scan:
+                self._house_pub.publish(markers.house_markers(self.data.world[o.scan], stamp))
+                self._house_drawn = o.scan
+        self._navigable_batch_pub.publish(navigable)
+        self._observation_batch_pub.publish(observation)
 
     def _draw(self, running: Running, observation: Observation, stamp: Any) -> None:
         """The house (when it changes), the agent's pose and its walk, stamped like the step's /navigable."""
@@ -321,12 +375,48 @@ class SimNode(Node):
         return [running.key for running in self._running.values() if running.key]
 
     def _on_choice(self, message: KeyValue) -> None:
-        awaited = self._awaited()
         try:
             choice = choice_from_msg(message)
         except MessageError as error:
+            awaited = self._awaited()
             self._reject(awaited[0] if len(awaited) == 1 else "idle" if not awaited else "-", str(error))
             return
+        self._apply_choice(choice)
+
+    def _on_choice_batch(self, message: DiagnosticStatus) -> None:
+        """``/chosen_batch``: each answer applied as its step's ``/chosen_viewpoint``, if the batch is this sim's."""
+        try:
+            batch_key, answers = answers_from_msg(message)
+        except MessageError as error:
+            self._reject("batch", str(error))
+            return
+        open_keys = self._open_batches.get(batch_key)
+        if open_keys is None:
+            reason = f"{messages.TOPIC_CHOSEN_BATCH} answers {quote(batch_key)}: not a batch of this sim awaiting one"
+            self._reject("batch", reason)
+            return
+        for answer in answers:
+            if isinstance(answer, MessageError):
+                self._reject(batch_key, str(answer))
+            elif answer.key not in open_keys:
+                self._reject(answer.key, f"not a step of batch {quote(batch_key)} awaiting an answer")
+            else:
+                self._handling = None
+                try:
+                    self._apply_choice(answer)
+                except Exception as error:  # noqa: BLE001  (that episode fails; the batch's others go on)
+                    if self._handling is not None and self._running.get(self._handling.instr_id) is self._handling:
+                        self._fail(self._handling, _error_reason(error))
+                if answer.key not in self._awaited():  # applied (a refused answer leaves its step awaiting)
+                    open_keys.discard(answer.key)
+        self._handling = None
+        if not open_keys:
+            del self._open_batches[batch_key]
+        self._tick()  # episodes that ended start their successors now: their first steps join this batch
+
+    def _apply_choice(self, choice: messages.Choice) -> None:
+        """Move the episode whose step ``choice`` answers, if that step awaits it; else refuse it."""
+        awaited = self._awaited()
         if not awaited:
             self._reject("idle", sim_episode.stale_reason(choice.key, awaited))
             return

@@ -125,7 +125,8 @@ def test_live_run_equals_run_inference_and_the_bag_gives_the_same_figures(
     # Every topic was recorded: one choice per decision record (a walk back and a STOP at the
     # step limit included), one estimate and one attention vector per decoder step.
     # (/instruction is a person's input: nobody typed one; /odom is the drive mode's.)
-    assert {m.topic for m in contents.messages} == set(TOPIC_TYPES) - {messages.TOPIC_INSTRUCTION, messages.TOPIC_ODOM}
+    unpublished = {messages.TOPIC_INSTRUCTION, messages.TOPIC_ODOM, *messages.BATCH_TOPICS}
+    assert {m.topic for m in contents.messages} == set(TOPIC_TYPES) - unpublished
     decisions = sum(len(e.records) for e in reference.episodes)
     assert len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)) == decisions
     progress = [m.decode().data for m in contents.on(messages.TOPIC_PROGRESS)]
@@ -205,6 +206,42 @@ def test_concurrent_episodes_walk_and_score_bit_for_bit_as_one_at_a_time(
 
 
 @pytest.mark.ros
+def test_step_batches_walk_and_score_bit_for_bit_as_one_at_a_time(
+    tiny: TinyAgent, node_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """4 episodes at once in step batches: run_inference's trajectories, figures and estimates.
+
+    The per-step topics stay silent; every batch is answered whole, under its key; the bag alone
+    scores the same and its report draws every episode's progress from /progress_batch.
+    """
+    bag = tmp_path / "bag"
+    _, live, reference = live_run(tiny, node_env, tmp_path, PROGRESS, "--concurrent-episodes", "4", "--step-batches")
+    contents = read_bag(bag)
+    results = {r["instr_id"]: r for r in bag_results(contents)}
+    for episode in reference.episodes:
+        assert [tuple(step) for step in results[episode.instr_id]["trajectory"]] == episode.leaderboard
+    recorded = {m.topic for m in contents.messages}
+    assert set(messages.BATCH_TOPICS) <= recorded
+    per_step = (messages.TOPIC_NAVIGABLE, messages.TOPIC_CHOSEN_VIEWPOINT, messages.TOPIC_AGENT_POSE)
+    assert recorded.isdisjoint(per_step)
+    sent = {m.decode().name: m.decode() for m in contents.on(messages.TOPIC_NAVIGABLE_BATCH)}
+    answers = [m.decode() for m in contents.on(messages.TOPIC_CHOSEN_BATCH)]
+    assert len(answers) == len(sent) and max(len(a.values) for a in answers) > 1  # steps of several episodes
+    for answer in answers:  # each answer names its batch and answers exactly the steps it carried
+        assert [v.key for v in answer.values] == list(dict.fromkeys(v.key for v in sent[answer.name].values))
+    decisions = sum(len(e.records) for e in reference.episodes)
+    assert sum(len(a.values) for a in answers) == decisions
+    progress = [p for m in contents.on(messages.TOPIC_PROGRESS_BATCH) for p in m.decode().position]
+    assert len(progress) == evaluations(reference) and all(0.0 <= p <= 1.0 for p in progress)
+
+    capsys.readouterr()
+    bag_json, report = tmp_path / "bag.json", tmp_path / "report"
+    assert evaluate.main(["--from-bag", str(bag), "--metrics-json", str(bag_json), "--report", str(report)]) == 0
+    assert json.loads(bag_json.read_text())["aggregate"] == live["aggregate"]
+    assert sorted(p.stem for p in report.glob("*.png")) == sorted(e.instr_id for e in tiny.episodes)
+
+
+@pytest.mark.ros
 def test_a_run_without_the_viewer_topics_walks_and_scores_the_same_and_its_bag_still_reports(
     tiny: TinyAgent, node_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -212,7 +249,8 @@ def test_a_run_without_the_viewer_topics_walks_and_scores_the_same_and_its_bag_s
     _, live, reference = live_run(tiny, node_env, tmp_path, GREEDY, "--exclude-topics", *messages.UNSCORED_TOPICS)
     contents = read_bag(bag)
     recorded = {m.topic for m in contents.messages}
-    assert recorded == set(TOPIC_TYPES) - set(messages.UNSCORED_TOPICS) - {messages.TOPIC_INSTRUCTION}
+    unpublished = {*messages.UNSCORED_TOPICS, messages.TOPIC_INSTRUCTION, *messages.BATCH_TOPICS}
+    assert recorded == set(TOPIC_TYPES) - unpublished
     decisions = sum(len(e.records) for e in reference.episodes)
     assert len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)) == decisions  # nothing of the first episodes missed
 

@@ -376,6 +376,7 @@ def test_qos_table_matches_the_topic_design() -> None:
         "/diagnostics": ("reliable", "volatile", 10),
         "/odom": ("reliable", "volatile", 10),
         "/panorama_views": ("reliable", "volatile", 72),
+        **dict.fromkeys(messages.BATCH_TOPICS, ("reliable", "volatile", 4)),  # one batch in flight at a time
     }
     assert {t: (q.reliability, q.durability, q.depth) for t, q in messages.TOPIC_QOS.items()} == expected
 
@@ -456,6 +457,13 @@ TOPIC_TYPES = {
         "sensor_msgs/msg/Image",
         {"header", "height", "width", "encoding", "is_bigendian", "step", "data"},
     ),
+    "/navigable_batch": ("diagnostic_msgs/msg/DiagnosticStatus", {"level", "name", "message", "hardware_id", "values"}),
+    "/observation_batch": (
+        "sensor_msgs/msg/PointCloud2",
+        {"header", "height", "width", "fields", "is_bigendian", "point_step", "row_step", "data", "is_dense"},
+    ),
+    "/chosen_batch": ("diagnostic_msgs/msg/DiagnosticStatus", {"level", "name", "message", "hardware_id", "values"}),
+    "/progress_batch": ("sensor_msgs/msg/JointState", {"header", "name", "position", "velocity", "effort"}),
 }
 
 

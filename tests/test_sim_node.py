@@ -24,11 +24,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
-from diagnostic_msgs.msg import KeyValue
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path as PathMsg
 from rclpy.executors import SingleThreadedExecutor
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float32MultiArray, String
 from visualization_msgs.msg import MarkerArray
 
@@ -44,7 +44,7 @@ from graph_sim.synthetic.generate import SyntheticConfig, generate
 from graph_sim.world import Scan
 from selfmon_ros import episode_messages, messages
 from selfmon_ros.messages import STOP_NAME, NavigableFields
-from selfmon_ros.ros_messages import features_from_msg, navigable_from_msg, qos_profile
+from selfmon_ros.ros_messages import batch_from_msgs, features_from_msg, navigable_from_msg, qos_profile
 
 TINY_CONFIG = SyntheticConfig(
     scale=0.05, dim=16, train_paths_per_house=4, val_seen_paths_per_house=2, eval_paths_per_house=3
@@ -384,6 +384,92 @@ def test_bad_choices_are_rejected_with_a_reason_and_the_episode_goes_on(
     assert client.results[0]["status"] == episode_messages.STATUS_STOPPED
     assert client.results[0]["metrics"]["success"] == 1.0
     assert len(client.results[0]["trajectory"]) == len(keys) + 1  # start, the first hop, one move per later step
+
+
+@pytest.mark.ros
+def test_step_batches_carry_graph_sims_steps_and_only_answers_to_this_sims_batch_move(
+    tiny: TinyDataset, repo_root: Path, sim_env: dict[str, str], tmp_path: Path
+) -> None:
+    """Three episodes at once in step batches, answered by an oracle: every step is graph_sim's, and a
+    foreign batch key, a step not in the batch and a bad viewpoint are refused without a move."""
+    expected_ids = list(tiny.episodes)
+    batches: dict[str, dict[str, object]] = {}
+    with (
+        running_sim(
+            repo_root,
+            sim_env,
+            tmp_path,
+            tiny.root,
+            exit_when_done=True,
+            step_timeout=LONG_STEP_TIMEOUT_S,
+            concurrent_episodes=3,
+            step_batches=True,
+        ) as sim,
+        agent_client(sim) as client,
+    ):
+        node = client.node
+        answer = node.create_publisher(
+            DiagnosticStatus, messages.TOPIC_CHOSEN_BATCH, qos_profile(messages.TOPIC_CHOSEN_BATCH)
+        )
+        for topic, kind, key_of in (
+            (messages.TOPIC_NAVIGABLE_BATCH, DiagnosticStatus, lambda m: m.name),
+            (messages.TOPIC_OBSERVATION_BATCH, PointCloud2, lambda m: m.header.frame_id),
+        ):
+            node.create_subscription(
+                kind,
+                topic,
+                lambda m, t=topic, k=key_of: batches.setdefault(k(m), {}).__setitem__(t, m),
+                qos_profile(topic),
+            )
+        here = {instr_id: tiny.episodes[instr_id].path[0] for instr_id in expected_ids}
+        env = BatchEnv(tiny.world, tiny.store.get, max_steps=20)
+        answered: set[str] = set()
+        first = True
+        while len(client.results) < len(expected_ids):
+            client.spin_until(
+                lambda: (
+                    any(len(b) == 2 and k not in answered for k, b in batches.items())
+                    or len(client.results) == len(expected_ids)
+                ),
+                RUN_TIMEOUT_S,
+                "a step batch",
+            )
+            for batch_key, halves in list(batches.items()):
+                if len(halves) < 2 or batch_key in answered:
+                    continue
+                steps = batch_from_msgs(
+                    halves[messages.TOPIC_NAVIGABLE_BATCH], halves[messages.TOPIC_OBSERVATION_BATCH]
+                )
+                choices = []
+                for key, actions in steps:
+                    instr_id, step = messages.parse_key(key, "test", "key")
+                    episode = tiny.episodes[instr_id]
+                    observation = env.reset([episode])[0]
+                    for viewpoint in [s[0] for s in oracle_path(tiny.world, episode)][1 : step + 1]:
+                        observation = env.move_to(0, viewpoint)
+                    assert actions.viewpoints == tuple(c.viewpoint for c in observation.candidates), key
+                    np.testing.assert_array_equal(actions.features, observation.features)
+                    choices.append(KeyValue(key=key, value=oracle_reply(tiny, key, here[instr_id])))
+                if first:  # refusals first: none of them moves an agent
+                    first, key = False, choices[0].key
+                    answer.publish(DiagnosticStatus(name="1@another-sim", values=choices))
+                    assert "not a batch of this sim" in client.wait_status(f"{episode_messages.EVENT_REJECTED} batch:")
+                    answer.publish(DiagnosticStatus(name=batch_key, values=[KeyValue(key="other/0", value="x")]))
+                    assert "not a step of batch" in client.wait_status(f"{episode_messages.EVENT_REJECTED} other/0:")
+                    answer.publish(DiagnosticStatus(name=batch_key, values=[KeyValue(key=key, value="nowhere")]))
+                    assert "is unknown" in client.wait_status(f"{episode_messages.EVENT_REJECTED} {key}:")
+                answered.add(batch_key)
+                answer.publish(DiagnosticStatus(name=batch_key, values=choices))
+                for choice in choices:
+                    instr_id, _ = messages.parse_key(choice.key, "test", "key")
+                    here[instr_id] = here[instr_id] if choice.value == STOP_NAME else choice.value
+        returncode = sim.process.wait(timeout=EXIT_TIMEOUT_S)
+    assert_clean_exit(sim, returncode)
+    assert sorted(r["instr_id"] for r in client.results) == sorted(expected_ids)
+    assert all(r["metrics"]["success"] == 1.0 for r in client.results)
+    assert not client.navigable  # no per-step /navigable in batch mode
+    steps_per_batch = [len({v.key for v in b[messages.TOPIC_NAVIGABLE_BATCH].values}) for b in batches.values()]
+    assert max(steps_per_batch) > 1  # the episodes ran at once, their steps in one batch
 
 
 @pytest.mark.ros
