@@ -66,6 +66,9 @@ from selfmon_ros.ros_messages import (
 NODE_NAME = "agent"
 HEARING_CHECK_PERIOD_S = 0.05  # how often, until a sim is heard, the observation readers' matches are checked
 UNPAIRED_BATCHES = 8  # step batches of which one half has come, kept until the other does
+# A batch whose first steps came before their announcements is decided whole once they come (one
+# answer, so the sim's next batch stays whole too), or after this long with the steps it has.
+BATCH_HOLD_S = 0.25
 
 
 # -- the node ----------------------------------------------------------------------------
@@ -134,6 +137,7 @@ class AgentNode(Node):
         # Batched first steps that came before their episode's announcement (other topics are not ordered
         # with it): taken when it comes, as a parked /navigable + /observation pair is.
         self._parked_steps: OrderedDict[str, tuple[_Ready, float]] = OrderedDict()
+        self.create_timer(BATCH_HOLD_S / 2, self._decide_held)
         self._chosen_batch_pub: Publisher | None = None
         self._progress_batch_pub = publisher(self, JointState, messages.TOPIC_PROGRESS_BATCH)
         self._batch_subs = (
@@ -446,8 +450,19 @@ class AgentNode(Node):
             return
 
     # -- acting ---------------------------------------------------------------------------
+    def _decide_held(self) -> None:
+        if self._ready and self._parked_steps:
+            self._decide()
+
     def _decide(self) -> None:
         """Decide every step taken since the last call, their decoder steps as one batch, and answer each."""
+        now = time.monotonic()
+        for key, (_, parked_at) in list(self._parked_steps.items()):
+            if now - parked_at > PARKED_KEY_LIFETIME_S:
+                del self._parked_steps[key]
+                self._reject(f"dropped key {quote(key)}: no {messages.TOPIC_EPISODE_INSTRUCTION} came for it")
+        if any(now - parked_at < BATCH_HOLD_S for _, parked_at in self._parked_steps.values()):
+            return  # held until the announcements come (each unparked step decides again) or the hold ends
         ready = [r for r in self._ready if self._episodes.get(r.instr_id) is r.episode]  # not forgotten meanwhile
         self._ready = []
         if not ready:

@@ -35,6 +35,7 @@ class Running:
     offered_at: dict[str, int] = field(default_factory=dict)  # viewpoint -> last step it was navigable
     deadline: float = math.inf  # no step clock until its first step is out
     published_at: float = 0.0  # when the awaited step went out
+    batch: str = ""  # with step batches: the key of the batch the awaited step went out in
 
     @property
     def instr_id(self) -> str:

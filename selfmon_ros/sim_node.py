@@ -63,7 +63,6 @@ IDENTITY_PERIOD_S = 2.0  # how often a sim repeats its /sim_identity
 # observation, and the results reach their readers before the node exits.
 INSTRUCTION_ACK_TIMEOUT_S = 1.0
 RESULT_ACK_TIMEOUT_S = 5.0
-OPEN_BATCHES = 8  # step batches whose answers are still taken (one is in flight at a time)
 
 
 def _error_reason(error: BaseException) -> str:
@@ -109,8 +108,7 @@ class SimNode(Node):
         self.create_service(Trigger, "~/cancel", self._guarded_service(self._on_cancel))
         self._choice_sub = subscriber(self, KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, self._guarded(self._on_choice))
         # Step batches: the steps published during one callback, sent as one pair when it returns.
-        self._batched: list[tuple[str, Observation]] = []
-        self._open_batches: dict[str, set[str]] = {}  # batch key -> its step keys not yet answered
+        self._batched: list[tuple[str, str, ActionSet]] = []  # (step key, scan, action set with features)
         self._batch_count = 0
         if self.config.step_batches:
             self._navigable_batch_pub = publisher(self, DiagnosticStatus, messages.TOPIC_NAVIGABLE_BATCH)
@@ -176,7 +174,7 @@ class SimNode(Node):
                 try:
                     self._publish_batch()
                 except Exception as error:  # noqa: BLE001  (the batch's episodes fail; the node goes on)
-                    for key, _ in self._batched:
+                    for key, _, _ in self._batched:
                         running = self._running.get(messages.parse_key(key, messages.TOPIC_NAVIGABLE_BATCH, "key")[0])
                         if running is not None:
                             self._fail(running, _error_reason(error))
@@ -327,13 +325,14 @@ class SimNode(Node):
         """Both halves of one step's observation, then start the step's clock."""
         key = messages.make_key(observation.instr_id, observation.step)
         navigable = messages.navigable_fields(key, observation.candidates)
-        features = messages.flatten_features(key, observation.features)
         for viewpoint in navigable.viewpoints:
             running.offered_at[viewpoint] = observation.step
         running.key, running.names = key, navigable.names
-        if self.config.step_batches:
-            self._batched.append((key, observation))  # published as one batch when the callback returns
+        if self.config.step_batches:  # published as one batch when the callback returns
+            messages.check_feature_matrix(observation.features, messages.TOPIC_OBSERVATION_BATCH, key)
+            self._batched.append((key, observation.scan, navigable.actions.with_features(observation.features)))
         else:
+            features = messages.flatten_features(key, observation.features)
             stamp = self._now()
             self._draw(running, observation, stamp)
             self._navigable_pub.publish(navigable_msg(navigable, stamp))
@@ -346,16 +345,15 @@ class SimNode(Node):
         batched, self._batched = self._batched, []
         self._batch_count += 1
         batch_key = f"{self._batch_count}@{self.identity}"
-        steps = tuple((key, ActionSet.from_candidates(o.candidates, o.features)) for key, o in batched)
+        steps = tuple((key, actions) for key, _, actions in batched)
         stamp = self._now()
         navigable, observation = batch_msgs(batch_messages.StepBatch(batch_key, steps), stamp)
-        self._open_batches[batch_key] = {key for key, _ in batched}
-        while len(self._open_batches) > OPEN_BATCHES:
-            del self._open_batches[next(iter(self._open_batches))]
-        for _, o in batched:
-            if self._house_drawn != o.scan:
-                self._house_pub.publish(markers.house_markers(self.data.world[o.scan], stamp))
-                self._house_drawn = o.scan
+        for key, _, _ in batched:
+            self._running[messages.parse_key(key, messages.TOPIC_NAVIGABLE_BATCH, "key")[0]].batch = batch_key
+        for _, scan, _ in batched:
+            if self._house_drawn != scan:
+                self._house_pub.publish(markers.house_markers(self.data.world[scan], stamp))
+                self._house_drawn = scan
         self._navigable_batch_pub.publish(navigable)
         self._observation_batch_pub.publish(observation)
 
@@ -390,15 +388,16 @@ class SimNode(Node):
         except MessageError as error:
             self._reject("batch", str(error))
             return
-        open_keys = self._open_batches.get(batch_key)
-        if open_keys is None:
+        if not any(running.batch == batch_key and running.key for running in self._running.values()):
             reason = f"{messages.TOPIC_CHOSEN_BATCH} answers {quote(batch_key)}: not a batch of this sim awaiting one"
             self._reject("batch", reason)
             return
         for answer in answers:
             if isinstance(answer, MessageError):
                 self._reject(batch_key, str(answer))
-            elif answer.key not in open_keys:
+            elif (running := self._running.get(answer.key.rpartition("/")[0])) is None or (
+                running.batch != batch_key or running.key != answer.key
+            ):
                 self._reject(answer.key, f"not a step of batch {quote(batch_key)} awaiting an answer")
             else:
                 self._handling = None
@@ -407,11 +406,7 @@ class SimNode(Node):
                 except Exception as error:  # noqa: BLE001  (that episode fails; the batch's others go on)
                     if self._handling is not None and self._running.get(self._handling.instr_id) is self._handling:
                         self._fail(self._handling, _error_reason(error))
-                if answer.key not in self._awaited():  # applied (a refused answer leaves its step awaiting)
-                    open_keys.discard(answer.key)
         self._handling = None
-        if not open_keys:
-            del self._open_batches[batch_key]
         self._tick()  # episodes that ended start their successors now: their first steps join this batch
 
     def _apply_choice(self, choice: messages.Choice) -> None:

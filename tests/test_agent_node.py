@@ -469,6 +469,7 @@ def test_with_a_recorder_expected_the_agent_advertises_its_answers_only_once_it_
             (MarkerArray, messages.TOPIC_CANDIDATE_MARKERS),
             (PoseStamped, messages.TOPIC_GOAL_POSE),
             (DiagnosticArray, messages.TOPIC_DIAGNOSTICS),
+            (JointState, messages.TOPIC_PROGRESS_BATCH),
         ):
             sim.node.create_subscription(kind, topic, lambda m: None, qos_profile(topic))
         agent.wait_log("/chosen_viewpoint advertised", spin=sim.spin)
