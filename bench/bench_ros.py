@@ -320,6 +320,39 @@ def summary(values: list[float]) -> str:
     return " / ".join(f"{p:.2f}" for p in points)
 
 
+def agent_eval_wall(args: argparse.Namespace, checkpoint: Path, batch_size: int, out: Path) -> float:
+    """Wall seconds of ``python -m selfmon_ros.agent eval`` on the split, process start included."""
+    command = [sys.executable, "-m", "selfmon_ros.agent", "eval", str(checkpoint), "--split", args.split]
+    command += ["--mode", args.mode, "--batch-size", str(batch_size), "--out", str(out)]
+    if args.dataset is not None:
+        command += ["--dataset", str(args.dataset)]
+    environment = dict(loopback_env(), OMP_NUM_THREADS=str(args.threads))
+    started = time.perf_counter()
+    subprocess.run(command, env=environment, capture_output=True, text=True, check=True)
+    return time.perf_counter() - started
+
+
+def whole_process_table(
+    args: argparse.Namespace, checkpoint: Path, episodes: int, sweep: dict[tuple[int, bool], tuple]
+) -> dict[str, float]:
+    """Each evaluate run's wall time against ``agent eval``'s, both whole processes, on the same episodes."""
+    with tempfile.TemporaryDirectory() as tmp:
+        walls = {
+            batch: agent_eval_wall(args, checkpoint, batch, Path(tmp) / str(batch)) for batch in (1, INPROCESS_BATCH)
+        }
+    print(
+        f"\nwhole process, {episodes} episodes: agent eval batch 1 {walls[1]:.2f} s, batch {INPROCESS_BATCH} "
+        f"{walls[INPROCESS_BATCH]:.2f} s ({args.threads} torch thread(s))\n"
+    )
+    print(f"| evaluate run | wall s | episodes/s | / agent eval batch 1 | / agent eval batch {INPROCESS_BATCH} |")
+    print("|---|---:|---:|---:|---:|")
+    for (count, batches), (_, wall, _) in sweep.items():
+        label = f"N = {count}{', step batches' if batches else ''}"
+        ratios = f"{walls[1] / wall:.2f} | {walls[INPROCESS_BATCH] / wall:.2f}"
+        print(f"| {label} | {wall:.2f} | {episodes / wall:.1f} | {ratios} |")
+    return {"agent_eval_batch_1_s": walls[1], f"agent_eval_batch_{INPROCESS_BATCH}_s": walls[INPROCESS_BATCH]}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default="", help="agent checkpoint (default: the shipped one)")
@@ -346,6 +379,12 @@ def main() -> int:
         help="also run evaluate with the sim serving this many episodes at once (a throughput table; 1 always runs)",
     )
     parser.add_argument(
+        "--whole-process",
+        action="store_true",
+        help="also time `agent eval` as a process (batch 1 and its default batch) on the whole split, against "
+        "each evaluate run's wall time (--episodes must then cover the split)",
+    )
+    parser.add_argument(
         "--step-batches",
         action="store_true",
         help="also run each --concurrent-episodes count above 1 with evaluate --step-batches",
@@ -354,7 +393,8 @@ def main() -> int:
 
     checkpoint = checkpoint_file(args.checkpoint)
     counts = sorted(set(args.concurrent_episodes) | {1})  # 1 first: the baseline, and the one replayed below
-    runs = [(count, False) for count in counts] + [(count, True) for count in counts if args.step_batches and count > 1]
+    runs = [(count, False) for count in counts if count <= messages.MAX_CONCURRENT_EPISODES]
+    runs += [(count, True) for count in counts if args.step_batches and count > 1]
     sweep: dict[tuple[int, bool], tuple[BagContents, float, int]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for count, batches in runs:
@@ -518,6 +558,8 @@ def main() -> int:
             "in_process_paths_different": other_paths,
         }
     )
+    if args.whole_process:
+        figures["whole_process"] = whole_process_table(args, checkpoint, episodes, sweep)
     if args.json is not None:
         args.json.write_text(json.dumps(figures, indent=1) + "\n")
         print(f"wrote {args.json}")

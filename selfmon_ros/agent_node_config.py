@@ -110,7 +110,7 @@ PARAMETERS: dict[str, ParameterSpec] = {
     ),
     "concurrent_episodes": ParameterSpec(
         1,
-        f"announced episodes answered at once (1..{messages.MAX_CONCURRENT_EPISODES}; the sim's "
+        f"announced episodes answered at once (1..{messages.MAX_BATCHED_EPISODES}; the sim's "
         "concurrent_episodes); past it an ended episode is forgotten first, else the one least recently announced "
         "or answered: with 1, a new announcement ends the previous episode",
         minimum=1,
@@ -147,10 +147,10 @@ class AgentNodeConfig:
     def __post_init__(self) -> None:
         self.limits  # noqa: B018  (validates the limits)
         messages.check_unrecorded(self.unrecorded_topics, "parameter 'unrecorded_topics'")
-        if self.concurrent_episodes > messages.MAX_CONCURRENT_EPISODES:
+        if self.concurrent_episodes > messages.MAX_BATCHED_EPISODES:
             raise ValueError(
-                f"parameter 'concurrent_episodes' must be at most {messages.MAX_CONCURRENT_EPISODES} (the depth of the "
-                f"step topics' history), got {self.concurrent_episodes}"
+                f"parameter 'concurrent_episodes' must be at most {messages.MAX_BATCHED_EPISODES} (the depth of "
+                f"{messages.TOPIC_EPISODE_INSTRUCTION}'s history), got {self.concurrent_episodes}"
             )
         if self.mode not in NODE_MODES:
             raise ValueError(f"parameter 'mode' must be one of {NODE_MODES}, got {self.mode!r}")

@@ -29,6 +29,7 @@ import numpy as np
 
 from graph_sim.panorama import ActionSet
 from selfmon_ros.messages import (
+    MAX_BATCHED_EPISODES,
     MAX_KEY_LENGTH,
     TOPIC_CHOSEN_BATCH,
     TOPIC_NAVIGABLE_BATCH,
@@ -46,7 +47,7 @@ from selfmon_ros.messages import (
 
 GEOMETRY_FIELDS = ("heading", "elevation", "distance")  # float64, as /navigable's position, velocity, effort
 FEATURES_FIELD = "features"  # float32 x F, as /observation's row
-MAX_BATCH_STEPS = 64  # steps per batch: more than any sim's concurrent episodes
+MAX_BATCH_STEPS = MAX_BATCHED_EPISODES  # steps per batch: one per concurrent episode
 POINT_FLOAT32, POINT_FLOAT64 = 7, 8  # sensor_msgs/PointField datatypes
 
 

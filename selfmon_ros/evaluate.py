@@ -348,7 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--concurrent-episodes",
         type=int,
         default=DEFAULT_CONCURRENT_EPISODES,
-        help=f"episodes the sim serves at once, each under its own keys (1..{messages.MAX_CONCURRENT_EPISODES}; "
+        help=f"episodes the sim serves at once, each under its own keys (1..{messages.MAX_CONCURRENT_EPISODES}, "
+        f"with --step-batches 1..{messages.MAX_BATCHED_EPISODES}; "
         f"default {DEFAULT_CONCURRENT_EPISODES}, see bench/bench_ros.py); results do not depend on it",
     )
     run.add_argument(
@@ -404,10 +405,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _checked(args: argparse.Namespace) -> argparse.Namespace:
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
         raise ValueError(f"--domain-id must be in 0..232, got {args.domain_id}")
-    if not 1 <= args.concurrent_episodes <= messages.MAX_CONCURRENT_EPISODES:
-        raise ValueError(
-            f"--concurrent-episodes must be in 1..{messages.MAX_CONCURRENT_EPISODES}, got {args.concurrent_episodes}"
-        )
+    most = messages.MAX_BATCHED_EPISODES if args.step_batches else messages.MAX_CONCURRENT_EPISODES
+    if not 1 <= args.concurrent_episodes <= most:
+        batched = f" ({messages.MAX_BATCHED_EPISODES} with --step-batches)"
+        with_batches = " with --step-batches" if args.step_batches else batched
+        raise ValueError(f"--concurrent-episodes must be in 1..{most}{with_batches}, got {args.concurrent_episodes}")
     if args.max_episodes < 0 or args.max_steps < 0 or args.step_timeout <= 0 or args.max_backtracks < -1:
         raise ValueError("--max-episodes and --max-steps must be >= 0, --step-timeout > 0, --max-backtracks >= -1")
     if args.rollback_width < 1:

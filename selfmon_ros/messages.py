@@ -69,12 +69,13 @@ class TopicQoS:
 # steps of each (a burst of answers and the steps they trigger are never overwritten), and
 # the agent's reader of /episode_instruction holds every running episode's announcement.
 MAX_CONCURRENT_EPISODES = 16
+MAX_BATCHED_EPISODES = 64  # with step batches, which carry any number of steps in one message
 STEP_DEPTH = 2 * MAX_CONCURRENT_EPISODES
 BATCH_DEPTH = 4
 TOPIC_QOS: dict[str, TopicQoS] = {
     TOPIC_INSTRUCTION: TopicQoS(RELIABLE, VOLATILE, 10),
     # The sim's writer keeps its concurrent_episodes announcements (1 by default).
-    TOPIC_EPISODE_INSTRUCTION: TopicQoS(RELIABLE, TRANSIENT_LOCAL, MAX_CONCURRENT_EPISODES),
+    TOPIC_EPISODE_INSTRUCTION: TopicQoS(RELIABLE, TRANSIENT_LOCAL, MAX_BATCHED_EPISODES),
     TOPIC_SIM_IDENTITY: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),
     TOPIC_NAVIGABLE: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
     TOPIC_OBSERVATION: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),

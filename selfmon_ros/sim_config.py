@@ -86,7 +86,8 @@ PARAMETERS: dict[str, ParameterSpec] = {
     "arrival_tolerance": ParameterSpec(0.05, "drive: metres from the goal that count as arrived", minimum=0.0),
     "concurrent_episodes": ParameterSpec(
         1,
-        f"dataset episodes served at once (1..{messages.MAX_CONCURRENT_EPISODES}), each under its own keys, for an "
+        f"dataset episodes served at once (1..{messages.MAX_CONCURRENT_EPISODES}; with step_batches "
+        f"1..{messages.MAX_BATCHED_EPISODES}), each under its own keys, for an "
         "agent that answers several (the agent node does); motion drive and a person's /instruction run one",
         minimum=1,
     ),
@@ -133,10 +134,13 @@ class SimConfig:
     def __post_init__(self) -> None:
         check_minimums(self, **minimums(PARAMETERS))
         messages.check_unrecorded(self.unrecorded_topics, "parameter 'unrecorded_topics'")
-        if self.concurrent_episodes > messages.MAX_CONCURRENT_EPISODES:
+        if self.concurrent_episodes > messages.MAX_BATCHED_EPISODES or (
+            self.concurrent_episodes > messages.MAX_CONCURRENT_EPISODES and not self.step_batches
+        ):
             raise ValueError(
                 f"parameter 'concurrent_episodes' must be at most {messages.MAX_CONCURRENT_EPISODES} (the depth of "
-                f"the step topics' history), got {self.concurrent_episodes}"
+                f"the step topics' history), or {messages.MAX_BATCHED_EPISODES} with step_batches, "
+                f"got {self.concurrent_episodes}"
             )
         if self.motion == DRIVE and self.concurrent_episodes != 1:
             raise ValueError(

@@ -248,10 +248,11 @@ class SimNode(Node):
         if now < self._start_after:
             return
         if self.config.wait_for_agent and not self._agent_connected():
+            navigable, observation = (pub.topic_name for pub in self._step_pubs())
+            chosen = messages.TOPIC_CHOSEN_BATCH if self.config.step_batches else messages.TOPIC_CHOSEN_VIEWPOINT
             self._report_waiting(
                 "agent",
-                f"no agent connected (needs a subscriber of {messages.TOPIC_NAVIGABLE} "
-                f"and {messages.TOPIC_OBSERVATION} and a publisher of {messages.TOPIC_CHOSEN_VIEWPOINT})",
+                f"no agent connected (needs a subscriber of {navigable} and {observation} and a publisher of {chosen})",
             )
             return
         if not self._recorders_matched():
