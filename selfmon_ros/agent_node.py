@@ -3,8 +3,9 @@
 A thin adapter around :class:`selfmon_ros.agent.stepper.EpisodeStepper`: it pairs the
 two halves of each step by key, answers only the announced episode's next step, and
 publishes ``/chosen_viewpoint``, ``/progress``, ``/progress_keyed`` and
-``/text_attention``. Whatever is stale, foreign or malformed is logged with its reason and
-changes no state. Topics: msg_docs/; parameters: :data:`PARAMETERS` (in
+``/text_attention``; a sim's step batches are answered whole on ``/chosen_batch`` and
+``/progress_batch`` (:mod:`selfmon_ros.batch_messages`). Whatever is stale, foreign or
+malformed is logged with its reason and changes no state. Topics: msg_docs/; parameters: :data:`PARAMETERS` (in
 :mod:`selfmon_ros.agent_node_config`); the ROS-free bookkeeping of halves and poses:
 :mod:`selfmon_ros.agent_pairing`, :mod:`selfmon_ros.agent_poses`.
 """
@@ -540,6 +541,8 @@ class AgentNode(Node):
             self._retire(episode.stepper)
         self._episodes.clear()
         self._halves_by_key.clear()
+        self._batch_halves.clear()
+        self._parked_steps.clear()
         self._ready.clear()
         self.stats.counts["episodes_cancelled"] += len(running)
         for instr_id in running:

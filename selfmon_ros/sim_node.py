@@ -2,9 +2,11 @@
 
 Each episode is announced on ``/episode_instruction``; each step publishes ``/navigable``
 and ``/observation`` under the key ``<instr_id>/<step>``, and only a ``/chosen_viewpoint``
-with that key moves the agent. A person's ``/instruction`` starts a free episode where the
-agent stands. Nothing an agent sends, and no episode's data, stops the node: refusals and
-errors go to ``/sim_status``. Topics: msg_docs/; parameters and data: :mod:`selfmon_ros.sim_config`.
+with that key moves the agent (with ``step_batches``, the steps due at once go out as one
+batch, answered on ``/chosen_batch``: :mod:`selfmon_ros.batch_messages`). A person's
+``/instruction`` starts a free episode where the agent stands. Nothing an agent sends, and
+no episode's data, stops the node: refusals and errors go to ``/sim_status``. Topics:
+msg_docs/; parameters and data: :mod:`selfmon_ros.sim_config`.
 """
 
 from __future__ import annotations

@@ -205,6 +205,17 @@ def test_concurrent_episodes_walk_and_score_bit_for_bit_as_one_at_a_time(
     assert json.loads(bag_json.read_text())["aggregate"] == expected_aggregate
 
 
+def assert_the_bag_scores_and_reports(
+    tiny: TinyAgent, tmp_path: Path, live: dict, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--from-bag`` on ``tmp_path / "bag"`` gives the live figures and draws every episode."""
+    capsys.readouterr()
+    bag, bag_json, report = tmp_path / "bag", tmp_path / "bag.json", tmp_path / "report"
+    assert evaluate.main(["--from-bag", str(bag), "--metrics-json", str(bag_json), "--report", str(report)]) == 0
+    assert json.loads(bag_json.read_text())["aggregate"] == live["aggregate"]
+    assert sorted(p.stem for p in report.glob("*.png")) == sorted(e.instr_id for e in tiny.episodes)
+
+
 @pytest.mark.ros
 def test_step_batches_walk_and_score_bit_for_bit_as_one_at_a_time(
     tiny: TinyAgent, node_env, tmp_path: Path, capsys: pytest.CaptureFixture[str]
@@ -234,11 +245,7 @@ def test_step_batches_walk_and_score_bit_for_bit_as_one_at_a_time(
     progress = [p for m in contents.on(messages.TOPIC_PROGRESS_BATCH) for p in m.decode().position]
     assert len(progress) == evaluations(reference) and all(0.0 <= p <= 1.0 for p in progress)
 
-    capsys.readouterr()
-    bag_json, report = tmp_path / "bag.json", tmp_path / "report"
-    assert evaluate.main(["--from-bag", str(bag), "--metrics-json", str(bag_json), "--report", str(report)]) == 0
-    assert json.loads(bag_json.read_text())["aggregate"] == live["aggregate"]
-    assert sorted(p.stem for p in report.glob("*.png")) == sorted(e.instr_id for e in tiny.episodes)
+    assert_the_bag_scores_and_reports(tiny, tmp_path, live, capsys)
 
 
 @pytest.mark.ros
@@ -254,11 +261,7 @@ def test_a_run_without_the_viewer_topics_walks_and_scores_the_same_and_its_bag_s
     decisions = sum(len(e.records) for e in reference.episodes)
     assert len(contents.on(messages.TOPIC_CHOSEN_VIEWPOINT)) == decisions  # nothing of the first episodes missed
 
-    capsys.readouterr()
-    bag_json, report = tmp_path / "bag.json", tmp_path / "report"
-    assert evaluate.main(["--from-bag", str(bag), "--metrics-json", str(bag_json), "--report", str(report)]) == 0
-    assert json.loads(bag_json.read_text())["aggregate"] == live["aggregate"]
-    assert sorted(p.stem for p in report.glob("*.png")) == sorted(e.instr_id for e in tiny.episodes)
+    assert_the_bag_scores_and_reports(tiny, tmp_path, live, capsys)
 
 
 @pytest.mark.ros
