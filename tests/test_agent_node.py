@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import KeyValue
 from geometry_msgs.msg import PoseStamped
 from rclpy.executors import SingleThreadedExecutor
@@ -40,7 +41,8 @@ from agent_processes import (
     sim_command,
 )
 from graph_sim.env import BatchEnv, Observation
-from selfmon_ros import episode_messages, markers, messages, node_main
+from graph_sim.panorama import ActionSet
+from selfmon_ros import batch_messages, episode_messages, markers, messages, node_main
 from selfmon_ros.agent import checkpoint_header
 from selfmon_ros.agent.modes import GREEDY, PROGRESS
 from selfmon_ros.agent.stepper import EpisodeStepper, report_warnings
@@ -48,6 +50,7 @@ from selfmon_ros.agent_node_config import AgentNodeConfig, load_stepper, progres
 from selfmon_ros.messages import STOP_NAME
 from selfmon_ros.ros_messages import (
     array_msg,
+    batch_msgs,
     navigable_msg,
     progress_keyed_from_msg,
     qos_profile,
@@ -548,3 +551,84 @@ def test_bad_parameters_stop_the_node_with_a_reason(
     assert code == node_main.EXIT_CONFIG_ERROR
     assert f"agent: error: parameter 'checkpoint': no such file: {tmp_path / 'nothing.pt'}" in agent.log()
     assert "Traceback" not in agent.log()
+
+
+@pytest.mark.ros
+def test_step_batches_are_answered_whole_and_a_bad_batch_or_step_is_refused_alone(
+    tiny: TinyAgent, node_env, tmp_path: Path
+) -> None:
+    """A batch with a broken layout is dropped whole, a malformed or unannounced step alone; the
+    steps that remain are answered in one /chosen_batch under the batch key, with their progress."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from sensor_msgs.msg import PointCloud2
+
+    (a, b), env = tiny.episodes[:2], BatchEnv(tiny.world, tiny.store.get)
+    steps = {}
+    for episode in (a, b):
+        observation = env.reset([episode])[0]
+        steps[f"{episode.instr_id}/0"] = ActionSet.from_candidates(observation.candidates, observation.features)
+
+    def batch(batch_key: str, chosen: dict[str, ActionSet]) -> tuple[DiagnosticStatus, PointCloud2]:
+        return batch_msgs(batch_messages.StepBatch(batch_key, tuple(chosen.items())), Time())
+
+    with (
+        node_process(
+            "agent", agent_command(tiny.checkpoint, PROGRESS, "-p", "concurrent_episodes:=2"), node_env, tmp_path
+        ) as agent,
+        fake_sim() as sim,
+    ):
+        node, answers, progress = sim.node, {}, {}
+        names_pub = node.create_publisher(
+            DiagnosticStatus, messages.TOPIC_NAVIGABLE_BATCH, qos_profile(messages.TOPIC_NAVIGABLE_BATCH)
+        )
+        cloud_pub = node.create_publisher(
+            PointCloud2, messages.TOPIC_OBSERVATION_BATCH, qos_profile(messages.TOPIC_OBSERVATION_BATCH)
+        )
+        node.create_subscription(
+            DiagnosticStatus,
+            messages.TOPIC_CHOSEN_BATCH,
+            lambda m: answers.setdefault(m.name, [(v.key, v.value) for v in m.values]),
+            qos_profile(messages.TOPIC_CHOSEN_BATCH),
+        )
+        node.create_subscription(
+            JointState,
+            messages.TOPIC_PROGRESS_BATCH,
+            lambda m: progress.setdefault(m.header.frame_id, list(zip(m.name, m.position, strict=True))),
+            qos_profile(messages.TOPIC_PROGRESS_BATCH),
+        )
+        agent.wait_log("/chosen_viewpoint advertised", spin=sim.spin)
+        sim.spin_until(lambda: node.count_publishers(messages.TOPIC_CHOSEN_BATCH) > 0, "the agent's answers")
+        for episode in (a, b):
+            sim.announce(episode.instr_id, episode.instruction)
+        agent.wait_log(f"new episode '{b.instr_id}'", spin=sim.spin)
+
+        names, cloud = batch("1@fake", steps)
+        cloud.fields[3].datatype = 8  # features as float64: not the layout
+        names_pub.publish(names)
+        cloud_pub.publish(cloud)
+        agent.wait_log("dropped step batch: topic /observation_batch", spin=sim.spin)
+
+        key_a, key_b = f"{a.instr_id}/0", f"{b.instr_id}/0"
+        names, cloud = batch("2@fake", steps)
+        for value in names.values:
+            if value.key == key_b and value.value != STOP_NAME:
+                value.value = next(v.value for v in names.values if v.key == key_b and v.value != STOP_NAME)
+        names_pub.publish(names)  # step b names one viewpoint twice: refused alone
+        cloud_pub.publish(cloud)
+        sim.spin_until(lambda: "2@fake" in answers and "2@fake" in progress, "the answer to batch 2@fake")
+        assert [key for key, _ in answers["2@fake"]] == [key_a]
+        assert answers["2@fake"][0][1] in steps[key_a].names
+        assert "appears more than once" in agent.log()
+
+        names, cloud = batch("3@fake", {key_b: steps[key_b], "never_announced/0": steps[key_a]})
+        names_pub.publish(names)
+        cloud_pub.publish(cloud)  # the unannounced step is held, then the batch is answered without it
+        sim.spin_until(lambda: "3@fake" in answers and "3@fake" in progress, "the answer to batch 3@fake")
+        assert [key for key, _ in answers["3@fake"]] == [key_b]
+        for batch_key in ("2@fake", "3@fake"):
+            assert [key for key, _ in progress[batch_key]] == [key for key, _ in answers[batch_key]]
+            assert all(0.0 <= value <= 1.0 for _, value in progress[batch_key])
+        assert "1@fake" not in answers and not sim.chosen  # nothing on the per-step topics
+        assert agent.process.poll() is None
+        returncode = agent.interrupt()
+    assert_clean_exit(agent, returncode)
