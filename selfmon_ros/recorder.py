@@ -112,6 +112,7 @@ class Recording:
         self.on_episode: Callable[[dict[str, Any]], None] | None = None
         self._writing: BagWriterThread | None = None
         self.results: list[dict[str, Any]] = []
+        self.received = 0  # messages taken on every topic
         self.clashes: list[str] = []  # /sim_status lines of a sim that heard another on the domain
         self.domain_id = domain_id
         self.context = rclpy.Context()
@@ -140,6 +141,7 @@ class Recording:
         self._wait_set = rclpy_implementation.WaitSet(len(self._taking), 0, 0, 0, 0, 0, self.context.handle)
 
     def _on_message(self, topic: str, data: bytes) -> None:
+        self.received += 1
         finished = topic == messages.TOPIC_EPISODE_RESULT  # synced once written: it survives a kill
         self._writing.put(topic, self.node.get_clock().now().nanoseconds, data, sync=finished)
         if topic == messages.TOPIC_SIM_STATUS:
@@ -203,6 +205,16 @@ class Recording:
         deadline = time.monotonic() + seconds
         while time.monotonic() < deadline:
             self.spin()
+
+    def spin_until_quiet(self, quiet_s: float, most_s: float) -> None:
+        """Take messages until none came for ``quiet_s``, or for ``most_s`` at most."""
+        now = time.monotonic()
+        deadline, heard, last_heard = now + most_s, self.received, now
+        while now < deadline and now - last_heard < quiet_s:
+            self.spin()
+            now = time.monotonic()
+            if self.received != heard:
+                heard, last_heard = self.received, now
 
     def close(self) -> None:
         """Stop listening, then write out what is queued (the caller closes the bag)."""

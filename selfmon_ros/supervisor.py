@@ -32,6 +32,7 @@ DEADLINE_GRACE_S = 10.0  # beyond the run's steps: delivery, the last episode's 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 EXIT_TIMEOUT_S = 15.0
 LAST_MESSAGES_GRACE_S = 0.5  # after the last result: the agent's /progress and /text_attention of it
+QUIET_S = 0.1  # ... taken until the nodes have been quiet this long (within that grace)
 LOG_TAIL_LINES = 20
 CHILD_CHECK_PERIOD_S = 0.1  # how often the run loop asks whether a child has exited (a waitpid each)
 NODE_MODULES = {"sim": "selfmon_ros.sim_node", "agent": "selfmon_ros.agent_node"}
@@ -229,7 +230,7 @@ class Supervisor:
                     return
                 self._restart(name, f"after {len(self.seen)} of {len(self.expected)} episodes")
                 deadline += START_TIMEOUT_S
-        self.recording.spin_for(LAST_MESSAGES_GRACE_S)
+        self.recording.spin_until_quiet(QUIET_S, LAST_MESSAGES_GRACE_S)
 
     def stop_all(self) -> dict[str, int]:
         """Stop every child, all at once (each takes a second or so to leave the domain); their exit codes."""
