@@ -405,7 +405,9 @@ class AgentNode(Node):
         self._ready.append(item)
 
     def _park_step(self, item: _Ready) -> None:
-        self._parked_steps[item.key] = (item, time.monotonic())
+        """Hold ``item`` for its announcement; a repeat of it keeps the first time it came (its lifetime runs)."""
+        earlier = self._parked_steps.get(item.key)
+        self._parked_steps[item.key] = (item, time.monotonic() if earlier is None else earlier[1])
         self._debug(f"key {quote(item.key)} held until its {messages.TOPIC_EPISODE_INSTRUCTION}")
         while len(self._parked_steps) > self._capacity:
             dropped, _ = self._parked_steps.popitem(last=False)
@@ -462,10 +464,13 @@ class AgentNode(Node):
             if now - parked_at > PARKED_KEY_LIFETIME_S:
                 del self._parked_steps[key]
                 self._reject(f"dropped key {quote(key)}: no {messages.TOPIC_EPISODE_INSTRUCTION} came for it")
-        if any(now - parked_at < BATCH_HOLD_S for _, parked_at in self._parked_steps.values()):
-            return  # held until the announcements come (each unparked step decides again) or the hold ends
-        ready = [r for r in self._ready if self._episodes.get(r.instr_id) is r.episode]  # not forgotten meanwhile
-        self._ready = []
+        # A batch with a step held for its announcement waits for it (each unparked step decides again)
+        # or for the hold to end; every other step is decided now.
+        held = {item.batch for item, parked_at in self._parked_steps.values() if now - parked_at < BATCH_HOLD_S}
+        waiting = [r for r in self._ready if r.batch is not None and r.batch in held]
+        ready = [r for r in self._ready if r.batch is None or r.batch not in held]
+        ready = [r for r in ready if self._episodes.get(r.instr_id) is r.episode]  # not forgotten meanwhile
+        self._ready = waiting
         if not ready:
             return
         started = time.perf_counter()

@@ -65,6 +65,7 @@ IDENTITY_PERIOD_S = 2.0  # how often a sim repeats its /sim_identity
 # observation, and the results reach their readers before the node exits.
 INSTRUCTION_ACK_TIMEOUT_S = 1.0
 RESULT_ACK_TIMEOUT_S = 5.0
+BATCH_GATHER_S = 0.05  # step batches: how long the steps due may wait for the answers to another batch
 
 
 def _error_reason(error: BaseException) -> str:
@@ -108,15 +109,19 @@ class SimNode(Node):
         self._diagnostics_pub = publisher(self, DiagnosticArray, messages.TOPIC_DIAGNOSTICS)
         self.stats = NodeStats("episodes_done", "steps_answered", "messages_rejected")
         self.create_service(Trigger, "~/cancel", self._guarded_service(self._on_cancel))
-        self._choice_sub = subscriber(self, KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, self._guarded(self._on_choice))
-        # Step batches: the steps published during one callback, sent as one pair when it returns.
+        # Step batches: the steps due, sent as one pair once no batch awaits answers (or BATCH_GATHER_S on).
         self._batched: list[tuple[str, str, ActionSet]] = []  # (step key, scan, action set with features)
+        self._batched_since = 0.0
         self._batch_count = 0
-        if self.config.step_batches:
+        if self.config.step_batches:  # answers come on /chosen_batch only, each checked against its batch
             self._navigable_batch_pub = publisher(self, DiagnosticStatus, messages.TOPIC_NAVIGABLE_BATCH)
             self._observation_batch_pub = publisher(self, PointCloud2, messages.TOPIC_OBSERVATION_BATCH)
             self._choice_sub = subscriber(
                 self, DiagnosticStatus, messages.TOPIC_CHOSEN_BATCH, self._guarded(self._on_choice_batch)
+            )
+        else:
+            self._choice_sub = subscriber(
+                self, KeyValue, messages.TOPIC_CHOSEN_VIEWPOINT, self._guarded(self._on_choice)
             )
         subscriber(self, String, messages.TOPIC_INSTRUCTION, self._guarded(self._on_instruction))
         subscriber(self, String, messages.TOPIC_SIM_IDENTITY, self._guarded(self._on_identity))
@@ -172,15 +177,15 @@ class SimNode(Node):
                     self._status(episode_messages.EVENT_ERROR, "-", _error_reason(error), warn=True)
             finally:
                 self._handling = None
-            if self._batched:
+            if self._batched and self._batch_due():
+                batched, self._batched = self._batched, []
                 try:
-                    self._publish_batch()
+                    self._publish_batch(batched)
                 except Exception as error:  # noqa: BLE001  (the batch's episodes fail; the node goes on)
-                    for key, _, _ in self._batched:
-                        running = self._running.get(messages.parse_key(key, messages.TOPIC_NAVIGABLE_BATCH, "key")[0])
-                        if running is not None:
+                    for key, _, _ in batched:
+                        running = self._running.get(key.rpartition(messages.KEY_SEPARATOR)[0])
+                        if running is not None and running.key == key:
                             self._fail(running, _error_reason(error))
-                    self._batched = []
 
         return guarded
 
@@ -233,7 +238,8 @@ class SimNode(Node):
             if now >= running.deadline:
                 self._handling = running
                 timeout = self.config.step_timeout
-                reason = f"no valid {messages.TOPIC_CHOSEN_VIEWPOINT} within step_timeout = {timeout:g} s"
+                answer = messages.TOPIC_CHOSEN_BATCH if self.config.step_batches else messages.TOPIC_CHOSEN_VIEWPOINT
+                reason = f"no valid {answer} within step_timeout = {timeout:g} s"
                 self._status(episode_messages.EVENT_TIMEOUT, running.key, reason, warn=True)
                 self._finish(running, episode_messages.STATUS_TIMEOUT)
         self._handling = None
@@ -331,8 +337,11 @@ class SimNode(Node):
         for viewpoint in navigable.viewpoints:
             running.offered_at[viewpoint] = observation.step
         running.key, running.names = key, navigable.names
-        if self.config.step_batches:  # published as one batch when the callback returns
+        if self.config.step_batches:  # published with the others due (_batch_due)
             messages.check_feature_matrix(observation.features, messages.TOPIC_OBSERVATION_BATCH, key)
+            running.batch = ""  # in no batch until it is sent: no answer can name it before
+            if not self._batched:
+                self._batched_since = time.monotonic()
             self._batched.append((key, observation.scan, navigable.actions.with_features(observation.features)))
         else:
             features = messages.flatten_features(key, observation.features)
@@ -343,17 +352,31 @@ class SimNode(Node):
         running.published_at = time.monotonic()
         running.deadline = running.published_at + self.config.step_timeout
 
-    def _publish_batch(self) -> None:
-        """The steps published during the callback that just returned, as one keyed batch."""
-        batched, self._batched = self._batched, []
+    def _batch_due(self) -> bool:
+        """Send the steps due once no sent step awaits its answer, so that the episodes stay in one batch
+        (answers to a batch split by a late step are gathered again), or after BATCH_GATHER_S at most."""
+        if time.monotonic() - self._batched_since >= BATCH_GATHER_S:
+            return True
+        return not any(running.batch and running.key for running in self._running.values())
+
+    def _publish_batch(self, batched: list[tuple[str, str, ActionSet]]) -> None:
+        """The steps due, as one keyed batch; a step whose episode ended or moved on meanwhile is left out."""
+        current = [
+            (key, scan, actions)
+            for key, scan, actions in batched
+            if (running := self._running.get(key.rpartition(messages.KEY_SEPARATOR)[0])) is not None
+            and running.key == key
+        ]
+        if not current:
+            return
         self._batch_count += 1
         batch_key = f"{self._batch_count}@{self.identity}"
-        steps = tuple((key, actions) for key, _, actions in batched)
+        steps = tuple((key, actions) for key, _, actions in current)
         stamp = self._now()
         navigable, observation = batch_msgs(batch_messages.StepBatch(batch_key, steps), stamp)
-        for key, _, _ in batched:
-            self._running[messages.parse_key(key, messages.TOPIC_NAVIGABLE_BATCH, "key")[0]].batch = batch_key
-        for _, scan, _ in batched:
+        for key, _, _ in current:
+            self._running[key.rpartition(messages.KEY_SEPARATOR)[0]].batch = batch_key
+        for _, scan, _ in current:
             if self._house_drawn != scan:
                 self._house_pub.publish(markers.house_markers(self.data.world[scan], stamp))
                 self._house_drawn = scan
@@ -409,6 +432,8 @@ class SimNode(Node):
                 except Exception as error:  # noqa: BLE001  (that episode fails; the batch's others go on)
                     if self._handling is not None and self._running.get(self._handling.instr_id) is self._handling:
                         self._fail(self._handling, _error_reason(error))
+                    else:
+                        self._status(episode_messages.EVENT_ERROR, answer.key, _error_reason(error), warn=True)
         self._handling = None
         self._tick()  # episodes that ended start their successors now: their first steps join this batch
 

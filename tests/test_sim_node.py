@@ -458,8 +458,15 @@ def test_step_batches_carry_graph_sims_steps_and_only_answers_to_this_sims_batch
                     assert "not a step of batch" in client.wait_status(f"{episode_messages.EVENT_REJECTED} other/0:")
                     answer.publish(DiagnosticStatus(name=batch_key, values=[KeyValue(key=key, value="nowhere")]))
                     assert "is unknown" in client.wait_status(f"{episode_messages.EVENT_REJECTED} {key}:")
+                    # The step an answer moves to is in no batch yet: the same message cannot answer it.
+                    instr_id, step = messages.parse_key(key, "test", "key")
+                    ahead = KeyValue(key=messages.make_key(instr_id, step + 1), value=STOP_NAME)
+                    answer.publish(DiagnosticStatus(name=batch_key, values=[*choices, ahead]))
+                    line = client.wait_status(f"{episode_messages.EVENT_REJECTED} {ahead.key}:")
+                    assert "not a step of batch" in line
+                else:
+                    answer.publish(DiagnosticStatus(name=batch_key, values=choices))
                 answered.add(batch_key)
-                answer.publish(DiagnosticStatus(name=batch_key, values=choices))
                 for choice in choices:
                     instr_id, _ = messages.parse_key(choice.key, "test", "key")
                     here[instr_id] = here[instr_id] if choice.value == STOP_NAME else choice.value
