@@ -5,8 +5,8 @@ two halves of each step by key, answers only the announced episode's next step, 
 publishes ``/chosen_viewpoint``, ``/progress``, ``/progress_keyed`` and
 ``/text_attention``; a sim's step batches are answered whole on ``/chosen_batch`` and
 ``/progress_batch`` (:mod:`selfmon_ros.batch_messages`). Whatever is stale, foreign or
-malformed is logged with its reason and changes no state. Topics: msg_docs/; parameters: :data:`PARAMETERS` (in
-:mod:`selfmon_ros.agent_node_config`); the ROS-free bookkeeping of halves and poses:
+malformed is logged with its reason and changes no state. Topics: msg_docs/; parameters:
+:data:`PARAMETERS` (in :mod:`selfmon_ros.agent_node_config`); the ROS-free bookkeeping of halves and poses:
 :mod:`selfmon_ros.agent_pairing`, :mod:`selfmon_ros.agent_poses`.
 """
 
@@ -25,6 +25,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.logging import LoggingSeverity
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
@@ -138,7 +139,8 @@ class AgentNode(Node):
         # Batched first steps that came before their episode's announcement (other topics are not ordered
         # with it): taken when it comes, as a parked /navigable + /observation pair is.
         self._parked_steps: OrderedDict[str, tuple[_Ready, float]] = OrderedDict()
-        self.create_timer(BATCH_HOLD_S / 2, self._decide_held)
+        self._hold_timer = self.create_timer(BATCH_HOLD_S / 2, self._decide_held)
+        self._hold_timer.cancel()  # runs only while a batched step is held
         self._chosen_batch_pub: Publisher | None = None
         self._progress_batch_pub = publisher(self, JointState, messages.TOPIC_PROGRESS_BATCH)
         self._batch_subs = (
@@ -378,13 +380,13 @@ class AgentNode(Node):
         except MessageError as error:
             self._reject(f"dropped step batch: {error}")
             return
+        stamp = (halves["cloud"].header.stamp.sec, halves["cloud"].header.stamp.nanosec)
         for key, observed in steps:
             if isinstance(observed, MessageError):
                 self._reject(f"dropped: {observed}")
                 continue
             instr_id, step = messages.parse_key(key, messages.TOPIC_NAVIGABLE_BATCH, "key")
             episode = self._episodes.get(instr_id)
-            stamp = (halves["cloud"].header.stamp.sec, halves["cloud"].header.stamp.nanosec)
             if episode is None and step == 0:
                 self._park_step(_Ready(instr_id, None, key, observed, stamp, batch_key))
                 continue
@@ -408,6 +410,8 @@ class AgentNode(Node):
         """Hold ``item`` for its announcement; a repeat of it keeps the first time it came (its lifetime runs)."""
         earlier = self._parked_steps.get(item.key)
         self._parked_steps[item.key] = (item, time.monotonic() if earlier is None else earlier[1])
+        if self._hold_timer.is_canceled():
+            self._hold_timer.reset()
         self._debug(f"key {quote(item.key)} held until its {messages.TOPIC_EPISODE_INSTRUCTION}")
         while len(self._parked_steps) > self._capacity:
             dropped, _ = self._parked_steps.popitem(last=False)
@@ -454,22 +458,26 @@ class AgentNode(Node):
 
     # -- acting ---------------------------------------------------------------------------
     def _decide_held(self) -> None:
-        if self._ready and self._parked_steps:
-            self._decide()
-
-    def _decide(self) -> None:
-        """Decide every step taken since the last call, their decoder steps as one batch, and answer each."""
+        """While batched steps are held: drop those whose announcement never came, decide what waits no more."""
         now = time.monotonic()
         for key, (_, parked_at) in list(self._parked_steps.items()):
             if now - parked_at > PARKED_KEY_LIFETIME_S:
                 del self._parked_steps[key]
                 self._reject(f"dropped key {quote(key)}: no {messages.TOPIC_EPISODE_INSTRUCTION} came for it")
+        if not self._parked_steps:
+            self._hold_timer.cancel()
+        if self._ready:
+            self._decide()
+
+    def _decide(self) -> None:
+        """Decide every step taken since the last call, their decoder steps as one batch, and answer each."""
+        now = time.monotonic()
         # A batch with a step held for its announcement waits for it (each unparked step decides again)
         # or for the hold to end; every other step is decided now.
         held = {item.batch for item, parked_at in self._parked_steps.values() if now - parked_at < BATCH_HOLD_S}
-        waiting = [r for r in self._ready if r.batch is not None and r.batch in held]
-        ready = [r for r in self._ready if r.batch is None or r.batch not in held]
-        ready = [r for r in ready if self._episodes.get(r.instr_id) is r.episode]  # not forgotten meanwhile
+        waiting = [r for r in self._ready if r.batch in held]
+        # Decided now: not held, and not forgotten meanwhile.
+        ready = [r for r in self._ready if r.batch not in held and self._episodes.get(r.instr_id) is r.episode]
         self._ready = waiting
         if not ready:
             return
@@ -478,18 +486,9 @@ class AgentNode(Node):
         seconds = time.perf_counter() - started
         batches: dict[str, list[tuple[str, Decision]]] = {}
         for item, decision in zip(ready, decisions, strict=True):
-            if item.batch is not None:
-                if isinstance(decision, StepperError):
-                    item.episode.next_step -= 1
-                    self._reject(f"dropped key {item.key!r}: {decision}")
-                    continue
-                self.stats.step(seconds)
-                self.stats.counts["steps_answered"] += 1
-                self._episodes[item.instr_id] = self._episodes.pop(item.instr_id)
-                batches.setdefault(item.batch, []).append((item.key, decision))
-                continue
-            left = self._halves_by_key.settle(item.key, answered=not isinstance(decision, StepperError))
-            if isinstance(decision, StepperError):
+            answered = not isinstance(decision, StepperError)
+            left = None if item.batch is not None else self._halves_by_key.settle(item.key, answered=answered)
+            if not answered:
                 item.episode.next_step -= 1  # not answered: the step is still awaited
                 self._reject(f"dropped key {item.key!r}: {decision}")
                 if left:  # the other halves (the sim's, if the pair taken was a foreign one's) pair next
@@ -501,6 +500,9 @@ class AgentNode(Node):
             self.stats.step(seconds)
             self.stats.counts["steps_answered"] += 1
             self._episodes[item.instr_id] = self._episodes.pop(item.instr_id)  # most recently answered last
+            if item.batch is not None:  # answered with the rest of its batch, below
+                batches.setdefault(item.batch, []).append((item.key, decision))
+                continue
             self._publish(item.key, decision)
             self._draw(item.key, item.observed, decision, item.stamp)
         for batch_key, decided in batches.items():
@@ -622,8 +624,10 @@ class AgentNode(Node):
         progress = [(key, progress_to_unit(d.progress)) for key, d in decided if d.progress is not None]
         if progress:
             self._progress_batch_pub.publish(progress_batch_msg(batch_key, progress, self.get_clock().now().to_msg()))
-        for (key, decision), (_, choice) in zip(decided, choices, strict=True):
-            self._debug(f"{key}: {decision.event} -> {choice} (step batch {batch_key})")
+        if self.get_logger().is_enabled_for(LoggingSeverity.DEBUG):
+            pairs = zip(decided, choices, strict=True)
+            answers = ", ".join(f"{key}: {d.event} -> {choice}" for (key, d), (_, choice) in pairs)
+            self._debug(f"step batch {batch_key}: {answers}")
 
     def _publish(self, key: str, decision: Decision) -> None:
         choice = STOP_NAME if decision.viewpoint is None else decision.viewpoint

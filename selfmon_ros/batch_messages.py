@@ -100,22 +100,18 @@ def split_batch(
     if len(labels) != len(table):
         problem = f"{len(table)} points, but {TOPIC_NAVIGABLE_BATCH} names {len(labels)} rows"
         raise MessageError(TOPIC_OBSERVATION_BATCH, "width", problem, batch_key)
-    order: list[str] = []
-    rows: dict[str, list[int]] = {}
+    spans: dict[str, list[int]] = {}  # step key -> [first row, one past its last], in the batch's order
     for index, (key, _) in enumerate(labels):
-        if key not in rows:
-            order.append(key)
-            rows[key] = []
-        elif rows[key][-1] != index - 1:
+        span = spans.setdefault(key, [index, index])
+        if span[1] != index:
             problem = f"the rows of step {quote(key)} are not together (row {index})"
             raise MessageError(TOPIC_NAVIGABLE_BATCH, "values", problem, batch_key)
-        rows[key].append(index)
-    if len(order) > MAX_BATCH_STEPS:
-        problem = f"{len(order)} steps, more than {MAX_BATCH_STEPS}"
+        span[1] = index + 1
+    if len(spans) > MAX_BATCH_STEPS:
+        problem = f"{len(spans)} steps, more than {MAX_BATCH_STEPS}"
         raise MessageError(TOPIC_NAVIGABLE_BATCH, "values", problem, batch_key)
     steps: list[tuple[str, ActionSet | MessageError]] = []
-    for key in order:
-        first, last = rows[key][0], rows[key][-1] + 1
+    for key, (first, last) in spans.items():
         try:
             parse_key(key, TOPIC_NAVIGABLE_BATCH, "values[].key")
             limits.check_navigable_size(key, last - first, TOPIC_NAVIGABLE_BATCH)

@@ -405,11 +405,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _checked(args: argparse.Namespace) -> argparse.Namespace:
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
         raise ValueError(f"--domain-id must be in 0..232, got {args.domain_id}")
-    most = messages.MAX_BATCHED_EPISODES if args.step_batches else messages.MAX_CONCURRENT_EPISODES
+    most = messages.most_concurrent_episodes(args.step_batches)
     if not 1 <= args.concurrent_episodes <= most:
-        batched = f" ({messages.MAX_BATCHED_EPISODES} with --step-batches)"
-        with_batches = " with --step-batches" if args.step_batches else batched
-        raise ValueError(f"--concurrent-episodes must be in 1..{most}{with_batches}, got {args.concurrent_episodes}")
+        raise ValueError(
+            f"--concurrent-episodes must be in 1..{most} ({messages.MAX_BATCHED_EPISODES} with --step-batches), "
+            f"got {args.concurrent_episodes}"
+        )
     if args.max_episodes < 0 or args.max_steps < 0 or args.step_timeout <= 0 or args.max_backtracks < -1:
         raise ValueError("--max-episodes and --max-steps must be >= 0, --step-timeout > 0, --max-backtracks >= -1")
     if args.rollback_width < 1:

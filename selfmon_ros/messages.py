@@ -95,7 +95,7 @@ TOPIC_QOS: dict[str, TopicQoS] = {
     TOPIC_ODOM: TopicQoS(RELIABLE, VOLATILE, 10),
     # A step's 36 views come in one burst: the history holds two panoramas.
     TOPIC_PANORAMA_VIEWS: TopicQoS(RELIABLE, VOLATILE, 72),
-    # One batch is in flight at a time; the history holds a few, as for a late duplicate.
+    # The sim sends a batch once the one before is answered: one or two are in flight.
     TOPIC_NAVIGABLE_BATCH: TopicQoS(RELIABLE, VOLATILE, BATCH_DEPTH),
     TOPIC_OBSERVATION_BATCH: TopicQoS(RELIABLE, VOLATILE, BATCH_DEPTH),
     TOPIC_CHOSEN_BATCH: TopicQoS(RELIABLE, VOLATILE, BATCH_DEPTH),
@@ -113,6 +113,11 @@ UNSCORED_TOPICS = (
     TOPIC_ODOM,
     TOPIC_DIAGNOSTICS,
 )
+
+
+def most_concurrent_episodes(step_batches: bool) -> int:
+    """How many episodes a sim may serve at once: the per-step topics' history bounds it, batches do not."""
+    return MAX_BATCHED_EPISODES if step_batches else MAX_CONCURRENT_EPISODES
 
 
 def check_unrecorded(topics: Sequence[str], what: str) -> tuple[str, ...]:

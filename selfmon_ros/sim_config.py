@@ -134,9 +134,7 @@ class SimConfig:
     def __post_init__(self) -> None:
         check_minimums(self, **minimums(PARAMETERS))
         messages.check_unrecorded(self.unrecorded_topics, "parameter 'unrecorded_topics'")
-        if self.concurrent_episodes > messages.MAX_BATCHED_EPISODES or (
-            self.concurrent_episodes > messages.MAX_CONCURRENT_EPISODES and not self.step_batches
-        ):
+        if self.concurrent_episodes > messages.most_concurrent_episodes(self.step_batches):
             raise ValueError(
                 f"parameter 'concurrent_episodes' must be at most {messages.MAX_CONCURRENT_EPISODES} (the depth of "
                 f"the step topics' history), or {messages.MAX_BATCHED_EPISODES} with step_batches, "

@@ -183,8 +183,7 @@ class SimNode(Node):
                     self._publish_batch(batched)
                 except Exception as error:  # noqa: BLE001  (the batch's episodes fail; the node goes on)
                     for key, _, _ in batched:
-                        running = self._running.get(key.rpartition(messages.KEY_SEPARATOR)[0])
-                        if running is not None and running.key == key:
+                        if (running := self._awaiting(key)) is not None:
                             self._fail(running, _error_reason(error))
 
         return guarded
@@ -359,36 +358,37 @@ class SimNode(Node):
             return True
         return not any(running.batch and running.key for running in self._running.values())
 
+    def _awaiting(self, key: str) -> Running | None:
+        """The running episode whose awaited step is ``key``, if any."""
+        running = self._running.get(key.rpartition(messages.KEY_SEPARATOR)[0])
+        return running if running is not None and running.key == key else None
+
     def _publish_batch(self, batched: list[tuple[str, str, ActionSet]]) -> None:
         """The steps due, as one keyed batch; a step whose episode ended or moved on meanwhile is left out."""
-        current = [
-            (key, scan, actions)
-            for key, scan, actions in batched
-            if (running := self._running.get(key.rpartition(messages.KEY_SEPARATOR)[0])) is not None
-            and running.key == key
-        ]
+        current = [(running, scan, key, actions) for key, scan, actions in batched if (running := self._awaiting(key))]
         if not current:
             return
         self._batch_count += 1
         batch_key = f"{self._batch_count}@{self.identity}"
-        steps = tuple((key, actions) for key, _, actions in current)
         stamp = self._now()
+        steps = tuple((key, actions) for _, _, key, actions in current)
         navigable, observation = batch_msgs(batch_messages.StepBatch(batch_key, steps), stamp)
-        for key, _, _ in current:
-            self._running[key.rpartition(messages.KEY_SEPARATOR)[0]].batch = batch_key
-        for _, scan, _ in current:
-            if self._house_drawn != scan:
-                self._house_pub.publish(markers.house_markers(self.data.world[scan], stamp))
-                self._house_drawn = scan
+        for running, scan, _, _ in current:
+            running.batch = batch_key
+            self._draw_house(scan, stamp)
         self._navigable_batch_pub.publish(navigable)
         self._observation_batch_pub.publish(observation)
 
+    def _draw_house(self, scan: str, stamp: Any) -> None:
+        """/house_markers, when the scan drawn changes."""
+        if self._house_drawn != scan:
+            self._house_pub.publish(markers.house_markers(self.data.world[scan], stamp))
+            self._house_drawn = scan
+
     def _draw(self, running: Running, observation: Observation, stamp: Any) -> None:
         """The house (when it changes), the agent's pose and its walk, stamped like the step's /navigable."""
+        self._draw_house(observation.scan, stamp)
         scan = self.data.world[observation.scan]
-        if self._house_drawn != observation.scan:
-            self._house_pub.publish(markers.house_markers(scan, stamp))
-            self._house_drawn = observation.scan
         position = scan.position(observation.viewpoint)
         self._pose_pub.publish(markers.pose_msg(position, observation.heading, stamp))
         if self._path_pub.get_subscription_count() > 0:  # only viewers read the walk: not built for nobody
@@ -421,9 +421,7 @@ class SimNode(Node):
         for answer in answers:
             if isinstance(answer, MessageError):
                 self._reject(batch_key, str(answer))
-            elif (running := self._running.get(answer.key.rpartition("/")[0])) is None or (
-                running.batch != batch_key or running.key != answer.key
-            ):
+            elif (running := self._awaiting(answer.key)) is None or running.batch != batch_key:
                 self._reject(answer.key, f"not a step of batch {quote(batch_key)} awaiting an answer")
             else:
                 self._handling = None
