@@ -25,7 +25,14 @@ from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.decoding import EVENT_BACKTRACK, EVENT_MAX_STEPS, GREEDY, PROGRESS, ROLLBACK
 from selfmon_ros.agent.inference import run_inference
 from selfmon_ros.agent.model import SelfMonitoringAgent
-from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings, step_episodes
+from selfmon_ros.agent.stepper import (
+    Decision,
+    EpisodeStepper,
+    StepperError,
+    encode_started,
+    report_warnings,
+    step_episodes,
+)
 from selfmon_ros.agent.vocab import Vocabulary
 
 MAX_STEPS = 5
@@ -199,3 +206,29 @@ def test_bad_observations_and_modes_are_refused(model, vocab, cfg, world, store,
         EpisodeStepper(follower, vocab, cfg.replace(arch="follower"), PROGRESS)
     with pytest.raises(ValueError, match="unknown stepping mode"):
         EpisodeStepper(model, vocab, cfg, "beam")
+
+
+def test_instructions_started_together_are_encoded_as_one_batch(model, vocab, cfg, episodes, monkeypatch):
+    """encode_started: one encoder call for the episodes a node starts together; each stepper's
+    encoding is its instruction's alone, as wide, up to the last bits batching changes."""
+    first = EpisodeStepper(model, vocab, cfg, GREEDY)
+    steppers = [first] + [EpisodeStepper(model, vocab, cfg, GREEDY, cache=first.cache) for _ in episodes[1:3]]
+    alone = EpisodeStepper(model, vocab, cfg, GREEDY)
+    reports = [stepper.start(episode.instruction) for stepper, episode in zip(steppers, episodes, strict=False)]
+    assert all(stepper.active for stepper in steppers)  # started, not yet encoded
+    assert len({report.attention_length for report in reports}) > 1  # padded to the longest in the batch
+    calls = []
+    encode = first.cache.encode
+    monkeypatch.setattr(first.cache, "encode", lambda *args: calls.append(args[0].shape) or encode(*args))
+    encode_started(steppers)
+    assert len(calls) == 1 and calls[0][0] == 3
+    for stepper, episode, report in zip(steppers, episodes, reports, strict=False):
+        alone.start(episode.instruction)
+        alone._encode()
+        batched, single = stepper.decoder.encoded, alone.decoder.encoded
+        assert batched.context.shape == single.context.shape and batched.context.shape[1] == report.attention_length
+        for name in ("context", "h", "c", "keys"):
+            assert torch.allclose(getattr(batched, name), getattr(single, name), atol=1e-6), name
+        assert torch.equal(batched.mask, single.mask)
+    encode_started(steppers)  # nothing left to encode: no call
+    assert len(calls) == 1

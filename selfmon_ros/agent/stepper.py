@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch.nn.utils.rnn import pad_sequence
 
 from graph_sim.panorama import STOP, ActionSet
 from graph_sim.tokens import tokenize
@@ -34,8 +35,8 @@ from selfmon_ros.agent.batching import encode_instructions
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.decoding import EVENT_BACKTRACK, ROLLBACK_WIDTH, View
 from selfmon_ros.agent.folded import ProjectionCache
-from selfmon_ros.agent.model import SelfMonitoringAgent
-from selfmon_ros.agent.vocab import Vocabulary
+from selfmon_ros.agent.model import Encoded, SelfMonitoringAgent
+from selfmon_ros.agent.vocab import PAD_ID, Vocabulary
 
 POSE_DIGEST_BYTES = 16
 # How far the start viewpoint, seen from its neighbour, may lie from "straight behind at the
@@ -115,6 +116,7 @@ class EpisodeStepper:
         )
         self.decoder = decoding.Decoder(model, cfg, mode, self.cache, max_backtracks, progress_margin, rollback_width)
         self._started = False
+        self._unencoded: tuple[torch.Tensor, torch.Tensor] | None = None  # (ids, lengths) until the first step
         self._held: decoding.Decision | None = None  # chosen on a walk back, answered on arrival
         self._arriving: str | None = None  # the viewpoint the last decision moved to (None: the start)
         self._last_move = (0.0, 0.0)  # (distance, relative elevation) of the last forward move
@@ -131,20 +133,36 @@ class EpisodeStepper:
     @property
     def active(self) -> bool:
         """An instruction is loaded and the episode has not ended."""
-        return self._started and (self._held is not None or not self.decoder.walks[0].finished)
+        return self._started and (
+            self._held is not None or self._unencoded is not None or not self.decoder.walks[0].finished
+        )
 
     def start(self, instruction: str) -> InstructionReport:
-        """Encode ``instruction`` and forget the previous episode."""
+        """Take ``instruction`` and forget the previous episode.
+
+        The encoder runs at the first step, so that the instructions of episodes starting
+        together are encoded as one batch (:func:`encode_started`).
+        """
         if not instruction.strip():
             raise StepperError("the instruction is empty")
         tokens = tokenize(instruction)
         unknown = tuple(dict.fromkeys(t for t in tokens if t not in self.vocab))
-        with torch.no_grad():
-            ids, lengths, truncated = encode_instructions(self.vocab, [instruction], self.cfg.max_words)
-            self.decoder.begin(self.cache.encode(ids.to(self.device), lengths.to(self.device)))
+        ids, lengths, truncated = encode_instructions(self.vocab, [instruction], self.cfg.max_words)
+        self._unencoded = (ids, lengths)
         self._started, self._held, self._arriving = True, None, None
-        attention_length = self.decoder.lengths[0]
+        attention_length = int(lengths[0]) if self.cfg.use_language else 1  # the language-blind attend to <eos>
         return InstructionReport(len(tokens), int(lengths[0]) - 1, unknown, bool(truncated), attention_length)
+
+    def _encode(self) -> None:
+        """The instruction taken by :meth:`start`, encoded alone (unless it was with others)."""
+        if self._unencoded is not None:
+            ids, lengths = self._unencoded
+            with torch.no_grad():
+                self._begin(self.cache.encode(ids.to(self.device), lengths.to(self.device)))
+
+    def _begin(self, encoded: Encoded) -> None:
+        self.decoder.begin(encoded)
+        self._unencoded = None
 
     def step(self, observed: ActionSet) -> Decision:
         """The decision for the observation of the pose the previous decision led to."""
@@ -162,6 +180,7 @@ class EpisodeStepper:
         if not self.active:
             raise StepperError("the episode already ended (the last decision was STOP)")
         self.check_features(observed)
+        self._encode()
         held, self._held = self._held, None  # back where a walk back led: the core decided already
         return held
 
@@ -249,6 +268,7 @@ def step_episodes(
     :func:`selfmon_ros.agent.decoding.step_decoders`). An observation a stepper cannot act
     on gets its :class:`StepperError` in its place; the others are decided all the same.
     """
+    encode_started(steppers)
     results: list[Decision | StepperError | None] = [None] * len(steppers)
     pending: list[tuple[int, EpisodeStepper, ActionSet]] = []
     for i, (stepper, observed) in enumerate(zip(steppers, observations, strict=True)):
@@ -269,6 +289,41 @@ def step_episodes(
         except StepperError as error:
             results[i] = error
     return results  # type: ignore[return-value]
+
+
+def encode_started(steppers: Sequence[EpisodeStepper]) -> None:
+    """Encode the instructions of the steppers started and not yet stepped, as one batch.
+
+    One encoder call for the episodes a node starts together instead of one each: the same
+    encodings up to the last bits that batching changes (as between batch sizes of
+    ``run_inference``). Steppers must share the model and the cache (a node's do); a lone
+    one is left to encode itself at its step.
+    """
+    started = [stepper for stepper in dict.fromkeys(steppers) if stepper._unencoded is not None]
+    if len(started) < 2 or any(s.model is not started[0].model or s.cache is not started[0].cache for s in started):
+        return
+    ids = pad_sequence([stepper._unencoded[0][0] for stepper in started], batch_first=True, padding_value=PAD_ID)
+    lengths = torch.cat([stepper._unencoded[1] for stepper in started])
+    device = started[0].device
+    with torch.no_grad():
+        encoded = started[0].cache.encode(ids.to(device), lengths.to(device))
+    for row, stepper in enumerate(started):
+        stepper._begin(_row_of(encoded, row))
+
+
+def _row_of(encoded: Encoded, row: int) -> Encoded:
+    """Row ``row`` of the encoder's output (one row per instruction), as wide as that instruction encoded alone."""
+    width = int(encoded.mask[row].sum())
+    fields = []
+    for name in Encoded._fields:
+        tensor = getattr(encoded, name)
+        if tensor is None:
+            fields.append(None)
+        elif name in ("h", "c"):
+            fields.append(tensor[row : row + 1])
+        else:
+            fields.append(tensor[row : row + 1, :width].contiguous())
+    return Encoded(*fields)
 
 
 def report_warnings(report: InstructionReport, max_words: int) -> Sequence[str]:
