@@ -53,7 +53,7 @@ from selfmon_ros.agent_pairing import PARKED_KEY_LIFETIME_S, Halves, HalvesByKey
 from selfmon_ros.agent_poses import POSE_WAIT_S, Placed, PoseMatcher, Stamp, Undrawn
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
-from selfmon_ros.node_main import declare_parameters, publisher, readers_matched, run_node, subscriber
+from selfmon_ros.node_main import declare_parameters, log, publisher, readers_matched, run_node, subscriber
 from selfmon_ros.ros_messages import (
     answers_msg,
     array_msg,
@@ -193,15 +193,15 @@ class AgentNode(Node):
             )
         return self._chosen_pub
 
-    # -- logging (rclpy fixes a call site's severity at its first call: one site per level)
+    # -- logging
     def _info(self, text: str) -> None:
-        self.get_logger().info(text)
+        log(self.get_logger(), LoggingSeverity.INFO, text)
 
     def _warn(self, text: str) -> None:
-        self.get_logger().warning(text)
+        log(self.get_logger(), LoggingSeverity.WARN, text)
 
     def _error(self, text: str) -> None:
-        self.get_logger().error(text)
+        log(self.get_logger(), LoggingSeverity.ERROR, text)
 
     def _reject(self, text: str) -> None:
         """A message dropped (logged with the reason, counted on /diagnostics); nothing else changes."""
@@ -209,7 +209,7 @@ class AgentNode(Node):
         self._error(text)
 
     def _debug(self, text: str) -> None:
-        self.get_logger().debug(text)
+        log(self.get_logger(), LoggingSeverity.DEBUG, text)
 
     # -- episodes --------------------------------------------------------------------------
     def _on_announcement(self, message: KeyValue) -> None:

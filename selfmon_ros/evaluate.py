@@ -32,8 +32,8 @@ from selfmon_ros.agent.config import WEIGHT_PRECISIONS
 from selfmon_ros.agent.modes import ROLLBACK_WIDTH, WALK_MODES
 from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagError, BagWriter, read_bag
 from selfmon_ros.recorder import DomainInUse, NoFreeDomain, Recording, free_domain_recording
-from selfmon_ros.ros_env import apply_loopback_env, loopback_env
-from selfmon_ros.supervisor import DEADLINE_GRACE_S, ChildConfigError, RunError, StopRequest, Supervisor, node_command
+from selfmon_ros.ros_env import apply_loopback_env, derived_domain_id, loopback_env
+from selfmon_ros.supervisor import DEADLINE_GRACE_S, ChildConfigError, RunError, StopRequest, Supervisor
 
 PROG = "evaluate"
 MODES = WALK_MODES  # the agent node's (beam search needs the whole world)
@@ -103,8 +103,16 @@ def run_live(args: argparse.Namespace) -> int:
         _say(f"error: {bag_path} exists already; name a new bag directory with --bag")
         return EXIT_CONFIG_ERROR
     stop = StopRequest()
+    log_dir = args.log_dir or bag_path.parent / f"{bag_path.name}_logs"
+    made_log_dir = not log_dir.exists()
+    log_dir.mkdir(parents=True, exist_ok=True)
+    supervisor = Supervisor(log_dir, stop)
+    supervisor.prestart(loopback_env(domain_id=derived_domain_id()))  # they import while a domain is found
     ready = _inputs_and_domain(args, stop)
     if isinstance(ready, int):
+        supervisor.abandon()
+        if made_log_dir and not any(log_dir.iterdir()):
+            log_dir.rmdir()
         stop.restore()
         return ready
     inputs, recording = ready
@@ -124,8 +132,6 @@ def run_live(args: argparse.Namespace) -> int:
     apply_loopback_env(domain_id)
     environment = loopback_env(domain_id=domain_id)
     bag_path.parent.mkdir(parents=True, exist_ok=True)
-    log_dir = args.log_dir or bag_path.parent / f"{bag_path.name}_logs"
-    log_dir.mkdir(parents=True, exist_ok=True)
     custom = run_setup.bag_metadata(args.mode, limits.path, paths, expected, domain_id)
     # Every step ends within step_timeout, so the sim's own timeouts end every episode before this.
     deadline_s = DEADLINE_GRACE_S + len(expected) * (limits.max_steps + 1) * args.step_timeout
@@ -138,19 +144,17 @@ def run_live(args: argparse.Namespace) -> int:
     writer = BagWriter(bag_path, recorded, custom_data=custom).open()
     recording.record(writer, set(expected), on_episode)
 
-    def commands(name: str, restarts: int) -> list[str]:
+    def parameters(name: str, restarts: int) -> dict[str, Any]:
         if name == "agent":
-            parameters = run_setup.agent_parameters(args, limits.path)
-        else:  # a restarted sim runs the episodes without a result yet
-            remaining = [i for i in expected if i not in seen] if restarts else None
-            parameters = run_setup.sim_parameters(selection, args, limits.max_steps, limits.view_dim, remaining)
-        return node_command(name, parameters, log_dir / f"{name}{f'.{restarts}' if restarts else ''}.params.yaml")
+            return run_setup.agent_parameters(args, limits.path)
+        # a restarted sim runs the episodes without a result yet
+        remaining = [i for i in expected if i not in seen] if restarts else None
+        return run_setup.sim_parameters(selection, args, limits.max_steps, limits.view_dim, remaining)
 
-    supervisor = Supervisor(commands, log_dir, environment, recording, stop, expected, seen)
     interrupted = False
     failure: RunError | None = None
     try:
-        supervisor.start()
+        supervisor.start(parameters, environment, recording, expected, seen)
         supervisor.run_until_done(time.monotonic() + deadline_s, deadline_s)
     except KeyboardInterrupt:
         interrupted = True

@@ -8,6 +8,7 @@ process with exit status 2 and a one-line message naming what was wrong, not a t
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
@@ -19,6 +20,9 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation
+from rclpy.impl.rcutils_logger import RcutilsLogger
+from rclpy.logging import LoggingSeverity
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
@@ -122,6 +126,42 @@ def subscriber(node: Node, kind: type, topic: str, callback: Callable[[Any], Non
     return node.create_subscription(kind, topic, callback, qos_profile(topic))
 
 
+def log(logger: RcutilsLogger, severity: LoggingSeverity, text: str) -> None:
+    """``text`` in ``logger``'s log at ``severity``, through rcutils as ``logger.info()`` & co. do.
+
+    rclpy's methods look their caller up on every call (``inspect`` and ``realpath`` of each
+    frame: 0.6 ms, with 64 episodes at once the largest share of a node's time per episode)
+    and fix a call site's severity at its first call. Here the caller is the calling frame as
+    it is; no logging filters (``once``, ``throttle``) are needed by these nodes.
+    """
+    if logger.is_enabled_for(severity):
+        caller = sys._getframe(1)
+        code = caller.f_code
+        rclpy_implementation.rclpy_logging_rcutils_log(
+            severity, logger.name, text, code.co_name, code.co_filename, caller.f_lineno
+        )
+
+
+# A node started with AWAIT_DOMAIN (evaluate's warm start, selfmon_ros.supervisor) imports its
+# code, then reads "ROS_DOMAIN_ID=<n>" from its standard input before it joins that domain; at
+# the end of its input instead it exits, having joined none.
+AWAIT_DOMAIN = "--await-domain"
+DOMAIN_LINE = "ROS_DOMAIN_ID="
+
+
+def _awaited_domain() -> int | None:
+    """The domain a waiting node is given on its standard input; None if its input ends first."""
+    try:
+        line = sys.stdin.readline()
+    except KeyboardInterrupt:
+        return None
+    if not line:
+        return None
+    if not line.startswith(DOMAIN_LINE) or not line[len(DOMAIN_LINE) :].strip().isdigit():
+        raise ValueError(f"{AWAIT_DOMAIN} expects '{DOMAIN_LINE}<n>' on standard input, got {line!r}")
+    return int(line[len(DOMAIN_LINE) :])
+
+
 SHUTDOWN_GRACE_S = 2.0  # how long a RuntimeError may precede the Ctrl-C shutdown it comes from
 
 
@@ -147,6 +187,17 @@ def run_node(
 ) -> int:
     """Run one node until ``spin`` returns or Ctrl-C; 0 on a clean stop, 2 on a config error."""
     skip_collection_at_exit()
+    args = list(sys.argv if args is None else args)
+    if AWAIT_DOMAIN in args:
+        args.remove(AWAIT_DOMAIN)
+        try:
+            domain_id = _awaited_domain()
+        except ValueError as error:
+            print(f"{name}: error: {error}", file=sys.stderr)
+            return EXIT_CONFIG_ERROR
+        if domain_id is None:
+            return 0
+        os.environ["ROS_DOMAIN_ID"] = str(domain_id)  # what the node says of its domain, and rcl reads
     rclpy.init(args=args)
     node: NodeT | None = None
     try:

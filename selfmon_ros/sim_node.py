@@ -28,6 +28,7 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.duration import Duration
+from rclpy.logging import LoggingSeverity
 from rclpy.node import Node
 from rclpy.task import Future
 from sensor_msgs.msg import JointState, PointCloud2
@@ -43,7 +44,7 @@ from graph_sim.panorama import ActionSet
 from selfmon_ros import batch_messages, episode_messages, markers, messages, sim_episode
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
-from selfmon_ros.node_main import declare_parameters, publisher, readers_matched, run_node, subscriber
+from selfmon_ros.node_main import declare_parameters, log, publisher, readers_matched, run_node, subscriber
 from selfmon_ros.ros_messages import (
     answers_from_msg,
     array_msg,
@@ -373,9 +374,12 @@ class SimNode(Node):
         stamp = self._now()
         steps = tuple((key, actions) for _, _, key, actions in current)
         navigable, observation = batch_msgs(batch_messages.StepBatch(batch_key, steps), stamp)
+        scans = set()
         for running, scan, _, _ in current:
             running.batch = batch_key
-            self._draw_house(scan, stamp)
+            scans.add(scan)
+        if self._house_drawn not in scans:  # a house of the batch stays drawn: not one redrawn per scan
+            self._draw_house(current[0][1], stamp)
         self._navigable_batch_pub.publish(navigable)
         self._observation_batch_pub.publish(observation)
 
@@ -617,11 +621,7 @@ class SimNode(Node):
 
     def _status(self, event: str, subject: str, reason: str, warn: bool = False) -> None:
         line = episode_messages.status_line(event, subject, reason)
-        # rclpy fixes a logging call site's severity at its first call, hence two call sites.
-        if warn:
-            self.get_logger().warning(line)
-        else:
-            self.get_logger().info(line)
+        log(self.get_logger(), LoggingSeverity.WARN if warn else LoggingSeverity.INFO, line)
         self._status_pub.publish(string_msg(line))
 
 

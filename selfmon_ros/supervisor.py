@@ -5,6 +5,12 @@ a log. A child dies with its parent even on ``kill -9`` of the parent (Linux
 ``PR_SET_PDEATHSIG``, set in the child before it runs the node); a child that dies is
 restarted (up to ``MAX_RESPAWNS`` times) unless it refused its configuration (exit 2); the
 run has a deadline past which it stops naming what is missing.
+
+The first children start before the run has a domain (:meth:`Supervisor.prestart`): they
+import their code (torch alone takes seconds) while the evaluator looks for a free domain,
+then wait, before ``rclpy.init``, for the domain on their standard input
+(:data:`selfmon_ros.node_main.AWAIT_DOMAIN`). A run that ends before it begins closes their
+input: they exit without having joined any domain, and their empty logs are removed.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import yaml
 
 from graph_sim.command import EXIT_USAGE
 from selfmon_ros import messages
+from selfmon_ros.node_main import AWAIT_DOMAIN, DOMAIN_LINE
 from selfmon_ros.recorder import PROG, Recording
 
 START_TIMEOUT_S = 60.0  # process start + discovery on a loaded machine
@@ -84,6 +91,15 @@ class Child:
             return ""
         return "\n".join(lines[-LOG_TAIL_LINES:])
 
+    def release(self, domain_id: int) -> None:
+        """Let a child of :meth:`Supervisor.prestart` join ``domain_id`` (its params file written first)."""
+        stdin, self.process.stdin = self.process.stdin, None
+        try:
+            stdin.write(f"{DOMAIN_LINE}{domain_id}\n".encode())
+            stdin.close()
+        except BrokenPipeError:  # it died waiting: the run loop finds it dead and restarts it
+            pass
+
     def interrupt(self) -> None:
         """SIGINT, what Ctrl-C sends (once: a second one would cut a node's clean stop short)."""
         if self.alive() and not self.interrupted:
@@ -100,10 +116,20 @@ class Child:
             return self.process.wait(timeout=EXIT_TIMEOUT_S)
 
 
-def node_command(name: str, parameters: Mapping[str, Any], params_file: Path) -> list[str]:
-    """The node's command line, its parameters in a ROS 2 params file (written here, kept with the logs)."""
+def node_command(name: str, params_file: Path, await_domain: bool = False) -> list[str]:
+    """The node's command line, its parameters in the ROS 2 params file ``params_file``.
+
+    Without ``/rosout``: nobody else is on the run's domain to read it, the node's log file
+    has every line, and a publication per line is work on the path of every step.
+    """
+    waits = [AWAIT_DOMAIN] if await_domain else []
+    ros_args = ["--ros-args", "--disable-rosout-logs", "--params-file", str(params_file)]
+    return [sys.executable, "-m", NODE_MODULES[name], *waits, *ros_args]
+
+
+def write_params(name: str, parameters: Mapping[str, Any], params_file: Path) -> None:
+    """The params file of node ``name`` (kept with the logs: what the node was given)."""
     params_file.write_text(yaml.safe_dump({name: {"ros__parameters": dict(parameters)}}, sort_keys=False))
-    return [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", str(params_file)]
 
 
 def _die_with_parent() -> None:
@@ -115,7 +141,12 @@ def _die_with_parent() -> None:
 
 
 def start_child(
-    name: str, command: list[str], log_dir: Path, environment: Mapping[str, str], attempt: int = 0
+    name: str,
+    command: list[str],
+    log_dir: Path,
+    environment: Mapping[str, str],
+    attempt: int = 0,
+    await_domain: bool = False,
 ) -> Child:
     log_path = log_dir / (f"{name}.log" if attempt == 0 else f"{name}.{attempt}.log")
     with log_path.open("wb") as log:
@@ -124,7 +155,7 @@ def start_child(
             env=dict(environment),
             stdout=log,
             stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
+            stdin=subprocess.PIPE if await_domain else subprocess.DEVNULL,
             preexec_fn=_die_with_parent if sys.platform == "linux" else None,
         )
     return Child(name, process, log_path)
@@ -137,35 +168,72 @@ class ChildConfigError(RunError):
 class Supervisor:
     """Starts the agent and the sim, restarts a child that dies, watches the deadline and clashes."""
 
-    def __init__(
-        self,
-        commands: Callable[[str, int], list[str]],
-        log_dir: Path,
-        environment: Mapping[str, str],
-        recording: Recording,
-        stop: StopRequest,
-        expected: Sequence[str],
-        seen: set[str],
-    ) -> None:
-        """``commands(name, restarts)`` is the command line of node ``name`` on its ``restarts``-th restart."""
-        self.commands = commands
-        self.log_dir, self.environment = log_dir, environment
-        self.recording, self.stop = recording, stop
-        self.expected, self.seen = expected, seen
+    def __init__(self, log_dir: Path, stop: StopRequest) -> None:
+        self.log_dir, self.stop = log_dir, stop
         self.children: dict[str, Child] = {}
         self.restarts = {"agent": 0, "sim": 0}
+        self.waiting: dict[str, Child] = {}  # started by prestart(), not yet given a domain
+        # Given by start():
+        self.parameters: Callable[[str, int], Mapping[str, Any]] = lambda name, restarts: {}
+        self.environment: Mapping[str, str] = {}
+        self.recording: Recording | None = None
+        self.expected: Sequence[str] = ()
+        self.seen: set[str] = set()
+
+    def _params_file(self, name: str, restarts: int) -> Path:
+        return self.log_dir / f"{name}{f'.{restarts}' if restarts else ''}.params.yaml"
+
+    def prestart(self, environment: Mapping[str, str]) -> None:
+        """Start both nodes waiting for their domain (see the module docstring).
+
+        Only where neither log exists yet: an earlier run's logs in ``log_dir`` are never
+        overwritten by a run that may not begin (that run then starts its nodes in :meth:`start`).
+        """
+        if any((self.log_dir / f"{name}.log").exists() for name in self.restarts):
+            return
+        for name in self.restarts:
+            command = node_command(name, self._params_file(name, 0), await_domain=True)
+            self.waiting[name] = start_child(name, command, self.log_dir, environment, await_domain=True)
+
+    def abandon(self) -> None:
+        """The run ends before it begins: the waiting children exit unjoined, their logs are removed."""
+        waiting, self.waiting = self.waiting, {}
+        for child in waiting.values():
+            child.process.stdin.close()
+        for child in waiting.values():
+            child.stop()
+            child.log_path.unlink(missing_ok=True)
 
     def _start(self, name: str) -> None:
         restarts = self.restarts[name]
-        self.children[name] = start_child(name, self.commands(name, restarts), self.log_dir, self.environment, restarts)
+        params_file = self._params_file(name, restarts)
+        write_params(name, self.parameters(name, restarts), params_file)
+        waiting = self.waiting.pop(name, None)
+        if waiting is not None:
+            waiting.release(self.recording.domain_id)
+            self.children[name] = waiting
+            return
+        command = node_command(name, params_file)
+        self.children[name] = start_child(name, command, self.log_dir, self.environment, restarts)
 
-    def start(self) -> None:
-        """Start both nodes at once and spin until the recorder sees the publishers of each.
+    def start(
+        self,
+        parameters: Callable[[str, int], Mapping[str, Any]],
+        environment: Mapping[str, str],
+        recording: Recording,
+        expected: Sequence[str],
+        seen: set[str],
+    ) -> None:
+        """Start both nodes at once (or release the waiting ones) and spin until the recorder sees
+        the publishers of each.
 
-        No episode starts before the recorder reads every topic: each node is told of one
+        ``parameters(name, restarts)`` are node ``name``'s on its ``restarts``-th restart. No
+        episode starts before the recorder reads every topic: each node is told of one
         recorder (its ``recorders`` parameter), the sim waits for it before its first episode
         and the agent before it advertises the answers the sim waits for.
         """
+        self.parameters, self.environment, self.recording = parameters, environment, recording
+        self.expected, self.seen = expected, seen
         waiting = {
             "agent": (messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),
             "sim": (messages.TOPIC_NAVIGABLE, messages.TOPIC_EPISODE_RESULT),
@@ -234,6 +302,7 @@ class Supervisor:
 
     def stop_all(self) -> dict[str, int]:
         """Stop every child, all at once (each takes a second or so to leave the domain); their exit codes."""
+        self.abandon()  # any still waiting (an interrupt during start)
         for child in self.children.values():
             child.interrupt()
         return {name: child.stop() for name, child in self.children.items()}

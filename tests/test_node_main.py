@@ -40,3 +40,66 @@ def test_a_config_error_exits_2_naming_it(capsys: pytest.CaptureFixture[str]) ->
 
     assert node_main.run_node("probe", build, _raise_take_error, (ValueError,), []) == node_main.EXIT_CONFIG_ERROR
     assert "probe: error: parameter 'beam_size' must be >= 1" in capsys.readouterr().err
+
+
+def test_a_node_awaiting_its_domain_joins_the_one_it_is_given(monkeypatch: pytest.MonkeyPatch) -> None:
+    """evaluate's warm start: the domain comes on standard input, after the node's imports."""
+    import io
+    import os
+
+    monkeypatch.setattr("sys.stdin", io.StringIO(f"{node_main.DOMAIN_LINE}57\n"))
+    monkeypatch.setenv("ROS_DOMAIN_ID", "3")
+    joined = []
+
+    def spin(node: Node) -> None:
+        joined.append((node.context.get_domain_id(), os.environ["ROS_DOMAIN_ID"]))
+
+    assert node_main.run_node("probe", lambda: Node("probe"), spin, (ValueError,), [node_main.AWAIT_DOMAIN]) == 0
+    assert joined == [(57, "57")]
+
+
+def test_a_node_whose_input_ends_before_a_domain_exits_0_without_joining_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    import io
+
+    monkeypatch.setattr("sys.stdin", io.StringIO(""))
+    built = []
+    code = node_main.run_node(
+        "probe", lambda: built.append(1), lambda node: None, (ValueError,), [node_main.AWAIT_DOMAIN]
+    )
+    assert code == 0 and built == [] and not rclpy.ok()
+
+
+def test_a_malformed_domain_line_exits_2_naming_it(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import io
+
+    monkeypatch.setattr("sys.stdin", io.StringIO("domain 57\n"))
+    code = node_main.run_node(
+        "probe", lambda: Node("probe"), lambda node: None, (ValueError,), [node_main.AWAIT_DOMAIN]
+    )
+    assert code == node_main.EXIT_CONFIG_ERROR and not rclpy.ok()
+    assert "probe: error: --await-domain expects 'ROS_DOMAIN_ID=<n>'" in capsys.readouterr().err
+
+
+def test_log_writes_rclpys_line_at_its_severity_and_skips_what_the_level_hides(
+    capfd: pytest.CaptureFixture[str],
+) -> None:
+    from rclpy.logging import LoggingSeverity
+
+    rclpy.init(args=[])
+    try:
+        node = Node("logging_probe")
+        node.get_logger().info("through rclpy")
+        node_main.log(node.get_logger(), LoggingSeverity.WARN, "a warning")
+        node_main.log(node.get_logger(), LoggingSeverity.INFO, "an info")
+        node_main.log(node.get_logger(), LoggingSeverity.DEBUG, "hidden")  # the default level is INFO
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()
+    lines = [line.split("] ", 2) for line in capfd.readouterr().err.splitlines() if "logging_probe" in line]
+    assert [(line[0], line[2]) for line in lines] == [
+        ("[INFO", "[logging_probe]: through rclpy"),
+        ("[WARN", "[logging_probe]: a warning"),
+        ("[INFO", "[logging_probe]: an info"),
+    ]
