@@ -43,6 +43,7 @@ import tempfile
 import time
 import uuid
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -320,6 +321,23 @@ def summary(values: list[float]) -> str:
     return " / ".join(f"{p:.2f}" for p in points)
 
 
+def evaluate_wall(
+    args: argparse.Namespace, checkpoint: Path, count: int, batches: bool, bag: Path
+) -> tuple[float, subprocess.CompletedProcess[str]]:
+    """Wall seconds of one ``evaluate`` run (``count`` episodes at once), process start included."""
+    command = [sys.executable, "-m", "selfmon_ros.evaluate", "--checkpoint", str(checkpoint), "--mode", args.mode]
+    command += ["--agent-threads", str(args.threads), "--max-episodes", str(args.episodes), "--split", args.split]
+    command += ["--bag", str(bag), "--concurrent-episodes", str(count), "--quiet"]
+    command += ["--step-batches"] if batches else []
+    if args.dataset is not None:
+        command += ["--dataset", str(args.dataset)]
+    if args.feature_source is not None:
+        command += ["--feature-source", args.feature_source]
+    started = time.perf_counter()
+    run = subprocess.run(command, env=loopback_env(), capture_output=True, text=True)
+    return time.perf_counter() - started, run
+
+
 def agent_eval_wall(args: argparse.Namespace, checkpoint: Path, batch_size: int, out: Path) -> float:
     """Wall seconds of ``python -m selfmon_ros.agent eval`` on the split, process start included."""
     command = [sys.executable, "-m", "selfmon_ros.agent", "eval", str(checkpoint), "--split", args.split]
@@ -334,23 +352,51 @@ def agent_eval_wall(args: argparse.Namespace, checkpoint: Path, batch_size: int,
 
 def whole_process_table(
     args: argparse.Namespace, checkpoint: Path, episodes: int, sweep: dict[tuple[int, bool], tuple]
-) -> dict[str, float]:
-    """Each evaluate run's wall time against ``agent eval``'s, both whole processes, on the same episodes."""
+) -> dict[str, Any]:
+    """Each evaluate run's wall time against ``agent eval``'s, both whole processes, on the same episodes.
+
+    With ``--repeats R``, R interleaved rounds (agent eval at batch 1 and at its default batch,
+    then each concurrent run again; N = 1 only in the sweep's round): the medians, their
+    ratios, and the range of the ratios of one round's runs.
+    """
+    batches = (1, INPROCESS_BATCH)
+    agent: dict[int, list[float]] = {batch: [] for batch in batches}
+    walls = {config: [wall] for config, (_, wall, _) in sweep.items()}
     with tempfile.TemporaryDirectory() as tmp:
-        walls = {
-            batch: agent_eval_wall(args, checkpoint, batch, Path(tmp) / str(batch)) for batch in (1, INPROCESS_BATCH)
-        }
+        for round_ in range(args.repeats):
+            for batch in batches:
+                agent[batch].append(agent_eval_wall(args, checkpoint, batch, Path(tmp) / f"{batch}_{round_}"))
+            for count, step_batches in sweep:
+                if round_ == 0 or count == 1:
+                    continue
+                bag = Path(tmp) / f"bag_{count}_{step_batches}_{round_}"
+                wall, run = evaluate_wall(args, checkpoint, count, step_batches, bag)
+                if run.returncode != 0:
+                    raise RuntimeError(f"evaluate failed:\n{run.stderr}")
+                walls[count, step_batches].append(wall)
+    median = {batch: float(np.median(values)) for batch, values in agent.items()}
+    spread = {batch: f"{min(values):.2f}-{max(values):.2f}" for batch, values in agent.items()}
     print(
-        f"\nwhole process, {episodes} episodes: agent eval batch 1 {walls[1]:.2f} s, batch {INPROCESS_BATCH} "
-        f"{walls[INPROCESS_BATCH]:.2f} s ({args.threads} torch thread(s))\n"
+        f"\nwhole process, {episodes} episodes, {args.repeats} round(s): agent eval batch 1 {median[1]:.2f} s "
+        f"({spread[1]}), batch {INPROCESS_BATCH} {median[INPROCESS_BATCH]:.2f} s ({spread[INPROCESS_BATCH]}) "
+        f"({args.threads} torch thread(s))\n"
     )
-    print(f"| evaluate run | wall s | episodes/s | / agent eval batch 1 | / agent eval batch {INPROCESS_BATCH} |")
-    print("|---|---:|---:|---:|---:|")
-    for (count, batches), (_, wall, _) in sweep.items():
-        label = f"N = {count}{', step batches' if batches else ''}"
-        ratios = f"{walls[1] / wall:.2f} | {walls[INPROCESS_BATCH] / wall:.2f}"
-        print(f"| {label} | {wall:.2f} | {episodes / wall:.1f} | {ratios} |")
-    return {"agent_eval_batch_1_s": walls[1], f"agent_eval_batch_{INPROCESS_BATCH}_s": walls[INPROCESS_BATCH]}
+    print(
+        f"| evaluate run | wall s, median (range) | episodes/s | / agent eval batch 1 | "
+        f"/ agent eval batch {INPROCESS_BATCH} | ratio to batch {INPROCESS_BATCH} within a round, range |"
+    )
+    print("|---|---:|---:|---:|---:|---:|")
+    figures: dict[str, Any] = {f"agent_eval_batch_{batch}_s": agent[batch] for batch in batches}
+    for (count, step_batches), values in walls.items():
+        label = f"N = {count}{', step batches' if step_batches else ''}"
+        wall = float(np.median(values))
+        paired = [agent[INPROCESS_BATCH][i] / value for i, value in enumerate(values)]
+        ratios = f"{median[1] / wall:.2f} | {median[INPROCESS_BATCH] / wall:.2f}"
+        within = f"{min(paired):.2f}-{max(paired):.2f}"
+        walled = f"{wall:.2f} ({min(values):.2f}-{max(values):.2f})"
+        print(f"| {label} | {walled} | {episodes / wall:.1f} | {ratios} | {within} |")
+        figures[f"evaluate_N{count}{'_batches' if step_batches else ''}_s"] = values
+    return figures
 
 
 def main() -> int:
@@ -385,6 +431,9 @@ def main() -> int:
         "each evaluate run's wall time (--episodes must then cover the split)",
     )
     parser.add_argument(
+        "--repeats", type=int, default=1, help="--whole-process: interleaved rounds of every timed process"
+    )
+    parser.add_argument(
         "--step-batches",
         action="store_true",
         help="also run each --concurrent-episodes count above 1 with evaluate --step-batches",
@@ -399,34 +448,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for count, batches in runs:
             bag = Path(tmp) / f"bag_{count}{'_batches' if batches else ''}"
-            command = [
-                sys.executable,
-                "-m",
-                "selfmon_ros.evaluate",
-                "--checkpoint",
-                str(checkpoint),
-                "--mode",
-                args.mode,
-                "--agent-threads",
-                str(args.threads),
-                "--max-episodes",
-                str(args.episodes),
-                "--split",
-                args.split,
-                "--bag",
-                str(bag),
-                "--concurrent-episodes",
-                str(count),
-                "--quiet",
-                *(["--step-batches"] if batches else []),
-            ]
-            if args.dataset is not None:
-                command += ["--dataset", str(args.dataset)]
-            if args.feature_source is not None:
-                command += ["--feature-source", args.feature_source]
-            started = time.perf_counter()
-            run = subprocess.run(command, env=loopback_env(), capture_output=True, text=True)
-            wall = time.perf_counter() - started
+            wall, run = evaluate_wall(args, checkpoint, count, batches, bag)
             if run.returncode != 0:
                 print(run.stderr, file=sys.stderr)
                 return run.returncode

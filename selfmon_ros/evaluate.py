@@ -17,7 +17,7 @@ import dataclasses
 import signal
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 from pathlib import Path
@@ -30,7 +30,7 @@ from graph_sim.world import World
 from selfmon_ros import episode_messages, messages, run_setup, scoring
 from selfmon_ros.agent.config import WEIGHT_PRECISIONS
 from selfmon_ros.agent.modes import ROLLBACK_WIDTH, WALK_MODES
-from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagError, BagWriter, read_bag
+from selfmon_ros.bag import TOPIC_TYPES, BagContents, BagError, BagWriter, read_bag, typestore
 from selfmon_ros.recorder import DomainInUse, NoFreeDomain, Recording, free_domain_recording
 from selfmon_ros.ros_env import apply_loopback_env, derived_domain_id, loopback_env
 from selfmon_ros.supervisor import DEADLINE_GRACE_S, ChildConfigError, RunError, StopRequest, Supervisor
@@ -63,19 +63,44 @@ def _run_inputs(args: argparse.Namespace) -> _RunInputs:
     selection = run_setup.select_episodes(paths, args.instr_ids, args.max_episodes)
     world = paths.load_world(selection.selected)
     dataset.check_reference_paths(world, selection.selected, ", ".join(str(p) for p in paths.episodes))
+    typestore()  # the bag's message definitions, loaded while the domain is probed
     return _RunInputs(limits, paths, selection, world)
 
 
-def _inputs_and_domain(args: argparse.Namespace, stop: StopRequest) -> tuple[_RunInputs, Recording] | int:
+def _node_parameters(
+    args: argparse.Namespace, inputs: _RunInputs, seen: set[str]
+) -> Callable[[str, int], dict[str, Any]]:
+    """The parameters of node ``name`` at its ``restarts``-th restart."""
+    limits, selection = inputs.limits, inputs.selection
+
+    def parameters(name: str, restarts: int) -> dict[str, Any]:
+        if name == "agent":
+            return run_setup.agent_parameters(args, limits.path)
+        # a restarted sim runs the episodes without a result yet
+        remaining = [e.instr_id for e in selection.selected if e.instr_id not in seen] if restarts else None
+        return run_setup.sim_parameters(selection, args, limits.max_steps, limits.view_dim, remaining)
+
+    return parameters
+
+
+def _inputs_and_domain(
+    args: argparse.Namespace, stop: StopRequest, on_inputs: Callable[[_RunInputs], None]
+) -> tuple[_RunInputs, Recording] | int:
     """The run's inputs and a recorder on a free domain, or the exit status that ends the run.
 
-    The inputs (dataset, episodes, the checkpoint's configuration) are read while the
-    recorder listens for a free domain; an error in the inputs is reported before one in
-    finding a domain.
+    The inputs (dataset, episodes, the checkpoint's configuration) are read, and given to
+    ``on_inputs``, while the recorder listens for a free domain; an error in the inputs is
+    reported before one in finding a domain.
     """
+
+    def read() -> _RunInputs:
+        inputs = _run_inputs(args)
+        on_inputs(inputs)
+        return inputs
+
     recording: Recording | None = None
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="run-inputs") as pool:
-        reading = pool.submit(_run_inputs, args)
+        reading = pool.submit(read)
         try:
             recording = free_domain_recording(args.domain_id, stop)
         except (NoFreeDomain, KeyboardInterrupt) as error:
@@ -108,7 +133,8 @@ def run_live(args: argparse.Namespace) -> int:
     log_dir.mkdir(parents=True, exist_ok=True)
     supervisor = Supervisor(log_dir, stop)
     supervisor.prestart(loopback_env(domain_id=derived_domain_id()))  # they import while a domain is found
-    ready = _inputs_and_domain(args, stop)
+    seen: set[str] = set()
+    ready = _inputs_and_domain(args, stop, lambda inputs: supervisor.prepare(_node_parameters(args, inputs, seen)))
     if isinstance(ready, int):
         supervisor.abandon()
         if made_log_dir and not any(log_dir.iterdir()):
@@ -121,7 +147,6 @@ def run_live(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     progress = tqdm(total=len(expected), unit="episode", desc=args.mode, file=sys.stderr, disable=args.quiet)
-    seen: set[str] = set()
 
     def on_episode(result: dict[str, Any]) -> None:
         if result["instr_id"] not in seen:
@@ -144,27 +169,21 @@ def run_live(args: argparse.Namespace) -> int:
     writer = BagWriter(bag_path, recorded, custom_data=custom).open()
     recording.record(writer, set(expected), on_episode)
 
-    def parameters(name: str, restarts: int) -> dict[str, Any]:
-        if name == "agent":
-            return run_setup.agent_parameters(args, limits.path)
-        # a restarted sim runs the episodes without a result yet
-        remaining = [i for i in expected if i not in seen] if restarts else None
-        return run_setup.sim_parameters(selection, args, limits.max_steps, limits.view_dim, remaining)
-
     interrupted = False
     failure: RunError | None = None
     try:
-        supervisor.start(parameters, environment, recording, expected, seen)
+        supervisor.start(_node_parameters(args, inputs, seen), environment, recording, expected, seen)
         supervisor.run_until_done(time.monotonic() + deadline_s, deadline_s)
     except KeyboardInterrupt:
         interrupted = True
     except RunError as error:  # a ChildConfigError included: exit status 2 below
         failure = error
     finally:
-        codes = supervisor.stop_all()
+        supervisor.interrupt_all()  # the bag is closed while the nodes leave the domain
         progress.close()
         recording.close()
         writer.close()
+        codes = supervisor.stop_all()
         stop.restore()
     for name, code in codes.items():
         if code not in (0, -signal.SIGINT) and not interrupted and failure is None:

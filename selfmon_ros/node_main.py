@@ -13,9 +13,11 @@ import sys
 import time
 from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
 import rclpy
+import yaml
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.exceptions import InvalidParameterValueException
@@ -143,23 +145,63 @@ def log(logger: RcutilsLogger, severity: LoggingSeverity, text: str) -> None:
 
 
 # A node started with AWAIT_DOMAIN (evaluate's warm start, selfmon_ros.supervisor) imports its
-# code, then reads "ROS_DOMAIN_ID=<n>" from its standard input before it joins that domain; at
-# the end of its input instead it exits, having joined none.
+# code, then reads lines on its standard input before it joins a domain: PREPARE_LINE once its
+# params file is written (it loads its data from it: run_node's ``prepare``), then
+# "ROS_DOMAIN_ID=<n>", the domain it joins. At the end of its input it exits, having joined none.
 AWAIT_DOMAIN = "--await-domain"
+PREPARE_LINE = "parameters written"
 DOMAIN_LINE = "ROS_DOMAIN_ID="
 
 
-def _awaited_domain() -> int | None:
-    """The domain a waiting node is given on its standard input; None if its input ends first."""
-    try:
-        line = sys.stdin.readline()
-    except KeyboardInterrupt:
-        return None
-    if not line:
-        return None
-    if not line.startswith(DOMAIN_LINE) or not line[len(DOMAIN_LINE) :].strip().isdigit():
-        raise ValueError(f"{AWAIT_DOMAIN} expects '{DOMAIN_LINE}<n>' on standard input, got {line!r}")
-    return int(line[len(DOMAIN_LINE) :])
+def parameter_values(specs: Mapping[str, ParameterSpec], params_file: Path, node_name: str) -> dict[str, Any]:
+    """The values :func:`declare_parameters` gives a node whose only parameters are ``params_file``'s,
+    read before the node exists (what its ``prepare`` loads from; the node checks them once declared)."""
+    document = yaml.safe_load(params_file.read_text()) or {}
+    given = (document.get(node_name) or {}).get("ros__parameters") or {}
+    values: dict[str, Any] = {}
+    for name, spec in specs.items():
+        listed = spec.default is Parameter.Type.STRING_ARRAY
+        value = given.get(name, None if listed else spec.default)
+        values[name] = tuple(value or ()) if listed else value
+    return values
+
+
+def _params_file(args: Sequence[str]) -> Path | None:
+    """The ``--params-file`` of a node's ROS arguments, if it has one."""
+    flag = "--params-file"
+    return Path(args[args.index(flag) + 1]) if flag in args[:-1] else None
+
+
+def _await_domain(args: Sequence[str], prepare: Callable[[Path], Any] | None) -> tuple[int | None, Any]:
+    """The domain a waiting node is given, and what ``prepare`` loaded meanwhile; None if its input ends first.
+
+    ``prepare`` failing is not an error here: the node then loads everything once built, and
+    reports what is wrong in its own words.
+    """
+    prepared = None
+    while True:
+        try:
+            line = sys.stdin.readline()
+        except KeyboardInterrupt:
+            return None, None
+        text = line.strip()
+        if not line:
+            return None, None
+        if text == PREPARE_LINE:
+            params_file = _params_file(args)
+            if prepare is not None and params_file is not None:
+                try:
+                    prepared = prepare(params_file)
+                except KeyboardInterrupt:
+                    return None, None
+                except Exception:  # noqa: BLE001  (found again, and said, by the node itself)
+                    prepared = None
+            continue
+        if text.startswith(DOMAIN_LINE) and text[len(DOMAIN_LINE) :].isdigit():
+            return int(text[len(DOMAIN_LINE) :]), prepared
+        raise ValueError(
+            f"{AWAIT_DOMAIN} expects '{PREPARE_LINE}' or '{DOMAIN_LINE}<n>' on standard input, got {line!r}"
+        )
 
 
 SHUTDOWN_GRACE_S = 2.0  # how long a RuntimeError may precede the Ctrl-C shutdown it comes from
@@ -180,18 +222,25 @@ def _context_goes_down(grace_s: float) -> bool:
 
 def run_node(
     name: str,
-    build: Callable[[], NodeT],
+    build: Callable[..., NodeT],
     spin: Callable[[NodeT], None],
     config_errors: tuple[type[BaseException], ...],
     args: Sequence[str] | None = None,
+    prepare: Callable[[Path], Any] | None = None,
 ) -> int:
-    """Run one node until ``spin`` returns or Ctrl-C; 0 on a clean stop, 2 on a config error."""
+    """Run one node until ``spin`` returns or Ctrl-C; 0 on a clean stop, 2 on a config error.
+
+    Started with :data:`AWAIT_DOMAIN`, the node may be given what ``prepare(params_file)``
+    loaded before it joined its domain: ``build(prepared)``, which uses it only if its
+    declared parameters are the ones it was loaded for.
+    """
     skip_collection_at_exit()
     args = list(sys.argv if args is None else args)
+    prepared = None
     if AWAIT_DOMAIN in args:
         args.remove(AWAIT_DOMAIN)
         try:
-            domain_id = _awaited_domain()
+            domain_id, prepared = _await_domain(args, prepare)
         except ValueError as error:
             print(f"{name}: error: {error}", file=sys.stderr)
             return EXIT_CONFIG_ERROR
@@ -202,7 +251,7 @@ def run_node(
     node: NodeT | None = None
     try:
         try:
-            node = build()
+            node = build() if prepared is None else build(prepared)
         except config_errors as error:  # bad parameters or files: say which, no traceback
             print(f"{name}: error: {error}", file=sys.stderr)
             return EXIT_CONFIG_ERROR

@@ -174,6 +174,7 @@ def sim_parameters(
         "concurrent_episodes": args.concurrent_episodes,
         "step_batches": args.step_batches,
         "recorders": 1,  # evaluate's own: the sim waits until it reads every topic
+        "start_delay": 0.0,  # it waits for the agent and the recorder: no fixed delay on top
         **_unrecorded(args),
     }
     if paths.features is not None:

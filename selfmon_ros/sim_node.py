@@ -20,6 +20,7 @@ import uuid
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -44,7 +45,15 @@ from graph_sim.panorama import ActionSet
 from selfmon_ros import batch_messages, episode_messages, markers, messages, sim_episode
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
-from selfmon_ros.node_main import declare_parameters, log, publisher, readers_matched, run_node, subscriber
+from selfmon_ros.node_main import (
+    declare_parameters,
+    log,
+    parameter_values,
+    publisher,
+    readers_matched,
+    run_node,
+    subscriber,
+)
 from selfmon_ros.ros_messages import (
     answers_from_msg,
     array_msg,
@@ -55,7 +64,7 @@ from selfmon_ros.ros_messages import (
     qos_profile,
     string_msg,
 )
-from selfmon_ros.sim_config import CONFIG_ERRORS, DRIVE, PARAMETERS, SimConfig, load_sim_data
+from selfmon_ros.sim_config import CONFIG_ERRORS, DRIVE, PARAMETERS, SimConfig, SimData, load_sim_data
 from selfmon_ros.sim_episode import Pose, Running
 from selfmon_ros.sim_motion import ODOM_RATE_HZ, Motion
 
@@ -67,6 +76,10 @@ IDENTITY_PERIOD_S = 2.0  # how often a sim repeats its /sim_identity
 INSTRUCTION_ACK_TIMEOUT_S = 1.0
 RESULT_ACK_TIMEOUT_S = 5.0
 BATCH_GATHER_S = 0.05  # step batches: how long the steps due may wait for the answers to another batch
+# Step batches awaiting answers at once: the sim builds one while the agent decides the other, so
+# the two processes work side by side instead of in turn; each batch has at most its share of the
+# concurrent episodes.
+BATCHES_IN_FLIGHT = 2
 
 
 def _error_reason(error: BaseException) -> str:
@@ -76,11 +89,15 @@ def _error_reason(error: BaseException) -> str:
 class SimNode(Node):
     """Serves episodes, ``concurrent_episodes`` at a time, over the topics of :mod:`selfmon_ros.messages`."""
 
-    def __init__(self) -> None:
+    def __init__(self, prepared: tuple[SimConfig, SimData] | None = None) -> None:
+        """``prepared``: the data loaded for a configuration before the node existed (see node_main.run_node)."""
         super().__init__(NODE_NAME)
         try:
             self.config = SimConfig(**declare_parameters(self, PARAMETERS))
-            self.data = load_sim_data(self.config)
+            if prepared is not None and prepared[0] != self.config:
+                prepared[1].features.close()
+                prepared = None
+            self.data = load_sim_data(self.config) if prepared is None else prepared[1]
         except BaseException:
             self.destroy_node()
             raise
@@ -150,11 +167,13 @@ class SimNode(Node):
         self._diagnostics_timer = self.create_timer(REPORT_PERIOD_S, self._guarded(self._report))
         self._announce_identity()
         origin = "computed from the graphs" if data.feature_source in COMPUTED_SOURCES else f"from {data.features.path}"
-        self.get_logger().info(
+        log(
+            self.get_logger(),
+            LoggingSeverity.INFO,
             f"sim {self.identity} serving {len(data.episodes)} episodes of {data.episode_files} ({len(data.world)} "
             f"scans, {data.feature_source} features D = {data.features.dim} {origin}); "
             f"max_steps {self.config.max_steps}, step_timeout {self.config.step_timeout:g} s, "
-            f"{self.config.concurrent_episodes} episode(s) at a time"
+            f"{self.config.concurrent_episodes} episode(s) at a time",
         )
 
     def destroy_node(self) -> None:
@@ -180,12 +199,9 @@ class SimNode(Node):
                 self._handling = None
             if self._batched and self._batch_due():
                 batched, self._batched = self._batched, []
-                try:
-                    self._publish_batch(batched)
-                except Exception as error:  # noqa: BLE001  (the batch's episodes fail; the node goes on)
-                    for key, _, _ in batched:
-                        if (running := self._awaiting(key)) is not None:
-                            self._fail(running, _error_reason(error))
+                size = -(-self.config.concurrent_episodes // BATCHES_IN_FLIGHT)
+                for first in range(0, len(batched), size):
+                    self._flush_batch(batched[first : first + size])
 
         return guarded
 
@@ -353,11 +369,21 @@ class SimNode(Node):
         running.deadline = running.published_at + self.config.step_timeout
 
     def _batch_due(self) -> bool:
-        """Send the steps due once no sent step awaits its answer, so that the episodes stay in one batch
-        (answers to a batch split by a late step are gathered again), or after BATCH_GATHER_S at most."""
+        """Send the steps due once fewer than BATCHES_IN_FLIGHT sent batches await their answers, so that
+        the episodes stay in their batches (answers to a batch split by a late step are gathered again),
+        or after BATCH_GATHER_S at most."""
         if time.monotonic() - self._batched_since >= BATCH_GATHER_S:
             return True
-        return not any(running.batch and running.key for running in self._running.values())
+        awaiting = {running.batch for running in self._running.values() if running.batch and running.key}
+        return len(awaiting) < BATCHES_IN_FLIGHT
+
+    def _flush_batch(self, batched: list[tuple[str, str, ActionSet]]) -> None:
+        try:
+            self._publish_batch(batched)
+        except Exception as error:  # noqa: BLE001  (the batch's episodes fail; the node goes on)
+            for key, _, _ in batched:
+                if (running := self._awaiting(key)) is not None:
+                    self._fail(running, _error_reason(error))
 
     def _awaiting(self, key: str) -> Running | None:
         """The running episode whose awaited step is ``key``, if any."""
@@ -561,7 +587,7 @@ class SimNode(Node):
         self._summarised = True
         reason, table = sim_episode.summary(self._results, NODE_NAME)
         if table is not None:
-            self.get_logger().info(table)
+            log(self.get_logger(), LoggingSeverity.INFO, table)
         self._status(episode_messages.EVENT_SUMMARY, "all", reason)
         self._report()  # the last report before an exit_when_done sim stops
         if self.config.exit_when_done:
@@ -625,10 +651,20 @@ class SimNode(Node):
         self._status_pub.publish(string_msg(line))
 
 
+def _prepare(params_file: Path) -> tuple[SimConfig, SimData]:
+    config = SimConfig(**parameter_values(PARAMETERS, params_file, NODE_NAME))
+    return config, load_sim_data(config)
+
+
 def main(args: Sequence[str] | None = None) -> int:
     """``ros2 run selfmon_ros sim [--ros-args --params-file config/sim.yaml]``."""
     return run_node(
-        NODE_NAME, SimNode, lambda node: rclpy.spin_until_future_complete(node, node.done), CONFIG_ERRORS, args
+        NODE_NAME,
+        SimNode,
+        lambda node: rclpy.spin_until_future_complete(node, node.done),
+        CONFIG_ERRORS,
+        args,
+        prepare=_prepare,
     )
 
 

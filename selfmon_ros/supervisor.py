@@ -30,7 +30,7 @@ import yaml
 
 from graph_sim.command import EXIT_USAGE
 from selfmon_ros import messages
-from selfmon_ros.node_main import AWAIT_DOMAIN, DOMAIN_LINE
+from selfmon_ros.node_main import AWAIT_DOMAIN, DOMAIN_LINE, PREPARE_LINE
 from selfmon_ros.recorder import PROG, Recording
 
 START_TIMEOUT_S = 60.0  # process start + discovery on a loaded machine
@@ -91,14 +91,19 @@ class Child:
             return ""
         return "\n".join(lines[-LOG_TAIL_LINES:])
 
-    def release(self, domain_id: int) -> None:
-        """Let a child of :meth:`Supervisor.prestart` join ``domain_id`` (its params file written first)."""
-        stdin, self.process.stdin = self.process.stdin, None
+    def tell(self, line: str, last: bool = False) -> None:
+        """One line to a child of :meth:`Supervisor.prestart` (``last``: then its input ends)."""
+        stdin = self.process.stdin
+        if stdin is None:
+            return
         try:
-            stdin.write(f"{DOMAIN_LINE}{domain_id}\n".encode())
-            stdin.close()
+            stdin.write(f"{line}\n".encode())
+            stdin.flush()
+            if last:
+                self.process.stdin = None
+                stdin.close()
         except BrokenPipeError:  # it died waiting: the run loop finds it dead and restarts it
-            pass
+            self.process.stdin = None
 
     def interrupt(self) -> None:
         """SIGINT, what Ctrl-C sends (once: a second one would cut a node's clean stop short)."""
@@ -173,6 +178,7 @@ class Supervisor:
         self.children: dict[str, Child] = {}
         self.restarts = {"agent": 0, "sim": 0}
         self.waiting: dict[str, Child] = {}  # started by prestart(), not yet given a domain
+        self.prepared: set[str] = set()  # waiting nodes whose params files are written (prepare())
         # Given by start():
         self.parameters: Callable[[str, int], Mapping[str, Any]] = lambda name, restarts: {}
         self.environment: Mapping[str, str] = {}
@@ -195,22 +201,35 @@ class Supervisor:
             command = node_command(name, self._params_file(name, 0), await_domain=True)
             self.waiting[name] = start_child(name, command, self.log_dir, environment, await_domain=True)
 
+    def prepare(self, parameters: Callable[[str, int], Mapping[str, Any]]) -> None:
+        """Write the waiting nodes' params files and let them load their data while the domain is found
+        (``parameters`` as for :meth:`start`)."""
+        self.parameters = parameters
+        for name, child in self.waiting.items():
+            write_params(name, parameters(name, 0), self._params_file(name, 0))
+            child.tell(PREPARE_LINE)
+        self.prepared = set(self.waiting)
+
     def abandon(self) -> None:
-        """The run ends before it begins: the waiting children exit unjoined, their logs are removed."""
+        """The run ends before it begins: the waiting children exit unjoined, their files are removed."""
         waiting, self.waiting = self.waiting, {}
         for child in waiting.values():
-            child.process.stdin.close()
-        for child in waiting.values():
+            if child.process.stdin is not None:
+                child.process.stdin.close()
+                child.process.stdin = None
+        for name, child in waiting.items():
             child.stop()
             child.log_path.unlink(missing_ok=True)
+            self._params_file(name, 0).unlink(missing_ok=True)
 
     def _start(self, name: str) -> None:
         restarts = self.restarts[name]
         params_file = self._params_file(name, restarts)
-        write_params(name, self.parameters(name, restarts), params_file)
         waiting = self.waiting.pop(name, None)
+        if waiting is None or name not in self.prepared:
+            write_params(name, self.parameters(name, restarts), params_file)
         if waiting is not None:
-            waiting.release(self.recording.domain_id)
+            waiting.tell(f"{DOMAIN_LINE}{self.recording.domain_id}", last=True)
             self.children[name] = waiting
             return
         command = node_command(name, params_file)
@@ -300,9 +319,13 @@ class Supervisor:
                 deadline += START_TIMEOUT_S
         self.recording.spin_until_quiet(QUIET_S, LAST_MESSAGES_GRACE_S)
 
-    def stop_all(self) -> dict[str, int]:
-        """Stop every child, all at once (each takes a second or so to leave the domain); their exit codes."""
+    def interrupt_all(self) -> None:
+        """Tell every child to stop, all at once (each takes a moment to leave the domain)."""
         self.abandon()  # any still waiting (an interrupt during start)
         for child in self.children.values():
             child.interrupt()
+
+    def stop_all(self) -> dict[str, int]:
+        """Stop every child (:meth:`interrupt_all`, unless done); their exit codes."""
+        self.interrupt_all()
         return {name: child.stop() for name, child in self.children.items()}

@@ -48,7 +48,7 @@ def test_a_node_awaiting_its_domain_joins_the_one_it_is_given(monkeypatch: pytes
     import os
 
     monkeypatch.setattr("sys.stdin", io.StringIO(f"{node_main.DOMAIN_LINE}57\n"))
-    monkeypatch.setenv("ROS_DOMAIN_ID", "3")
+    monkeypatch.setenv("ROS_DOMAIN_ID", "3")  # run_node sets it: restored for the tests after this one
     joined = []
 
     def spin(node: Node) -> None:
@@ -79,7 +79,7 @@ def test_a_malformed_domain_line_exits_2_naming_it(
         "probe", lambda: Node("probe"), lambda node: None, (ValueError,), [node_main.AWAIT_DOMAIN]
     )
     assert code == node_main.EXIT_CONFIG_ERROR and not rclpy.ok()
-    assert "probe: error: --await-domain expects 'ROS_DOMAIN_ID=<n>'" in capsys.readouterr().err
+    assert "probe: error: --await-domain expects 'parameters written' or 'ROS_DOMAIN_ID=<n>'" in capsys.readouterr().err
 
 
 def test_log_writes_rclpys_line_at_its_severity_and_skips_what_the_level_hides(
@@ -103,3 +103,58 @@ def test_log_writes_rclpys_line_at_its_severity_and_skips_what_the_level_hides(
         ("[WARN", "[logging_probe]: a warning"),
         ("[INFO", "[logging_probe]: an info"),
     ]
+
+
+SPECS = {
+    "max_steps": node_main.ParameterSpec(10, "steps"),
+    "split": node_main.ParameterSpec("val_unseen", "split"),
+    "episodes": node_main.ParameterSpec(node_main.Parameter.Type.STRING_ARRAY, "ids"),
+    "features": node_main.ParameterSpec(node_main.Parameter.Type.STRING_ARRAY, "files"),
+}
+
+
+def _params_file(tmp_path) -> str:
+    path = tmp_path / "probe.params.yaml"
+    path.write_text("probe:\n  ros__parameters:\n    max_steps: 7\n    episodes: [a, b]\n")
+    return str(path)
+
+
+def test_parameter_values_read_from_a_params_file_are_what_the_node_declares(tmp_path) -> None:
+    """What a waiting node prepares from: the values it then declares (defaults, empty lists included)."""
+    from pathlib import Path
+
+    params_file = _params_file(tmp_path)
+    rclpy.init(args=["--ros-args", "--params-file", params_file])
+    try:
+        node = Node("probe")
+        declared = node_main.declare_parameters(node, SPECS)
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()
+    read = node_main.parameter_values(SPECS, Path(params_file), "probe")
+    assert read == declared == {"max_steps": 7, "split": "val_unseen", "episodes": ("a", "b"), "features": ()}
+
+
+def test_a_waiting_node_is_built_with_what_it_prepared_from_its_params_file(
+    monkeypatch: pytest.MonkeyPatch, tmp_path
+) -> None:
+    import io
+    from pathlib import Path
+
+    params_file = _params_file(tmp_path)
+    lines = f"{node_main.PREPARE_LINE}\n{node_main.DOMAIN_LINE}58\n"
+    monkeypatch.setenv("ROS_DOMAIN_ID", "3")  # run_node sets it: restored for the tests after this one
+    built = []
+
+    def build(prepared=None) -> Node:
+        built.append(prepared)
+        return Node("probe")
+
+    args = [node_main.AWAIT_DOMAIN, "--ros-args", "--params-file", params_file]
+    for prepare, expected in (
+        (lambda path: ("loaded", path), ("loaded", Path(params_file))),
+        (lambda path: 1 / 0, None),  # a failed preparation: the node loads everything once built
+    ):
+        monkeypatch.setattr("sys.stdin", io.StringIO(lines))
+        assert node_main.run_node("probe", build, lambda node: None, (ValueError,), args, prepare=prepare) == 0
+        assert built.pop() == expected
