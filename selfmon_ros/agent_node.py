@@ -18,7 +18,6 @@ import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -37,7 +36,7 @@ from visualization_msgs.msg import MarkerArray
 
 from graph_sim.panorama import ActionSet
 from graph_sim.world import heading_between
-from selfmon_ros import episode_messages, markers, messages, monitor_messages
+from selfmon_ros import episode_messages, markers, messages, monitor_messages, node_main
 from selfmon_ros.agent.modes import PROGRESS, ROLLBACK
 from selfmon_ros.agent.stepper import Decision, EpisodeStepper, StepperError, report_warnings, step_episodes
 from selfmon_ros.agent_node_config import (
@@ -45,6 +44,7 @@ from selfmon_ros.agent_node_config import (
     NODE_MODES,
     PARAMETERS,
     AgentNodeConfig,
+    LoadedStepper,
     load_stepper,
     make_stepper,
     progress_to_unit,
@@ -54,15 +54,7 @@ from selfmon_ros.agent_pairing import PARKED_KEY_LIFETIME_S, Halves, HalvesByKey
 from selfmon_ros.agent_poses import POSE_WAIT_S, Placed, PoseMatcher, Stamp, Undrawn
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
-from selfmon_ros.node_main import (
-    declare_parameters,
-    log,
-    parameter_values,
-    publisher,
-    readers_matched,
-    run_node,
-    subscriber,
-)
+from selfmon_ros.node_main import declare_parameters, log, publisher, readers_matched, run_node, subscriber
 from selfmon_ros.ros_messages import (
     answers_msg,
     array_msg,
@@ -113,13 +105,13 @@ class _Ready(NamedTuple):
 class AgentNode(Node):
     """One agent: answers, in order, the steps of every episode announced (up to ``concurrent_episodes`` at once)."""
 
-    def __init__(self, prepared: tuple[AgentNodeConfig, tuple[EpisodeStepper, Path, str]] | None = None) -> None:
-        """``prepared``: the stepper loaded for a configuration before the node existed (see node_main.run_node)."""
+    def __init__(self, prepared: node_main.Prepared[AgentNodeConfig, LoadedStepper] | None = None) -> None:
+        """``prepared``: the stepper loaded before the node existed (``node_main.run_node``)."""
         super().__init__(NODE_NAME)
         try:
             self.config = AgentNodeConfig(**declare_parameters(self, PARAMETERS))
-            same = prepared is not None and prepared[0] == self.config
-            self.stepper, self.checkpoint_path, summary = prepared[1] if same else load_stepper(self.config)
+            loaded = node_main.loaded_for(prepared, self.config, load_stepper)
+            self.stepper, self.checkpoint_path, summary = loaded
         except BaseException:
             self.destroy_node()
             raise
@@ -660,12 +652,8 @@ class AgentNode(Node):
 
 def main(args: Sequence[str] | None = None) -> int:
     """``ros2 run selfmon_ros agent [--ros-args --params-file config/agent.yaml]``."""
-    return run_node(NODE_NAME, AgentNode, rclpy.spin, CONFIG_ERRORS, args, prepare=_prepare)
-
-
-def _prepare(params_file: Path) -> tuple[AgentNodeConfig, tuple[EpisodeStepper, Path, str]]:
-    config = AgentNodeConfig(**parameter_values(PARAMETERS, params_file, NODE_NAME))
-    return config, load_stepper(config)
+    prepare = node_main.preparing(PARAMETERS, NODE_NAME, AgentNodeConfig, load_stepper)
+    return run_node(NODE_NAME, AgentNode, rclpy.spin, CONFIG_ERRORS, args, prepare=prepare)
 
 
 if __name__ == "__main__":

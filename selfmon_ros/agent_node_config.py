@@ -196,7 +196,10 @@ def make_stepper(
     )
 
 
-def load_stepper(config: AgentNodeConfig) -> tuple[EpisodeStepper, Path, str]:
+LoadedStepper = tuple[EpisodeStepper, Path, str]  # the stepper, its checkpoint, a line describing it
+
+
+def load_stepper(config: AgentNodeConfig) -> LoadedStepper:
     """The stepper of the configured checkpoint, and a line describing it for the log."""
     if config.threads:
         torch.set_num_threads(config.threads)

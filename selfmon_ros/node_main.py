@@ -166,6 +166,43 @@ def parameter_values(specs: Mapping[str, ParameterSpec], params_file: Path, node
     return values
 
 
+ConfigT = TypeVar("ConfigT")
+LoadedT = TypeVar("LoadedT")
+Prepared = tuple[ConfigT, LoadedT]  # what a node's prepare loaded, and the configuration it loaded it for
+
+
+def preparing(
+    specs: Mapping[str, ParameterSpec],
+    node_name: str,
+    configure: Callable[..., ConfigT],
+    load: Callable[[ConfigT], LoadedT],
+) -> Callable[[Path], Prepared]:
+    """A node's ``prepare`` for :func:`run_node`: its configuration from its params file, and ``load`` of it."""
+
+    def prepare(params_file: Path) -> Prepared:
+        config = configure(**parameter_values(specs, params_file, node_name))
+        return config, load(config)
+
+    return prepare
+
+
+def loaded_for(
+    prepared: Prepared | None,
+    config: ConfigT,
+    load: Callable[[ConfigT], LoadedT],
+    discard: Callable[[LoadedT], None] | None = None,
+) -> LoadedT:
+    """What ``prepare`` loaded, if it was for ``config`` (the declared one); else ``load(config)``.
+
+    ``discard`` frees what was loaded for another configuration (open files).
+    """
+    if prepared is not None and prepared[0] == config:
+        return prepared[1]
+    if prepared is not None and discard is not None:
+        discard(prepared[1])
+    return load(config)
+
+
 def _params_file(args: Sequence[str]) -> Path | None:
     """The ``--params-file`` of a node's ROS arguments, if it has one."""
     flag = "--params-file"

@@ -20,7 +20,6 @@ import uuid
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -46,9 +45,11 @@ from selfmon_ros import batch_messages, episode_messages, markers, messages, sim
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
 from selfmon_ros.node_main import (
+    Prepared,
     declare_parameters,
+    loaded_for,
     log,
-    parameter_values,
+    preparing,
     publisher,
     readers_matched,
     run_node,
@@ -89,15 +90,12 @@ def _error_reason(error: BaseException) -> str:
 class SimNode(Node):
     """Serves episodes, ``concurrent_episodes`` at a time, over the topics of :mod:`selfmon_ros.messages`."""
 
-    def __init__(self, prepared: tuple[SimConfig, SimData] | None = None) -> None:
-        """``prepared``: the data loaded for a configuration before the node existed (see node_main.run_node)."""
+    def __init__(self, prepared: Prepared[SimConfig, SimData] | None = None) -> None:
+        """``prepared``: the data loaded before the node existed (``node_main.run_node``)."""
         super().__init__(NODE_NAME)
         try:
             self.config = SimConfig(**declare_parameters(self, PARAMETERS))
-            if prepared is not None and prepared[0] != self.config:
-                prepared[1].features.close()
-                prepared = None
-            self.data = load_sim_data(self.config) if prepared is None else prepared[1]
+            self.data = loaded_for(prepared, self.config, load_sim_data, lambda data: data.features.close())
         except BaseException:
             self.destroy_node()
             raise
@@ -651,11 +649,6 @@ class SimNode(Node):
         self._status_pub.publish(string_msg(line))
 
 
-def _prepare(params_file: Path) -> tuple[SimConfig, SimData]:
-    config = SimConfig(**parameter_values(PARAMETERS, params_file, NODE_NAME))
-    return config, load_sim_data(config)
-
-
 def main(args: Sequence[str] | None = None) -> int:
     """``ros2 run selfmon_ros sim [--ros-args --params-file config/sim.yaml]``."""
     return run_node(
@@ -664,7 +657,7 @@ def main(args: Sequence[str] | None = None) -> int:
         lambda node: rclpy.spin_until_future_complete(node, node.done),
         CONFIG_ERRORS,
         args,
-        prepare=_prepare,
+        prepare=preparing(PARAMETERS, NODE_NAME, SimConfig, load_sim_data),
     )
 
 
