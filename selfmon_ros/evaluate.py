@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from graph_sim import dataset, formats
-from graph_sim.command import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, run_command
+from graph_sim.command import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, USAGE_ERRORS, run_command
 from graph_sim.formats import FormatError, InstructionEpisode
 from graph_sim.world import World
 from selfmon_ros import episode_messages, messages, run_setup, scoring
@@ -107,9 +107,13 @@ def _inputs_and_domain(
             no_domain = error
         try:
             inputs = reading.result()
-        except (FormatError, FileNotFoundError, ValueError) as error:
+        except USAGE_ERRORS as error:
             _say(f"error: {error}")
             inputs = None
+        except BaseException:
+            if recording is not None:
+                recording.close()
+            raise
     if recording is not None and (inputs is None or stop.requested):
         recording.close()
     if inputs is None:
@@ -122,6 +126,15 @@ def _inputs_and_domain(
     return inputs, recording
 
 
+def _abandon(supervisor: Supervisor, made_dirs: Sequence[Path], stop: StopRequest) -> None:
+    """A run that ends before it begins: its waiting nodes gone, the directories it made and left empty removed."""
+    supervisor.abandon()
+    for directory in made_dirs:  # the deepest first
+        if directory.exists() and not any(directory.iterdir()):
+            directory.rmdir()
+    stop.restore()
+
+
 def run_live(args: argparse.Namespace) -> int:
     bag_path = args.bag or DEFAULT_BAG_DIR / f"{args.mode}_{datetime.now():%Y%m%d_%H%M%S}"
     if bag_path.exists():
@@ -129,45 +142,52 @@ def run_live(args: argparse.Namespace) -> int:
         return EXIT_CONFIG_ERROR
     stop = StopRequest()
     log_dir = args.log_dir or bag_path.parent / f"{bag_path.name}_logs"
-    made_log_dir = not log_dir.exists()
+    made_dirs = [directory for directory in (log_dir, *log_dir.parents) if not directory.exists()]
     log_dir.mkdir(parents=True, exist_ok=True)
     supervisor = Supervisor(log_dir, stop)
-    supervisor.prestart(loopback_env(domain_id=derived_domain_id()))  # they import while a domain is found
-    seen: set[str] = set()
-    ready = _inputs_and_domain(args, stop, lambda inputs: supervisor.prepare(_node_parameters(args, inputs, seen)))
-    if isinstance(ready, int):
-        supervisor.abandon()
-        if made_log_dir and not any(log_dir.iterdir()):
-            log_dir.rmdir()
-        stop.restore()
-        return ready
-    inputs, recording = ready
-    limits, paths, selection, world = inputs.limits, inputs.paths, inputs.selection, inputs.world
-    expected = [e.instr_id for e in selection.selected]
-    from tqdm import tqdm
+    recording: Recording | None = None
+    writer: BagWriter | None = None
+    try:  # until the nodes are started, anything that ends the run leaves no node and no empty directory
+        supervisor.prestart(loopback_env(domain_id=derived_domain_id()))  # they import while a domain is found
+        seen: set[str] = set()
+        ready = _inputs_and_domain(args, stop, lambda inputs: supervisor.prepare(_node_parameters(args, inputs, seen)))
+        if isinstance(ready, int):
+            _abandon(supervisor, made_dirs, stop)
+            return ready
+        inputs, recording = ready
+        limits, paths, selection, world = inputs.limits, inputs.paths, inputs.selection, inputs.world
+        expected = [e.instr_id for e in selection.selected]
+        from tqdm import tqdm
 
-    progress = tqdm(total=len(expected), unit="episode", desc=args.mode, file=sys.stderr, disable=args.quiet)
+        progress = tqdm(total=len(expected), unit="episode", desc=args.mode, file=sys.stderr, disable=args.quiet)
 
-    def on_episode(result: dict[str, Any]) -> None:
-        if result["instr_id"] not in seen:
-            seen.add(result["instr_id"])
-            progress.update(1)
+        def on_episode(result: dict[str, Any]) -> None:
+            if result["instr_id"] not in seen:
+                seen.add(result["instr_id"])
+                progress.update(1)
 
-    domain_id = recording.domain_id
-    apply_loopback_env(domain_id)
-    environment = loopback_env(domain_id=domain_id)
-    bag_path.parent.mkdir(parents=True, exist_ok=True)
-    custom = run_setup.bag_metadata(args.mode, limits.path, paths, expected, domain_id)
-    # Every step ends within step_timeout, so the sim's own timeouts end every episode before this.
-    deadline_s = DEADLINE_GRACE_S + len(expected) * (limits.max_steps + 1) * args.step_timeout
-    _say(
-        f"{len(expected)} episodes, mode {args.mode}, sim max_steps {limits.max_steps}, {paths.feature_source} "
-        f"features, deadline {deadline_s:.0f} s after start-up; recording to {bag_path} "
-        f"(logs in {log_dir}, ROS_DOMAIN_ID {domain_id})"
-    )
-    recorded = {topic: kind for topic, kind in TOPIC_TYPES.items() if topic not in args.exclude_topics}
-    writer = BagWriter(bag_path, recorded, custom_data=custom).open()
-    recording.record(writer, set(expected), on_episode)
+        domain_id = recording.domain_id
+        apply_loopback_env(domain_id)
+        environment = loopback_env(domain_id=domain_id)
+        bag_path.parent.mkdir(parents=True, exist_ok=True)
+        custom = run_setup.bag_metadata(args.mode, limits.path, paths, expected, domain_id)
+        # Every step ends within step_timeout, so the sim's own timeouts end every episode before this.
+        deadline_s = DEADLINE_GRACE_S + len(expected) * (limits.max_steps + 1) * args.step_timeout
+        _say(
+            f"{len(expected)} episodes, mode {args.mode}, sim max_steps {limits.max_steps}, {paths.feature_source} "
+            f"features, deadline {deadline_s:.0f} s after start-up; recording to {bag_path} "
+            f"(logs in {log_dir}, ROS_DOMAIN_ID {domain_id})"
+        )
+        recorded = {topic: kind for topic, kind in TOPIC_TYPES.items() if topic not in args.exclude_topics}
+        writer = BagWriter(bag_path, recorded, custom_data=custom).open()
+        recording.record(writer, set(expected), on_episode)
+    except BaseException:
+        if writer is not None:
+            writer.close()
+        if recording is not None:
+            recording.close()
+        _abandon(supervisor, made_dirs, stop)
+        raise
 
     interrupted = False
     failure: RunError | None = None

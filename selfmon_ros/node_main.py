@@ -226,7 +226,7 @@ def _await_domain(args: Sequence[str], prepare: Callable[[Path], Any] | None) ->
             return None, None
         if text == PREPARE_LINE:
             params_file = _params_file(args)
-            if prepare is not None and params_file is not None:
+            if prepare is not None and params_file is not None and prepared is None:  # once
                 try:
                     prepared = prepare(params_file)
                 except KeyboardInterrupt:
@@ -289,6 +289,7 @@ def run_node(
     try:
         try:
             node = build() if prepared is None else build(prepared)
+            prepared = None  # what the node did not take is freed now, not at exit
         except config_errors as error:  # bad parameters or files: say which, no traceback
             print(f"{name}: error: {error}", file=sys.stderr)
             return EXIT_CONFIG_ERROR

@@ -192,10 +192,12 @@ class Supervisor:
     def prestart(self, environment: Mapping[str, str]) -> None:
         """Start both nodes waiting for their domain (see the module docstring).
 
-        Only where neither log exists yet: an earlier run's logs in ``log_dir`` are never
-        overwritten by a run that may not begin (that run then starts its nodes in :meth:`start`).
+        Only where none of their logs and params files exists yet: an earlier run's files in
+        ``log_dir`` are never overwritten by a run that may not begin (that run then starts its
+        nodes in :meth:`start`).
         """
-        if any((self.log_dir / f"{name}.log").exists() for name in self.restarts):
+        files = [path for name in self.restarts for path in (self.log_dir / f"{name}.log", self._params_file(name, 0))]
+        if any(path.exists() for path in files):
             return
         for name in self.restarts:
             command = node_command(name, self._params_file(name, 0), await_domain=True)
@@ -218,7 +220,8 @@ class Supervisor:
                 child.process.stdin.close()
                 child.process.stdin = None
         for name, child in waiting.items():
-            child.stop()
+            child.process.kill()  # it joined no domain and holds nothing but its imports and data
+            child.process.wait(timeout=EXIT_TIMEOUT_S)
             child.log_path.unlink(missing_ok=True)
             self._params_file(name, 0).unlink(missing_ok=True)
 

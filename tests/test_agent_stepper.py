@@ -232,3 +232,23 @@ def test_instructions_started_together_are_encoded_as_one_batch(model, vocab, cf
         assert torch.equal(batched.mask, single.mask)
     encode_started(steppers)  # nothing left to encode: no call
     assert len(calls) == 1
+
+
+def test_the_first_steps_of_episodes_started_together_take_one_encoder_call(
+    model, vocab, cfg, world, store, episodes, monkeypatch
+):
+    """step_episodes encodes the instructions not yet encoded first, in one call; int8 weights each alone."""
+    for precision, expected_calls in ((cfg.weight_precision, 1), ("int8", 3)):
+        config = cfg.replace(weight_precision=precision)
+        first = EpisodeStepper(model, vocab, config, GREEDY)
+        steppers = [first] + [EpisodeStepper(model, vocab, config, GREEDY, cache=first.cache) for _ in range(2)]
+        envs = [BatchEnv(world, store.get, max_steps=first.max_moves) for _ in steppers]
+        observed = [env.reset([episode])[0].actions for env, episode in zip(envs, episodes, strict=False)]
+        for stepper, episode in zip(steppers, episodes, strict=False):
+            stepper.start(episode.instruction)
+        calls = []
+        encode = first.cache.encode
+        counted = lambda *args, encode=encode, calls=calls: calls.append(1) or encode(*args)  # noqa: E731
+        monkeypatch.setattr(first.cache, "encode", counted)
+        decisions = step_episodes(steppers, observed)
+        assert all(isinstance(d, Decision) for d in decisions) and len(calls) == expected_calls, precision

@@ -158,3 +158,16 @@ def test_a_waiting_node_is_built_with_what_it_prepared_from_its_params_file(
         monkeypatch.setattr("sys.stdin", io.StringIO(lines))
         assert node_main.run_node("probe", build, lambda node: None, (ValueError,), args, prepare=prepare) == 0
         assert built.pop() == expected
+
+
+def test_what_was_prepared_is_used_only_for_the_configuration_it_was_loaded_for() -> None:
+    loads, discarded = [], []
+
+    def load(config: str) -> str:
+        loads.append(config)
+        return f"loaded {config}"
+
+    assert node_main.loaded_for(("a", "ready a"), "a", load, discarded.append) == "ready a" and loads == []
+    assert node_main.loaded_for(("a", "ready a"), "b", load, discarded.append) == "loaded b"
+    assert loads == ["b"] and discarded == ["ready a"]  # what was loaded for another configuration is freed
+    assert node_main.loaded_for(None, "c", load) == "loaded c"

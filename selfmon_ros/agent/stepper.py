@@ -32,7 +32,7 @@ from graph_sim.tokens import tokenize
 from graph_sim.world import wrap_angle
 from selfmon_ros.agent import decoding
 from selfmon_ros.agent.batching import encode_instructions
-from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.config import FLOAT32, AgentConfig
 from selfmon_ros.agent.decoding import EVENT_BACKTRACK, ROLLBACK_WIDTH, View
 from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import Encoded, SelfMonitoringAgent
@@ -297,10 +297,13 @@ def encode_started(steppers: Sequence[EpisodeStepper]) -> None:
     One encoder call for the episodes a node starts together instead of one each: the same
     encodings up to the last bits that batching changes (as between batch sizes of
     ``run_inference``). Steppers must share the model and the cache (a node's do); a lone
-    one is left to encode itself at its step.
+    one is left to encode itself at its step, and so are reduced-precision weights (int8
+    scales each call's inputs together: an encoding would depend on the others in the call).
     """
     started = [stepper for stepper in dict.fromkeys(steppers) if stepper._unencoded is not None]
     if len(started) < 2 or any(s.model is not started[0].model or s.cache is not started[0].cache for s in started):
+        return
+    if started[0].cache.precision != FLOAT32:
         return
     ids = pad_sequence([stepper._unencoded[0][0] for stepper in started], batch_first=True, padding_value=PAD_ID)
     lengths = torch.cat([stepper._unencoded[1] for stepper in started])
