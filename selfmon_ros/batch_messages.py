@@ -20,7 +20,6 @@ refused alone and the others are answered. msg_docs/step_batches.md.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -44,6 +43,7 @@ from selfmon_ros.messages import (
     parse_key,
     quote,
 )
+from selfmon_ros.monitor_messages import checked_unit
 
 GEOMETRY_FIELDS = ("heading", "elevation", "distance")  # float64, as /navigable's position, velocity, effort
 FEATURES_FIELD = "features"  # float32 x F, as /observation's row
@@ -179,7 +179,5 @@ def check_progress_batch(batch_key: Any, names: Sequence[Any], values: Any) -> l
     checked = []
     for name, value in zip(names, values, strict=True):
         parse_key(name, topic, "name[]")
-        if not math.isfinite(value) or not 0.0 <= value <= 1.0:
-            raise MessageError(topic, "position", f"expected a finite value in [0, 1], got {value}", name)
-        checked.append((name, float(value)))
+        checked.append((name, checked_unit(value, topic, "position", name)))
     return checked

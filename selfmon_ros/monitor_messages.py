@@ -66,15 +66,21 @@ def _check_attention(vector: np.ndarray, topic: str, key: str) -> None:
         raise MessageError(topic, "data", f"weights sum to {total:.6f}, expected 1", key)
 
 
+def checked_unit(value: Any, topic: str, field: str, subject: str) -> float:
+    """A progress value as published: finite, in [0, 1]; else a MessageError naming ``field``."""
+    value = float(value)
+    if not math.isfinite(value) or not 0.0 <= value <= 1.0:
+        raise MessageError(topic, field, f"expected a finite value in [0, 1], got {value}", subject)
+    return value
+
+
 def progress_keyed_fields(key: str, progress_unit: float, topic: str = TOPIC_PROGRESS_KEYED) -> ArrayFields:
     """``/progress_keyed``: the value of ``/progress`` (in [0, 1]) with the key of the step it belongs to.
 
     One dimension ``(key, 1, 1)``, like ``/text_attention``'s.
     """
     parse_key(key, topic, "layout.dim[0].label")
-    value = float(progress_unit)
-    if not math.isfinite(value) or not 0.0 <= value <= 1.0:
-        raise MessageError(topic, "data", f"expected a finite value in [0, 1], got {value}", key)
+    value = checked_unit(progress_unit, topic, "data", key)
     return ArrayFields((ArrayDimension(key, 1, 1),), np.asarray([value], dtype=np.float32))
 
 

@@ -106,8 +106,13 @@ def declare_parameters(node: Node, specs: Mapping[str, ParameterSpec]) -> dict[s
             value = node.declare_parameter(name, spec.default, _descriptor(spec)).value
         except InvalidParameterValueException as error:
             raise ValueError(f"parameter '{name}' must be >= {spec.minimum} ({error})") from None
-        values[name] = tuple(value or ()) if spec.default is Parameter.Type.STRING_ARRAY else value
+        values[name] = _as_declared(spec, value)
     return values
+
+
+def _as_declared(spec: ParameterSpec, value: Any) -> Any:
+    """A parameter's value as the node reads it: an unset or empty list is an empty tuple."""
+    return tuple(value or ()) if spec.default is Parameter.Type.STRING_ARRAY else value
 
 
 # A publisher without rclpy's default event handlers (a warning when a reader of an
@@ -132,8 +137,8 @@ def log(logger: RcutilsLogger, severity: LoggingSeverity, text: str) -> None:
     """``text`` in ``logger``'s log at ``severity``, through rcutils as ``logger.info()`` & co. do.
 
     rclpy's methods look their caller up on every call (``inspect`` and ``realpath`` of each
-    frame: 0.6 ms, with 64 episodes at once the largest share of a node's time per episode)
-    and fix a call site's severity at its first call. Here the caller is the calling frame as
+    frame: 0.45 ms a line against 0.007 ms here; with 64 episodes at once 0.33 s of the agent's
+    time per 540 episodes) and fix a call site's severity at its first call. Here the caller is the calling frame as
     it is; no logging filters (``once``, ``throttle``) are needed by these nodes.
     """
     if logger.is_enabled_for(severity):
@@ -158,12 +163,11 @@ def parameter_values(specs: Mapping[str, ParameterSpec], params_file: Path, node
     read before the node exists (what its ``prepare`` loads from; the node checks them once declared)."""
     document = yaml.safe_load(params_file.read_text()) or {}
     given = (document.get(node_name) or {}).get("ros__parameters") or {}
-    values: dict[str, Any] = {}
-    for name, spec in specs.items():
-        listed = spec.default is Parameter.Type.STRING_ARRAY
-        value = given.get(name, None if listed else spec.default)
-        values[name] = tuple(value or ()) if listed else value
-    return values
+    listed = Parameter.Type.STRING_ARRAY
+    return {
+        name: _as_declared(spec, given.get(name, None if spec.default is listed else spec.default))
+        for name, spec in specs.items()
+    }
 
 
 ConfigT = TypeVar("ConfigT")

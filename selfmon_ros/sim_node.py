@@ -398,11 +398,10 @@ class SimNode(Node):
         stamp = self._now()
         steps = tuple((key, actions) for _, _, key, actions in current)
         navigable, observation = batch_msgs(batch_messages.StepBatch(batch_key, steps), stamp)
-        scans = set()
-        for running, scan, _, _ in current:
+        for running, _, _, _ in current:
             running.batch = batch_key
-            scans.add(scan)
-        if self._house_drawn not in scans:  # a house of the batch stays drawn: not one redrawn per scan
+        # A house of the batch stays drawn: not one redrawn per change of scan.
+        if self._house_drawn not in {scan for _, scan, _, _ in current}:
             self._draw_house(current[0][1], stamp)
         self._navigable_batch_pub.publish(navigable)
         self._observation_batch_pub.publish(observation)
@@ -454,7 +453,7 @@ class SimNode(Node):
             else:
                 self._handling = None
                 try:
-                    self._apply_choice(answer)
+                    self._move(running, answer)  # the step awaits it: checked above
                 except Exception as error:  # noqa: BLE001  (that episode fails; the batch's others go on)
                     if self._handling is not None and self._running.get(self._handling.instr_id) is self._handling:
                         self._fail(self._handling, _error_reason(error))
@@ -475,6 +474,10 @@ class SimNode(Node):
             subject = running.key if running is not None and running.key else awaited[0] if len(awaited) == 1 else "-"
             self._reject(subject, sim_episode.stale_reason(choice.key, awaited))
             return
+        self._move(running, choice)
+
+    def _move(self, running: Running, choice: messages.Choice) -> None:
+        """Move ``running`` by ``choice``, an answer to its awaited step; a viewpoint not offered is refused."""
         self._handling = running
         if choice.viewpoint == STOP_NAME or choice.viewpoint in running.names:
             self.stats.step(time.monotonic() - running.published_at)

@@ -9,8 +9,9 @@ run has a deadline past which it stops naming what is missing.
 The first children start before the run has a domain (:meth:`Supervisor.prestart`): they
 import their code (torch alone takes seconds) while the evaluator looks for a free domain,
 then wait, before ``rclpy.init``, for the domain on their standard input
-(:data:`selfmon_ros.node_main.AWAIT_DOMAIN`). A run that ends before it begins closes their
-input: they exit without having joined any domain, and their empty logs are removed.
+(:data:`selfmon_ros.node_main.AWAIT_DOMAIN`), loading their data once their params files
+are written. A run that ends before it begins kills them: they never joined a domain, and
+their logs and params files are removed.
 """
 
 from __future__ import annotations
@@ -213,15 +214,11 @@ class Supervisor:
         self.prepared = set(self.waiting)
 
     def abandon(self) -> None:
-        """The run ends before it begins: the waiting children exit unjoined, their files are removed."""
+        """The run ends before it begins: the waiting children are killed unjoined, their files removed."""
         waiting, self.waiting = self.waiting, {}
-        for child in waiting.values():
-            if child.process.stdin is not None:
-                child.process.stdin.close()
-                child.process.stdin = None
         for name, child in waiting.items():
             child.process.kill()  # it joined no domain and holds nothing but its imports and data
-            child.process.wait(timeout=EXIT_TIMEOUT_S)
+            child.process.communicate(timeout=EXIT_TIMEOUT_S)  # and closes our end of its input
             child.log_path.unlink(missing_ok=True)
             self._params_file(name, 0).unlink(missing_ok=True)
 

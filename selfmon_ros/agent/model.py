@@ -111,6 +111,19 @@ class Encoded(NamedTuple):
         rows = row_slots(index if self.rows is None else self.rows.rows.index_select(0, index), instructions)
         return self._replace(h=self.h.index_select(0, index), c=self.c.index_select(0, index), rows=rows)
 
+    def instruction(self, row: int) -> Encoded:
+        """Instruction ``row`` alone, as wide as it is encoded alone (a batch encoded for several steppers)."""
+        if self.rows is not None:
+            raise ValueError("instruction() needs the encoder's own rows (rows is None)")
+        width = int(self.mask[row].sum())
+        rows = slice(row, row + 1)
+        return Encoded(
+            *(
+                None if t is None else t[rows] if name in ("h", "c") else t[rows, :width].contiguous()
+                for name, t in zip(self._fields, self, strict=True)
+            )
+        )
+
     def materialized(self) -> Encoded:
         """The same rows with their words copied out (``rows`` None), e.g. to join with other batches."""
         if self.rows is None:

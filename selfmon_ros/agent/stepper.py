@@ -311,22 +311,7 @@ def encode_started(steppers: Sequence[EpisodeStepper]) -> None:
     with torch.no_grad():
         encoded = started[0].cache.encode(ids.to(device), lengths.to(device))
     for row, stepper in enumerate(started):
-        stepper._begin(_row_of(encoded, row))
-
-
-def _row_of(encoded: Encoded, row: int) -> Encoded:
-    """Row ``row`` of the encoder's output (one row per instruction), as wide as that instruction encoded alone."""
-    width = int(encoded.mask[row].sum())
-    fields = []
-    for name in Encoded._fields:
-        tensor = getattr(encoded, name)
-        if tensor is None:
-            fields.append(None)
-        elif name in ("h", "c"):
-            fields.append(tensor[row : row + 1])
-        else:
-            fields.append(tensor[row : row + 1, :width].contiguous())
-    return Encoded(*fields)
+        stepper._begin(encoded.instruction(row))
 
 
 def report_warnings(report: InstructionReport, max_words: int) -> Sequence[str]:
