@@ -47,13 +47,15 @@
               </udpv4>
             </locator>
           </metatrafficUnicastLocatorList>
-          <!-- Announce every 0.5 s (default 3 s): processes started a moment apart on this
+          <!-- Announce every 0.2 s (default 3 s): processes started a moment apart on this
                host, such as evaluate's recorder and the agent, find each other within a
-               second instead of after the first few episodes have already passed. -->
+               few tenths of a second, and evaluate's domain probe can be short: a new node
+               heard an idle one's endpoints within 0.62 s in 70 tries (p90 0.37 s), against
+               0.89 s (p90 0.48 s) at 0.5 s. An idle node spends 0.3-0.4% of a core on it. -->
           <discovery_config>
             <leaseAnnouncement>
               <sec>0</sec>
-              <nanosec>500000000</nanosec>
+              <nanosec>200000000</nanosec>
             </leaseAnnouncement>
           </discovery_config>
           <initialPeersList>

@@ -13,7 +13,6 @@ malformed is logged with its reason and changes no state. Topics: msg_docs/; par
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -54,7 +53,7 @@ from selfmon_ros.agent_pairing import PARKED_KEY_LIFETIME_S, Halves, HalvesByKey
 from selfmon_ros.agent_poses import POSE_WAIT_S, Placed, PoseMatcher, Stamp, Undrawn
 from selfmon_ros.diagnostics import REPORT_PERIOD_S, NodeStats, diagnostic_msg
 from selfmon_ros.messages import STOP_NAME, MessageError, quote
-from selfmon_ros.node_main import declare_parameters, log, publisher, readers_matched, run_node, subscriber
+from selfmon_ros.node_main import declare_parameters, exit_now, log, publisher, readers_matched, run_node, subscriber
 from selfmon_ros.ros_messages import (
     answers_msg,
     array_msg,
@@ -657,4 +656,4 @@ def main(args: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())

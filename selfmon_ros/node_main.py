@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 import rclpy
 import yaml
@@ -312,3 +312,16 @@ def run_node(
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def exit_now(status: int) -> NoReturn:
+    """End a node's process with ``status`` once :func:`run_node` has returned, skipping the interpreter's teardown.
+
+    By then the node is destroyed and rclpy shut down (its log files closed); what is left is
+    module teardown, torch's included: 0.2 s of each node's stop that ``evaluate`` waits for
+    at the end of every run. Used by ``python -m`` (how ``evaluate`` starts its nodes); the
+    console scripts exit the usual way.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)

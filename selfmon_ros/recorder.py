@@ -23,7 +23,8 @@ from selfmon_ros.bag import STRING, BagWriter
 from selfmon_ros.messages import MessageError
 from selfmon_ros.ros_env import DOMAIN_ID_MAX, DOMAIN_ID_MIN, derived_domain_id
 
-DOMAIN_PROBE_S = 1.5  # how long a domain is listened to for other nodes (participants announce every 0.5 s)
+DOMAIN_PROBE_S = 1.0  # how long a domain is listened to for other processes (participants announce every 0.2 s)
+DOMAIN_NAMING_S = 1.0  # how long a busy domain is listened to further, for the names of its nodes
 DOMAIN_PROBE_CANDIDATES = 12  # domains tried before giving up on finding a free one
 SPIN_PERIOD_S = 0.05
 RECORD_DEPTH = 1000  # the recorder's history per topic: never the bottleneck of a fast pair
@@ -161,6 +162,23 @@ class Recording:
         if result["instr_id"] in self.expected_ids:
             self.on_episode(result)
 
+    def foreign_topics(self) -> list[str]:
+        """Topics with a publisher or subscriber of another process on this domain.
+
+        Endpoints are heard before node names (those come in a message of their own,
+        0.04-0.3 s later here), so a busy domain is known sooner by them.
+        """
+        own = (self.node.get_name(), self.node.get_namespace())
+        return sorted(
+            topic
+            for topic, _ in self.node.get_topic_names_and_types()
+            if any(
+                (endpoint.node_name, endpoint.node_namespace) != own
+                for endpoint in self.node.get_publishers_info_by_topic(topic)
+                + self.node.get_subscriptions_info_by_topic(topic)
+            )
+        )
+
     def publishers_of(self, *topics: str) -> bool:
         return all(self.node.count_publishers(topic) > 0 for topic in topics)
 
@@ -250,10 +268,14 @@ def free_domain_recording(domain_id: int | None, stop: Any) -> Recording:
     for candidate in candidates:
         recording = Recording(candidate)
         deadline = time.monotonic() + DOMAIN_PROBE_S
+        endpoints_heard = False
         while time.monotonic() < deadline and not recording.other_nodes():
             stop.check()
             recording.spin()
-        others = recording.other_nodes()
+            if not endpoints_heard and recording.foreign_topics():  # busy: wait a little for its nodes' names
+                endpoints_heard = True
+                deadline = time.monotonic() + DOMAIN_NAMING_S
+        others = recording.other_nodes() or [f"endpoints on {topic}" for topic in recording.foreign_topics()]
         if not others:
             return recording
         recording.close()

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import os
 import socket
-import sys
 import time
 import uuid
 from collections import deque
@@ -47,6 +46,7 @@ from selfmon_ros.messages import STOP_NAME, MessageError, quote
 from selfmon_ros.node_main import (
     Prepared,
     declare_parameters,
+    exit_now,
     loaded_for,
     log,
     preparing,
@@ -665,4 +665,4 @@ def main(args: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())

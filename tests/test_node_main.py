@@ -82,6 +82,22 @@ def test_a_malformed_domain_line_exits_2_naming_it(
     assert "probe: error: --await-domain expects 'parameters written' or 'ROS_DOMAIN_ID=<n>'" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("module", ["selfmon_ros.sim_node", "selfmon_ros.agent_node"])
+def test_a_node_process_ends_with_its_status_and_every_line_it_wrote(module: str, tmp_path) -> None:
+    """``python -m`` ends a node with ``exit_now``: the status is main's, and nothing said is lost."""
+    import subprocess
+    import sys
+
+    from selfmon_ros.ros_env import loopback_env
+
+    command = [sys.executable, "-m", module, node_main.AWAIT_DOMAIN, "--ros-args", "--params-file", "none.yaml"]
+    ended = subprocess.run(command, input="", env=loopback_env(), capture_output=True, text=True, timeout=60)
+    assert ended.returncode == 0 and ended.stderr == ""
+    malformed = subprocess.run(command, input="domain 57\n", env=loopback_env(), capture_output=True, text=True)
+    assert malformed.returncode == node_main.EXIT_CONFIG_ERROR
+    assert malformed.stderr.endswith("on standard input, got 'domain 57\\n'\n"), malformed.stderr
+
+
 def test_log_writes_rclpys_line_at_its_severity_and_skips_what_the_level_hides(
     capfd: pytest.CaptureFixture[str],
 ) -> None:

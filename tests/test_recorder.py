@@ -1,0 +1,77 @@
+"""evaluate's domain probe: another process's endpoints mark a domain busy before its node names arrive,
+and the recorder's own endpoints never do."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from selfmon_ros.bag import TOPIC_TYPES, BagWriter
+from selfmon_ros.recorder import DOMAIN_PROBE_S, DomainInUse, Recording, free_domain_recording
+from selfmon_ros.ros_env import loopback_env
+from selfmon_ros.supervisor import StopRequest
+
+pytestmark = pytest.mark.ros
+
+SQUATTER = """
+import rclpy, sys, time
+from std_msgs.msg import String
+rclpy.init()
+node = rclpy.create_node("squatter")
+node.create_publisher(String, "/squatters_topic", 10)
+print("up", flush=True)
+time.sleep(120)
+"""
+
+
+def _probe_domain(offset: int) -> int:
+    """A domain of this test run's own, beside the one the other tests use."""
+    return 180 + (int(os.environ["ROS_DOMAIN_ID"]) + offset) % 50
+
+
+def test_the_recorders_own_endpoints_are_not_foreign_and_a_free_domain_is_taken(tmp_path: Path) -> None:
+    domain = _probe_domain(0)
+    stop = StopRequest()
+    try:
+        recording = free_domain_recording(domain, stop)
+    finally:
+        stop.restore()
+    try:
+        writer = BagWriter(tmp_path / "bag", dict(TOPIC_TYPES)).open()
+        recording.record(writer, set(), lambda result: None)
+        deadline = time.monotonic() + DOMAIN_PROBE_S
+        while time.monotonic() < deadline:
+            recording.spin()
+        assert recording.foreign_topics() == [] and recording.other_nodes() == []
+        writer.close()
+    finally:
+        recording.close()
+
+
+def test_a_domain_with_another_process_is_busy_by_its_endpoints_and_named_by_its_node() -> None:
+    domain = _probe_domain(1)
+    squatter = subprocess.Popen(
+        [sys.executable, "-c", SQUATTER], env=loopback_env(domain_id=domain), stdout=subprocess.PIPE, text=True
+    )
+    stop = StopRequest()
+    try:
+        assert squatter.stdout.readline().strip() == "up"
+        recording = Recording(domain)
+        try:
+            deadline = time.monotonic() + 10.0
+            while not recording.foreign_topics() and time.monotonic() < deadline:
+                recording.spin()
+            assert "/squatters_topic" in recording.foreign_topics()
+        finally:
+            recording.close()
+        with pytest.raises(DomainInUse, match=rf"ROS_DOMAIN_ID {domain} .*/squatter"):
+            free_domain_recording(domain, stop)
+    finally:
+        stop.restore()
+        squatter.kill()
+        squatter.wait()
