@@ -39,6 +39,7 @@ PROG = "evaluate"
 MODES = WALK_MODES  # the agent node's (beam search needs the whole world)
 DEFAULT_BAG_DIR = Path("evaluation_bags")
 DEFAULT_CONCURRENT_EPISODES = 1  # measured in bench/bench_ros.py --concurrent-episodes
+PEERS_GONE_S = 2.0  # how long the recorder waits, at the end, to no longer hear the nodes that left
 
 EXIT_CONFIG_ERROR = EXIT_USAGE
 
@@ -199,11 +200,10 @@ def run_live(args: argparse.Namespace) -> int:
     except RunError as error:  # a ChildConfigError included: exit status 2 below
         failure = error
     finally:
-        supervisor.interrupt_all()  # the bag is closed while the nodes leave the domain
+        codes = supervisor.stop_all()  # the nodes leave the domain first, then the recorder
+        recording.close(peers_gone_s=PEERS_GONE_S)
         progress.close()
-        recording.close()
         writer.close()
-        codes = supervisor.stop_all()
         stop.restore()
     for name, code in codes.items():
         if code not in (0, -signal.SIGINT) and not interrupted and failure is None:

@@ -234,10 +234,18 @@ class Recording:
             if self.received != heard:
                 heard, last_heard = self.received, now
 
-    def close(self) -> None:
-        """Stop listening, then write out what is queued (the caller closes the bag)."""
+    def close(self, peers_gone_s: float = 0.0) -> None:
+        """Stop listening, then write out what is queued (the caller closes the bag).
+
+        With ``peers_gone_s``, messages are first taken until no other process's endpoint is
+        heard, for that long at most: the recorder leaves the domain after the nodes (Fast DDS
+        2.14 can deadlock in a participant's destruction while it is removing a leaving one).
+        """
         import rclpy
 
+        deadline = time.monotonic() + peers_gone_s
+        while time.monotonic() < deadline and self.foreign_topics():
+            self.spin(SPIN_PERIOD_S / 5)
         self._wait_set, self._taking = None, []
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)

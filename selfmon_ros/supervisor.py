@@ -319,13 +319,12 @@ class Supervisor:
                 deadline += START_TIMEOUT_S
         self.recording.spin_until_quiet(QUIET_S, LAST_MESSAGES_GRACE_S)
 
-    def interrupt_all(self) -> None:
-        """Tell every child to stop, all at once (each takes a moment to leave the domain)."""
-        self.abandon()  # any still waiting (an interrupt during start)
-        for child in self.children.values():
-            child.interrupt()
-
     def stop_all(self) -> dict[str, int]:
-        """Stop every child (:meth:`interrupt_all`, unless done); their exit codes."""
-        self.interrupt_all()
-        return {name: child.stop() for name, child in self.children.items()}
+        """Stop every child, the sim first, each gone before the next is told; their exit codes.
+
+        One at a time: Fast DDS 2.14 can deadlock in a participant's destruction while it is
+        removing another participant that is leaving too (a node then hangs until killed).
+        """
+        self.abandon()  # any still waiting (an interrupt during start)
+        order = sorted(self.children, key=lambda name: name != "sim")
+        return {name: self.children[name].stop() for name in order}

@@ -75,3 +75,36 @@ def test_a_domain_with_another_process_is_busy_by_its_endpoints_and_named_by_its
         stop.restore()
         squatter.kill()
         squatter.wait()
+
+
+def test_the_recorder_leaves_after_the_processes_it_still_hears(monkeypatch: pytest.MonkeyPatch) -> None:
+    recording = Recording(_probe_domain(2))
+    heard = [["/chosen_batch", "/navigable_batch"], ["/navigable_batch"], []]  # two peers leave, one by one
+    spins: list[int] = []
+    monkeypatch.setattr(recording, "foreign_topics", lambda: heard.pop(0) if heard else [])
+    monkeypatch.setattr(recording, "spin", lambda seconds: spins.append(len(heard)))
+    recording.close(peers_gone_s=60.0)
+    assert spins == [2, 1] and heard == []  # spun while anything was heard, then left at once
+
+
+def test_the_sim_is_stopped_first_and_each_node_is_gone_before_the_next_is_told(tmp_path: Path) -> None:
+    from selfmon_ros.supervisor import Supervisor
+
+    events: list[str] = []
+
+    class Child:
+        def __init__(self, name: str) -> None:
+            self.name = name
+
+        def stop(self) -> int:
+            events.append(f"{self.name} stopped")
+            return 0
+
+    stop = StopRequest()
+    try:
+        supervisor = Supervisor(tmp_path, stop)
+        supervisor.children = {"agent": Child("agent"), "sim": Child("sim")}  # the order they are started in
+        assert supervisor.stop_all() == {"sim": 0, "agent": 0}
+    finally:
+        stop.restore()
+    assert events == ["sim stopped", "agent stopped"]
