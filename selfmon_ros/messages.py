@@ -69,7 +69,7 @@ class TopicQoS:
 # steps of each (a burst of answers and the steps they trigger are never overwritten), and
 # the agent's reader of /episode_instruction holds every running episode's announcement.
 MAX_CONCURRENT_EPISODES = 16
-MAX_BATCHED_EPISODES = 64  # with step batches, which carry any number of steps in one message
+MAX_BATCHED_EPISODES = 256  # with step batches, which carry any number of steps in one message (bench_ros)
 STEP_DEPTH = 2 * MAX_CONCURRENT_EPISODES
 BATCH_DEPTH = 4
 TOPIC_QOS: dict[str, TopicQoS] = {

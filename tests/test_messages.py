@@ -358,7 +358,7 @@ def test_status_line_starts_with_its_event() -> None:
 def test_qos_table_matches_the_topic_design() -> None:
     expected = {
         "/instruction": ("reliable", "volatile", 10),
-        "/episode_instruction": ("reliable", "transient_local", 64),  # the sim's writer: concurrent_episodes
+        "/episode_instruction": ("reliable", "transient_local", 256),  # the sim's writer: concurrent_episodes
         "/sim_identity": ("reliable", "transient_local", 1),
         "/navigable": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
         "/observation": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
