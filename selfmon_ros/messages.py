@@ -83,7 +83,8 @@ TOPIC_QOS: dict[str, TopicQoS] = {
     TOPIC_PROGRESS: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
     TOPIC_PROGRESS_KEYED: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
     TOPIC_TEXT_ATTENTION: TopicQoS(RELIABLE, VOLATILE, STEP_DEPTH),
-    TOPIC_EPISODE_RESULT: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 100),
+    # Up to MAX_BATCHED_EPISODES episodes can end at once (a step timeout of every one): room for two rounds.
+    TOPIC_EPISODE_RESULT: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 2 * MAX_BATCHED_EPISODES),
     TOPIC_SIM_STATUS: TopicQoS(RELIABLE, VOLATILE, 10),
     # The house, where the agent stands and its walk are state a late viewer needs at once.
     TOPIC_HOUSE_MARKERS: TopicQoS(RELIABLE, TRANSIENT_LOCAL, 1),

@@ -7,6 +7,7 @@ process with exit status 2 and a one-line message naming what was wrong, not a t
 
 from __future__ import annotations
 
+import ctypes
 import math
 import os
 import sys
@@ -324,4 +325,5 @@ def exit_now(status: int) -> NoReturn:
     """
     sys.stdout.flush()
     sys.stderr.flush()
+    ctypes.CDLL(None).fflush(None)  # C streams too (rcutils logs to stdout with RCUTILS_LOGGING_USE_STDOUT=1)
     os._exit(status)

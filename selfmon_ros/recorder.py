@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import os
 import queue
 import sys
 import threading
@@ -119,7 +120,9 @@ class Recording:
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
         # Subscriptions only: no parameter services to answer, so no executor is needed (see spin()).
-        self.node = rclpy.create_node("evaluate_recorder", context=self.context, start_parameter_services=False)
+        # A name of its own: another run's recorder, alone on a domain before its nodes start, is foreign.
+        name = f"evaluate_recorder_{os.getpid()}"
+        self.node = rclpy.create_node(name, context=self.context, start_parameter_services=False)
         self._taking: list[tuple[Any, type, Callable[[bytes], None]]] = []  # (handle, class, callback)
         self._wait_set: Any = None
 
@@ -237,21 +240,26 @@ class Recording:
     def close(self, peers_gone_s: float = 0.0) -> None:
         """Stop listening, then write out what is queued (the caller closes the bag).
 
-        With ``peers_gone_s``, messages are first taken until no other process's endpoint is
-        heard, for that long at most: the recorder leaves the domain after the nodes (Fast DDS
-        2.14 can deadlock in a participant's destruction while it is removing a leaving one).
+        Messages that came meanwhile are taken first. With ``peers_gone_s``, so are those that
+        come while another process's endpoints or node are still heard, for that long at most:
+        the recorder leaves the domain after the nodes (Fast DDS 2.14 can deadlock in a
+        participant's destruction while it is removing a leaving one; a leaving participant's
+        endpoints go before its node, which goes with the participant).
         """
         import rclpy
 
-        deadline = time.monotonic() + peers_gone_s
-        while time.monotonic() < deadline and self.foreign_topics():
-            self.spin(SPIN_PERIOD_S / 5)
-        self._wait_set, self._taking = None, []
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        if self._writing is not None:
-            writing, self._writing = self._writing, None
-            writing.close()
+        try:
+            self.spin(0.0)
+            deadline = time.monotonic() + peers_gone_s
+            while time.monotonic() < deadline and (self.foreign_topics() or self.other_nodes()):
+                self.spin(SPIN_PERIOD_S / 5)
+        finally:
+            self._wait_set, self._taking = None, []
+            self.node.destroy_node()
+            rclpy.try_shutdown(context=self.context)
+            if self._writing is not None:
+                writing, self._writing = self._writing, None
+                writing.close()
 
 
 def _message_class(msgtype: str) -> Any:

@@ -163,6 +163,7 @@ def start_child(
             stderr=subprocess.STDOUT,
             stdin=subprocess.PIPE if await_domain else subprocess.DEVNULL,
             preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+            process_group=0,  # a terminal's Ctrl-C reaches evaluate alone, which stops them one at a time
         )
     return Child(name, process, log_path)
 

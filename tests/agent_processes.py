@@ -96,9 +96,13 @@ class NodeProcess(Child):
         return self.log_path.read_text(errors="replace")
 
     def interrupt(self) -> int:
-        """SIGINT (Ctrl-C) and the exit code."""
+        """SIGINT (Ctrl-C) and the exit code; SIGKILL if it does not exit in time: no hung process outlives a test."""
         self.process.send_signal(signal.SIGINT)
-        return self.process.wait(timeout=EXIT_TIMEOUT_S)
+        try:
+            return self.process.wait(timeout=EXIT_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            return self.process.wait()
 
     def wait_log(self, text: str, timeout_s: float = START_TIMEOUT_S, spin: Callable[[], None] | None = None) -> None:
         """Until ``text`` is in the log (spinning ``spin`` meanwhile); fail with the log if it never is."""

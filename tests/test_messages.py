@@ -366,7 +366,7 @@ def test_qos_table_matches_the_topic_design() -> None:
         "/progress": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
         "/progress_keyed": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
         "/text_attention": ("reliable", "volatile", 32),  # two steps of each of 16 concurrent episodes
-        "/episode_result": ("reliable", "transient_local", 100),
+        "/episode_result": ("reliable", "transient_local", 512),
         "/sim_status": ("reliable", "volatile", 10),
         "/house_markers": ("reliable", "transient_local", 1),
         "/agent_pose": ("reliable", "transient_local", 32),  # one stamped pose per step: none overwritten unread

@@ -83,8 +83,8 @@ def test_a_malformed_domain_line_exits_2_naming_it(
 
 
 @pytest.mark.parametrize("module", ["selfmon_ros.sim_node", "selfmon_ros.agent_node"])
-def test_a_node_process_ends_with_its_status_and_every_line_it_wrote(module: str, tmp_path) -> None:
-    """``python -m`` ends a node with ``exit_now``: the status is main's, and nothing said is lost."""
+def test_a_node_process_ends_with_mains_status_and_its_error_line(module: str, tmp_path) -> None:
+    """``python -m`` ends a node with ``exit_now``: the status is main's, and what it said is in its output."""
     import subprocess
     import sys
 
@@ -93,7 +93,9 @@ def test_a_node_process_ends_with_its_status_and_every_line_it_wrote(module: str
     command = [sys.executable, "-m", module, node_main.AWAIT_DOMAIN, "--ros-args", "--params-file", "none.yaml"]
     ended = subprocess.run(command, input="", env=loopback_env(), capture_output=True, text=True, timeout=60)
     assert ended.returncode == 0 and ended.stderr == ""
-    malformed = subprocess.run(command, input="domain 57\n", env=loopback_env(), capture_output=True, text=True)
+    malformed = subprocess.run(
+        command, input="domain 57\n", env=loopback_env(), capture_output=True, text=True, timeout=60
+    )
     assert malformed.returncode == node_main.EXIT_CONFIG_ERROR
     assert malformed.stderr.endswith("on standard input, got 'domain 57\\n'\n"), malformed.stderr
 

@@ -79,12 +79,23 @@ def test_a_domain_with_another_process_is_busy_by_its_endpoints_and_named_by_its
 
 def test_the_recorder_leaves_after_the_processes_it_still_hears(monkeypatch: pytest.MonkeyPatch) -> None:
     recording = Recording(_probe_domain(2))
-    heard = [["/chosen_batch", "/navigable_batch"], ["/navigable_batch"], []]  # two peers leave, one by one
-    spins: list[int] = []
-    monkeypatch.setattr(recording, "foreign_topics", lambda: heard.pop(0) if heard else [])
-    monkeypatch.setattr(recording, "spin", lambda seconds: spins.append(len(heard)))
+    endpoints = [["/chosen_batch", "/navigable_batch"], ["/navigable_batch"], [], []]  # two peers leave...
+    nodes = [["/sim"], []]  # ...and a leaving participant's node goes after its endpoints
+    spins: list[float] = []
+    monkeypatch.setattr(recording, "foreign_topics", lambda: endpoints.pop(0) if endpoints else [])
+    monkeypatch.setattr(recording, "other_nodes", lambda: nodes.pop(0) if nodes else [])
+    monkeypatch.setattr(recording, "spin", lambda seconds: spins.append(seconds))
     recording.close(peers_gone_s=60.0)
-    assert spins == [2, 1] and heard == []  # spun while anything was heard, then left at once
+    # What came meanwhile is taken at once, then once per round while anything of the peers is heard.
+    assert len(spins) == 4 and spins[0] == 0.0 and endpoints == [] and nodes == []
+    assert not recording.context.ok()
+
+
+def test_a_peer_that_never_leaves_holds_the_recorder_up_to_its_bound(monkeypatch: pytest.MonkeyPatch) -> None:
+    recording = Recording(_probe_domain(3))
+    monkeypatch.setattr(recording, "foreign_topics", lambda: ["/navigable_batch"])  # a killed node's, until its lease
+    recording.close(peers_gone_s=0.3)
+    assert not recording.context.ok()  # it left all the same
 
 
 def test_the_sim_is_stopped_first_and_each_node_is_gone_before_the_next_is_told(tmp_path: Path) -> None:
@@ -108,3 +119,25 @@ def test_the_sim_is_stopped_first_and_each_node_is_gone_before_the_next_is_told(
     finally:
         stop.restore()
     assert events == ["sim stopped", "agent stopped"]
+
+
+def test_another_runs_recorder_alone_on_a_domain_makes_it_busy() -> None:
+    """Two runs from one shell try the same domains in the same order: a recorder must see the other's."""
+    domain = _probe_domain(4)
+    other = "import sys, time; from selfmon_ros.recorder import Recording; r = Recording(int(sys.argv[1])); "
+    other += "print('up', flush=True); time.sleep(120)"
+    recorder = subprocess.Popen(
+        [sys.executable, "-c", other, str(domain)],
+        env=loopback_env(domain_id=domain),
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    stop = StopRequest()
+    try:
+        assert recorder.stdout.readline().strip() == "up"
+        with pytest.raises(DomainInUse, match=rf"/evaluate_recorder_{recorder.pid}"):
+            free_domain_recording(domain, stop)
+    finally:
+        stop.restore()
+        recorder.kill()
+        recorder.wait()
