@@ -193,7 +193,7 @@ def run_live(args: argparse.Namespace) -> int:
     interrupted = False
     failure: RunError | None = None
     try:
-        supervisor.start(_node_parameters(args, inputs, seen), environment, recording, expected, seen)
+        supervisor.start(environment, recording, expected, seen)
         supervisor.run_until_done(time.monotonic() + deadline_s, deadline_s)
     except KeyboardInterrupt:
         interrupted = True

@@ -181,8 +181,8 @@ class Supervisor:
         self.restarts = {"agent": 0, "sim": 0}
         self.waiting: dict[str, Child] = {}  # started by prestart(), not yet given a domain
         self.prepared: set[str] = set()  # waiting nodes whose params files are written (prepare())
+        self.parameters: Callable[[str, int], Mapping[str, Any]] = lambda name, restarts: {}  # given by prepare()
         # Given by start():
-        self.parameters: Callable[[str, int], Mapping[str, Any]] = lambda name, restarts: {}
         self.environment: Mapping[str, str] = {}
         self.recording: Recording | None = None
         self.expected: Sequence[str] = ()
@@ -206,8 +206,8 @@ class Supervisor:
             self.waiting[name] = start_child(name, command, self.log_dir, environment, await_domain=True)
 
     def prepare(self, parameters: Callable[[str, int], Mapping[str, Any]]) -> None:
-        """Write the waiting nodes' params files and let them load their data while the domain is found
-        (``parameters`` as for :meth:`start`)."""
+        """The nodes' parameters: ``parameters(name, restarts)`` are node ``name``'s on its ``restarts``-th
+        restart. The waiting nodes' params files are written, and they load their data while the domain is found."""
         self.parameters = parameters
         for name, child in self.waiting.items():
             write_params(name, parameters(name, 0), self._params_file(name, 0))
@@ -237,22 +237,16 @@ class Supervisor:
         self.children[name] = start_child(name, command, self.log_dir, self.environment, restarts)
 
     def start(
-        self,
-        parameters: Callable[[str, int], Mapping[str, Any]],
-        environment: Mapping[str, str],
-        recording: Recording,
-        expected: Sequence[str],
-        seen: set[str],
+        self, environment: Mapping[str, str], recording: Recording, expected: Sequence[str], seen: set[str]
     ) -> None:
-        """Start both nodes at once (or release the waiting ones) and spin until the recorder sees
-        the publishers of each.
+        """Start both nodes at once (or release the waiting ones), with the parameters given to
+        :meth:`prepare`, and spin until the recorder sees the publishers of each.
 
-        ``parameters(name, restarts)`` are node ``name``'s on its ``restarts``-th restart. No
-        episode starts before the recorder reads every topic: each node is told of one
+        No episode starts before the recorder reads every topic: each node is told of one
         recorder (its ``recorders`` parameter), the sim waits for it before its first episode
         and the agent before it advertises the answers the sim waits for.
         """
-        self.parameters, self.environment, self.recording = parameters, environment, recording
+        self.environment, self.recording = environment, recording
         self.expected, self.seen = expected, seen
         waiting = {
             "agent": (messages.TOPIC_PROGRESS, messages.TOPIC_TEXT_ATTENTION),

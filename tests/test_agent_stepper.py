@@ -224,7 +224,7 @@ def test_instructions_started_together_are_encoded_as_one_batch(model, vocab, cf
     assert len(calls) == 1 and calls[0][0] == 3
     for stepper, episode, report in zip(steppers, episodes, reports, strict=False):
         alone.start(episode.instruction)
-        alone._encode()
+        encode_started([alone])
         batched, single = stepper.decoder.encoded, alone.decoder.encoded
         assert batched.context.shape == single.context.shape and batched.context.shape[1] == report.attention_length
         for name in ("context", "h", "c", "keys"):

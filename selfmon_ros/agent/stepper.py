@@ -153,13 +153,6 @@ class EpisodeStepper:
         attention_length = int(lengths[0]) if self.cfg.use_language else 1  # the language-blind attend to <eos>
         return InstructionReport(len(tokens), int(lengths[0]) - 1, unknown, bool(truncated), attention_length)
 
-    def _encode(self) -> None:
-        """The instruction taken by :meth:`start`, encoded alone (unless it was with others)."""
-        if self._unencoded is not None:
-            ids, lengths = self._unencoded
-            with torch.no_grad():
-                self._begin(self.cache.encode(ids.to(self.device), lengths.to(self.device)))
-
     def _begin(self, encoded: Encoded) -> None:
         self.decoder.begin(encoded)
         self._unencoded = None
@@ -180,7 +173,7 @@ class EpisodeStepper:
         if not self.active:
             raise StepperError("the episode already ended (the last decision was STOP)")
         self.check_features(observed)
-        self._encode()
+        encode_started([self])  # unless it was encoded with others
         held, self._held = self._held, None  # back where a walk back led: the core decided already
         return held
 
@@ -296,22 +289,22 @@ def encode_started(steppers: Sequence[EpisodeStepper]) -> None:
 
     One encoder call for the episodes a node starts together instead of one each: the same
     encodings up to the last bits that batching changes (as between batch sizes of
-    ``run_inference``). Steppers must share the model and the cache (a node's do); a lone
-    one is left to encode itself at its step, and so are reduced-precision weights (int8
-    scales each call's inputs together: an encoding would depend on the others in the call).
+    ``run_inference``). Only steppers that share the model and the cache (a node's do), with
+    float32 weights, are encoded together; otherwise each alone (int8 scales each call's
+    inputs together: an encoding would depend on the others in the call).
     """
     started = [stepper for stepper in dict.fromkeys(steppers) if stepper._unencoded is not None]
-    if len(started) < 2 or any(s.model is not started[0].model or s.cache is not started[0].cache for s in started):
-        return
-    if started[0].cache.precision != FLOAT32:
-        return
-    ids = pad_sequence([stepper._unencoded[0][0] for stepper in started], batch_first=True, padding_value=PAD_ID)
-    lengths = torch.cat([stepper._unencoded[1] for stepper in started])
-    device = started[0].device
-    with torch.no_grad():
-        encoded = started[0].cache.encode(ids.to(device), lengths.to(device))
-    for row, stepper in enumerate(started):
-        stepper._begin(encoded.instruction(row))
+    first = started[0] if started else None
+    together = first is not None and first.cache.precision == FLOAT32
+    together = together and all(s.model is first.model and s.cache is first.cache for s in started)
+    for group in [started] if together else [[stepper] for stepper in started]:
+        ids = pad_sequence([stepper._unencoded[0][0] for stepper in group], batch_first=True, padding_value=PAD_ID)
+        lengths = torch.cat([stepper._unencoded[1] for stepper in group])
+        device = group[0].device
+        with torch.no_grad():
+            encoded = group[0].cache.encode(ids.to(device), lengths.to(device))
+        for row, stepper in enumerate(group):
+            stepper._begin(encoded.instruction(row))
 
 
 def report_warnings(report: InstructionReport, max_words: int) -> Sequence[str]:
