@@ -2,12 +2,15 @@
 
     python bench/bench_decode.py [--checkpoint PT] [--split val_unseen] [--episodes 270] [--repeats 5]
                                  [--batch-size 64 1] [--clock wall|cpu]
-                                 [--progress-margin 0] [--rollback-width 5]
+                                 [--progress-margin 0] [--rollback-width 5] [--device cpu|cuda]
+                                 [--modes greedy "greedy, on device" ...]
 
 Prints, per batch size and mode, the median milliseconds per episode over the repeats with
 their min-max, and each mode's ratio to greedy taken within the same round (median and
 min-max of those ratios), so machine noise that hits a whole round cancels. One torch
-thread. ``--clock cpu`` counts the process's CPU time, which other work on a busy machine
+thread. "greedy, on device" is greedy with the world on the model's device and no read
+back per step (selfmon_ros/agent/device_greedy.py), the default on a GPU; plain
+"greedy" observes on the host. ``--clock cpu`` counts the process's CPU time, which other work on a busy machine
 disturbs less than the wall clock.
 """
 
@@ -30,6 +33,9 @@ from selfmon_ros.agent.checkpoint import DEFAULT_CHECKPOINT, load_agent
 from selfmon_ros.agent.decoding import BEAM, GREEDY, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
 from selfmon_ros.agent.inference import evaluate_result, run_inference
 
+ON_DEVICE, EARLY_STOP = "greedy, on device", "beam, early stop"
+ROWS = [GREEDY, ON_DEVICE, PROGRESS, ROLLBACK, BEAM, EARLY_STOP]
+
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -42,24 +48,29 @@ def main() -> int:
     parser.add_argument("--rollback-width", type=int, default=ROLLBACK_WIDTH, help="candidates (rollback)")
     parser.add_argument("--batch-size", type=int, nargs="+", help="instructions per batch (default: the checkpoint's)")
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall")
+    parser.add_argument("--device", default="cpu", help="where the model runs (cpu, cuda)")
+    parser.add_argument("--modes", nargs="+", choices=ROWS, default=ROWS, help="rows to time (greedy always)")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
-    model, checkpoint = load_agent(args.checkpoint)
+    model, checkpoint = load_agent(args.checkpoint, torch.device(args.device))
     cfg = checkpoint.config.replace(beam_size=args.beam_size)
     paths = dataset.resolve_dataset(splits=(args.split,))
     instructions = formats.expand_instructions(paths.load_episodes())
     episodes = dataset.select_episodes(instructions, (), args.episodes, str(paths.episodes[0]))
     world = paths.load_world(episodes)
     features = paths.open_features(episodes)
-    # (row label, decoding mode, settings): beam twice, the paper's exhaustive search and early stop
-    modes = {
-        GREEDY: (GREEDY, cfg),
-        PROGRESS: (PROGRESS, cfg),
-        ROLLBACK: (ROLLBACK, cfg),
-        BEAM: (BEAM, cfg),
-        "beam, early stop": (BEAM, cfg.replace(beam_early_stop=True)),
+    # row label -> (decoding mode, settings, on_device): greedy observing on the host and on the
+    # model's device; beam twice, the paper's exhaustive search and early stop
+    rows = {
+        GREEDY: (GREEDY, cfg, False),
+        ON_DEVICE: (GREEDY, cfg, True),
+        PROGRESS: (PROGRESS, cfg, None),
+        ROLLBACK: (ROLLBACK, cfg, None),
+        BEAM: (BEAM, cfg, None),
+        EARLY_STOP: (BEAM, cfg.replace(beam_early_stop=True), None),
     }
+    modes = {row: rows[row] for row in rows if row == GREEDY or row in args.modes}
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
     setting = (
         f"{len(episodes)} episodes, beam {args.beam_size}, rollback width {args.rollback_width}, "
@@ -74,7 +85,7 @@ def main() -> int:
         finals: dict[str, dict] = {}
         for round_index in range(args.repeats + 1):  # round 0 warms the feature reader's cache
             for row in list(modes) if round_index % 2 else list(modes)[::-1]:
-                mode, settings = modes[row]
+                mode, settings, on_device = modes[row]
                 start = clock()
                 result = run_inference(
                     model,
@@ -87,6 +98,7 @@ def main() -> int:
                     batch_size=batch_size,
                     progress_margin=args.progress_margin,
                     rollback_width=args.rollback_width,
+                    on_device=on_device,
                 )
                 elapsed = clock() - start
                 if round_index:
@@ -103,8 +115,10 @@ def main() -> int:
                 f"{np.median(ratio):.2f}x [{ratio.min():.2f}-{ratio.max():.2f}] | {success[mode]:.3f} |",
                 flush=True,
             )
-        same = finals["beam, early stop"] == finals[BEAM]
-        print(f"batch {batch_size}: beam with early stop found {'the same' if same else 'OTHER'} final paths")
+        for row, reference in ((EARLY_STOP, BEAM), (ON_DEVICE, GREEDY)):
+            if row in finals and reference in finals:
+                same = finals[row] == finals[reference]
+                print(f"batch {batch_size}: {row} found {'the same' if same else 'OTHER'} final paths as {reference}")
     return 0
 
 

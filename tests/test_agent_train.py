@@ -309,3 +309,27 @@ def test_cli_eval_reports_a_corrupt_checkpoint(
     bad.write_bytes(b"\x00" * 100)
     assert main(["eval", str(bad), "--dataset", str(dataset), "--out", str(tmp_path / "eval")]) == 2
     assert f"{bad}: torch.load failed" in capsys.readouterr().err
+
+
+def test_cli_eval_on_device_writes_the_host_decoders_files_and_refuses_other_modes(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from selfmon_ros.agent.checkpoint import save_checkpoint
+    from selfmon_ros.agent.model import SelfMonitoringAgent
+
+    cfg = tiny_config(max_steps=4)
+    torch.manual_seed(3)
+    vocab = Vocabulary.build([e.instruction for e in load_dataset_splits(dataset, ["train"]).splits["train"]])
+    checkpoint = save_checkpoint(tmp_path / "agent.pt", cfg, vocab, SelfMonitoringAgent(cfg, len(vocab)), iteration=0)
+    argv = ["eval", str(checkpoint), "--dataset", str(dataset), "--split", "val_unseen"]
+    assert main([*argv, "--out", str(tmp_path / "host")]) == 0
+    assert ", on the device" not in capsys.readouterr().out  # the CPU default observes on the host
+    assert main([*argv, "--out", str(tmp_path / "device"), "--on-device"]) == 0
+    assert ", on the device" in capsys.readouterr().out
+    for kind in ("submission", "final"):
+        host, device = (
+            formats.load_submission(tmp_path / d / "val_unseen" / f"greedy_{kind}.json") for d in ("host", "device")
+        )
+        assert host == device and any(len(t) > 1 for t in host.values())
+    assert main([*argv, "--out", str(tmp_path / "progress"), "--on-device", "--mode", "progress"]) == 2
+    assert "--on-device: on the device decodes greedy with float32 weights, not progress" in capsys.readouterr().err

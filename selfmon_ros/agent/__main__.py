@@ -36,6 +36,7 @@ from selfmon_ros.agent.data import (
     load_navigation_data,
 )
 from selfmon_ros.agent.decoding import GREEDY, MODES, PROGRESS, ROLLBACK, ROLLBACK_WIDTH
+from selfmon_ros.agent.device_greedy import resolve_on_device
 from selfmon_ros.agent.distributed import Distributed, resolve_device
 from selfmon_ros.agent.folded import check_precision
 from selfmon_ros.agent.inference import run_inference, write_outputs
@@ -123,6 +124,10 @@ def _eval(args: argparse.Namespace) -> int:
         cfg = cfg.replace(beam_early_stop=args.beam_early_stop)
     if args.monitor and not model.has_progress_monitor:
         raise ValueError(f"--monitor: checkpoint {args.checkpoint} has no progress monitor (arch {cfg.arch})")
+    try:
+        on_device = resolve_on_device(args.on_device, device, args.mode, cfg.weight_precision)
+    except ValueError as error:
+        raise ValueError(f"--on-device: {error}") from None
     rows, quality, searches = {}, {}, {}
     for split, episodes in data.splits.items():
         result = run_inference(
@@ -137,6 +142,7 @@ def _eval(args: argparse.Namespace) -> int:
             args.max_backtracks,
             progress_margin=args.progress_margin,
             rollback_width=args.rollback_width,
+            on_device=on_device,
         )
         for path in write_outputs(result, args.out / split).values():
             print(f"wrote {path}", file=sys.stderr)
@@ -154,7 +160,7 @@ def _eval(args: argparse.Namespace) -> int:
         "beam": f", beam size {cfg.beam_size}" + (", early stop" if cfg.beam_early_stop else ""),
         ROLLBACK: f", width {args.rollback_width}",
     }[args.mode]
-    described = f"{args.mode}{search}, {cfg.weight_precision} weights"
+    described = f"{args.mode}{search}, {cfg.weight_precision} weights" + (", on the device" if on_device else "")
     print(f"checkpoint {args.checkpoint} (iteration {checkpoint.iteration}, arch {cfg.arch}); {described}")
     print(metrics.format_table(rows, LOGGED_METRICS))
     for line in searches.values():
@@ -258,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--device", default="cpu", help="cpu or cuda")
     ev.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE, help="instructions decoded together")
+    on_device_help = "greedy: keep the world on the model's device, no read back per step (default: on cuda only)"
+    ev.add_argument("--on-device", action=argparse.BooleanOptionalAction, help=on_device_help)
     monitor_help = "also measure the progress monitor (selfmon_ros/agent/monitor.py): OUT/monitor.json, calibration.png"
     ev.add_argument("--monitor", action="store_true", help=monitor_help)
     ev.set_defaults(func=_eval)

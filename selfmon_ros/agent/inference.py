@@ -35,6 +35,7 @@ from graph_sim.formats import InstructionEpisode, TrajectoryStep
 from graph_sim.metrics import EpisodeMetrics, aggregate, score_walks
 from graph_sim.panorama import STOP, Candidate, candidate_features, navigable
 from graph_sim.world import Scan, World
+from selfmon_ros.agent import device_greedy
 from selfmon_ros.agent.batching import encode_instructions
 from selfmon_ros.agent.beam import beam_search
 from selfmon_ros.agent.config import AgentConfig
@@ -49,6 +50,7 @@ from selfmon_ros.agent.decoding import (
     Decoder,
     View,
 )
+from selfmon_ros.agent.device_greedy import DeviceWorld
 from selfmon_ros.agent.folded import ProjectionCache
 from selfmon_ros.agent.model import Encoded, SelfMonitoringAgent
 from selfmon_ros.agent.modes import check_decoding
@@ -58,6 +60,8 @@ from selfmon_ros.agent.vocab import Vocabulary
 # holds its candidate features, g(v) and, once revisited, g(v)'s products with the
 # decoder's weights: (K + 1) x (F + P + 12H) floats at most.
 DEFAULT_CACHE_POSES = 4096
+# Candidate rows the device world keeps between batches (a view feature each: 512 MiB at D = 2048).
+DEVICE_WORLD_ROWS = 65536
 RECORD_DECIMALS = 6  # rounding of floats in the JSONL records
 
 
@@ -120,6 +124,7 @@ def run_inference(
     cache_poses: int = DEFAULT_CACHE_POSES,
     progress_margin: float = 0.0,
     rollback_width: int = ROLLBACK_WIDTH,
+    on_device: bool | None = None,
 ) -> InferenceResult:
     """Decode every episode with ``mode`` (``greedy`` | ``progress`` | ``beam`` | ``rollback``).
 
@@ -129,14 +134,18 @@ def run_inference(
     evaluates up to ``batch_size * beam_size`` rows per step); ``max_backtracks`` (progress
     inference only) defaults to ``cfg.max_steps``; a fall of the progress estimate smaller than
     ``progress_margin`` is not walked back (0: every fall is); ``rollback`` weighs
-    ``rollback_width`` candidates per viewpoint. The model is put in eval mode for the
-    run and returned to its previous mode afterwards.
+    ``rollback_width`` candidates per viewpoint. ``on_device`` (greedy, float32 weights):
+    keep the world on the model's device and step without reading back
+    (:mod:`selfmon_ros.agent.device_greedy`); by default on a GPU only. The model is put in
+    eval mode for the run and returned to its previous mode afterwards.
     """
     batch_size = cfg.batch_size if batch_size is None else batch_size
     max_backtracks = cfg.max_steps if max_backtracks is None else max_backtracks
     check_decoding(mode, model.has_progress_monitor, max_backtracks, progress_margin, rollback_width)
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    device = next(model.parameters()).device
+    on_device = device_greedy.resolve_on_device(on_device, device, mode, cfg.weight_precision)
 
     was_training = model.training
     model.eval()
@@ -150,11 +159,13 @@ def run_inference(
                 chunk = [episodes[i] for i in chunk_index]
                 if mode == BEAM:
                     chunk_results = decoder.beam(chunk, cfg.beam_size)
+                elif on_device:
+                    chunk_results = decoder.walk_on_device(chunk, until_all_stopped=device.type != "cuda")
                 else:
                     chunk_results = decoder.walk(chunk, mode, max_backtracks, progress_margin, rollback_width)
                 for i, result in zip(chunk_index, chunk_results, strict=False):
                     results[i] = result
-                if len(decoder.cache) > cache_poses:
+                if len(decoder.cache) > cache_poses or len(decoder.device_world) > DEVICE_WORLD_ROWS:
                     decoder.clear()
                 elif len(decoder.observed) > cache_poses:  # the cache evicts by itself; the pose memo does not
                     decoder.observed.clear()
@@ -251,11 +262,13 @@ class WorldDecoder:
         # Candidates and view per pose key: a memo of the world's observations, bounded like the cache.
         self.observed: dict[tuple[str, str, float, float], tuple[list[Candidate], View]] = {}
         self.headings: dict[str, Headings] = {}
+        self.device_world = DeviceWorld(world, features, self.device, cfg.use_vision)  # filled by walk_on_device
 
     def clear(self) -> None:
         """Forget cached poses (between batches, to bound memory)."""
         self.cache.clear()
         self.observed.clear()
+        self.device_world.clear()
 
     def headings_of(self, scan: str) -> Headings:
         if scan not in self.headings:
@@ -359,6 +372,24 @@ class WorldDecoder:
             )
             for i, e in enumerate(chunk)
         ]
+
+    def walk_on_device(self, chunk: Sequence[InstructionEpisode], until_all_stopped: bool) -> list[EpisodeResult]:
+        """Greedy walks with the world on the model's device: :meth:`walk`'s results, read back once."""
+        encoded, lengths = self.encode(chunk)
+        nodes, headings = device_greedy.start_poses(self.device_world, chunk)
+        tables = self.device_world.tensors()
+        walks = device_greedy.walk_greedy(
+            self.model, encoded, tables, nodes, headings, self.cfg.max_steps, until_all_stopped
+        )
+        results = []
+        for episode, walk in zip(
+            chunk, device_greedy.decisions(walks.to_host(), self.device_world.tables, lengths), strict=True
+        ):
+            walked = [(episode.path[0], float(episode.heading), 0.0), *(pose for _, pose in walk if pose is not None)]
+            records = [self.record(episode.instr_id, step, d) for step, (d, _) in enumerate(walk)]
+            expanded = [(d.depth, d.at.viewpoint) for d, _ in walk]
+            results.append(EpisodeResult(episode.instr_id, episode.scan, list(walked), walked, records, expanded))
+        return results
 
     # -- beam search (selfmon_ros.agent.beam) ---------------------------------------------
     def beam(self, chunk: Sequence[InstructionEpisode], beam_size: int) -> list[EpisodeResult]:
