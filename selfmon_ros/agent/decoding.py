@@ -229,7 +229,7 @@ def join_rows(rows: Sequence[tuple[StepOutput, Projected]]) -> tuple[StepOutput,
     return joined, _pad_cat([t.projected if isinstance(t, CandidateTable) else t for t in tables], 0.0)
 
 
-def _choice(
+def choice(
     action: int, view: View, depth: int, evaluation: Evaluation, evaluated: bool = True, rank: int | None = None
 ) -> Decision:
     """The decision to take ``action`` at ``view``: STOP, or a move to its target."""
@@ -369,7 +369,7 @@ class Decoder:
         self.state_rows = [rows[k] for k in stepped]
         for position, (k, action) in enumerate(zip(stepped, chosen.tolist(), strict=True)):
             walk = self.walks[rows[k]]
-            answers[k].append(_choice(action, views[k], walk.depth, batch.evaluation(position, self.lengths[rows[k]])))
+            answers[k].append(choice(action, views[k], walk.depth, batch.evaluation(position, self.lengths[rows[k]])))
             if action == STOP:
                 walk.finished = True
             else:
@@ -406,7 +406,7 @@ class Decoder:
             node = walk.current
             rank, action = node.tried, node.ranked[node.tried]
             node.tried += 1
-            answers[k].append(_choice(action, node.view, node.depth, node.evaluation, not answers[k], rank))
+            answers[k].append(choice(action, node.view, node.depth, node.evaluation, not answers[k], rank))
             if action == STOP:
                 walk.finished = True
                 continue

@@ -30,7 +30,7 @@ from graph_sim.formats import InstructionEpisode
 from graph_sim.panorama import N_VIEWS, ORIENTATION_REPEAT, STOP
 from graph_sim.world import World
 from selfmon_ros.agent.config import FLOAT32
-from selfmon_ros.agent.decoding import EVENT_MOVE, EVENT_STOP, GREEDY, Decision, Evaluation, View
+from selfmon_ros.agent.decoding import GREEDY, Decision, Evaluation, View, choice
 from selfmon_ros.agent.model import Encoded, SelfMonitoringAgent
 
 _NO_FEATURES = np.zeros((0, 0), dtype=np.float32)  # a recorded View needs no features
@@ -225,11 +225,7 @@ def decisions(walks: DeviceWalks, tables: Tables, lengths: Sequence[int]) -> lis
             evaluation = Evaluation(
                 log_probs[t, b], None if progress is None else progress[t][b], attention[t, b, :length]
             )
-            if action == STOP:
-                walk.append((Decision(EVENT_STOP, STOP, None, t, view, evaluation, True), None))
-            else:
-                target = tables.names[indptr[node] + action - 1]
-                pose = (tables.node_names[nodes[t + 1][b]], headings[t + 1][b], 0.0)
-                walk.append((Decision(EVENT_MOVE, action, target, t, view, evaluation, True), pose))
+            pose = None if action == STOP else (tables.node_names[nodes[t + 1][b]], headings[t + 1][b], 0.0)
+            walk.append((choice(action, view, t, evaluation), pose))
         out.append(walk)
     return out

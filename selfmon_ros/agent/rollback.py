@@ -42,7 +42,7 @@ from selfmon_ros.agent.decoding import (
     Evaluation,
     Projected,
     View,
-    _choice,
+    choice,
     evaluate,
     join_rows,
     ranked_actions,
@@ -208,12 +208,12 @@ class RollbackSearch:
     def _move(self, k: int, row: int, action: int, rank: int) -> None:
         self._walk_back(k, row)
         node, answer = self.searches[row].node, self._answers[k]
-        answer.append(_choice(action, node.view, node.depth, node.evaluation, not answer, rank))
+        answer.append(choice(action, node.view, node.depth, node.evaluation, not answer, rank))
         self.decoder.walks[row].depth = node.depth + 1
         self._moves.append((row, node.step_row, action))
 
     def _stop(self, k: int, row: int, rank: int) -> None:
         self._walk_back(k, row)
         node, answer = self.searches[row].node, self._answers[k]
-        answer.append(_choice(STOP, node.view, node.depth, node.evaluation, not answer, rank))
+        answer.append(choice(STOP, node.view, node.depth, node.evaluation, not answer, rank))
         self.decoder.walks[row].finished = True
