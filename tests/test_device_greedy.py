@@ -84,24 +84,15 @@ def test_the_step_loop_reads_no_value(vocab, world, store, episodes):
         tables = decoder.device_world.tensors()
         meta = torch.device("meta")
         on_meta = copy.deepcopy(model).to(meta)
-        walks = device_greedy.walk_greedy(
-            on_meta,
+        inputs = (
             Encoded(*(None if t is None else t.to(meta) for t in encoded)),
             {name: t.to(meta) for name, t in tables.items()},
             nodes.to(meta),
             headings.to(meta),
-            MAX_STEPS,
         )
+        walks = device_greedy.walk_greedy(on_meta, *inputs, MAX_STEPS)
         with pytest.raises((RuntimeError, NotImplementedError)):  # the guard itself is a read
-            device_greedy.walk_greedy(
-                on_meta,
-                Encoded(*(None if t is None else t.to(meta) for t in encoded)),
-                {name: t.to(meta) for name, t in tables.items()},
-                nodes.to(meta),
-                headings.to(meta),
-                MAX_STEPS,
-                until_all_stopped=True,
-            )
+            device_greedy.walk_greedy(on_meta, *inputs, MAX_STEPS, until_all_stopped=True)
     assert walks.nodes.device == meta and walks.nodes.shape == (MAX_STEPS + 1, len(chunk))
     assert walks.log_probs.shape[:2] == (MAX_STEPS, len(chunk))
 
