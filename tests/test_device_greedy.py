@@ -5,11 +5,15 @@ from __future__ import annotations
 import copy
 from collections import Counter
 
+import numpy as np
 import pytest
 import torch
 
 from agent_data import VIEW_DIM, decoding_dataset, episodes, one_torch_thread, store, vocab, world  # noqa: F401  (fixtures)
+from fixtures import make_records, make_scan
+from graph_sim.formats import InstructionEpisode
 from graph_sim.panorama import ORIENTATION_DIM
+from graph_sim.world import Scan, World
 from selfmon_ros.agent import device_greedy
 from selfmon_ros.agent.config import AgentConfig
 from selfmon_ros.agent.inference import WorldDecoder, run_inference
@@ -106,3 +110,22 @@ def test_on_device_is_greedy_with_float32_weights_only(vocab, world, store, epis
     ):
         with pytest.raises(ValueError, match="on the device decodes greedy with float32 weights"):
             run_inference(model, vocab, world, store.get, episodes[:2], mode, cfg, on_device=True)
+
+
+def test_a_world_without_edges_and_a_panorama_of_the_wrong_width(vocab):
+    solo = World({"solo": Scan.from_records("solo", make_records({"v": (0.0, 0.0, 0.0)}, []))})
+    episode = InstructionEpisode("1_0", 1, "solo", ("v",), 0.0, 0.0, "walk ahead")
+    model = agent(vocab)
+
+    def features(width: int):
+        return lambda scan, viewpoint: np.ones((36, width), dtype=np.float32)
+
+    for on_device in (False, True):  # STOP is the only action
+        result = run_inference(
+            model, vocab, solo, features(VIEW_DIM), [episode], "greedy", model.cfg, on_device=on_device
+        )
+        assert result.episodes[0].final == [("v", 0.0, 0.0)] and result.episodes[0].records[0]["event"] == "stop"
+    star = World({"star": make_scan("star")})
+    wide = InstructionEpisode("2_0", 2, "star", ("c", "n"), 0.0, 2.0, "walk ahead")
+    with pytest.raises(ValueError, match=r"scan 'star', viewpoint '\w+': view features have shape \(36, 17\)"):
+        run_inference(model, vocab, star, features(VIEW_DIM + 1), [wide], "greedy", model.cfg, on_device=True)

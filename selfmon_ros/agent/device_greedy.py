@@ -48,8 +48,11 @@ def resolve_on_device(on_device: bool | None, device: torch.device, mode: str, p
 class DeviceWorld:
     """Candidate tables and candidate view features of registered scans, as device tensors."""
 
-    def __init__(self, world: World, features: FeatureSource, device: torch.device, use_vision: bool = True) -> None:
-        self.world, self.features, self.device, self.use_vision = world, features, device, use_vision
+    def __init__(
+        self, world: World, features: FeatureSource, view_dim: int, device: torch.device, use_vision: bool = True
+    ) -> None:
+        self.world, self.features, self.view_dim, self.device = world, features, view_dim, device
+        self.use_vision = use_vision
         self.tables = Tables.empty()
         self.offsets: dict[str, int] = {}  # scan name -> its first global node id
         self._visual: list[np.ndarray] = []
@@ -77,29 +80,34 @@ class DeviceWorld:
                 if rows.start == rows.stop:
                     continue
                 panorama = np.asarray(self.features(name, viewpoint), dtype=np.float32)
-                if panorama.ndim != 2 or panorama.shape[0] != N_VIEWS:
+                if panorama.shape != (N_VIEWS, self.view_dim):
                     raise ValueError(
-                        f"scan {name!r}, viewpoint {viewpoint!r}: view features must have shape (36, D), "
-                        f"got {panorama.shape}"
+                        f"scan {name!r}, viewpoint {viewpoint!r}: view features have shape {panorama.shape}, "
+                        f"expected ({N_VIEWS}, {self.view_dim})"
                     )
                 self._visual.append(panorama[views[rows]])
 
     def clear(self) -> None:
-        self.__init__(self.world, self.features, self.device, self.use_vision)
+        self.__init__(self.world, self.features, self.view_dim, self.device, self.use_vision)
 
     def tensors(self) -> dict[str, Tensor]:
         """The tables as device tensors (uploaded again after a registration)."""
         if self._uploaded is None or self._uploaded[0] is not self.tables:
             t, device = self.tables, self.device
-            visual = np.concatenate(self._visual) if self._visual else np.zeros((0, 0), dtype=np.float32)
+            # One row past the last candidate, never real: the padded columns of a step read it.
+            visual = np.concatenate([*self._visual, np.zeros((1, self.view_dim), dtype=np.float32)])
             if not self.use_vision:
                 visual = np.zeros_like(visual)
             counts = np.diff(t.indptr)
+
+            def padded(values: np.ndarray) -> Tensor:
+                return torch.as_tensor(np.append(values, np.zeros(1, dtype=values.dtype)), device=device)
+
             uploaded = {
                 "indptr": torch.as_tensor(t.indptr, device=device),
-                "neighbours": torch.as_tensor(t.neighbours, device=device),
-                "headings": torch.as_tensor(t.headings, device=device),
-                "elevations": torch.as_tensor(t.elevations, device=device),
+                "neighbours": padded(t.neighbours),
+                "headings": padded(t.headings),
+                "elevations": padded(t.elevations),
                 "visual": torch.as_tensor(visual, device=device),
                 "columns": torch.arange(int(counts.max()) if len(counts) else 0, device=device),
             }
@@ -144,7 +152,7 @@ def walk_greedy(
     The model must be in eval mode (g(v) is taken row by row over the full padded width).
     """
     indptr, neighbours, visual, columns = tables["indptr"], tables["neighbours"], tables["visual"], tables["columns"]
-    last_row = max(len(neighbours) - 1, 0)
+    last_row = len(neighbours) - 1  # the padding row
     encoded = model.with_keys(encoded)
     state = model.initial_state(encoded)
     walking = torch.ones_like(nodes, dtype=torch.bool)
@@ -160,7 +168,7 @@ def walk_greedy(
         candidates = torch.cat([visual[rows], code.to(visual.dtype)], dim=-1) * real.unsqueeze(-1)
         stop_row = candidates.new_zeros(candidates.shape[0], 1, candidates.shape[-1])
         candidates = torch.cat([stop_row, candidates], dim=1)
-        mask = torch.cat([torch.ones_like(real[:, :1]), real], dim=1)
+        mask = torch.cat([real.new_ones(real.shape[0], 1), real], dim=1)
         projected = model.project(candidates) * mask.unsqueeze(-1)
         out = model.step(encoded, state, projected, mask)
         chosen = out.logits.argmax(dim=1)

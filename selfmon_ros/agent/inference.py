@@ -33,7 +33,7 @@ from graph_sim import formats
 from graph_sim.env import FeatureSource
 from graph_sim.formats import InstructionEpisode, TrajectoryStep
 from graph_sim.metrics import EpisodeMetrics, aggregate, score_walks
-from graph_sim.panorama import STOP, Candidate, candidate_features, navigable
+from graph_sim.panorama import ORIENTATION_DIM, STOP, Candidate, candidate_features, navigable
 from graph_sim.world import Scan, World
 from selfmon_ros.agent import device_greedy
 from selfmon_ros.agent.batching import encode_instructions
@@ -262,7 +262,8 @@ class WorldDecoder:
         # Candidates and view per pose key: a memo of the world's observations, bounded like the cache.
         self.observed: dict[tuple[str, str, float, float], tuple[list[Candidate], View]] = {}
         self.headings: dict[str, Headings] = {}
-        self.device_world = DeviceWorld(world, features, self.device, cfg.use_vision)  # filled by walk_on_device
+        view_dim = cfg.feature_dim - ORIENTATION_DIM
+        self.device_world = DeviceWorld(world, features, view_dim, self.device, cfg.use_vision)  # for walk_on_device
 
     def clear(self) -> None:
         """Forget cached poses (between batches, to bound memory)."""
