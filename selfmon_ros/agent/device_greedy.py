@@ -17,6 +17,7 @@ runs the loop on the meta device, where any read of a value fails).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -156,7 +157,7 @@ def walk_greedy(
     encoded = model.with_keys(encoded)
     state = model.initial_state(encoded)
     walking = torch.ones_like(nodes, dtype=torch.bool)
-    history = {name: [] for name in ("nodes", "headings", "chosen", "walking", "log_probs", "progress", "attention")}
+    history: dict[str, list] = {field.name: [] for field in dataclasses.fields(DeviceWalks)}
     for _ in range(max_steps):
         first = indptr[nodes]
         real = columns.unsqueeze(0) < (indptr[nodes + 1] - first).unsqueeze(1)  # (B, K)
@@ -176,7 +177,7 @@ def walk_greedy(
             history[name].append(value)
         history["log_probs"].append(torch.log_softmax(out.logits.double(), dim=1))
         history["progress"].append(None if out.progress is None else out.progress.double())
-        history["attention"].append(out.text_attention)
+        history["text_attention"].append(out.text_attention)
         state = model.advance(out, projected, chosen)
         moving = walking & (chosen != STOP)
         taken = (first + chosen - 1).clamp(min=0, max=last_row)
@@ -187,16 +188,7 @@ def walk_greedy(
             break
     history["nodes"].append(nodes)
     history["headings"].append(headings)
-    stacked = {name: None if None in values else torch.stack(values) for name, values in history.items()}
-    return DeviceWalks(
-        stacked["nodes"],
-        stacked["headings"],
-        stacked["chosen"],
-        stacked["walking"],
-        stacked["log_probs"],
-        stacked["progress"],
-        stacked["attention"],
-    )
+    return DeviceWalks(**{name: None if values[0] is None else torch.stack(values) for name, values in history.items()})
 
 
 def start_poses(world: DeviceWorld, chunk: Sequence[InstructionEpisode]) -> tuple[Tensor, Tensor]:
