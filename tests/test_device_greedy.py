@@ -129,3 +129,23 @@ def test_a_world_without_edges_and_a_panorama_of_the_wrong_width(vocab):
     wide = InstructionEpisode("2_0", 2, "star", ("c", "n"), 0.0, 2.0, "walk ahead")
     with pytest.raises(ValueError, match=r"scan 'star', viewpoint '\w+': view features have shape \(36, 17\)"):
         run_inference(model, vocab, star, features(VIEW_DIM + 1), [wide], "greedy", model.cfg, on_device=True)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_on_a_gpu_the_step_loop_never_synchronises_and_walks_as_the_host_decoder(vocab, world, store, episodes):
+    model = agent(vocab).cuda()
+    decoder = WorldDecoder(model, vocab, world, store.get, model.cfg)
+    chunk = episodes[:8]
+    with torch.no_grad():
+        encoded, _ = decoder.encode(chunk)
+        nodes, headings = device_greedy.start_poses(decoder.device_world, chunk)
+        tables = decoder.device_world.tensors()
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode("error")  # a synchronising call raises
+        try:
+            device_greedy.walk_greedy(model, encoded, tables, nodes, headings, MAX_STEPS)
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    host = run_inference(model, vocab, world, store.get, episodes, "greedy", model.cfg, on_device=False)
+    device = run_inference(model, vocab, world, store.get, episodes, "greedy", model.cfg)  # the default on cuda
+    assert [e.final for e in host.episodes] == [e.final for e in device.episodes]
