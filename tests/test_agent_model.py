@@ -174,6 +174,25 @@ def test_stop_is_always_selectable_and_padding_projects_to_zero() -> None:
         model.step(encoded, model.initial_state(encoded), projected, mask[:, :2])
 
 
+def test_projecting_the_real_rows_by_index_is_projecting_them_by_mask() -> None:
+    """Training projects the rows the host counted (no boolean indexing on the device): same values,
+    batch-norm statistics and gradients."""
+    torch.manual_seed(4)
+    cfg = tiny(feature_dropout=0.0)
+    _, _, features, mask = make_batch(cfg, counts=[3, 1, 4], lengths=[4, 4, 4])
+    results = []
+    for real_rows in (None, mask.flatten().nonzero().squeeze(1)):
+        torch.manual_seed(5)
+        model = SelfMonitoringAgent(cfg, VOCAB).train()
+        leaf = features.clone().requires_grad_(True)
+        projected = model.project(leaf, mask, real_rows)
+        (projected * torch.arange(projected.numel()).view_as(projected)).sum().backward()
+        stats = [model.project_features[k].running_mean.clone() for k in (0, 2)]
+        results.append((projected.detach(), leaf.grad, model.project_features[1].weight.grad, *stats))
+    for by_mask, by_index in zip(*results, strict=True):
+        assert torch.equal(by_mask, by_index)
+
+
 def test_text_attention_ignores_padded_words() -> None:
     torch.manual_seed(3)
     cfg = tiny(encoder_dropout=0.0)

@@ -358,11 +358,13 @@ class SelfMonitoringAgent(nn.Module):
         return DecoderState(encoded.h, encoded.c, encoded.h.new_zeros(batch, self.cfg.projected))
 
     # -- candidates --------------------------------------------------------------------
-    def project(self, candidates: Tensor, mask: Tensor | None = None) -> Tensor:
+    def project(self, candidates: Tensor, mask: Tensor | None = None, real_rows: Tensor | None = None) -> Tensor:
         """g(v) of (B, K+1, F) candidate features -> (B, K+1, P).
 
         With ``mask`` (B, K+1) only real rows go through g (so batch-norm statistics ignore
-        padding) and padded rows come out exactly 0.
+        padding) and padded rows come out exactly 0. ``real_rows``, the flat indices of
+        ``mask``'s True entries (computed on the host), picks the same rows without the
+        device having to count them (boolean indexing waits for a GPU).
         """
         if candidates.dim() != 3 or candidates.shape[-1] != self.cfg.feature_dim:
             raise ValueError(f"candidates must be (B, K+1, {self.cfg.feature_dim}), got {tuple(candidates.shape)}")
@@ -372,7 +374,11 @@ class SelfMonitoringAgent(nn.Module):
             flat = self._project_rows(candidates.reshape(-1, candidates.shape[-1]))
             return flat.view(*candidates.shape[:2], -1)
         out = candidates.new_zeros(*candidates.shape[:2], self.cfg.projected)
-        out[mask] = self._project_rows(candidates[mask])
+        if real_rows is None:
+            out[mask] = self._project_rows(candidates[mask])
+            return out
+        flat = out.view(-1, self.cfg.projected)
+        flat[real_rows] = self._project_rows(candidates.reshape(-1, candidates.shape[-1])[real_rows])
         return out
 
     def _project_rows(self, rows: Tensor) -> Tensor:
@@ -494,11 +500,14 @@ class SelfMonitoringAgent(nn.Module):
         return StepOutput(logits, None, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
 
 
-def loss_terms(output: StepOutput, target_action: Tensor, target_progress: Tensor, active: Tensor) -> LossTerms:
-    """Per-step loss sums over ``active`` (B,) rows; raises if a target action is masked."""
+def loss_terms(
+    output: StepOutput, target_action: Tensor, target_progress: Tensor, active: Tensor, check_targets: bool = True
+) -> LossTerms:
+    """Per-step loss sums over ``active`` (B,) rows; raises if a target action is masked (``check_targets``:
+    a read of the logits, which training does on the host instead)."""
     active = active.bool()
     target_logits = output.logits.gather(1, target_action.unsqueeze(1)).squeeze(1)
-    if bool((torch.isneginf(target_logits) & active).any()):
+    if check_targets and bool((torch.isneginf(target_logits) & active).any()):
         bad = torch.nonzero(torch.isneginf(target_logits) & active).flatten().tolist()
         raise ValueError(f"target action is a padded (masked) candidate in rows {bad}")
     weights = active.to(output.logits.dtype)

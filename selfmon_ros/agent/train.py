@@ -96,8 +96,8 @@ class BatchSampler:
 
 def choose_actions(logits: torch.Tensor, teacher: torch.Tensor, feedback: str) -> torch.Tensor:
     """The next action per episode: sampled from the policy, the teacher's, or the argmax."""
-    if feedback == "sample":
-        return torch.distributions.Categorical(logits=logits).sample()
+    if feedback == "sample":  # unvalidated: checking the logits would read them back
+        return torch.distributions.Categorical(logits=logits, validate_args=False).sample()
     if feedback == "teacher":
         return teacher
     if feedback == "argmax":
@@ -105,11 +105,24 @@ def choose_actions(logits: torch.Tensor, teacher: torch.Tensor, feedback: str) -
     raise ValueError(f"unknown feedback {feedback!r}")
 
 
-def _observation_targets(observations: Sequence[Observation], device: torch.device) -> tuple[torch.Tensor, ...]:
-    teacher = torch.tensor([o.teacher_action for o in observations], dtype=torch.long, device=device)
-    progress = torch.tensor([o.progress for o in observations], dtype=torch.float32, device=device)
-    active = torch.tensor([not o.done for o in observations], dtype=torch.bool, device=device)
-    return teacher, progress, active
+def _step_inputs(observations: Sequence[Observation], cfg: AgentConfig) -> tuple[torch.Tensor, ...]:
+    """One step's host tensors: candidates, mask, their real rows (flat), teacher actions, progress targets, active."""
+    features, mask = collate_candidates(observations, cfg.feature_dim, cfg.use_vision)
+    teacher = torch.tensor([o.teacher_action for o in observations], dtype=torch.long)
+    progress = torch.tensor([o.progress for o in observations], dtype=torch.float32)
+    active = torch.tensor([not o.done for o in observations], dtype=torch.bool)
+    padded = active & (teacher >= mask.sum(dim=1))
+    if bool(padded.any()):  # checked here, on the host, so the loss need not read its logits back
+        o = observations[int(padded.nonzero()[0])]
+        raise ValueError(f"episode {o.instr_id} at {o.viewpoint}: teacher action {o.teacher_action} is padding")
+    return features, mask, mask.flatten().nonzero().squeeze(1), teacher, progress, active
+
+
+def _to_device(tensors: Sequence[torch.Tensor], device: torch.device) -> list[torch.Tensor]:
+    """Host tensors on ``device``; to a GPU from pinned memory, so the copy does not wait for the GPU."""
+    if device.type != "cuda":
+        return [t.to(device) for t in tensors]
+    return [t.pin_memory().to(device, non_blocking=True) for t in tensors]
 
 
 def train_iteration(
@@ -130,26 +143,28 @@ def train_iteration(
     with watch("batching"):
         tokens, lengths, _ = encode_instructions(vocab, [e.instruction for e in episodes], cfg.max_words)
     with watch("model"):
-        encoded = model.encode(tokens.to(device), lengths.to(device))
+        encoded = model.encode(tokens.to(device), lengths)  # lengths stay on the host, where packing reads them
         state = model.initial_state(encoded)
     ce_sum = mse_sum = torch.zeros((), device=device)
     count = correct = torch.zeros((), device=device)
     for _ in range(cfg.max_steps):
+        # On a GPU the step reads nothing back but the actions the (numpy) environment takes: with
+        # teacher forcing not even those.
         with watch("batching"):
-            features, mask = collate_candidates(observations, cfg.feature_dim, cfg.use_vision)
-            teacher, progress_target, active = _observation_targets(observations, device)
+            host = _step_inputs(observations, cfg)
+            features, mask, real_rows, teacher, progress_target, active = _to_device(host, device)
+            host_teacher = host[3]
         with watch("model"):
-            features, mask = features.to(device), mask.to(device)
-            projected = model.project(features, mask)
+            projected = model.project(features, mask, real_rows)
             output = model.step(encoded, state, projected, mask)
-            terms = loss_terms(output, teacher, progress_target, active)
+            terms = loss_terms(output, teacher, progress_target, active, check_targets=False)
             ce_sum, mse_sum, count = ce_sum + terms.cross_entropy, mse_sum + terms.progress_mse, count + terms.count
             with torch.no_grad():
                 correct = correct + ((output.logits.argmax(dim=1) == teacher) & active).sum()
                 chosen = choose_actions(output.logits, teacher, cfg.feedback)
             state = model.advance(output, projected, chosen)
         with watch("env"):
-            observations = env.step(chosen.tolist())
+            observations = env.step((host_teacher if cfg.feedback == "teacher" else chosen).tolist())
         if env.done:
             break
     with watch("model"):
