@@ -326,6 +326,11 @@ def test_cli_eval_on_device_writes_the_host_decoders_files_and_refuses_other_mod
     assert ", on the device" not in capsys.readouterr().out  # the CPU default observes on the host
     assert main([*argv, "--out", str(tmp_path / "device"), "--on-device"]) == 0
     assert ", on the device" in capsys.readouterr().out
+    records = [
+        [(r["instr_id"], r["step"], r["viewpoint"], r["action"], r["event"]) for r in map(json.loads, lines)]
+        for lines in (open(tmp_path / d / "val_unseen" / "greedy_records.jsonl") for d in ("host", "device"))
+    ]
+    assert records[0] == records[1] and records[0]
     for kind in ("submission", "final"):
         host, device = (
             formats.load_submission(tmp_path / d / "val_unseen" / f"greedy_{kind}.json") for d in ("host", "device")
@@ -336,7 +341,7 @@ def test_cli_eval_on_device_writes_the_host_decoders_files_and_refuses_other_mod
 
 
 @pytest.mark.parametrize(
-    ("feedback", "first_read"), [("teacher", "totals"), ("sample", "chosen"), ("argmax", "chosen")]
+    ("feedback", "first_read"), [("teacher", "totals"), ("sample", "env.step"), ("argmax", "env.step")]
 )
 def test_a_training_step_reads_back_only_the_actions_the_environment_takes(dataset: Path, feedback, first_read) -> None:
     """On the meta device a tensor has no data, so the first read of a value raises: with teacher
@@ -385,3 +390,41 @@ def test_a_teacher_action_on_padding_is_refused_on_the_host_naming_the_episode(d
     bad = dataclasses.replace(observations[1], teacher_action=observations[1].action_count)
     with pytest.raises(ValueError, match=rf"episode {bad.instr_id} at {bad.viewpoint}: teacher action \d+ is padding"):
         _step_inputs([observations[0], bad, observations[2]], cfg)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize(("feedback", "per_step"), [("teacher", 0), ("sample", 1)])
+def test_on_a_gpu_a_training_step_synchronises_only_for_the_actions(dataset: Path, feedback, per_step) -> None:
+    """Synchronising calls between two of the environment's steps, counted by torch's sync debug mode."""
+    import warnings
+
+    from graph_sim.env import BatchEnv
+    from selfmon_ros.agent.distributed import Distributed
+    from selfmon_ros.agent.model import SelfMonitoringAgent
+    from selfmon_ros.agent.runlog import Stopwatch
+    from selfmon_ros.agent.train import train_iteration
+
+    data = load_dataset_splits(dataset, ["train"])
+    episodes = data.splits["train"][:8]
+    vocab = Vocabulary.build([e.instruction for e in episodes])
+    cfg = tiny_config(feedback=feedback, device="cuda")
+    model = SelfMonitoringAgent(cfg, len(vocab)).cuda()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+    env = BatchEnv(data.world, data.feature, max_steps=cfg.max_steps)
+    seen: list[int] = []
+    step = env.step
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+
+        def counted(actions):
+            seen.append(len(caught))
+            return step(actions)
+
+        env.step = counted
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            train_iteration(model, optimizer, env, vocab, cfg, episodes, Distributed(), Stopwatch())
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    assert len(seen) >= 2
+    assert [b - a for a, b in zip(seen, seen[1:], strict=False)] == [per_step] * (len(seen) - 1)

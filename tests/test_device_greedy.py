@@ -16,6 +16,7 @@ from graph_sim.panorama import ORIENTATION_DIM
 from graph_sim.world import Scan, World
 from selfmon_ros.agent import device_greedy
 from selfmon_ros.agent.config import AgentConfig
+from selfmon_ros.agent.device_greedy import DeviceWorld
 from selfmon_ros.agent.inference import WorldDecoder, run_inference
 from selfmon_ros.agent.model import Encoded, SelfMonitoringAgent
 
@@ -129,6 +130,17 @@ def test_a_world_without_edges_and_a_panorama_of_the_wrong_width(vocab):
     wide = InstructionEpisode("2_0", 2, "star", ("c", "n"), 0.0, 2.0, "walk ahead")
     with pytest.raises(ValueError, match=r"scan 'star', viewpoint '\w+': view features have shape \(36, 17\)"):
         run_inference(model, vocab, star, features(VIEW_DIM + 1), [wide], "greedy", model.cfg, on_device=True)
+    both = World({"solo": solo["solo"], "star": star["star"]})
+
+    def narrow_star(scan: str, viewpoint: str) -> np.ndarray:
+        return np.ones((36, VIEW_DIM + (scan == "star")), dtype=np.float32)
+
+    tables = DeviceWorld(both, narrow_star, VIEW_DIM, torch.device("cpu"))
+    with pytest.raises(ValueError, match="scan 'star'"):
+        tables.register(["solo", "star"])
+    assert not tables.offsets and len(tables) == 0  # a refused registration leaves nothing behind
+    tables.register(["solo"])
+    assert tables.offsets == {"solo": 0} and len(tables.tensors()["neighbours"]) == 1  # the padding row
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
@@ -148,4 +160,6 @@ def test_on_a_gpu_the_step_loop_never_synchronises_and_walks_as_the_host_decoder
             torch.cuda.set_sync_debug_mode("default")
     host = run_inference(model, vocab, world, store.get, episodes, "greedy", model.cfg, on_device=False)
     device = run_inference(model, vocab, world, store.get, episodes, "greedy", model.cfg)  # the default on cuda
-    assert [e.final for e in host.episodes] == [e.final for e in device.episodes]
+    for a, b in zip(host.episodes, device.episodes, strict=True):
+        assert (a.final, a.leaderboard, a.expanded) == (b.final, b.leaderboard, b.expanded)
+        assert_same_records(a.records, b.records)

@@ -63,21 +63,21 @@ class DeviceWorld:
         return len(self.tables.neighbours)  # candidate rows held
 
     def register(self, scans: Sequence[str]) -> None:
-        """Tabulate scans not seen yet (their panoramas are read once, here)."""
+        """Tabulate scans not seen yet (their panoramas are read once, here); all or nothing."""
         new = [name for name in dict.fromkeys(scans) if name not in self.offsets]
         if not new:
             return
         graphs = [self.world[name] for name in new]
-        first = len(self.tables.node_names)
+        offsets, first = {}, len(self.tables.node_names)
         for name, scan in zip(new, graphs, strict=True):
-            self.offsets[name] = first
+            offsets[name] = first
             first += len(scan)
-        self.tables = self.tables.extended(graphs)
-        indptr, views = self.tables.indptr, self.tables.views
+        tables = self.tables.extended(graphs)
+        visual = []
         for name, scan in zip(new, graphs, strict=True):
             for local, viewpoint in enumerate(scan.viewpoints):
-                node = self.offsets[name] + local
-                rows = slice(indptr[node], indptr[node + 1])
+                node = offsets[name] + local
+                rows = slice(tables.indptr[node], tables.indptr[node + 1])
                 if rows.start == rows.stop:
                     continue
                 panorama = np.asarray(self.features(name, viewpoint), dtype=np.float32)
@@ -86,7 +86,10 @@ class DeviceWorld:
                         f"scan {name!r}, viewpoint {viewpoint!r}: view features have shape {panorama.shape}, "
                         f"expected ({N_VIEWS}, {self.view_dim})"
                     )
-                self._visual.append(panorama[views[rows]])
+                visual.append(panorama[tables.views[rows]])
+        self.tables = tables
+        self.offsets.update(offsets)
+        self._visual.extend(visual)
 
     def clear(self) -> None:
         self.__init__(self.world, self.features, self.view_dim, self.device, self.use_vision)
@@ -94,6 +97,7 @@ class DeviceWorld:
     def tensors(self) -> dict[str, Tensor]:
         """The tables as device tensors (uploaded again after a registration)."""
         if self._uploaded is None or self._uploaded[0] is not self.tables:
+            self._uploaded = None  # the old tensors go before the new ones come
             t, device = self.tables, self.device
             # One row past the last candidate, never real: the padded columns of a step read it.
             visual = np.concatenate([*self._visual, np.zeros((1, self.view_dim), dtype=np.float32)])
@@ -129,7 +133,7 @@ class DeviceWalks:
     text_attention: Tensor  # (T, B, L)
 
     def to_host(self) -> DeviceWalks:
-        """One copy of everything (the only read of the batch's values)."""
+        """Everything on the host: the batch's one read back (a copy per tensor)."""
         return DeviceWalks(*(None if t is None else t.cpu() for t in vars(self).values()))
 
 
@@ -152,6 +156,8 @@ def walk_greedy(
 
     The model must be in eval mode (g(v) is taken row by row over the full padded width).
     """
+    if model.training or max_steps < 1:
+        raise ValueError(f"walk_greedy needs a model in eval mode and max_steps >= 1, got max_steps {max_steps}")
     indptr, neighbours, visual, columns = tables["indptr"], tables["neighbours"], tables["visual"], tables["columns"]
     last_row = len(neighbours) - 1  # the padding row
     encoded = model.with_keys(encoded)

@@ -96,8 +96,11 @@ class BatchSampler:
 
 def choose_actions(logits: torch.Tensor, teacher: torch.Tensor, feedback: str) -> torch.Tensor:
     """The next action per episode: sampled from the policy, the teacher's, or the argmax."""
-    if feedback == "sample":  # unvalidated: checking the logits would read them back
-        return torch.distributions.Categorical(logits=logits, validate_args=False).sample()
+    if feedback == "sample":
+        # What torch.multinomial does for one sample (the same draws), minus its checks of the
+        # probabilities, which read them back: argmax of p / q with q ~ Exp(1).
+        probs = torch.distributions.Categorical(logits=logits, validate_args=False).probs
+        return (probs / torch.empty_like(probs).exponential_(1)).argmax(dim=1)
     if feedback == "teacher":
         return teacher
     if feedback == "argmax":
