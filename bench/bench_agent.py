@@ -23,7 +23,10 @@ training loss and gradients with dropout off). Timings are best-of-N with the me
 alongside, model and reference interleaved round by round, because the machine may be
 shared.
 
-    .venv/bin/python bench/bench_agent.py [--threads 1 2] [--repeats 7] [--batch 64] [--steps 10]
+    .venv/bin/python bench/bench_agent.py [--threads 1 2] [--repeats 7] [--batch 64] [--steps 10] [--device cuda]
+
+On a GPU (``--device cuda``) both run there, every timing waits for the device to finish,
+and the float16 / int8 weights (CPU kernels) are left out.
 """
 
 from __future__ import annotations
@@ -80,7 +83,7 @@ class NaiveAgent:
 
     def encode(self, tokens: torch.Tensor, lengths: list[int]):
         m = self.m
-        mask = torch.zeros(tokens.shape, dtype=torch.bool)
+        mask = torch.zeros(tokens.shape, dtype=torch.bool, device=tokens.device)
         for b, n in enumerate(lengths):
             mask[b, :n] = True
         embedded = m.encoder_dropout(m.embedding(tokens))
@@ -94,7 +97,7 @@ class NaiveAgent:
     def project(self, features: torch.Tensor, counts: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
         """g(v) over the whole padded tensor; batch-norm statistics from the real rows only."""
         bn_in, fc, bn_out, dropout, relu = self.m.project_features
-        mask = torch.zeros(features.shape[:2], dtype=torch.bool)
+        mask = torch.zeros(features.shape[:2], dtype=torch.bool, device=features.device)
         for b, n in enumerate(counts):
             mask[b, :n] = True
         x = self.naive_batch_norm(bn_in, features, mask)
@@ -112,13 +115,13 @@ class NaiveAgent:
 
     def step(self, context, words_mask, h, c, prev_action, projected, counts: list[int]):
         m, cfg = self.m, self.cfg
-        action_mask = torch.zeros(projected.shape[:2], dtype=torch.bool)
-        visual_mask = torch.zeros(projected.shape[:2], dtype=torch.bool)
+        action_mask = torch.zeros(projected.shape[:2], dtype=torch.bool, device=projected.device)
+        visual_mask = torch.zeros(projected.shape[:2], dtype=torch.bool, device=projected.device)
         for b, n in enumerate(counts):
             action_mask[b, :n] = True
             visual_mask[b, 1:n] = True
         # textual attention over PE(x)
-        keys = context + positional_encoding(context.shape[1], cfg.hidden)
+        keys = context + positional_encoding(context.shape[1], cfg.hidden).to(context.device)
         scores = torch.bmm(keys, m.text_query(h).unsqueeze(2)).squeeze(2)
         alpha = torch.softmax(scores.masked_fill(~words_mask, -math.inf), dim=1)
         text = torch.bmm(alpha.unsqueeze(1), context).squeeze(1)
@@ -178,6 +181,14 @@ class Workload:
             self.actions.append((torch.rand(batch, generator=gen) * n).long())
         self.progress_targets = torch.rand(steps, batch, generator=gen)
 
+    def to(self, device: torch.device) -> Workload:
+        """The same inputs on ``device`` (lengths stay on the host, where packing reads them)."""
+        self.tokens = self.tokens.to(device)
+        self.features = [f.to(device) for f in self.features]
+        self.actions = [a.to(device) for a in self.actions]
+        self.progress_targets = self.progress_targets.to(device)
+        return self
+
 
 def model_decode(model: SelfMonitoringAgent, w: Workload, encoded, source: Callable, precision: str = FLOAT32) -> list:
     """The model's decoder loop; ``source(t, features, mask)`` gives step t's candidates (tables in ``precision``)."""
@@ -185,6 +196,7 @@ def model_decode(model: SelfMonitoringAgent, w: Workload, encoded, source: Calla
     outputs = []
     for t, feats in enumerate(w.features):
         mask = torch.arange(feats.shape[1])[None] < torch.from_numpy(w.counts[t])[:, None]
+        mask = mask.to(feats.device)
         projected = source(t, feats, mask)
         if isinstance(projected, CandidateTable):
             out = folded.step(model, encoded, state, projected, mask, precision)
@@ -232,7 +244,7 @@ def naive_episode(naive: NaiveAgent, w: Workload) -> list:
 
 
 def episode_loss(outputs: list, w: Workload, cfg: AgentConfig) -> torch.Tensor:
-    active = torch.ones(len(w.lengths), dtype=torch.bool)
+    active = torch.ones(len(w.lengths), dtype=torch.bool, device=w.tokens.device)
     terms = []
     for t, out in enumerate(outputs):
         if not isinstance(out, StepOutput):  # naive: (logits, progress)
@@ -242,7 +254,7 @@ def episode_loss(outputs: list, w: Workload, cfg: AgentConfig) -> torch.Tensor:
 
 
 def model_output_like(logits: torch.Tensor, progress: torch.Tensor) -> StepOutput:
-    empty = torch.zeros(0)
+    empty = logits.new_zeros(0)
     return StepOutput(logits, progress, empty, empty, DecoderState(empty, empty, empty))
 
 
@@ -309,13 +321,21 @@ def precision_agreement(model: SelfMonitoringAgent, w: Workload) -> str:
     return "; ".join(parts)
 
 
+def _finish() -> None:
+    """Wait for queued GPU work, so a timing covers it (nothing on the CPU)."""
+    if torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
 def timed(fn: Callable[[], object], repeats: int, inner: int) -> list[float]:
     """Seconds per call of ``fn`` for each of ``repeats`` rounds of ``inner`` calls."""
     out = []
     for _ in range(repeats):
+        _finish()
         start = time.perf_counter()
         for _ in range(inner):
             fn()
+        _finish()
         out.append((time.perf_counter() - start) / inner)
     return out
 
@@ -337,7 +357,10 @@ def main() -> int:
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu", help="where both implementations run (cpu, cuda)")
     args = parser.parse_args()
+    device = torch.device(args.device)
+    precisions = WEIGHT_PRECISIONS if device.type == "cpu" else (FLOAT32,)  # low precision: CPU kernels
 
     tmp = None
     root = args.dataset or default_dataset_dir()
@@ -352,21 +375,21 @@ def main() -> int:
 
     torch.manual_seed(args.seed)
     cfg = AgentConfig.preset("paper")
-    model = SelfMonitoringAgent(cfg, VOCAB_SIZE)
-    train_w = Workload(cfg, train_counts, args.seed)
-    infer_w = Workload(cfg, walk_counts, args.seed + 1)
+    model = SelfMonitoringAgent(cfg, VOCAB_SIZE).to(device)
+    train_w = Workload(cfg, train_counts, args.seed).to(device)
+    infer_w = Workload(cfg, walk_counts, args.seed + 1).to(device)
     # give batch norm realistic running statistics before eval timings
     model.train()
     with torch.no_grad():
         model_episode(model, train_w)
     naive = NaiveAgent(model)
     agreement = check_agreement(model, train_w, infer_w)
-    rounding = precision_agreement(model, infer_w)
+    rounding = precision_agreement(model, infer_w) if device.type == "cpu" else "float32 weights only"
 
     real = train_counts.sum() / train_counts.size
     print(
         f"paper preset ({sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters), torch "
-        f"{torch.__version__}, {os.cpu_count()} CPUs; {agreement}; {rounding}"
+        f"{torch.__version__}, {os.cpu_count()} CPUs, on {device}; {agreement}; {rounding}"
     )
     print(
         f"training batch: {args.batch} x {args.steps} steps, actions per row mean {real:.2f}, padded width per "
@@ -389,7 +412,7 @@ def main() -> int:
             for _ in range(warm.table_after):  # fill: g(v) and a table per viewpoint of the walk
                 model_episode(model, infer_w, warm, keys)
             assert warm.tables_built == steps
-            masks = [torch.ones(1, int(n), dtype=torch.bool) for n in walk_counts[:, 0]]
+            masks = [torch.ones(1, int(n), dtype=torch.bool, device=device) for n in walk_counts[:, 0]]
             projected = [model.project(f, m) for f, m in zip(infer_w.features, masks, strict=False)]
 
             def cold_steps(precision: str) -> list:  # every viewpoint new: g(v) (and a table) at every step
@@ -404,7 +427,7 @@ def main() -> int:
                 "naive_step": lambda: naive_decode(naive, infer_w, naive_encoded),
                 "naive_episode": lambda: naive_episode(naive, infer_w),
             }
-            for precision in WEIGHT_PRECISIONS:
+            for precision in precisions:
                 fns[f"cold_step_{precision}"] = lambda p=precision: cold_steps(p)
                 fns[f"episode_cold_{precision}"] = lambda p=precision: model_episode(
                     model, infer_w, ProjectionCache(model, precision=p), keys, fold=False
@@ -423,8 +446,8 @@ def main() -> int:
                 for name, p in model.named_parameters()
                 if not name.startswith(("encoder.", "embedding.", "init_state."))
             )
-            weights = torch.randn(step_bytes // (4 * 1024), 1024)
-            vector = torch.randn(1, weights.shape[0])
+            weights = torch.randn(step_bytes // (4 * 1024), 1024, device=device)
+            vector = torch.randn(1, weights.shape[0], device=device)
             read_bound = timed(lambda: vector @ weights, args.repeats, inner=20)
         model.train()
 
@@ -465,7 +488,7 @@ def main() -> int:
                     inference["naive_step"],
                     steps,
                 )
-                for precision in WEIGHT_PRECISIONS
+                for precision in precisions
             ),
             *(
                 (
@@ -474,7 +497,7 @@ def main() -> int:
                     inference["naive_episode"],
                     1,
                 )
-                for precision in WEIGHT_PRECISIONS
+                for precision in precisions
             ),
             (
                 f"training ms/episode, batch {args.batch}, {steps} steps, fwd+bwd",
