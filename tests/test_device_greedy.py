@@ -84,9 +84,7 @@ def test_the_step_loop_reads_no_value(vocab, world, store, episodes):
     decoder = WorldDecoder(model, vocab, world, store.get, model.cfg)
     chunk = episodes[:4]
     with torch.no_grad():
-        encoded, _ = decoder.encode(chunk)
-        nodes, headings = device_greedy.start_poses(decoder.device_world, chunk)
-        tables = decoder.device_world.tensors()
+        encoded, _, (tables, nodes, headings) = decoder.device_inputs(chunk)
         meta = torch.device("meta")
         on_meta = copy.deepcopy(model).to(meta)
         inputs = (
@@ -149,13 +147,11 @@ def test_on_a_gpu_the_step_loop_never_synchronises_and_walks_as_the_host_decoder
     decoder = WorldDecoder(model, vocab, world, store.get, model.cfg)
     chunk = episodes[:8]
     with torch.no_grad():
-        encoded, _ = decoder.encode(chunk)
-        nodes, headings = device_greedy.start_poses(decoder.device_world, chunk)
-        tables = decoder.device_world.tensors()
+        encoded, _, world_on_gpu = decoder.device_inputs(chunk)
         torch.cuda.synchronize()
         torch.cuda.set_sync_debug_mode("error")  # a synchronising call raises
         try:
-            device_greedy.walk_greedy(model, encoded, tables, nodes, headings, MAX_STEPS)
+            device_greedy.walk_greedy(model, encoded, *world_on_gpu, MAX_STEPS)
         finally:
             torch.cuda.set_sync_debug_mode("default")
     host = run_inference(model, vocab, world, store.get, episodes, "greedy", model.cfg, on_device=False)

@@ -374,14 +374,17 @@ class WorldDecoder:
             for i, e in enumerate(chunk)
         ]
 
-    def walk_on_device(self, chunk: Sequence[InstructionEpisode], until_all_stopped: bool) -> list[EpisodeResult]:
-        """Greedy walks with the world on the model's device: :meth:`walk`'s results, read back once."""
+    def device_inputs(self, chunk: Sequence[InstructionEpisode]) -> tuple[Encoded, list[int], tuple[Any, ...]]:
+        """What :func:`device_greedy.walk_greedy` starts a chunk from: the encoded instructions, their
+        token counts, and (tables, start nodes, start headings) on the model's device."""
         encoded, lengths = self.encode(chunk)
         nodes, headings = device_greedy.start_poses(self.device_world, chunk)
-        tables = self.device_world.tensors()
-        walks = device_greedy.walk_greedy(
-            self.model, encoded, tables, nodes, headings, self.cfg.max_steps, until_all_stopped
-        )
+        return encoded, lengths, (self.device_world.tensors(), nodes, headings)
+
+    def walk_on_device(self, chunk: Sequence[InstructionEpisode], until_all_stopped: bool) -> list[EpisodeResult]:
+        """Greedy walks with the world on the model's device: :meth:`walk`'s results, read back once."""
+        encoded, lengths, placed = self.device_inputs(chunk)
+        walks = device_greedy.walk_greedy(self.model, encoded, *placed, self.cfg.max_steps, until_all_stopped)
         results = []
         for episode, walk in zip(
             chunk, device_greedy.decisions(walks.to_host(), self.device_world.tables, lengths), strict=True
