@@ -4,6 +4,8 @@
 :meth:`Decoder.step` with each walk's decisions. It never looks at a world: the caller
 observes (``run_inference`` from the graph, the ROS stepper from messages, a batch of
 one) and moves. Both therefore take the same decisions from the same observations.
+On a GPU, ``run_inference``'s greedy walks step in :mod:`selfmon_ros.agent.device_greedy`
+instead, with the world on the device (tested against this core).
 
 * ``greedy``: the most probable action; after ``max_steps`` moves the answer is STOP
   without another decoder step.
