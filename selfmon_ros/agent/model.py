@@ -373,12 +373,12 @@ class SelfMonitoringAgent(nn.Module):
         if mask is None:
             flat = self._project_rows(candidates.reshape(-1, candidates.shape[-1]))
             return flat.view(*candidates.shape[:2], -1)
+        if real_rows is None:  # the rows boolean indexing by the mask picks, in its order
+            real_rows = mask.flatten().nonzero().squeeze(1)
         out = candidates.new_zeros(*candidates.shape[:2], self.cfg.projected)
-        if real_rows is None:
-            out[mask] = self._project_rows(candidates[mask])
-            return out
-        flat = out.view(-1, self.cfg.projected)
-        flat[real_rows] = self._project_rows(candidates.reshape(-1, candidates.shape[-1])[real_rows])
+        out.view(-1, self.cfg.projected)[real_rows] = self._project_rows(
+            candidates.reshape(-1, candidates.shape[-1])[real_rows]
+        )
         return out
 
     def _project_rows(self, rows: Tensor) -> Tensor:

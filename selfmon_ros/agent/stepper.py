@@ -294,9 +294,11 @@ def encode_started(steppers: Sequence[EpisodeStepper]) -> None:
     inputs together: an encoding would depend on the others in the call).
     """
     started = [stepper for stepper in dict.fromkeys(steppers) if stepper._unencoded is not None]
-    first = started[0] if started else None
-    together = first is not None and first.cache.precision == FLOAT32
-    together = together and all(s.model is first.model and s.cache is first.cache for s in started)
+    if not started:
+        return
+    first = started[0]
+    shared = all(s.model is first.model and s.cache is first.cache for s in started)
+    together = shared and first.cache.precision == FLOAT32
     for group in [started] if together else [[stepper] for stepper in started]:
         ids = pad_sequence([stepper._unencoded[0][0] for stepper in group], batch_first=True, padding_value=PAD_ID)
         lengths = torch.cat([stepper._unencoded[1] for stepper in group])

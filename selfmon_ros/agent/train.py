@@ -24,7 +24,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -99,7 +99,7 @@ def choose_actions(logits: torch.Tensor, teacher: torch.Tensor, feedback: str) -
     if feedback == "sample":
         # What torch.multinomial does for one sample (the same draws), minus its checks of the
         # probabilities, which read them back: argmax of p / q with q ~ Exp(1).
-        probs = torch.distributions.Categorical(logits=logits, validate_args=False).probs
+        probs = torch.softmax(logits, dim=1)
         return (probs / torch.empty_like(probs).exponential_(1)).argmax(dim=1)
     if feedback == "teacher":
         return teacher
@@ -108,24 +108,35 @@ def choose_actions(logits: torch.Tensor, teacher: torch.Tensor, feedback: str) -
     raise ValueError(f"unknown feedback {feedback!r}")
 
 
-def _step_inputs(observations: Sequence[Observation], cfg: AgentConfig) -> tuple[torch.Tensor, ...]:
-    """One step's host tensors: candidates, mask, their real rows (flat), teacher actions, progress targets, active."""
+class StepInputs(NamedTuple):
+    """One training step's tensors, built on the host."""
+
+    features: torch.Tensor  # (B, K+1, F)
+    mask: torch.Tensor  # (B, K+1)
+    real_rows: torch.Tensor  # flat indices of mask's True entries
+    teacher: torch.Tensor  # (B,) long
+    progress: torch.Tensor  # (B,) float32 targets
+    active: torch.Tensor  # (B,) bool
+
+
+def _step_inputs(observations: Sequence[Observation], cfg: AgentConfig) -> StepInputs:
+    """One step's host tensors; a teacher action on padding is refused here, not read back from the loss."""
     features, mask = collate_candidates(observations, cfg.feature_dim, cfg.use_vision)
     teacher = torch.tensor([o.teacher_action for o in observations], dtype=torch.long)
     progress = torch.tensor([o.progress for o in observations], dtype=torch.float32)
     active = torch.tensor([not o.done for o in observations], dtype=torch.bool)
     padded = active & (teacher >= mask.sum(dim=1))
-    if bool(padded.any()):  # checked here, on the host, so the loss need not read its logits back
+    if bool(padded.any()):
         o = observations[int(padded.nonzero()[0])]
         raise ValueError(f"episode {o.instr_id} at {o.viewpoint}: teacher action {o.teacher_action} is padding")
-    return features, mask, mask.flatten().nonzero().squeeze(1), teacher, progress, active
+    return StepInputs(features, mask, mask.flatten().nonzero().squeeze(1), teacher, progress, active)
 
 
-def _to_device(tensors: Sequence[torch.Tensor], device: torch.device) -> list[torch.Tensor]:
-    """Host tensors on ``device``; to a GPU from pinned memory, so the copy does not wait for the GPU."""
+def _to_device(inputs: StepInputs, device: torch.device) -> StepInputs:
+    """``inputs`` on ``device``; to a GPU from pinned memory, so the copy does not wait for the GPU."""
     if device.type != "cuda":
-        return [t.to(device) for t in tensors]
-    return [t.pin_memory().to(device, non_blocking=True) for t in tensors]
+        return StepInputs(*(t.to(device) for t in inputs))
+    return StepInputs(*(t.pin_memory().to(device, non_blocking=True) for t in inputs))
 
 
 def train_iteration(
@@ -156,7 +167,6 @@ def train_iteration(
         with watch("batching"):
             host = _step_inputs(observations, cfg)
             features, mask, real_rows, teacher, progress_target, active = _to_device(host, device)
-            host_teacher = host[3]
         with watch("model"):
             projected = model.project(features, mask, real_rows)
             output = model.step(encoded, state, projected, mask)
@@ -167,7 +177,7 @@ def train_iteration(
                 chosen = choose_actions(output.logits, teacher, cfg.feedback)
             state = model.advance(output, projected, chosen)
         with watch("env"):
-            observations = env.step((host_teacher if cfg.feedback == "teacher" else chosen).tolist())
+            observations = env.step((host.teacher if cfg.feedback == "teacher" else chosen).tolist())
         if env.done:
             break
     with watch("model"):
