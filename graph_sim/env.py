@@ -57,6 +57,17 @@ def progress_target(dist_to_goal: float, start_to_goal: float, radius: float = S
     return 1.0 - dist_to_goal / start_to_goal
 
 
+def start_to_goal(scan: Scan, episode: InstructionEpisode) -> float:
+    """The episode's start-to-goal distance; raises, naming the episode, if an end is not in ``scan`` or unreachable."""
+    for vp in (episode.path[0], episode.path[-1]):
+        if not scan.has(vp):
+            raise KeyError(f"episode {episode.instr_id}: viewpoint {vp} is not in scan {episode.scan}")
+    distance = scan.distance(episode.path[0], episode.path[-1])
+    if not math.isfinite(distance):
+        raise ValueError(f"episode {episode.instr_id}: goal {episode.path[-1]} is unreachable from {episode.path[0]}")
+    return distance
+
+
 @dataclass
 class Observation:
     """What the agent sees at one step of one episode, plus the supervision for it."""
@@ -174,12 +185,7 @@ class BatchEnv:
         try:
             for ep in episodes:
                 scan = self.world[ep.scan]
-                for vp in (ep.path[0], ep.path[-1]):
-                    if not scan.has(vp):
-                        raise KeyError(f"episode {ep.instr_id}: viewpoint {vp} is not in scan {ep.scan}")
-                start_distance = scan.distance(ep.path[0], ep.path[-1])
-                if not math.isfinite(start_distance):
-                    raise ValueError(f"episode {ep.instr_id}: goal {ep.path[-1]} is unreachable from {ep.path[0]}")
+                start_distance = start_to_goal(scan, ep)
                 offset = self._offset(scan, pending)
                 goal = scan.index[ep.path[-1]]
                 next_hops.append(scan.next_hop[:, goal])

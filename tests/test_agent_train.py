@@ -193,10 +193,13 @@ def test_cli_train_resume_and_eval(dataset: Path, tmp_path: Path, capsys: pytest
         == 0
     )
     assert (
-        main(["train", "--resume", "--set", "iterations=4", "--dataset", str(dataset), "--out", str(out), "--quiet"])
+        main(
+            ["train", "--resume", "--set", "iterations=4", "--dataset", str(dataset), "--out", str(out), "--on-device"]
+        )
         == 0
     )
     assert read_checkpoint(out / LAST_CHECKPOINT).iteration == 4
+    assert "rollouts on the device" in capsys.readouterr().out  # a host-trained run resumed with --on-device
     assert main(["train", "--resume", "--preset", "compact", "--out", str(out), "--quiet"]) == 2
     assert (
         main(["train", "--preset", "compact", *overrides, "--dataset", str(dataset), "--out", str(out), "--quiet"]) == 2
@@ -355,7 +358,7 @@ def test_a_training_step_reads_back_only_the_actions_the_environment_takes(datas
     from selfmon_ros.agent.distributed import Distributed
     from selfmon_ros.agent.model import Encoded, SelfMonitoringAgent
     from selfmon_ros.agent.runlog import Stopwatch
-    from selfmon_ros.agent.train import train_iteration
+    from selfmon_ros.agent.train import HostRollout, train_iteration
 
     data = load_dataset_splits(dataset, ["train"])
     episodes = data.splits["train"][:6]
@@ -369,7 +372,16 @@ def test_a_training_step_reads_back_only_the_actions_the_environment_takes(datas
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
     env = BatchEnv(data.world, data.feature, max_steps=cfg.max_steps)
     with pytest.raises((RuntimeError, NotImplementedError)) as raised:
-        train_iteration(model, optimizer, env, vocab, cfg, episodes, Distributed(), Stopwatch())
+        train_iteration(
+            model,
+            optimizer,
+            HostRollout(env, cfg, torch.device("meta")),
+            vocab,
+            cfg,
+            episodes,
+            Distributed(),
+            Stopwatch(),
+        )
     failing = [entry for entry in raised.traceback if entry.frame.code.name == "train_iteration"][-1]
     assert first_read in str(failing.statement), str(failing.statement)
 
@@ -402,7 +414,7 @@ def test_on_a_gpu_a_training_step_synchronises_only_for_the_actions(dataset: Pat
     from selfmon_ros.agent.distributed import Distributed
     from selfmon_ros.agent.model import SelfMonitoringAgent
     from selfmon_ros.agent.runlog import Stopwatch
-    from selfmon_ros.agent.train import train_iteration
+    from selfmon_ros.agent.train import HostRollout, train_iteration
 
     data = load_dataset_splits(dataset, ["train"])
     episodes = data.splits["train"][:8]
@@ -423,7 +435,16 @@ def test_on_a_gpu_a_training_step_synchronises_only_for_the_actions(dataset: Pat
         env.step = counted
         torch.cuda.set_sync_debug_mode("warn")
         try:
-            train_iteration(model, optimizer, env, vocab, cfg, episodes, Distributed(), Stopwatch())
+            train_iteration(
+                model,
+                optimizer,
+                HostRollout(env, cfg, torch.device("cuda")),
+                vocab,
+                cfg,
+                episodes,
+                Distributed(),
+                Stopwatch(),
+            )
         finally:
             torch.cuda.set_sync_debug_mode("default")
     assert len(seen) >= 2

@@ -57,7 +57,8 @@ def _train(args: argparse.Namespace) -> int:
         cfg = AgentConfig.from_cli(args)
     if args.device is not None:
         cfg = cfg.replace(device=args.device)
-    result = train(cfg, training_data(args, cfg), args.out, resume=resume, progress=not args.quiet)
+    data = training_data(args, cfg)
+    result = train(cfg, data, args.out, resume=resume, progress=not args.quiet, on_device=args.on_device)
     if result.history:
         best = result.best
         print(
@@ -235,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true", help=f"continue from OUT/{LAST_CHECKPOINT}")
     tr.add_argument("--device", help="cpu or cuda (same as --set device=...)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    rollout_help = "roll the batches out with the world on the model's device, no read back per step (default: on cuda)"
+    tr.add_argument("--on-device", action=argparse.BooleanOptionalAction, help=rollout_help)
     tr.set_defaults(func=_train)
 
     ev = sub.add_parser("eval", help="decode a checkpoint on episode files: submissions, decision records, metrics")

@@ -8,6 +8,7 @@ tensor is computed from the lengths.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -15,6 +16,17 @@ import torch
 from graph_sim.env import Observation
 from graph_sim.panorama import ORIENTATION_DIM
 from selfmon_ros.agent.vocab import PAD_ID, Vocabulary
+
+
+class StepInputs(NamedTuple):
+    """One training step's tensors."""
+
+    features: torch.Tensor  # (B, K+1, F)
+    mask: torch.Tensor  # (B, K+1)
+    real_rows: torch.Tensor | None  # flat indices of mask's True entries (counted on the host; None: not counted)
+    teacher: torch.Tensor  # (B,) long
+    progress: torch.Tensor  # (B,) float32 targets
+    active: torch.Tensor  # (B,) bool
 
 
 def pad_rows(rows: Sequence[np.ndarray], fill: float = 0.0, width: int | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -143,6 +144,45 @@ def _wrap(angle: Tensor) -> Tensor:
     return torch.where(wrapped <= -torch.pi, wrapped + 2 * torch.pi, wrapped)
 
 
+class CandidateInputs(NamedTuple):
+    """One step of a batch of walks, gathered from the device tables."""
+
+    features: Tensor  # (B, K+1, F): STOP (zeros), then each candidate's view feature + orientation code
+    mask: Tensor  # (B, K+1) bool, STOP always True
+    first: Tensor  # (B,) each walk's first candidate row
+    rows: Tensor  # (B, K) candidate rows (the padding row past a walk's candidates)
+
+
+def candidate_inputs(tables: dict[str, Tensor], nodes: Tensor, headings: Tensor) -> CandidateInputs:
+    """What walks at global ``nodes`` facing ``headings`` (elevation 0, as after every move) observe.
+
+    Padded to the widest node of the tables, not of the batch: the shapes never depend on values.
+    """
+    indptr, visual, columns = tables["indptr"], tables["visual"], tables["columns"]
+    first = indptr[nodes]
+    real = columns.unsqueeze(0) < (indptr[nodes + 1] - first).unsqueeze(1)  # (B, K)
+    rows = (first.unsqueeze(1) + columns).clamp(max=len(tables["neighbours"]) - 1)
+    rel_heading = _wrap(tables["headings"][rows] - headings.unsqueeze(1))
+    rel_elevation = tables["elevations"][rows]
+    code = torch.stack([rel_heading.sin(), rel_heading.cos(), rel_elevation.sin(), rel_elevation.cos()], dim=-1)
+    code = code.repeat(1, 1, ORIENTATION_REPEAT)  # as graph_sim.panorama.orientation_features tiles it
+    candidates = torch.cat([visual[rows], code.to(visual.dtype)], dim=-1) * real.unsqueeze(-1)
+    stop_row = candidates.new_zeros(candidates.shape[0], 1, candidates.shape[-1])
+    mask = torch.cat([real.new_ones(real.shape[0], 1), real], dim=1)
+    return CandidateInputs(torch.cat([stop_row, candidates], dim=1), mask, first, rows)
+
+
+def move(
+    tables: dict[str, Tensor], step: CandidateInputs, moving: Tensor, chosen: Tensor, nodes: Tensor, headings: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Nodes and headings after walks ``moving`` took candidate ``chosen`` - 1 of ``step``; the others stay."""
+    taken = (step.first + chosen - 1).clamp(min=0, max=len(tables["neighbours"]) - 1)
+    return (
+        torch.where(moving, tables["neighbours"][taken], nodes),
+        torch.where(moving, tables["headings"][taken], headings),
+    )
+
+
 def walk_greedy(
     model: SelfMonitoringAgent,
     encoded: Encoded,
@@ -154,30 +194,18 @@ def walk_greedy(
 ) -> DeviceWalks:
     """Greedy walks from global ``nodes`` facing ``headings`` (B,), all on the tables' device.
 
-    The model must be in eval mode (g(v) is taken row by row over the full padded width).
+    The model must be in eval mode (g(v)'s batch norms use their running statistics).
     """
     if model.training or max_steps < 1:
         raise ValueError(f"walk_greedy needs a model in eval mode and max_steps >= 1, got max_steps {max_steps}")
-    indptr, neighbours, visual, columns = tables["indptr"], tables["neighbours"], tables["visual"], tables["columns"]
-    last_row = len(neighbours) - 1  # the padding row
     encoded = model.with_keys(encoded)
     state = model.initial_state(encoded)
     walking = torch.ones_like(nodes, dtype=torch.bool)
     history: dict[str, list] = {field.name: [] for field in dataclasses.fields(DeviceWalks)}
     for _ in range(max_steps):
-        first = indptr[nodes]
-        real = columns.unsqueeze(0) < (indptr[nodes + 1] - first).unsqueeze(1)  # (B, K)
-        rows = (first.unsqueeze(1) + columns).clamp(max=last_row)
-        rel_heading = _wrap(tables["headings"][rows] - headings.unsqueeze(1))
-        rel_elevation = tables["elevations"][rows]  # agents face elevation 0 after every move
-        code = torch.stack([rel_heading.sin(), rel_heading.cos(), rel_elevation.sin(), rel_elevation.cos()], dim=-1)
-        code = code.repeat(1, 1, ORIENTATION_REPEAT)  # as graph_sim.panorama.orientation_features tiles it
-        candidates = torch.cat([visual[rows], code.to(visual.dtype)], dim=-1) * real.unsqueeze(-1)
-        stop_row = candidates.new_zeros(candidates.shape[0], 1, candidates.shape[-1])
-        candidates = torch.cat([stop_row, candidates], dim=1)
-        mask = torch.cat([real.new_ones(real.shape[0], 1), real], dim=1)
-        projected = model.project(candidates) * mask.unsqueeze(-1)
-        out = model.step(encoded, state, projected, mask)
+        step = candidate_inputs(tables, nodes, headings)
+        projected = model.project_padded(step.features, step.mask)
+        out = model.step(encoded, state, projected, step.mask)
         chosen = out.logits.argmax(dim=1)
         for name, value in (("nodes", nodes), ("headings", headings), ("chosen", chosen), ("walking", walking)):
             history[name].append(value)
@@ -185,11 +213,8 @@ def walk_greedy(
         history["progress"].append(None if out.progress is None else out.progress.double())
         history["text_attention"].append(out.text_attention)
         state = model.advance(out, projected, chosen)
-        moving = walking & (chosen != STOP)
-        taken = (first + chosen - 1).clamp(min=0, max=last_row)
-        nodes = torch.where(moving, neighbours[taken], nodes)
-        headings = torch.where(moving, tables["headings"][taken], headings)
-        walking = moving
+        walking = walking & (chosen != STOP)
+        nodes, headings = move(tables, step, walking, chosen, nodes, headings)
         if until_all_stopped and not bool(walking.any()):
             break
     history["nodes"].append(nodes)

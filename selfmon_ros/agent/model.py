@@ -366,10 +366,7 @@ class SelfMonitoringAgent(nn.Module):
         ``mask``'s True entries (computed on the host), picks the same rows without the
         device having to count them (boolean indexing waits for a GPU).
         """
-        if candidates.dim() != 3 or candidates.shape[-1] != self.cfg.feature_dim:
-            raise ValueError(f"candidates must be (B, K+1, {self.cfg.feature_dim}), got {tuple(candidates.shape)}")
-        if not self.cfg.use_vision:
-            candidates = candidates * self.view_keep
+        candidates = self._checked_candidates(candidates)
         if mask is None:
             flat = self._project_rows(candidates.reshape(-1, candidates.shape[-1]))
             return flat.view(*candidates.shape[:2], -1)
@@ -380,6 +377,33 @@ class SelfMonitoringAgent(nn.Module):
             candidates.reshape(-1, candidates.shape[-1])[real_rows]
         )
         return out
+
+    def project_padded(self, candidates: Tensor, mask: Tensor, counted: Tensor | None = None) -> Tensor:
+        """:meth:`project` with ``mask`` in fixed shapes, so a device never counts rows: every row goes
+        through g and padded rows come out 0.
+
+        In training the batch norms take their statistics over ``mask``'s rows by weights
+        (``counted`` (B,) False leaves a batch row out; with no row counted the running
+        statistics stay as they are). The same maths as :meth:`project`, not the same bits.
+        """
+        candidates = self._checked_candidates(candidates)
+        flat = candidates.reshape(-1, candidates.shape[-1])
+        keep = mask.reshape(-1, 1).to(flat.dtype)
+        if not self.training:
+            return (self.project_features(flat) * keep).view(*candidates.shape[:2], -1)
+        weights = keep if counted is None else (mask & counted.unsqueeze(1)).reshape(-1, 1).to(flat.dtype)
+        bn_in, fc, bn_out, dropout, relu = self.project_features
+        with torch.no_grad():  # bn_in's affine part is folded into the Linear, as in _project_rows
+            normalised = _masked_batch_norm(flat, weights, bn_in, affine=False)
+        hidden = F.linear(normalised, fc.weight * bn_in.weight, torch.addmv(fc.bias, fc.weight, bn_in.bias))
+        out = relu(dropout(_masked_batch_norm(hidden, weights, bn_out)))
+        return (out * keep).view(*candidates.shape[:2], -1)
+
+    def _checked_candidates(self, candidates: Tensor) -> Tensor:
+        """(B, K+1, F) candidate features, the view part zeroed for a vision-blind agent."""
+        if candidates.dim() != 3 or candidates.shape[-1] != self.cfg.feature_dim:
+            raise ValueError(f"candidates must be (B, K+1, {self.cfg.feature_dim}), got {tuple(candidates.shape)}")
+        return candidates if self.cfg.use_vision else candidates * self.view_keep
 
     def _project_rows(self, rows: Tensor) -> Tensor:
         """g of (N, F) rows. In training the first batch norm is folded into the Linear.
@@ -498,6 +522,29 @@ class SelfMonitoringAgent(nn.Module):
         logits = torch.bmm(projected, self.action_query(h_tilde).unsqueeze(2)).squeeze(2)
         logits = logits.masked_fill(~action_mask, -math.inf)
         return StepOutput(logits, None, alpha, beta, DecoderState(h, c, state.prev_action, state.prev_action_gates))
+
+
+def _masked_batch_norm(x: Tensor, weights: Tensor, bn: nn.BatchNorm1d, affine: bool = True) -> Tensor:
+    """``bn`` in training over the rows of ``x`` (N, C) whose ``weights`` (N, 1) are 1, the others 0.
+
+    Biased variance to normalise, unbiased into the running statistics with ``bn``'s
+    momentum, as ``F.batch_norm`` does; where fewer than two rows count, the running
+    statistics are left alone (a device cannot raise without a read).
+    """
+    count = weights.sum()
+    rows = count.clamp(min=1.0)
+    mean = (x * weights).sum(dim=0) / rows
+    centred = x - mean
+    variance = (centred.square() * weights).sum(dim=0) / rows
+    with torch.no_grad():
+        seen = count > 1
+        momentum = bn.momentum  # g's batch norms keep the default 0.1 (None, a running average, is not done here)
+        unbiased = variance * rows / (rows - 1).clamp(min=1.0)
+        bn.running_mean.copy_(torch.where(seen, torch.lerp(bn.running_mean, mean, momentum), bn.running_mean))
+        bn.running_var.copy_(torch.where(seen, torch.lerp(bn.running_var, unbiased, momentum), bn.running_var))
+        bn.num_batches_tracked.add_(seen.to(bn.num_batches_tracked.dtype))
+    normalised = centred * torch.rsqrt(variance + bn.eps)
+    return normalised * bn.weight + bn.bias if affine else normalised
 
 
 def loss_terms(

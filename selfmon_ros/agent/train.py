@@ -24,7 +24,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,11 +34,13 @@ from tqdm import tqdm
 from graph_sim import metrics
 from graph_sim.env import BatchEnv, Observation
 from graph_sim.formats import InstructionEpisode
-from selfmon_ros.agent.batching import collate_candidates, encode_instructions
+from selfmon_ros.agent.batching import StepInputs, collate_candidates, encode_instructions
 from selfmon_ros.agent.checkpoint import Checkpoint, build_agent, restore_optimizer, save_checkpoint
 from selfmon_ros.agent.config import FLOAT32, AgentConfig
 from selfmon_ros.agent.data import TRAIN_SPLIT, NavigationData, TrainingData, check_feature_width, language_report
 from selfmon_ros.agent.decoding import GREEDY
+from selfmon_ros.agent.device_env import DeviceEnv
+from selfmon_ros.agent.device_greedy import DeviceWorld
 from selfmon_ros.agent.distributed import (
     Distributed,
     all_rng_states,
@@ -108,17 +110,6 @@ def choose_actions(logits: torch.Tensor, teacher: torch.Tensor, feedback: str) -
     raise ValueError(f"unknown feedback {feedback!r}")
 
 
-class StepInputs(NamedTuple):
-    """One training step's tensors, built on the host."""
-
-    features: torch.Tensor  # (B, K+1, F)
-    mask: torch.Tensor  # (B, K+1)
-    real_rows: torch.Tensor  # flat indices of mask's True entries
-    teacher: torch.Tensor  # (B,) long
-    progress: torch.Tensor  # (B,) float32 targets
-    active: torch.Tensor  # (B,) bool
-
-
 def _step_inputs(observations: Sequence[Observation], cfg: AgentConfig) -> StepInputs:
     """One step's host tensors; a teacher action on padding is refused here, not read back from the loss."""
     features, mask = collate_candidates(observations, cfg.feature_dim, cfg.use_vision)
@@ -139,10 +130,43 @@ def _to_device(inputs: StepInputs, device: torch.device) -> StepInputs:
     return StepInputs(*(t.pin_memory().to(device, non_blocking=True) for t in inputs))
 
 
+class HostRollout:
+    """A training batch stepped by :class:`BatchEnv` on the host.
+
+    Each step's tensors go to ``device``, and the actions taken come back (with teacher
+    forcing they are the host's own teacher tensor). :class:`~selfmon_ros.agent.device_env.DeviceEnv`
+    is the same interface with the world on the device.
+    """
+
+    def __init__(self, env: BatchEnv, cfg: AgentConfig, device: torch.device) -> None:
+        self.env, self.cfg, self.device = env, cfg, device
+
+    def reset(self, episodes: Sequence[InstructionEpisode]) -> None:
+        self._observations = self.env.reset(episodes)
+
+    def inputs(self) -> StepInputs:
+        self._host = _step_inputs(self._observations, self.cfg)
+        return _to_device(self._host, self.device)
+
+    def project(self, model: SelfMonitoringAgent, inputs: StepInputs) -> torch.Tensor:
+        return model.project(inputs.features, inputs.mask, inputs.real_rows)
+
+    def step(self, chosen: torch.Tensor) -> None:
+        taken = self._host.teacher if self.cfg.feedback == "teacher" else chosen
+        self._observations = self.env.step(taken.tolist())
+
+    @property
+    def done(self) -> bool:
+        return self.env.done
+
+
+Rollout = HostRollout | DeviceEnv
+
+
 def train_iteration(
     model: SelfMonitoringAgent,
     optimizer: torch.optim.Optimizer,
-    env: BatchEnv,
+    env: Rollout,
     vocab: Vocabulary,
     cfg: AgentConfig,
     episodes: Sequence[InstructionEpisode],
@@ -153,7 +177,7 @@ def train_iteration(
     device = next(model.parameters()).device
     model.train()
     with watch("env"):
-        observations = env.reset(episodes)
+        env.reset(episodes)
     with watch("batching"):
         tokens, lengths, _ = encode_instructions(vocab, [e.instruction for e in episodes], cfg.max_words)
     with watch("model"):
@@ -162,13 +186,13 @@ def train_iteration(
     ce_sum = mse_sum = torch.zeros((), device=device)
     count = correct = torch.zeros((), device=device)
     for _ in range(cfg.max_steps):
-        # On a GPU the step reads nothing back but the actions the (numpy) environment takes: with
-        # teacher forcing not even those.
+        # On a GPU the step reads nothing back but, from the host's numpy environment, the actions
+        # it takes (none with teacher forcing); from a DeviceEnv nothing.
         with watch("batching"):
-            host = _step_inputs(observations, cfg)
-            features, mask, real_rows, teacher, progress_target, active = _to_device(host, device)
+            inputs = env.inputs()
+            features, mask, _, teacher, progress_target, active = inputs
         with watch("model"):
-            projected = model.project(features, mask, real_rows)
+            projected = env.project(model, inputs)
             output = model.step(encoded, state, projected, mask)
             terms = loss_terms(output, teacher, progress_target, active, check_targets=False)
             ce_sum, mse_sum, count = ce_sum + terms.cross_entropy, mse_sum + terms.progress_mse, count + terms.count
@@ -177,7 +201,7 @@ def train_iteration(
                 chosen = choose_actions(output.logits, teacher, cfg.feedback)
             state = model.advance(output, projected, chosen)
         with watch("env"):
-            observations = env.step((host.teacher if cfg.feedback == "teacher" else chosen).tolist())
+            env.step(chosen)
         if env.done:
             break
     with watch("model"):
@@ -247,12 +271,15 @@ def train(
     out_dir: Path,
     resume: Checkpoint | None = None,
     progress: bool = True,
+    on_device: bool | None = None,
 ) -> TrainResult:
     """Train to ``cfg.iterations`` (from ``resume``'s iteration if given), writing into ``out_dir``.
 
     ``dataset`` is a :class:`TrainingData` or a dataset directory in the R2R layout (read
     with ``cfg.view_features``). The config saved with the checkpoints records the feature
-    source actually used.
+    source actually used. ``on_device`` rolls the batches out in a
+    :class:`~selfmon_ros.agent.device_env.DeviceEnv` (default: on a GPU), otherwise in the
+    host's :class:`BatchEnv`.
     """
     ddp = init_distributed(cfg.device.split(":")[0])
     device = resolve_device(cfg.device, ddp)
@@ -303,6 +330,12 @@ def train(
         else:  # a different number of ranks: fresh, still deterministic, streams
             torch.manual_seed(cfg.seed + 1 + ddp.rank + iteration)
 
+    on_device_env = device.type == "cuda" if on_device is None else on_device
+    if on_device_env:
+        world = DeviceWorld(data.world, data.feature, data.view_dim, device, cfg.use_vision)
+        env: Rollout = DeviceEnv(world, cfg.max_steps, cfg.progress_radius)
+    else:
+        env = HostRollout(data.env(cfg.max_steps, cfg.progress_radius), cfg, device)
     feature_mb = sum(a.nbytes for a in data.features.values()) / 2**20
     parameters = sum(p.numel() for p in model.parameters())
     show = progress and ddp.is_main
@@ -328,7 +361,7 @@ def train(
             f"{len(data.features)} panoramas ({spec.features.source}, D = {data.view_dim}, {feature_mb:.0f} MB "
             f"in memory) in {load_seconds:.1f} s ({phases}); vocabulary {len(vocab)} words "
             f"(min count {cfg.min_word_count}); {parameters} parameters; "
-            f"{ddp.world_size} rank(s) on {device}"
+            f"{ddp.world_size} rank(s) on {device}, rollouts on the {'device' if on_device_env else 'host'}"
         )
         for split, facts_of in language.items():
             print(
@@ -337,7 +370,6 @@ def train(
                 f"({100 * facts_of['truncated_fraction']:.1f}%), {100 * facts_of['unknown_token_fraction']:.2f}% "
                 f"tokens <unk>"
             )
-    env = data.env(cfg.max_steps, cfg.progress_radius)
     watch = Stopwatch()
     history: list[dict[str, Any]] = []
     losses: list[float] = []
