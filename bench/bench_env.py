@@ -90,8 +90,10 @@ def steps_per_second(env, batches, policy: str, seed: int) -> float:
     return steps / seconds
 
 
-def training_env_share(dataset: Path, iterations: int, env_class: type, seed: int) -> tuple[float, float, float]:
-    """Train the compact preset with ``env_class``: (env s per iteration, s per iteration, env share)."""
+def training_env_share(
+    dataset: Path, iterations: int, env_class: type, seed: int, on_device: bool = False
+) -> tuple[float, float, float]:
+    """Train the compact preset with ``env_class`` (or a DeviceEnv): (env, batching, total) s per iteration."""
     import torch
 
     from selfmon_ros.agent import data as agent_data
@@ -106,14 +108,13 @@ def training_env_share(dataset: Path, iterations: int, env_class: type, seed: in
     gc.freeze()  # the rollouts' leftovers: no collector pauses over them inside the timed phases
     try:
         with tempfile.TemporaryDirectory() as out, contextlib.redirect_stdout(io.StringIO()):  # its per-window log
-            result = train(cfg, dataset, Path(out), progress=False)
+            result = train(cfg, dataset, Path(out), progress=False, on_device=on_device)
     finally:
         agent_data.BatchEnv = saved
         gc.unfreeze()
     row = result.history[-1]
     per_iteration = 1.0 / row["iterations_per_s"]
-    env_s = row["train"]["env_s"]
-    return env_s, per_iteration, env_s / per_iteration
+    return row["train"]["env_s"], row["train"]["batching_s"], per_iteration
 
 
 def main() -> int:
@@ -198,13 +199,20 @@ def main() -> int:
         else:
             print(
                 f"\ntraining iteration, compact preset, {args.train_iterations} iterations on {dataset} "
-                "(runlog train.env_s over 1 / iterations_per_s)"
+                "(runlog train.env_s and train.batching_s over 1 / iterations_per_s; a DeviceEnv builds the "
+                "observations in batching)"
             )
-            print("| env | env s / iteration | s / iteration | env share |")
-            print("|---|---:|---:|---:|")
-            for name, env_class in ENVIRONMENTS.items():
-                env_s, per_iteration, share = training_env_share(dataset, args.train_iterations, env_class, seed=5)
-                print(f"| {name} | {env_s:.4f} | {per_iteration:.4f} | {100 * share:.1f}% |")
+            print("| env | env s / iteration | batching s / iteration | s / iteration | env share | env + batching |")
+            print("|---|---:|---:|---:|---:|---:|")
+            runs = [(name, env_class, False) for name, env_class in ENVIRONMENTS.items()]
+            for name, env_class, on_device in [*runs, ("device (DeviceEnv, cpu)", ENVIRONMENTS["vectorised"], True)]:
+                env_s, batching_s, per_iteration = training_env_share(
+                    dataset, args.train_iterations, env_class, seed=5, on_device=on_device
+                )
+                print(
+                    f"| {name} | {env_s:.4f} | {batching_s:.4f} | {per_iteration:.4f} | "
+                    f"{100 * env_s / per_iteration:.1f}% | {100 * (env_s + batching_s) / per_iteration:.1f}% |"
+                )
     if tmp is not None:
         tmp.cleanup()
     return 0

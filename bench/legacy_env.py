@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from graph_sim.env import Observation, progress_target
+from graph_sim.env import SUCCESS_RADIUS, Observation, progress_target
 from graph_sim.formats import InstructionEpisode
 from graph_sim.panorama import STOP, Candidate, candidate_features, navigable
 from graph_sim.world import World
@@ -37,10 +37,17 @@ class _LegacyState:
 class LegacyBatchEnv:
     """graph_sim.env.BatchEnv before it was vectorised: every observation built episode by episode."""
 
-    def __init__(self, world: World, features: Callable[[str, str], np.ndarray], max_steps: int = 20) -> None:
+    def __init__(
+        self,
+        world: World,
+        features: Callable[[str, str], np.ndarray],
+        max_steps: int = 20,
+        progress_radius: float = SUCCESS_RADIUS,
+    ) -> None:
         self.world = world
         self.features = features
         self.max_steps = max_steps
+        self.progress_radius = progress_radius  # added with BatchEnv's, so training can build either
         self._states: list[_LegacyState] = []
 
     def reset(self, episodes: Sequence[InstructionEpisode]) -> list[Observation]:
@@ -134,7 +141,7 @@ class LegacyBatchEnv:
             candidates=cands,
             features=feats,
             teacher_action=teacher,
-            progress=progress_target(dist, scan.distance(ep.path[0], goal)),
+            progress=progress_target(dist, scan.distance(ep.path[0], goal), self.progress_radius),
             distance_to_goal=dist,
             done=state.done,
         )
