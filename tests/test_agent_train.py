@@ -343,49 +343,6 @@ def test_cli_eval_on_device_writes_the_host_decoders_files_and_refuses_other_mod
     assert "--on-device: on the device decodes greedy with float32 weights, not progress" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(
-    ("feedback", "first_read"), [("teacher", "totals"), ("sample", "env.step"), ("argmax", "env.step")]
-)
-def test_a_training_step_reads_back_only_the_actions_the_environment_takes(dataset: Path, feedback, first_read) -> None:
-    """On the meta device a tensor has no data, so the first read of a value raises: with teacher
-    forcing it is the iteration's statistics, after every step and the optimizer's; otherwise the
-    first step's actions, which the numpy environment needs (the one read per step on a GPU).
-    The encoder, once per iteration, packs by lengths on the host: it runs on the CPU here."""
-    import copy
-
-    from graph_sim.env import BatchEnv
-    from selfmon_ros.agent.batching import encode_instructions
-    from selfmon_ros.agent.distributed import Distributed
-    from selfmon_ros.agent.model import Encoded, SelfMonitoringAgent
-    from selfmon_ros.agent.runlog import Stopwatch
-    from selfmon_ros.agent.train import HostRollout, train_iteration
-
-    data = load_dataset_splits(dataset, ["train"])
-    episodes = data.splits["train"][:6]
-    vocab = Vocabulary.build([e.instruction for e in episodes])
-    cfg = tiny_config(feedback=feedback)
-    on_cpu = SelfMonitoringAgent(cfg, len(vocab))
-    model = copy.deepcopy(on_cpu).to(torch.device("meta"))
-    tokens, lengths, _ = encode_instructions(vocab, [e.instruction for e in episodes], cfg.max_words)
-    encoded = Encoded(*(None if t is None else t.detach().to("meta") for t in on_cpu.encode(tokens, lengths)))
-    model.encode = lambda tokens, lengths: encoded
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
-    env = BatchEnv(data.world, data.feature, max_steps=cfg.max_steps)
-    with pytest.raises((RuntimeError, NotImplementedError)) as raised:
-        train_iteration(
-            model,
-            optimizer,
-            HostRollout(env, cfg, torch.device("meta")),
-            vocab,
-            cfg,
-            episodes,
-            Distributed(),
-            Stopwatch(),
-        )
-    failing = [entry for entry in raised.traceback if entry.frame.code.name == "train_iteration"][-1]
-    assert first_read in str(failing.statement), str(failing.statement)
-
-
 def test_a_teacher_action_on_padding_is_refused_on_the_host_naming_the_episode(dataset: Path) -> None:
     import dataclasses
 
@@ -402,50 +359,3 @@ def test_a_teacher_action_on_padding_is_refused_on_the_host_naming_the_episode(d
     bad = dataclasses.replace(observations[1], teacher_action=observations[1].action_count)
     with pytest.raises(ValueError, match=rf"episode {bad.instr_id} at {bad.viewpoint}: teacher action \d+ is padding"):
         _step_inputs([observations[0], bad, observations[2]], cfg)
-
-
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
-@pytest.mark.parametrize(("feedback", "per_step"), [("teacher", 0), ("sample", 1)])
-def test_on_a_gpu_a_training_step_synchronises_only_for_the_actions(dataset: Path, feedback, per_step) -> None:
-    """Synchronising calls between two of the environment's steps, counted by torch's sync debug mode."""
-    import warnings
-
-    from graph_sim.env import BatchEnv
-    from selfmon_ros.agent.distributed import Distributed
-    from selfmon_ros.agent.model import SelfMonitoringAgent
-    from selfmon_ros.agent.runlog import Stopwatch
-    from selfmon_ros.agent.train import HostRollout, train_iteration
-
-    data = load_dataset_splits(dataset, ["train"])
-    episodes = data.splits["train"][:8]
-    vocab = Vocabulary.build([e.instruction for e in episodes])
-    cfg = tiny_config(feedback=feedback, device="cuda")
-    model = SelfMonitoringAgent(cfg, len(vocab)).cuda()
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
-    env = BatchEnv(data.world, data.feature, max_steps=cfg.max_steps)
-    seen: list[int] = []
-    step = env.step
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-
-        def counted(actions):
-            seen.append(len(caught))
-            return step(actions)
-
-        env.step = counted
-        torch.cuda.set_sync_debug_mode("warn")
-        try:
-            train_iteration(
-                model,
-                optimizer,
-                HostRollout(env, cfg, torch.device("cuda")),
-                vocab,
-                cfg,
-                episodes,
-                Distributed(),
-                Stopwatch(),
-            )
-        finally:
-            torch.cuda.set_sync_debug_mode("default")
-    assert len(seen) >= 2
-    assert [b - a for a, b in zip(seen, seen[1:], strict=False)] == [per_step] * (len(seen) - 1)

@@ -24,7 +24,8 @@ from selfmon_ros.agent.vocab import Vocabulary
 
 
 def rollouts(data, cfg, device: str = "cpu", until_all_stopped: bool | None = None):
-    host = HostRollout(BatchEnv(data.world, data.feature, max_steps=cfg.max_steps), cfg, torch.device("cpu"))
+    """The host rollout and the device env of one dataset, both feeding a model on ``device``."""
+    host = HostRollout(BatchEnv(data.world, data.feature, max_steps=cfg.max_steps), cfg, torch.device(device))
     world = DeviceWorld(data.world, data.feature, data.view_dim, torch.device(device), cfg.use_vision)
     return host, DeviceEnv(world, cfg.max_steps, until_all_stopped=until_all_stopped)
 
@@ -114,11 +115,23 @@ def test_steps_after_every_episode_ended_change_nothing(dataset: Path) -> None:
         assert torch.allclose(a.double(), b.double(), rtol=1e-6, atol=1e-7), name
 
 
-@pytest.mark.parametrize("feedback", ["teacher", "sample", "argmax"])
-def test_a_training_step_on_the_device_env_reads_nothing_back(dataset: Path, feedback) -> None:
-    """On the meta device the first read of a value raises: with the device env it is the
-    iteration's statistics, after all max_steps steps, the backward pass and Adam's step.
-    (The encoder, once per iteration, packs by lengths on the host: it runs on the CPU here.)"""
+@pytest.mark.parametrize(
+    ("rollout", "feedback", "first_read"),
+    [
+        ("host", "teacher", "totals"),
+        ("host", "sample", "env.step"),
+        ("host", "argmax", "env.step"),
+        ("device", "teacher", "totals"),
+        ("device", "sample", "totals"),
+        ("device", "argmax", "totals"),
+    ],
+)
+def test_a_training_step_reads_back_only_what_the_host_env_needs(dataset: Path, rollout, feedback, first_read) -> None:
+    """On the meta device the first read of a value raises. With the device env, and with the
+    host env under teacher forcing, it is the iteration's statistics, after every step and
+    the optimizer's; otherwise the first step's actions, which the numpy environment needs
+    (the one read per step on a GPU). The encoder, once per iteration, packs by lengths on
+    the host: it runs on the CPU here."""
     data = load_dataset_splits(dataset, ["train"])
     episodes = data.splits["train"][:6]
     vocab = Vocabulary.build([e.instruction for e in episodes])
@@ -129,12 +142,14 @@ def test_a_training_step_on_the_device_env_reads_nothing_back(dataset: Path, fee
     encoded = Encoded(*(None if t is None else t.detach().to("meta") for t in on_cpu.encode(tokens, lengths)))
     model.encode = lambda tokens, lengths: encoded
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
-    env = rollouts(data, cfg, device="meta")[1]
-    assert not env.until_all_stopped
+    host, device = rollouts(data, cfg, device="meta")
+    assert not device.until_all_stopped
     with pytest.raises((RuntimeError, NotImplementedError)) as raised:
-        train_iteration(model, optimizer, env, vocab, cfg, episodes, Distributed(), Stopwatch())
+        train_iteration(
+            model, optimizer, host if rollout == "host" else device, vocab, cfg, episodes, Distributed(), Stopwatch()
+        )
     failing = [entry for entry in raised.traceback if entry.frame.code.name == "train_iteration"][-1]
-    assert "totals" in str(failing.statement), str(failing.statement)
+    assert first_read in str(failing.statement), str(failing.statement)
 
 
 def test_train_on_device_runs_learns_and_says_where_it_rolled_out(dataset: Path, tmp_path: Path, capsys) -> None:
@@ -149,9 +164,14 @@ def test_train_on_device_runs_learns_and_says_where_it_rolled_out(dataset: Path,
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
-@pytest.mark.parametrize("feedback", ["teacher", "sample"])
-def test_on_a_gpu_the_device_env_steps_without_synchronising(dataset: Path, feedback) -> None:
-    """No synchronising call between two of the device env's steps (torch's sync debug mode)."""
+@pytest.mark.parametrize(
+    ("rollout", "feedback", "per_step"),
+    [("host", "teacher", 0), ("host", "sample", 1), ("device", "teacher", 0), ("device", "sample", 0)],
+)
+def test_on_a_gpu_a_training_step_synchronises_only_where_the_host_env_needs_the_actions(
+    dataset: Path, rollout, feedback, per_step
+) -> None:
+    """Synchronising calls between two of the rollout's steps, counted by torch's sync debug mode."""
     import warnings
 
     data = load_dataset_splits(dataset, ["train"])
@@ -160,7 +180,8 @@ def test_on_a_gpu_the_device_env_steps_without_synchronising(dataset: Path, feed
     cfg = tiny_config(feedback=feedback, device="cuda")
     model = SelfMonitoringAgent(cfg, len(vocab)).cuda()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
-    env = rollouts(data, cfg, device="cuda")[1]
+    host, device = rollouts(data, cfg, device="cuda")
+    env = device if rollout == "device" else host
     seen: list[int] = []
     step = env.step
     with warnings.catch_warnings(record=True) as caught:
@@ -176,5 +197,5 @@ def test_on_a_gpu_the_device_env_steps_without_synchronising(dataset: Path, feed
             train_iteration(model, optimizer, env, vocab, cfg, episodes, Distributed(), Stopwatch())
         finally:
             torch.cuda.set_sync_debug_mode("default")
-    assert len(seen) == cfg.max_steps
-    assert [b - a for a, b in zip(seen, seen[1:], strict=False)] == [0] * (len(seen) - 1)
+    assert len(seen) == cfg.max_steps if rollout == "device" else len(seen) >= 2
+    assert [b - a for a, b in zip(seen, seen[1:], strict=False)] == [per_step] * (len(seen) - 1)

@@ -17,8 +17,9 @@ decoder LSTM state; matrix shapes are written (in, out) like the paper's supplem
 
 g(v) = BN -> Linear(F -> P) -> BN -> Dropout -> ReLU, shared by visual attention and
 action selection (and the previous-action input). Batch-norm statistics are taken over
-real candidate rows only when :meth:`SelfMonitoringAgent.project` is given the mask, so
-padding never shifts them.
+real candidate rows only when :meth:`SelfMonitoringAgent.project` is given the mask (by
+index) or in :meth:`~SelfMonitoringAgent.project_padded` (by weights, in fixed shapes for a
+device loop), so padding never shifts them.
 
 Instruction encoder: Embedding(V, E) -> Dropout -> LSTM(E -> H) over the packed
 sequence. The decoder starts from h_0 = tanh(W_init h_enc) and c_0 = c_enc, where

@@ -1,7 +1,9 @@
 """Training the self-monitoring agent: one plain loop, top to bottom.
 
 Each iteration rolls a batch of training instructions out in :class:`graph_sim.env.BatchEnv`
-(actions from ``feedback``) and takes one Adam step on the paper's loss
+on the host, or with the world on the model's device in
+:class:`~selfmon_ros.agent.device_env.DeviceEnv` (the default on a GPU), actions from
+``feedback``, and takes one Adam step on the paper's loss
 ``lambda * CE + (1 - lambda) * MSE(progress)`` (CE alone without a progress monitor), both
 terms averaged over the (episode, step) pairs before each episode ended. Every
 ``eval_every`` iterations (and at the end) it decodes the validation splits greedily,
