@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from agent_data import VIEW_DIM, dataset, graph_cache, tiny_config  # noqa: F401  (fixtures)
-from graph_sim.env import BatchEnv
+from graph_sim.env import SUCCESS_RADIUS, BatchEnv
+from graph_sim.panorama import STOP
 from selfmon_ros.agent.batching import encode_instructions
 from selfmon_ros.agent.data import load_dataset_splits
 from selfmon_ros.agent.device_env import DeviceEnv
@@ -23,40 +24,59 @@ from selfmon_ros.agent.train import HostRollout, train, train_iteration
 from selfmon_ros.agent.vocab import Vocabulary
 
 
-def rollouts(data, cfg, device: str = "cpu", until_all_stopped: bool | None = None):
+def rollouts(data, cfg, device: str = "cpu", until_all_stopped: bool | None = None, radius: float = SUCCESS_RADIUS):
     """The host rollout and the device env of one dataset, both feeding a model on ``device``."""
-    host = HostRollout(BatchEnv(data.world, data.feature, max_steps=cfg.max_steps), cfg, torch.device(device))
+    env = BatchEnv(data.world, data.feature, max_steps=cfg.max_steps, progress_radius=radius)
     world = DeviceWorld(data.world, data.feature, data.view_dim, torch.device(device), cfg.use_vision)
-    return host, DeviceEnv(world, cfg.max_steps, until_all_stopped=until_all_stopped)
+    return HostRollout(env, cfg, torch.device(device)), DeviceEnv(world, cfg.max_steps, radius, until_all_stopped)
 
 
-@pytest.mark.parametrize("use_vision", [True, False])
-def test_the_device_env_observes_what_batch_env_observes_step_after_step(dataset: Path, use_vision) -> None:
-    data = load_dataset_splits(dataset, ["train"])
-    episodes = data.splits["train"][:8]
-    cfg = tiny_config(use_vision=use_vision)
-    host, device = rollouts(data, cfg)
-    host.reset(episodes)
-    device.reset(episodes)
+@pytest.mark.parametrize(("use_vision", "radius"), [(True, SUCCESS_RADIUS), (False, 0.0)])
+def test_the_device_env_observes_what_batch_env_observes_step_after_step(dataset: Path, use_vision, radius) -> None:
+    """Two batches: one house, then three mixed (two registered by the second batch, at offsets past the first)."""
+    data = load_dataset_splits(dataset, ["train", "val_unseen", "test"])
+    train, unseen, test = (data.splits[s] for s in ("train", "val_unseen", "test"))
+    batches = [train[:6], [*unseen[:3], train[6], *test[:2], *unseen[-2:]]]
+    assert len({e.scan for e in batches[1]}) == 3
+    cfg = tiny_config(use_vision=use_vision, feedback="sample", max_steps=15)
+    host, device = rollouts(data, cfg, radius=radius)
     rng = np.random.default_rng(3)
-    steps = 0
-    while not host.done:
-        expected, got = host.inputs(), device.inputs()
-        width = expected.mask.shape[1]
-        assert torch.equal(got.mask[:, :width], expected.mask) and not got.mask[:, width:].any()
-        assert torch.allclose(got.features[:, :width], expected.features, atol=1e-6)
-        assert not got.features[:, width:].any()
-        for field in ("teacher", "progress", "active"):
-            assert torch.equal(getattr(got, field), getattr(expected, field)), field
-        # Moves off the teacher's way too, so the teacher and the progress target are seen away from the path.
-        counts = expected.mask.sum(dim=1).numpy()
-        actions = torch.tensor(rng.integers(1, np.maximum(counts, 2)) % counts, dtype=torch.long)
-        actions = torch.where(torch.from_numpy(rng.random(len(counts)) < 0.5), expected.teacher, actions)
-        host.step(actions)
-        device.step(actions)
-        steps += 1
-    assert device.done and steps > 2
-    assert any((e.teacher != 0).any() for e in [expected])  # not every walk stands at its goal at the end
+    teachers, progress = set(), set()
+    for episodes in batches:
+        host.reset(episodes)
+        device.reset(episodes)
+        steps = 0
+        while not host.done:
+            expected, got = host.inputs(), device.inputs()
+            width = expected.mask.shape[1]
+            assert torch.equal(got.mask[:, :width], expected.mask) and not got.mask[:, width:].any()
+            assert torch.allclose(got.features[:, :width], expected.features, atol=1e-6)
+            assert not got.features[:, width:].any()
+            for field in ("teacher", "progress", "active"):
+                assert torch.equal(getattr(got, field), getattr(expected, field)), field
+            teachers.update(expected.teacher.tolist())
+            progress.update(expected.progress.tolist())
+            # Off the teacher's way a third of the time, so teacher and target are seen away from the path too.
+            counts = expected.mask.sum(dim=1).numpy()
+            actions = torch.tensor(rng.integers(1, np.maximum(counts, 2)) % counts, dtype=torch.long)
+            actions = torch.where(torch.from_numpy(rng.random(len(counts)) < 0.67), expected.teacher, actions)
+            host.step(actions)
+            device.step(actions)
+            steps += 1
+        assert device.done and steps > 2
+    assert STOP in teachers and len(teachers) > 2 and min(progress) < 0.0 < max(progress) == 1.0
+
+
+def test_an_action_outside_the_mask_ends_the_walk_where_it_stands(dataset: Path) -> None:
+    data = load_dataset_splits(dataset, ["train"])
+    episodes = data.splits["train"][:3]
+    _, device = rollouts(data, tiny_config())
+    device.reset(episodes)
+    before = device.nodes.clone()
+    width = device.inputs().mask.sum(dim=1)
+    device.step(torch.tensor([int(width[0]), -1, 1]))
+    assert device.finished.tolist() == [True, True, False] and torch.equal(device.nodes[:2], before[:2])
+    assert device.nodes[2] != before[2]
 
 
 def test_the_device_env_refuses_an_episode_as_batch_env_does_naming_it(dataset: Path) -> None:
@@ -107,7 +127,7 @@ def test_steps_after_every_episode_ended_change_nothing(dataset: Path) -> None:
     results = []
     for model, stops in zip(models, (True, False), strict=True):
         env = rollouts(data, cfg, until_all_stopped=stops)[1]
-        optimizer = torch.optim.SGD(model.parameters(), lr=0.0)
+        optimizer = torch.optim.SGD(model.parameters(), lr=0.5)  # the gradients must agree too
         results.append(train_iteration(model, optimizer, env, vocab, cfg, episodes, Distributed(), Stopwatch()))
     assert results[0]["steps_per_episode"] < cfg.max_steps  # the early stop did cut the rollout short
     assert results[1] == pytest.approx(results[0], rel=1e-6)

@@ -50,7 +50,9 @@ class DeviceEnv:
         """Start one walk per episode at its start, facing its heading; errors name the episode.
 
         Every viewpoint the start reaches must reach the goal (checked here, on the host),
-        so no step can find the teacher without a way on.
+        so no step can find the teacher without a way on; BatchEnv raises only when a walk
+        gets to such a viewpoint. The panoramas of a new scan are all read here
+        (:meth:`DeviceWorld.register`), not as walks reach them.
         """
         self.world.register([e.scan for e in episodes])
         starts, hops, distances, start_distances, column_base = [], [], [], [], []
@@ -69,6 +71,7 @@ class DeviceEnv:
             column_base.append(length - offset)  # episode b's column of node g is row column_base[b] + g
             length += len(scan)
         device = self.world.device
+        self.tables = None  # a registration uploads the tables again: the old copy goes first
         self.tables = self.world.tensors()
         self.nodes = torch.tensor(starts, dtype=torch.long, device=device)
         self.headings = torch.tensor([float(e.heading) for e in episodes], dtype=torch.float64, device=device)
@@ -97,12 +100,17 @@ class DeviceEnv:
         return model.project_padded(inputs.features, inputs.mask, inputs.active.any().expand(len(inputs.active)))
 
     def step(self, chosen: Tensor) -> None:
-        """Apply the actions (B,) on the device: STOP ends a walk, k >= 1 moves to candidate k - 1."""
+        """Apply the actions (B,) on the device: STOP ends a walk, k >= 1 moves to candidate k - 1.
+
+        The actions come from the step's mask (the policy's or the teacher's). One outside it
+        cannot be refused without a read: it ends the walk where it stands, as STOP does.
+        """
         live = ~self.finished
-        moving = live & (chosen != STOP)
+        valid = (chosen >= 0) & (chosen < self._step.mask.sum(dim=1))
+        moving = live & valid & (chosen != STOP)
         self.nodes, self.headings = move(self.tables, self._step, moving, chosen, self.nodes, self.headings)
         self.steps = self.steps + moving.long()
-        self.finished = self.finished | (live & (chosen == STOP)) | (moving & (self.steps >= self.max_steps))
+        self.finished = self.finished | (live & ~moving) | (self.steps >= self.max_steps)
 
     @property
     def done(self) -> bool:

@@ -384,8 +384,8 @@ class SelfMonitoringAgent(nn.Module):
         through g and padded rows come out 0.
 
         In training the batch norms take their statistics over ``mask``'s rows by weights
-        (``counted`` (B,) False leaves a batch row out; with no row counted the running
-        statistics stay as they are). The same maths as :meth:`project`, not the same bits.
+        (``counted`` (B,) False leaves a batch row out; with fewer than two rows counted the
+        running statistics stay as they are). The same maths as :meth:`project`, not the same bits.
         """
         candidates = self._checked_candidates(candidates)
         flat = candidates.reshape(-1, candidates.shape[-1])
@@ -529,17 +529,20 @@ def _masked_batch_norm(x: Tensor, weights: Tensor, bn: nn.BatchNorm1d, affine: b
     """``bn`` in training over the rows of ``x`` (N, C) whose ``weights`` (N, 1) are 1, the others 0.
 
     Biased variance to normalise, unbiased into the running statistics with ``bn``'s
-    momentum, as ``F.batch_norm`` does; where fewer than two rows count, the running
-    statistics are left alone (a device cannot raise without a read).
+    momentum, as ``F.batch_norm`` does. Where fewer than two rows count (torch would raise;
+    a device cannot without a read), the running statistics are left alone.
     """
+    if bn.momentum is None:
+        raise ValueError("masked batch norm needs a batch norm with a momentum (not a cumulative average)")
     count = weights.sum()
     rows = count.clamp(min=1.0)
     mean = (x * weights).sum(dim=0) / rows
     centred = x - mean
-    variance = (centred.square() * weights).sum(dim=0) / rows
+    seen = count > 1
+    # Fewer than two rows (steps after every episode ended): unit variance, not 1 / sqrt(eps) gains.
+    variance = torch.where(seen, (centred.square() * weights).sum(dim=0) / rows, 1.0)
     with torch.no_grad():
-        seen = count > 1
-        momentum = bn.momentum  # g's batch norms keep the default 0.1 (None, a running average, is not done here)
+        momentum = bn.momentum
         unbiased = variance * rows / (rows - 1).clamp(min=1.0)
         bn.running_mean.copy_(torch.where(seen, torch.lerp(bn.running_mean, mean, momentum), bn.running_mean))
         bn.running_var.copy_(torch.where(seen, torch.lerp(bn.running_var, unbiased, momentum), bn.running_var))

@@ -103,8 +103,9 @@ def choose_actions(logits: torch.Tensor, teacher: torch.Tensor, feedback: str) -
     if feedback == "sample":
         # What torch.multinomial does for one sample (the same draws), minus its checks of the
         # probabilities, which read them back: argmax of p / q with q ~ Exp(1).
+        # A masked action (p = 0) scores -1, never NaN, even were a draw exactly 0.
         probs = torch.softmax(logits, dim=1)
-        return (probs / torch.empty_like(probs).exponential_(1)).argmax(dim=1)
+        return torch.where(probs > 0, probs / torch.empty_like(probs).exponential_(1), -1.0).argmax(dim=1)
     if feedback == "teacher":
         return teacher
     if feedback == "argmax":
