@@ -26,7 +26,9 @@ shared.
     .venv/bin/python bench/bench_agent.py [--threads 1 2] [--repeats 7] [--batch 64] [--steps 10] [--device cuda]
 
 On a GPU (``--device cuda``) both run there, every timing waits for the device to finish,
-and the float16 / int8 weights (CPU kernels) are left out.
+and the float16 / int8 weights (CPU kernels) are left out. The model's training row then
+takes g(v) over the padded width (``project_padded``, what a DeviceEnv rollout runs), and
+its masks are on the device beforehand: no step waits for the GPU.
 """
 
 from __future__ import annotations
@@ -180,11 +182,16 @@ class Workload:
             self.features.append(feats)
             self.actions.append((torch.rand(batch, generator=gen) * n).long())
         self.progress_targets = torch.rand(steps, batch, generator=gen)
+        self.masks = [
+            torch.arange(f.shape[1])[None] < torch.from_numpy(n)[:, None]
+            for f, n in zip(self.features, counts, strict=True)
+        ]
 
     def to(self, device: torch.device) -> Workload:
         """The same inputs on ``device`` (lengths stay on the host, where packing reads them)."""
         self.tokens = self.tokens.to(device)
         self.features = [f.to(device) for f in self.features]
+        self.masks = [m.to(device) for m in self.masks]
         self.actions = [a.to(device) for a in self.actions]
         self.progress_targets = self.progress_targets.to(device)
         return self
@@ -194,9 +201,7 @@ def model_decode(model: SelfMonitoringAgent, w: Workload, encoded, source: Calla
     """The model's decoder loop; ``source(t, features, mask)`` gives step t's candidates (tables in ``precision``)."""
     state = model.initial_state(encoded)
     outputs = []
-    for t, feats in enumerate(w.features):
-        mask = torch.arange(feats.shape[1])[None] < torch.from_numpy(w.counts[t])[:, None]
-        mask = mask.to(feats.device)
+    for t, (feats, mask) in enumerate(zip(w.features, w.masks, strict=True)):
         projected = source(t, feats, mask)
         if isinstance(projected, CandidateTable):
             out = folded.step(model, encoded, state, projected, mask, precision)
@@ -221,6 +226,8 @@ def model_episode(
         source = lambda t, feats, mask: cache.lookup(keys[t], feats, mask)  # noqa: E731
         if fold:
             encoded = folded.fold_instructions(model, encoded)
+    elif w.tokens.device.type == "cuda":  # what training runs there (DeviceEnv): no count of the real rows
+        source = lambda t, feats, mask: model.project_padded(feats, mask)  # noqa: E731
     else:
         source = lambda t, feats, mask: model.project(feats, mask)  # noqa: E731
     return model_decode(model, w, encoded, source, FLOAT32 if cache is None else cache.precision)

@@ -112,6 +112,7 @@ def test_torchrun_cli(dataset: Path, tmp_path: Path) -> None:
         "--out",
         str(out),
         "--quiet",
+        "--on-device",  # each rank rolls out in a DeviceEnv (the mp.spawn test above covers the host env)
         *[arg for pair in overrides for arg in ("--set", pair)],
     ]
     env = {
