@@ -262,6 +262,23 @@ def _context_goes_down(grace_s: float) -> bool:
     return True
 
 
+def quiet_interrupts_in_finalizers() -> None:
+    """Print no traceback for a Ctrl-C that lands in a finalizer (rclpy's ``Future.__del__``
+    during a spin, say): Python drops it there anyway, and rclpy's own handler has shut the
+    context down, so the node stops all the same. Any other unraisable error is reported as before.
+    """
+    previous = sys.unraisablehook
+    if getattr(previous, "quiet_interrupts", False):
+        return
+
+    def hook(unraisable: Any) -> None:
+        if not isinstance(unraisable.exc_value, KeyboardInterrupt):
+            previous(unraisable)
+
+    hook.quiet_interrupts = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
+
+
 def run_node(
     name: str,
     build: Callable[..., NodeT],
@@ -277,6 +294,7 @@ def run_node(
     declared parameters are the ones it was loaded for.
     """
     skip_collection_at_exit()
+    quiet_interrupts_in_finalizers()
     args = list(sys.argv if args is None else args)
     prepared = None
     if AWAIT_DOMAIN in args:

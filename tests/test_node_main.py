@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import threading
 
 import pytest
@@ -25,6 +26,27 @@ def test_a_take_error_just_before_the_ctrl_c_shutdown_is_a_clean_stop() -> None:
         _raise_take_error(node)
 
     assert node_main.run_node("probe", lambda: Node("probe"), spin, (ValueError,), []) == 0
+
+
+def test_a_ctrl_c_inside_a_finalizer_prints_no_traceback_and_other_errors_still_do(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A Ctrl-C can land in rclpy's Future.__del__ mid-spin; Python drops it there, so its traceback is noise."""
+    seen: list[BaseException] = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda unraisable: seen.append(unraisable.exc_value))
+    node_main.quiet_interrupts_in_finalizers()
+    node_main.quiet_interrupts_in_finalizers()  # idempotent: one wrapper
+
+    class Finalizes:
+        def __init__(self, error: BaseException) -> None:
+            self.error = error
+
+        def __del__(self) -> None:
+            raise self.error
+
+    Finalizes(KeyboardInterrupt())
+    Finalizes(ValueError("a real bug"))
+    assert [type(e) for e in seen] == [ValueError]
 
 
 def test_a_runtime_error_with_the_context_up_is_a_real_error(monkeypatch: pytest.MonkeyPatch) -> None:
