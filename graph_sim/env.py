@@ -68,6 +68,47 @@ def start_to_goal(scan: Scan, episode: InstructionEpisode) -> float:
     return distance
 
 
+@dataclass(frozen=True)
+class Goals:
+    """A batch's starts and each episode's goal column of its scan's shortest-path tables, in global node ids."""
+
+    nodes: np.ndarray  # (B,) int64 start node
+    headings: np.ndarray  # (B,) float64 start heading
+    start_distances: np.ndarray  # (B,) metres from start to goal
+    column_base: np.ndarray  # (B,) episode b's entry for node g is row column_base[b] + g of the columns below
+    next_hop: np.ndarray  # next node towards the goal (UNREACHABLE where there is no way)
+    goal_distance: np.ndarray  # metres to the goal
+
+    @classmethod
+    def of(cls, world: World, episodes: Sequence[InstructionEpisode], offset_of: Callable[[str, Scan], int]) -> Goals:
+        """The goals of ``episodes``; ``offset_of(name, scan)`` is a scan's first global node id.
+
+        Errors name the episode (:func:`start_to_goal`).
+        """
+        nodes, headings, starts, next_hops, goal_distances, offsets = [], [], [], [], [], []
+        for ep in episodes:
+            scan = world[ep.scan]
+            starts.append(start_to_goal(scan, ep))
+            offset = offset_of(ep.scan, scan)
+            goal = scan.index[ep.path[-1]]
+            next_hops.append(scan.next_hop[:, goal])
+            goal_distances.append(scan.distances[:, goal])
+            offsets.append(offset)
+            nodes.append(offset + scan.index[ep.path[0]])
+            headings.append(float(ep.heading))
+        lengths = np.fromiter((len(c) for c in next_hops), dtype=np.int64, count=len(next_hops))
+        offsets_array = np.asarray(offsets, dtype=np.int64)
+        hops = np.concatenate(next_hops).astype(np.int64) if next_hops else np.zeros(0, dtype=np.int64)
+        return cls(
+            nodes=np.array(nodes, dtype=np.int64),
+            headings=np.array(headings, dtype=np.float64),
+            start_distances=np.array(starts, dtype=np.float64),
+            column_base=np.cumsum(lengths) - lengths - offsets_array,
+            next_hop=np.where(hops == UNREACHABLE, UNREACHABLE, hops + np.repeat(offsets_array, lengths)),
+            goal_distance=np.concatenate(goal_distances) if goal_distances else np.zeros(0),
+        )
+
+
 @dataclass
 class Observation:
     """What the agent sees at one step of one episode, plus the supervision for it."""
@@ -132,39 +173,24 @@ class BatchEnv:
         self.progress_radius = progress_radius  # the progress target is 1 within it (see progress_target)
         self._tables = Tables.empty()
         self._registered: dict[int, tuple[Scan, int]] = {}  # id(scan) -> (scan, first global node id)
-        self._set_batch([], np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), [], [], [])
+        self._set_batch([], Goals.of(world, [], lambda name, scan: 0))
 
-    def _set_batch(
-        self,
-        episodes: list[InstructionEpisode],
-        nodes: np.ndarray,
-        headings: np.ndarray,
-        start_distances: np.ndarray,
-        next_hops: list[np.ndarray],
-        goal_distances: list[np.ndarray],
-        offsets: list[int],
-    ) -> None:
+    def _set_batch(self, episodes: list[InstructionEpisode], goals: Goals) -> None:
         count = len(episodes)
         self._episodes = episodes
         self._ids = [ep.instr_id for ep in episodes]
         self._instructions = [ep.instruction for ep in episodes]
         self._scans = [ep.scan for ep in episodes]
-        self._node = nodes  # global node id of each agent
-        self._heading = headings
+        self._node = goals.nodes  # global node id of each agent
+        self._heading = goals.headings
         self._elevation = np.zeros(count, dtype=np.float64)
         self._steps = np.zeros(count, dtype=np.int64)
         self._done = np.zeros(count, dtype=bool)
-        self._start_distance = start_distances
-        # Each episode's goal column of its scan's tables, concatenated: row column_base[b] + node.
-        lengths = np.fromiter((len(c) for c in next_hops), dtype=np.int64, count=count)
-        offsets_array = np.asarray(offsets, dtype=np.int64)
-        self._column_base = np.cumsum(lengths) - lengths - offsets_array
-        hops = np.concatenate(next_hops).astype(np.int64) if next_hops else np.zeros(0, dtype=np.int64)
-        # next_hop as global node ids (UNREACHABLE stays itself), and distances to the goal
-        self._next_hop = np.where(hops == UNREACHABLE, UNREACHABLE, hops + np.repeat(offsets_array, lengths))
-        self._goal_distance = np.concatenate(goal_distances) if goal_distances else np.zeros(0)
+        self._start_distance = goals.start_distances
+        self._column_base, self._next_hop, self._goal_distance = goals.column_base, goals.next_hop, goals.goal_distance
         self._trajectories: list[list[tuple[str, float, float]]] = [
-            [(self._tables.node_names[n], h, 0.0)] for n, h in zip(nodes.tolist(), headings.tolist(), strict=True)
+            [(self._tables.node_names[n], h, 0.0)]
+            for n, h in zip(goals.nodes.tolist(), goals.headings.tolist(), strict=True)
         ]
         self._moves: list[tuple[list[int], list[int], list[float]]] = []  # not yet in _trajectories
 
@@ -181,31 +207,12 @@ class BatchEnv:
     def reset(self, episodes: Sequence[InstructionEpisode]) -> list[Observation]:
         """Place one agent at the start of each episode, facing the episode's heading."""
         pending: list[Scan] = []
-        nodes, headings, starts, next_hops, goal_distances, offsets = [], [], [], [], [], []
         try:
-            for ep in episodes:
-                scan = self.world[ep.scan]
-                start_distance = start_to_goal(scan, ep)
-                offset = self._offset(scan, pending)
-                goal = scan.index[ep.path[-1]]
-                next_hops.append(scan.next_hop[:, goal])
-                goal_distances.append(scan.distances[:, goal])
-                offsets.append(offset)
-                nodes.append(offset + scan.index[ep.path[0]])
-                headings.append(float(ep.heading))
-                starts.append(start_distance)
+            goals = Goals.of(self.world, episodes, lambda name, scan: self._offset(scan, pending))
         finally:  # scans queued by a rejected batch are registered all the same
             if pending:
                 self._tables = self._tables.extended(pending)
-        self._set_batch(
-            list(episodes),
-            np.array(nodes, dtype=np.int64),
-            np.array(headings, dtype=np.float64),
-            np.array(starts, dtype=np.float64),
-            next_hops,
-            goal_distances,
-            offsets,
-        )
+        self._set_batch(list(episodes), goals)
         return self.observe()
 
     def step(self, actions: Sequence[int]) -> list[Observation]:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from graph_sim.env import SUCCESS_RADIUS, start_to_goal
+from graph_sim.env import SUCCESS_RADIUS, Goals
 from graph_sim.formats import InstructionEpisode
 from graph_sim.panorama import STOP
 from selfmon_ros.agent.batching import StepInputs
@@ -55,32 +55,30 @@ class DeviceEnv:
         (:meth:`DeviceWorld.register`), not as walks reach them.
         """
         self.world.register([e.scan for e in episodes])
-        starts, hops, distances, start_distances, column_base = [], [], [], [], []
-        length = 0
+        goals = Goals.of(self.world.world, episodes, lambda name, scan: self.world.offsets[name])
         for ep in episodes:
             scan = self.world.world[ep.scan]
-            start_distances.append(start_to_goal(scan, ep))
-            start, goal, offset = scan.index[ep.path[0]], scan.index[ep.path[-1]], self.world.offsets[ep.scan]
+            start, goal = scan.index[ep.path[0]], scan.index[ep.path[-1]]
             if not np.isfinite(scan.distances[np.isfinite(scan.distances[start]), goal]).all():
                 raise ValueError(
                     f"episode {ep.instr_id}: goal {ep.path[-1]} is unreachable from a viewpoint {ep.path[0]} reaches"
                 )
-            starts.append(offset + start)
-            hops.append(scan.next_hop[:, goal].astype(np.int64) + offset)  # global ids (unreachable: never visited)
-            distances.append(scan.distances[:, goal])
-            column_base.append(length - offset)  # episode b's column of node g is row column_base[b] + g
-            length += len(scan)
         device = self.world.device
         self.tables = None  # a registration uploads the tables again: the old copy goes first
         self.tables = self.world.tensors()
-        self.nodes = torch.tensor(starts, dtype=torch.long, device=device)
-        self.headings = torch.tensor([float(e.heading) for e in episodes], dtype=torch.float64, device=device)
+        self.nodes, self.headings, self.start_distance, self.column_base, self.next_hop, self.goal_distance = (
+            torch.as_tensor(values, device=device)
+            for values in (
+                goals.nodes,
+                goals.headings,
+                goals.start_distances,
+                goals.column_base,
+                goals.next_hop,
+                goals.goal_distance,
+            )
+        )
         self.steps = torch.zeros_like(self.nodes)
         self.finished = torch.zeros_like(self.nodes, dtype=torch.bool)
-        self.column_base = torch.tensor(column_base, dtype=torch.long, device=device)
-        self.next_hop = torch.as_tensor(np.concatenate(hops), device=device)
-        self.goal_distance = torch.as_tensor(np.concatenate(distances), device=device)
-        self.start_distance = torch.tensor(start_distances, dtype=torch.float64, device=device)
         self._step = None
 
     def inputs(self) -> StepInputs:
@@ -89,7 +87,7 @@ class DeviceEnv:
         column = self.column_base + self.nodes
         # Teacher: the candidate that is the next hop towards the goal (at the goal, none: STOP).
         hits = (self.tables["neighbours"][step.rows] == self.next_hop[column].unsqueeze(1)) & step.mask[:, 1:]
-        teacher = (hits.long() * torch.arange(1, hits.shape[1] + 1, device=hits.device)).sum(dim=1)  # one hit at most
+        teacher = (hits.long() * (self.tables["columns"] + 1)).sum(dim=1)  # one hit at most: its action
         distance = self.goal_distance[column]
         arrived = (distance < self.progress_radius) | (self.start_distance <= 0.0)
         progress = torch.where(arrived, 1.0, 1.0 - distance / torch.where(arrived, 1.0, self.start_distance))

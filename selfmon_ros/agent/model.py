@@ -393,11 +393,10 @@ class SelfMonitoringAgent(nn.Module):
         if not self.training:
             return (self.project_features(flat) * keep).view(*candidates.shape[:2], -1)
         weights = keep if counted is None else (mask & counted.unsqueeze(1)).reshape(-1, 1).to(flat.dtype)
-        bn_in, fc, bn_out, dropout, relu = self.project_features
+        bn_in, _, bn_out, dropout, relu = self.project_features
         with torch.no_grad():  # bn_in's affine part is folded into the Linear, as in _project_rows
             normalised = _masked_batch_norm(flat, weights, bn_in, affine=False)
-        hidden = F.linear(normalised, fc.weight * bn_in.weight, torch.addmv(fc.bias, fc.weight, bn_in.bias))
-        out = relu(dropout(_masked_batch_norm(hidden, weights, bn_out)))
+        out = relu(dropout(_masked_batch_norm(self._folded_linear(normalised), weights, bn_out)))
         return (out * keep).view(*candidates.shape[:2], -1)
 
     def _checked_candidates(self, candidates: Tensor) -> Tensor:
@@ -414,7 +413,7 @@ class SelfMonitoringAgent(nn.Module):
         gradient (N x P x F) and never the FC input gradient (another N x P x F product)
         that the plain module chain computes just to reach gamma and beta.
         """
-        bn_in, fc, bn_out, dropout, relu = self.project_features
+        bn_in, _, bn_out, dropout, relu = self.project_features
         if not (self.training and bn_in.training and bn_in.affine and bn_in.track_running_stats) or rows.requires_grad:
             return self.project_features(rows)
         if rows.shape[0] < 2:
@@ -425,9 +424,12 @@ class SelfMonitoringAgent(nn.Module):
             normalised = F.batch_norm(
                 rows, bn_in.running_mean, bn_in.running_var, None, None, True, momentum, bn_in.eps
             )
-        weight = fc.weight * bn_in.weight
-        bias = torch.addmv(fc.bias, fc.weight, bn_in.bias)
-        return relu(dropout(bn_out(F.linear(normalised, weight, bias))))
+        return relu(dropout(bn_out(self._folded_linear(normalised))))
+
+    def _folded_linear(self, normalised: Tensor) -> Tensor:
+        """g's Linear after its first batch norm's affine part, as one product: (W diag gamma) n + (W beta + b)."""
+        bn_in, fc = self.project_features[0], self.project_features[1]
+        return F.linear(normalised, fc.weight * bn_in.weight, torch.addmv(fc.bias, fc.weight, bn_in.bias))
 
     def weights_signature(self) -> tuple:
         """Changes whenever a parameter or batch-norm statistic changes (in place or by ``to()``)."""
